@@ -1,0 +1,1 @@
+"""The plant emulator, the simulation clock, scenarios, the launcher and the command line."""

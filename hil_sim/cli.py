@@ -1,0 +1,61 @@
+"""The `cangrip` command line: one entry point, one subcommand per tool, each imported only when used.
+
+Every subcommand lives in its own module, which exposes
+
+- ``HELP``: one line for ``cangrip --help``;
+- ``configure(parser: argparse.ArgumentParser) -> None``: adds its arguments;
+- ``main(args: argparse.Namespace) -> int``: runs it and returns the exit status.
+
+Importing only the chosen module keeps ``cangrip decode`` from paying for scipy and matplotlib.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+#: subcommand -> module that implements it (see the module docstring for the protocol)
+COMMANDS: dict[str, str] = {
+    "ik": "firmware_py.ik_cli",
+    "workspace": "firmware_py.workspace_cli",
+    "decode": "host.decode",
+    "busload": "host.busload",
+}
+
+
+def _usage() -> str:
+    lines = ["usage: cangrip <command> [options]", "", "commands:"]
+    for name, modname in COMMANDS.items():
+        try:
+            helptext = getattr(importlib.import_module(modname), "HELP", "")
+        except ImportError as exc:  # a command whose module is missing must not hide the others
+            helptext = f"(unavailable: {exc})"
+        lines.append(f"  {name:<10} {helptext}")
+    lines += ["", "`cangrip <command> --help` for the options of one command."]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Dispatch ``cangrip <command> ...``; returns the process exit status."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in {"-h", "--help", "help"}:
+        print(_usage())
+        return 0 if args else 2
+    name, rest = args[0], args[1:]
+    if name not in COMMANDS:
+        print(f"cangrip: unknown command {name!r} (known: {', '.join(COMMANDS)})", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name])
+    parser = argparse.ArgumentParser(prog=f"cangrip {name}", description=getattr(module, "HELP", None))
+    module.configure(parser)
+    ns = parser.parse_args(rest)
+    try:
+        return int(module.main(ns) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""The host coordinator: grasp planning, force distribution, supervision, console and log tools."""
