@@ -1,0 +1,176 @@
+"""Scenario files: what a run simulates (fingers, object, trajectory, scheduled faults, bus), loaded from YAML.
+
+Every field has a default, so an empty mapping ``{}`` is the built-in default scenario. A malformed file
+raises :class:`hil_sim.yamlschema.SchemaError` with ``FILE:LINE: FIELD: reason`` before anything runs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+from hil_sim.yamlschema import SchemaError, load_file, load_text
+
+__all__ = [
+    "BusConfig",
+    "BusFault",
+    "FingerSetup",
+    "ObjectSetup",
+    "Scenario",
+    "ScheduledFault",
+    "SchemaError",
+    "Trajectory",
+    "builtin_scenarios",
+    "load_scenario",
+]
+
+
+@dataclass(frozen=True)
+class FingerSetup:
+    """The fingers: how many, their links, stops and where their bases stand around the object."""
+
+    count: int = field(default=3, metadata={"min": 1, "max": 8})
+    #: length of each of the three equal links, m
+    link_length_m: float = field(default=0.04, metadata={"min": 0.005, "max": 0.5})
+    #: distance of each finger base from the object's initial centre, m
+    base_radius_m: float = field(default=0.085, metadata={"min": 0.0, "max": 1.0})
+    #: joint stops [lo, hi] per joint, rad (null for no stop)
+    limits_rad: tuple[tuple[float | None, float | None], ...] = (
+        (-2.6, 2.6),
+        (-2.6, 2.6),
+        (-2.6, 2.6),
+    )
+
+    def __post_init__(self) -> None:
+        if len(self.limits_rad) != 3:
+            raise ValueError(f"limits_rad needs 3 [lo, hi] pairs, got {len(self.limits_rad)}")
+        for j, (lo, hi) in enumerate(self.limits_rad, 1):
+            if lo is not None and hi is not None and lo > hi:
+                raise ValueError(f"limits_rad joint {j}: lo {lo} > hi {hi}")
+
+
+@dataclass(frozen=True)
+class ObjectSetup:
+    """The grasped object."""
+
+    shape: Literal["disc", "box"] = "disc"
+    #: disc radius, m (shape disc)
+    radius_m: float = field(default=0.025, metadata={"min": 0.001, "max": 1.0})
+    #: box side lengths, m (shape box)
+    size_m: tuple[float, float] = (0.05, 0.05)
+    mass_kg: float = field(default=0.1, metadata={"min": 1e-4, "max": 100.0})
+    friction: float = field(default=0.8, metadata={"min": 0.0, "max": 5.0})
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """The desired object motion r(t) = (x, y, θ) relative to its initial pose."""
+
+    kind: Literal["line", "circle", "via", "file", "hold"] = "line"
+    #: line: displacement (dx m, dy m, dθ rad) reached at the end
+    delta: tuple[float, float, float] = (0.015, 0.01, 0.0)
+    #: circle: radius m and number of turns
+    radius_m: float = field(default=0.01, metadata={"min": 0.0, "max": 1.0})
+    turns: float = field(default=1.0, metadata={"min": 0.0, "max": 100.0})
+    #: via: way-points (t s, dx m, dy m, dθ rad), minimum-jerk between them
+    via: list[tuple[float, float, float, float]] = field(default_factory=list)
+    #: file: path of a CSV file with columns t,x,y,theta (relative to the scenario file)
+    path: str = ""
+    #: time the motion starts and ends, s (end 0 = the scenario's duration)
+    start_s: float = field(default=0.5, metadata={"min": 0.0})
+    end_s: float = field(default=0.0, metadata={"min": 0.0})
+
+
+@dataclass(frozen=True)
+class ScheduledFault:
+    """One plant fault taking effect at ``at_s``."""
+
+    at_s: float = field(metadata={"min": 0.0})
+    kind: Literal[
+        "seize",
+        "release",
+        "transducer_stuck",
+        "transducer_false_alarm",
+        "transducer_late",
+        "encoder_noise",
+        "encoder_spike",
+        "encoder_nan",
+        "torque_limit",
+        "clear",
+    ]
+    finger: int = field(metadata={"min": 1, "max": 8})
+    joint: int = field(default=1, metadata={"min": 1, "max": 3})
+    #: kind-specific parameter (noise σ rad, delay s, torque limit N·m, ...)
+    param: float = 0.0
+    #: how long it lasts, s (0 = until released/cleared)
+    duration_s: float = field(default=0.0, metadata={"min": 0.0})
+
+
+@dataclass(frozen=True)
+class BusFault:
+    """One fault of the bus itself, applied by the fault-injecting bus wrapper."""
+
+    kind: Literal["drop", "burst", "duplicate", "delay", "bitflip", "length", "foreign", "flood", "busoff",
+                  "crash"]
+    #: probability per frame (drop, duplicate, delay, bitflip, length, foreign)
+    rate: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
+    #: the node it concerns: "host", "plant" or "finger1".."finger8"; "" = every frame
+    node: str = ""
+    at_s: float = field(default=0.0, metadata={"min": 0.0})
+    duration_s: float = field(default=0.0, metadata={"min": 0.0})
+    #: burst length / delay in frames / bits to flip / flood size
+    count: int = field(default=1, metadata={"min": 0, "max": 1_000_000})
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """Which bus(es) the nodes share."""
+
+    #: "single": one bus for everything; "split": a control bus (host <-> MCUs) and a plant I/O bus
+    layout: Literal["single", "split"] = "single"
+    bitrate: int = field(default=1_000_000, metadata={"min": 10_000, "max": 8_000_000})
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A whole run."""
+
+    name: str = "default"
+    description: str = ""
+    duration_s: float = field(default=6.0, metadata={"min": 0.01, "max": 3600.0})
+    seed: int = field(default=1, metadata={"min": 0, "max": 2**32 - 1})
+    control_rate_hz: float = field(default=250.0, metadata={"min": 10.0, "max": 5000.0})
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    gravity: bool = False
+    fingers: FingerSetup = field(default_factory=FingerSetup)
+    object: ObjectSetup = field(default_factory=ObjectSetup)
+    trajectory: Trajectory = field(default_factory=Trajectory)
+    faults: list[ScheduledFault] = field(default_factory=list)
+    bus_faults: list[BusFault] = field(default_factory=list)
+    bus: BusConfig = field(default_factory=BusConfig)
+
+    def __post_init__(self) -> None:
+        for i, f in enumerate(self.faults):
+            if f.finger > self.fingers.count:
+                raise ValueError(f"faults[{i}].finger {f.finger} > fingers.count {self.fingers.count}")
+            if f.at_s > self.duration_s:
+                raise ValueError(f"faults[{i}].at_s {f.at_s} is after the end ({self.duration_s} s)")
+
+
+def load_scenario(path: str | Path | None = None) -> Scenario:
+    """Load a scenario file; None or a built-in name ("default", ...) gives a shipped scenario."""
+    if path is None:
+        path = "default"
+    shipped = builtin_scenarios()
+    if str(path) in shipped and not Path(path).exists():
+        text = resources.files("hil_sim.scenarios").joinpath(f"{path}.yaml").read_text("utf-8")
+        return load_text(Scenario, text, f"<builtin {path}>")
+    return load_file(Scenario, path)
+
+
+def builtin_scenarios() -> list[str]:
+    """Names of the scenarios shipped in hil_sim/scenarios/."""
+    folder = resources.files("hil_sim.scenarios")
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".yaml"))

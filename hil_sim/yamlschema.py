@@ -1,0 +1,174 @@
+"""Typed YAML loading into frozen dataclasses, with errors that name the file, the line and the field.
+
+A schema is a tree of dataclasses. Field types understood: ``bool``, ``int``, ``float``, ``str``,
+``Literal[...]``, ``X | None``, ``list[X]``, ``tuple[X, ...]``, ``tuple[X, Y]`` and nested dataclasses.
+Ranges come from field metadata: ``field(default=..., metadata={"min": 0, "max": 1})``.
+Unknown keys, wrong types, values out of range, NaN/Inf and missing required keys are errors; the
+loader either returns a whole valid object or raises :class:`SchemaError` with a one-line message
+``FILE:LINE: FIELD: what is wrong``. Nothing is half-loaded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal, TypeVar, Union, get_args, get_origin
+
+import yaml
+
+T = TypeVar("T")
+
+#: refuse files larger than this (a scenario is a few kB; this stops a runaway file early)
+MAX_FILE_BYTES = 1 << 20
+
+
+class SchemaError(ValueError):
+    """A YAML file does not fit its schema; the message is one line: ``file:line: field: reason``."""
+
+
+def _where(src: str, node: yaml.Node | None, path: str) -> str:
+    line = f"{node.start_mark.line + 1}" if node is not None else "?"
+    return f"{src}:{line}: {path or '<top>'}"
+
+
+def _fail(src: str, node: yaml.Node | None, path: str, msg: str) -> SchemaError:
+    return SchemaError(f"{_where(src, node, path)}: {msg}")
+
+
+def _scalar(src: str, node: yaml.Node, path: str) -> Any:
+    if not isinstance(node, yaml.ScalarNode):
+        raise _fail(src, node, path, "expected a single value, got a " + type(node).__name__[:-4].lower())
+    return yaml.safe_load(yaml.serialize(node))
+
+
+def _convert(tp: Any, node: yaml.Node, src: str, path: str, meta: typing.Mapping[str, Any]) -> Any:
+    origin = get_origin(tp)
+    if origin in (Union, types.UnionType):
+        args = [a for a in get_args(tp) if a is not type(None)]
+        if isinstance(node, yaml.ScalarNode) and node.tag.endswith(":null"):
+            return None
+        if len(args) == 1:
+            return _convert(args[0], node, src, path, meta)
+        errors = []
+        for a in args:
+            try:
+                return _convert(a, node, src, path, meta)
+            except SchemaError as exc:
+                errors.append(str(exc).rsplit(": ", 1)[-1])
+        raise _fail(src, node, path, "; ".join(errors))
+    if origin is Literal:
+        value = _scalar(src, node, path)
+        choices = get_args(tp)
+        if value not in choices:
+            raise _fail(src, node, path, f"{value!r} is not one of {', '.join(map(repr, choices))}")
+        return value
+    if origin in (list, tuple):
+        if not isinstance(node, yaml.SequenceNode):
+            raise _fail(src, node, path, "expected a list")
+        args = get_args(tp)
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(node.value) != len(args):
+                raise _fail(src, node, path, f"expected {len(args)} items, got {len(node.value)}")
+            return tuple(
+                _convert(a, n, src, f"{path}[{i}]", meta) for i, (a, n) in enumerate(zip(args, node.value))
+            )
+        item = args[0] if args else Any
+        items = [_convert(item, n, src, f"{path}[{i}]", meta) for i, n in enumerate(node.value)]
+        lo, hi = meta.get("min_items"), meta.get("max_items")
+        if lo is not None and len(items) < lo:
+            raise _fail(src, node, path, f"needs at least {lo} items, got {len(items)}")
+        if hi is not None and len(items) > hi:
+            raise _fail(src, node, path, f"allows at most {hi} items, got {len(items)}")
+        return tuple(items) if origin is tuple else items
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        return _load_dataclass(tp, node, src, path)
+    if tp is Any:
+        return yaml.safe_load(yaml.serialize(node))
+    value = _scalar(src, node, path)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise _fail(src, node, path, f"expected true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise _fail(src, node, path, f"expected a string, got {value!r}")
+        return value
+    if tp in (int, float):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise _fail(src, node, path, f"expected a number, got {value!r}")
+        if tp is int and not isinstance(value, int):
+            raise _fail(src, node, path, f"expected a whole number, got {value!r}")
+        if not math.isfinite(value):
+            raise _fail(src, node, path, f"expected a finite number, got {value!r}")
+        lo, hi = meta.get("min"), meta.get("max")
+        if lo is not None and value < lo:
+            raise _fail(src, node, path, f"{value!r} is below the minimum {lo!r}")
+        if hi is not None and value > hi:
+            raise _fail(src, node, path, f"{value!r} is above the maximum {hi!r}")
+        return tp(value)
+    raise TypeError(f"yamlschema: unsupported field type {tp!r} at {path}")
+
+
+def _load_dataclass(cls: type[T], node: yaml.Node, src: str, path: str) -> T:
+    if not isinstance(node, yaml.MappingNode):
+        raise _fail(src, node, path, f"expected a mapping of {cls.__name__} fields")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    values: dict[str, Any] = {}
+    for key_node, value_node in node.value:
+        key = _scalar(src, key_node, path)
+        sub = f"{path}.{key}" if path else str(key)
+        if key not in fields or not fields[key].init:
+            known = ", ".join(n for n, f in fields.items() if f.init)
+            raise _fail(src, key_node, sub, f"unknown field (known: {known})")
+        if key in values:
+            raise _fail(src, key_node, sub, "given twice")
+        values[key] = _convert(hints[key], value_node, src, sub, fields[key].metadata)
+    for name, f in fields.items():
+        if f.init and name not in values and f.default is dataclasses.MISSING and (
+            f.default_factory is dataclasses.MISSING
+        ):
+            raise _fail(src, node, f"{path}.{name}" if path else name, "required field is missing")
+    try:
+        obj = cls(**values)
+    except (ValueError, TypeError) as exc:  # __post_init__ cross-field checks
+        raise _fail(src, node, path, str(exc)) from exc
+    return obj
+
+
+def load_text(cls: type[T], text: str, src: str = "<string>") -> T:
+    """Parse YAML ``text`` into ``cls``; ``src`` names the source in error messages."""
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark
+        line = mark.line + 1 if mark is not None else "?"
+        raise SchemaError(f"{src}:{line}: <yaml>: {exc.problem or exc.context}") from exc
+    except yaml.YAMLError as exc:
+        raise SchemaError(f"{src}:?: <yaml>: {exc}") from exc
+    if node is None:
+        raise SchemaError(f"{src}:1: <top>: the file is empty")
+    return _load_dataclass(cls, node, src, "")
+
+
+def load_file(cls: type[T], path: str | Path) -> T:
+    """Read and parse the YAML file at ``path`` into ``cls`` (see :func:`load_text`)."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise SchemaError(f"{p}:?: <file>: cannot read: {exc.strerror or exc}") from exc
+    if len(raw) > MAX_FILE_BYTES:
+        raise SchemaError(f"{p}:?: <file>: {len(raw)} bytes is larger than the {MAX_FILE_BYTES} allowed")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise SchemaError(f"{p}:{line}: <file>: not UTF-8 text (byte {exc.start})") from exc
+    if "\x00" in text:
+        line = text[: text.index("\x00")].count("\n") + 1
+        raise SchemaError(f"{p}:{line}: <file>: binary data (a NUL byte)")
+    return load_text(cls, text, str(p))
