@@ -1,4 +1,4 @@
-"""Scenario files: what a run simulates (fingers, object, trajectory, scheduled faults, bus), loaded from YAML.
+"""Scenario files: what a run simulates (fingers, object, trajectory, faults, bus), loaded from YAML.
 
 Every field has a default, so an empty mapping ``{}`` is the built-in default scenario. A malformed file
 raises :class:`hil_sim.yamlschema.SchemaError` with ``FILE:LINE: FIELD: reason`` before anything runs.

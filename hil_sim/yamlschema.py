@@ -72,9 +72,8 @@ def _convert(tp: Any, node: yaml.Node, src: str, path: str, meta: typing.Mapping
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(node.value) != len(args):
                 raise _fail(src, node, path, f"expected {len(args)} items, got {len(node.value)}")
-            return tuple(
-                _convert(a, n, src, f"{path}[{i}]", meta) for i, (a, n) in enumerate(zip(args, node.value))
-            )
+            pairs = enumerate(zip(args, node.value, strict=True))
+            return tuple(_convert(a, n, src, f"{path}[{i}]", meta) for i, (a, n) in pairs)
         item = args[0] if args else Any
         items = [_convert(item, n, src, f"{path}[{i}]", meta) for i, n in enumerate(node.value)]
         lo, hi = meta.get("min_items"), meta.get("max_items")
