@@ -47,7 +47,7 @@ def _scalar(src: str, node: yaml.Node, path: str) -> Any:
 def _convert(tp: Any, node: yaml.Node, src: str, path: str, meta: typing.Mapping[str, Any]) -> Any:
     origin = get_origin(tp)
     if origin in (Union, types.UnionType):
-        args = [a for a in get_args(tp) if a is not type(None)]
+        args = tuple(a for a in get_args(tp) if a is not type(None))
         if isinstance(node, yaml.ScalarNode) and node.tag.endswith(":null"):
             return None
         if len(args) == 1:
