@@ -34,14 +34,26 @@ def _where(src: str, node: yaml.Node | None, path: str) -> str:
     return f"{src}:{line}: {path or '<top>'}"
 
 
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
+
+
 def _fail(src: str, node: yaml.Node | None, path: str, msg: str) -> SchemaError:
-    return SchemaError(f"{_where(src, node, path)}: {msg}")
+    return SchemaError(_one_line(f"{_where(src, node, path)}: {msg}"))
 
 
 def _scalar(src: str, node: yaml.Node, path: str) -> Any:
     if not isinstance(node, yaml.ScalarNode):
         raise _fail(src, node, path, "expected a single value, got a " + type(node).__name__[:-4].lower())
-    return yaml.safe_load(yaml.serialize(node))
+    return _construct(src, node)
+
+
+def _construct(src: str, node: yaml.Node) -> Any:
+    """The plain Python value of a composed node (safe tags only)."""
+    try:
+        return yaml.constructor.SafeConstructor().construct_object(node, deep=True)
+    except yaml.YAMLError as exc:
+        raise SchemaError(f"{src}:{node.start_mark.line + 1}: <yaml>: {_one_line(str(exc))}") from exc
 
 
 def _convert(tp: Any, node: yaml.Node, src: str, path: str, meta: typing.Mapping[str, Any]) -> Any:
@@ -85,7 +97,7 @@ def _convert(tp: Any, node: yaml.Node, src: str, path: str, meta: typing.Mapping
     if dataclasses.is_dataclass(tp) and isinstance(tp, type):
         return _load_dataclass(tp, node, src, path)
     if tp is Any:
-        return yaml.safe_load(yaml.serialize(node))
+        return _construct(src, node)
     value = _scalar(src, node, path)
     if tp is bool:
         if not isinstance(value, bool):
@@ -119,7 +131,8 @@ def _load_dataclass(cls: type[T], node: yaml.Node, src: str, path: str) -> T:
     values: dict[str, Any] = {}
     for key_node, value_node in node.value:
         key = _scalar(src, key_node, path)
-        sub = f"{path}.{key}" if path else str(key)
+        name = key if isinstance(key, str) and key.isidentifier() else repr(key)
+        sub = f"{path}.{name}" if path else name
         if key not in fields or not fields[key].init:
             known = ", ".join(n for n, f in fields.items() if f.init)
             raise _fail(src, key_node, sub, f"unknown field (known: {known})")
@@ -143,11 +156,18 @@ def load_text(cls: type[T], text: str, src: str = "<string>") -> T:
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
     except yaml.MarkedYAMLError as exc:
-        mark = exc.problem_mark
+        mark, ctx = exc.problem_mark, exc.context_mark
         line = mark.line + 1 if mark is not None else "?"
-        raise SchemaError(f"{src}:{line}: <yaml>: {exc.problem or exc.context}") from exc
+        what = exc.problem or exc.context or "malformed YAML"
+        if ctx is not None and mark is not None and ctx.line != mark.line:
+            what += f" ({exc.context or 'started'} at line {ctx.line + 1})"
+        raise SchemaError(_one_line(f"{src}:{line}: <yaml>: {what}")) from exc
+    except yaml.reader.ReaderError as exc:
+        line = text[: exc.position].count("\n") + 1
+        what = f"{exc.reason} (character {exc.character!r})"
+        raise SchemaError(_one_line(f"{src}:{line}: <yaml>: {what}")) from exc
     except yaml.YAMLError as exc:
-        raise SchemaError(f"{src}:?: <yaml>: {exc}") from exc
+        raise SchemaError(_one_line(f"{src}:?: <yaml>: {exc}")) from exc
     if node is None:
         raise SchemaError(f"{src}:1: <top>: the file is empty")
     return _load_dataclass(cls, node, src, "")
