@@ -1,0 +1,602 @@
+"""Bus plumbing: a python-can bus from a spec string, a loopback remote server, and the asyncio transport.
+
+``make_bus("virtual:ch")``, ``make_bus("socketcan:vcan0")`` and ``make_bus("remote:ws://127.0.0.1:54701")``
+build python-can buses (entry points and tests only: a node is handed its bus). ``AsyncBus`` moves raw
+``can.Message`` frames between such a bus and asyncio code without a thread hop per frame where it can:
+
+* ``doorbell`` mode (python-can ``virtual`` bus, all users in one process): ``VirtualBus.send`` puts the frame
+  straight into every peer's python-can queue, so after a send the sending ``AsyncBus`` rings the doorbell
+  of every ``AsyncBus`` on the same channel; the rung peer drains its python-can queue at once (in the
+  sender's call, no thread, no extra loop iteration) into its own bounded queue and wakes its reader.
+  Frames put on the channel by anything that is not an ``AsyncBus`` (a raw bus in a test, a thread, a
+  ``FaultBus`` releasing a delayed frame) are picked up by a poll every ``poll_interval_s`` (default
+  2 ms), so they arrive late by at most that much.
+* ``fd`` mode (socketcan and anything else python-can gives a selectable ``fileno()``): ``loop.add_reader``.
+* ``thread`` mode (remote and other buses without a usable file descriptor): a reader thread hands frames
+  over with ``loop.call_soon_threadsafe`` (one thread hop per batch of frames).
+
+Every ``AsyncBus`` has a bounded receive queue; when it is full the policy ``"drop-oldest"`` (default: the
+freshest frame is kept, which is what a controller wants) or ``"drop-newest"`` applies, and every dropped
+frame is counted in ``stats.rx_overflow``. A reader that stops reading therefore never blocks a sender.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import ipaddress
+import re
+import socket
+import threading
+import time
+import weakref
+from dataclasses import dataclass
+from typing import Any, Literal, Self
+from urllib.parse import urlsplit
+
+import can
+from can.interfaces.virtual import VirtualBus
+
+__all__ = [
+    "AsyncBus",
+    "AsyncBusStats",
+    "RemoteServerHandle",
+    "TransportClosed",
+    "innermost_bus",
+    "make_bus",
+    "parse_bus_spec",
+    "start_remote_server",
+]
+
+OverflowPolicy = Literal["drop-oldest", "drop-newest"]
+Mode = Literal["auto", "doorbell", "fd", "thread"]
+
+_IFACE_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,15}$")
+_VIRTUAL_CHANNEL_RE = re.compile(r"^\S{1,200}$")
+_DEFAULT_VIRTUAL_CHANNEL = "cangrip"
+
+
+class TransportClosed(can.CanOperationError):
+    """An operation on an ``AsyncBus`` that has been closed."""
+
+
+# --------------------------------------------------------------------------------------------------------
+# Bus specs
+
+
+def parse_bus_spec(spec: str) -> dict[str, Any]:
+    """Turn a bus spec (``virtual[:ch]``, ``socketcan:vcan0``, ``remote:ws://127.0.0.1:<port>``) into kwargs.
+
+    :raises ValueError: one line naming the spec and what is wrong with it.
+    """
+    if not isinstance(spec, str):
+        raise ValueError(f"bus spec {spec!r}: must be a string like 'virtual:ch', 'socketcan:vcan0'")
+    kind, sep, rest = spec.strip().partition(":")
+    if kind == "virtual":
+        channel = rest if sep else _DEFAULT_VIRTUAL_CHANNEL
+        if not _VIRTUAL_CHANNEL_RE.match(channel):
+            raise ValueError(f"bus spec {spec!r}: virtual channel must be 1-200 non-blank characters")
+        return {"interface": "virtual", "channel": channel, "receive_own_messages": False}
+    if kind == "socketcan":
+        if not sep or not _IFACE_RE.match(rest):
+            raise ValueError(f"bus spec {spec!r}: socketcan needs an interface name like 'socketcan:vcan0'")
+        return {"interface": "socketcan", "channel": rest}
+    if kind == "remote":
+        return {"interface": "remote", "channel": _check_remote_url(spec, rest)}
+    raise ValueError(f"bus spec {spec!r}: unknown kind {kind!r} (expected virtual, socketcan or remote)")
+
+
+def _check_remote_url(spec: str, url: str) -> str:
+    parts = urlsplit(url)
+    if parts.scheme != "ws":
+        raise ValueError(f"bus spec {spec!r}: remote needs a ws:// URL like 'remote:ws://127.0.0.1:54701'")
+    try:
+        port = parts.port
+    except ValueError as exc:
+        raise ValueError(f"bus spec {spec!r}: bad port ({exc})") from exc
+    if port is None or not 0 < port < 65536:
+        raise ValueError(f"bus spec {spec!r}: remote URL needs a port 1-65535")
+    host = parts.hostname or ""
+    if host != "localhost":
+        try:
+            loopback = ipaddress.ip_address(host).is_loopback
+        except ValueError:
+            loopback = False
+        if not loopback:
+            raise ValueError(f"bus spec {spec!r}: remote host {host!r} is not loopback (only 127.0.0.0/8)")
+    return url
+
+
+def make_bus(spec: str, **kw: Any) -> can.BusABC:
+    """Open a python-can bus from a spec string; extra keyword arguments go to ``can.Bus``.
+
+    For entry points and test fixtures only (a node is handed its bus). ``virtual`` buses are opened with
+    ``receive_own_messages=False`` unless ``kw`` says otherwise.
+
+    :raises ValueError: bad spec (one line naming it).
+    :raises can.CanError: the interface could not be opened (e.g. no vcan0, no remote server).
+    """
+    config = parse_bus_spec(spec)
+    config.update(kw)
+    try:
+        return can.Bus(**config)
+    except (OSError, AssertionError) as exc:  # python-can-remote asserts on a bad handshake
+        raise can.CanInitializationError(f"bus spec {spec!r}: cannot open: {exc}") from exc
+
+
+# --------------------------------------------------------------------------------------------------------
+# python-can-remote server on loopback
+
+
+class RemoteServerHandle:
+    """A running python-can-remote server bound to 127.0.0.1; ``stop()`` ends it and all its threads."""
+
+    def __init__(self, server: Any, thread: threading.Thread) -> None:
+        self._server = server
+        self._thread = thread
+        #: TCP port the server listens on (useful when started with port 0).
+        self.port: int = int(server.server_port)
+        #: URL for clients, e.g. ``ws://127.0.0.1:54701/``.
+        self.url: str = f"ws://127.0.0.1:{self.port}/"
+        #: Bus spec for ``make_bus``.
+        self.spec: str = f"remote:{self.url}"
+
+    def stop(self, timeout_s: float = 3.0) -> None:
+        """Stop serving, disconnect remaining clients, join every server thread (at most ~timeout_s)."""
+        srv = self._server
+        if self._thread.is_alive():
+            srv.shutdown()
+            self._thread.join(timeout_s)
+        for sock in list(srv.open_requests):
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+        deadline = time.monotonic() + timeout_s
+        for t in list(srv.handler_threads):
+            t.join(max(0.0, deadline - time.monotonic()))
+        srv.server_close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def start_remote_server(port: int = 0, channel_spec: str = "virtual:remote") -> RemoteServerHandle:
+    """Start a python-can-remote websocket server on 127.0.0.1:port serving the bus named by channel_spec.
+
+    Each client gets its own bus on the server's side (for ``virtual``: one bus per client on the same
+    channel, so clients see each other's frames but not their own). ``port=0`` picks a free port.
+
+    :raises ValueError: bad channel_spec or port.
+    """
+    from can_remote.server import RemoteServer  # optional dependency (python-can-remote)
+
+    if not 0 <= port < 65536:
+        raise ValueError(f"start_remote_server: port {port} out of range 0-65535")
+    config = parse_bus_spec(channel_spec)
+    if config["interface"] == "remote":
+        raise ValueError(f"start_remote_server: channel spec {channel_spec!r} cannot itself be remote")
+
+    class _TrackedServer(RemoteServer):
+        """RemoteServer that remembers its handler threads and client sockets so stop() can join them."""
+
+        def process_request(self, request: Any, client_address: Any) -> None:
+            t = threading.Thread(
+                target=self._handle, args=(request, client_address), daemon=True, name="can-remote-client"
+            )
+            self.handler_threads.add(t)
+            self.open_requests.add(request)
+            t.start()
+
+        def _handle(self, request: Any, client_address: Any) -> None:
+            try:
+                self.finish_request(request, client_address)
+            except Exception:  # a client that breaks the protocol must not kill the server
+                self.handle_error(request, client_address)
+            finally:
+                self.open_requests.discard(request)
+                self.shutdown_request(request)
+
+        def handle_error(self, request: Any, client_address: Any) -> None:
+            pass  # the stdlib prints a traceback to stderr; a dropped client is normal here
+
+    # python-can-remote passes its server config to can.interface.Bus(**config)
+    server = _TrackedServer("127.0.0.1", port, **config)
+    server.handler_threads = weakref.WeakSet()  # set before serve_forever starts taking requests
+    server.open_requests = set()
+    thread = threading.Thread(
+        target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True, name="can-remote-server"
+    )
+    thread.start()
+    return RemoteServerHandle(server, thread)
+
+
+# --------------------------------------------------------------------------------------------------------
+# asyncio transport
+
+
+def innermost_bus(bus: can.BusABC) -> can.BusABC:
+    """The real bus under wrappers that expose the wrapped bus as ``.inner`` (e.g. ``FaultBus``)."""
+    seen = 0
+    while isinstance(getattr(bus, "inner", None), can.BusABC) and seen < 32:
+        bus = bus.inner  # type: ignore[attr-defined]
+        seen += 1
+    return bus
+
+
+@dataclass
+class AsyncBusStats:
+    """Counters of one AsyncBus (frames unless said otherwise)."""
+
+    sent: int = 0  #: frames accepted by the bus
+    send_failed: int = 0  #: sends that failed or timed out (the frame was not, or not fully, sent)
+    received: int = 0  #: frames put into the receive queue
+    rx_overflow: int = 0  #: frames dropped by the receive queue's overflow policy
+    rx_max_depth: int = 0  #: highest receive queue depth seen
+    recv_errors: int = 0  #: exceptions raised by the bus while reading (counted, never propagated)
+    doorbells: int = 0  #: times a peer's send rang this bus's doorbell
+    last_error: str = ""  #: text of the last send/receive error
+
+
+# channel id -> AsyncBuses in doorbell mode on that channel (copy-on-write tuples, safe to read anywhere)
+_doorbells: dict[Any, tuple[AsyncBus, ...]] = {}
+_doorbells_lock = threading.Lock()
+
+
+class AsyncBus:
+    """asyncio transport around a python-can bus: ``await send()``, ``await recv()``, ``async for``.
+
+    Create it inside a running event loop. ``aclose()`` (or leaving ``async with``) stops the reader and,
+    if ``shutdown_bus`` (default), shuts the wrapped bus down. Safe to cancel: a cancelled ``recv`` loses
+    no frame. Frames are ``can.Message`` objects exactly as the bus returns them.
+
+    :param bus: the python-can bus (or a wrapper such as ``FaultBus``) to move frames on.
+    :param rx_queue_size: bound of the receive queue, frames.
+    :param overflow: ``"drop-oldest"`` or ``"drop-newest"`` when the receive queue is full.
+    :param poll_interval_s: period of the fallback poll in doorbell mode (frames from non-AsyncBus
+        senders) and for wrapped buses that may release frames by time; ``None`` disables it.
+    :param mode: ``"auto"`` (doorbell for virtual, fd for socketcan, thread otherwise) or a forced mode.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        *,
+        rx_queue_size: int = 1024,
+        overflow: OverflowPolicy = "drop-oldest",
+        poll_interval_s: float | None = 0.002,
+        mode: Mode = "auto",
+        shutdown_bus: bool = True,
+    ) -> None:
+        if not isinstance(bus, can.BusABC):
+            raise TypeError(f"AsyncBus: bus must be a can.BusABC, got {type(bus).__name__}")
+        if rx_queue_size < 1:
+            raise ValueError(f"AsyncBus: rx_queue_size must be >= 1, got {rx_queue_size}")
+        if overflow not in ("drop-oldest", "drop-newest"):
+            raise ValueError(f"AsyncBus: overflow must be 'drop-oldest' or 'drop-newest', got {overflow!r}")
+        if poll_interval_s is not None and not poll_interval_s > 0:
+            raise ValueError(f"AsyncBus: poll_interval_s must be > 0 or None, got {poll_interval_s}")
+        self._loop = asyncio.get_running_loop()
+        self.bus = bus
+        self._inner = innermost_bus(bus)
+        self._wrapped = self._inner is not bus
+        self.rx_queue_size = rx_queue_size
+        self.overflow: OverflowPolicy = overflow
+        self.poll_interval_s = poll_interval_s
+        self._shutdown_bus = shutdown_bus
+        self.stats = AsyncBusStats()
+        self._rxq: collections.deque[can.Message] = collections.deque()
+        self._waiters: collections.deque[asyncio.Future[None]] = collections.deque()
+        self._closed = False
+        self._poll_handle: asyncio.TimerHandle | None = None
+        self._fd: int | None = None
+        self._thread: threading.Thread | None = None
+        self._thread_stop = threading.Event()
+        self._channel_key: Any = None
+        self._ring_self = False
+        self.mode: Mode = self._pick_mode(mode)
+        self._start()
+
+    # ---------------------------------------------------------------- setup / teardown
+
+    def _pick_mode(self, mode: Mode) -> Mode:
+        if mode not in ("auto", "doorbell", "fd", "thread"):
+            raise ValueError(f"AsyncBus: mode must be auto, doorbell, fd or thread, got {mode!r}")
+        inner = self._inner
+        if mode == "doorbell" and not isinstance(inner, VirtualBus):
+            raise ValueError(f"AsyncBus: doorbell mode needs a virtual bus, got {type(inner).__name__}")
+        if mode != "auto":
+            return mode
+        if isinstance(inner, VirtualBus):
+            return "doorbell"
+        if type(inner).__name__ == "SocketcanBus":
+            return "fd"
+        return "thread"
+
+    def _start(self) -> None:
+        if self.mode == "doorbell":
+            inner = self._inner
+            assert isinstance(inner, VirtualBus)
+            self._channel_key = inner.channel_id
+            self._ring_self = bool(inner.receive_own_messages)
+            with _doorbells_lock:
+                _doorbells[self._channel_key] = (*_doorbells.get(self._channel_key, ()), self)
+        elif self.mode == "fd":
+            self._fd = self.bus.fileno()
+            self._loop.add_reader(self._fd, self._drain)
+        else:
+            self._thread = threading.Thread(target=self._reader_thread, daemon=True, name="asyncbus-reader")
+            self._thread.start()
+        # in thread mode only the reader thread touches bus.recv (a wrapper need not be thread-safe)
+        if self.mode == "thread":
+            return
+        if self.poll_interval_s is not None and (self.mode == "doorbell" or self._wrapped):
+            self._poll_handle = self._loop.call_later(self.poll_interval_s, self._poll)
+        self._drain()
+
+    @property
+    def closed(self) -> bool:
+        """True once ``aclose()`` has started."""
+        return self._closed
+
+    async def aclose(self) -> None:
+        """Stop receiving, wake every waiting reader, join the reader thread, shut the bus (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._poll_handle is not None:
+            self._poll_handle.cancel()
+            self._poll_handle = None
+        if self._channel_key is not None:
+            with _doorbells_lock:
+                rest = tuple(b for b in _doorbells.get(self._channel_key, ()) if b is not self)
+                if rest:
+                    _doorbells[self._channel_key] = rest
+                else:
+                    _doorbells.pop(self._channel_key, None)
+        if self._fd is not None:
+            self._loop.remove_reader(self._fd)
+            self._fd = None
+        self._wake_all()
+        if self._thread is not None:
+            self._thread_stop.set()
+            while self._thread.is_alive():  # never join() in the loop: the thread wakes within 50 ms
+                await asyncio.sleep(0.005)
+            self._thread.join()
+            self._thread = None
+        if self._shutdown_bus:
+            self.bus.shutdown()
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.aclose()
+
+    # ---------------------------------------------------------------- sending
+
+    def send_nowait(self, msg: can.Message) -> bool:
+        """Try to send once without waiting; True if the bus took the frame, False (counted) if not."""
+        if self._closed:
+            raise TransportClosed("AsyncBus.send: bus is closed")
+        try:
+            self.bus.send(msg, timeout=0.0)
+        except can.CanError as exc:
+            self.stats.send_failed += 1
+            self.stats.last_error = f"send {msg.arbitration_id:#x}: {exc}"
+            return False
+        self.stats.sent += 1
+        if self._channel_key is not None:
+            self._ring_peers()
+        return True
+
+    async def send(self, msg: can.Message, timeout_s: float = 0.01) -> bool:
+        """Send a frame; retry a full transmit buffer until ``timeout_s`` (s) has passed.
+
+        Never blocks the event loop: each attempt is non-blocking and the wait between attempts is an
+        ``asyncio.sleep``. On a virtual bus there is no retry (a partial delivery cannot be undone, and a
+        retry would duplicate the frame for the receivers that got it).
+
+        :return: True if sent; False (counted in ``stats.send_failed``) on failure or timeout.
+        :raises TransportClosed: the AsyncBus is closed.
+        """
+        if self.send_nowait(msg):
+            return True
+        if self.mode == "doorbell" or timeout_s <= 0:
+            return False
+        deadline = self._loop.time() + timeout_s
+        while True:
+            left = deadline - self._loop.time()
+            if left <= 0:
+                return False
+            await asyncio.sleep(min(0.001, left))
+            if self._closed:
+                raise TransportClosed("AsyncBus.send: bus closed while waiting to send")
+            try:
+                self.bus.send(msg, timeout=0.0)
+            except can.CanError as exc:
+                self.stats.last_error = f"send {msg.arbitration_id:#x}: {exc}"
+                continue
+            # the first failed attempt was counted; this one succeeded after all
+            self.stats.send_failed -= 1
+            self.stats.sent += 1
+            return True
+
+    def _ring_peers(self) -> None:
+        running = self._loop
+        for peer in _doorbells.get(self._channel_key, ()):
+            if peer is self and not self._ring_self:
+                continue
+            if peer._loop is running:
+                peer._ring()
+            else:  # same channel, other event loop (another thread)
+                with contextlib.suppress(RuntimeError):  # that loop is closed
+                    peer._loop.call_soon_threadsafe(peer._ring)
+
+    def _ring(self) -> None:
+        self.stats.doorbells += 1
+        self._drain()
+
+    # ---------------------------------------------------------------- receiving
+
+    def _poll(self) -> None:
+        self._poll_handle = None
+        if self._closed:
+            return
+        self._drain()
+        if self.poll_interval_s is not None:
+            self._poll_handle = self._loop.call_later(self.poll_interval_s, self._poll)
+
+    def _drain(self) -> None:
+        """Move every frame the bus has ready into the receive queue (non-blocking, never raises)."""
+        if self._closed:
+            return
+        bus = self.bus
+        inner_queue = getattr(self._inner, "queue", None) if not self._wrapped else None
+        got = False
+        while True:
+            try:
+                msg = bus.recv(timeout=0.0)
+            except Exception as exc:  # a failing bus is counted, never kills the loop
+                self.stats.recv_errors += 1
+                self.stats.last_error = f"recv: {type(exc).__name__}: {exc}"
+                break
+            if msg is None:
+                # BusABC.recv(0) returns None after one frame rejected by the bus's own filters
+                if inner_queue is not None and not inner_queue.empty():
+                    continue
+                break
+            self._push(msg)
+            got = True
+        if got:
+            self._wake_one()
+
+    def _push(self, msg: can.Message) -> None:
+        q = self._rxq
+        if len(q) >= self.rx_queue_size:
+            self.stats.rx_overflow += 1
+            if self.overflow == "drop-newest":
+                return
+            q.popleft()
+        q.append(msg)
+        self.stats.received += 1
+        if len(q) > self.stats.rx_max_depth:
+            self.stats.rx_max_depth = len(q)
+
+    def _push_batch(self, msgs: list[can.Message]) -> None:
+        if self._closed:
+            return
+        for m in msgs:
+            self._push(m)
+        self._wake_one()
+
+    def _note_thread_error(self, text: str) -> None:
+        self.stats.recv_errors += 1
+        self.stats.last_error = text
+
+    def _reader_thread(self) -> None:
+        bus, stop, loop = self.bus, self._thread_stop, self._loop
+        while not stop.is_set():
+            try:
+                msg = bus.recv(timeout=0.05)
+            except Exception as exc:
+                if stop.is_set():
+                    break
+                with contextlib.suppress(RuntimeError):
+                    loop.call_soon_threadsafe(self._note_thread_error, f"recv: {type(exc).__name__}: {exc}")
+                time.sleep(0.01)
+                continue
+            if msg is None:
+                continue
+            batch = [msg]
+            while len(batch) < 256:  # take what is already there, one hop for the lot
+                try:
+                    more = bus.recv(timeout=0.0)
+                except Exception:
+                    break
+                if more is None:
+                    break
+                batch.append(more)
+            try:
+                loop.call_soon_threadsafe(self._push_batch, batch)
+            except RuntimeError:  # loop closed
+                break
+
+    def _wake_one(self) -> None:
+        while self._waiters:
+            fut = self._waiters.popleft()
+            if not fut.done():
+                fut.set_result(None)
+                return
+
+    def _wake_all(self) -> None:
+        while self._waiters:
+            fut = self._waiters.popleft()
+            if not fut.done():
+                fut.set_result(None)
+
+    def pending(self) -> int:
+        """Frames waiting in the receive queue."""
+        return len(self._rxq)
+
+    def recv_nowait(self) -> can.Message | None:
+        """The oldest queued frame, or None if the queue is empty (never waits)."""
+        if not self._rxq and not self._closed and self.mode != "thread":
+            self._drain()
+        return self._rxq.popleft() if self._rxq else None
+
+    async def recv(self, timeout_s: float | None = None) -> can.Message | None:
+        """The next frame, waiting at most ``timeout_s`` seconds (None: forever); None on timeout.
+
+        Queued frames are still returned after ``aclose()``; then it raises ``TransportClosed``.
+        """
+        while True:
+            if self._rxq:
+                return self._rxq.popleft()
+            if self._closed:
+                raise TransportClosed("AsyncBus.recv: bus is closed")
+            if timeout_s is not None and timeout_s <= 0:
+                return None
+            fut: asyncio.Future[None] = self._loop.create_future()
+            self._waiters.append(fut)
+            handle = None
+            if timeout_s is not None:
+                handle = self._loop.call_later(timeout_s, _set_if_pending, fut)
+            try:
+                await fut
+            finally:
+                if handle is not None:
+                    handle.cancel()
+                if not fut.done():  # cancelled while waiting
+                    fut.cancel()
+                with contextlib.suppress(ValueError):
+                    self._waiters.remove(fut)
+                if self._rxq and fut.cancelled():  # we may have been the one woken: pass it on
+                    self._wake_one()
+            if self._rxq:
+                return self._rxq.popleft()
+            if handle is not None and handle.when() <= self._loop.time():
+                return None
+            if self._closed:
+                raise TransportClosed("AsyncBus.recv: bus is closed")
+            # woken but another reader took the frame: wait again for the rest of the time
+            if timeout_s is not None:
+                timeout_s = max(0.0, handle.when() - self._loop.time()) if handle is not None else 0.0
+
+    def __aiter__(self) -> Self:
+        return self
+
+    async def __anext__(self) -> can.Message:
+        try:
+            msg = await self.recv(None)
+        except TransportClosed:
+            raise StopAsyncIteration from None
+        assert msg is not None
+        return msg
+
+
+def _set_if_pending(fut: asyncio.Future[None]) -> None:
+    if not fut.done():
+        fut.set_result(None)
