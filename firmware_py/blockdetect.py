@@ -1,0 +1,110 @@
+"""Blocked-joint detection from the transducer and from the motion residual, and their disagreement.
+
+A joint is marked blocked when its transducer says so, or when the motion residual says so for
+``detect_ticks`` consecutive ticks: the controller demands motion (|Δq| >= ``err_rad``), the torque is
+high (|T| >= ``torque_nm``) and the estimated velocity is near zero (|q̇| <= ``still_rad_s``).
+A TRANSDUCER_FAULT is raised for a joint when the transducer says blocked while the joint moves
+(|q̇| >= ``moving_rad_s`` for ``moving_ticks`` ticks), or when the residual has said blocked for
+``disagree_ticks`` ticks while the transducer says free. Marks are latched: ``clear`` (on the host's
+clear) unmarks only joints whose transducer is clear and whose residual is quiet.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+
+@dataclass(frozen=True)
+class BlockConfig:
+    """Thresholds (SI) and detection times (control ticks, 4 ms each by default)."""
+
+    err_rad: float = 0.02
+    torque_nm: float = 0.02
+    still_rad_s: float = 0.05
+    detect_ticks: int = 25  # 100 ms at 250 Hz
+    moving_rad_s: float = 0.3
+    moving_ticks: int = 10  # 40 ms
+    disagree_ticks: int = 75  # 300 ms of residual "blocked" with the transducer saying free
+
+
+@dataclass(frozen=True)
+class BlockReport:
+    """Per-joint result of one tick (tuples of 3 bools), plus which joints were newly marked."""
+
+    blocked: tuple[bool, ...]
+    transducer_fault: tuple[bool, ...]
+    residual_blocked: tuple[bool, ...]
+    newly_blocked: tuple[bool, ...]
+    newly_transducer_fault: tuple[bool, ...]
+
+
+class BlockDetector:
+    """Latched blocked-joint marks and transducer-fault marks for n joints."""
+
+    def __init__(self, n_joints: int = 3, cfg: BlockConfig | None = None) -> None:
+        self.cfg = cfg or BlockConfig()
+        self.n = n_joints
+        self._blocked = np.zeros(n_joints, dtype=bool)
+        self._tfault = np.zeros(n_joints, dtype=bool)
+        self._resid_count = np.zeros(n_joints, dtype=int)
+        self._moving_count = np.zeros(n_joints, dtype=int)
+        self._last_transducer = np.zeros(n_joints, dtype=bool)
+
+    def _arr(self, v: ArrayLike, name: str) -> NDArray[np.float64]:
+        a = np.asarray(v, dtype=float).reshape(-1)
+        if a.shape != (self.n,):
+            raise ValueError(f"BlockDetector.update: {name} needs {self.n} values, got shape {a.shape}")
+        return a
+
+    def update(
+        self, transducer: ArrayLike, err_rad: ArrayLike, torque_nm: ArrayLike, qd_est_rad_s: ArrayLike
+    ) -> BlockReport:
+        """One tick: transducer flags, position error q_d - q (rad), applied torque (N·m), q̇ estimate."""
+        tr = np.asarray(transducer, dtype=bool).reshape(-1)
+        if tr.shape != (self.n,):
+            raise ValueError(f"BlockDetector.update: transducer needs {self.n} flags, got shape {tr.shape}")
+        err = np.abs(self._arr(err_rad, "err_rad"))
+        tau = np.abs(self._arr(torque_nm, "torque_nm"))
+        vel = np.abs(self._arr(qd_est_rad_s, "qd_est_rad_s"))
+        c = self.cfg
+        resid_now = (err >= c.err_rad) & (tau >= c.torque_nm) & (vel <= c.still_rad_s)
+        self._resid_count = np.where(resid_now, self._resid_count + 1, 0)
+        resid = self._resid_count >= c.detect_ticks
+        moving = vel >= c.moving_rad_s
+        self._moving_count = np.where(tr & moving, self._moving_count + 1, 0)
+        old_b, old_f = self._blocked.copy(), self._tfault.copy()
+        self._blocked |= tr | resid
+        self._tfault |= (self._moving_count >= c.moving_ticks) | (
+            (self._resid_count >= c.disagree_ticks) & ~tr
+        )
+        self._last_transducer = tr
+        return BlockReport(
+            blocked=tuple(bool(b) for b in self._blocked),
+            transducer_fault=tuple(bool(b) for b in self._tfault),
+            residual_blocked=tuple(bool(b) for b in resid),
+            newly_blocked=tuple(bool(b) for b in self._blocked & ~old_b),
+            newly_transducer_fault=tuple(bool(b) for b in self._tfault & ~old_f),
+        )
+
+    @property
+    def blocked(self) -> tuple[bool, ...]:
+        return tuple(bool(b) for b in self._blocked)
+
+    @property
+    def transducer_fault(self) -> tuple[bool, ...]:
+        return tuple(bool(b) for b in self._tfault)
+
+    def clear(self) -> tuple[bool, ...]:
+        """Host clear: unmark joints whose last transducer reading is clear and whose residual is quiet.
+
+        Returns the joints that stay blocked. Transducer-fault marks are cleared on every joint that is
+        unmarked (a joint still marked keeps its transducer-fault mark).
+        """
+        release = ~self._last_transducer & (self._resid_count == 0)
+        self._blocked &= ~release
+        self._tfault &= ~release
+        self._moving_count[release] = 0
+        return self.blocked

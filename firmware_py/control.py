@@ -1,0 +1,432 @@
+"""Inverse-model (computed-torque) control law, its gain checks and the two-phase sliding-mode scheme.
+
+Built from ALGORITHM-NOTES.md section 6 (not from the paper's printed (21)-(32), whose signs are wrong):
+
+    T = M(q)(q̈_d - (1-α)Δq̈ + 2Ξ Δq̇ + Ω Δq) + C(q,q̇)q̇ + g(q) + J(q)ᵀ F̃,
+    F̃ = F_d + K_F1 ΔF + K_F2 ΔḞ (+ K_F3 ΔF̈),     Δq = q_d - q,  ΔF = F_d - F,
+
+so that on an exact model the error obeys α Δq̈_j + 2ξ_j Δq̇_j + ω_j² Δq_j = 0 (eq. 32'). With α = 1 (the
+default: no acceleration measurement) the Δq̈ term vanishes. Angles rad, torques N·m, forces N, time s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+from numpy.typing import NDArray
+
+from firmware_py.model import DynamicModel, jacobian
+
+FloatArray = NDArray[np.float64]
+
+#: Default actuator torque limit, N·m.
+DEFAULT_TORQUE_LIMIT_NM = 0.5
+#: Default control tick, s (250 Hz).
+DEFAULT_DT_S = 0.004
+#: Largest |eigenvalue|·dt accepted for the closed-loop error dynamics (the law is applied at discrete ticks).
+MAX_POLE_DT = 0.5
+
+
+class Phase(IntEnum):
+    """Sliding-mode phase of one joint (or one force component)."""
+
+    REACHING = 1  # phase 1: under-damped gains until the switching line is crossed
+    SLIDING = 2  # phase 2: gains that make the switching line invariant
+
+
+class LawKind(IntEnum):
+    """Which control law the MCU runs."""
+
+    COMPUTED_TORQUE = 0  # two-phase (or single-phase) inverse-model law of notes 6.3/6.4
+    ROBUST_SLIDING = 1  # T = M(q̈_d + pΔq̇ + η sat(s/φ)) + C q̇ + g + Jᵀ F_measured (notes 6.4)
+
+
+@dataclass(frozen=True)
+class MotionGains:
+    """Gains of the joint error dynamics α Δq̈ + 2ξ Δq̇ + ω² Δq = 0.
+
+    :param omega2: ω_j², 1/s², per joint.
+    :param xi: ξ_j, 1/s (phase-1 ξ^(1) when ``p`` is given, else the single-phase ξ).
+    :param alpha: α (dimensionless, 1 = no acceleration feedback).
+    :param p: slopes p_j (1/s) of the switching lines s = Δq̇ + pΔq; None = no sliding-mode scheme.
+    :param xi2: phase-2 ξ^(2) (1/s); None = computed as (α p² + ω²)/(2p), the value that makes the line
+        invariant. When given it is checked against that value.
+    """
+
+    omega2: tuple[float, float, float] = (900.0, 900.0, 900.0)
+    xi: tuple[float, float, float] = (9.0, 9.0, 9.0)
+    alpha: float = 1.0
+    p: tuple[float, float, float] | None = (40.0, 40.0, 40.0)
+    xi2: tuple[float, float, float] | None = None
+
+    def xi_phase2(self) -> FloatArray:
+        """ξ^(2)_j, 1/s: the given one, or (α p_j² + ω_j²)/(2 p_j)."""
+        if self.xi2 is not None:
+            return np.asarray(self.xi2, dtype=float)
+        if self.p is None:
+            return np.asarray(self.xi, dtype=float)
+        p = np.asarray(self.p, dtype=float)
+        return (self.alpha * p**2 + np.asarray(self.omega2, dtype=float)) / (2.0 * p)
+
+
+@dataclass(frozen=True)
+class ForceGains:
+    """Force correction F̃ = F_d + K_F1 ΔF + K_F2 ΔḞ + K_F3 ΔF̈ (same gains for x and y).
+
+    The closed force loop this specifies is K_F3 ΔF̈ + K_F2 ΔḞ + (1 + K_F1) ΔF = 0, i.e. the paper's
+    k3 = K_f3, k2 = K_f2, k1 = 1 - K_f1 with K_F1 = -K_f1.
+
+    :param kf1: K_F1 (dimensionless).
+    :param kf2: K_F2, s (phase-1 value when ``p_f`` is given).
+    :param kf3: K_F3, s² (0: no ΔF̈ term).
+    :param p_f: slope (1/s) of the force switching line ΔḞ + p_F ΔF = 0; None = single phase.
+    :param kf2_phase2: phase-2 K_F2 (s); None = (K_F3 p_F² + 1 + K_F1)/p_F (35b).
+    :param tau_s: time constant of the first-order filter on the force differences, s.
+    """
+
+    kf1: float = 0.0
+    kf2: float = 0.0
+    kf3: float = 0.0
+    p_f: float | None = None
+    kf2_phase2: float | None = None
+    tau_s: float = 0.02
+
+    def kf2_sliding(self) -> float:
+        """Phase-2 K_F2, s."""
+        if self.kf2_phase2 is not None:
+            return self.kf2_phase2
+        if self.p_f is None:
+            return self.kf2
+        return (self.kf3 * self.p_f**2 + 1.0 + self.kf1) / self.p_f
+
+
+@dataclass(frozen=True)
+class RobustGains:
+    """Robust variant: η_j (rad/s²) and boundary-layer width φ_j (rad/s) of η sat(s/φ)."""
+
+    eta: tuple[float, float, float] = (50.0, 50.0, 50.0)
+    phi: tuple[float, float, float] = (0.5, 0.5, 0.5)
+
+
+@dataclass(frozen=True)
+class GainSet:
+    """Everything the control law is configured with."""
+
+    motion: MotionGains = field(default_factory=MotionGains)
+    force: ForceGains = field(default_factory=ForceGains)
+    law: LawKind = LawKind.COMPUTED_TORQUE
+    robust: RobustGains = field(default_factory=RobustGains)
+    torque_limit_nm: tuple[float, float, float] = (
+        DEFAULT_TORQUE_LIMIT_NM,
+        DEFAULT_TORQUE_LIMIT_NM,
+        DEFAULT_TORQUE_LIMIT_NM,
+    )
+
+
+@dataclass(frozen=True)
+class GainCheck:
+    """Result of checking a gain set: ``ok`` and, when refused, a one-line reason."""
+
+    ok: bool
+    reason: str = ""
+
+
+def error_matrix(alpha: float, omega2: FloatArray, xi: FloatArray) -> FloatArray:
+    """E = [[0, I], [-Ω/α, -2Ξ/α]] of the joint error state (Δq, Δq̇)."""
+    n = len(omega2)
+    return np.block(
+        [
+            [np.zeros((n, n)), np.eye(n)],
+            [-np.diag(omega2) / alpha, -2.0 * np.diag(xi) / alpha],
+        ]
+    )
+
+
+def _hurwitz(e: FloatArray) -> tuple[bool, float]:
+    eig = np.linalg.eigvals(e)
+    return bool(np.all(eig.real < 0.0)), float(np.max(np.abs(eig)))
+
+
+def _finite(*vals: object) -> bool:
+    for v in vals:
+        if v is None:
+            continue
+        arr = np.asarray(v, dtype=float)
+        if not np.all(np.isfinite(arr)):
+            return False
+    return True
+
+
+def check_gains(gains: GainSet, dt_s: float = DEFAULT_DT_S) -> GainCheck:
+    """Check a gain set before it is accepted: a refused set gets a one-line reason naming the gain.
+
+    Checks: finite values; positive torque limits; E Hurwitz (numpy eigenvalues) for every phase and its
+    fastest pole slow enough for the tick (|λ|·dt <= MAX_POLE_DT); phase 1 under-damped (34a:
+    ξ^(1)² < α ω²) and phase 2 on the invariant line (35a: ξ^(2)² >= α ω², and α p² - 2ξ^(2) p + ω² = 0);
+    force loop signs (k1 = 1 + K_F1, k2 = K_F2, k3 = K_F3 of one sign); force phases (34b, 35b); the
+    robust variant's η, φ > 0 and p given.
+    """
+    m, f = gains.motion, gains.force
+    if not _finite(m.omega2, m.xi, m.alpha, m.p, m.xi2, f.kf1, f.kf2, f.kf3, f.p_f, f.kf2_phase2, f.tau_s):
+        return GainCheck(False, "gains: a gain is NaN or infinite")
+    if not _finite(gains.torque_limit_nm, gains.robust.eta, gains.robust.phi):
+        return GainCheck(False, "gains: a torque limit or robust gain is NaN or infinite")
+    if any(t <= 0.0 for t in gains.torque_limit_nm):
+        return GainCheck(False, f"torque_limit_nm: must be > 0, got {gains.torque_limit_nm}")
+    if dt_s <= 0.0:
+        return GainCheck(False, f"dt_s: must be > 0, got {dt_s}")
+    if m.alpha <= 0.0:
+        return GainCheck(False, f"motion.alpha: must be > 0 for a stable error dynamics, got {m.alpha}")
+    om2 = np.asarray(m.omega2, dtype=float)
+    xi1 = np.asarray(m.xi, dtype=float)
+    ok, pole = _hurwitz(error_matrix(m.alpha, om2, xi1))
+    if not ok:
+        return GainCheck(False, f"motion: E not Hurwitz with omega2={m.omega2}, xi={m.xi}, alpha={m.alpha}")
+    if pole * dt_s > MAX_POLE_DT:
+        return GainCheck(False, f"motion: fastest pole {pole:.1f} 1/s too fast for dt={dt_s} s")
+    if m.p is not None:
+        p = np.asarray(m.p, dtype=float)
+        if np.any(p <= 0.0):
+            return GainCheck(False, f"motion.p: switching-line slopes must be > 0, got {m.p}")
+        bad = np.nonzero(xi1**2 >= m.alpha * om2)[0]
+        if bad.size:
+            j = int(bad[0])
+            return GainCheck(
+                False, f"motion.xi[{j}]: phase 1 not under-damped (34a: xi^2 < alpha*omega2), got {xi1[j]}"
+            )
+        xi2 = m.xi_phase2()
+        bad = np.nonzero(xi2**2 < m.alpha * om2 * (1.0 - 1e-12))[0]
+        if bad.size:
+            j = int(bad[0])
+            return GainCheck(False, f"motion.xi2[{j}]: phase 2 must be over-damped (35a), got {xi2[j]}")
+        resid = m.alpha * p**2 - 2.0 * xi2 * p + om2
+        bad = np.nonzero(np.abs(resid) > 1e-9 * (m.alpha * p**2 + om2))[0]
+        if bad.size:
+            j = int(bad[0])
+            return GainCheck(
+                False,
+                f"motion.xi2[{j}]: line s=de+p*e not invariant, need xi2=(alpha p^2+omega2)/(2p)"
+                f"={(m.alpha * p[j] ** 2 + om2[j]) / (2 * p[j]):.6g}, got {xi2[j]:.6g}",
+            )
+        ok, pole = _hurwitz(error_matrix(m.alpha, om2, xi2))
+        if not ok:
+            return GainCheck(False, "motion: phase-2 E not Hurwitz")
+        if pole * dt_s > MAX_POLE_DT:
+            return GainCheck(False, f"motion.p: phase-2 pole {pole:.1f} 1/s too fast for dt={dt_s} s")
+    fcheck = _check_force(f)
+    if not fcheck.ok:
+        return fcheck
+    if gains.law == LawKind.ROBUST_SLIDING:
+        if m.p is None:
+            return GainCheck(False, "motion.p: the robust sliding law needs switching-line slopes")
+        if any(e <= 0.0 for e in gains.robust.eta) or any(w <= 0.0 for w in gains.robust.phi):
+            return GainCheck(False, f"robust: eta and phi must be > 0, got {gains.robust}")
+    return GainCheck(True)
+
+
+def _check_force(f: ForceGains) -> GainCheck:
+    k1, k2, k3 = 1.0 + f.kf1, f.kf2, f.kf3
+    if f.tau_s <= 0.0:
+        return GainCheck(False, f"force.tau_s: filter time constant must be > 0, got {f.tau_s}")
+    if k2 == 0.0 and k3 == 0.0:
+        # algebraic loop (1 + K_F1) ΔF = 0: fine as long as it is not singular
+        if k1 <= 0.0:
+            return GainCheck(False, f"force.kf1: 1 + K_F1 must be > 0, got K_F1={f.kf1}")
+        return _check_force_phases(f)
+    coeffs = [k for k in (k1, k2, k3) if k != 0.0] if k3 == 0.0 else [k1, k2, k3]
+    if k3 == 0.0 and len(coeffs) < 2:
+        return GainCheck(False, f"force: loop {k2} dF' + {k1} dF = 0 is degenerate")
+    if not (all(k > 0 for k in coeffs) or all(k < 0 for k in coeffs)):
+        return GainCheck(
+            False, f"force: k1=1+K_F1={k1:g}, k2=K_F2={k2:g}, k3=K_F3={k3:g} must have one sign (stability)"
+        )
+    return _check_force_phases(f)
+
+
+def _check_force_phases(f: ForceGains) -> GainCheck:
+    if f.p_f is None:
+        return GainCheck(True)
+    k1 = 1.0 + f.kf1
+    if f.p_f <= 0.0:
+        return GainCheck(False, f"force.p_f: must be > 0, got {f.p_f}")
+    if f.kf3 <= 0.0 or k1 <= 0.0:
+        return GainCheck(False, "force.p_f: the two-phase force scheme needs K_F3 > 0 and 1 + K_F1 > 0")
+    crit = 2.0 * math.sqrt(f.kf3 * k1)
+    if not 0.0 < f.kf2 < crit:
+        return GainCheck(False, f"force.kf2: phase 1 needs 0 < K_F2 < 2 sqrt(K_F3(1+K_F1))={crit:.6g} (34b)")
+    kf2b = f.kf2_sliding()
+    want = (f.kf3 * f.p_f**2 + k1) / f.p_f
+    if abs(kf2b - want) > 1e-9 * want:
+        return GainCheck(False, f"force.kf2_phase2: must be (K_F3 p_F^2 + 1 + K_F1)/p_F = {want:.6g} (35b)")
+    return GainCheck(True)
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """One tick's result of the control law.
+
+    :param torque_nm: the torques to send, saturated and finite (zero if the law produced NaN/Inf).
+    :param raw_torque_nm: the unsaturated law output (may be non-finite; for logging only).
+    :param saturated: per joint, True when the torque was clipped.
+    :param nonfinite: True when the law produced NaN/Inf and the output was forced to zero.
+    :param phase: per-joint sliding-mode phase.
+    :param s: per-joint switching variable s = Δq̇ + pΔq, rad/s (zeros without a sliding scheme).
+    :param force_cmd_n: F̃, the force fed forward through Jᵀ, N.
+    """
+
+    torque_nm: FloatArray
+    raw_torque_nm: FloatArray
+    saturated: NDArray[np.bool_]
+    nonfinite: bool
+    phase: tuple[Phase, Phase, Phase]
+    s: FloatArray
+    force_cmd_n: FloatArray
+
+
+def guard_torque(raw_nm: FloatArray, limit_nm: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], bool]:
+    """Final output guard: NaN/Inf anywhere -> all zeros, else clip to ±limit; returns (T, sat, nonfinite)."""
+    raw = np.asarray(raw_nm, dtype=float)
+    if raw.shape != limit_nm.shape or not np.all(np.isfinite(raw)):
+        return np.zeros_like(limit_nm), np.zeros(limit_nm.shape, dtype=bool), True
+    out = np.clip(raw, -limit_nm, limit_nm)
+    return out, np.abs(raw) > limit_nm, False
+
+
+class Controller:
+    """The finger's control law, one call per control tick (pure: no I/O, time given by the tick index).
+
+    There is no integrator in the law, so saturation needs no anti-windup beyond clipping; the only
+    memory is the sliding-mode phase, the previous s, and the filtered force differences.
+    """
+
+    def __init__(self, model: DynamicModel, gains: GainSet, dt_s: float = DEFAULT_DT_S) -> None:
+        check = check_gains(gains, dt_s)
+        if not check.ok:
+            raise ValueError(f"Controller: refused gain set: {check.reason}")
+        self.model = model
+        self.gains = gains
+        self.dt_s = dt_s
+        self._limit = np.asarray(gains.torque_limit_nm, dtype=float)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to phase 1 on every joint and force component; forget the force-difference filters."""
+        self._phase = [Phase.REACHING] * 3
+        self._s_prev: FloatArray | None = None
+        self._fphase = [Phase.REACHING] * 2
+        self._sf_prev: FloatArray | None = None
+        self._df_prev: FloatArray | None = None
+        self._dfd = np.zeros(2)  # filtered ΔḞ, N/s
+        self._dfd_prev = np.zeros(2)
+        self._dfdd = np.zeros(2)  # filtered ΔF̈, N/s²
+
+    @property
+    def phase(self) -> tuple[Phase, Phase, Phase]:
+        """Current sliding-mode phase per joint."""
+        return (self._phase[0], self._phase[1], self._phase[2])
+
+    @property
+    def force_phase(self) -> tuple[Phase, Phase]:
+        """Current sliding-mode phase of the x and y force loops."""
+        return (self._fphase[0], self._fphase[1])
+
+    def _force_command(self, f_d: FloatArray, f_meas: FloatArray) -> FloatArray:
+        fg = self.gains.force
+        df = f_d - f_meas
+        a = self.dt_s / (fg.tau_s + self.dt_s)  # first-order low-pass on the difference quotient
+        if self._df_prev is not None:
+            raw = (df - self._df_prev) / self.dt_s
+            self._dfd_prev = self._dfd
+            self._dfd = self._dfd + a * (raw - self._dfd)
+            self._dfdd = self._dfdd + a * ((self._dfd - self._dfd_prev) / self.dt_s - self._dfdd)
+        self._df_prev = df
+        kf2 = np.full(2, fg.kf2)
+        if fg.p_f is not None:
+            sf = self._dfd + fg.p_f * df
+            if self._sf_prev is not None:
+                for i in range(2):
+                    if self._fphase[i] == Phase.REACHING and self._sf_prev[i] * sf[i] <= 0.0:
+                        self._fphase[i] = Phase.SLIDING
+            self._sf_prev = sf
+            for i in range(2):
+                if self._fphase[i] == Phase.SLIDING:
+                    kf2[i] = fg.kf2_sliding()
+        return np.asarray(f_d + fg.kf1 * df + kf2 * self._dfd + fg.kf3 * self._dfdd, dtype=float)
+
+    def step(
+        self,
+        q: FloatArray,
+        qd: FloatArray,
+        q_des: FloatArray,
+        qd_des: FloatArray,
+        qdd_des: FloatArray,
+        force_des_n: FloatArray | None = None,
+        force_meas_n: FloatArray | None = None,
+        qdd_meas: FloatArray | None = None,
+    ) -> ControlOutput:
+        """One control tick: estimated state (q rad, q̇ rad/s), reference (q_d, q̇_d, q̈_d), tip forces (N).
+
+        ``qdd_meas`` (rad/s²) is needed only when α != 1 (acceleration feedback).
+        """
+        mg = self.gains.motion
+        e = q_des - q
+        ed = qd_des - qd
+        fd = np.zeros(2) if force_des_n is None else np.asarray(force_des_n, dtype=float)
+        fm = fd if force_meas_n is None else np.asarray(force_meas_n, dtype=float)
+        om2 = np.asarray(mg.omega2, dtype=float)
+        s = np.zeros(3)
+        xi = np.asarray(mg.xi, dtype=float)
+        if mg.p is not None:
+            p = np.asarray(mg.p, dtype=float)
+            s = ed + p * e
+            if self._s_prev is not None:
+                for j in range(3):
+                    if self._phase[j] == Phase.REACHING and self._s_prev[j] * s[j] <= 0.0:
+                        self._phase[j] = Phase.SLIDING
+            self._s_prev = s
+            xi2 = mg.xi_phase2()
+            xi = np.where(np.array(self._phase) == Phase.SLIDING, xi2, xi)
+        mass = self.model.mass_matrix(q)
+        nonmodel = self.model.bias(q, qd) + self.model.gravity(q)
+        jt = jacobian(q, self.model.link_m).T
+        if self.gains.law == LawKind.ROBUST_SLIDING:
+            assert mg.p is not None  # guaranteed by check_gains
+            rg = self.gains.robust
+            sat = np.clip(s / np.asarray(rg.phi), -1.0, 1.0)
+            acc = qdd_des + np.asarray(mg.p) * ed + np.asarray(rg.eta) * sat
+            f_cmd = fm
+        else:
+            acc = qdd_des + 2.0 * xi * ed + om2 * e
+            if mg.alpha != 1.0:
+                if qdd_meas is None:
+                    raise ValueError("Controller.step: alpha != 1 needs qdd_meas (rad/s^2)")
+                acc = acc - (1.0 - mg.alpha) * (qdd_des - qdd_meas)
+            f_cmd = self._force_command(fd, fm)
+        raw = mass @ acc + nonmodel + jt @ f_cmd
+        torque, saturated, nonfinite = guard_torque(raw, self._limit)
+        return ControlOutput(
+            torque_nm=torque,
+            raw_torque_nm=np.asarray(raw, dtype=float),
+            saturated=saturated,
+            nonfinite=nonfinite,
+            phase=self.phase,
+            s=s,
+            force_cmd_n=f_cmd,
+        )
+
+
+def hold_torque(
+    q: FloatArray,
+    qd: FloatArray,
+    q_hold: FloatArray,
+    stiffness: FloatArray,
+    damping: FloatArray,
+    cap_nm: float,
+) -> FloatArray:
+    """Safe hold: PD torque K(q_hold - q) - D q̇ (N·m/rad, N·m·s/rad) clipped to ±cap_nm, NaN-guarded."""
+    raw = stiffness * (q_hold - q) - damping * qd
+    out, _, _ = guard_torque(raw, np.full(3, cap_nm))
+    return out

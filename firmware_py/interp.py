@@ -1,0 +1,134 @@
+"""Joint-space reference between host targets: quintic segments θ_{k-1} -> θ_k over one host period.
+
+Two modes:
+- ``CONTINUOUS`` (default): each segment starts with the velocity the previous one ended with and ends
+  with the segment's mean velocity (θ_k - θ_{k-1})/T, acceleration 0 at both ends. Velocity and
+  acceleration are continuous across consecutive targets, and a stream of equally spaced targets gives
+  an exactly linear motion (no stop-and-go every host period).
+- ``REST``: minimum-jerk segments (zero velocity and acceleration at both ends), 10s³ - 15s⁴ + 6s⁵.
+
+After the last segment ends without a new target the reference holds θ_k with zero velocity. A target
+that arrives within ``grace_s`` (default half a period) after the previous segment ended still starts from
+that segment's end state (θ_{k-1}, its end velocity), so on-time targets give a C² reference; a later one
+starts from rest. Angles rad, velocities rad/s, accelerations rad/s², time s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: Default host period, s.
+DEFAULT_HOST_PERIOD_S = 0.020
+
+
+class InterpMode(IntEnum):
+    CONTINUOUS = 0
+    REST = 1
+
+
+@dataclass(frozen=True)
+class Reference:
+    """q_d (rad), q̇_d (rad/s), q̈_d (rad/s²) at one instant."""
+
+    q: FloatArray
+    qd: FloatArray
+    qdd: FloatArray
+
+
+def quintic_coeffs(
+    p0: FloatArray, v0: FloatArray, a0: FloatArray, p1: FloatArray, v1: FloatArray, a1: FloatArray, t: float
+) -> FloatArray:
+    """Coefficients c[0..5] (shape 6 x n) of p(τ) = Σ c_i τ^i, τ in [0, t], meeting both boundary states."""
+    t2, t3, t4, t5 = t * t, t**3, t**4, t**5
+    c0, c1, c2 = p0, v0, a0 / 2.0
+    dp = p1 - (c0 + c1 * t + c2 * t2)
+    dv = v1 - (c1 + 2 * c2 * t)
+    da = a1 - 2 * c2
+    c3 = (10 * dp - 4 * dv * t + 0.5 * da * t2) / t3
+    c4 = (-15 * dp + 7 * dv * t - da * t2) / t4
+    c5 = (6 * dp - 3 * dv * t + 0.5 * da * t2) / t5
+    return np.vstack([c0, c1, c2, c3, c4, c5])
+
+
+class TargetInterpolator:
+    """Turns targets arriving once per host period into a reference every control tick."""
+
+    def __init__(
+        self,
+        q0: ArrayLike,
+        period_s: float = DEFAULT_HOST_PERIOD_S,
+        mode: InterpMode = InterpMode.CONTINUOUS,
+        grace_s: float | None = None,
+    ) -> None:
+        if not period_s > 0.0:
+            raise ValueError(f"TargetInterpolator: period_s must be > 0, got {period_s}")
+        self.period_s = period_s
+        self.grace_s = 0.5 * period_s if grace_s is None else grace_s
+        self.mode = mode
+        self.reset(q0)
+
+    def reset(self, q_hold: ArrayLike) -> None:
+        """Hold q_hold (rad) at rest; the next target starts from rest there."""
+        q = np.asarray(q_hold, dtype=float).copy()
+        if q.ndim != 1 or not np.all(np.isfinite(q)):
+            raise ValueError(f"TargetInterpolator.reset: q_hold must be a finite vector, got {q_hold!r}")
+        self._n = q.size
+        self._end = q
+        self._end_v = np.zeros_like(q)
+        self._coef: FloatArray | None = None
+        self._t0 = 0.0
+        self._t_end = -np.inf  # when the last segment ended (s); -inf: at rest since reset
+
+    def set_target(self, theta_k: ArrayLike, now_s: float) -> None:
+        """Start a segment at now_s from the current reference to theta_k (rad), ending at now_s + T."""
+        th = np.asarray(theta_k, dtype=float)
+        if th.shape != (self._n,) or not np.all(np.isfinite(th)):
+            raise ValueError(f"TargetInterpolator.set_target: need {self._n} finite angles, got {theta_k!r}")
+        if self._coef is not None and now_s - self._t0 >= self.period_s:
+            self._coef = None  # the segment has ended but was not sampled since
+            self._t_end = self._t0 + self.period_s
+        z = np.zeros(self._n)
+        if self._coef is not None:
+            ref = self.sample(now_s)  # early target: start from the current point of the segment
+        elif now_s - self._t_end <= self.grace_s:
+            ref = Reference(self._end.copy(), self._end_v.copy(), z)  # on time: continue from the end state
+        else:
+            ref = Reference(self._end.copy(), z.copy(), z)  # late: start from rest
+        t = self.period_s
+        if self.mode == InterpMode.REST:
+            v0 = np.zeros(self._n)
+            v1 = np.zeros(self._n)
+            a0 = np.zeros(self._n)
+        else:
+            v0 = ref.qd
+            a0 = ref.qdd
+            v1 = (th - ref.q) / t
+        self._coef = quintic_coeffs(ref.q, v0, a0, th, v1, np.zeros(self._n), t)
+        self._t0 = now_s
+        self._end = th
+        self._end_v = v1
+
+    def sample(self, now_s: float) -> Reference:
+        """Reference at now_s (s): inside the segment the quintic, after it a hold at θ_k at rest."""
+        if self._coef is None:
+            z = np.zeros(self._n)
+            return Reference(self._end.copy(), z, z.copy())
+        tau = now_s - self._t0
+        if tau >= self.period_s:
+            self._coef = None
+            self._t_end = self._t0 + self.period_s
+            z = np.zeros(self._n)
+            return Reference(self._end.copy(), z, z.copy())
+        tau = max(tau, 0.0)
+        c = self._coef
+        powers = tau ** np.arange(6)
+        q = powers @ c
+        qd = (np.arange(1, 6) * powers[:5]) @ c[1:]
+        qdd = (np.array([2.0, 6.0, 12.0, 20.0]) * powers[:4]) @ c[2:]
+        return Reference(q, qd, qdd)

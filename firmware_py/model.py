@@ -1,0 +1,173 @@
+"""The finger MCU's own dynamic model: M(q), C(q,q̇)q̇, g(q) and the tip Jacobian (SI units)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: Default link length of the three equal links, m.
+DEFAULT_LINK_M = 0.04
+
+# Lower-triangular map from joint angles to absolute link headings: phi = S q.
+_S = np.tril(np.ones((3, 3)))
+
+
+def _vec3(v: ArrayLike, name: str) -> FloatArray:
+    a = np.asarray(v, dtype=float)
+    if a.shape != (3,):
+        raise ValueError(f"{name}: expected 3 joint values, got shape {a.shape}")
+    return a
+
+
+def fk(q: ArrayLike, link_m: float = DEFAULT_LINK_M) -> FloatArray:
+    """Tip position (x, y) in m; angles in rad measured from +y towards +x."""
+    qa = _vec3(q, "fk q")
+    phi = _S @ qa
+    return np.array([link_m * np.sin(phi).sum(), link_m * np.cos(phi).sum()])
+
+
+def jacobian(q: ArrayLike, link_m: float = DEFAULT_LINK_M) -> FloatArray:
+    """Tip Jacobian d(x, y)/dq (2x3, m/rad); angles from +y."""
+    qa = _vec3(q, "jacobian q")
+    phi = _S @ qa
+    c = np.cos(phi)
+    s = np.sin(phi)
+    # column j collects the headings distal of (and including) link j
+    cx = np.cumsum(c[::-1])[::-1]
+    sx = np.cumsum(s[::-1])[::-1]
+    return link_m * np.vstack([cx, -sx])
+
+
+class DynamicModel(Protocol):
+    """What the control law needs from a model (all SI: kg·m², N·m, rad, rad/s)."""
+
+    link_m: float
+
+    def mass_matrix(self, q: FloatArray) -> FloatArray:
+        """M(q), 3x3, kg·m²."""
+        ...
+
+    def bias(self, q: FloatArray, qd: FloatArray) -> FloatArray:
+        """C(q, q̇)q̇ plus viscous joint friction, N·m."""
+        ...
+
+    def gravity(self, q: FloatArray) -> FloatArray:
+        """g(q), N·m (joint torques that balance gravity)."""
+        ...
+
+
+@dataclass(frozen=True)
+class DiagonalModel:
+    """The paper's model (5): constant diagonal M and C, no gravity.
+
+    :param inertia_kgm2: diagonal of M, kg·m² per joint.
+    :param damping_nms: diagonal of C, N·m·s/rad per joint (C q̇ is a viscous term).
+    :param link_m: link length, m (for the Jacobian).
+    """
+
+    inertia_kgm2: tuple[float, float, float]
+    damping_nms: tuple[float, float, float]
+    link_m: float = DEFAULT_LINK_M
+
+    def mass_matrix(self, q: FloatArray) -> FloatArray:
+        return np.diag(np.asarray(self.inertia_kgm2, dtype=float))
+
+    def bias(self, q: FloatArray, qd: FloatArray) -> FloatArray:
+        return np.asarray(self.damping_nms, dtype=float) * qd
+
+    def gravity(self, q: FloatArray) -> FloatArray:
+        return np.zeros(3)
+
+
+@dataclass(frozen=True)
+class RigidModel:
+    """Planar rigid-body 3R finger: M(q), Coriolis/centrifugal C(q,q̇)q̇, viscous friction, gravity.
+
+    Derived in absolute link headings phi = S q (phi_j = q_1 + ... + q_j): the kinetic energy is
+    ½ φ̇ᵀ H(φ) φ̇ with H_jk = a_jk cos(φ_j - φ_k) + δ_jk I_j, a_jk = Σ_i m_i L_ij L_ik, where L_ij = l for
+    j < i, the centre-of-mass distance r_i for j = i, and 0 otherwise. The Lagrange equations give the
+    velocity terms h_j = Σ_k a_jk sin(φ_j - φ_k) φ̇_k²; joint space is M = Sᵀ H S, C q̇ = Sᵀ h.
+
+    :param mass_kg: link masses, kg.
+    :param com_m: distance of each link's centre of mass from its proximal joint, m.
+    :param inertia_kgm2: each link's inertia about its centre of mass, kg·m².
+    :param armature_kgm2: reflected rotor inertia per joint, kg·m² (added to M's diagonal).
+    :param damping_nms: viscous joint friction, N·m·s/rad.
+    :param gravity_mps2: gravity vector (g_x, g_y) in the finger's plane, m/s² ((0, 0): horizontal plane).
+    :param link_m: link length, m.
+    """
+
+    mass_kg: tuple[float, float, float] = (0.02, 0.02, 0.02)
+    com_m: tuple[float, float, float] = (0.02, 0.02, 0.02)
+    inertia_kgm2: tuple[float, float, float] = (2.67e-6, 2.67e-6, 2.67e-6)
+    armature_kgm2: tuple[float, float, float] = (2.0e-5, 2.0e-5, 2.0e-5)
+    damping_nms: tuple[float, float, float] = (1.0e-3, 1.0e-3, 1.0e-3)
+    gravity_mps2: tuple[float, float] = (0.0, 0.0)
+    link_m: float = DEFAULT_LINK_M
+
+    def _lever(self) -> FloatArray:
+        """L[i, j]: lever of heading j in the position of link i's centre of mass, m."""
+        lev = np.zeros((3, 3))
+        for i in range(3):
+            lev[i, :i] = self.link_m
+            lev[i, i] = self.com_m[i]
+        return lev
+
+    def _a(self) -> FloatArray:
+        lev = self._lever()
+        m = np.asarray(self.mass_kg, dtype=float)
+        return np.asarray(lev.T @ (m[:, None] * lev), dtype=float)
+
+    def mass_matrix(self, q: FloatArray) -> FloatArray:
+        phi = _S @ q
+        h = self._a() * np.cos(phi[:, None] - phi[None, :]) + np.diag(self.inertia_kgm2)
+        return np.asarray(_S.T @ h @ _S + np.diag(self.armature_kgm2), dtype=float)
+
+    def bias(self, q: FloatArray, qd: FloatArray) -> FloatArray:
+        phi = _S @ q
+        phid = _S @ qd
+        h = (self._a() * np.sin(phi[:, None] - phi[None, :])) @ (phid**2)
+        return np.asarray(_S.T @ h + np.asarray(self.damping_nms) * qd, dtype=float)
+
+    def gravity(self, q: FloatArray) -> FloatArray:
+        gvec = np.asarray(self.gravity_mps2, dtype=float)
+        if not gvec.any():
+            return np.zeros(3)
+        phi = _S @ q
+        # d p_i / d phi_j = L_ij (cos phi_j, -sin phi_j); V = -Σ m_i g·p_i
+        dproj = gvec[0] * np.cos(phi) - gvec[1] * np.sin(phi)
+        m = np.asarray(self.mass_kg, dtype=float)
+        g_phi = -(m @ self._lever()) * dproj
+        return np.asarray(_S.T @ g_phi, dtype=float)
+
+    def potential(self, q: FloatArray) -> float:
+        """Gravitational potential energy, J (for energy checks)."""
+        gvec = np.asarray(self.gravity_mps2, dtype=float)
+        phi = _S @ q
+        e = np.stack([np.sin(phi), np.cos(phi)], axis=1)  # 3x2, unit heading of each link
+        pos = self._lever() @ e  # centre-of-mass positions, 3x2
+        return float(-(np.asarray(self.mass_kg) * (pos @ gvec)).sum())
+
+
+def diagonal_from_rigid(rigid: RigidModel, q_ref: ArrayLike | None = None) -> DiagonalModel:
+    """The constant-diagonal model that matches diag(M(q_ref)) of a rigid model (q_ref default: zero)."""
+    q0 = np.zeros(3) if q_ref is None else _vec3(q_ref, "diagonal_from_rigid q_ref")
+    d = np.diag(rigid.mass_matrix(q0))
+    return DiagonalModel(
+        inertia_kgm2=(float(d[0]), float(d[1]), float(d[2])),
+        damping_nms=rigid.damping_nms,
+        link_m=rigid.link_m,
+    )
+
+
+def forward_dynamics(
+    model: DynamicModel, q: FloatArray, qd: FloatArray, torque_nm: FloatArray, tip_force_n: FloatArray
+) -> FloatArray:
+    """q̈ of M q̈ + C q̇ + g + Jᵀ F = T, where F (N) is the force the tip exerts on the object."""
+    rhs = torque_nm - model.bias(q, qd) - model.gravity(q) - jacobian(q, model.link_m).T @ tip_force_n
+    return np.asarray(np.linalg.solve(model.mass_matrix(q), rhs), dtype=float)
