@@ -1,0 +1,328 @@
+"""Writes dbc/gripper.dbc from the tables below (the committed DBC is the source of truth code reads).
+
+Run ``.venv/bin/python -m dbc.generate`` after editing a table; ``tests/test_dbc.py`` fails when the
+committed DBC and this generator disagree. Every number here is SI (m, rad, N, N*m, s; cycle times ms).
+
+Layout: 11-bit ids, ``id = (node << 5) | cmd`` (ODrive style); node 0 = system/broadcast, nodes 1..8 =
+fingers. All signals are little endian (Intel), the codec relies on it. E2E-protected frames start with
+``CRC`` (byte 0, CRC-8H2F) and ``Counter`` (byte 1, 8-bit alive counter whose low nibble is the AUTOSAR
+profile-2 counter that indexes the 16-entry data-ID list stored in the ``E2EDataIDs`` attribute).
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from decimal import Decimal
+from pathlib import Path
+
+MAX_FINGERS = 8
+BITRATE_BPS = 1_000_000
+CONTROL_PERIOD_MS = 4  # 250 Hz plant tick
+HOST_PERIOD_MS = 20
+HEARTBEAT_PERIOD_MS = 100
+
+DBC_PATH = Path(__file__).with_name("gripper.dbc")
+
+# ---------------------------------------------------------------------------------------------- enums
+FAULT_KIND = {1: "seize", 2: "release", 3: "transducer_stuck", 4: "transducer_false_alarm",
+              5: "transducer_late", 6: "encoder_noise", 7: "encoder_spike", 8: "encoder_nan",
+              9: "torque_limit", 10: "clear"}
+PLANT_EVENT = {1: "slip", 2: "contact_lost", 3: "contact_made", 4: "fault_applied", 5: "fault_cleared"}
+NODE_COMMAND = {1: "start", 2: "stop", 3: "clear_faults", 4: "reset", 5: "enter_preop"}
+NODE_STATE = {0: "boot", 1: "preop", 2: "operational", 3: "fault", 4: "timeout", 5: "stopped"}
+IK_STATUS = {0: "ok", 1: "unreachable_workspace", 2: "impossible_blocking", 3: "joint_limits",
+             4: "no_target"}
+# latched faults (only NodeCommand clear_faults / reset clears them)
+FAULTS = {0x0001: "COMMAND_TIMEOUT", 0x0002: "SENSOR_FAULT", 0x0004: "JOINT_BLOCKED",
+          0x0008: "TRANSDUCER_FAULT", 0x0010: "CONFIG_REFUSED", 0x0020: "E2E_ERRORS",
+          0x0040: "PLANT_TIMEOUT", 0x0080: "TORQUE_OVERLOAD", 0x0100: "INTERNAL_ERROR"}
+# currently-limiting statuses (not latched: set while the condition holds)
+LIMITS = {0x01: "TORQUE_SATURATION", 0x02: "JOINT_AT_STOP", 0x04: "FORCE_SATURATION",
+          0x08: "SETPOINT_STALE"}
+JOINT_MASK = {0x1: "joint1", 0x2: "joint2", 0x4: "joint3"}
+PARAM_ID = {1: "link_length", 2: "joint_stop_lo", 3: "joint_stop_hi", 4: "omega", 5: "xi_phase1",
+            6: "xi_phase2", 7: "p_switch", 8: "alpha", 9: "force_gain_k1", 10: "force_gain_k2",
+            11: "force_gain_k3", 12: "p_force", 13: "torque_limit", 14: "command_timeout",
+            15: "blocked_policy", 16: "heartbeat_period", 17: "ik_tolerance"}
+CONFIG_RESULT = {0: "ok", 1: "out_of_range", 2: "refused_unstable", 3: "refused_state", 4: "unknown"}
+NO_VALUE = "NoValue"  # the VAL_ entry that marks the reserved "no value" raw of a signal
+
+
+# ---------------------------------------------------------------------------------------------- tables
+@dataclass(frozen=True)
+class Sig:
+    """One signal: Intel bit position, raw width, scaling and physical range (SI)."""
+
+    name: str
+    start: int
+    length: int
+    signed: bool = False
+    scale: float = 1.0
+    offset: float = 0.0
+    minimum: float = 0.0
+    maximum: float | None = None  # None: the full raw range of an unsigned integer
+    unit: str = ""
+    choices: dict[int, str] | None = None
+    is_float: bool = False
+    bitfield: bool = False
+    comment: str = ""
+
+
+@dataclass(frozen=True)
+class Msg:
+    """One message (per finger when ``per_finger``): command number, length, roles, timing, signals."""
+
+    base: str
+    cmd: int
+    length: int
+    sender: str  # "Plant", "Host" or "Finger" (the finger of the message)
+    receivers: tuple[str, ...]  # roles as above; "Fingers" = every finger
+    cycle_ms: int  # 0 = event-driven
+    signals: tuple[Sig, ...]
+    per_finger: bool = True
+    e2e: bool = False
+    comment: str = ""
+    extra: dict[str, str] = field(default_factory=dict)
+
+
+E2E_HEADER = (
+    Sig("CRC", 0, 8, maximum=255, comment="AUTOSAR E2E profile 2 CRC-8H2F over bytes 1.. and the data ID"),
+    Sig("Counter", 8, 8, maximum=255,
+        comment="alive counter, +1 per frame mod 256; low nibble = profile-2 counter (data-ID index)"),
+)
+
+NO_VAL16 = {-32768: NO_VALUE}
+
+
+def angle(name: str, start: int, comment: str = "", *, no_value: bool = False) -> Sig:
+    """int16 angle at 1e-4 rad; ``no_value`` reserves raw -32768 for "no value"."""
+    return Sig(name, start, 16, True, 1e-4, 0.0, -3.2767, 3.2767, "rad",
+               NO_VAL16 if no_value else None, comment=comment)
+
+
+def pos(name: str, start: int, comment: str = "") -> Sig:
+    """int16 position at 1e-5 m (10 um), +-0.32 m."""
+    return Sig(name, start, 16, True, 1e-5, 0.0, -0.32, 0.32, "m", comment=comment)
+
+
+def force(name: str, start: int, limit_n: float) -> Sig:
+    """int16 force at 1e-3 N, +-limit_n."""
+    return Sig(name, start, 16, True, 1e-3, 0.0, -limit_n, limit_n, "N")
+
+
+def torque(name: str, start: int) -> Sig:
+    """int16 torque at 2e-5 N*m, +-0.5 N*m (the actuator limit)."""
+    return Sig(name, start, 16, True, 2e-5, 0.0, -0.5, 0.5, "N*m")
+
+TICK_MAX = 2**32 - 1
+
+SYSTEM: tuple[Msg, ...] = (
+    Msg("SYNC", 1, 4, "Plant", ("Host", "Fingers"), CONTROL_PERIOD_MS,
+        (Sig("Tick", 0, 32, maximum=TICK_MAX, unit="tick", comment="plant control tick number"),),
+        per_finger=False, comment="time master: sent by the plant at the start of each control tick"),
+    Msg("FaultInject", 2, 8, "Host", ("Plant",), 0,
+        (*E2E_HEADER,
+         Sig("Finger", 16, 4, maximum=8, comment="finger 1..8, 0 = every finger"),
+         Sig("Joint", 20, 4, maximum=3, comment="joint 1..3, 0 = every joint / not applicable"),
+         Sig("Kind", 24, 8, minimum=1, maximum=10, choices=FAULT_KIND),
+         Sig("Param", 32, 32, is_float=True, minimum=-1000.0, maximum=1000.0,
+             comment="float32, meaning set by Kind: noise std (rad), spike (rad), delay (s), limit (N*m)")),
+        per_finger=False, e2e=True, comment="fault injection into the plant (test harness, console)"),
+    Msg("ObjectPose", 3, 6, "Plant", ("Host",), HOST_PERIOD_MS,
+        (pos("X", 0), pos("Y", 16),
+         angle("Theta", 32, "object orientation, wrapped to (-pi, pi]")),
+        per_finger=False, comment="rig ground truth of the object pose (gripper frame), for monitoring"),
+    Msg("PlantEvent", 4, 7, "Plant", ("Host",), 0,
+        (Sig("Event", 0, 8, minimum=1, maximum=5, choices=PLANT_EVENT),
+         Sig("Finger", 8, 4, maximum=8, comment="finger concerned, 0 = none / every"),
+         Sig("Joint", 12, 4, maximum=3, comment="joint concerned, 0 = none / every"),
+         Sig("Kind", 16, 8, maximum=10, choices={0: "none", **FAULT_KIND},
+             comment="fault kind for fault_applied / fault_cleared, else none"),
+         Sig("Tick", 24, 32, maximum=TICK_MAX, unit="tick", comment="plant tick of the event")),
+        per_finger=False, comment="plant events (slip, contacts, faults applied), event-driven"),
+)
+
+FINGER: tuple[Msg, ...] = (
+    Msg("NodeCommand", 1, 3, "Host", ("Finger",), 0,
+        (*E2E_HEADER, Sig("Command", 16, 8, minimum=1, maximum=5, choices=NODE_COMMAND)),
+        e2e=True, comment="NMT-like state command to one finger MCU"),
+    Msg("ActuatorTorque", 2, 8, "Finger", ("Plant",), CONTROL_PERIOD_MS,
+        (*E2E_HEADER, torque("T1", 16), torque("T2", 32),
+         torque("T3", 48)),
+        e2e=True, comment="joint torques commanded by the finger MCU, one frame per control tick"),
+    Msg("Encoders", 3, 7, "Plant", ("Finger",), CONTROL_PERIOD_MS,
+        (angle("Q1", 0, "joint 1 angle, NoValue = invalid reading", no_value=True),
+         angle("Q2", 16, "joint 2 angle", no_value=True),
+         angle("Q3", 32, "joint 3 angle", no_value=True),
+         Sig("Transducer1", 48, 1, maximum=1, comment="1 = blocked-joint transducer of joint 1 fired"),
+         Sig("Transducer2", 49, 1, maximum=1, comment="1 = blocked-joint transducer of joint 2 fired"),
+         Sig("Transducer3", 50, 1, maximum=1, comment="1 = blocked-joint transducer of joint 3 fired")),
+        comment="measured joint angles and blocked-joint transducers, each control tick"),
+    Msg("TipForce", 4, 4, "Plant", ("Finger",), CONTROL_PERIOD_MS,
+        (force("Fx", 0, 32.0), force("Fy", 16, 32.0)),
+        comment="measured fingertip contact force (force the finger exerts on the object), each tick"),
+    Msg("TipTarget", 5, 8, "Host", ("Finger",), HOST_PERIOD_MS,
+        (*E2E_HEADER, pos("X", 16), pos("Y", 32),
+         angle("Phi", 48, "optional theta* (t1+t2+t3) of the paper, NoValue = not given", no_value=True)),
+        e2e=True, comment="fingertip target in the finger base frame; Status.TargetSeq echoes its Counter"),
+    Msg("ForceSetpoint", 6, 6, "Host", ("Finger",), HOST_PERIOD_MS,
+        (*E2E_HEADER, force("Fx", 16, 20.0), force("Fy", 32, 20.0)),
+        e2e=True, comment="contact force set-point of the fingertip (finger base frame)"),
+    Msg("Status", 7, 8, "Finger", ("Host",), HOST_PERIOD_MS,
+        (Sig("State", 0, 4, maximum=5, choices=NODE_STATE),
+         Sig("IkStatus", 4, 4, maximum=4, choices=IK_STATUS),
+         Sig("Faults", 8, 16, maximum=0x01FF, choices=FAULTS, bitfield=True, comment="latched faults"),
+         Sig("Limits", 24, 8, maximum=0x0F, choices=LIMITS, bitfield=True,
+             comment="statuses limiting the finger now (not latched)"),
+         Sig("MovedPattern", 32, 3, maximum=7, choices=JOINT_MASK, bitfield=True,
+             comment="joints the IK moved, bit j-1 = joint j"),
+         Sig("BlockedMask", 35, 3, maximum=7, choices=JOINT_MASK, bitfield=True,
+             comment="joints considered blocked, bit j-1 = joint j"),
+         Sig("TargetSeq", 40, 8, maximum=255, comment="Counter of the TipTarget frame being executed"),
+         Sig("Distance", 48, 16, scale=1e-5, maximum=0.65535, unit="m",
+             comment="distance from the reached tip to the target")),
+        comment="finger MCU state, faults and IK result"),
+    Msg("JointAngles", 8, 6, "Finger", ("Host",), HOST_PERIOD_MS,
+        (angle("Theta1", 0), angle("Theta2", 16),
+         angle("Theta3", 32)),
+        comment="joint angles theta_k planned by the IK"),
+    Msg("JointMeasured", 9, 6, "Finger", ("Host",), HOST_PERIOD_MS,
+        (angle("Q1", 0, no_value=True), angle("Q2", 16, no_value=True),
+         angle("Q3", 32, no_value=True)),
+        comment="joint angles estimated by the finger MCU, NoValue = no valid estimate"),
+    Msg("Elbows", 10, 8, "Finger", ("Host",), HOST_PERIOD_MS,
+        (pos("M1X", 0), pos("M1Y", 16),
+         pos("M2X", 32), pos("M2Y", 48)),
+        comment="elbow points M1 (end of link 1) and M2 (end of link 2) of the planned pose"),
+    Msg("TipReport", 11, 4, "Finger", ("Host",), HOST_PERIOD_MS,
+        (pos("X", 0), pos("Y", 16)),
+        comment="tip = FK(theta_k): the target, or the nearest reachable point when not reachable"),
+    Msg("ConfigWrite", 12, 8, "Host", ("Finger",), 0,
+        (*E2E_HEADER,
+         Sig("ParamId", 16, 8, minimum=1, maximum=17, choices=PARAM_ID),
+         Sig("Index", 24, 8, maximum=3, comment="joint 1..3, 0 = not indexed / every joint"),
+         Sig("Value", 32, 32, is_float=True, minimum=-1e6, maximum=1e6,
+             comment="float32: parameters span decades (0.04 m .. 100 rad/s), one fixed scale cannot")),
+        e2e=True, comment="SDO-like parameter write"),
+    Msg("ConfigAck", 13, 7, "Finger", ("Host",), 0,
+        (Sig("ParamId", 0, 8, minimum=1, maximum=17, choices=PARAM_ID),
+         Sig("Index", 8, 8, maximum=3),
+         Sig("Result", 16, 8, maximum=4, choices=CONFIG_RESULT),
+         Sig("Value", 24, 32, is_float=True, minimum=-1e6, maximum=1e6, comment="value now in effect")),
+        comment="answer to a ConfigWrite"),
+    Msg("Heartbeat", 14, 3, "Finger", ("Host",), HEARTBEAT_PERIOD_MS,
+        (Sig("State", 0, 8, maximum=5, choices=NODE_STATE),
+         Sig("Faults", 8, 16, maximum=0x01FF, choices=FAULTS, bitfield=True, comment="latched faults")),
+        comment="CANopen-like heartbeat; State boot = the boot-up frame"),
+)
+
+
+# ---------------------------------------------------------------------------------------------- writer
+def frame_id(node: int, cmd: int) -> int:
+    """The 11-bit id of command ``cmd`` (0..31) of node ``node`` (0..8)."""
+    return (node << 5) | cmd
+
+
+def data_ids(e2e_index: int) -> list[int]:
+    """The 16 data IDs of the ``e2e_index``-th E2E frame id, indexed by the profile-2 counter.
+
+    For a fixed counter the data ID is ``17 * e2e_index + const`` mod 256 (17 is odd), so it differs
+    between any two of the (at most 256) E2E frame ids: a frame on the wrong id always fails its CRC.
+    """
+    return [(0x3C + 17 * e2e_index + 101 * counter) & 0xFF for counter in range(16)]
+
+
+def _num(x: float) -> str:
+    return format(Decimal(repr(float(x))).normalize(), "f")
+
+
+def _nodes(roles: tuple[str, ...], finger: int | None) -> list[str]:
+    out: list[str] = []
+    for role in roles:
+        if role == "Fingers":
+            out += [f"Finger{n}" for n in range(1, MAX_FINGERS + 1)]
+        elif role == "Finger":
+            out.append(f"Finger{finger}")
+        else:
+            out.append(role)
+    return out
+
+
+def _instances() -> list[tuple[int, str, Msg, int | None]]:
+    items: list[tuple[int, str, Msg, int | None]] = [(frame_id(0, m.cmd), m.base, m, None) for m in SYSTEM]
+    for n in range(1, MAX_FINGERS + 1):
+        items += [(frame_id(n, m.cmd), f"{m.base}_F{n}", m, n) for m in FINGER]
+    return sorted(items, key=lambda item: item[0])
+
+
+def render() -> str:
+    """The DBC text."""
+    nodes = ["Plant", "Host", *[f"Finger{n}" for n in range(1, MAX_FINGERS + 1)]]
+    out = ['VERSION "cangrip-1"', "", "NS_ :", "\tCM_", "\tBA_DEF_", "\tBA_", "\tVAL_", "\tBA_DEF_DEF_",
+           "\tSIG_VALTYPE_", "", "BS_:", "", "BU_: " + " ".join(nodes), ""]
+    comments = ['CM_ "cangrip gripper bus: id = (node << 5) | cmd, node 0 = system, 1..8 = fingers; '
+                'SI units; E2E frames: CRC byte 0, Counter byte 1 (AUTOSAR profile 2 style).";']
+    attrs: list[str] = []
+    vals: list[str] = []
+    valtypes: list[str] = []
+    e2e_index = 0
+    for fid, name, msg, finger in _instances():
+        sender = f"Finger{finger}" if msg.sender == "Finger" else msg.sender
+        receivers = ",".join(_nodes(msg.receivers, finger))
+        out.append(f"BO_ {fid} {name}: {msg.length} {sender}")
+        for s in msg.signals:
+            maximum = s.maximum if s.maximum is not None else 2**s.length - 1
+            sign = "-" if s.signed else "+"
+            out.append(f' SG_ {s.name} : {s.start}|{s.length}@1{sign} ({_num(s.scale)},{_num(s.offset)}) '
+                       f'[{_num(s.minimum)}|{_num(maximum)}] "{s.unit}" {receivers}')
+            if s.comment:
+                comments.append(f'CM_ SG_ {fid} {s.name} "{s.comment}";')
+            if s.choices:
+                entries = " ".join(f'{k} "{v}"' for k, v in sorted(s.choices.items(), reverse=True))
+                vals.append(f"VAL_ {fid} {s.name} {entries} ;")
+            if s.is_float:
+                valtypes.append(f"SIG_VALTYPE_ {fid} {s.name} : 1;")
+            if s.bitfield:
+                attrs.append(f'BA_ "CangripBitfield" SG_ {fid} {s.name} 1;')
+        out.append("")
+        if msg.comment:
+            comments.append(f'CM_ BO_ {fid} "{msg.comment}";')
+        attrs.append(f'BA_ "GenMsgCycleTime" BO_ {fid} {msg.cycle_ms};')
+        attrs.append(f'BA_ "GenMsgSendType" BO_ {fid} {0 if msg.cycle_ms else 1};')
+        if msg.e2e:
+            ids = ",".join(str(d) for d in data_ids(e2e_index))
+            attrs.append(f'BA_ "E2EDataIDs" BO_ {fid} "{ids}";')
+            e2e_index += 1
+    out += ["", *comments]
+    out += ['BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;',
+            'BA_DEF_ BO_ "GenMsgSendType" ENUM "Cyclic","Event";',
+            'BA_DEF_ BO_ "E2EDataIDs" STRING ;',
+            'BA_DEF_ SG_ "CangripBitfield" ENUM "No","Yes";',
+            'BA_DEF_ "BusType" STRING ;',
+            'BA_DEF_ "Baudrate" INT 10000 1000000;',
+            'BA_DEF_ "ControlPeriodMs" INT 1 1000;',
+            'BA_DEF_DEF_ "GenMsgCycleTime" 0;',
+            'BA_DEF_DEF_ "GenMsgSendType" "Cyclic";',
+            'BA_DEF_DEF_ "E2EDataIDs" "";',
+            'BA_DEF_DEF_ "CangripBitfield" "No";',
+            'BA_DEF_DEF_ "BusType" "CAN";',
+            f'BA_DEF_DEF_ "Baudrate" {BITRATE_BPS};',
+            f'BA_DEF_DEF_ "ControlPeriodMs" {CONTROL_PERIOD_MS};',
+            'BA_ "BusType" "CAN";',
+            f'BA_ "Baudrate" {BITRATE_BPS};',
+            f'BA_ "ControlPeriodMs" {CONTROL_PERIOD_MS};',
+            *attrs, *vals, *valtypes, ""]
+    return "\n".join(out)
+
+
+def main() -> int:
+    """Write the DBC next to this file (or to the path given as the only argument)."""
+    path = Path(sys.argv[1]) if len(sys.argv) > 1 else DBC_PATH
+    path.write_text(render(), encoding="ascii")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
