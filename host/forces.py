@@ -1,0 +1,334 @@
+"""Contact-force distribution: the fingertip forces (world frame, N) that realise the object's motion.
+
+The problem (paper eqs. 9-13, as corrected in ALGORITHM-NOTES 5): find the forces ``F_i`` that finger i
+exerts ON the object at contact point ``p_i`` (object centre to contact, m) such that
+
+    sum_i F_i = m * a - m * g          (force balance, N; g only when gravity is enabled)
+    sum_i p_i x F_i = I0 * alpha        (moment about the centre, N*m; p x F = p_x F_y - p_y F_x)
+
+inside each contact's friction cone and force limits (eq. 12, exact in the plane):
+
+    n_i.F_i >= f_min,   |t_i.F_i| <= mu_i n_i.F_i,   n_i.F_i <= F_max_i
+
+minimising either the paper's linear cost ``sum n_i.F_i`` (the total squeeze, an LP solved by
+``scipy.optimize.linprog(method="highs")``) or ``sum |F_i|^2`` (a strictly convex QP solved by
+``quadprog``'s dual active-set method: unique, so the set-points are continuous in time, and about 50x
+faster than linprog here; the default, as ALGORITHM-NOTES 5 recommends).
+
+The unknowns are each force's normal and tangential components in the OBJECT frame, where contact points
+and normals are constant: the constraint matrices are built once per grasp (and per set of active
+fingers) and only the right-hand side changes per tick (the desired wrench rotated into the object
+frame, and the per-finger force limits).
+
+When no distribution exists the result says INFEASIBLE and carries a certificate from a phase-1 LP
+(HiGHS): the minimal total constraint violation and a separating direction ``y`` in wrench space such
+that every wrench the contacts can produce within their cones and limits has ``y.W >= bound`` while the
+required wrench has ``y.w < bound`` (a Farkas-type dual certificate). No forces are returned then.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import quadprog
+from numpy.typing import NDArray
+from scipy.optimize import linprog
+
+from host.grasp import Grasp, rot_ccw
+
+FloatArray = NDArray[np.float64]
+
+F_MAX_N = 10.0
+"""Default upper bound of each contact's normal force, N."""
+F_MIN_N = 0.2
+"""Default internal squeeze: the smallest normal force that keeps each contact loaded, N."""
+GRAVITY_MPS2 = (0.0, -9.81)
+"""Gravity along world -y for a gripper working in a vertical plane, m/s^2 (pass as ``gravity_mps2``)."""
+CONSTRAINT_TOL_N = 1e-7
+"""Slack allowed on every cone and limit check of a returned distribution, N."""
+
+
+class ForceStatus(enum.Enum):
+    """Outcome of one force-distribution solve."""
+
+    OPTIMAL = "optimal"
+    INFEASIBLE = "infeasible"
+    FAILED = "failed"
+
+
+class Method(enum.Enum):
+    """Which cost is minimised."""
+
+    QP = "qp"  # sum |F_i|^2 (quadprog), the default
+    LP = "lp"  # sum n_i.F_i, the paper's eq. 13 (linprog / HiGHS)
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """Why no distribution exists, from a phase-1 LP (HiGHS).
+
+    ``violation``: the smallest total violation of the equilibrium rows and the cone/limit rows (N; the
+    moment row is divided by the grasp's largest contact radius so it counts in N too).
+    ``direction``: a unit vector y over world wrench components (f_x, f_y, m_z) such that every wrench W
+    the active contacts can produce inside their cones and limits has ``y.W >= bound``, while the
+    required wrench w has ``y.w = required < bound`` (a separating hyperplane: a Farkas certificate).
+    """
+
+    violation: float
+    direction: tuple[float, float, float]
+    bound: float
+    required: float
+    highs_status: int
+    highs_message: str
+
+
+@dataclass(frozen=True)
+class ForceResult:
+    """One solve. ``forces_n``: (n, 2) world-frame forces each fingertip exerts on the object, N (zero
+    rows for inactive fingers), or None unless status is OPTIMAL. ``cost``: the minimised cost (LP: total
+    squeeze sum n.F in N; QP: sum |F|^2 in N^2). ``residual_n`` / ``residual_nm``: the largest error of
+    the force / moment balance, N and N*m. ``wrench_required``: (f_x, f_y, m_z), N and N*m.
+    ``solve_time_s``: wall time of the solve (diagnostic only)."""
+
+    status: ForceStatus
+    method: Method
+    forces_n: FloatArray | None
+    cost: float
+    residual_n: float
+    residual_nm: float
+    wrench_required: tuple[float, float, float]
+    active: tuple[bool, ...]
+    solve_time_s: float
+    message: str
+    certificate: Certificate | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.status is ForceStatus.OPTIMAL
+
+
+def _cross(p: FloatArray, f: FloatArray) -> FloatArray:
+    """Planar cross product p x f (row-wise), the z component."""
+    return p[..., 0] * f[..., 1] - p[..., 1] * f[..., 0]
+
+
+@dataclass(frozen=True)
+class _Matrices:
+    """The per-active-set constant matrices (unknowns: (a_i, b_i) per active contact, object frame)."""
+
+    idx: NDArray[np.intp]  # indices of the active contacts
+    a_eq: FloatArray  # (3, 2k): rows f_x, f_y, m_z / L
+    a_ub: FloatArray  # (4k, 2k): rows -a <= -f_min, a <= F_max, b - mu a <= 0, -b - mu a <= 0
+    qp_c: FloatArray  # (2k, 3 + 4k): quadprog's C (C^T x >= b): equalities then -a_ub
+    lp_c: FloatArray  # (2k,): cost sum a_i
+    lp_a_ub: FloatArray  # (2k, 2k): friction rows only (the normal bounds are variable bounds)
+
+
+class ForceDistributor:
+    """Solves the force distribution of one grasp, tick after tick.
+
+    ``f_min_n``: internal squeeze per contact, N. ``f_max_n``: normal force limit, N (per finger or one
+    number). ``gravity_mps2``: the gravity vector in the world frame (None: a horizontal plane, the
+    paper's eq. 10). ``method``: QP (default) or LP.
+    """
+
+    def __init__(
+        self,
+        grasp: Grasp,
+        f_min_n: float = F_MIN_N,
+        f_max_n: float | Sequence[float] = F_MAX_N,
+        gravity_mps2: Sequence[float] | None = None,
+        method: Method | str = Method.QP,
+    ) -> None:
+        self.grasp = grasp
+        self.n = grasp.n_fingers
+        self.method = Method(method)
+        if not (math.isfinite(f_min_n) and f_min_n >= 0.0):
+            raise ValueError(f"ForceDistributor f_min_n: expected a finite number >= 0, got {f_min_n!r}")
+        self.f_min_n = float(f_min_n)
+        self.f_max_n = self._f_max(f_max_n, "ForceDistributor f_max_n")
+        if gravity_mps2 is None:
+            self.gravity = np.zeros(2)
+        else:
+            g = np.asarray(gravity_mps2, dtype=float)
+            if g.shape != (2,) or not np.all(np.isfinite(g)):
+                raise ValueError(
+                    f"ForceDistributor gravity_mps2: expected 2 finite numbers, got {gravity_mps2!r}"
+                )
+            self.gravity = g
+        self.p = grasp.points_obj()
+        self.nrm = grasp.normals_obj()
+        self.tng = np.stack([-self.nrm[:, 1], self.nrm[:, 0]], axis=1)  # n rotated +90 deg
+        self.mu = grasp.mu()
+        self.length_m = max(float(np.max(np.hypot(*self.p.T))), 1e-6)  # scale of the moment row
+        self._cache: dict[tuple[bool, ...], _Matrices] = {}
+
+    def _f_max(self, f_max_n: float | Sequence[float] | FloatArray, what: str) -> FloatArray:
+        arr = np.asarray(f_max_n, dtype=float)
+        if arr.shape not in ((), (self.n,)) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
+            raise ValueError(f"{what}: expected finite numbers >= 0 (one or {self.n}), got {f_max_n!r}")
+        return np.broadcast_to(arr, (self.n,)).copy()
+
+    def _matrices(self, active: tuple[bool, ...]) -> _Matrices:
+        mats = self._cache.get(active)
+        if mats is not None:
+            return mats
+        idx = np.flatnonzero(np.array(active))
+        k = len(idx)
+        n_, t_, p_, mu = self.nrm[idx], self.tng[idx], self.p[idx], self.mu[idx]
+        a_eq = np.zeros((3, 2 * k))
+        a_eq[0:2, 0::2] = n_.T
+        a_eq[0:2, 1::2] = t_.T
+        a_eq[2, 0::2] = _cross(p_, n_) / self.length_m
+        a_eq[2, 1::2] = _cross(p_, t_) / self.length_m
+        a_ub = np.zeros((4 * k, 2 * k))
+        rows = np.arange(k)
+        a_ub[rows, 2 * rows] = -1.0
+        a_ub[k + rows, 2 * rows] = 1.0
+        a_ub[2 * k + rows, 2 * rows] = -mu
+        a_ub[2 * k + rows, 2 * rows + 1] = 1.0
+        a_ub[3 * k + rows, 2 * rows] = -mu
+        a_ub[3 * k + rows, 2 * rows + 1] = -1.0
+        lp_c = np.zeros(2 * k)
+        lp_c[0::2] = 1.0
+        mats = _Matrices(
+            idx=idx,
+            a_eq=a_eq,
+            a_ub=a_ub,
+            qp_c=np.ascontiguousarray(np.hstack([a_eq.T, -a_ub.T])),
+            lp_c=lp_c,
+            lp_a_ub=a_ub[2 * k :],
+        )
+        self._cache[active] = mats
+        return mats
+
+    def required_wrench(self, accel: Sequence[float] | FloatArray) -> FloatArray:
+        """The world wrench (f_x, f_y, m_z) the fingers must apply for object acceleration
+        (x_ddot, y_ddot in m/s^2, theta_ddot in rad/s^2): M0 r_ddot - m g."""
+        acc = np.asarray(accel, dtype=float)
+        if acc.shape != (3,) or not np.all(np.isfinite(acc)):
+            raise ValueError(f"ForceDistributor accel: expected 3 finite numbers, got {accel!r}")
+        m = self.grasp.mass_kg
+        return np.array([m * (acc[0] - self.gravity[0]), m * (acc[1] - self.gravity[1]),
+                         self.grasp.inertia * acc[2]])
+
+    def solve(
+        self,
+        accel: Sequence[float] | FloatArray,
+        theta_rad: float = 0.0,
+        f_max_n: float | Sequence[float] | None = None,
+        active: Sequence[bool] | None = None,
+        method: Method | str | None = None,
+    ) -> ForceResult:
+        """Distribute the wrench for object acceleration ``accel`` = (x_ddot, y_ddot, theta_ddot) at object
+        orientation ``theta_rad`` (CCW). ``f_max_n`` overrides the normal-force limit (one or per finger,
+        N); ``active`` masks the fingers that may carry load (default: all)."""
+        t0 = time.perf_counter()
+        meth = self.method if method is None else Method(method)
+        if not math.isfinite(theta_rad):
+            raise ValueError(f"ForceDistributor theta_rad: expected a finite number, got {theta_rad!r}")
+        act = tuple(True for _ in range(self.n)) if active is None else tuple(bool(a) for a in active)
+        if len(act) != self.n:
+            raise ValueError(f"ForceDistributor active: expected {self.n} flags, got {len(act)}")
+        fmax = self.f_max_n if f_max_n is None else self._f_max(f_max_n, "ForceDistributor f_max_n")
+        w_world = self.required_wrench(accel)
+        rot = rot_ccw(theta_rad)
+        w_obj = np.empty(3)
+        w_obj[:2] = rot.T @ w_world[:2]
+        w_obj[2] = w_world[2] / self.length_m
+        wrench = (float(w_world[0]), float(w_world[1]), float(w_world[2]))
+
+        def fail(status: ForceStatus, message: str, cert: Certificate | None = None) -> ForceResult:
+            return ForceResult(status, meth, None, math.nan, math.nan, math.nan, wrench, act,
+                               time.perf_counter() - t0, message, cert)
+
+        if not any(act):
+            return fail(ForceStatus.INFEASIBLE, "no active finger")
+        mats = self._matrices(act)
+        k = len(mats.idx)
+        fmax_k = fmax[mats.idx]
+        b_ub = np.concatenate([np.full(k, -self.f_min_n), fmax_k, np.zeros(2 * k)])
+        x: FloatArray | None = None
+        message = ""
+        if np.any(fmax_k < self.f_min_n):
+            message = "a force limit is below the internal squeeze f_min"
+        elif meth is Method.QP:
+            try:
+                sol = quadprog.solve_qp(np.eye(2 * k), np.zeros(2 * k), mats.qp_c,
+                                        np.concatenate([w_obj, -b_ub]), 3)
+                x = np.asarray(sol[0], dtype=float)
+                message = "quadprog: optimal"
+            except ValueError as exc:  # quadprog's only report of an empty feasible set
+                message = f"quadprog: {exc}"
+        else:
+            bounds = [(self.f_min_n, fmax_k[j // 2]) if j % 2 == 0 else (None, None) for j in range(2 * k)]
+            res = linprog(mats.lp_c, A_ub=mats.lp_a_ub, b_ub=np.zeros(2 * k), A_eq=mats.a_eq, b_eq=w_obj,
+                          bounds=bounds, method="highs")
+            message = f"HiGHS status {res.status}: {res.message}"
+            if res.status == 0:
+                x = np.asarray(res.x, dtype=float)
+        if x is not None:
+            result = self._result(x, mats, rot, fmax, w_world, meth, act, t0, message)
+            if result is not None:
+                return result
+            message += "; the solution failed the cone/limit check"
+        cert = self.certificate(mats, w_obj, b_ub, rot)
+        if cert.violation <= 1e-9:
+            status = ForceStatus.FAILED  # feasible after all: a numerical failure of the main solve
+            message += f"; phase-1 violation {cert.violation:.3g} (feasible): solver failure"
+        else:
+            status = ForceStatus.INFEASIBLE
+            message += f"; phase-1 minimal violation {cert.violation:.4g} N"
+        return fail(status, message, cert)
+
+    def _result(self, x: FloatArray, mats: _Matrices, rot: FloatArray, fmax: FloatArray, w_world: FloatArray,
+                meth: Method, act: tuple[bool, ...], t0: float, message: str) -> ForceResult | None:
+        """World forces from the solution, checked against the cones and limits (None if one fails)."""
+        a, b = x[0::2], x[1::2]
+        idx = mats.idx
+        f_obj = a[:, None] * self.nrm[idx] + b[:, None] * self.tng[idx]
+        forces = np.zeros((self.n, 2))
+        forces[idx] = f_obj @ rot.T
+        tol = CONSTRAINT_TOL_N
+        if (np.any(a < self.f_min_n - tol) or np.any(a > fmax[idx] + tol)
+                or np.any(np.abs(b) > self.mu[idx] * a + tol)):
+            return None
+        p_world = self.p @ rot.T
+        res_f = float(np.max(np.abs(forces.sum(axis=0) - w_world[:2])))
+        res_m = float(abs(_cross(p_world, forces).sum() - w_world[2]))
+        cost = float(np.sum(a)) if meth is Method.LP else float(np.sum(a**2 + b**2))
+        return ForceResult(ForceStatus.OPTIMAL, meth, forces, cost, res_f, res_m,
+                           (float(w_world[0]), float(w_world[1]), float(w_world[2])), act,
+                           time.perf_counter() - t0, message)
+
+    def certificate(
+        self, mats: _Matrices, w_obj: FloatArray, b_ub: FloatArray, rot: FloatArray
+    ) -> Certificate:
+        """Phase-1 LP: minimise the total violation of A_eq x = w, A_ub x <= b_ub; its duals give a
+        Farkas certificate (see Certificate)."""
+        m_eq, m_ub = mats.a_eq.shape[0], mats.a_ub.shape[0]
+        nx = mats.a_eq.shape[1]
+        a_eq = np.hstack([mats.a_eq, np.eye(m_eq), -np.eye(m_eq), np.zeros((m_eq, m_ub))])
+        a_ub = np.hstack([mats.a_ub, np.zeros((m_ub, 2 * m_eq)), -np.eye(m_ub)])
+        c = np.concatenate([np.zeros(nx), np.ones(2 * m_eq + m_ub)])
+        bounds = [(None, None)] * nx + [(0.0, None)] * (2 * m_eq + m_ub)
+        res = linprog(c, A_ub=a_ub, b_ub=b_ub, A_eq=a_eq, b_eq=w_obj, bounds=bounds, method="highs")
+        if res.status != 0:
+            nan = math.nan
+            return Certificate(nan, (nan, nan, nan), nan, nan, int(res.status), str(res.message))
+        # HiGHS marginals are d(objective)/d(rhs): y_eq free, z_ub <= 0. With y = -y_eq, z = -z_ub >= 0:
+        # A_eq^T y + A_ub^T z = 0, and every x with A_ub x <= b_ub has y.(A_eq x) >= -z.b_ub = bound,
+        # while y.w = bound - violation.
+        y = -np.asarray(res.eqlin.marginals, dtype=float)
+        z = -np.asarray(res.ineqlin.marginals, dtype=float)
+        bound = float(-z @ b_ub)
+        # back to world wrench components: y.w_obj = (R y_f).f_world + (y_m / L) m_z
+        d = np.concatenate([rot @ y[:2], [y[2] / self.length_m]])
+        scale = float(np.linalg.norm(d)) or 1.0
+        return Certificate(float(res.fun), (float(d[0] / scale), float(d[1] / scale), float(d[2] / scale)),
+                           bound / scale, float(y @ w_obj) / scale, int(res.status), str(res.message))

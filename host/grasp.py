@@ -1,0 +1,284 @@
+"""Grasp geometry: finger bases around the object, contact points, and fingertip targets from an object pose.
+
+Conventions (SI units: m, rad):
+
+- World frame: x to the right, y up (gravity, when enabled, along -y).
+- Object pose ``r = (x, y, theta)``: ``theta`` is counter-clockwise (right-hand, about +z), so that the
+  object's rotational equation is ``I0 * theta_ddot = sum_i p_i x F_i`` with ``p x F = p_x F_y - p_y F_x``
+  (the grasp map of the paper's eq. 9). ``R(theta)`` is the usual CCW rotation matrix.
+- Finger frames follow the paper: a finger's joint angles and its base ``heading_rad`` are measured from
+  +y towards +x (clockwise). A point ``p_local`` in a finger's base frame is ``base + B(heading) p_local``
+  in the world, with ``B(h) = [[cos h, sin h], [-sin h, cos h]]`` (the local +y axis is
+  ``(sin h, cos h)``, the paper's ``e(h)``).
+- A fingertip is a point contact: the tip target of finger i is its contact point, in its base frame.
+- Contact normals are unit vectors pointing INTO the object (the direction in which the finger pushes).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+LINK_M = 0.04
+"""Default link length of the three equal links of a finger, m."""
+N_LINKS = 3
+MAX_FINGERS = 8
+
+
+class GraspError(ValueError):
+    """A grasp cannot be built as asked (bad argument, target out of reach)."""
+
+
+def rot_ccw(theta_rad: float) -> FloatArray:
+    """The counter-clockwise rotation matrix R(theta) used for the object's orientation."""
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    return np.array([[c, -s], [s, c]])
+
+
+def base_matrix(heading_rad: float) -> FloatArray:
+    """B(h): base-frame coordinates -> world directions for a frame whose +y axis has paper heading h."""
+    c, s = math.cos(heading_rad), math.sin(heading_rad)
+    return np.array([[c, s], [-s, c]])
+
+
+def heading(v: Sequence[float] | FloatArray) -> float:
+    """The paper's heading hd(v) = atan2(v_x, v_y): the angle of v from +y towards +x, rad."""
+    return math.atan2(float(v[0]), float(v[1]))
+
+
+def _vec2(value: Sequence[float] | FloatArray, what: str) -> FloatArray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
+        raise GraspError(f"{what}: expected 2 finite numbers, got {value!r}")
+    return arr
+
+
+def _positive(value: float, what: str) -> float:
+    if not (math.isfinite(value) and value > 0.0):
+        raise GraspError(f"{what}: expected a finite number > 0, got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class Disc:
+    """A disc-shaped object of radius ``radius_m`` (m), centred on its frame's origin."""
+
+    radius_m: float = 0.025
+
+    def __post_init__(self) -> None:
+        _positive(self.radius_m, "Disc.radius_m")
+
+    def inertia_kgm2(self, mass_kg: float) -> float:
+        """Moment of inertia about the centre, kg*m^2 (uniform disc: m r^2 / 2)."""
+        return 0.5 * mass_kg * self.radius_m**2
+
+    def boundary_towards(self, angle_rad: float) -> tuple[FloatArray, FloatArray]:
+        """The boundary point hit by the ray from the centre at polar angle ``angle_rad`` (CCW from +x),
+        and the inward unit normal there, both in the object frame."""
+        u = np.array([math.cos(angle_rad), math.sin(angle_rad)])
+        return self.radius_m * u, -u
+
+
+@dataclass(frozen=True)
+class Box:
+    """A rectangular object of half sizes ``half_width_m`` (along its x) and ``half_height_m`` (along its
+    y), m, centred on its frame's origin."""
+
+    half_width_m: float = 0.025
+    half_height_m: float = 0.025
+
+    def __post_init__(self) -> None:
+        _positive(self.half_width_m, "Box.half_width_m")
+        _positive(self.half_height_m, "Box.half_height_m")
+
+    def inertia_kgm2(self, mass_kg: float) -> float:
+        """Moment of inertia about the centre, kg*m^2 (uniform plate: m (w^2 + h^2) / 12, full sizes)."""
+        return mass_kg * ((2 * self.half_width_m) ** 2 + (2 * self.half_height_m) ** 2) / 12.0
+
+    def boundary_towards(self, angle_rad: float) -> tuple[FloatArray, FloatArray]:
+        """The boundary point hit by the ray from the centre at polar angle ``angle_rad`` (CCW from +x),
+        and the inward normal of the face it lies on (at a corner: the face the ray enters first)."""
+        ux, uy = math.cos(angle_rad), math.sin(angle_rad)
+        sx = self.half_width_m / abs(ux) if abs(ux) > 1e-15 else math.inf
+        sy = self.half_height_m / abs(uy) if abs(uy) > 1e-15 else math.inf
+        if sx <= sy:
+            return np.array([math.copysign(self.half_width_m, ux), sx * uy]), np.array(
+                [-math.copysign(1.0, ux), 0.0]
+            )
+        return np.array([sy * ux, math.copysign(self.half_height_m, uy)]), np.array(
+            [0.0, -math.copysign(1.0, uy)]
+        )
+
+
+Shape = Disc | Box
+
+
+@dataclass(frozen=True)
+class Contact:
+    """A contact in the object frame: ``point_m`` on the object's boundary and the inward unit
+    ``normal``; ``mu`` is its Coulomb friction coefficient."""
+
+    point_m: tuple[float, float]
+    normal: tuple[float, float]
+    mu: float = 0.8
+
+    def __post_init__(self) -> None:
+        _vec2(self.point_m, "Contact.point_m")
+        n = _vec2(self.normal, "Contact.normal")
+        if abs(float(np.hypot(*n)) - 1.0) > 1e-9:
+            raise GraspError(f"Contact.normal: expected a unit vector, got {self.normal!r}")
+        if not (math.isfinite(self.mu) and self.mu >= 0.0):
+            raise GraspError(f"Contact.mu: expected a finite number >= 0, got {self.mu!r}")
+
+
+@dataclass(frozen=True)
+class FingerBase:
+    """Where a finger is mounted: its base ``position_m`` in the world and the paper ``heading_rad`` of
+    its +y axis (from world +y towards +x)."""
+
+    position_m: tuple[float, float]
+    heading_rad: float
+
+    def to_local(self, p_world: Sequence[float] | FloatArray) -> FloatArray:
+        """World point(s) (..., 2) -> the same point(s) in this finger's base frame, m."""
+        d = np.asarray(p_world, dtype=float) - np.asarray(self.position_m)
+        return d @ base_matrix(self.heading_rad)  # row-vector form of B^T d
+
+    def to_world(self, p_local: Sequence[float] | FloatArray) -> FloatArray:
+        """Base-frame point(s) (..., 2) -> world point(s), m."""
+        return np.asarray(self.position_m) + np.asarray(p_local, dtype=float) @ base_matrix(
+            self.heading_rad
+        ).T
+
+
+def pose_array(pose: Sequence[float] | FloatArray, what: str = "pose") -> FloatArray:
+    """Validate an object pose (x_m, y_m, theta_rad)."""
+    arr = np.asarray(pose, dtype=float)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise GraspError(f"{what}: expected (x_m, y_m, theta_rad) as 3 finite numbers, got {pose!r}")
+    return arr
+
+
+@dataclass(frozen=True)
+class Grasp:
+    """n fingers holding one rigid object: the object's shape, mass (kg) and inertia (kg*m^2), one base
+    and one contact (object frame) per finger, and the finger's link length (m)."""
+
+    shape: Shape
+    bases: tuple[FingerBase, ...]
+    contacts: tuple[Contact, ...]
+    mass_kg: float = 0.1
+    inertia_kgm2: float | None = None
+    link_m: float = LINK_M
+
+    def __post_init__(self) -> None:
+        if not 1 <= len(self.bases) <= MAX_FINGERS:
+            raise GraspError(f"Grasp.bases: expected 1..{MAX_FINGERS} fingers, got {len(self.bases)}")
+        if len(self.contacts) != len(self.bases):
+            raise GraspError(
+                f"Grasp.contacts: expected one per finger ({len(self.bases)}), got {len(self.contacts)}"
+            )
+        _positive(self.mass_kg, "Grasp.mass_kg")
+        _positive(self.link_m, "Grasp.link_m")
+        if self.inertia_kgm2 is None:
+            object.__setattr__(self, "inertia_kgm2", self.shape.inertia_kgm2(self.mass_kg))
+        else:
+            _positive(self.inertia_kgm2, "Grasp.inertia_kgm2")
+
+    @property
+    def n_fingers(self) -> int:
+        return len(self.bases)
+
+    @property
+    def inertia(self) -> float:
+        """The object's moment of inertia about its centre, kg*m^2."""
+        assert self.inertia_kgm2 is not None
+        return self.inertia_kgm2
+
+    @property
+    def reach_m(self) -> float:
+        """The reach of a finger (three equal links), m."""
+        return N_LINKS * self.link_m
+
+    def points_obj(self) -> FloatArray:
+        """Contact points in the object frame, (n, 2), m."""
+        return np.array([c.point_m for c in self.contacts], dtype=float)
+
+    def normals_obj(self) -> FloatArray:
+        """Inward contact normals in the object frame, (n, 2)."""
+        return np.array([c.normal for c in self.contacts], dtype=float)
+
+    def mu(self) -> FloatArray:
+        """Friction coefficient per contact, (n,)."""
+        return np.array([c.mu for c in self.contacts], dtype=float)
+
+    def contact_points_world(self, pose: Sequence[float] | FloatArray) -> FloatArray:
+        """Contact points in the world for object pose (x_m, y_m, theta_rad), (n, 2), m."""
+        r = pose_array(pose)
+        return r[:2] + self.points_obj() @ rot_ccw(r[2]).T
+
+    def normals_world(self, pose: Sequence[float] | FloatArray) -> FloatArray:
+        """Inward contact normals in the world for object pose (x_m, y_m, theta_rad), (n, 2)."""
+        r = pose_array(pose)
+        return self.normals_obj() @ rot_ccw(r[2]).T
+
+    def tip_targets(self, pose: Sequence[float] | FloatArray) -> FloatArray:
+        """Each finger's fingertip target in its own base frame for object pose r, (n, 2), m."""
+        pw = self.contact_points_world(pose)
+        return np.array([b.to_local(p) for b, p in zip(self.bases, pw, strict=True)])
+
+    def check_reach(self, pose: Sequence[float] | FloatArray, margin: float = 0.9) -> None:
+        """Raise GraspError if a tip target of pose r lies beyond ``margin`` times the finger's reach."""
+        d = np.hypot(*self.tip_targets(pose).T)
+        for i, di in enumerate(d):
+            if di > margin * self.reach_m:
+                raise GraspError(
+                    f"finger {i}: tip target at {di:.4f} m from its base is beyond {margin:g} x reach "
+                    f"{self.reach_m:.4f} m"
+                )
+
+
+def make_grasp(
+    n_fingers: int = 3,
+    shape: Shape | None = None,
+    pose0: Sequence[float] = (0.0, 0.0, 0.0),
+    standoff_m: float = 0.06,
+    mass_kg: float = 0.1,
+    mu: float = 0.8,
+    link_m: float = LINK_M,
+    first_angle_rad: float = math.pi,
+) -> Grasp:
+    """n fingers spaced evenly around the object at its initial pose ``pose0``.
+
+    Finger i touches the object where the ray from its centre at polar angle
+    ``first_angle_rad + 2*pi*i/n`` (CCW from world +x) meets the boundary. Its base sits ``standoff_m``
+    from the contact along the outward normal, with its +y axis along the inward normal, so every
+    nominal tip target is ``(0, standoff_m)`` in its base frame. For a disc this puts the bases on a
+    circle of radius ``radius + standoff`` (0.085 m by default: the tip target at half the 0.12 m reach).
+    The default first angle puts finger 0 on the left (2 fingers: left and right).
+    """
+    if not (isinstance(n_fingers, int) and 1 <= n_fingers <= MAX_FINGERS):
+        raise GraspError(f"make_grasp n_fingers: expected an integer 1..{MAX_FINGERS}, got {n_fingers!r}")
+    shape = Disc() if shape is None else shape
+    r0 = pose_array(pose0, "make_grasp pose0")
+    _positive(standoff_m, "make_grasp standoff_m")
+    rot0 = rot_ccw(r0[2])
+    bases = []
+    contacts = []
+    for i in range(n_fingers):
+        angle = first_angle_rad + 2.0 * math.pi * i / n_fingers
+        p_obj, n_obj = shape.boundary_towards(angle - r0[2])
+        p_w = r0[:2] + rot0 @ p_obj
+        n_w = rot0 @ n_obj
+        base = p_w - standoff_m * n_w
+        bases.append(FingerBase((float(base[0]), float(base[1])), heading(n_w)))
+        contacts.append(Contact((float(p_obj[0]), float(p_obj[1])), (float(n_obj[0]), float(n_obj[1])), mu))
+    grasp = Grasp(shape, tuple(bases), tuple(contacts), mass_kg=mass_kg, link_m=link_m)
+    grasp.check_reach(r0)
+    return grasp

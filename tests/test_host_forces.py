@@ -1,0 +1,235 @@
+"""Force distribution checked against the object's equilibrium equations, the friction cones and an
+independent reference optimiser (the test's own world-frame formulation), plus infeasible cases."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from host.forces import ForceDistributor, ForceStatus, Method
+from host.grasp import Box, Contact, Disc, FingerBase, Grasp, make_grasp
+
+G = np.array([0.0, -9.81])
+R = 0.025
+M = 0.1
+TOL = 1e-6
+
+
+def rot(th: float) -> np.ndarray:
+    return np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+
+
+def known_contacts(n: int, shape: str, theta: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Contact offsets from the centre and inward normals in the world, written out by hand for the
+    make_grasp placement (finger i at polar angle pi + 2 pi i / n), and the object's inertia."""
+    if shape == "disc":
+        ang = math.pi + 2 * math.pi * np.arange(n) / n + theta
+        u = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        return R * u, -u, 0.5 * M * R**2
+    h = 0.025  # the default Box(): a 5 cm square
+    if n == 2:
+        p = np.array([[-h, 0.0], [h, 0.0]])
+        nrm = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    else:  # rays at 180, 300 and 60 degrees: left face, bottom face, top face
+        off = h * math.cos(math.radians(60)) / math.sin(math.radians(60))
+        p = np.array([[-h, 0.0], [off, -h], [off, h]])
+        nrm = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    inertia = M * ((2 * h) ** 2 + (2 * h) ** 2) / 12
+    return p @ rot(theta).T, nrm @ rot(theta).T, inertia
+
+
+def check_equilibrium_and_cones(forces: np.ndarray, p: np.ndarray, nrm: np.ndarray, acc: np.ndarray,
+                                inertia: float, mu: float, f_min: float, f_max: float) -> None:
+    total_f = forces.sum(axis=0)
+    total_m = float(np.sum(p[:, 0] * forces[:, 1] - p[:, 1] * forces[:, 0]))
+    np.testing.assert_allclose(total_f, M * acc[:2] - M * G, atol=TOL)  # sum F = m a - m g
+    assert total_m == pytest.approx(inertia * acc[2], abs=1e-8)  # sum p x F = I alpha
+    for f, nv in zip(forces, nrm, strict=True):
+        fn = float(f @ nv)
+        ft = float(f @ np.array([-nv[1], nv[0]]))
+        assert fn >= f_min - TOL
+        assert fn <= f_max + TOL
+        assert abs(ft) <= mu * fn + TOL
+
+
+CASES = [
+    (np.array([0.0, 0.0, 0.0]), 0.0),
+    (np.array([0.3, -0.5, 2.0]), 0.4),
+    (np.array([-1.0, 2.0, -5.0]), -1.2),
+]
+
+
+@pytest.mark.parametrize("method", [Method.QP, Method.LP])
+@pytest.mark.parametrize("shape", ["disc", "box"])
+@pytest.mark.parametrize("n", [2, 3])
+@pytest.mark.parametrize(("acc", "theta"), CASES)
+def test_holds_against_gravity(method: Method, shape: str, n: int, acc: np.ndarray, theta: float) -> None:
+    grasp = make_grasp(n, Disc(R) if shape == "disc" else Box(), mass_kg=M, mu=0.8)
+    dist = ForceDistributor(grasp, f_min_n=0.2, f_max_n=10.0, gravity_mps2=(0.0, -9.81), method=method)
+    res = dist.solve(acc, theta_rad=theta)
+    assert res.status is ForceStatus.OPTIMAL, res.message
+    assert res.forces_n is not None
+    p, nrm, inertia = known_contacts(n, shape, theta)
+    check_equilibrium_and_cones(res.forces_n, p, nrm, acc, inertia, 0.8, 0.2, 10.0)
+
+
+def reference_optimum(p: np.ndarray, nrm: np.ndarray, wrench: np.ndarray, mu: float, f_min: float,
+                      f_max: float, quadratic: bool) -> float:
+    """The same problem written in world-frame forces and solved by SLSQP from a neutral start."""
+    n = len(p)
+    tng = np.stack([-nrm[:, 1], nrm[:, 0]], axis=1)
+
+    def w_of(x: np.ndarray) -> np.ndarray:
+        f = x.reshape(n, 2)
+        return np.array([f[:, 0].sum(), f[:, 1].sum(), np.sum(p[:, 0] * f[:, 1] - p[:, 1] * f[:, 0])])
+
+    def ineq(x: np.ndarray) -> np.ndarray:
+        f = x.reshape(n, 2)
+        fn = np.sum(f * nrm, axis=1)
+        ft = np.sum(f * tng, axis=1)
+        return np.concatenate([fn - f_min, f_max - fn, mu * fn - ft, mu * fn + ft])
+
+    def cost(x: np.ndarray) -> float:
+        f = x.reshape(n, 2)
+        return float(np.sum(f * f)) if quadratic else float(np.sum(f * nrm))
+
+    x0 = (nrm * 2.0).ravel()
+    sol = minimize(cost, x0, method="SLSQP", constraints=[
+        {"type": "eq", "fun": lambda x: (w_of(x) - wrench) * np.array([1.0, 1.0, 40.0])},
+        {"type": "ineq", "fun": ineq}], options={"ftol": 1e-12, "maxiter": 500})
+    assert sol.success, sol.message
+    return float(sol.fun)
+
+
+@pytest.mark.parametrize("method", [Method.QP, Method.LP])
+@pytest.mark.parametrize(("n", "shape"), [(2, "disc"), (3, "disc"), (3, "box")])
+def test_cost_is_optimal_against_independent_optimiser(method: Method, n: int, shape: str) -> None:
+    grasp = make_grasp(n, Disc(R) if shape == "disc" else Box(), mass_kg=M)
+    dist = ForceDistributor(grasp, gravity_mps2=(0.0, -9.81), method=method)
+    acc, theta = np.array([0.5, 1.0, 3.0]), 0.3
+    res = dist.solve(acc, theta_rad=theta)
+    assert res.ok and res.forces_n is not None
+    p, nrm, inertia = known_contacts(n, shape, theta)
+    wrench = np.array([M * acc[0] - M * G[0], M * acc[1] - M * G[1], inertia * acc[2]])
+    ref = reference_optimum(p, nrm, wrench, 0.8, dist.f_min_n, 10.0, method is Method.QP)
+    f = res.forces_n
+    mine = float(np.sum(f * f)) if method is Method.QP else float(np.sum(f * nrm))
+    assert mine == pytest.approx(ref, rel=1e-5, abs=1e-7)
+    assert res.cost == pytest.approx(mine, rel=1e-9)
+
+
+def test_qp_setpoints_are_continuous_in_time() -> None:
+    """A small change of the demanded acceleration moves the QP's forces by a proportionally small
+    amount (the QP optimum is unique and Lipschitz in the right-hand side)."""
+    dist = ForceDistributor(make_grasp(3), gravity_mps2=(0.0, -9.81))
+    acc = np.array([0.2, 0.1, 1.0])
+    base = dist.solve(acc, 0.1).forces_n
+    step = dist.solve(acc + np.array([1e-3, 0.0, 0.0]), 0.1).forces_n
+    assert base is not None and step is not None
+    assert float(np.max(np.abs(step - base))) < 1e-3  # a 1e-4 N change in m*a_x
+
+
+def vertex_min(direction: np.ndarray, p: np.ndarray, nrm: np.ndarray, mu: float, f_min: float,
+               f_max: float) -> float:
+    """min of direction . W(F) over every force inside the cones and limits: the feasible set of each
+    contact is the quadrilateral a n + b t, a in [f_min, f_max], |b| <= mu a, so the min is attained at
+    one of its 4 vertices, contact by contact."""
+    total = 0.0
+    for pi, ni in zip(p, nrm, strict=True):
+        ti = np.array([-ni[1], ni[0]])
+        vals = []
+        for a in (f_min, f_max):
+            for b in (-mu * a, mu * a):
+                f = a * ni + b * ti
+                vals.append(direction @ np.array([f[0], f[1], pi[0] * f[1] - pi[1] * f[0]]))
+        total += min(vals)
+    return total
+
+
+@pytest.mark.parametrize("method", [Method.QP, Method.LP])
+@pytest.mark.parametrize(("mu", "feasible"), [(0.048, False), (0.020, False), (0.050, True)])
+def test_friction_threshold_two_fingers(method: Method, mu: float, feasible: bool) -> None:
+    """Two horizontal fingers hold a disc against gravity iff 2 mu F_max >= m g (mu >= 0.04905)."""
+    grasp = make_grasp(2, Disc(R), mass_kg=M, mu=mu)
+    dist = ForceDistributor(grasp, f_min_n=0.2, f_max_n=10.0, gravity_mps2=(0.0, -9.81), method=method)
+    res = dist.solve((0.0, 0.0, 0.0))
+    p, nrm, inertia = known_contacts(2, "disc", 0.0)
+    if feasible:
+        assert res.ok and res.forces_n is not None, res.message
+        check_equilibrium_and_cones(res.forces_n, p, nrm, np.zeros(3), inertia, mu, 0.2, 10.0)
+        return
+    assert res.status is ForceStatus.INFEASIBLE
+    assert res.forces_n is None
+    assert "infeasible" in res.message.lower() or "inconsistent" in res.message
+    cert = res.certificate
+    assert cert is not None and cert.violation > 1e-3
+    d = np.array(cert.direction)
+    required = d @ np.array([0.0, M * 9.81, 0.0])
+    assert cert.required == pytest.approx(required, abs=1e-9)
+    # every achievable wrench lies on the far side of the hyperplane; the required one does not
+    achievable = vertex_min(d, p, nrm, mu, 0.2, 10.0)
+    assert achievable >= cert.bound - 1e-9
+    assert required < cert.bound - 1e-6
+
+
+def test_lowered_force_limit_of_one_finger_is_respected() -> None:
+    dist = ForceDistributor(make_grasp(3), gravity_mps2=(0.0, -9.81))
+    res = dist.solve((0.0, 0.5, 0.0), f_max_n=[10.0, 0.5, 10.0])
+    assert res.ok and res.forces_n is not None
+    p, nrm, inertia = known_contacts(3, "disc", 0.0)
+    assert float(res.forces_n[1] @ nrm[1]) <= 0.5 + TOL
+    check_equilibrium_and_cones(res.forces_n, p, nrm, np.array([0.0, 0.5, 0.0]), inertia, 0.8, 0.2, 10.0)
+
+
+def test_inactive_finger_carries_nothing_and_single_finger_cannot_hold() -> None:
+    grasp = make_grasp(3, Disc(R))
+    dist = ForceDistributor(grasp, gravity_mps2=(0.0, -9.81))
+    for keep in range(3):
+        active = [i == keep for i in range(3)]
+        res = dist.solve((0.0, 0.0, 0.0), active=active)
+        # one disc contact: its force must pass through the centre (zero moment), i.e. be purely
+        # normal, and no normal of this grasp is vertical: no distribution exists
+        assert res.status is ForceStatus.INFEASIBLE, res.message
+        assert res.certificate is not None and res.certificate.violation > 0
+    # a finger under the disc alone can: its pure normal force is vertical
+    under = Grasp(Disc(R), (FingerBase((0.0, -0.085), 0.0),),
+                  (Contact((0.0, -R), (0.0, 1.0)),), mass_kg=M)
+    res = ForceDistributor(under, gravity_mps2=(0.0, -9.81)).solve((0.0, 0.0, 0.0))
+    assert res.ok and res.forces_n is not None
+    np.testing.assert_allclose(res.forces_n[0], [0.0, M * 9.81], atol=1e-9)
+
+
+def test_two_of_three_fingers_with_one_lost() -> None:
+    dist = ForceDistributor(make_grasp(3), gravity_mps2=None)
+    res = dist.solve((0.2, 0.0, 0.0), active=[True, True, False])
+    assert res.ok and res.forces_n is not None
+    np.testing.assert_array_equal(res.forces_n[2], [0.0, 0.0])
+    p, nrm, inertia = known_contacts(3, "disc", 0.0)
+    f = res.forces_n
+    np.testing.assert_allclose(f.sum(axis=0), [M * 0.2, 0.0], atol=TOL)  # no gravity: sum F = m a
+    assert float(np.sum(p[:, 0] * f[:, 1] - p[:, 1] * f[:, 0])) == pytest.approx(0.0, abs=1e-9)
+    for fi, ni in zip(f[:2], nrm[:2], strict=True):
+        ti = np.array([-ni[1], ni[0]])
+        assert fi @ ni >= 0.2 - TOL and abs(fi @ ti) <= 0.8 * (fi @ ni) + TOL
+    assert inertia > 0
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"f_min_n": -1.0}, "f_min_n"),
+    ({"f_max_n": [1.0, 2.0]}, "f_max_n"),
+    ({"gravity_mps2": (0.0, math.nan)}, "gravity_mps2"),
+])
+def test_bad_arguments_name_the_field(kwargs: dict[str, object], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        ForceDistributor(make_grasp(3), **kwargs)  # type: ignore[arg-type]
+
+
+def test_bad_solve_input_names_the_field() -> None:
+    dist = ForceDistributor(make_grasp(3))
+    with pytest.raises(ValueError, match="accel"):
+        dist.solve((0.0, math.inf, 0.0))
+    with pytest.raises(ValueError, match="active"):
+        dist.solve((0.0, 0.0, 0.0), active=[True])
