@@ -1,0 +1,61 @@
+"""The plant emulator's physics core: RRR finger dynamics, actuators, sensors, faults, object, contacts."""
+
+from hil_sim.plant.config import (
+    ActuatorParams,
+    ContactParams,
+    EncoderParams,
+    FingerBase,
+    ForceSensorParams,
+    LinkParams,
+    ObjectParams,
+    PlantConfig,
+    PlantConfigError,
+    SeizeParams,
+)
+from hil_sim.plant.dynamics import (
+    FingerModel,
+    coriolis,
+    gravity,
+    jacobian,
+    joint_points,
+    kinetic_energy,
+    mass_matrix,
+    potential_energy,
+    tip_position,
+)
+from hil_sim.plant.faults import FaultEvent, FaultKind, PlantEvent
+from hil_sim.plant.grasp import Grasp, GraspError, grasp_at, ring_bases, ring_grasp
+from hil_sim.plant.plant import Plant, PlantState, SensorReading
+
+__all__ = [
+    "ActuatorParams",
+    "ContactParams",
+    "EncoderParams",
+    "FaultEvent",
+    "FaultKind",
+    "FingerBase",
+    "FingerModel",
+    "ForceSensorParams",
+    "Grasp",
+    "GraspError",
+    "LinkParams",
+    "ObjectParams",
+    "Plant",
+    "PlantConfig",
+    "PlantConfigError",
+    "PlantEvent",
+    "PlantState",
+    "SeizeParams",
+    "SensorReading",
+    "coriolis",
+    "grasp_at",
+    "gravity",
+    "jacobian",
+    "joint_points",
+    "kinetic_energy",
+    "mass_matrix",
+    "potential_energy",
+    "ring_bases",
+    "ring_grasp",
+    "tip_position",
+]

@@ -1,0 +1,465 @@
+"""The plant emulator core: n RRR fingers, their actuators, sensors and faults, and the held object.
+
+Pure and deterministic: no I/O, no asyncio. One :meth:`Plant.step` advances one control tick
+(``dt_s``, torques held), integrated with ``substeps`` semi-implicit (symplectic) Euler steps.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hil_sim.plant.config import PlantConfig
+from hil_sim.plant.contact import contact_forces, penetration
+from hil_sim.plant.dynamics import (
+    FingerModel,
+    coriolis,
+    gravity,
+    jacobian,
+    mass_matrix,
+    rotation,
+    tip_position,
+)
+from hil_sim.plant.faults import FaultEvent, FaultKind, PlantEvent
+from hil_sim.plant.grasp import Grasp
+
+Array = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+_T_OK, _T_STUCK, _T_FALSE, _T_LATE = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class SensorReading:
+    """What one finger's sensors report for one tick (the finger's sensor frame)."""
+
+    tick: int
+    angles_rad: Array
+    """(3,) encoder angles: quantised, noisy, maybe NaN, rad."""
+    blocked: tuple[bool, bool, bool]
+    """Blocked-joint transducer outputs."""
+    tip_force_N: Array
+    """(2,) force the tip exerts on the object, finger frame, quantised and noisy, N."""
+
+
+@dataclass(frozen=True)
+class PlantState:
+    """A snapshot of the true state (copies), SI units; world frame unless said otherwise."""
+
+    tick: int
+    time_s: float
+    q_rad: Array
+    """(n, 3) joint angles."""
+    qd_radps: Array
+    """(n, 3) joint speeds."""
+    torque_Nm: Array
+    """(n, 3) actuator output torques (after saturation and lag)."""
+    seized: BoolArray
+    """(n, 3) joints currently seized."""
+    stuck: BoolArray
+    """(n, 3) joints held by static friction or by their seizure at this instant."""
+    tip_w_m: Array
+    """(n, 2) fingertip positions."""
+    object_pose: Array
+    """(3,) x m, y m, theta rad (counter-clockwise); zeros when there is no object."""
+    object_vel: Array
+    """(3,) vx m/s, vy m/s, omega rad/s."""
+    contact: BoolArray
+    """(n,) tip in contact."""
+    slipping: BoolArray
+    """(n,) contact slipped during the last tick."""
+    force_on_object_w_N: Array
+    """(n, 2) force each tip exerts on the object (world)."""
+    force_on_object_f_N: Array
+    """(n, 2) the same in each finger's frame (the paper's F)."""
+    normal_force_N: Array
+    """(n,) contact normal forces."""
+    tangential_force_N: Array
+    """(n,) magnitude of the contact friction forces."""
+    dropped: bool
+
+
+class Plant:
+    """The plant: ``Plant(config, seed)``, then :meth:`step` once per control tick.
+
+    :param config: all parameters (:class:`PlantConfig`).
+    :param seed: seeds the sensor noise; the same seed and inputs give bit-identical outputs.
+    :param grasp: initial joint angles and actuator torques (e.g. from :func:`ring_grasp`); its bases
+        must be the config's. Without it the fingers start at ``q0`` (default zeros) with zero torque.
+    :param object_pose: initial (x, y, theta) of the object, m and rad.
+    """
+
+    def __init__(
+        self,
+        config: PlantConfig,
+        seed: int = 0,
+        grasp: Grasp | None = None,
+        q0: Array | None = None,
+        object_pose: Sequence[float] = (0.0, 0.0, 0.0),
+    ) -> None:
+        self.config = config
+        n = config.n_fingers
+        self.n = n
+        self._model = FingerModel.from_params(config.links)
+        self._l = config.links.link_length_m
+        self._rng = np.random.default_rng(seed)
+        self._h = config.dt_s / config.substeps
+        tc = config.actuator.time_constant_s
+        self._lag = 1.0 if tc <= 0.0 else -math.expm1(-self._h / tc)
+        self._base_pos = np.array([[b.x_m, b.y_m] for b in config.bases])
+        self._base_R = rotation(np.array([b.angle_rad for b in config.bases]))  # (n, 2, 2)
+        self._rigid = config.links.model == "rigid"
+        self._diag_M = np.diag(config.links.diag_inertia_kgm2)
+        self._diag_C = np.array(config.links.diag_damping_Nms)
+        self._viscous = config.links.viscous_Nms if self._rigid else 0.0
+        g = config.gravity_mps2
+        self._g_w: Array | None = None
+        self._g_f: Array | None = None
+        if g is not None:
+            self._g_w = np.array(g, dtype=float)
+            self._g_f = np.einsum("nji,j->ni", self._base_R, self._g_w)
+
+        self.q = np.zeros((n, 3))
+        self.qd = np.zeros((n, 3))
+        self.tau_act = np.zeros((n, 3))
+        self.tau_cmd = np.zeros((n, 3))
+        if grasp is not None:
+            if len(grasp.bases) != n or any(a != b for a, b in zip(grasp.bases, config.bases, strict=True)):
+                raise ValueError(
+                    "Plant: grasp.bases differ from config.bases (build both from the same grasp)"
+                )
+            self.q[:] = grasp.q0
+            self.tau_act[:] = grasp.holding_torques
+            self.tau_cmd[:] = grasp.holding_torques
+        elif q0 is not None:
+            self.q[:] = self._check_array("q0", q0, (n, 3))
+        self.seized = np.zeros((n, 3), dtype=bool)
+        self.stuck = np.zeros((n, 3), dtype=bool)
+        self._break_dir = np.zeros((n, 3))
+
+        self.obj_pose = np.array(object_pose, dtype=float)
+        if self.obj_pose.shape != (3,) or not np.all(np.isfinite(self.obj_pose)):
+            raise ValueError(
+                f"Plant: object_pose must be 3 finite numbers (x m, y m, theta rad), got {object_pose!r}"
+            )
+        self.obj_vel = np.zeros(3)
+        self._anchor_b = np.zeros((n, 2))
+        self._active = np.zeros(n, dtype=bool)
+        self._f_on_finger = np.zeros((n, 2))
+        self._fn = np.zeros(n)
+        self._ft = np.zeros(n)
+        self._slipped = np.zeros(n, dtype=bool)
+        if config.obj is not None:
+            self._init_contacts()
+
+        # transducers and encoder faults
+        self._tmode = np.zeros((n, 3), dtype=np.int8)
+        self._tdelay = np.zeros((n, 3), dtype=np.int64)
+        self._seize_changes: list[list[list[tuple[int, bool]]]] = [
+            [[(0, False)] for _ in range(3)] for _ in range(n)
+        ]
+        self._burst_until = np.zeros((n, 3), dtype=np.int64)
+        self._burst_std = np.zeros((n, 3))
+        self._nan_until = np.zeros((n, 3), dtype=np.int64)
+        self._spike = np.zeros((n, 3))
+
+        self.tick = 0
+        self.events: list[PlantEvent] = []
+        self._schedule: list[FaultEvent] = []
+        self._no_contact_ticks = 0
+        self._dropped = False
+        self._prev_active = self._active.copy()
+        self._prev_slip = np.zeros(n, dtype=bool)
+        self._prev_moving_seized = np.zeros((n, 3), dtype=bool)
+        self._readings: list[SensorReading] = []
+        self._sample_sensors()
+
+    # ------------------------------------------------------------------ public API
+
+    def schedule(self, events: Iterable[FaultEvent]) -> None:
+        """Queue faults; each takes effect at the start of its tick (see :class:`FaultEvent`)."""
+        for ev in events:
+            ev.validate(self.n)
+            self._schedule.append(ev)
+        self._schedule.sort()
+
+    def apply_fault(self, event: FaultEvent) -> None:
+        """Apply a fault now (it is logged at the current tick, whatever ``event.tick`` says)."""
+        event.validate(self.n)
+        self._apply(event)
+
+    def step(self, torques: Sequence[Array]) -> None:
+        """Advance one control tick with the commanded torques (one (3,) array per finger, N*m).
+
+        The commands are saturated at the torque limit and filtered by the actuator lag. A finger whose
+        command holds NaN/Inf keeps its previous command (logged as "nonfinite_command").
+        """
+        if len(torques) != self.n:
+            raise ValueError(f"Plant.step: got torques for {len(torques)} fingers, expected {self.n}")
+        lim = self.config.actuator.torque_limit_Nm
+        for i, t in enumerate(torques):
+            a = np.asarray(t, dtype=float)
+            if a.shape != (3,):
+                raise ValueError(f"Plant.step: torques[{i}] has shape {a.shape}, expected (3,)")
+            if not np.all(np.isfinite(a)):
+                self.events.append(PlantEvent(self.tick, "nonfinite_command", i, -1, repr(a.tolist())))
+                continue
+            self.tau_cmd[i] = np.clip(a, -lim, lim)
+        while self._schedule and self._schedule[0].tick <= self.tick:
+            self._apply(self._schedule.pop(0))
+        self._slipped[:] = False
+        for _ in range(self.config.substeps):
+            self._substep()
+        self.tick += 1
+        self._tick_events()
+        self._sample_sensors()
+
+    def sensors(self, finger: int) -> SensorReading:
+        """The sensor reading of ``finger`` for the current tick (sampled once per tick)."""
+        if not (0 <= finger < self.n):
+            raise ValueError(f"Plant.sensors: finger must be in 0..{self.n - 1}, got {finger!r}")
+        return self._readings[finger]
+
+    @property
+    def state(self) -> PlantState:
+        """A copy of the true state."""
+        f_obj_w = -self._f_on_finger
+        f_obj_f = np.einsum("nji,nj->ni", self._base_R, f_obj_w)
+        return PlantState(
+            tick=self.tick,
+            time_s=self.tick * self.config.dt_s,
+            q_rad=self.q.copy(),
+            qd_radps=self.qd.copy(),
+            torque_Nm=self.tau_act.copy(),
+            seized=self.seized.copy(),
+            stuck=self.stuck.copy(),
+            tip_w_m=self.tips_world(),
+            object_pose=self.obj_pose.copy(),
+            object_vel=self.obj_vel.copy(),
+            contact=self._active.copy(),
+            slipping=self._slipped.copy(),
+            force_on_object_w_N=f_obj_w,
+            force_on_object_f_N=f_obj_f,
+            normal_force_N=self._fn.copy(),
+            tangential_force_N=self._ft.copy(),
+            dropped=self._dropped,
+        )
+
+    def tips_world(self) -> Array:
+        """(n, 2) true fingertip positions in the world, m."""
+        tip_f = tip_position(self.q, self._l)
+        return np.asarray(self._base_pos + np.einsum("nij,nj->ni", self._base_R, tip_f))
+
+    # ------------------------------------------------------------------ internals
+
+    @staticmethod
+    def _check_array(name: str, value: Array, shape: tuple[int, ...]) -> Array:
+        a = np.asarray(value, dtype=float)
+        if a.shape != shape or not np.all(np.isfinite(a)):
+            raise ValueError(f"Plant: {name} must be finite with shape {shape}, got shape {a.shape}")
+        return a
+
+    def _init_contacts(self) -> None:
+        assert self.config.obj is not None
+        tip_w = self.tips_world()
+        depth, _ = penetration(tip_w, self.obj_pose[:2], float(self.obj_pose[2]), self.config.obj)
+        self._active = depth > 0.0
+        c, s = math.cos(self.obj_pose[2]), math.sin(self.obj_pose[2])
+        d = tip_w - self.obj_pose[:2]
+        self._anchor_b = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], -1)
+        # start in equilibrium: the contact forces of the initial penetration
+        self._contact(tip_w, np.zeros((self.n, 2)))
+
+    def _contact(self, tip_w: Array, tipvel_w: Array) -> None:
+        """Contact forces for the current state; updates anchors, activity, forces."""
+        obj = self.config.obj
+        assert obj is not None
+        pos, th = self.obj_pose[:2], float(self.obj_pose[2])
+        depth, nrm = penetration(tip_w, pos, th, obj)
+        c, s = math.cos(th), math.sin(th)
+        ab = self._anchor_b
+        anchor_w = pos + np.stack([c * ab[:, 0] - s * ab[:, 1], s * ab[:, 0] + c * ab[:, 1]], -1)
+        r = tip_w - pos
+        w = self.obj_vel[2]
+        vmat = self.obj_vel[:2] + w * np.stack([-r[:, 1], r[:, 0]], -1)
+        cf = contact_forces(depth, nrm, tip_w, tipvel_w - vmat, anchor_w, self._active, self.config.contact)
+        d = cf.anchor_w - pos
+        self._anchor_b = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], -1)
+        self._active = cf.active
+        self._slipped |= cf.slipping
+        self._f_on_finger = cf.on_finger_N
+        self._fn = cf.normal_N
+        self._ft = np.sqrt((cf.tangential_N**2).sum(-1))
+
+    def _substep(self) -> None:
+        h, n = self._h, self.n
+        cfg = self.config
+        self.tau_act += (self.tau_cmd - self.tau_act) * self._lag
+        q, qd = self.q, self.qd
+        J = jacobian(q, self._l)  # (n, 2, 3) finger frame
+        R = self._base_R
+        if cfg.obj is not None:
+            tip_f = tip_position(q, self._l)
+            tip_w = self._base_pos + np.einsum("nij,nj->ni", R, tip_f)
+            tipvel_w = np.einsum("nij,njk,nk->ni", R, J, qd)
+            self._contact(tip_w, tipvel_w)
+            f_obj_f = -np.einsum("nji,nj->ni", R, self._f_on_finger)  # tip on object, finger frame
+            bias = np.einsum("nji,nj->ni", J, f_obj_f)  # J^T F
+        else:
+            bias = np.zeros((n, 3))
+        if self._rigid:
+            M = mass_matrix(q, self._model)
+            bias = bias + coriolis(q, qd, self._model) + self._viscous * qd
+        else:
+            M = np.broadcast_to(self._diag_M, (n, 3, 3))
+            bias = bias + self._diag_C * qd
+        if self._g_f is not None:
+            bias = bias + gravity(q, self._g_f, self._model)
+        seize = cfg.seize
+        coul = cfg.links.coulomb_Nm
+        kin = np.where(self.seized, seize.slip_Nm, coul)
+        limit = np.where(self.seized, seize.breakaway_Nm, coul)
+        base_rhs = self.tau_act - bias
+        sgn = np.where(qd != 0.0, np.sign(qd), self._break_dir)
+        qdd, lam = self._solve(M, base_rhs - kin * sgn, base_rhs, self.stuck)
+        breaking = self.stuck & (np.abs(lam) > limit)
+        if breaking.any():
+            self._break_dir = np.where(breaking, -np.sign(lam), self._break_dir)
+            self.stuck = self.stuck & ~breaking
+            sgn = np.where(qd != 0.0, np.sign(qd), self._break_dir)
+            qdd, lam = self._solve(M, base_rhs - kin * sgn, base_rhs, self.stuck)
+        qd_new = np.where(self.stuck, 0.0, qd + h * qdd)
+        crossed = ~self.stuck & (kin > 0.0) & (sgn * qd_new < 0.0)
+        if crossed.any():
+            qd_new = np.where(crossed, 0.0, qd_new)
+            self.stuck = self.stuck | crossed
+            self._break_dir = np.where(crossed, 0.0, self._break_dir)
+        self.qd = qd_new
+        self.q = q + h * qd_new
+        if cfg.obj is not None:
+            f_obj_w = -self._f_on_finger
+            r = tip_w - self.obj_pose[:2]
+            force = f_obj_w.sum(0)
+            torque = float((r[:, 0] * f_obj_w[:, 1] - r[:, 1] * f_obj_w[:, 0]).sum())
+            acc = np.array([force[0] / cfg.obj.mass_kg, force[1] / cfg.obj.mass_kg, torque / cfg.obj.inertia])
+            if self._g_w is not None:
+                acc[:2] += self._g_w
+            self.obj_vel = self.obj_vel + h * acc
+            self.obj_pose = self.obj_pose + h * self.obj_vel
+
+    @staticmethod
+    def _solve(M: Array, rhs_moving: Array, rhs_static: Array, stuck: BoolArray) -> tuple[Array, Array]:
+        """qdd with the stuck joints' accelerations forced to zero, and the holding torques lambda
+        (M qdd = rhs + lambda on the stuck joints; zero elsewhere)."""
+        if stuck.any():
+            eye = np.eye(3, dtype=bool)
+            Mm = np.where(stuck[:, :, None], eye, M)
+            rhs = np.where(stuck, 0.0, rhs_moving)
+            qdd = np.asarray(np.linalg.solve(Mm, rhs[..., None])[..., 0], dtype=float)
+            lam = np.where(stuck, np.einsum("nij,nj->ni", M, qdd) - rhs_static, 0.0)
+            return qdd, lam
+        qdd = np.asarray(np.linalg.solve(M, rhs_moving[..., None])[..., 0], dtype=float)
+        return qdd, np.zeros_like(rhs_moving)
+
+    def _apply(self, ev: FaultEvent) -> None:
+        i, j, k = ev.finger, ev.joint, ev.kind
+        dt = self.config.dt_s
+        if k is FaultKind.SEIZE:
+            self.seized[i, j] = True
+            self.stuck[i, j] = True
+            self.qd[i, j] = 0.0
+            self._seize_changes[i][j].append((self.tick, True))
+        elif k is FaultKind.RELEASE:
+            self.seized[i, j] = False
+            self._seize_changes[i][j].append((self.tick, False))
+        elif k is FaultKind.TRANSDUCER_STUCK:
+            self._tmode[i, j] = _T_STUCK
+        elif k is FaultKind.TRANSDUCER_FALSE_ALARM:
+            self._tmode[i, j] = _T_FALSE
+        elif k is FaultKind.TRANSDUCER_LATE:
+            self._tmode[i, j] = _T_LATE
+            self._tdelay[i, j] = round(ev.delay_s / dt)
+        elif k is FaultKind.TRANSDUCER_OK:
+            self._tmode[i, j] = _T_OK
+        elif k is FaultKind.ENCODER_NOISE_BURST:
+            self._burst_until[i, j] = self.tick + max(1, round(ev.duration_s / dt))
+            self._burst_std[i, j] = abs(ev.magnitude)
+        elif k is FaultKind.ENCODER_SPIKE:
+            self._spike[i, j] = ev.magnitude
+        elif k is FaultKind.ENCODER_NAN:
+            self._nan_until[i, j] = self.tick + max(1, round(ev.duration_s / dt))
+        detail = f"magnitude={ev.magnitude} duration_s={ev.duration_s} delay_s={ev.delay_s}"
+        self.events.append(PlantEvent(self.tick, k.value, i, j, detail))
+
+    def _tick_events(self) -> None:
+        t = self.tick
+        ev = self.events
+        if self.config.obj is not None:
+            for i in np.flatnonzero(self._active != self._prev_active):
+                ev.append(PlantEvent(t, "contact_gained" if self._active[i] else "contact_lost", int(i)))
+            for i in np.flatnonzero(self._slipped != self._prev_slip):
+                ev.append(PlantEvent(t, "slip_start" if self._slipped[i] else "slip_end", int(i)))
+            self._prev_active = self._active.copy()
+            self._prev_slip = self._slipped.copy()
+            if self._active.any():
+                self._no_contact_ticks = 0
+                if self._dropped:
+                    self._dropped = False
+                    ev.append(PlantEvent(t, "regrasped"))
+            else:
+                self._no_contact_ticks += 1
+                if not self._dropped and self._no_contact_ticks * self.config.dt_s > self.config.drop_after_s:
+                    self._dropped = True
+                    ev.append(
+                        PlantEvent(t, "dropped", detail=f"no contact for {self._no_contact_ticks} ticks")
+                    )
+        moving = self.seized & ~self.stuck
+        for i, j in zip(*np.nonzero(moving != self._prev_moving_seized), strict=True):
+            ev.append(PlantEvent(t, "joint_breakaway" if moving[i, j] else "joint_restick", int(i), int(j)))
+        self._prev_moving_seized = moving
+
+    def _transducer(self, i: int, j: int) -> bool:
+        mode = self._tmode[i, j]
+        if mode == _T_STUCK:
+            return False
+        if mode == _T_FALSE:
+            return True
+        if mode == _T_LATE:
+            when = self.tick - int(self._tdelay[i, j])
+            state = False
+            for tk, s in self._seize_changes[i][j]:
+                if tk <= when:
+                    state = s
+            return state
+        return bool(self.seized[i, j])
+
+    def _sample_sensors(self) -> None:
+        n = self.n
+        enc = self.config.encoder
+        fs = self.config.force_sensor
+        noise = self._rng.standard_normal((n, 3))
+        burst = self._rng.standard_normal((n, 3))
+        fnoise = self._rng.standard_normal((n, 2))
+        t = self.tick
+        extra = np.where(self._burst_until > t, self._burst_std, 0.0)
+        raw = self.q + enc.noise_std_rad * noise + extra * burst + self._spike
+        self._spike[:] = 0.0
+        lsb = enc.lsb_rad
+        ang = np.round(raw / lsb) * lsb
+        ang = np.where(self._nan_until > t, np.nan, ang)
+        f_obj_f = -np.einsum("nji,nj->ni", self._base_R, self._f_on_finger)
+        f = f_obj_f + fs.noise_std_N * fnoise
+        f = np.clip(np.round(f / fs.resolution_N) * fs.resolution_N, -fs.range_N, fs.range_N)
+        self._readings = [
+            SensorReading(
+                t,
+                ang[i].copy(),
+                (self._transducer(i, 0), self._transducer(i, 1), self._transducer(i, 2)),
+                f[i].copy(),
+            )
+            for i in range(n)
+        ]
