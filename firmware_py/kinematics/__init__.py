@@ -1,0 +1,18 @@
+"""The paper's inverse kinematics for a planar RRR finger with blocked joints and stops (pure, no I/O)."""
+
+from .geometry import fk, fk_batch, jacobian, tip, wrap
+from .solver import PATTERN_ORDER, STATUSES, IKResult, family_refiner, reachable_ignoring_stops, solve
+
+__all__ = [
+    "PATTERN_ORDER",
+    "STATUSES",
+    "IKResult",
+    "family_refiner",
+    "fk",
+    "fk_batch",
+    "jacobian",
+    "reachable_ignoring_stops",
+    "solve",
+    "tip",
+    "wrap",
+]

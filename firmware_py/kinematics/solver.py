@@ -1,0 +1,688 @@
+"""The paper's inverse kinematics with blocked joints and stops (ALGORITHM-NOTES.md §2-4), pure and fast.
+
+Lengths in m, angles in rad (from +y towards +x). ``solve`` never raises for an unreachable target: the
+result says why (``status``) and carries the nearest reachable configuration (§4.5). It raises
+``ValueError`` only for malformed input (non-finite numbers, ``l <= 0``, a stop pair with lo > hi, a free
+joint outside its stops, an unknown tie-break).
+"""
+
+# ruff: noqa: E741  (l is the paper's link length, kept as the public parameter name)
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import PI, TWO_PI, Point, wrap
+
+__all__ = [
+    "PATTERN_ORDER",
+    "STATUSES",
+    "IKResult",
+    "family_refiner",
+    "reachable_ignoring_stops",
+    "solve",
+]
+
+atan2 = math.atan2
+sin = math.sin
+cos = math.cos
+hypot = math.hypot
+sqrt = math.sqrt
+INF = math.inf
+
+#: the statuses, in the priority order of D7 (``ok`` last)
+STATUSES = ("unreachable_workspace", "impossible_blocking", "joint_limits", "ok")
+#: the paper's order of the patterns (distal joints first); tuples of 0-based joint indices
+PATTERN_ORDER: tuple[tuple[int, ...], ...] = ((2,), (1,), (0,), (1, 2), (0, 2), (0, 1), (0, 1, 2))
+_BY_SIZE: dict[int, tuple[tuple[int, ...], ...]] = {
+    k: tuple(s for s in PATTERN_ORDER if len(s) == k) for k in (1, 2, 3)
+}
+#: a joint "moves" iff |dq| exceeds this (rad), §4.1
+MOVE_EPS_RAD = 1e-12
+#: samples of t1 per elbow for the 3-joint family (§4.3 item 4)
+FAMILY_SAMPLES = 1441
+
+Q = tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class IKResult:
+    """Outcome of one inverse-kinematics step (never an exception for an unreachable target).
+
+    Attributes:
+        status: ``"ok"``, ``"unreachable_workspace"``, ``"impossible_blocking"`` or ``"joint_limits"`` (D7).
+        pattern: joints that moved, joint 1 first, e.g. ``"010"`` (|dq| > 1e-12 rad).
+        q: joint angles θ_k (rad): for ``ok`` the solution, otherwise the nearest reachable configuration.
+        dq: ``q - q_prev`` (rad).
+        tip: FK(q) fingertip (m).
+        m1, m2: elbow points M1, M2 of ``q`` (m).
+        distance: |tip - target| (m).
+        on_stop: per joint, whether it sits on a stop (within tol rad).
+        n_moving: number of joints that moved.
+    """
+
+    status: str
+    pattern: str
+    q: Q
+    dq: Q
+    tip: Point
+    m1: Point
+    m2: Point
+    distance: float
+    on_stop: tuple[bool, bool, bool]
+    n_moving: int
+
+    @property
+    def ok(self) -> bool:
+        """True when the target is reached exactly (within tol·l) inside the stops."""
+        return self.status == "ok"
+
+
+class _Ctx:
+    """The data of one solve: previous angles, stops, target and tolerances."""
+
+    __slots__ = ("atol", "eps", "hi", "l", "lo", "p", "px", "py")
+
+    def __init__(self, p: Q, lo: Q, hi: Q, l: float, px: float, py: float, eps: float, atol: float) -> None:
+        self.p = p
+        self.lo = lo
+        self.hi = hi
+        self.l = l
+        self.px = px
+        self.py = py
+        self.eps = eps
+        self.atol = atol
+
+    def rep(self, j: int, theta: float) -> float | None:
+        """The representative θ + 2πn of joint j inside its stops closest to q_prev[j], or None."""
+        prev = self.p[j]
+        lo = self.lo[j]
+        hi = self.hi[j]
+        c = prev + wrap(theta - prev)
+        atol = self.atol
+        if c > hi:
+            if c <= hi + atol:
+                return hi
+            c -= TWO_PI
+            if c < lo:
+                return lo if c >= lo - atol else None
+            return c
+        if c < lo:
+            if c >= lo - atol:
+                return lo
+            c += TWO_PI
+            if c > hi:
+                return hi if c <= hi + atol else None
+            return c
+        return c
+
+    def tip_dist(self, t1: float, t2: float, t3: float) -> float:
+        """|FK(t) - P| (m)."""
+        l = self.l
+        a2 = t1 + t2
+        a3 = a2 + t3
+        return hypot(l * (sin(t1) + sin(a2) + sin(a3)) - self.px, l * (cos(t1) + cos(a2) + cos(a3)) - self.py)
+
+    def cost(self, q: Sequence[float]) -> float:
+        """ΣΔθ² (rad²) of q against q_prev."""
+        p = self.p
+        return (q[0] - p[0]) ** 2 + (q[1] - p[1]) ** 2 + (q[2] - p[2]) ** 2
+
+    def accept_geo(self, t: Sequence[float], moving: Sequence[int]) -> Q | None:
+        """Map the moving joints of a geometric solution to representatives; keep it if it reaches P."""
+        q = list(self.p)
+        for j in moving:
+            r = self.rep(j, t[j])
+            if r is None:
+                return None
+            q[j] = r
+        if self.tip_dist(q[0], q[1], q[2]) <= self.eps:
+            return (q[0], q[1], q[2])
+        return None
+
+    def accept_actual(self, q: Sequence[float]) -> Q | None:
+        """Keep an already-represented configuration if it lies in the stops and reaches P."""
+        for j in range(3):
+            if q[j] < self.lo[j] or q[j] > self.hi[j]:
+                return None
+        if self.tip_dist(q[0], q[1], q[2]) <= self.eps:
+            return (q[0], q[1], q[2])
+        return None
+
+
+def _points(q: Sequence[float], l: float) -> tuple[float, float, float, float, float, float]:
+    """(x1, y1, x2, y2, x3, y3) of FK(q)."""
+    a1 = q[0]
+    a2 = a1 + q[1]
+    a3 = a2 + q[2]
+    x1 = l * sin(a1)
+    y1 = l * cos(a1)
+    x2 = x1 + l * sin(a2)
+    y2 = y1 + l * cos(a2)
+    return x1, y1, x2, y2, x2 + l * sin(a3), y2 + l * cos(a3)
+
+
+def _pivot(j: int, pts: tuple[float, float, float, float, float, float]) -> tuple[float, float]:
+    if j == 0:
+        return 0.0, 0.0
+    if j == 1:
+        return pts[0], pts[1]
+    return pts[2], pts[3]
+
+
+def _single(ctx: _Ctx, j: int) -> list[Q]:
+    """Joint j alone (Ad001/Ad010/Ad100 generic form): at most one solution."""
+    p = ctx.p
+    pts = _points(p, ctx.l)
+    cx, cy = _pivot(j, pts)
+    vx = pts[4] - cx
+    vy = pts[5] - cy
+    dx = ctx.px - cx
+    dy = ctx.py - cy
+    rho = hypot(vx, vy)
+    if abs(hypot(dx, dy) - rho) > ctx.eps or rho == 0.0:
+        return []
+    t = list(p)
+    t[j] = p[j] + atan2(dx, dy) - atan2(vx, vy)
+    q = ctx.accept_geo(t, (j,))
+    return [q] if q is not None else []
+
+
+def _pair(ctx: _Ctx, i: int, j: int, qb: Sequence[float]) -> list[Q]:
+    """Joints i < j from the base configuration qb (the others fixed there): admissible solutions.
+
+    Generic solver of §3 (Ad011, Ad101, Ad110) with both elbows ('+' first) and its degenerate cases.
+    """
+    eps = ctx.eps
+    pts = _points(qb, ctx.l)
+    bx, by = _pivot(i, pts)
+    cx, cy = _pivot(j, pts)
+    v1x = cx - bx
+    v1y = cy - by
+    v2x = pts[4] - cx
+    v2y = pts[5] - cy
+    a = hypot(v1x, v1y)
+    b = hypot(v2x, v2y)
+    dx = ctx.px - bx
+    dy = ctx.py - by
+    d = hypot(dx, dy)
+    if d > a + b + eps or d < abs(a - b) - eps:
+        return []
+    out: list[Q] = []
+    moving = (i, j)
+    hd_d = atan2(dx, dy)
+    if a > 0.0 and b > 0.0:
+        h1 = atan2(v1x, v1y)
+        h2 = atan2(v2x, v2y)
+        cg = (d * d - a * a - b * b) / (2.0 * a * b)
+        g = math.acos(-1.0 if cg < -1.0 else (1.0 if cg > 1.0 else cg))
+        for gam in (g, -g) if 0.0 < g < PI else (g,):
+            t = list(qb)
+            t[j] = qb[j] + gam - (h2 - h1)
+            t[i] = qb[i] + hd_d - atan2(b * sin(gam), a + b * cos(gam)) - h1
+            q = ctx.accept_geo(t, moving)
+            if q is not None:
+                out.append(q)
+        if d <= eps and abs(a - b) <= eps:  # fold: the tip on B whatever t_i; keep t_i
+            t = list(qb)
+            t[j] = qb[j] + PI - (h2 - h1)
+            q = ctx.accept_geo(t, (j,))
+            if q is not None:
+                out.append(q)
+    if b <= eps:  # joint j (nearly) irrelevant: keep it, rotate joint i
+        t = list(qb)
+        t[i] = qb[i] + hd_d - atan2(pts[4] - bx, pts[5] - by)
+        q = ctx.accept_geo(t, (i,))
+        if q is not None:
+            out.append(q)
+    if a <= eps and b > 0.0:  # pivot j (nearly) on pivot i: only t_i + t_j matters; split it
+        sigma = wrap(hd_d - atan2(v2x, v2y))
+        p = ctx.p
+        li = ctx.lo[i] - qb[i]
+        hi_ = ctx.hi[i] - qb[i]
+        lj = ctx.lo[j] - qb[j]
+        hj = ctx.hi[j] - qb[j]
+        for n in (0, -1, 1, -2, 2):
+            s = sigma + TWO_PI * n
+            lo_i = max(li, s - hj)
+            up_i = min(hi_, s - lj)
+            if lo_i > up_i:
+                continue
+            # minimise (qb_i + di - p_i)^2 + (qb_j + s - di - p_j)^2 over di
+            di = 0.5 * (s + (p[i] - qb[i]) - (p[j] - qb[j]))
+            di = min(max(di, lo_i), up_i)
+            t = list(qb)
+            t[i] = qb[i] + di
+            t[j] = qb[j] + s - di
+            q = ctx.accept_actual(t)
+            if q is not None:
+                out.append(q)
+    return out
+
+
+def _best(ctx: _Ctx, sols: list[Q]) -> tuple[float, Q] | None:
+    """Smallest ΣΔθ² (first one on an exact tie)."""
+    best: tuple[float, Q] | None = None
+    for q in sols:
+        c = ctx.cost(q)
+        if best is None or c < best[0]:
+            best = (c, q)
+    return best
+
+
+def _family_at(ctx: _Ctx, t1: float, sign: float) -> Q | None:
+    """The 3-joint family member at t1 (an actual value), elbow ``sign`` (011 closed form), or None."""
+    l = ctx.l
+    dx = ctx.px - l * sin(t1)
+    dy = ctx.py - l * cos(t1)
+    d = hypot(dx, dy)
+    if d > 2.0 * l + ctx.eps:
+        return None
+    c3 = (d * d - 2.0 * l * l) / (2.0 * l * l)
+    t3 = sign * math.acos(-1.0 if c3 < -1.0 else (1.0 if c3 > 1.0 else c3))
+    t2 = ctx.p[1] if d == 0.0 else atan2(dx, dy) - 0.5 * t3 - t1
+    r2 = ctx.rep(1, t2)
+    if r2 is None:
+        return None
+    r3 = ctx.rep(2, t3)
+    if r3 is None:
+        return None
+    return (t1, r2, r3)
+
+
+def _rep_vec(theta: np.ndarray, prev: float, lo: float, hi: float) -> np.ndarray:
+    """Vectorised representative (NaN when none is admissible)."""
+    c = prev + (theta - prev) - TWO_PI * np.floor((theta - prev + PI) / TWO_PI)
+    c = np.where(c > hi, c - TWO_PI, np.where(c < lo, c + TWO_PI, c))
+    return np.where((c >= lo) & (c <= hi), c, np.nan)
+
+
+def _golden(f: object, a: float, b: float, xtol: float) -> float:
+    """Golden-section minimum of the scalar function f on [a, b]."""
+    fn = f  # typed loosely to accept closures
+    invphi = 0.6180339887498949
+    c = b - invphi * (b - a)
+    d = a + invphi * (b - a)
+    fc = fn(c)  # type: ignore[operator]
+    fd = fn(d)  # type: ignore[operator]
+    while b - a > xtol:
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - invphi * (b - a)
+            fc = fn(c)  # type: ignore[operator]
+        else:
+            a, c, fc = c, d, fd
+            d = a + invphi * (b - a)
+            fd = fn(d)  # type: ignore[operator]
+    return 0.5 * (a + b)
+
+
+#: "golden" (own golden section) or "scipy" (scipy.optimize.minimize_scalar bounded)
+_REFINER = ["golden"]
+
+
+def family_refiner(name: str | None = None) -> str:
+    """Get (and with ``name`` set) the 1-D refinement used for the 3-joint family: "golden" or "scipy"."""
+    if name is not None:
+        if name not in ("golden", "scipy"):
+            raise ValueError(f"family_refiner: unknown refiner {name!r} (expected 'golden' or 'scipy')")
+        _REFINER[0] = name
+    return _REFINER[0]
+
+
+def _three(ctx: _Ctx) -> list[Q]:
+    """All three joints free, θ* not imposed: exact existence by the candidate set of §4.2, plus the
+    sampled and refined near-optimal member of the 1-D family (§4.3 item 4)."""
+    l = ctx.l
+    px, py = ctx.px, ctx.py
+    p = ctx.p
+    lo, hi = ctx.lo, ctx.hi
+    sols: list[Q] = []
+    # (a) each joint held at each finite stop, the other two by the pair solver
+    others = ((1, 2), (0, 2), (0, 1))
+    for j in range(3):
+        for s in (lo[j], hi[j]):
+            if math.isfinite(s):
+                qb = list(p)
+                qb[j] = s
+                sols.extend(_pair(ctx, others[j][0], others[j][1], qb))
+    # (b) t1 at q_prev, the stops, the arc ends and the singular point, 011 closed form, both elbows
+    r = hypot(px, py)
+    psi = atan2(px, py)
+    t1s = [p[0], lo[0], hi[0]]
+    if r > 0.0:
+        kap = (r * r - 3.0 * l * l) / (2.0 * l * r)
+        if -1.0 <= kap <= 1.0 + ctx.eps / l:
+            ac = math.acos(min(kap, 1.0))
+            t1s += [psi + ac, psi - ac]
+        if abs(r - l) <= ctx.eps:
+            t1s.append(psi)
+    for t1 in t1s:
+        if not math.isfinite(t1):
+            continue
+        r1 = ctx.rep(0, t1)
+        if r1 is None:
+            continue
+        for sign in (1.0, -1.0):
+            q = _family_at(ctx, r1, sign)
+            if q is not None and ctx.tip_dist(*q) <= ctx.eps:
+                sols.append(q)
+    # sampled family + 1-D refinement around the best admissible sample
+    a1 = max(lo[0], p[0] - PI)
+    b1 = min(hi[0], p[0] + PI)
+    if b1 > a1:
+        ts = np.linspace(a1, b1, FAMILY_SAMPLES)
+        dx = px - l * np.sin(ts)
+        dy = py - l * np.cos(ts)
+        dd = dx * dx + dy * dy
+        c3 = np.clip((dd - 2.0 * l * l) / (2.0 * l * l), -1.0, 1.0)
+        g = np.arccos(c3)
+        hdd = np.arctan2(dx, dy)
+        inside = np.sqrt(dd) <= 2.0 * l
+        base = (ts - p[0]) ** 2
+        best_i = -1
+        best_s = 1.0
+        best_c = INF
+        for sign in (1.0, -1.0):
+            t3 = sign * g
+            r2 = _rep_vec(hdd - 0.5 * t3 - ts, p[1], lo[1], hi[1])
+            r3 = _rep_vec(t3, p[2], lo[2], hi[2])
+            cost = np.where(inside, base + (r2 - p[1]) ** 2 + (r3 - p[2]) ** 2, np.nan)
+            if np.isnan(cost).all():
+                continue
+            k = int(np.nanargmin(cost))
+            if cost[k] < best_c:
+                best_c = float(cost[k])
+                best_i = k
+                best_s = sign
+        if best_i >= 0:
+            q0 = _family_at(ctx, float(ts[best_i]), best_s)
+            if q0 is not None and ctx.tip_dist(*q0) <= ctx.eps:
+                sols.append(q0)
+            lo_b = float(ts[max(best_i - 1, 0)])
+            hi_b = float(ts[min(best_i + 1, FAMILY_SAMPLES - 1)])
+            sign_ = best_s
+
+            def f(x: float) -> float:
+                q = _family_at(ctx, x, sign_)
+                return 1e9 if q is None else ctx.cost(q)
+
+            if hi_b > lo_b:
+                if _REFINER[0] == "scipy":
+                    from scipy.optimize import minimize_scalar
+
+                    xr = float(
+                        minimize_scalar(f, bounds=(lo_b, hi_b), method="bounded", options={"xatol": 1e-10}).x
+                    )
+                else:
+                    xr = _golden(f, lo_b, hi_b, 1e-10)
+                qr = _family_at(ctx, xr, sign_)
+                if qr is not None and ctx.tip_dist(*qr) <= ctx.eps:
+                    sols.append(qr)
+    return sols
+
+
+def _ad111(ctx: _Ctx, phi: float) -> list[Q]:
+    """Ad111 with the orientation t1+t2+t3 = phi imposed, both elbows; empty when |W| > 2l or stopped."""
+    l = ctx.l
+    wx = ctx.px - l * sin(phi)
+    wy = ctx.py - l * cos(phi)
+    w = hypot(wx, wy)
+    if w > 2.0 * l + ctx.eps:
+        return []
+    c2 = (w * w - 2.0 * l * l) / (2.0 * l * l)
+    g = math.acos(-1.0 if c2 < -1.0 else (1.0 if c2 > 1.0 else c2))
+    out: list[Q] = []
+    hw = atan2(wx, wy) if w > 0.0 else ctx.p[0]
+    for t2 in (g, -g) if 0.0 < g < PI else (g,):
+        t1 = hw - 0.5 * t2
+        q = ctx.accept_geo((t1, t2, phi - t1 - t2), (0, 1, 2))
+        if q is not None:
+            out.append(q)
+    return out
+
+
+def reachable_ignoring_stops(
+    q_prev: Sequence[float], l: float, target: Sequence[float], free: Sequence[int], eps: float
+) -> bool:
+    """Whether the target (m) lies in the reachable set of the free joints, stops ignored (§4.2 table)."""
+    pts = _points(q_prev, l)
+    px, py = float(target[0]), float(target[1])
+    x1, y1, x2, y2, x3, y3 = pts
+    fs = tuple(sorted(free))
+    if fs == ():
+        return hypot(px - x3, py - y3) <= eps
+    if fs == (2,):
+        return abs(hypot(px - x2, py - y2) - l) <= eps
+    if fs == (1,):
+        return abs(hypot(px - x1, py - y1) - hypot(x3 - x1, y3 - y1)) <= eps
+    if fs == (0,):
+        return abs(hypot(px, py) - hypot(x3, y3)) <= eps
+    if fs == (1, 2):
+        return hypot(px - x1, py - y1) <= 2.0 * l + eps
+    r = hypot(px, py)
+    if fs == (0, 2):
+        l12 = hypot(x2, y2)
+        return abs(l12 - l) - eps <= r <= l12 + l + eps
+    if fs == (0, 1):
+        l23 = hypot(x3 - x1, y3 - y1)
+        return abs(l23 - l) - eps <= r <= l23 + l + eps
+    return r <= 3.0 * l + eps
+
+
+def _nearest(ctx: _Ctx, free: Sequence[int]) -> Q:
+    """Nearest reachable configuration (§4.5): exact KKT enumeration over {keep, lo, hi, interior}."""
+    p = ctx.p
+    lo, hi = ctx.lo, ctx.hi
+    l = ctx.l
+    px, py = ctx.px, ctx.py
+    opts: list[list[tuple[str, float]]] = []
+    for j in free:
+        o = [("k", p[j])]
+        if math.isfinite(lo[j]) and lo[j] != p[j]:
+            o.append(("v", lo[j]))
+        if math.isfinite(hi[j]) and hi[j] != p[j]:
+            o.append(("v", hi[j]))
+        o.append(("i", 0.0))
+        opts.append(o)
+    best_q: Q = (p[0], p[1], p[2])
+    best_d = ctx.tip_dist(*best_q)
+    best_n = 0
+    best_c = 0.0
+    tie = 1e-12 * l
+
+    def consider(q: Sequence[float]) -> None:
+        nonlocal best_q, best_d, best_n, best_c
+        d = ctx.tip_dist(q[0], q[1], q[2])
+        if d > best_d + tie:
+            return
+        n = sum(1 for j in range(3) if abs(q[j] - p[j]) > MOVE_EPS_RAD)
+        c = ctx.cost(q)
+        if d < best_d - tie or n < best_n or (n == best_n and c < best_c):
+            best_q, best_d, best_n, best_c = (q[0], q[1], q[2]), d, n, c
+
+    def arc(q: list[float], j: int) -> list[float]:
+        """Joint j turned so the tip points at P (closest admissible, else the nearer stop)."""
+        pts = _points(q, l)
+        cx, cy = _pivot(j, pts)
+        th = q[j] + atan2(px - cx, py - cy) - atan2(pts[4] - cx, pts[5] - cy)
+        r = ctx.rep(j, th)
+        if r is None:
+            r = lo[j] if abs(wrap(lo[j] - th)) <= abs(wrap(hi[j] - th)) else hi[j]
+        q = list(q)
+        q[j] = r
+        return q
+
+    for combo in itertools.product(*opts):
+        q = list(p)
+        interior = []
+        for j, (kind, v) in zip(free, combo, strict=True):
+            if kind == "i":
+                interior.append(j)
+            else:
+                q[j] = v
+        if not interior:
+            consider(q)
+            continue
+        s = tuple(interior)
+        if len(s) == 1:
+            consider(arc(q, s[0]))
+            continue
+        if s == (0, 1):
+            distal = [{1: -0.5 * q[2]}, {1: PI - 0.5 * q[2]}]
+        elif s == (0, 2):
+            distal = [{2: -0.5 * q[1]}, {2: PI - 0.5 * q[1]}]
+        elif s == (1, 2):
+            distal = [{2: 0.0}, {2: PI}]
+        else:
+            distal = [{1: a, 2: b} for a in (0.0, PI) for b in (0.0, PI)]
+        for vals in distal:
+            qq = list(q)
+            okv = True
+            for j, v in vals.items():
+                r = ctx.rep(j, v)
+                if r is None:
+                    okv = False
+                    break
+                qq[j] = r
+            if okv:
+                consider(arc(qq, s[0]))
+    return best_q
+
+
+def _parse_limits(limits: object) -> tuple[Q, Q]:
+    lo = [-INF, -INF, -INF]
+    hi = [INF, INF, INF]
+    if limits is None:
+        return (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2])
+    try:
+        pairs = list(limits)  # type: ignore[call-overload]
+    except TypeError:
+        raise ValueError("solve: limits must be 3 pairs (lo, hi) or None") from None
+    if len(pairs) != 3:
+        raise ValueError(f"solve: limits must have 3 pairs (lo, hi), got {len(pairs)}")
+    for j, pair in enumerate(pairs):
+        if pair is None:
+            continue
+        a, b = pair
+        a = -INF if a is None else float(a)
+        b = INF if b is None else float(b)
+        if math.isnan(a) or math.isnan(b) or a > b:
+            raise ValueError(f"solve: joint {j + 1} stops must satisfy lo <= hi, got [{a}, {b}]")
+        lo[j], hi[j] = a, b
+    return (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2])
+
+
+def _result(status: str, ctx: _Ctx, q: Q) -> IKResult:
+    p = ctx.p
+    l = ctx.l
+    x1, y1, x2, y2, x3, y3 = _points(q, l)
+    dq = (q[0] - p[0], q[1] - p[1], q[2] - p[2])
+    mv = (abs(dq[0]) > MOVE_EPS_RAD, abs(dq[1]) > MOVE_EPS_RAD, abs(dq[2]) > MOVE_EPS_RAD)
+    atol = ctx.atol
+    lo, hi = ctx.lo, ctx.hi
+    return IKResult(
+        status=status,
+        pattern=("1" if mv[0] else "0") + ("1" if mv[1] else "0") + ("1" if mv[2] else "0"),
+        q=q,
+        dq=dq,
+        tip=(x3, y3),
+        m1=(x1, y1),
+        m2=(x2, y2),
+        distance=hypot(x3 - ctx.px, y3 - ctx.py),
+        on_stop=(
+            abs(q[0] - lo[0]) <= atol or abs(q[0] - hi[0]) <= atol,
+            abs(q[1] - lo[1]) <= atol or abs(q[1] - hi[1]) <= atol,
+            abs(q[2] - lo[2]) <= atol or abs(q[2] - hi[2]) <= atol,
+        ),
+        n_moving=mv[0] + mv[1] + mv[2],
+    )
+
+
+def solve(
+    q_prev: Sequence[float],
+    l: float,
+    target: Sequence[float],
+    *,
+    limits: Sequence[Sequence[float | None] | None] | None = None,
+    blocked: Sequence[bool] = (False, False, False),
+    phi: float | None = None,
+    tol: float = 1e-9,
+    tie_break: str = "paper",
+) -> IKResult:
+    """One step of the paper's IK: the minimal motion of the free joints that puts the tip on ``target``.
+
+    Args:
+        q_prev: θ_{k-1}, three joint angles (rad).
+        l: link length (m), the same for the three links.
+        target: P = (x, y) (m).
+        limits: per joint ``(lo, hi)`` stops (rad); None (or a None bound) for no stop.
+        blocked: per joint, True when the joint is seized (it keeps q_prev exactly).
+        phi: optional imposed orientation θ* = t1+t2+t3 (rad) for the 3-joint case (Ad111, D2).
+        tol: length tolerance relative to l (ε = tol·l); also the clamping distance to a stop (rad).
+        tie_break: between patterns of the minimal size: "paper" (order 001, 010, 100, 011, 101, 110,
+            111) or "min_displacement" (smallest ΣΔθ²).
+
+    Returns:
+        An IKResult; for a target not reachable exactly, the nearest reachable configuration (§4.5).
+    """
+    try:
+        p0, p1, p2 = (float(v) for v in q_prev)
+        px, py = (float(v) for v in target)
+        b0, b1, b2 = (bool(v) for v in blocked)
+    except (TypeError, ValueError):
+        raise ValueError("solve: q_prev and blocked need 3 values, target 2 numbers") from None
+    l = float(l)
+    if not (math.isfinite(l) and l > 0.0):
+        raise ValueError(f"solve: link length l must be finite and > 0, got {l}")
+    if not all(math.isfinite(v) for v in (p0, p1, p2, px, py)):
+        raise ValueError(f"solve: non-finite q_prev {q_prev!r} or target {target!r}")
+    if not (math.isfinite(tol) and tol >= 0.0):
+        raise ValueError(f"solve: tol must be finite and >= 0, got {tol}")
+    if tie_break not in ("paper", "min_displacement"):
+        raise ValueError(f"solve: tie_break must be 'paper' or 'min_displacement', got {tie_break!r}")
+    lo, hi = _parse_limits(limits)
+    p = (p0, p1, p2)
+    free = [j for j, b in enumerate((b0, b1, b2)) if not b]
+    for j in free:
+        if p[j] < lo[j] - tol or p[j] > hi[j] + tol:
+            raise ValueError(f"solve: q_prev[{j}] = {p[j]} is outside its stops [{lo[j]}, {hi[j]}]")
+    eps = tol * l
+    ctx = _Ctx(p, lo, hi, l, px, py, eps, tol)
+    # 000: the target is the current tip (valid for every mask, D5)
+    if ctx.tip_dist(p0, p1, p2) <= eps:
+        return _result("ok", ctx, p)
+    fset = set(free)
+    r = hypot(px, py)
+    if r <= 3.0 * l + eps:
+        for k in range(1, len(free) + 1):
+            found: list[tuple[float, Q]] = []
+            for s in _BY_SIZE[k]:
+                if not fset.issuperset(s):
+                    continue
+                if k == 1:
+                    sols = _single(ctx, s[0])
+                elif k == 2:
+                    sols = _pair(ctx, s[0], s[1], p)
+                else:
+                    sols = _ad111(ctx, float(phi)) if phi is not None and math.isfinite(phi) else []
+                    if not sols:
+                        sols = _three(ctx)
+                best = _best(ctx, sols)
+                if best is not None:
+                    if tie_break == "paper":
+                        return _result("ok", ctx, best[1])
+                    found.append(best)
+            if found:
+                return _result("ok", ctx, min(found, key=lambda cq: cq[0])[1])
+        status = (
+            "joint_limits" if reachable_ignoring_stops(p, l, (px, py), free, eps) else "impossible_blocking"
+        )
+    else:
+        status = "unreachable_workspace"
+    return _result(status, ctx, _nearest(ctx, free))
