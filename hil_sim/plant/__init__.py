@@ -15,6 +15,7 @@ from hil_sim.plant.config import (
 from hil_sim.plant.dynamics import (
     FingerModel,
     coriolis,
+    coriolis_matrix,
     gravity,
     jacobian,
     joint_points,
@@ -48,6 +49,7 @@ __all__ = [
     "SeizeParams",
     "SensorReading",
     "coriolis",
+    "coriolis_matrix",
     "grasp_at",
     "gravity",
     "jacobian",

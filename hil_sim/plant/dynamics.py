@@ -105,6 +105,15 @@ def coriolis(q: Array, qd: Array, model: FingerModel) -> Array:
     return _rsum_last(c_phi)
 
 
+def coriolis_matrix(q: Array, qd: Array, model: FingerModel) -> Array:
+    """A Coriolis matrix C(q, qd) (N*m*s/rad, shape (..., 3, 3)) with C qd = :func:`coriolis` and
+    dM/dt - 2C skew-symmetric: C = S^T C_phi S with C_phi_ab = h_ab sin(phi_a - phi_b) phid_b."""
+    phi = headings(q)
+    phid = headings(qd)
+    Cp = model.h * np.sin(phi[..., :, None] - phi[..., None, :]) * phid[..., None, :]
+    return np.flip(np.cumsum(np.cumsum(np.flip(Cp, (-1, -2)), -1), -2), (-1, -2))
+
+
 def gravity(q: Array, g_finger: Array, model: FingerModel) -> Array:
     """Gravity torque g(q), N*m, for the plane gravity vector ``g_finger`` (m/s^2, finger frame)."""
     phi = headings(q)

@@ -17,7 +17,7 @@ from hil_sim.plant.config import PlantConfig
 from hil_sim.plant.contact import contact_forces, penetration
 from hil_sim.plant.dynamics import (
     FingerModel,
-    coriolis,
+    coriolis_matrix,
     gravity,
     jacobian,
     mass_matrix,
@@ -313,26 +313,27 @@ class Plant:
             bias = np.zeros((n, 3))
         if self._rigid:
             M = mass_matrix(q, self._model)
-            bias = bias + coriolis(q, qd, self._model) + self._viscous * qd
+            A = M + h * coriolis_matrix(q, qd, self._model) + (h * self._viscous) * np.eye(3)
         else:
             M = np.broadcast_to(self._diag_M, (n, 3, 3))
-            bias = bias + self._diag_C * qd
+            A = M + h * np.diag(self._diag_C)
         if self._g_f is not None:
             bias = bias + gravity(q, self._g_f, self._model)
         seize = cfg.seize
         coul = cfg.links.coulomb_Nm
         kin = np.where(self.seized, seize.slip_Nm, coul)
         limit = np.where(self.seized, seize.breakaway_Nm, coul)
-        base_rhs = self.tau_act - bias
+        # linearly implicit Euler: A v' = M v + h (T - bias - friction), A = M + h (C(q, v) + b I)
+        base_rhs = np.einsum("nij,nj->ni", M, qd) + h * (self.tau_act - bias)
         sgn = np.where(qd != 0.0, np.sign(qd), self._break_dir)
-        qdd, lam = self._solve(M, base_rhs - kin * sgn, base_rhs, self.stuck)
+        qd_new, lam = self._solve(A, base_rhs - (h * kin) * sgn, base_rhs, self.stuck)
+        lam /= h
         breaking = self.stuck & (np.abs(lam) > limit)
         if breaking.any():
             self._break_dir = np.where(breaking, -np.sign(lam), self._break_dir)
             self.stuck = self.stuck & ~breaking
             sgn = np.where(qd != 0.0, np.sign(qd), self._break_dir)
-            qdd, lam = self._solve(M, base_rhs - kin * sgn, base_rhs, self.stuck)
-        qd_new = np.where(self.stuck, 0.0, qd + h * qdd)
+            qd_new, lam = self._solve(A, base_rhs - (h * kin) * sgn, base_rhs, self.stuck)
         crossed = ~self.stuck & (kin > 0.0) & (sgn * qd_new < 0.0)
         if crossed.any():
             qd_new = np.where(crossed, 0.0, qd_new)
@@ -353,8 +354,8 @@ class Plant:
 
     @staticmethod
     def _solve(M: Array, rhs_moving: Array, rhs_static: Array, stuck: BoolArray) -> tuple[Array, Array]:
-        """qdd with the stuck joints' accelerations forced to zero, and the holding torques lambda
-        (M qdd = rhs + lambda on the stuck joints; zero elsewhere)."""
+        """Solve M x = rhs with x forced to zero on the stuck joints; also return lambda = M x - rhs on
+        the stuck joints (zero elsewhere): the impulse the holding friction or seizure must supply."""
         if stuck.any():
             eye = np.eye(3, dtype=bool)
             Mm = np.where(stuck[:, :, None], eye, M)
