@@ -386,6 +386,8 @@ class AsyncBus:
         except can.CanError as exc:
             self.stats.send_failed += 1
             self.stats.last_error = f"send {msg.arbitration_id:#x}: {exc}"
+            if self._channel_key is not None:
+                self._ring_peers()  # a virtual send fails after delivering to every peer it could
             return False
         self.stats.sent += 1
         if self._channel_key is not None:

@@ -1,1 +1,40 @@
-"""Shared pytest fixtures."""
+"""Shared pytest fixtures: unique virtual channels and a leak check for buses and threads."""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+from can.interfaces.virtual import channels as _virtual_channels
+
+_channel_ids = itertools.count()
+
+
+@pytest.fixture
+def vchannel(request: pytest.FixtureRequest) -> str:
+    """A python-can virtual channel name no other test uses (``make_bus(f"virtual:{vchannel}")``)."""
+    return f"t{next(_channel_ids)}-{request.node.name}"[:120].replace(" ", "_")
+
+
+@pytest.fixture
+def no_leaks() -> Iterator[None]:
+    """Fail the test if it leaves a python-can virtual channel or a thread open (as python-can's conftest).
+
+    Opt in with ``@pytest.mark.usefixtures("no_leaks")`` or ``pytestmark``. Threads get 2 s to end.
+    """
+    threads_before = set(threading.enumerate())
+    channels_before = set(_virtual_channels)
+    yield
+    deadline = time.monotonic() + 2.0
+    while True:
+        extra = [t for t in threading.enumerate() if t not in threads_before and t.is_alive()]
+        if not extra or time.monotonic() > deadline:
+            break
+        time.sleep(0.01)
+    leaked_channels = set(_virtual_channels) - channels_before
+    names = sorted(map(str, leaked_channels))
+    assert not leaked_channels, f"test left python-can virtual channel(s) open: {names}"
+    assert not extra, f"test left thread(s) running: {[t.name for t in extra]}"

@@ -1,0 +1,368 @@
+"""Tests of dbc/transport.py over real python-can virtual buses (and a real python-can-remote server)."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+
+import can
+import pytest
+from can.interfaces.virtual import VirtualBus
+from can.interfaces.virtual import channels as virtual_channels
+
+from dbc.transport import AsyncBus, TransportClosed, make_bus, parse_bus_spec, start_remote_server
+from hil_sim.faultbus import Delay, FaultBus
+
+pytestmark = pytest.mark.usefixtures("no_leaks")
+
+
+def frame(i: int, arb: int = 0x100, extended: bool = False) -> can.Message:
+    return can.Message(arbitration_id=arb, data=i.to_bytes(4, "little"), is_extended_id=extended)
+
+
+def index(msg: can.Message) -> int:
+    return int.from_bytes(msg.data, "little")
+
+
+# ---------------------------------------------------------------------------------------- make_bus
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [
+        "",
+        "virtual:",
+        "virtual:a b",
+        "udp_multicast:239.0.0.1",
+        "socketcan",
+        "socketcan:",
+        "socketcan:name_longer_than_15",
+        "remote:http://127.0.0.1:54701",
+        "remote:ws://127.0.0.1",
+        "remote:ws://127.0.0.1:99999",
+        "remote:ws://10.0.0.1:54701",
+        "remote:ws://example.com:54701",
+    ],
+)
+def test_bad_spec_raises_one_line_value_error_naming_it(spec: str) -> None:
+    with pytest.raises(ValueError) as info:
+        make_bus(spec)
+    text = str(info.value)
+    assert repr(spec) in text and "\n" not in text
+
+
+def test_specs_map_to_python_can_interfaces() -> None:
+    assert parse_bus_spec("socketcan:vcan0") == {"interface": "socketcan", "channel": "vcan0"}
+    assert parse_bus_spec("remote:ws://127.0.0.1:54701")["interface"] == "remote"
+    assert parse_bus_spec("remote:ws://localhost:54701/")["channel"] == "ws://localhost:54701/"
+    assert parse_bus_spec("virtual")["channel"] == parse_bus_spec("virtual:cangrip")["channel"]
+
+
+def test_virtual_bus_does_not_receive_its_own_frames(vchannel: str) -> None:
+    a, b = make_bus(f"virtual:{vchannel}"), make_bus(f"virtual:{vchannel}")
+    try:
+        assert isinstance(a, VirtualBus)
+        a.send(frame(7))
+        got = b.recv(timeout=1.0)
+        assert got is not None and index(got) == 7
+        assert a.recv(timeout=0.0) is None
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_remote_without_server_is_a_can_error() -> None:
+    handle = start_remote_server(0, "virtual:probe")
+    port = handle.port
+    handle.stop()  # the port is now free: nobody listens
+    with pytest.raises((can.CanError, OSError)):
+        make_bus(f"remote:ws://127.0.0.1:{port}/")
+
+
+# ---------------------------------------------------------------------------------------- AsyncBus
+
+
+async def test_doorbell_alone_delivers_every_frame_in_order(vchannel: str) -> None:
+    # no poll: only the doorbell rung by the sender can deliver
+    async with (
+        AsyncBus(make_bus(f"virtual:{vchannel}"), poll_interval_s=None) as a,
+        AsyncBus(make_bus(f"virtual:{vchannel}"), poll_interval_s=None) as b,
+    ):
+        assert a.mode == b.mode == "doorbell"
+        for i in range(100):
+            assert await a.send(frame(i))
+        got = [await b.recv(1.0) for _ in range(100)]
+        assert [index(m) for m in got if m is not None] == list(range(100))
+        assert b.stats.doorbells == 100 and b.stats.received == 100
+        assert a.stats.sent == 100 and a.pending() == 0
+
+
+async def test_several_buses_on_one_channel_each_get_the_others_frames(vchannel: str) -> None:
+    buses = [AsyncBus(make_bus(f"virtual:{vchannel}"), poll_interval_s=None) for _ in range(3)]
+    try:
+        for k, ab in enumerate(buses):
+            await ab.send(frame(k, arb=0x200 + k))
+        for k, ab in enumerate(buses):
+            got = {m.arbitration_id for m in [ab.recv_nowait(), ab.recv_nowait(), ab.recv_nowait()] if m}
+            assert got == {0x200 + j for j in range(3) if j != k}
+    finally:
+        for ab in buses:
+            await ab.aclose()
+
+
+async def test_frames_from_a_raw_bus_and_a_thread_arrive_by_the_poll(vchannel: str) -> None:
+    raw = make_bus(f"virtual:{vchannel}")
+    try:
+        async with AsyncBus(make_bus(f"virtual:{vchannel}"), poll_interval_s=0.001) as ab:
+            raw.send(frame(1))
+            t = threading.Thread(target=lambda: raw.send(frame(2)))
+            t.start()
+            t.join()
+            first, second = await ab.recv(2.0), await ab.recv(2.0)
+            assert first is not None and second is not None
+            assert [index(first), index(second)] == [1, 2]
+            assert ab.stats.doorbells == 0
+    finally:
+        raw.shutdown()
+
+
+async def test_async_iteration_ends_when_closed(vchannel: str) -> None:
+    tx = AsyncBus(make_bus(f"virtual:{vchannel}"))
+    rx = AsyncBus(make_bus(f"virtual:{vchannel}"))
+    seen: list[int] = []
+
+    async def reader() -> None:
+        async for msg in rx:
+            seen.append(index(msg))
+            if len(seen) == 5:
+                await rx.aclose()
+
+    task = asyncio.create_task(reader())
+    for i in range(5):
+        await tx.send(frame(i))
+    await asyncio.wait_for(task, 5.0)
+    assert seen == [0, 1, 2, 3, 4]
+    await tx.aclose()
+
+
+async def test_recv_timeout_returns_none(vchannel: str) -> None:
+    async with AsyncBus(make_bus(f"virtual:{vchannel}")) as ab:
+        assert await ab.recv(0.02) is None
+        assert await ab.recv(0) is None
+        assert ab.recv_nowait() is None
+
+
+async def test_cancelled_recv_loses_no_frame(vchannel: str) -> None:
+    async with (
+        AsyncBus(make_bus(f"virtual:{vchannel}")) as tx,
+        AsyncBus(make_bus(f"virtual:{vchannel}")) as rx,
+    ):
+        waiting = asyncio.create_task(rx.recv(None))
+        await asyncio.sleep(0)
+        waiting.cancel()
+        await tx.send(frame(42))  # arrives while the cancellation is being delivered
+        with pytest.raises(asyncio.CancelledError):
+            await waiting
+        got = await rx.recv(1.0)
+        assert got is not None and index(got) == 42
+
+
+async def test_recv_under_repeated_wait_for_cancellation_keeps_all_frames_in_order(vchannel: str) -> None:
+    async with (
+        AsyncBus(make_bus(f"virtual:{vchannel}")) as tx,
+        AsyncBus(make_bus(f"virtual:{vchannel}")) as rx,
+    ):
+        async def producer() -> None:
+            for i in range(300):
+                await tx.send(frame(i))
+                if i % 7 == 0:
+                    await asyncio.sleep(0.0005)
+
+        prod = asyncio.create_task(producer())
+        got: list[int] = []
+        while len(got) < 300:
+            try:
+                msg = await asyncio.wait_for(rx.recv(None), 0.0003)
+            except TimeoutError:
+                continue
+            assert msg is not None
+            got.append(index(msg))
+        await prod
+        assert got == list(range(300))
+
+
+async def test_two_readers_share_frames_without_duplicates(vchannel: str) -> None:
+    async with (
+        AsyncBus(make_bus(f"virtual:{vchannel}")) as tx,
+        AsyncBus(make_bus(f"virtual:{vchannel}")) as rx,
+    ):
+        got: list[int] = []
+
+        async def reader() -> None:
+            while (m := await rx.recv(0.2)) is not None:
+                got.append(index(m))
+                await asyncio.sleep(0)
+
+        readers = [asyncio.create_task(reader()) for _ in range(2)]
+        await asyncio.sleep(0)
+        for i in range(50):
+            await tx.send(frame(i))
+            if i % 5 == 0:
+                await asyncio.sleep(0)
+        await asyncio.gather(*readers)
+        assert sorted(got) == list(range(50))
+
+
+@pytest.mark.parametrize(
+    ("policy", "kept"), [("drop-oldest", list(range(6, 10))), ("drop-newest", list(range(4)))]
+)
+async def test_overflow_policy_keeps_the_right_frames_and_counts_the_rest(
+    vchannel: str, policy: str, kept: list[int]
+) -> None:
+    async with (
+        AsyncBus(make_bus(f"virtual:{vchannel}")) as tx,
+        AsyncBus(make_bus(f"virtual:{vchannel}"), rx_queue_size=4, overflow=policy) as rx,  # type: ignore[arg-type]
+    ):
+        for i in range(10):
+            await tx.send(frame(i))
+        assert rx.stats.rx_overflow == 6 and rx.pending() == 4 and rx.stats.rx_max_depth == 4
+        assert [index(m) for m in [rx.recv_nowait() for _ in range(4)] if m] == kept
+        assert rx.recv_nowait() is None
+
+
+async def test_a_reader_that_never_reads_does_not_stall_the_sender(vchannel: str) -> None:
+    # python-can's own bounded queue blocks a sender with timeout=None; AsyncBus sends with timeout 0
+    stalled = make_bus(f"virtual:{vchannel}", rx_queue_size=1)
+    try:
+        async with (
+            AsyncBus(make_bus(f"virtual:{vchannel}")) as tx,
+            AsyncBus(make_bus(f"virtual:{vchannel}"), rx_queue_size=2) as slow_async,
+            AsyncBus(make_bus(f"virtual:{vchannel}")) as rx,
+        ):
+            results = await asyncio.wait_for(asyncio.gather(*[tx.send(frame(i)) for i in range(20)]), 5.0)
+            assert results == [True] + [False] * 19  # the raw bus's one-slot queue is full after frame 0
+            assert tx.stats.send_failed == 19
+            assert [index(m) for m in [rx.recv_nowait() for _ in range(20)] if m] == list(range(20))
+            assert slow_async.stats.rx_overflow == 18
+    finally:
+        stalled.shutdown()
+
+
+async def test_close_shuts_the_bus_wakes_readers_and_refuses_use(vchannel: str) -> None:
+    ab = AsyncBus(make_bus(f"virtual:{vchannel}"))
+    peer = AsyncBus(make_bus(f"virtual:{vchannel}"))
+    waiter = asyncio.create_task(ab.recv(None))
+    await asyncio.sleep(0)
+    await peer.send(frame(1))
+    await peer.send(frame(2))
+    await ab.aclose()
+    first = await waiter
+    assert first is not None and index(first) == 1
+    second = await ab.recv(1.0)  # still queued after close
+    assert second is not None and index(second) == 2
+    with pytest.raises(TransportClosed):
+        await ab.recv(1.0)
+    with pytest.raises(TransportClosed):
+        await ab.send(frame(3))
+    await ab.aclose()  # idempotent
+    await peer.aclose()
+    assert vchannel not in virtual_channels
+
+
+async def test_pending_reader_gets_transport_closed(vchannel: str) -> None:
+    ab = AsyncBus(make_bus(f"virtual:{vchannel}"))
+    waiter = asyncio.create_task(ab.recv(None))
+    await asyncio.sleep(0)
+    await ab.aclose()
+    with pytest.raises(TransportClosed):
+        await waiter
+
+
+async def test_failing_bus_is_counted_not_raised(vchannel: str) -> None:
+    raw = make_bus(f"virtual:{vchannel}")
+    ab = AsyncBus(raw, poll_interval_s=0.001)
+    raw.shutdown()  # behind the AsyncBus's back: every recv now raises CanOperationError
+    assert ab.recv_nowait() is None  # drains, which meets the error
+    assert ab.stats.recv_errors >= 1 and "CanOperationError" in ab.stats.last_error
+    assert await ab.send(frame(1)) is False and ab.stats.send_failed == 1
+    await ab.aclose()
+
+
+async def test_thread_mode_delivers_and_its_thread_ends(vchannel: str) -> None:
+    async with (
+        AsyncBus(make_bus(f"virtual:{vchannel}"), mode="thread") as rx,
+        AsyncBus(make_bus(f"virtual:{vchannel}")) as tx,
+    ):
+        assert any(t.name == "asyncbus-reader" for t in threading.enumerate())
+        for i in range(20):
+            await tx.send(frame(i))
+        got = [await rx.recv(2.0) for _ in range(20)]
+        assert [index(m) for m in got if m is not None] == list(range(20))
+    assert not any(t.name == "asyncbus-reader" for t in threading.enumerate())
+
+
+async def test_doorbell_across_event_loops_in_two_threads(vchannel: str) -> None:
+    received: list[int] = []
+    ready = threading.Event()
+
+    def other_loop() -> None:
+        async def main() -> None:
+            async with AsyncBus(make_bus(f"virtual:{vchannel}"), poll_interval_s=None) as rx:
+                ready.set()
+                while len(received) < 10:
+                    m = await rx.recv(2.0)
+                    if m is None:
+                        return
+                    received.append(index(m))
+
+        asyncio.run(main())
+
+    t = threading.Thread(target=other_loop)
+    t.start()
+    for _ in range(5000):
+        if ready.is_set():
+            break
+        await asyncio.sleep(0.001)
+    async with AsyncBus(make_bus(f"virtual:{vchannel}"), poll_interval_s=None) as tx:
+        for i in range(10):
+            await tx.send(frame(i))
+        for _ in range(5000):
+            if not t.is_alive():
+                break
+            await asyncio.sleep(0.001)
+    t.join()
+    assert received == list(range(10))
+
+
+async def test_faultbus_frames_released_by_time_reach_an_async_reader(vchannel: str) -> None:
+    async with (
+        AsyncBus(make_bus(f"virtual:{vchannel}")) as tx,
+        AsyncBus(FaultBus(make_bus(f"virtual:{vchannel}"), [Delay(at={0}, seconds=0.01, direction="recv")]),
+                 poll_interval_s=0.002) as rx,
+    ):
+        await tx.send(frame(0))
+        await tx.send(frame(1))
+        first, second = await rx.recv(2.0), await rx.recv(2.0)
+        assert first is not None and second is not None
+        assert [index(first), index(second)] == [1, 0]  # frame 0 was held back
+
+
+# ---------------------------------------------------------------------------------------- remote
+
+
+async def test_two_remote_clients_exchange_frames_through_a_loopback_server() -> None:
+    handle = start_remote_server(0, "virtual:remote-test")
+    try:
+        assert handle.url.startswith("ws://127.0.0.1:")
+        async with AsyncBus(make_bus(handle.spec)) as c1, AsyncBus(make_bus(handle.spec)) as c2:
+            assert c1.mode == "thread"
+            assert await c1.send(frame(1, arb=0x123))
+            assert await c2.send(frame(2, arb=0x1ABCDEF0, extended=True))
+            m2 = await c2.recv(5.0)
+            m1 = await c1.recv(5.0)
+            assert m2 is not None and m1 is not None
+            assert (m2.arbitration_id, index(m2), m2.is_extended_id) == (0x123, 1, False)
+            assert (m1.arbitration_id, index(m1), m1.is_extended_id) == (0x1ABCDEF0, 2, True)
+            assert await c1.recv(0.05) is None  # a client does not get its own frame back
+    finally:
+        handle.stop()
