@@ -372,6 +372,13 @@ class Controller:
         ``qdd_meas`` (rad/s²) is needed only when α != 1 (acceleration feedback).
         """
         mg = self.gains.motion
+        inputs = (q, qd, q_des, qd_des, qdd_des, force_des_n, force_meas_n, qdd_meas)
+        if not all(v is None or bool(np.all(np.isfinite(v))) for v in inputs):
+            # a NaN/Inf input never reaches the actuator (and never enters the phase/filter memory)
+            z = np.zeros(3)
+            return ControlOutput(
+                z, np.full(3, np.nan), np.zeros(3, dtype=bool), True, self.phase, z, np.zeros(2)
+            )
         e = q_des - q
         ed = qd_des - qd
         fd = np.zeros(2) if force_des_n is None else np.asarray(force_des_n, dtype=float)
