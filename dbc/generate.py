@@ -35,11 +35,11 @@ IK_STATUS = {0: "ok", 1: "unreachable_workspace", 2: "impossible_blocking", 3: "
              4: "no_target"}
 # latched faults (only NodeCommand clear_faults / reset clears them)
 FAULTS = {0x0001: "COMMAND_TIMEOUT", 0x0002: "SENSOR_FAULT", 0x0004: "JOINT_BLOCKED",
-          0x0008: "TRANSDUCER_FAULT", 0x0010: "CONFIG_REFUSED", 0x0020: "E2E_ERRORS",
-          0x0040: "PLANT_TIMEOUT", 0x0080: "TORQUE_OVERLOAD", 0x0100: "INTERNAL_ERROR"}
+          0x0008: "TRANSDUCER_FAULT", 0x0010: "CONFIG_REFUSED", 0x0020: "INTERNAL",
+          0x0040: "E2E_ERRORS", 0x0080: "PLANT_TIMEOUT", 0x0100: "TORQUE_OVERLOAD"}
 # currently-limiting statuses (not latched: set while the condition holds)
-LIMITS = {0x01: "TORQUE_SATURATION", 0x02: "JOINT_AT_STOP", 0x04: "FORCE_SATURATION",
-          0x08: "SETPOINT_STALE"}
+LIMITS = {0x01: "TORQUE_SATURATED", 0x02: "ON_STOP", 0x04: "TARGET_UNREACHABLE", 0x08: "FORCE_SATURATED",
+          0x10: "SETPOINT_STALE"}
 JOINT_MASK = {0x1: "joint1", 0x2: "joint2", 0x4: "joint3"}
 PARAM_ID = {1: "link_length", 2: "joint_stop_lo", 3: "joint_stop_hi", 4: "omega", 5: "xi_phase1",
             6: "xi_phase2", 7: "p_switch", 8: "alpha", 9: "force_gain_k1", 10: "force_gain_k2",
@@ -173,7 +173,7 @@ FINGER: tuple[Msg, ...] = (
         (Sig("State", 0, 4, maximum=5, choices=NODE_STATE),
          Sig("IkStatus", 4, 4, maximum=4, choices=IK_STATUS),
          Sig("Faults", 8, 16, maximum=0x01FF, choices=FAULTS, bitfield=True, comment="latched faults"),
-         Sig("Limits", 24, 8, maximum=0x0F, choices=LIMITS, bitfield=True,
+         Sig("Limits", 24, 8, maximum=0x1F, choices=LIMITS, bitfield=True,
              comment="statuses limiting the finger now (not latched)"),
          Sig("MovedPattern", 32, 3, maximum=7, choices=JOINT_MASK, bitfield=True,
              comment="joints the IK moved, bit j-1 = joint j"),

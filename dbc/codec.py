@@ -1,0 +1,709 @@
+"""The fixed-point codec of gripper.dbc: SI values <-> can.Message, with E2E, validation and rejection counts.
+
+The DBC is read once through cantools; at load every message becomes a small precomputed table (bit
+position, mask, sign, scale, raw bounds, "no value" raw, enum values), so encode and decode are a few
+integer operations per signal. Encode rounds to nearest and saturates at the DBC's [min|max] (never
+wraps, never truncates: cantools issue #635); decode never raises: a frame is :class:`Accepted` or
+:class:`Rejected` with a :class:`RejectReason`.
+
+Values are SI floats for scaled signals and ints for enums, bitfields and plain integers; ``None`` is
+"no value" (the raw the DBC's VAL_ table names ``NoValue``, e.g. ``TipTarget.Phi`` or an invalid
+encoder reading). The E2E fields ``CRC`` and ``Counter`` are filled by the encoder and checked by the
+receiver; they are not in ``values`` (``Accepted.counter`` holds the counter).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import struct
+from collections import Counter
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from enum import Enum, IntEnum, IntFlag
+from pathlib import Path
+
+import can
+import cantools
+
+from dbc.e2e import E2EStatus, SequenceChecker, profile2_crc
+from dbc.errors import DbcError, EncodeError, UnknownMessageError
+
+#: the committed DBC, the single source of truth for every frame
+DEFAULT_DBC = Path(__file__).with_name("gripper.dbc")
+NO_VALUE = "NoValue"
+E2E_FIELDS = ("CRC", "Counter")
+#: an age deadline never shorter than this, seconds (scheduling jitter of a loaded machine)
+MIN_AUTO_AGE_S = 0.05
+
+
+# ---------------------------------------------------------------------------------------------- enums
+class NodeState(IntEnum):
+    """Finger MCU state (Status.State, Heartbeat.State)."""
+
+    BOOT = 0
+    PREOP = 1
+    OPERATIONAL = 2
+    FAULT = 3
+    TIMEOUT = 4
+    STOPPED = 5
+
+
+class IkStatus(IntEnum):
+    """Result of the finger's inverse kinematics (Status.IkStatus)."""
+
+    OK = 0
+    UNREACHABLE_WORKSPACE = 1
+    IMPOSSIBLE_BLOCKING = 2
+    JOINT_LIMITS = 3
+    NO_TARGET = 4
+
+
+class NodeCommand(IntEnum):
+    """NMT-like command to a finger (NodeCommand.Command)."""
+
+    START = 1
+    STOP = 2
+    CLEAR_FAULTS = 3
+    RESET = 4
+    ENTER_PREOP = 5
+
+
+class FaultKind(IntEnum):
+    """Fault injected into the plant (FaultInject.Kind, PlantEvent.Kind; 0 = none in PlantEvent)."""
+
+    NONE = 0
+    SEIZE = 1
+    RELEASE = 2
+    TRANSDUCER_STUCK = 3
+    TRANSDUCER_FALSE_ALARM = 4
+    TRANSDUCER_LATE = 5
+    ENCODER_NOISE = 6
+    ENCODER_SPIKE = 7
+    ENCODER_NAN = 8
+    TORQUE_LIMIT = 9
+    CLEAR = 10
+
+
+class PlantEventKind(IntEnum):
+    """Plant event (PlantEvent.Event)."""
+
+    SLIP = 1
+    CONTACT_LOST = 2
+    CONTACT_MADE = 3
+    FAULT_APPLIED = 4
+    FAULT_CLEARED = 5
+
+
+class ParamId(IntEnum):
+    """Finger parameter addressed by ConfigWrite / ConfigAck (Index = joint 1..3 or 0)."""
+
+    LINK_LENGTH = 1
+    JOINT_STOP_LO = 2
+    JOINT_STOP_HI = 3
+    OMEGA = 4
+    XI_PHASE1 = 5
+    XI_PHASE2 = 6
+    P_SWITCH = 7
+    ALPHA = 8
+    FORCE_GAIN_K1 = 9
+    FORCE_GAIN_K2 = 10
+    FORCE_GAIN_K3 = 11
+    P_FORCE = 12
+    TORQUE_LIMIT = 13
+    COMMAND_TIMEOUT = 14
+    BLOCKED_POLICY = 15
+    HEARTBEAT_PERIOD = 16
+    IK_TOLERANCE = 17
+
+
+class ConfigResult(IntEnum):
+    """Answer of a finger to a ConfigWrite (ConfigAck.Result)."""
+
+    OK = 0
+    OUT_OF_RANGE = 1
+    REFUSED_UNSTABLE = 2
+    REFUSED_STATE = 3
+    UNKNOWN = 4
+
+
+class Fault(IntFlag):
+    """Latched fault bits (Status.Faults, Heartbeat.Faults); only clear_faults / reset clears them."""
+
+    COMMAND_TIMEOUT = 0x0001
+    SENSOR_FAULT = 0x0002
+    JOINT_BLOCKED = 0x0004
+    TRANSDUCER_FAULT = 0x0008
+    CONFIG_REFUSED = 0x0010
+    INTERNAL = 0x0020
+    E2E_ERRORS = 0x0040
+    PLANT_TIMEOUT = 0x0080
+    TORQUE_OVERLOAD = 0x0100
+
+
+class Limit(IntFlag):
+    """Currently-limiting statuses (Status.Limits), recomputed, never latched."""
+
+    TORQUE_SATURATED = 0x01
+    ON_STOP = 0x02
+    TARGET_UNREACHABLE = 0x04
+    FORCE_SATURATED = 0x08
+    SETPOINT_STALE = 0x10
+
+
+class JointMask(IntFlag):
+    """Joint bit masks (Status.MovedPattern, Status.BlockedMask): bit j-1 = joint j."""
+
+    JOINT1 = 0x1
+    JOINT2 = 0x2
+    JOINT3 = 0x4
+
+
+class RejectReason(Enum):
+    """Why a received frame was not accepted (the keys of ``Receiver.rejected``)."""
+
+    UNKNOWN_ID = "unknown_id"  # no message with this 11-bit id in the DBC
+    NOT_ACCEPTED = "not_accepted"  # a known message this receiver does not listen to
+    REMOTE_FRAME = "remote_frame"
+    ERROR_FRAME = "error_frame"
+    WRONG_FRAME_TYPE = "wrong_frame_type"  # extended id or CAN FD where the DBC says classic 11-bit
+    WRONG_LENGTH = "wrong_length"  # data length differs from the DBC's (shorter or longer)
+    OUT_OF_RANGE = "out_of_range"  # a value outside its signal's [min|max] or an undefined bit set
+    INVALID_ENUM = "invalid_enum"  # an enum raw that is not in its VAL_ table
+    NON_FINITE = "non_finite"  # a float32 signal that is NaN or infinite
+    E2E_CRC = "e2e_crc"
+    E2E_REPEATED = "e2e_repeated"
+    E2E_WRONG_SEQUENCE = "e2e_wrong_sequence"
+    E2E_STALE = "e2e_stale"
+    MALFORMED = "malformed"  # not a usable can.Message at all
+
+
+_E2E_REASON = {E2EStatus.REPEATED: RejectReason.E2E_REPEATED,
+               E2EStatus.WRONGSEQUENCE: RejectReason.E2E_WRONG_SEQUENCE,
+               E2EStatus.STALE: RejectReason.E2E_STALE, E2EStatus.WRONGCRC: RejectReason.E2E_CRC}
+
+
+# ---------------------------------------------------------------------------------------------- results
+@dataclass(slots=True)
+class Accepted:
+    """A frame that passed every check; ``values`` are SI (ints for enums/bitfields, None = no value)."""
+
+    name: str  # full DBC name, e.g. "TipTarget_F2"
+    base: str  # name without the finger suffix, e.g. "TipTarget"
+    finger: int | None  # 1..8, None for system (node 0) messages
+    values: dict[str, float | None]
+    timestamp: float  # the frame's timestamp, seconds
+    arbitration_id: int
+    counter: int | None = None  # E2E alive counter (0..255), None for unprotected frames
+    lost: int = 0  # frames lost just before this one according to the counter
+
+
+@dataclass(slots=True)
+class Rejected:
+    """A frame that was refused, with the reason and a one-line detail."""
+
+    reason: RejectReason
+    arbitration_id: int
+    timestamp: float
+    name: str | None = None
+    finger: int | None = None
+    detail: str = ""
+
+
+# ---------------------------------------------------------------------------------------------- tables
+_SCALED, _INT, _ENUM, _BITS, _FLOAT = range(5)
+_F32 = struct.Struct("<f")
+
+
+@dataclass(frozen=True, slots=True)
+class SignalInfo:
+    """One signal as the codec sees it (all numbers from the DBC)."""
+
+    name: str
+    start: int  # Intel (little-endian) start bit = position of the LSB
+    length: int  # bits
+    signed: bool
+    scale: float
+    offset: float
+    minimum: float  # physical range, SI
+    maximum: float
+    unit: str
+    raw_min: int  # raws whose physical value is within [minimum, maximum]
+    raw_max: int
+    no_value_raw: int | None  # the reserved "no value" raw, decoded as None
+    choices: Mapping[int, str]  # enum / bit names (without NoValue)
+    kind: str  # "scaled", "int", "enum", "bitfield" or "float32"
+
+    @property
+    def resolution(self) -> float:
+        """One LSB in SI units (0 for float32 signals)."""
+        return 0.0 if self.kind == "float32" else abs(self.scale)
+
+
+@dataclass(frozen=True, slots=True)
+class MessageInfo:
+    """One frame of the DBC as the codec sees it."""
+
+    name: str
+    base: str
+    finger: int | None
+    frame_id: int
+    length: int  # bytes
+    cycle_time_s: float | None  # None = event-driven
+    sender: str
+    receivers: tuple[str, ...]
+    e2e_data_ids: tuple[int, ...] | None  # 16 data IDs when E2E-protected
+    signals: tuple[SignalInfo, ...]  # data signals (without CRC / Counter)
+
+    @property
+    def e2e(self) -> bool:
+        """Whether the frame carries CRC + Counter."""
+        return self.e2e_data_ids is not None
+
+
+_KINDS = {"scaled": _SCALED, "int": _INT, "enum": _ENUM, "bitfield": _BITS, "float32": _FLOAT}
+# hot-path row: (name, shift, mask, sign_bit, scale, offset, raw_min, raw_max, no_value_raw, kind, allowed,
+#                fmin, fmax)
+_Row = tuple[str, int, int, int, float, float, int, int, int | None, int, int | frozenset[int], float, float]
+
+
+def _rows(msg: MessageInfo) -> tuple[_Row, ...]:
+    rows = []
+    for s in msg.signals:
+        kind = _KINDS[s.kind]
+        allowed: int | frozenset[int] = 0
+        if kind == _ENUM:
+            allowed = frozenset(s.choices)
+        elif kind == _BITS:
+            allowed = functools.reduce(lambda a, b: a | b, s.choices, 0)
+        rows.append((s.name, s.start, (1 << s.length) - 1, (1 << (s.length - 1)) if s.signed else 0,
+                     s.scale, s.offset, s.raw_min, s.raw_max, s.no_value_raw, kind, allowed,
+                     s.minimum, s.maximum))
+    return tuple(rows)
+
+
+def _signal_info(msg_name: str, sig: cantools.database.can.Signal) -> SignalInfo:
+    where = f"{msg_name}.{sig.name}"
+    if sig.byte_order != "little_endian":
+        raise DbcError(f"{where}: only little-endian (Intel) signals are supported")
+    if sig.minimum is None or sig.maximum is None or not sig.minimum < sig.maximum:
+        raise DbcError(f"{where}: needs a real range [min|max], got [{sig.minimum}|{sig.maximum}]")
+    choices = {int(k): str(v) for k, v in (sig.choices or {}).items()}
+    no_value = [k for k, v in choices.items() if v == NO_VALUE]
+    for k in no_value:
+        del choices[k]
+    bitfield = bool(sig.dbc and "CangripBitfield" in sig.dbc.attributes
+                    and sig.dbc.attributes["CangripBitfield"].value == 1)
+    scale, offset = float(sig.scale), float(sig.offset)
+    if sig.is_float:
+        if sig.length != 32 or scale != 1 or offset != 0:
+            raise DbcError(f"{where}: float signals must be float32 without scaling")
+        kind = "float32"
+        raw_lo, raw_hi = 0, 0
+    else:
+        lo_type = -(1 << (sig.length - 1)) if sig.is_signed else 0
+        hi_type = (1 << (sig.length - 1)) - 1 if sig.is_signed else (1 << sig.length) - 1
+        raw_lo = max(lo_type, math.ceil((sig.minimum - offset) / scale - 1e-6))
+        raw_hi = min(hi_type, math.floor((sig.maximum - offset) / scale + 1e-6))
+        if no_value and no_value[0] == raw_lo:
+            raw_lo += 1
+        if no_value and no_value[0] == raw_hi:
+            raw_hi -= 1
+        if raw_lo > raw_hi:
+            raise DbcError(f"{where}: range [{sig.minimum}|{sig.maximum}] holds no raw value")
+        integer = scale == 1 and offset == 0
+        if bitfield:
+            kind = "bitfield"
+        elif choices:
+            kind = "enum"
+        else:
+            kind = "int" if integer else "scaled"
+        if kind in ("enum", "bitfield") and not integer:
+            raise DbcError(f"{where}: enum / bitfield signals must be unscaled")
+    return SignalInfo(sig.name, sig.start, sig.length, bool(sig.is_signed), scale, offset,
+                      float(sig.minimum), float(sig.maximum), sig.unit or "", raw_lo, raw_hi,
+                      no_value[0] if no_value else None, choices, kind)
+
+
+def _message_info(msg: cantools.database.can.Message) -> MessageInfo:
+    name = msg.name
+    if msg.is_extended_frame or msg.frame_id > 0x7FF:
+        raise DbcError(f"{name}: only 11-bit ids are used (id 0x{msg.frame_id:X})")
+    node = msg.frame_id >> 5
+    base, finger = name, None
+    if node:
+        base, sep, suffix = name.rpartition("_F")
+        if not sep or suffix != str(node):
+            raise DbcError(f"{name}: id 0x{msg.frame_id:03X} is node {node}, expected a name ending _F{node}")
+        finger = node
+    attrs = msg.dbc.attributes if msg.dbc else {}
+    ids_text = attrs["E2EDataIDs"].value if "E2EDataIDs" in attrs else ""
+    data_ids: tuple[int, ...] | None = None
+    sigs = {s.name: s for s in msg.signals}
+    if ids_text:
+        try:
+            data_ids = tuple(int(x) for x in str(ids_text).split(","))
+        except ValueError as exc:
+            raise DbcError(f"{name}: E2EDataIDs {ids_text!r} is not a list of integers") from exc
+        if len(data_ids) != 16 or not all(0 <= d <= 255 for d in data_ids):
+            raise DbcError(f"{name}: E2EDataIDs needs 16 bytes 0..255, got {ids_text!r}")
+        crc, ctr = sigs.get("CRC"), sigs.get("Counter")
+        if crc is None or ctr is None or (crc.start, crc.length, ctr.start, ctr.length) != (0, 8, 8, 8):
+            raise DbcError(f"{name}: an E2E frame needs CRC at bits 0..7 and Counter at bits 8..15")
+    cycle_ms = msg.cycle_time or 0
+    signals = tuple(_signal_info(name, s) for s in msg.signals
+                    if not (data_ids is not None and s.name in E2E_FIELDS))
+    receivers = sorted({r for s in msg.signals for r in s.receivers})
+    return MessageInfo(name, base, finger, msg.frame_id, msg.length, cycle_ms / 1000 if cycle_ms else None,
+                       msg.senders[0] if msg.senders else "", tuple(receivers), data_ids, signals)
+
+
+# ---------------------------------------------------------------------------------------------- codec
+class Protocol:
+    """The loaded DBC: message tables, encoders, receivers and a stateless decoder.
+
+    Build it with :func:`load_protocol`; it holds no per-stream state (encoders and receivers do).
+    """
+
+    def __init__(self, db: cantools.database.can.Database, path: Path) -> None:
+        self.db = db
+        self.path = path
+        infos = [_message_info(m) for m in db.messages]
+        #: every message, by full name
+        self.messages: dict[str, MessageInfo] = {m.name: m for m in infos}
+        self._by_id: dict[int, tuple[MessageInfo, tuple[_Row, ...]]] = {
+            m.frame_id: (m, _rows(m)) for m in infos}
+        if len(self._by_id) != len(infos):
+            raise DbcError(f"{path}: two messages share a frame id")
+        per_counter: dict[int, set[int]] = {}
+        for m in infos:
+            for counter, did in enumerate(m.e2e_data_ids or ()):
+                seen = per_counter.setdefault(counter, set())
+                if did in seen:
+                    raise DbcError(f"{path}: {m.name}: data ID {did} for counter {counter} is used twice; "
+                                   "a masquerading frame could pass its CRC")
+                seen.add(did)
+        attrs = db.dbc.attributes if db.dbc else {}
+        #: plant control period, seconds (database attribute ControlPeriodMs)
+        period_ms = attrs["ControlPeriodMs"].value if "ControlPeriodMs" in attrs else 4
+        self.control_period_s = float(period_ms) / 1000
+        #: nominal bit rate, bit/s (database attribute Baudrate)
+        self.bitrate = int(attrs["Baudrate"].value) if "Baudrate" in attrs else 1_000_000
+        #: number of fingers the DBC defines
+        self.max_fingers = max((m.finger or 0) for m in infos)
+
+    # -- lookup
+    def name(self, base: str, finger: int | None = None) -> str:
+        """Full message name of ``base`` for ``finger`` (None for system messages)."""
+        name = base if finger is None else f"{base}_F{finger}"
+        if name not in self.messages:
+            if finger is None and f"{base}_F1" in self.messages:
+                raise UnknownMessageError(f"{base} is per finger: give finger 1..{self.max_fingers}")
+            raise UnknownMessageError(f"no message {name!r} in {self.path.name}")
+        return name
+
+    def info(self, base: str, finger: int | None = None) -> MessageInfo:
+        """The :class:`MessageInfo` of ``base`` for ``finger``."""
+        return self.messages[self.name(base, finger)]
+
+    def by_id(self, frame_id: int) -> MessageInfo | None:
+        """The message with this 11-bit id, or None."""
+        entry = self._by_id.get(frame_id)
+        return entry[0] if entry else None
+
+    def names(self, bases: Iterable[str], fingers: Iterable[int | None]) -> set[str]:
+        """Full names of every ``base`` for every finger that has it (an ``accept`` set for receivers)."""
+        out = set()
+        for base in bases:
+            for finger in fingers:
+                name = base if finger is None else f"{base}_F{finger}"
+                if name in self.messages:
+                    out.add(name)
+        return out
+
+    # -- building blocks
+    def encoder(self, base: str, finger: int | None = None) -> Encoder:
+        """An :class:`Encoder` for one frame id (it owns that id's E2E alive counter)."""
+        return Encoder(self, self.info(base, finger))
+
+    def receiver(self, accept: Iterable[str] | None = None, *, max_delta: int = 3,
+                 max_age_s: float | Mapping[str, float | None] | None = None) -> Receiver:
+        """A :class:`Receiver` (validation, E2E sequence and age state, rejection counts).
+
+        :param accept: full message names to accept (see :meth:`names`); None = every message.
+        :param max_delta: largest accepted E2E counter step (``max_delta - 1`` lost frames tolerated).
+        :param max_age_s: E2E age deadline, seconds of receiver time since the last accepted frame of the
+            same id. None = automatic: ``max(MIN_AUTO_AGE_S, (max_delta + 1) * cycle time)`` for cyclic
+            frames, none for event frames. A float applies to every cyclic E2E frame; a mapping
+            ``{base name or full name: seconds or None}`` overrides the automatic value per message.
+        """
+        return Receiver(self, accept, max_delta=max_delta, max_age_s=max_age_s)
+
+    def decode(self, msg: can.Message) -> Accepted | Rejected:
+        """Stateless decode for tools: every check except the E2E sequence (the CRC is checked)."""
+        try:
+            entry = self._by_id.get(msg.arbitration_id)
+            if entry is None:
+                return _reject_unknown(msg)
+            info, rows = entry
+            result = _decode(info, rows, msg)
+            if isinstance(result, Rejected):
+                return result
+            counter = msg.data[1] if info.e2e_data_ids is not None else None
+            return Accepted(info.name, info.base, info.finger, result, msg.timestamp, msg.arbitration_id,
+                            counter)
+        except Exception as exc:  # a decoder never raises into its caller
+            return _malformed(msg, exc)
+
+
+def _reject_unknown(msg: can.Message) -> Rejected:
+    if msg.is_error_frame:
+        return Rejected(RejectReason.ERROR_FRAME, msg.arbitration_id, msg.timestamp)
+    return Rejected(RejectReason.UNKNOWN_ID, msg.arbitration_id, msg.timestamp,
+                    detail=f"id 0x{msg.arbitration_id:X}")
+
+
+def _malformed(msg: object, exc: Exception) -> Rejected:
+    fid = getattr(msg, "arbitration_id", -1)
+    ts = getattr(msg, "timestamp", 0.0)
+    return Rejected(RejectReason.MALFORMED, fid if isinstance(fid, int) else -1,
+                    ts if isinstance(ts, float) else 0.0, detail=f"{type(exc).__name__}: {exc}")
+
+
+def _decode(info: MessageInfo, rows: tuple[_Row, ...], msg: can.Message
+            ) -> dict[str, float | None] | Rejected:
+    """Frame checks and signal decode shared by the stateless and the stateful path."""
+    if msg.is_error_frame:
+        return Rejected(RejectReason.ERROR_FRAME, msg.arbitration_id, msg.timestamp, info.name, info.finger)
+    if msg.is_remote_frame:
+        return Rejected(RejectReason.REMOTE_FRAME, msg.arbitration_id, msg.timestamp, info.name, info.finger)
+    if msg.is_extended_id or msg.is_fd:
+        return Rejected(RejectReason.WRONG_FRAME_TYPE, msg.arbitration_id, msg.timestamp, info.name,
+                        info.finger, "extended id" if msg.is_extended_id else "CAN FD")
+    data = msg.data
+    if len(data) != info.length or msg.dlc != info.length:
+        return Rejected(RejectReason.WRONG_LENGTH, msg.arbitration_id, msg.timestamp, info.name, info.finger,
+                        f"{len(data)} bytes (dlc {msg.dlc}), expected {info.length}")
+    ids = info.e2e_data_ids
+    if ids is not None and data[0] != profile2_crc(data, ids[data[1] & 0x0F]):
+        return Rejected(RejectReason.E2E_CRC, msg.arbitration_id, msg.timestamp, info.name, info.finger)
+    bits = int.from_bytes(data, "little")
+    values: dict[str, float | None] = {}
+    for name, shift, mask, sign_bit, scale, offset, lo, hi, nov, kind, allowed, fmin, fmax in rows:
+        raw = (bits >> shift) & mask
+        if sign_bit and raw & sign_bit:
+            raw -= mask + 1
+        if raw == nov:
+            values[name] = None
+            continue
+        if kind == _FLOAT:
+            v = _F32.unpack(raw.to_bytes(4, "little"))[0]
+            if not math.isfinite(v):
+                return Rejected(RejectReason.NON_FINITE, msg.arbitration_id, msg.timestamp, info.name,
+                                info.finger, f"{name} = {v}")
+            if not fmin <= v <= fmax:
+                return Rejected(RejectReason.OUT_OF_RANGE, msg.arbitration_id, msg.timestamp, info.name,
+                                info.finger, f"{name} = {v} outside [{fmin}, {fmax}]")
+            values[name] = v
+            continue
+        if raw < lo or raw > hi:
+            return Rejected(RejectReason.OUT_OF_RANGE, msg.arbitration_id, msg.timestamp, info.name,
+                            info.finger, f"{name} raw {raw} outside [{lo}, {hi}]")
+        if kind == _SCALED:
+            values[name] = raw * scale + offset
+        elif kind == _ENUM and raw not in allowed:  # type: ignore[operator]
+            return Rejected(RejectReason.INVALID_ENUM, msg.arbitration_id, msg.timestamp, info.name,
+                            info.finger, f"{name} = {raw} not in its VAL_ table")
+        elif kind == _BITS and raw & ~allowed:  # type: ignore[operator]
+            return Rejected(RejectReason.OUT_OF_RANGE, msg.arbitration_id, msg.timestamp, info.name,
+                            info.finger, f"{name} = 0x{raw:X} has undefined bits")
+        else:
+            values[name] = raw
+    return values
+
+
+class Encoder:
+    """Builds the frames of one frame id from SI values; owns its E2E alive counter.
+
+    :attr saturated: per signal, how many values were clamped to the DBC's [min|max].
+    """
+
+    def __init__(self, proto: Protocol, info: MessageInfo) -> None:
+        self.info = info
+        self._rows = proto._by_id[info.frame_id][1]
+        self._names = frozenset(r[0] for r in self._rows)
+        self._ids = info.e2e_data_ids
+        #: next E2E counter value (0..255)
+        self.counter = 0
+        self.saturated: Counter[str] = Counter()
+
+    def pack(self, values: Mapping[str, float | None]) -> bytearray:
+        """The payload for ``values`` (E2E bytes left 0); raises :class:`EncodeError` on bad input."""
+        if len(values) != len(self._rows) or not self._names.issuperset(values):
+            self._bad_keys(values)
+        try:
+            bits = self._pack(values)
+        except TypeError as exc:
+            raise EncodeError(f"{self.info.name}: a value is not a number ({exc})") from exc
+        return bytearray(bits.to_bytes(self.info.length, "little"))
+
+    def _pack(self, values: Mapping[str, float | None]) -> int:
+        bits = 0
+        for name, shift, mask, _sb, scale, offset, lo, hi, nov, kind, allowed, fmin, fmax in self._rows:
+            v = values[name]
+            if v is None:
+                if nov is None:
+                    raise EncodeError(f"{self.info.name}.{name}: None given, the signal has no NoValue code")
+                raw = nov
+            elif kind == _SCALED:
+                if not math.isfinite(v):
+                    if nov is None:
+                        raise EncodeError(f"{self.info.name}.{name}: {v} is not finite")
+                    raw = nov
+                else:
+                    raw = round((v - offset) / scale)
+                    if raw > hi:
+                        raw = hi
+                        self.saturated[name] += 1
+                    elif raw < lo:
+                        raw = lo
+                        self.saturated[name] += 1
+            elif kind == _FLOAT:
+                if not math.isfinite(v):
+                    raise EncodeError(f"{self.info.name}.{name}: {v} is not finite")
+                if v > fmax or v < fmin:
+                    v = fmax if v > fmax else fmin
+                    self.saturated[name] += 1
+                raw = int.from_bytes(_F32.pack(v), "little")
+            else:
+                raw = int(v)
+                if raw != v:
+                    raise EncodeError(f"{self.info.name}.{name}: {v!r} is not an integer")
+                if kind == _ENUM:
+                    if raw not in allowed:  # type: ignore[operator]
+                        raise EncodeError(f"{self.info.name}.{name}: {raw} is not in its VAL_ table")
+                elif kind == _BITS:
+                    if raw & ~allowed:  # type: ignore[operator]
+                        raise EncodeError(f"{self.info.name}.{name}: 0x{raw:X} has undefined bits")
+                elif not lo <= raw <= hi:
+                    raise EncodeError(f"{self.info.name}.{name}: {raw} outside [{lo}, {hi}]")
+            bits |= (raw & mask) << shift
+        return bits
+
+    def encode(self, values: Mapping[str, float | None], *, timestamp: float | None = None) -> can.Message:
+        """A checked classic 11-bit ``can.Message``; fills CRC and Counter (advancing it) for E2E frames."""
+        data = self.pack(values)
+        ids = self._ids
+        if ids is not None:
+            counter = self.counter
+            data[1] = counter
+            data[0] = profile2_crc(data, ids[counter & 0x0F])
+            self.counter = (counter + 1) & 0xFF
+        return can.Message(arbitration_id=self.info.frame_id, is_extended_id=False, data=data,
+                           dlc=self.info.length, timestamp=0.0 if timestamp is None else timestamp,
+                           check=True)
+
+    def _bad_keys(self, values: Mapping[str, float | None]) -> None:
+        missing = sorted(self._names - set(values))
+        unknown = sorted(set(values) - self._names)
+        parts = []
+        if missing:
+            parts.append(f"missing {', '.join(missing)}")
+        if unknown:
+            parts.append(f"unknown {', '.join(unknown)}")
+        raise EncodeError(f"{self.info.name}: {'; '.join(parts)} (signals: {', '.join(sorted(self._names))})")
+
+
+class Receiver:
+    """Validates received frames: id, type, length, E2E CRC / sequence / age, ranges; counts rejections.
+
+    :attr rejected: Counter of :class:`RejectReason` -> frames.
+    :attr accepted: Counter of message name -> frames accepted.
+    """
+
+    def __init__(self, proto: Protocol, accept: Iterable[str] | None, *, max_delta: int = 3,
+                 max_age_s: float | Mapping[str, float | None] | None = None) -> None:
+        self._proto = proto
+        self._accept = None if accept is None else frozenset(accept)
+        if self._accept is not None:
+            unknown = sorted(self._accept - set(proto.messages))
+            if unknown:
+                raise UnknownMessageError(f"receiver: no message {', '.join(unknown)} in {proto.path.name}")
+        self.max_delta = max_delta
+        self.rejected: Counter[RejectReason] = Counter()
+        self.accepted: Counter[str] = Counter()
+        self._checkers: dict[int, SequenceChecker] = {}
+        for info in proto.messages.values():
+            if info.e2e_data_ids is None:
+                continue
+            age = self._age(info, max_age_s)
+            self._checkers[info.frame_id] = SequenceChecker(max_delta, age)
+
+    def _age(self, info: MessageInfo, max_age_s: float | Mapping[str, float | None] | None) -> float | None:
+        cycle = info.cycle_time_s
+        auto = None if cycle is None else max(MIN_AUTO_AGE_S, (self.max_delta + 1) * cycle)
+        if max_age_s is None:
+            return auto
+        if isinstance(max_age_s, Mapping):
+            for key in (info.name, info.base):
+                if key in max_age_s:
+                    return max_age_s[key]
+            return auto
+        return None if info.cycle_time_s is None else float(max_age_s)
+
+    def checker(self, frame_id: int) -> SequenceChecker | None:
+        """The E2E sequence checker of an id (for inspection: ``.lost``, ``.reference``)."""
+        return self._checkers.get(frame_id)
+
+    def receive(self, msg: can.Message, now: float | None = None) -> Accepted | Rejected:
+        """Accept or reject one frame; ``now`` = receiver time in seconds (default ``msg.timestamp``)."""
+        try:
+            result = self._receive(msg, msg.timestamp if now is None else now)
+        except Exception as exc:  # never raises into the receive loop
+            result = _malformed(msg, exc)
+        if isinstance(result, Rejected):
+            self.rejected[result.reason] += 1
+        else:
+            self.accepted[result.name] += 1
+        return result
+
+    def _receive(self, msg: can.Message, now: float) -> Accepted | Rejected:
+        entry = self._proto._by_id.get(msg.arbitration_id)
+        if entry is None:
+            return _reject_unknown(msg)
+        info, rows = entry
+        if self._accept is not None and info.name not in self._accept:
+            return Rejected(RejectReason.NOT_ACCEPTED, msg.arbitration_id, msg.timestamp, info.name,
+                            info.finger)
+        values = _decode(info, rows, msg)
+        if isinstance(values, Rejected):
+            return values
+        checker = self._checkers.get(info.frame_id)
+        if checker is None:
+            return Accepted(info.name, info.base, info.finger, values, msg.timestamp, msg.arbitration_id)
+        counter = msg.data[1]
+        lost_before = checker.lost
+        status = checker.check(counter, now)
+        if not status.accepted:
+            return Rejected(_E2E_REASON[status], msg.arbitration_id, msg.timestamp, info.name, info.finger,
+                            f"counter {counter}, reference {checker.reference}")
+        return Accepted(info.name, info.base, info.finger, values, msg.timestamp, msg.arbitration_id, counter,
+                        checker.lost - lost_before)
+
+
+@functools.lru_cache(maxsize=8)
+def _load(path: str) -> Protocol:
+    try:
+        db = cantools.database.load_file(path, database_format="dbc", strict=True)
+    except OSError as exc:
+        raise DbcError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    except Exception as exc:  # cantools raises its own parse errors
+        raise DbcError(f"{path}: not a valid DBC: {exc}") from exc
+    if not isinstance(db, cantools.database.can.Database):
+        raise DbcError(f"{path}: not a CAN database")
+    return Protocol(db, Path(path))
+
+
+def load_protocol(path: str | Path | None = None) -> Protocol:
+    """The :class:`Protocol` of ``path`` (default: the package's gripper.dbc), loaded once per path."""
+    return _load(str(Path(path if path is not None else DEFAULT_DBC).resolve()))

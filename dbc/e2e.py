@@ -1,0 +1,169 @@
+"""E2E protection, AUTOSAR profile-2 style: CRC-8H2F, an alive counter, data IDs, the receive-side check.
+
+Frame layout (every E2E-protected frame of gripper.dbc): byte 0 = CRC, byte 1 = ``Counter``. The CRC is
+CRC-8H2F (polynomial 0x2F, init 0xFF, final xor 0xFF; ``crc8h2f(b"123456789") == 0xDF``) over bytes
+1..n-1 followed by one data-ID byte that is never sent: ``data_ids[Counter & 0x0F]``, a 16-entry list
+per frame id (the DBC's ``E2EDataIDs`` attribute). Because the data ID for a given counter differs
+between any two E2E frame ids, a frame put on another frame id (masquerade) always fails its CRC (the
+difference is one byte, a burst of at most 8 bits, which a CRC-8 always detects).
+
+Deviation from profile 2, on purpose: the counter is 8 bits (the whole byte 1), not 4. Profile 2 uses
+only the low nibble, which aliases every 16 frames: a frame delayed by 15 or 16 frames looks fresh.
+With 8 bits, a frame delayed by 2..(256 - max_delta) frames in a live stream is a WRONGSEQUENCE. The
+low nibble still indexes the data-ID list exactly as profile 2 does.
+
+Receive check (:class:`SequenceChecker`, one per frame id):
+
+- first frame: INITIAL (accepted, becomes the reference);
+- ``now - t_ref > max_age_s`` (the stream was silent for longer than the age deadline): STALE, rejected;
+  the counter relation to an old reference means nothing after a silence (a held-back frame arriving
+  late looks fresh), so this frame only re-synchronises the reference and the next in-sequence frame is
+  accepted. CAN carries no sender timestamp: ``now`` is the receiver's clock (by default the frame's
+  receive timestamp);
+- delta = (counter - reference) mod 256: 0 -> REPEATED (rejected, never executed twice); 1 -> OK;
+  2..max_delta -> OKSOMELOST (accepted, ``delta - 1`` frames lost); otherwise WRONGSEQUENCE (rejected,
+  the reference is kept, so a stale frame in a live stream costs no fresh frame);
+- a sender that restarted (counter back to 0) is re-synchronised by the age rule once its old stream
+  has been silent for ``max_age_s``; for event-driven frames (no age deadline), after ``resync_after``
+  consecutive in-sequence frames that all disagree with the reference.
+
+Only accepted frames (and a STALE re-synchronisation) move the reference and its time, so invalid or
+unrelated traffic never makes a dead stream look alive.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from enum import Enum
+
+#: CRC-8H2F (AUTOSAR "CRC8H2F"): polynomial 0x2F, reflected: no, init 0xFF, xor-out 0xFF
+CRC8H2F_POLY = 0x2F
+
+
+def _make_table(poly: int) -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ poly) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+CRC8H2F_TABLE: tuple[int, ...] = _make_table(CRC8H2F_POLY)
+
+
+def crc8h2f(data: bytes | bytearray | memoryview, start: int = 0xFF, *, final_xor: bool = True) -> int:
+    """CRC-8H2F of ``data``. ``start`` is the register's start value (chain with ``final_xor=False``)."""
+    table = CRC8H2F_TABLE
+    crc = start
+    for byte in data:
+        crc = table[crc ^ byte]
+    return crc ^ 0xFF if final_xor else crc
+
+
+def profile2_crc(payload: bytes | bytearray, data_id: int) -> int:
+    """The CRC byte of an E2E frame: CRC-8H2F over ``payload[1:]`` then the (unsent) data-ID byte."""
+    table = CRC8H2F_TABLE
+    crc = 0xFF
+    for i in range(1, len(payload)):
+        crc = table[crc ^ payload[i]]
+    return table[crc ^ data_id] ^ 0xFF
+
+
+def protect(payload: bytearray, counter: int, data_ids: Sequence[int]) -> None:
+    """Write ``counter`` (0..255) into byte 1 and the CRC into byte 0 of ``payload``, in place."""
+    payload[1] = counter
+    payload[0] = profile2_crc(payload, data_ids[counter & 0x0F])
+
+
+def crc_ok(payload: bytes | bytearray, data_ids: Sequence[int]) -> bool:
+    """True when byte 0 is the right CRC for this frame id's data IDs (payload of at least 2 bytes)."""
+    return len(payload) >= 2 and payload[0] == profile2_crc(payload, data_ids[payload[1] & 0x0F])
+
+
+class E2EStatus(Enum):
+    """Result of the receive-side check of one frame (AUTOSAR names, plus STALE for the age deadline)."""
+
+    INITIAL = "initial"  # first frame seen: accepted, becomes the reference
+    OK = "ok"  # counter advanced by 1
+    OKSOMELOST = "oksomelost"  # counter advanced by 2..max_delta: accepted, some frames lost
+    REPEATED = "repeated"  # same counter as the reference: rejected
+    WRONGSEQUENCE = "wrongsequence"  # counter jumped back or too far: rejected
+    WRONGCRC = "wrongcrc"  # CRC mismatch (corruption or a frame on the wrong id): rejected
+    STALE = "stale"  # arrived after more than max_age_s of silence: rejected, re-synchronises
+
+    @property
+    def accepted(self) -> bool:
+        """Whether a frame with this status may be used."""
+        return self in _ACCEPTED
+
+
+_ACCEPTED = frozenset({E2EStatus.INITIAL, E2EStatus.OK, E2EStatus.OKSOMELOST})
+
+
+class SequenceChecker:
+    """Counter and age check of one E2E frame id (the CRC is checked before, by :func:`crc_ok`).
+
+    :param max_delta: largest accepted counter increment (1 = no frame may be lost), 1..15.
+    :param max_age_s: age deadline in seconds (receiver clock) since the last accepted frame, None = off
+        (event-driven frames, whose silence is normal).
+    :param resync_after: consecutive in-sequence frames that disagree with the reference after which the
+        checker adopts their sequence (only used when ``max_age_s`` is None), >= 2.
+    """
+
+    __slots__ = ("_pending", "_pending_run", "_ref", "_t_ref", "lost", "max_age_s", "max_delta",
+                 "resync_after")
+
+    def __init__(self, max_delta: int = 3, max_age_s: float | None = None, resync_after: int = 2) -> None:
+        if not 1 <= max_delta <= 15:
+            raise ValueError(f"SequenceChecker: max_delta must be 1..15, got {max_delta}")
+        if max_age_s is not None and not max_age_s > 0:
+            raise ValueError(f"SequenceChecker: max_age_s must be > 0 or None, got {max_age_s}")
+        if resync_after < 2:
+            raise ValueError(f"SequenceChecker: resync_after must be >= 2, got {resync_after}")
+        self.max_delta = max_delta
+        self.max_age_s = max_age_s
+        self.resync_after = resync_after
+        self._ref: int | None = None
+        self._t_ref = 0.0
+        self._pending: int | None = None
+        self._pending_run = 0
+        #: frames lost according to the counter (sum of delta - 1 over accepted frames)
+        self.lost = 0
+
+    @property
+    def reference(self) -> int | None:
+        """Counter of the last accepted (or re-synchronising) frame, None before the first."""
+        return self._ref
+
+    def check(self, counter: int, now: float) -> E2EStatus:
+        """Classify a frame whose CRC is right; ``counter`` 0..255, ``now`` receiver time in seconds."""
+        ref = self._ref
+        if ref is None:
+            self._ref, self._t_ref = counter, now
+            return E2EStatus.INITIAL
+        if self.max_age_s is not None and now - self._t_ref > self.max_age_s:
+            self._ref, self._t_ref = counter, now
+            self._pending = None
+            return E2EStatus.STALE
+        delta = (counter - ref) & 0xFF
+        if delta == 0:
+            return E2EStatus.REPEATED
+        if delta <= self.max_delta:
+            self._ref, self._t_ref = counter, now
+            self._pending = None
+            self.lost += delta - 1
+            return E2EStatus.OK if delta == 1 else E2EStatus.OKSOMELOST
+        if self.max_age_s is None:
+            pending = self._pending
+            if pending is not None and 1 <= ((counter - pending) & 0xFF) <= self.max_delta:
+                self._pending_run += 1
+            else:
+                self._pending_run = 1
+            self._pending = counter
+            if self._pending_run >= self.resync_after:
+                self._ref, self._t_ref = counter, now
+                self._pending = None
+                return E2EStatus.OKSOMELOST
+        return E2EStatus.WRONGSEQUENCE
