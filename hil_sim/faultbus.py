@@ -202,13 +202,17 @@ class BusOff(FaultRule):
 
 @dataclass(frozen=True)
 class FaultEvent:
-    """One injected fault: time (clock, s), direction, kind, arbitration id of the frame, detail."""
+    """One injected fault: time (clock, s), direction, kind, the frame's arbitration id and data, detail.
+
+    ``data`` is the frame's data as it was before this fault (so a test can tell which frame it was).
+    """
 
     t_s: float
     direction: Literal["send", "recv"]
     kind: str
     arbitration_id: int
     detail: str = ""
+    data: bytes = b""
 
 
 def _clone(msg: can.Message, data: bytes | bytearray | None = None) -> can.Message:
@@ -245,7 +249,7 @@ class _Pipe:
     """The rules of one direction with their state and random generator (pure: no I/O)."""
 
     def __init__(self, direction: Literal["send", "recv"], rules: Sequence[FaultRule], seed: int,
-                 emit: Callable[[str, str, int, str], None]) -> None:
+                 emit: Callable[[str, str, int, str, bytes], None]) -> None:
         self.direction = direction
         self.rules = [r for r in rules if r.direction in (direction, "both") and not isinstance(r, BusOff)]
         self.states = [_RuleState() for _ in self.rules]
@@ -253,7 +257,7 @@ class _Pipe:
         self._emit = emit
 
     def _log(self, kind: str, msg: can.Message, detail: str = "") -> None:
-        self._emit(self.direction, kind, msg.arbitration_id, detail)
+        self._emit(self.direction, kind, msg.arbitration_id, detail, bytes(msg.data or b""))
 
     def _trigger(self, rule: FaultRule, st: _RuleState) -> bool:
         hit = st.seen in rule.at
@@ -430,9 +434,9 @@ class FaultBus(can.BusABC):
 
     # ---------------------------------------------------------------- bookkeeping
 
-    def _emit(self, direction: str, kind: str, arbitration_id: int, detail: str) -> None:
+    def _emit(self, direction: str, kind: str, arbitration_id: int, detail: str, data: bytes = b"") -> None:
         self.counts[kind] += 1
-        self.log.append(FaultEvent(self._clock(), direction, kind, arbitration_id, detail))  # type: ignore[arg-type]
+        self.log.append(FaultEvent(self._clock(), direction, kind, arbitration_id, detail, data))  # type: ignore[arg-type]
 
     def events(self, kind: str | None = None, direction: str | None = None) -> list[FaultEvent]:
         """Logged faults, optionally only of one kind and/or direction."""
@@ -502,7 +506,7 @@ class FaultBus(can.BusABC):
                         break
             if self._bus_off_until is not None:
                 self._emit("send", "bus_off_tx", msg.arbitration_id, "lost" if self._bus_off_silent
-                           else "refused")
+                           else "refused", bytes(msg.data or b""))
                 if self._bus_off_silent:
                     return
                 raise can.CanOperationError(
@@ -538,7 +542,7 @@ class FaultBus(can.BusABC):
                 now = self._clock()
                 self._check_recovery(now)
                 if self._bus_off_until is not None and self._bus_off_drop_rx:
-                    self._emit("recv", "bus_off_rx", msg.arbitration_id, "lost")
+                    self._emit("recv", "bus_off_rx", msg.arbitration_id, "lost", bytes(msg.data or b""))
                     continue
                 self._rx_out.extend(self._pipes["recv"].process(msg, now))
 
