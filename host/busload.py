@@ -1,0 +1,141 @@
+"""`cangrip busload`: worst-case bus load of the DBC's cyclic traffic for n fingers and a control rate.
+
+Each frame costs its worst-case bit-stuffed length on the wire, 55 + 10 n bits for an 11-bit id and n data
+bytes (80 + 10 n for a 29-bit id), as can-utils' ``canframelen.h`` counts it: 34 + 8n stuffable bits
+(SOF, id, RTR, IDE, r0, DLC, data, CRC) plus at most one stuff bit per 4 of them after the first, plus 13
+unstuffed bits (CRC and ACK delimiters, ACK slot, EOF, intermission). Message rates come from the DBC's
+``GenMsgCycleTime``; messages whose cycle time is the control period (``ControlPeriodMs``: SYNC and the
+per-tick sensor and actuator frames) run at ``--rate`` instead. Event-driven frames are listed with no load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass
+
+import dbc
+
+HELP = "worst-case bus load of the DBC's cyclic frames for --fingers N at --rate HZ, and whether it fits"
+
+
+def frame_bits(n_bytes: int, *, extended: bool = False) -> int:
+    """Worst-case bit-stuffed length of a classic CAN data frame with ``n_bytes`` (0..8) data bytes."""
+    if not 0 <= n_bytes <= 8:
+        raise ValueError(f"frame_bits: a classic CAN frame has 0..8 data bytes, got {n_bytes}")
+    return (80 if extended else 55) + 10 * n_bytes
+
+
+@dataclass(frozen=True, slots=True)
+class LoadRow:
+    """One message (all its finger instances): rate, wire bits and load."""
+
+    base: str
+    instances: int  # frame ids (1 for system messages, one per finger otherwise)
+    length: int  # data bytes
+    bits: int  # worst-case stuffed bits per frame
+    rate_hz: float  # frames per second per instance (0 = event-driven)
+    tick: bool  # sent each control tick
+
+    @property
+    def bps(self) -> float:
+        """Worst-case bits per second of all instances."""
+        return self.instances * self.bits * self.rate_hz
+
+
+@dataclass(frozen=True, slots=True)
+class BusLoad:
+    """The load table and its verdict."""
+
+    rows: tuple[LoadRow, ...]
+    fingers: int
+    rate_hz: float  # control rate
+    bitrate: int  # bit/s
+    limit: float  # fraction of the bit rate allowed
+
+    @property
+    def total_bps(self) -> float:
+        """Worst-case bits per second of everything."""
+        return sum(r.bps for r in self.rows)
+
+    @property
+    def load(self) -> float:
+        """Fraction of the bit rate used (worst case)."""
+        return self.total_bps / self.bitrate
+
+    @property
+    def fits(self) -> bool:
+        """Whether the load is within the limit."""
+        return self.load <= self.limit
+
+    @property
+    def max_rate_hz(self) -> float:
+        """Highest control rate at which the load stays within the limit (0 if none)."""
+        tick_bits = sum(r.instances * r.bits for r in self.rows if r.tick)
+        other = sum(r.bps for r in self.rows if not r.tick)
+        spare = self.limit * self.bitrate - other
+        return max(0.0, spare / tick_bits) if tick_bits else float("inf")
+
+
+def bus_load(proto: dbc.Protocol, fingers: int = 3, rate_hz: float | None = None, bitrate: int | None = None,
+             limit: float = 0.6) -> BusLoad:
+    """The worst-case load of ``fingers`` fingers at control rate ``rate_hz`` (default: the DBC's)."""
+    if not 1 <= fingers <= proto.max_fingers:
+        raise ValueError(f"busload: fingers must be 1..{proto.max_fingers} (the DBC's), got {fingers}")
+    rate = 1.0 / proto.control_period_s if rate_hz is None else float(rate_hz)
+    if not rate > 0:
+        raise ValueError(f"busload: rate must be > 0 Hz, got {rate_hz}")
+    rows: dict[str, LoadRow] = {}
+    for info in sorted(proto.messages.values(), key=lambda m: m.frame_id):
+        if info.finger is not None and info.finger > fingers:
+            continue
+        if info.base in rows:
+            old = rows[info.base]
+            rows[info.base] = LoadRow(old.base, old.instances + 1, old.length, old.bits, old.rate_hz,
+                                      old.tick)
+            continue
+        cycle = info.cycle_time_s
+        tick = cycle is not None and abs(cycle - proto.control_period_s) < 1e-9
+        hz = rate if tick else (1.0 / cycle if cycle else 0.0)
+        rows[info.base] = LoadRow(info.base, 1, info.length, frame_bits(info.length), hz, tick)
+    ordered = sorted(rows.values(), key=lambda r: (not r.tick, r.rate_hz == 0, -r.rate_hz, r.base))
+    return BusLoad(tuple(ordered), fingers, rate, bitrate or proto.bitrate, limit)
+
+
+def format_table(load: BusLoad) -> str:
+    """The table ``cangrip busload`` prints."""
+    lines = [f"bus load, {load.fingers} finger(s), control rate {load.rate_hz:g} Hz, "
+             f"{load.bitrate / 1e6:g} Mbit/s, worst-case stuffed frames (55 + 10*n bits)",
+             f"{'message':<16}{'ids':>4}{'bytes':>6}{'bits':>6}{'rate Hz':>9}{'kbit/s':>10}{'load %':>8}"]
+    for r in load.rows:
+        rate = f"{r.rate_hz:g}" if r.rate_hz else "event"
+        lines.append(f"{r.base:<16}{r.instances:>4}{r.length:>6}{r.bits:>6}{rate:>9}{r.bps / 1e3:>10.2f}"
+                     f"{100 * r.bps / load.bitrate:>8.2f}")
+    verdict = "fits" if load.fits else "DOES NOT FIT"
+    lines.append(f"{'total':<16}{sum(r.instances for r in load.rows):>4}{'':>21}{load.total_bps / 1e3:>10.2f}"
+                 f"{100 * load.load:>8.2f}")
+    lines.append(f"{verdict}: {100 * load.load:.1f} % of {load.bitrate / 1e6:g} Mbit/s, limit "
+                 f"{100 * load.limit:g} %; highest control rate within the limit: {load.max_rate_hz:.0f} Hz")
+    return "\n".join(lines)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``cangrip busload``."""
+    parser.add_argument("--fingers", type=int, default=3, help="number of fingers (default 3)")
+    parser.add_argument("--rate", type=float, default=None, help="control rate, Hz (default: the DBC's, 250)")
+    parser.add_argument("--bitrate", type=int, default=None, help="bit rate, bit/s (default: the DBC's, 1e6)")
+    parser.add_argument("--limit", type=float, default=60.0, help="allowed load in percent (default 60)")
+    parser.add_argument("--dbc", default=None, help="DBC file (default: the package's gripper.dbc)")
+    parser.add_argument("--check", action="store_true", help="exit status 1 when the load does not fit")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Print the load table; 0 (or 1 with --check when it does not fit, 2 on bad arguments)."""
+    try:
+        proto = dbc.load_protocol(args.dbc)
+        load = bus_load(proto, args.fingers, args.rate, args.bitrate, args.limit / 100)
+    except (dbc.ProtocolError, ValueError) as exc:
+        print(f"cangrip busload: {exc}", file=sys.stderr)
+        return 2
+    print(format_table(load))
+    return 1 if args.check and not load.fits else 0
