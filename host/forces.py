@@ -221,7 +221,7 @@ class ForceDistributor:
         self,
         accel: Sequence[float] | FloatArray,
         theta_rad: float = 0.0,
-        f_max_n: float | Sequence[float] | None = None,
+        f_max_n: float | Sequence[float] | FloatArray | None = None,
         active: Sequence[bool] | None = None,
         method: Method | str | None = None,
     ) -> ForceResult:

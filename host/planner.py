@@ -1,0 +1,261 @@
+"""Fault-handling decisions of the host coordinator as pure functions: CONTINUE, REPLAN, HOLD or RELEASE.
+
+Given each finger's state (operational / lost / faulted), its joint angles, blocked joints and stops, and
+the rest of the object trajectory, ``decide`` returns the first of these that works, in this order of
+preference, as a ``Decision`` (an event with a reason string):
+
+1. CONTINUE: every operational finger can follow every remaining tip target (sampled at the host
+   period), chained through the MCU's own IK (``firmware_py.kinematics.solve``, with the blocked joints
+   and the stops) so that each target is reached within ``tol_m``; and the operational fingers give a
+   feasible force distribution at every sample (lost and faulted fingers carry nothing).
+2. REPLAN: the rest of the trajectory scaled about the current pose, ``r'(t) = r_now + s (r(t) - r_now)``,
+   with the largest scale ``s`` in [min_scale, 1) (bisection) for which the same checks pass. A finger
+   with a blocked joint gets a lower force limit (``blocked_f_max_n``) so that it carries less.
+3. HOLD: keep the object still at the current pose, if the operational fingers can hold it there.
+4. RELEASE: set the object down / release safely: no feasible distribution exists.
+
+Fingers that are lost (heartbeat) or faulted are left out of the grasp: the decision is made with the
+remaining fingers if they still give force closure (a feasible distribution).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from firmware_py.kinematics import solve
+from host.forces import ForceDistributor, ForceResult
+from host.grasp import Grasp
+from host.trajectory import HOST_PERIOD_S, Hold, Rescaled, Trajectory
+
+FloatArray = NDArray[np.float64]
+
+TOL_M = 1e-4
+"""How close (m) a finger's tip must come to each target for it to 'follow'."""
+BLOCKED_F_MAX_N = 5.0
+"""Normal-force limit of a finger with a blocked joint after a fault, N (half the nominal 10 N)."""
+MIN_SCALE = 0.05
+"""Below this motion scale a re-plan is not worth it: HOLD instead."""
+
+
+class PlannerError(ValueError):
+    """The planner was given inconsistent input."""
+
+
+class FingerState(enum.Enum):
+    """What the host knows about a finger."""
+
+    OPERATIONAL = "operational"
+    LOST = "lost"  # no heartbeat
+    FAULTED = "faulted"  # the MCU reported a latched fault
+
+
+class Action(enum.Enum):
+    """The decisions, in order of preference."""
+
+    CONTINUE = "continue"
+    REPLAN = "replan"
+    HOLD = "hold"
+    RELEASE = "release"
+
+
+@dataclass(frozen=True)
+class FingerStatus:
+    """One finger: its state, joint angles ``q_rad`` (paper convention), its blocked joints and its
+    stops ``limits_rad`` (3 pairs (lo, hi) in rad, or None for none)."""
+
+    state: FingerState = FingerState.OPERATIONAL
+    q_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    blocked: tuple[bool, bool, bool] = (False, False, False)
+    limits_rad: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = None
+
+    @property
+    def any_blocked(self) -> bool:
+        return any(self.blocked)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """A fault-handling event.
+
+    ``trajectory``: the plan to follow from now on (its t = 0 is now); None for RELEASE. ``active``:
+    the fingers that carry load. ``f_max_n``: the normal-force limit per finger to use from now, N.
+    ``scale``: the motion scale of the plan (1 for CONTINUE, 0 for HOLD). ``cannot_follow``: the
+    fingers that could not follow the original plan. ``forces``: the distribution at the plan's first
+    sample (None for RELEASE)."""
+
+    action: Action
+    reason: str
+    trajectory: Trajectory | None
+    active: tuple[bool, ...]
+    f_max_n: tuple[float, ...]
+    scale: float
+    cannot_follow: tuple[int, ...]
+    forces: ForceResult | None = None
+
+
+@dataclass(frozen=True)
+class FollowCheck:
+    """Whether one finger follows a list of tip targets: the index of the first target it misses (or
+    -1), its distance to it (m), and the joint angles it would end with."""
+
+    ok: bool
+    first_miss: int
+    miss_distance_m: float
+    q_end: tuple[float, float, float]
+
+
+def follow_targets(
+    status: FingerStatus, link_m: float, targets: FloatArray, tol_m: float = TOL_M
+) -> FollowCheck:
+    """Chain the finger's IK through ``targets`` ((k, 2), base frame, m) from its current angles, as its
+    MCU would, and report the first target it cannot reach within ``tol_m``."""
+    q = status.q_rad
+    for k, p in enumerate(targets):
+        res = solve(q, link_m, (float(p[0]), float(p[1])), limits=status.limits_rad, blocked=status.blocked)
+        q = res.q
+        if res.distance > tol_m:
+            return FollowCheck(False, k, res.distance, q)
+    return FollowCheck(True, -1, 0.0, q)
+
+
+def _validate(grasp: Grasp, fingers: Sequence[FingerStatus], t_now_s: float, trajectory: Trajectory) -> None:
+    if len(fingers) != grasp.n_fingers:
+        raise PlannerError(f"decide fingers: expected {grasp.n_fingers} finger statuses, got {len(fingers)}")
+    for i, f in enumerate(fingers):
+        if len(f.q_rad) != 3 or not all(math.isfinite(v) for v in f.q_rad):
+            raise PlannerError(f"decide fingers[{i}].q_rad: expected 3 finite angles, got {f.q_rad!r}")
+        if len(f.blocked) != 3:
+            raise PlannerError(f"decide fingers[{i}].blocked: expected 3 flags, got {f.blocked!r}")
+    if not (math.isfinite(t_now_s) and t_now_s >= 0.0):
+        raise PlannerError(f"decide t_now_s: expected a time >= 0 s, got {t_now_s!r}")
+    if t_now_s > trajectory.duration_s:
+        raise PlannerError(
+            f"decide t_now_s: {t_now_s} s is past the trajectory's end {trajectory.duration_s} s"
+        )
+
+
+class _Checker:
+    """Evaluates one candidate plan: reach of every operational finger, forces at every sample."""
+
+    def __init__(self, grasp: Grasp, fingers: Sequence[FingerStatus], dist: ForceDistributor,
+                 active: tuple[bool, ...], f_max: FloatArray, period_s: float, tol_m: float) -> None:
+        self.grasp, self.fingers, self.dist = grasp, fingers, dist
+        self.active, self.f_max, self.period_s, self.tol_m = active, f_max, period_s, tol_m
+
+    def reach(self, plan: Trajectory) -> list[tuple[int, FollowCheck, float]]:
+        """The operational fingers that miss a target of the plan, with the time (s) of the miss."""
+        times = plan.times(self.period_s)
+        poses, _, _ = plan.evaluate(times)
+        targets = np.stack([self.grasp.tip_targets(p) for p in poses], axis=1)  # (n, k, 2)
+        misses = []
+        for i, f in enumerate(self.fingers):
+            if not self.active[i]:
+                continue
+            chk = follow_targets(f, self.grasp.link_m, targets[i], self.tol_m)
+            if not chk.ok:
+                misses.append((i, chk, float(times[chk.first_miss])))
+        return misses
+
+    def forces(self, plan: Trajectory) -> tuple[ForceResult | None, ForceResult | None, float]:
+        """(distribution at the first sample, the first infeasible one or None, its time in s)."""
+        times = plan.times(self.period_s)
+        poses, _, accs = plan.evaluate(times)
+        first: ForceResult | None = None
+        for t, p, a in zip(times, poses, accs, strict=True):
+            res = self.dist.solve(a, theta_rad=float(p[2]), f_max_n=self.f_max, active=self.active)
+            if first is None:
+                first = res
+            if not res.ok:
+                return first, res, float(t)
+        return first, None, math.nan
+
+    def ok(self, plan: Trajectory) -> bool:
+        return not self.reach(plan) and self.forces(plan)[1] is None
+
+
+def _names(idx: Sequence[int]) -> str:
+    return ", ".join(str(i) for i in idx) if idx else "none"
+
+
+def decide(
+    grasp: Grasp,
+    fingers: Sequence[FingerStatus],
+    trajectory: Trajectory,
+    t_now_s: float,
+    distributor: ForceDistributor,
+    *,
+    period_s: float = HOST_PERIOD_S,
+    tol_m: float = TOL_M,
+    blocked_f_max_n: float = BLOCKED_F_MAX_N,
+    min_scale: float = MIN_SCALE,
+    bisection_steps: int = 12,
+) -> Decision:
+    """Decide how to go on after a fault (or check that nothing needs to change): see the module doc.
+
+    ``trajectory`` is the current object plan and ``t_now_s`` the time reached on it (the object is
+    assumed to be at ``trajectory(t_now_s)``); ``distributor`` solves the force distribution of
+    ``grasp`` (its gravity, squeeze and cost apply)."""
+    _validate(grasp, fingers, t_now_s, trajectory)
+    active = tuple(f.state is FingerState.OPERATIONAL for f in fingers)
+    out = [i for i, a in enumerate(active) if not a]
+    blocked = [i for i, f in enumerate(fingers) if active[i] and f.any_blocked]
+    f_max = distributor.f_max_n.copy()
+    for i in blocked:
+        f_max[i] = min(f_max[i], blocked_f_max_n)
+    f_max_t = tuple(float(v) for v in f_max)
+    pose_now = trajectory.sample(t_now_s).pose
+    context = f"fingers out: {_names(out)}; blocked: {_names(blocked)}"
+    if not any(active):
+        return Decision(Action.RELEASE, f"no operational finger ({context})", None, active, f_max_t, 0.0, ())
+
+    chk = _Checker(grasp, fingers, distributor, active, f_max, period_s, tol_m)
+    plan = Rescaled(trajectory, t_now_s, 1.0)
+    misses = chk.reach(plan)
+    first, bad, t_bad = chk.forces(plan)
+    if not misses and bad is None:
+        reason = f"every operational finger follows the rest of the trajectory, forces feasible ({context})"
+        return Decision(Action.CONTINUE, reason, plan, active, f_max_t, 1.0, (), first)
+    cannot = tuple(i for i, _, _ in misses)
+    if misses:
+        i, fc, t_miss = misses[0]
+        why = (f"finger {i} misses its tip target at t = {t_now_s + t_miss:.3f} s by "
+               f"{fc.miss_distance_m * 1e3:.2f} mm")
+    else:
+        assert bad is not None
+        why = f"no feasible force distribution at t = {t_now_s + t_bad:.3f} s ({bad.message})"
+
+    # REPLAN: the largest motion scale in [min_scale, 1) that passes every check
+    lo, hi = 0.0, 1.0
+    for _ in range(bisection_steps):
+        mid = 0.5 * (lo + hi)
+        if chk.ok(Rescaled(trajectory, t_now_s, mid)):
+            lo = mid
+        else:
+            hi = mid
+    if lo >= min_scale:
+        plan = Rescaled(trajectory, t_now_s, lo)
+        first, _, _ = chk.forces(plan)
+        reason = (f"{why}: the rest of the motion is scaled to {lo:.3f} about the current pose, blocked "
+                  f"fingers limited to {blocked_f_max_n:g} N ({context})")
+        return Decision(Action.REPLAN, reason, plan, active, f_max_t, lo, cannot, first)
+
+    # HOLD: the object kept still where it is
+    hold = Hold((float(pose_now[0]), float(pose_now[1]), float(pose_now[2])), max(plan.duration_s, period_s))
+    hold_misses = chk.reach(Hold(hold.pose, period_s))
+    res = distributor.solve((0.0, 0.0, 0.0), theta_rad=float(pose_now[2]), f_max_n=f_max, active=active)
+    if not hold_misses and res.ok:
+        reason = (f"{why}; no useful re-plan (scale {lo:.3f} < {min_scale:g}): holding the object at its "
+                  f"current pose ({context})")
+        return Decision(Action.HOLD, reason, hold, active, f_max_t, 0.0, cannot, res)
+    if hold_misses:
+        detail = f"finger {hold_misses[0][0]} cannot stay on its contact"
+    else:
+        detail = f"no feasible distribution to hold the object ({res.message})"
+    return Decision(Action.RELEASE, f"{why}; {detail}: release safely ({context})", None, active, f_max_t,
+                    0.0, cannot, res)

@@ -1,0 +1,145 @@
+"""Fault-handling decisions on constructed cases whose right answer follows from closed-form geometry
+(the reachable sets of ALGORITHM-NOTES 4.2, computed here by hand) and from explicit force witnesses."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from host.forces import GRAVITY_MPS2, ForceDistributor
+from host.grasp import Disc, Grasp, make_grasp
+from host.planner import Action, FingerState, FingerStatus, PlannerError, decide
+from host.trajectory import Hold, Line
+
+L = 0.04
+M = 0.1
+ALPHA = math.acos(0.25)
+Q_NOMINAL = (ALPHA, -2 * ALPHA, ALPHA)  # tip at (0, l (2 cos a + 1)) = (0, 0.06): the nominal target
+OK = FingerStatus(FingerState.OPERATIONAL, Q_NOMINAL)
+
+
+def fk(q: tuple[float, float, float]) -> list[np.ndarray]:
+    a = np.cumsum(q)
+    pts = [np.zeros(2)]
+    for ai in a:
+        pts.append(pts[-1] + L * np.array([math.sin(ai), math.cos(ai)]))
+    return pts[1:]
+
+
+def setup(n: int = 3) -> tuple[Grasp, ForceDistributor]:
+    grasp = make_grasp(n, Disc(0.025), mass_kg=M)
+    return grasp, ForceDistributor(grasp, gravity_mps2=GRAVITY_MPS2)
+
+
+def test_nominal_configuration_touches_the_contact() -> None:
+    grasp, _ = setup()
+    np.testing.assert_allclose(fk(Q_NOMINAL)[2], grasp.tip_targets((0, 0, 0))[0], atol=1e-15)
+
+
+def finger0_local_targets(dx: np.ndarray) -> np.ndarray:
+    """Finger 0 sits on the left, its +y axis along world +x: moving the object by dx along x moves its
+    tip target from (0, 0.06) to (0, 0.06 + dx) in its base frame."""
+    return np.stack([np.zeros_like(dx), 0.06 + dx], axis=1)
+
+
+def test_blocked_finger_that_can_still_follow_continues() -> None:
+    grasp, dist = setup()
+    traj = Line((0.0, 0.0, 0.0), (0.01, 0.0, 0.0), 1.0)
+    # joint 1 blocked: the tip can reach the disk of radius 2l about M1 (notes 4.2, BAA)
+    m1 = fk(Q_NOMINAL)[0]
+    dx = np.linspace(0.0, 0.01, 51)
+    assert np.all(np.hypot(*(finger0_local_targets(dx) - m1).T) <= 2 * L)  # so it can follow: CONTINUE
+    fingers = [FingerStatus(FingerState.OPERATIONAL, Q_NOMINAL, (True, False, False)), OK, OK]
+    d = decide(grasp, fingers, traj, 0.0, dist)
+    assert d.action is Action.CONTINUE, d.reason
+    assert d.scale == 1.0 and d.cannot_follow == ()
+    assert d.f_max_n[0] < d.f_max_n[1]  # the blocked finger carries less
+    assert d.trajectory is not None
+    np.testing.assert_allclose(d.trajectory.sample(0.6).pose, traj.sample(0.6).pose, atol=1e-15)
+
+
+def test_blocked_finger_that_cannot_follow_gets_the_largest_scaled_plan() -> None:
+    grasp, dist = setup()
+    traj = Line((0.0, 0.0, 0.0), (0.03, 0.0, 0.0), 1.0)
+    m1 = fk(Q_NOMINAL)[0]
+    # the target (0, 0.06 + dx) stays within 2l (+ tol) of M1 iff dx <= s* * 0.03
+    tol = 1e-4
+    dx_max = math.sqrt((2 * L + tol) ** 2 - m1[0] ** 2) + m1[1] - 0.06
+    s_star = dx_max / 0.03
+    assert 0.5 < s_star < 0.75  # the full 3 cm cannot be followed
+    fingers = [FingerStatus(FingerState.OPERATIONAL, Q_NOMINAL, (True, False, False)), OK, OK]
+    d = decide(grasp, fingers, traj, 0.0, dist, tol_m=tol)
+    assert d.action is Action.REPLAN, d.reason
+    assert d.cannot_follow == (0,)
+    assert s_star - 2e-3 <= d.scale <= s_star + 1e-9
+    assert "finger 0" in d.reason
+    assert d.trajectory is not None
+    poses, _, _ = d.trajectory.evaluate(np.linspace(0, d.trajectory.duration_s, 101))
+    assert np.all(np.hypot(*(finger0_local_targets(poses[:, 0]) - m1).T) <= 2 * L + tol)
+
+
+@pytest.mark.parametrize("blocked", [(False, True, True), (True, True, True)])
+def test_blocked_finger_with_no_useful_motion_holds(blocked: tuple[bool, bool, bool]) -> None:
+    """Joints 2-3 blocked: the tip moves only on the circle of radius |M3| = 0.06 about the base (notes
+    4.2, ABB); all blocked: it cannot move. The object moving along x pushes the target radially off
+    that set, so no scaled plan works: HOLD, which the three fingers can do against gravity."""
+    grasp, dist = setup()
+    traj = Line((0.0, 0.0, 0.0), (0.02, 0.0, 0.0), 1.0)
+    fingers = [FingerStatus(FingerState.OPERATIONAL, Q_NOMINAL, blocked), OK, OK]
+    d = decide(grasp, fingers, traj, 0.0, dist)
+    assert d.action is Action.HOLD, d.reason
+    assert isinstance(d.trajectory, Hold)
+    np.testing.assert_allclose(d.trajectory.pose, (0.0, 0.0, 0.0))
+    assert d.forces is not None and d.forces.forces_n is not None
+    f = d.forces.forces_n
+    np.testing.assert_allclose(f.sum(axis=0), [0.0, M * 9.81], atol=1e-9)  # holds the weight
+    assert float(np.linalg.norm(f[0])) > 0  # the blocked finger still takes part
+
+
+@pytest.mark.parametrize("left", [0, 1, 2])
+def test_two_fingers_out_on_three_finger_grasp_against_gravity_releases(left: int) -> None:
+    """One disc contact can only push through the centre (zero moment means a purely normal force), and
+    no contact normal of this grasp is vertical: the weight cannot be held."""
+    grasp, dist = setup()
+    traj = Line((0.0, 0.0, 0.0), (0.01, 0.0, 0.0), 1.0)
+    states = [FingerState.LOST, FingerState.FAULTED]
+    fingers = []
+    for i in range(3):
+        state = FingerState.OPERATIONAL if i == left else states.pop()
+        fingers.append(FingerStatus(state, Q_NOMINAL))
+    d = decide(grasp, fingers, traj, 0.3, dist)
+    assert d.action is Action.RELEASE, d.reason
+    assert d.trajectory is None
+    assert "release" in d.reason
+
+
+def test_lost_finger_with_force_closure_left_continues_with_the_others() -> None:
+    """4 fingers (left, bottom, right, top); the top one is lost. A witness distribution exists at every
+    sample: bottom pushes m (g + a_y) up, left/right squeeze f_min + max(+-m a_x, 0), all normal."""
+    grasp, dist = setup(4)
+    traj = Line((0.0, 0.0, 0.0), (0.01, 0.005, 0.0), 1.0)
+    _, _, acc = traj.evaluate(traj.times())
+    assert np.all(M * (acc[:, 1] + 9.81) >= dist.f_min_n)
+    assert np.all(dist.f_min_n + M * np.abs(acc[:, 0]) <= 10.0)
+    fingers = [OK, OK, OK, FingerStatus(FingerState.LOST, Q_NOMINAL)]
+    d = decide(grasp, fingers, traj, 0.0, dist)
+    assert d.action is Action.CONTINUE, d.reason
+    assert d.active == (True, True, True, False)
+    assert d.forces is not None and d.forces.forces_n is not None
+    np.testing.assert_array_equal(d.forces.forces_n[3], [0.0, 0.0])
+    np.testing.assert_allclose(d.forces.forces_n.sum(axis=0), [0.0, M * 9.81], atol=1e-9)
+
+
+def test_no_operational_finger_releases_and_bad_input_says_what() -> None:
+    grasp, dist = setup()
+    traj = Line((0.0, 0.0, 0.0), (0.01, 0.0, 0.0), 1.0)
+    lost = FingerStatus(FingerState.LOST, Q_NOMINAL)
+    assert decide(grasp, [lost] * 3, traj, 0.0, dist).action is Action.RELEASE
+    with pytest.raises(PlannerError, match="fingers"):
+        decide(grasp, [OK] * 2, traj, 0.0, dist)
+    with pytest.raises(PlannerError, match=r"fingers\[1\]\.q_rad"):
+        decide(grasp, [OK, FingerStatus(q_rad=(0.0, math.nan, 0.0)), OK], traj, 0.0, dist)
+    with pytest.raises(PlannerError, match="t_now_s"):
+        decide(grasp, [OK] * 3, traj, 2.0, dist)
