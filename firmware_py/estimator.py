@@ -2,9 +2,12 @@
 
 Constant-velocity model per joint, state (angle rad, velocity rad/s), one encoder reading per tick. Each
 reading is gated by its Mahalanobis distance d = |y|/sqrt(S) (y the innovation, S its variance): a reading
-with d > ``gate_sigma`` is rejected (predict only) and counted; ``max_rejects`` consecutive rejections, or a
-NaN/Inf reading, raise SENSOR_FAULT. filterpy's KalmanFilter is the reference implementation;
-``ScalarCvKalman`` is the same filter written out by hand (for the benchmark and as a cross-check).
+with d > ``gate_sigma`` is rejected (predict only) and counted. A genuine abrupt change (a joint that hits
+a stop or seizes) also fails the gate, but its readings agree with each other: when the last
+``reacquire_n`` rejected readings lie on a line (second difference within the gate), the filter
+re-acquires from them (counted) instead of faulting. SENSOR_FAULT is raised by a NaN/Inf reading, or by
+``max_rejects`` consecutive rejections that never became consistent. filterpy's KalmanFilter is the
+reference implementation; ``ScalarCvKalman`` is the same filter written out by hand (benchmark, cross-check).
 """
 
 from __future__ import annotations
@@ -32,16 +35,18 @@ class EstimatorConfig:
     :param noise_rad: encoder white noise standard deviation, rad.
     :param accel_psd: white-acceleration process noise variance, (rad/s²)² (Q_discrete_white_noise var).
     :param gate_sigma: innovation gate, Mahalanobis distance (σ units).
-    :param max_rejects: consecutive rejected readings that raise SENSOR_FAULT.
+    :param max_rejects: consecutive rejected (and mutually inconsistent) readings that raise SENSOR_FAULT.
+    :param reacquire_n: consecutive rejected readings on a line that re-initialise the filter (>= 3).
     :param init_vel_var: initial velocity variance, (rad/s)².
     """
 
     dt_s: float = 0.004
     lsb_rad: float = DEFAULT_ENCODER_LSB_RAD
     noise_rad: float = 2.0e-4
-    accel_psd: float = 400.0
+    accel_psd: float = 100.0
     gate_sigma: float = 5.0
     max_rejects: int = 5
+    reacquire_n: int = 3
     init_vel_var: float = 1.0
 
     def r_var(self) -> float:
@@ -75,7 +80,9 @@ class JointKalman:
         self.initialised = False
         self.consecutive_rejects = 0
         self.rejected_total = 0
+        self.reacquired_total = 0
         self.sensor_fault = False
+        self._rejected: list[float] = []
         if angle0_rad is not None:
             self._init(angle0_rad)
 
@@ -83,6 +90,27 @@ class JointKalman:
         self.kf.x = np.array([[z], [0.0]])
         self.kf.P = np.diag([self.cfg.r_var(), self.cfg.init_vel_var])
         self.initialised = True
+
+    def _reacquire(self) -> bool:
+        """Re-initialise on the last ``reacquire_n`` rejected readings if they lie on a line."""
+        n = self.cfg.reacquire_n
+        if len(self._rejected) < n:
+            return False
+        z = self._rejected[-n:]
+        r = self.cfg.r_var()
+        second = max(abs(z[i + 2] - 2.0 * z[i + 1] + z[i]) for i in range(n - 2))
+        if second > self.cfg.gate_sigma * math.sqrt(6.0 * r):
+            return False
+        dt = self.cfg.dt_s
+        vel = (z[-1] - z[-3]) / (2.0 * dt)
+        self.kf.x = np.array([[z[-1]], [vel]])
+        self.kf.P = np.array([[r, r / (2.0 * dt)], [r / (2.0 * dt), r / (2.0 * dt * dt)]]) + np.diag(
+            [0.0, self.cfg.accel_psd * dt]
+        )
+        self.reacquired_total += 1
+        self.consecutive_rejects = 0
+        self._rejected.clear()
+        return True
 
     @property
     def angle_rad(self) -> float:
@@ -110,11 +138,15 @@ class JointKalman:
         if d > self.cfg.gate_sigma:
             self.consecutive_rejects += 1
             self.rejected_total += 1
+            self._rejected.append(z_rad)
+            if self._reacquire():
+                return JointUpdate(self.angle_rad, self.velocity_rad_s, False, d, self.sensor_fault)
             if self.consecutive_rejects >= self.cfg.max_rejects:
                 self.sensor_fault = True
             return JointUpdate(self.angle_rad, self.velocity_rad_s, False, d, self.sensor_fault)
         kf.update(np.array([[z_rad]]))
         self.consecutive_rejects = 0
+        self._rejected.clear()
         return JointUpdate(self.angle_rad, self.velocity_rad_s, True, d, self.sensor_fault)
 
 

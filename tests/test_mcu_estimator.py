@@ -1,0 +1,126 @@
+"""Kalman estimator: accuracy against known motion, spike gating, NaN handling, hand-written cross-check."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from firmware_py.control import Controller, GainSet
+from firmware_py.estimator import EstimatorConfig, JointEstimator, JointKalman, ScalarCvKalman
+from firmware_py.model import RigidModel
+
+CFG = EstimatorConfig()
+DT = CFG.dt_s
+
+
+def encoder(angle: float, rng: np.random.Generator) -> float:
+    """A quantised, noisy encoder reading (rad) of the true angle."""
+    noisy = angle + rng.normal(0.0, CFG.noise_rad)
+    return round(noisy / CFG.lsb_rad) * CFG.lsb_rad
+
+
+def test_velocity_of_a_ramp_is_estimated_better_than_finite_differences() -> None:
+    rng = np.random.default_rng(1)
+    v_true = 1.5  # rad/s
+    kf = JointKalman(CFG)
+    z_prev = None
+    kf_err, fd_err = [], []
+    for k in range(500):
+        z = encoder(0.2 + v_true * k * DT, rng)
+        up = kf.step(z)
+        assert up.accepted
+        if k > 100:
+            kf_err.append(up.velocity_rad_s - v_true)
+            fd_err.append((z - z_prev) / DT - v_true)
+        z_prev = z
+    kf_rms = math.sqrt(np.mean(np.square(kf_err)))
+    fd_rms = math.sqrt(np.mean(np.square(fd_err)))
+    print(f"velocity rms: kalman {kf_rms:.4f} rad/s, finite difference {fd_rms:.4f} rad/s")
+    assert kf_rms < 0.03  # rad/s
+    assert kf_rms < 0.5 * fd_rms
+    assert abs(kf.angle_rad - (0.2 + v_true * 499 * DT)) < 3 * math.sqrt(CFG.r_var())
+
+
+def test_a_spike_is_rejected_and_does_not_move_the_estimate() -> None:
+    rng = np.random.default_rng(2)
+    kf = JointKalman(CFG)
+    for k in range(200):
+        kf.step(encoder(0.5 + 0.3 * k * DT, rng))
+    before = kf.angle_rad + kf.velocity_rad_s * DT  # the prediction for the next tick
+    up = kf.step(0.5 + 0.3 * 200 * DT + 0.2)  # a 0.2 rad spike
+    assert not up.accepted and up.mahalanobis > CFG.gate_sigma
+    assert abs(up.angle_rad - before) < 1e-12
+    assert not up.sensor_fault and kf.rejected_total == 1
+    up = kf.step(encoder(0.5 + 0.3 * 201 * DT, rng))  # the next good reading is accepted again
+    assert up.accepted and kf.consecutive_rejects == 0
+
+
+def test_nan_or_inf_reading_is_a_sensor_fault_and_estimate_stays_finite() -> None:
+    est = JointEstimator()
+    for k in range(20):
+        out = est.step([0.1, 0.2 + 0.01 * k, -0.3])
+    assert not out.sensor_fault
+    out = est.step([0.1, math.nan, -0.3])
+    assert out.sensor_fault and not out.accepted[1] and out.accepted[0]
+    assert np.all(np.isfinite(out.q_rad)) and np.all(np.isfinite(out.qd_rad_s))
+    out = est.step([0.1, 0.4, math.inf])
+    assert out.sensor_fault and est.sensor_fault  # latched
+    # and a NaN estimate can never reach the actuator: the control law's guard
+    ctl = Controller(RigidModel(), GainSet())
+    z = np.zeros(3)
+    tq = ctl.step(np.array([0.1, math.nan, 0.0]), z, z, z, z)
+    assert tq.nonfinite and np.array_equal(tq.torque_nm, z)
+
+
+def test_filterpy_matches_hand_written_kalman_update() -> None:
+    """Same gated filter written out by hand: the two agree to 1e-9 over a run with spikes."""
+    rng = np.random.default_rng(4)
+    z0 = encoder(0.0, rng)
+    kf = JointKalman(CFG, angle0_rad=z0)
+    ref = ScalarCvKalman(CFG, angle0_rad=z0)
+    for k in range(1, 400):
+        t = k * DT
+        z = encoder(0.3 * math.sin(4.0 * t), rng)
+        if k % 97 == 50:
+            z += 0.3
+        up = kf.step(z)
+        acc = ref.step(z)
+        assert up.accepted == acc
+        assert up.angle_rad == pytest.approx(ref.x0, abs=1e-9)
+        assert up.velocity_rad_s == pytest.approx(ref.x1, abs=1e-7)
+    assert kf.rejected_total == 4
+
+
+def test_abrupt_stop_is_reacquired_not_a_sensor_fault() -> None:
+    """A joint moving at 2 rad/s that seizes: the gate rejects the first readings, then re-acquires."""
+    rng = np.random.default_rng(6)
+    kf = JointKalman(CFG)
+    k_stop = 200
+    accepted_after = []
+    for k in range(300):
+        angle = 2.0 * min(k, k_stop) * DT
+        up = kf.step(encoder(angle, rng))
+        assert not up.sensor_fault
+        if k > k_stop:
+            accepted_after.append(up.accepted)
+    assert kf.reacquired_total == 1
+    assert abs(kf.velocity_rad_s) < 0.1  # about 4 sigma of the velocity estimate noise (0.024 rad/s)
+    assert abs(kf.angle_rad - 2.0 * k_stop * DT) < 5 * math.sqrt(CFG.r_var())
+    assert sum(not a for a in accepted_after) <= CFG.reacquire_n
+
+
+def test_inconsistent_garbage_is_a_sensor_fault() -> None:
+    rng = np.random.default_rng(7)
+    kf = JointKalman(CFG)
+    for k in range(100):
+        kf.step(encoder(0.1 * k * DT, rng))
+    faults = [kf.step(float(v)).sensor_fault for v in (3.0, -2.0, 1.0, -3.0, 2.5)]
+    assert faults == [False, False, False, False, True]
+    assert kf.reacquired_total == 0
+
+
+def test_wrong_number_of_readings_is_a_one_line_error() -> None:
+    with pytest.raises(ValueError, match="expected 3 encoder angles"):
+        JointEstimator().step([0.1, 0.2])
