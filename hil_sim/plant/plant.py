@@ -162,9 +162,9 @@ class Plant:
         self._seize_changes: list[list[list[tuple[int, bool]]]] = [
             [[(0, False)] for _ in range(3)] for _ in range(n)
         ]
-        self._burst_until = np.zeros((n, 3), dtype=np.int64)
+        self._burst_until = np.full((n, 3), -1, dtype=np.int64)
         self._burst_std = np.zeros((n, 3))
-        self._nan_until = np.zeros((n, 3), dtype=np.int64)
+        self._nan_until = np.full((n, 3), -1, dtype=np.int64)
         self._spike = np.zeros((n, 3))
 
         self.tick = 0
@@ -430,7 +430,7 @@ class Plant:
         if mode == _T_FALSE:
             return True
         if mode == _T_LATE:
-            when = self.tick - int(self._tdelay[i, j])
+            when = self.tick - 1 - int(self._tdelay[i, j])  # reading t shows the state of step t-1
             state = False
             for tk, s in self._seize_changes[i][j]:
                 if tk <= when:
@@ -446,12 +446,12 @@ class Plant:
         burst = self._rng.standard_normal((n, 3))
         fnoise = self._rng.standard_normal((n, 2))
         t = self.tick
-        extra = np.where(self._burst_until > t, self._burst_std, 0.0)
+        extra = np.where(self._burst_until >= t, self._burst_std, 0.0)
         raw = self.q + enc.noise_std_rad * noise + extra * burst + self._spike
         self._spike[:] = 0.0
         lsb = enc.lsb_rad
         ang = np.round(raw / lsb) * lsb
-        ang = np.where(self._nan_until > t, np.nan, ang)
+        ang = np.where(self._nan_until >= t, np.nan, ang)
         f_obj_f = -np.einsum("nji,nj->ni", self._base_R, self._f_on_finger)
         f = f_obj_f + fs.noise_std_N * fnoise
         f = np.clip(np.round(f / fs.resolution_N) * fs.resolution_N, -fs.range_N, fs.range_N)
