@@ -1,0 +1,101 @@
+"""Benchmark: force-distribution solve time per host tick for 2, 3, 5 and 8 fingers, LP vs QP (a table).
+
+Run: .venv/bin/python benchmarks/bench_forces.py [--ticks 2000]
+
+Each tick solves one distribution for a disc held against gravity while it follows a circle (so the
+acceleration and orientation change every tick), through ``ForceDistributor.solve`` (the whole call as
+the coordinator makes it: right-hand side, solve, cone check, world forces). Peers measured in the same
+run: the QP through scipy's ``minimize(method="trust-constr")`` on the same constant matrices (fewer
+ticks: it is slow), and the phase-1 certificate LP that runs only when a distribution is infeasible.
+Anchor: Cheng and Orin's compact-dual LP took 1.47 ms for 2 fingers on 1990 hardware.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from scipy.optimize import Bounds, LinearConstraint, minimize
+
+from host.forces import GRAVITY_MPS2, ForceDistributor, Method
+from host.grasp import make_grasp
+from host.trajectory import Circle
+
+
+def stats(samples: list[float]) -> tuple[float, float]:
+    arr = np.array(samples) * 1e6
+    return float(np.median(arr)), float(np.percentile(arr, 99))
+
+
+def trust_constr_qp(dist: ForceDistributor, acc: np.ndarray, theta: float) -> np.ndarray:
+    """The same QP (min sum |F|^2 on the same constraint rows) through scipy's trust-constr."""
+    active = tuple([True] * dist.n)
+    mats = dist._matrices(active)
+    rot = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    w = dist.required_wrench(acc)
+    w_obj = np.concatenate([rot.T @ w[:2], [w[2] / dist.length_m]])
+    k = dist.n
+    b_ub = np.concatenate([np.full(k, -dist.f_min_n), dist.f_max_n, np.zeros(2 * k)])
+    x0 = np.zeros(2 * k)
+    x0[0::2] = dist.f_min_n
+    res = minimize(lambda x: 0.5 * x @ x, x0, jac=lambda x: x, hess=lambda x: np.eye(2 * k),
+                   method="trust-constr", bounds=Bounds(-np.inf, np.inf),
+                   constraints=[LinearConstraint(mats.a_eq, w_obj, w_obj),
+                                LinearConstraint(mats.a_ub, -np.inf, b_ub)],
+                   options={"gtol": 1e-9, "xtol": 1e-12})
+    return np.asarray(res.x)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ticks", type=int, default=2000, help="solves per row (default 2000)")
+    parser.add_argument("--tc-ticks", type=int, default=40, help="solves per trust-constr row (default 40)")
+    args = parser.parse_args()
+    traj = Circle((0.0, 0.0), 0.01, 0.0, 2 * np.pi, 2.0, 0.0, 0.5)
+    times = np.linspace(0.0, 2.0, args.ticks)
+    poses, _, accs = traj.evaluate(times)
+    rows = []
+    for n in (2, 3, 5, 8):
+        grasp = make_grasp(n, mass_kg=0.1, mu=0.8)
+        dist = ForceDistributor(grasp, gravity_mps2=GRAVITY_MPS2)
+        row: dict[str, tuple[float, float]] = {}
+        for method in (Method.QP, Method.LP):
+            dist.solve(accs[0], float(poses[0, 2]), method=method)  # warm the matrix cache
+            spent = []
+            for p, a in zip(poses, accs, strict=True):
+                t0 = time.perf_counter()
+                res = dist.solve(a, float(p[2]), method=method)
+                spent.append(time.perf_counter() - t0)
+                assert res.ok, res.message
+            row[method.value] = stats(spent)
+        spent = []
+        for p, a in list(zip(poses, accs, strict=True))[: args.tc_ticks]:
+            t0 = time.perf_counter()
+            trust_constr_qp(dist, a, float(p[2]))
+            spent.append(time.perf_counter() - t0)
+        row["tc"] = stats(spent)
+        # the infeasible path: force limits too low to hold the weight (solve + phase-1 certificate)
+        weak = ForceDistributor(grasp, f_min_n=0.01, f_max_n=0.05, gravity_mps2=GRAVITY_MPS2)
+        spent = []
+        for p, a in list(zip(poses, accs, strict=True))[:200]:
+            t0 = time.perf_counter()
+            res = weak.solve(a, float(p[2]))
+            spent.append(time.perf_counter() - t0)
+            assert not res.ok and res.certificate is not None
+        row["infeasible"] = stats(spent)
+        rows.append((n, row))
+
+    print(f"force distribution per tick, {args.ticks} ticks of a disc on a circle against gravity "
+          f"(median / p99, us)")
+    print(f"{'fingers':>7} | {'QP quadprog':>17} | {'LP linprog HiGHS':>17} | {'QP trust-constr':>17} | "
+          f"{'infeasible+cert':>17}")
+    print("-" * 90)
+    for n, row in rows:
+        cells = " | ".join(f"{row[k][0]:8.0f} / {row[k][1]:6.0f}" for k in ("qp", "lp", "tc", "infeasible"))
+        print(f"{n:>7} | {cells}")
+    print("anchor: Cheng and Orin's compact-dual LP, 2 fingers, 1990 hardware: 1470 us")
+
+
+if __name__ == "__main__":
+    main()
