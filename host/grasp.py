@@ -244,6 +244,22 @@ class Grasp:
                 )
 
 
+def knuckle_configuration(target_m: Sequence[float] | FloatArray, link_m: float = LINK_M) -> tuple[
+        float, float, float]:
+    """Joint angles (rad, paper convention) that put the tip of a three-equal-link finger on
+    ``target_m`` (base frame, m) with its last link pointing along the target's direction: the symmetric
+    ``(h + a, -2a, a)``, ``h = hd(target)``, ``l (2 cos a + 1) = |target|``. Needs
+    ``l <= |target| <= 3l``; a good initial configuration for a finger touching its contact."""
+    p = _vec2(target_m, "knuckle_configuration target_m")
+    d = float(np.hypot(*p))
+    if not link_m - 1e-12 <= d <= 3 * link_m + 1e-12:
+        raise GraspError(f"knuckle_configuration target_m: distance {d:.4f} m is outside "
+                         f"[{link_m:g}, {3 * link_m:g}] m")
+    a = math.acos(min(1.0, max(-1.0, (d / link_m - 1.0) / 2.0)))
+    h = heading(p)
+    return (h + a, -2.0 * a, a)
+
+
 def make_grasp(
     n_fingers: int = 3,
     shape: Shape | None = None,

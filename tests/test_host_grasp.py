@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from host.grasp import Box, Disc, GraspError, make_grasp
+from host.grasp import Box, Disc, GraspError, knuckle_configuration, make_grasp
 
 L = 0.04
 
@@ -79,6 +79,20 @@ def test_nominal_target_is_reached_by_a_finger_configuration() -> None:
         for b in np.linspace(-math.pi, math.pi, 73)
     )
     assert best[0] < 2e-3
+
+
+def test_knuckle_configuration_reaches_every_nominal_target() -> None:
+    for n, shape in ((3, Disc()), (4, Box(0.03, 0.02)), (8, Disc())):
+        grasp = make_grasp(n, shape, first_angle_rad=0.2)
+        for pose in ((0.0, 0.0, 0.0), (0.01, -0.005, 0.3)):
+            for t in grasp.tip_targets(pose):
+                q = knuckle_configuration(t)
+                np.testing.assert_allclose(fk_tip(np.array(q)), t, atol=1e-14)
+                # the last link points along the target direction
+                heading_3 = q[0] + q[1] + q[2]
+                assert math.atan2(t[0], t[1]) == pytest.approx(heading_3, abs=1e-12)
+    with pytest.raises(GraspError, match="knuckle_configuration"):
+        knuckle_configuration((0.0, 0.13))
 
 
 @pytest.mark.parametrize(("kwargs", "match"), [
