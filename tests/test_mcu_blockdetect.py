@@ -1,0 +1,138 @@
+"""Blocked-joint detection in closed loop with a seized joint (transducer, residual alone), disagreement."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from firmware_py.blockdetect import BlockConfig, BlockDetector
+from firmware_py.control import Controller, GainSet
+from firmware_py.estimator import DEFAULT_ENCODER_LSB_RAD, JointEstimator
+from firmware_py.interp import TargetInterpolator
+from firmware_py.model import RigidModel
+
+DT = 0.004
+PLANT = RigidModel()
+Q0 = np.array([0.2, 0.6, 0.5])
+
+
+def plant_tick(q, qd, torque, locked, sub=8):
+    """Rigid plant over one tick; a locked joint has q̇ = q̈ = 0 (its reaction absorbs the rest)."""
+    h = DT / sub
+    free = [j for j in range(3) if not locked[j]]
+
+    def f(y):
+        qq, vv = y[:3], y[3:].copy()
+        rhs = torque - PLANT.bias(qq, vv)
+        m = PLANT.mass_matrix(qq)
+        acc = np.zeros(3)
+        acc[free] = np.linalg.solve(m[np.ix_(free, free)], rhs[free])
+        vv[locked] = 0.0
+        return np.concatenate([vv, acc])
+
+    y = np.concatenate([q, qd])
+    for _ in range(sub):
+        k1 = f(y)
+        k2 = f(y + h / 2 * k1)
+        k3 = f(y + h / 2 * k2)
+        k4 = f(y + h * k3)
+        y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return y[:3], y[3:]
+
+
+def run(lock_joint: int | None, transducer_works: bool, n: int = 300, k_lock: int = 100, seed: int = 0):
+    """Track a 2 rad/s sinusoid; from tick k_lock the joint seizes. Returns the reports per tick."""
+    rng = np.random.default_rng(seed)
+    ctl, est, det = Controller(PLANT, GainSet()), JointEstimator(), BlockDetector()
+    q, qd = Q0.copy(), np.zeros(3)
+    it = TargetInterpolator(q)
+    locked = np.zeros(3, dtype=bool)
+    reports = []
+    for k in range(n):
+        t = k * DT
+        if k % 5 == 0:  # a host target every 20 ms
+            it.set_target(Q0 + 0.3 * np.sin(2.0 * (t + 0.02)) * np.array([1.0, 1.0, -1.0]), t)
+        if lock_joint is not None and k == k_lock:
+            locked[lock_joint] = True
+            qd[lock_joint] = 0.0
+        z = np.round((q + rng.normal(0.0, 2e-4, 3)) / DEFAULT_ENCODER_LSB_RAD) * DEFAULT_ENCODER_LSB_RAD
+        e = est.step(z)
+        r = it.sample(t)
+        out = ctl.step(e.q_rad, e.qd_rad_s, r.q, r.qd, r.qdd)
+        transducer = locked.copy() if transducer_works else np.zeros(3, dtype=bool)
+        reports.append(det.update(transducer, r.q - e.q_rad, out.torque_nm, e.qd_rad_s))
+        assert not e.sensor_fault
+        q, qd = plant_tick(q, qd, out.torque_nm, locked)
+    return reports, det
+
+
+def first(reports, attr: str, j: int) -> int | None:
+    for k, rep in enumerate(reports):
+        if getattr(rep, attr)[j]:
+            return k
+    return None
+
+
+def test_nominal_tracking_gives_no_false_alarm() -> None:
+    for seed in range(3):
+        reports, _ = run(None, True, seed=seed)
+        assert not any(any(r.blocked) or any(r.transducer_fault) for r in reports)
+
+
+def test_seized_joint_detected_by_transducer_in_one_tick() -> None:
+    reports, _ = run(1, True)
+    assert first(reports, "blocked", 1) == 100  # the tick the transducer reports it
+    assert first(reports, "transducer_fault", 1) is None  # transducer and motion agree
+    assert not reports[-1].blocked[0] and not reports[-1].blocked[2]
+
+
+def test_seized_joint_detected_by_residual_alone_when_transducer_stuck_free() -> None:
+    """Transducer stuck at "free": the residual marks the joint within 60 ticks (240 ms) of the seizure.
+
+    The residual needs |Δq| >= 0.02 rad first (about 17 ticks here at up to 1.2 rad/s), then 25 ticks.
+    The transducer disagreement (residual blocked for 75 ticks while the transducer says free) follows.
+    """
+    reports, _ = run(1, False)
+    k_res = first(reports, "blocked", 1)
+    assert k_res is not None and 100 + BlockConfig().detect_ticks <= k_res <= 160
+    k_tf = first(reports, "transducer_fault", 1)
+    assert k_tf is not None and k_tf - k_res == BlockConfig().disagree_ticks - BlockConfig().detect_ticks
+    assert not any(r.blocked[0] or r.blocked[2] for r in reports)
+
+
+def test_transducer_says_blocked_while_joint_moves_is_a_transducer_fault() -> None:
+    det = BlockDetector()
+    c = det.cfg
+    for k in range(c.moving_ticks):
+        rep = det.update([True, False, False], [0, 0, 0], [0, 0, 0], [1.0, 0.0, 0.0])
+        assert rep.blocked[0]  # the transducer alone marks it
+        assert rep.transducer_fault[0] == (k == c.moving_ticks - 1)
+
+
+def test_residual_needs_every_condition_for_the_stated_ticks() -> None:
+    c = BlockConfig()
+    det = BlockDetector(cfg=c)
+    still = dict(
+        transducer=[False] * 3, err_rad=[0.05, 0.0, 0.05], torque_nm=[0.01, 0.01, 0.0], qd_est_rad_s=[0.0] * 3
+    )
+    for k in range(c.detect_ticks):
+        rep = det.update(**still)
+        assert rep.blocked[0] == (k == c.detect_ticks - 1)
+        assert not rep.blocked[1]  # no demanded motion
+        assert not rep.blocked[2]  # no torque
+    # one tick of motion resets the count on a fresh detector
+    det = BlockDetector(cfg=c)
+    for _ in range(c.detect_ticks - 1):
+        det.update(**still)
+    det.update([False] * 3, [0.05] * 3, [0.01] * 3, [0.5] * 3)
+    assert not det.update(**still).blocked[0]
+
+
+def test_marks_are_latched_until_host_clear_and_clear_needs_transducer_free() -> None:
+    det = BlockDetector()
+    det.update([False, True, False], [0] * 3, [0] * 3, [0] * 3)
+    rep = det.update([False, False, False], [0] * 3, [0] * 3, [0] * 3)
+    assert rep.blocked[1]  # latched although the transducer is clear again
+    det.update([False, True, False], [0] * 3, [0] * 3, [0] * 3)
+    assert det.clear()[1]  # transducer still says blocked: stays marked
+    det.update([False, False, False], [0] * 3, [0] * 3, [0] * 3)
+    assert det.clear() == (False, False, False)
