@@ -46,7 +46,10 @@ def jacobian(q: ArrayLike, link_m: float = DEFAULT_LINK_M) -> FloatArray:
 class DynamicModel(Protocol):
     """What the control law needs from a model (all SI: kg·m², N·m, rad, rad/s)."""
 
-    link_m: float
+    @property
+    def link_m(self) -> float:
+        """Link length, m."""
+        ...
 
     def mass_matrix(self, q: FloatArray) -> FloatArray:
         """M(q), 3x3, kg·m²."""

@@ -34,6 +34,8 @@ FloatArray = NDArray[np.float64]
 
 #: Default watchdog timeout: 10 host periods of 20 ms, s.
 DEFAULT_WATCHDOG_S = 0.200
+#: Slack on the watchdog comparison, s (so that float sums of tick times do not fire it one tick early).
+WATCHDOG_SLACK_S = 1e-9
 #: Default hold torque cap as a fraction of the actuator limit.
 DEFAULT_HOLD_FRACTION = 0.30
 
@@ -96,6 +98,17 @@ def check_config(cfg: McuConfig, dt_s: float = 0.004) -> str:
         return f"gains.torque_limit_nm: implausible limit {cfg.gains.torque_limit_nm}"
     gc = check_gains(cfg.gains, dt_s)
     return "" if gc.ok else gc.reason
+
+
+def _as_vec(values: object, n: int) -> FloatArray | None:
+    """values as a finite float vector of length n, or None (never raises)."""
+    try:
+        a = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        return None
+    return a.copy()
 
 
 # ---- actions returned to the node -------------------------------------------------------------
@@ -209,8 +222,8 @@ class McuStateMachine:
 
     def _hold_here(self, q_now: ArrayLike | None) -> Hold | TorqueOff:
         self.target = None
-        q = None if q_now is None else np.asarray(q_now, dtype=float)
-        if q is None or q.shape != (3,) or not np.all(np.isfinite(q)):
+        q = _as_vec(q_now, 3)
+        if q is None:
             self.hold_q = None
             return TorqueOff()
         self.hold_q = q.copy()
@@ -254,8 +267,8 @@ class McuStateMachine:
         if kind == CommandKind.TARGET:
             return self._target(values)
         if kind == CommandKind.FORCE:
-            f = np.asarray(values, dtype=float)
-            if f.shape != (2,) or not np.all(np.isfinite(f)):
+            f = _as_vec(values, 2)
+            if f is None:
                 return self._t(Refused(kind, f"force: need 2 finite values (N), got {values!r}"))
             if self.state != NodeState.OPERATIONAL:
                 return self._t(Refused(kind, f"force: not operational (state {self.state.name})"))
@@ -288,15 +301,15 @@ class McuStateMachine:
             return self._t(Refused(CommandKind.START, f"start: only in PREOP (state {self.state.name})"))
         if self.config is None:
             return self._t(Refused(CommandKind.START, "start: not configured (send CONFIGURE first)"))
-        q = None if q_now is None else np.asarray(q_now, dtype=float)
-        if q is None or q.shape != (3,) or not np.all(np.isfinite(q)):
+        q = _as_vec(q_now, 3)
+        if q is None:
             return self._t(Refused(CommandKind.START, "start: no valid position estimate yet"))
         self.state = NodeState.OPERATIONAL
         return self._t(self._hold_here(q))
 
     def _target(self, values: object) -> Transition:
-        th = np.asarray(values, dtype=float)
-        if th.shape != (3,) or not np.all(np.isfinite(th)):
+        th = _as_vec(values, 3)
+        if th is None:
             return self._t(Refused(CommandKind.TARGET, f"target: need 3 finite angles (rad), got {values!r}"))
         if self.state != NodeState.OPERATIONAL:
             return self._t(Refused(CommandKind.TARGET, f"target: not operational (state {self.state.name})"))
@@ -351,7 +364,7 @@ class McuStateMachine:
         if self.state != NodeState.OPERATIONAL or self.config is None:
             return self._t()
         last = self.last_command_s
-        if last is None or now_s - last > self.config.watchdog_timeout_s:
+        if last is None or now_s - last > self.config.watchdog_timeout_s + WATCHDOG_SLACK_S:
             self.faults |= LatchedFault.COMMAND_TIMEOUT
             self._resume = NodeState.OPERATIONAL
             self.state = NodeState.COMMAND_TIMEOUT

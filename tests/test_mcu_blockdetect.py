@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from firmware_py.blockdetect import BlockConfig, BlockDetector
@@ -111,7 +113,7 @@ def test_transducer_says_blocked_while_joint_moves_is_a_transducer_fault() -> No
 def test_residual_needs_every_condition_for_the_stated_ticks() -> None:
     c = BlockConfig()
     det = BlockDetector(cfg=c)
-    still = dict(
+    still: dict[str, Any] = dict(
         transducer=[False] * 3, err_rad=[0.05, 0.0, 0.05], torque_nm=[0.01, 0.01, 0.0], qd_est_rad_s=[0.0] * 3
     )
     for k in range(c.detect_ticks):

@@ -25,7 +25,7 @@ def test_velocity_of_a_ramp_is_estimated_better_than_finite_differences() -> Non
     rng = np.random.default_rng(1)
     v_true = 1.5  # rad/s
     kf = JointKalman(CFG)
-    z_prev = None
+    z_prev = 0.0
     kf_err, fd_err = [], []
     for k in range(500):
         z = encoder(0.2 + v_true * k * DT, rng)

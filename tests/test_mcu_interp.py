@@ -62,7 +62,7 @@ def test_continuous_mode_random_targets_is_c1_and_derivatives_are_consistent() -
             if tau > h:
                 assert np.allclose(r.qd, (rp.q - rm.q) / (2 * h), atol=1e-5)
                 assert np.allclose(r.qdd, (rp.qd - rm.qd) / (2 * h), atol=1e-2)
-            if tau == 0.0 and q_prev is not None:
+            if tau == 0.0 and q_prev is not None and qd_prev is not None:
                 assert np.allclose(r.q, q_prev, atol=1e-12)  # continuous across the target change
                 assert np.allclose(r.qd, qd_prev, atol=1e-9)
         end = it.sample(k * T + T - 1e-12)
