@@ -11,10 +11,14 @@ profile-2 counter that indexes the 16-entry data-ID list stored in the ``E2EData
 
 from __future__ import annotations
 
+import functools
+import itertools
 import sys
 from dataclasses import dataclass, field
 from decimal import Decimal
 from pathlib import Path
+
+from dbc.e2e import profile2_crc
 
 MAX_FINGERS = 8
 BITRATE_BPS = 1_000_000
@@ -224,13 +228,76 @@ def frame_id(node: int, cmd: int) -> int:
     return (node << 5) | cmd
 
 
-def data_ids(e2e_index: int) -> list[int]:
-    """The 16 data IDs of the ``e2e_index``-th E2E frame id, indexed by the profile-2 counter.
+def _hiding_differences(length: int) -> dict[int, set[int]]:
+    """For a frame of ``length`` bytes: counter-nibble flip mask -> data-ID differences that would hide a
+    1- or 2-bit error flipping those counter bits (the CRC is affine, so this is independent of content).
 
-    For a fixed counter the data ID is ``17 * e2e_index + const`` mod 256 (17 is odd), so it differs
-    between any two of the (at most 256) E2E frame ids: a frame on the wrong id always fails its CRC.
+    A flip in the low nibble of the counter also changes the (unsent) data ID, so the error the CRC sees
+    is the flipped bits plus a data-ID difference in the last CRC input byte: the data IDs must be chosen.
     """
-    return [(0x3C + 17 * e2e_index + 101 * counter) & 0xFF for counter in range(16)]
+    base = profile2_crc(bytes(length), 0)
+    nbits = 8 * length
+    out: dict[int, set[int]] = {}
+    for bits in itertools.chain(((b,) for b in range(nbits)), itertools.combinations(range(nbits), 2)):
+        err = bytearray(length)
+        for b in bits:
+            err[b // 8] ^= 1 << (b % 8)
+        mask = err[1] & 0x0F
+        if not mask:
+            continue
+        bad = out.setdefault(mask, set())
+        for diff in range(256):
+            if profile2_crc(err, diff) ^ base == err[0]:
+                bad.add(diff)
+    return out
+
+
+@functools.cache
+def counter_table(length: int) -> tuple[int, ...]:
+    """16 data-ID offsets g[c] (g[0] = 0, all distinct) for frames of ``length`` bytes such that no 1- or
+    2-bit error is hidden by the data-ID change it causes (found by a deterministic backtracking search)."""
+    hiding = _hiding_differences(length)
+    table = [0] * 16
+
+    def fits(c: int, v: int) -> bool:
+        if v in table[:c]:
+            return False
+        return all(c ^ m >= c or (v ^ table[c ^ m]) not in bad for m, bad in hiding.items())
+
+    def place(c: int) -> bool:
+        if c == 16:
+            return True
+        for k in range(256):
+            v = (k * 101 + 29 * c) & 0xFF
+            if fits(c, v):
+                table[c] = v
+                if place(c + 1):
+                    return True
+        return False
+
+    if not place(1):
+        raise RuntimeError(f"no data-ID table for {length}-byte frames")
+    return tuple(table)
+
+
+def assign_data_ids(lengths: list[int]) -> list[list[int]]:
+    """Data-ID lists for E2E frames of the given lengths (in id order): ``D_i ^ g_len[c]``, with D_i chosen
+    so that, for each counter, the data ID differs between every two frames (no masquerade passes)."""
+    used: list[set[int]] = [set() for _ in range(16)]
+    out = []
+    for i, length in enumerate(lengths):
+        g = counter_table(length)
+        for k in range(256):
+            d = (0x3C + 17 * (i + k)) & 0xFF
+            ids = [d ^ g[c] for c in range(16)]
+            if all(ids[c] not in used[c] for c in range(16)):
+                break
+        else:
+            raise RuntimeError(f"no free data IDs for E2E frame {i}")
+        for c in range(16):
+            used[c].add(ids[c])
+        out.append(ids)
+    return out
 
 
 def _num(x: float) -> str:
@@ -266,8 +333,9 @@ def render() -> str:
     attrs: list[str] = []
     vals: list[str] = []
     valtypes: list[str] = []
-    e2e_index = 0
-    for fid, name, msg, finger in _instances():
+    instances = _instances()
+    e2e_ids = iter(assign_data_ids([m.length for _, _, m, _ in instances if m.e2e]))
+    for fid, name, msg, finger in instances:
         sender = f"Finger{finger}" if msg.sender == "Finger" else msg.sender
         receivers = ",".join(_nodes(msg.receivers, finger))
         out.append(f"BO_ {fid} {name}: {msg.length} {sender}")
@@ -291,9 +359,8 @@ def render() -> str:
         attrs.append(f'BA_ "GenMsgCycleTime" BO_ {fid} {msg.cycle_ms};')
         attrs.append(f'BA_ "GenMsgSendType" BO_ {fid} {0 if msg.cycle_ms else 1};')
         if msg.e2e:
-            ids = ",".join(str(d) for d in data_ids(e2e_index))
+            ids = ",".join(str(d) for d in next(e2e_ids))
             attrs.append(f'BA_ "E2EDataIDs" BO_ {fid} "{ids}";')
-            e2e_index += 1
     out += ["", *comments]
     out += ['BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;',
             'BA_DEF_ BO_ "GenMsgSendType" ENUM "Cyclic","Event";',

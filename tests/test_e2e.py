@@ -1,0 +1,158 @@
+"""E2E: CRC-8H2F against its check value and crccheck/cantools, the sequence checker against stream models."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import crccheck.crc
+from cantools.autosar.end_to_end import compute_profile2_crc
+from hypothesis import given
+from hypothesis import strategies as st
+
+from dbc.e2e import E2EStatus, SequenceChecker, crc8h2f, crc_ok, profile2_crc, protect
+
+
+def test_crc8h2f_check_value() -> None:
+    # AUTOSAR SWS CRC library: CRC8H2F check value of "123456789" is 0xDF
+    assert crc8h2f(b"123456789") == 0xDF
+
+
+def test_crc8h2f_autosar_examples() -> None:
+    # the example table of the AUTOSAR CRC library specification (SWS_Crc), CRC8H2F column
+    assert crc8h2f(bytes([0x00, 0x00, 0x00, 0x00])) == 0x12
+    assert crc8h2f(bytes([0xF2, 0x01, 0x83])) == 0xC2
+    assert crc8h2f(bytes([0x0F, 0xAA, 0x00, 0x55])) == 0xC6
+    assert crc8h2f(bytes([0x00, 0xFF, 0x55, 0x11])) == 0x77
+    assert crc8h2f(bytes([0x33, 0x22, 0x55, 0xAA, 0xBB, 0xCC, 0xDD, 0xEE, 0xFF])) == 0x11
+    assert crc8h2f(bytes([0x92, 0x6B, 0x55])) == 0x33
+    assert crc8h2f(bytes([0xFF, 0xFF, 0xFF, 0xFF])) == 0x6C
+
+
+@given(st.binary(max_size=16))
+def test_crc8h2f_matches_crccheck(data: bytes) -> None:
+    assert crc8h2f(data) == crccheck.crc.Crc8Autosar.calc(data)
+
+
+@given(st.binary(min_size=2, max_size=8), st.integers(0, 255))
+def test_profile2_crc_matches_cantools(payload: bytes, data_id: int) -> None:
+    assert profile2_crc(payload, data_id) == compute_profile2_crc(payload, data_id)
+
+
+def test_chained_crc_equals_one_pass() -> None:
+    # AUTOSAR chaining: start value = previous result before the final xor
+    head = crc8h2f(b"12345", final_xor=False)
+    assert crc8h2f(b"6789", start=head) == 0xDF
+
+
+def test_protect_pins_bytes() -> None:
+    ids = list(range(100, 116))
+    payload = bytearray([0, 0, 0x11, 0x22, 0x33])
+    protect(payload, 0x25, ids)
+    # counter 0x25: low nibble 5 -> data id 105; CRC over 25 11 22 33 then 105 (0x69)
+    assert payload[1] == 0x25
+    assert payload[0] == crccheck.crc.Crc8Autosar.calc(bytes([0x25, 0x11, 0x22, 0x33, 105]))
+    assert crc_ok(payload, ids)
+    assert not crc_ok(payload, [*ids[:5], 106, *ids[6:]])
+
+
+def _stream(checker: SequenceChecker, counters: list[int], period: float = 0.02) -> list[E2EStatus]:
+    return [checker.check(c & 0xFF, i * period) for i, c in enumerate(counters)]
+
+
+def test_in_order_stream_all_ok() -> None:
+    statuses = _stream(SequenceChecker(3, 0.1), list(range(600)))
+    assert statuses[0] is E2EStatus.INITIAL
+    assert all(s is E2EStatus.OK for s in statuses[1:])
+
+
+def test_losses_within_max_delta_accepted_beyond_rejected() -> None:
+    chk = SequenceChecker(max_delta=3, max_age_s=None)
+    assert chk.check(10, 0) is E2EStatus.INITIAL
+    assert chk.check(13, 0) is E2EStatus.OKSOMELOST  # 2 lost
+    assert chk.lost == 2
+    assert chk.check(13, 0) is E2EStatus.REPEATED
+    assert chk.check(17, 0) is E2EStatus.WRONGSEQUENCE  # 3 lost > max
+    assert chk.reference == 13  # a rejected frame does not move the reference
+    assert chk.check(14, 0) is E2EStatus.OK
+
+
+def _delayed_stream(delay: int, n: int = 600, delayed_at: int = 300) -> list[tuple[int, bool]]:
+    """Counters as a receiver sees them when frame ``delayed_at`` is released right after ``delayed_at +
+    delay`` (what hil_sim.faultbus.Delay(frames=...) does); the flag marks the stale frame."""
+    order: list[tuple[int, bool]] = []
+    for k in range(n):
+        if k == delayed_at:
+            continue
+        order.append((k, False))
+        if k == delayed_at + delay:
+            order.append((delayed_at, True))
+    return order
+
+
+def test_delayed_frame_never_accepted_for_delays_up_to_252() -> None:
+    # independent truth: a frame delayed by d frames is older than the reference; with an 8-bit counter
+    # its delta is 256 - d, which exceeds max_delta = 3 for every d <= 252 (incl. multiples of 16)
+    for delay in range(1, 253):
+        chk = SequenceChecker(max_delta=3, max_age_s=0.1)
+        stale_accepted = 0
+        fresh_rejected = 0
+        for i, (counter, stale) in enumerate(_delayed_stream(delay)):
+            ok = chk.check(counter & 0xFF, i * 0.02).accepted
+            stale_accepted += ok and stale
+            fresh_rejected += (not ok) and not stale
+        assert stale_accepted == 0, delay
+        assert fresh_rejected == 0, delay  # the stale frame costs no fresh frame
+
+
+def test_silence_longer_than_age_rejects_then_resyncs() -> None:
+    chk = SequenceChecker(max_delta=3, max_age_s=0.1)
+    for i in range(5):
+        chk.check(i, i * 0.02)
+    # the stream stops at t = 0.08; a held-back frame with the next counter arrives 1 s later
+    assert chk.check(5, 1.08) is E2EStatus.STALE
+    assert chk.check(6, 1.10) is E2EStatus.OK
+    # a restarted sender (counter from 0) after a silence
+    assert chk.check(0, 3.0) is E2EStatus.STALE
+    assert chk.check(1, 3.02) is E2EStatus.OK
+
+
+def test_restarted_cyclic_sender_recovers_after_age() -> None:
+    chk = SequenceChecker(max_delta=3, max_age_s=0.1)
+    t = 0.0
+    for c in range(100, 120):
+        chk.check(c, t)
+        t += 0.02
+    # restart: counter back to 0 while the period stays 20 ms
+    statuses = []
+    for c in range(20):
+        statuses.append(chk.check(c, t))
+        t += 0.02
+    accepted_from = next(i for i, s in enumerate(statuses) if s.accepted)
+    assert all(s is E2EStatus.WRONGSEQUENCE for s in statuses[:accepted_from - 1])
+    assert statuses[accepted_from - 1] is E2EStatus.STALE
+    assert all(s.accepted for s in statuses[accepted_from:])
+    assert accepted_from * 0.02 <= 0.1 + 0.04  # within the age deadline plus two periods
+
+
+def test_event_frames_resync_after_consecutive_frames() -> None:
+    chk = SequenceChecker(max_delta=3, max_age_s=None, resync_after=2)
+    chk.check(200, 0.0)
+    chk.check(201, 5.0)  # events: long silences are normal
+    assert chk.check(202, 60.0) is E2EStatus.OK
+    # the sender restarted: 0, 1 -> the second adopts the new sequence
+    assert chk.check(0, 61.0) is E2EStatus.WRONGSEQUENCE
+    assert chk.check(1, 61.1).accepted
+    assert chk.check(2, 61.2) is E2EStatus.OK
+    # a single old frame in between is rejected and does not start a resync with a fresh one
+    assert chk.check(150, 62.0) is E2EStatus.WRONGSEQUENCE
+    assert chk.check(3, 62.1) is E2EStatus.OK
+    assert chk.check(151, 62.2) is E2EStatus.WRONGSEQUENCE
+
+
+def test_checker_rejects_bad_parameters() -> None:
+    import pytest
+
+    kwargs: dict[str, Any]
+    for kwargs in ({"max_delta": 0}, {"max_delta": 16}, {"max_age_s": 0.0}, {"resync_after": 1}):
+        with pytest.raises(ValueError, match="SequenceChecker"):
+            SequenceChecker(**kwargs)
