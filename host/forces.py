@@ -39,7 +39,8 @@ import quadprog
 from numpy.typing import NDArray
 from scipy.optimize import linprog
 
-from host.grasp import Grasp, rot_ccw
+from firmware_py.kinematics import jacobian
+from host.grasp import Grasp, base_matrix, rot_ccw
 
 FloatArray = NDArray[np.float64]
 
@@ -50,7 +51,9 @@ F_MIN_N = 0.2
 GRAVITY_MPS2 = (0.0, -9.81)
 """Gravity along world -y for a gripper working in a vertical plane, m/s^2 (pass as ``gravity_mps2``)."""
 CONSTRAINT_TOL_N = 1e-7
-"""Slack allowed on every cone and limit check of a returned distribution, N."""
+"""Slack allowed on every cone and limit check of a returned distribution, N (N*m for torques)."""
+TAU_MAX_NM = 0.5
+"""Default actuator torque limit per joint, N*m (used when joint angles are given to ``solve``)."""
 
 
 class ForceStatus(enum.Enum):
@@ -134,7 +137,8 @@ class ForceDistributor:
 
     ``f_min_n``: internal squeeze per contact, N. ``f_max_n``: normal force limit, N (per finger or one
     number). ``gravity_mps2``: the gravity vector in the world frame (None: a horizontal plane, the
-    paper's eq. 10). ``method``: QP (default) or LP.
+    paper's eq. 10). ``method``: QP (default) or LP. ``tau_max_nm``: actuator torque limit per joint,
+    N*m, enforced when ``solve`` is given the fingers' joint angles.
     """
 
     def __init__(
@@ -144,8 +148,12 @@ class ForceDistributor:
         f_max_n: float | Sequence[float] = F_MAX_N,
         gravity_mps2: Sequence[float] | None = None,
         method: Method | str = Method.QP,
+        tau_max_nm: float = TAU_MAX_NM,
     ) -> None:
         self.grasp = grasp
+        if not (math.isfinite(tau_max_nm) and tau_max_nm > 0.0):
+            raise ValueError(f"ForceDistributor tau_max_nm: expected a finite number > 0, got {tau_max_nm!r}")
+        self.tau_max_nm = float(tau_max_nm)
         self.n = grasp.n_fingers
         self.method = Method(method)
         if not (math.isfinite(f_min_n) and f_min_n >= 0.0):
@@ -224,10 +232,17 @@ class ForceDistributor:
         f_max_n: float | Sequence[float] | FloatArray | None = None,
         active: Sequence[bool] | None = None,
         method: Method | str | None = None,
+        joint_angles_rad: Sequence[Sequence[float] | None] | None = None,
+        blocked: Sequence[Sequence[bool]] | None = None,
     ) -> ForceResult:
         """Distribute the wrench for object acceleration ``accel`` = (x_ddot, y_ddot, theta_ddot) at object
         orientation ``theta_rad`` (CCW). ``f_max_n`` overrides the normal-force limit (one or per finger,
-        N); ``active`` masks the fingers that may carry load (default: all)."""
+        N); ``active`` masks the fingers that may carry load (default: all).
+
+        ``joint_angles_rad`` (per finger 3 angles, or None): adds the actuator limits
+        ``|tau_j| <= tau_max_nm`` with ``tau = J(q)^T F`` (F in the finger's base frame) for every joint
+        that is not ``blocked`` (a seized joint carries its load itself). These rows change with q, so
+        they are built per call."""
         t0 = time.perf_counter()
         meth = self.method if method is None else Method(method)
         if not math.isfinite(theta_rad):
@@ -253,31 +268,42 @@ class ForceDistributor:
         k = len(mats.idx)
         fmax_k = fmax[mats.idx]
         b_ub = np.concatenate([np.full(k, -self.f_min_n), fmax_k, np.zeros(2 * k)])
+        torque = self._torque_rows(mats, rot, joint_angles_rad, blocked)
+        a_ub_full, b_ub_full = mats.a_ub, b_ub
+        qp_c, lp_a_ub, lp_b_ub = mats.qp_c, mats.lp_a_ub, np.zeros(2 * k)
+        if torque is not None:
+            tau = np.full(2 * len(torque), self.tau_max_nm)
+            rows = np.vstack([torque, -torque])
+            a_ub_full, b_ub_full = np.vstack([mats.a_ub, rows]), np.concatenate([b_ub, tau])
+            qp_c = np.ascontiguousarray(np.hstack([mats.qp_c, -rows.T]))
+            lp_a_ub, lp_b_ub = np.vstack([mats.lp_a_ub, rows]), np.concatenate([lp_b_ub, tau])
         x: FloatArray | None = None
         message = ""
         if np.any(fmax_k < self.f_min_n):
             message = "a force limit is below the internal squeeze f_min"
         elif meth is Method.QP:
             try:
-                sol = quadprog.solve_qp(np.eye(2 * k), np.zeros(2 * k), mats.qp_c,
-                                        np.concatenate([w_obj, -b_ub]), 3)
+                sol = quadprog.solve_qp(np.eye(2 * k), np.zeros(2 * k), qp_c,
+                                        np.concatenate([w_obj, -b_ub_full]), 3)
                 x = np.asarray(sol[0], dtype=float)
                 message = "quadprog: optimal"
             except ValueError as exc:  # quadprog's only report of an empty feasible set
                 message = f"quadprog: {exc}"
         else:
             bounds = [(self.f_min_n, fmax_k[j // 2]) if j % 2 == 0 else (None, None) for j in range(2 * k)]
-            res = linprog(mats.lp_c, A_ub=mats.lp_a_ub, b_ub=np.zeros(2 * k), A_eq=mats.a_eq, b_eq=w_obj,
+            res = linprog(mats.lp_c, A_ub=lp_a_ub, b_ub=lp_b_ub, A_eq=mats.a_eq, b_eq=w_obj,
                           bounds=bounds, method="highs")
             message = f"HiGHS status {res.status}: {res.message}"
             if res.status == 0:
                 x = np.asarray(res.x, dtype=float)
         if x is not None:
-            result = self._result(x, mats, rot, fmax, w_world, meth, act, t0, message)
+            tau_tol = self.tau_max_nm + CONSTRAINT_TOL_N
+            torque_ok = torque is None or bool(np.all(np.abs(torque @ x) <= tau_tol))
+            result = self._result(x, mats, rot, fmax, w_world, meth, act, t0, message) if torque_ok else None
             if result is not None:
                 return result
             message += "; the solution failed the cone/limit check"
-        cert = self.certificate(mats, w_obj, b_ub, rot)
+        cert = self.certificate(mats, w_obj, b_ub_full, rot, a_ub_full)
         if cert.violation <= 1e-9:
             status = ForceStatus.FAILED  # feasible after all: a numerical failure of the main solve
             message += f"; phase-1 violation {cert.violation:.3g} (feasible): solver failure"
@@ -285,6 +311,37 @@ class ForceDistributor:
             status = ForceStatus.INFEASIBLE
             message += f"; phase-1 minimal violation {cert.violation:.4g} N"
         return fail(status, message, cert)
+
+    def _torque_rows(self, mats: _Matrices, rot: FloatArray,
+                     joint_angles_rad: Sequence[Sequence[float] | None] | None,
+                     blocked: Sequence[Sequence[bool]] | None) -> FloatArray | None:
+        """Rows T with tau = T x (N*m) for every free joint of the active fingers whose angles are given."""
+        if joint_angles_rad is None:
+            return None
+        if len(joint_angles_rad) != self.n or (blocked is not None and len(blocked) != self.n):
+            raise ValueError(f"ForceDistributor joint_angles_rad / blocked: expected {self.n} entries")
+        k = len(mats.idx)
+        rows = []
+        for j, i in enumerate(mats.idx):
+            q = joint_angles_rad[i]
+            if q is None:
+                continue
+            qa = np.asarray(q, dtype=float)
+            if qa.shape != (3,) or not np.all(np.isfinite(qa)):
+                raise ValueError(
+                    f"ForceDistributor joint_angles_rad[{i}]: expected 3 finite angles, got {q!r}"
+                )
+            # F_local = B^T R [n t] (a, b); tau = J^T F_local
+            n_t = np.stack([self.nrm[i], self.tng[i]], axis=1)
+            jac = jacobian((float(qa[0]), float(qa[1]), float(qa[2])), self.grasp.link_m)
+            t_i = jac.T @ base_matrix(self.grasp.bases[i].heading_rad).T @ rot @ n_t
+            for joint in range(3):
+                if blocked is not None and blocked[i][joint]:
+                    continue
+                row = np.zeros(2 * k)
+                row[2 * j : 2 * j + 2] = t_i[joint]
+                rows.append(row)
+        return np.array(rows) if rows else None
 
     def _result(self, x: FloatArray, mats: _Matrices, rot: FloatArray, fmax: FloatArray, w_world: FloatArray,
                 meth: Method, act: tuple[bool, ...], t0: float, message: str) -> ForceResult | None:
@@ -307,14 +364,16 @@ class ForceDistributor:
                            time.perf_counter() - t0, message)
 
     def certificate(
-        self, mats: _Matrices, w_obj: FloatArray, b_ub: FloatArray, rot: FloatArray
+        self, mats: _Matrices, w_obj: FloatArray, b_ub: FloatArray, rot: FloatArray,
+        a_ub_rows: FloatArray | None = None,
     ) -> Certificate:
-        """Phase-1 LP: minimise the total violation of A_eq x = w, A_ub x <= b_ub; its duals give a
-        Farkas certificate (see Certificate)."""
-        m_eq, m_ub = mats.a_eq.shape[0], mats.a_ub.shape[0]
+        """Phase-1 LP: minimise the total violation of A_eq x = w, A_ub x <= b_ub (``a_ub_rows``: the cone
+        and limit rows, plus any torque rows); its duals give a Farkas certificate (see Certificate)."""
+        a_ub_m = mats.a_ub if a_ub_rows is None else a_ub_rows
+        m_eq, m_ub = mats.a_eq.shape[0], a_ub_m.shape[0]
         nx = mats.a_eq.shape[1]
         a_eq = np.hstack([mats.a_eq, np.eye(m_eq), -np.eye(m_eq), np.zeros((m_eq, m_ub))])
-        a_ub = np.hstack([mats.a_ub, np.zeros((m_ub, 2 * m_eq)), -np.eye(m_ub)])
+        a_ub = np.hstack([a_ub_m, np.zeros((m_ub, 2 * m_eq)), -np.eye(m_ub)])
         c = np.concatenate([np.zeros(nx), np.ones(2 * m_eq + m_ub)])
         bounds = [(None, None)] * nx + [(0.0, None)] * (2 * m_eq + m_ub)
         res = linprog(c, A_ub=a_ub, b_ub=b_ub, A_eq=a_eq, b_eq=w_obj, bounds=bounds, method="highs")

@@ -102,12 +102,12 @@ class Decision:
 @dataclass(frozen=True)
 class FollowCheck:
     """Whether one finger follows a list of tip targets: the index of the first target it misses (or
-    -1), its distance to it (m), and the joint angles it would end with."""
+    -1), its distance to it (m), and the joint angles it takes at each target up to there (rad)."""
 
     ok: bool
     first_miss: int
     miss_distance_m: float
-    q_end: tuple[float, float, float]
+    q_path: tuple[tuple[float, float, float], ...]
 
 
 def follow_targets(
@@ -116,12 +116,14 @@ def follow_targets(
     """Chain the finger's IK through ``targets`` ((k, 2), base frame, m) from its current angles, as its
     MCU would, and report the first target it cannot reach within ``tol_m``."""
     q = status.q_rad
+    path = []
     for k, p in enumerate(targets):
         res = solve(q, link_m, (float(p[0]), float(p[1])), limits=status.limits_rad, blocked=status.blocked)
         q = res.q
+        path.append(q)
         if res.distance > tol_m:
-            return FollowCheck(False, k, res.distance, q)
-    return FollowCheck(True, -1, 0.0, q)
+            return FollowCheck(False, k, res.distance, tuple(path))
+    return FollowCheck(True, -1, 0.0, tuple(path))
 
 
 def _validate(grasp: Grasp, fingers: Sequence[FingerStatus], t_now_s: float, trajectory: Trajectory) -> None:
@@ -141,42 +143,51 @@ def _validate(grasp: Grasp, fingers: Sequence[FingerStatus], t_now_s: float, tra
 
 
 class _Checker:
-    """Evaluates one candidate plan: reach of every operational finger, forces at every sample."""
+    """Evaluates one candidate plan: reach of every operational finger, then the forces at every sample
+    (with the actuator torque limits at the joint angles the fingers take there, if ``torques``)."""
 
     def __init__(self, grasp: Grasp, fingers: Sequence[FingerStatus], dist: ForceDistributor,
-                 active: tuple[bool, ...], f_max: FloatArray, period_s: float, tol_m: float) -> None:
+                 active: tuple[bool, ...], f_max: FloatArray, period_s: float, tol_m: float,
+                 torques: bool) -> None:
         self.grasp, self.fingers, self.dist = grasp, fingers, dist
         self.active, self.f_max, self.period_s, self.tol_m = active, f_max, period_s, tol_m
+        self.torques = torques
 
-    def reach(self, plan: Trajectory) -> list[tuple[int, FollowCheck, float]]:
-        """The operational fingers that miss a target of the plan, with the time (s) of the miss."""
-        times = plan.times(self.period_s)
-        poses, _, _ = plan.evaluate(times)
-        targets = np.stack([self.grasp.tip_targets(p) for p in poses], axis=1)  # (n, k, 2)
-        misses = []
-        for i, f in enumerate(self.fingers):
-            if not self.active[i]:
-                continue
-            chk = follow_targets(f, self.grasp.link_m, targets[i], self.tol_m)
-            if not chk.ok:
-                misses.append((i, chk, float(times[chk.first_miss])))
-        return misses
-
-    def forces(self, plan: Trajectory) -> tuple[ForceResult | None, ForceResult | None, float]:
-        """(distribution at the first sample, the first infeasible one or None, its time in s)."""
+    def check(self, plan: Trajectory) -> tuple[list[tuple[int, FollowCheck, float]], ForceResult | None,
+                                               ForceResult | None, float]:
+        """(the operational fingers that miss a target, with the time of the miss in s; the distribution
+        at the first sample; the first infeasible one or None; its time in s). Forces are checked only
+        when every finger follows."""
         times = plan.times(self.period_s)
         poses, _, accs = plan.evaluate(times)
+        targets = np.stack([self.grasp.tip_targets(p) for p in poses], axis=1)  # (n, k, 2)
+        misses = []
+        paths: list[tuple[tuple[float, float, float], ...] | None] = []
+        for i, f in enumerate(self.fingers):
+            if not self.active[i]:
+                paths.append(None)
+                continue
+            chk = follow_targets(f, self.grasp.link_m, targets[i], self.tol_m)
+            paths.append(chk.q_path)
+            if not chk.ok:
+                misses.append((i, chk, float(times[chk.first_miss])))
+        if misses:
+            return misses, None, None, math.nan
+        blocked = [f.blocked for f in self.fingers]
         first: ForceResult | None = None
-        for t, p, a in zip(times, poses, accs, strict=True):
-            res = self.dist.solve(a, theta_rad=float(p[2]), f_max_n=self.f_max, active=self.active)
+        for k, (t, p, a) in enumerate(zip(times, poses, accs, strict=True)):
+            qs = [None if path is None else path[k] for path in paths] if self.torques else None
+            res = self.dist.solve(a, theta_rad=float(p[2]), f_max_n=self.f_max, active=self.active,
+                                  joint_angles_rad=qs, blocked=blocked)
             if first is None:
                 first = res
             if not res.ok:
-                return first, res, float(t)
-        return first, None, math.nan
+                return misses, first, res, float(t)
+        return misses, first, None, math.nan
 
     def ok(self, plan: Trajectory) -> bool:
-        return not self.reach(plan) and self.forces(plan)[1] is None
+        misses, _, bad, _ = self.check(plan)
+        return not misses and bad is None
 
 
 def _names(idx: Sequence[int]) -> str:
@@ -195,12 +206,14 @@ def decide(
     blocked_f_max_n: float = BLOCKED_F_MAX_N,
     min_scale: float = MIN_SCALE,
     bisection_steps: int = 12,
+    torque_limits: bool = True,
 ) -> Decision:
     """Decide how to go on after a fault (or check that nothing needs to change): see the module doc.
 
     ``trajectory`` is the current object plan and ``t_now_s`` the time reached on it (the object is
     assumed to be at ``trajectory(t_now_s)``); ``distributor`` solves the force distribution of
-    ``grasp`` (its gravity, squeeze and cost apply)."""
+    ``grasp`` (its gravity, squeeze, cost and actuator torque limit apply; ``torque_limits`` checks
+    ``|J^T F| <= tau_max`` at the joint angles the fingers take along the plan)."""
     _validate(grasp, fingers, t_now_s, trajectory)
     active = tuple(f.state is FingerState.OPERATIONAL for f in fingers)
     out = [i for i, a in enumerate(active) if not a]
@@ -214,10 +227,9 @@ def decide(
     if not any(active):
         return Decision(Action.RELEASE, f"no operational finger ({context})", None, active, f_max_t, 0.0, ())
 
-    chk = _Checker(grasp, fingers, distributor, active, f_max, period_s, tol_m)
+    chk = _Checker(grasp, fingers, distributor, active, f_max, period_s, tol_m, torque_limits)
     plan = Rescaled(trajectory, t_now_s, 1.0)
-    misses = chk.reach(plan)
-    first, bad, t_bad = chk.forces(plan)
+    misses, first, bad, t_bad = chk.check(plan)
     if not misses and bad is None:
         reason = f"every operational finger follows the rest of the trajectory, forces feasible ({context})"
         return Decision(Action.CONTINUE, reason, plan, active, f_max_t, 1.0, (), first)
@@ -240,15 +252,18 @@ def decide(
             hi = mid
     if lo >= min_scale:
         plan = Rescaled(trajectory, t_now_s, lo)
-        first, _, _ = chk.forces(plan)
+        _, first, _, _ = chk.check(plan)
         reason = (f"{why}: the rest of the motion is scaled to {lo:.3f} about the current pose, blocked "
                   f"fingers limited to {blocked_f_max_n:g} N ({context})")
         return Decision(Action.REPLAN, reason, plan, active, f_max_t, lo, cannot, first)
 
     # HOLD: the object kept still where it is
     hold = Hold((float(pose_now[0]), float(pose_now[1]), float(pose_now[2])), max(plan.duration_s, period_s))
-    hold_misses = chk.reach(Hold(hold.pose, period_s))
-    res = distributor.solve((0.0, 0.0, 0.0), theta_rad=float(pose_now[2]), f_max_n=f_max, active=active)
+    hold_misses, res_hold, _, _ = chk.check(Hold(hold.pose, period_s))
+    if res_hold is None:  # a finger cannot stay: the forces were not checked, check them without torques
+        res = distributor.solve((0.0, 0.0, 0.0), theta_rad=float(pose_now[2]), f_max_n=f_max, active=active)
+    else:
+        res = res_hold
     if not hold_misses and res.ok:
         reason = (f"{why}; no useful re-plan (scale {lo:.3f} < {min_scale:g}): holding the object at its "
                   f"current pose ({context})")

@@ -10,7 +10,7 @@ import pytest
 from scipy.optimize import minimize
 
 from host.forces import ForceDistributor, ForceStatus, Method
-from host.grasp import Box, Contact, Disc, FingerBase, Grasp, make_grasp
+from host.grasp import Box, Contact, Disc, FingerBase, Grasp, knuckle_configuration, make_grasp
 
 G = np.array([0.0, -9.81])
 R = 0.025
@@ -233,3 +233,49 @@ def test_bad_solve_input_names_the_field() -> None:
         dist.solve((0.0, math.inf, 0.0))
     with pytest.raises(ValueError, match="active"):
         dist.solve((0.0, 0.0, 0.0), active=[True])
+
+
+def jac_notes(q: tuple[float, float, float], link: float = 0.04) -> np.ndarray:
+    """The tip Jacobian as ALGORITHM-NOTES 5 writes it (angles from +y)."""
+    a1, a2, a3 = q[0], q[0] + q[1], q[0] + q[1] + q[2]
+    c1, c12, c123 = math.cos(a1), math.cos(a2), math.cos(a3)
+    s1, s12, s123 = math.sin(a1), math.sin(a2), math.sin(a3)
+    return link * np.array([[c1 + c12 + c123, c12 + c123, c123],
+                            [-(s1 + s12 + s123), -(s12 + s123), -s123]])
+
+
+def joint_torques(grasp: Grasp, qs: list[tuple[float, float, float]], forces: np.ndarray) -> np.ndarray:
+    """tau_i = J_i^T F_i, with F_i taken into finger i's base frame (+y axis at heading h)."""
+    out = []
+    for b, q, f in zip(grasp.bases, qs, forces, strict=True):
+        h = b.heading_rad
+        x_axis, y_axis = np.array([math.cos(h), -math.sin(h)]), np.array([math.sin(h), math.cos(h)])
+        out.append(jac_notes(q).T @ np.array([f @ x_axis, f @ y_axis]))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("method", [Method.QP, Method.LP])
+def test_actuator_torque_limit_binds_and_keeps_equilibrium(method: Method) -> None:
+    """A fast spin (300 rad/s^2) needs about 0.053 N*m at some joint when unconstrained; with a
+    0.05 N*m limit every free joint stays within it and the object still gets its wrench; with
+    0.02 N*m no distribution exists."""
+    grasp = make_grasp(3, Disc(R), mass_kg=M)
+    qs = [knuckle_configuration(t) for t in grasp.tip_targets((0.0, 0.0, 0.0))]
+    acc = np.array([2.0, 1.0, 300.0])
+    p, nrm, inertia = known_contacts(3, "disc", 0.0)
+    free = ForceDistributor(grasp, gravity_mps2=(0.0, -9.81), method=method).solve(acc)
+    assert free.ok and free.forces_n is not None
+    assert np.max(np.abs(joint_torques(grasp, qs, free.forces_n))) > 0.052
+    limited = ForceDistributor(grasp, gravity_mps2=(0.0, -9.81), method=method, tau_max_nm=0.05)
+    res = limited.solve(acc, joint_angles_rad=qs)
+    assert res.ok and res.forces_n is not None, res.message
+    assert np.max(np.abs(joint_torques(grasp, qs, res.forces_n))) <= 0.05 + 1e-9
+    check_equilibrium_and_cones(res.forces_n, p, nrm, acc, inertia, 0.8, limited.f_min_n, 10.0)
+    tight = ForceDistributor(grasp, gravity_mps2=(0.0, -9.81), method=method, tau_max_nm=0.02)
+    bad = tight.solve(acc, joint_angles_rad=qs)
+    assert bad.status is ForceStatus.INFEASIBLE and bad.forces_n is None
+    assert bad.certificate is not None and bad.certificate.violation > 0
+    # a seized joint carries its own load: blocking every joint lifts the torque rows
+    all_blocked = [(True, True, True)] * 3
+    res = tight.solve(acc, joint_angles_rad=qs, blocked=all_blocked)
+    assert res.ok

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from host.forces import GRAVITY_MPS2, ForceDistributor
-from host.grasp import Disc, Grasp, make_grasp
+from host.grasp import Disc, Grasp, knuckle_configuration, make_grasp
 from host.planner import Action, FingerState, FingerStatus, PlannerError, decide
 from host.trajectory import Hold, Line
 
@@ -143,3 +143,19 @@ def test_no_operational_finger_releases_and_bad_input_says_what() -> None:
         decide(grasp, [OK, FingerStatus(q_rad=(0.0, math.nan, 0.0)), OK], traj, 0.0, dist)
     with pytest.raises(PlannerError, match="t_now_s"):
         decide(grasp, [OK] * 3, traj, 2.0, dist)
+
+
+def test_actuator_torque_limit_turns_a_fast_spin_into_a_slower_replan() -> None:
+    """A 1 rad spin in 0.2 s (peak 577 rad/s^2) needs more joint torque than 0.04 N*m somewhere along
+    the way but holding still needs less: with the torque rows the planner slows the motion down
+    (REPLAN, 0 < scale < 1); without them it goes on unchanged."""
+    grasp = make_grasp(3, Disc(0.025), mass_kg=M)
+    dist = ForceDistributor(grasp, gravity_mps2=GRAVITY_MPS2, tau_max_nm=0.04)
+    qs = [knuckle_configuration(t) for t in grasp.tip_targets((0.0, 0.0, 0.0))]
+    fingers = [FingerStatus(FingerState.OPERATIONAL, q) for q in qs]
+    traj = Line((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 0.2)
+    assert decide(grasp, fingers, traj, 0.0, dist, torque_limits=False).action is Action.CONTINUE
+    d = decide(grasp, fingers, traj, 0.0, dist)
+    assert d.action is Action.REPLAN, d.reason
+    assert 0.05 <= d.scale < 1.0
+    assert "no feasible force distribution" in d.reason
