@@ -310,6 +310,13 @@ class Controller:
         self.gains = gains
         self.dt_s = dt_s
         self._limit = np.asarray(gains.torque_limit_nm, dtype=float)
+        mg = gains.motion
+        self._om2 = np.asarray(mg.omega2, dtype=float)
+        self._xi1 = np.asarray(mg.xi, dtype=float)
+        self._xi2 = mg.xi_phase2()
+        self._p = None if mg.p is None else np.asarray(mg.p, dtype=float)
+        self._eta = np.asarray(gains.robust.eta, dtype=float)
+        self._phi = np.asarray(gains.robust.phi, dtype=float)
         self.reset()
 
     def reset(self) -> None:
@@ -372,8 +379,9 @@ class Controller:
         ``qdd_meas`` (rad/s²) is needed only when α != 1 (acceleration feedback).
         """
         mg = self.gains.motion
-        inputs = (q, qd, q_des, qd_des, qdd_des, force_des_n, force_meas_n, qdd_meas)
-        if not all(v is None or bool(np.all(np.isfinite(v))) for v in inputs):
+        inputs = [q, qd, q_des, qd_des, qdd_des]
+        inputs += [v for v in (force_des_n, force_meas_n, qdd_meas) if v is not None]
+        if not np.isfinite(np.concatenate(inputs)).all():
             # a NaN/Inf input never reaches the actuator (and never enters the phase/filter memory)
             z = np.zeros(3)
             return ControlOutput(
@@ -381,37 +389,34 @@ class Controller:
             )
         e = q_des - q
         ed = qd_des - qd
-        fd = np.zeros(2) if force_des_n is None else np.asarray(force_des_n, dtype=float)
-        fm = fd if force_meas_n is None else np.asarray(force_meas_n, dtype=float)
-        om2 = np.asarray(mg.omega2, dtype=float)
+        fd = np.zeros(2) if force_des_n is None else force_des_n
+        fm = fd if force_meas_n is None else force_meas_n
         s = np.zeros(3)
-        xi = np.asarray(mg.xi, dtype=float)
-        if mg.p is not None:
-            p = np.asarray(mg.p, dtype=float)
-            s = ed + p * e
+        xi = self._xi1
+        if self._p is not None:
+            s = ed + self._p * e
             if self._s_prev is not None:
                 for j in range(3):
                     if self._phase[j] == Phase.REACHING and self._s_prev[j] * s[j] <= 0.0:
                         self._phase[j] = Phase.SLIDING
             self._s_prev = s
-            xi2 = mg.xi_phase2()
-            xi = np.where(np.array(self._phase) == Phase.SLIDING, xi2, xi)
+            if Phase.SLIDING in self._phase:
+                xi = np.where(np.array(self._phase) == Phase.SLIDING, self._xi2, self._xi1)
         mass = self.model.mass_matrix(q)
         nonmodel = self.model.bias(q, qd) + self.model.gravity(q)
         jt = jacobian(q, self.model.link_m).T
         if self.gains.law == LawKind.ROBUST_SLIDING:
-            assert mg.p is not None  # guaranteed by check_gains
-            rg = self.gains.robust
-            sat = np.clip(s / np.asarray(rg.phi), -1.0, 1.0)
-            acc = qdd_des + np.asarray(mg.p) * ed + np.asarray(rg.eta) * sat
-            f_cmd = fm
+            assert self._p is not None  # guaranteed by check_gains
+            sat = np.clip(s / self._phi, -1.0, 1.0)
+            acc = qdd_des + self._p * ed + self._eta * sat
+            f_cmd = np.asarray(fm, dtype=float)
         else:
-            acc = qdd_des + 2.0 * xi * ed + om2 * e
+            acc = qdd_des + 2.0 * xi * ed + self._om2 * e
             if mg.alpha != 1.0:
                 if qdd_meas is None:
                     raise ValueError("Controller.step: alpha != 1 needs qdd_meas (rad/s^2)")
                 acc = acc - (1.0 - mg.alpha) * (qdd_des - qdd_meas)
-            f_cmd = self._force_command(fd, fm)
+            f_cmd = self._force_command(np.asarray(fd, dtype=float), np.asarray(fm, dtype=float))
         raw = mass @ acc + nonmodel + jt @ f_cmd
         torque, saturated, nonfinite = guard_torque(raw, self._limit)
         return ControlOutput(

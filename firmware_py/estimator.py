@@ -7,13 +7,15 @@ a stop or seizes) also fails the gate, but its readings agree with each other: w
 ``reacquire_n`` rejected readings lie on a line (second difference within the gate), the filter
 re-acquires from them (counted) instead of faulting. SENSOR_FAULT is raised by a NaN/Inf reading, or by
 ``max_rejects`` consecutive rejections that never became consistent. filterpy's KalmanFilter is the
-reference implementation; ``ScalarCvKalman`` is the same filter written out by hand (benchmark, cross-check).
+reference implementation and the default backend; ``KalmanBackend.SCALAR`` is the same filter written out
+with floats (cross-checked against filterpy in the tests, about 100x cheaper: see benchmarks/bench_mcu.py).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from enum import IntEnum
 
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
@@ -65,18 +67,95 @@ class JointUpdate:
     sensor_fault: bool
 
 
-class JointKalman:
-    """One joint's constant-velocity Kalman filter (filterpy) with an innovation gate."""
+class KalmanBackend(IntEnum):
+    """Which implementation of the Kalman equations a JointKalman uses."""
 
-    def __init__(self, cfg: EstimatorConfig, angle0_rad: float | None = None) -> None:
-        self.cfg = cfg
+    FILTERPY = 0  # filterpy.kalman.KalmanFilter: the reference implementation and the default
+    SCALAR = 1  # the same 2-state equations written out with floats (about 100x cheaper per update)
+
+
+class _FilterpyCore:
+    """Constant-velocity filter on filterpy's KalmanFilter."""
+
+    def __init__(self, cfg: EstimatorConfig) -> None:
         kf = KalmanFilter(dim_x=2, dim_z=1)
         kf.F = np.array([[1.0, cfg.dt_s], [0.0, 1.0]])
         kf.H = np.array([[1.0, 0.0]])
         kf.R = np.array([[cfg.r_var()]])
         kf.Q = Q_discrete_white_noise(dim=2, dt=cfg.dt_s, var=cfg.accel_psd)
-        kf.P = np.diag([cfg.r_var(), cfg.init_vel_var])
         self.kf = kf
+
+    def set(self, x0: float, x1: float, p11: float, p12: float, p22: float) -> None:
+        self.kf.x = np.array([[x0], [x1]])
+        self.kf.P = np.array([[p11, p12], [p12, p22]])
+
+    def predict(self) -> None:
+        self.kf.predict()
+
+    def innovation(self, z: float) -> tuple[float, float]:
+        """(y, S): innovation (rad) and its variance (rad²) of reading z against the prediction."""
+        return z - float(self.kf.x[0, 0]), float(self.kf.P[0, 0]) + float(self.kf.R[0, 0])
+
+    def update(self, z: float) -> None:
+        self.kf.update(np.array([[z]]))
+
+    @property
+    def x(self) -> tuple[float, float]:
+        return float(self.kf.x[0, 0]), float(self.kf.x[1, 0])
+
+
+class _ScalarCore:
+    """The same filter written out with floats (no numpy): x' = F x, P' = F P Fᵀ + Q, then the update."""
+
+    def __init__(self, cfg: EstimatorConfig) -> None:
+        dt = cfg.dt_s
+        self.dt = dt
+        self.r = cfg.r_var()
+        v = cfg.accel_psd
+        # Q_discrete_white_noise(2, dt, var) = var * [[dt^4/4, dt^3/2], [dt^3/2, dt^2]]
+        self.q11, self.q12, self.q22 = 0.25 * dt**4 * v, 0.5 * dt**3 * v, dt**2 * v
+        self.x0 = self.x1 = 0.0
+        self.p11 = self.p12 = self.p22 = 0.0
+
+    def set(self, x0: float, x1: float, p11: float, p12: float, p22: float) -> None:
+        self.x0, self.x1, self.p11, self.p12, self.p22 = x0, x1, p11, p12, p22
+
+    def predict(self) -> None:
+        dt = self.dt
+        self.x0 = self.x0 + dt * self.x1
+        self.p11 = self.p11 + 2.0 * dt * self.p12 + dt * dt * self.p22 + self.q11
+        self.p12 = self.p12 + dt * self.p22 + self.q12
+        self.p22 = self.p22 + self.q22
+
+    def innovation(self, z: float) -> tuple[float, float]:
+        return z - self.x0, self.p11 + self.r
+
+    def update(self, z: float) -> None:
+        y, s = z - self.x0, self.p11 + self.r
+        k0, k1 = self.p11 / s, self.p12 / s
+        self.x0 += k0 * y
+        self.x1 += k1 * y
+        self.p11, self.p12, self.p22 = (1.0 - k0) * self.p11, (1.0 - k0) * self.p12, self.p22 - k1 * self.p12
+
+    @property
+    def x(self) -> tuple[float, float]:
+        return self.x0, self.x1
+
+
+class JointKalman:
+    """One joint's constant-velocity Kalman filter with an innovation gate, re-acquisition and NaN check."""
+
+    def __init__(
+        self,
+        cfg: EstimatorConfig,
+        angle0_rad: float | None = None,
+        backend: KalmanBackend = KalmanBackend.FILTERPY,
+    ) -> None:
+        self.cfg = cfg
+        self.backend = backend
+        self.core: _FilterpyCore | _ScalarCore = (
+            _FilterpyCore(cfg) if backend == KalmanBackend.FILTERPY else _ScalarCore(cfg)
+        )
         self.initialised = False
         self.consecutive_rejects = 0
         self.rejected_total = 0
@@ -87,8 +166,7 @@ class JointKalman:
             self._init(angle0_rad)
 
     def _init(self, z: float) -> None:
-        self.kf.x = np.array([[z], [0.0]])
-        self.kf.P = np.diag([self.cfg.r_var(), self.cfg.init_vel_var])
+        self.core.set(z, 0.0, self.cfg.r_var(), 0.0, self.cfg.init_vel_var)
         self.initialised = True
 
     def _reacquire(self) -> bool:
@@ -102,11 +180,8 @@ class JointKalman:
         if second > self.cfg.gate_sigma * math.sqrt(6.0 * r):
             return False
         dt = self.cfg.dt_s
-        vel = (z[-1] - z[-3]) / (2.0 * dt)
-        self.kf.x = np.array([[z[-1]], [vel]])
-        self.kf.P = np.array([[r, r / (2.0 * dt)], [r / (2.0 * dt), r / (2.0 * dt * dt)]]) + np.diag(
-            [0.0, self.cfg.accel_psd * dt]
-        )
+        vel = (z[-1] - z[-3]) / (2.0 * dt)  # central difference: variance r / (2 dt²)
+        self.core.set(z[-1], vel, r, r / (2.0 * dt), r / (2.0 * dt * dt) + self.cfg.accel_psd * dt)
         self.reacquired_total += 1
         self.consecutive_rejects = 0
         self._rejected.clear()
@@ -114,26 +189,25 @@ class JointKalman:
 
     @property
     def angle_rad(self) -> float:
-        return float(self.kf.x[0, 0])
+        return self.core.x[0]
 
     @property
     def velocity_rad_s(self) -> float:
-        return float(self.kf.x[1, 0])
+        return self.core.x[1]
 
     def step(self, z_rad: float) -> JointUpdate:
         """Predict one tick and fuse one encoder reading (rad); a NaN/Inf reading latches sensor_fault."""
         if not math.isfinite(z_rad):
             self.sensor_fault = True
             if self.initialised:
-                self.kf.predict()
+                self.core.predict()
             return JointUpdate(self.angle_rad, self.velocity_rad_s, False, math.inf, True)
         if not self.initialised:
             self._init(z_rad)
             return JointUpdate(z_rad, 0.0, True, 0.0, self.sensor_fault)
-        kf = self.kf
-        kf.predict()
-        y = z_rad - float(kf.x[0, 0])
-        s_var = float(kf.P[0, 0]) + float(kf.R[0, 0])
+        core = self.core
+        core.predict()
+        y, s_var = core.innovation(z_rad)
         d = abs(y) / math.sqrt(s_var)
         if d > self.cfg.gate_sigma:
             self.consecutive_rejects += 1
@@ -144,7 +218,7 @@ class JointKalman:
             if self.consecutive_rejects >= self.cfg.max_rejects:
                 self.sensor_fault = True
             return JointUpdate(self.angle_rad, self.velocity_rad_s, False, d, self.sensor_fault)
-        kf.update(np.array([[z_rad]]))
+        core.update(z_rad)
         self.consecutive_rejects = 0
         self._rejected.clear()
         return JointUpdate(self.angle_rad, self.velocity_rad_s, True, d, self.sensor_fault)
@@ -163,9 +237,14 @@ class JointEstimate:
 class JointEstimator:
     """A JointKalman per joint; ``step`` takes the tick's encoder angles (rad)."""
 
-    def __init__(self, n_joints: int = 3, cfg: EstimatorConfig | None = None) -> None:
+    def __init__(
+        self,
+        n_joints: int = 3,
+        cfg: EstimatorConfig | None = None,
+        backend: KalmanBackend = KalmanBackend.FILTERPY,
+    ) -> None:
         self.cfg = cfg or EstimatorConfig()
-        self.joints = [JointKalman(self.cfg) for _ in range(n_joints)]
+        self.joints = [JointKalman(self.cfg, backend=backend) for _ in range(n_joints)]
 
     def step(self, z_rad: ArrayLike) -> JointEstimate:
         z = np.asarray(z_rad, dtype=float).reshape(-1)
@@ -183,42 +262,3 @@ class JointEstimator:
     @property
     def sensor_fault(self) -> bool:
         return any(jk.sensor_fault for jk in self.joints)
-
-
-class ScalarCvKalman:
-    """The same gated constant-velocity filter as JointKalman, written out with floats (no numpy).
-
-    Used by the benchmark (filterpy's cost vs a hand-written update) and by the tests as an independent
-    implementation of the Kalman equations.
-    """
-
-    def __init__(self, cfg: EstimatorConfig, angle0_rad: float) -> None:
-        dt = cfg.dt_s
-        self.cfg = cfg
-        self.dt = dt
-        self.r = cfg.r_var()
-        v = cfg.accel_psd
-        self.q11, self.q12, self.q22 = 0.25 * dt**4 * v, 0.5 * dt**3 * v, dt**2 * v
-        self.x0, self.x1 = angle0_rad, 0.0
-        self.p11, self.p12, self.p22 = self.r, 0.0, cfg.init_vel_var
-        self.consecutive_rejects = 0
-
-    def step(self, z: float) -> bool:
-        """Predict + gated update; returns True when the reading was accepted."""
-        dt = self.dt
-        x0 = self.x0 + dt * self.x1
-        p11 = self.p11 + 2.0 * dt * self.p12 + dt * dt * self.p22 + self.q11
-        p12 = self.p12 + dt * self.p22 + self.q12
-        p22 = self.p22 + self.q22
-        self.x0, self.p11, self.p12, self.p22 = x0, p11, p12, p22
-        y = z - x0
-        s = p11 + self.r
-        if y * y > self.cfg.gate_sigma**2 * s:
-            self.consecutive_rejects += 1
-            return False
-        k0, k1 = p11 / s, p12 / s
-        self.x0 = x0 + k0 * y
-        self.x1 = self.x1 + k1 * y
-        self.p11, self.p12, self.p22 = (1 - k0) * p11, (1 - k0) * p12, p22 - k1 * p12
-        self.consecutive_rejects = 0
-        return True

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol
 
 import numpy as np
@@ -113,6 +114,7 @@ class RigidModel:
     gravity_mps2: tuple[float, float] = (0.0, 0.0)
     link_m: float = DEFAULT_LINK_M
 
+    @cached_property
     def _lever(self) -> FloatArray:
         """L[i, j]: lever of heading j in the position of link i's centre of mass, m."""
         lev = np.zeros((3, 3))
@@ -121,21 +123,35 @@ class RigidModel:
             lev[i, i] = self.com_m[i]
         return lev
 
+    @cached_property
     def _a(self) -> FloatArray:
-        lev = self._lever()
+        """a_jk = Σ_i m_i L_ij L_ik, kg·m²."""
+        lev = self._lever
         m = np.asarray(self.mass_kg, dtype=float)
         return np.asarray(lev.T @ (m[:, None] * lev), dtype=float)
 
+    @cached_property
+    def _diag_inertia(self) -> FloatArray:
+        return np.diag(np.asarray(self.inertia_kgm2, dtype=float))
+
+    @cached_property
+    def _diag_armature(self) -> FloatArray:
+        return np.diag(np.asarray(self.armature_kgm2, dtype=float))
+
+    @cached_property
+    def _damping(self) -> FloatArray:
+        return np.asarray(self.damping_nms, dtype=float)
+
     def mass_matrix(self, q: FloatArray) -> FloatArray:
         phi = _S @ q
-        h = self._a() * np.cos(phi[:, None] - phi[None, :]) + np.diag(self.inertia_kgm2)
-        return np.asarray(_S.T @ h @ _S + np.diag(self.armature_kgm2), dtype=float)
+        h = self._a * np.cos(phi[:, None] - phi[None, :]) + self._diag_inertia
+        return np.asarray(_S.T @ h @ _S + self._diag_armature, dtype=float)
 
     def bias(self, q: FloatArray, qd: FloatArray) -> FloatArray:
         phi = _S @ q
         phid = _S @ qd
-        h = (self._a() * np.sin(phi[:, None] - phi[None, :])) @ (phid**2)
-        return np.asarray(_S.T @ h + np.asarray(self.damping_nms) * qd, dtype=float)
+        h = (self._a * np.sin(phi[:, None] - phi[None, :])) @ (phid**2)
+        return np.asarray(_S.T @ h + self._damping * qd, dtype=float)
 
     def gravity(self, q: FloatArray) -> FloatArray:
         gvec = np.asarray(self.gravity_mps2, dtype=float)
@@ -145,7 +161,7 @@ class RigidModel:
         # d p_i / d phi_j = L_ij (cos phi_j, -sin phi_j); V = -Σ m_i g·p_i
         dproj = gvec[0] * np.cos(phi) - gvec[1] * np.sin(phi)
         m = np.asarray(self.mass_kg, dtype=float)
-        g_phi = -(m @ self._lever()) * dproj
+        g_phi = -(m @ self._lever) * dproj
         return np.asarray(_S.T @ g_phi, dtype=float)
 
     def potential(self, q: FloatArray) -> float:
@@ -153,7 +169,7 @@ class RigidModel:
         gvec = np.asarray(self.gravity_mps2, dtype=float)
         phi = _S @ q
         e = np.stack([np.sin(phi), np.cos(phi)], axis=1)  # 3x2, unit heading of each link
-        pos = self._lever() @ e  # centre-of-mass positions, 3x2
+        pos = self._lever @ e  # centre-of-mass positions, 3x2
         return float(-(np.asarray(self.mass_kg) * (pos @ gvec)).sum())
 
 

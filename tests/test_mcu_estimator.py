@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from firmware_py.control import Controller, GainSet
-from firmware_py.estimator import EstimatorConfig, JointEstimator, JointKalman, ScalarCvKalman
+from firmware_py.estimator import EstimatorConfig, JointEstimator, JointKalman, KalmanBackend
 from firmware_py.model import RigidModel
 
 CFG = EstimatorConfig()
@@ -75,22 +75,26 @@ def test_nan_or_inf_reading_is_a_sensor_fault_and_estimate_stays_finite() -> Non
 
 
 def test_filterpy_matches_hand_written_kalman_update() -> None:
-    """Same gated filter written out by hand: the two agree to 1e-9 over a run with spikes."""
+    """The float backend against filterpy: the same decisions and estimates over a run with spikes,
+    an abrupt stop (re-acquisition) and a NaN."""
     rng = np.random.default_rng(4)
     z0 = encoder(0.0, rng)
     kf = JointKalman(CFG, angle0_rad=z0)
-    ref = ScalarCvKalman(CFG, angle0_rad=z0)
+    ref = JointKalman(CFG, angle0_rad=z0, backend=KalmanBackend.SCALAR)
     for k in range(1, 400):
-        t = k * DT
-        z = encoder(0.3 * math.sin(4.0 * t), rng)
+        t = min(k, 300) * DT
+        z = encoder(0.3 * math.sin(4.0 * t) + 0.5 * t, rng)
         if k % 97 == 50:
             z += 0.3
-        up = kf.step(z)
-        acc = ref.step(z)
-        assert up.accepted == acc
-        assert up.angle_rad == pytest.approx(ref.x0, abs=1e-9)
-        assert up.velocity_rad_s == pytest.approx(ref.x1, abs=1e-7)
-    assert kf.rejected_total == 4
+        if k == 350:
+            z = math.nan
+        up, up_ref = kf.step(z), ref.step(z)
+        assert up.accepted == up_ref.accepted
+        assert up.angle_rad == pytest.approx(up_ref.angle_rad, abs=1e-9)
+        assert up.velocity_rad_s == pytest.approx(up_ref.velocity_rad_s, abs=1e-6)
+    assert kf.rejected_total == ref.rejected_total >= 4 + CFG.reacquire_n
+    assert kf.reacquired_total == ref.reacquired_total == 1
+    assert kf.sensor_fault and ref.sensor_fault
 
 
 def test_abrupt_stop_is_reacquired_not_a_sensor_fault() -> None:

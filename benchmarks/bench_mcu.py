@@ -1,0 +1,93 @@
+"""Cost of one finger-MCU control step (estimator + control law) and its parts: a printed table, no asserts.
+
+Run: .venv/bin/python benchmarks/bench_mcu.py [--repeat N]
+Each row is the median over ``repeat`` batches of the per-call time (µs); filterpy and the hand-written
+Kalman update are measured in the same run, so their ratio is comparable on a loaded machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from firmware_py.blockdetect import BlockDetector
+from firmware_py.control import Controller, GainSet
+from firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
+from firmware_py.interp import TargetInterpolator
+from firmware_py.model import RigidModel, diagonal_from_rigid
+
+TICK_S = 0.004
+
+
+def per_call_us(fn: Callable[[], object], calls: int, repeat: int) -> float:
+    """Median over ``repeat`` batches of the mean time of one call, µs."""
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter_ns()
+        for _ in range(calls):
+            fn()
+        times.append((time.perf_counter_ns() - t0) / calls / 1000.0)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=7)
+    ap.add_argument("--calls", type=int, default=500)
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    cfg = EstimatorConfig()
+    zs = [np.array([0.1, 0.2, 0.3]) + 1e-4 * rng.standard_normal(3) for _ in range(1024)]
+    idx = [0]
+
+    def reading() -> np.ndarray:
+        idx[0] = (idx[0] + 1) % len(zs)
+        return zs[idx[0]]
+
+    est = JointEstimator(cfg=cfg)
+    hand = JointEstimator(cfg=cfg, backend=KalmanBackend.SCALAR)
+
+    rigid = RigidModel()
+    ctl_r = Controller(rigid, GainSet())
+    ctl_d = Controller(diagonal_from_rigid(rigid), GainSet())
+    q = np.array([0.1, 0.2, 0.3])
+    z3 = np.zeros(3)
+    q_des = q + 0.01
+    f2 = np.array([1.0, 0.5])
+    it = TargetInterpolator(q)
+    it.set_target(q_des, 0.0)
+    det = BlockDetector()
+    no_block = np.zeros(3, dtype=bool)
+
+    def full_step(estimator: JointEstimator) -> None:
+        e = estimator.step(reading())
+        r = it.sample(0.008)
+        out = ctl_r.step(e.q_rad, e.qd_rad_s, r.q, r.qd, r.qdd, f2, f2)
+        det.update(no_block, r.q - e.q_rad, out.torque_nm, e.qd_rad_s)
+
+    rows = [
+        ("estimator, filterpy KalmanFilter x3", lambda: est.step(reading())),
+        ("estimator, hand-written 2-state x3", lambda: hand.step(reading())),
+        ("control law, rigid model", lambda: ctl_r.step(q, z3, q_des, z3, z3, f2, f2)),
+        ("control law, diagonal model", lambda: ctl_d.step(q, z3, q_des, z3, z3, f2, f2)),
+        ("interpolator sample", lambda: it.sample(0.008)),
+        ("block detector update", lambda: det.update(no_block, z3, z3, z3)),
+        ("full step, hand-written estimator", lambda: full_step(hand)),
+        ("full step: filterpy + interp + rigid law + detector", lambda: full_step(est)),
+    ]
+    results = [(name, per_call_us(fn, args.calls, args.repeat)) for name, fn in rows]
+    width = max(len(n) for n, _ in results)
+    print(f"{'part':<{width}}  {'µs/call':>9}  {'% of 4 ms tick':>14}")
+    for name, us in results:
+        print(f"{name:<{width}}  {us:9.1f}  {100.0 * us * 1e-6 / TICK_S:13.2f}%")
+    fp, hw, full = results[0][1], results[1][1], results[-1][1]
+    print(f"\nfilterpy / hand-written estimator: {fp / hw:.1f}x")
+    print(f"filterpy share of the full step: {fp / full:.0%}")
+
+
+if __name__ == "__main__":
+    main()
