@@ -19,8 +19,9 @@ import numpy as np
 from scipy.optimize import Bounds, LinearConstraint, minimize
 
 from host.forces import GRAVITY_MPS2, ForceDistributor, Method
-from host.grasp import make_grasp
-from host.trajectory import Circle
+from host.grasp import knuckle_configuration, make_grasp
+from host.planner import FingerState, FingerStatus, decide
+from host.trajectory import Circle, Line
 
 
 def stats(samples: list[float]) -> tuple[float, float]:
@@ -69,6 +70,15 @@ def main() -> None:
                 spent.append(time.perf_counter() - t0)
                 assert res.ok, res.message
             row[method.value] = stats(spent)
+        # the QP with the actuator torque rows |J^T F| <= tau_max, rebuilt every call from the joint angles
+        qs = [knuckle_configuration(t) for t in grasp.tip_targets((0.0, 0.0, 0.0))]
+        spent = []
+        for p, a in zip(poses, accs, strict=True):
+            t0 = time.perf_counter()
+            res = dist.solve(a, float(p[2]), joint_angles_rad=qs)
+            spent.append(time.perf_counter() - t0)
+            assert res.ok, res.message
+        row["qp_tau"] = stats(spent)
         spent = []
         for p, a in list(zip(poses, accs, strict=True))[: args.tc_ticks]:
             t0 = time.perf_counter()
@@ -88,13 +98,38 @@ def main() -> None:
 
     print(f"force distribution per tick, {args.ticks} ticks of a disc on a circle against gravity "
           f"(median / p99, us)")
-    print(f"{'fingers':>7} | {'QP quadprog':>17} | {'LP linprog HiGHS':>17} | {'QP trust-constr':>17} | "
-          f"{'infeasible+cert':>17}")
-    print("-" * 90)
+    print(f"{'fingers':>7} | {'QP quadprog':>17} | {'QP + torque rows':>17} | {'LP linprog HiGHS':>17} | "
+          f"{'QP trust-constr':>17} | {'infeasible+cert':>17}")
+    print("-" * 110)
     for n, row in rows:
-        cells = " | ".join(f"{row[k][0]:8.0f} / {row[k][1]:6.0f}" for k in ("qp", "lp", "tc", "infeasible"))
+        keys = ("qp", "qp_tau", "lp", "tc", "infeasible")
+        cells = " | ".join(f"{row[k][0]:8.0f} / {row[k][1]:6.0f}" for k in keys)
         print(f"{n:>7} | {cells}")
     print("anchor: Cheng and Orin's compact-dual LP, 2 fingers, 1990 hardware: 1470 us")
+    bench_decide()
+
+
+def bench_decide(repeats: int = 5) -> None:
+    """Time of one planner decision (1 s of trajectory left, 51 host ticks) on the constructed cases."""
+    grasp = make_grasp(3)
+    dist = ForceDistributor(grasp, gravity_mps2=GRAVITY_MPS2)
+    qs = [knuckle_configuration(t) for t in grasp.tip_targets((0.0, 0.0, 0.0))]
+    cases = {
+        "CONTINUE (joint 1 of finger 0 blocked, 1 cm)": ((True, False, False), 0.01),
+        "REPLAN (joint 1 blocked, 3 cm)": ((True, False, False), 0.03),
+        "HOLD (joints 2-3 blocked, 2 cm)": ((False, True, True), 0.02),
+    }
+    print(f"\nplanner decide(), 3 fingers, 1 s left (51 ticks), median of {repeats} (ms)")
+    for name, (blocked, dx) in cases.items():
+        fingers = [FingerStatus(FingerState.OPERATIONAL, qs[0], blocked)] + [
+            FingerStatus(FingerState.OPERATIONAL, q) for q in qs[1:]]
+        traj = Line((0.0, 0.0, 0.0), (dx, 0.0, 0.0), 1.0)
+        spent = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            d = decide(grasp, fingers, traj, 0.0, dist)
+            spent.append(time.perf_counter() - t0)
+        print(f"  {name:<46} -> {d.action.value:<8} {np.median(spent) * 1e3:7.1f} ms")
 
 
 if __name__ == "__main__":
