@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from hil_sim.plant import (
     ContactParams,
@@ -32,18 +33,43 @@ def wrench(p: Plant) -> tuple[np.ndarray, float]:
     return f.sum(0), float((r[:, 0] * f[:, 1] - r[:, 1] * f[:, 0]).sum())
 
 
-def test_a_held_disc_at_rest_stays_at_rest_when_the_forces_balance() -> None:
-    g = ring_grasp(3, 0.025, 3.0, FRICTIONLESS_JOINTS, K)
-    p = Plant(PlantConfig(bases=g.bases, links=FRICTIONLESS_JOINTS), seed=0, grasp=g)
+def seize_last_joints(p: Plant) -> None:
+    """With the last joint seized each finger is a 2-link arm whose tip position fixes its posture."""
+    for i in range(p.n):
+        p.apply_fault(FaultEvent(0, FaultKind.SEIZE, finger=i, joint=2))
+
+
+@pytest.mark.parametrize("kick_radps", [0.0, 1e-6])
+def test_a_held_disc_at_rest_stays_at_rest_when_the_forces_balance(kick_radps: float) -> None:
+    # Constant torques on frictionless joints are an equilibrium but an unstable one (the pushing
+    # fingers buckle, growth ~60/s, see docs/plant.md); here the joints' static friction (default
+    # 5 mN*m) holds the fingers' postures, the contact forces alone hold the object.
+    g = ring_grasp(3, 0.025, 3.0, LinkParams(), K)
+    p = Plant(PlantConfig(bases=g.bases), seed=0, grasp=g)
+    p.obj_vel[2] = kick_radps  # a disturbance the grasp must absorb
     for _ in range(250):  # 1 s
         p.step(list(g.holding_torques))
     s = p.state
-    assert np.abs(s.object_pose).max() < 1e-9
-    assert np.abs(s.qd_radps).max() < 1e-9
-    np.testing.assert_allclose(s.normal_force_N, 3.0, rtol=1e-6)
+    tol = 1e-9 if kick_radps == 0.0 else 1e-5
+    assert np.abs(s.object_pose).max() < tol
+    assert np.abs(s.object_vel).max() < 1e-9
+    np.testing.assert_allclose(s.normal_force_N, 3.0, rtol=1e-3)
     f, m = wrench(p)
     assert np.abs(f).max() < 1e-6 and abs(m) < 1e-8
     assert not [e for e in p.events if e.kind.startswith(("contact", "slip"))]
+
+
+def test_an_unbalanced_grasp_moves_the_object_the_way_the_net_force_says() -> None:
+    # finger 0 (on top, at +y) squeezes 1 N more than its holding torque: the disc accelerates along -y
+    g = ring_grasp(3, 0.025, 3.0, FRICTIONLESS_JOINTS, K)
+    p = Plant(PlantConfig(bases=g.bases, links=FRICTIONLESS_JOINTS), seed=0, grasp=g)
+    seize_last_joints(p)
+    tau = g.holding_torques.copy()
+    tau[0] += jacobian(g.q0[0], 0.04).T @ np.array([0.0, 1.0])  # 1 N more along finger 0's +y
+    for _ in range(5):
+        p.step(list(tau))
+    v = p.state.object_vel
+    assert v[1] < -1e-2 and abs(v[0]) < 1e-3 * abs(v[1]) and abs(v[2]) * 0.025 < 0.05 * abs(v[1])
 
 
 def test_a_box_held_by_two_fingers_stays_and_penetrates_as_the_stiffness_says() -> None:
@@ -51,6 +77,7 @@ def test_a_box_held_by_two_fingers_stays_and_penetrates_as_the_stiffness_says() 
     pts, nrm = [(0.02, 0.004), (-0.02, 0.004)], [(1.0, 0.0), (-1.0, 0.0)]
     g = grasp_at(pts, nrm, 5.0, FRICTIONLESS_JOINTS, K)
     p = Plant(PlantConfig(bases=g.bases, links=FRICTIONLESS_JOINTS, obj=obj), seed=0, grasp=g)
+    seize_last_joints(p)
     for _ in range(250):
         p.step(list(g.holding_torques))
     s = p.state

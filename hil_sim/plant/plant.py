@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,6 +32,16 @@ Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 _T_OK, _T_STUCK, _T_FALSE, _T_LATE = 0, 1, 2, 3
+
+Backend = Literal["auto", "numba", "numpy"]
+
+
+def _numba_available() -> bool:
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 @dataclass(frozen=True)
@@ -91,6 +102,8 @@ class Plant:
     :param grasp: initial joint angles and actuator torques (e.g. from :func:`ring_grasp`); its bases
         must be the config's. Without it the fingers start at ``q0`` (default zeros) with zero torque.
     :param object_pose: initial (x, y, theta) of the object, m and rad.
+    :param backend: "numba" (the compiled substep loop), "numpy" (the reference implementation built
+        on the pure functions of :mod:`hil_sim.plant.dynamics`), or "auto" (numba when importable).
     """
 
     def __init__(
@@ -100,8 +113,14 @@ class Plant:
         grasp: Grasp | None = None,
         q0: Array | None = None,
         object_pose: Sequence[float] = (0.0, 0.0, 0.0),
+        backend: Backend = "auto",
     ) -> None:
         self.config = config
+        if backend not in ("auto", "numba", "numpy"):
+            raise ValueError(f"Plant: backend must be 'auto', 'numba' or 'numpy', got {backend!r}")
+        if backend == "auto":
+            backend = "numba" if _numba_available() else "numpy"
+        self.backend: Backend = backend
         n = config.n_fingers
         self.n = n
         self._model = FingerModel.from_params(config.links)
@@ -122,6 +141,8 @@ class Plant:
         if g is not None:
             self._g_w = np.array(g, dtype=float)
             self._g_f = np.einsum("nji,j->ni", self._base_R, self._g_w)
+        self._g_f_arr = np.zeros((n, 2)) if self._g_f is None else np.ascontiguousarray(self._g_f)
+        self._g_w_arr = np.zeros(2) if self._g_w is None else self._g_w
 
         self.q = np.zeros((n, 3))
         self.qd = np.zeros((n, 3))
@@ -212,8 +233,11 @@ class Plant:
         while self._schedule and self._schedule[0].tick <= self.tick:
             self._apply(self._schedule.pop(0))
         self._slipped[:] = False
-        for _ in range(self.config.substeps):
-            self._substep()
+        if self.backend == "numba":
+            self._integrate_numba()
+        else:
+            for _ in range(self.config.substeps):
+                self._substep_numpy()
         self.tick += 1
         self._tick_events()
         self._sample_sensors()
@@ -295,7 +319,31 @@ class Plant:
         self._fn = cf.normal_N
         self._ft = np.sqrt((cf.tangential_N**2).sum(-1))
 
-    def _substep(self) -> None:
+    def _integrate_numba(self) -> None:
+        from hil_sim.plant._kernel import integrate
+
+        cfg = self.config
+        obj = cfg.obj
+        size = np.zeros(2)
+        if obj is not None:
+            size[: len(obj.size_m)] = obj.size_m
+        c = cfg.contact
+        integrate(
+            cfg.substeps, self._h, self._lag, self._l,
+            self.q, self.qd, self.tau_act, self.tau_cmd, self.seized, self.stuck, self._break_dir,
+            self._base_pos, self._base_R, self._model.h, self._model.rotor, self._model.gcoef,
+            self._rigid, np.ascontiguousarray(np.diag(self._diag_M)), self._diag_C, self._viscous,
+            self._g_f is not None, self._g_f_arr, self._g_w_arr,
+            cfg.links.coulomb_Nm, cfg.seize.slip_Nm, cfg.seize.breakaway_Nm,
+            obj is not None, 0 if obj is None or obj.shape == "circle" else 1, size,
+            1.0 if obj is None else obj.mass_kg, 1.0 if obj is None else obj.inertia,
+            self.obj_pose, self.obj_vel, self._anchor_b, self._active, self._slipped,
+            self._f_on_finger, self._fn, self._ft,
+            c.normal_stiffness_Npm, c.normal_damping_Nspm, c.tangential_stiffness_Npm,
+            c.tangential_damping_Nspm, c.friction_coefficient,
+        )  # fmt: skip
+
+    def _substep_numpy(self) -> None:
         h, n = self._h, self.n
         cfg = self.config
         self.tau_act += (self.tau_cmd - self.tau_act) * self._lag
