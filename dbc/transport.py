@@ -568,15 +568,17 @@ class AsyncBus:
                 handle = self._loop.call_later(timeout_s, _set_if_pending, fut)
             try:
                 await fut
+            except BaseException:  # cancelled, possibly after being woken: pass the wake-up on
+                with contextlib.suppress(ValueError):
+                    self._waiters.remove(fut)
+                if self._rxq:
+                    self._wake_one()
+                raise
             finally:
                 if handle is not None:
                     handle.cancel()
-                if not fut.done():  # cancelled while waiting
-                    fut.cancel()
-                with contextlib.suppress(ValueError):
-                    self._waiters.remove(fut)
-                if self._rxq and fut.cancelled():  # we may have been the one woken: pass it on
-                    self._wake_one()
+            with contextlib.suppress(ValueError):  # timed out: still queued (woken ones were popped)
+                self._waiters.remove(fut)
             if self._rxq:
                 return self._rxq.popleft()
             if handle is not None and handle.when() <= self._loop.time():

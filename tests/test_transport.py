@@ -366,3 +366,26 @@ async def test_two_remote_clients_exchange_frames_through_a_loopback_server() ->
             assert await c1.recv(0.05) is None  # a client does not get its own frame back
     finally:
         handle.stop()
+
+
+async def test_a_reader_cancelled_after_being_woken_passes_the_frame_on(vchannel: str) -> None:
+    async with (
+        AsyncBus(make_bus(f"virtual:{vchannel}"), poll_interval_s=None) as tx,
+        AsyncBus(make_bus(f"virtual:{vchannel}"), poll_interval_s=None) as rx,
+    ):
+        first = asyncio.create_task(rx.recv(None))
+        second = asyncio.create_task(rx.recv(None))
+        await asyncio.sleep(0)  # both wait, first in line
+        await tx.send(frame(5))  # wakes the first reader only
+        first.cancel()  # ... which is cancelled before it runs
+        got = await asyncio.wait_for(second, 2.0)
+        assert got is not None and index(got) == 5
+        with pytest.raises(asyncio.CancelledError):
+            await first
+
+
+async def test_timed_out_receives_leave_no_waiters_behind(vchannel: str) -> None:
+    async with AsyncBus(make_bus(f"virtual:{vchannel}")) as rx:
+        for _ in range(20):
+            assert await rx.recv(0.0005) is None
+        assert len(rx._waiters) == 0
