@@ -167,7 +167,10 @@ class _Checker:
             if not self.active[i]:
                 paths.append(None)
                 continue
-            chk = follow_targets(f, self.grasp.link_m, targets[i], self.tol_m)
+            try:
+                chk = follow_targets(f, self.grasp.link_m, targets[i], self.tol_m)
+            except ValueError as exc:  # the IK's own precondition checks (stops, shapes)
+                raise PlannerError(f"decide fingers[{i}]: {exc}") from exc
             paths.append(chk.q_path)
             if not chk.ok:
                 misses.append((i, chk, float(times[chk.first_miss])))

@@ -207,14 +207,13 @@ def test_two_of_three_fingers_with_one_lost() -> None:
     res = dist.solve((0.2, 0.0, 0.0), active=[True, True, False])
     assert res.ok and res.forces_n is not None
     np.testing.assert_array_equal(res.forces_n[2], [0.0, 0.0])
-    p, nrm, inertia = known_contacts(3, "disc", 0.0)
+    p, nrm, _ = known_contacts(3, "disc", 0.0)
     f = res.forces_n
     np.testing.assert_allclose(f.sum(axis=0), [M * 0.2, 0.0], atol=TOL)  # no gravity: sum F = m a
     assert float(np.sum(p[:, 0] * f[:, 1] - p[:, 1] * f[:, 0])) == pytest.approx(0.0, abs=1e-9)
     for fi, ni in zip(f[:2], nrm[:2], strict=True):
         ti = np.array([-ni[1], ni[0]])
         assert fi @ ni >= 0.2 - TOL and abs(fi @ ti) <= 0.8 * (fi @ ni) + TOL
-    assert inertia > 0
 
 
 @pytest.mark.parametrize(("kwargs", "match"), [

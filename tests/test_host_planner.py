@@ -141,6 +141,9 @@ def test_no_operational_finger_releases_and_bad_input_says_what() -> None:
         decide(grasp, [OK] * 2, traj, 0.0, dist)
     with pytest.raises(PlannerError, match=r"fingers\[1\]\.q_rad"):
         decide(grasp, [OK, FingerStatus(q_rad=(0.0, math.nan, 0.0)), OK], traj, 0.0, dist)
+    outside = FingerStatus(q_rad=Q_NOMINAL, limits_rad=((0.0, 0.1), (-3.0, 3.0), (-3.0, 3.0)))
+    with pytest.raises(PlannerError, match=r"fingers\[2\].*stops"):
+        decide(grasp, [OK, OK, outside], traj, 0.0, dist)
     with pytest.raises(PlannerError, match="t_now_s"):
         decide(grasp, [OK] * 3, traj, 2.0, dist)
 
