@@ -1,11 +1,12 @@
 """A fault-injecting python-can bus wrapper: seeded, counted, logged drops, duplicates, delays and corruption.
 
 ``FaultBus(inner, rules, seed=...)`` is a ``can.BusABC``, so a node is simply handed it instead of the real
-bus. Each rule is a frozen dataclass that says what to do (``Drop``, ``Duplicate``, ``Delay``, ``BitFlip``,
-``WrongLength``, ``Foreign``, ``BusOff``), how often (probability ``p`` per matching frame and/or the
-0-based indices ``at`` of matching frames), to which frames (``ids``: arbitration ids, None = all) and in
-which direction (``"send"``, ``"recv"`` or ``"both"``). Rules act in the order given; frames a rule
-creates (duplicates, foreign frames, released delayed frames) go out as they are, untouched by later rules.
+bus. Each rule is a frozen dataclass that says what to do (``Drop``, ``Duplicate``, ``Delay``,
+``BitFlip``, ``WrongLength``, ``Foreign``, ``Masquerade``, ``BusOff``), how often (probability ``p`` per
+matching frame and/or the 0-based indices ``at`` of matching frames), to which frames (``ids``:
+arbitration ids, None = all) and in which direction (``"send"``, ``"recv"`` or ``"both"``). Rules act in
+the order given; frames a rule creates (duplicates, foreign frames, released delayed frames) go out as they
+are, untouched by later rules.
 
 Determinism: each direction draws from its own ``random.Random`` seeded from ``seed``, one draw per rule per
 matching frame, so the same seed and the same frames in the same order give the same faults. Every
@@ -40,6 +41,7 @@ __all__ = [
     "FaultEvent",
     "FaultRule",
     "Foreign",
+    "Masquerade",
     "WrongLength",
 ]
 
@@ -149,6 +151,20 @@ class WrongLength(FaultRule):
         object.__setattr__(self, "lengths", tuple(self.lengths))
         if len(self.lengths) < 2 or any(not 0 <= n <= 64 for n in self.lengths):
             raise ValueError(f"WrongLength: lengths needs >= 2 values within 0..64, got {self.lengths}")
+
+
+@dataclass(frozen=True)
+class Masquerade(FaultRule):
+    """Send/deliver the frame under another arbitration id ``to_id`` (finger A's frame on finger B's id)."""
+
+    to_id: int = 0
+    to_extended: bool | None = None  #: id format of the new id; None keeps the frame's
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        limit = 0x7FF if self.to_extended is False else 0x1FFFFFFF
+        if not 0 <= self.to_id <= limit:
+            raise ValueError(f"Masquerade: to_id {self.to_id:#x} out of range 0..{limit:#x}")
 
 
 ForeignKind = Literal["random_id", "remote", "error", "mixed"]
@@ -350,7 +366,16 @@ class _Pipe:
                 data[b // 8] ^= 1 << (b % 8)
             self._log("bitflip", f, "bits " + ",".join(map(str, bits)))
             return [(_clone(f, data), True)]
+        if isinstance(rule, Masquerade):
+            g = _clone(f)
+            g.arbitration_id = rule.to_id
+            if rule.to_extended is not None:
+                g.is_extended_id = rule.to_extended
+            self._log("masquerade", f, f"{f.arbitration_id:#x} -> {rule.to_id:#x}")
+            return [(g, True)]
         if isinstance(rule, WrongLength):
+            if f.is_remote_frame or f.is_error_frame:
+                return [(f, True)]
             choices = [n for n in rule.lengths if n != len(f.data)]
             n = rng.choice(choices)
             resized = bytes(f.data[:n]) + bytes(rng.randrange(256) for _ in range(max(0, n - len(f.data))))
@@ -416,7 +441,7 @@ class FaultBus(can.BusABC):
         self._owns_inner = owns_inner
         self._lock = threading.RLock()
         #: injected faults by kind (drop, duplicate, delay, release, bitflip, wrong_length, foreign,
-        #: bus_off, bus_off_tx, bus_off_rx, recovered)
+        #: masquerade, bus_off, bus_off_tx, bus_off_rx, recovered)
         self.counts: collections.Counter[str] = collections.Counter()
         #: every injected fault in order
         self.log: list[FaultEvent] = []

@@ -18,6 +18,7 @@ from hil_sim.faultbus import (
     FaultBus,
     FaultRule,
     Foreign,
+    Masquerade,
     WrongLength,
 )
 
@@ -194,6 +195,13 @@ def test_foreign_frames_and_floods_are_extra_frames_of_the_kinds_asked(vchannel:
     assert got[pos5 + 1].is_remote_frame
 
 
+def test_masquerade_moves_exactly_the_chosen_frames_to_the_other_id(vchannel: str) -> None:
+    fb, got = run_send(vchannel, [Masquerade(at={1, 4}, ids={ID_A}, to_id=ID_B)], frames_of(6))
+    assert [(m.arbitration_id, idx(m)) for m in got] == [
+        (ID_A, 0), (ID_B, 1), (ID_A, 2), (ID_A, 3), (ID_B, 4), (ID_A, 5)]
+    assert fb.counts["masquerade"] == 2
+
+
 # ---------------------------------------------------------------------------------------- directions
 
 
@@ -313,6 +321,7 @@ def test_silent_bus_off_loses_frames_without_error(vchannel: str) -> None:
         lambda: WrongLength(lengths=(8,)),
         lambda: Foreign(kind="bogus"),  # type: ignore[arg-type]
         lambda: BusOff(direction="recv"),
+        lambda: Masquerade(to_id=0x800, to_extended=False),
         lambda: Duplicate(direction="sideways"),  # type: ignore[arg-type]
     ],
 )
@@ -320,4 +329,4 @@ def test_bad_rule_is_a_one_line_value_error_naming_the_rule(make: object) -> Non
     with pytest.raises(ValueError) as info:
         make()  # type: ignore[operator]
     assert "\n" not in str(info.value) and str(info.value).split(":")[0] in {
-        "Drop", "Delay", "BitFlip", "WrongLength", "Foreign", "BusOff", "Duplicate"}
+        "Drop", "Delay", "BitFlip", "WrongLength", "Foreign", "BusOff", "Duplicate", "Masquerade"}
