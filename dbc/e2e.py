@@ -3,9 +3,12 @@
 Frame layout (every E2E-protected frame of gripper.dbc): byte 0 = CRC, byte 1 = ``Counter``. The CRC is
 CRC-8H2F (polynomial 0x2F, init 0xFF, final xor 0xFF; ``crc8h2f(b"123456789") == 0xDF``) over bytes
 1..n-1 followed by one data-ID byte that is never sent: ``data_ids[Counter & 0x0F]``, a 16-entry list
-per frame id (the DBC's ``E2EDataIDs`` attribute). Because the data ID for a given counter differs
-between any two E2E frame ids, a frame put on another frame id (masquerade) always fails its CRC (the
-difference is one byte, a burst of at most 8 bits, which a CRC-8 always detects).
+per frame id (the DBC's ``E2EDataIDs`` attribute, written by ``dbc/generate.py``). Because the data ID
+for a given counter differs between any two E2E frame ids, a frame put on another frame id (masquerade)
+always fails its CRC (the difference is one byte, a burst of at most 8 bits, which a CRC-8 always
+detects). A bit flip in the counter's low nibble also changes the data ID, i.e. adds an error byte at
+the end of the CRC input; the generator picks the 16 IDs of each frame so that no 1- or 2-bit error is
+hidden that way (with arbitrary IDs 92 of the 156,736 such flips of our frames pass the CRC).
 
 Deviation from profile 2, on purpose: the counter is 8 bits (the whole byte 1), not 4. Profile 2 uses
 only the low nibble, which aliases every 16 frames: a frame delayed by 15 or 16 frames looks fresh.

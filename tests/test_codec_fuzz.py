@@ -106,3 +106,20 @@ def test_every_one_and_two_bit_flip_of_valid_e2e_frames_fails_the_crc() -> None:
     print(f"\nbit flips: {flips_tried} 1- and 2-bit corruptions of {len(frames)} valid E2E frames "
           f"(every layout x 16 data IDs), accepted {accepted}")
     assert accepted == 0
+
+
+def test_three_bit_flips_residual_is_below_a_random_crc_pass() -> None:
+    rng = random.Random(3)
+    frames = _valid_e2e_frames()
+    trials = 30_000
+    accepted = 0
+    for _ in range(trials):
+        msg = rng.choice(frames)
+        data = bytearray(msg.data)
+        for b in rng.sample(range(len(data) * 8), 3):
+            data[b // 8] ^= 1 << (b % 8)
+        got = PROTO.decode(can.Message(arbitration_id=msg.arbitration_id, data=data, dlc=len(data),
+                                       is_extended_id=False, check=False))
+        accepted += isinstance(got, dbc.Accepted)
+    print(f"\n3-bit flips: {trials} random 3-bit corruptions, accepted {accepted} ({accepted / trials:.1e})")
+    assert accepted / trials < 2 / 256  # a CRC-8 lets about 1/256 of random errors through
