@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.optimize import minimize
 
 from host.forces import ForceDistributor, ForceStatus, Method
@@ -278,3 +280,43 @@ def test_actuator_torque_limit_binds_and_keeps_equilibrium(method: Method) -> No
     all_blocked = [(True, True, True)] * 3
     res = tight.solve(acc, joint_angles_rad=qs, blocked=all_blocked)
     assert res.ok
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    n=st.integers(2, 8),
+    shape_is_disc=st.booleans(),
+    mu=st.floats(0.05, 1.2),
+    first=st.floats(-math.pi, math.pi),
+    acc=st.tuples(st.floats(-30, 30), st.floats(-30, 30), st.floats(-2000, 2000)),
+    theta=st.floats(-math.pi, math.pi),
+    f_max=st.floats(0.5, 10.0),
+)
+def test_any_grasp_either_balances_inside_the_cones_or_proves_it_cannot(
+        n: int, shape_is_disc: bool, mu: float, first: float, acc: tuple[float, float, float], theta: float,
+        f_max: float) -> None:
+    """Random grasps and demands: an OPTIMAL answer meets the equilibrium equations and every cone and
+    limit (checked with the test's own rotation of the object-frame contacts); an INFEASIBLE one carries
+    a separating hyperplane that the cone vertices confirm; QP and LP agree on which it is."""
+    grasp = make_grasp(n, Disc(R) if shape_is_disc else Box(0.03, 0.02), mass_kg=M, mu=mu,
+                       first_angle_rad=first)
+    rot_t = rot(theta)
+    p = np.array([rot_t @ np.asarray(c.point_m) for c in grasp.contacts])
+    nrm = np.array([rot_t @ np.asarray(c.normal) for c in grasp.contacts])
+    accel = np.array(acc)
+    wrench = np.array([M * accel[0] - M * G[0], M * accel[1] - M * G[1], grasp.inertia * accel[2]])
+    statuses = []
+    for method in (Method.QP, Method.LP):
+        dist = ForceDistributor(grasp, f_min_n=0.2, f_max_n=f_max, gravity_mps2=(0.0, -9.81), method=method)
+        res = dist.solve(accel, theta_rad=theta)
+        statuses.append(res.status)
+        if res.ok:
+            assert res.forces_n is not None
+            check_equilibrium_and_cones(res.forces_n, p, nrm, accel, grasp.inertia, mu, 0.2, f_max)
+        else:
+            assert res.status is ForceStatus.INFEASIBLE, res.message
+            assert res.forces_n is None and res.certificate is not None
+            d = np.array(res.certificate.direction)
+            assert vertex_min(d, p, nrm, mu, 0.2, f_max) >= res.certificate.bound - 1e-7
+            assert d @ wrench < res.certificate.bound
+    assert statuses[0] is statuses[1]
