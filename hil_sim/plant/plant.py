@@ -229,7 +229,7 @@ class Plant:
             if not np.all(np.isfinite(a)):
                 self.events.append(PlantEvent(self.tick, "nonfinite_command", i, -1, repr(a.tolist())))
                 continue
-            self.tau_cmd[i] = np.clip(a, -lim, lim)
+            self.tau_cmd[i] = np.minimum(np.maximum(a, -lim), lim)
         while self._schedule and self._schedule[0].tick <= self.tick:
             self._apply(self._schedule.pop(0))
         self._slipped[:] = False
@@ -498,11 +498,11 @@ class Plant:
         raw = self.q + enc.noise_std_rad * noise + extra * burst + self._spike
         self._spike[:] = 0.0
         lsb = enc.lsb_rad
-        ang = np.round(raw / lsb) * lsb
+        ang = np.rint(raw / lsb) * lsb
         ang = np.where(self._nan_until >= t, np.nan, ang)
         f_obj_f = -np.einsum("nji,nj->ni", self._base_R, self._f_on_finger)
         f = f_obj_f + fs.noise_std_N * fnoise
-        f = np.clip(np.round(f / fs.resolution_N) * fs.resolution_N, -fs.range_N, fs.range_N)
+        f = np.minimum(np.maximum(np.rint(f / fs.resolution_N) * fs.resolution_N, -fs.range_N), fs.range_N)
         self._readings = [
             SensorReading(
                 t,

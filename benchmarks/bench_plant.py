@@ -1,0 +1,153 @@
+"""Plant emulator timings and the integrator study behind its substep choice (tables, no asserts).
+
+Run: .venv/bin/python benchmarks/bench_plant.py [--ticks N] [--skip-study]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+
+from hil_sim.plant import (
+    ContactParams,
+    FingerBase,
+    FingerModel,
+    LinkParams,
+    ObjectParams,
+    Plant,
+    PlantConfig,
+    coriolis,
+    kinetic_energy,
+    mass_matrix,
+    ring_grasp,
+)
+
+K = ContactParams().normal_stiffness_Npm
+
+
+KP_NMPRAD, KD_NMSPRAD = 2.0, 0.005
+"""Joint PD around the grasp pose (true state, 250 Hz): constant torques alone let the fingers buckle."""
+
+
+def make_plant(n: int, backend: str, substeps: int = 16) -> tuple[Plant, np.ndarray, np.ndarray]:
+    g = ring_grasp(n, 0.025, 2.0, LinkParams(), K)
+    # one finger alone would push the disc away: give it an immovable one
+    obj = ObjectParams(mass_kg=1e9, inertia_kgm2=1e9) if n == 1 else ObjectParams()
+    p = Plant(PlantConfig(bases=g.bases, obj=obj, substeps=substeps), seed=1, grasp=g, backend=backend)  # type: ignore[arg-type]
+    return p, g.holding_torques, g.q0
+
+
+def hold(p: Plant, tau: np.ndarray, q0: np.ndarray, k: int) -> list[np.ndarray]:
+    wobble = 0.01 * math.sin(0.05 * k)
+    return list(tau + wobble + KP_NMPRAD * (q0 - p.q) - KD_NMSPRAD * p.qd)
+
+
+def time_ticks(n: int, backend: str, ticks: int) -> tuple[float, int]:
+    """Best of 3 runs, s per tick (step + reading every finger's sensors; the PD outside the timing);
+    and how many contacts are active at the end."""
+    best = math.inf
+    active = 0
+    for _ in range(3):
+        p, tau, q0 = make_plant(n, backend)
+        p.step(list(tau))  # warm-up (and numba's cache load)
+        spent = 0.0
+        for k in range(ticks):
+            c = hold(p, tau, q0, k)
+            t0 = time.perf_counter()
+            p.step(c)
+            for i in range(n):
+                p.sensors(i)
+            spent += time.perf_counter() - t0
+        best = min(best, spent / ticks)
+        active = int(p.state.contact.sum())
+    return best, active
+
+
+def cost_table(ticks: int) -> None:
+    print(f"\nPlant cost per 4 ms control tick (16 substeps, object + contacts, best of 3 x {ticks} ticks)")
+    print(f"{'fingers':>7} | {'backend':>7} | {'us/tick':>9} | {'sim s / wall s':>14} | {'contacts':>8}")
+    print("-" * 60)
+    for n in (1, 3, 8):
+        for backend in ("numba", "numpy"):
+            nt = ticks if backend == "numba" else max(20, ticks // 20)
+            dt, active = time_ticks(n, backend, nt)
+            print(f"{n:>7} | {backend:>7} | {dt * 1e6:>9.1f} | {0.004 / dt:>14.1f} | {active:>4}/{n}")
+
+
+def energy_study() -> None:
+    """Free finger, zero torque, no friction, 2 s from q=(0.3, 0.8, -0.5), qd=(6, -4, 8) rad/s."""
+    links = LinkParams(viscous_Nms=0.0, coulomb_Nm=0.0)
+    model = FingerModel.from_params(links)
+    q0, v0 = np.array([0.3, 0.8, -0.5]), np.array([6.0, -4.0, 8.0])
+    e0 = float(kinetic_energy(q0, v0, model))
+    print("\nIntegrator energy error, free finger over 2 s: max |E/E0 - 1| (and E/E0 - 1 at the end)")
+    print(f"{'substeps':>8} | {'h ms':>6} | {'linearly implicit (used)':>26} | {'semi-implicit Euler':>24}")
+    print("-" * 75)
+    for sub in (1, 4, 16, 32):
+        cfg = PlantConfig(bases=(FingerBase(0, 0, 0),), links=links, obj=None, substeps=sub)
+        p = Plant(cfg, 0, q0=q0[None, :])
+        p.qd[:] = v0
+        devs = []
+        for _ in range(500):
+            p.step([np.zeros(3)])
+            devs.append(float(kinetic_energy(p.q[0], p.qd[0], model)) / e0 - 1)
+        # the textbook alternative: qd += h M^-1 (-C qd); q += h qd
+        h = 0.004 / sub
+        q, v = q0.copy(), v0.copy()
+        devs_e = []
+        for k in range(500 * sub):
+            v = v + h * np.linalg.solve(mass_matrix(q, model), -coriolis(q, v, model))
+            q = q + h * v
+            if (k + 1) % sub == 0:
+                devs_e.append(float(kinetic_energy(q, v, model)) / e0 - 1)
+        a = f"{max(map(abs, devs)):.1e} ({devs[-1]:+.1e})"
+        b = f"{max(map(abs, devs_e)):.1e} ({devs_e[-1]:+.1e})"
+        print(f"{sub:>8} | {h * 1e3:>6.3f} | {a:>26} | {b:>24}")
+
+
+def contact_study() -> None:
+    """3-finger grasp (2 N squeeze, PD hold), the disc kicked to 0.05 m/s and 2 rad/s: error of its path
+    over 0.2 s against a 256-substep reference, and whether the run stayed bounded."""
+
+    def run(sub: int) -> np.ndarray:
+        p, tau, q0 = make_plant(3, "numba", substeps=sub)
+        p.obj_vel[:] = [0.05, 0.0, 2.0]
+        xs = []
+        for k in range(50):
+            p.step(hold(p, tau, q0, k))
+            xs.append(p.obj_pose.copy())
+        if sub == 256:
+            print(
+                f"(reference run: contacts at the end {int(p.state.contact.sum())}/3, "
+                f"peak |x| {np.abs(np.array(xs)[:, 0]).max() * 1e3:.2f} mm)"
+            )
+        return np.array(xs)
+
+    ref = run(256)
+    print("\nContact stiffness vs substeps: kicked grasp, max |pose - pose_256| over 0.2 s")
+    print(f"{'substeps':>8} | {'h ms':>6} | {'x error m':>10} | {'theta err rad':>13} | bounded")
+    print("-" * 55)
+    for sub in (1, 2, 4, 8, 16, 32, 64):
+        xs = run(sub)
+        ok = bool(np.all(np.isfinite(xs)) and np.abs(xs[:, :2]).max() < 0.05)
+        ex = float(np.abs(xs[:, 0] - ref[:, 0]).max()) if ok else math.nan
+        et = float(np.abs(xs[:, 2] - ref[:, 2]).max()) if ok else math.nan
+        print(f"{sub:>8} | {4.0 / sub:>6.3f} | {ex:>10.2e} | {et:>13.2e} | {'yes' if ok else 'NO'}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--ticks", type=int, default=2000, help="ticks per timing run (numba; numpy gets 1/20)")
+    ap.add_argument("--skip-study", action="store_true", help="only the cost table")
+    args = ap.parse_args()
+    cost_table(args.ticks)
+    if not args.skip_study:
+        energy_study()
+        contact_study()
+
+
+if __name__ == "__main__":
+    main()
