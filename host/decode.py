@@ -147,7 +147,8 @@ def decode_stream(proto: dbc.Protocol, lines: Iterable[str], *, as_json: bool, s
             if as_json:
                 emit(json.dumps({"line": item.line, "malformed": item.reason, "text": item.text[:200]}))
             else:
-                emit(f"line {item.line}: MALFORMED LINE ({item.reason}): {item.text[:120]}")
+                shown = "".join(c if c.isprintable() else "?" for c in item.text[:120])
+                emit(f"line {item.line}: MALFORMED LINE ({item.reason}): {shown}")
             continue
         msg = item.msg
         counts["frames"] += 1
