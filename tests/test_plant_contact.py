@@ -196,3 +196,16 @@ def test_a_released_object_falls_freely_and_is_reported_dropped() -> None:
     assert len(dropped) == 1
     assert dropped[0].tick == lost_at + round(0.1 / 0.004)  # all contacts lost for > drop_after_s
     assert p.state.dropped
+
+
+def test_with_ring_grasp_builds_a_plant_that_holds_its_disc() -> None:
+    p, g = Plant.with_ring_grasp(4, squeeze_N=2.5, seed=2)
+    assert p.n == 4 and p.state.contact.all()
+    for _ in range(50):
+        p.step(list(g.holding_torques))
+    s = p.state
+    np.testing.assert_allclose(s.normal_force_N, 2.5, rtol=1e-3)
+    tips_r = np.linalg.norm(s.tip_w_m - s.object_pose[:2], axis=1)
+    np.testing.assert_allclose(tips_r, 0.025 - 2.5 / K, rtol=1e-6)  # geometry: on the disc, pressed in
+    with pytest.raises(ValueError, match="circular object"):
+        Plant.with_ring_grasp(3, obj=ObjectParams(shape="box", size_m=(0.02, 0.02)))

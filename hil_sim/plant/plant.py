@@ -9,12 +9,12 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from hil_sim.plant.config import PlantConfig
+from hil_sim.plant.config import ContactParams, LinkParams, ObjectParams, PlantConfig
 from hil_sim.plant.contact import contact_forces, penetration
 from hil_sim.plant.dynamics import (
     FingerModel,
@@ -26,7 +26,7 @@ from hil_sim.plant.dynamics import (
     tip_position,
 )
 from hil_sim.plant.faults import FaultEvent, FaultKind, PlantEvent
-from hil_sim.plant.grasp import Grasp
+from hil_sim.plant.grasp import Grasp, ring_grasp
 
 Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -149,7 +149,9 @@ class Plant:
         self.tau_act = np.zeros((n, 3))
         self.tau_cmd = np.zeros((n, 3))
         if grasp is not None:
-            if len(grasp.bases) != n or any(a != b for a, b in zip(grasp.bases, config.bases, strict=True)):
+            gb = np.array([[b.x_m, b.y_m, b.angle_rad] for b in grasp.bases])
+            cb = np.array([[b.x_m, b.y_m, b.angle_rad] for b in config.bases])
+            if gb.shape != cb.shape or not np.allclose(gb, cb, rtol=0.0, atol=1e-12):
                 raise ValueError(
                     "Plant: grasp.bases differ from config.bases (build both from the same grasp)"
                 )
@@ -200,6 +202,34 @@ class Plant:
         self._sample_sensors()
 
     # ------------------------------------------------------------------ public API
+
+    @classmethod
+    def with_ring_grasp(
+        cls,
+        n_fingers: int = 3,
+        squeeze_N: float = 2.0,
+        seed: int = 0,
+        backend: Backend = "auto",
+        **config_fields: Any,
+    ) -> tuple[Plant, Grasp]:
+        """A plant holding its disc (``config_fields['obj']`` or the default) with n fingers equally
+        spaced around it, each pressing ``squeeze_N``; the actuators start at the holding torques.
+        Other ``config_fields`` go to :class:`PlantConfig` (not ``bases``: they come from the grasp)."""
+        obj = config_fields.get("obj", ObjectParams())
+        if obj is None or obj.shape != "circle":
+            raise ValueError("Plant.with_ring_grasp: needs a circular object (config field 'obj')")
+        links = config_fields.get("links", LinkParams())
+        contact = config_fields.get("contact", ContactParams())
+        g = ring_grasp(
+            n_fingers,
+            obj.size_m[0],
+            squeeze_N,
+            links,
+            contact.normal_stiffness_Npm,
+            gravity_mps2=config_fields.get("gravity_mps2"),
+        )
+        cfg = PlantConfig(bases=g.bases, **config_fields)
+        return cls(cfg, seed=seed, grasp=g, backend=backend), g
 
     def schedule(self, events: Iterable[FaultEvent]) -> None:
         """Queue faults; each takes effect at the start of its tick (see :class:`FaultEvent`)."""
