@@ -233,6 +233,13 @@ class Grasp:
         pw = self.contact_points_world(pose)
         return np.array([b.to_local(p) for b, p in zip(self.bases, pw, strict=True)])
 
+    def vectors_to_local(self, v_world: Sequence[Sequence[float]] | FloatArray) -> FloatArray:
+        """Per-finger world vectors (n, 2) (e.g. contact forces, N) -> each in its finger's base frame."""
+        v = np.asarray(v_world, dtype=float)
+        if v.shape != (self.n_fingers, 2):
+            raise GraspError(f"vectors_to_local: expected shape ({self.n_fingers}, 2), got {v.shape}")
+        return np.array([vi @ base_matrix(b.heading_rad) for b, vi in zip(self.bases, v, strict=True)])
+
     def check_reach(self, pose: Sequence[float] | FloatArray, margin: float = 0.9) -> None:
         """Raise GraspError if a tip target of pose r lies beyond ``margin`` times the finger's reach."""
         d = np.hypot(*self.tip_targets(pose).T)

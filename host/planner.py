@@ -193,6 +193,31 @@ class _Checker:
         return not misses and bad is None
 
 
+@dataclass(frozen=True)
+class Setpoints:
+    """One host tick's commands: each finger's tip target (n, 2) and force set-point (n, 2, the force its
+    tip exerts on the object) in its own base frame (m, N; zero forces for inactive fingers or when the
+    distribution is infeasible), and the full force result."""
+
+    t_s: float
+    tip_targets_m: FloatArray
+    forces_local_n: FloatArray
+    result: ForceResult
+
+
+def setpoints(grasp: Grasp, plan: Trajectory, t_s: float, distributor: ForceDistributor,
+              active: Sequence[bool] | None = None, f_max_n: Sequence[float] | None = None,
+              joint_angles_rad: Sequence[Sequence[float] | None] | None = None,
+              blocked: Sequence[Sequence[bool]] | None = None) -> Setpoints:
+    """The commands of one host tick at time ``t_s`` of ``plan``: tip targets from the pose, forces from
+    the acceleration (see ``ForceDistributor.solve``), both in the fingers' base frames."""
+    s = plan.sample(t_s)
+    res = distributor.solve(s.acc, theta_rad=float(s.pose[2]), f_max_n=f_max_n, active=active,
+                            joint_angles_rad=joint_angles_rad, blocked=blocked)
+    forces = np.zeros((grasp.n_fingers, 2)) if res.forces_n is None else grasp.vectors_to_local(res.forces_n)
+    return Setpoints(float(t_s), grasp.tip_targets(s.pose), forces, res)
+
+
 def _names(idx: Sequence[int]) -> str:
     return ", ".join(str(i) for i in idx) if idx else "none"
 

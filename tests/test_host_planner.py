@@ -10,7 +10,7 @@ import pytest
 
 from host.forces import GRAVITY_MPS2, ForceDistributor
 from host.grasp import Disc, Grasp, knuckle_configuration, make_grasp
-from host.planner import Action, FingerState, FingerStatus, PlannerError, decide
+from host.planner import Action, FingerState, FingerStatus, PlannerError, decide, setpoints
 from host.trajectory import Hold, Line
 
 L = 0.04
@@ -162,3 +162,23 @@ def test_actuator_torque_limit_turns_a_fast_spin_into_a_slower_replan() -> None:
     assert d.action is Action.REPLAN, d.reason
     assert 0.05 <= d.scale < 1.0
     assert "no feasible force distribution" in d.reason
+
+
+def test_tick_setpoints_are_the_world_forces_and_contacts_seen_from_each_base() -> None:
+    grasp, dist = setup()
+    traj = Line((0.0, 0.0, 0.0), (0.01, 0.005, 0.2), 1.0)
+    sp = setpoints(grasp, traj, 0.4, dist)
+    assert sp.result.ok and sp.result.forces_n is not None
+    pose = traj.sample(0.4).pose
+    rot = np.array([[math.cos(pose[2]), -math.sin(pose[2])], [math.sin(pose[2]), math.cos(pose[2])]])
+    for b, c, tip, f_local, f_world in zip(grasp.bases, grasp.contacts, sp.tip_targets_m, sp.forces_local_n,
+                                           sp.result.forces_n, strict=True):
+        h = b.heading_rad
+        x_axis, y_axis = np.array([math.cos(h), -math.sin(h)]), np.array([math.sin(h), math.cos(h)])
+        np.testing.assert_allclose(f_local[0] * x_axis + f_local[1] * y_axis, f_world, atol=1e-12)
+        contact = pose[:2] + rot @ np.asarray(c.point_m)
+        np.testing.assert_allclose(np.asarray(b.position_m) + tip[0] * x_axis + tip[1] * y_axis, contact,
+                                   atol=1e-12)
+    lost = setpoints(grasp, traj, 0.4, dist, active=[True, False, False])  # one finger cannot hold it
+    assert not lost.result.ok
+    np.testing.assert_array_equal(lost.forces_local_n, np.zeros((3, 2)))
