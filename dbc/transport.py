@@ -25,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import functools
 import ipaddress
 import re
 import socket
@@ -120,9 +121,34 @@ def make_bus(spec: str, **kw: Any) -> can.BusABC:
     config = parse_bus_spec(spec)
     config.update(kw)
     try:
+        if config["interface"] == "remote":
+            config.pop("interface")
+            return _safe_remote_bus_class()(**config)
         return can.Bus(**config)
     except (OSError, AssertionError) as exc:  # python-can-remote asserts on a bad handshake
         raise can.CanInitializationError(f"bus spec {spec!r}: cannot open: {exc}") from exc
+
+
+@functools.cache
+def _safe_remote_bus_class() -> type[can.BusABC]:
+    """python-can-remote's RemoteBus, with a shutdown that survives a server that is already gone."""
+    from can_remote.client import RemoteBus
+    from can_remote.websocket import WebsocketClosed
+
+    class SafeRemoteBus(RemoteBus):
+        """RemoteBus whose shutdown() does not raise OSError when the server closed the connection first."""
+
+        def shutdown(self) -> None:
+            if self._is_shutdown:
+                return
+            try:
+                super().shutdown()
+            except (OSError, WebsocketClosed, can.CanError):
+                with contextlib.suppress(OSError):
+                    self.socket.close()
+                can.BusABC.shutdown(self)
+
+    return SafeRemoteBus
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -203,7 +229,11 @@ def start_remote_server(port: int = 0, channel_spec: str = "virtual:remote") -> 
             pass  # the stdlib prints a traceback to stderr; a dropped client is normal here
 
     # python-can-remote passes its server config to can.interface.Bus(**config)
-    server = _TrackedServer("127.0.0.1", port, **config)
+    try:
+        server = _TrackedServer("127.0.0.1", port, **config)
+    except OSError as exc:
+        text = f"start_remote_server: cannot listen on 127.0.0.1:{port}: {exc.strerror}"
+        raise OSError(exc.errno, text) from exc
     server.handler_threads = weakref.WeakSet()  # set before serve_forever starts taking requests
     server.open_requests = set()
     thread = threading.Thread(
@@ -367,7 +397,10 @@ class AsyncBus:
             self._thread.join()
             self._thread = None
         if self._shutdown_bus:
-            self.bus.shutdown()
+            try:
+                self.bus.shutdown()
+            except Exception as exc:  # a bus that fails to close must not break the caller's shutdown
+                self.stats.last_error = f"shutdown: {type(exc).__name__}: {exc}"
 
     async def __aenter__(self) -> Self:
         return self
@@ -508,7 +541,7 @@ class AsyncBus:
                     break
                 with contextlib.suppress(RuntimeError):
                     loop.call_soon_threadsafe(self._note_thread_error, f"recv: {type(exc).__name__}: {exc}")
-                time.sleep(0.01)
+                stop.wait(0.05)
                 continue
             if msg is None:
                 continue

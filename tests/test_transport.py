@@ -75,8 +75,13 @@ def test_remote_without_server_is_a_can_error() -> None:
     handle = start_remote_server(0, "virtual:probe")
     port = handle.port
     handle.stop()  # the port is now free: nobody listens
-    with pytest.raises((can.CanError, OSError)):
+    with pytest.raises(can.CanError, match="cannot open"):
         make_bus(f"remote:ws://127.0.0.1:{port}/")
+
+
+def test_remote_server_on_a_busy_port_names_the_port() -> None:
+    with start_remote_server(0, "virtual:busy") as handle, pytest.raises(OSError, match=f":{handle.port}: "):
+        start_remote_server(handle.port, "virtual:busy")
 
 
 # ---------------------------------------------------------------------------------------- AsyncBus
@@ -389,3 +394,15 @@ async def test_timed_out_receives_leave_no_waiters_behind(vchannel: str) -> None
         for _ in range(20):
             assert await rx.recv(0.0005) is None
         assert len(rx._waiters) == 0
+
+
+async def test_clients_close_cleanly_after_the_server_is_gone() -> None:
+    handle = start_remote_server(0, "virtual:remote-gone")
+    c1 = AsyncBus(make_bus(handle.spec))
+    c2 = AsyncBus(make_bus(handle.spec))
+    assert await c1.send(frame(1))
+    assert await c2.recv(5.0) is not None
+    handle.stop()
+    await c1.aclose()  # python-can-remote's own shutdown raises OSError here; ours must not
+    await c2.aclose()
+    assert c1.bus._is_shutdown and c2.bus._is_shutdown
