@@ -22,9 +22,12 @@ from scipy.optimize import minimize
 F = npt.NDArray[np.float64]
 TWO_PI = 2.0 * math.pi
 #: grid points per moving joint, by number of moving joints
-GRID = {1: 721, 2: 73, 3: 25}
+GRID = {1: 1441, 2: 91, 3: 25}
 #: local refinements per case (best grid points), by number of moving joints
-STARTS = {1: 3, 2: 4, 3: 8}
+STARTS = {1: 4, 2: 10, 3: 14}
+#: iterations from every start, then the number of best starts per case refined to the end
+FIRST_ITERS = 12
+KEEP = 3
 
 
 def fk_tip(q: F, l: F | float) -> F:
@@ -54,8 +57,8 @@ def _columns(q: F, l: F, joints: Sequence[int]) -> F:
 
 def _grid_window(prev: F, lo: F, hi: F) -> tuple[F, F]:
     """Per case a search interval of at most 2π inside the stops (angles are 2π-periodic in FK)."""
-    a = np.where(np.isfinite(lo), lo, prev - math.pi)
-    b = np.where(np.isfinite(hi), hi, prev + math.pi)
+    a = np.where(np.isfinite(lo), lo, np.where(np.isfinite(hi), hi - TWO_PI, prev - math.pi))
+    b = np.where(np.isfinite(hi), hi, a + TWO_PI)
     wide = b - a > TWO_PI
     start = np.where(wide, np.clip(prev - math.pi, a, b - TWO_PI), a)
     end = np.where(wide, start + TWO_PI, b)
@@ -80,15 +83,20 @@ def batch_min_distance(
     for s in range(0, n, chunk):
         sl = slice(s, min(n, s + chunk))
         starts[sl] = _grid_starts(l[sl], q_prev[sl], lo[sl], hi[sl], target[sl], joints)
-    x = starts.reshape(n * m, 3)
-    lv = np.repeat(l, m)
-    pv = np.repeat(target, m, axis=0)
-    x = _refine(
-        x, lv, pv, np.repeat(lo, m, axis=0)[:, joints], np.repeat(hi, m, axis=0)[:, joints], joints, iters
-    )
-    d = np.linalg.norm(fk_tip(x, lv) - pv, axis=1).reshape(n, m)
-    i = np.argmin(d, axis=1)
-    return d[np.arange(n), i], x.reshape(n, m, 3)[np.arange(n), i]
+    # two stages: a few iterations from every start, then the best KEEP starts per case to convergence
+    for stage_m, stage_iters in ((m, FIRST_ITERS), (min(KEEP, m), iters)):
+        starts = starts[:, :stage_m]
+        x = starts.reshape(n * stage_m, 3)
+        lv = np.repeat(l, stage_m)
+        pv = np.repeat(target, stage_m, axis=0)
+        lov = np.repeat(lo, stage_m, axis=0)[:, joints]
+        hiv = np.repeat(hi, stage_m, axis=0)[:, joints]
+        x = _refine(x, lv, pv, lov, hiv, joints, stage_iters)
+        d = np.linalg.norm(fk_tip(x, lv) - pv, axis=1).reshape(n, stage_m)
+        order = np.argsort(d, axis=1)
+        starts = np.take_along_axis(x.reshape(n, stage_m, 3), order[:, :, None], axis=1)
+        d = np.take_along_axis(d, order, axis=1)
+    return d[:, 0], starts[:, 0]
 
 
 def _grid_starts(l: F, q_prev: F, lo: F, hi: F, target: F, joints: tuple[int, ...]) -> F:
@@ -120,7 +128,7 @@ def _grid_starts(l: F, q_prev: F, lo: F, hi: F, target: F, joints: tuple[int, ..
             continue
         d0 = np.moveaxis(dist, ax, -1)
         lm = np.moveaxis(locmin, ax, -1)
-        lm[..., 1:] &= d0[..., 1:] <= d0[..., :-1]
+        lm[..., 1:] &= d0[..., 1:] < d0[..., :-1]  # strict on one side: one start per plateau
         lm[..., :-1] &= d0[..., :-1] <= d0[..., 1:]
     flat = np.where(locmin, dist, np.inf).reshape(n, -1)
     m = min(STARTS[k], flat.shape[1])
@@ -170,7 +178,10 @@ def _refine(x: F, l: F, p: F, lo: F, hi: F, joints: tuple[int, ...], iters: int)
         free = ~fixed
         h = h * (free[:, :, None] & free[:, None, :]) + eye * fixed[:, :, None]
         grad = np.where(fixed, 0.0, grad)
-        step = -np.linalg.solve(h, grad[:, :, None])[:, :, 0]
+        try:
+            step = -np.linalg.solve(h, grad[:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:  # an exactly singular damped Hessian (symmetric edge cases)
+            step = -np.einsum("nkm,nm->nk", np.linalg.pinv(h), grad)
         xn = x.copy()
         xn[:, jx] = np.clip(xs + step, lo, hi)
         rn = fk_tip(xn, l) - p
@@ -235,6 +246,8 @@ class Reference:
     n_min: npt.NDArray[np.int64]
     #: nearest distance within the stops over the free joints (m)
     nearest: F
+    #: per case, the subsets of moving joints of the minimal size that reach the target
+    minimal: list[set[tuple[int, ...]]]
     #: cases a numerical reference cannot decide (a deciding distance within 10x of tol·l)
     ambiguous: npt.NDArray[np.bool_]
 
@@ -271,6 +284,7 @@ def reference_batch(
     n_min = np.full(n, -1, dtype=np.int64)
     amb = np.zeros(n, dtype=bool)
     todo = near <= eps * 10
+    minimal: list[set[tuple[int, ...]]] = [set() for _ in range(n)]
     for size in range(0, 4):
         best = np.full(n, np.inf)
         for sub in itertools.combinations(range(3), size):
@@ -286,6 +300,11 @@ def reference_batch(
                     0
                 ]
             best[idx] = np.minimum(best[idx], d)
+            for i, di in zip(idx, d, strict=True):
+                if di <= eps[i]:
+                    minimal[i].add(sub)
+                elif di < 10 * eps[i]:
+                    amb[i] = True
         amb |= todo & (eps / 10 < best) & (best < 10 * eps)
         hit = todo & (best <= eps)
         n_min[hit] = size
@@ -304,4 +323,4 @@ def reference_batch(
         else:
             status.append("ok")
             amb[i] |= near[i] > eps[i] / 10
-    return Reference(status=status, n_min=n_min, nearest=near, ambiguous=amb)
+    return Reference(status=status, n_min=n_min, nearest=near, minimal=minimal, ambiguous=amb)

@@ -2,11 +2,15 @@
 
 from .geometry import fk, fk_batch, jacobian, tip, wrap
 from .solver import PATTERN_ORDER, STATUSES, IKResult, family_refiner, reachable_ignoring_stops, solve
+from .walker import MESSAGES, IKWalker, WalkStep
 
 __all__ = [
+    "MESSAGES",
     "PATTERN_ORDER",
     "STATUSES",
     "IKResult",
+    "IKWalker",
+    "WalkStep",
     "family_refiner",
     "fk",
     "fk_batch",

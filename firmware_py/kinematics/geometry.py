@@ -19,6 +19,8 @@ TWO_PI = 2.0 * math.pi
 PI = math.pi
 
 Point = tuple[float, float]
+#: a 2- or 3-vector of floats: a sequence or a numpy array
+Vec = Sequence[float] | npt.NDArray[np.float64]
 
 
 def wrap(a: float) -> float:
@@ -26,7 +28,7 @@ def wrap(a: float) -> float:
     return a - TWO_PI * math.floor((a + PI) / TWO_PI)
 
 
-def fk(q: Sequence[float], l: float) -> tuple[Point, Point, Point]:
+def fk(q: Vec, l: float) -> tuple[Point, Point, Point]:
     """Joint points ``(M1, M2, M3)`` (m) of a finger with three links of length ``l`` (m) at ``q`` (rad).
 
     ``M3`` is the fingertip: ``x = l sin t1 + l sin(t1+t2) + l sin(t1+t2+t3)``, ``y`` the same with cos.
@@ -41,12 +43,12 @@ def fk(q: Sequence[float], l: float) -> tuple[Point, Point, Point]:
     return (x1, y1), (x2, y2), (x2 + l * math.sin(a3), y2 + l * math.cos(a3))
 
 
-def tip(q: Sequence[float], l: float) -> Point:
+def tip(q: Vec, l: float) -> Point:
     """Fingertip position (m) at joint angles ``q`` (rad) for link length ``l`` (m)."""
     return fk(q, l)[2]
 
 
-def jacobian(q: Sequence[float], l: float) -> npt.NDArray[np.float64]:
+def jacobian(q: Vec, l: float) -> npt.NDArray[np.float64]:
     """Tip Jacobian d(x, y)/d(t1, t2, t3) (2x3, m/rad) at ``q`` (rad), links of length ``l`` (m).
 
     ``J = [[l(c1+c12+c123), l(c12+c123), l c123], [-l(s1+s12+s123), -l(s12+s123), -l s123]]``.

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import PI, TWO_PI, Point, wrap
+from .geometry import PI, TWO_PI, Point, Vec, wrap
 
 __all__ = [
     "PATTERN_ORDER",
@@ -46,6 +46,8 @@ _BY_SIZE: dict[int, tuple[tuple[int, ...], ...]] = {
 MOVE_EPS_RAD = 1e-12
 #: samples of t1 per elbow for the 3-joint family (§4.3 item 4)
 FAMILY_SAMPLES = 1441
+#: bracket width (rad) at which the golden-section refinement of t1 stops (ΣΔθ² is then within ~1e-16)
+GOLDEN_XTOL_RAD = 1e-8
 
 Q = tuple[float, float, float]
 
@@ -134,8 +136,11 @@ class _Ctx:
         return (q[0] - p[0]) ** 2 + (q[1] - p[1]) ** 2 + (q[2] - p[2]) ** 2
 
     def accept_geo(self, t: Sequence[float], moving: Sequence[int]) -> Q | None:
-        """Map the moving joints of a geometric solution to representatives; keep it if it reaches P."""
-        q = list(self.p)
+        """Map the moving joints of a geometric solution to representatives; keep it if it reaches P.
+
+        The other joints keep their values in ``t`` (q_prev, or a stop for the 3-joint candidates).
+        """
+        q = list(t)
         for j in moving:
             r = self.rep(j, t[j])
             if r is None:
@@ -275,8 +280,11 @@ def _best(ctx: _Ctx, sols: list[Q]) -> tuple[float, Q] | None:
     return best
 
 
-def _family_at(ctx: _Ctx, t1: float, sign: float) -> Q | None:
-    """The 3-joint family member at t1 (an actual value), elbow ``sign`` (011 closed form), or None."""
+def _family_at(ctx: _Ctx, t1g: float, sign: float) -> Q | None:
+    """The 3-joint family member at the geometric angle t1g, elbow ``sign`` (011 closed form), or None."""
+    t1 = ctx.rep(0, t1g)
+    if t1 is None:
+        return None
     l = ctx.l
     dx = ctx.px - l * sin(t1)
     dy = ctx.py - l * cos(t1)
@@ -297,7 +305,9 @@ def _family_at(ctx: _Ctx, t1: float, sign: float) -> Q | None:
 
 def _rep_vec(theta: np.ndarray, prev: float, lo: float, hi: float) -> np.ndarray:
     """Vectorised representative (NaN when none is admissible)."""
-    c = prev + (theta - prev) - TWO_PI * np.floor((theta - prev + PI) / TWO_PI)
+    c = theta - TWO_PI * np.floor((theta - prev + PI) / TWO_PI)
+    if lo == -INF and hi == INF:
+        return c
     c = np.where(c > hi, c - TWO_PI, np.where(c < lo, c + TWO_PI, c))
     return np.where((c >= lo) & (c <= hi), c, np.nan)
 
@@ -365,18 +375,14 @@ def _three(ctx: _Ctx) -> list[Q]:
     for t1 in t1s:
         if not math.isfinite(t1):
             continue
-        r1 = ctx.rep(0, t1)
-        if r1 is None:
-            continue
         for sign in (1.0, -1.0):
-            q = _family_at(ctx, r1, sign)
+            q = _family_at(ctx, t1, sign)
             if q is not None and ctx.tip_dist(*q) <= ctx.eps:
                 sols.append(q)
     # sampled family + 1-D refinement around the best admissible sample
-    a1 = max(lo[0], p[0] - PI)
-    b1 = min(hi[0], p[0] + PI)
-    if b1 > a1:
-        ts = np.linspace(a1, b1, FAMILY_SAMPLES)
+    ts = np.linspace(p[0] - PI, p[0] + PI, FAMILY_SAMPLES)  # geometric t1 over the whole circle
+    r1 = _rep_vec(ts, p[0], lo[0], hi[0])
+    if not np.isnan(r1).all():
         dx = px - l * np.sin(ts)
         dy = py - l * np.cos(ts)
         dd = dx * dx + dy * dy
@@ -384,7 +390,7 @@ def _three(ctx: _Ctx) -> list[Q]:
         g = np.arccos(c3)
         hdd = np.arctan2(dx, dy)
         inside = np.sqrt(dd) <= 2.0 * l
-        base = (ts - p[0]) ** 2
+        base = (r1 - p[0]) ** 2
         best_i = -1
         best_s = 1.0
         best_c = INF
@@ -420,7 +426,7 @@ def _three(ctx: _Ctx) -> list[Q]:
                         minimize_scalar(f, bounds=(lo_b, hi_b), method="bounded", options={"xatol": 1e-10}).x
                     )
                 else:
-                    xr = _golden(f, lo_b, hi_b, 1e-10)
+                    xr = _golden(f, lo_b, hi_b, GOLDEN_XTOL_RAD)
                 qr = _family_at(ctx, xr, sign_)
                 if qr is not None and ctx.tip_dist(*qr) <= ctx.eps:
                     sols.append(qr)
@@ -447,11 +453,9 @@ def _ad111(ctx: _Ctx, phi: float) -> list[Q]:
     return out
 
 
-def reachable_ignoring_stops(
-    q_prev: Sequence[float], l: float, target: Sequence[float], free: Sequence[int], eps: float
-) -> bool:
+def reachable_ignoring_stops(q_prev: Vec, l: float, target: Vec, free: Sequence[int], eps: float) -> bool:
     """Whether the target (m) lies in the reachable set of the free joints, stops ignored (§4.2 table)."""
-    pts = _points(q_prev, l)
+    pts = _points((float(q_prev[0]), float(q_prev[1]), float(q_prev[2])), l)
     px, py = float(target[0]), float(target[1])
     x1, y1, x2, y2, x3, y3 = pts
     fs = tuple(sorted(free))
@@ -605,9 +609,9 @@ def _result(status: str, ctx: _Ctx, q: Q) -> IKResult:
 
 
 def solve(
-    q_prev: Sequence[float],
+    q_prev: Vec,
     l: float,
-    target: Sequence[float],
+    target: Vec,
     *,
     limits: Sequence[Sequence[float | None] | None] | None = None,
     blocked: Sequence[bool] = (False, False, False),

@@ -1,0 +1,161 @@
+"""Property tests of firmware_py.kinematics.solve against forward kinematics and the brute-force reference."""
+
+# ruff: noqa: E741  (l is the paper's link length)
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from ik_reference import fk_tip, reference_batch
+
+from firmware_py.kinematics import PATTERN_ORDER, solve
+
+PAPER_RANK = {s: i for i, s in enumerate(PATTERN_ORDER)}
+
+
+def make_cases(n: int, seed: int) -> dict[str, np.ndarray]:
+    """Random lengths, angles (some beyond ±π), stops, masks; half random targets, half FK of moved joints."""
+    rng = np.random.default_rng(seed)
+    l = rng.uniform(0.01, 0.1, n)
+    q = rng.uniform(-np.pi, np.pi, (n, 3)) * np.where(rng.uniform(size=(n, 1)) < 0.1, 1.6, 1.0)
+    kind = rng.integers(0, 4, (n, 3))  # 0 none, 1 both, 2 lower only, 3 upper only
+    lo = np.where((kind == 1) | (kind == 2), q - rng.uniform(0.0, 2.5, (n, 3)), -np.inf)
+    hi = np.where((kind == 1) | (kind == 3), q + rng.uniform(0.0, 2.5, (n, 3)), np.inf)
+    blocked = rng.uniform(size=(n, 3)) < 0.35
+    target = np.empty((n, 2))
+    from_fk = rng.uniform(size=n) < 0.5
+    r = 3.3 * l * np.sqrt(rng.uniform(size=n))
+    a = rng.uniform(-np.pi, np.pi, n)
+    target[:] = np.stack([r * np.sin(a), r * np.cos(a)], axis=1)
+    moved = (rng.uniform(size=(n, 3)) < 0.6) & ~blocked
+    qq = q + np.where(moved, rng.uniform(-np.pi, np.pi, (n, 3)), 0.0)
+    target[from_fk] = fk_tip(qq[from_fk], l[from_fk])
+    return {"l": l, "q": q, "lo": lo, "hi": hi, "blocked": blocked, "target": target}
+
+
+def limits_of(lo: np.ndarray, hi: np.ndarray) -> list[tuple[float | None, float | None]]:
+    return [
+        (float(lo[j]) if math.isfinite(lo[j]) else None, float(hi[j]) if math.isfinite(hi[j]) else None)
+        for j in range(3)
+    ]
+
+
+def check_against_reference(c: dict[str, np.ndarray], tie_break: str = "paper") -> Counter[str]:
+    """Solve every case, compare with the reference; returns the tally (fails on the first disagreement)."""
+    n = len(c["l"])
+    ref = reference_batch(c["l"], c["q"], c["lo"], c["hi"], c["blocked"], c["target"])
+    tally: Counter[str] = Counter()
+    for i in range(n):
+        l = float(c["l"][i])
+        eps = 1e-9 * l
+        qp = c["q"][i]
+        lo, hi, bl, tg = c["lo"][i], c["hi"][i], c["blocked"][i], c["target"][i]
+        res = solve(
+            qp, l, tg, limits=limits_of(lo, hi), blocked=tuple(bool(b) for b in bl), tie_break=tie_break
+        )
+        q = np.array(res.q)
+        where = (
+            f"case {i}: l={l} q_prev={qp.tolist()} lo={lo.tolist()} hi={hi.tolist()}"
+            f" blocked={bl.tolist()} P={tg.tolist()}"
+        )
+        tip = fk_tip(q, l)
+        # invariants of every result, checked against FK and the inputs
+        assert np.allclose(res.dq, q - qp, rtol=0, atol=1e-15), where
+        assert np.allclose(res.tip, tip, rtol=0, atol=1e-12 * l), where
+        assert abs(res.distance - float(np.hypot(*(tip - tg)))) <= 1e-12 * l, where
+        assert all(res.q[j] == qp[j] for j in range(3) if bl[j]), f"{where}: a blocked joint moved"
+        free = ~bl
+        assert np.all(q[free] >= lo[free]) and np.all(q[free] <= hi[free]), f"{where}: outside stops {res}"
+        assert res.n_moving == res.pattern.count("1"), where
+        tally["ambiguous" if ref.ambiguous[i] else res.status] += 1
+        if ref.ambiguous[i]:
+            continue
+        assert res.status == ref.status[i], f"{where}: {res.status} vs reference {ref.status[i]} ({res})"
+        if res.status == "ok":
+            assert res.distance <= eps, where
+            assert res.n_moving == ref.n_min[i], f"{where}: {res.pattern} vs reference minimum {ref.n_min[i]}"
+            s = tuple(j for j in range(3) if res.pattern[j] == "1")
+            if s:
+                assert s in ref.minimal[i], f"{where}: pattern {res.pattern} not minimal {ref.minimal[i]}"
+                if tie_break == "paper":
+                    first = min(ref.minimal[i], key=PAPER_RANK.__getitem__)
+                    assert s == first, f"{where}: paper order wants {first}, got {s}"
+        else:
+            assert abs(res.distance - ref.nearest[i]) <= eps, (
+                f"{where}: nearest {res.distance / l} l vs reference {ref.nearest[i] / l} l"
+            )
+    return tally
+
+
+def test_bulk_20000_random_cases_agree_with_reference() -> None:
+    cases = make_cases(20_000, seed=20261212)
+    tally = check_against_reference(cases)
+    assert tally["ambiguous"] <= 20, tally  # a numerical reference cannot decide a knife-edge case
+    for status in ("ok", "unreachable_workspace", "impossible_blocking", "joint_limits"):
+        assert tally[status] > 500, tally  # every status is exercised in bulk
+
+
+def test_min_displacement_tie_break_agrees_with_reference() -> None:
+    tally = check_against_reference(make_cases(2_000, seed=7), tie_break="min_displacement")
+    assert tally["ok"] > 500
+
+
+@st.composite
+def edgy_case(draw: st.DrawFn) -> dict[str, np.ndarray]:
+    """Angles on special values (0, ±π, ±π/2, ±2π/3), stops touching q_prev, targets on circles/points."""
+    special = st.sampled_from(
+        [0.0, math.pi, -math.pi, math.pi / 2, -math.pi / 2, 2 * math.pi / 3, -2 * math.pi / 3]
+    )
+    ang = st.one_of(special, st.floats(-math.pi, math.pi))
+    l = draw(st.sampled_from([0.04, 0.01, 0.1, 1.0]))
+    q = np.array([draw(ang) for _ in range(3)])
+    lo = np.array([draw(st.sampled_from([-np.inf, q[j], q[j] - draw(st.floats(0, 2))])) for j in range(3)])
+    hi = np.array([draw(st.sampled_from([np.inf, q[j], q[j] + draw(st.floats(0, 2))])) for j in range(3)])
+    bl = np.array([draw(st.booleans()) for _ in range(3)])
+    pick = draw(st.integers(0, 5))
+    qq = q.copy()
+    for j in range(3):
+        if not bl[j] and draw(st.booleans()):
+            qq[j] = draw(ang)
+    pts = [np.zeros(2), fk_tip(np.array([q[0], 0, 0]), l) / 3, fk_tip(q, l), fk_tip(qq, l)]
+    if pick < 4:
+        tg = pts[pick]
+    elif pick == 4:
+        a = draw(ang)
+        tg = draw(st.sampled_from([3.0, 1.0, 2.0, 3.0001])) * l * np.array([math.sin(a), math.cos(a)])
+    else:
+        tg = np.array([draw(st.floats(-3.2, 3.2)), draw(st.floats(-3.2, 3.2))]) * l
+    return {
+        "l": np.array([l]),
+        "q": q[None],
+        "lo": lo[None],
+        "hi": hi[None],
+        "blocked": bl[None],
+        "target": tg[None],
+    }
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(edgy_case())
+def test_edge_ish_cases_agree_with_reference(case: dict[str, np.ndarray]) -> None:
+    check_against_reference(case)
+
+
+@pytest.mark.parametrize("bad", [{"l": 0.0}, {"l": math.nan}, {"target": (math.inf, 0.0)}])
+def test_bad_input_is_a_clear_value_error(bad: dict[str, object]) -> None:
+    args: dict[str, object] = {"q_prev": (0.0, 0.0, 0.0), "l": 0.04, "target": (0.0, 0.1)}
+    args.update(bad)
+    with pytest.raises(ValueError, match="solve:"):
+        solve(args["q_prev"], args["l"], args["target"])  # type: ignore[arg-type]
+
+
+def test_q_prev_outside_stops_is_rejected_with_the_joint_named() -> None:
+    with pytest.raises(ValueError, match=r"q_prev\[1\]"):
+        solve((0.0, 1.0, 0.0), 0.04, (0.0, 0.1), limits=[None, (-0.5, 0.5), None])
+    with pytest.raises(ValueError, match="joint 3"):
+        solve((0.0, 0.0, 0.0), 0.04, (0.0, 0.1), limits=[None, None, (1.0, -1.0)])
