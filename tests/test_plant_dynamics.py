@@ -223,3 +223,29 @@ def test_rigid_step_response_follows_the_mass_matrix_at_small_times() -> None:
     p.step([torque])
     expected = np.linalg.solve(numeric_M(q0, links), torque) * 0.0005
     np.testing.assert_allclose(p.qd[0], expected, rtol=2e-2)
+
+
+@pytest.mark.parametrize("model", ["rigid", "diagonal"])
+def test_the_plant_accelerates_as_model_terms_say(model: str) -> None:
+    # one tiny tick of the (compiled) plant from a moving state, gravity on and rotated base:
+    # (qd1 - qd0)/dt ~ M^-1 (T - c - g), the terms from the pure functions an MCU would use
+    from hil_sim.plant import model_terms
+    from hil_sim.plant.dynamics import rotation
+
+    links = LinkParams(coulomb_Nm=0.0, model=model)  # type: ignore[arg-type]
+    q0, qd0 = np.array([0.4, 0.9, -0.7]), np.array([2.0, -3.0, 4.0])
+    torque = np.array([0.05, -0.02, 0.01])
+    base = FingerBase(0.01, -0.02, 0.6)
+    gw = np.array([0.0, -9.81])
+    dt = 1e-6
+    cfg = PlantConfig(
+        bases=(base,), links=links, obj=None, gravity_mps2=(0.0, -9.81), dt_s=dt, substeps=1,
+        actuator=ActuatorParams(time_constant_s=0.0),
+    )  # fmt: skip
+    p = Plant(cfg, seed=0, q0=q0[None, :])
+    p.qd[:] = qd0
+    p.step([torque])
+    g_f = rotation(base.angle_rad).T @ gw
+    M, c, g = model_terms(links, q0, qd0, g_f)
+    expected = np.linalg.solve(M, torque - c - g)
+    np.testing.assert_allclose((p.qd[0] - qd0) / dt, expected, rtol=1e-4)

@@ -21,6 +21,7 @@ from hil_sim.plant.dynamics import (
     joint_points,
     kinetic_energy,
     mass_matrix,
+    model_terms,
     potential_energy,
     tip_position,
 )
@@ -56,6 +57,7 @@ __all__ = [
     "joint_points",
     "kinetic_energy",
     "mass_matrix",
+    "model_terms",
     "potential_energy",
     "ring_bases",
     "ring_grasp",

@@ -142,3 +142,23 @@ def rotation(angle_rad: float | Array) -> Array:
     """Counter-clockwise rotation matrix (or a stack of them), shape (..., 2, 2)."""
     c, s = np.cos(angle_rad), np.sin(angle_rad)
     return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def model_terms(
+    params: LinkParams, q: Array, qd: Array, g_finger: Array | None = None
+) -> tuple[Array, Array, Array]:
+    """The smooth terms of the plant's equation of motion for ``params.model``:
+    ``(M, c, g)`` with M qdd + c + g + J^T F + (Coulomb friction) = T.
+
+    "rigid": M(q), c = C(q, qd) qd + viscous * qd, g = g(q). "diagonal" (paper eq. 5 with constant
+    diagonal M and C): M = diag(diag_inertia), c = diag(diag_damping) qd, g = g(q) of the rigid links
+    (zero when ``g_finger`` is None, i.e. gravity off). This is what an inverse-model controller needs.
+    """
+    q = np.asarray(q, dtype=float)
+    qd = np.asarray(qd, dtype=float)
+    model = FingerModel.from_params(params)
+    grav = np.zeros_like(q) if g_finger is None else gravity(q, np.asarray(g_finger, dtype=float), model)
+    if params.model == "rigid":
+        return mass_matrix(q, model), coriolis(q, qd, model) + params.viscous_Nms * qd, grav
+    M = np.broadcast_to(np.diag(params.diag_inertia_kgm2), (*q.shape[:-1], 3, 3)).copy()
+    return M, np.asarray(params.diag_damping_Nms) * qd, grav
