@@ -51,7 +51,7 @@ CANFD_ESI = 0x02
 _FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
 
 # candump pads interface names to the longest one ("%*s") when it logs several: accept any blank run
-_LINE_RE = re.compile(r"^\((\d+)\.(\d{6})\)\s+(\S+)\s+([0-9A-Fa-f]+)#(\S*)$")
+_LINE_RE = re.compile(r"^\(([0-9]+)\.([0-9]{6})\)\s+(\S+)\s+([0-9A-Fa-f]+)#(\S*)$")
 _IFACE_RE = re.compile(r"^\S+$")
 
 

@@ -112,6 +112,7 @@ def test_padded_interface_names_and_python_can_direction_suffix_are_read() -> No
 BAD_LINES = [
     ("garbage", "not '("),
     ("(123.45) vcan0 123#00", "not '("),
+    ("(\u0661\u0662.000000) vcan0 123#00", "not '("),  # Arabic-Indic digits are not candump's
     ("(1.000000) vcan0 1234#00", "3 (standard) or 8 (extended)"),
     ("(1.000000) vcan0 123#ABC", "odd number"),
     ("(1.000000) vcan0 123#GG", "not hex"),
@@ -255,3 +256,17 @@ async def test_async_tap_records_every_frame_of_other_nodes(tmp_path: Path, vcha
     assert [(f.msg.arbitration_id, f.msg.data[0]) for f in frames] == [
         (arb, i) for i in range(10) for arb in (0x10, 0x20)]
     assert all(f.interface == "vcan0" for f in frames)
+
+
+line_parts = st.sampled_from(["(", ")", "#", "##", "R", "_", " ", ".", "vcan0", "0", "7FF", "800", "123",
+                              "12345678", "DEADBEEF", "G", "\t", "(1436509052.249713)", "\x00", "é"])
+
+
+@given(st.lists(st.one_of(st.text(max_size=40), st.lists(line_parts, max_size=12).map("".join)), max_size=30))
+def test_reader_never_raises_and_accounts_for_every_nonblank_line(lines: list[str]) -> None:
+    flat = [part for line in lines for part in line.splitlines() or [""]]
+    records = list(read_log(flat))
+    assert [r.line_no for r in records] == [k for k, line in enumerate(flat, 1) if line.strip()]
+    for r in records:
+        if isinstance(r, LogFrame):  # whatever was accepted is written back as a valid line
+            assert parse_line(format_line(r.msg, r.interface))[1].arbitration_id == r.msg.arbitration_id
