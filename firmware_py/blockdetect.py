@@ -21,13 +21,14 @@ from numpy.typing import ArrayLike, NDArray
 class BlockConfig:
     """Thresholds (SI) and detection times (control ticks, 4 ms each by default).
 
-    The torque threshold is low because the default finger is light (M ~ 1e-4..3e-4 kg·m²): a 0.02 rad
-    error on a seized joint asks for only a few mN·m. ``still_rad_s`` is about 6 σ of the Kalman velocity
-    noise (0.024 rad/s rms), so the count is not reset by noise.
+    The torque threshold is low because the default finger is light (M ~ 1.1e-3..1.3e-3 kg·m², mostly
+    the reflected rotor inertia): a 0.02 rad error on a seized joint asks for about 0.02 N·m with the
+    default gains. ``still_rad_s`` is about 6 σ of the Kalman velocity noise (0.024 rad/s rms), so the
+    count is not reset by noise.
     """
 
     err_rad: float = 0.02  # |q_d - q| that counts as "the controller demands motion", rad
-    torque_nm: float = 0.001  # |T| that counts as "pushing", N·m
+    torque_nm: float = 0.005  # |T| that counts as "pushing", N·m
     still_rad_s: float = 0.15  # |q̇ estimate| that counts as "not moving", rad/s
     detect_ticks: int = 25  # consecutive ticks of all three: 100 ms at 250 Hz
     moving_rad_s: float = 0.3  # |q̇| that counts as "moving" against a transducer saying blocked, rad/s

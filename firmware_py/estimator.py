@@ -1,6 +1,7 @@
 """Per-joint Kalman filters (filterpy) turning quantised, noisy encoder angles into angle and velocity.
 
-Constant-velocity model per joint, state (angle rad, velocity rad/s), one encoder reading per tick. Each
+Constant-velocity model per joint, state (angle rad, velocity rad/s), one encoder reading per tick, with
+the acceleration the applied torque produces (from the MCU's model) as a known input. Each
 reading is gated by its Mahalanobis distance d = |y|/sqrt(S) (y the innovation, S its variance): a reading
 with d > ``gate_sigma`` is rejected (predict only) and counted. A genuine abrupt change (a joint that hits
 a stop or seizes) also fails the gate, but its readings agree with each other: when the last
@@ -78,8 +79,9 @@ class _FilterpyCore:
     """Constant-velocity filter on filterpy's KalmanFilter."""
 
     def __init__(self, cfg: EstimatorConfig) -> None:
-        kf = KalmanFilter(dim_x=2, dim_z=1)
+        kf = KalmanFilter(dim_x=2, dim_z=1, dim_u=1)
         kf.F = np.array([[1.0, cfg.dt_s], [0.0, 1.0]])
+        kf.B = np.array([[0.5 * cfg.dt_s**2], [cfg.dt_s]])
         kf.H = np.array([[1.0, 0.0]])
         kf.R = np.array([[cfg.r_var()]])
         kf.Q = Q_discrete_white_noise(dim=2, dt=cfg.dt_s, var=cfg.accel_psd)
@@ -89,8 +91,8 @@ class _FilterpyCore:
         self.kf.x = np.array([[x0], [x1]])
         self.kf.P = np.array([[p11, p12], [p12, p22]])
 
-    def predict(self) -> None:
-        self.kf.predict()
+    def predict(self, accel: float) -> None:
+        self.kf.predict(u=np.array([[accel]]))
 
     def innovation(self, z: float) -> tuple[float, float]:
         """(y, S): innovation (rad) and its variance (rad²) of reading z against the prediction."""
@@ -120,9 +122,10 @@ class _ScalarCore:
     def set(self, x0: float, x1: float, p11: float, p12: float, p22: float) -> None:
         self.x0, self.x1, self.p11, self.p12, self.p22 = x0, x1, p11, p12, p22
 
-    def predict(self) -> None:
+    def predict(self, accel: float) -> None:
         dt = self.dt
-        self.x0 = self.x0 + dt * self.x1
+        self.x0 = self.x0 + dt * self.x1 + 0.5 * dt * dt * accel
+        self.x1 = self.x1 + dt * accel
         self.p11 = self.p11 + 2.0 * dt * self.p12 + dt * dt * self.p22 + self.q11
         self.p12 = self.p12 + dt * self.p22 + self.q12
         self.p22 = self.p22 + self.q22
@@ -169,6 +172,15 @@ class JointKalman:
         self.core.set(z, 0.0, self.cfg.r_var(), 0.0, self.cfg.init_vel_var)
         self.initialised = True
 
+    def reset(self, angle_rad: float | None = None) -> None:
+        """Forget the fault and the counters; restart at rest at angle_rad (None: at the next reading)."""
+        self.sensor_fault = False
+        self.consecutive_rejects = 0
+        self._rejected.clear()
+        self.initialised = False
+        if angle_rad is not None and math.isfinite(angle_rad):
+            self._init(angle_rad)
+
     def _reacquire(self) -> bool:
         """Re-initialise on the last ``reacquire_n`` rejected readings if they lie on a line."""
         n = self.cfg.reacquire_n
@@ -195,18 +207,24 @@ class JointKalman:
     def velocity_rad_s(self) -> float:
         return self.core.x[1]
 
-    def step(self, z_rad: float) -> JointUpdate:
-        """Predict one tick and fuse one encoder reading (rad); a NaN/Inf reading latches sensor_fault."""
+    def step(self, z_rad: float, accel_rad_s2: float = 0.0) -> JointUpdate:
+        """Predict one tick and fuse one encoder reading (rad); a NaN/Inf reading latches sensor_fault.
+
+        ``accel_rad_s2`` is the known input over the past tick (the acceleration the applied torque
+        produces in the MCU's model); the process noise then covers only the model error.
+        """
+        if not math.isfinite(accel_rad_s2):
+            accel_rad_s2 = 0.0
         if not math.isfinite(z_rad):
             self.sensor_fault = True
             if self.initialised:
-                self.core.predict()
+                self.core.predict(accel_rad_s2)
             return JointUpdate(self.angle_rad, self.velocity_rad_s, False, math.inf, True)
         if not self.initialised:
             self._init(z_rad)
             return JointUpdate(z_rad, 0.0, True, 0.0, self.sensor_fault)
         core = self.core
-        core.predict()
+        core.predict(accel_rad_s2)
         y, s_var = core.innovation(z_rad)
         d = abs(y) / math.sqrt(s_var)
         if d > self.cfg.gate_sigma:
@@ -246,12 +264,22 @@ class JointEstimator:
         self.cfg = cfg or EstimatorConfig()
         self.joints = [JointKalman(self.cfg, backend=backend) for _ in range(n_joints)]
 
-    def step(self, z_rad: ArrayLike) -> JointEstimate:
+    def reset(self, q_rad: ArrayLike | None = None) -> None:
+        """Reset every joint (clears SENSOR_FAULT); restart at q_rad (rad) or at the next readings."""
+        qs = [None] * len(self.joints) if q_rad is None else [float(v) for v in np.asarray(q_rad).reshape(-1)]
+        for jk, q in zip(self.joints, qs, strict=True):
+            jk.reset(q)
+
+    def step(self, z_rad: ArrayLike, accel_rad_s2: ArrayLike | None = None) -> JointEstimate:
+        """Fuse one tick's encoder angles (rad), given the known accelerations over the tick (rad/s²)."""
         z = np.asarray(z_rad, dtype=float).reshape(-1)
-        if z.shape != (len(self.joints),):
-            n = len(self.joints)
+        n = len(self.joints)
+        if z.shape != (n,):
             raise ValueError(f"JointEstimator.step: expected {n} encoder angles, got shape {z.shape}")
-        ups = [jk.step(float(zj)) for jk, zj in zip(self.joints, z, strict=True)]
+        acc = np.zeros(n) if accel_rad_s2 is None else np.asarray(accel_rad_s2, dtype=float).reshape(-1)
+        if acc.shape != (n,):
+            raise ValueError(f"JointEstimator.step: expected {n} accelerations, got shape {acc.shape}")
+        ups = [jk.step(float(zj), float(aj)) for jk, zj, aj in zip(self.joints, z, acc, strict=True)]
         return JointEstimate(
             q_rad=np.array([u.angle_rad for u in ups]),
             qd_rad_s=np.array([u.velocity_rad_s for u in ups]),

@@ -109,7 +109,7 @@ class RigidModel:
     mass_kg: tuple[float, float, float] = (0.02, 0.02, 0.02)
     com_m: tuple[float, float, float] = (0.02, 0.02, 0.02)
     inertia_kgm2: tuple[float, float, float] = (2.67e-6, 2.67e-6, 2.67e-6)
-    armature_kgm2: tuple[float, float, float] = (2.0e-5, 2.0e-5, 2.0e-5)
+    armature_kgm2: tuple[float, float, float] = (1.0e-3, 1.0e-3, 1.0e-3)
     damping_nms: tuple[float, float, float] = (1.0e-3, 1.0e-3, 1.0e-3)
     gravity_mps2: tuple[float, float] = (0.0, 0.0)
     link_m: float = DEFAULT_LINK_M

@@ -13,8 +13,9 @@ as data (``Transition`` with a tuple of actions). Nothing here does I/O.
   position under a torque cap (default 30 % of the limit, 0.15 N·m).
 - Latched faults (``on_fault``): SENSOR_FAULT, TRANSDUCER_FAULT, CONFIG_REFUSED, INTERNAL enter FAULT
   (zero torque for SENSOR_FAULT/INTERNAL, capped hold otherwise); JOINT_BLOCKED is latched and reported
-  but the finger keeps working. Only CLEAR leaves FAULT / COMMAND_TIMEOUT: back to OPERATIONAL (or PREOP
-  if never configured), holding position until a NEW target arrives.
+  but the finger keeps working (a CLEAR then only resets the bit). Only CLEAR leaves FAULT /
+  COMMAND_TIMEOUT: back to OPERATIONAL (or PREOP if the fault came from PREOP), holding position until a
+  NEW target arrives.
 """
 
 from __future__ import annotations
@@ -26,9 +27,12 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from firmware_py.control import DEFAULT_TORQUE_LIMIT_NM, GainSet, check_gains
-from firmware_py.faults import STOPPING_FAULTS, ZERO_TORQUE_FAULTS, LatchedFault, NodeState
-from firmware_py.model import DEFAULT_LINK_M
+from firmware_py.blockdetect import BlockConfig, BlockDetector
+from firmware_py.control import DEFAULT_TORQUE_LIMIT_NM, Controller, GainSet, check_gains
+from firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
+from firmware_py.faults import STOPPING_FAULTS, ZERO_TORQUE_FAULTS, LatchedFault, LimitStatus, NodeState
+from firmware_py.interp import DEFAULT_HOST_PERIOD_S, InterpMode, TargetInterpolator
+from firmware_py.model import DEFAULT_LINK_M, DiagonalModel, RigidModel, forward_dynamics
 
 FloatArray = NDArray[np.float64]
 
@@ -70,6 +74,12 @@ class McuConfig:
     gains: GainSet = field(default_factory=GainSet)
     watchdog_timeout_s: float = DEFAULT_WATCHDOG_S
     hold_fraction: float = DEFAULT_HOLD_FRACTION
+    model: RigidModel | DiagonalModel = field(default_factory=RigidModel)  # the MCU's own model
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    block: BlockConfig = field(default_factory=BlockConfig)
+    interp_mode: InterpMode = InterpMode.CONTINUOUS
+    host_period_s: float = DEFAULT_HOST_PERIOD_S
+    stop_tol_rad: float = 1e-3  # a joint within this of a stop counts as ON_STOP
 
     @property
     def hold_cap_nm(self) -> float:
@@ -90,6 +100,12 @@ def check_config(cfg: McuConfig, dt_s: float = 0.004) -> str:
     if bad.size:
         j = int(bad[0])
         return f"q_min_rad[{j}]: must be below q_max_rad[{j}], got {lo[j]} >= {hi[j]}"
+    if not math.isclose(cfg.model.link_m, cfg.link_m, rel_tol=1e-12):
+        return f"model.link_m: {cfg.model.link_m} m differs from link_m {cfg.link_m} m"
+    if not (math.isfinite(cfg.host_period_s) and cfg.host_period_s > 0.0):
+        return f"host_period_s: must be > 0 s, got {cfg.host_period_s}"
+    if not math.isclose(cfg.estimator.dt_s, dt_s, rel_tol=1e-9):
+        return f"estimator.dt_s: {cfg.estimator.dt_s} s differs from the control tick {dt_s} s"
     if not (math.isfinite(cfg.watchdog_timeout_s) and cfg.watchdog_timeout_s > 0.0):
         return f"watchdog_timeout_s: must be > 0 s, got {cfg.watchdog_timeout_s}"
     if not 0.0 < cfg.hold_fraction <= 1.0:
@@ -327,6 +343,10 @@ class McuStateMachine:
     def _clear(self, now_s: float, q_now: ArrayLike | None) -> Transition:
         if self.state not in (NodeState.FAULT, NodeState.COMMAND_TIMEOUT) and not self.faults:
             return self._t()
+        if self.state in (NodeState.OPERATIONAL, NodeState.PREOP):
+            # only non-stopping bits (JOINT_BLOCKED) were latched: clear them and carry on as before
+            self.faults = LatchedFault.NONE
+            return self._t()
         self.faults = LatchedFault.NONE
         self.refused_reason = ""
         if self.config is None or self._resume == NodeState.PREOP:
@@ -373,3 +393,163 @@ class McuStateMachine:
             detail = f"watchdog: no valid command for {age:.3f} s"
             return self._t(FaultLatched(LatchedFault.COMMAND_TIMEOUT, detail), hold)
         return self._t()
+
+
+# ---- the whole pure core of one finger MCU, one call per control tick ---------------------------
+
+
+def limit_status(
+    q_rad: FloatArray, cfg: McuConfig, saturated: bool, target_unreachable: bool = False
+) -> LimitStatus:
+    """The currently-limiting statuses of this tick (never latched)."""
+    flags = LimitStatus.NONE
+    if saturated:
+        flags |= LimitStatus.TORQUE_SATURATED
+    lo, hi = np.asarray(cfg.q_min_rad), np.asarray(cfg.q_max_rad)
+    if np.any(q_rad <= lo + cfg.stop_tol_rad) or np.any(q_rad >= hi - cfg.stop_tol_rad):
+        flags |= LimitStatus.ON_STOP
+    if target_unreachable:
+        flags |= LimitStatus.TARGET_UNREACHABLE
+    return flags
+
+
+@dataclass(frozen=True)
+class TickOutput:
+    """What one control tick produces: the torques to send and everything the status frame reports."""
+
+    torque_nm: FloatArray  # finite, within the limit (or the hold cap)
+    state: NodeState
+    faults: LatchedFault
+    limits: LimitStatus
+    blocked: tuple[bool, ...]  # latched blocked-joint marks (for the IK and the host)
+    q_rad: FloatArray  # estimated joint angles
+    qd_rad_s: FloatArray  # estimated joint velocities
+    events: tuple[Action, ...]  # what the state machine emitted during this tick (to report / log)
+
+
+class FingerCore:
+    """State machine + estimator + interpolator + control law + block detector of one finger (pure).
+
+    The asyncio node calls ``boot`` once, ``on_command`` for every accepted host command and ``tick``
+    once per control tick with the sensor frame's values; it sends ``TickOutput.torque_nm``.
+    """
+
+    def __init__(self, dt_s: float = 0.004, backend: KalmanBackend = KalmanBackend.FILTERPY) -> None:
+        self.dt_s = dt_s
+        self.backend = backend
+        self.sm = McuStateMachine(dt_s)
+        self.cfg = McuConfig()
+        self.estimator = JointEstimator(cfg=self.cfg.estimator, backend=backend)
+        self.detector = BlockDetector(cfg=self.cfg.block)
+        self.controller: Controller | None = None
+        self.interp: TargetInterpolator | None = None
+        self.target_unreachable = False
+        self._q: FloatArray | None = None
+        self._qd = np.zeros(3)
+        self._accel = np.zeros(3)  # model acceleration of the torque applied over the coming tick, rad/s²
+
+    def _apply(self, tr: Transition, now_s: float) -> Transition:
+        for act in tr.actions:
+            if isinstance(act, ApplyConfig):
+                cfg = act.config
+                self.cfg = cfg
+                self.controller = Controller(cfg.model, cfg.gains, self.dt_s)
+                est = JointEstimator(cfg=cfg.estimator, backend=self.backend)
+                est.reset(self._q)  # keep the running estimate: the sensors did not change
+                self.estimator = est
+                self.detector = BlockDetector(cfg=cfg.block)
+            elif isinstance(act, Hold):
+                self.interp = TargetInterpolator(act.q_rad, self.cfg.host_period_s, self.cfg.interp_mode)
+                if self.controller is not None:
+                    self.controller.reset()
+            elif isinstance(act, NewTarget) and self.interp is not None:
+                self.interp.set_target(act.theta_rad, now_s)
+        return tr
+
+    def boot(self, now_s: float) -> Transition:
+        return self._apply(self.sm.boot(now_s), now_s)
+
+    def on_command(self, kind: CommandKind, values: object, now_s: float) -> Transition:
+        """An accepted host command. CLEAR also clears the detectors; a fault still present re-latches."""
+        clearing = kind == CommandKind.CLEAR and bool(self.sm.faults)
+        if clearing:
+            still = self.detector.clear()
+            if self.sm.faults & LatchedFault.SENSOR_FAULT:
+                self.estimator.reset(self._q)
+        tr = self._apply(self.sm.on_command(kind, values, now_s, q_now=self._q), now_s)
+        if clearing and any(still):
+            js = [j for j, b in enumerate(still) if b]
+            again = self.sm.on_fault(LatchedFault.JOINT_BLOCKED, now_s, f"joints {js} still blocked", self._q)
+            tr = Transition(again.state, again.faults, tr.actions + again.actions)
+        return tr
+
+    def tick(
+        self,
+        now_s: float,
+        encoders_rad: ArrayLike,
+        transducers: ArrayLike,
+        force_meas_n: ArrayLike | None = None,
+    ) -> TickOutput:
+        """One control tick: encoder angles (rad), blocked-joint transducer flags, measured tip force (N)."""
+        events: list[Action] = []
+        est = self.estimator.step(encoders_rad, self._accel)
+        q, qd = est.q_rad, est.qd_rad_s
+        q_ok = bool(np.all(np.isfinite(q)))
+        if q_ok:
+            self._q, self._qd = q, qd
+        if est.sensor_fault:
+            bad = [j for j, jk in enumerate(self.estimator.joints) if jk.sensor_fault]
+            events += self._apply(
+                self.sm.on_fault(LatchedFault.SENSOR_FAULT, now_s, f"encoder: joints {bad}", q), now_s
+            ).actions
+        events += self._apply(self.sm.tick(now_s, q_now=self._q), now_s).actions
+        torque = np.zeros(3)
+        saturated = False
+        mode = self.sm.drive_mode
+        fm = None if force_meas_n is None else np.asarray(force_meas_n, dtype=float)
+        if mode != DriveMode.OFF and self.controller is not None and self.interp is not None and q_ok:
+            ref = self.interp.sample(now_s)
+            fd = self.sm.force_setpoint_n if mode == DriveMode.TRACK else np.zeros(2)
+            out = self.controller.step(q, qd, ref.q, ref.qd, ref.qdd, fd, fm if fm is not None else fd)
+            if out.nonfinite:
+                events += self._apply(
+                    self.sm.on_fault(LatchedFault.INTERNAL, now_s, "control law: non-finite torque", q), now_s
+                ).actions
+            else:
+                cap = self.sm.torque_cap_nm
+                torque = np.clip(out.torque_nm, -cap, cap)
+                saturated = bool(out.saturated.any() or np.any(np.abs(out.torque_nm) > cap))
+                rep = self.detector.update(transducers, ref.q - q, torque, qd)
+                if any(rep.newly_blocked):
+                    js = [j for j, b in enumerate(rep.newly_blocked) if b]
+                    events += self._apply(
+                        self.sm.on_fault(LatchedFault.JOINT_BLOCKED, now_s, f"joints {js} blocked", q), now_s
+                    ).actions
+                if any(rep.newly_transducer_fault):
+                    js = [j for j, b in enumerate(rep.newly_transducer_fault) if b]
+                    events += self._apply(
+                        self.sm.on_fault(
+                            LatchedFault.TRANSDUCER_FAULT, now_s, f"joints {js}: transducer disagrees", q
+                        ),
+                        now_s,
+                    ).actions
+        if self.sm.drive_mode == DriveMode.OFF:
+            torque = np.zeros(3)
+        torque = np.where(np.isfinite(torque), torque, 0.0)  # the last guard before the actuator
+        self._accel = np.zeros(3)
+        if q_ok and self.controller is not None:
+            f_tip = np.zeros(2) if fm is None or not np.all(np.isfinite(fm)) else fm
+            acc = forward_dynamics(self.cfg.model, q, qd, torque, f_tip)
+            blocked = np.asarray(self.detector.blocked, dtype=bool)
+            self._accel = np.where(np.isfinite(acc) & ~blocked, acc, 0.0)
+        q_rep = q if q_ok else (self._q if self._q is not None else np.zeros(3))
+        return TickOutput(
+            torque_nm=torque,
+            state=self.sm.state,
+            faults=self.sm.faults,
+            limits=limit_status(q_rep, self.cfg, saturated, self.target_unreachable),
+            blocked=self.detector.blocked,
+            q_rad=q_rep,
+            qd_rad_s=qd if q_ok else self._qd,
+            events=tuple(events),
+        )

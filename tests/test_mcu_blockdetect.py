@@ -90,7 +90,7 @@ def test_seized_joint_detected_by_transducer_in_one_tick() -> None:
 def test_seized_joint_detected_by_residual_alone_when_transducer_stuck_free() -> None:
     """Transducer stuck at "free": the residual marks the joint within 60 ticks (240 ms) of the seizure.
 
-    The residual needs |Δq| >= 0.02 rad first (about 17 ticks here at up to 1.2 rad/s), then 25 ticks.
+    The residual needs |Δq| >= 0.02 rad first (about 12 ticks here), then 25 ticks: measured 37 ticks.
     The transducer disagreement (residual blocked for 75 ticks while the transducer says free) follows.
     """
     reports, _ = run(1, False)

@@ -139,8 +139,10 @@ def test_joint_blocked_is_latched_but_finger_keeps_working() -> None:
     assert kinds(sm.on_command(CommandKind.TARGET, TH, 0.02)) == [NewTarget]
     assert sm.faults & LatchedFault.JOINT_BLOCKED  # still latched
     assert sm.on_fault(LatchedFault.JOINT_BLOCKED, 0.03, "again").actions == ()  # reported once
-    sm.on_command(CommandKind.CLEAR, None, 0.04, q_now=Q)
-    assert sm.faults == LatchedFault.NONE and sm.target is None
+    tr = sm.on_command(CommandKind.CLEAR, None, 0.04, q_now=Q)
+    # nothing had stopped: the clear only resets the bit, the finger keeps following its target
+    assert tr.state == NodeState.OPERATIONAL and sm.faults == LatchedFault.NONE
+    assert sm.drive_mode == DriveMode.TRACK
 
 
 def test_refused_config_latches_config_refused_with_reason_and_clear_returns_to_preop() -> None:

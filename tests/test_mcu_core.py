@@ -1,0 +1,162 @@
+"""FingerCore (the whole pure MCU core) in closed loop with a rigid plant: timeout, NaN, seizure, restart."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from firmware_py.estimator import DEFAULT_ENCODER_LSB_RAD
+from firmware_py.faults import LatchedFault, LimitStatus, NodeState
+from firmware_py.model import RigidModel
+from firmware_py.statemachine import CommandKind, FingerCore, McuConfig, limit_status
+
+DT = 0.004
+PLANT = RigidModel(gravity_mps2=(0.0, -9.81))
+Q0 = np.array([0.2, 0.6, 0.5])
+
+
+class Plant:
+    """Rigid finger with gravity; a locked joint has q̇ = q̈ = 0. Encoders quantised with noise."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self.q, self.qd = Q0.copy(), np.zeros(3)
+        self.locked = np.zeros(3, dtype=bool)
+        self.rng = np.random.default_rng(seed)
+
+    def encoders(self) -> np.ndarray:
+        noisy = self.q + self.rng.normal(0.0, 2e-4, 3)
+        return np.round(noisy / DEFAULT_ENCODER_LSB_RAD) * DEFAULT_ENCODER_LSB_RAD
+
+    def step(self, torque: np.ndarray, sub: int = 8) -> None:
+        h = DT / sub
+        free = [j for j in range(3) if not self.locked[j]]
+
+        def f(y: np.ndarray) -> np.ndarray:
+            q, v = y[:3], y[3:].copy()
+            rhs = torque - PLANT.bias(q, v) - PLANT.gravity(q)
+            m = PLANT.mass_matrix(q)
+            acc = np.zeros(3)
+            acc[free] = np.linalg.solve(m[np.ix_(free, free)], rhs[free])
+            v[self.locked] = 0.0
+            return np.concatenate([v, acc])
+
+        y = np.concatenate([self.q, self.qd])
+        for _ in range(sub):
+            k1 = f(y)
+            k2 = f(y + h / 2 * k1)
+            k3 = f(y + h / 2 * k2)
+            k4 = f(y + h * k3)
+            y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        self.q, self.qd = y[:3], y[3:]
+
+
+def target(t: float) -> np.ndarray:
+    return Q0 + 0.25 * np.sin(2.0 * t) * np.array([1.0, 1.0, -1.0])
+
+
+def started(plant: Plant) -> FingerCore:
+    core = FingerCore()
+    core.boot(0.0)
+    core.tick(0.0, plant.encoders(), [False] * 3)
+    core.on_command(CommandKind.CONFIGURE, McuConfig(model=PLANT), 0.0)
+    tr = core.on_command(CommandKind.START, None, 0.0)
+    assert tr.state == NodeState.OPERATIONAL
+    return core
+
+
+def run(core: FingerCore, plant: Plant, k0: int, k1: int, host_alive=lambda k: True, hook=None):
+    outs = []
+    for k in range(k0, k1):
+        t = k * DT
+        if k % 5 == 0 and host_alive(k):
+            core.on_command(CommandKind.TARGET, target(t + 0.02), t)
+        if hook is not None:
+            hook(k)
+        out = core.tick(t, plant.encoders(), plant.locked.copy())
+        assert np.all(np.isfinite(out.torque_nm)) and np.all(np.abs(out.torque_nm) <= 0.5)
+        outs.append(out)
+        plant.step(out.torque_nm)
+    return outs
+
+
+def test_tracks_then_host_dies_latches_timeout_holds_under_cap_and_needs_clear() -> None:
+    plant = Plant()
+    core = started(plant)
+    outs = run(core, plant, 1, 250)
+    assert all(o.state == NodeState.OPERATIONAL and o.faults == LatchedFault.NONE for o in outs)
+    assert np.abs(plant.q - target(249 * DT + 0.004)).max() < 0.01  # tracking (one tick of lag allowed)
+    # the host dies after its target at tick 250
+    outs = run(core, plant, 250, 400, host_alive=lambda k: k == 250)
+    states = [o.state for o in outs]
+    k_to = 250 + states.index(NodeState.COMMAND_TIMEOUT)
+    assert k_to == 250 + 51  # last command at tick 250; 0.200 s later is tick 300; latched at 301
+    q_at = plant.q.copy()
+    held = outs[k_to - 250 :]
+    assert all(o.state == NodeState.COMMAND_TIMEOUT for o in held)
+    assert all(np.abs(o.torque_nm).max() <= 0.15 + 1e-12 for o in held)  # 30 % of 0.5 N·m
+    # the host comes back: targets are refused, the finger keeps holding
+    run(core, plant, 400, 450)
+    assert core.sm.state == NodeState.COMMAND_TIMEOUT
+    assert np.abs(plant.q - q_at).max() < 0.02
+    q_clear = plant.q.copy()
+    core.on_command(CommandKind.CLEAR, None, 450 * DT)
+    outs = run(core, plant, 451, 470, host_alive=lambda k: False)  # no new target yet
+    assert all(o.state == NodeState.OPERATIONAL for o in outs)
+    assert np.abs(plant.q - q_clear).max() < 0.01  # holds, does not resume the old stream
+    outs = run(core, plant, 470, 600)  # new targets: tracking again
+    assert np.abs(plant.q - target(599 * DT + 0.004)).max() < 0.01
+
+
+def test_encoder_nan_gives_zero_torque_at_once_and_sensor_fault() -> None:
+    plant = Plant()
+    core = started(plant)
+    run(core, plant, 1, 100)
+    enc = plant.encoders()
+    enc[1] = math.nan
+    out = core.tick(100 * DT, enc, [False] * 3)
+    assert out.state == NodeState.FAULT and out.faults & LatchedFault.SENSOR_FAULT
+    assert not out.torque_nm.any()
+    outs = run(core, plant, 101, 150)
+    assert all(not o.torque_nm.any() and o.state == NodeState.FAULT for o in outs)
+
+
+def test_seized_joint_latches_joint_blocked_keeps_working_and_clear_relatches_while_seized() -> None:
+    plant = Plant()
+    core = started(plant)
+
+    def seize(k: int) -> None:
+        if k == 150:
+            plant.locked[2] = True
+            plant.qd[2] = 0.0
+
+    outs = run(core, plant, 1, 300, hook=seize)
+    k_b = next(k for k, o in enumerate(outs, start=1) if o.faults & LatchedFault.JOINT_BLOCKED)
+    assert k_b == 150  # the transducer reports it on the same tick
+    assert outs[-1].blocked == (False, False, True) and outs[-1].state == NodeState.OPERATIONAL
+    tr = core.on_command(CommandKind.CLEAR, None, 300 * DT)
+    assert tr.faults & LatchedFault.JOINT_BLOCKED  # still seized: re-latched at once
+    plant.locked[2] = False  # the joint frees itself
+    outs = run(core, plant, 301, 400)
+    assert np.abs(plant.q - target(399 * DT + 0.004)).max() < 0.01  # it caught up with the targets
+    tr = core.on_command(CommandKind.CLEAR, None, 400 * DT)
+    assert tr.faults == LatchedFault.NONE and core.detector.blocked == (False, False, False)
+
+
+def test_restarted_mcu_moves_nothing_while_host_streams_old_targets() -> None:
+    plant = Plant()
+    core = started(plant)
+    run(core, plant, 1, 100)
+    core = FingerCore()  # crash and restart: a new core, nothing carried over
+    core.boot(100 * DT)
+    outs = run(core, plant, 100, 200)
+    assert all(not o.torque_nm.any() for o in outs)  # never configured/started again: torque off
+    assert all(o.state == NodeState.PREOP for o in outs)
+
+
+def test_limit_status_flags_saturation_stops_and_unreachable() -> None:
+    cfg = McuConfig()
+    assert limit_status(np.zeros(3), cfg, False) == LimitStatus.NONE
+    on_stop = np.array([cfg.q_max_rad[0], 0.0, 0.0])
+    flags = limit_status(on_stop, cfg, True, True)
+    assert flags == LimitStatus.TORQUE_SATURATED | LimitStatus.ON_STOP | LimitStatus.TARGET_UNREACHABLE
