@@ -1,12 +1,10 @@
 """`cangrip decode LOG`: every frame of a candump -L log decoded through gripper.dbc, bad lines named.
 
-The log is read line by line here (python-can's ``CanutilsLogReader`` stops at the first malformed
-line); each line is parsed the way python-can writes and reads the format: ``(t) channel id#data``
-with an optional `` R``/`` T`` direction, ``id#R[dlc]`` for remote frames, ``id##<flags><data>`` for
-CAN FD, a 3-digit id for 11-bit and an 8-digit id for 29-bit frames, ``CAN_ERR_FLAG`` (0x20000000) in
-an 8-digit id for error frames. A line that does not parse is reported (line number and why) and
-skipped; a frame that parses goes through :meth:`dbc.Protocol.decode` (or a stateful receiver with
-``--sequence``) and is printed accepted or rejected with its reason. Exit status 0, or 1 with a
+The log is read with ``dbc.candump.read_log`` (python-can's ``CanutilsLogReader`` stops at the first
+malformed line; ``read_log`` yields a ``LogError`` with the line number and reason instead and accepts
+both can-utils' and python-can's variant of the format). A line that does not parse is reported and
+skipped; a frame goes through :meth:`dbc.Protocol.decode` (or a stateful receiver with ``--sequence``)
+and is printed accepted or rejected with its reason. Exit status 0, or 1 with a
 one-line error when the file cannot be read at all.
 """
 
@@ -14,98 +12,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 from collections import Counter
-from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from collections.abc import Iterable
 
 import can
 
 import dbc
+from dbc.candump import LogError, read_log
 
 HELP = "decode a candump -L log through gripper.dbc; bad lines and rejected frames are named, never fatal"
-
-CAN_ERR_FLAG = 0x20000000
-_LINE = re.compile(r"^\((?P<t>[0-9]+(?:\.[0-9]*)?)\)\s+(?P<ch>\S+)\s+(?P<id>[0-9A-Fa-f]+)#(?P<rest>\S*)"
-                   r"(?:\s+(?P<dir>[RrTt]))?$")
-_HEX = re.compile(r"^(?:[0-9A-Fa-f]{2})*$")
-
-
-@dataclass(slots=True)
-class LogFrame:
-    """One parsed log line: the frame, its channel and its 1-based line number."""
-
-    line: int
-    channel: str
-    msg: can.Message
-
-
-@dataclass(slots=True)
-class BadLine:
-    """A line that is not a candump -L frame, with the reason."""
-
-    line: int
-    text: str
-    reason: str
-
-
-def parse_line(text: str, line_no: int = 0) -> LogFrame | BadLine | None:
-    """Parse one candump -L line; None for a blank line. Never raises."""
-    stripped = text.strip()
-    if not stripped:
-        return None
-    m = _LINE.match(stripped)
-    if m is None:
-        return BadLine(line_no, stripped, "not '(time) channel id#data'")
-    id_text, rest = m["id"], m["rest"]
-    if len(id_text) not in (3, 8):
-        return BadLine(line_no, stripped, f"id {id_text!r} must have 3 (11-bit) or 8 (29-bit) hex digits")
-    can_id = int(id_text, 16)
-    extended = len(id_text) == 8
-    if not extended and can_id > 0x7FF:
-        return BadLine(line_no, stripped, f"id {id_text} is over 0x7FF for a 3-digit (11-bit) id")
-    timestamp = float(m["t"])
-    is_rx = (m["dir"] or "R").upper() == "R"
-    if extended and can_id & CAN_ERR_FLAG:
-        if not _HEX.match(rest):
-            return BadLine(line_no, stripped, "error frame data is not hex bytes")
-        data = bytes.fromhex(rest)
-        return LogFrame(line_no, m["ch"], can.Message(timestamp=timestamp, is_error_frame=True,
-                                                      arbitration_id=can_id & 0x1FFFFFFF,
-                                                      is_extended_id=True, data=data, dlc=len(data),
-                                                      check=False))
-    if can_id > 0x1FFFFFFF:
-        return BadLine(line_no, stripped, f"id {id_text} is over 29 bits")
-    is_fd = rest.startswith("#")
-    if is_fd:
-        if len(rest) < 2 or rest[1] not in "0123456789ABCDEFabcdef":
-            return BadLine(line_no, stripped, "CAN FD frame without its flags digit")
-        rest = rest[2:]
-    if rest[:1] in ("R", "r") and not is_fd:
-        dlc_text = rest[1:]
-        if dlc_text and not (dlc_text.isdigit() and int(dlc_text) <= 8):
-            return BadLine(line_no, stripped, f"remote frame length {dlc_text!r} is not 0..8")
-        return LogFrame(line_no, m["ch"], can.Message(timestamp=timestamp, arbitration_id=can_id,
-                                                      is_extended_id=extended, is_remote_frame=True,
-                                                      dlc=int(dlc_text or 0), is_rx=is_rx, check=False))
-    if not _HEX.match(rest):
-        return BadLine(line_no, stripped, "data is not an even number of hex digits")
-    data = bytes.fromhex(rest)
-    if len(data) > 64:
-        return BadLine(line_no, stripped, f"{len(data)} data bytes (more than CAN FD's 64)")
-    return LogFrame(line_no, m["ch"], can.Message(timestamp=timestamp, arbitration_id=can_id,
-                                                  is_extended_id=extended, is_fd=is_fd, data=data,
-                                                  dlc=len(data), is_rx=is_rx, check=False))
-
-
-def read_lines(lines: Iterable[str]) -> Iterator[LogFrame | BadLine]:
-    """Parse every non-blank line of a candump -L log."""
-    for number, text in enumerate(lines, start=1):
-        item = parse_line(text, number)
-        if item is not None:
-            yield item
-
 
 def _fmt_value(value: float | None, sig: dbc.SignalInfo | None) -> str:
     if value is None:
@@ -141,16 +57,16 @@ def decode_stream(proto: dbc.Protocol, lines: Iterable[str], *, as_json: bool, s
         else:
             out.append(text)
 
-    for item in read_lines(lines):
-        if isinstance(item, BadLine):
+    for item in read_log(lines):
+        if isinstance(item, LogError):
             counts["malformed_line"] += 1
             if as_json:
-                emit(json.dumps({"line": item.line, "malformed": item.reason, "text": item.text[:200]}))
+                emit(json.dumps({"line": item.line_no, "malformed": item.reason, "text": item.line[:200]}))
             else:
-                shown = "".join(c if c.isprintable() else "?" for c in item.text[:120])
-                emit(f"line {item.line}: MALFORMED LINE ({item.reason}): {shown}")
+                shown = "".join(c if c.isprintable() else "?" for c in item.line[:120])
+                emit(f"line {item.line_no}: MALFORMED LINE ({item.reason}): {shown}")
             continue
-        msg = item.msg
+        msg, line_no, channel = item.msg, item.line_no, item.interface
         counts["frames"] += 1
         result = receiver.receive(msg) if receiver is not None else proto.decode(msg)
         data_hex = bytes(msg.data).hex().upper()
@@ -158,21 +74,21 @@ def decode_stream(proto: dbc.Protocol, lines: Iterable[str], *, as_json: bool, s
             counts["rejected"] += 1
             counts[f"rejected.{result.reason.value}"] += 1
             if as_json:
-                emit(json.dumps({"line": item.line, "t": msg.timestamp, "channel": item.channel,
+                emit(json.dumps({"line": line_no, "t": msg.timestamp, "channel": channel,
                                  "id": msg.arbitration_id, "name": result.name,
                                  "rejected": result.reason.value, "detail": result.detail,
                                  "data": data_hex}))
             else:
                 what = f" {result.name}" if result.name else ""
                 detail = f" ({result.detail})" if result.detail else ""
-                emit(f"line {item.line}: {msg.timestamp:.6f} {item.channel} {_fmt_id(msg)}{what} "
+                emit(f"line {line_no}: {msg.timestamp:.6f} {channel} {_fmt_id(msg)}{what} "
                      f"REJECTED {result.reason.value}{detail} data={data_hex or '-'}")
             continue
         counts["accepted"] += 1
         info = proto.messages[result.name]
         sigs = {s.name: s for s in info.signals}
         if as_json:
-            obj: dict[str, object] = {"line": item.line, "t": msg.timestamp, "channel": item.channel,
+            obj: dict[str, object] = {"line": line_no, "t": msg.timestamp, "channel": channel,
                                       "id": msg.arbitration_id, "name": result.name, "base": result.base,
                                       "finger": result.finger, "values": result.values}
             if result.counter is not None:
@@ -181,7 +97,7 @@ def decode_stream(proto: dbc.Protocol, lines: Iterable[str], *, as_json: bool, s
         else:
             body = " ".join(f"{k}={_fmt_value(v, sigs.get(k))}" for k, v in result.values.items())
             ctr = f" [ctr {result.counter}]" if result.counter is not None else ""
-            emit(f"line {item.line}: {msg.timestamp:.6f} {item.channel} {_fmt_id(msg)} {result.name}{ctr} "
+            emit(f"line {line_no}: {msg.timestamp:.6f} {channel} {_fmt_id(msg)} {result.name}{ctr} "
                  f"{body}")
     return counts
 

@@ -13,7 +13,6 @@ import pytest
 
 import dbc
 from hil_sim import cli
-from host import decode
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTO = dbc.load_protocol()
@@ -28,8 +27,9 @@ VALID: list[tuple[str, int | None, dict[str, Any]]] = [
     ("Encoders", 1, {"Q1": 0.5, "Q2": None, "Q3": -1.25, "Transducer1": 1, "Transducer2": 0,
                      "Transducer3": 0}),
 ]
-MALFORMED = ["hello world", "(1.0) vcan0 12#00", "(abc) vcan0 123#00", "(1.0) vcan0 123#0",
-             "(1.0) vcan0 ZZZ#00", "(1.0) vcan0 123#R99", "(2.0) vcan0", "\x00\x01binary\xff"]
+MALFORMED = ["hello world", "(1.000000) vcan0 12#00", "(abc) vcan0 123#00", "(1.000000) vcan0 123#0",
+             "(1.000000) vcan0 ZZZ#00", "(1.000000) vcan0 123#R99", "(2.000000) vcan0", "\x00\x01binary\xff",
+             "(3.000000) vcan0 025#00112233445566778899"]  # 10 bytes: not a classic frame
 
 
 def _write_log(path: Path) -> tuple[list[can.Message], list[tuple[can.Message, str]]]:
@@ -58,8 +58,8 @@ def _write_log(path: Path) -> tuple[list[can.Message], list[tuple[can.Message, s
         for msg, _ in garbage:
             writer.on_message_received(msg)
     lines = path.read_text().splitlines()
-    # an over-long frame (python-can would not write one), then the malformed lines
-    lines.append(f"(3.000000) vcan0 {good.arbitration_id:03X}#{bytes(good.data).hex().upper()}0000 R")
+    # a short frame written by hand (can-utils format, no direction suffix), then the malformed lines
+    lines.append(f"(3.000000) vcan0 {good.arbitration_id:03X}#{bytes(good.data[:7]).hex().upper()}")
     lines += MALFORMED
     path.write_text("\n".join(lines) + "\n", encoding="utf-8", errors="surrogateescape")
     return valid, [*garbage, (good, "wrong_length")]
@@ -131,23 +131,6 @@ def test_decode_unreadable_file_is_one_line_error(tmp_path: Path, capsys: pytest
     assert len(err) == 1 and str(missing) in err[0] and err[0].startswith("cangrip decode: cannot read")
     assert cli.main(["decode", str(tmp_path)]) == 1  # a directory
     assert str(tmp_path) in capsys.readouterr().err
-
-
-def test_parse_line_reads_what_python_can_reads(tmp_path: Path) -> None:
-    log = tmp_path / "pc.log"
-    valid, garbage = _write_log(log)
-    written = log.read_text().splitlines()[:len(valid) + len(garbage) - 1]  # the lines python-can wrote
-    (tmp_path / "written.log").write_text("\n".join(written) + "\n")
-    theirs = list(can.io.CanutilsLogReader(str(tmp_path / "written.log")))
-    ours = [decode.parse_line(line) for line in written]
-    assert len(theirs) == len(ours) == len(written)
-    for a, b in zip(theirs, ours, strict=True):
-        assert isinstance(b, decode.LogFrame)
-        m = b.msg
-        assert (a.is_error_frame, a.timestamp) == (m.is_error_frame, m.timestamp)
-        if not a.is_error_frame:
-            assert (a.arbitration_id, a.is_extended_id, a.is_remote_frame, bytes(a.data or b"")) == \
-                (m.arbitration_id, m.is_extended_id, m.is_remote_frame, bytes(m.data))
 
 
 def test_cantools_own_cli_decodes_a_project_log(tmp_path: Path) -> None:
