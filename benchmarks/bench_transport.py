@@ -116,6 +116,75 @@ async def bench_notifier(ch: str, n: int) -> tuple[list[float], tuple[float, int
     return rtts, rate
 
 
+class _Endpoint:
+    """send/recv of one node, over an AsyncBus or over a raw bus + Notifier + AsyncBufferedReader."""
+
+    def __init__(self, send: Send, recv: Recv) -> None:
+        self.send, self.recv = send, recv
+
+
+async def _lockstep(plant: _Endpoint, mcus: list[_Endpoint], ticks: int) -> list[float]:
+    """Durations (s) of lockstep ticks: the plant sends SYNC, every MCU answers, the plant has all answers."""
+    sync_id, act_id = 0x080, 0x200
+
+    async def mcu(k: int, ep: _Endpoint) -> None:
+        for _ in range(ticks):
+            while True:
+                m = await ep.recv()
+                if m is not None and m.arbitration_id == sync_id:
+                    break
+            await ep.send(can.Message(arbitration_id=act_id + k, data=m.data, is_extended_id=False))
+
+    tasks = [asyncio.create_task(mcu(k, ep)) for k, ep in enumerate(mcus)]
+    await asyncio.sleep(0)
+    out = []
+    for t in range(ticks):
+        t0 = time.perf_counter()
+        sync = can.Message(arbitration_id=sync_id, data=t.to_bytes(4, "little"), is_extended_id=False)
+        await plant.send(sync)
+        pending = set(range(len(mcus)))
+        while pending:
+            m = await plant.recv()
+            assert m is not None
+            if m.arbitration_id >= act_id and int.from_bytes(m.data, "little") == t:
+                pending.discard(m.arbitration_id - act_id)
+        out.append(time.perf_counter() - t0)
+    await asyncio.gather(*tasks)
+    return out
+
+
+async def bench_lockstep_asyncbus(ch: str, ticks: int, n_mcu: int = 3) -> list[float]:
+    buses = [AsyncBus(make_bus(f"virtual:{ch}"), poll_interval_s=0.002) for _ in range(n_mcu + 1)]
+    try:
+        eps = [_Endpoint(b.send, lambda b=b: b.recv(5.0)) for b in buses]  # type: ignore[misc]
+        return await _lockstep(eps[0], eps[1:], ticks)
+    finally:
+        for b in buses:
+            await b.aclose()
+
+
+async def bench_lockstep_notifier(ch: str, ticks: int, n_mcu: int = 3) -> list[float]:
+    loop = asyncio.get_running_loop()
+    buses = [make_bus(f"virtual:{ch}") for _ in range(n_mcu + 1)]
+    readers = [can.AsyncBufferedReader() for _ in buses]
+    notifiers = [can.Notifier(b, [r], timeout=0.1, loop=loop) for b, r in zip(buses, readers, strict=True)]
+
+    def endpoint(bus: can.BusABC, reader: can.AsyncBufferedReader) -> _Endpoint:
+        async def send(m: can.Message) -> None:
+            bus.send(m)
+
+        return _Endpoint(send, reader.get_message)
+
+    try:
+        eps = [endpoint(b, r) for b, r in zip(buses, readers, strict=True)]
+        return await _lockstep(eps[0], eps[1:], ticks)
+    finally:
+        for nt in notifiers:
+            nt.stop()
+        for b in buses:
+            b.shutdown()
+
+
 def bench_sync(ch: str, n: int) -> float:
     """Plain python-can send + recv in one thread (no asyncio): the floor, s per frame."""
     a, b = make_bus(f"virtual:{ch}"), make_bus(f"virtual:{ch}")
@@ -189,6 +258,16 @@ async def main(n: int) -> None:
     for name, coro in rows:
         rtts, rate = await coro
         print(_row(name, rtts, rate, 10 * n))
+    print()
+    print(f"| {'lockstep tick: plant SYNC -> 3 MCUs -> plant':<46} | median us | p99 us  | ticks/s |")
+    print("|---|---|---|---|")
+    for name, ticks_coro in (("AsyncBus doorbell", bench_lockstep_asyncbus("l1", n)),
+                             ("python-can Notifier + AsyncBufferedReader", bench_lockstep_notifier("l2", n))):
+        tick = [t * 1e6 for t in await ticks_coro]
+        q = statistics.quantiles(tick, n=100)
+        med = statistics.median(tick)
+        print(f"| {name:<46} | {med:9.1f} | {q[98]:7.0f} | {1e6 / statistics.mean(tick):7.0f} |")
+    print()
     sync_s = bench_sync("b5", 10 * n)
     floor = "plain send+recv, one thread (floor)"
     print(f"| {floor:<41} | {sync_s * 1e6:9.1f} |          | {1 / sync_s:10.0f} |       |")

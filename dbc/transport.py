@@ -492,6 +492,8 @@ class AsyncBus:
         inner_queue = getattr(self._inner, "queue", None) if not self._wrapped else None
         got = False
         while True:
+            if got and inner_queue is not None and inner_queue.empty():
+                break  # spare the trailing empty recv (an exception inside queue.get): half the calls
             try:
                 msg = bus.recv(timeout=0.0)
             except Exception as exc:  # a failing bus is counted, never kills the loop
