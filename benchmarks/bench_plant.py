@@ -106,6 +106,17 @@ def energy_study() -> None:
         a = f"{max(map(abs, devs)):.1e} ({devs[-1]:+.1e})"
         b = f"{max(map(abs, devs_e)):.1e} ({devs_e[-1]:+.1e})"
         print(f"{sub:>8} | {h * 1e3:>6.3f} | {a:>26} | {b:>24}")
+    cfg = PlantConfig(bases=(FingerBase(0, 0, 0),), links=links, obj=None)
+    p = Plant(cfg, 0, q0=q0[None, :])
+    p.qd[:] = v0
+    devs = []
+    for _ in range(5000):
+        p.step([np.zeros(3)])
+        devs.append(float(kinetic_energy(p.q[0], p.qd[0], model)) / e0 - 1)
+    print(
+        f"linearly implicit, 16 substeps, 20 s: E/E0 - 1 within [{min(devs):+.1e}, {max(devs):+.1e}], "
+        f"last 2 s within [{min(devs[-500:]):+.1e}, {max(devs[-500:]):+.1e}]"
+    )
 
 
 def contact_study() -> None:
@@ -138,6 +149,24 @@ def contact_study() -> None:
         print(f"{sub:>8} | {4.0 / sub:>6.3f} | {ex:>10.2e} | {et:>13.2e} | {'yes' if ok else 'NO'}")
 
 
+def buckling_study() -> None:
+    """Constant holding torques, frictionless joints: the kicked grasp's rotation grows exponentially."""
+    print("\nConstant-torque grasp (3 fingers, 3 N, frictionless joints), disc kicked to 1e-6 rad/s")
+    print(f"{'substeps':>8} | {'theta(0.1 s)':>12} | {'theta(0.2 s)':>12} | growth rate 1/s")
+    print("-" * 58)
+    links = LinkParams(coulomb_Nm=0.0)
+    for sub in (16, 64):
+        g = ring_grasp(3, 0.025, 3.0, links, K)
+        p = Plant(PlantConfig(bases=g.bases, links=links, substeps=sub), seed=0, grasp=g)
+        p.obj_vel[2] = 1e-6
+        th = []
+        for _ in range(50):
+            p.step(list(g.holding_torques))
+            th.append(abs(p.obj_pose[2]))
+        rate = math.log(th[49] / th[24]) / 0.1
+        print(f"{sub:>8} | {th[24]:>12.2e} | {th[49]:>12.2e} | {rate:>8.1f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--ticks", type=int, default=2000, help="ticks per timing run (numba; numpy gets 1/20)")
@@ -147,6 +176,7 @@ def main() -> None:
     if not args.skip_study:
         energy_study()
         contact_study()
+        buckling_study()
 
 
 if __name__ == "__main__":
