@@ -19,6 +19,7 @@ from firmware_py.control import Controller, GainSet
 from firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
 from firmware_py.interp import TargetInterpolator
 from firmware_py.model import RigidModel, diagonal_from_rigid
+from firmware_py.statemachine import CommandKind, FingerCore
 
 TICK_S = 0.004
 
@@ -69,6 +70,21 @@ def main() -> None:
         out = ctl_r.step(e.q_rad, e.qd_rad_s, r.q, r.qd, r.qdd, f2, f2)
         det.update(no_block, r.q - e.q_rad, out.torque_nm, e.qd_rad_s)
 
+    def started_core(backend: KalmanBackend) -> FingerCore:
+        core = FingerCore(backend=backend)
+        core.boot(0.0)
+        core.tick(0.0, q, no_block)
+        core.on_command(CommandKind.CONFIGURE, None, 0.0)
+        core.on_command(CommandKind.START, None, 0.0)
+        core.on_command(CommandKind.TARGET, q_des, 0.0)
+        return core
+
+    cores = {b: started_core(b) for b in KalmanBackend}
+
+    def core_tick(core: FingerCore) -> None:
+        core.on_command(CommandKind.KEEPALIVE, None, 0.004)  # keeps the watchdog fed at a fixed time
+        core.tick(0.004, reading(), no_block, f2)
+
     rows = [
         ("estimator, filterpy KalmanFilter x3", lambda: est.step(reading())),
         ("estimator, hand-written 2-state x3", lambda: hand.step(reading())),
@@ -78,13 +94,15 @@ def main() -> None:
         ("block detector update", lambda: det.update(no_block, z3, z3, z3)),
         ("full step, hand-written estimator", lambda: full_step(hand)),
         ("full step: filterpy + interp + rigid law + detector", lambda: full_step(est)),
+        ("FingerCore.tick, scalar estimator", lambda: core_tick(cores[KalmanBackend.SCALAR])),
+        ("FingerCore.tick, filterpy estimator (default)", lambda: core_tick(cores[KalmanBackend.FILTERPY])),
     ]
     results = [(name, per_call_us(fn, args.calls, args.repeat)) for name, fn in rows]
     width = max(len(n) for n, _ in results)
     print(f"{'part':<{width}}  {'µs/call':>9}  {'% of 4 ms tick':>14}")
     for name, us in results:
         print(f"{name:<{width}}  {us:9.1f}  {100.0 * us * 1e-6 / TICK_S:13.2f}%")
-    fp, hw, full = results[0][1], results[1][1], results[-1][1]
+    fp, hw, full = results[0][1], results[1][1], results[-3][1]
     print(f"\nfilterpy / hand-written estimator: {fp / hw:.1f}x")
     print(f"filterpy share of the full step: {fp / full:.0%}")
 

@@ -88,20 +88,20 @@ class BlockDetector:
         )
         self._last_transducer = tr
         return BlockReport(
-            blocked=tuple(bool(b) for b in self._blocked),
-            transducer_fault=tuple(bool(b) for b in self._tfault),
-            residual_blocked=tuple(bool(b) for b in resid),
-            newly_blocked=tuple(bool(b) for b in self._blocked & ~old_b),
-            newly_transducer_fault=tuple(bool(b) for b in self._tfault & ~old_f),
+            blocked=tuple(self._blocked.tolist()),
+            transducer_fault=tuple(self._tfault.tolist()),
+            residual_blocked=tuple(resid.tolist()),
+            newly_blocked=tuple((self._blocked & ~old_b).tolist()),
+            newly_transducer_fault=tuple((self._tfault & ~old_f).tolist()),
         )
 
     @property
     def blocked(self) -> tuple[bool, ...]:
-        return tuple(bool(b) for b in self._blocked)
+        return tuple(self._blocked.tolist())
 
     @property
     def transducer_fault(self) -> tuple[bool, ...]:
-        return tuple(bool(b) for b in self._tfault)
+        return tuple(self._tfault.tolist())
 
     def clear(self) -> tuple[bool, ...]:
         """Host clear: unmark joints whose last transducer reading is clear and whose residual is quiet.

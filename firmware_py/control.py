@@ -275,6 +275,8 @@ class ControlOutput:
     :param phase: per-joint sliding-mode phase.
     :param s: per-joint switching variable s = Δq̇ + pΔq, rad/s (zeros without a sliding scheme).
     :param force_cmd_n: F̃, the force fed forward through Jᵀ, N.
+    :param model_accel_rad_s2: q̈ that ``torque_nm`` gives in the MCU's model with the measured force
+        (the estimator's known input for the next tick), rad/s².
     """
 
     torque_nm: FloatArray
@@ -284,6 +286,7 @@ class ControlOutput:
     phase: tuple[Phase, Phase, Phase]
     s: FloatArray
     force_cmd_n: FloatArray
+    model_accel_rad_s2: FloatArray = field(default_factory=lambda: np.zeros(3))
 
 
 def guard_torque(raw_nm: FloatArray, limit_nm: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], bool]:
@@ -419,6 +422,9 @@ class Controller:
             f_cmd = self._force_command(np.asarray(fd, dtype=float), np.asarray(fm, dtype=float))
         raw = mass @ acc + nonmodel + jt @ f_cmd
         torque, saturated, nonfinite = guard_torque(raw, self._limit)
+        accel = np.zeros(3)
+        if not nonfinite:
+            accel = np.linalg.solve(mass, torque - nonmodel - jt @ np.asarray(fm, dtype=float))
         return ControlOutput(
             torque_nm=torque,
             raw_torque_nm=np.asarray(raw, dtype=float),
@@ -427,6 +433,7 @@ class Controller:
             phase=self.phase,
             s=s,
             force_cmd_n=f_cmd,
+            model_accel_rad_s2=np.asarray(accel, dtype=float),
         )
 
 

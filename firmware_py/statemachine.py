@@ -505,6 +505,7 @@ class FingerCore:
         events += self._apply(self.sm.tick(now_s, q_now=self._q), now_s).actions
         torque = np.zeros(3)
         saturated = False
+        accel: FloatArray | None = None  # the model's q̈ for the torque sent (None: compute it below)
         mode = self.sm.drive_mode
         fm = None if force_meas_n is None else np.asarray(force_meas_n, dtype=float)
         if mode != DriveMode.OFF and self.controller is not None and self.interp is not None and q_ok:
@@ -518,7 +519,9 @@ class FingerCore:
             else:
                 cap = self.sm.torque_cap_nm
                 torque = np.clip(out.torque_nm, -cap, cap)
-                saturated = bool(out.saturated.any() or np.any(np.abs(out.torque_nm) > cap))
+                capped = bool(np.any(np.abs(out.torque_nm) > cap))
+                saturated = bool(out.saturated.any() or capped)
+                accel = None if capped else out.model_accel_rad_s2
                 rep = self.detector.update(transducers, ref.q - q, torque, qd)
                 if any(rep.newly_blocked):
                     js = [j for j, b in enumerate(rep.newly_blocked) if b]
@@ -538,10 +541,11 @@ class FingerCore:
         torque = np.where(np.isfinite(torque), torque, 0.0)  # the last guard before the actuator
         self._accel = np.zeros(3)
         if q_ok and self.controller is not None:
-            f_tip = np.zeros(2) if fm is None or not np.all(np.isfinite(fm)) else fm
-            acc = forward_dynamics(self.cfg.model, q, qd, torque, f_tip)
+            if accel is None or self.sm.drive_mode == DriveMode.OFF:
+                f_tip = np.zeros(2) if fm is None or not np.all(np.isfinite(fm)) else fm
+                accel = forward_dynamics(self.cfg.model, q, qd, torque, f_tip)
             blocked = np.asarray(self.detector.blocked, dtype=bool)
-            self._accel = np.where(np.isfinite(acc) & ~blocked, acc, 0.0)
+            self._accel = np.where(np.isfinite(accel) & ~blocked, accel, 0.0)
         q_rep = q if q_ok else (self._q if self._q is not None else np.zeros(3))
         return TickOutput(
             torque_nm=torque,

@@ -125,6 +125,23 @@ def test_inconsistent_garbage_is_a_sensor_fault() -> None:
     assert kf.reacquired_total == 0
 
 
+def test_known_acceleration_input_keeps_a_fast_manoeuvre_inside_the_gate() -> None:
+    """300 rad/s² bang-bang motion (what 0.5 N·m gives the default finger): with the model's acceleration
+    as input every reading is accepted and the velocity is right; without it the gate trips."""
+    rng = np.random.default_rng(8)
+    with_u, without = JointKalman(CFG, angle0_rad=0.0), JointKalman(CFG, angle0_rad=0.0)
+    q = v = 0.0
+    for k in range(100):
+        a = 300.0 if (k // 25) % 2 == 0 else -300.0
+        q, v = q + v * DT + 0.5 * a * DT * DT, v + a * DT  # exact under constant acceleration
+        up = with_u.step(encoder(q, rng), a)
+        without.step(encoder(q, rng))
+        assert up.accepted
+        if k >= 10:  # after the initial velocity uncertainty (1 rad/s) has settled
+            assert abs(up.velocity_rad_s - v) < 0.1
+    assert without.rejected_total > 0
+
+
 def test_wrong_number_of_readings_is_a_one_line_error() -> None:
     with pytest.raises(ValueError, match="expected 3 encoder angles"):
         JointEstimator().step([0.1, 0.2])
