@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -209,3 +210,43 @@ def test_with_ring_grasp_builds_a_plant_that_holds_its_disc() -> None:
     np.testing.assert_allclose(tips_r, 0.025 - 2.5 / K, rtol=1e-6)  # geometry: on the disc, pressed in
     with pytest.raises(ValueError, match="circular object"):
         Plant.with_ring_grasp(3, obj=ObjectParams(shape="box", size_m=(0.02, 0.02)))
+
+
+def brute_force_depth(p_w: np.ndarray, pos: np.ndarray, theta: float, obj: ObjectParams) -> float:
+    """Signed depth by sampling the boundary densely (positive inside), independent of contact.py."""
+    t = np.linspace(0.0, 1.0, 20001)
+    if obj.shape == "circle":
+        r = obj.size_m[0]
+        pts = np.stack([r * np.cos(2 * np.pi * t), r * np.sin(2 * np.pi * t)], -1)
+        inside = np.linalg.norm(p_w - pos) < r
+    else:
+        a, b = obj.size_m
+        corners = np.array([[a, b], [-a, b], [-a, -b], [a, -b], [a, b]])
+        pts = np.concatenate(
+            [c0 + np.outer(t, c1 - c0) for c0, c1 in itertools.pairwise(corners)]
+        )
+        pb = rotation(-theta) @ (p_w - pos)
+        inside = abs(pb[0]) < a and abs(pb[1]) < b
+    world = pos + pts @ rotation(theta).T
+    d = float(np.min(np.linalg.norm(world - p_w, axis=1)))
+    return d if inside else -d
+
+
+@pytest.mark.parametrize("shape", ["circle", "box"])
+def test_penetration_depth_matches_a_brute_force_distance(shape: str) -> None:
+    from hil_sim.plant.contact import penetration
+
+    obj = ObjectParams() if shape == "circle" else ObjectParams(shape="box", size_m=(0.02, 0.012))
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        pos = rng.uniform(-0.01, 0.01, 2)
+        theta = float(rng.uniform(-np.pi, np.pi))
+        pts = pos + rng.uniform(-0.035, 0.035, (8, 2))
+        depth, normal = penetration(pts, pos, theta, obj)
+        for k in range(8):
+            bf = brute_force_depth(pts[k], pos, theta, obj)
+            assert abs(depth[k] - bf) < 2e-5  # the sampling step of the boundary
+            # moving the point along the normal by e changes the depth by -e (outward normal)
+            e = 1e-6
+            d2, _ = penetration(pts[k : k + 1] + e * normal[k], pos, theta, obj)
+            assert abs(d2[0] - (depth[k] - e)) < 1e-9
