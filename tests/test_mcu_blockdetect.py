@@ -95,6 +95,8 @@ def test_seized_joint_detected_by_residual_alone_when_transducer_stuck_free() ->
     """
     reports, _ = run(1, False)
     k_res = first(reports, "blocked", 1)
+    k_tf0 = first(reports, "transducer_fault", 1)
+    print(f"seized at tick 100: residual marks it at {k_res}, transducer fault at {k_tf0}")
     assert k_res is not None and 100 + BlockConfig().detect_ticks <= k_res <= 160
     k_tf = first(reports, "transducer_fault", 1)
     assert k_tf is not None and k_tf - k_res == BlockConfig().disagree_ticks - BlockConfig().detect_ticks

@@ -151,7 +151,7 @@ def test_continuous_law_on_exact_model_follows_second_order_error_ode() -> None:
 def test_sampled_law_at_4ms_follows_error_ode_within_7_percent(plant) -> None:
     """The real case: torque held over each 4 ms tick. Bound: |e - e_ode| <= 7 % of max|e0| for 1 s.
 
-    Measured: 5.4 % (rigid plant with gravity), the ODE is the continuous-time ideal of a sampled law.
+    Measured: 4.9 % (rigid plant with gravity), 4.8 % (diagonal); the ODE is the continuous-time ideal.
     """
     g = GainSet(motion=MotionGains(p=None))
     ctl = Controller(plant, g)
@@ -223,8 +223,8 @@ def test_sliding_switch_at_sign_change_then_exponential_on_the_line(dt: float) -
     n = int(0.3 / dt)
     errs, phases, svals = run_from_rest(g, e0, n, dt)
     t_star = first_zero_of_s(9.0, 900.0, 40.0)
-    # measured (worst joint): 4 ms: fit 9.6 %, overshoot 2.6 %; 1 ms: fit 1.7 %, overshoot 0.09 %
-    bound, over = (0.12, 0.03) if dt == DT else (0.02, 0.002)
+    # measured (worst joint, default model): 4 ms: fit 3.8 %, 1 ms: fit 0.73 %; no zero crossing at all
+    bound, over = (0.06, 0.005) if dt == DT else (0.015, 0.002)
     for j in range(3):
         ks = int(np.argmax(phases[:, j] == Phase.SLIDING))
         # the switch happens at the first tick where s changed sign
@@ -235,7 +235,9 @@ def test_sliding_switch_at_sign_change_then_exponential_on_the_line(dt: float) -
         # phase 2: e(t) ≈ e(t_s) exp(-p (t - t_s)), monotone, no overshoot
         tail = errs[ks:, j]
         tau = np.arange(len(tail)) * dt
-        assert np.abs(tail - tail[0] * np.exp(-40.0 * tau)).max() <= bound * abs(tail[0])
+        fit = np.abs(tail - tail[0] * np.exp(-40.0 * tau)).max() / abs(tail[0])
+        print(f"dt={dt} joint {j}: switch tick {ks} (closed form {t_star / dt:.2f}), exp fit {fit:.4f}")
+        assert fit <= bound
         # the discrete switch lands up to one tick past the line, so a residue of the slow mode may cross
         # zero late, at a small fraction of e(t_s): overshoot <= `over`·|e(t_s)|, monotone above that
         big = np.abs(tail) > over * abs(tail[0])
