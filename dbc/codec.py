@@ -34,7 +34,7 @@ DEFAULT_DBC = Path(__file__).with_name("gripper.dbc")
 NO_VALUE = "NoValue"
 E2E_FIELDS = ("CRC", "Counter")
 #: an age deadline never shorter than this, seconds (scheduling jitter of a loaded machine)
-MIN_AUTO_AGE_S = 0.05
+MIN_AUTO_AGE_S = 0.1
 
 
 # ---------------------------------------------------------------------------------------------- enums
@@ -637,7 +637,7 @@ class Receiver:
             if info.e2e_data_ids is None:
                 continue
             age = self._age(info, max_age_s)
-            self._checkers[info.frame_id] = SequenceChecker(max_delta, age)
+            self._checkers[info.frame_id] = SequenceChecker(max_delta, age, period_s=info.cycle_time_s)
 
     def _age(self, info: MessageInfo, max_age_s: float | Mapping[str, float | None] | None) -> float | None:
         cycle = info.cycle_time_s

@@ -24,8 +24,11 @@ Receive check (:class:`SequenceChecker`, one per frame id):
   accepted. CAN carries no sender timestamp: ``now`` is the receiver's clock (by default the frame's
   receive timestamp);
 - delta = (counter - reference) mod 256: 0 -> REPEATED (rejected, never executed twice); 1 -> OK;
-  2..max_delta -> OKSOMELOST (accepted, ``delta - 1`` frames lost); otherwise WRONGSEQUENCE (rejected,
-  the reference is kept, so a stale frame in a live stream costs no fresh frame);
+  2..max_delta -> OKSOMELOST (accepted, ``delta - 1`` frames lost); for a cyclic frame (``period_s``
+  known) also any delta below 128 that the elapsed time explains, ``delta <= elapsed / period + 1.5``
+  (a burst loss: the counter advanced no faster than the sender's clock, so the frame is not an old
+  one); otherwise WRONGSEQUENCE (rejected, the reference is kept, so a stale frame in a live stream
+  costs no fresh frame);
 - a sender that restarted (counter back to 0) is re-synchronised by the age rule once its old stream
   has been silent for ``max_age_s``; for event-driven frames (no age deadline), after ``resync_after``
   consecutive in-sequence frames that all disagree with the reference.
@@ -113,18 +116,24 @@ class SequenceChecker:
         (event-driven frames, whose silence is normal).
     :param resync_after: consecutive in-sequence frames that disagree with the reference after which the
         checker adopts their sequence (only used when ``max_age_s`` is None), >= 2.
+    :param period_s: the sender's cycle time in seconds (None for event frames): lets a burst loss longer
+        than ``max_delta`` frames be accepted when the elapsed time explains the counter step.
     """
 
     __slots__ = ("_pending", "_pending_run", "_ref", "_t_ref", "lost", "max_age_s", "max_delta",
-                 "resync_after")
+                 "period_s", "resync_after")
 
-    def __init__(self, max_delta: int = 3, max_age_s: float | None = None, resync_after: int = 2) -> None:
+    def __init__(self, max_delta: int = 3, max_age_s: float | None = None, resync_after: int = 2,
+                 period_s: float | None = None) -> None:
         if not 1 <= max_delta <= 15:
             raise ValueError(f"SequenceChecker: max_delta must be 1..15, got {max_delta}")
         if max_age_s is not None and not max_age_s > 0:
             raise ValueError(f"SequenceChecker: max_age_s must be > 0 or None, got {max_age_s}")
         if resync_after < 2:
             raise ValueError(f"SequenceChecker: resync_after must be >= 2, got {resync_after}")
+        if period_s is not None and not period_s > 0:
+            raise ValueError(f"SequenceChecker: period_s must be > 0 or None, got {period_s}")
+        self.period_s = period_s
         self.max_delta = max_delta
         self.max_age_s = max_age_s
         self.resync_after = resync_after
@@ -153,7 +162,8 @@ class SequenceChecker:
         delta = (counter - ref) & 0xFF
         if delta == 0:
             return E2EStatus.REPEATED
-        if delta <= self.max_delta:
+        if delta <= self.max_delta or (self.period_s is not None and delta < 128
+                                       and delta <= (now - self._t_ref) / self.period_s + 1.5):
             self._ref, self._t_ref = counter, now
             self._pending = None
             self.lost += delta - 1

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import crccheck.crc
+import pytest
 from cantools.autosar.end_to_end import compute_profile2_crc
 from hypothesis import given
 from hypothesis import strategies as st
@@ -89,11 +90,13 @@ def _delayed_stream(delay: int, n: int = 600, delayed_at: int = 300) -> list[tup
     return order
 
 
-def test_delayed_frame_never_accepted_for_delays_up_to_252() -> None:
+@pytest.mark.parametrize("period_s", [None, 0.02])
+def test_delayed_frame_never_accepted_for_delays_up_to_252(period_s: float | None) -> None:
     # independent truth: a frame delayed by d frames is older than the reference; with an 8-bit counter
-    # its delta is 256 - d, which exceeds max_delta = 3 for every d <= 252 (incl. multiples of 16)
+    # its delta is 256 - d, which exceeds max_delta = 3 for every d <= 252 (incl. multiples of 16), and
+    # it arrives one period after the previous frame, which explains a step of 1, not 256 - d
     for delay in range(1, 253):
-        chk = SequenceChecker(max_delta=3, max_age_s=0.1)
+        chk = SequenceChecker(max_delta=3, max_age_s=0.1, period_s=period_s)
         stale_accepted = 0
         fresh_rejected = 0
         for i, (counter, stale) in enumerate(_delayed_stream(delay)):
@@ -102,6 +105,17 @@ def test_delayed_frame_never_accepted_for_delays_up_to_252() -> None:
             fresh_rejected += (not ok) and not stale
         assert stale_accepted == 0, delay
         assert fresh_rejected == 0, delay  # the stale frame costs no fresh frame
+
+
+def test_burst_loss_explained_by_elapsed_time_is_accepted() -> None:
+    chk = SequenceChecker(max_delta=3, max_age_s=0.1, period_s=0.02)
+    chk.check(10, 0.0)
+    assert chk.check(15, 0.02) is E2EStatus.WRONGSEQUENCE  # 5 steps in one period: not a loss
+    assert chk.check(14, 0.08) is E2EStatus.OKSOMELOST  # 3 lost in 80 ms: the clock explains it
+    assert chk.lost == 3
+    no_clock = SequenceChecker(max_delta=3, max_age_s=0.1)
+    no_clock.check(10, 0.0)
+    assert no_clock.check(14, 0.08) is E2EStatus.WRONGSEQUENCE  # without the period only max_delta
 
 
 def test_silence_longer_than_age_rejects_then_resyncs() -> None:
@@ -150,9 +164,8 @@ def test_event_frames_resync_after_consecutive_frames() -> None:
 
 
 def test_checker_rejects_bad_parameters() -> None:
-    import pytest
-
     kwargs: dict[str, Any]
-    for kwargs in ({"max_delta": 0}, {"max_delta": 16}, {"max_age_s": 0.0}, {"resync_after": 1}):
+    for kwargs in ({"max_delta": 0}, {"max_delta": 16}, {"max_age_s": 0.0}, {"resync_after": 1},
+                   {"period_s": 0.0}):
         with pytest.raises(ValueError, match="SequenceChecker"):
             SequenceChecker(**kwargs)

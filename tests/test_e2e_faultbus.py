@@ -52,4 +52,4 @@ def test_delayed_duplicated_dropped_frames_never_accepted_stale(delay_frames: in
     assert all(injected.get(kind, 0) > 20 for kind in ("delay", "duplicate", "drop"))
     assert stale_accepted == 0
     assert repeated_accepted == 0
-    assert fresh_accepted >= 0.95 * fresh_seen  # the checks do not throw away the live stream
+    assert fresh_accepted >= 0.99 * fresh_seen  # the checks do not throw away the live stream
