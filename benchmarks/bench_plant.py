@@ -45,36 +45,44 @@ def hold(p: Plant, tau: np.ndarray, q0: np.ndarray, k: int) -> list[np.ndarray]:
     return list(tau + wobble + KP_NMPRAD * (q0 - p.q) - KD_NMSPRAD * p.qd)
 
 
-def time_ticks(n: int, backend: str, ticks: int) -> tuple[float, int]:
-    """Best of 3 runs, s per tick (step + reading every finger's sensors; the PD outside the timing);
-    and how many contacts are active at the end."""
-    best = math.inf
+def time_ticks(n: int, backend: str, ticks: int) -> tuple[float, float, int]:
+    """Best of 3 runs: wall s and CPU s (this process) per tick, step + reading every finger's sensors
+    (the PD outside the timing); and how many contacts are active at the end. CPU time is the figure
+    that does not depend on what the other engineers run on the shared cores."""
+    best_wall = best_cpu = math.inf
     active = 0
     for _ in range(3):
         p, tau, q0 = make_plant(n, backend)
         p.step(list(tau))  # warm-up (and numba's cache load)
-        spent = 0.0
+        wall = cpu = 0.0
         for k in range(ticks):
             c = hold(p, tau, q0, k)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             p.step(c)
             for i in range(n):
                 p.sensors(i)
-            spent += time.perf_counter() - t0
-        best = min(best, spent / ticks)
+            wall += time.perf_counter() - t0
+            cpu += time.process_time() - c0
+        best_wall = min(best_wall, wall / ticks)
+        best_cpu = min(best_cpu, cpu / ticks)
         active = int(p.state.contact.sum())
-    return best, active
+    return best_wall, best_cpu, active
 
 
 def cost_table(ticks: int) -> None:
     print(f"\nPlant cost per 4 ms control tick (16 substeps, object + contacts, best of 3 x {ticks} ticks)")
-    print(f"{'fingers':>7} | {'backend':>7} | {'us/tick':>9} | {'sim s / wall s':>14} | {'contacts':>8}")
-    print("-" * 60)
+    print(
+        f"{'fingers':>7} | {'backend':>7} | {'wall us':>8} | {'CPU us':>8} | {'sim s/wall s':>12} | contacts"
+    )
+    print("-" * 70)
     for n in (1, 3, 8):
         for backend in ("numba", "numpy"):
             nt = ticks if backend == "numba" else max(20, ticks // 20)
-            dt, active = time_ticks(n, backend, nt)
-            print(f"{n:>7} | {backend:>7} | {dt * 1e6:>9.1f} | {0.004 / dt:>14.1f} | {active:>4}/{n}")
+            wall, cpu, active = time_ticks(n, backend, nt)
+            print(
+                f"{n:>7} | {backend:>7} | {wall * 1e6:>8.1f} | {cpu * 1e6:>8.1f} | {0.004 / wall:>12.1f} |"
+                f" {active:>3}/{n}"
+            )
 
 
 def energy_study() -> None:

@@ -131,6 +131,7 @@ class Plant:
         self._lag = 1.0 if tc <= 0.0 else -math.expm1(-self._h / tc)
         self._base_pos = np.array([[b.x_m, b.y_m] for b in config.bases])
         self._base_R = rotation(np.array([b.angle_rad for b in config.bases]))  # (n, 2, 2)
+        self._base_RT = np.ascontiguousarray(np.swapaxes(self._base_R, 1, 2))
         self._rigid = config.links.model == "rigid"
         self._diag_M = np.diag(config.links.diag_inertia_kgm2)
         self._diag_C = np.array(config.links.diag_damping_Nms)
@@ -252,14 +253,21 @@ class Plant:
         if len(torques) != self.n:
             raise ValueError(f"Plant.step: got torques for {len(torques)} fingers, expected {self.n}")
         lim = self.config.actuator.torque_limit_Nm
-        for i, t in enumerate(torques):
-            a = np.asarray(t, dtype=float)
-            if a.shape != (3,):
-                raise ValueError(f"Plant.step: torques[{i}] has shape {a.shape}, expected (3,)")
-            if not np.all(np.isfinite(a)):
-                self.events.append(PlantEvent(self.tick, "nonfinite_command", i, -1, repr(a.tolist())))
-                continue
-            self.tau_cmd[i] = np.minimum(np.maximum(a, -lim), lim)
+        try:
+            a = np.asarray(torques, dtype=float)
+        except ValueError:  # ragged: the loop below names the bad finger
+            a = np.empty(0)
+        if a.shape == (self.n, 3) and np.isfinite(a).all():
+            np.minimum(np.maximum(a, -lim), lim, out=self.tau_cmd)
+        else:
+            for i, t in enumerate(torques):
+                ai = np.asarray(t, dtype=float)
+                if ai.shape != (3,):
+                    raise ValueError(f"Plant.step: torques[{i}] has shape {ai.shape}, expected (3,)")
+                if not np.all(np.isfinite(ai)):
+                    self.events.append(PlantEvent(self.tick, "nonfinite_command", i, -1, repr(ai.tolist())))
+                    continue
+                self.tau_cmd[i] = np.minimum(np.maximum(ai, -lim), lim)
         while self._schedule and self._schedule[0].tick <= self.tick:
             self._apply(self._schedule.pop(0))
         self._slipped[:] = False
@@ -478,12 +486,14 @@ class Plant:
         t = self.tick
         ev = self.events
         if self.config.obj is not None:
-            for i in np.flatnonzero(self._active != self._prev_active):
-                ev.append(PlantEvent(t, "contact_gained" if self._active[i] else "contact_lost", int(i)))
-            for i in np.flatnonzero(self._slipped != self._prev_slip):
-                ev.append(PlantEvent(t, "slip_start" if self._slipped[i] else "slip_end", int(i)))
-            self._prev_active = self._active.copy()
-            self._prev_slip = self._slipped.copy()
+            if not np.array_equal(self._active, self._prev_active):
+                for i in np.flatnonzero(self._active != self._prev_active):
+                    ev.append(PlantEvent(t, "contact_gained" if self._active[i] else "contact_lost", int(i)))
+                self._prev_active = self._active.copy()
+            if not np.array_equal(self._slipped, self._prev_slip):
+                for i in np.flatnonzero(self._slipped != self._prev_slip):
+                    ev.append(PlantEvent(t, "slip_start" if self._slipped[i] else "slip_end", int(i)))
+                self._prev_slip = self._slipped.copy()
             if self._active.any():
                 self._no_contact_ticks = 0
                 if self._dropped:
@@ -497,9 +507,11 @@ class Plant:
                         PlantEvent(t, "dropped", detail=f"no contact for {self._no_contact_ticks} ticks")
                     )
         moving = self.seized & ~self.stuck
-        for i, j in zip(*np.nonzero(moving != self._prev_moving_seized), strict=True):
-            ev.append(PlantEvent(t, "joint_breakaway" if moving[i, j] else "joint_restick", int(i), int(j)))
-        self._prev_moving_seized = moving
+        if not np.array_equal(moving, self._prev_moving_seized):
+            for i, j in zip(*np.nonzero(moving != self._prev_moving_seized), strict=True):
+                kind = "joint_breakaway" if moving[i, j] else "joint_restick"
+                ev.append(PlantEvent(t, kind, int(i), int(j)))
+            self._prev_moving_seized = moving
 
     def _transducer(self, i: int, j: int) -> bool:
         mode = self._tmode[i, j]
@@ -520,25 +532,24 @@ class Plant:
         n = self.n
         enc = self.config.encoder
         fs = self.config.force_sensor
-        noise = self._rng.standard_normal((n, 3))
-        burst = self._rng.standard_normal((n, 3))
-        fnoise = self._rng.standard_normal((n, 2))
+        z = self._rng.standard_normal((n, 8))  # encoder noise (3), burst noise (3), force noise (2)
         t = self.tick
-        extra = np.where(self._burst_until >= t, self._burst_std, 0.0)
-        raw = self.q + enc.noise_std_rad * noise + extra * burst + self._spike
-        self._spike[:] = 0.0
+        raw = self.q + enc.noise_std_rad * z[:, 0:3] + self._spike
+        if self._burst_until.max() >= t:
+            raw += np.where(self._burst_until >= t, self._burst_std, 0.0) * z[:, 3:6]
+        if self._spike.any():
+            self._spike[:] = 0.0
         lsb = enc.lsb_rad
         ang = np.rint(raw / lsb) * lsb
-        ang = np.where(self._nan_until >= t, np.nan, ang)
-        f_obj_f = -np.einsum("nji,nj->ni", self._base_R, self._f_on_finger)
-        f = f_obj_f + fs.noise_std_N * fnoise
+        if self._nan_until.max() >= t:
+            ang[self._nan_until >= t] = np.nan
+        f_obj_f = -np.matmul(self._base_RT, self._f_on_finger[:, :, None])[:, :, 0]
+        f = f_obj_f + fs.noise_std_N * z[:, 6:8]
         f = np.minimum(np.maximum(np.rint(f / fs.resolution_N) * fs.resolution_N, -fs.range_N), fs.range_N)
-        self._readings = [
-            SensorReading(
-                t,
-                ang[i].copy(),
-                (self._transducer(i, 0), self._transducer(i, 1), self._transducer(i, 2)),
-                f[i].copy(),
-            )
-            for i in range(n)
-        ]
+        if self._tmode.any():
+            blocked = [
+                (self._transducer(i, 0), self._transducer(i, 1), self._transducer(i, 2)) for i in range(n)
+            ]
+        else:
+            blocked = [(a, b, c) for a, b, c in self.seized.tolist()]
+        self._readings = [SensorReading(t, ang[i], blocked[i], f[i]) for i in range(n)]
