@@ -55,6 +55,19 @@ class FingerModel:
         return cls(link_m, h, gcoef, np.full(3, p.rotor_inertia_kgm2))
 
 
+_DEFAULT_MODEL: FingerModel | None = None
+
+
+def _default(model: FingerModel | None) -> FingerModel:
+    """The given model, or the default finger's (``LinkParams()``)."""
+    global _DEFAULT_MODEL
+    if model is not None:
+        return model
+    if _DEFAULT_MODEL is None:
+        _DEFAULT_MODEL = FingerModel.from_params(LinkParams())
+    return _DEFAULT_MODEL
+
+
 def _rsum_last(x: Array) -> Array:
     """(S^T x) along the last axis: y_i = sum_{a >= i} x_a."""
     return np.flip(np.cumsum(np.flip(x, -1), -1), -1)
@@ -87,8 +100,9 @@ def jacobian(q: Array, link_m: float) -> Array:
     return link_m * np.stack([_rsum_last(np.cos(phi)), -_rsum_last(np.sin(phi))], axis=-2)
 
 
-def mass_matrix(q: Array, model: FingerModel) -> Array:
+def mass_matrix(q: Array, model: FingerModel | None = None) -> Array:
     """Rigid-body joint-space inertia M(q), kg*m^2: shape (..., 3, 3), symmetric positive definite."""
+    model = _default(model)
     phi = headings(q)
     H = model.h * np.cos(phi[..., :, None] - phi[..., None, :])
     # S^T H S: reverse cumulative sums over both axes.
@@ -96,8 +110,9 @@ def mass_matrix(q: Array, model: FingerModel) -> Array:
     return M + np.diag(model.rotor)
 
 
-def coriolis(q: Array, qd: Array, model: FingerModel) -> Array:
+def coriolis(q: Array, qd: Array, model: FingerModel | None = None) -> Array:
     """Coriolis/centrifugal torque vector C(q, qd) qd, N*m: shape (..., 3)."""
+    model = _default(model)
     phi = headings(q)
     phid = headings(qd)
     sinm = np.sin(phi[..., :, None] - phi[..., None, :])
@@ -105,31 +120,35 @@ def coriolis(q: Array, qd: Array, model: FingerModel) -> Array:
     return _rsum_last(c_phi)
 
 
-def coriolis_matrix(q: Array, qd: Array, model: FingerModel) -> Array:
+def coriolis_matrix(q: Array, qd: Array, model: FingerModel | None = None) -> Array:
     """A Coriolis matrix C(q, qd) (N*m*s/rad, shape (..., 3, 3)) with C qd = :func:`coriolis` and
     dM/dt - 2C skew-symmetric: C = S^T C_phi S with C_phi_ab = h_ab sin(phi_a - phi_b) phid_b."""
+    model = _default(model)
     phi = headings(q)
     phid = headings(qd)
     Cp = model.h * np.sin(phi[..., :, None] - phi[..., None, :]) * phid[..., None, :]
     return np.flip(np.cumsum(np.cumsum(np.flip(Cp, (-1, -2)), -1), -2), (-1, -2))
 
 
-def gravity(q: Array, g_finger: Array, model: FingerModel) -> Array:
+def gravity(q: Array, g_finger: Array, model: FingerModel | None = None) -> Array:
     """Gravity torque g(q), N*m, for the plane gravity vector ``g_finger`` (m/s^2, finger frame)."""
+    model = _default(model)
     phi = headings(q)
     g = np.asarray(g_finger, dtype=float)
     g_phi = model.gcoef * (g[..., 0:1] * np.cos(phi) - g[..., 1:2] * np.sin(phi))
     return -_rsum_last(g_phi)
 
 
-def kinetic_energy(q: Array, qd: Array, model: FingerModel) -> Array:
+def kinetic_energy(q: Array, qd: Array, model: FingerModel | None = None) -> Array:
     """1/2 qd^T M(q) qd, J."""
+    model = _default(model)
     M = mass_matrix(q, model)
     return 0.5 * np.einsum("...i,...ij,...j->...", qd, M, qd)
 
 
-def potential_energy(q: Array, g_finger: Array, model: FingerModel) -> Array:
+def potential_energy(q: Array, g_finger: Array, model: FingerModel | None = None) -> Array:
     """Gravity potential -sum m_i g.p_i (zero at the base), J."""
+    model = _default(model)
     phi = headings(q)
     g = np.asarray(g_finger, dtype=float)
     # sum_i m_i p_i = sum_a gcoef_a e(phi_a)
