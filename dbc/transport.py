@@ -267,6 +267,7 @@ class AsyncBusStats:
     rx_max_depth: int = 0  #: highest receive queue depth seen
     recv_errors: int = 0  #: exceptions raised by the bus while reading (counted, never propagated)
     doorbells: int = 0  #: times a peer's send rang this bus's doorbell
+    max_send_block_s: float = 0.0  #: longest time one send attempt held the event loop, s (peer drains too)
     last_error: str = ""  #: text of the last send/receive error
 
 
@@ -414,18 +415,22 @@ class AsyncBus:
         """Try to send once without waiting; True if the bus took the frame, False (counted) if not."""
         if self._closed:
             raise TransportClosed("AsyncBus.send: bus is closed")
+        t0 = time.perf_counter()
         try:
             self.bus.send(msg, timeout=0.0)
         except can.CanError as exc:
             self.stats.send_failed += 1
             self.stats.last_error = f"send {msg.arbitration_id:#x}: {exc}"
-            if self._channel_key is not None:
-                self._ring_peers()  # a virtual send fails after delivering to every peer it could
-            return False
-        self.stats.sent += 1
+            ok = False
+        else:
+            self.stats.sent += 1
+            ok = True
         if self._channel_key is not None:
-            self._ring_peers()
-        return True
+            self._ring_peers()  # also after a failure: a virtual send fails after delivering where it could
+        block = time.perf_counter() - t0
+        if block > self.stats.max_send_block_s:
+            self.stats.max_send_block_s = block
+        return ok
 
     async def send(self, msg: can.Message, timeout_s: float = 0.01) -> bool:
         """Send a frame; retry a full transmit buffer until ``timeout_s`` (s) has passed.

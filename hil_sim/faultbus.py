@@ -491,6 +491,24 @@ class FaultBus(can.BusABC):
         with self._lock:
             self._enter_bus_off(self._clock(), duration_s, silent, drop_rx, -1)
 
+    def flood(self, count: int, kind: ForeignKind = "random_id", *,
+              direction: Literal["send", "recv"] = "send", id_pool: Sequence[int] | None = None,
+              extended: bool = False) -> None:
+        """Inject ``count`` foreign frames now, on a quiet bus too (``send``: onto the bus; ``recv``: to this
+        node's reader). Drawn from that direction's generator, logged and counted as ``foreign``."""
+        rule = Foreign(count=count, kind=kind, id_pool=None if id_pool is None else tuple(id_pool),
+                       extended=extended, direction=direction)
+        with self._lock:
+            pipe = self._pipes[direction]
+            frames = [pipe._foreign(rule) for _ in range(count)]
+            for g in frames:
+                pipe._log("foreign", g, "flood")
+            if direction == "recv":
+                self._rx_out.extend(frames)
+                return
+        for g in frames:
+            self.inner.send(g)
+
     def _enter_bus_off(self, now: float, duration_s: float, silent: bool, drop_rx: bool, arb: int) -> None:
         self._bus_off_until = now + duration_s
         self._bus_off_silent = silent

@@ -195,6 +195,23 @@ def test_foreign_frames_and_floods_are_extra_frames_of_the_kinds_asked(vchannel:
     assert got[pos5 + 1].is_remote_frame
 
 
+def test_flood_on_a_quiet_bus_in_both_directions(vchannel: str) -> None:
+    peer = make_bus(f"virtual:{vchannel}")
+    fb = FaultBus(make_bus(f"virtual:{vchannel}"), seed=9)
+    try:
+        fb.flood(100, "remote", id_pool=[0x7E0, 0x7E1])
+        sent = drain(peer)
+        assert len(sent) == 100
+        assert all(m.is_remote_frame and m.arbitration_id in (0x7E0, 0x7E1) for m in sent)
+        fb.flood(30, "mixed", direction="recv")
+        heard = drain(fb)
+        assert len(heard) == 30 and drain(peer) == []
+        assert fb.counts["foreign"] == 130 and len(fb.events("foreign", direction="recv")) == 30
+    finally:
+        fb.shutdown()
+        peer.shutdown()
+
+
 def test_masquerade_moves_exactly_the_chosen_frames_to_the_other_id(vchannel: str) -> None:
     fb, got = run_send(vchannel, [Masquerade(at={1, 4}, ids={ID_A}, to_id=ID_B)], frames_of(6))
     assert [(m.arbitration_id, idx(m)) for m in got] == [
