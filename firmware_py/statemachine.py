@@ -127,6 +127,26 @@ def _as_vec(values: object, n: int) -> FloatArray | None:
     return a.copy()
 
 
+def _as_vec_any(values: object, n: int) -> FloatArray:
+    """values as a float vector of length n (NaN/Inf kept), or n NaNs when malformed (never raises)."""
+    try:
+        a = np.asarray(values, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        return np.full(n, np.nan)
+    return a.copy() if a.shape == (n,) else np.full(n, np.nan)
+
+
+def _as_flags(values: object, n: int) -> NDArray[np.bool_] | None:
+    """values as n booleans, or None when malformed (never raises)."""
+    try:
+        a = np.asarray(values).reshape(-1)
+    except (TypeError, ValueError):
+        return None
+    if a.shape != (n,) or a.dtype.kind not in "biuf" or (a.dtype.kind == "f" and not np.all(np.isfinite(a))):
+        return None
+    return a.astype(bool)
+
+
 # ---- actions returned to the node -------------------------------------------------------------
 
 
@@ -238,6 +258,7 @@ class McuStateMachine:
 
     def _hold_here(self, q_now: ArrayLike | None) -> Hold | TorqueOff:
         self.target = None
+        self.force_setpoint_n = np.zeros(2)  # an old force set-point is an old command too
         q = _as_vec(q_now, 3)
         if q is None:
             self.hold_q = None
@@ -490,9 +511,25 @@ class FingerCore:
         transducers: ArrayLike,
         force_meas_n: ArrayLike | None = None,
     ) -> TickOutput:
-        """One control tick: encoder angles (rad), blocked-joint transducer flags, measured tip force (N)."""
+        """One control tick: encoder angles (rad), blocked-joint transducer flags, measured tip force (N).
+
+        Never raises on bad values: encoders that are not 3 numbers count as NaN readings (SENSOR_FAULT),
+        transducer flags that are not 3 values latch TRANSDUCER_FAULT (and count as free), a malformed
+        or non-finite force is ignored (the set-point is used in its place).
+        """
         events: list[Action] = []
-        est = self.estimator.step(encoders_rad, self._accel)
+        enc = _as_vec_any(encoders_rad, 3)
+        tr_flags = _as_flags(transducers, 3)
+        if tr_flags is None:
+            tr_flags = np.zeros(3, dtype=bool)
+            events += self._apply(
+                self.sm.on_fault(
+                    LatchedFault.TRANSDUCER_FAULT, now_s, "transducer: malformed flags", self._q
+                ),
+                now_s,
+            ).actions
+        force_meas_n = _as_vec(force_meas_n, 2) if force_meas_n is not None else None
+        est = self.estimator.step(enc, self._accel)
         q, qd = est.q_rad, est.qd_rad_s
         q_ok = bool(np.all(np.isfinite(q)))
         if q_ok:
@@ -522,7 +559,7 @@ class FingerCore:
                 capped = bool(np.any(np.abs(out.torque_nm) > cap))
                 saturated = bool(out.saturated.any() or capped)
                 accel = None if capped else out.model_accel_rad_s2
-                rep = self.detector.update(transducers, ref.q - q, torque, qd)
+                rep = self.detector.update(tr_flags, ref.q - q, torque, qd)
                 if any(rep.newly_blocked):
                     js = [j for j, b in enumerate(rep.newly_blocked) if b]
                     events += self._apply(

@@ -160,3 +160,16 @@ def test_limit_status_flags_saturation_stops_and_unreachable() -> None:
     on_stop = np.array([cfg.q_max_rad[0], 0.0, 0.0])
     flags = limit_status(on_stop, cfg, True, True)
     assert flags == LimitStatus.TORQUE_SATURATED | LimitStatus.ON_STOP | LimitStatus.TARGET_UNREACHABLE
+
+
+def test_malformed_tick_inputs_never_raise_and_fail_safe() -> None:
+    plant = Plant()
+    core = started(plant)
+    run(core, plant, 1, 50)
+    out = core.tick(50 * DT, plant.encoders(), [False, True])  # 2 transducer flags
+    assert out.faults & LatchedFault.TRANSDUCER_FAULT and out.state == NodeState.FAULT
+    assert np.abs(out.torque_nm).max() <= 0.15  # holds under the cap
+    out = core.tick(51 * DT, plant.encoders(), [False] * 3, force_meas_n=[math.nan, 1.0])
+    assert np.all(np.isfinite(out.torque_nm))
+    out = core.tick(52 * DT, "garbage", [False] * 3)
+    assert out.faults & LatchedFault.SENSOR_FAULT and not out.torque_nm.any()

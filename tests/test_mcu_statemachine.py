@@ -90,8 +90,10 @@ def test_only_commands_feed_the_watchdog_ticks_and_faults_do_not() -> None:
 def test_timeout_stays_latched_when_host_returns_until_clear_then_holds_until_new_target() -> None:
     sm = operational()
     sm.on_command(CommandKind.TARGET, TH, 0.01)
+    sm.on_command(CommandKind.FORCE, [2.0, -1.0], 0.01)
     sm.tick(0.5, q_now=Q)
     assert sm.state == NodeState.COMMAND_TIMEOUT
+    assert not sm.force_setpoint_n.any()  # the force set-point is dropped with the target
     # the host comes back and streams targets again: refused, still latched
     for k in range(10):
         tr = sm.on_command(CommandKind.TARGET, TH + 0.01 * k, 0.6 + k * HP)
