@@ -1,8 +1,9 @@
 """Cost of one finger-MCU control step (estimator + control law) and its parts: a printed table, no asserts.
 
 Run: .venv/bin/python benchmarks/bench_mcu.py [--repeat N]
-Each row is the median over ``repeat`` batches of the per-call time (µs); filterpy and the hand-written
-Kalman update are measured in the same run, so their ratio is comparable on a loaded machine.
+Each row is the median over ``repeat`` interleaved batches of the per-call time (µs); filterpy and the
+hand-written Kalman update are measured in the same rounds, so their ratio is comparable on a loaded
+machine.
 """
 
 from __future__ import annotations
@@ -24,15 +25,20 @@ from firmware_py.statemachine import CommandKind, FingerCore
 TICK_S = 0.004
 
 
-def per_call_us(fn: Callable[[], object], calls: int, repeat: int) -> float:
-    """Median over ``repeat`` batches of the mean time of one call, µs."""
-    times = []
+def per_call_us(fns: list[Callable[[], object]], calls: int, repeat: int) -> list[float]:
+    """Per function, the median over ``repeat`` batches of the mean time of one call, µs.
+
+    The batches are interleaved (every function once per round), so a load change on the shared machine
+    hits every row alike and the ratios stay comparable.
+    """
+    times: list[list[float]] = [[] for _ in fns]
     for _ in range(repeat):
-        t0 = time.perf_counter_ns()
-        for _ in range(calls):
-            fn()
-        times.append((time.perf_counter_ns() - t0) / calls / 1000.0)
-    return statistics.median(times)
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter_ns()
+            for _ in range(calls):
+                fn()
+            times[i].append((time.perf_counter_ns() - t0) / calls / 1000.0)
+    return [statistics.median(t) for t in times]
 
 
 def main() -> None:
@@ -97,14 +103,16 @@ def main() -> None:
         ("FingerCore.tick, scalar estimator", lambda: core_tick(cores[KalmanBackend.SCALAR])),
         ("FingerCore.tick, filterpy estimator (default)", lambda: core_tick(cores[KalmanBackend.FILTERPY])),
     ]
-    results = [(name, per_call_us(fn, args.calls, args.repeat)) for name, fn in rows]
+    us = per_call_us([fn for _, fn in rows], args.calls, args.repeat)
+    results = [(name, t) for (name, _), t in zip(rows, us, strict=True)]
     width = max(len(n) for n, _ in results)
     print(f"{'part':<{width}}  {'µs/call':>9}  {'% of 4 ms tick':>14}")
-    for name, us in results:
-        print(f"{name:<{width}}  {us:9.1f}  {100.0 * us * 1e-6 / TICK_S:13.2f}%")
+    for name, t in results:
+        print(f"{name:<{width}}  {t:9.1f}  {100.0 * t * 1e-6 / TICK_S:13.2f}%")
     fp, hw, full = results[0][1], results[1][1], results[-3][1]
     print(f"\nfilterpy / hand-written estimator: {fp / hw:.1f}x")
     print(f"filterpy share of the full step: {fp / full:.0%}")
+    print(f"FingerCore.tick filterpy / scalar: {results[-1][1] / results[-2][1]:.2f}x")
 
 
 if __name__ == "__main__":
