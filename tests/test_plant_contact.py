@@ -67,10 +67,11 @@ def test_an_unbalanced_grasp_moves_the_object_the_way_the_net_force_says() -> No
     seize_last_joints(p)
     tau = g.holding_torques.copy()
     tau[0] += jacobian(g.q0[0], 0.04).T @ np.array([0.0, 1.0])  # 1 N more along finger 0's +y
-    for _ in range(5):
+    for _ in range(10):
         p.step(list(tau))
     v = p.state.object_vel
-    assert v[1] < -1e-2 and abs(v[0]) < 1e-3 * abs(v[1]) and abs(v[2]) * 0.025 < 0.05 * abs(v[1])
+    # (the fingers share one elbow sense, so the grasp is not mirror-symmetric: small x and spin remain)
+    assert v[1] < -1e-2 and abs(v[0]) < 1e-2 * abs(v[1]) and abs(v[2]) * 0.025 < 0.05 * abs(v[1])
 
 
 def test_a_box_held_by_two_fingers_stays_and_penetrates_as_the_stiffness_says() -> None:
@@ -181,7 +182,7 @@ def test_a_released_object_falls_freely_and_is_reported_dropped() -> None:
         f_f = rotation(b.angle_rad).T @ (1.0 * np.asarray(nrm[i]))
         open_tau.append(jacobian(g.q0[i], 0.04).T @ f_f)
     lost_at = None
-    vy_prev = 0.0
+    vx_prev = vy_prev = w_prev = 0.0
     for _ in range(60):
         p.step(open_tau)
         s = p.state
@@ -190,8 +191,8 @@ def test_a_released_object_falls_freely_and_is_reported_dropped() -> None:
         elif lost_at is not None:
             # no contact: eq. 10 reduces to free fall, dv = g dt per tick exactly
             assert math.isclose(s.object_vel[1] - vy_prev, -9.81 * 0.004, rel_tol=1e-9)
-            assert abs(s.object_vel[0]) < 1e-3
-        vy_prev = s.object_vel[1]
+            assert s.object_vel[0] == vx_prev and s.object_vel[2] == w_prev
+        vx_prev, vy_prev, w_prev = s.object_vel
     assert lost_at is not None and lost_at < 10
     dropped = [e for e in p.events if e.kind == "dropped"]
     assert len(dropped) == 1

@@ -28,9 +28,9 @@ def one_finger(**kw: object) -> Plant:
 
 
 def torque_program(k: int) -> np.ndarray:
-    """Torques of 0.02 N*m switching sign every 20 ticks (the unloaded finger swings by radians)."""
+    """Torques of 0.1 N*m switching sign every 20 ticks (the unloaded finger swings by radians)."""
     s = 1.0 if (k // 20) % 2 == 0 else -1.0
-    return np.array([0.02 * s, -0.02 * s, 0.02 * s])
+    return np.array([0.1 * s, -0.1 * s, 0.1 * s])
 
 
 def test_a_seized_joint_never_moves_below_breakaway() -> None:

@@ -30,9 +30,10 @@ class LinkParams:
 
     Rigid model: each link is a uniform rod of mass ``link_mass_kg`` and length ``link_length_m``
     (centroidal inertia m l^2 / 12), plus a motor rotor inertia reflected through the gearbox at each
-    joint, ``rotor_inertia_kgm2`` (a 10 mm DC micro-motor rotor of about 4e-9 kg*m^2 times a 50:1
-    gear ratio squared = 1e-5 kg*m^2; the rotor's gyroscopic coupling to the link motion is neglected,
-    as usual for high ratios).
+    joint, ``rotor_inertia_kgm2``: 0.5 N*m at the joint from a 16 mm DC micro-motor (~5 mN*m
+    continuous) needs a ~100:1 gearbox, and its rotor's ~1e-7 kg*m^2 times 100^2 is 1e-3 kg*m^2 (the
+    same figure as the MCU's default model). The rotor's gyroscopic coupling to the link motion is
+    neglected, as usual for high ratios.
 
     Diagonal model (the paper's eq. 5 with constant diagonal M, C): ``diag_inertia_kgm2`` and
     ``diag_damping_Nms`` are used instead, and ``viscous_Nms`` is not added again.
@@ -40,14 +41,14 @@ class LinkParams:
 
     link_length_m: float = 0.04
     link_mass_kg: float = 0.03
-    rotor_inertia_kgm2: float = 1.0e-5
+    rotor_inertia_kgm2: float = 1.0e-3
     viscous_Nms: float = 1.0e-3
     """Joint viscous friction, N*m*s/rad (rigid model)."""
     coulomb_Nm: float = 5.0e-3
     """Joint Coulomb friction, N*m, handled as exact stick-slip (static = kinetic)."""
     model: DynamicsModel = "rigid"
-    diag_inertia_kgm2: tuple[float, float, float] = (3.0e-4, 1.0e-4, 3.0e-5)
-    """The paper's constant diagonal M, kg*m^2 (about the rigid M(q) diagonal at a curled pose)."""
+    diag_inertia_kgm2: tuple[float, float, float] = (1.2e-3, 1.1e-3, 1.0e-3)
+    """The paper's constant diagonal M, kg*m^2 (the rigid M(q) diagonal at the grasp pose, rounded)."""
     diag_damping_Nms: tuple[float, float, float] = (2.0e-3, 2.0e-3, 2.0e-3)
     """The paper's constant diagonal C, N*m*s/rad."""
 
@@ -135,9 +136,9 @@ class ContactParams:
 
     normal_stiffness_Npm: float = 2.0e4
     """5 N gives 0.25 mm penetration."""
-    normal_damping_Nspm: float = 10.0
+    normal_damping_Nspm: float = 40.0
     tangential_stiffness_Npm: float = 2.0e4
-    tangential_damping_Nspm: float = 10.0
+    tangential_damping_Nspm: float = 40.0
     friction_coefficient: float = 0.8
 
     def __post_init__(self) -> None:
