@@ -145,6 +145,11 @@ SYSTEM: tuple[Msg, ...] = (
              comment="fault kind for fault_applied / fault_cleared, else none"),
          Sig("Tick", 24, 32, maximum=TICK_MAX, unit="tick", comment="plant tick of the event")),
         per_finger=False, comment="plant events (slip, contacts, faults applied), event-driven"),
+    Msg("HostTick", 5, 4, "Host", ("Plant",), HOST_PERIOD_MS,
+        (Sig("Tick", 0, 32, maximum=TICK_MAX, unit="tick",
+             comment="the SYNC tick whose host batch this frame closes"),),
+        per_finger=False,
+        comment="end of the host's batch of commands for a SYNC tick; the plant waits for it in lockstep"),
 )
 
 FINGER: tuple[Msg, ...] = (

@@ -41,7 +41,7 @@ def test_committed_dbc_is_what_the_generator_writes() -> None:
 
 
 def test_id_layout_names_and_count(db: cantools.database.can.Database) -> None:
-    assert len(db.messages) == 4 + 14 * 8
+    assert len(db.messages) == 5 + 14 * 8
     for msg in db.messages:
         assert not msg.is_extended_frame and msg.frame_id <= 0x7FF
         node, cmd = msg.frame_id >> 5, msg.frame_id & 0x1F
@@ -151,6 +151,8 @@ def test_e2e_on_exactly_the_command_frames(db: cantools.database.can.Database) -
         receivers = {r for s in msg.signals for r in s.receivers}
         is_command = (msg.senders[0] == "Host" and receivers != {"Host"}) or \
             (msg.senders[0].startswith("Finger") and receivers == {"Plant"})
+        # HostTick only closes the host's batch for the lockstep clock: it commands nothing
+        is_command = is_command and msg.name != "HostTick"
         ids = _data_ids(msg)
         assert (ids is not None) == is_command, msg.name
         if ids is not None:
@@ -177,5 +179,5 @@ def test_default_rates_fit_60_percent_for_three_fingers(db: cantools.database.ca
         if node > 3 or not msg.cycle_time:
             continue
         total += (55 + 10 * msg.length) * 1000 / msg.cycle_time
-    assert total / 1e6 == pytest.approx(0.42505)
+    assert total / 1e6 == pytest.approx(0.4298)
     assert total / 1e6 <= 0.60
