@@ -116,7 +116,8 @@ vm_prepare() {
       || die "pip install virtme-ng failed: $(tail -n 1 "$RES/pip.log")"
   fi
   KERNEL=$(pick_kernel)
-  [ -n "$KERNEL" ] && [ -r "$KERNEL" ] || die "no readable guest kernel (/boot/vmlinuz-*-amd64) after install"
+  [ -n "$KERNEL" ] || die "no guest kernel /boot/vmlinuz-*-amd64 even after apt-get install linux-image-amd64"
+  [ -r "$KERNEL" ] || die "guest kernel $KERNEL does not exist or is not readable"
   KVER=${KERNEL##*/vmlinuz-}
   ls "/lib/modules/$KVER/kernel/drivers/net/can/vcan.ko"* >/dev/null 2>&1 \
     || die "kernel $KVER has no vcan module under /lib/modules/$KVER (need CONFIG_CAN_VCAN=m)"
