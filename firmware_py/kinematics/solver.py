@@ -574,6 +574,8 @@ def _parse_limits(limits: object) -> tuple[Q, Q]:
         if pair is None:
             continue
         a, b = pair
+        if a is None and b is None:
+            continue
         a = -INF if a is None else float(a)
         b = INF if b is None else float(b)
         if math.isnan(a) or math.isnan(b) or a > b:
@@ -636,15 +638,17 @@ def solve(
         An IKResult; for a target not reachable exactly, the nearest reachable configuration (§4.5).
     """
     try:
-        p0, p1, p2 = (float(v) for v in q_prev)
-        px, py = (float(v) for v in target)
-        b0, b1, b2 = (bool(v) for v in blocked)
+        if len(q_prev) != 3 or len(target) != 2 or len(blocked) != 3:
+            raise ValueError
+        p0, p1, p2 = float(q_prev[0]), float(q_prev[1]), float(q_prev[2])
+        px, py = float(target[0]), float(target[1])
+        b0, b1, b2 = bool(blocked[0]), bool(blocked[1]), bool(blocked[2])
     except (TypeError, ValueError):
         raise ValueError("solve: q_prev and blocked need 3 values, target 2 numbers") from None
     l = float(l)
     if not (math.isfinite(l) and l > 0.0):
         raise ValueError(f"solve: link length l must be finite and > 0, got {l}")
-    if not all(math.isfinite(v) for v in (p0, p1, p2, px, py)):
+    if not (math.isfinite(p0 + p1 + p2) and math.isfinite(px + py)):  # a sum of finite floats stays finite
         raise ValueError(f"solve: non-finite q_prev {q_prev!r} or target {target!r}")
     if not (math.isfinite(tol) and tol >= 0.0):
         raise ValueError(f"solve: tol must be finite and >= 0, got {tol}")
