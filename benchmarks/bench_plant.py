@@ -85,13 +85,16 @@ def cost_table(ticks: int) -> None:
             )
 
 
-def energy_study() -> None:
+def energy_study(rotor_kgm2: float) -> None:
     """Free finger, zero torque, no friction, 2 s from q=(0.3, 0.8, -0.5), qd=(6, -4, 8) rad/s."""
-    links = LinkParams(viscous_Nms=0.0, coulomb_Nm=0.0)
+    links = LinkParams(viscous_Nms=0.0, coulomb_Nm=0.0, rotor_inertia_kgm2=rotor_kgm2)
     model = FingerModel.from_params(links)
     q0, v0 = np.array([0.3, 0.8, -0.5]), np.array([6.0, -4.0, 8.0])
     e0 = float(kinetic_energy(q0, v0, model))
-    print("\nIntegrator energy error, free finger over 2 s: max |E/E0 - 1| (and E/E0 - 1 at the end)")
+    print(
+        f"\nIntegrator energy error, free finger (rotor {rotor_kgm2:g} kg m^2) over 2 s: max |E/E0 - 1| "
+        "(and E/E0 - 1 at the end)"
+    )
     print(f"{'substeps':>8} | {'h ms':>6} | {'linearly implicit (used)':>26} | {'semi-implicit Euler':>24}")
     print("-" * 75)
     for sub in (1, 4, 16, 32):
@@ -114,6 +117,8 @@ def energy_study() -> None:
         a = f"{max(map(abs, devs)):.1e} ({devs[-1]:+.1e})"
         b = f"{max(map(abs, devs_e)):.1e} ({devs_e[-1]:+.1e})"
         print(f"{sub:>8} | {h * 1e3:>6.3f} | {a:>26} | {b:>24}")
+    if rotor_kgm2 != LinkParams().rotor_inertia_kgm2:
+        return
     cfg = PlantConfig(bases=(FingerBase(0, 0, 0),), links=links, obj=None)
     p = Plant(cfg, 0, q0=q0[None, :])
     p.qd[:] = v0
@@ -141,7 +146,8 @@ def contact_study() -> None:
         if sub == 256:
             print(
                 f"(reference run: contacts at the end {int(p.state.contact.sum())}/3, "
-                f"peak |x| {np.abs(np.array(xs)[:, 0]).max() * 1e3:.2f} mm)"
+                f"peak |x| {np.abs(np.array(xs)[:, 0]).max() * 1e3:.2f} mm, "
+                f"peak |theta| {np.abs(np.array(xs)[:, 2]).max():.3f} rad)"
             )
         return np.array(xs)
 
@@ -182,7 +188,8 @@ def main() -> None:
     args = ap.parse_args()
     cost_table(args.ticks)
     if not args.skip_study:
-        energy_study()
+        energy_study(LinkParams().rotor_inertia_kgm2)
+        energy_study(1e-5)  # light rotors: M(q) varies strongly
         contact_study()
         buckling_study()
 

@@ -43,7 +43,7 @@ def seize_last_joints(p: Plant) -> None:
 @pytest.mark.parametrize("kick_radps", [0.0, 1e-6])
 def test_a_held_disc_at_rest_stays_at_rest_when_the_forces_balance(kick_radps: float) -> None:
     # Constant torques on frictionless joints are an equilibrium but an unstable one (the pushing
-    # fingers buckle, growth ~60/s, see docs/plant.md); here the joints' static friction (default
+    # fingers buckle, growth ~31/s, see docs/plant.md); here the joints' static friction (default
     # 5 mN*m) holds the fingers' postures, the contact forces alone hold the object.
     g = ring_grasp(3, 0.025, 3.0, LinkParams(), K)
     p = Plant(PlantConfig(bases=g.bases), seed=0, grasp=g)

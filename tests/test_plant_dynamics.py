@@ -146,7 +146,7 @@ def energy(p: Plant, links: LinkParams) -> float:
 
 
 def test_free_finger_conserves_energy_to_the_stated_accuracy() -> None:
-    # docs/plant.md states: |dE|/E <= 5e-4 over 2 s at the default 16 substeps (h = 0.25 ms).
+    # docs/plant.md states: |dE|/E <= 1e-4 over 2 s at the default 16 substeps (h = 0.25 ms).
     links = LinkParams(viscous_Nms=0.0, coulomb_Nm=0.0)
     p = free_plant(links, np.array([0.3, 0.8, -0.5]), np.array([6.0, -4.0, 8.0]))
     e0 = energy(p, links)
@@ -154,7 +154,7 @@ def test_free_finger_conserves_energy_to_the_stated_accuracy() -> None:
     for _ in range(500):
         p.step([np.zeros(3)])
         devs.append(energy(p, links) / e0 - 1)
-    assert max(abs(d) for d in devs) < 5e-4
+    assert max(abs(d) for d in devs) < 1e-4
     assert np.ptp(p.q[0]) > 0.1  # it really moved
 
 
@@ -167,8 +167,8 @@ def test_with_joint_friction_the_free_finger_only_loses_energy() -> None:
         p.step([np.zeros(3)])
         es.append(energy(p, links))
     e = np.array(es)
-    # never above any earlier value by more than the integrator's stated accuracy (5e-4 of E0)
-    assert np.all(e <= np.minimum.accumulate(e) + 5e-4 * e0)
+    # never above any earlier value by more than the integrator's stated accuracy (1e-4 of E0)
+    assert np.all(e <= np.minimum.accumulate(e) + 1e-4 * e0)
     assert e[-1] < 0.5 * e0
 
 
