@@ -191,7 +191,9 @@ def make_rtb() -> Callable[[Case], np.ndarray] | str:
             robot.qlim = np.array([np.clip(-hi, -1e6, 1e6), np.clip(-lo, -1e6, 1e6)])
         q0 = -np.array(c["q"], float)
         # tol is on 0.5|e|^2 (m^2): 1e-16 asks for |e| <= ~1.4e-8 m, inside the 1e-6·l success bar
-        sol = robot.ik_LM(cache[key], q0=q0, mask=np.array([1, 1, 0, 0, 0, 0]), joint_limits=limited, tol=1e-16)
+        sol = robot.ik_LM(
+            cache[key], q0=q0, mask=np.array([1, 1, 0, 0, 0, 0]), joint_limits=limited, tol=1e-16
+        )
         return -np.asarray(sol[0])
 
     return run
@@ -315,7 +317,10 @@ def main() -> int:
                 reachable_mask(q, L, mask_blocked(m), xg, yg, limits=lim)
                 best = min(best, time.perf_counter() - t0)
             speeds.append(xg.size / best / 1e6)
-        print(f"| {m} | {speeds[0]:.1f} | {speeds[1]:.1f} |")
+        if m.count("A") <= 1:  # a circle or a point: nothing to evaluate on the grid
+            print(f"| {m} | (curve/point, no grid work) | |")
+        else:
+            print(f"| {m} | {speeds[0]:.1f} | {speeds[1]:.1f} |")
     return 0
 
 

@@ -47,7 +47,7 @@ MOVE_EPS_RAD = 1e-12
 #: samples of t1 per elbow for the 3-joint family (§4.3 item 4)
 FAMILY_SAMPLES = 1441
 #: bracket width (rad) at which the golden-section refinement of t1 stops (ΣΔθ² is then within ~1e-16)
-GOLDEN_XTOL_RAD = 1e-8
+GOLDEN_XTOL_RAD = 1e-7
 
 Q = tuple[float, float, float]
 
@@ -88,7 +88,7 @@ class IKResult:
 class _Ctx:
     """The data of one solve: previous angles, stops, target and tolerances."""
 
-    __slots__ = ("atol", "eps", "hi", "l", "lo", "p", "px", "py")
+    __slots__ = ("atol", "eps", "hi", "l", "lo", "p", "pts0", "px", "py")
 
     def __init__(self, p: Q, lo: Q, hi: Q, l: float, px: float, py: float, eps: float, atol: float) -> None:
         self.p = p
@@ -99,6 +99,7 @@ class _Ctx:
         self.py = py
         self.eps = eps
         self.atol = atol
+        self.pts0 = _points(p, l)  # joint points of q_prev, shared by every pattern
 
     def rep(self, j: int, theta: float) -> float | None:
         """The representative θ + 2πn of joint j inside its stops closest to q_prev[j], or None."""
@@ -183,7 +184,7 @@ def _pivot(j: int, pts: tuple[float, float, float, float, float, float]) -> tupl
 def _single(ctx: _Ctx, j: int) -> list[Q]:
     """Joint j alone (Ad001/Ad010/Ad100 generic form): at most one solution."""
     p = ctx.p
-    pts = _points(p, ctx.l)
+    pts = ctx.pts0
     cx, cy = _pivot(j, pts)
     vx = pts[4] - cx
     vy = pts[5] - cy
@@ -204,7 +205,7 @@ def _pair(ctx: _Ctx, i: int, j: int, qb: Sequence[float]) -> list[Q]:
     Generic solver of §3 (Ad011, Ad101, Ad110) with both elbows ('+' first) and its degenerate cases.
     """
     eps = ctx.eps
-    pts = _points(qb, ctx.l)
+    pts = ctx.pts0 if qb is ctx.p else _points(qb, ctx.l)
     bx, by = _pivot(i, pts)
     cx, cy = _pivot(j, pts)
     v1x = cx - bx
