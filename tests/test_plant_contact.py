@@ -152,7 +152,7 @@ def test_above_the_friction_limit_the_tip_slips_on_the_cone() -> None:
     assert [e.finger for e in p.events if e.kind == "slip_start"] == [0]
 
 
-def test_contact_gained_and_lost_are_logged() -> None:
+def test_contact_made_and_lost_are_logged() -> None:
     g = ring_grasp(3, 0.025, 0.0, LinkParams(), K)  # tips exactly on the surface
     p = Plant(PlantConfig(bases=g.bases), seed=0, grasp=g)
     push = g.holding_torques.copy()
@@ -161,7 +161,7 @@ def test_contact_gained_and_lost_are_logged() -> None:
     for _ in range(20):
         p.step(list(push))
     kinds = [(e.kind, e.finger) for e in p.events]
-    assert ("contact_gained", 0) in kinds
+    assert ("contact_made", 0) in kinds
     push[0] = -push[0]
     for _ in range(40):
         p.step(list(push))

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from hil_sim.plant import (
+    ActuatorParams,
     EncoderParams,
     FaultEvent,
     FaultKind,
@@ -228,3 +229,33 @@ def test_bad_commands_are_rejected_with_a_clear_message_or_held() -> None:
         SeizeParams(breakaway_Nm=1.0, slip_Nm=2.0)
     with pytest.raises(PlantConfigError, match=r"PlantConfig\.substeps"):
         PlantConfig(substeps=0)
+
+
+def test_torque_limit_fault_caps_the_joint_and_clear_ends_every_fault() -> None:
+    m = (1e-3, 1e-3, 1e-3)
+    links = LinkParams(
+        model="diagonal", diag_inertia_kgm2=m, diag_damping_Nms=(0.0, 0.0, 0.0), coulomb_Nm=0.0
+    )
+    p = one_finger(
+        links=links, actuator=ActuatorParams(time_constant_s=0.0), encoder=EncoderParams(noise_std_rad=0.0)
+    )
+    p.apply_fault(FaultEvent(0, FaultKind.TORQUE_LIMIT, joint=0, magnitude=0.1))
+    p.apply_fault(FaultEvent(0, FaultKind.SEIZE, joint=1))
+    p.apply_fault(FaultEvent(0, FaultKind.TRANSDUCER_FALSE_ALARM, joint=2))
+    p.apply_fault(FaultEvent(0, FaultKind.ENCODER_NAN, joint=2, duration_s=10.0))
+    cmd = np.array([0.4, 0.4, 0.4])
+    for _ in range(10):
+        p.step([cmd])
+    # qd = T t / m exactly for a constant torque on a constant inertia (implicit Euler is exact here)
+    np.testing.assert_allclose(p.qd[0], [0.1 * 0.04 / 1e-3, 0.0, 0.4 * 0.04 / 1e-3], rtol=1e-12)
+    assert p.sensors(0).blocked == (False, True, True) and np.isnan(p.sensors(0).angles_rad[2])
+    for j in range(3):
+        p.apply_fault(FaultEvent(0, FaultKind.CLEAR, joint=j))
+    qd_before = p.qd[0].copy()
+    p.step([cmd])
+    np.testing.assert_allclose(
+        p.qd[0] - qd_before, [0.4 * 0.004 / 1e-3, 0.4 * 0.004 / 1e-3, 0.4 * 0.004 / 1e-3]
+    )
+    r = p.sensors(0)
+    assert r.blocked == (False, False, False) and np.all(np.isfinite(r.angles_rad))
+    assert [e.kind for e in p.events].count("clear") == 3

@@ -8,7 +8,8 @@ from dataclasses import dataclass, field
 
 
 class FaultKind(enum.Enum):
-    """What a :class:`FaultEvent` does. ``joint`` is 0..2 for every kind."""
+    """What a :class:`FaultEvent` does. ``joint`` is 0..2 for every kind. The values are the names of
+    the DBC's ``FaultInject.Kind`` table (``FaultKind(decoded.name)``); TRANSDUCER_OK is plant-only."""
 
     SEIZE = "seize"
     """The joint seizes at its current angle (its speed drops to zero)."""
@@ -22,12 +23,17 @@ class FaultKind(enum.Enum):
     """The transducer reports both edges ``delay_s`` late."""
     TRANSDUCER_OK = "transducer_ok"
     """The transducer is healthy again (reports the true state at once)."""
-    ENCODER_NOISE_BURST = "encoder_noise_burst"
+    ENCODER_NOISE_BURST = "encoder_noise"
     """Extra Gaussian noise of ``magnitude`` rad (std) for ``duration_s``."""
     ENCODER_SPIKE = "encoder_spike"
     """One reading offset by ``magnitude`` rad."""
     ENCODER_NAN = "encoder_nan"
     """The reading is NaN for ``duration_s`` (at least one tick)."""
+    TORQUE_LIMIT = "torque_limit"
+    """The joint's actuator saturates at ``magnitude`` N*m (a weak motor; 0 = dead), at most the
+    configured limit."""
+    CLEAR = "clear"
+    """Every fault of the joint ends: released, transducer healthy, encoder clean, full torque."""
 
 
 @dataclass(frozen=True, order=True)
@@ -69,7 +75,7 @@ class PlantEvent:
     """One entry of the plant's log. ``tick`` is the tick at which the event took effect (faults) or
     was first observed (contact changes, slips, drops: the state at the end of step ``tick - 1``).
 
-    ``kind``: a :class:`FaultKind` value, or one of "contact_gained", "contact_lost", "slip_start",
+    ``kind``: a :class:`FaultKind` value, or one of "contact_made", "contact_lost", "slip_start",
     "slip_end", "joint_breakaway", "joint_restick", "dropped", "regrasped", "nonfinite_command".
     ``finger`` and ``joint`` are -1 when not applicable.
     """

@@ -162,6 +162,7 @@ class Plant:
         elif q0 is not None:
             self.q[:] = self._check_array("q0", q0, (n, 3))
         self.seized = np.zeros((n, 3), dtype=bool)
+        self._tau_lim = np.full((n, 3), config.actuator.torque_limit_Nm)
         self.stuck = np.zeros((n, 3), dtype=bool)
         self._break_dir = np.zeros((n, 3))
 
@@ -252,7 +253,7 @@ class Plant:
         """
         if len(torques) != self.n:
             raise ValueError(f"Plant.step: got torques for {len(torques)} fingers, expected {self.n}")
-        lim = self.config.actuator.torque_limit_Nm
+        lim = self._tau_lim
         try:
             a = np.asarray(torques, dtype=float)
         except ValueError:  # ragged: the loop below names the bad finger
@@ -267,7 +268,7 @@ class Plant:
                 if not np.all(np.isfinite(ai)):
                     self.events.append(PlantEvent(self.tick, "nonfinite_command", i, -1, repr(ai.tolist())))
                     continue
-                self.tau_cmd[i] = np.minimum(np.maximum(ai, -lim), lim)
+                self.tau_cmd[i] = np.minimum(np.maximum(ai, -lim[i]), lim[i])
         while self._schedule and self._schedule[0].tick <= self.tick:
             self._apply(self._schedule.pop(0))
         self._slipped[:] = False
@@ -479,6 +480,17 @@ class Plant:
             self._spike[i, j] = ev.magnitude
         elif k is FaultKind.ENCODER_NAN:
             self._nan_until[i, j] = self.tick + max(1, round(ev.duration_s / dt))
+        elif k is FaultKind.TORQUE_LIMIT:
+            self._tau_lim[i, j] = min(abs(ev.magnitude), self.config.actuator.torque_limit_Nm)
+        elif k is FaultKind.CLEAR:
+            if self.seized[i, j]:
+                self.seized[i, j] = False
+                self._seize_changes[i][j].append((self.tick, False))
+            self._tmode[i, j] = _T_OK
+            self._burst_until[i, j] = -1
+            self._nan_until[i, j] = -1
+            self._spike[i, j] = 0.0
+            self._tau_lim[i, j] = self.config.actuator.torque_limit_Nm
         detail = f"magnitude={ev.magnitude} duration_s={ev.duration_s} delay_s={ev.delay_s}"
         self.events.append(PlantEvent(self.tick, k.value, i, j, detail))
 
@@ -488,7 +500,7 @@ class Plant:
         if self.config.obj is not None:
             if not np.array_equal(self._active, self._prev_active):
                 for i in np.flatnonzero(self._active != self._prev_active):
-                    ev.append(PlantEvent(t, "contact_gained" if self._active[i] else "contact_lost", int(i)))
+                    ev.append(PlantEvent(t, "contact_made" if self._active[i] else "contact_lost", int(i)))
                 self._prev_active = self._active.copy()
             if not np.array_equal(self._slipped, self._prev_slip):
                 for i in np.flatnonzero(self._slipped != self._prev_slip):
