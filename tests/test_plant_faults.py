@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from hil_sim.plant import (
     ActuatorParams,
@@ -259,3 +261,29 @@ def test_torque_limit_fault_caps_the_joint_and_clear_ends_every_fault() -> None:
     r = p.sensors(0)
     assert r.blocked == (False, False, False) and np.all(np.isfinite(r.angles_rad))
     assert [e.kind for e in p.events].count("clear") == 3
+
+
+finite_or_not = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True, width=64),
+    st.floats(min_value=-1.0, max_value=1.0),
+)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.lists(finite_or_not, min_size=3, max_size=3), min_size=3, max_size=3), st.integers(0, 3))
+def test_any_command_leaves_the_state_finite_and_the_contacts_in_their_cones(
+    cmd: list[list[float]], seized_joint: int
+) -> None:
+    p, g = Plant.with_ring_grasp(3, squeeze_N=2.0, seed=0)
+    if seized_joint < 3:
+        p.apply_fault(FaultEvent(0, FaultKind.SEIZE, finger=1, joint=seized_joint))
+    lim = p.config.actuator.torque_limit_Nm
+    for k in range(15):
+        tau = [np.array(c) * (1 if k % 2 else -1) + g.holding_torques[i] for i, c in enumerate(cmd)]
+        p.step(tau)
+        s = p.state
+        assert np.all(np.isfinite(s.q_rad)) and np.all(np.isfinite(s.object_pose))
+        assert np.all(np.abs(s.torque_Nm) <= lim + 1e-12)
+        assert np.all(s.tangential_force_N <= 0.8 * s.normal_force_N * (1 + 1e-12) + 1e-12)
+    bad = sum(not np.all(np.isfinite(c)) for c in cmd)
+    assert sum(e.kind == "nonfinite_command" for e in p.events) == 15 * bad
