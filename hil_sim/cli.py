@@ -18,10 +18,14 @@ from collections.abc import Sequence
 
 #: subcommand -> module that implements it (see the module docstring for the protocol)
 COMMANDS: dict[str, str] = {
+    "run": "hil_sim.run_cli",
     "ik": "firmware_py.ik_cli",
     "workspace": "firmware_py.workspace_cli",
     "decode": "host.decode",
     "busload": "host.busload",
+    "plant": "hil_sim.plant_cli",
+    "mcu": "firmware_py.node_cli",
+    "host": "host.node_cli",
 }
 
 

@@ -1,0 +1,171 @@
+"""The launcher: start the host, the finger MCUs and the plant on one bus, record every frame, report.
+
+In one process (the default) every node is an asyncio task on its own python-can ``virtual`` bus of one
+channel, and a tap on a further bus writes the candump -L log. In lockstep mode the log's timestamps are
+the simulated time (the plant's SYNC tick), so the same scenario and seed give the same log.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import enum
+import json
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+import can
+
+import dbc
+from dbc.candump import CandumpWriter
+from dbc.transport import AsyncBus, make_bus
+from hil_sim.scenario import Scenario
+
+SYNC_ID = 0x001
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Dataclasses, enums, numpy values and containers -> plain JSON values."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, enum.Enum):
+        return obj.name.lower() if isinstance(obj.name, str) else obj.value
+    if isinstance(obj, dict):
+        return {str(to_jsonable(k)): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple | set | frozenset):
+        return [to_jsonable(v) for v in obj]
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    if isinstance(obj, float | int | str | bool) or obj is None:
+        return obj
+    return str(obj)
+
+
+class SimTimeTap:
+    """Writes every frame seen on its bus to a candump -L file, stamped with the SYNC clock in lockstep.
+
+    A frame's stamp is ``tick / rate`` of the last SYNC seen, plus 1 µs per frame since that SYNC, so
+    the log keeps the bus order and replays at the simulated timing.
+    """
+
+    def __init__(self, bus: can.BusABC, out: IO[str], *, rate_hz: float, sim_time: bool = True,
+                 on_tick: Callable[[int], None] | None = None) -> None:
+        self.abus = AsyncBus(bus, shutdown_bus=False)
+        self.writer = CandumpWriter(out, interface="vcan0")
+        self.rate_hz = rate_hz
+        self.sim_time = sim_time
+        self.on_tick = on_tick
+        self.frames = 0
+        self.tick = -1
+        self._since_sync = 0
+
+    def _stamp(self, msg: can.Message) -> None:
+        if msg.arbitration_id == SYNC_ID and not msg.is_extended_id and len(msg.data) == 4:
+            self.tick = int.from_bytes(msg.data, "little")
+            self._since_sync = 0
+            if self.on_tick is not None:
+                self.on_tick(self.tick)
+        if self.sim_time:
+            msg.timestamp = max(self.tick, 0) / self.rate_hz + self._since_sync * 1e-6
+        self._since_sync += 1
+
+    async def run(self) -> int:
+        async for msg in self.abus:
+            self._stamp(msg)
+            self.writer.write(msg)
+            self.frames += 1
+        return self.frames
+
+    def drain(self) -> None:
+        """Write the frames still queued (call after the nodes have stopped)."""
+        while (msg := self.abus.recv_nowait()) is not None:
+            self._stamp(msg)
+            self.writer.write(msg)
+            self.frames += 1
+        self.writer.flush()
+
+
+async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = True,
+                        proto: dbc.Protocol | None = None) -> tuple[dict[str, Any], float]:
+    """Run every node as a task of this process on a python-can virtual channel.
+
+    Returns the node summaries (as JSON-able dicts) and the wall time of the run, s. Writes run.log.
+    """
+    from firmware_py.node import McuNode
+    from host.node import HostNode
+
+    from hil_sim.plant_node import PlantNode
+
+    proto = proto or dbc.load_protocol()
+    channel = f"cangrip-{uuid.uuid4().hex[:8]}"
+    buses: list[can.BusABC] = []
+
+    def bus() -> can.BusABC:
+        b = make_bus(f"virtual:{channel}")
+        buses.append(b)
+        return b
+
+    n_ticks = round(scenario.duration_s * scenario.control_rate_hz)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_ticks, unit="tick", desc=scenario.name, leave=False, mininterval=0.25)
+
+    def on_tick(tick: int) -> None:
+        if bar is not None and tick + 1 > bar.n:
+            bar.update(tick + 1 - bar.n)
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summaries: dict[str, Any] = {}
+    with open(out_dir / "run.log", "w", encoding="ascii") as log_file:
+        tap = SimTimeTap(bus(), log_file, rate_hz=scenario.control_rate_hz,
+                         sim_time=scenario.mode == "lockstep", on_tick=on_tick)
+        host = HostNode(bus(), scenario, proto=proto)
+        mcus = [McuNode(bus(), i, proto=proto) for i in range(1, scenario.fingers.count + 1)]
+        plant = PlantNode(bus(), scenario, proto=proto, mode=scenario.mode)
+        tasks: dict[str, asyncio.Task[Any]] = {"tap": asyncio.create_task(tap.run())}
+        t0 = time.perf_counter()
+        try:
+            tasks["host"] = asyncio.create_task(host.run())
+            for i, m in enumerate(mcus, 1):
+                tasks[f"finger{i}"] = asyncio.create_task(m.run())
+            await asyncio.sleep(0)
+            summaries["plant"] = to_jsonable(await plant.run())
+            wall = time.perf_counter() - t0
+            host.stop()
+            for m in mcus:
+                m.stop()
+            for name in ["host", *(f"finger{i}" for i in range(1, len(mcus) + 1))]:
+                summaries[name] = to_jsonable(await asyncio.wait_for(tasks[name], timeout=10.0))
+            for _ in range(3):
+                await asyncio.sleep(0)
+            tap.drain()
+        finally:
+            for t in tasks.values():
+                t.cancel()
+            await asyncio.gather(*tasks.values(), return_exceptions=True)
+            await tap.abus.aclose()
+            for b in buses:
+                b.shutdown()
+            if bar is not None:
+                bar.close()
+    return summaries, wall
+
+
+def write_outputs(scenario: Scenario, out_dir: Path, summaries: dict[str, Any], wall_s: float,
+                  *, mode: str, plot: bool = True) -> dict[str, Any]:
+    """Decode run.log, write report.json and run.png; returns the report."""
+    from hil_sim.report import build_report, read_run_log
+
+    log = read_run_log(out_dir / "run.log", scenario)
+    report = build_report(scenario, log, wall_s=wall_s, summaries=summaries, mode=mode)
+    (out_dir / "report.json").write_text(json.dumps(to_jsonable(report), indent=2) + "\n")
+    if plot:
+        from hil_sim.plot import plot_run
+
+        plot_run(scenario, log, report, out_dir / "run.png")
+    return report
