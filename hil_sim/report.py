@@ -203,8 +203,9 @@ def build_report(scenario: Scenario, log: LogData, *, wall_s: float, summaries: 
     host = summaries.get("host") or {}
     rejected = Counter(log.rejected)
     for node in summaries.values():
-        for reason, n in (node or {}).get("rejected", {}).items():
-            rejected[f"rx:{reason}"] += int(n)
+        if isinstance(node, dict) and isinstance(node.get("rejected"), dict):
+            for reason, n in node["rejected"].items():
+                rejected[f"rx:{reason}"] += int(n)
     return {
         "scenario": scenario.name,
         "seed": scenario.seed,

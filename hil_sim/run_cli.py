@@ -66,5 +66,9 @@ def main(args: argparse.Namespace) -> int:
     report = write_outputs(scenario, out, summaries, wall, mode=mode, plot=not args.no_plot)
     print(format_summary(report))
     print(f"\nwrote {out / 'run.log'}, {out / 'report.json'}" + ("" if args.no_plot else f", {out / 'run.png'}"))
-    failed = [n for n, s in summaries.items() if isinstance(s, dict) and s.get("error")]
+    failed = {n: s["error"] for n, s in summaries.items() if isinstance(s, dict) and s.get("error")}
+    if "error" in summaries:
+        failed["launcher"] = summaries["error"]
+    for name, why in failed.items():
+        print(f"cangrip run: {name}: {why}", file=sys.stderr)
     return 1 if failed else 0
