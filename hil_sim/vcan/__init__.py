@@ -18,7 +18,9 @@ from pathlib import Path
 
 __all__ = [
     "CAN_UTILS",
+    "PROC_CAN",
     "RCVLIST_ALL",
+    "all_registrations_on",
     "count_receivers",
     "interface_exists",
     "missing_tools",
@@ -31,9 +33,12 @@ __all__ = [
 #: can-utils programs the vcan tests drive as independent third-party clients.
 CAN_UTILS: tuple[str, ...] = ("candump", "cansend", "canplayer", "cangen")
 
+#: The kernel's CAN proc folder (exists once the can module is loaded).
+PROC_CAN = Path("/proc/net/can")
+
 #: The kernel's list of CAN_RAW receivers that take every id (a raw socket with no filter, e.g. candump).
 #: It exists once the can-raw module is loaded (after the first CAN socket is opened).
-RCVLIST_ALL = Path("/proc/net/can/rcvlist_all")
+RCVLIST_ALL = PROC_CAN / "rcvlist_all"
 
 _IFACE_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,15}$")
 
@@ -108,6 +113,21 @@ def receivers_on(name: str, rcvlist: Path = RCVLIST_ALL) -> int:
     except FileNotFoundError:
         return 0
     return count_receivers(text, name)
+
+
+def all_registrations_on(name: str, proc_can: Path = PROC_CAN) -> int:
+    """Every receive registration on ``name`` in all ``rcvlist_*`` lists (filtered, error, unfiltered).
+
+    One socket can hold several (python-can's bus: one in ``rcvlist_all`` or per filter, one in
+    ``rcvlist_err``), so only compare counts: a count that grew over a test means a socket was left open.
+    """
+    total = 0
+    for path in sorted(proc_can.glob("rcvlist_*")):
+        try:
+            total += count_receivers(path.read_text(), name)
+        except FileNotFoundError:
+            continue
+    return total
 
 
 def wait_for_receivers(name: str, at_least: int, timeout_s: float = 20.0, poll_s: float = 0.01) -> bool:

@@ -8,6 +8,8 @@ The pattern for every test in this folder (multi-process system tests included):
   be used, so ``pytest -m vcan`` on a machine without vcan says why instead of erroring;
 * open python-can buses through ``open_bus`` (shut down after the test, even on failure), or build them
   with ``dbc.transport.make_bus("socketcan:vcan0")`` and close them yourself;
+* leave no socket behind: an autouse check fails a test after which vcan0/vcan1 have more kernel receive
+  registrations than before (a bus not shut down, a node process still running);
 * before sending to a process you started (``candump``, a node), wait until it has bound its socket:
   ``n = receivers_on(vcan0)``, start it, ``wait_for_receivers(vcan0, n + 1)`` (``hil_sim.vcan``).
 """
@@ -21,7 +23,10 @@ from typing import Any
 import can
 import pytest
 
-from hil_sim.vcan import missing_tools, vcan_skip_reason
+from hil_sim.vcan import all_registrations_on, missing_tools, vcan_skip_reason
+
+#: interfaces the leak check watches
+WATCHED = ("vcan0", "vcan1")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -33,6 +38,21 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     ]
     if unmarked:
         raise pytest.UsageError(f"tests/vcan: tests without @pytest.mark.vcan: {', '.join(unmarked)}")
+
+
+@pytest.fixture(autouse=True)
+def no_socket_left_open() -> Iterator[None]:
+    """Fail a test that leaves a CAN socket bound to vcan0/vcan1 (a bus not shut down, a process still up).
+
+    Like python-can's own conftest, which fails a test that leaves a virtual channel open.
+    """
+    usable = [n for n in WATCHED if vcan_skip_reason(n) is None]
+    before = {n: all_registrations_on(n) for n in usable}
+    yield
+    grown = {n: all_registrations_on(n) - c for n, c in before.items()}
+    leaked = {n: d for n, d in grown.items() if d > 0}
+    if leaked:
+        pytest.fail(f"test left CAN sockets open (more kernel receive registrations than before): {leaked}")
 
 
 def _interface(name: str) -> str:

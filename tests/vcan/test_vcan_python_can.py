@@ -8,7 +8,7 @@ from pathlib import Path
 import can
 import pytest
 
-from hil_sim.vcan import count_receivers, receivers_on, vcan_skip_reason
+from hil_sim.vcan import all_registrations_on, count_receivers, receivers_on, vcan_skip_reason
 
 pytestmark = pytest.mark.vcan
 
@@ -123,3 +123,19 @@ def test_receiver_count_follows_open_sockets(vcan0: str, open_bus: OpenBus) -> N
     text = Path("/proc/net/can/rcvlist_all").read_text()
     assert count_receivers(text, vcan0) == before + 2
     assert count_receivers(text, "vcan9") == 0
+
+
+def test_all_registrations_count_filtered_and_unfiltered_sockets(vcan0: str, open_bus: OpenBus) -> None:
+    before_all, before_unfiltered = all_registrations_on(vcan0), receivers_on(vcan0)
+    plain = open_bus(vcan0)
+    filters = [{"can_id": 0x100, "can_mask": 0x7FF}, {"can_id": 0x200, "can_mask": 0x7FF}]
+    filtered = open_bus(vcan0, can_filters=filters)
+    # the filtered socket is not an unfiltered receiver, but each of its two filters is a registration
+    assert receivers_on(vcan0) == before_unfiltered + 1
+    grown = all_registrations_on(vcan0) - before_all
+    plain.shutdown()
+    filtered.shutdown()
+    assert all_registrations_on(vcan0) == before_all
+    # af_can.c: plain = one rx_all entry (id 0, mask 0) + one rx_err entry (python-can asks for error
+    # frames); filtered = one rx_fil entry per filter (a mask without the EFF bit) + one rx_err entry
+    assert grown == 5
