@@ -35,12 +35,10 @@ def fk_tip(q: F, l: F | float) -> F:
     a1 = q[..., 0]
     a2 = a1 + q[..., 1]
     a3 = a2 + q[..., 2]
-    return np.stack(
-        [l * (np.sin(a1) + np.sin(a2) + np.sin(a3)), l * (np.cos(a1) + np.cos(a2) + np.cos(a3))], axis=-1
-    )
+    return np.stack([l * (np.sin(a1) + np.sin(a2) + np.sin(a3)), l * (np.cos(a1) + np.cos(a2) + np.cos(a3))], axis=-1)
 
 
-def _columns(q: F, l: F, joints: Sequence[int]) -> F:
+def tip_columns(q: F, l: F | float, joints: Sequence[int]) -> F:
     """d tip / d q_j for the given joints, shape (..., 2, k), analytic (angles from +y)."""
     a1 = q[..., 0]
     a2 = a1 + q[..., 1]
@@ -65,9 +63,7 @@ def _grid_window(prev: F, lo: F, hi: F) -> tuple[F, F]:
     return start, end
 
 
-def batch_min_distance(
-    l: F, q_prev: F, lo: F, hi: F, target: F, joints: Sequence[int], iters: int = 60
-) -> tuple[F, F]:
+def batch_min_distance(l: F, q_prev: F, lo: F, hi: F, target: F, joints: Sequence[int], iters: int = 60) -> tuple[F, F]:
     """Minimum of |FK(q) - P| (m) over ``joints`` within [lo, hi], others at q_prev; per case.
 
     Shapes: l (N,), q_prev/lo/hi (N, 3), target (N, 2). Returns (distance (N,), q (N, 3)).
@@ -164,7 +160,7 @@ def _refine(x: F, l: F, p: F, lo: F, hi: F, joints: tuple[int, ...], iters: int)
     f = 0.5 * np.einsum("ij,ij->i", r, r)
     eye = np.eye(k)
     for _ in range(iters):
-        jac = _columns(x, l, joints) / l[:, None, None]  # scaled so that the damping is unit-free
+        jac = tip_columns(x, l, joints) / l[:, None, None]  # scaled so that the damping is unit-free
         rs = r / l[:, None]
         grad = np.einsum("nik,ni->nk", jac, rs)
         xs = x[:, jx]
@@ -223,12 +219,9 @@ def case_min_distance(
         return float(np.sum((fk_tip(q, l) - tp) ** 2)) / l**2
 
     bounds = [
-        (None if not math.isfinite(lo[j]) else lo[j], None if not math.isfinite(hi[j]) else hi[j])
-        for j in joints
+        (None if not math.isfinite(lo[j]) else lo[j], None if not math.isfinite(hi[j]) else hi[j]) for j in joints
     ]
-    res = minimize(
-        fun, q0[0][list(joints)], method="L-BFGS-B", bounds=bounds, options={"ftol": 1e-30, "gtol": 1e-14}
-    )
+    res = minimize(fun, q0[0][list(joints)], method="L-BFGS-B", bounds=bounds, options={"ftol": 1e-30, "gtol": 1e-14})
     q = qp.copy()
     q[list(joints)] = res.x
     d = float(np.linalg.norm(fk_tip(q, l) - tp))
@@ -271,15 +264,11 @@ def reference_batch(
     for fs in set(free_sets):
         idx = np.array([i for i in range(n) if free_sets[i] == fs])
         near[idx] = batch_min_distance(l[idx], q_prev[idx], lo[idx], hi[idx], target[idx], fs)[0]
-        has_stop = np.isfinite(lo[idx][:, list(fs)]).any(axis=1) | np.isfinite(hi[idx][:, list(fs)]).any(
-            axis=1
-        )
+        has_stop = np.isfinite(lo[idx][:, list(fs)]).any(axis=1) | np.isfinite(hi[idx][:, list(fs)]).any(axis=1)
         need = idx[(near[idx] > eps[idx] / 10) & (r[idx] <= 3 * l[idx] + eps[idx] * 10) & has_stop]
         near_ns[idx] = near[idx]
         if len(need):
-            near_ns[need] = batch_min_distance(
-                l[need], q_prev[need], -inf3[need], inf3[need], target[need], fs
-            )[0]
+            near_ns[need] = batch_min_distance(l[need], q_prev[need], -inf3[need], inf3[need], target[need], fs)[0]
     # minimal size of a reaching subset of moving joints, size by size, for the reachable cases only
     n_min = np.full(n, -1, dtype=np.int64)
     amb = np.zeros(n, dtype=bool)
@@ -296,9 +285,7 @@ def reference_batch(
             d[whole] = near[idx[whole]]
             part = idx[~whole]
             if len(part):
-                d[~whole] = batch_min_distance(l[part], q_prev[part], lo[part], hi[part], target[part], sub)[
-                    0
-                ]
+                d[~whole] = batch_min_distance(l[part], q_prev[part], lo[part], hi[part], target[part], sub)[0]
             best[idx] = np.minimum(best[idx], d)
             for i, di in zip(idx, d, strict=True):
                 if di <= eps[i]:

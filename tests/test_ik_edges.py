@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 import pytest
-from ik_reference import fk_tip
+from ik_reference import fk_tip, tip_columns
 from test_ik_properties import check_against_reference
 
 from firmware_py.kinematics import IKWalker, fk, jacobian, solve, solver
@@ -39,10 +39,7 @@ def ref_case(q, target, blocked=(False, False, False), lo=(-np.inf,) * 3, hi=(np
 
 
 def lim(lo, hi):
-    return [
-        (a if math.isfinite(a) else None, b if math.isfinite(b) else None)
-        for a, b in zip(lo, hi, strict=True)
-    ]
+    return [(a if math.isfinite(a) else None, b if math.isfinite(b) else None) for a, b in zip(lo, hi, strict=True)]
 
 
 Q0 = (0.3, -0.5, 1.0)
@@ -230,9 +227,7 @@ def test_named_edge_case(name: str) -> None:
     if name == "joint 1 stop: joint_limits at the stop":
         assert res.q[0] == 0.3 and res.on_stop == (True, False, False)
         r3 = float(np.hypot(*tip(q)))
-        assert res.distance == pytest.approx(
-            2 * r3 * math.sin(0.4 / 2), rel=1e-12
-        )  # chord of the missing 0.4 rad
+        assert res.distance == pytest.approx(2 * r3 * math.sin(0.4 / 2), rel=1e-12)  # chord of the missing 0.4 rad
     if name == "BBB elsewhere":
         assert res.distance == pytest.approx(0.01, abs=1e-15) and res.q == q
 
@@ -331,3 +326,67 @@ def test_walker_names_the_joints_on_stops() -> None:
     st = w.step(tip((0.7, 0.5, 0.4)), (False, True, True))
     assert st.result.status == "joint_limits" and st.message.endswith("for L1") and not st.advanced
     assert w.q == (0.2, 0.5, 0.4) and w.k == 1
+
+
+def _three_joint_cases(n: int, seed: int, stops: bool) -> list[tuple[np.ndarray, np.ndarray, list]]:
+    rng = np.random.default_rng(seed)
+    out: list[tuple[np.ndarray, np.ndarray, list]] = []
+    while len(out) < n:
+        q = rng.uniform(-PI, PI, 3)
+        lo = q - rng.uniform(0.3, 2.5, 3) if stops else np.full(3, -np.inf)
+        hi = q + rng.uniform(0.3, 2.5, 3) if stops else np.full(3, np.inf)
+        p = rng.uniform(-3 * L, 3 * L, 2)
+        res = solve(q, L, p, limits=lim(lo, hi))
+        if res.ok and res.pattern == "111":
+            out.append((q, p, lim(lo, hi)))
+    return out
+
+
+@pytest.mark.parametrize("stops", [False, True])
+def test_three_joint_choice_is_near_optimal_against_slsqp(stops: bool) -> None:
+    """min ΣΔθ² s.t. FK(q) = P within the stops, by scipy SLSQP from many starts, is never clearly lower."""
+    from scipy.optimize import minimize
+
+    rng = np.random.default_rng(11)
+    compared = 0
+    for q, p, lims in _three_joint_cases(8, 21 + stops, stops):
+        res = solve(q, L, p, limits=lims)
+        mine = float(np.sum(np.square(res.dq)))
+        bounds = [(a if a is not None else -10.0, b if b is not None else 10.0) for a, b in lims]
+        best = math.inf
+        for _ in range(25):
+            x0 = np.array([rng.uniform(lo_, hi_) for lo_, hi_ in bounds]) if stops else q + rng.uniform(-PI, PI, 3)
+            r = minimize(
+                lambda x, q=q: float(np.sum((x - q) ** 2)),
+                x0,
+                jac=lambda x, q=q: 2.0 * (x - q),
+                method="SLSQP",
+                bounds=bounds,
+                constraints=[
+                    {
+                        "type": "eq",
+                        "fun": lambda x, p=p: (tip(x) - p) / L,
+                        "jac": lambda x: tip_columns(np.asarray(x, float), L, (0, 1, 2)) / L,
+                    }
+                ],
+                options={"ftol": 1e-14, "maxiter": 200},
+            )
+            if r.success and float(np.hypot(*(tip(r.x) - p))) <= 1e-9 * L:
+                best = min(best, float(r.fun))
+        assert mine <= best + 1e-6, (q, p, mine, best)
+        compared += math.isfinite(best)
+    assert compared >= 6  # SLSQP found feasible optima to compare with
+
+
+def test_golden_and_scipy_refiners_choose_the_same_member() -> None:
+    for q, p, lims in _three_joint_cases(20, 5, True):
+        old = solver.family_refiner()
+        try:
+            solver.family_refiner("scipy")
+            a = solve(q, L, p, limits=lims)
+            solver.family_refiner("golden")
+            b = solve(q, L, p, limits=lims)
+        finally:
+            solver.family_refiner(old)
+        assert a.ok and b.ok
+        assert float(np.sum(np.square(a.dq))) == pytest.approx(float(np.sum(np.square(b.dq))), abs=1e-9)

@@ -55,9 +55,7 @@ def check_against_reference(c: dict[str, np.ndarray], tie_break: str = "paper") 
         eps = 1e-9 * l
         qp = c["q"][i]
         lo, hi, bl, tg = c["lo"][i], c["hi"][i], c["blocked"][i], c["target"][i]
-        res = solve(
-            qp, l, tg, limits=limits_of(lo, hi), blocked=tuple(bool(b) for b in bl), tie_break=tie_break
-        )
+        res = solve(qp, l, tg, limits=limits_of(lo, hi), blocked=tuple(bool(b) for b in bl), tie_break=tie_break)
         q = np.array(res.q)
         where = (
             f"case {i}: l={l} q_prev={qp.tolist()} lo={lo.tolist()} hi={hi.tolist()}"
@@ -108,9 +106,7 @@ def test_min_displacement_tie_break_agrees_with_reference() -> None:
 @st.composite
 def edgy_case(draw: st.DrawFn) -> dict[str, np.ndarray]:
     """Angles on special values (0, ±π, ±π/2, ±2π/3), stops touching q_prev, targets on circles/points."""
-    special = st.sampled_from(
-        [0.0, math.pi, -math.pi, math.pi / 2, -math.pi / 2, 2 * math.pi / 3, -2 * math.pi / 3]
-    )
+    special = st.sampled_from([0.0, math.pi, -math.pi, math.pi / 2, -math.pi / 2, 2 * math.pi / 3, -2 * math.pi / 3])
     ang = st.one_of(special, st.floats(-math.pi, math.pi))
     l = draw(st.sampled_from([0.04, 0.01, 0.1, 1.0]))
     q = np.array([draw(ang) for _ in range(3)])

@@ -49,9 +49,7 @@ def test_mask_with_stops_agrees_with_brute_force(mask: str) -> None:
     a1 = qs[:, 0]
     a2 = a1 + qs[:, 1]
     a3 = a2 + qs[:, 2]
-    pts = np.stack(
-        [L * (np.sin(a1) + np.sin(a2) + np.sin(a3)), L * (np.cos(a1) + np.cos(a2) + np.cos(a3))], 1
-    )
+    pts = np.stack([L * (np.sin(a1) + np.sin(a2) + np.sin(a3)), L * (np.cos(a1) + np.cos(a2) + np.cos(a3))], 1)
     pts[n // 2 :] = rng.uniform(-3.1 * L, 3.1 * L, (n - n // 2, 2))
     got = reachable_mask(Q, L, blocked, pts[:, 0], pts[:, 1], limits=LIMS)
     lo = np.tile([s[0] for s in LIMS], (n, 1))
@@ -63,9 +61,7 @@ def test_mask_with_stops_agrees_with_brute_force(mask: str) -> None:
     assert got[: n // 2].all()  # FK of admissible configurations is always inside
 
 
-def test_workspace_cli_writes_png_and_prints_areas(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_workspace_cli_writes_png_and_prints_areas(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     parser = argparse.ArgumentParser()
     workspace_cli.configure(parser)
     out = tmp_path / "ws.png"
@@ -77,9 +73,7 @@ def test_workspace_cli_writes_png_and_prints_areas(
         assert f"  {m} " in text
     # the printed AAA area equals the mask's (same grid), and BBB is a point (0)
     area = float(text.split("AAA")[1].split("mm")[0])
-    assert area == pytest.approx(
-        reachable_area(Q, L, (False,) * 3, limits=[None, (0.0, 1.5), None], n=120) * 1e6
-    )
+    assert area == pytest.approx(reachable_area(Q, L, (False,) * 3, limits=[None, (0.0, 1.5), None], n=120) * 1e6)
     assert " BBB         0.0 mm²" in text
 
 
