@@ -286,7 +286,7 @@ def main() -> int:
             statuses[s] = statuses.get(s, 0) + 1
         table(f"{name} targets ({len(cases)}; statuses {statuses})", rows)
 
-    # 3-joint refinement: golden section vs scipy minimize_scalar (bounded), on cases needing all three
+    # 3-joint refinement: golden section, parabolic, scipy minimize_scalar (bounded), cases needing 111
     three = []
     for c in sets["reachable"] + sets["mixed"]:
         r = solve(c["q"], L, c["P"], limits=limits(c), blocked=tuple(c["bl"]))  # type: ignore[arg-type]
@@ -294,7 +294,7 @@ def main() -> int:
             three.append(c)
     three = three[:300]
     rows = []
-    for ref in ("golden", "scipy"):
+    for ref in ("golden", "parabolic", "scipy"):
         family_refiner(ref)
         tr = [0.0] * len(three)
         rows.append((f"solve, 111 cases, refiner={ref}", measure(run_solve, three, tr)))

@@ -304,6 +304,17 @@ def _family_at(ctx: _Ctx, t1g: float, sign: float) -> Q | None:
     return (t1, r2, r3)
 
 
+_OFFSETS: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _offsets(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Sample offsets of t1 around q_prev (rad) over [-π, π], with their sin, cos and squares (cached)."""
+    if n not in _OFFSETS:
+        off = np.linspace(-PI, PI, n)
+        _OFFSETS[n] = (off, np.sin(off), np.cos(off), off * off)
+    return _OFFSETS[n]
+
+
 def _rep_vec(theta: np.ndarray, prev: float, lo: float, hi: float) -> np.ndarray:
     """Vectorised representative (NaN when none is admissible)."""
     c = theta - TWO_PI * np.floor((theta - prev + PI) / TWO_PI)
@@ -333,15 +344,40 @@ def _golden(f: object, a: float, b: float, xtol: float) -> float:
     return 0.5 * (a + b)
 
 
-#: "golden" (own golden section) or "scipy" (scipy.optimize.minimize_scalar bounded)
+def _parabolic(f: object, x0: float, x1: float, x2: float, f0: float, f1: float, f2: float, iters: int = 4) -> float:
+    """Successive parabolic interpolation from a sampled bracket x0 < x1 < x2 with f1 <= f0, f2."""
+    fn = f
+    for _ in range(iters):
+        den = (x1 - x0) * (f1 - f2) - (x1 - x2) * (f1 - f0)
+        if den == 0.0:
+            break
+        x = x1 - 0.5 * ((x1 - x0) ** 2 * (f1 - f2) - (x1 - x2) ** 2 * (f1 - f0)) / den
+        if not (x0 < x < x2) or abs(x - x1) < 1e-12:
+            break
+        fx = fn(x)  # type: ignore[operator]
+        if fx < f1:
+            if x < x1:
+                x2, f2 = x1, f1
+            else:
+                x0, f0 = x1, f1
+            x1, f1 = x, fx
+        elif x < x1:
+            x0, f0 = x, fx
+        else:
+            x2, f2 = x, fx
+    return x1
+
+
+#: "golden" (own golden section), "parabolic" (successive parabolic interpolation on the sampled bracket)
+#: or "scipy" (scipy.optimize.minimize_scalar bounded)
 _REFINER = ["golden"]
 
 
 def family_refiner(name: str | None = None) -> str:
-    """Get (and with ``name`` set) the 1-D refinement used for the 3-joint family: "golden" or "scipy"."""
+    """Get (and with ``name`` set) the 1-D refinement of the 3-joint family: golden, parabolic or scipy."""
     if name is not None:
-        if name not in ("golden", "scipy"):
-            raise ValueError(f"family_refiner: unknown refiner {name!r} (expected 'golden' or 'scipy')")
+        if name not in ("golden", "parabolic", "scipy"):
+            raise ValueError(f"family_refiner: unknown refiner {name!r} (golden, parabolic or scipy)")
         _REFINER[0] = name
     return _REFINER[0]
 
@@ -381,32 +417,38 @@ def _three(ctx: _Ctx) -> list[Q]:
             if q is not None and ctx.tip_dist(*q) <= ctx.eps:
                 sols.append(q)
     # sampled family + 1-D refinement around the best admissible sample
-    ts = np.linspace(p[0] - PI, p[0] + PI, FAMILY_SAMPLES)  # geometric t1 over the whole circle
-    r1 = _rep_vec(ts, p[0], lo[0], hi[0])
-    if not np.isnan(r1).all():
-        dx = px - l * np.sin(ts)
-        dy = py - l * np.cos(ts)
+    off, sin_off, cos_off, off2 = _offsets(FAMILY_SAMPLES)
+    ts = p[0] + off  # geometric t1 over the whole circle
+    unbounded1 = lo[0] == -INF and hi[0] == INF
+    r1 = ts if unbounded1 else _rep_vec(ts, p[0], lo[0], hi[0])
+    if FAMILY_SAMPLES and (unbounded1 or not np.isnan(r1).all()):
+        s0, c0_ = sin(p[0]), cos(p[0])
+        dx = px - l * (s0 * cos_off + c0_ * sin_off)  # sin(p0 + off) by the addition formula
+        dy = py - l * (c0_ * cos_off - s0 * sin_off)
         dd = dx * dx + dy * dy
-        c3 = np.clip((dd - 2.0 * l * l) / (2.0 * l * l), -1.0, 1.0)
+        two_l2 = 2.0 * l * l
+        c3 = (dd - two_l2) * (1.0 / two_l2)
+        np.clip(c3, -1.0, 1.0, out=c3)
         g = np.arccos(c3)
         hdd = np.arctan2(dx, dy)
-        inside = np.sqrt(dd) <= 2.0 * l
-        base = (r1 - p[0]) ** 2
+        inside = dd <= 4.0 * l * l
+        base = off2 if unbounded1 else (r1 - p[0]) ** 2
         best_i = -1
         best_s = 1.0
         best_c = INF
+        best_cost = base
         for sign in (1.0, -1.0):
             t3 = sign * g
             r2 = _rep_vec(hdd - 0.5 * t3 - ts, p[1], lo[1], hi[1])
             r3 = _rep_vec(t3, p[2], lo[2], hi[2])
-            cost = np.where(inside, base + (r2 - p[1]) ** 2 + (r3 - p[2]) ** 2, np.nan)
-            if np.isnan(cost).all():
-                continue
-            k = int(np.nanargmin(cost))
+            cost = base + (r2 - p[1]) ** 2 + (r3 - p[2]) ** 2
+            cost[~inside | np.isnan(cost)] = INF  # beyond the 2l disk or no admissible representative
+            k = int(np.argmin(cost))
             if cost[k] < best_c:
                 best_c = float(cost[k])
                 best_i = k
                 best_s = sign
+                best_cost = cost
         if best_i >= 0:
             q0 = _family_at(ctx, float(ts[best_i]), best_s)
             if q0 is not None and ctx.tip_dist(*q0) <= ctx.eps:
@@ -420,12 +462,15 @@ def _three(ctx: _Ctx) -> list[Q]:
                 return 1e9 if q is None else ctx.cost(q)
 
             if hi_b > lo_b:
-                if _REFINER[0] == "scipy":
+                i0 = max(best_i - 1, 0)
+                i2 = min(best_i + 1, FAMILY_SAMPLES - 1)
+                c0, c2 = float(best_cost[i0]), float(best_cost[i2])
+                if _REFINER[0] == "parabolic" and i0 < best_i < i2 and math.isfinite(c0 + c2):
+                    xr = _parabolic(f, lo_b, float(ts[best_i]), hi_b, c0, best_c, c2)
+                elif _REFINER[0] == "scipy":
                     from scipy.optimize import minimize_scalar
 
-                    xr = float(
-                        minimize_scalar(f, bounds=(lo_b, hi_b), method="bounded", options={"xatol": 1e-10}).x
-                    )
+                    xr = float(minimize_scalar(f, bounds=(lo_b, hi_b), method="bounded", options={"xatol": 1e-10}).x)
                 else:
                     xr = _golden(f, lo_b, hi_b, GOLDEN_XTOL_RAD)
                 qr = _family_at(ctx, xr, sign_)
@@ -689,9 +734,7 @@ def solve(
                     found.append(best)
             if found:
                 return _result("ok", ctx, min(found, key=lambda cq: cq[0])[1])
-        status = (
-            "joint_limits" if reachable_ignoring_stops(p, l, (px, py), free, eps) else "impossible_blocking"
-        )
+        status = "joint_limits" if reachable_ignoring_stops(p, l, (px, py), free, eps) else "impossible_blocking"
     else:
         status = "unreachable_workspace"
     return _result(status, ctx, _nearest(ctx, free))
