@@ -1,0 +1,413 @@
+"""The plant emulator's bus node: the time master that sends SYNC and sensor frames and integrates on torques.
+
+``PlantNode(bus, scenario).run()`` wraps the pure :class:`hil_sim.plant.Plant` (built by
+:mod:`hil_sim.plant_map` in the host's grasp geometry) in the tick protocol of docs/runtime.md. Per
+control tick k (t = k / rate, s):
+
+1. apply the scenario faults scheduled for tick k and the FaultInject frames received since tick k-1
+   (both take effect in the step k -> k+1: the first sensor reading to show them is that of tick k+1);
+2. send SYNC(k), then TipForce_Fi and Encoders_Fi of every finger (the readings of tick k), ObjectPose
+   on host ticks (k % host_every == 0; the ground truth), and one PlantEvent per new plant event;
+3. lockstep: wait for one ActuatorTorque_Fi per finger and, on host ticks, HostTick(k), or the wall-clock
+   ``deadline_s``; a frame that does not come counts as missing and its actuator keeps its last torque;
+   real time: sleep to the absolute wall-clock deadline of tick k+1 (late ticks and jitter counted);
+4. ``plant.step(torques)``.
+
+Every received frame goes through the DBC's receiver with ``now`` = simulated time; rejected frames are
+counted by reason and change nothing; valid frames of other nodes (statuses, targets) are ignored.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import can
+import numpy as np
+
+import dbc
+from dbc.transport import AsyncBus
+from hil_sim.plant import FaultEvent
+from hil_sim.plant_map import (
+    DEFAULT_SQUEEZE_N,
+    PlantMapError,
+    build_plant,
+    event_frame,
+    fault_schedule,
+    faults_from_frame,
+    host_every_ticks,
+    wrap_angle,
+)
+from hil_sim.scenario import Scenario
+
+Mode = Literal["lockstep", "realtime"]
+
+#: plant event kinds that are faults (the rest are physics: contacts, slips, drops, ...)
+_PHYSICS_KINDS = frozenset({"contact_made", "contact_lost", "slip_start", "slip_end", "joint_breakaway",
+                            "joint_restick", "dropped", "regrasped", "nonfinite_command"})
+
+
+@dataclass
+class TruthRecord:
+    """The true state at one host tick (the moment of that tick's readings), SI units, world frame."""
+
+    tick: int
+    time_s: float
+    object_pose: list[float]
+    """x m, y m, theta rad (counter-clockwise, not wrapped)."""
+    q_rad: list[list[float]]
+    """(n, 3) true joint angles."""
+    tips_w_m: list[list[float]]
+    """(n, 2) fingertip positions."""
+    normal_force_N: list[float]
+    force_on_object_w_N: list[list[float]]
+    """(n, 2) force each tip exerts on the object."""
+    contact: list[bool]
+    slipping: list[bool]
+    seized: list[list[bool]]
+    dropped: bool
+
+
+@dataclass
+class PlantSummary:
+    """What a plant node run did; ``to_json()`` gives the one-line summary (without the truth)."""
+
+    mode: str
+    ticks: int = 0
+    """Control steps integrated."""
+    sim_time_s: float = 0.0
+    wall_s: float = 0.0
+    stopped: bool = False
+    """True when ``stop()`` ended the run before the scenario's duration."""
+    frames_sent: dict[str, int] = field(default_factory=dict)
+    """By message base name (SYNC, Encoders, ...)."""
+    send_failed: int = 0
+    frames_received: dict[str, int] = field(default_factory=dict)
+    """Accepted frames by base name."""
+    rejected: dict[str, int] = field(default_factory=dict)
+    """Rejected frames by reason (``dbc.RejectReason`` values)."""
+    ignored: int = 0
+    """Valid-id frames of other nodes (statuses, targets, ...): not for the plant."""
+    missing_torque: list[int] = field(default_factory=list)
+    """Per finger (index 0 = finger 1): ticks without an ActuatorTorque frame (last torque held)."""
+    extra_torque: list[int] = field(default_factory=list)
+    """Per finger: ActuatorTorque frames beyond one per tick (the newest wins)."""
+    missing_host_ticks: int = 0
+    """Host ticks without HostTick(k) before the deadline (lockstep)."""
+    host_tick_mismatch: int = 0
+    """HostTick frames whose Tick is not the current tick."""
+    deadline_waits: int = 0
+    """Lockstep ticks that ended by the wall-clock deadline."""
+    fault_frames: int = 0
+    """FaultInject frames accepted."""
+    fault_frames_refused: list[str] = field(default_factory=list)
+    """FaultInject frames accepted by the codec but not applicable (one line each)."""
+    faults_applied: list[dict[str, Any]] = field(default_factory=list)
+    """Each fault with the tick it took effect: tick, kind, finger (1-based), joint (1-based), source."""
+    events: list[dict[str, Any]] = field(default_factory=list)
+    """Every plant event: tick, kind, finger (1-based, 0 = n.a.), joint (1-based, 0 = n.a.), detail."""
+    event_frames: int = 0
+    late_ticks: int = 0
+    """Real time: ticks that started more than ``late_threshold_s`` after their deadline."""
+    lateness_s: dict[str, float] = field(default_factory=dict)
+    """Real time: p50 / p99 / max of tick start minus its deadline, s."""
+    truth: list[TruthRecord] = field(default_factory=list)
+    """One record per host tick."""
+
+    def to_json(self, truth: bool = False) -> dict[str, Any]:
+        """A JSON-ready dict; the truth records only when asked (they are large)."""
+        d = asdict(self)
+        if not truth:
+            d.pop("truth")
+        return d
+
+
+class PlantNode:
+    """The plant's bus node.
+
+    :param bus: the control bus (host <-> MCUs, ObjectPose, PlantEvent, FaultInject, HostTick) and, when
+        ``io_bus`` is None, also the plant I/O (SYNC, Encoders, TipForce, ActuatorTorque). Never shut down
+        here.
+    :param scenario: what to simulate (fingers, object, faults, duration, rate, seed).
+    :param proto: the protocol (default ``dbc.load_protocol()``).
+    :param io_bus: optional second bus for the plant I/O (scenario.bus.layout "split"); SYNC goes on both.
+    :param mode: "lockstep" (wait for the nodes each tick) or "realtime" (wall-clock ticks).
+    :param deadline_s: lockstep: the longest wall-clock wait for a tick's frames, s.
+    :param expect_host: lockstep: wait for HostTick(k) on host ticks (False for runs without a host).
+    :param squeeze_N: initial normal force of each tip, N.
+    :param late_threshold_s: real time: a tick starting later than this after its deadline is late, s.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        scenario: Scenario,
+        *,
+        proto: dbc.Protocol | None = None,
+        io_bus: can.BusABC | None = None,
+        mode: Mode = "lockstep",
+        deadline_s: float = 0.5,
+        expect_host: bool = True,
+        squeeze_N: float = DEFAULT_SQUEEZE_N,
+        late_threshold_s: float = 0.001,
+        backend: str = "auto",
+    ) -> None:
+        if mode not in ("lockstep", "realtime"):
+            raise ValueError(f"PlantNode: mode must be 'lockstep' or 'realtime', got {mode!r}")
+        if not (math.isfinite(deadline_s) and deadline_s > 0):
+            raise ValueError(f"PlantNode: deadline_s must be a finite number > 0, got {deadline_s!r}")
+        self.bus = bus
+        self.io_bus = io_bus
+        self.scenario = scenario
+        self.mode: Mode = mode
+        self.deadline_s = deadline_s
+        self.expect_host = expect_host
+        self.late_threshold_s = late_threshold_s
+        self.proto = dbc.load_protocol() if proto is None else proto
+        p = self.proto
+        self.plant, self.grasp, self.host_grasp = build_plant(scenario, squeeze_N=squeeze_N,
+                                                              backend=backend, schedule=False)
+        self.n = self.plant.n
+        self.rate_hz = scenario.control_rate_hz
+        self.dt_s = 1.0 / self.rate_hz
+        self.n_ticks = round(scenario.duration_s * self.rate_hz)
+        sync_cycle = p.info("SYNC").cycle_time_s
+        host_cycle = p.info("HostTick").cycle_time_s
+        if sync_cycle is None or host_cycle is None:
+            raise PlantMapError("the DBC gives SYNC or HostTick no cycle time")
+        self.host_every = host_every_ticks(host_cycle, sync_cycle)
+        self._schedule: list[FaultEvent] = fault_schedule(scenario, self.plant.config.actuator.torque_limit_Nm)
+        fingers = range(1, self.n + 1)
+        accept = p.names(["ActuatorTorque"], fingers) | {"HostTick", "FaultInject"}
+        self._rx = p.receiver(accept)
+        self._accept_ids = {p.messages[name].frame_id for name in accept}
+        self._known_ids = {m.frame_id for m in p.messages.values()}
+        self._enc_sync = p.encoder("SYNC")
+        self._enc_pose = p.encoder("ObjectPose")
+        self._enc_event = p.encoder("PlantEvent")
+        self._enc_encoders = [p.encoder("Encoders", f) for f in fingers]
+        self._enc_force = [p.encoder("TipForce", f) for f in fingers]
+        self._torque_index = {p.info("ActuatorTorque", f).frame_id: f - 1 for f in fingers}
+        kind_sig = next(s for s in p.info("FaultInject").signals if s.name == "Kind")
+        self._kind_names: dict[int, str] = dict(kind_sig.choices)
+        ev_info = p.info("PlantEvent")
+        self._event_raw = {v: k for k, v in next(s for s in ev_info.signals if s.name == "Event").choices.items()}
+        self._ev_kind_raw = {v: k for k, v in next(s for s in ev_info.signals if s.name == "Kind").choices.items()}
+        # tick state
+        self._tau = np.array(self.grasp.holding_torques, dtype=float)
+        self._got = np.zeros(self.n, dtype=bool)
+        self._host_needed = False
+        self._host_done = False
+        self._tick = 0
+        self._now_s = 0.0
+        self._pending_frames: list[dict[str, float | None]] = []
+        self._done = asyncio.Event()
+        self._stop = False
+        self._events_sent = 0
+        self._received: Counter[str] = Counter()
+        self._sent: Counter[str] = Counter()
+        self.summary = PlantSummary(mode=mode, missing_torque=[0] * self.n, extra_torque=[0] * self.n)
+        self._tasks: set[asyncio.Task[None]] = set()
+
+    # ------------------------------------------------------------------ public
+
+    def stop(self) -> None:
+        """End the run after the current tick (safe from a signal handler in the loop's thread)."""
+        self._stop = True
+        self._done.set()
+
+    async def run(self) -> PlantSummary:
+        """Run the scenario (or until :meth:`stop`) and return the summary; never raises on bad frames."""
+        wall0 = time.perf_counter()
+        ctl = AsyncBus(self.bus, shutdown_bus=False)
+        io = ctl if self.io_bus is None else AsyncBus(self.io_bus, shutdown_bus=False)
+        buses = [ctl] if io is ctl else [ctl, io]
+        for ab in buses:
+            task = asyncio.create_task(self._reader(ab), name=f"plant-reader-{len(self._tasks)}")
+            self._tasks.add(task)
+        try:
+            await self._loop(ctl, io)
+        finally:
+            for task in self._tasks:
+                task.cancel()
+            for task in self._tasks:
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+            self._tasks.clear()
+            for ab in buses:
+                await ab.aclose()
+            self._finish(buses, time.perf_counter() - wall0)
+        return self.summary
+
+    # ------------------------------------------------------------------ the tick loop
+
+    async def _loop(self, ctl: AsyncBus, io: AsyncBus) -> None:
+        loop = asyncio.get_running_loop()
+        lateness: list[float] = []
+        t0 = loop.time()
+        split = io is not ctl
+        for k in range(self.n_ticks):
+            if self._stop:
+                self.summary.stopped = True
+                break
+            self._tick, self._now_s = k, k * self.dt_s
+            self._apply_faults(k)
+            host_tick = k % self.host_every == 0
+            self._got[:] = False
+            self._host_needed = host_tick and self.expect_host and self.mode == "lockstep"
+            self._host_done = False
+            self._done.clear()
+            ts = self._now_s
+            sync = self._enc_sync.encode({"Tick": k}, timestamp=ts)
+            await self._send(io, sync, "SYNC")
+            if split:
+                await self._send(ctl, sync, "SYNC")
+            for i in range(self.n):
+                r = self.plant.sensors(i)
+                f, q, b = r.tip_force_N, r.angles_rad, r.blocked
+                await self._send(io, self._enc_force[i].encode({"Fx": f[0], "Fy": f[1]}, timestamp=ts),
+                                 "TipForce")
+                await self._send(io, self._enc_encoders[i].encode(
+                    {"Q1": q[0], "Q2": q[1], "Q3": q[2],
+                     "Transducer1": int(b[0]), "Transducer2": int(b[1]), "Transducer3": int(b[2])},
+                    timestamp=ts), "Encoders")
+            if host_tick:
+                pose = self.plant.obj_pose
+                await self._send(ctl, self._enc_pose.encode(
+                    {"X": pose[0], "Y": pose[1], "Theta": wrap_angle(float(pose[2]))}, timestamp=ts),
+                    "ObjectPose")
+                self._record_truth(k)
+            await self._send_events(ctl, ts)
+            if self.mode == "lockstep":
+                await self._wait_lockstep()
+            else:
+                target = t0 + (k + 1) * self.dt_s
+                delay = target - loop.time()
+                await asyncio.sleep(delay if delay > 0 else 0)
+                late = loop.time() - target
+                lateness.append(late)
+                if late > self.late_threshold_s:
+                    self.summary.late_ticks += 1
+            self._count_missing(host_tick)
+            self.plant.step(list(self._tau))
+            self.summary.ticks = k + 1
+        self.summary.sim_time_s = self.plant.tick * self.dt_s
+        if lateness:
+            a = np.asarray(lateness)
+            self.summary.lateness_s = {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+                                       "max": float(a.max())}
+
+    async def _wait_lockstep(self) -> None:
+        if self._complete():
+            return
+        try:
+            async with asyncio.timeout(self.deadline_s):
+                await self._done.wait()
+        except TimeoutError:
+            self.summary.deadline_waits += 1
+
+    def _complete(self) -> bool:
+        return bool(self._got.all()) and (self._host_done or not self._host_needed)
+
+    def _count_missing(self, host_tick: bool) -> None:
+        for i in np.flatnonzero(~self._got):
+            self.summary.missing_torque[int(i)] += 1
+        if self._host_needed and not self._host_done:
+            self.summary.missing_host_ticks += 1
+
+    def _apply_faults(self, k: int) -> None:
+        while self._schedule and self._schedule[0].tick <= k:
+            ev = self._schedule.pop(0)
+            self.plant.apply_fault(ev)
+            self._note_fault(k, ev, "schedule")
+        frames, self._pending_frames = self._pending_frames, []
+        for values in frames:
+            try:
+                evs = faults_from_frame(values, self.n, k, self._kind_names)
+            except PlantMapError as exc:
+                self.summary.fault_frames_refused.append(f"tick {k}: {exc}")
+                continue
+            for ev in evs:
+                self.plant.apply_fault(ev)
+                self._note_fault(k, ev, "frame")
+
+    def _note_fault(self, k: int, ev: FaultEvent, source: str) -> None:
+        self.summary.faults_applied.append({"tick": k, "kind": ev.kind.value, "finger": ev.finger + 1,
+                                            "joint": ev.joint + 1, "source": source})
+
+    def _record_truth(self, k: int) -> None:
+        st = self.plant.state
+        self.summary.truth.append(TruthRecord(
+            tick=k, time_s=k * self.dt_s, object_pose=st.object_pose.tolist(), q_rad=st.q_rad.tolist(),
+            tips_w_m=st.tip_w_m.tolist(), normal_force_N=st.normal_force_N.tolist(),
+            force_on_object_w_N=st.force_on_object_w_N.tolist(), contact=st.contact.tolist(),
+            slipping=st.slipping.tolist(), seized=st.seized.tolist(), dropped=bool(st.dropped)))
+
+    async def _send_events(self, ctl: AsyncBus, ts: float) -> None:
+        events = self.plant.events
+        while self._events_sent < len(events):
+            ev = events[self._events_sent]
+            self._events_sent += 1
+            self.summary.events.append({"tick": ev.tick, "kind": ev.kind, "finger": ev.finger + 1,
+                                        "joint": ev.joint + 1, "detail": ev.detail})
+            values = event_frame(ev, self._event_raw, self._ev_kind_raw)
+            if values is not None:
+                await self._send(ctl, self._enc_event.encode(values, timestamp=ts), "PlantEvent")
+                self.summary.event_frames += 1
+
+    async def _send(self, ab: AsyncBus, msg: can.Message, base: str) -> None:
+        if await ab.send(msg):
+            self._sent[base] += 1
+        else:
+            self.summary.send_failed += 1
+
+    # ------------------------------------------------------------------ receiving
+
+    async def _reader(self, ab: AsyncBus) -> None:
+        async for msg in ab:
+            try:
+                self._on_frame(msg)
+            except Exception as exc:  # a bad frame must never kill the loop: count it
+                self._received[f"handler_error:{type(exc).__name__}"] += 1
+
+    def _on_frame(self, msg: can.Message) -> None:
+        fid = msg.arbitration_id
+        if fid not in self._accept_ids and fid in self._known_ids:
+            self.summary.ignored += 1
+            return
+        res = self._rx.receive(msg, now=self._now_s)
+        if not isinstance(res, dbc.Accepted):
+            return  # counted by the receiver, by reason
+        self._received[res.base] += 1
+        v = res.values
+        if res.base == "ActuatorTorque":
+            i = self._torque_index[fid]
+            self._tau[i] = (v["T1"], v["T2"], v["T3"])
+            if self._got[i]:
+                self.summary.extra_torque[i] += 1
+            self._got[i] = True
+        elif res.base == "HostTick":
+            if v["Tick"] == self._tick:
+                self._host_done = True
+            else:
+                self.summary.host_tick_mismatch += 1
+        else:  # FaultInject
+            self.summary.fault_frames += 1
+            self._pending_frames.append(v)
+        if self._complete():
+            self._done.set()
+
+    def _finish(self, buses: list[AsyncBus], wall_s: float) -> None:
+        s = self.summary
+        s.wall_s = wall_s
+        s.frames_sent = dict(self._sent)
+        s.frames_received = dict(self._received)
+        s.rejected = {r.value: c for r, c in self._rx.rejected.items()}
+        for ab in buses:
+            if ab.stats.rx_overflow:
+                s.rejected["rx_overflow"] = s.rejected.get("rx_overflow", 0) + ab.stats.rx_overflow
