@@ -313,6 +313,15 @@ class McuStateMachine:
             return self._t()
         return self._t(Refused(kind, f"command: unknown kind {kind!r}"))
 
+    def retarget(self, values: object, now_s: float) -> Transition:
+        """A joint target the node planned itself (an IK re-solve after a joint blocked).
+
+        Checked like a TARGET command, but it is not a host command: it does not feed the watchdog.
+        """
+        if self.state == NodeState.BOOT:
+            return self._t(Refused(CommandKind.TARGET, "node: not booted"))
+        return self._target(values)
+
     def _configure(self, values: object) -> Transition:
         if self.state != NodeState.PREOP:
             reason = f"configure: only in PREOP (state {self.state.name})"
@@ -503,6 +512,10 @@ class FingerCore:
             again = self.sm.on_fault(LatchedFault.JOINT_BLOCKED, now_s, f"joints {js} still blocked", self._q)
             tr = Transition(again.state, again.faults, tr.actions + again.actions)
         return tr
+
+    def retarget(self, theta_rad: object, now_s: float) -> Transition:
+        """A new joint target (rad) planned by the node (IK re-solve): a TARGET that does not feed the watchdog."""
+        return self._apply(self.sm.retarget(theta_rad, now_s), now_s)
 
     def tick(
         self,

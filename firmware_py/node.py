@@ -1,0 +1,582 @@
+"""The finger MCU node: a pure frame-level program (``McuProgram``) and its thin asyncio shell (``McuNode``).
+
+Time is the plant's: ``t = tick * control period`` from the SYNC frame (docs/runtime.md), never the wall
+clock. Per tick: SYNC(k) applies the host commands received since SYNC(k-1) (in arrival order); the
+Encoders frame (with the latest TipForce) runs ``FingerCore.tick``; then the node sends, on host ticks
+(k % host_every == 0), Status, JointAngles, JointMeasured, Elbows and TipReport, every heartbeat period
+(k % heartbeat_every == 0) the Heartbeat, and last the ActuatorTorque frame. Periods come from the DBC's
+cycle times. Units: SI (m, rad, s, N, N·m).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+from collections import Counter, deque
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+
+import dbc
+from dbc import Accepted, ConfigResult, Fault, Limit, NodeCommand, Protocol, Rejected, RejectReason
+from dbc.transport import AsyncBus, TransportClosed
+from firmware_py.estimator import KalmanBackend
+from firmware_py.faults import NodeState
+from firmware_py.kinematics import fk
+from firmware_py.statemachine import (
+    CommandKind,
+    FaultLatched,
+    FingerCore,
+    Refused,
+    TickOutput,
+    Transition,
+    check_config,
+)
+from firmware_py.wire import (
+    BlockedPolicy,
+    IkBook,
+    IkReport,
+    Settings,
+    ack_values,
+    angles_values,
+    apply_param,
+    default_settings,
+    elbows_values,
+    encoder_inputs,
+    heartbeat_values,
+    param_value,
+    status_values,
+    tip_values,
+    torque_values,
+)
+
+log = logging.getLogger("firmware_py.node")
+
+#: host command frames (queued, applied at the next SYNC)
+HOST_FRAMES = ("TipTarget", "ForceSetpoint", "NodeCommand", "ConfigWrite")
+#: every frame a finger MCU listens to (besides SYNC)
+MCU_FRAMES = (*HOST_FRAMES, "Encoders", "TipForce")
+#: rejections on this finger's own command ids that latch the node's E2E_ERRORS report bit
+E2E_ERROR_REASONS = frozenset(
+    {RejectReason.E2E_CRC, RejectReason.E2E_REPEATED, RejectReason.E2E_WRONG_SEQUENCE, RejectReason.WRONG_LENGTH}
+)
+#: bound of the command queue between two SYNCs, frames (drop-oldest, counted)
+COMMAND_QUEUE = 64
+#: how many refusal reasons / fault events the summary keeps
+KEEP_LAST = 20
+
+Out = tuple[str, dict[str, float | None]]
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    """Start-up settings of one finger MCU node (None = from the DBC / the core's defaults).
+
+    :param settings: the configuration in force at (re)boot; ConfigWrite changes it in PREOP.
+    :param control_period_s: control tick, s (None: the DBC's ControlPeriodMs; must match the plant's SYNC rate).
+    :param backend: the Kalman filter implementation of the core.
+    """
+
+    settings: Settings | None = None
+    control_period_s: float | None = None
+    backend: KalmanBackend = KalmanBackend.FILTERPY
+
+
+@dataclass
+class McuSummary:
+    """Figures of one node run (frames unless said otherwise)."""
+
+    finger: int
+    ticks: int = 0  # control ticks run (Encoders frames processed)
+    last_tick: int | None = None  # the last SYNC tick seen
+    state: str = "BOOT"  # the core's state at the end
+    faults: int = 0  # Status.Faults at the end
+    sent: Counter[str] = field(default_factory=Counter)  # by base name
+    send_failed: int = 0
+    accepted: Counter[str] = field(default_factory=Counter)  # by base name
+    rejected: Counter[str] = field(default_factory=Counter)  # by reason (without not_accepted)
+    ignored: int = 0  # well-formed frames for other nodes (not_accepted)
+    rx_overflow: int = 0  # frames dropped by the AsyncBus receive queue
+    commands: Counter[str] = field(default_factory=Counter)  # applied host commands by kind
+    command_queue_overflow: int = 0
+    dropped_by_reset: int = 0  # queued commands discarded by a RESET
+    sync_missing: int = 0  # Encoders frames without a new SYNC (the tick was advanced by one)
+    sync_stale: int = 0  # SYNC frames not newer than the last one (ignored)
+    encoders_before_sync: int = 0  # Encoders frames before the first SYNC (no time yet: ignored)
+    refusals: int = 0
+    refusal_reasons: list[str] = field(default_factory=list)  # the last KEEP_LAST, "tick: reason"
+    fault_events: list[str] = field(default_factory=list)  # the last KEEP_LAST, "tick: BITS detail"
+    ik_status: Counter[str] = field(default_factory=Counter)  # IK outcomes of new targets and re-solves
+    ik_resolves: int = 0  # re-solves after the blocked mask changed
+    ik_errors: int = 0
+    targets_ignored: int = 0  # TipTargets while not operational
+    config_acks: Counter[str] = field(default_factory=Counter)  # by ConfigResult name
+    resets: int = 0
+    torque_nonfinite: int = 0  # non-finite torques replaced by 0 before encoding (should stay 0)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready figures."""
+        d = asdict(self)
+        for key in ("sent", "accepted", "rejected", "commands", "ik_status", "config_acks"):
+            d[key] = dict(sorted(getattr(self, key).items()))
+        return d
+
+
+class McuProgram:
+    """The frame-level logic of one finger MCU (pure: no I/O, no asyncio, no clock).
+
+    Feed it every frame the receiver accepted (:meth:`on_accepted`) and every rejection
+    (:meth:`on_rejected`); it returns the frames to send, in order, as ``(base name, values)``. ``now_s``
+    is the simulated time to pass to the receiver.
+    """
+
+    def __init__(self, proto: Protocol, finger: int, config: NodeConfig | None = None) -> None:
+        cfg = config or NodeConfig()
+        self.proto = proto
+        self.finger = finger
+        self.dt_s = cfg.control_period_s if cfg.control_period_s is not None else proto.control_period_s
+        if not (math.isfinite(self.dt_s) and self.dt_s > 0):
+            raise ValueError(f"McuNode F{finger}: control_period_s must be > 0 s, got {self.dt_s}")
+        host_s = proto.info("Status", finger).cycle_time_s
+        hb_s = proto.info("Heartbeat", finger).cycle_time_s
+        if host_s is None or hb_s is None:
+            raise ValueError(f"{proto.path.name}: Status/Heartbeat of finger {finger} need a cycle time")
+        self.host_every = max(1, round(host_s / self.dt_s))
+        self.initial = cfg.settings or default_settings(self.dt_s, self.host_every * self.dt_s, hb_s)
+        reason = check_config(self.initial.mcu, self.dt_s)
+        if reason:
+            raise ValueError(f"McuNode F{finger}: settings.mcu refused: {reason}")
+        self.torque_max_nm = proto.info("ActuatorTorque", finger).signals[0].maximum
+        self.backend = cfg.backend
+        self.summary = McuSummary(finger)
+        self.tick: int | None = None
+        self._queue: deque[Accepted] = deque()
+        self._reboot()
+
+    # ---- life cycle ------------------------------------------------------------------------
+
+    def _reboot(self) -> None:
+        self.core = FingerCore(self.dt_s, self.backend)
+        self.settings = self.initial
+        self.ik = IkBook(self.settings)
+        self.node_faults = Fault(0)  # the node's own latched report bits (E2E_ERRORS)
+        self.blocked: tuple[bool, ...] = (False, False, False)
+        self.force_n: list[float] | None = None
+        self.last_target_s: float | None = None
+        self.ran_tick = True  # no tick is pending until a SYNC arrives
+        self.last_out: TickOutput | None = None
+        self.q_valid = [False, False, False]
+
+    def boot(self) -> list[Out]:
+        """Power-up: the boot-up Heartbeat (State=boot); the core then waits in PREOP."""
+        self._note(self.core.boot(self.now_s))
+        return [("Heartbeat", heartbeat_values(NodeState.BOOT, 0))]
+
+    @property
+    def now_s(self) -> float:
+        """Simulated time of the last SYNC, s (0 before the first)."""
+        return 0.0 if self.tick is None else self.tick * self.dt_s
+
+    @property
+    def heartbeat_every(self) -> int:
+        """Heartbeat period in ticks."""
+        return max(1, round(self.settings.heartbeat_period_s / self.dt_s))
+
+    @property
+    def state(self) -> NodeState:
+        return self.core.sm.state
+
+    @property
+    def faults(self) -> int:
+        """Status.Faults: the core's latched bits and the node's."""
+        return int(self.core.sm.faults) | int(self.node_faults)
+
+    # ---- receive --------------------------------------------------------------------------
+
+    def on_rejected(self, rej: Rejected) -> None:
+        """Count a rejected frame; E2E / length errors on this finger's command ids latch E2E_ERRORS."""
+        if rej.reason == RejectReason.NOT_ACCEPTED:
+            self.summary.ignored += 1
+            return
+        self.summary.rejected[rej.reason.value] += 1
+        if rej.reason in E2E_ERROR_REASONS and rej.finger == self.finger and rej.name is not None:
+            info = self.proto.messages.get(rej.name)
+            if info is not None and info.base in HOST_FRAMES and not self.node_faults & Fault.E2E_ERRORS:
+                self.node_faults |= Fault.E2E_ERRORS
+                self._event(f"E2E_ERRORS {rej.name} {rej.reason.value} {rej.detail}")
+
+    def on_accepted(self, acc: Accepted) -> list[Out]:
+        """Handle one accepted frame; returns the frames to send now, in order."""
+        self.summary.accepted[acc.base] += 1
+        base = acc.base
+        if base == "SYNC":
+            return self._on_sync(int(acc.values["Tick"] or 0))
+        if base == "Encoders":
+            return self._on_encoders(acc.values)
+        if base == "TipForce":
+            fx, fy = acc.values["Fx"], acc.values["Fy"]
+            self.force_n = None if fx is None or fy is None else [float(fx), float(fy)]
+            return []
+        if base in HOST_FRAMES:
+            if len(self._queue) >= COMMAND_QUEUE:
+                self._queue.popleft()
+                self.summary.command_queue_overflow += 1
+            self._queue.append(acc)
+        return []
+
+    def _on_sync(self, tick: int) -> list[Out]:
+        if self.tick is not None and tick <= self.tick:
+            self.summary.sync_stale += 1
+            return []
+        self.tick = tick
+        self.summary.last_tick = tick
+        self.ran_tick = False
+        return self._apply_queue()
+
+    def _on_encoders(self, values: dict[str, float | None]) -> list[Out]:
+        outs: list[Out] = []
+        if self.tick is None:
+            self.summary.encoders_before_sync += 1
+            return outs
+        if self.ran_tick:  # the SYNC of this tick was lost: advance by one tick
+            self.summary.sync_missing += 1
+            self.tick += 1
+            self.summary.last_tick = self.tick
+            outs += self._apply_queue()
+        self.ran_tick = True
+        return outs + self._run_tick(values)
+
+    # ---- commands (applied at SYNC) ---------------------------------------------------------------
+
+    def _apply_queue(self) -> list[Out]:
+        outs: list[Out] = []
+        while self._queue:
+            acc = self._queue.popleft()
+            outs += self._apply(acc)
+        return outs
+
+    def _apply(self, acc: Accepted) -> list[Out]:
+        now = self.now_s
+        v = acc.values
+        if acc.base == "NodeCommand":
+            return self._node_command(int(v["Command"] or 0))
+        if acc.base == "ConfigWrite":
+            return self._config_write(int(v["ParamId"] or 0), int(v["Index"] or 0), float(v["Value"] or 0.0))
+        if acc.base == "ForceSetpoint":
+            self.summary.commands["force"] += 1
+            self._note(self.core.on_command(CommandKind.FORCE, (v["Fx"], v["Fy"]), now))
+            return []
+        # TipTarget
+        self.summary.commands["target"] += 1
+        if self.state != NodeState.OPERATIONAL or not self.ik.armed:
+            self.summary.targets_ignored += 1
+            self._note(self.core.on_command(CommandKind.KEEPALIVE, None, now))
+            return []
+        x, y, phi = v["X"], v["Y"], v["Phi"]
+        rep = self.ik.new_target(float(x or 0.0), float(y or 0.0), None if phi is None else float(phi),
+                                 int(acc.counter or 0), self.blocked)
+        self.last_target_s = now
+        self._execute(rep, fed=True)
+        return []
+
+    def _execute(self, rep: IkReport | None, *, fed: bool) -> None:
+        """Hand the IK outcome to the core: a new segment to θ_k, or (policy STAY, no motion) nothing."""
+        now = self.now_s
+        if rep is None:
+            return
+        self.summary.ik_status[rep.status.name.lower()] += 1
+        self.summary.ik_errors = self.ik.errors
+        self.core.target_unreachable = rep.status != dbc.IkStatus.OK
+        stay = rep.status != dbc.IkStatus.OK and self.settings.blocked_policy == BlockedPolicy.STAY
+        if fed:
+            kind = CommandKind.KEEPALIVE if stay else CommandKind.TARGET
+            self._note(self.core.on_command(kind, None if stay else rep.theta, now))
+        elif not stay:
+            self._note(self.core.retarget(rep.theta, now))
+
+    def _node_command(self, cmd: int) -> list[Out]:
+        now = self.now_s
+        try:
+            name = NodeCommand(cmd).name.lower()
+        except ValueError:
+            name = f"command_{cmd}"
+        self.summary.commands[name] += 1
+        was = self.state
+        if cmd == NodeCommand.RESET:
+            self.summary.resets += 1
+            self.summary.dropped_by_reset += len(self._queue)
+            self._queue.clear()
+            tick, ran = self.tick, self.ran_tick
+            self._reboot()
+            self.tick, self.ran_tick = tick, ran
+            return self.boot()
+        if cmd == NodeCommand.START:
+            if self.core.sm.config is None and self.state == NodeState.PREOP:
+                self._note(self.core.on_command(CommandKind.CONFIGURE, self.settings.mcu, now))
+            self._note(self.core.on_command(CommandKind.START, None, now))
+        elif cmd == NodeCommand.STOP:
+            self._note(self.core.on_command(CommandKind.STOP, None, now))
+        elif cmd == NodeCommand.CLEAR_FAULTS:
+            self.node_faults = Fault(0)
+            self._note(self.core.on_command(CommandKind.CLEAR, None, now))
+        elif cmd == NodeCommand.ENTER_PREOP:
+            kind = CommandKind.STOP if self.state == NodeState.OPERATIONAL else CommandKind.KEEPALIVE
+            if self.state in (NodeState.FAULT, NodeState.COMMAND_TIMEOUT):
+                self._refusal(f"enter_preop: refused in {self.state.name} (clear the faults first)")
+            self._note(self.core.on_command(kind, None, now))
+        self._sync_ik(was)
+        return []
+
+    def _sync_ik(self, was: NodeState) -> None:
+        """Keep the IK book in step with the core's state: armed exactly while OPERATIONAL."""
+        st = self.state
+        if st != NodeState.OPERATIONAL:
+            if self.ik.armed:
+                self.ik.disarm()
+                self.core.target_unreachable = False
+            return
+        if was != NodeState.OPERATIONAL or not self.ik.armed:
+            hold = self.core.sm.hold_q
+            q = hold if hold is not None else (self.last_out.q_rad if self.last_out is not None else None)
+            if q is not None:
+                self.ik.arm([float(a) for a in q])
+                self.core.target_unreachable = False
+                self.last_target_s = None
+
+    def _config_write(self, pid: int, index: int, value: float) -> list[Out]:
+        now = self.now_s
+        self.summary.commands["config_write"] += 1
+        result = ConfigResult.OK
+        if self.state != NodeState.PREOP:
+            result = ConfigResult.REFUSED_STATE
+            self._refusal(f"ConfigWrite {pid}[{index}]: only in PREOP (state {self.state.name})")
+            self._note(self.core.on_command(CommandKind.KEEPALIVE, None, now))
+        else:
+            out = apply_param(self.settings, pid, index, value, dt_s=self.dt_s, torque_max_nm=self.torque_max_nm)
+            if out.result != ConfigResult.OK:
+                result = out.result
+                self._refusal(out.reason)
+                self._note(self.core.on_command(CommandKind.KEEPALIVE, None, now))
+            elif out.settings.mcu != self.settings.mcu:
+                tr = self._note(self.core.on_command(CommandKind.CONFIGURE, out.settings.mcu, now))
+                if any(isinstance(a, Refused) for a in tr.actions):
+                    result = ConfigResult.REFUSED_UNSTABLE
+                else:
+                    self._take(out.settings)
+            else:
+                self._note(self.core.on_command(CommandKind.KEEPALIVE, None, now))
+                self._take(out.settings)
+        self.summary.config_acks[result.name.lower()] += 1
+        return [("ConfigAck", ack_values(pid, index, result, param_value(self.settings, pid, index)))]
+
+    def _take(self, settings: Settings) -> None:
+        self.settings = settings
+        self.ik.settings = settings
+
+    # ---- one control tick ---------------------------------------------------------------------
+
+    def _run_tick(self, values: dict[str, float | None]) -> list[Out]:
+        now = self.now_s
+        tick = self.tick if self.tick is not None else 0
+        enc, transducers = encoder_inputs(values)
+        self.q_valid = [math.isfinite(a) for a in enc]
+        was = self.state
+        out = self.core.tick(now, enc, transducers, self.force_n)
+        self.summary.ticks += 1
+        self.last_out = out
+        for act in out.events:
+            self._action(act)
+        self._sync_ik(was)
+        if self.state == NodeState.OPERATIONAL and out.blocked != self.blocked:
+            self.blocked = out.blocked
+            if self.ik.target is not None:
+                rep = self.ik.resolve(out.blocked, [float(a) for a in out.q_rad])
+                self.summary.ik_resolves += 1
+                self._execute(rep, fed=False)
+        elif self.state != NodeState.OPERATIONAL:
+            self.blocked = out.blocked
+        outs: list[Out] = []
+        if tick % self.host_every == 0:
+            outs += self.status_frames(out)
+        if tick % self.heartbeat_every == 0:
+            outs.append(("Heartbeat", heartbeat_values(self.state, self.faults)))
+        torque = np.asarray(out.torque_nm, dtype=float)
+        if not np.all(np.isfinite(torque)):
+            self.summary.torque_nonfinite += 1
+        outs.append(("ActuatorTorque", torque_values([float(t) for t in torque])))
+        return outs
+
+    def limits(self, out: TickOutput) -> int:
+        """Status.Limits: the core's limiting bits, and SETPOINT_STALE when targets stopped coming."""
+        bits = int(out.limits)
+        if (
+            self.state == NodeState.OPERATIONAL
+            and self.last_target_s is not None
+            and self.now_s - self.last_target_s > 2 * self.host_every * self.dt_s + 0.5 * self.dt_s
+        ):
+            bits |= int(Limit.SETPOINT_STALE)
+        return bits
+
+    def status_frames(self, out: TickOutput) -> list[Out]:
+        """Status, JointAngles, JointMeasured, Elbows, TipReport of this tick."""
+        rep = self.ik.report
+        q_est = [float(a) for a in out.q_rad]
+        if rep is not None:
+            theta, tip, m1, m2 = rep.theta, rep.tip, rep.m1, rep.m2
+        else:
+            prev = self.ik.theta_prev
+            theta = prev if prev is not None else (q_est[0], q_est[1], q_est[2])
+            m1, m2, tip = fk(theta, self.settings.mcu.link_m)
+        measured: list[float | None] = [q_est[j] if self.q_valid[j] else None for j in range(3)]
+        return [
+            ("Status", status_values(self.state, rep, self.faults, self.limits(out), out.blocked)),
+            ("JointAngles", angles_values("Theta", list(theta))),
+            ("JointMeasured", angles_values("Q", measured)),
+            ("Elbows", elbows_values(m1, m2)),
+            ("TipReport", tip_values(tip)),
+        ]
+
+    # ---- bookkeeping ----------------------------------------------------------------------------
+
+    def _note(self, tr: Transition) -> Transition:
+        for act in tr.actions:
+            self._action(act)
+        return tr
+
+    def _action(self, act: object) -> None:
+        if isinstance(act, Refused):
+            self._refusal(act.reason)
+        elif isinstance(act, FaultLatched):
+            self._event(f"{act.faults!r} {act.detail}")
+
+    def _refusal(self, reason: str) -> None:
+        self.summary.refusals += 1
+        line = f"{self.tick}: {reason}"
+        _keep(self.summary.refusal_reasons, line)
+        log.info("F%d refused: %s", self.finger, line)
+
+    def _event(self, text: str) -> None:
+        line = f"{self.tick}: {text}"
+        _keep(self.summary.fault_events, line)
+        log.warning("F%d fault: %s", self.finger, line)
+
+    def finish(self) -> McuSummary:
+        """The summary with the final state."""
+        self.summary.state = self.state.name
+        self.summary.faults = self.faults
+        self.summary.ik_errors = self.ik.errors
+        return self.summary
+
+
+def _keep(lst: list[str], line: str) -> None:
+    lst.append(line)
+    if len(lst) > KEEP_LAST:
+        del lst[0]
+
+
+class McuNode:
+    """One finger MCU on a bus: ``await McuNode(bus, finger).run()`` until :meth:`stop`.
+
+    :param bus: the python-can bus (handed in, never created here; not shut down here).
+    :param finger: 1..max_fingers of the DBC.
+    :param proto: the loaded DBC (default ``dbc.load_protocol()``).
+    :param config: start-up settings (:class:`NodeConfig`).
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        finger: int,
+        *,
+        proto: Protocol | None = None,
+        config: NodeConfig | None = None,
+    ) -> None:
+        self.proto = proto or dbc.load_protocol()
+        if not (isinstance(finger, int) and 1 <= finger <= self.proto.max_fingers):
+            raise ValueError(f"McuNode: finger must be 1..{self.proto.max_fingers}, got {finger!r}")
+        self.bus = bus
+        self.finger = finger
+        self.program = McuProgram(self.proto, finger, config)
+        self.receiver = self.proto.receiver(self.proto.names(MCU_FRAMES, [finger]) | {"SYNC"})
+        self._encoders = {
+            base: self.proto.encoder(base, finger)
+            for base in ("ActuatorTorque", "Status", "JointAngles", "JointMeasured", "Elbows", "TipReport",
+                         "ConfigAck", "Heartbeat")
+        }
+        self.ready = asyncio.Event()  # set once listening (after the boot-up frame went out)
+        self._stopping = False
+        self._abus: AsyncBus | None = None
+        self._tasks: set[asyncio.Task[None]] = set()
+
+    @property
+    def summary(self) -> McuSummary:
+        """The figures so far."""
+        return self.program.finish()
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return (safe to call from a signal handler of the loop, or before run)."""
+        self._stopping = True
+        abus = self._abus
+        if abus is not None and not abus.closed:
+            task = asyncio.get_running_loop().create_task(abus.aclose())
+            self._tasks.add(task)
+            task.add_done_callback(self._tasks.discard)
+
+    async def _send(self, abus: AsyncBus, outs: list[Out]) -> None:
+        t = self.program.now_s
+        for base, values in outs:
+            try:
+                msg = self._encoders[base].encode(values, timestamp=t)
+            except dbc.EncodeError as exc:  # a bug, never a crash of the loop
+                self.program.summary.send_failed += 1
+                log.error("F%d: cannot encode %s: %s", self.finger, base, exc)
+                continue
+            try:
+                ok = await abus.send(msg, timeout_s=0.002)
+            except TransportClosed:
+                return
+            if ok:
+                self.program.summary.sent[base] += 1
+            else:
+                self.program.summary.send_failed += 1
+
+    def _handle(self, msg: can.Message) -> list[Out]:
+        res = self.receiver.receive(msg, now=self.program.now_s)
+        if isinstance(res, Rejected):
+            self.program.on_rejected(res)
+            return []
+        return self.program.on_accepted(res)
+
+    async def run(self) -> McuSummary:
+        """Boot, then serve frames until :meth:`stop`; returns the summary. Never raises on bad frames."""
+        abus = AsyncBus(self.bus, shutdown_bus=False)
+        self._abus = abus
+        try:
+            await self._send(abus, self.program.boot())
+            self.ready.set()
+            if self._stopping:
+                return self.summary
+            while not self._stopping:
+                try:
+                    msg = await abus.recv()
+                except TransportClosed:
+                    break
+                while msg is not None:
+                    outs = self._handle(msg)
+                    if outs:
+                        await self._send(abus, outs)
+                    if self._stopping or abus.closed:
+                        break
+                    msg = abus.recv_nowait()
+        finally:
+            self.program.summary.rx_overflow = abus.stats.rx_overflow
+            await abus.aclose()
+            for task in list(self._tasks):
+                await task
+        return self.summary
+
+
+__all__ = ["HOST_FRAMES", "MCU_FRAMES", "McuNode", "McuProgram", "McuSummary", "NodeConfig"]
