@@ -231,7 +231,7 @@ def measure(fn: Callable[[Case], np.ndarray], cases: list[Case], truth: list[flo
 
 
 def table(title: str, rows: list[tuple[str, dict[str, float] | str]]) -> None:
-    print(f"\n{title}")
+    print(f"\n{title}:\n")
     print(
         "| solver | median µs | p99 µs | success | median excess tip error (m) | max excess tip error (m) |"
     )
@@ -305,7 +305,7 @@ def main() -> int:
     q = (0.3, 0.8, 0.6)
     lims = [(-0.5, 1.2), (0.0, 1.5), (-1.0, 1.0)]
     xg, yg, _ = grid(L, 500)
-    print("\nworkspace grid (500 x 500 = 250,000 points), q = (0.3, 0.8, 0.6) rad")
+    print("\nworkspace grid (500 x 500 = 250,000 points), q = (0.3, 0.8, 0.6) rad:\n")
     print("| mask | no stops Mpoints/s | with stops Mpoints/s |")
     print("|---|---:|---:|")
     for m in MASKS:
