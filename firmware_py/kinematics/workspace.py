@@ -85,11 +85,7 @@ def _pair_mask(
     hit = np.zeros(len(sel), dtype=bool)
     atol = 1e-9
     for gam in (g, -g):
-        okm = (
-            _admissible(gam + (qb[j] - (h2 - h1)), lo[j], hi[j], atol)
-            if not free_j
-            else np.ones(len(sel), bool)
-        )
+        okm = _admissible(gam + (qb[j] - (h2 - h1)), lo[j], hi[j], atol) if not free_j else np.ones(len(sel), bool)
         if not free_i and hd is not None:
             ti = hd - np.arctan2(b * np.sin(gam), a + b * np.cos(gam)) + (qb[i] - h1)
             okm &= _admissible(ti, lo[i], hi[i], atol)
@@ -131,6 +127,16 @@ def reachable_mask(
     # three joints within stops: the candidate set of §4.2, evaluated only where still undecided
     out = np.zeros(x.shape, dtype=bool)
     idx = np.flatnonzero(disk.ravel())
+    if _bounded(lo[0], hi[0]):
+        # necessary: the t1 arc where |P - M1(t1)| <= 2l (centre hd(P), half-width acos(κ/|P|)) meets the stops
+        xr = x.ravel()[idx]
+        yr = y.ravel()[idx]
+        rr = np.hypot(xr, yr)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            half = np.arccos(np.clip((rr * rr - 3.0 * l * l) / (2.0 * l * rr), -1.0, 1.0))
+        mid = 0.5 * (lo[0] + hi[0])
+        gap = np.abs(np.mod(np.arctan2(xr, yr) - mid + PI, TWO_PI) - PI)
+        idx = idx[(gap <= half + 0.5 * (hi[0] - lo[0]) + 1e-9) | (rr == 0.0)]
     xs = x.ravel()[idx]
     ys = y.ravel()[idx]
     found = np.zeros(len(idx), dtype=bool)
@@ -209,6 +215,4 @@ def single_joint_curve(
     a1 = qs[:, 0]
     a2 = a1 + qs[:, 1]
     a3 = a2 + qs[:, 2]
-    return np.stack(
-        [l * (np.sin(a1) + np.sin(a2) + np.sin(a3)), l * (np.cos(a1) + np.cos(a2) + np.cos(a3))], axis=1
-    )
+    return np.stack([l * (np.sin(a1) + np.sin(a2) + np.sin(a3)), l * (np.cos(a1) + np.cos(a2) + np.cos(a3))], axis=1)
