@@ -1,0 +1,202 @@
+"""hil_sim.plant_map: the plant in the host's grasp geometry, the fault schedule and the frame maps."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+import dbc
+import host.grasp as hg
+from firmware_py.kinematics import fk
+from hil_sim.plant import FaultKind, LinkParams, Plant, PlantEvent
+from hil_sim.plant_map import (
+    FOREVER_S,
+    PlantMapError,
+    build_plant,
+    event_frame,
+    fault_schedule,
+    faults_from_frame,
+    host_every_ticks,
+    host_grasp,
+    initial_configuration,
+    initial_grasp,
+    plant_config,
+    wrap_angle,
+)
+from hil_sim.scenario import FingerSetup, ObjectSetup, Scenario, ScheduledFault
+
+PROTO = dbc.load_protocol()
+
+
+def _choices(base: str, sig: str) -> dict[int, str]:
+    return dict(next(s for s in PROTO.info(base).signals if s.name == sig).choices)
+
+
+KIND_NAMES = _choices("FaultInject", "Kind")
+EVENT_RAW = {v: k for k, v in _choices("PlantEvent", "Event").items()}
+EV_KIND_RAW = {v: k for k, v in _choices("PlantEvent", "Kind").items()}
+
+SCENARIOS = {
+    "default": Scenario(),
+    "box4": Scenario(fingers=FingerSetup(count=4, base_radius_m=0.09),
+                     object=ObjectSetup(shape="box", size_m=(0.05, 0.04))),
+    "two": Scenario(fingers=FingerSetup(count=2, link_length_m=0.05, base_radius_m=0.1),
+                    object=ObjectSetup(radius_m=0.03, friction=0.5)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_plant_tips_start_on_the_host_contacts_pressed_by_the_squeeze(name: str) -> None:
+    sc = SCENARIOS[name]
+    plant, grasp, hgrasp = build_plant(sc, squeeze_N=2.0)
+    cfg = plant.config
+    depth = 2.0 / cfg.contact.normal_stiffness_Npm
+    want = hgrasp.contact_points_world((0, 0, 0)) + depth * hgrasp.normals_world((0, 0, 0))
+    # the plant's own forward kinematics in its own frames lands on the host's contacts
+    assert np.allclose(plant.tips_world(), want, rtol=0, atol=1e-12)
+    # and the MCU's FK (base frame) reaches the host's tip target pressed along the inward normal
+    for i in range(plant.n):
+        target = hgrasp.bases[i].to_local(want[i])
+        assert np.allclose(fk(grasp.q0[i], sc.fingers.link_length_m)[2], target, rtol=0, atol=1e-12)
+    st = plant.state
+    assert st.contact.all() and np.allclose(st.normal_force_N, 2.0, rtol=1e-9)
+    assert cfg.contact.friction_coefficient == sc.object.friction
+    assert cfg.links.link_length_m == sc.fingers.link_length_m
+
+
+@pytest.mark.parametrize("name", ["default", "two"])
+def test_holding_torques_keep_a_frictionless_grasp_at_rest(name: str) -> None:
+    # no joint friction: only correct holding torques (J^T F) keep the fingers and the object still
+    sc = SCENARIOS[name]
+    cfg = plant_config(sc)
+    cfg = dataclasses.replace(cfg, links=LinkParams(link_length_m=sc.fingers.link_length_m, coulomb_Nm=0.0))
+    hgr = host_grasp(sc)
+    g = initial_grasp(hgr, cfg, 1.5, sc.fingers.limits_rad)
+    plant = Plant(cfg, grasp=g)
+    for _ in range(100):
+        plant.step(list(g.holding_torques))
+    st = plant.state
+    assert np.abs(st.q_rad - g.q0).max() < 1e-7
+    assert np.abs(st.object_pose).max() < 1e-9
+    # the contact forces balance on the object (sum of forces and of moments about its centre ~ 0)
+    f = st.force_on_object_w_N
+    assert np.allclose(f.sum(0), 0, atol=1e-9) and np.allclose(np.linalg.norm(f, axis=1), 1.5, rtol=1e-6)
+    # a wrong torque (0.01 N*m too little on one joint) does move: the check above can fail
+    bad = g.holding_torques.copy()
+    bad[0, 1] -= 0.01
+    plant = Plant(cfg, grasp=g)
+    for _ in range(100):
+        plant.step(list(bad))
+    assert np.abs(plant.state.q_rad - g.q0).max() > 1e-3
+
+
+def test_bases_are_the_hosts_with_the_heading_converted() -> None:
+    hgr = host_grasp(Scenario())
+    cfg = plant_config(Scenario(), hgr)
+    for hb, pb in zip(hgr.bases, cfg.bases, strict=True):
+        assert (pb.x_m, pb.y_m) == hb.position_m
+        # a base-frame point maps to the same world point through either frame
+        p_local = np.array([0.013, 0.047])
+        c, s = math.cos(pb.angle_rad), math.sin(pb.angle_rad)
+        plant_world = np.array([pb.x_m, pb.y_m]) + np.array([[c, -s], [s, c]]) @ p_local
+        assert np.allclose(plant_world, hb.to_world(p_local), rtol=0, atol=1e-15)
+
+
+def test_initial_configuration_stays_inside_the_stops() -> None:
+    link = 0.04
+    target = np.array([0.0, 0.06])
+    knuckle = hg.knuckle_configuration(target, link)
+    assert knuckle[1] < -2.6  # the host's knuckle is beyond the default stop
+    q = initial_configuration(target, link, Scenario().fingers.limits_rad)
+    assert all(-2.55 <= v <= 2.55 for v in q)
+    assert np.allclose(fk(q, link)[2], target, atol=1e-12)
+    assert np.allclose(initial_configuration(target, link, None), knuckle)  # no stops: the host's choice
+    for t in ([0.03, 0.07], [-0.05, 0.02], [0.0, 0.11]):
+        q = initial_configuration(np.array(t), link, ((-2.6, 2.6),) * 3)
+        assert np.allclose(fk(q, link)[2], t, atol=1e-12)
+    with pytest.raises(PlantMapError, match="inside the stops"):
+        initial_configuration(target, link, ((-0.5, 0.5),) * 3)
+
+
+def test_fault_schedule_ticks_durations_and_numbering() -> None:
+    faults = [
+        ScheduledFault(at_s=0.2, kind="seize", finger=2, joint=3, duration_s=0.1),
+        ScheduledFault(at_s=0.3, kind="encoder_noise", finger=1, joint=1, param=0.01),
+        ScheduledFault(at_s=0.4, kind="transducer_late", finger=3, joint=2, param=0.02),
+        ScheduledFault(at_s=0.5, kind="torque_limit", finger=1, joint=2, param=0.1, duration_s=0.2),
+    ]
+    sc = Scenario(duration_s=1.0, control_rate_hz=500, faults=faults)
+    evs = fault_schedule(sc)
+    got = [(e.tick, e.kind, e.finger, e.joint) for e in evs]
+    assert got == [
+        (100, FaultKind.SEIZE, 1, 2), (150, FaultKind.RELEASE, 1, 2),
+        (150, FaultKind.ENCODER_NOISE_BURST, 0, 0), (200, FaultKind.TRANSDUCER_LATE, 2, 1),
+        (250, FaultKind.TORQUE_LIMIT, 0, 1), (350, FaultKind.TORQUE_LIMIT, 0, 1),
+    ]
+    by = {(e.tick, e.kind): e for e in evs}
+    assert by[(150, FaultKind.ENCODER_NOISE_BURST)].magnitude == 0.01
+    assert by[(150, FaultKind.ENCODER_NOISE_BURST)].duration_s == FOREVER_S
+    assert by[(200, FaultKind.TRANSDUCER_LATE)].delay_s == 0.02
+    assert by[(250, FaultKind.TORQUE_LIMIT)].magnitude == 0.1
+    assert by[(350, FaultKind.TORQUE_LIMIT)].magnitude == 0.5  # the end restores the full torque
+    for e in evs:
+        e.validate(3)
+
+
+def test_faultinject_values_every_finger_and_joint_and_errors() -> None:
+    evs = faults_from_frame({"Finger": 0, "Joint": 0, "Kind": 1, "Param": 0.0}, 3, 7, KIND_NAMES)
+    assert sorted((e.finger, e.joint) for e in evs) == [(i, j) for i in range(3) for j in range(3)]
+    assert all(e.tick == 7 and e.kind is FaultKind.SEIZE for e in evs)
+    (e,) = faults_from_frame({"Finger": 2, "Joint": 1, "Kind": 9, "Param": 0.25}, 3, 0, KIND_NAMES)
+    assert (e.kind, e.finger, e.joint, e.magnitude) == (FaultKind.TORQUE_LIMIT, 1, 0, 0.25)
+    (e,) = faults_from_frame({"Finger": 1, "Joint": 2, "Kind": 8, "Param": 0.0}, 3, 0, KIND_NAMES)
+    assert e.kind is FaultKind.ENCODER_NAN and e.duration_s == FOREVER_S
+    with pytest.raises(PlantMapError, match=r"FaultInject\.Finger: 4 but the plant has 3"):
+        faults_from_frame({"Finger": 4, "Joint": 1, "Kind": 1, "Param": 0.0}, 3, 0, KIND_NAMES)
+    # every DBC fault kind maps onto a plant fault kind
+    for raw in KIND_NAMES:
+        assert faults_from_frame({"Finger": 1, "Joint": 1, "Kind": raw, "Param": 0.0}, 3, 0, KIND_NAMES)
+
+
+def test_event_frames_encode_through_the_dbc() -> None:
+    enc = PROTO.encoder("PlantEvent")
+    cases = [
+        (PlantEvent(12, "seize", 1, 2), {"Event": 4, "Finger": 2, "Joint": 3, "Kind": 1, "Tick": 12}),
+        (PlantEvent(13, "release", 0, 0), {"Event": 5, "Finger": 1, "Joint": 1, "Kind": 2, "Tick": 13}),
+        (PlantEvent(14, "transducer_ok", 2, 1), {"Event": 5, "Finger": 3, "Joint": 2, "Kind": 10, "Tick": 14}),
+        (PlantEvent(15, "slip_start", 0), {"Event": 1, "Finger": 1, "Joint": 0, "Kind": 0, "Tick": 15}),
+        (PlantEvent(16, "contact_lost", 2), {"Event": 2, "Finger": 3, "Joint": 0, "Kind": 0, "Tick": 16}),
+        (PlantEvent(17, "contact_made", 2), {"Event": 3, "Finger": 3, "Joint": 0, "Kind": 0, "Tick": 17}),
+    ]
+    for ev, want in cases:
+        values = event_frame(ev, EVENT_RAW, EV_KIND_RAW)
+        assert values == want
+        res = PROTO.decode(enc.encode(values))
+        assert isinstance(res, dbc.Accepted) and res.values == want
+    for kind in ("slip_end", "joint_breakaway", "joint_restick", "dropped", "regrasped", "nonfinite_command"):
+        assert event_frame(PlantEvent(1, kind, 0), EVENT_RAW, EV_KIND_RAW) is None
+
+
+def test_wrap_angle_and_host_period() -> None:
+    rng = np.random.default_rng(3)
+    for a in rng.uniform(-20, 20, 200):
+        w = wrap_angle(float(a))
+        assert -math.pi < w <= math.pi and math.isclose(w, math.atan2(math.sin(a), math.cos(a)), abs_tol=1e-12)
+    assert wrap_angle(-math.pi) == math.pi and wrap_angle(math.pi) == math.pi
+    assert host_every_ticks(0.02, 0.004) == 5
+    with pytest.raises(PlantMapError, match="whole number"):
+        host_every_ticks(0.021, 0.004)
+
+
+def test_fault_events_from_a_scenario_are_valid_for_the_plant() -> None:
+    sc = Scenario(faults=[ScheduledFault(at_s=1.0, kind=k, finger=1) for k in
+                          ("seize", "release", "transducer_stuck", "transducer_false_alarm", "transducer_late",
+                           "encoder_noise", "encoder_spike", "encoder_nan", "torque_limit", "clear")])
+    plant, _, _ = build_plant(sc)
+    for _ in range(252):
+        plant.step([np.zeros(3)] * 3)
+    kinds = {e.kind for e in plant.events if e.tick == 250}
+    assert kinds == {k.value for k in FaultKind if k is not FaultKind.TRANSDUCER_OK}
