@@ -1,8 +1,8 @@
 """Scenario -> plant: the PlantConfig, the initial grasp in the host's geometry, the fault schedule, frame maps.
 
 Pure (no I/O, no asyncio). Units SI: m, rad, N, N*m, s. The system uses ONE grasp geometry, the host's
-(:mod:`host.grasp`): the plant's finger bases, object and initial joint angles are built from the same
-:class:`host.grasp.Grasp` the host coordinator plans with. Conversions:
+(:mod:`host.grasp` via :mod:`host.scenario_map`): the plant's finger bases, object and initial joint
+angles are built from the same :class:`host.grasp.Grasp` the host coordinator plans with. Conventions:
 
 - a host base's paper heading ``h`` (its +y axis measured from world +y towards +x, clockwise) is the
   plant's counter-clockwise frame angle ``-h`` (``host.grasp.base_matrix(h) == plant rotation(-h)``);
@@ -12,12 +12,13 @@ Pure (no I/O, no asyncio). Units SI: m, rad, N, N*m, s. The system uses ONE gras
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 import host.grasp as hg
+import host.scenario_map as hsm
 from hil_sim.plant import (
     ContactParams,
     FaultEvent,
@@ -53,39 +54,14 @@ class PlantMapError(ValueError):
 
 # ------------------------------------------------------------------------------------------- geometry
 def host_grasp(scenario: Scenario) -> hg.Grasp:
-    """The grasp the host coordinator plans with (its bases, contacts, object), from the scenario.
-
-    Uses ``host.scenario_map.grasp_from_scenario`` when it exists (the host node's own mapping), else
-    ``host.grasp.make_grasp`` with the scenario's numbers: the standoff is the base radius minus the
-    object's boundary distance towards finger 0 (the disc radius; a box's half width)."""
-    try:
-        from host.scenario_map import grasp_from_scenario  # type: ignore[import-not-found,unused-ignore]
-    except ImportError:
-        pass
-    else:
-        g: hg.Grasp = grasp_from_scenario(scenario)
-        return g
-    fs, obj = scenario.fingers, scenario.object
-    shape: hg.Shape
-    if obj.shape == "disc":
-        shape = hg.Disc(obj.radius_m)
-        reach0 = obj.radius_m
-    else:
-        shape = hg.Box(obj.size_m[0] / 2.0, obj.size_m[1] / 2.0)
-        reach0 = obj.size_m[0] / 2.0
-    standoff = fs.base_radius_m - reach0
-    if standoff <= 0.0:
-        raise PlantMapError(
-            f"scenario fingers.base_radius_m {fs.base_radius_m} must exceed the object's extent {reach0} m"
-        )
-    return hg.make_grasp(fs.count, shape, standoff_m=standoff, mass_kg=obj.mass_kg, mu=obj.friction,
-                         link_m=fs.link_length_m)
+    """The grasp the host coordinator plans with (``host.scenario_map.grasp_from_scenario``)."""
+    return hsm.grasp_from_scenario(scenario)
 
 
 def plant_bases(grasp: hg.Grasp) -> tuple[FingerBase, ...]:
-    """The host grasp's finger bases as the plant's (world position, CCW frame angle = -paper heading)."""
-    return tuple(FingerBase(float(b.position_m[0]), float(b.position_m[1]), -float(b.heading_rad))
-                 for b in grasp.bases)
+    """The host grasp's finger bases as the plant's (``host.scenario_map.base_poses_ccw``: world
+    position, m, and the CCW frame angle = -paper heading, rad)."""
+    return tuple(FingerBase(x, y, a) for x, y, a in hsm.base_poses_ccw(grasp))
 
 
 def plant_config(scenario: Scenario, grasp: hg.Grasp | None = None) -> PlantConfig:
@@ -107,47 +83,16 @@ def plant_config(scenario: Scenario, grasp: hg.Grasp | None = None) -> PlantConf
     )
 
 
-Limits = tuple[tuple[float | None, float | None], ...]
+Stops = Sequence[tuple[float, float]]
 
 
-def initial_configuration(target_m: Array, link_m: float, limits_rad: Limits | None = None,
-                          margin_rad: float = 0.05) -> Array:
-    """Joint angles (rad) putting the tip on ``target_m`` (base frame, m) inside the joint stops.
-
-    Candidates, first that keeps every joint ``margin_rad`` inside its stops: the host's knuckle
-    ``(h + a, -2a, a)`` (:func:`host.grasp.knuckle_configuration`), its mirror ``(h - a, 2a, -a)``, then
-    the curl ``(h + x, -x, -x)`` and its mirror, with ``l |1 + 2 cos x| = |target|`` (equal bends: the
-    chain's resultant lies along the middle link, so t1 - x = h). For the default grasp (target 0.06 m
-    = 1.5 l) the knuckle needs t2 = -2.635 rad, beyond the default +-2.6 rad stops, and the curl gives
-    (h + 1.318, -1.318, -1.318). Raises PlantMapError when no candidate fits."""
-    p = np.asarray(target_m, dtype=float)
-    d = float(np.hypot(p[0], p[1]))
-    h = hg.heading(p)
-    cands = []
-    k = np.array(hg.knuckle_configuration(p, link_m))
-    a = float(k[2])
-    cands += [k, np.array([h - a, 2.0 * a, -a])]
-    cx = (d / link_m - 1.0) / 2.0
-    if -1.0 <= cx <= 1.0:
-        x = math.acos(cx)
-        cands += [np.array([h + x, -x, -x]), np.array([h - x, x, x])]
-    for q in cands:
-        q = np.array([math.remainder(v, 2.0 * math.pi) for v in q])
-        if limits_rad is None or all(
-            (lo is None or v >= lo + margin_rad) and (hi is None or v <= hi - margin_rad)
-            for v, (lo, hi) in zip(q, limits_rad, strict=True)
-        ):
-            return q
-    raise PlantMapError(f"no initial configuration for tip target {p.tolist()} m inside the stops "
-                        f"{limits_rad} (margin {margin_rad} rad)")
-
-
-def initial_grasp(grasp: hg.Grasp, config: PlantConfig, squeeze_N: float = DEFAULT_SQUEEZE_N,
-                  limits_rad: Limits | None = None) -> Grasp:
+def initial_grasp(grasp: hg.Grasp, config: PlantConfig, stops: Stops,
+                  squeeze_N: float = DEFAULT_SQUEEZE_N) -> Grasp:
     """The plant's initial state for the host's grasp: each tip on its contact (object at rest at the
-    origin pose) pressed ``squeeze_N / k_n`` along the inward normal, in the first configuration of
-    :func:`initial_configuration` inside ``limits_rad``, and the holding torques ``g(q) + J^T F`` with
-    F = ``squeeze_N`` along the inward normal (finger frame), N*m."""
+    origin pose) pressed ``squeeze_N / k_n`` along the inward normal, in the host's initial
+    configuration for that point (``host.scenario_map.initial_configuration``: the joint angles furthest
+    inside ``stops``, rad), and the holding torques ``g(q) + J^T F`` with F = ``squeeze_N`` along the
+    inward normal (finger frame), N*m."""
     if not (math.isfinite(squeeze_N) and squeeze_N >= 0.0):
         raise PlantMapError(f"initial_grasp squeeze_N: expected a finite number >= 0, got {squeeze_N!r}")
     pose0 = (0.0, 0.0, 0.0)
@@ -158,7 +103,10 @@ def initial_grasp(grasp: hg.Grasp, config: PlantConfig, squeeze_N: float = DEFAU
     n_in = grasp.vectors_to_local(grasp.normals_world(pose0))  # inward normals, base frames
     qs, taus = [], []
     for i in range(grasp.n_fingers):
-        q = initial_configuration(targets[i] + depth * n_in[i], link, limits_rad)
+        try:
+            q = np.array(hsm.initial_configuration(targets[i] + depth * n_in[i], link, stops))
+        except hsm.ScenarioMapError as exc:
+            raise PlantMapError(f"finger {i + 1}: {exc}") from exc
         g_f = (np.zeros(2) if config.gravity_mps2 is None
                else hg.base_matrix(grasp.bases[i].heading_rad).T @ np.asarray(config.gravity_mps2))
         taus.append(gravity(q, g_f, model) + jacobian(q, link).T @ (squeeze_N * n_in[i]))
@@ -173,7 +121,7 @@ def build_plant(scenario: Scenario, *, seed: int | None = None, squeeze_N: float
     ``schedule`` the scenario's faults are queued. Returns (plant, plant grasp, host grasp)."""
     hgrasp = host_grasp(scenario)
     cfg = plant_config(scenario, hgrasp)
-    pgrasp = initial_grasp(hgrasp, cfg, squeeze_N, scenario.fingers.limits_rad)
+    pgrasp = initial_grasp(hgrasp, cfg, hsm.stops_from_scenario(scenario), squeeze_N)
     plant = Plant(cfg, seed=scenario.seed if seed is None else seed, grasp=pgrasp,
                   backend=backend)  # type: ignore[arg-type]
     if schedule:

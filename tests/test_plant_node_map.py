@@ -21,12 +21,12 @@ from hil_sim.plant_map import (
     faults_from_frame,
     host_every_ticks,
     host_grasp,
-    initial_configuration,
     initial_grasp,
     plant_config,
     wrap_angle,
 )
 from hil_sim.scenario import FingerSetup, ObjectSetup, Scenario, ScheduledFault
+from host.scenario_map import stops_from_scenario
 
 PROTO = dbc.load_protocol()
 
@@ -74,7 +74,7 @@ def test_holding_torques_keep_a_frictionless_grasp_at_rest(name: str) -> None:
     cfg = plant_config(sc)
     cfg = dataclasses.replace(cfg, links=LinkParams(link_length_m=sc.fingers.link_length_m, coulomb_Nm=0.0))
     hgr = host_grasp(sc)
-    g = initial_grasp(hgr, cfg, 1.5, sc.fingers.limits_rad)
+    g = initial_grasp(hgr, cfg, stops_from_scenario(sc), 1.5)
     plant = Plant(cfg, grasp=g)
     for _ in range(100):
         plant.step(list(g.holding_torques))
@@ -105,20 +105,22 @@ def test_bases_are_the_hosts_with_the_heading_converted() -> None:
         assert np.allclose(plant_world, hb.to_world(p_local), rtol=0, atol=1e-15)
 
 
-def test_initial_configuration_stays_inside_the_stops() -> None:
-    link = 0.04
-    target = np.array([0.0, 0.06])
-    knuckle = hg.knuckle_configuration(target, link)
-    assert knuckle[1] < -2.6  # the host's knuckle is beyond the default stop
-    q = initial_configuration(target, link, Scenario().fingers.limits_rad)
-    assert all(-2.55 <= v <= 2.55 for v in q)
-    assert np.allclose(fk(q, link)[2], target, atol=1e-12)
-    assert np.allclose(initial_configuration(target, link, None), knuckle)  # no stops: the host's choice
-    for t in ([0.03, 0.07], [-0.05, 0.02], [0.0, 0.11]):
-        q = initial_configuration(np.array(t), link, ((-2.6, 2.6),) * 3)
-        assert np.allclose(fk(q, link)[2], t, atol=1e-12)
-    with pytest.raises(PlantMapError, match="inside the stops"):
-        initial_configuration(target, link, ((-0.5, 0.5),) * 3)
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_initial_angles_stay_inside_the_stops(name: str) -> None:
+    sc = SCENARIOS[name]
+    _, grasp, hgrasp = build_plant(sc)
+    for q in grasp.q0:
+        for v, (lo, hi) in zip(q, sc.fingers.limits_rad, strict=True):
+            assert (lo is None or v > lo) and (hi is None or v < hi)
+    if name == "default":  # why not the knuckle (h + a, -2a, a): its middle joint is beyond the stop
+        knuckle = hg.knuckle_configuration(hgrasp.tip_targets((0, 0, 0))[0], sc.fingers.link_length_m)
+        assert knuckle[1] < sc.fingers.limits_rad[1][0]  # type: ignore[operator]
+
+
+def test_a_grasp_the_stops_forbid_is_a_named_error() -> None:
+    sc = Scenario(fingers=FingerSetup(limits_rad=((-0.3, 0.3), (-0.3, 0.3), (-0.3, 0.3))))
+    with pytest.raises(PlantMapError, match="finger 1"):
+        build_plant(sc)
 
 
 def test_fault_schedule_ticks_durations_and_numbering() -> None:
