@@ -226,3 +226,182 @@ async def test_boot_frame_first_then_preop_until_start(vchannel: str) -> None:
         assert np.linalg.norm(rig.true_tip() - tip_of(Q0)) < 2e-4
     assert s.summary.state == "OPERATIONAL"
     assert s.summary.targets_ignored == 12
+
+
+def acks(rig: Rig) -> list[tuple[int, int, ConfigResult, float]]:
+    out = []
+    for g in rig.frames("ConfigAck"):
+        v = g.acc.values
+        out.append((int(v["ParamId"] or 0), int(v["Index"] or 0), ConfigResult(int(v["Result"] or 0)),
+                    float(v["Value"] or 0.0)))
+    return out
+
+
+def faults_of(acc: Accepted) -> Fault:
+    return Fault(int(acc.values["Faults"] or 0))
+
+
+async def test_config_writes_acked_accepted_and_refused(vchannel: str) -> None:
+    async with Session(vchannel) as s:
+        rig = s.rig
+        await rig.run(5)
+        # a stable change and an unstable one; the truth is np.roots of s^2 + 2 xi s + omega^2 (alpha = 1)
+        assert np.all(np.roots([1.0, 2 * 9.0, 25.0**2]).real < 0)
+        assert np.any(np.roots([1.0, 2 * -3.0, 25.0**2]).real > 0)
+        await rig.step([rig.cfg(ParamId.OMEGA, 25.0), rig.cfg(ParamId.XI_PHASE1, -3.0, index=2)])
+        await rig.run(5)
+        assert acks(rig) == [(ParamId.OMEGA, 0, ConfigResult.OK, 25.0),
+                             (ParamId.XI_PHASE1, 2, ConfigResult.REFUSED_UNSTABLE, 9.0)]
+        st = rig.last("Status")
+        assert state_of(st) == NodeState.FAULT and faults_of(st) & Fault.CONFIG_REFUSED
+        assert any("xi" in r or "Hurwitz" in r for r in s.node.summary.refusal_reasons)
+        # latched: writes are refused by state until clear_faults, which goes back to PREOP
+        await rig.step([rig.cfg(ParamId.OMEGA, 20.0)])
+        await rig.step([])
+        assert acks(rig)[-1] == (ParamId.OMEGA, 0, ConfigResult.REFUSED_STATE, 25.0)
+        await rig.run(3)
+        await rig.step([rig.cmd(NodeCommand.CLEAR_FAULTS)])
+        await rig.run(5)
+        st = rig.last("Status")
+        assert state_of(st) == NodeState.PREOP and faults_of(st) == 0
+        # out of range: above the actuator limit, an index on a parameter that has none, a bad policy
+        await rig.step([rig.cfg(ParamId.TORQUE_LIMIT, 0.8, index=1), rig.cfg(ParamId.ALPHA, 1.0, index=3),
+                        rig.cfg(ParamId.BLOCKED_POLICY, 2.0), rig.cfg(ParamId.TORQUE_LIMIT, 0.3, index=3),
+                        rig.cfg(ParamId.HEARTBEAT_PERIOD, 0.061)])
+        await rig.run(5)
+        assert acks(rig)[-5:] == [
+            (ParamId.TORQUE_LIMIT, 1, ConfigResult.OUT_OF_RANGE, 0.5),
+            (ParamId.ALPHA, 3, ConfigResult.OUT_OF_RANGE, 1.0),
+            (ParamId.BLOCKED_POLICY, 0, ConfigResult.OUT_OF_RANGE, 0.0),
+            (ParamId.TORQUE_LIMIT, 3, ConfigResult.OK, pytest.approx(0.3, rel=1e-6)),
+            (ParamId.HEARTBEAT_PERIOD, 0, ConfigResult.OK, pytest.approx(0.06, rel=1e-6)),  # rounded to 15 ticks
+        ]
+        assert state_of(rig.last("Status")) == NodeState.PREOP  # out-of-range writes latch nothing
+        # the new heartbeat period is in force: 15 ticks
+        await rig.run(40, host=lambda k: [rig.force()])
+        ticks = [g.tick for g in rig.frames("Heartbeat")][-3:]
+        assert np.diff(ticks).tolist() == [15, 15]
+        # operational: writes refused by state, the value in effect is reported
+        await rig.step([rig.cmd(NodeCommand.START)])
+        await rig.run(4)
+        await rig.step([rig.cfg(ParamId.OMEGA, 30.0)])
+        await rig.step([])
+        assert acks(rig)[-1] == (ParamId.OMEGA, 0, ConfigResult.REFUSED_STATE, 25.0)
+        await rig.run(5, host=lambda k: [rig.force()])
+        assert state_of(rig.last("Status")) == NodeState.OPERATIONAL
+    assert s.summary.config_acks == {"ok": 3, "out_of_range": 3, "refused_state": 2, "refused_unstable": 1}
+
+
+def q_of(acc: Accepted, prefix: str = "Theta") -> tuple[float, float, float]:
+    v = acc.values
+    return (float(v[f"{prefix}1"] or 0.0), float(v[f"{prefix}2"] or 0.0), float(v[f"{prefix}3"] or 0.0))
+
+
+def xy_of(acc: Accepted) -> np.ndarray:
+    return np.array([float(acc.values["X"] or 0.0), float(acc.values["Y"] or 0.0)])
+
+
+def on_grid(v: float, step: float = 1e-5) -> float:
+    """What the codec makes of a position: rounded to its 1e-5 m resolution."""
+    return round(v / step) * step
+
+
+def mask_from_pattern(p: str) -> int:
+    return sum(1 << j for j, c in enumerate(p) if c == "1")
+
+
+def ramp_point(start: np.ndarray, end: np.ndarray, k: int, t0: int, ramp_ticks: int) -> np.ndarray:
+    """The host's straight-line trajectory: from ``start`` at tick t0 to ``end`` at t0 + ramp_ticks."""
+    s = min(1.0, (k - t0 + 5) / ramp_ticks) if ramp_ticks > 0 else 1.0
+    return start + s * (end - start)
+
+
+async def _track(rig: Rig, x: float, y: float, ticks: int, ramp_ticks: int = 100) -> tuple[int, np.ndarray]:
+    """Move the target along a line from the reported tip to (x, y) over ``ramp_ticks``, then hold it,
+    one TipTarget per host tick, for ``ticks`` ticks. Returns the first tick and the first target sent."""
+    t0 = rig.tick
+    start = xy_of(rig.last("TipReport"))
+    end = np.array([x, y])
+
+    def host(k: int) -> list[can.Message]:
+        p = ramp_point(start, end, k, t0, ramp_ticks)
+        return [rig.target(float(p[0]), float(p[1]))]
+
+    await rig.run(ticks, host=host)
+    return t0, ramp_point(start, end, t0, t0, ramp_ticks)
+
+
+def status_at(rig: Rig, tick: int) -> tuple[Accepted, Accepted, Accepted, Accepted]:
+    """Status, JointAngles, TipReport and Elbows sent at ``tick``."""
+    pick = {g.acc.base: g.acc for g in rig.got if g.tick == tick}
+    return pick["Status"], pick["JointAngles"], pick["TipReport"], pick["Elbows"]
+
+
+async def test_reachable_target_tracked_and_reported(vchannel: str) -> None:
+    async with Session(vchannel) as s:
+        rig = s.rig
+        await rig.boot()
+        await rig.run(5, host=lambda k: [rig.force()])
+        k_prev = rig.tick - 5
+        _, prev_angles, _, _ = status_at(rig, k_prev)
+        x, y = 0.055, 0.075
+        t0, first = await _track(rig, x, y, 250)
+        # the first target went out at t0 (a host tick), was applied at SYNC(t0 + 1), reported at t0 + 5
+        st, ang, tip, elb = status_at(rig, t0 + 5)
+        assert IkStatus(int(st.values["IkStatus"] or 0)) == IkStatus.OK
+        assert st.values["TargetSeq"] == 0  # the E2E counter of the first TipTarget frame
+        target = (on_grid(first[0]), on_grid(first[1]))
+        ref = solve(q_of(prev_angles), L, target, limits=LIMITS)  # the same inputs, solved here
+        assert ref.ok
+        np.testing.assert_allclose(q_of(ang), ref.q, atol=5e-4)
+        assert st.values["MovedPattern"] == mask_from_pattern(ref.pattern)
+        np.testing.assert_allclose(xy_of(tip), target, atol=2e-5)
+        np.testing.assert_allclose(xy_of(tip), tip_of(q_of(ang)), atol=2e-5)  # TipReport = FK(θ_k)
+        m1, m2, _ = fk(q_of(ang), L)
+        np.testing.assert_allclose([elb.values["M1X"], elb.values["M1Y"], elb.values["M2X"], elb.values["M2Y"]],
+                                   [*m1, *m2], atol=2e-5)
+        assert float(st.values["Distance"] or 0.0) <= 2e-5
+        # the plant's true tip is on the target (FK of the plant's joint angles)
+        err = np.linalg.norm(rig.true_tip() - np.array([x, y]))
+        print(f"\ntracking: tip error after 1 s = {err * 1e3:.3f} mm")
+        assert err < 1.5e-3
+        assert max(np.abs(t).max() for t in rig.torques) <= 0.5
+
+
+async def test_unreachable_target_nearest_point_then_policy_stay(vchannel: str) -> None:
+    async with Session(vchannel) as s:
+        rig = s.rig
+        await rig.boot(writes=[(ParamId.BLOCKED_POLICY, 0.0, 0)])
+        x, y = 0.1, 0.15  # 0.180 m from the base, beyond the 0.12 m reach
+        await _track(rig, x, y, 250, ramp_ticks=150)
+        prev_angles = status_at(rig, rig.tick - 10)[1]
+        st, ang, tip, _ = status_at(rig, rig.tick - 5)
+        assert IkStatus(int(st.values["IkStatus"] or 0)) == IkStatus.UNREACHABLE_WORKSPACE
+        r = math.hypot(x, y)
+        nearest = np.array([x, y]) * 3 * L / r  # closed form: the full reach along the target's direction
+        np.testing.assert_allclose(float(st.values["Distance"] or 0.0), r - 3 * L, atol=3e-5)
+        np.testing.assert_allclose(xy_of(tip), nearest, atol=3e-5)
+        ref = solve(q_of(prev_angles), L, (on_grid(x), on_grid(y)), limits=LIMITS)
+        assert ref.status == "unreachable_workspace"
+        np.testing.assert_allclose(xy_of(tip), ref.tip, atol=3e-5)
+        np.testing.assert_allclose(xy_of(tip), tip_of(q_of(ang)), atol=2e-5)
+        assert int(st.values["Limits"] or 0) & dbc.Limit.TARGET_UNREACHABLE
+        err = np.linalg.norm(rig.true_tip() - nearest)
+        print(f"\nnearest point: plant tip {err * 1e3:.3f} mm from the closed-form nearest point")
+        assert err < 1.5e-3
+    async with Session(vchannel + "-stay") as s:
+        rig = s.rig
+        await rig.boot(writes=[(ParamId.BLOCKED_POLICY, 1.0, 0)])
+        await _track(rig, 0.055, 0.075, 200)
+        before = rig.true_tip()
+        _, prev_angles, _, _ = status_at(rig, rig.tick - 5)
+        t0, _ = await _track(rig, 0.1, 0.15, 100, ramp_ticks=0)
+        st, ang, tip, _ = status_at(rig, t0 + 5)
+        assert IkStatus(int(st.values["IkStatus"] or 0)) == IkStatus.UNREACHABLE_WORKSPACE
+        assert q_of(ang) == q_of(prev_angles)  # stays: θ_k = θ_{k-1}
+        assert st.values["MovedPattern"] == 0
+        prev_tip = tip_of(q_of(prev_angles))
+        np.testing.assert_allclose(xy_of(tip), prev_tip, atol=2e-5)
+        np.testing.assert_allclose(float(st.values["Distance"] or 0.0),
+                                   np.linalg.norm(prev_tip - np.array([0.1, 0.15])), atol=3e-5)
+        assert np.linalg.norm(rig.true_tip() - before) < 3e-4  # the finger did not move
