@@ -151,6 +151,11 @@ EOF
 }
 
 run_vm() {
+  # the guest sees the host's filesystem, except these, which virtme-ng replaces by empty tmpfs mounts
+  local hidden
+  for hidden in /run /var/tmp /var/cache /var/log /var/lib/private /var/lib/apt /dev/shm; do
+    case "$ROOT/" in "$hidden"/*) die "repo $ROOT is under $hidden, which the virtme-ng guest cannot see" ;; esac
+  done
   vm_prepare
   write_guest_script
   rm -f "$RES/rc" "$RES/guest-boot-s" "$RES/guest-pytest-s"
