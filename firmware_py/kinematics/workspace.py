@@ -51,7 +51,7 @@ def _admissible(theta: F, lo: float, hi: float, atol: float) -> B:
     """Whether some representative θ + 2πn lies in [lo - atol, hi + atol]."""
     if not _bounded(lo, hi):
         return np.ones(np.shape(theta), dtype=bool)
-    return lo - atol + np.mod(theta - (lo - atol), TWO_PI) <= hi + atol
+    return np.mod(theta - (lo - atol), TWO_PI) <= (hi - lo) + 2.0 * atol
 
 
 def _pair_mask(
@@ -84,11 +84,12 @@ def _pair_mask(
     hd = np.arctan2(dx.ravel()[sel], dy.ravel()[sel]) if not free_i else None
     hit = np.zeros(len(sel), dtype=bool)
     atol = 1e-9
-    for gam in (g, -g):
-        okm = _admissible(gam + (qb[j] - (h2 - h1)), lo[j], hi[j], atol) if not free_j else np.ones(len(sel), bool)
-        if not free_i and hd is not None:
-            ti = hd - np.arctan2(b * np.sin(gam), a + b * np.cos(gam)) + (qb[i] - h1)
-            okm &= _admissible(ti, lo[i], hi[i], atol)
+    # the offset of joint i for the '+' elbow; the '-' elbow has the opposite one (sin γ changes sign)
+    delta = np.arctan2(b * np.sin(g), a + b * np.cos(g)) if hd is not None else None
+    for sign in (1.0, -1.0):
+        okm = _admissible(sign * g + (qb[j] - (h2 - h1)), lo[j], hi[j], atol) if not free_j else np.ones(len(sel), bool)
+        if hd is not None and delta is not None:
+            okm &= _admissible(hd - sign * delta + (qb[i] - h1), lo[i], hi[i], atol)
         hit |= okm
     out = np.zeros(np.shape(px), dtype=bool)
     out.ravel()[sel[hit]] = True
