@@ -312,7 +312,7 @@ def main() -> int:
         speeds = []
         for lim in (None, lims):
             best = math.inf
-            for _ in range(3):
+            for _ in range(7):  # best of 7: the machine is shared
                 t0 = time.perf_counter()
                 reachable_mask(q, L, mask_blocked(m), xg, yg, limits=lim)
                 best = min(best, time.perf_counter() - t0)

@@ -36,8 +36,14 @@ def test_areas_without_stops_match_closed_forms() -> None:
         assert reachable_area(Q, L, mask_blocked(m), n=200) == 0.0  # circles and a point
 
 
-@pytest.mark.parametrize("mask", ["AAA", "AAB", "ABA", "BAA"])
-def test_mask_with_stops_agrees_with_brute_force(mask: str) -> None:
+LIMS_FREE_T1 = [(-np.inf, np.inf), (0.0, 1.5), (-1.0, 1.0)]  # joint 1 without stops
+
+
+@pytest.mark.parametrize(
+    ("mask", "lims"),
+    [("AAA", LIMS), ("AAB", LIMS), ("ABA", LIMS), ("BAA", LIMS), ("AAA", LIMS_FREE_T1), ("ABA", LIMS_FREE_T1)],
+)
+def test_mask_with_stops_agrees_with_brute_force(mask: str, lims: list[tuple[float, float]]) -> None:
     rng = np.random.default_rng(5)
     n = 600
     blocked = mask_blocked(mask)
@@ -45,15 +51,17 @@ def test_mask_with_stops_agrees_with_brute_force(mask: str) -> None:
     # half the points from FK of random admissible configurations (reachable), half uniform
     qs = np.tile(np.array(Q), (n, 1))
     for j in free:
-        qs[: n // 2, j] = rng.uniform(LIMS[j][0], LIMS[j][1], n // 2)
+        a, b = max(lims[j][0], Q[j] - 4.0), min(lims[j][1], Q[j] + 4.0)
+        qs[: n // 2, j] = rng.uniform(a, b, n // 2)
     a1 = qs[:, 0]
     a2 = a1 + qs[:, 1]
     a3 = a2 + qs[:, 2]
     pts = np.stack([L * (np.sin(a1) + np.sin(a2) + np.sin(a3)), L * (np.cos(a1) + np.cos(a2) + np.cos(a3))], 1)
     pts[n // 2 :] = rng.uniform(-3.1 * L, 3.1 * L, (n - n // 2, 2))
-    got = reachable_mask(Q, L, blocked, pts[:, 0], pts[:, 1], limits=LIMS)
-    lo = np.tile([s[0] for s in LIMS], (n, 1))
-    hi = np.tile([s[1] for s in LIMS], (n, 1))
+    limits = [(a if math.isfinite(a) else None, b if math.isfinite(b) else None) for a, b in lims]
+    got = reachable_mask(Q, L, blocked, pts[:, 0], pts[:, 1], limits=limits)
+    lo = np.tile([s[0] for s in lims], (n, 1))
+    hi = np.tile([s[1] for s in lims], (n, 1))
     d, _ = batch_min_distance(np.full(n, L), np.tile(np.array(Q), (n, 1)), lo, hi, pts, free)
     decided = (d <= 1e-10 * L) | (d >= 1e-7 * L)  # leave out knife edges the brute force cannot decide
     assert decided.sum() > 0.98 * n

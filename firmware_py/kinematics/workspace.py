@@ -143,7 +143,9 @@ def reachable_mask(
     found = np.zeros(len(idx), dtype=bool)
 
     others = ((1, 2), (0, 2), (0, 1))
-    bases: list[tuple[list[float], tuple[int, int]]] = [(list(qq), (1, 2))]  # t1 = t1_prev, 011 with stops
+    # t1 = t1_prev (011 with stops) is needed only when t1 is unbounded: with t1 stops every admissible
+    # interval of the family has an endpoint among the other candidates (§4.2 proof sketch)
+    bases: list[tuple[list[float], tuple[int, int]]] = [] if _bounded(lo[0], hi[0]) else [(list(qq), (1, 2))]
     for j in range(3):
         for s in (lo[j], hi[j]):
             if math.isfinite(s):
