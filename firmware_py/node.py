@@ -393,7 +393,9 @@ class McuProgram:
         if self.state == NodeState.OPERATIONAL and out.blocked != self.blocked:
             self.blocked = out.blocked
             if self.ik.target is not None:
-                rep = self.ik.resolve(out.blocked, [float(a) for a in out.q_rad])
+                # a seized joint's angle: this tick's reading (the estimate lags a sudden stop)
+                q_meas = [enc[j] if math.isfinite(enc[j]) else float(out.q_rad[j]) for j in range(3)]
+                rep = self.ik.resolve(out.blocked, q_meas)
                 self.summary.ik_resolves += 1
                 self._execute(rep, fed=False)
         elif self.state != NodeState.OPERATIONAL:

@@ -74,6 +74,8 @@ class Rig:
         self.rejected: list[dbc.Rejected] = []
         self.encoder_override: list[float | None] | None = None
         self.torques: list[np.ndarray] = []
+        self.missing = 0
+        self.sent_torques: list[np.ndarray] = []
 
     # host frames
     def cmd(self, c: NodeCommand) -> can.Message:
@@ -96,8 +98,14 @@ class Rig:
             msg = await self.abus.recv(timeout_s=max(left, 0.0))
             assert msg is not None, f"MCU sent no ActuatorTorque at tick {self.tick}"
             res = self.rx.receive(msg, now=self.tick * DT)
+            raw = PROTO.decode(msg)  # stateless: what the MCU sent, even when the sequence check rejects it
+            if isinstance(raw, Accepted) and raw.base == "ActuatorTorque":
+                self.sent_torques.append(np.array([raw.values[f"T{j}"] for j in (1, 2, 3)], dtype=float))
             if isinstance(res, dbc.Rejected):
                 self.rejected.append(res)
+                if res.name == f"ActuatorTorque_F{self.finger}":  # e.g. a restarted MCU's counter: as the
+                    self.missing += 1  # plant does, count it missing and hold the last torque
+                    return self.torques[-1] if self.torques else np.zeros(3)
                 continue
             self.got.append(Got(self.tick, res))
             if res.base == "ActuatorTorque":
@@ -358,8 +366,8 @@ async def test_reachable_target_tracked_and_reported(vchannel: str) -> None:
         np.testing.assert_allclose(xy_of(tip), target, atol=2e-5)
         np.testing.assert_allclose(xy_of(tip), tip_of(q_of(ang)), atol=2e-5)  # TipReport = FK(θ_k)
         m1, m2, _ = fk(q_of(ang), L)
-        np.testing.assert_allclose([elb.values["M1X"], elb.values["M1Y"], elb.values["M2X"], elb.values["M2Y"]],
-                                   [*m1, *m2], atol=2e-5)
+        elbows = [float(elb.values[k] or 0.0) for k in ("M1X", "M1Y", "M2X", "M2Y")]
+        np.testing.assert_allclose(elbows, np.array([*m1, *m2]), atol=2e-5)
         assert float(st.values["Distance"] or 0.0) <= 2e-5
         # the plant's true tip is on the target (FK of the plant's joint angles)
         err = np.linalg.norm(rig.true_tip() - np.array([x, y]))
@@ -405,3 +413,180 @@ async def test_unreachable_target_nearest_point_then_policy_stay(vchannel: str) 
         np.testing.assert_allclose(float(st.values["Distance"] or 0.0),
                                    np.linalg.norm(prev_tip - np.array([0.1, 0.15])), atol=3e-5)
         assert np.linalg.norm(rig.true_tip() - before) < 3e-4  # the finger did not move
+
+
+async def test_command_timeout_latched_held_until_clear_and_old_target_never_resumed(vchannel: str) -> None:
+    timeout_s = 0.1
+    async with Session(vchannel) as s:
+        rig = s.rig
+        await rig.boot(writes=[(ParamId.COMMAND_TIMEOUT, timeout_s, 0)])
+        await _track(rig, 0.055, 0.075, 150)
+        # the host goes silent: its last frames went out at tick k_last and were applied at SYNC(k_last + 1)
+        k_last = rig.tick - 5
+        await rig.run(60)
+        first = next(g for g in rig.frames("Status") if g.tick > k_last and state_of(g.acc) == NodeState.TIMEOUT)
+        assert faults_of(first.acc) & Fault.COMMAND_TIMEOUT
+        detect_s = (first.tick - (k_last + 1)) * DT
+        print(f"\ntimeout {timeout_s} s: reported after {detect_s:.3f} s of silence (status every 20 ms)")
+        assert timeout_s < detect_s <= timeout_s + 0.020 + DT
+        latched_tip = rig.true_tip()
+        held = rig.torques[first.tick:]  # rig.torques[k] is the torque of tick k
+        assert max(np.abs(t).max() for t in held) <= 0.3 * 0.5 + 2e-5  # the hold cap
+        # the host comes back with another target: still latched, the finger does not go there
+        b = np.array([0.07, 0.06])
+        await rig.run(100, host=lambda k: [rig.target(float(b[0]), float(b[1]))])
+        assert state_of(rig.last("Status")) == NodeState.TIMEOUT
+        assert state_of(rig.last("Heartbeat")) == NodeState.TIMEOUT
+        assert np.linalg.norm(rig.true_tip() - latched_tip) < 5e-4
+        # clear: operational, no target, holding where it is; neither the old nor the refused target resumes
+        await rig.step([rig.cmd(NodeCommand.CLEAR_FAULTS)])
+        await rig.run(99, host=lambda k: [rig.force()])
+        st = rig.last("Status")
+        assert state_of(st) == NodeState.OPERATIONAL and faults_of(st) == 0
+        assert IkStatus(int(st.values["IkStatus"] or 0)) == IkStatus.NO_TARGET
+        assert np.linalg.norm(rig.true_tip() - latched_tip) < 5e-4
+        # a new target after the clear is followed
+        await _track(rig, float(b[0]), float(b[1]), 200)
+        assert np.linalg.norm(rig.true_tip() - b) < 1.5e-3
+
+
+async def test_restart_and_reset_never_resume_the_old_command(vchannel: str) -> None:
+    async with Session(vchannel) as s:
+        rig = s.rig
+        await rig.boot()
+        await _track(rig, 0.055, 0.075, 150)
+        a = rig.true_tip()
+        # power cycle: a new McuNode on the same bus; the host keeps streaming its old target B
+        await s.restart_node()
+        first = await s.abus.recv(timeout_s=2)
+        assert first is not None
+        boot = rig.rx.receive(first, now=rig.tick * DT)
+        assert isinstance(boot, Accepted) and boot.base == "Heartbeat" and state_of(boot) == NodeState.BOOT
+        n0 = len(rig.sent_torques)
+        b = (0.07, 0.06)
+        await rig.run(50, host=lambda k: [rig.target(*b)])
+        assert len(rig.sent_torques) - n0 == 50
+        assert all(np.all(t == 0.0) for t in rig.sent_torques[n0:])  # PREOP: torque off, old stream ignored
+        assert state_of(rig.last("Status")) == NodeState.PREOP
+        # start alone: the finger holds where it is (it never goes to the target it had, nor to B)
+        await rig.step([rig.cmd(NodeCommand.START)])
+        await rig.run(99, host=lambda k: [rig.force()])
+        st = rig.last("Status")
+        assert state_of(st) == NodeState.OPERATIONAL
+        assert IkStatus(int(st.values["IkStatus"] or 0)) == IkStatus.NO_TARGET
+        assert np.linalg.norm(rig.true_tip() - a) < 5e-4
+        # a RESET command: boot-up frame again, PREOP, torque off
+        await _track(rig, 0.06, 0.07, 100)
+        await rig.step([rig.cmd(NodeCommand.RESET)])
+        n1 = len(rig.got)
+        await rig.run(10, host=lambda k: [rig.target(*b)])
+        after = [g.acc for g in rig.got[n1:]]
+        hb = [g for g in after if g.base == "Heartbeat"]
+        assert hb and state_of(hb[0]) == NodeState.BOOT
+        assert all(np.all(t == 0.0) for t in rig.sent_torques[-9:])
+        assert state_of(rig.last("Status")) == NodeState.PREOP
+    assert s.summary.resets == 1
+
+
+async def test_blocked_joint_resolved_with_the_new_mask_and_reported(vchannel: str) -> None:
+    async with Session(vchannel) as s:
+        rig = s.rig
+        await rig.boot()
+        await rig.run(5, host=lambda k: [rig.force()])
+        # joint 2 seizes (bent at about its start angle) while the finger moves towards B
+        b = np.array([0.07, 0.05])
+        t0 = rig.tick
+        start = xy_of(rig.last("TipReport"))
+
+        def host(k: int) -> list[can.Message]:
+            p = ramp_point(start, b, k, t0, 100)
+            return [rig.target(float(p[0]), float(p[1]))]
+
+        await rig.run(20, host=host)
+        k_seize = rig.tick
+        rig.plant.apply_fault(FaultEvent(k_seize, FaultKind.SEIZE, finger=0, joint=1))
+        await rig.run(210, host=host)
+        seized = float(rig.plant.state.q_rad[0][1])
+        after = [g for g in rig.frames("Status") if g.tick > k_seize]
+        first = after[0]
+        assert first.tick <= k_seize + 5  # the first status after the seizure already reports it
+        assert first.acc.values["BlockedMask"] == JointMask.JOINT2
+        assert faults_of(first.acc) & Fault.JOINT_BLOCKED and state_of(first.acc) == NodeState.OPERATIONAL
+        assert s.node.summary.ik_resolves == 1
+        # the re-solved plan keeps joint 2 where it seized (the plant's true angle) and still reaches B
+        _, ang, _, _ = status_at(rig, first.tick)
+        assert abs(q_of(ang)[1] - seized) < 1e-3
+        st, ang, tip, _ = status_at(rig, rig.tick - 5)
+        assert IkStatus(int(st.values["IkStatus"] or 0)) == IkStatus.OK
+        assert abs(q_of(ang)[1] - seized) < 1e-3
+        np.testing.assert_allclose(xy_of(tip), b, atol=2e-5)
+        err = np.linalg.norm(rig.true_tip() - b)
+        print(f"\nblocked joint 2: tip {err * 1e3:.3f} mm from B with joints 1 and 3")
+        assert err < 1.5e-3
+        assert float(rig.plant.state.q_rad[0][1]) == seized  # still seized, never forced loose
+        # a target the two free joints cannot reach: impossible_blocking, nearest point of the annulus
+        th2 = q_of(ang)[1]
+        outer = 2 * L * math.cos(th2 / 2) + L  # farthest tip with joint 2 fixed (closed form)
+        assert outer < 0.1185
+        c = b / np.linalg.norm(b) * 0.1195
+        await _track(rig, float(c[0]), float(c[1]), 150, ramp_ticks=60)
+        prev = status_at(rig, rig.tick - 10)[1]
+        st, ang, tip, _ = status_at(rig, rig.tick - 5)
+        ref = solve(q_of(prev), L, (on_grid(c[0]), on_grid(c[1])), limits=LIMITS, blocked=(False, True, False))
+        assert ref.status == "impossible_blocking"
+        assert IkStatus(int(st.values["IkStatus"] or 0)) == IkStatus.IMPOSSIBLE_BLOCKING
+        np.testing.assert_allclose(xy_of(tip), ref.tip, atol=1e-4)
+        np.testing.assert_allclose(xy_of(tip), c * outer / 0.1195, atol=2e-4)
+        np.testing.assert_allclose(float(st.values["Distance"] or 0.0), 0.1195 - outer, atol=2e-4)
+        np.testing.assert_allclose(xy_of(tip), tip_of(q_of(ang)), atol=2e-5)
+        assert max(np.abs(t).max() for t in rig.torques) <= 0.5
+
+
+async def test_bad_frames_counted_and_harmless_nan_encoder_gives_zero_torque(vchannel: str) -> None:
+    async with Session(vchannel) as s:
+        rig = s.rig
+        await rig.boot()
+        a = (0.055, 0.075)
+        await _track(rig, *a, 150)
+        bad_enc = PROTO.encoder("TipTarget", 1)  # a second sender on finger 1's id
+        f2 = PROTO.encoder("TipTarget", 2)
+        tid = PROTO.info("TipTarget", 1).frame_id
+        n = 0
+
+        def host(k: int) -> list[can.Message]:
+            nonlocal n
+            n += 1
+            crc = bad_enc.encode({"X": 0.0, "Y": 0.05, "Phi": None})
+            crc.data[0] ^= 0x01  # CRC byte flipped
+            short = can.Message(arbitration_id=tid, is_extended_id=False, data=crc.data[:5])
+            other = f2.encode({"X": 0.0, "Y": 0.05, "Phi": None})  # finger 2's frame: not ours
+            masq = f2.encode({"X": 0.0, "Y": 0.05, "Phi": None})
+            masq.arbitration_id = tid  # finger 2's frame on finger 1's id
+            unknown = can.Message(arbitration_id=0x7F0, is_extended_id=False, data=b"\x01\x02")
+            remote = can.Message(arbitration_id=tid, is_extended_id=False, is_remote_frame=True, dlc=8)
+            return [rig.target(*a), crc, short, other, masq, unknown, remote]
+
+        await rig.run(100, host=host)
+        summ = s.node.summary
+        assert summ.rejected["e2e_crc"] == 2 * n and summ.rejected["wrong_length"] == n
+        assert summ.rejected["unknown_id"] == n and summ.rejected["remote_frame"] == n
+        assert summ.ignored >= n
+        st = rig.last("Status")
+        assert state_of(st) == NodeState.OPERATIONAL and faults_of(st) == Fault.E2E_ERRORS
+        assert IkStatus(int(st.values["IkStatus"] or 0)) == IkStatus.OK
+        assert np.linalg.norm(rig.true_tip() - np.array(a)) < 1e-3  # still on its own target
+        await rig.step([rig.cmd(NodeCommand.CLEAR_FAULTS), rig.target(*a)])
+        await rig.run(6 + (-(rig.tick + 6)) % 5, host=lambda k: [rig.target(*a)])
+        assert faults_of(rig.last("Status")) == 0 and rig.tick % 5 == 0
+        # an encoder without a value (NaN on the plant side, NoValue on the wire): zero torque at once
+        q = rig.plant.sensors(0).angles_rad
+        rig.encoder_override = [None, float(q[1]), float(q[2])]
+        torque = await rig.step([rig.target(*a)])
+        rig.encoder_override = None
+        assert np.all(torque == 0.0)
+        st = rig.last("Status")
+        assert state_of(st) == NodeState.FAULT and faults_of(st) & Fault.SENSOR_FAULT
+        assert rig.last("JointMeasured").values["Q1"] is None
+        await rig.run(20, host=lambda k: [rig.target(*a)])
+        assert all(np.all(t == 0.0) for t in rig.torques[-20:])
+        assert s.node.summary.torque_nonfinite == 0
