@@ -90,7 +90,8 @@ class PlantSummary:
     frames_received: dict[str, int] = field(default_factory=dict)
     """Accepted frames by base name."""
     rejected: dict[str, int] = field(default_factory=dict)
-    """Rejected frames by reason (``dbc.RejectReason`` values)."""
+    """Rejected frames by reason (``dbc.RejectReason`` values; also ``rx_overflow``: frames the receive
+    queue dropped, and ``handler_error``: frames whose handling raised, which should never happen)."""
     ignored: int = 0
     """Valid-id frames of other nodes (statuses, targets, ...): not for the plant."""
     missing_torque: list[int] = field(default_factory=list)
@@ -210,6 +211,7 @@ class PlantNode:
         self._stop = False
         self._events_sent = 0
         self._received: Counter[str] = Counter()
+        self._handler_errors = 0
         self._sent: Counter[str] = Counter()
         self.summary = PlantSummary(mode=mode, missing_torque=[0] * self.n, extra_torque=[0] * self.n)
         self._tasks: set[asyncio.Task[None]] = set()
@@ -372,8 +374,8 @@ class PlantNode:
         async for msg in ab:
             try:
                 self._on_frame(msg)
-            except Exception as exc:  # a bad frame must never kill the loop: count it
-                self._received[f"handler_error:{type(exc).__name__}"] += 1
+            except Exception:  # a bad frame must never kill the loop: count it
+                self._handler_errors += 1
 
     def _on_frame(self, msg: can.Message) -> None:
         fid = msg.arbitration_id
@@ -408,6 +410,8 @@ class PlantNode:
         s.frames_sent = dict(self._sent)
         s.frames_received = dict(self._received)
         s.rejected = {r.value: c for r, c in self._rx.rejected.items()}
+        if self._handler_errors:
+            s.rejected["handler_error"] = self._handler_errors
         for ab in buses:
             if ab.stats.rx_overflow:
                 s.rejected["rx_overflow"] = s.rejected.get("rx_overflow", 0) + ab.stats.rx_overflow
