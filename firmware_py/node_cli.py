@@ -1,0 +1,79 @@
+"""`cangrip mcu --finger N --bus SPEC`: one finger MCU node as its own process (READY, then a JSON summary)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import signal
+import sys
+
+from dbc.transport import make_bus
+from firmware_py.estimator import KalmanBackend
+from firmware_py.node import McuNode, NodeConfig
+
+HELP = "run one finger MCU node on a bus until SIGTERM/SIGINT (prints READY, then a JSON summary)"
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `cangrip mcu`."""
+    parser.add_argument("--finger", type=int, required=True, help="finger number 1..8")
+    parser.add_argument("--bus", default="virtual", help="bus spec: virtual[:CH], socketcan:IF, remote:ws://127.0.0.1:PORT/")
+    parser.add_argument("--rate", type=float, default=None, metavar="HZ",
+                        help="control rate of the plant's SYNC, Hz (default: the DBC's ControlPeriodMs)")
+    parser.add_argument("--backend", choices=("filterpy", "scalar"), default="filterpy",
+                        help="Kalman filter implementation (default filterpy)")
+    parser.add_argument("--log-level", default="WARNING", help="logging level on stderr (default WARNING)")
+
+
+async def _serve(node: McuNode) -> dict[str, object]:
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, node.stop)
+    task = asyncio.create_task(node.run())
+    ready = asyncio.create_task(node.ready.wait())
+    await asyncio.wait({task, ready}, return_when=asyncio.FIRST_COMPLETED)
+    if node.ready.is_set():
+        print("READY", flush=True)
+    ready.cancel()
+    summary = await task
+    return summary.to_dict()
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the node; 0 at the end, 2 on a bad argument or bus."""
+    logging.basicConfig(level=str(args.log_level).upper(), stream=sys.stderr,
+                        format="%(levelname)s %(name)s: %(message)s")
+    if args.rate is not None and not args.rate > 0:
+        print(f"cangrip mcu: --rate must be > 0 Hz, got {args.rate}", file=sys.stderr)
+        return 2
+    backend = KalmanBackend.SCALAR if args.backend == "scalar" else KalmanBackend.FILTERPY
+    cfg = NodeConfig(control_period_s=None if args.rate is None else 1.0 / args.rate, backend=backend)
+    try:
+        bus = make_bus(args.bus)
+    except (ValueError, OSError, ImportError) as exc:
+        print(f"cangrip mcu: --bus {args.bus}: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # can.CanError and friends: one line, no traceback
+        print(f"cangrip mcu: --bus {args.bus}: cannot open: {exc}", file=sys.stderr)
+        return 2
+    try:
+        try:
+            node = McuNode(bus, args.finger, config=cfg)
+        except ValueError as exc:
+            print(f"cangrip mcu: {exc}", file=sys.stderr)
+            return 2
+        summary = asyncio.run(_serve(node))
+    finally:
+        bus.shutdown()
+    print(json.dumps(summary, sort_keys=True), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    _parser = argparse.ArgumentParser(prog="cangrip mcu", description=HELP)
+    configure(_parser)
+    sys.exit(main(_parser.parse_args()))
