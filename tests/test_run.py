@@ -1,0 +1,101 @@
+"""`cangrip run` end to end in one process: outputs, the report's figures against the log, lockstep determinism."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import dbc
+from dbc.candump import LogFrame, read_log
+from firmware_py.kinematics import fk
+from hil_sim import cli
+
+SHORT = """\
+name: short
+description: 3 fingers, a 10 mm line, finger 2 joint 2 seizes at 1 s
+duration_s: 2.0
+seed: 7
+trajectory: {kind: line, delta: [0.01, 0.005, 0.0], start_s: 0.4, end_s: 1.8}
+faults:
+  - {at_s: 1.0, kind: seize, finger: 2, joint: 2}
+"""
+
+REPORT_KEYS = {"scenario", "seed", "duration_s", "wall_s", "ticks", "fingers", "object", "bus",
+               "faults_injected", "faults_detected", "decisions"}
+
+
+@pytest.fixture(scope="module")
+def short_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("run")
+    sc = root / "short.yaml"
+    sc.write_text(SHORT)
+    outs = []
+    for name in ("a", "b"):
+        out = root / name
+        extra = ["--no-plot"] if name == "b" else []
+        assert cli.main(["run", str(sc), "--out", str(out), "--no-progress", *extra]) == 0
+        outs.append(out)
+    return outs[0], outs[1]
+
+
+def test_outputs_and_report_keys(short_runs: tuple[Path, Path]) -> None:
+    out, _ = short_runs
+    for name in ("run.log", "report.json", "run.png"):
+        assert (out / name).stat().st_size > 0, name
+    assert (out / "run.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = json.loads((out / "report.json").read_text())
+    assert set(report) >= REPORT_KEYS
+    assert report["ticks"] == 500 and report["seed"] == 7
+    assert len(report["fingers"]) == 3
+    for f in report["fingers"]:
+        assert {"tip_rms_error_m", "tip_max_error_m", "faults", "ik_status_counts"} <= set(f)
+    assert {"pose_rms_error_m", "dropped"} <= set(report["object"])
+    assert {"frames", "load_percent", "rejected"} <= set(report["bus"])
+
+
+def test_lockstep_logs_are_identical(short_runs: tuple[Path, Path]) -> None:
+    a, b = short_runs
+    assert (a / "run.log").read_bytes() == (b / "run.log").read_bytes()
+
+
+def test_report_figures_follow_from_the_log(short_runs: tuple[Path, Path]) -> None:
+    """Recompute a few figures straight from the candump log, independently of hil_sim.report."""
+    out, _ = short_runs
+    report = json.loads((out / "report.json").read_text())
+    proto = dbc.load_protocol()
+    frames = [x.msg for x in read_log(out / "run.log") if isinstance(x, LogFrame)]
+    assert report["bus"]["frames"] == len(frames)
+    bits = sum(55 + 10 * len(m.data) for m in frames)
+    assert report["bus"]["load_percent"] == pytest.approx(100 * bits / 2.0 / 1e6)
+    decoded = [proto.decode(m) for m in frames]
+    assert all(isinstance(d, dbc.Accepted) for d in decoded)  # every node speaks the DBC
+    syncs = [d.values["Tick"] for d in decoded if isinstance(d, dbc.Accepted) and d.base == "SYNC"]
+    assert syncs == list(range(500))
+    # the seizure was injected (PlantEvent) and reported by finger 2 (Status.BlockedMask bit 1)
+    events = [d for d in decoded if isinstance(d, dbc.Accepted) and d.base == "PlantEvent"]
+    seize = [e for e in events if e.values["Event"] == dbc.PlantEventKind.FAULT_APPLIED]
+    assert [(int(e.values["Finger"] or 0), int(e.values["Joint"] or 0)) for e in seize] == [(2, 2)]
+    assert seize[0].values["Tick"] == 250
+    blocked = [d for d in decoded if isinstance(d, dbc.Accepted) and d.name == "Status_F2"
+               and int(d.values["BlockedMask"] or 0) & 0b010]
+    assert blocked, "finger 2 never reported joint 2 blocked"
+    # the last measured tip of finger 1 is where its last TipReport said (within the report's max error)
+    enc = [d for d in decoded if isinstance(d, dbc.Accepted) and d.name == "Encoders_F1"][-1]
+    rep = [d for d in decoded if isinstance(d, dbc.Accepted) and d.name == "TipReport_F1"][-1]
+    tip = fk([enc.values[f"Q{j}"] for j in (1, 2, 3)], 0.04)[2]
+    err = float(np.hypot(tip[0] - rep.values["X"], tip[1] - rep.values["Y"]))
+    assert err <= report["fingers"][0]["tip_max_error_m"] + 2e-5
+    assert not report["object"]["dropped"]
+
+
+def test_malformed_scenario_runs_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("duration_s: 2\nfingers:\n  count: 12\n")
+    out = tmp_path / "out"
+    assert cli.main(["run", str(bad), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"cangrip run: {bad}:3: fingers.count: 12 is above the maximum 8"
+    assert not out.exists()
