@@ -86,6 +86,7 @@ class DecisionEvent:
     active: tuple[bool, ...]
     f_max_n: tuple[float, ...]
     wall_s: float  # wall time planner.decide took, s (diagnostic; not part of the deterministic run)
+    applied_tick: int  # the host tick it took effect (= tick in lockstep; later in real-time mode)
 
 
 @dataclass(frozen=True)
@@ -149,7 +150,7 @@ class DecisionRequest:
         t0 = time.perf_counter()
         try:
             d = decide(self.grasp, self.fingers, self.plan, self.t_rel_s, self.distributor,
-                       period_s=self.period_s)
+                       period_s=self.period_s, first_finger=1)
         except Exception as exc:  # the coordinator must keep going: hold instead
             pose = self.plan.sample(self.t_rel_s).pose
             active = tuple(f.state is FingerState.OPERATIONAL for f in self.fingers)
@@ -335,7 +336,7 @@ class HostCore:
         got = res.values["Value"]
         if result is not ConfigResult.OK:
             a.failure = f"{dbc.ParamId(key[0]).name.lower()}[{key[1]}] = {want:g} refused: {result.name.lower()}"
-        elif got is None or np.float32(got) != np.float32(want):
+        elif got is None or not math.isclose(got, float(np.float32(want)), rel_tol=1e-6, abs_tol=1e-12):
             a.failure = f"{dbc.ParamId(key[0]).name.lower()}[{key[1]}] acked {got} instead of {want:g}"
         else:
             del a.pending[key]
@@ -485,7 +486,7 @@ class HostCore:
     def _apply(self, req: DecisionRequest, d: Decision, wall_s: float) -> None:
         self.s.decide_wall_max_s = max(self.s.decide_wall_max_s, wall_s)
         ev = DecisionEvent(req.tick, req.t_s, d.action.value, d.reason, req.trigger, d.scale, d.active,
-                           d.f_max_n, wall_s)
+                           d.f_max_n, wall_s, req.tick if self.tick is None else self.tick)
         self.s.decisions.append(ev)
         level = logging.INFO if d.action is Action.CONTINUE else logging.WARNING
         LOG.log(level, "tick %d t=%.3f s decision %s (%s): %s", req.tick, req.t_s, d.action.value.upper(),

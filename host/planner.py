@@ -235,13 +235,15 @@ def decide(
     min_scale: float = MIN_SCALE,
     bisection_steps: int = 12,
     torque_limits: bool = True,
+    first_finger: int = 0,
 ) -> Decision:
     """Decide how to go on after a fault (or check that nothing needs to change): see the module doc.
 
     ``trajectory`` is the current object plan and ``t_now_s`` the time reached on it (the object is
     assumed to be at ``trajectory(t_now_s)``); ``distributor`` solves the force distribution of
     ``grasp`` (its gravity, squeeze, cost and actuator torque limit apply; ``torque_limits`` checks
-    ``|J^T F| <= tau_max`` at the joint angles the fingers take along the plan)."""
+    ``|J^T F| <= tau_max`` at the joint angles the fingers take along the plan). ``first_finger`` is the
+    number the reason strings give ``fingers[0]`` (0 by default; the bus node numbers fingers from 1)."""
     _validate(grasp, fingers, t_now_s, trajectory)
     active = tuple(f.state is FingerState.OPERATIONAL for f in fingers)
     out = [i for i, a in enumerate(active) if not a]
@@ -251,7 +253,8 @@ def decide(
         f_max[i] = min(f_max[i], blocked_f_max_n)
     f_max_t = tuple(float(v) for v in f_max)
     pose_now = trajectory.sample(t_now_s).pose
-    context = f"fingers out: {_names(out)}; blocked: {_names(blocked)}"
+    ff = first_finger
+    context = f"fingers out: {_names([i + ff for i in out])}; blocked: {_names([i + ff for i in blocked])}"
     if not any(active):
         return Decision(Action.RELEASE, f"no operational finger ({context})", None, active, f_max_t, 0.0, ())
 
@@ -264,7 +267,7 @@ def decide(
     cannot = tuple(i for i, _, _ in misses)
     if misses:
         i, fc, t_miss = misses[0]
-        why = (f"finger {i} misses its tip target at t = {t_now_s + t_miss:.3f} s by "
+        why = (f"finger {i + ff} misses its tip target at t = {t_now_s + t_miss:.3f} s by "
                f"{fc.miss_distance_m * 1e3:.2f} mm")
     else:
         assert bad is not None
@@ -297,7 +300,7 @@ def decide(
                   f"current pose ({context})")
         return Decision(Action.HOLD, reason, hold, active, f_max_t, 0.0, cannot, res)
     if hold_misses:
-        detail = f"finger {hold_misses[0][0]} cannot stay on its contact"
+        detail = f"finger {hold_misses[0][0] + ff} cannot stay on its contact"
     else:
         detail = f"no feasible distribution to hold the object ({res.message})"
     return Decision(Action.RELEASE, f"{why}; {detail}: release safely ({context})", None, active, f_max_t,

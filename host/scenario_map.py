@@ -22,13 +22,13 @@ from firmware_py.statemachine import McuConfig
 from hil_sim.scenario import Scenario
 from host.forces import F_MAX_N, F_MIN_N, GRAVITY_MPS2, TAU_MAX_NM, ForceDistributor
 from host.grasp import Box, Disc, Grasp, make_grasp
-from host.planner import TOL_M
 from host.trajectory import Circle, Hold, Line, Trajectory, ViaPoints, load_trajectory
 
 FloatArray = NDArray[np.float64]
 
-NO_STOP_RAD = 1000.0
-"""What a stop given as None (no stop) is written as over ConfigWrite, rad (the Value must be finite)."""
+NO_STOP_RAD = 2.0 * math.pi
+"""What a stop given as None (no stop) becomes, rad: a full turn (ConfigWrite needs a finite value and the
+MCU takes stops up to 2 pi)."""
 
 __all__ = [
     "NO_STOP_RAD",
@@ -272,7 +272,8 @@ def mcu_config_items(scenario: Scenario, *, heartbeat_period_s: float = 0.1,
                      config: McuConfig | None = None) -> tuple[ConfigItem, ...]:
     """What the host writes to every finger in PREOP, in this order: link length, stops (lo, hi per joint),
     motion gains (ω_j = sqrt(ω²_j), ξ phase 1, sliding slope p_j, α), force gains K_F1..K_F3 (and p_F
-    when set), torque limit per joint, command timeout (s), heartbeat period (s), IK tolerance (m).
+    when set), torque limit per joint, command timeout (s), heartbeat period (s). The MCU's IK tolerance
+    (relative, ``ik_tolerance``) and blocked policy keep the MCU's defaults.
     Gains and timeouts are the MCU's defaults (``McuConfig()``) unless ``config`` is given; link length
     and stops come from the scenario."""
     cfg = McuConfig() if config is None else config
@@ -298,7 +299,6 @@ def mcu_config_items(scenario: Scenario, *, heartbeat_period_s: float = 0.1,
         items.append(ConfigItem(ParamId.TORQUE_LIMIT, j + 1, cfg.gains.torque_limit_nm[j]))
     items.append(ConfigItem(ParamId.COMMAND_TIMEOUT, 0, cfg.watchdog_timeout_s))
     items.append(ConfigItem(ParamId.HEARTBEAT_PERIOD, 0, heartbeat_period_s))
-    items.append(ConfigItem(ParamId.IK_TOLERANCE, 0, TOL_M))
     return tuple(items)
 
 

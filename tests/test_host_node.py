@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -155,7 +156,7 @@ class Run:
 
 async def drive(vchannel: str, scenario: Scenario, n_ticks: int,
                 on_tick: Callable[[int, list[SimFinger]], list[can.Message]] | None = None,
-                fingers: list[SimFinger] | None = None) -> Run:
+                fingers: list[SimFinger] | None = None, clock_mode: str = "lockstep", pace_s: float = 0.0) -> Run:
     """Run HostNode against the driver for ``n_ticks`` SYNC ticks in lockstep: the driver waits for
     HostTick(k) on every host tick before the fingers answer and the next SYNC goes out."""
     q0 = initial_configurations(scenario)
@@ -163,7 +164,7 @@ async def drive(vchannel: str, scenario: Scenario, n_ticks: int,
     if fingers is None:
         fingers = [SimFinger(i + 1, q0[i].copy(), stops) for i in range(scenario.fingers.count)]
     host_bus, drv_bus = make_bus(f"virtual:{vchannel}"), make_bus(f"virtual:{vchannel}")
-    node = HostNode(host_bus, scenario, proto=PROTO, clock_mode="lockstep")
+    node = HostNode(host_bus, scenario, proto=PROTO, clock_mode=clock_mode)  # type: ignore[arg-type]
     task = asyncio.create_task(node.run())
     sync = PROTO.encoder("SYNC")
     rx = PROTO.receiver(PROTO.names(HOST_CMDS, range(1, 9)) | {"HostTick"})
@@ -176,6 +177,8 @@ async def drive(vchannel: str, scenario: Scenario, n_ticks: int,
                     for m in f.boot(0):
                         await abus.send(m)
             for k in range(n_ticks):
+                if pace_s:
+                    await asyncio.sleep(pace_s)
                 extra = on_tick(k, fingers) if on_tick is not None else []
                 await abus.send(sync.encode({"Tick": k}, timestamp=k / RATE))
                 for m in extra:
@@ -422,6 +425,54 @@ async def test_blocked_joint_gets_the_decision_the_reachable_set_gives(
     last_y = float(tips[-1][1]["Y"] or 0.0)  # finger 1's target at the end (after the move)
     want_dx = {"continue": dx, "replan": s_star * dx, "hold": 0.0}[action]
     assert last_y - 0.06 == pytest.approx(want_dx, abs={"replan": 2e-3 * dx + 1e-5}.get(action, 1e-5))
+
+
+async def test_one_finger_left_against_gravity_releases_with_a_force_ramp_then_stop(vchannel: str) -> None:
+    """Fingers 2 and 3 lost with gravity on: finger 1 alone (normal along world +x) would have to push
+    with m g along +y, 90 degrees off its normal, outside its 38.7-degree friction cone: no equilibrium,
+    so RELEASE: its force set-point ramps to zero, then it is stopped."""
+    sc = scenario(gravity=True, trajectory=Trajectory(kind="hold"))
+
+    def lose(k: int, fingers: list[SimFinger]) -> list[can.Message]:
+        if k == 101:
+            fingers[1].heartbeats = fingers[2].heartbeats = False
+        return []
+
+    run = await drive(vchannel, sc, 300, on_tick=lose)
+    d = run.summary.decisions[-1]
+    assert d.action == "release" and d.active == (True, False, False), d.reason
+    f1 = run.fingers[0]
+    forces = [(t, math.hypot(float(v["Fx"] or 0.0), float(v["Fy"] or 0.0)))
+              for t, b, v in f1.commands if b == "ForceSetpoint" and t >= d.tick]
+    mags = [m for _, m in forces]
+    assert mags[0] > 0.3 and all(b <= a + 1e-3 for a, b in itertools.pairwise(mags))  # ramps down
+    assert len(forces) == math.ceil(0.25 / 0.02)  # over the 0.25 s ramp: factors 1, 0.92, ..., 0.04
+    stops = [t for t, b, v in f1.commands if b == "NodeCommand" and v["Command"] == NodeCommand.STOP]
+    assert stops and stops[-1] > forces[-1][0]
+    assert not [t for t, b, _ in f1.commands if b in ("TipTarget", "ForceSetpoint") and t > stops[-1]]
+    assert f1.state is NodeState.PREOP and run.summary.mode == "released"
+
+
+async def test_realtime_decides_off_the_loop_and_keeps_streaming(vchannel: str) -> None:
+    """Real-time mode: the HOLD of the joints-2-3 case comes from the executor; meanwhile (and after) every
+    host tick still carries every finger's set-points."""
+    sc = scenario(duration_s=1.2, gravity=True,
+                  trajectory=Trajectory(kind="line", delta=(0.02, 0.0, 0.0), start_s=0.4, end_s=1.0))
+
+    def seize(k: int, fingers: list[SimFinger]) -> list[can.Message]:
+        if k == 50:
+            fingers[0].block((False, True, True))
+        return []
+
+    run = await drive(vchannel, sc, 250, on_tick=seize, clock_mode="realtime", pace_s=1 / RATE)
+    (d,) = run.summary.decisions
+    assert d.action == "hold", d.reason
+    assert d.applied_tick > d.tick  # it took effect later: the loop did not wait for it
+    for k, batch in run.batches.items():
+        if k >= 20:
+            assert {a.finger for a in batch if a.base == "TipTarget"} == {1, 2, 3}, k
+    last = [v for t, b, v in run.fingers[0].commands if b == "TipTarget"][-1]
+    assert float(last["Y"] or 0.0) == pytest.approx(0.06, abs=1e-5)  # held: the object never moved
 
 
 # ---- bad frames -----------------------------------------------------------------------------------

@@ -1,0 +1,46 @@
+"""`cangrip host` as its own process: READY once listening, one JSON summary line after SIGTERM, exit 0;
+a bad bus spec or scenario is a one-line error with exit 2."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cli(*args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "hil_sim.cli", "host", *args], cwd=ROOT, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def test_ready_then_json_summary_on_sigterm() -> None:
+    proc = _cli("--bus", "virtual:host-cli-test", "--scenario", "default")
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == "READY"
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err
+    lines = out.strip().splitlines()
+    assert len(lines) == 1
+    summary = json.loads(lines[0])
+    assert summary["host_ticks"] == 0 and summary["frames_received"] == 0  # nobody else on its bus
+    assert set(summary["fingers"]) == {"1", "2", "3"}
+    assert all(f["presence"] == "unseen" for f in summary["fingers"].values())
+
+
+def test_bad_arguments_are_one_line_errors() -> None:
+    for args, needle in ((("--bus", "bogus:x"), "--bus"), (("--bus", "virtual:x", "--scenario", "/no/such.yaml"),
+                                                            "scenario")):
+        proc = _cli(*args)
+        out, err = proc.communicate(timeout=20)
+        assert proc.returncode == 2, (out, err)
+        assert len(err.strip().splitlines()) == 1 and needle in err and err.startswith("cangrip host:")
