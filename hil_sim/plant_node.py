@@ -155,7 +155,7 @@ class PlantNode:
         deadline_s: float = 0.5,
         expect_host: bool = True,
         squeeze_N: float = DEFAULT_SQUEEZE_N,
-        late_threshold_s: float = 0.001,
+        late_threshold_s: float = 0.002,
         backend: str = "auto",
     ) -> None:
         if mode not in ("lockstep", "realtime"):
