@@ -590,3 +590,17 @@ async def test_bad_frames_counted_and_harmless_nan_encoder_gives_zero_torque(vch
         await rig.run(20, host=lambda k: [rig.target(*a)])
         assert all(np.all(t == 0.0) for t in rig.torques[-20:])
         assert s.node.summary.torque_nonfinite == 0
+
+
+async def test_lockstep_run_is_bit_identical_for_a_seed(vchannel: str) -> None:
+    logs = []
+    for run in range(2):
+        async with Session(f"{vchannel}-{run}") as s:
+            rig = s.rig
+            await rig.boot()
+            await _track(rig, 0.07, 0.05, 60)
+            rig.plant.apply_fault(FaultEvent(rig.tick, FaultKind.SEIZE, finger=0, joint=1))
+            await _track(rig, 0.06, 0.07, 100)
+            logs.append([(g.tick, g.acc.arbitration_id, tuple(sorted(g.acc.values.items()))) for g in rig.got])
+    assert len(logs[0]) > 300
+    assert logs[0] == logs[1]
