@@ -546,9 +546,11 @@ def _nearest(ctx: _Ctx, free: Sequence[int]) -> Q:
     best_c = 0.0
     tie = 1e-12 * l
 
-    def consider(q: Sequence[float]) -> None:
+    def consider(q: Sequence[float], d: float = -1.0) -> None:
+        """Keep q if nearer (ties: fewer moving joints, then smaller ΣΔθ²); d < 0: compute it by FK."""
         nonlocal best_q, best_d, best_n, best_c
-        d = ctx.tip_dist(q[0], q[1], q[2])
+        if d < 0.0:
+            d = ctx.tip_dist(q[0], q[1], q[2])
         if d > best_d + tie:
             return
         n = sum(1 for j in range(3) if abs(q[j] - p[j]) > MOVE_EPS_RAD)
@@ -556,17 +558,21 @@ def _nearest(ctx: _Ctx, free: Sequence[int]) -> Q:
         if d < best_d - tie or n < best_n or (n == best_n and c < best_c):
             best_q, best_d, best_n, best_c = (q[0], q[1], q[2]), d, n, c
 
-    def arc(q: list[float], j: int) -> list[float]:
-        """Joint j turned so the tip points at P (closest admissible, else the nearer stop)."""
+    def arc(q: list[float], j: int) -> None:
+        """Consider joint j turned so the tip points at P (closest admissible, else the nearer stop)."""
         pts = _points(q, l)
         cx, cy = _pivot(j, pts)
-        th = q[j] + atan2(px - cx, py - cy) - atan2(pts[4] - cx, pts[5] - cy)
+        vx, vy = pts[4] - cx, pts[5] - cy
+        dx, dy = px - cx, py - cy
+        th = q[j] + atan2(dx, dy) - atan2(vx, vy)
         r = ctx.rep(j, th)
+        exact = r is not None and lo[j] < r < hi[j]  # not clamped onto a stop: the tip is on the ray to P
         if r is None:
             r = lo[j] if abs(wrap(lo[j] - th)) <= abs(wrap(hi[j] - th)) else hi[j]
         q = list(q)
         q[j] = r
-        return q
+        # on the ray from C_j through P the distance is | |P - C_j| - |M3 - C_j| | (FK otherwise)
+        consider(q, abs(hypot(dx, dy) - hypot(vx, vy)) if exact else -1.0)
 
     for combo in itertools.product(*opts):
         q = list(p)
@@ -581,7 +587,7 @@ def _nearest(ctx: _Ctx, free: Sequence[int]) -> Q:
             continue
         s = tuple(interior)
         if len(s) == 1:
-            consider(arc(q, s[0]))
+            arc(q, s[0])
             continue
         if s == (0, 1):
             distal = [{1: -0.5 * q[2]}, {1: PI - 0.5 * q[2]}]
@@ -601,7 +607,7 @@ def _nearest(ctx: _Ctx, free: Sequence[int]) -> Q:
                     break
                 qq[j] = r
             if okv:
-                consider(arc(qq, s[0]))
+                arc(qq, s[0])
     return best_q
 
 
