@@ -26,6 +26,10 @@ COMMANDS: dict[str, str] = {
     "plant": "hil_sim.plant_cli",
     "mcu": "firmware_py.node_cli",
     "host": "host.node_cli",
+    "console": "host.console",
+    "replay": "host.replay",
+    "diff": "host.diff",
+    "campaign": "hil_sim.campaign",
 }
 
 
