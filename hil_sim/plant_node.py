@@ -87,6 +87,8 @@ class PlantSummary:
     frames_sent: dict[str, int] = field(default_factory=dict)
     """By message base name (SYNC, Encoders, ...)."""
     send_failed: int = 0
+    saturated: dict[str, int] = field(default_factory=dict)
+    """Sent values clamped to the DBC's range, by "Message.Signal" (e.g. a spinning finger's Encoders)."""
     frames_received: dict[str, int] = field(default_factory=dict)
     """Accepted frames by base name."""
     rejected: dict[str, int] = field(default_factory=dict)
@@ -410,6 +412,8 @@ class PlantNode:
         s.frames_sent = dict(self._sent)
         s.frames_received = dict(self._received)
         s.rejected = {r.value: c for r, c in self._rx.rejected.items()}
+        encs = [self._enc_sync, self._enc_pose, self._enc_event, *self._enc_encoders, *self._enc_force]
+        s.saturated = {f"{e.info.name}.{sig}": c for e in encs for sig, c in sorted(e.saturated.items())}
         if self._handler_errors:
             s.rejected["handler_error"] = self._handler_errors
         for ab in buses:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import copy
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -164,7 +165,7 @@ async def test_frames_decode_in_tick_order_and_match_the_plant_driven_directly(v
     s = await run_node(vchannel, sc, drv)
     n_ticks = 50
     assert s.ticks == n_ticks and s.missing_torque == [0, 0, 0] and s.deadline_waits == 0
-    assert s.missing_host_ticks == 0 and s.rejected == {}
+    assert s.missing_host_ticks == 0 and s.rejected == {} and s.saturated == {}
     # every frame decodes through the DBC
     assert all(isinstance(r, dbc.Accepted) for r in drv.decoded), [r for r in drv.decoded if not isinstance(
         r, dbc.Accepted)][:3]
@@ -338,3 +339,18 @@ async def test_stop_ends_the_run_early(vchannel: str) -> None:
         nb.shutdown()
         db.shutdown()
     assert s.stopped and 20 <= s.ticks <= 22
+
+
+async def test_angles_beyond_the_dbc_range_saturate_and_are_counted(vchannel: str) -> None:
+    sc = scenario(0.8)
+    drv = Driver(holding(sc) + np.array([0.03, -0.02, 0.01]))  # the fingers let go and spin
+    s = await run_node(vchannel, sc, drv)
+    enc = encoder_values(drv)
+    q_max = 3.2767  # the Encoders signals' DBC range, rad
+    beyond = [(r.tick, i, j) for r in s.truth for i in range(3) for j in range(3) if abs(r.q_rad[i][j]) > q_max + 0.01]
+    assert beyond, "the test needs angles beyond the range"
+    for tick, i, j in beyond:
+        q = s.truth[tick // 5].q_rad[i][j]
+        assert enc[(tick, i)][j] == math.copysign(q_max, q)
+    assert sum(s.saturated.values()) >= len(beyond)
+    assert all(k.startswith("Encoders_F") for k in s.saturated)
