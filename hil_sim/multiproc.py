@@ -1,10 +1,14 @@
 """One OS process per node: the launcher behind ``cangrip run --processes --bus SPEC``.
 
-Each node runs as ``python -m hil_sim.cli <node> --bus SPEC ...`` and prints ``READY`` once it listens,
-then one JSON summary line when it ends. Start order: host, the MCUs, the plant (the plant's first SYNC
-starts the clock). The launcher records every frame with its own bus tap. When the plant ends, the other
-nodes get SIGTERM; a node that dies early is reported and the others are stopped. Nothing is left
-running: every child is terminated, then killed, before this returns.
+Each node runs ``cangrip <node> --bus SPEC ...`` in its own process and prints ``READY`` once it listens,
+then one JSON summary line when it ends. Two ways to start the processes: ``exec`` (a fresh
+``python -m hil_sim.cli <node>`` each) and ``fork`` (the default on Linux: the launcher imports the
+nodes' code once, then forks a child per node that runs the same command line; in an emulated VM every
+fresh interpreter pays tens of seconds of imports, a fork pays none). Start order: host, the MCUs, the
+plant (the plant's first SYNC starts the clock). The launcher records every frame with its own bus
+tap. When the plant ends, the other nodes get SIGTERM; a node that dies early is reported and the
+others are stopped. Nothing is left running: every child is terminated, then killed, before this
+returns.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ class NodeFailed(RuntimeError):
 @dataclasses.dataclass
 class _Child:
     name: str
-    proc: subprocess.Popen[str]
+    proc: Any  # subprocess.Popen[str] or _ForkedProcess
     stdout_lines: list[str] = dataclasses.field(default_factory=list)
     stderr_tail: list[str] = dataclasses.field(default_factory=list)
 
@@ -56,10 +60,88 @@ def write_scenario(scenario: Scenario, path: Path) -> Path:
     return path
 
 
-def _spawn(name: str, argv: list[str]) -> _Child:
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "hil_sim.cli", *argv], stdin=subprocess.DEVNULL,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+class _ForkedProcess:
+    """A forked child running ``hil_sim.cli.main(argv)``, with the part of Popen's interface used here."""
+
+    def __init__(self, argv: list[str]) -> None:
+        out_r, out_w = os.pipe()
+        err_r, err_w = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the child: never returns
+            code = 1
+            try:
+                os.close(out_r)
+                os.close(err_r)
+                devnull = os.open(os.devnull, os.O_RDONLY)
+                os.dup2(devnull, 0)
+                os.dup2(out_w, 1)
+                os.dup2(err_w, 2)
+                sys.stdin = open(0, closefd=False)  # noqa: SIM115
+                sys.stdout = open(1, "w", buffering=1, closefd=False)  # noqa: SIM115
+                sys.stderr = open(2, "w", buffering=1, closefd=False)  # noqa: SIM115
+                signal.signal(signal.SIGINT, signal.default_int_handler)
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                from hil_sim import cli
+
+                code = cli.main(argv)
+            except SystemExit as exc:
+                code = exc.code if isinstance(exc.code, int) else 1
+            except BaseException:  # report and leave: a forked child must never return
+                import traceback
+
+                traceback.print_exc()
+            finally:
+                with contextlib.suppress(Exception):
+                    sys.stdout.flush()
+                    sys.stderr.flush()
+                os._exit(code)
+        os.close(out_w)
+        os.close(err_w)
+        self.pid = pid
+        self.stdout: IO[str] = open(out_r, encoding="utf-8", errors="replace")  # noqa: SIM115
+        self.stderr: IO[str] = open(err_r, encoding="utf-8", errors="replace")  # noqa: SIM115
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if deadline is not None and time.monotonic() > deadline:
+                raise subprocess.TimeoutExpired(f"pid {self.pid}", timeout or 0.0)
+            time.sleep(0.01)
+        assert self.returncode is not None
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        if self.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, sig)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+def _preload() -> None:
+    """Import (and JIT-compile) what every node needs, so forked children start at once."""
+    import firmware_py.node_cli  # noqa: F401
+    import hil_sim.plant_cli  # noqa: F401
+    import host.node_cli  # noqa: F401
+
+
+def _spawn(name: str, argv: list[str], start: str = "fork") -> _Child:
+    proc: Any
+    if start == "fork":
+        proc = _ForkedProcess(argv)
+    else:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen([sys.executable, "-m", "hil_sim.cli", *argv], stdin=subprocess.DEVNULL,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     child = _Child(name, proc)
 
     def pump(stream: IO[str], sink: list[str], keep: int | None) -> None:
@@ -109,9 +191,17 @@ def _stop_all(children: list[_Child], timeout_s: float = 10.0) -> None:
 
 
 def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_spec: str,
-                  progress: bool = False) -> tuple[dict[str, Any], float]:
-    """Run every node in its own process on ``bus_spec``; returns the node summaries and the wall time."""
+                  progress: bool = False, start: str | None = None) -> tuple[dict[str, Any], float]:
+    """Run every node in its own process on ``bus_spec``; returns the node summaries and the wall time.
+
+    ``start``: "fork" (default where os.fork exists) or "exec" (a fresh interpreter per node).
+    """
     del scenario_ref, progress  # the effective scenario is written out; progress is in-process only
+    start = start or ("fork" if hasattr(os, "fork") else "exec")
+    if start not in ("fork", "exec"):
+        raise ValueError(f"run_processes start: expected 'fork' or 'exec', got {start!r}")
+    if start == "fork":
+        _preload()
     out_dir.mkdir(parents=True, exist_ok=True)
     sc_path = write_scenario(scenario, out_dir / "scenario.yaml")
     server = None
@@ -120,7 +210,6 @@ def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_s
         bus_spec = server.spec
     children: list[_Child] = []
     summaries: dict[str, Any] = {}
-    tap = make_bus(bus_spec)
     stop_tap = threading.Event()
     frames = 0
 
@@ -137,16 +226,20 @@ def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_s
     t0 = time.perf_counter()
     with open(out_dir / "run.log", "w", encoding="ascii") as log_file:
         recorder = threading.Thread(target=record, args=(log_file,), name="cangrip-tap")
-        recorder.start()
+        tap: Any = None
         try:
             deadline = time.monotonic() + READY_TIMEOUT_S
-            children.append(_spawn("host", ["host", "--bus", bus_spec, "--scenario", str(sc_path)]))
+            # the tap listens first, so the log has the MCUs' boot-up frames; forked children inherit its
+            # socket but never read it
+            tap = make_bus(bus_spec)
+            recorder.start()
+            children.append(_spawn("host", ["host", "--bus", bus_spec, "--scenario", str(sc_path)], start))
             _wait_ready(children[-1], deadline)
             for i in range(1, scenario.fingers.count + 1):
-                children.append(_spawn(f"finger{i}", ["mcu", "--finger", str(i), "--bus", bus_spec]))
+                children.append(_spawn(f"finger{i}", ["mcu", "--finger", str(i), "--bus", bus_spec], start))
             for c in children[1:]:
                 _wait_ready(c, deadline)
-            plant = _spawn("plant", ["plant", "--bus", bus_spec, "--scenario", str(sc_path)])
+            plant = _spawn("plant", ["plant", "--bus", bus_spec, "--scenario", str(sc_path)], start)
             children.append(plant)
             _wait_ready(plant, deadline)
             t0 = time.perf_counter()
@@ -164,8 +257,10 @@ def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_s
         finally:
             _stop_all(children)
             stop_tap.set()
-            recorder.join(5)
-            tap.shutdown()
+            if recorder.is_alive():
+                recorder.join(5)
+            if tap is not None:
+                tap.shutdown()
             if server is not None:
                 server.stop()
     for c in children:
