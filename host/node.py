@@ -37,14 +37,20 @@ from dbc.transport import AsyncBus
 from hil_sim.scenario import Scenario
 from host.forces import ForceDistributor
 from host.grasp import Grasp
-from host.planner import Action, Decision, FingerState, FingerStatus, decide, setpoints
-from host.scenario_map import ConfigItem, host_setup
+from host.planner import TOL_M, Action, Decision, FingerState, FingerStatus, decide, setpoints
+from host.scenario_map import ConfigItem, Offset, host_setup
 from host.supervisor import EventKind, Presence, Supervisor, SupervisorEvent
 from host.trajectory import Hold, Trajectory
 
 LOG = logging.getLogger("cangrip.host")
 
 ClockMode = Literal["lockstep", "realtime"]
+
+#: How close (m) a finger must reach each tip target for the planner to count it as following, in the
+#: node: 0.25 mm, the penetration of a 5 N contact (the blocked-finger limit) at the plant's default
+#: 2e4 N/m contact stiffness; the planner's own 0.1 mm default is tighter than a compliant contact and
+#: the 20 ms-old object pose (measured in closed loop: a seized finger is 0.15 mm off its hold target).
+DECIDE_TOL_M = 2.5e-4
 
 #: frames the host listens to, per finger
 FINGER_FRAMES = ("Status", "JointAngles", "JointMeasured", "Elbows", "TipReport", "ConfigAck", "Heartbeat")
@@ -143,6 +149,7 @@ class DecisionRequest:
     t_rel_s: float
     distributor: ForceDistributor
     period_s: float
+    tol_m: float = TOL_M
 
     def run(self) -> tuple[Decision, float]:
         """(the decision, the wall time it took in s); a planner error becomes a HOLD at the current
@@ -150,7 +157,7 @@ class DecisionRequest:
         t0 = time.perf_counter()
         try:
             d = decide(self.grasp, self.fingers, self.plan, self.t_rel_s, self.distributor,
-                       period_s=self.period_s, first_finger=1)
+                       period_s=self.period_s, tol_m=self.tol_m, first_finger=1)
         except Exception as exc:  # the coordinator must keep going: hold instead
             pose = self.plan.sample(self.t_rel_s).pose
             active = tuple(f.state is FingerState.OPERATIONAL for f in self.fingers)
@@ -173,12 +180,15 @@ class HostCore:
     :param config_retries: resends before a finger is left out (FAILED).
     :param release_ramp_s: time to ramp the forces to zero on RELEASE before the stop, s.
     :param lead_s: how far ahead of the tick time the plan is sampled, s (None: one host period).
+    :param anchor: "measured": decisions start the plan from the last ObjectPose; "plan": from the plan.
+    :param decide_tol_m: the planner's follow tolerance, m (see ``DECIDE_TOL_M``).
     """
 
     def __init__(self, scenario: Scenario, *, proto: dbc.Protocol | None = None, inline_decisions: bool = True,
                  base_dir: str | Path | None = None, boot_deadline_s: float = 1.0,
                  config_timeout_s: float = 0.2, config_retries: int = 3, release_ramp_s: float = 0.25,
-                 lead_s: float | None = None) -> None:
+                 lead_s: float | None = None, anchor: str = "measured",
+                 decide_tol_m: float = DECIDE_TOL_M) -> None:
         self.proto = dbc.load_protocol() if proto is None else proto
         self.scenario = scenario
         self.fingers = tuple(range(1, scenario.fingers.count + 1))
@@ -202,6 +212,11 @@ class HostCore:
         self.config_timeout_s = config_timeout_s
         self.config_retries = config_retries
         self.release_ramp_s = release_ramp_s
+        if anchor not in ("measured", "plan"):
+            raise ValueError(f"HostCore anchor: expected 'measured' or 'plan', got {anchor!r}")
+        self.anchor = anchor
+        self.decide_tol_m = decide_tol_m
+        self._pose_meas: tuple[float, np.ndarray] | None = None  # (t_s, measured object pose)
         accept = self.proto.names(FINGER_FRAMES, self.fingers) | set(SYSTEM_FRAMES)
         self.rx = self.proto.receiver(accept)
         self._enc: dict[tuple[str, int | None], dbc.Encoder] = {}
@@ -347,6 +362,8 @@ class HostCore:
         x, y = res.values.get("X"), res.values.get("Y")
         if x is None or y is None:
             return
+        th = res.values.get("Theta")
+        self._pose_meas = (self.t_s, np.array([x, y, 0.0 if th is None else th]))
         want = self.plan.sample(max(self.t_s - self.plan_t0, 0.0)).pose
         err = math.hypot(x - want[0], y - want[1])
         if self.s.max_pose_error_m is None or err > self.s.max_pose_error_m:
@@ -460,16 +477,30 @@ class HostCore:
             pose = plan.sample(plan.duration_s).pose
             plan, t_rel = Hold((float(pose[0]), float(pose[1]), float(pose[2])), 1e6), 0.0
             self.plan, self.plan_t0 = plan, self.t_s
+        plan = self._anchored(plan, t_rel)
         statuses = tuple(FingerStatus(st, self.planner_q(f), bl, self.stops)
                          for f, (st, bl) in zip(self.fingers, key, strict=True))
         req = DecisionRequest(self.tick or 0, self.t_s, trigger, key, self.grasp, statuses, plan, max(t_rel, 0.0),
-                              self._plan_dist, self.host_period_s)
+                              self._plan_dist, self.host_period_s, self.decide_tol_m)
         if self.inline:
             d, wall = req.run()
             self._apply(req, d, wall)
         else:
             self._request = req
             self._outstanding = True
+
+    def _anchored(self, plan: Trajectory, t_rel: float) -> Trajectory:
+        """The plan moved so that it passes through the last measured object pose (ObjectPose, no older
+        than two host periods) at the decision time (``anchor`` "measured"); else the plan itself. After a
+        seizure the object is held where the seized finger stopped it, not where the plan would be."""
+        if self.anchor != "measured" or self._pose_meas is None:
+            return plan
+        t_m, pose = self._pose_meas
+        if self.t_s - t_m > 2 * self.host_period_s + 1e-9:
+            return plan
+        d = pose - plan.sample(t_rel).pose
+        d[2] = math.remainder(float(d[2]), 2 * math.pi)
+        return Offset(plan, (float(d[0]), float(d[1]), float(d[2])))
 
     @staticmethod
     def _describe(old: tuple[tuple[FingerState, tuple[bool, bool, bool]], ...],

@@ -34,6 +34,7 @@ __all__ = [
     "NO_STOP_RAD",
     "ConfigItem",
     "HostSetup",
+    "Offset",
     "ScenarioMapError",
     "Shifted",
     "base_poses_ccw",
@@ -195,6 +196,25 @@ class Shifted(Trajectory):
 
     def evaluate(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         return self.base.evaluate(np.asarray(t_s, dtype=float) - self.start_s)
+
+
+@dataclass(frozen=True)
+class Offset(Trajectory):
+    """``base`` moved by a constant ``delta`` = (dx_m, dy_m, dtheta_rad): r(t) = base(t) + delta (the
+    plan re-anchored on a measured pose; velocities and accelerations unchanged)."""
+
+    base: Trajectory
+    delta: tuple[float, float, float]
+    duration_s: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        if len(self.delta) != 3 or not all(math.isfinite(v) for v in self.delta):
+            raise ScenarioMapError(f"Offset.delta: expected 3 finite numbers, got {self.delta!r}")
+        object.__setattr__(self, "duration_s", self.base.duration_s)
+
+    def evaluate(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        p, v, a = self.base.evaluate(t_s)
+        return p + np.asarray(self.delta, dtype=float), v, a
 
 
 def trajectory_from_scenario(scenario: Scenario, base_dir: str | Path | None = None) -> Trajectory:

@@ -23,7 +23,7 @@ from dbc import Accepted, ConfigResult, Fault, NodeCommand, NodeState
 from dbc.transport import AsyncBus, make_bus
 from firmware_py.kinematics import solve
 from hil_sim.scenario import Scenario, Trajectory
-from host.node import HostNode, HostSummary
+from host.node import DECIDE_TOL_M, HostNode, HostSummary
 from host.scenario_map import initial_configurations, stops_from_scenario
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
@@ -156,7 +156,8 @@ class Run:
 
 async def drive(vchannel: str, scenario: Scenario, n_ticks: int,
                 on_tick: Callable[[int, list[SimFinger]], list[can.Message]] | None = None,
-                fingers: list[SimFinger] | None = None, clock_mode: str = "lockstep", pace_s: float = 0.0) -> Run:
+                fingers: list[SimFinger] | None = None, clock_mode: str = "lockstep", pace_s: float = 0.0,
+                object_pose: tuple[float, float, float] | None = None, **options: object) -> Run:
     """Run HostNode against the driver for ``n_ticks`` SYNC ticks in lockstep: the driver waits for
     HostTick(k) on every host tick before the fingers answer and the next SYNC goes out."""
     q0 = initial_configurations(scenario)
@@ -164,7 +165,8 @@ async def drive(vchannel: str, scenario: Scenario, n_ticks: int,
     if fingers is None:
         fingers = [SimFinger(i + 1, q0[i].copy(), stops) for i in range(scenario.fingers.count)]
     host_bus, drv_bus = make_bus(f"virtual:{vchannel}"), make_bus(f"virtual:{vchannel}")
-    node = HostNode(host_bus, scenario, proto=PROTO, clock_mode=clock_mode)  # type: ignore[arg-type]
+    node = HostNode(host_bus, scenario, proto=PROTO, clock_mode=clock_mode, **options)  # type: ignore[arg-type]
+    pose_enc = PROTO.encoder("ObjectPose")
     task = asyncio.create_task(node.run())
     sync = PROTO.encoder("SYNC")
     rx = PROTO.receiver(PROTO.names(HOST_CMDS, range(1, 9)) | {"HostTick"})
@@ -181,6 +183,9 @@ async def drive(vchannel: str, scenario: Scenario, n_ticks: int,
                     await asyncio.sleep(pace_s)
                 extra = on_tick(k, fingers) if on_tick is not None else []
                 await abus.send(sync.encode({"Tick": k}, timestamp=k / RATE))
+                if object_pose is not None and k % 5 == 0:  # as the plant: right after SYNC on host ticks
+                    x, y, th = object_pose
+                    extra.append(pose_enc.encode({"X": x, "Y": y, "Theta": th}, timestamp=k / RATE))
                 for m in extra:
                     await abus.send(m)
                 replies: list[can.Message] = []
@@ -381,7 +386,7 @@ async def test_reset_is_flagged_and_rearmed_never_resumed_silently(vchannel: str
 # ---- fault decisions ------------------------------------------------------------------------------
 
 
-def m1_reach_scale(q1: float, dx_total: float, tol: float = 1e-4) -> float:
+def m1_reach_scale(q1: float, dx_total: float, tol: float = DECIDE_TOL_M) -> float:
     """Joint 1 of finger 1 (left, base frame +y = world +x) blocked at q1: its tip reaches the disc of
     radius 2l about M1 = l (sin q1, cos q1) (notes 4.2); the target (0, 0.06 + dx) stays in it while
     dx <= dx_max. Returns the largest fraction of dx_total it can follow."""
@@ -406,7 +411,7 @@ async def test_blocked_joint_gets_the_decision_the_reachable_set_gives(
     elif action == "replan":
         assert 0.05 < s_star < 1.0
     # joints 2-3 blocked: the tip stays at |tip| = 0.06 from the base (the circle |M3|); the target
-    # (0, 0.06 + s dx) leaves it by s dx >= 0.05 * 0.02 = 1 mm > 0.1 mm for every useful scale: HOLD
+    # (0, 0.06 + s dx) leaves it by s dx >= 0.05 * 0.02 = 1 mm > 0.25 mm for every useful scale: HOLD
 
     def seize(k: int, fingers: list[SimFinger]) -> list[can.Message]:
         if k == 50:  # at rest (t = 0.2 s < start 0.4 s)
@@ -425,6 +430,30 @@ async def test_blocked_joint_gets_the_decision_the_reachable_set_gives(
     last_y = float(tips[-1][1]["Y"] or 0.0)  # finger 1's target at the end (after the move)
     want_dx = {"continue": dx, "replan": s_star * dx, "hold": 0.0}[action]
     assert last_y - 0.06 == pytest.approx(want_dx, abs={"replan": 2e-3 * dx + 1e-5}.get(action, 1e-5))
+
+
+@pytest.mark.parametrize("anchor", ["measured", "plan"])
+async def test_hold_keeps_the_object_where_it_was_measured(vchannel: str, anchor: str) -> None:
+    """The plant reports the object 0.1 mm above the plan: a HOLD (joints 2-3 of finger 1 seized) keeps it
+    there, so every finger's target is the contact of the measured pose, not of the plan's."""
+    sc = scenario(duration_s=1.2, trajectory=Trajectory(kind="line", delta=(0.02, 0.0, 0.0), start_s=0.4, end_s=1.0))
+    measured = (0.0, 1e-4, 0.0)
+
+    def seize(k: int, fingers: list[SimFinger]) -> list[can.Message]:
+        if k == 50:
+            fingers[0].block((False, True, True))
+        return []
+
+    run = await drive(vchannel, sc, 150, on_tick=seize, object_pose=measured, anchor=anchor)
+    (d,) = run.summary.decisions
+    assert d.action == "hold", d.reason
+    want = expected_targets(np.array(measured if anchor == "measured" else (0.0, 0.0, 0.0)), 3)
+    for i, f in enumerate(run.fingers):
+        tips = [v for t, b, v in f.commands if b == "TipTarget" and t > d.tick]
+        assert tips
+        for v in tips:
+            assert (v["X"], v["Y"]) == pytest.approx(tuple(want[i]), abs=6e-6)
+    assert run.summary.max_pose_error_m == pytest.approx(1e-4, abs=1e-5)
 
 
 async def test_one_finger_left_against_gravity_releases_with_a_force_ramp_then_stop(vchannel: str) -> None:

@@ -12,6 +12,7 @@ import dbc
 from hil_sim.scenario import FingerSetup, ObjectSetup, Scenario, Trajectory, load_scenario
 from host.scenario_map import (
     NO_STOP_RAD,
+    Offset,
     ScenarioMapError,
     base_poses_ccw,
     distributor_from_scenario,
@@ -140,3 +141,15 @@ def test_config_items_encode_and_carry_the_scenario() -> None:
         res = proto.decode(msg)
         assert isinstance(res, dbc.Accepted)
         assert res.values["Value"] == pytest.approx(it.value, rel=1e-6)
+
+
+def test_offset_moves_poses_and_keeps_derivatives() -> None:
+    base = trajectory_from_scenario(load_scenario("default"))
+    off = Offset(base, (0.001, -0.002, 0.05))
+    for t in (0.0, 1.0, 3.0, 6.0):
+        a, b = base.sample(t), off.sample(t)
+        assert b.pose == pytest.approx(a.pose + np.array([0.001, -0.002, 0.05]), abs=1e-15)
+        assert b.vel == pytest.approx(a.vel, abs=1e-15) and b.acc == pytest.approx(a.acc, abs=1e-15)
+    assert off.duration_s == base.duration_s
+    with pytest.raises(ScenarioMapError, match="Offset"):
+        Offset(base, (0.0, math.nan, 0.0))
