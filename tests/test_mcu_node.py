@@ -604,3 +604,22 @@ async def test_lockstep_run_is_bit_identical_for_a_seed(vchannel: str) -> None:
             logs.append([(g.tick, g.acc.arbitration_id, tuple(sorted(g.acc.values.items()))) for g in rig.got])
     assert len(logs[0]) > 300
     assert logs[0] == logs[1]
+
+
+async def test_run_is_safe_to_cancel_and_stop_before_run_returns(vchannel: str) -> None:
+    bus = make_bus(f"virtual:{vchannel}")
+    try:
+        node = McuNode(bus, 3)
+        task = asyncio.create_task(node.run())
+        await asyncio.wait_for(node.ready.wait(), 5)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        early = McuNode(bus, 3)
+        early.stop()
+        summary = await asyncio.wait_for(early.run(), 5)
+        assert summary.sent["Heartbeat"] == 1 and summary.ticks == 0  # booted (announced), then stopped
+    finally:
+        bus.shutdown()
+    with pytest.raises(ValueError, match=r"finger must be 1\.\.8"):
+        McuNode(bus, 9)
