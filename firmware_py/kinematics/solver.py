@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -324,29 +324,28 @@ def _rep_vec(theta: np.ndarray, prev: float, lo: float, hi: float) -> np.ndarray
     return np.where((c >= lo) & (c <= hi), c, np.nan)
 
 
-def _golden(f: object, a: float, b: float, xtol: float) -> float:
-    """Golden-section minimum of the scalar function f on [a, b]."""
-    fn = f  # typed loosely to accept closures
+def _golden(fn: Callable[[float], float], a: float, b: float, xtol: float) -> float:
+    """Golden-section minimum of the scalar function fn on [a, b]."""
     invphi = 0.6180339887498949
     c = b - invphi * (b - a)
     d = a + invphi * (b - a)
-    fc = fn(c)  # type: ignore[operator]
-    fd = fn(d)  # type: ignore[operator]
+    fc = fn(c)
+    fd = fn(d)
     while b - a > xtol:
         if fc < fd:
             b, d, fd = d, c, fc
             c = b - invphi * (b - a)
-            fc = fn(c)  # type: ignore[operator]
+            fc = fn(c)
         else:
             a, c, fc = c, d, fd
             d = a + invphi * (b - a)
-            fd = fn(d)  # type: ignore[operator]
+            fd = fn(d)
     return 0.5 * (a + b)
 
 
-def _parabolic(f: object, x0: float, x1: float, x2: float, f0: float, f1: float, f2: float, iters: int = 4) -> float:
-    """Successive parabolic interpolation from a sampled bracket x0 < x1 < x2 with f1 <= f0, f2."""
-    fn = f
+def _parabolic(fn: Callable[[float], float], x0: float, x1: float, x2: float, f0: float, f1: float, f2: float) -> float:
+    """Successive parabolic interpolation (4 steps at most) from a sampled bracket x0 < x1 < x2."""
+    iters = 4
     for _ in range(iters):
         den = (x1 - x0) * (f1 - f2) - (x1 - x2) * (f1 - f0)
         if den == 0.0:
@@ -354,7 +353,7 @@ def _parabolic(f: object, x0: float, x1: float, x2: float, f0: float, f1: float,
         x = x1 - 0.5 * ((x1 - x0) ** 2 * (f1 - f2) - (x1 - x2) ** 2 * (f1 - f0)) / den
         if not (x0 < x < x2) or abs(x - x1) < 1e-12:
             break
-        fx = fn(x)  # type: ignore[operator]
+        fx = fn(x)
         if fx < f1:
             if x < x1:
                 x2, f2 = x1, f1
