@@ -106,6 +106,9 @@ class PlantSummary:
     """HostTick frames whose Tick is not the current tick."""
     deadline_waits: int = 0
     """Lockstep ticks that ended by the wall-clock deadline."""
+    silent: list[dict[str, Any]] = field(default_factory=list)
+    """When a node went silent (``silent_after`` ticks in a row without its frame: lockstep stops waiting
+    for it) or came back: tick, node ("finger1".., "host"), silent."""
     fault_frames: int = 0
     """FaultInject frames accepted."""
     fault_frames_refused: list[str] = field(default_factory=list)
@@ -144,6 +147,9 @@ class PlantNode:
     :param expect_host: lockstep: wait for HostTick(k) on host ticks (False for runs without a host).
     :param squeeze_N: initial normal force of each tip, N.
     :param late_threshold_s: real time: a tick starting later than this after its deadline is late, s.
+    :param silent_after: lockstep: after this many consecutive ticks (host ticks for the host) without
+        its frame, a node counts as silent and the plant stops waiting for it (its frames still count as
+        missing) until it sends again; so a crashed MCU costs ``silent_after`` deadlines, not one per tick.
     """
 
     def __init__(
@@ -158,10 +164,13 @@ class PlantNode:
         expect_host: bool = True,
         squeeze_N: float = DEFAULT_SQUEEZE_N,
         late_threshold_s: float = 0.002,
+        silent_after: int = 3,
         backend: str = "auto",
     ) -> None:
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"PlantNode: mode must be 'lockstep' or 'realtime', got {mode!r}")
+        if not (isinstance(silent_after, int) and silent_after >= 1):
+            raise ValueError(f"PlantNode: silent_after must be an int >= 1, got {silent_after!r}")
         if not (math.isfinite(deadline_s) and deadline_s > 0):
             raise ValueError(f"PlantNode: deadline_s must be a finite number > 0, got {deadline_s!r}")
         self.bus = bus
@@ -171,6 +180,7 @@ class PlantNode:
         self.deadline_s = deadline_s
         self.expect_host = expect_host
         self.late_threshold_s = late_threshold_s
+        self.silent_after = silent_after
         self.proto = dbc.load_protocol() if proto is None else proto
         p = self.proto
         self.plant, self.grasp, self.host_grasp = build_plant(scenario, squeeze_N=squeeze_N,
@@ -204,6 +214,10 @@ class PlantNode:
         # tick state
         self._tau = np.array(self.grasp.holding_torques, dtype=float)
         self._got = np.zeros(self.n, dtype=bool)
+        self._misses = np.zeros(self.n, dtype=np.int64)  # consecutive ticks without ActuatorTorque
+        self._silent = np.zeros(self.n, dtype=bool)
+        self._host_misses = 0
+        self._host_silent = False
         self._host_needed = False
         self._host_done = False
         self._tick = 0
@@ -316,13 +330,26 @@ class PlantNode:
             self.summary.deadline_waits += 1
 
     def _complete(self) -> bool:
-        return bool(self._got.all()) and (self._host_done or not self._host_needed)
+        return bool((self._got | self._silent).all()) and (
+            self._host_done or self._host_silent or not self._host_needed)
 
     def _count_missing(self, host_tick: bool) -> None:
+        s = self.summary
         for i in np.flatnonzero(~self._got):
-            self.summary.missing_torque[int(i)] += 1
-        if self._host_needed and not self._host_done:
-            self.summary.missing_host_ticks += 1
+            s.missing_torque[int(i)] += 1
+        self._misses = np.where(self._got, 0, self._misses + 1)
+        for i in np.flatnonzero((self._misses >= self.silent_after) & ~self._silent):
+            self._silent[i] = True
+            s.silent.append({"tick": self._tick, "node": f"finger{int(i) + 1}", "silent": True})
+        if self._host_needed:
+            if self._host_done:
+                self._host_misses = 0
+            else:
+                s.missing_host_ticks += 1
+                self._host_misses += 1
+                if self._host_misses >= self.silent_after and not self._host_silent:
+                    self._host_silent = True
+                    s.silent.append({"tick": self._tick, "node": "host", "silent": True})
 
     def _apply_faults(self, k: int) -> None:
         while self._schedule and self._schedule[0].tick <= k:
@@ -395,9 +422,15 @@ class PlantNode:
             if self._got[i]:
                 self.summary.extra_torque[i] += 1
             self._got[i] = True
+            if self._silent[i]:
+                self._silent[i] = False
+                self.summary.silent.append({"tick": self._tick, "node": f"finger{i + 1}", "silent": False})
         elif res.base == "HostTick":
             if v["Tick"] == self._tick:
                 self._host_done = True
+                if self._host_silent:
+                    self._host_silent = False
+                    self.summary.silent.append({"tick": self._tick, "node": "host", "silent": False})
             else:
                 self.summary.host_tick_mismatch += 1
         else:  # FaultInject

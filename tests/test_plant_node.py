@@ -48,6 +48,7 @@ class Driver:
     skip_torque: Callable[[int, int], bool] = lambda tick, finger: False
     on_sync: Callable[[int, AsyncBus], None] | None = None
     corrupt: bool = False
+    send_host: bool = True
     host_every: int = 5
     frames: list[tuple[int, bytes]] = field(default_factory=list)
     decoded: list[dbc.Accepted | dbc.Rejected] = field(default_factory=list)
@@ -76,7 +77,7 @@ class Driver:
                 self.tick = int(res.values["Tick"] or 0)
                 if self.on_sync is not None:
                     self.on_sync(self.tick, ctl)
-                if self.tick % self.host_every == 0:
+                if self.send_host and self.tick % self.host_every == 0:
                     ctl.send_nowait(self.host.encode({"Tick": self.tick}))
             elif res.base == "Encoders":
                 i = (res.finger or 1) - 1
@@ -268,9 +269,10 @@ async def test_missing_torque_frames_are_counted_and_the_last_torque_held(vchann
     tau = holding(sc) + DELTA_NM
     k_off = 20  # finger 1 stops sending from tick 20 on
     drv = Driver(tau, skip_torque=lambda tick, i: i == 0 and tick >= k_off)
-    s = await run_node(vchannel, sc, drv, deadline_s=0.01)
+    s = await run_node(vchannel, sc, drv, deadline_s=0.3)  # generous: preemption here reaches 0.1 s
     assert s.missing_torque == [75 - k_off, 0, 0]
-    assert s.deadline_waits == 75 - k_off
+    # after 3 deadlines in a row finger 1 counts as silent: the plant stops waiting for it
+    assert s.deadline_waits == 3 and s.silent == [{"tick": k_off + 2, "node": "finger1", "silent": True}]
     dec = decoded_torques(tau)
     _, q_direct = direct_plant_readings(sc, lambda k: dec)  # the last torque held
     _, q_zero = direct_plant_readings(sc, lambda k: dec if k < k_off else np.vstack([np.zeros(3), dec[1:]]))
@@ -354,3 +356,16 @@ async def test_angles_beyond_the_dbc_range_saturate_and_are_counted(vchannel: st
         assert enc[(tick, i)][j] == math.copysign(q_max, q)
     assert sum(s.saturated.values()) >= len(beyond)
     assert all(k.startswith("Encoders_F") for k in s.saturated)
+
+
+async def test_a_silent_node_is_waited_for_three_times_then_not_until_it_sends_again(vchannel: str) -> None:
+    sc = scenario(0.3)
+    tau = holding(sc) + DELTA_NM
+    drv = Driver(tau, skip_torque=lambda tick, i: i == 1 and 20 <= tick < 40, send_host=False)
+    s = await run_node(vchannel, sc, drv, deadline_s=0.3)
+    assert s.missing_torque == [0, 20, 0] and s.missing_host_ticks == 15
+    # the host is silent after its 3rd host tick (tick 10), finger 2 after tick 22, back at tick 40
+    assert s.silent == [{"tick": 10, "node": "host", "silent": True},
+                        {"tick": 22, "node": "finger2", "silent": True},
+                        {"tick": 40, "node": "finger2", "silent": False}]
+    assert s.deadline_waits == 3 + 3

@@ -36,8 +36,9 @@ def test_runs_alone_counts_every_missing_frame_and_prints_ready_then_json(tmp_pa
     lines = out.splitlines()
     assert lines[0] == "READY" and len(lines) == 2
     s = json.loads(lines[1])
-    # 10 ticks with no MCU on the bus: every ActuatorTorque missing, every tick ended by the deadline
-    assert s["ticks"] == 10 and s["missing_torque"] == [10, 10, 10] and s["deadline_waits"] == 10
+    # 10 ticks with no MCU on the bus: every ActuatorTorque missing; 3 deadlines, then the MCUs are silent
+    assert s["ticks"] == 10 and s["missing_torque"] == [10, 10, 10] and s["deadline_waits"] == 3
+    assert [x["node"] for x in s["silent"]] == ["finger1", "finger2", "finger3"]
     assert s["frames_sent"] == {"SYNC": 10, "TipForce": 30, "Encoders": 30, "ObjectPose": 2}
     recs = [json.loads(x) for x in truth.read_text().splitlines()]
     assert [r["tick"] for r in recs] == [0, 5]
