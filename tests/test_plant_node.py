@@ -369,3 +369,28 @@ async def test_a_silent_node_is_waited_for_three_times_then_not_until_it_sends_a
                         {"tick": 22, "node": "finger2", "silent": True},
                         {"tick": 40, "node": "finger2", "silent": False}]
     assert s.deadline_waits == 3 + 3
+
+
+async def test_run_is_safe_to_cancel(vchannel: str) -> None:
+    sc = scenario(10.0)
+    reached = asyncio.Event()
+    drv = Driver(holding(sc), on_sync=lambda tick, ctl: reached.set() if tick == 10 else None)
+    nb, db = make_bus(f"virtual:{vchannel}"), make_bus(f"virtual:{vchannel}")
+    try:
+        node = PlantNode(nb, sc)
+        dtask = asyncio.create_task(drv.serve(db))
+        ntask = asyncio.create_task(node.run())
+        await reached.wait()
+        ntask.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await ntask
+        dtask.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await dtask
+    finally:
+        nb.shutdown()
+        db.shutdown()
+    # the node's reader tasks are gone and its summary is complete up to where it stopped
+    assert not node._tasks and 10 <= node.summary.ticks < 2500
+    # cancelled while waiting for tick k's torques: SYNC(k) went out, step k did not happen
+    assert node.summary.frames_sent["SYNC"] == node.summary.ticks + 1
