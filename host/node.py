@@ -150,14 +150,21 @@ class DecisionRequest:
     distributor: ForceDistributor
     period_s: float
     tol_m: float = TOL_M
+    #: the plan re-anchored on the measured object pose (None: not available)
+    anchored: Trajectory | None = None
 
     def run(self) -> tuple[Decision, float]:
         """(the decision, the wall time it took in s); a planner error becomes a HOLD at the current
-        pose (never raises)."""
+        pose (never raises).
+
+        With an ``anchored`` plan: first only the CONTINUE check on the nominal plan (``decide`` without
+        bisection); if every finger can go on with it, that is the decision (the nominal path, no
+        measurement lag baked in); otherwise the full decision starts from the measured pose."""
         t0 = time.perf_counter()
         try:
-            d = decide(self.grasp, self.fingers, self.plan, self.t_rel_s, self.distributor,
-                       period_s=self.period_s, tol_m=self.tol_m, first_finger=1)
+            d = self._decide(self.plan, 0 if self.anchored is not None else 12)
+            if self.anchored is not None and d.action is not Action.CONTINUE:
+                d = self._decide(self.anchored, 12)
         except Exception as exc:  # the coordinator must keep going: hold instead
             pose = self.plan.sample(self.t_rel_s).pose
             active = tuple(f.state is FingerState.OPERATIONAL for f in self.fingers)
@@ -165,6 +172,10 @@ class DecisionRequest:
                          Hold((float(pose[0]), float(pose[1]), float(pose[2])), 1e6), active,
                          tuple(float(v) for v in self.distributor.f_max_n), 0.0, ())
         return d, time.perf_counter() - t0
+
+    def _decide(self, plan: Trajectory, bisection_steps: int) -> Decision:
+        return decide(self.grasp, self.fingers, plan, self.t_rel_s, self.distributor, period_s=self.period_s,
+                      tol_m=self.tol_m, bisection_steps=bisection_steps, first_finger=1)
 
 
 class HostCore:
@@ -477,11 +488,12 @@ class HostCore:
             pose = plan.sample(plan.duration_s).pose
             plan, t_rel = Hold((float(pose[0]), float(pose[1]), float(pose[2])), 1e6), 0.0
             self.plan, self.plan_t0 = plan, self.t_s
-        plan = self._anchored(plan, t_rel)
+        anchored = self._anchored(plan, t_rel)
         statuses = tuple(FingerStatus(st, self.planner_q(f), bl, self.stops)
                          for f, (st, bl) in zip(self.fingers, key, strict=True))
         req = DecisionRequest(self.tick or 0, self.t_s, trigger, key, self.grasp, statuses, plan, max(t_rel, 0.0),
-                              self._plan_dist, self.host_period_s, self.decide_tol_m)
+                              self._plan_dist, self.host_period_s, self.decide_tol_m,
+                              None if anchored is plan else anchored)
         if self.inline:
             d, wall = req.run()
             self._apply(req, d, wall)
