@@ -1,0 +1,330 @@
+"""Closed-loop replay: a recorded host's frames fed tick by tick to fresh MCUs and a fresh plant in lockstep.
+
+A recorded run log holds every frame of the run. :func:`host_script` keeps only the frames whose DBC
+sender is ``Host`` (TipTarget, ForceSetpoint, NodeCommand, ConfigWrite, FaultInject, HostTick) and files
+each under the SYNC tick it followed in the recording (frames before the first SYNC under tick -1). In
+:func:`drive` a :class:`HostFeeder` stands in for the host node: on SYNC(k) from the new plant it sends
+the recorded frames of tick k, byte for byte and in their recorded order (E2E counters and CRCs are in
+the bytes, so the MCUs accept them as they did), with ``HostTick(k)`` last as in the recording, so the
+plant's lockstep wait is closed as the host closed it. The MCUs and the plant are the real nodes, on one
+python-can virtual channel, with a tap writing the new ``run.log`` in simulated time, as
+:func:`hil_sim.launcher.run_inprocess` does. With the firmware unchanged the new log's responses equal
+the recorded ones (``cangrip diff``); a change in the firmware or in a recorded command shows up there.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import sys
+import time
+import uuid
+from collections import Counter
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+
+import dbc
+from dbc.candump import LogError, LogFrame, read_log
+from dbc.transport import AsyncBus, make_bus
+from hil_sim.scenario import Scenario
+
+#: the DBC node name of the host coordinator (BU_ and message senders)
+HOST_SENDER = "Host"
+
+
+@dataclass
+class HostScript:
+    """The host's frames of a recorded run, filed by the SYNC tick they followed (-1 = before the first SYNC)."""
+
+    by_tick: dict[int, list[can.Message]] = field(default_factory=dict)
+    last_tick: int = -1
+    """the last SYNC tick of the recording (the run had ``last_tick + 1`` ticks)"""
+    frames: int = 0
+    """host frames kept"""
+    per_message: Counter[str] = field(default_factory=Counter)
+    """host frames kept, by DBC message name"""
+    bad_lines: list[str] = field(default_factory=list)
+    """``LINE: reason`` of every unreadable log line (skipped)"""
+    has_host_tick: bool = False
+    """the recording has HostTick frames (the plant then waits for them)"""
+
+
+def host_script(entries: Iterable[LogFrame | LogError], proto: dbc.Protocol | None = None) -> HostScript:
+    """The host's frames of a log (``dbc.candump.read_log`` output), by SYNC tick. Pure; never raises on a line.
+
+    A frame is the host's when its id is a DBC message whose sender is ``Host`` (kept even if its CRC is
+    bad: the point is to resend what the host sent). A SYNC is a frame the DBC decodes as SYNC.
+    """
+    p = proto or dbc.load_protocol()
+    host_ids = {m.frame_id for m in p.messages.values() if m.sender == HOST_SENDER}
+    sync_id = p.info("SYNC").frame_id
+    hosttick_id = p.info("HostTick").frame_id
+    script = HostScript()
+    tick = -1
+    for e in entries:
+        if isinstance(e, LogError):
+            script.bad_lines.append(f"{e.line_no}: {e.reason}")
+            continue
+        m = e.msg
+        if m.is_extended_id or m.is_error_frame or m.is_remote_frame:
+            continue
+        if m.arbitration_id == sync_id:
+            res = p.decode(m)
+            if isinstance(res, dbc.Accepted) and res.values["Tick"] is not None:
+                tick = int(res.values["Tick"])
+                script.last_tick = max(script.last_tick, tick)
+            continue
+        if m.arbitration_id in host_ids:
+            script.by_tick.setdefault(tick, []).append(m)
+            script.frames += 1
+            info = p.by_id(m.arbitration_id)
+            script.per_message[info.name if info else f"0x{m.arbitration_id:03X}"] += 1
+            script.has_host_tick |= m.arbitration_id == hosttick_id
+    return script
+
+
+def load_host_script(path: str | Path, proto: dbc.Protocol | None = None) -> HostScript:
+    """:func:`host_script` of a log file. :raises OSError: the file cannot be read."""
+    return host_script(read_log(path), proto)
+
+
+@dataclass
+class FeederSummary:
+    """What the feeder did (frames)."""
+
+    syncs: int = 0
+    sent: int = 0
+    send_failed: int = 0
+    ticks_fed: int = 0
+    """SYNC ticks for which recorded frames were sent"""
+    unseen_ticks: list[int] = field(default_factory=list)
+    """ticks of the script whose SYNC never came (the new run ended earlier)"""
+
+
+class HostFeeder:
+    """Stands in for the host: on each SYNC(k) it sends the script's frames of tick k, in recorded order.
+
+    :param bus: the bus to listen and send on (handed in, never shut down here).
+    :param script: the recorded host frames.
+    """
+
+    def __init__(self, bus: can.BusABC, script: HostScript, *, proto: dbc.Protocol | None = None) -> None:
+        self.bus = bus
+        self.script = script
+        self.proto = proto or dbc.load_protocol()
+        self._sync_id = self.proto.info("SYNC").frame_id
+        self._stop = asyncio.Event()
+        self.summary = FeederSummary()
+        self.ready = asyncio.Event()
+
+    def stop(self) -> None:
+        """End :meth:`run` (safe to call before it started)."""
+        self._stop.set()
+
+    async def run(self) -> FeederSummary:
+        """Feed until :meth:`stop`; sends the pre-SYNC frames (tick -1) at once."""
+        abus = AsyncBus(self.bus, shutdown_bus=False)
+        seen: set[int] = set()
+        try:
+            await self._send_tick(abus, -1, seen)
+            self.ready.set()
+            stop_wait = asyncio.ensure_future(self._stop.wait())
+            try:
+                while not self._stop.is_set():
+                    recv = asyncio.ensure_future(abus.recv(None))
+                    done, _ = await asyncio.wait({recv, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
+                    if recv not in done:
+                        recv.cancel()
+                        await asyncio.gather(recv, return_exceptions=True)
+                        break
+                    msg = recv.result()
+                    if msg is None or msg.arbitration_id != self._sync_id or msg.is_extended_id:
+                        continue
+                    res = self.proto.decode(msg)
+                    if not isinstance(res, dbc.Accepted) or res.values["Tick"] is None:
+                        continue
+                    self.summary.syncs += 1
+                    await self._send_tick(abus, int(res.values["Tick"]), seen)
+            finally:
+                stop_wait.cancel()
+                await asyncio.gather(stop_wait, return_exceptions=True)
+        finally:
+            await abus.aclose()
+        self.summary.unseen_ticks = sorted(k for k in self.script.by_tick if k not in seen)
+        return self.summary
+
+    async def _send_tick(self, abus: AsyncBus, tick: int, seen: set[int]) -> None:
+        frames = self.script.by_tick.get(tick)
+        if not frames or tick in seen:
+            return
+        seen.add(tick)
+        self.summary.ticks_fed += 1
+        for m in frames:
+            out = can.Message(arbitration_id=m.arbitration_id, is_extended_id=False, data=bytes(m.data),
+                              dlc=m.dlc, timestamp=0.0, check=False)
+            if await abus.send(out):
+                self.summary.sent += 1
+            else:
+                self.summary.send_failed += 1
+
+
+def scenario_for(log_path: str | Path, scenario: str | Path | None, script: HostScript) -> Scenario:
+    """The plant's scenario for a drive: ``scenario`` (file or built-in name), else ``scenario.yaml`` beside
+    the log, else the default; its duration set to the recording's ticks, faults after that dropped.
+
+    :raises hil_sim.yamlschema.SchemaError: the scenario file is bad.
+    """
+    from hil_sim.scenario import load_scenario
+
+    if scenario is None:
+        beside = Path(log_path).parent / "scenario.yaml"
+        scenario = beside if beside.exists() else "default"
+    sc = load_scenario(scenario)
+    if script.last_tick >= 0:
+        duration = (script.last_tick + 1) / sc.control_rate_hz
+        faults = [f for f in sc.faults if f.at_s <= duration]
+        sc = dataclasses.replace(sc, duration_s=duration, faults=faults)
+    return sc
+
+
+@dataclass
+class DriveResult:
+    """A closed-loop replay: node summaries (JSON-able), wall time (s), the new log."""
+
+    summaries: dict[str, Any]
+    wall_s: float
+    log_path: Path
+
+
+async def drive(script: HostScript, scenario: Scenario, out_dir: Path, *, proto: dbc.Protocol | None = None,
+                mcu_config: Any = None, progress: bool = False) -> DriveResult:
+    """Run fresh MCUs and a fresh plant in lockstep, fed by ``script`` instead of a host; writes out_dir/run.log.
+
+    :param mcu_config: a ``firmware_py.node.NodeConfig`` for every MCU (None = the default firmware).
+    """
+    from firmware_py.node import McuNode
+    from hil_sim.launcher import SimTimeTap, to_jsonable
+    from hil_sim.plant_node import PlantNode
+
+    proto = proto or dbc.load_protocol()
+    channel = f"cangrip-drive-{uuid.uuid4().hex[:8]}"
+    buses: list[can.BusABC] = []
+
+    def bus() -> can.BusABC:
+        b = make_bus(f"virtual:{channel}")
+        buses.append(b)
+        return b
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=round(scenario.duration_s * scenario.control_rate_hz), unit="tick",
+                   desc=f"drive {scenario.name}", leave=False, mininterval=0.25)
+
+    def on_tick(tick: int) -> None:
+        if bar is not None and tick + 1 > bar.n:
+            bar.update(tick + 1 - bar.n)
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log_path = out_dir / "run.log"
+    summaries: dict[str, Any] = {}
+    with open(log_path, "w", encoding="ascii") as log_file:
+        tap = SimTimeTap(bus(), log_file, rate_hz=scenario.control_rate_hz, sim_time=True, on_tick=on_tick)
+        feeder = HostFeeder(bus(), script, proto=proto)
+        mcus = [McuNode(bus(), i, proto=proto, config=mcu_config) for i in range(1, scenario.fingers.count + 1)]
+        plant = PlantNode(bus(), scenario, proto=proto, mode="lockstep", expect_host=script.has_host_tick)
+        tasks: dict[str, asyncio.Task[Any]] = {"tap": asyncio.create_task(tap.run())}
+        t0 = time.perf_counter()
+        try:
+            for i, m in enumerate(mcus, 1):
+                tasks[f"finger{i}"] = asyncio.create_task(m.run())
+            tasks["feeder"] = asyncio.create_task(feeder.run())
+            await feeder.ready.wait()
+            for m in mcus:
+                await m.ready.wait()
+            summaries["plant"] = to_jsonable(await plant.run())
+            wall = time.perf_counter() - t0
+            feeder.stop()
+            for m in mcus:
+                m.stop()
+            for name in ["feeder", *(f"finger{i}" for i in range(1, len(mcus) + 1))]:
+                summaries[name] = to_jsonable(await asyncio.wait_for(tasks[name], timeout=10.0))
+            for _ in range(3):
+                await asyncio.sleep(0)
+            tap.drain()
+        finally:
+            for t in tasks.values():
+                t.cancel()
+            await asyncio.gather(*tasks.values(), return_exceptions=True)
+            await tap.abus.aclose()
+            for b in buses:
+                b.shutdown()
+            if bar is not None:
+                bar.close()
+    return DriveResult(summaries, wall, log_path)
+
+
+def drive_main(log: str, *, out: str | None, scenario: str | None, proto: dbc.Protocol | None = None) -> int:
+    """``cangrip replay LOG --drive``: 0 when the drive ran with every recorded tick fed, 1 otherwise, 2 bad input."""
+    import json
+
+    from hil_sim.yamlschema import SchemaError
+
+    if not out:
+        print("cangrip replay --drive: --out DIR is needed", file=sys.stderr)
+        return 2
+    try:
+        script = load_host_script(log, proto)
+    except (OSError, UnicodeDecodeError) as exc:
+        print(f"cangrip replay --drive: cannot read {log}: {exc}", file=sys.stderr)
+        return 2
+    for line in script.bad_lines:
+        print(f"cangrip replay --drive: skipped {log}:{line}", file=sys.stderr)
+    if script.last_tick < 0:
+        print(f"cangrip replay --drive: {log}: no SYNC frame, nothing to drive", file=sys.stderr)
+        return 2
+    try:
+        sc = scenario_for(log, scenario, script)
+    except (SchemaError, ValueError, OSError) as exc:
+        print(f"cangrip replay --drive: {exc}", file=sys.stderr)
+        return 2
+    out_dir = Path(out)
+    if out_dir.resolve() == Path(log).resolve().parent:
+        print(f"cangrip replay --drive: --out {out} would overwrite the log being replayed", file=sys.stderr)
+        return 2
+    result = asyncio.run(drive(script, sc, out_dir, proto=proto, progress=sys.stderr.isatty()))
+    feeder = result.summaries.get("feeder", {})
+    plant = result.summaries.get("plant", {})
+    summary = {"log": str(result.log_path), "scenario": sc.name, "ticks": plant.get("ticks"),
+               "host_frames": script.frames, "fed": feeder.get("sent"), "send_failed": feeder.get("send_failed"),
+               "unseen_ticks": len(feeder.get("unseen_ticks", [])), "bad_lines": len(script.bad_lines),
+               "deadline_waits": plant.get("deadline_waits"), "wall_s": round(result.wall_s, 3)}
+    print(json.dumps({"summary": summary}))
+    ok = not feeder.get("send_failed") and not feeder.get("unseen_ticks")
+    return 0 if ok else 1
+
+
+def reencode(msg: can.Message, changes: dict[str, float | None], proto: dbc.Protocol | None = None) -> can.Message:
+    """A recorded frame with some signal values changed, re-encoded by the codec with the same E2E counter
+    (and so a valid CRC for that counter): a what-if edit of a log (e.g. another gain in a ConfigWrite).
+
+    :raises ValueError: the frame does not decode through the DBC, or ``changes`` names an unknown signal.
+    """
+    p = proto or dbc.load_protocol()
+    res = p.decode(msg)
+    if not isinstance(res, dbc.Accepted):
+        raise ValueError(f"reencode: frame 0x{msg.arbitration_id:03X} does not decode: {res.reason.value} {res.detail}")
+    unknown = sorted(set(changes) - set(res.values))
+    if unknown:
+        raise ValueError(f"reencode: {res.name} has no signal {', '.join(unknown)}")
+    enc = p.encoder(res.base, res.finger)
+    if res.counter is not None:
+        enc.counter = res.counter
+    out = enc.encode({**res.values, **changes}, timestamp=msg.timestamp)
+    out.channel = msg.channel
+    return out
