@@ -122,6 +122,13 @@ class PlantSummary:
     """Real time: ticks that started more than ``late_threshold_s`` after their deadline."""
     lateness_s: dict[str, float] = field(default_factory=dict)
     """Real time: p50 / p99 / max of tick start minus its deadline, s."""
+    dropped: bool = False
+    """The object was dropped (every contact lost for longer than the plant's ``drop_after_s``) at some
+    point of the run; ``dropped_at_tick`` is the first time, ``dropped_at_end`` whether it still was."""
+    dropped_at_tick: int | None = None
+    dropped_at_end: bool = False
+    final_object_pose: list[float] = field(default_factory=list)
+    """x m, y m, theta rad (not wrapped) after the last step."""
     truth: list[TruthRecord] = field(default_factory=list)
     """One record per host tick."""
 
@@ -442,6 +449,10 @@ class PlantNode:
     def _finish(self, buses: list[AsyncBus], wall_s: float) -> None:
         s = self.summary
         s.wall_s = wall_s
+        drops = [e.tick for e in self.plant.events if e.kind == "dropped"]
+        s.dropped, s.dropped_at_tick = bool(drops), (drops[0] if drops else None)
+        s.dropped_at_end = bool(self.plant.state.dropped)
+        s.final_object_pose = self.plant.obj_pose.tolist()
         s.frames_sent = dict(self._sent)
         s.frames_received = dict(self._received)
         s.rejected = {r.value: c for r, c in self._rx.rejected.items()}

@@ -68,3 +68,7 @@ async def test_real_mcus_answer_every_tick_and_a_run_repeats_bit_for_bit(vchanne
     assert all(np.abs(np.array(r.q_rad) - q0).max() < 0.01 for r in s1.truth)
     lost = {e["finger"] for e in s1.events if e["kind"] == "contact_lost"}
     assert lost == {1, 2, 3}
+    # with no host to start them the grasp stays open: after 0.1 s without contact the object is dropped
+    first_lost = min(e["tick"] for e in s1.events if e["kind"] == "contact_lost")
+    assert s1.dropped and s1.dropped_at_end and s1.dropped_at_tick == first_lost + 25
+    assert np.allclose(s1.final_object_pose, s1.truth[0].object_pose, atol=1e-9)  # it just lies there
