@@ -21,6 +21,7 @@ as data (``Transition`` with a tuple of actions). Nothing here does I/O.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -42,6 +43,9 @@ DEFAULT_WATCHDOG_S = 0.200
 WATCHDOG_SLACK_S = 1e-9
 #: Default hold torque cap as a fraction of the actuator limit.
 DEFAULT_HOLD_FRACTION = 0.30
+#: Window of the encoder-difference speed the block detector uses, ticks (20 ms at 250 Hz: a 14-bit
+#: encoder's LSB over it is 0.019 rad/s, well under the detector's 0.15 rad/s "still" threshold).
+RAW_VEL_TICKS = 5
 
 
 class CommandKind(IntEnum):
@@ -477,6 +481,7 @@ class FingerCore:
         self._q: FloatArray | None = None
         self._qd = np.zeros(3)
         self._accel = np.zeros(3)  # model acceleration of the torque applied over the coming tick, rad/s²
+        self._enc_hist: deque[FloatArray] = deque(maxlen=RAW_VEL_TICKS + 1)  # last encoder readings, rad
 
     def _apply(self, tr: Transition, now_s: float) -> Transition:
         for act in tr.actions:
@@ -513,6 +518,20 @@ class FingerCore:
             tr = Transition(again.state, again.faults, tr.actions + again.actions)
         return tr
 
+    def _detector_velocity(self, qd: FloatArray) -> FloatArray:
+        """Joint speeds for the block detector, rad/s: the encoder difference over RAW_VEL_TICKS ticks.
+
+        The Kalman estimate is not usable there: its known input is the model acceleration of the torque,
+        so for a seized joint under torque it predicts motion, gates the still readings and re-acquires
+        over and over, and its velocity never stays below the detector's threshold (seen on the plant
+        with the transducer stuck: the residual never fired). Falls back to the estimate per joint while
+        the window holds a non-finite reading.
+        """
+        if len(self._enc_hist) <= RAW_VEL_TICKS:
+            return qd
+        raw = (self._enc_hist[-1] - self._enc_hist[0]) / (RAW_VEL_TICKS * self.dt_s)
+        return np.where(np.isfinite(raw), raw, qd)
+
     def retarget(self, theta_rad: object, now_s: float) -> Transition:
         """A new joint target (rad) planned by the node (IK re-solve): a TARGET that does not feed the watchdog."""
         return self._apply(self.sm.retarget(theta_rad, now_s), now_s)
@@ -532,6 +551,7 @@ class FingerCore:
         """
         events: list[Action] = []
         enc = _as_vec_any(encoders_rad, 3)
+        self._enc_hist.append(enc)
         tr_flags = _as_flags(transducers, 3)
         if tr_flags is None:
             tr_flags = np.zeros(3, dtype=bool)
@@ -572,7 +592,7 @@ class FingerCore:
                 capped = bool(np.any(np.abs(out.torque_nm) > cap))
                 saturated = bool(out.saturated.any() or capped)
                 accel = None if capped else out.model_accel_rad_s2
-                rep = self.detector.update(tr_flags, ref.q - q, torque, qd)
+                rep = self.detector.update(tr_flags, ref.q - q, torque, self._detector_velocity(qd))
                 if any(rep.newly_blocked):
                     js = [j for j, b in enumerate(rep.newly_blocked) if b]
                     events += self._apply(

@@ -623,3 +623,38 @@ async def test_run_is_safe_to_cancel_and_stop_before_run_returns(vchannel: str) 
         bus.shutdown()
     with pytest.raises(ValueError, match=r"finger must be 1\.\.8"):
         McuNode(bus, 9)
+
+
+async def test_seizure_seen_by_the_motion_residual_alone_is_resolved_too(vchannel: str) -> None:
+    async with Session(vchannel) as s:
+        rig = s.rig
+        await rig.boot()
+        await rig.run(5, host=lambda k: [rig.force()])
+        b = np.array([0.07, 0.05])
+        t0 = rig.tick
+        start = xy_of(rig.last("TipReport"))
+
+        def host(k: int) -> list[can.Message]:
+            p = ramp_point(start, b, k, t0, 100)
+            return [rig.target(float(p[0]), float(p[1]))]
+
+        await rig.run(20, host=host)
+        k_seize = rig.tick
+        rig.plant.apply_fault(FaultEvent(k_seize, FaultKind.TRANSDUCER_STUCK, finger=0, joint=1))
+        rig.plant.apply_fault(FaultEvent(k_seize, FaultKind.SEIZE, finger=0, joint=1))
+        await rig.run(300, host=host)
+        seized = float(rig.plant.state.q_rad[0][1])
+        first = next(g for g in rig.frames("Status") if g.acc.values["BlockedMask"])
+        print(f"\nresidual-only detection: reported {first.tick - k_seize} ticks after the seizure")
+        assert first.tick > k_seize + 25  # the residual needs 25 ticks (100 ms): it was not the transducer
+        assert first.acc.values["BlockedMask"] == JointMask.JOINT2
+        assert s.node.summary.ik_resolves == 1
+        st, ang, _tip, _ = status_at(rig, rig.tick - 5)
+        assert abs(q_of(ang)[1] - seized) < 2e-3
+        # re-solved in time: the residual went quiet before it could be taken for a transducer fault
+        assert state_of(st) == NodeState.OPERATIONAL and faults_of(st) == Fault.JOINT_BLOCKED
+        assert IkStatus(int(st.values["IkStatus"] or 0)) == IkStatus.OK
+        err = np.linalg.norm(rig.true_tip() - b)
+        print(f"residual-only detection: tip {err * 1e3:.3f} mm from B with joints 1 and 3")
+        assert err < 1.5e-3
+        assert max(np.abs(t).max() for t in rig.torques) <= 0.5

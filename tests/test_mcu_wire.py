@@ -233,3 +233,37 @@ def test_commands_apply_at_the_next_sync_and_a_lost_sync_advances_one_tick() -> 
     assert dict(out)["Status"]["IkStatus"] == IkStatus.OK
     tick(15)  # the late SYNC(15) is stale
     assert prog.summary.sync_stale == 1
+
+
+def test_enter_preop_leaves_operational_and_is_refused_while_latched() -> None:
+    prog = McuProgram(PROTO, 1)
+    enc: dict[str, dbc.Encoder] = {}
+    prog.boot()
+    q: dict[str, float | None] = {"Q1": 0.3, "Q2": 0.6, "Q3": 0.5, "Transducer1": 0, "Transducer2": 0,
+                                  "Transducer3": 0}
+    k = 0
+
+    def tick(*cmds: Accepted) -> None:
+        nonlocal k
+        for c in cmds:
+            prog.on_accepted(c)
+        prog.on_accepted(frame("SYNC", {"Tick": k}, enc))
+        prog.on_accepted(frame("Encoders", q, enc))
+        k += 1
+
+    def cmd(c: NodeCommand) -> Accepted:
+        return frame("NodeCommand", {"Command": int(c)}, enc)
+
+    tick()
+    tick(cmd(NodeCommand.START))
+    assert prog.state.name == "OPERATIONAL" and prog.ik.armed
+    tick(cmd(NodeCommand.ENTER_PREOP))
+    assert prog.state.name == "PREOP" and not prog.ik.armed
+    tick(cmd(NodeCommand.START))
+    for _ in range(60):  # no command for 0.24 s > 0.2 s: COMMAND_TIMEOUT
+        tick()
+    assert prog.state.name == "COMMAND_TIMEOUT" and not prog.ik.armed
+    n = prog.summary.refusals
+    tick(cmd(NodeCommand.ENTER_PREOP))
+    assert prog.state.name == "COMMAND_TIMEOUT" and prog.summary.refusals == n + 1
+    assert "enter_preop" in prog.summary.refusal_reasons[-1]
