@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 
 import can
 import numpy as np
@@ -71,4 +72,8 @@ async def test_real_mcus_answer_every_tick_and_a_run_repeats_bit_for_bit(vchanne
     # with no host to start them the grasp stays open: after 0.1 s without contact the object is dropped
     first_lost = min(e["tick"] for e in s1.events if e["kind"] == "contact_lost")
     assert s1.dropped and s1.dropped_at_end and s1.dropped_at_tick == first_lost + 25
-    assert np.allclose(s1.final_object_pose, s1.truth[0].object_pose, atol=1e-9)  # it just lies there
+    # the three symmetric releases cancel in force (the disc stays in place) but not in moment: the tips
+    # spring back partly sideways and friction turns the disc before the contacts open
+    assert np.allclose(s1.final_object_pose[:2], [0.0, 0.0], atol=1e-12)
+    th = [r.object_pose[2] for r in s1.truth] + [s1.final_object_pose[2]]
+    assert th[-1] < -0.01 and all(b <= a for a, b in itertools.pairwise(th))
