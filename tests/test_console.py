@@ -1,0 +1,228 @@
+"""`cangrip console` without a plant: the script parser (bad lines named), help, completion, frames on the wire
+(decoded with cantools straight from the DBC) and log start/stop (read back with python-can's own reader)."""
+
+from __future__ import annotations
+
+import io
+import math
+from pathlib import Path
+
+import can
+import cantools
+import pytest
+
+import dbc
+from dbc.transport import make_bus
+from host import console as con
+from host.console import Console, ConsoleError, parse_line
+
+pytestmark = pytest.mark.usefixtures("no_leaks")
+
+DB = cantools.database.load_file(str(dbc.DEFAULT_DBC))
+
+
+# ---- parser ----------------------------------------------------------------------------------------------
+
+
+def test_blank_and_comment_lines_are_nothing() -> None:
+    assert parse_line("") is None
+    assert parse_line("   # a comment") is None
+
+
+def test_lengths_are_mm_unless_suffixed() -> None:
+    a = parse_line("move 1 10 45").args  # type: ignore[union-attr]
+    assert (a["x_m"], a["y_m"], a["phi_rad"]) == (pytest.approx(0.010), pytest.approx(0.045), None)
+    a = parse_line("move 2 0.01m -12.5mm 90deg  # comment").args  # type: ignore[union-attr]
+    assert a["finger"] == 2
+    assert (a["x_m"], a["y_m"]) == (pytest.approx(0.01), pytest.approx(-0.0125))
+    assert a["phi_rad"] == pytest.approx(math.pi / 2)
+    a = parse_line("object 5 -3 0.1 2").args  # type: ignore[union-attr]
+    assert (a["dx_m"], a["dy_m"], a["dtheta_rad"], a["duration_s"]) == pytest.approx((0.005, -0.003, 0.1, 2.0))
+    assert parse_line("wait 250ms").args["seconds"] == pytest.approx(0.25)  # type: ignore[union-attr]
+
+
+def test_inject_and_node_commands_take_all() -> None:
+    a = parse_line("inject seize all 2").args  # type: ignore[union-attr]
+    assert (a["kind"], a["finger"], a["joint"], a["param"]) == ("seize", 0, 2, 0.0)
+    a = parse_line("inject encoder_noise 3 all 0.01").args  # type: ignore[union-attr]
+    assert (a["finger"], a["joint"], a["param"]) == (3, 0, 0.01)
+    assert parse_line("reset all").args == {"finger": 0}  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize(("line", "names"), [
+    ("bogus 1 2", ["unknown command 'bogus'"]),
+    ("move 1 10", ["move:", "expected 3..4 argument(s), got 2"]),
+    ("move 4 10 20", ["move:", "FINGER", "'4'", "usage: move FINGER X Y [PHI]"]),
+    ("move 1 ten 20", ["move:", "X:", "'ten'"]),
+    ("move 1 10 20km", ["move:", "Y:", "'20km'"]),
+    ("inject melt 1 2", ["inject:", "KIND", "'melt'", "seize"]),
+    ("inject seize 1 4", ["inject:", "JOINT", "'4'"]),
+    ("config 1 gain 3", ["config:", "PARAM", "'gain'", "omega"]),
+    ("wait state 1 flying", ["wait:", "STATE", "'flying'", "operational"]),
+    ("wait -1", ["wait:", "SECONDS", ">= 0"]),
+    ("wait blocked 1", ["wait:", "expected 2..3"]),
+    ("log begin x", ["log:", "log start FILE"]),
+    ("move 1 'unterminated", ["cannot split the line"]),
+    ("watch 0", ["watch:", "N (host periods)"]),
+])
+def test_bad_lines_say_what_and_where(line: str, names: list[str]) -> None:
+    with pytest.raises(ConsoleError) as exc:
+        parse_line(line, 7, n_fingers=3)
+    msg = str(exc.value)
+    assert "\n" not in msg
+    for n in names:
+        assert n in msg, msg
+
+
+def test_finger_count_comes_from_the_scenario() -> None:
+    assert parse_line("status 5", n_fingers=5).args == {"finger": 5}  # type: ignore[union-attr]
+    with pytest.raises(ConsoleError, match=r"1\.\.2"):
+        parse_line("status 3", n_fingers=2)
+
+
+def test_help_lists_every_command_and_shows_one() -> None:
+    text = con.help_text()
+    for name in con.SPECS:
+        assert f"\n  {name}" in text, name
+    one = con.help_text("inject")
+    assert one.startswith("inject KIND FINGER|all [JOINT|all] [PARAM]") and "FaultInject" in one
+    # the fault kinds and parameters the parser takes are the DBC's VAL_ tables
+    kind = DB.get_message_by_name("FaultInject").get_signal_by_name("Kind")
+    assert set(con.fault_kinds()) == {str(v) for v in kind.choices.values()}
+
+
+def test_completion_offers_commands_then_their_words(monkeypatch: pytest.MonkeyPatch) -> None:
+    import readline
+
+    complete = con._completer(3)
+    monkeypatch.setattr(readline, "get_line_buffer", lambda: "inj")
+    assert complete("inj", 0) == "inject " and complete("inj", 1) is None
+    monkeypatch.setattr(readline, "get_line_buffer", lambda: "inject se")
+    assert complete("se", 0) == "seize "
+    monkeypatch.setattr(readline, "get_line_buffer", lambda: "wait bl")
+    assert complete("bl", 0) == "blocked "
+
+
+# ---- scripts against a bus without a plant (wall clock) ------------------------------------------------
+
+
+async def _run(vchannel: str, script: str, *, strict: bool = False, host: bool = False,
+               peer_frames: list[can.Message] | None = None) -> tuple[int, str, str, list[can.Message]]:
+    """Run a script on a virtual channel with a peer bus; returns status, stdout, stderr, frames the peer got."""
+    bus, peer = make_bus(f"virtual:{vchannel}"), make_bus(f"virtual:{vchannel}")
+    out, err = io.StringIO(), io.StringIO()
+    try:
+        async with Console(bus, out=out, err=err, strict=strict, host=host, sync_timeout_s=0.05) as c:
+            for m in peer_frames or []:
+                peer.send(m)
+            status = await c.run_lines(script.splitlines(), "s.txt")
+        got = []
+        while (m := peer.recv(timeout=0.0)) is not None:
+            got.append(m)
+        return status, out.getvalue(), err.getvalue(), got
+    finally:
+        bus.shutdown()
+        peer.shutdown()
+
+
+async def test_a_bad_line_is_named_and_the_script_goes_on(vchannel: str) -> None:
+    status, out, err, _ = await _run(vchannel, "echo one\n\nmove 1\n# fine\necho two\nfrobnicate\necho three\n")
+    assert status == 1
+    assert [ln for ln in out.splitlines() if not ln.startswith("clock")] == ["one", "two", "three"]
+    assert err.splitlines() == [
+        "s.txt:3: move: expected 3..4 argument(s), got 1 (usage: move FINGER X Y [PHI])",
+        "s.txt:6: unknown command 'frobnicate' (try: help)",
+    ]
+
+
+async def test_strict_stops_at_the_first_bad_line(vchannel: str) -> None:
+    status, out, err, _ = await _run(vchannel, "echo one\nwait blocked 9 1\necho two\n", strict=True)
+    assert status == 1 and "two" not in out and "s.txt:2: wait: FINGER" in err
+
+
+async def test_clean_script_exits_0_and_says_the_clock(vchannel: str) -> None:
+    status, out, err, _ = await _run(vchannel, "echo hi\nwait 0.02\nquit\necho never\n")
+    assert status == 0 and err == ""
+    assert out.splitlines() == ["clock: wall (no SYNC seen)", "hi"]
+
+
+async def test_setpoints_need_host_mode(vchannel: str) -> None:
+    status, _, err, _ = await _run(vchannel, "move 1 10 45\nforce 1 0 1\nobject 1 0\n")
+    assert status == 1
+    assert err.count("needs --host") == 3
+
+
+async def test_a_until_wait_times_out_as_an_error(vchannel: str) -> None:
+    status, _, err, _ = await _run(vchannel, "wait blocked 1 2 0.05\n")
+    assert status == 1 and "finger 1 joint 2 blocked: not reached within 0.05 s (wall)" in err
+
+
+async def test_commands_go_on_the_wire_as_the_dbc_defines_them(vchannel: str) -> None:
+    """Without a plant, commands are sent at once; decode them with cantools from the DBC file."""
+    status, _, err, got = await _run(vchannel, "inject seize 2 3 0.5\nstart all\nclear 1\ninject clear all\n")
+    assert status == 0, err
+    decoded = [(DB.get_message_by_frame_id(m.arbitration_id).name,
+                DB.decode_message(m.arbitration_id, m.data, decode_choices=False)) for m in got]
+    names = [n for n, _ in decoded]
+    assert names == ["FaultInject", "NodeCommand_F1", "NodeCommand_F2", "NodeCommand_F3", "NodeCommand_F1",
+                     "FaultInject"]
+    fi = decoded[0][1]
+    assert (fi["Finger"], fi["Joint"], fi["Kind"], fi["Param"]) == (2, 3, 1, 0.5)  # VAL_ seize = 1
+    assert [d["Command"] for _, d in decoded[1:5]] == [1, 1, 1, 3]  # start = 1, clear_faults = 3
+    assert (decoded[5][1]["Finger"], decoded[5][1]["Kind"]) == (0, 10)  # every finger, clear = 10
+    # each frame id has its own E2E counter, starting at 0 and advancing per frame of that id
+    assert [d["Counter"] for n, d in decoded if n == "FaultInject"] == [0, 1]
+    assert [d["Counter"] for n, d in decoded if n == "NodeCommand_F1"] == [0, 1]
+    # and every frame passes the receiving side's checks (CRC, length, range) of a finger / the plant
+    rx = dbc.load_protocol().receiver({"FaultInject", *dbc.load_protocol().names(["NodeCommand"], [1, 2, 3])})
+    assert all(isinstance(rx.receive(m), dbc.Accepted) for m in got)
+
+
+async def test_status_shows_what_the_fingers_said(vchannel: str) -> None:
+    proto = dbc.load_protocol()
+    st = proto.encoder("Status", 2).encode({"State": 2, "IkStatus": 2, "Faults": 4 | 1, "Limits": 2,
+                                            "MovedPattern": 5, "BlockedMask": 2, "TargetSeq": 9,
+                                            "Distance": 0.00123})
+    enc = proto.encoder("Encoders", 2).encode({"Q1": 0.0, "Q2": math.pi / 2, "Q3": 0.0, "Transducer1": 0,
+                                               "Transducer2": 1, "Transducer3": 0})
+    bad = can.Message(arbitration_id=st.arbitration_id, data=b"\x00\x01", is_extended_id=False)
+    status, out, _, _ = await _run(vchannel, "wait 0.05\nstatus 2\n", peer_frames=[st, enc, bad])
+    assert status == 0
+    assert ("F2 operational  ik=impossible_blocking  faults=COMMAND_TIMEOUT|JOINT_BLOCKED  limits=ON_STOP  "
+            "blocked=joint2  moved=joint1|joint3  seq=9  dist=1.230 mm") in out
+    # tip of (0, pi/2, 0) with 40 mm links: (0 + 40 + 40, 40 + 0 + 0) mm
+    assert "tip: measured (+80.00, +40.00) mm" in out
+    assert "rejected: wrong_length 1" in out
+
+
+async def test_log_start_stop_records_what_was_heard_and_sent(vchannel: str, tmp_path: Path) -> None:
+    log = tmp_path / "c.log"
+    frames = [can.Message(arbitration_id=0x7F0 + i, data=bytes([i, 2 * i]), is_extended_id=False)
+              for i in range(3)]
+    bus, peer = make_bus(f"virtual:{vchannel}"), make_bus(f"virtual:{vchannel}")
+    out, err = io.StringIO(), io.StringIO()
+    try:
+        async with Console(bus, out=out, err=err, sync_timeout_s=0.05) as c:
+            status = await c.run_lines([f"log start {log}", "wait 0.01"], "a")
+            for m in frames[:2]:
+                peer.send(m)
+            status |= await c.run_lines(["wait 0.05", "inject seize 1 1", "log stop", "log stop"], "b")
+            peer.send(frames[2])  # after log stop: not recorded
+            status2 = await c.run_lines(["wait 0.05"], "c")
+    finally:
+        bus.shutdown()
+        peer.shutdown()
+    assert status == 1 and status2 == 0  # the second 'log stop' is an error: no log is being written
+    assert "b:4: log: no log is being written" in err.getvalue()
+    assert "log stopped: 3 frames" in out.getvalue()
+    with can.CanutilsLogReader(log) as reader:  # python-can's own reader, not dbc.candump
+        back = list(reader)
+    assert [(m.arbitration_id, bytes(m.data)) for m in back[:2]] == [(m.arbitration_id, bytes(m.data))
+                                                                      for m in frames[:2]]
+    assert DB.get_message_by_frame_id(back[2].arbitration_id).name == "FaultInject"
+    assert len(back) == 3
+
+
+async def test_log_to_an_unwritable_path_is_a_line_error(vchannel: str, tmp_path: Path) -> None:
+    status, _, err, _ = await _run(vchannel, f"log start {tmp_path}/no/such/dir/x.log\n")
+    assert status == 1 and "s.txt:1: log: cannot write" in err and err.count("\n") == 1
