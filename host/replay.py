@@ -122,9 +122,10 @@ def schedule(timestamps: Sequence[float], *, speed: float = 1.0, gap_s: float = 
              skip_s: float | None = None) -> list[float]:
     """Send offsets (s after the start of a pass) of frames recorded at ``timestamps`` (s).
 
-    Offset i = (t_i - t_0) / speed, with every pause longer than ``skip_s`` shortened to ``skip_s`` (after
-    the speed factor) and at least ``gap_s`` after the previous frame. A timestamp that goes backwards
-    (log written by several taps) sends that frame at once (a pause of 0), as can.player's MessageSync does.
+    Offset i = (t_i - t_0) / speed (absolute: rounding never accumulates), as python-can's MessageSync:
+    every pause longer than ``skip_s`` (after the speed factor) is shortened to ``skip_s`` and the time
+    cut is taken off every later frame; a frame is sent at least ``gap_s`` after the previous one; a
+    timestamp that goes backwards (a log of several taps) sends its frame right after the previous one.
 
     :raises ReplayError: speed not a finite number > 0, or a negative gap / skip.
     """
@@ -135,16 +136,20 @@ def schedule(timestamps: Sequence[float], *, speed: float = 1.0, gap_s: float = 
     if skip_s is not None and not skip_s >= 0:
         raise ReplayError(f"--skip must be >= 0 s, got {skip_s!r}")
     out: list[float] = []
-    prev_t: float | None = None
+    t_first: float | None = None
+    cut = 0.0
     offset = 0.0
     for t in timestamps:
-        if prev_t is not None:
-            pause = max(0.0, (t - prev_t) / speed)
-            if skip_s is not None and pause > skip_s:
-                pause = skip_s
-            offset += max(pause, gap_s)
+        if t_first is None:
+            t_first = t
+            out.append(0.0)
+            continue
+        pause = (t - t_first) / speed - cut - offset
+        if skip_s is not None and pause > skip_s:
+            cut += pause - skip_s
+            pause = skip_s
+        offset += max(pause, gap_s, 0.0)
         out.append(offset)
-        prev_t = t
     return out
 
 

@@ -1,0 +1,184 @@
+"""Closed-loop replay: a recorded run's host frames drive fresh MCUs and plant; the responses are reproduced.
+
+The golden-log regression of the firmware: `cangrip run` -> `cangrip replay --drive` -> `cangrip diff` (exit 0);
+a ConfigWrite rewritten with another omega (codec, valid CRC) -> the diff names the signals that moved.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import can
+import cantools
+import pytest
+
+import dbc
+from dbc.candump import LogFrame, format_line, read_log
+from hil_sim import cli
+from hil_sim.drive import host_script, reencode
+
+P = dbc.load_protocol()
+# the host's frames according to the DBC's senders, read with cantools directly (not through the codec)
+_DB = cantools.database.load_file(str(dbc.DEFAULT_DBC))
+assert isinstance(_DB, cantools.database.can.Database)
+HOST_IDS = {m.frame_id for m in _DB.messages if "Host" in m.senders}
+
+SHORT = """\
+name: drive-short
+description: 3 fingers, an 8 mm line, finger 2 joint 2 seizes at 0.6 s
+duration_s: 0.9
+seed: 11
+trajectory: {kind: line, delta: [0.008, 0.004, 0.0], start_s: 0.2, end_s: 0.85}
+faults:
+  - {at_s: 0.6, kind: seize, finger: 2, joint: 2}
+"""
+
+
+def test_host_frames_filed_by_the_sync_they_follow() -> None:
+    sync, tt, st, ht = P.encoder("SYNC"), P.encoder("TipTarget", 1), P.encoder("Status", 1), P.encoder("HostTick")
+    cw = P.encoder("ConfigWrite", 2)
+    status = {"State": 2, "IkStatus": 0, "Faults": 0, "Limits": 0, "MovedPattern": 0, "BlockedMask": 0,
+              "TargetSeq": 0, "Distance": 0.0}
+    msgs = [
+        cw.encode({"ParamId": 4, "Index": 1, "Value": 30.0}),       # before any SYNC: tick -1
+        sync.encode({"Tick": 0}), tt.encode({"X": 0.01, "Y": 0.05, "Phi": None}), st.encode(status),
+        ht.encode({"Tick": 0}),
+        sync.encode({"Tick": 1}), st.encode(status),
+        sync.encode({"Tick": 2}), ht.encode({"Tick": 2}), tt.encode({"X": 0.02, "Y": 0.05, "Phi": None}),
+    ]
+    lines = [format_line(m) for m in msgs] + ["garbage"]
+    script = host_script(read_log(lines), P)
+    assert {k: [(m.arbitration_id, bytes(m.data)) for m in v] for k, v in script.by_tick.items()} == {
+        -1: [(msgs[0].arbitration_id, bytes(msgs[0].data))],
+        0: [(msgs[2].arbitration_id, bytes(msgs[2].data)), (msgs[4].arbitration_id, bytes(msgs[4].data))],
+        2: [(msgs[8].arbitration_id, bytes(msgs[8].data)), (msgs[9].arbitration_id, bytes(msgs[9].data))],
+    }
+    assert script.last_tick == 2 and script.frames == 5 and script.has_host_tick
+    assert script.per_message == Counter({"TipTarget_F1": 2, "HostTick": 2, "ConfigWrite_F2": 1})
+    assert script.bad_lines == ["11: not '(<sec>.<usec>) <iface> <id>#<data>'"]
+
+
+def test_reencode_keeps_the_counter_and_makes_a_valid_crc() -> None:
+    enc = P.encoder("ConfigWrite", 1)
+    enc.counter = 200
+    msg = enc.encode({"ParamId": 4, "Index": 2, "Value": 30.0}, timestamp=1.5)
+    new = reencode(msg, {"Value": 20.0}, P)
+    assert new.data[1] == 200 and new.timestamp == 1.5
+    info = P.info("ConfigWrite", 1)
+    assert info.e2e_data_ids is not None
+    # byte 0 is the CRC-8H2F over bytes 1.. and the data ID of the counter's low nibble (docs/protocol.md)
+    assert new.data[0] == dbc.crc8h2f(bytes(new.data[1:]) + bytes([info.e2e_data_ids[200 & 0xF]]))
+    res = P.decode(new)
+    assert isinstance(res, dbc.Accepted) and res.values["Value"] == 20.0 and res.values["Index"] == 2
+    with pytest.raises(ValueError, match="has no signal Gain"):
+        reencode(msg, {"Gain": 1.0}, P)
+    bad = can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False, data=bytes(8))
+    with pytest.raises(ValueError, match="does not decode: e2e_crc"):
+        reencode(bad, {"Value": 1.0}, P)
+
+
+def _host_lines(path: Path) -> list[tuple[int, bytes]]:
+    return [(e.msg.arbitration_id, bytes(e.msg.data)) for e in read_log(path)
+            if isinstance(e, LogFrame) and e.msg.arbitration_id in HOST_IDS]
+
+
+def _responses_by_tick(path: Path) -> dict[int, Counter[tuple[int, bytes]]]:
+    """The non-host frames of each SYNC tick as a multiset of (id, bytes)."""
+    out: dict[int, Counter[tuple[int, bytes]]] = {}
+    tick = -1
+    for e in read_log(path):
+        assert isinstance(e, LogFrame)
+        m = e.msg
+        if m.arbitration_id == 0x001:
+            tick = int.from_bytes(m.data, "little")
+        if m.arbitration_id not in HOST_IDS:
+            out.setdefault(tick, Counter())[(m.arbitration_id, bytes(m.data))] += 1
+    return out
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("drive")
+    sc = root / "short.yaml"
+    sc.write_text(SHORT)
+    assert cli.main(["run", str(sc), "--out", str(root / "rec"), "--no-progress", "--no-plot"]) == 0
+    return root / "rec" / "run.log", sc
+
+
+def test_drive_reproduces_the_recorded_run(recorded: tuple[Path, Path], tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    log, sc = recorded
+    capsys.readouterr()
+    rc = cli.main(["replay", str(log), "--drive", "--scenario", str(sc), "--out", str(tmp_path / "e")])
+    out = capsys.readouterr().out
+    assert rc == 0
+    summary = json.loads(out.strip().splitlines()[-1])["summary"]
+    new = tmp_path / "e" / "run.log"
+    # every host frame went out again, byte for byte, in the recorded order
+    assert summary["fed"] == summary["host_frames"] == len(_host_lines(log))
+    assert _host_lines(new) == _host_lines(log)
+    assert summary["ticks"] == 225 and summary["deadline_waits"] == 0
+    # every response of every tick is reproduced exactly (the order inside a tick may differ)
+    assert _responses_by_tick(new) == _responses_by_tick(log)
+    assert cli.main(["diff", str(log), str(new)]) == 0
+    assert "no signal out of tolerance" in capsys.readouterr().out
+
+
+def test_another_gain_is_named_by_the_diff(recorded: tuple[Path, Path], tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    log, sc = recorded
+    omega = int(dbc.ParamId.OMEGA)
+    edited = tmp_path / "edited.log"
+    changed_at: list[float] = []
+    with edited.open("w") as fh:
+        for e in read_log(log):
+            assert isinstance(e, LogFrame)
+            m = e.msg
+            res = P.decode(m)
+            if (isinstance(res, dbc.Accepted) and res.base == "ConfigWrite" and res.finger == 1
+                    and res.values["ParamId"] == omega):
+                assert res.values["Value"] != 20.0
+                m = reencode(m, {"Value": 20.0}, P)
+                changed_at.append(m.timestamp)
+            fh.write(format_line(m, e.interface) + "\n")
+    assert changed_at, "the recorded run writes omega to finger 1"
+    rc = cli.main(["replay", str(edited), "--drive", "--scenario", str(sc), "--out", str(tmp_path / "g")])
+    assert rc == 0
+    capsys.readouterr()
+    rc = cli.main(["diff", str(log), str(tmp_path / "g" / "run.log"), "--json"])
+    js = json.loads(capsys.readouterr().out)
+    assert rc == 1 and not js["ok"]
+    failing = set(js["failing"])
+    # finger 1 acknowledges the new value and its torques move first; the physics spreads it to the rest
+    assert "ConfigAck_F1.Value" in failing
+    assert {"ActuatorTorque_F1.T1", "ActuatorTorque_F1.T2", "ActuatorTorque_F1.T3"} & failing
+    by = {s["signal"]: s for s in js["signals"]}
+    ack = by["ConfigAck_F1.Value"]
+    assert ack["first_values"][0] != 20.0 and ack["first_values"][1] == 20.0
+    first_torque = min(by[f"ActuatorTorque_F1.T{j}"]["first_tick"] or 10**9 for j in (1, 2, 3))
+    first_other = min((s["first_tick"] for k, s in by.items() if k.startswith("ActuatorTorque_F")
+                       and not k.startswith("ActuatorTorque_F1") and s["first_tick"] is not None), default=10**9)
+    assert first_torque <= first_other
+    assert int(max(changed_at) * 250) <= first_torque  # nothing moves before the changed command
+
+
+def test_drive_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    nosync = tmp_path / "nosync.log"
+    nosync.write_text(format_line(P.encoder("HostTick").encode({"Tick": 0})) + "\n")
+    assert cli.main(["replay", str(nosync), "--drive", "--out", str(tmp_path / "o")]) == 2
+    assert "no SYNC frame" in capsys.readouterr().err
+    assert cli.main(["replay", str(nosync), "--drive"]) == 2
+    assert "--out DIR is needed" in capsys.readouterr().err
+    assert cli.main(["replay", str(tmp_path / "missing.log"), "--drive", "--out", str(tmp_path / "o")]) == 2
+    assert "missing.log" in capsys.readouterr().err
+    one = tmp_path / "one.log"
+    one.write_text(format_line(P.encoder("SYNC").encode({"Tick": 0})) + "\n")
+    assert cli.main(["replay", str(one), "--drive", "--out", str(tmp_path)]) == 2
+    assert "would overwrite" in capsys.readouterr().err
+    bad_sc = tmp_path / "bad.yaml"
+    bad_sc.write_text("duration_s: fast\n")
+    assert cli.main(["replay", str(one), "--drive", "--scenario", str(bad_sc), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.yaml" in err and len(err.strip().splitlines()) == 1
