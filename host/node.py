@@ -66,6 +66,7 @@ class Arm(enum.Enum):
     STARTING = "starting"  # start sent, waiting for the finger to report operational
     RUNNING = "running"  # operational, streamed
     FAILED = "failed"  # refused its configuration or never acked / started: left out
+    LOST = "lost"  # heartbeat lost while armed: left out, even when it comes back (no auto-resume)
     RELEASED = "released"  # stopped after a RELEASE
 
 
@@ -193,13 +194,16 @@ class HostCore:
     :param lead_s: how far ahead of the tick time the plan is sampled, s (None: one host period).
     :param anchor: "measured": decisions start the plan from the last ObjectPose; "plan": from the plan.
     :param decide_tol_m: the planner's follow tolerance, m (see ``DECIDE_TOL_M``).
+    :param rearm_recovered: re-arm a finger whose heartbeat comes back after a loss (default False: it
+        stays marked lost, no automatic resume; a finger that resets, i.e. sends a boot-up frame, is
+        always re-armed).
     """
 
     def __init__(self, scenario: Scenario, *, proto: dbc.Protocol | None = None, inline_decisions: bool = True,
                  base_dir: str | Path | None = None, boot_deadline_s: float = 1.0,
                  config_timeout_s: float = 0.2, config_retries: int = 3, release_ramp_s: float = 0.25,
                  lead_s: float | None = None, anchor: str = "measured",
-                 decide_tol_m: float = DECIDE_TOL_M) -> None:
+                 decide_tol_m: float = DECIDE_TOL_M, rearm_recovered: bool = False) -> None:
         self.proto = dbc.load_protocol() if proto is None else proto
         self.scenario = scenario
         self.fingers = tuple(range(1, scenario.fingers.count + 1))
@@ -227,6 +231,7 @@ class HostCore:
             raise ValueError(f"HostCore anchor: expected 'measured' or 'plan', got {anchor!r}")
         self.anchor = anchor
         self.decide_tol_m = decide_tol_m
+        self.rearm_recovered = rearm_recovered
         self._pose_meas: tuple[float, np.ndarray] | None = None  # (t_s, measured object pose)
         accept = self.proto.names(FINGER_FRAMES, self.fingers) | set(SYSTEM_FRAMES)
         self.rx = self.proto.receiver(accept)
@@ -385,9 +390,12 @@ class HostCore:
             lost = e.kind in (EventKind.LOST, EventKind.BOOT_MISSING, EventKind.RESET)
             self._event(e.finger, e.kind.value, e.detail, logging.WARNING if lost else logging.INFO)
             a = self.arming[e.finger]
-            if (e.kind in (EventKind.RESET, EventKind.RECOVERED, EventKind.LOST)
-                    and a.arm in (Arm.CONFIGURING, Arm.STARTING, Arm.RUNNING)):
-                a.arm = Arm.WAITING  # re-armed when alive: stop, clear, configure, start
+            armed = a.arm in (Arm.CONFIGURING, Arm.STARTING, Arm.RUNNING)
+            if e.kind is EventKind.LOST and armed:
+                a.arm = Arm.LOST  # marked; it carries nothing and is not resumed when it comes back
+            elif (e.kind is EventKind.RESET and (armed or a.arm is Arm.LOST)) or (
+                    e.kind is EventKind.RECOVERED and a.arm is Arm.LOST and self.rearm_recovered):
+                a.arm = Arm.WAITING  # re-armed now that it is alive: stop, clear, configure, start
                 self._event(e.finger, "rearm", f"after {e.kind.value}: stop, clear, configure, start")
 
     # ---- the host tick ----------------------------------------------------------------------------

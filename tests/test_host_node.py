@@ -334,16 +334,19 @@ async def test_heartbeat_timeout_within_three_periods_and_one_tick(vchannel: str
     def silence(k: int, fingers: list[SimFinger]) -> list[can.Message]:
         if k == 101:
             fingers[1].heartbeats = False  # last heartbeat (and status) at tick 100
+        if k == 250:
+            fingers[1].heartbeats = True  # it comes back (as after a bus-off): marked, not resumed
         return []
 
-    run = await drive(vchannel, sc, 220, on_tick=silence)
+    run = await drive(vchannel, sc, 320, on_tick=silence)
     (ev,) = node_events(run.summary, "lost", 2)
     dt = ev.t_s - 100 / RATE  # type: ignore[attr-defined]
     assert 0.3 < dt <= 0.3 + 1 / RATE + 1e-9
     lost_tick = ev.tick  # type: ignore[attr-defined]
-    later = [t for t, _, _ in cmds(run.fingers[1], "TipTarget") if t > lost_tick]
-    assert later == []  # a lost finger gets no set-points
-    d = run.summary.decisions[-1]
+    later = [t for t, _, _ in run.fingers[1].commands if t > lost_tick]
+    assert later == []  # a lost finger gets no set-points, and is not re-armed when it comes back
+    assert node_events(run.summary, "recovered", 2) and run.summary.fingers[2]["arm"] == "lost"
+    (d,) = run.summary.decisions
     assert d.active == (True, False, True) and d.tick >= lost_tick and "finger 2" in d.trigger
 
 
