@@ -242,7 +242,8 @@ class PlantNode:
     # ------------------------------------------------------------------ public
 
     def stop(self) -> None:
-        """End the run after the current tick (safe from a signal handler in the loop's thread)."""
+        """End the run now: a tick being waited for is not integrated (safe from a signal handler in the
+        loop's thread)."""
         self._stop = True
         self._done.set()
 
@@ -318,6 +319,9 @@ class PlantNode:
                 lateness.append(late)
                 if late > self.late_threshold_s:
                     self.summary.late_ticks += 1
+            if self._stop:  # stopped while waiting: this tick is not integrated (nor counted missing)
+                self.summary.stopped = True
+                break
             self._count_missing(host_tick)
             self.plant.step(list(self._tau))
             self.summary.ticks = k + 1

@@ -340,7 +340,9 @@ async def test_stop_ends_the_run_early(vchannel: str) -> None:
     finally:
         nb.shutdown()
         db.shutdown()
-    assert s.stopped and 20 <= s.ticks <= 22
+    # stopped during tick 20 (SYNC(20) sent, no step): 20 steps, and no frame counted missing
+    assert s.stopped and s.ticks == 20 and s.frames_sent["SYNC"] == 21
+    assert s.missing_torque == [0, 0, 0] and s.deadline_waits == 0
 
 
 async def test_angles_beyond_the_dbc_range_saturate_and_are_counted(vchannel: str) -> None:
