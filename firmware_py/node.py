@@ -54,6 +54,7 @@ from firmware_py.wire import (
 )
 
 log = logging.getLogger("firmware_py.node")
+log.addHandler(logging.NullHandler())  # a library: silent unless the application configures logging
 
 #: host command frames (queued, applied at the next SYNC)
 HOST_FRAMES = ("TipTarget", "ForceSetpoint", "NodeCommand", "ConfigWrite")
