@@ -15,7 +15,7 @@ import pytest
 import dbc
 from dbc import Accepted, ConfigResult, IkStatus, NodeCommand, ParamId
 from firmware_py.kinematics import IKWalker, fk
-from firmware_py.node import McuProgram
+from firmware_py.node import McuProgram, NodeConfig
 from firmware_py.statemachine import check_config
 from firmware_py.wire import (
     BlockedPolicy,
@@ -267,3 +267,15 @@ def test_enter_preop_leaves_operational_and_is_refused_while_latched() -> None:
     tick(cmd(NodeCommand.ENTER_PREOP))
     assert prog.state.name == "COMMAND_TIMEOUT" and prog.summary.refusals == n + 1
     assert "enter_preop" in prog.summary.refusal_reasons[-1]
+
+
+def test_periods_follow_the_control_rate_and_the_dbc_cycle_times() -> None:
+    host_s = PROTO.info("Status", 1).cycle_time_s
+    hb_s = PROTO.info("Heartbeat", 1).cycle_time_s
+    assert (host_s, hb_s) == (0.02, 0.1)  # the DBC's GenMsgCycleTime
+    for dt, host_every, hb_every in ((0.004, 5, 25), (0.002, 10, 50)):
+        prog = McuProgram(PROTO, 1, NodeConfig(control_period_s=dt))
+        assert (prog.host_every, prog.heartbeat_every) == (host_every, hb_every)
+        assert prog.settings.mcu.estimator.dt_s == dt and prog.settings.mcu.host_period_s == pytest.approx(0.02)
+    with pytest.raises(ValueError, match="control_period_s"):
+        McuProgram(PROTO, 1, NodeConfig(control_period_s=0.0))
