@@ -53,7 +53,7 @@ def test_sigterm_ends_the_run_with_a_summary() -> None:
     out, err = p.communicate(timeout=60)
     assert p.returncode == 0, err
     s = json.loads(out.strip().splitlines()[-1])
-    assert s["stopped"] is True and 0 < s["ticks"] < 600 * 250
+    assert s["stopped"] is True and s["ticks"] < 600 * 250 and s["frames_sent"]["SYNC"] == s["ticks"] + 1
 
 
 def test_bad_scenario_and_bad_bus_are_one_line_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
