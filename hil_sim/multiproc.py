@@ -39,7 +39,7 @@ class NodeFailed(RuntimeError):
 
 
 @dataclasses.dataclass
-class _Child:
+class NodeProcess:
     name: str
     proc: Any  # subprocess.Popen[str] or _ForkedProcess
     stdout_lines: list[str] = dataclasses.field(default_factory=list)
@@ -134,7 +134,8 @@ def _preload() -> None:
     import host.node_cli  # noqa: F401
 
 
-def _spawn(name: str, argv: list[str], start: str = "fork") -> _Child:
+def spawn_node(name: str, argv: list[str], start: str = "fork") -> NodeProcess:
+    """Start ``cangrip <argv>`` as a node process (forked from this one, or a fresh interpreter)."""
     proc: Any
     if start == "fork":
         proc = _ForkedProcess(argv)
@@ -142,7 +143,7 @@ def _spawn(name: str, argv: list[str], start: str = "fork") -> _Child:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         proc = subprocess.Popen([sys.executable, "-m", "hil_sim.cli", *argv], stdin=subprocess.DEVNULL,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    child = _Child(name, proc)
+    child = NodeProcess(name, proc)
 
     def pump(stream: IO[str], sink: list[str], keep: int | None) -> None:
         for line in stream:
@@ -156,7 +157,8 @@ def _spawn(name: str, argv: list[str], start: str = "fork") -> _Child:
     return child
 
 
-def _wait_ready(child: _Child, deadline: float) -> None:
+def wait_ready(child: NodeProcess, deadline: float) -> None:
+    """Wait (until the monotonic ``deadline``) for the node's READY line; NodeFailed if it dies first."""
     while time.monotonic() < deadline:
         if "READY" in child.stdout_lines:
             return
@@ -168,7 +170,8 @@ def _wait_ready(child: _Child, deadline: float) -> None:
     raise NodeFailed(f"node {child.name} {state}: {last}")
 
 
-def _summary(child: _Child) -> dict[str, Any]:
+def node_summary(child: NodeProcess) -> dict[str, Any]:
+    """The node's last JSON line on stdout, or {"error": ...}."""
     for line in reversed(child.stdout_lines):
         if line.startswith("{"):
             with contextlib.suppress(json.JSONDecodeError):
@@ -177,7 +180,8 @@ def _summary(child: _Child) -> dict[str, Any]:
     return {"error": f"no summary (exit {child.proc.returncode}) {tail}".strip()}
 
 
-def _stop_all(children: list[_Child], timeout_s: float = 10.0) -> None:
+def stop_nodes(children: list[NodeProcess], timeout_s: float = 10.0) -> None:
+    """SIGTERM every live node, then SIGKILL what is still running after ``timeout_s``."""
     for c in children:
         if c.proc.poll() is None:
             c.proc.send_signal(signal.SIGTERM)
@@ -208,7 +212,7 @@ def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_s
     if bus_spec == "remote" or bus_spec.startswith("remote:auto"):
         server = start_remote_server(0)
         bus_spec = server.spec
-    children: list[_Child] = []
+    children: list[NodeProcess] = []
     summaries: dict[str, Any] = {}
     stop_tap = threading.Event()
     frames = 0
@@ -233,15 +237,15 @@ def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_s
             # socket but never read it
             tap = make_bus(bus_spec)
             recorder.start()
-            children.append(_spawn("host", ["host", "--bus", bus_spec, "--scenario", str(sc_path)], start))
-            _wait_ready(children[-1], deadline)
+            children.append(spawn_node("host", ["host", "--bus", bus_spec, "--scenario", str(sc_path)], start))
+            wait_ready(children[-1], deadline)
             for i in range(1, scenario.fingers.count + 1):
-                children.append(_spawn(f"finger{i}", ["mcu", "--finger", str(i), "--bus", bus_spec], start))
+                children.append(spawn_node(f"finger{i}", ["mcu", "--finger", str(i), "--bus", bus_spec], start))
             for c in children[1:]:
-                _wait_ready(c, deadline)
-            plant = _spawn("plant", ["plant", "--bus", bus_spec, "--scenario", str(sc_path)], start)
+                wait_ready(c, deadline)
+            plant = spawn_node("plant", ["plant", "--bus", bus_spec, "--scenario", str(sc_path)], start)
             children.append(plant)
-            _wait_ready(plant, deadline)
+            wait_ready(plant, deadline)
             t0 = time.perf_counter()
             while plant.proc.poll() is None:
                 dead = [c for c in children if c is not plant and c.proc.poll() is not None]
@@ -255,7 +259,7 @@ def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_s
             wall = time.perf_counter() - t0
             summaries["error"] = str(exc)
         finally:
-            _stop_all(children)
+            stop_nodes(children)
             stop_tap.set()
             if recorder.is_alive():
                 recorder.join(5)
@@ -264,5 +268,5 @@ def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_s
             if server is not None:
                 server.stop()
     for c in children:
-        summaries[c.name] = _summary(c)
+        summaries[c.name] = node_summary(c)
     return summaries, wall

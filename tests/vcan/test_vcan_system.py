@@ -1,0 +1,165 @@
+"""The whole system on real SocketCAN: one process per node on vcan0, met by can-utils and cantools.
+
+- ``cangrip run --processes --bus socketcan:vcan0`` while ``candump -L`` records: the run decodes to the same
+  signal values as the in-process run, ``cangrip decode`` and ``cantools decode`` read candump's log;
+- ``canplayer`` replays a recorded run's plant and host frames onto vcan0 and a fresh MCU process answers
+  them with exactly the torques of the recording;
+- ``cansend`` with a command frame built by the codec: the MCU accepts it; the same frame with one bit
+  flipped: it rejects it (e2e_crc).
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+import dbc
+from dbc.candump import LogFrame, format_line, read_log
+from hil_sim import cli
+from hil_sim.multiproc import NodeProcess, node_summary, spawn_node, stop_nodes, wait_ready
+from hil_sim.vcan import wait_for_receivers
+
+pytestmark = [pytest.mark.vcan, pytest.mark.usefixtures("can_utils")]
+
+REPO = Path(__file__).resolve().parents[2]
+SCENARIO = """\
+name: vcan-system
+duration_s: 0.8
+seed: 5
+trajectory: {kind: line, delta: [0.006, 0.0, 0.0], start_s: 0.1, end_s: 0.7}
+faults:
+  - {at_s: 0.4, kind: seize, finger: 2, joint: 3}
+"""
+READY_S = 300.0  # s: imports under software emulation are slow
+
+
+def _signals(path: Path) -> dict[str, list[Any]]:
+    proto = dbc.load_protocol()
+    out: dict[str, list[Any]] = defaultdict(list)
+    for item in read_log(path):
+        assert isinstance(item, LogFrame), item
+        res = proto.decode(item.msg)
+        assert isinstance(res, dbc.Accepted), res
+        out[res.name].append(tuple(sorted(res.values.items())))
+    return out
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("vcan-system")
+    sc = root / "s.yaml"
+    sc.write_text(SCENARIO)
+    assert cli.main(["run", str(sc), "--out", str(root / "one"), "--no-progress", "--no-plot"]) == 0
+    return {"root": root, "scenario": sc, "one": root / "one"}
+
+
+def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
+    runs: dict[str, Path], vcan0: str
+) -> None:
+    root = runs["root"]
+    dump = root / "candump.log"
+    with open(dump, "w") as out:
+        candump = subprocess.Popen(["candump", "-L", vcan0], stdout=out, stderr=subprocess.PIPE, text=True)
+        try:
+            assert wait_for_receivers(vcan0, 1, timeout_s=60), "candump never bound its socket"
+            rc = cli.main(["run", str(runs["scenario"]), "--processes", "--bus", f"socketcan:{vcan0}",
+                           "--out", str(root / "many"), "--no-progress", "--no-plot"])
+            time.sleep(0.5)
+        finally:
+            candump.terminate()
+            candump.wait(10)
+    assert rc == 0
+    one, many = _signals(runs["one"] / "run.log"), _signals(root / "many" / "run.log")
+    assert set(one) == set(many)
+    assert [n for n in one if one[n] != many[n]] == []
+    # candump heard the same frames as the launcher's own tap, in the same order per message
+    heard = _signals(dump)
+    assert [n for n in one if heard.get(n) != one[n]] == []
+    # cangrip decode and the real cantools read candump's log
+    dec = subprocess.run([sys.executable, "-m", "hil_sim.cli", "decode", str(dump)], capture_output=True,
+                         text=True, timeout=600)
+    assert dec.returncode == 0, dec.stderr
+    assert "TipTarget_F1" in dec.stdout
+    assert re.search(r"-- (\d+) frames: \1 accepted, 0 rejected; 0 malformed lines", dec.stdout), dec.stdout[-300:]
+    with open(dump) as f:
+        ct = subprocess.run([sys.executable, "-m", "cantools", "decode", str(REPO / "dbc" / "gripper.dbc")],
+                            stdin=f, capture_output=True, text=True, timeout=600)
+    assert ct.returncode == 0, ct.stderr
+    assert "ActuatorTorque_F3(" in ct.stdout and "Status_F2(" in ct.stdout
+
+
+def test_canplayer_replay_drives_a_fresh_mcu_to_the_recorded_torques(runs: dict[str, Path], vcan0: str) -> None:
+    """Only the plant's and the host's frames for finger 1 are replayed; the MCU must answer as recorded."""
+    proto = dbc.load_protocol()
+    root = runs["root"]
+    frames = [x.msg for x in read_log(runs["one"] / "run.log") if isinstance(x, LogFrame)]
+    keep, recorded = [], []
+    for m in frames:
+        res = proto.decode(m)
+        assert isinstance(res, dbc.Accepted)
+        if res.name == "ActuatorTorque_F1":
+            recorded.append(bytes(m.data))
+        if res.base in ("SYNC", "HostTick") or res.name in {
+            "Encoders_F1", "TipForce_F1", "TipTarget_F1", "ForceSetpoint_F1", "NodeCommand_F1", "ConfigWrite_F1"
+        }:
+            keep.append(m)
+    replay = root / "replay-f1.log"
+    replay.write_text("".join(format_line(m, "vcan0") + "\n" for m in keep))
+    mcu = spawn_node("finger1", ["mcu", "--finger", "1", "--bus", f"socketcan:{vcan0}"])
+    out = root / "replay-candump.log"
+    try:
+        wait_ready(mcu, time.monotonic() + READY_S)
+        with open(out, "w") as f:
+            candump = subprocess.Popen(["candump", "-L", f"{vcan0},022:7FF"], stdout=f, text=True)
+            try:
+                assert wait_for_receivers(vcan0, 2, timeout_s=60)
+                # -t -g: pace by a fixed gap instead of the recorded times, slow enough for an emulated CPU
+                subprocess.run(["canplayer", "-t", "-g", "15", "-I", str(replay), f"{vcan0}=vcan0"], check=True,
+                               timeout=1200)
+                time.sleep(2.0)
+            finally:
+                candump.terminate()
+                candump.wait(10)
+    finally:
+        stop_nodes([mcu])
+    summary = node_summary(mcu)
+    got = [bytes(x.msg.data) for x in read_log(out) if isinstance(x, LogFrame)]
+    assert summary.get("rejected", {}) == {} or sum(summary["rejected"].values()) == 0, summary
+    assert got == recorded, f"{len(got)} torque frames, {len(recorded)} recorded"
+
+
+def _start_mcu(vcan0: str) -> NodeProcess:
+    mcu = spawn_node("finger1", ["mcu", "--finger", "1", "--bus", f"socketcan:{vcan0}"])
+    wait_ready(mcu, time.monotonic() + READY_S)
+    return mcu
+
+
+def test_cansend_command_accepted_and_its_corruption_rejected(runs: dict[str, Path], vcan0: str) -> None:
+    proto = dbc.load_protocol()
+    enc = proto.encoder("NodeCommand", 1)
+    good = enc.encode({"Command": int(dbc.NodeCommand.STOP)})
+    bad = enc.encode({"Command": int(dbc.NodeCommand.STOP)})
+    data = bytearray(bad.data)
+    data[2] ^= 0x04  # one bit of the command byte: the CRC must catch it
+    mcu = _start_mcu(vcan0)
+    try:
+        for frame in (good, None):
+            if frame is None:
+                line = f"{bad.arbitration_id:03X}#{bytes(data).hex().upper()}"
+            else:
+                line = f"{frame.arbitration_id:03X}#{bytes(frame.data).hex().upper()}"
+            subprocess.run(["cansend", vcan0, line], check=True, timeout=60)
+            time.sleep(1.0)
+        time.sleep(3.0)
+    finally:
+        stop_nodes([mcu])
+    summary = node_summary(mcu)
+    assert summary.get("accepted", {}).get("NodeCommand") == 1, summary
+    assert summary.get("rejected", {}).get("e2e_crc") == 1, summary
