@@ -721,6 +721,7 @@ class Console:
         self._parked = asyncio.Event()
         self._waiters: list[_Waiter] = []
         self._last_sync_wall: float | None = None
+        self._first_sync: asyncio.Future[None] | None = None
         self._log: Any = None  # CandumpWriter
         self._log_since_sync = 0
         self.handler_errors = 0
@@ -740,6 +741,7 @@ class Console:
         from dbc.transport import AsyncBus
 
         self._abus = AsyncBus(self.bus, shutdown_bus=False)
+        self._first_sync = asyncio.get_running_loop().create_future()
         self._reader_task = asyncio.create_task(self._reader(), name="console-reader")
 
     async def aclose(self) -> None:
@@ -771,8 +773,11 @@ class Console:
                 if isinstance(res, Accepted) and res.base == "SYNC":
                     self._last_sync_wall = loop.time()
                     tick = int(res.values["Tick"] or 0)
+                    first = self._first_sync is not None and not self._first_sync.done()
+                    if first:
+                        self._first_sync.set_result(None)  # type: ignore[union-attr]
                     if self.core.is_host_tick(tick):
-                        await self._host_tick(tick)
+                        await self._host_tick(tick, woke=first)
             except ConsoleError as exc:  # an encode error of a streamed set-point: say it, go on
                 self.handler_errors += 1
                 print(f"console: {exc}", file=self.err)
@@ -780,8 +785,7 @@ class Console:
                 self.handler_errors += 1
                 print(f"console: internal error on frame {msg.arbitration_id:#x}: {exc!r}", file=self.err)
 
-    async def _host_tick(self, tick: int) -> None:
-        woke = False
+    async def _host_tick(self, tick: int, *, woke: bool = False) -> None:
         for w in list(self._waiters):
             hit = w.pred()
             if hit or (w.deadline_tick is not None and tick >= w.deadline_tick):
@@ -874,11 +878,10 @@ class Console:
         await self.wait_until(lambda: (self.core.tick or 0) >= end, None)
 
     async def wait_clock(self) -> bool:
-        """Wait up to ``sync_timeout_s`` wall s for a first SYNC; True if a plant is on the bus."""
-        loop = asyncio.get_running_loop()
-        end = loop.time() + self.sync_timeout_s
-        while self._last_sync_wall is None and loop.time() < end:
-            await self._park(asyncio.sleep(POLL_S))
+        """Wait up to ``sync_timeout_s`` wall s for a first SYNC; True if a plant is on the bus. When the
+        first SYNC is a host tick the runner's first commands go into its batch (a lockstep run repeats)."""
+        if self._first_sync is not None and not self._first_sync.done():
+            await self._park(asyncio.wait({self._first_sync}, timeout=self.sync_timeout_s))
         return self.sim_clock
 
     # ---- running lines ----------------------------------------------------------------------------

@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import math
 from pathlib import Path
+from typing import Any
 
 import can
 import cantools
@@ -18,7 +19,7 @@ from host.console import Console, ConsoleError, parse_line
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 
-DB = cantools.database.load_file(str(dbc.DEFAULT_DBC))
+DB: Any = cantools.database.load_file(str(dbc.DEFAULT_DBC))
 
 
 # ---- parser ----------------------------------------------------------------------------------------------
@@ -116,9 +117,9 @@ async def _run(vchannel: str, script: str, *, strict: bool = False, host: bool =
             for m in peer_frames or []:
                 peer.send(m)
             status = await c.run_lines(script.splitlines(), "s.txt")
-        got = []
-        while (m := peer.recv(timeout=0.0)) is not None:
-            got.append(m)
+        got: list[can.Message] = []
+        while (rx := peer.recv(timeout=0.0)) is not None:
+            got.append(rx)
         return status, out.getvalue(), err.getvalue(), got
     finally:
         bus.shutdown()
@@ -161,8 +162,9 @@ async def test_commands_go_on_the_wire_as_the_dbc_defines_them(vchannel: str) ->
     """Without a plant, commands are sent at once; decode them with cantools from the DBC file."""
     status, _, err, got = await _run(vchannel, "inject seize 2 3 0.5\nstart all\nclear 1\ninject clear all\n")
     assert status == 0, err
-    decoded = [(DB.get_message_by_frame_id(m.arbitration_id).name,
-                DB.decode_message(m.arbitration_id, m.data, decode_choices=False)) for m in got]
+    decoded: list[tuple[str, Any]] = [(DB.get_message_by_frame_id(m.arbitration_id).name,
+                                       DB.decode_message(m.arbitration_id, bytes(m.data), decode_choices=False))
+                                      for m in got]
     names = [n for n, _ in decoded]
     assert names == ["FaultInject", "NodeCommand_F1", "NodeCommand_F2", "NodeCommand_F3", "NodeCommand_F1",
                      "FaultInject"]
