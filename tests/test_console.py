@@ -10,6 +10,7 @@ from typing import Any
 
 import can
 import cantools
+import numpy as np
 import pytest
 
 import dbc
@@ -228,3 +229,71 @@ async def test_log_start_stop_records_what_was_heard_and_sent(vchannel: str, tmp
 async def test_log_to_an_unwritable_path_is_a_line_error(vchannel: str, tmp_path: Path) -> None:
     status, _, err, _ = await _run(vchannel, f"log start {tmp_path}/no/such/dir/x.log\n")
     assert status == 1 and "s.txt:1: log: cannot write" in err and err.count("\n") == 1
+
+
+# ---- the pure core: a host tick's batch and the object move through the grasp --------------------------
+
+
+def _expected_local_targets(pose: tuple[float, float, float], n: int = 3, r: float = 0.025,
+                            base_r: float = 0.085) -> np.ndarray:
+    """Contact i at polar angle pi + 2 pi i / n on the disc, base base_r out along the same ray, the base's +y
+    axis along the inward normal (paper heading from +y towards +x); the contact moved with the object."""
+    out = []
+    x, y, th = pose
+    for i in range(n):
+        a = math.pi + 2 * math.pi * i / n
+        c0 = np.array([r * math.cos(a), r * math.sin(a)])
+        c = np.array([math.cos(th) * c0[0] - math.sin(th) * c0[1] + x,
+                      math.sin(th) * c0[0] + math.cos(th) * c0[1] + y])
+        b = np.array([base_r * math.cos(a), base_r * math.sin(a)])
+        h = math.atan2(-math.cos(a), -math.sin(a))
+        w = c - b
+        out.append([w @ np.array([math.cos(h), -math.sin(h)]), w @ np.array([math.sin(h), math.cos(h)])])
+    return np.array(out)
+
+
+def test_object_move_streams_every_fingers_target_through_the_grasp() -> None:
+    from hil_sim.scenario import load_scenario
+    from host.scenario_map import grasp_from_scenario
+
+    proto = dbc.load_protocol()
+    core = con.ConsoleCore(proto, host=True, grasp=grasp_from_scenario(load_scenario("default")))
+    core.on_frame(proto.encoder("SYNC").encode({"Tick": 0}))
+    core.move_object((0.005, -0.003, 0.1), 0.2)  # min-jerk over 0.2 s from tick 0
+    core.node_command(2, dbc.NodeCommand.CLEAR_FAULTS)
+    targets: dict[int, np.ndarray] = {}
+    for k in range(0, 101, 5):
+        batch = core.batch(k)
+        names = [DB.get_message_by_frame_id(m.arbitration_id).name for m in batch]
+        assert names[-1] == "HostTick" and DB.decode_message(batch[-1].arbitration_id, bytes(batch[-1].data))[
+            "Tick"] == k
+        if k == 0:
+            assert names[0] == "NodeCommand_F2"  # queued commands first, then the stream, then HostTick
+        tips = np.array([[DB.decode_message(m.arbitration_id, bytes(m.data))[s] for s in ("X", "Y")]
+                         for m in batch if DB.get_message_by_frame_id(m.arbitration_id).name.startswith("TipTarget")])
+        assert tips.shape == (3, 2)
+        targets[k] = tips
+    assert targets[0] == pytest.approx(_expected_local_targets((0.0, 0.0, 0.0)), abs=0.02)  # near the start
+    # tick 20 streams the pose at 0.08 + 0.02 (one host period ahead) s = half of 0.2 s: min-jerk s = 1/2
+    assert targets[20] == pytest.approx(_expected_local_targets((0.0025, -0.0015, 0.05)), abs=1e-5)
+    assert targets[100] == pytest.approx(_expected_local_targets((0.005, -0.003, 0.1)), abs=1e-5)
+    assert core.plan is None and core.pose_cmd == pytest.approx([0.005, -0.003, 0.1])
+    assert _expected_local_targets((0.0, 0.0, 0.0)) == pytest.approx(np.array([[0.0, 0.06]] * 3), abs=1e-12)
+
+
+def test_start_without_a_target_holds_the_measured_tip() -> None:
+    proto = dbc.load_protocol()
+    core = con.ConsoleCore(proto, host=True)
+    core.on_frame(proto.encoder("SYNC").encode({"Tick": 0}))
+    core.node_command(1, dbc.NodeCommand.START)
+    q = (0.3, -0.6, 0.2)
+    core.on_frame(proto.encoder("Encoders", 1).encode({"Q1": q[0], "Q2": q[1], "Q3": q[2], "Transducer1": 0,
+                                                       "Transducer2": 0, "Transducer3": 0}))
+    batch = core.batch(5)
+    tt = [m for m in batch if DB.get_message_by_frame_id(m.arbitration_id).name == "TipTarget_F1"]
+    v = DB.decode_message(tt[0].arbitration_id, bytes(tt[0].data))
+    a = np.cumsum(q)
+    assert (v["X"], v["Y"]) == pytest.approx((0.04 * np.sin(a).sum(), 0.04 * np.cos(a).sum()), abs=2e-5)
+    core.node_command(1, dbc.NodeCommand.STOP)  # a stopped finger is not streamed any more
+    names = [DB.get_message_by_frame_id(m.arbitration_id).name for m in core.batch(10)]
+    assert names == ["NodeCommand_F1", "HostTick"]
