@@ -297,3 +297,32 @@ def test_start_without_a_target_holds_the_measured_tip() -> None:
     core.node_command(1, dbc.NodeCommand.STOP)  # a stopped finger is not streamed any more
     names = [DB.get_message_by_frame_id(m.arbitration_id).name for m in core.batch(10)]
     assert names == ["NodeCommand_F1", "HostTick"]
+
+
+async def test_traj_loads_a_file_and_names_a_bad_one(vchannel: str, tmp_path: Path) -> None:
+    good = tmp_path / "t.csv"
+    good.write_text("t,x,y,theta\n0,0,0,0\n0.5,0.004,0,0\n")
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,x,y,theta\n0,0,0,0\n0.5,abc,0,0\n")
+    status, out, err, _ = await _run(vchannel, f"traj {good}\ntraj {bad}\ntraj {tmp_path}/none.csv\n", host=True)
+    assert status == 1
+    assert f"streaming {good}: 0.5 s" in out
+    lines = err.splitlines()
+    assert len(lines) == 2
+    assert lines[0].startswith("s.txt:2: traj: ") and "bad.csv:3" in lines[0] and "'x'" in lines[0]
+    assert lines[1].startswith("s.txt:3: traj: ") and "none.csv" in lines[1]
+
+
+def test_cli_runs_a_script_on_its_own_rig(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from hil_sim import cli
+
+    script = tmp_path / "s.txt"
+    script.write_text("arm all\nwait 0.1\nstatus 1\n")
+    assert cli.main(["console", "--rig", "--script", str(script)]) == 0
+    out = capsys.readouterr().out
+    assert "armed F1, F2, F3" in out and "F1 operational" in out
+    script.write_text("status\nwait state 1 operational 0.1\n")  # never armed: stays in preop
+    assert cli.main(["console", "--rig", "--script", str(script)]) == 1
+    assert "s.txt:2: wait: finger 1 in state operational: not reached within 0.1 s" in capsys.readouterr().err
+    assert cli.main(["console", "--script", str(script)]) == 2  # no --bus, no --rig
+    assert "--bus SPEC is required" in capsys.readouterr().err
