@@ -168,28 +168,34 @@ def select(frames: Iterable[can.Message], *, ids: set[int] | None = None,
     return keep, filtered, skipped_err
 
 
-def _copy(m: can.Message) -> can.Message:
-    # a fresh message per send: a receiver on a virtual bus gets its own copy, but never share our object
+def outgoing(m: can.Message) -> can.Message:
+    """A copy of a logged frame to send: no channel (python-can's socketcan bus would ``sendto`` the logged
+    interface name instead of its own), not marked received."""
     return can.Message(timestamp=m.timestamp, arbitration_id=m.arbitration_id, is_extended_id=m.is_extended_id,
                        is_remote_frame=m.is_remote_frame, is_error_frame=m.is_error_frame, dlc=m.dlc,
                        data=bytes(m.data), is_fd=m.is_fd, bitrate_switch=m.bitrate_switch,
-                       error_state_indicator=m.error_state_indicator, check=False)
+                       error_state_indicator=m.error_state_indicator, channel=None, is_rx=False, check=False)
 
 
 async def replay(abus: AsyncBus, frames: Sequence[can.Message], *, speed: float = 1.0, fast: bool = False,
                  loops: int = 1, gap_s: float = 0.0, skip_s: float | None = None,
-                 send_timeout_s: float = 0.05, stats: ReplayStats | None = None,
+                 send_timeout_s: float = 0.05, yield_every: int = 1, stats: ReplayStats | None = None,
                  on_send: Callable[[can.Message], None] | None = None,
                  stop: asyncio.Event | None = None) -> ReplayStats:
     """Send ``frames`` on ``abus`` ``loops`` times (0 = until ``stop`` is set or the task is cancelled).
 
     Timed: frame i of a pass goes out at the pass start + ``schedule(...)[i]`` (``asyncio.sleep`` to that
     absolute deadline, frames already due sent back to back). ``fast``: no sleeping at all, one yield to the
-    event loop per frame. ``send_timeout_s`` bounds the wait for a full transmit buffer per frame.
+    event loop every ``yield_every`` frames (1: an in-process reader with a queue of any size keeps up; the
+    CLI, whose receivers are in other processes, yields every 32). ``send_timeout_s`` bounds the wait for a
+    full transmit buffer per frame. Each frame is copied once, before the first pass, by :func:`outgoing`.
     """
     if loops < 0:
         raise ReplayError(f"--loop must be >= 0, got {loops}")
+    if yield_every < 1:
+        raise ReplayError(f"yield_every must be >= 1, got {yield_every}")
     st = stats if stats is not None else ReplayStats()
+    frames = [outgoing(m) for m in frames]
     offsets = [0.0] * len(frames) if fast else schedule([m.timestamp for m in frames], speed=speed,
                                                          gap_s=gap_s, skip_s=skip_s)
     if not frames:
@@ -203,9 +209,10 @@ async def replay(abus: AsyncBus, frames: Sequence[can.Message], *, speed: float 
         if stop is not None and stop.is_set():
             break
         t0 = loop.time()
-        for m, off in zip(frames, offsets, strict=True):
+        for i, (m, off) in enumerate(zip(frames, offsets, strict=True)):
             if fast:
-                await asyncio.sleep(0)
+                if i % yield_every == 0:
+                    await asyncio.sleep(0)
             else:
                 delay = t0 + off - loop.time()
                 if delay > 0:
@@ -216,7 +223,7 @@ async def replay(abus: AsyncBus, frames: Sequence[can.Message], *, speed: float 
             now = time.perf_counter()
             if first is None:
                 first = now
-            if await abus.send(_copy(m), timeout_s=send_timeout_s):
+            if await abus.send(m, timeout_s=send_timeout_s):
                 st.sent += 1
                 if on_send is not None:
                     on_send(m)
@@ -273,8 +280,7 @@ def main(args: argparse.Namespace) -> int:
         print("cangrip replay: --bus SPEC is needed (or --drive)", file=sys.stderr)
         return 2
     try:
-        proto = dbc.load_protocol()
-        ids = parse_ids(args.ids, proto) if args.ids else None
+        ids = parse_ids(args.ids, dbc.load_protocol()) if args.ids else None  # the DBC parse only when needed
         if args.loop < 0:
             raise ReplayError(f"--loop must be >= 0, got {args.loop}")
         if args.log == "-":
@@ -323,6 +329,6 @@ async def _play(args: argparse.Namespace, frames: list[can.Message], stats: Repl
             def on_send(m: can.Message) -> None:
                 print(format_line(m))
         return await replay(abus, frames, speed=args.speed, fast=args.fast, loops=args.loop, gap_s=args.gap,
-                            skip_s=args.skip, stats=stats, on_send=on_send)
+                            skip_s=args.skip, yield_every=32, stats=stats, on_send=on_send)
     finally:
         await abus.aclose()
