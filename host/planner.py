@@ -11,7 +11,9 @@ preference, as a ``Decision`` (an event with a reason string):
 2. REPLAN: the rest of the trajectory scaled about the current pose, ``r'(t) = r_now + s (r(t) - r_now)``,
    with the largest scale ``s`` in [min_scale, 1) (bisection) for which the same checks pass. A finger
    with a blocked joint gets a lower force limit (``blocked_f_max_n``) so that it carries less.
-3. HOLD: keep the object still at the current pose, if the operational fingers can hold it there.
+3. HOLD: keep the object still at the current pose, if the operational fingers can hold it there (a
+   finger that cannot stay on its contact, e.g. one whose seized joints leave it short of it, is left out
+   of the hold when the others can hold the object without it).
 4. RELEASE: set the object down / release safely: no feasible distribution exists.
 
 Fingers that are lost (heartbeat) or faulted are left out of the grasp: the decision is made with the
@@ -300,6 +302,16 @@ def decide(
                   f"current pose ({context})")
         return Decision(Action.HOLD, reason, hold, active, f_max_t, 0.0, cannot, res)
     if hold_misses:
+        # the fingers that cannot stay on their contacts are left out of the hold if the others hold it
+        away = [i for i, _, _ in hold_misses]
+        rest = tuple(a and i not in away for i, a in enumerate(active))
+        if any(rest):
+            chk_rest = _Checker(grasp, fingers, distributor, rest, f_max, period_s, tol_m, torque_limits)
+            rest_misses, res_rest, _, _ = chk_rest.check(Hold(hold.pose, period_s))
+            if not rest_misses and res_rest is not None and res_rest.ok:
+                reason = (f"{why}; finger(s) {_names([i + ff for i in away])} cannot stay on their contact: "
+                          f"holding the object at its current pose with the others ({context})")
+                return Decision(Action.HOLD, reason, hold, rest, f_max_t, 0.0, cannot, res_rest)
         detail = f"finger {hold_misses[0][0] + ff} cannot stay on its contact"
     else:
         detail = f"no feasible distribution to hold the object ({res.message})"
