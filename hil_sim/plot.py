@@ -11,6 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from firmware_py.kinematics import fk
 from hil_sim.report import LogData, desired_pose
 from hil_sim.scenario import Scenario
 
@@ -68,6 +69,11 @@ def plot_run(scenario: Scenario, log: LogData, report: dict[str, Any], path: str
         bx, by = np.asarray(base.position_m) * 1e3
         c = _COLOURS[(i - 1) % len(_COLOURS)]
         ax_tip.plot(bx, by, "s", color=c)
+        if s and s.q_meas:
+            for q, alpha in ((s.q_meas[0], 0.35), (s.q_meas[-1], 0.9)):  # the finger at the start and the end
+                pts = np.vstack([(0.0, 0.0), *fk(q, scenario.fingers.link_length_m)])
+                w_pts = base.to_world(pts) * 1e3
+                ax_tip.plot(w_pts[:, 0], w_pts[:, 1], "-o", color=c, alpha=alpha, lw=3, ms=3)
         if s and s.tip_meas:
             w = base.to_world(np.asarray(s.tip_meas)) * 1e3
             g = base.to_world(np.asarray(s.tip_target)) * 1e3
@@ -86,7 +92,8 @@ def plot_run(scenario: Scenario, log: LogData, report: dict[str, Any], path: str
         p0 = np.asarray(log.pose[0]) * 1e3
         if scenario.object.shape == "disc":
             ax_tip.add_patch(plt.Circle((p0[0], p0[1]), scenario.object.radius_m * 1e3, fill=False, color="grey"))
-    ax_tip.set(title="fingertip paths (solid) and host targets (dashed)", xlabel="x, mm", ylabel="y, mm")
+    ax_tip.set(title="fingers at start (faint) and end, tip paths, targets (--)",
+               xlabel="x, mm", ylabel="y, mm")
     ax_tip.set_aspect("equal", adjustable="datalim")
     ax_tip.legend(fontsize=8)
     ax_q.set(title="joint angles (encoders); red --: fault injected, orange: detected, purple: decision",
