@@ -8,7 +8,8 @@ Two layers, as every node of the project:
   period from the DBC's cycle times) it runs node management, the fault decision and the set-points, and
   closes the batch with ``HostTick(tick)``.
 - ``HostNode`` (the asyncio shell): handed its bus, moves frames between the bus and the core; in
-  real-time mode it runs ``planner.decide`` in an executor while the core keeps streaming the last plan.
+  real-time mode it runs ``planner.decide`` in an executor while the core repeats the last set-points
+  (the object kept still) until the result comes.
 
 Conventions (docs/runtime.md, docs/host.md): set-points are in each finger's base frame (m, N: the force
 the tip exerts on the object); a host tick at time t sends the plan's pose at ``t + lead_s`` (one host
@@ -134,6 +135,8 @@ class HostSummary:
     #: largest |object position - plan position| seen in ObjectPose, m (None: no ObjectPose received)
     max_pose_error_m: float | None = None
     decide_wall_max_s: float = 0.0
+    #: host ticks that repeated the last set-points while a decision was under way (real-time mode)
+    frozen_ticks: int = 0
 
 
 @dataclass(frozen=True)
@@ -431,6 +434,10 @@ class HostCore:
             if a.arm is Arm.WAITING and v.presence is Presence.ALIVE and self.mode in ("follow", "hold"):
                 self._command(out, f, NodeCommand.STOP)
                 self._command(out, f, NodeCommand.CLEAR_FAULTS)
+                # a finger latched in TIMEOUT/FAULT refuses the first STOP and CLEAR returns it to where it
+                # was (operational): this STOP brings it to PREOP for the ConfigWrites. It also covers a
+                # restarted host, whose first command the finger's E2E re-sync drops (docs/reliability.md).
+                self._command(out, f, NodeCommand.STOP)
                 a.pending = {}
                 for it in self.config_items:
                     self._encode(out, "ConfigWrite", f,
@@ -550,7 +557,9 @@ class HostCore:
             self._release_t0 = self.t_s
             self._release_forces = self._last_forces.copy()
             return
-        self.plan, self.plan_t0 = d.trajectory, req.t_s
+        # the plan's t = 0 is the pose at the request; in real time the object was kept there meanwhile,
+        # so the plan starts now (in lockstep now is the request's tick)
+        self.plan, self.plan_t0 = d.trajectory, self.t_s
         self.mode = "hold" if d.action is Action.HOLD else "follow"
 
     def _setpoints(self, out: list[can.Message]) -> None:
@@ -567,6 +576,9 @@ class HostCore:
                 self.mode = "released"
                 self._event(0, "released", "forces ramped to zero, every finger stopped")
                 return
+        elif self._outstanding:  # real time, decision under way: the last set-points, the object kept still
+            targets, forces = self._last_targets, self._last_forces
+            self.s.frozen_ticks += 1
         else:
             targets, forces = self._compute()
         for i, f in enumerate(self.fingers):
