@@ -176,3 +176,31 @@ async def test_a_lockstep_script_repeats_byte_for_byte(tmp_path: Path) -> None:
     log_a, log_b = (tmp_path / "a.log").read_bytes(), (tmp_path / "b.log").read_bytes()
     assert len(log_a) > 10000 and log_a == log_b
     assert a["out"].replace("a.log", "b.log") == b["out"]
+
+
+def test_console_and_rig_as_processes_over_python_can_remote() -> None:
+    """`python -m hil_sim.bench_rig` and `cangrip console --host` as two OS processes on one remote server."""
+    import json
+    import subprocess
+    import sys
+
+    from dbc.transport import start_remote_server
+
+    root = Path(__file__).resolve().parent.parent
+    with start_remote_server(0, "virtual:remote") as srv:
+        rig = subprocess.Popen([sys.executable, "-m", "hil_sim.bench_rig", "--bus", srv.spec], cwd=root,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            assert rig.stdout is not None and rig.stdout.readline().strip() == "READY"
+            con = subprocess.run([sys.executable, "-m", "hil_sim.cli", "console", "--bus", srv.spec, "--host",
+                                  "--script", "-"], cwd=root, input="arm all\ninject seize 1 2\nwait blocked 1 2 1\n",
+                                 capture_output=True, text=True, timeout=120)
+        finally:
+            rig.terminate()
+            out, err = rig.communicate(timeout=30)
+    assert con.returncode == 0, con.stderr
+    assert "armed F1, F2, F3" in con.stdout and "finger 1 joint 2 blocked at" in con.stdout
+    assert rig.returncode == 0, err
+    plant = json.loads(out.strip().splitlines()[-1])["plant"]
+    assert plant["fault_frames"] == 1 and plant["faults_applied"][0]["kind"] == "seize"
+    assert plant["faults_applied"][0]["finger"] == 1 and plant["faults_applied"][0]["joint"] == 2
