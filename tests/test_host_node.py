@@ -505,6 +505,30 @@ async def test_realtime_decides_off_the_loop_and_keeps_streaming(vchannel: str) 
             assert {a.finger for a in batch if a.base == "TipTarget"} == {1, 2, 3}, k
     last = [v for t, b, v in run.fingers[0].commands if b == "TipTarget"][-1]
     assert float(last["Y"] or 0.0) == pytest.approx(0.06, abs=1e-5)  # held: the object never moved
+    assert run.summary.frozen_ticks >= 1
+
+
+async def test_realtime_repeats_the_last_setpoints_while_deciding_mid_move(vchannel: str) -> None:
+    """Seized mid-move in real-time mode: from the request to the tick the decision takes effect, every
+    finger gets exactly the set-points of the request's tick (the object kept still), although the plan
+    moves on meanwhile."""
+    sc = scenario(duration_s=1.2, trajectory=Trajectory(kind="line", delta=(0.02, 0.0, 0.0), start_s=0.1,
+                                                        end_s=1.1))
+
+    def seize(k: int, fingers: list[SimFinger]) -> list[can.Message]:
+        if k == 100:  # t = 0.4 s, the object moving at about 30 mm/s
+            fingers[0].block((False, True, True))
+        return []
+
+    run = await drive(vchannel, sc, 260, on_tick=seize, clock_mode="realtime", pace_s=1 / RATE)
+    (d,) = run.summary.decisions
+    assert d.applied_tick > d.tick + 5  # at least one host tick in between
+    for f in run.fingers:
+        frozen = [(v["X"], v["Y"]) for t, b, v in f.commands if b == "TipTarget" and d.tick <= t < d.applied_tick]
+        assert len(frozen) >= 2 and len(set(frozen)) == 1, frozen
+        forces = [(v["Fx"], v["Fy"]) for t, b, v in f.commands
+                  if b == "ForceSetpoint" and d.tick <= t < d.applied_tick]
+        assert len(set(forces)) == 1
 
 
 # ---- bad frames -----------------------------------------------------------------------------------
