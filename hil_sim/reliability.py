@@ -554,9 +554,10 @@ def spontaneous_resumes(run: SystemRun, finger: int, proto: dbc.Protocol,
                         restarts: Sequence[int] = ()) -> list[str]:
     """State changes a finger's Status frames show without the command that allows them (should be none).
 
-    Going operational needs a START accepted since the previous Status; leaving a latched state
-    (TIMEOUT, FAULT) needs a CLEAR_FAULTS or RESET accepted since the previous Status, or a restart of
-    the MCU (``restarts``: ticks) in between.
+    Going operational from PREOP / STOPPED needs a START accepted since the previous Status; leaving a
+    latched state (TIMEOUT, FAULT) needs a CLEAR_FAULTS or RESET accepted since the previous Status, or a
+    restart of the MCU (``restarts``: ticks) in between (a CLEAR returns to where the finger was, holding
+    its position: docs/mcu.md).
     """
     cmds = [(r.tick, int(r.values.get("Command") or 0)) for r in run.accepted.get(finger, [])
             if r.base == "NodeCommand"]
@@ -567,7 +568,8 @@ def spontaneous_resumes(run: SystemRun, finger: int, proto: dbc.Protocol,
             t0, was = prev
             between = [c for t, c in cmds if t0 <= t <= tick]
             restarted = any(t0 <= r <= tick for r in restarts)
-            if st == NodeState.OPERATIONAL and was != NodeState.OPERATIONAL and 1 not in between:
+            if (st == NodeState.OPERATIONAL and was != NodeState.OPERATIONAL and was not in LATCHED
+                    and 1 not in between):
                 out.append(f"tick {tick}: {was.name} -> OPERATIONAL without START")
             if was in LATCHED and st not in LATCHED and not (3 in between or 4 in between or restarted):
                 out.append(f"tick {tick}: {was.name} -> {st.name} without CLEAR/RESET")
