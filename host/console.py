@@ -307,7 +307,7 @@ SPECS: dict[str, Spec] = {
     "reset": Spec("reset FINGER|all", "NodeCommand reset (the MCU reboots to preop; its target is dropped)",
                   _p_node),
     "preop": Spec("preop FINGER|all", "NodeCommand enter_preop", _p_node),
-    "arm": Spec("arm FINGER|all", "what the host does at boot: stop, clear, the scenario's ConfigWrites "
+    "arm": Spec("arm FINGER|all", "what the host does at boot: stop, clear, stop, the scenario's ConfigWrites "
                 "(acks checked), start", _p_node),
     "config": Spec("config FINGER PARAM VALUE [JOINT]", "ConfigWrite (SI units) and show its ConfigAck",
                    _p_config),
@@ -1062,8 +1062,11 @@ class Console:
         fingers = self.core._targets(finger)
         starts = {f: len(self.core.fingers[f].acks) for f in fingers}
         for f in fingers:
+            # stop, clear, stop as the host node: a finger latched in TIMEOUT refuses the first stop, and the
+            # clear returns it to operational, where ConfigWrites would be refused_state
             self.core.node_command(f, NodeCommand.STOP)
             self.core.node_command(f, NodeCommand.CLEAR_FAULTS)
+            self.core.node_command(f, NodeCommand.STOP)
             for it in items:
                 self.core.config_write(f, int(it.param), it.index, it.value)
         expect = [(int(it.param), it.index) for it in items]

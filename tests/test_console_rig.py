@@ -29,6 +29,8 @@ TIP_TOL_M = 0.2e-3  # measured tip (Encoders through FK) vs the command, after 1
 SCRIPT = """\
 # drive the rig: finger 1 moves, its joint 2 seizes, is released and cleared
 log start {log}
+config 1 command_timeout 99     # beyond the MCU's 10 s
+config 1 command_timeout 0.5
 arm all
 wait 0.2
 move 1 10 45          # mm, finger 1's base frame
@@ -91,6 +93,8 @@ def _frames(session: dict[str, Any], name: str) -> list[tuple[float, dict[str, A
 def test_script_runs_clean_and_closes_every_host_tick(session: dict[str, Any]) -> None:
     assert session["status"] == 0, session["err"]
     assert "armed F1, F2, F3" in session["out"]
+    assert "F1 ConfigAck command_timeout: out_of_range, value in effect 0.2" in session["out"]
+    assert "F1 ConfigAck command_timeout: ok, value in effect 0.5" in session["out"]
     plant = session["summaries"]["plant"]
     assert plant["missing_host_ticks"] == 0 and plant["deadline_waits"] == 0
     assert plant["rejected"] == {}
