@@ -509,9 +509,9 @@ async def test_realtime_decides_off_the_loop_and_keeps_streaming(vchannel: str) 
 
 
 async def test_realtime_repeats_the_last_setpoints_while_deciding_mid_move(vchannel: str) -> None:
-    """Seized mid-move in real-time mode: from the request to the tick the decision takes effect, every
-    finger gets exactly the set-points of the request's tick (the object kept still), although the plan
-    moves on meanwhile."""
+    """Seized mid-move in real-time mode: from the request until the decision takes effect, every finger
+    gets exactly the set-points of the host tick before the request (the object kept still), although the
+    plan was moving."""
     sc = scenario(duration_s=1.2, trajectory=Trajectory(kind="line", delta=(0.02, 0.0, 0.0), start_s=0.1,
                                                         end_s=1.1))
 
@@ -522,13 +522,13 @@ async def test_realtime_repeats_the_last_setpoints_while_deciding_mid_move(vchan
 
     run = await drive(vchannel, sc, 260, on_tick=seize, clock_mode="realtime", pace_s=1 / RATE)
     (d,) = run.summary.decisions
-    assert d.applied_tick > d.tick + 5  # at least one host tick in between
+    assert d.applied_tick > d.tick  # it takes effect at a later host tick than it was asked
     for f in run.fingers:
-        frozen = [(v["X"], v["Y"]) for t, b, v in f.commands if b == "TipTarget" and d.tick <= t < d.applied_tick]
-        assert len(frozen) >= 2 and len(set(frozen)) == 1, frozen
-        forces = [(v["Fx"], v["Fy"]) for t, b, v in f.commands
-                  if b == "ForceSetpoint" and d.tick <= t < d.applied_tick]
-        assert len(set(forces)) == 1
+        tips = {t: (v["X"], v["Y"]) for t, b, v in f.commands if b == "TipTarget"}
+        frc = {t: (v["Fx"], v["Fy"]) for t, b, v in f.commands if b == "ForceSetpoint"}
+        assert tips[d.tick - 5] != tips[d.tick - 10]  # the plan was moving
+        for t in range(d.tick, d.applied_tick, 5):  # from the request on: the set-points of the tick before
+            assert tips[t] == tips[d.tick - 5] and frc[t] == frc[d.tick - 5], t
 
 
 # ---- bad frames -----------------------------------------------------------------------------------
