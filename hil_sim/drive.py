@@ -3,13 +3,13 @@
 A recorded run log holds every frame of the run. :func:`host_script` keeps only the frames whose DBC
 sender is ``Host`` (TipTarget, ForceSetpoint, NodeCommand, ConfigWrite, FaultInject, HostTick) and files
 each under the SYNC tick it followed in the recording (frames before the first SYNC under tick -1). In
-:func:`drive` a :class:`HostFeeder` stands in for the host node: on SYNC(k) from the new plant it sends
-the recorded frames of tick k, byte for byte and in their recorded order (E2E counters and CRCs are in
-the bytes, so the MCUs accept them as they did), with ``HostTick(k)`` last as in the recording, so the
-plant's lockstep wait is closed as the host closed it. The MCUs and the plant are the real nodes, on one
-python-can virtual channel, with a tap writing the new ``run.log`` in simulated time, as
-:func:`hil_sim.launcher.run_inprocess` does. With the firmware unchanged the new log's responses equal
-the recorded ones (``cangrip diff``); a change in the firmware or in a recorded command shows up there.
+:func:`drive` a :class:`HostFeeder` stands in for the host node: in tick k it sends the recorded frames
+of tick k, byte for byte and in their recorded order (E2E counters and CRCs are in the bytes, so the
+MCUs accept them as they did), each after the responses it followed in the recording, ``HostTick(k)``
+last, so the plant's lockstep wait is closed as the host closed it. The MCUs and the plant are the real
+nodes, on one python-can virtual channel, with a tap writing the new ``run.log`` in simulated time, as
+:func:`hil_sim.launcher.run_inprocess` does. With the firmware unchanged the new log equals the recorded
+one line for line; a change in the firmware or in a recorded command shows up in ``cangrip diff``.
 """
 
 from __future__ import annotations
@@ -41,6 +41,9 @@ class HostScript:
     """The host's frames of a recorded run, filed by the SYNC tick they followed (-1 = before the first SYNC)."""
 
     by_tick: dict[int, list[can.Message]] = field(default_factory=dict)
+    after: dict[int, list[dict[int, int]]] = field(default_factory=dict)
+    """per host frame of ``by_tick``: how many frames of each other id had come since that tick's SYNC
+    when the host sent it in the recording (the feeder waits for as many before re-sending it)"""
     last_tick: int = -1
     """the last SYNC tick of the recording (the run had ``last_tick + 1`` ticks)"""
     frames: int = 0
@@ -57,7 +60,9 @@ def host_script(entries: Iterable[LogFrame | LogError], proto: dbc.Protocol | No
     """The host's frames of a log (``dbc.candump.read_log`` output), by SYNC tick. Pure; never raises on a line.
 
     A frame is the host's when its id is a DBC message whose sender is ``Host`` (kept even if its CRC is
-    bad: the point is to resend what the host sent). A SYNC is a frame the DBC decodes as SYNC.
+    bad: the point is to resend what the host sent). A SYNC is a frame the DBC decodes as SYNC. Each host
+    frame also records the frames of other ids that preceded it in its tick (``after``), so the feeder can
+    put it back at the same place in the tick.
     """
     p = proto or dbc.load_protocol()
     host_ids = {m.frame_id for m in p.messages.values() if m.sender == HOST_SENDER}
@@ -65,6 +70,7 @@ def host_script(entries: Iterable[LogFrame | LogError], proto: dbc.Protocol | No
     hosttick_id = p.info("HostTick").frame_id
     script = HostScript()
     tick = -1
+    since_sync: Counter[int] = Counter()
     for e in entries:
         if isinstance(e, LogError):
             script.bad_lines.append(f"{e.line_no}: {e.reason}")
@@ -77,9 +83,13 @@ def host_script(entries: Iterable[LogFrame | LogError], proto: dbc.Protocol | No
             if isinstance(res, dbc.Accepted) and res.values["Tick"] is not None:
                 tick = int(res.values["Tick"])
                 script.last_tick = max(script.last_tick, tick)
+                since_sync.clear()
             continue
-        if m.arbitration_id in host_ids:
+        if m.arbitration_id not in host_ids:
+            since_sync[m.arbitration_id] += 1
+        else:
             script.by_tick.setdefault(tick, []).append(m)
+            script.after.setdefault(tick, []).append(dict(since_sync))
             script.frames += 1
             info = p.by_id(m.arbitration_id)
             script.per_message[info.name if info else f"0x{m.arbitration_id:03X}"] += 1
@@ -101,69 +111,99 @@ class FeederSummary:
     send_failed: int = 0
     ticks_fed: int = 0
     """SYNC ticks for which recorded frames were sent"""
+    forced: int = 0
+    """frames sent after ``grace_s`` without all their recorded predecessors (0 when the firmware behaves
+    as recorded)"""
     unseen_ticks: list[int] = field(default_factory=list)
     """ticks of the script whose SYNC never came (the new run ended earlier)"""
 
 
 class HostFeeder:
-    """Stands in for the host: on each SYNC(k) it sends the script's frames of tick k, in recorded order.
+    """Stands in for the host: in each tick k it re-sends the script's frames of tick k, in recorded order.
+
+    A host frame goes out once the frames that preceded it in its tick of the recording have come again
+    (as many of each id since SYNC(k): the host answered the statuses of tick k, so its batch follows
+    them), which puts every frame back at its recorded place in the tick, so the new log can equal the old
+    one line for line. Should they not all come (a changed firmware sends other frames), the rest of the
+    tick's batch goes out after ``grace_s`` of wall-clock silence (counted in ``summary.forced``): the
+    plant waits for HostTick(k), so the run never stalls.
 
     :param bus: the bus to listen and send on (handed in, never shut down here).
     :param script: the recorded host frames.
+    :param grace_s: wall-clock wait for missing predecessors before the batch is sent anyway, s.
     """
 
-    def __init__(self, bus: can.BusABC, script: HostScript, *, proto: dbc.Protocol | None = None) -> None:
+    def __init__(self, bus: can.BusABC, script: HostScript, *, proto: dbc.Protocol | None = None,
+                 grace_s: float = 0.05) -> None:
         self.bus = bus
         self.script = script
         self.proto = proto or dbc.load_protocol()
+        self.grace_s = grace_s
         self._sync_id = self.proto.info("SYNC").frame_id
+        self._host_ids = {m.frame_id for m in self.proto.messages.values() if m.sender == HOST_SENDER}
         self._stop = asyncio.Event()
         self.summary = FeederSummary()
         self.ready = asyncio.Event()
+        self._pending: list[tuple[can.Message, dict[int, int]]] = []
+        self._seen: Counter[int] = Counter()
+        self._fed: set[int] = set()
 
     def stop(self) -> None:
         """End :meth:`run` (safe to call before it started)."""
         self._stop.set()
 
     async def run(self) -> FeederSummary:
-        """Feed until :meth:`stop`; sends the pre-SYNC frames (tick -1) at once."""
+        """Feed until :meth:`stop`; the frames recorded before the first SYNC (tick -1) count from the start."""
         abus = AsyncBus(self.bus, shutdown_bus=False)
-        seen: set[int] = set()
         try:
-            await self._send_tick(abus, -1, seen)
+            self._start_tick(-1)
+            await self._release(abus)
             self.ready.set()
-            stop_wait = asyncio.ensure_future(self._stop.wait())
-            try:
-                while not self._stop.is_set():
-                    recv = asyncio.ensure_future(abus.recv(None))
-                    done, _ = await asyncio.wait({recv, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
-                    if recv not in done:
-                        recv.cancel()
-                        await asyncio.gather(recv, return_exceptions=True)
-                        break
-                    msg = recv.result()
-                    if msg is None or msg.arbitration_id != self._sync_id or msg.is_extended_id:
-                        continue
+            while not self._stop.is_set():
+                # one wake-up per frame, like a node; the timeout bounds the wait for stop() and for
+                # predecessors that do not come
+                msg = await abus.recv(self.grace_s)
+                if msg is None:
+                    if self._pending:  # silence with frames still held back: send the rest of the batch
+                        self.summary.forced += len(self._pending)
+                        await self._release(abus, force=True)
+                    continue
+                if msg.is_extended_id or msg.arbitration_id in self._host_ids:
+                    continue
+                if msg.arbitration_id == self._sync_id:
                     res = self.proto.decode(msg)
-                    if not isinstance(res, dbc.Accepted) or res.values["Tick"] is None:
-                        continue
-                    self.summary.syncs += 1
-                    await self._send_tick(abus, int(res.values["Tick"]), seen)
-            finally:
-                stop_wait.cancel()
-                await asyncio.gather(stop_wait, return_exceptions=True)
+                    if isinstance(res, dbc.Accepted) and res.values["Tick"] is not None:
+                        self.summary.syncs += 1
+                        if self._pending:  # the last tick's batch was still held back: send it first
+                            self.summary.forced += len(self._pending)
+                            await self._release(abus, force=True)
+                        self._start_tick(int(res.values["Tick"]))
+                else:
+                    self._seen[msg.arbitration_id] += 1
+                await self._release(abus)
         finally:
             await abus.aclose()
-        self.summary.unseen_ticks = sorted(k for k in self.script.by_tick if k not in seen)
+        self.summary.unseen_ticks = sorted(k for k in self.script.by_tick if k not in self._fed)
         return self.summary
 
-    async def _send_tick(self, abus: AsyncBus, tick: int, seen: set[int]) -> None:
+    def _start_tick(self, tick: int) -> None:
+        self._seen.clear()
+        self._pending = []
         frames = self.script.by_tick.get(tick)
-        if not frames or tick in seen:
+        if not frames or tick in self._fed:
             return
-        seen.add(tick)
+        self._fed.add(tick)
         self.summary.ticks_fed += 1
-        for m in frames:
+        after = self.script.after.get(tick) or [{}] * len(frames)
+        self._pending = list(zip(frames, after, strict=True))
+
+    async def _release(self, abus: AsyncBus, *, force: bool = False) -> None:
+        seen = self._seen
+        while self._pending:
+            m, need = self._pending[0]
+            if not force and any(seen[i] < n for i, n in need.items()):
+                return
+            self._pending.pop(0)
             out = can.Message(arbitration_id=m.arbitration_id, is_extended_id=False, data=bytes(m.data),
                               dlc=m.dlc, timestamp=0.0, check=False)
             if await abus.send(out):
@@ -241,9 +281,9 @@ async def drive(script: HostScript, scenario: Scenario, out_dir: Path, *, proto:
         tasks: dict[str, asyncio.Task[Any]] = {"tap": asyncio.create_task(tap.run())}
         t0 = time.perf_counter()
         try:
+            tasks["feeder"] = asyncio.create_task(feeder.run())  # before the MCUs, where the host's task was
             for i, m in enumerate(mcus, 1):
                 tasks[f"finger{i}"] = asyncio.create_task(m.run())
-            tasks["feeder"] = asyncio.create_task(feeder.run())
             await feeder.ready.wait()
             for m in mcus:
                 await m.ready.wait()
@@ -270,7 +310,10 @@ async def drive(script: HostScript, scenario: Scenario, out_dir: Path, *, proto:
 
 
 def drive_main(log: str, *, out: str | None, scenario: str | None, proto: dbc.Protocol | None = None) -> int:
-    """``cangrip replay LOG --drive``: 0 when the drive ran with every recorded tick fed, 1 otherwise, 2 bad input."""
+    """``cangrip replay LOG --drive``: 0 when the drive ran with every recorded tick fed, 1 otherwise, 2 bad input.
+
+    Writes OUT/run.log, OUT/scenario.yaml (the plant's scenario as run) and OUT/report.json (no plot).
+    """
     import json
 
     from hil_sim.yamlschema import SchemaError
@@ -298,11 +341,21 @@ def drive_main(log: str, *, out: str | None, scenario: str | None, proto: dbc.Pr
         print(f"cangrip replay --drive: --out {out} would overwrite the log being replayed", file=sys.stderr)
         return 2
     result = asyncio.run(drive(script, sc, out_dir, proto=proto, progress=sys.stderr.isatty()))
+    from hil_sim.multiproc import write_scenario
+
+    write_scenario(sc, out_dir / "scenario.yaml")  # so that a drive of this log finds its plant
+    try:  # the run report of the new log, as `cangrip run` writes it (no plot)
+        from hil_sim.launcher import write_outputs
+
+        write_outputs(sc, out_dir, result.summaries, result.wall_s, mode="closed-loop replay", plot=False)
+    except Exception as exc:  # the log is the product; a report that cannot be built must not hide it
+        print(f"cangrip replay --drive: no report.json: {type(exc).__name__}: {exc}", file=sys.stderr)
     feeder = result.summaries.get("feeder", {})
     plant = result.summaries.get("plant", {})
     summary = {"log": str(result.log_path), "scenario": sc.name, "ticks": plant.get("ticks"),
                "host_frames": script.frames, "fed": feeder.get("sent"), "send_failed": feeder.get("send_failed"),
-               "unseen_ticks": len(feeder.get("unseen_ticks", [])), "bad_lines": len(script.bad_lines),
+               "unseen_ticks": len(feeder.get("unseen_ticks", [])), "forced": feeder.get("forced"),
+               "bad_lines": len(script.bad_lines),
                "deadline_waits": plant.get("deadline_waits"), "wall_s": round(result.wall_s, 3)}
     print(json.dumps({"summary": summary}))
     ok = not feeder.get("send_failed") and not feeder.get("unseen_ticks")

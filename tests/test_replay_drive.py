@@ -119,11 +119,21 @@ def test_drive_reproduces_the_recorded_run(recorded: tuple[Path, Path], tmp_path
     # every host frame went out again, byte for byte, in the recorded order
     assert summary["fed"] == summary["host_frames"] == len(_host_lines(log))
     assert _host_lines(new) == _host_lines(log)
-    assert summary["ticks"] == 225 and summary["deadline_waits"] == 0
-    # every response of every tick is reproduced exactly (the order inside a tick may differ)
+    assert summary["ticks"] == 225 and summary["deadline_waits"] == 0 and summary["forced"] == 0
+    # every response of every tick is reproduced exactly, and each host frame is back at its place in the
+    # tick: the new log is the recorded one, line for line
     assert _responses_by_tick(new) == _responses_by_tick(log)
+    assert new.read_bytes() == log.read_bytes()
     assert cli.main(["diff", str(log), str(new)]) == 0
     assert "no signal out of tolerance" in capsys.readouterr().out
+    # the report computed from the new log gives the recorded run's figures; the scenario is kept beside it
+    old_r = json.loads((log.parent / "report.json").read_text())
+    new_r = json.loads((tmp_path / "e" / "report.json").read_text())
+    for key in ("fingers", "object", "faults_injected", "faults_detected", "ticks", "bus"):
+        assert new_r[key] == old_r[key], key
+    assert (tmp_path / "e" / "scenario.yaml").exists()
+    rc = cli.main(["replay", str(new), "--drive", "--out", str(tmp_path / "e2")])  # finds e/scenario.yaml
+    assert rc == 0 and (tmp_path / "e2" / "run.log").read_bytes() == new.read_bytes()
 
 
 def test_another_gain_is_named_by_the_diff(recorded: tuple[Path, Path], tmp_path: Path,
@@ -146,7 +156,8 @@ def test_another_gain_is_named_by_the_diff(recorded: tuple[Path, Path], tmp_path
     assert changed_at, "the recorded run writes omega to finger 1"
     rc = cli.main(["replay", str(edited), "--drive", "--scenario", str(sc), "--out", str(tmp_path / "g")])
     assert rc == 0
-    capsys.readouterr()
+    drive_summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["summary"]
+    assert drive_summary["fed"] == drive_summary["host_frames"]
     rc = cli.main(["diff", str(log), str(tmp_path / "g" / "run.log"), "--json"])
     js = json.loads(capsys.readouterr().out)
     assert rc == 1 and not js["ok"]
@@ -182,3 +193,53 @@ def test_drive_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
     assert cli.main(["replay", str(one), "--drive", "--scenario", str(bad_sc), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "bad.yaml" in err and len(err.strip().splitlines()) == 1
+
+
+async def test_feeder_puts_host_frames_after_their_predecessors(vchannel: str) -> None:
+    """The recorded TipTarget followed a Status: re-sent only after the Status comes again, or, if it never
+    comes, after the grace time (counted as forced); HostTick last either way."""
+    import asyncio
+
+    from dbc.transport import make_bus
+    from hil_sim.drive import HostFeeder
+
+    sync, st, tt, ht = P.encoder("SYNC"), P.encoder("Status", 1), P.encoder("TipTarget", 1), P.encoder("HostTick")
+    status = st.encode({"State": 2, "IkStatus": 0, "Faults": 0, "Limits": 0, "MovedPattern": 0, "BlockedMask": 0,
+                        "TargetSeq": 0, "Distance": 0.0})
+    rec = [sync.encode({"Tick": 0}), status, tt.encode({"X": 0.01, "Y": 0.05, "Phi": None}),
+           ht.encode({"Tick": 0}), sync.encode({"Tick": 1})]
+    script = host_script(read_log([format_line(m) for m in rec]), P)
+    assert script.after[0] == [{status.arbitration_id: 1}, {status.arbitration_id: 1}]
+    want = [(m.arbitration_id, bytes(m.data)) for m in rec[2:4]]
+
+    async def run(send_status: bool) -> tuple[list[tuple[int, bytes]], int, bool]:
+        peer = make_bus(f"virtual:{vchannel}")
+        feeder = HostFeeder(make_bus(f"virtual:{vchannel}"), script, proto=P, grace_s=0.5)
+        task = asyncio.create_task(feeder.run())
+        try:
+            await feeder.ready.wait()
+            peer.send(rec[0])
+            await asyncio.sleep(0.05)  # the feeder has seen SYNC(0) (2 ms poll) and holds its batch back
+            early = peer.recv(timeout=0)
+            if send_status:
+                peer.send(status)
+            got: list[tuple[int, bytes]] = []
+            while len(got) < 2:
+                m = peer.recv(timeout=0)
+                if m is None:
+                    await asyncio.sleep(0.005)
+                    continue
+                got.append((m.arbitration_id, bytes(m.data)))
+            feeder.stop()
+            summary = await asyncio.wait_for(task, timeout=5)
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+            feeder.bus.shutdown()
+            peer.shutdown()
+        return got, summary.forced, early is None
+
+    got, forced, held = await run(send_status=True)
+    assert got == want and forced == 0 and held
+    got, forced, held = await run(send_status=False)
+    assert got == want and forced == 2 and held
