@@ -1,0 +1,87 @@
+"""Fault rows of the bus: unknown ids, remote and error frames, floods; a receiver that stops reading.
+
+Truth: the nominal run of the same scenario (lockstep runs are deterministic, so each node receives the
+same frames plus exactly the foreign ones) and the fault buses' counts. Timings (wall s per tick, the
+longest send) are figures printed beside the nominal run's, never asserted.
+"""
+
+from __future__ import annotations
+
+import pytest
+from rel_helpers import run, scenario, uncaught
+
+import dbc
+from hil_sim.faultbus import Foreign
+from hil_sim.reliability import Action, SystemRun
+
+FLOOD_SEED, STALL_SEED = 51, 52
+NODES = ("host", "finger1", "finger2", "finger3")
+
+
+def rx_counts(r: SystemRun, node: str) -> tuple[int, int]:
+    """(accepted, rejected + ignored) frames of a node's receiver."""
+    s = r.summaries[node]
+    if node == "host":
+        return s.frames_accepted, sum(s.rejected.values()) + s.ignored
+    return sum(s.accepted.values()), sum(s.rejected.values()) + s.ignored
+
+
+def deadlines_met(r: SystemRun) -> bool:
+    p = r.summaries["plant"]
+    return (p.ticks == round(r.scenario.duration_s * r.rate_hz) and p.deadline_waits == 0
+            and not any(p.missing_torque) and p.missing_host_ticks == 0)
+
+
+@pytest.fixture(scope="module")
+def flood() -> SystemRun:
+    actions = [Action(t, "flood", node, count=300) for t in (40, 120, 200, 280) for node in NODES]
+    rules = {"plant": [Foreign(p=0.01, count=10, kind="mixed")]}  # random bursts onto the bus for all
+    return run(scenario("baseline"), seed=FLOOD_SEED, faults=rules, actions=actions)
+
+
+def test_unknown_ids_remote_error_frames_floods(flood: SystemRun, baseline: SystemRun, row_record) -> None:  # type: ignore[no-untyped-def]
+    r = flood
+    on_bus = r.fault_counts("plant")["foreign"]
+    injected = on_bus + sum(r.fault_counts(n)["foreign"] for n in NODES)
+    extra_acc = extra_rej = 0
+    per_node = {}
+    for node in NODES:
+        acc0, rej0 = rx_counts(baseline, node)
+        acc1, rej1 = rx_counts(r, node)
+        into = r.fault_counts(node)["foreign"] + on_bus
+        per_node[node] = (into, rej1 - rej0, acc1 - acc0)
+        extra_acc += acc1 - acc0
+        extra_rej += rej1 - rej0
+    ticks = round(r.scenario.duration_s * r.rate_hz)
+    rec = row_record("unknown ids, remote/error frames, floods", FLOOD_SEED, injected=injected,
+                     detected=extra_rej, wrongly_accepted=extra_acc, uncaught=uncaught(r),
+                     deadlines_met=deadlines_met(r), wall_ms_per_tick=1e3 * r.wall_s / ticks,
+                     baseline_wall_ms_per_tick=1e3 * baseline.wall_s / ticks)
+    assert r.fault_counts("plant")["foreign"] > 20 and injected > 4000
+    for node, (into, rejected, accepted) in per_node.items():
+        assert (rejected, accepted) == (into, 0), f"{node}: every foreign frame ignored or rejected and counted"
+    assert deadlines_met(r), "every control tick still met (no missing torque, no deadline wait)"
+    assert rec["uncaught"] == 0
+
+
+@pytest.fixture(scope="module")
+def stall() -> SystemRun:
+    return run(scenario("baseline"), seed=STALL_SEED, actions=[Action(10, "stall_reader", count=16)])
+
+
+def test_receiver_that_stops_reading(stall: SystemRun, baseline: SystemRun, proto: dbc.Protocol, row_record) -> None:  # type: ignore[no-untyped-def]
+    r = stall
+    stall_max = max(p.max_send_s for ps in r.probes.values() for p in ps)
+    base_max = max(p.max_send_s for ps in baseline.probes.values() for p in ps)
+    send_errors = sum(p.send_errors for ps in r.probes.values() for p in ps)
+    same = all(rx_counts(r, n) == rx_counts(baseline, n) for n in NODES)
+    rec = row_record("a receiver that stops reading", STALL_SEED, injected=1, detected=send_errors,
+                     wrongly_accepted=0, uncaught=uncaught(r), deadlines_met=deadlines_met(r),
+                     overflowed_queue=r.stalled_pending, max_send_ms=1e3 * stall_max,
+                     baseline_max_send_ms=1e3 * base_max, deadlocks=int(not deadlines_met(r)),
+                     others_received_all=same)
+    assert r.stalled_pending == 16, "the stalled reader's bounded queue is full"
+    assert send_errors > 100, "every send to the full queue is counted by its sender"
+    assert deadlines_met(r), "no deadlock: every tick completes in lockstep"
+    assert same, "every other node receives exactly what it receives without the stalled reader"
+    assert rec["uncaught"] == 0
