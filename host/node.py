@@ -445,7 +445,7 @@ class HostCore:
                     a.pending[(int(it.param), it.index)] = it.value
                 a.arm, a.since_s, a.retries, a.failure = Arm.CONFIGURING, t, 0, ""
                 a.cycles += 1
-                self._event(f, "configure", f"stop, clear, {len(self.config_items)} ConfigWrites")
+                self._event(f, "configure", f"stop, clear, stop, {len(self.config_items)} ConfigWrites")
             elif a.arm is Arm.CONFIGURING:
                 if a.failure:
                     a.arm = Arm.FAILED

@@ -241,6 +241,7 @@ async def test_boot_sequence_stop_clear_config_then_start_after_every_ack(vchann
         seq = [(b, v.get("Command"), v.get("ParamId")) for _, b, v in f.commands if b in ("NodeCommand", "ConfigWrite")]
         assert seq[0] == ("NodeCommand", NodeCommand.STOP, None)
         assert seq[1] == ("NodeCommand", NodeCommand.CLEAR_FAULTS, None)
+        assert seq[2] == ("NodeCommand", NodeCommand.STOP, None)  # a finger latched in timeout needs two
         writes = [c for c in cmds(f, "ConfigWrite")]
         start_ticks = [t for t, b, v in cmds(f, "NodeCommand") if v["Command"] == NodeCommand.START]
         assert len(start_ticks) == 1 and seq[-1] == ("NodeCommand", NodeCommand.START, None)
