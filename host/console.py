@@ -933,7 +933,7 @@ class Console:
         try:
             while True:
                 try:
-                    text = await self._park(loop.run_in_executor(None, input, "cangrip> "))
+                    text = await self._park(_read_line(loop, "cangrip> "))
                 except (EOFError, KeyboardInterrupt):
                     break
                 lineno += 1
@@ -1117,6 +1117,33 @@ class Console:
             raise ConsoleError(f"{what}: not reached within {a['timeout_s']:g} s "
                                f"({'simulated' if self.sim_clock else 'wall'})")
         self.say(f"{what} at {core.now_s:.3f} s" if self.sim_clock else f"{what}")
+
+
+def _read_line(loop: asyncio.AbstractEventLoop, prompt: str) -> asyncio.Future[str]:
+    """``input(prompt)`` in a daemon thread (readline editing works there); a pending prompt never keeps the
+    process alive at exit, as a thread of the loop's default executor would after Ctrl-C."""
+    import threading
+
+    fut: asyncio.Future[str] = loop.create_future()
+
+    def done(text: str | None, exc: BaseException | None) -> None:
+        if fut.done():
+            return
+        if exc is not None:
+            fut.set_exception(exc)
+        else:
+            fut.set_result(text or "")
+
+    def work() -> None:
+        try:
+            text = input(prompt)
+        except BaseException as exc:  # EOFError / KeyboardInterrupt end the session
+            loop.call_soon_threadsafe(done, None, EOFError() if not isinstance(exc, EOFError) else exc)
+            return
+        loop.call_soon_threadsafe(done, text, None)
+
+    threading.Thread(target=work, name="console-input", daemon=True).start()
+    return fut
 
 
 def _completer(n_fingers: int) -> Callable[[str, int], str | None]:

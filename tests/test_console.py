@@ -326,3 +326,70 @@ def test_cli_runs_a_script_on_its_own_rig(tmp_path: Path, capsys: pytest.Capture
     assert "s.txt:2: wait: finger 1 in state operational: not reached within 0.1 s" in capsys.readouterr().err
     assert cli.main(["console", "--script", str(script)]) == 2  # no --bus, no --rig
     assert "--bus SPEC is required" in capsys.readouterr().err
+
+
+# ---- the host-tick protocol against a minimal lockstep plant (docs/runtime.md) --------------------------
+
+
+async def _mini_plant(bus: can.BusABC, ticks: int, batches: dict[int, list[str]]) -> None:
+    """SYNC(k) every tick; on host ticks (k % 5 == 0) wait for HostTick(k), recording the frames before it."""
+    from dbc.transport import AsyncBus
+
+    sync = dbc.load_protocol().encoder("SYNC")
+    async with AsyncBus(bus, shutdown_bus=False) as ab:
+        for k in range(ticks):
+            await ab.send(sync.encode({"Tick": k}))
+            if k % 5:
+                continue
+            names: list[str] = []
+            while True:
+                m = await ab.recv(timeout_s=5.0)
+                assert m is not None, f"no HostTick({k})"
+                name = DB.get_message_by_frame_id(m.arbitration_id).name
+                names.append(name)
+                if name == "HostTick":
+                    assert DB.decode_message(m.arbitration_id, bytes(m.data))["Tick"] == k
+                    break
+            batches[k] = names
+
+
+async def test_commands_between_waits_share_one_host_tick_batch(vchannel: str) -> None:
+    import asyncio
+
+    bus, plant_bus = make_bus(f"virtual:{vchannel}"), make_bus(f"virtual:{vchannel}")
+    out, err = io.StringIO(), io.StringIO()
+    batches: dict[int, list[str]] = {}
+    try:
+        async with Console(bus, out=out, err=err, host=True) as c:
+            plant = asyncio.create_task(_mini_plant(plant_bus, 31, batches))
+            status = await c.run_lines(["wait 0.02", "inject seize 1 2", "inject release 1 2", "wait 40ms",
+                                        "clear all", "wait 0.001"], "s")
+            await plant
+    finally:
+        bus.shutdown()
+        plant_bus.shutdown()
+    assert status == 0, err.getvalue()
+    assert "clock: simulated (SYNC ticks); acting as the host (HostTick)" in out.getvalue()
+    # wait 0.02 s = 5 ticks from tick 0; 40 ms = 10 ticks from tick 5; 1 ms rounds up to the next host tick
+    assert batches[0] == ["HostTick"]
+    assert batches[5] == ["FaultInject", "FaultInject", "HostTick"]
+    assert batches[10] == ["HostTick"]
+    assert batches[15] == ["NodeCommand_F1", "NodeCommand_F2", "NodeCommand_F3", "HostTick"]
+    assert all(batches[k] == ["HostTick"] for k in (20, 25, 30))  # after the script: HostTick goes on
+
+
+async def test_a_wait_fails_when_the_plant_stops(vchannel: str) -> None:
+    import asyncio
+
+    bus, plant_bus = make_bus(f"virtual:{vchannel}"), make_bus(f"virtual:{vchannel}")
+    err = io.StringIO()
+    batches: dict[int, list[str]] = {}
+    try:
+        async with Console(bus, out=io.StringIO(), err=err, host=True, sync_timeout_s=0.2) as c:
+            plant = asyncio.create_task(_mini_plant(plant_bus, 3, batches))
+            status = await c.run_lines(["wait 1"], "s")
+            await plant
+    finally:
+        bus.shutdown()
+        plant_bus.shutdown()
+    assert status == 1 and "s:1: wait: no SYNC for 0.2 s: the plant stopped" in err.getvalue()
