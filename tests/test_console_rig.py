@@ -208,3 +208,46 @@ def test_console_and_rig_as_processes_over_python_can_remote() -> None:
     plant = json.loads(out.strip().splitlines()[-1])["plant"]
     assert plant["fault_frames"] == 1 and plant["faults_applied"][0]["kind"] == "seize"
     assert plant["faults_applied"][0]["finger"] == 1 and plant["faults_applied"][0]["joint"] == 2
+
+
+async def test_monitoring_beside_a_host_node_injects_without_disturbing_it() -> None:
+    """Host node + MCUs + plant (lockstep) and a console without --host: it sees the fingers armed, injects a
+    seizure that the plant applies and finger 2 reports, and the host still closes every host tick."""
+    import asyncio
+    import dataclasses
+
+    from firmware_py.node import McuNode
+    from hil_sim.plant_node import PlantNode
+    from host.node import HostNode
+
+    scenario = dataclasses.replace(load_scenario("default"), faults=[], duration_s=1.6)
+    channel = "console-monitor"
+    buses = [make_bus(f"virtual:{channel}") for _ in range(6)]
+    out, err = io.StringIO(), io.StringIO()
+    host = HostNode(buses[0], scenario)
+    mcus = [McuNode(buses[1 + i], i + 1) for i in range(3)]
+    plant = PlantNode(buses[4], scenario)
+    try:
+        async with Console(buses[5], scenario=scenario, out=out, err=err) as c:
+            tasks = [asyncio.create_task(n.run()) for n in (host, *mcus)]
+            await asyncio.sleep(0)
+            ptask = asyncio.create_task(plant.run())
+            status = await c.run_lines(["wait state 2 operational 1", "move 1 10 45", "inject seize 2 2",
+                                        "wait blocked 2 2 0.5", "status 2"], "mon")
+            psum = await ptask
+            host.stop()
+            for m in mcus:
+                m.stop()
+            hsum = (await asyncio.gather(*tasks))[0]
+    finally:
+        for b in buses:
+            b.shutdown()
+    assert status == 1  # the move line: refused without --host
+    assert err.getvalue().splitlines() == ["mon:2: move: needs --host (without it the console only monitors and "
+                                           "injects; a host node streams the set-points)"]
+    assert "clock: simulated (SYNC ticks)" in out.getvalue() and "finger 2 joint 2 blocked at" in out.getvalue()
+    assert "F2 operational" in out.getvalue() and "blocked=joint2" in out.getvalue()
+    assert psum.missing_host_ticks == 0 and psum.deadline_waits == 0
+    assert [(f["kind"], f["finger"], f["joint"], f["source"]) for f in psum.faults_applied] == [
+        ("seize", 2, 2, "frame")]
+    assert hsum.rejected == {}  # the console sent nothing on the host's ids
