@@ -229,7 +229,8 @@ async def test_monitoring_beside_a_host_node_injects_without_disturbing_it() -> 
     plant = PlantNode(buses[4], scenario)
     try:
         async with Console(buses[5], scenario=scenario, out=out, err=err) as c:
-            tasks = [asyncio.create_task(n.run()) for n in (host, *mcus)]
+            tasks: list[asyncio.Task[Any]] = [asyncio.create_task(host.run())]
+            tasks += [asyncio.create_task(m.run()) for m in mcus]
             await asyncio.sleep(0)
             ptask = asyncio.create_task(plant.run())
             status = await c.run_lines(["wait state 2 operational 1", "move 1 10 45", "inject seize 2 2",
