@@ -144,7 +144,8 @@ cut -d' ' -f1 /proc/uptime >$r/guest-boot-s
   echo "vcan bring-up failed in the guest: \$(tail -n 1 $r/bringup.log)" >$r/guest-error; exit 3; }
 cd $root || { echo "the guest cannot see the repo at $root" >$r/guest-error; exit 4; }
 t0=\$(cut -d' ' -f1 /proc/uptime)
-PYTHONDONTWRITEBYTECODE=1 PATH=$root/.venv/bin:\$PATH $py -m pytest $args </dev/null 2>&1 | tee $r/pytest.log
+# numba caches compiled kernels beside the sources, which are read-only in the guest: use the rwdir
+NUMBA_CACHE_DIR=$r/numba-cache PYTHONDONTWRITEBYTECODE=1 PATH=$root/.venv/bin:\$PATH $py -m pytest $args </dev/null 2>&1 | tee $r/pytest.log
 rc=\${PIPESTATUS[0]}
 t1=\$(cut -d' ' -f1 /proc/uptime)
 echo "\$t0 \$t1" >$r/guest-pytest-s
