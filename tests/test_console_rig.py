@@ -252,3 +252,26 @@ async def test_monitoring_beside_a_host_node_injects_without_disturbing_it() -> 
     assert [(f["kind"], f["finger"], f["joint"], f["source"]) for f in psum.faults_applied] == [
         ("seize", 2, 2, "frame")]
     assert hsum.rejected == {}  # the console sent nothing on the host's ids
+
+
+OBJECT = """\
+log start {log}
+arm all
+wait 0.2
+object 3 0 0 0.5      # 3 mm along +x in 0.5 s, every finger's target through the grasp
+wait done 2
+wait 0.5
+wait tip 2 0.5 1      # finger 2's measured tip within 0.5 mm of its streamed target
+log stop
+"""
+
+
+async def test_object_command_moves_the_object_through_the_grasp(tmp_path: Path) -> None:
+    s = await _session(tmp_path / "obj.log", OBJECT)
+    assert s["status"] == 0, s["err"]
+    assert "the object plan done at" in s["out"] and "finger 2 tip within 0.5 mm of its target" in s["out"]
+    poses = _frames(s, "ObjectPose")
+    x0, y0 = poses[0][1]["X"], poses[0][1]["Y"]
+    x1, y1 = poses[-1][1]["X"], poses[-1][1]["Y"]
+    print(f"object moved ({(x1 - x0) * 1e3:.3f}, {(y1 - y0) * 1e3:.3f}) mm for (3, 0) mm commanded")
+    assert abs(x1 - x0 - 0.003) < 0.3e-3 and abs(y1 - y0) < 0.3e-3  # the plant's true pose
