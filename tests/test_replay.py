@@ -216,3 +216,32 @@ def test_bad_arguments_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]
 def test_missing_log_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     rc, _, err = _cli([str(tmp_path / "nope.log"), "--bus", "virtual:unused"], capsys)
     assert rc == 2 and "nope.log" in err
+
+
+def test_replay_process_over_python_can_remote(tmp_path: Path, vchannel: str) -> None:
+    """`cangrip replay` as its own OS process onto a python-can-remote server: every frame, in order."""
+    import subprocess
+    import sys
+    import time
+
+    from dbc.transport import start_remote_server
+
+    frames = _log_frames(60, span_s=0.2)
+    log = _write(tmp_path / "a.log", frames)
+    with start_remote_server(0, f"virtual:{vchannel}") as server:
+        rx = make_bus(f"virtual:{vchannel}")  # the server's side of the channel
+        try:
+            proc = subprocess.run([sys.executable, "-m", "hil_sim.cli", "replay", str(log), "--bus", server.spec,
+                                   "--speed", "2", "--json"], capture_output=True, text=True, timeout=60,
+                                  cwd=Path(__file__).resolve().parents[1])
+            got: list[can.Message] = []
+            deadline = time.monotonic() + 5.0
+            while len(got) < len(frames) and time.monotonic() < deadline:
+                m = rx.recv(timeout=0.1)
+                if m is not None:
+                    got.append(m)
+        finally:
+            rx.shutdown()
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout.strip().splitlines()[-1])["summary"]["sent"] == 60
+    assert [_key(m) for m in got] == [_key(m) for m in frames]
