@@ -110,12 +110,15 @@ def parse_tolerances(specs: Sequence[str], proto: dbc.Protocol) -> dict[str, flo
     """``--tol`` items ``SIGNAL=VALUE`` -> {key: tolerance in SI}.
 
     SIGNAL is ``Signal`` (that signal in every message), ``Base.Signal`` (every finger's message, e.g.
-    ``Encoders.Q1``) or ``Message_Fn.Signal`` (one message). :raises DiffError: naming the bad item.
+    ``Encoders.Q1``), ``Message_Fn.Signal`` (one message) or ``unit:UNIT`` (every signal in that DBC unit,
+    e.g. ``unit:rad``). :raises DiffError: naming the bad item.
     """
     names: set[str] = set()
     for info in proto.messages.values():
         for s in info.signals:
             names |= {s.name, f"{info.base}.{s.name}", f"{info.name}.{s.name}"}
+            if s.unit:
+                names.add(f"unit:{s.unit}")
         names |= {f"{info.base}.{RAW}", f"{info.name}.{RAW}"}
     out: dict[str, float] = {}
     for spec in specs:
@@ -124,8 +127,8 @@ def parse_tolerances(specs: Sequence[str], proto: dbc.Protocol) -> dict[str, flo
         if not eq or not key:
             raise DiffError(f"--tol {spec!r}: expected SIGNAL=VALUE")
         if key not in names:
-            raise DiffError(f"--tol {spec!r}: no signal {key!r} in the DBC (use Signal, Message.Signal or "
-                            "Message_Fn.Signal)")
+            raise DiffError(f"--tol {spec!r}: no signal {key!r} in the DBC (use Signal, Message.Signal, "
+                            "Message_Fn.Signal or unit:UNIT)")
         try:
             value = float(text)
         except ValueError:
@@ -211,8 +214,8 @@ class DiffResult:
         return [k for k, s in self.signals.items() if not s.ok] + list(self.unmatched)
 
 
-def _tolerance_for(msg: str, base: str, sig: str, default: float, tols: dict[str, float]) -> float:
-    for key in (f"{msg}.{sig}", f"{base}.{sig}", sig):
+def _tolerance_for(msg: str, base: str, sig: str, unit: str, default: float, tols: dict[str, float]) -> float:
+    for key in (f"{msg}.{sig}", f"{base}.{sig}", sig, f"unit:{unit}"):
         if key in tols:
             return tols[key]
     return default
@@ -263,7 +266,7 @@ def compare(a: LogIndex, b: LogIndex, proto: dbc.Protocol, tolerances: dict[str,
         tick, msg = key[0], key[1]
         base, sigs = sig_info.get(msg, (msg, {}))
         if fa.values is None or fb.values is None or set(fa.values) != set(fb.values):
-            tol = _tolerance_for(msg, base, RAW, 0.0, tols)
+            tol = _tolerance_for(msg, base, RAW, "", 0.0, tols)
             same = fa.raw == fb.raw
             record(entry(f"{msg}.{RAW}", "", tol), tick, 0.0 if same else math.inf, fa.raw.hex().upper(),
                    fb.raw.hex().upper())
@@ -272,7 +275,7 @@ def compare(a: LogIndex, b: LogIndex, proto: dbc.Protocol, tolerances: dict[str,
             vb = fb.values[name]
             info = sigs.get(name)
             unit = info.unit if info else ""
-            tol = _tolerance_for(msg, base, name, default_tolerance(info) if info else 0.0, tols)
+            tol = _tolerance_for(msg, base, name, unit, default_tolerance(info) if info else 0.0, tols)
             if va is None or vb is None:
                 diff = 0.0 if va is vb else math.inf
             else:
@@ -310,7 +313,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("a", metavar="A.log", help="the reference log (e.g. the recorded run)")
     parser.add_argument("b", metavar="B.log", help="the log to check (e.g. its closed-loop replay)")
     parser.add_argument("--tol", action="append", default=[], metavar="SIGNAL=VALUE",
-                        help="tolerance in SI units for Signal, Message.Signal or Message_Fn.Signal (repeatable)")
+                        help="tolerance in SI units for Signal, Message.Signal, Message_Fn.Signal or unit:UNIT "
+                             "(e.g. unit:rad; repeatable; the most specific wins)")
     parser.add_argument("--all", action="store_true", help="also compare the host's frames")
     parser.add_argument("--json", action="store_true", help="one JSON object instead of the table")
     parser.add_argument("--brief", action="store_true", help="print only what is out of tolerance")

@@ -98,8 +98,11 @@ def test_one_lsb_is_within_the_default_tolerance(tmp_path: Path, capsys: pytest.
     c = _write(tmp_path / "c.log", _frames(q2_change={2: 3 * LSB_RAD}))
     assert _json(str(a), str(c), capsys=capsys)[0] == 1
     assert _json(str(a), str(c), "--tol", "Encoders.Q2=0.00035", capsys=capsys)[0] == 0
-    # the most specific key wins
+    # the most specific key wins; a unit covers every signal in it, below any signal name
     assert _json(str(a), str(c), "--tol", "Q2=1", "--tol", "Encoders_F1.Q2=0", capsys=capsys)[0] == 1
+    assert _json(str(a), str(c), "--tol", "unit:rad=0.00035", capsys=capsys)[0] == 0
+    assert _json(str(a), str(c), "--tol", "unit:rad=1", "--tol", "Q2=0", capsys=capsys)[0] == 1
+    assert _json(str(a), str(c), "--tol", "unit:m=1", capsys=capsys)[0] == 1
 
 
 def test_enum_change_is_never_tolerated_by_default(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -173,6 +176,7 @@ def test_bad_lines_reported_not_fatal(tmp_path: Path, capsys: pytest.CaptureFixt
     (["--tol", "Q1"], "expected SIGNAL=VALUE"),
     (["--tol", "Q1=abc"], "'abc' is not a number"),
     (["--tol", "Q1=-1"], ">= 0"),
+    (["--tol", "unit:furlong=1"], "no signal 'unit:furlong'"),
 ])
 def test_bad_tolerance_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str], argv: list[str], needle: str) -> None:
     a = _write(tmp_path / "a.log", _frames(1))
