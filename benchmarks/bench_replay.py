@@ -2,7 +2,7 @@
 
 Run: ``.venv/bin/python benchmarks/bench_replay.py [LOG] [--repeat 3]`` (default LOG: a 2 s run recorded first
 with ``cangrip run``). Every row is measured in the same run, the rows interleaved per repeat so load changes
-on the shared machine hit them alike; best of the repeats. Three tables:
+on the shared machine hit them alike; best of the repeats. Four tables:
 
 1. in-process send loops over one python-can virtual bus with no receiver: our ``replay(fast=True)`` through
    ``AsyncBus`` (one event-loop yield per frame, and one per 32), a bare ``bus.send`` loop over the parsed
@@ -12,7 +12,8 @@ on the shared machine hit them alike; best of the repeats. Three tables:
    start-up peer): ``cangrip replay --fast``, ``python -m can.player --ignore-timestamps -g 0`` and with its
    default 0.1 ms gap, ``python -m cantools decode`` and ``cangrip decode`` of the log;
 3. timed replay of the log's first 0.5 s at --speed 1 (wall time and lateness: the run with the median p99 of
-   at least 5) vs can.player's MessageSync with timestamps, in the same process.
+   at least 5) vs can.player's MessageSync with timestamps, in the same process;
+4. (when the log is recorded here) ``cangrip run`` of the scenario vs ``cangrip replay --drive`` of its log.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from host.replay import read_frames, replay  # noqa: E402
 PY = sys.executable
 
 
-def _record(tmp: Path) -> Path:
+def _record(tmp: Path) -> tuple[Path, Path]:
     out = tmp / "rec"
     sc = tmp / "bench.yaml"
     sc.write_text("name: bench\nduration_s: 2.0\nseed: 3\n"
@@ -44,7 +45,7 @@ def _record(tmp: Path) -> Path:
                   "faults:\n  - {at_s: 1.0, kind: seize, finger: 2, joint: 2}\n")
     subprocess.run([PY, "-m", "hil_sim.cli", "run", str(sc), "--out", str(out), "--no-progress",
                     "--no-plot"], cwd=ROOT, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return out / "run.log"
+    return out / "run.log", sc
 
 
 async def _ours_inproc(frames: list[can.Message], yield_every: int) -> float:
@@ -139,7 +140,10 @@ def main() -> None:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmpdir:
         tmp = Path(tmpdir)
-        log = Path(args.log) if args.log else _record(tmp)
+        if args.log:
+            log, sc = Path(args.log), None
+        else:
+            log, sc = _record(tmp)
         frames, errors = read_frames(log)
         frames = [m for m in frames if not m.is_error_frame]
         n = len(frames)
@@ -199,6 +203,19 @@ def main() -> None:
                            ("can.player `MessageSync(timestamps=True)` (time.sleep, 0.1 ms floor)", player_t)):
             med = sorted(res, key=lambda r: r[1])[len(res) // 2]  # the run with the median p99
             print(f"| {label} | {med[0]:.3f} | {med[1] * 1e3:.2f} | {med[2] * 1e3:.2f} |")
+        if sc is not None:
+            run_t, drive_t = [], []
+            for i in range(args.repeat):
+                run_t.append(_run([PY, "-m", "hil_sim.cli", "run", str(sc), "--out", str(tmp / f"r{i}"),
+                                   "--no-progress", "--no-plot"]))
+                drive_t.append(_run([PY, "-m", "hil_sim.cli", "replay", str(log), "--drive", "--scenario", str(sc),
+                                     "--out", str(tmp / f"d{i}")]))
+            same = all((tmp / f"d{i}" / "run.log").read_bytes() == log.read_bytes() for i in range(args.repeat))
+            print(f"\n| the recorded 2 s scenario ({n} frames) | wall s (best of {args.repeat}) |")
+            print("|---|---|")
+            print(f"| `cangrip run SCENARIO --no-plot` (host + 3 MCUs + plant, report) | {min(run_t):.2f} |")
+            print(f"| `cangrip replay LOG --drive` (feeder + 3 MCUs + plant, report) | {min(drive_t):.2f} |")
+            print(f"\ndrive logs byte-identical to the recording: {same}")
 
 
 if __name__ == "__main__":
