@@ -181,8 +181,9 @@ async def replay(abus: AsyncBus, frames: Sequence[can.Message], *, speed: float 
                  loops: int = 1, gap_s: float = 0.0, skip_s: float | None = None,
                  send_timeout_s: float = 0.05, yield_every: int = 1, stats: ReplayStats | None = None,
                  on_send: Callable[[can.Message], None] | None = None,
-                 stop: asyncio.Event | None = None) -> ReplayStats:
-    """Send ``frames`` on ``abus`` ``loops`` times (0 = until ``stop`` is set or the task is cancelled).
+                 stop: asyncio.Event | None = None, count: int | None = None) -> ReplayStats:
+    """Send ``frames`` on ``abus`` ``loops`` times (0 = until ``stop`` is set or the task is cancelled), at most
+    ``count`` frames in all (canplayer ``-n``).
 
     Timed: frame i of a pass goes out at the pass start + ``schedule(...)[i]`` (``asyncio.sleep`` to that
     absolute deadline, frames already due sent back to back). ``fast``: no sleeping at all, one yield to the
@@ -194,11 +195,13 @@ async def replay(abus: AsyncBus, frames: Sequence[can.Message], *, speed: float 
         raise ReplayError(f"--loop must be >= 0, got {loops}")
     if yield_every < 1:
         raise ReplayError(f"yield_every must be >= 1, got {yield_every}")
+    if count is not None and count < 0:
+        raise ReplayError(f"--count must be >= 0, got {count}")
     st = stats if stats is not None else ReplayStats()
     frames = [outgoing(m) for m in frames]
     offsets = [0.0] * len(frames) if fast else schedule([m.timestamp for m in frames], speed=speed,
                                                          gap_s=gap_s, skip_s=skip_s)
-    if not frames:
+    if not frames or count == 0:
         return st
     loop = asyncio.get_running_loop()
     lateness: deque[float] = deque(maxlen=100_000)  # the last 100k frames (bounded for --loop 0)
@@ -230,6 +233,8 @@ async def replay(abus: AsyncBus, frames: Sequence[can.Message], *, speed: float 
             else:
                 st.send_failed += 1
             last = time.perf_counter()
+            if count is not None and st.sent + st.send_failed >= count:
+                break
         else:
             n_pass += 1
             st.loops = n_pass
@@ -256,6 +261,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                       help="play at X times the recorded speed (default 1)")
     pace.add_argument("--fast", action="store_true", help="ignore the timestamps: as fast as the bus takes frames")
     parser.add_argument("--loop", type=int, default=1, metavar="N", help="play N times (0 = until Ctrl-C; default 1)")
+    parser.add_argument("--count", type=int, default=None, metavar="N", help="stop after N frames (canplayer -n)")
     parser.add_argument("--ids", nargs="+", default=None, metavar="ID",
                         help="send only these frames: hex ids or DBC names (TipTarget_F1, or TipTarget = every finger)")
     parser.add_argument("--gap", type=float, default=0.0, metavar="S", help="minimum time between frames, s")
@@ -283,6 +289,8 @@ def main(args: argparse.Namespace) -> int:
         ids = parse_ids(args.ids, dbc.load_protocol()) if args.ids else None  # the DBC parse only when needed
         if args.loop < 0:
             raise ReplayError(f"--loop must be >= 0, got {args.loop}")
+        if args.count is not None and args.count < 0:
+            raise ReplayError(f"--count must be >= 0, got {args.count}")
         if args.log == "-":
             frames, errors = read_frames(sys.stdin, name="<stdin>")
         else:
@@ -328,7 +336,7 @@ async def _play(args: argparse.Namespace, frames: list[can.Message], stats: Repl
 
             def on_send(m: can.Message) -> None:
                 print(format_line(m))
-        return await replay(abus, frames, speed=args.speed, fast=args.fast, loops=args.loop, gap_s=args.gap,
-                            skip_s=args.skip, yield_every=32, stats=stats, on_send=on_send)
+        return await replay(abus, frames, speed=args.speed, fast=args.fast, loops=args.loop, count=args.count,
+                            gap_s=args.gap, skip_s=args.skip, yield_every=32, stats=stats, on_send=on_send)
     finally:
         await abus.aclose()

@@ -123,6 +123,20 @@ def test_loop_and_ids_filter(tmp_path: Path, vchannel: str, capsys: pytest.Captu
     assert summary["sent"] == 30 and summary["filtered"] == 10 and summary["loops"] == 3
 
 
+def test_count_stops_across_loops(tmp_path: Path, vchannel: str, capsys: pytest.CaptureFixture[str]) -> None:
+    frames = _log_frames(5, span_s=0.02)
+    log = _write(tmp_path / "a.log", frames)
+    rx = make_bus(f"virtual:{vchannel}")
+    try:
+        rc, out, _ = _cli([str(log), "--bus", f"virtual:{vchannel}", "--loop", "3", "--count", "7", "--json"], capsys)
+        got = _drain(rx)
+    finally:
+        rx.shutdown()
+    assert rc == 0
+    assert [_key(m) for m in got] == [_key(m) for m in frames + frames[:2]]
+    assert json.loads(out)["summary"]["sent"] == 7
+
+
 def test_error_frames_skipped_unless_asked(tmp_path: Path, vchannel: str, capsys: pytest.CaptureFixture[str]) -> None:
     frames = _log_frames(8)
     err_frame = can.Message(arbitration_id=0x80, is_error_frame=True, data=bytes(8), timestamp=1000.2)
@@ -204,6 +218,7 @@ async def test_stop_ends_an_endless_loop(vchannel: str) -> None:
     (["--speed", "0"], "--speed must be a finite number > 0"),
     (["--ids", "Bogus"], "'Bogus' is neither"),
     (["--loop", "-1"], "--loop must be >= 0"),
+    (["--count", "-2"], "--count must be >= 0"),
     ([], "--bus SPEC is needed"),
 ])
 def test_bad_arguments_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str], argv: list[str], needle: str) -> None:
