@@ -34,7 +34,7 @@ import dbc
 from dbc import Accepted, NodeState
 from dbc.candump import CandumpWriter
 from dbc.transport import AsyncBus, make_bus
-from hil_sim.faultbus import FaultBus, FaultRule
+from hil_sim.faultbus import FaultBus, FaultRule, ForeignKind
 from hil_sim.launcher import to_jsonable
 from hil_sim.scenario import Scenario
 
@@ -73,7 +73,7 @@ class Action:
     param: float = 0.0
     count: int = 0
     silent: bool = False
-    flood_kind: Literal["random_id", "remote", "error", "mixed", "known_id"] = "mixed"
+    flood_kind: ForeignKind = "mixed"
 
 
 class SimClock:
@@ -332,9 +332,8 @@ async def run_system(
     :param log_path: also write the tap's candump -L log there (simulated timestamps).
     """
     from firmware_py.node import McuNode
-    from host.node import HostNode
-
     from hil_sim.plant_node import PlantNode
+    from host.node import HostNode
 
     proto = proto or dbc.load_protocol()
     faults = dict(faults or {})
@@ -445,7 +444,7 @@ async def run_system(
         plant = PlantNode(node_bus("plant"), scenario, proto=proto, mode="lockstep", deadline_s=deadline_s)
         try:
             run.summaries["plant"] = await plant.run()
-        except Exception as exc:  # noqa: BLE001 - recorded: a test asserts there are none
+        except Exception as exc:
             run.exceptions.append(f"plant: {type(exc).__name__}: {exc}")
         run.wall_s = time.perf_counter() - t0
         for t in list(background):
@@ -455,7 +454,7 @@ async def run_system(
         for name, task in list(tasks.items()):
             try:
                 run.summaries[name] = await asyncio.wait_for(task, timeout=10.0)
-            except Exception as exc:  # noqa: BLE001 - recorded
+            except Exception as exc:
                 run.exceptions.append(f"{name}: {type(exc).__name__}: {exc}")
         for _ in range(3):
             await asyncio.sleep(0)

@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Mapping, Sequence
-from pathlib import Path
 import tempfile
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 from hil_sim.faultbus import FaultRule
 from hil_sim.reliability import Action, SystemRun, run_system
 from hil_sim.scenario import Scenario
 from hil_sim.yamlschema import load_text
+
+#: the ``row_record`` fixture: ``row_record(row, seed, injected=, detected=, wrongly_accepted=, uncaught=, ...)``
+RowRecord = Callable[..., dict[str, Any]]
 
 #: the records of this session's rows, in the order they ran
 ROWS: list[dict[str, Any]] = []

@@ -8,7 +8,7 @@ longest send) are figures printed beside the nominal run's, never asserted.
 from __future__ import annotations
 
 import pytest
-from rel_helpers import run, scenario, uncaught
+from rel_helpers import RowRecord, run, scenario, uncaught
 
 import dbc
 from hil_sim.faultbus import Foreign
@@ -39,7 +39,7 @@ def flood() -> SystemRun:
     return run(scenario("baseline"), seed=FLOOD_SEED, faults=rules, actions=actions)
 
 
-def test_unknown_ids_remote_error_frames_floods(flood: SystemRun, baseline: SystemRun, row_record) -> None:  # type: ignore[no-untyped-def]
+def test_unknown_ids_remote_error_frames_floods(flood: SystemRun, baseline: SystemRun, row_record: RowRecord) -> None:
     r = flood
     on_bus = r.fault_counts("plant")["foreign"]
     injected = on_bus + sum(r.fault_counts(n)["foreign"] for n in NODES)
@@ -69,7 +69,8 @@ def stall() -> SystemRun:
     return run(scenario("baseline"), seed=STALL_SEED, actions=[Action(10, "stall_reader", count=16)])
 
 
-def test_receiver_that_stops_reading(stall: SystemRun, baseline: SystemRun, proto: dbc.Protocol, row_record) -> None:  # type: ignore[no-untyped-def]
+def test_receiver_that_stops_reading(stall: SystemRun, baseline: SystemRun, proto: dbc.Protocol,
+                                     row_record: RowRecord) -> None:
     r = stall
     stall_max = max(p.max_send_s for ps in r.probes.values() for p in ps)
     base_max = max(p.max_send_s for ps in baseline.probes.values() for p in ps)

@@ -17,7 +17,7 @@ import struct
 
 import can
 import pytest
-from rel_helpers import run, scenario, uncaught
+from rel_helpers import RowRecord, run, scenario, uncaught
 
 import dbc
 from dbc import Accepted, NodeState
@@ -50,7 +50,7 @@ def _not_sent(r: SystemRun, finger: int) -> list[bytes]:
     return [c.data for c in r.accepted[finger] if (c.arbitration_id, c.data) not in sent]
 
 
-def test_bit_flips(corrupt: SystemRun, proto: dbc.Protocol, row_record) -> None:  # type: ignore[no-untyped-def]
+def test_bit_flips(corrupt: SystemRun, proto: dbc.Protocol, row_record: RowRecord) -> None:
     r = corrupt
     flips = r.fault_events("host", "bitflip")
     by_bits = {n: sum(1 for e in flips if len(e.detail.split()[1].split(",")) == n) for n in (1, 2, 3)}
@@ -67,7 +67,7 @@ def test_bit_flips(corrupt: SystemRun, proto: dbc.Protocol, row_record) -> None:
     assert rec["uncaught"] == 0
 
 
-def test_random_payload_residual(proto: dbc.Protocol, row_record) -> None:  # type: ignore[no-untyped-def]
+def test_random_payload_residual(proto: dbc.Protocol, row_record: RowRecord) -> None:
     """Random 8-byte payloads on TipTarget_F1 into a finger receiver that is following a live stream."""
     rng = random.Random(SEED)
     n = 60_000
@@ -98,7 +98,7 @@ def test_random_payload_residual(proto: dbc.Protocol, row_record) -> None:  # ty
     assert rec["uncaught"] == 0
 
 
-def test_wrong_length(corrupt: SystemRun, proto: dbc.Protocol, row_record) -> None:  # type: ignore[no-untyped-def]
+def test_wrong_length(corrupt: SystemRun, proto: dbc.Protocol, row_record: RowRecord) -> None:
     r = corrupt
     ev_host = r.fault_events("host", "wrong_length")
     ev_rx = r.fault_events("finger2", "wrong_length")
@@ -120,7 +120,7 @@ def test_wrong_length(corrupt: SystemRun, proto: dbc.Protocol, row_record) -> No
     assert rec["uncaught"] == 0
 
 
-def test_masquerade(corrupt: SystemRun, proto: dbc.Protocol, row_record) -> None:  # type: ignore[no-untyped-def]
+def test_masquerade(corrupt: SystemRun, proto: dbc.Protocol, row_record: RowRecord) -> None:
     r = corrupt
     ev = r.fault_events("host", "masquerade")
     moved = {e.data for e in ev}
@@ -158,7 +158,7 @@ def _crafted(proto: dbc.Protocol, base: str, counter: int, fields: dict[str, int
     return can.Message(arbitration_id=info.frame_id, data=data, is_extended_id=False)
 
 
-def test_out_of_range_values_in_valid_frames(proto: dbc.Protocol, row_record) -> None:  # type: ignore[no-untyped-def]
+def test_out_of_range_values_in_valid_frames(proto: dbc.Protocol, row_record: RowRecord) -> None:
     """CRC and counter right, a value outside the DBC's range / enum / finite: rejected after decode."""
     prog, rx = _program(proto)
     cases = [

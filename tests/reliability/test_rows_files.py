@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from rel_helpers import RowRecord
 
 from hil_sim import cli
 from hil_sim.report import read_run_log
@@ -22,7 +23,7 @@ from hil_sim.scenario import Scenario
 DBC = Path(__file__).resolve().parents[2] / "dbc" / "gripper.dbc"
 GOOD_LOG = "(0000000000.000000) vcan0 001#00000000\n"
 
-SCENARIOS = {
+SCENARIOS: dict[str, str | bytes] = {
     "truncated.yaml": "name: t\nduration_s: 1.0\nfaults:\n  - {at_s: 0.5, kind: seize, fin",
     "garbage.yaml": b"\x00\xff\xfe\x89PNG\r\n\x1a\n\x00\x00binary",
     "wrong_type.yaml": "duration_s: two seconds\n",
@@ -45,7 +46,7 @@ def _cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int | Non
     return rc, capsys.readouterr().err.strip()
 
 
-def test_malformed_files(tmp_path: Path, capsys: pytest.CaptureFixture[str], row_record) -> None:  # type: ignore[no-untyped-def]
+def test_malformed_files(tmp_path: Path, capsys: pytest.CaptureFixture[str], row_record: RowRecord) -> None:
     results: dict[str, tuple[int | None, str]] = {}
     tracebacks = 0
     for name, text in SCENARIOS.items():
@@ -54,7 +55,7 @@ def test_malformed_files(tmp_path: Path, capsys: pytest.CaptureFixture[str], row
         out = tmp_path / f"out-{name}"
         try:
             results[name] = _cli(["run", str(path), "--out", str(out), "--no-progress", "--no-plot"], capsys)
-        except Exception as exc:  # noqa: BLE001 - that is the figure
+        except Exception as exc:
             tracebacks += 1
             results[name] = (None, f"{type(exc).__name__}: {exc}")
         assert not out.exists() or not any(out.iterdir()), f"{name}: something ran"
@@ -66,7 +67,7 @@ def test_malformed_files(tmp_path: Path, capsys: pytest.CaptureFixture[str], row
     for name in ("missing.dbc", "garbage.dbc", "truncated.dbc"):
         try:
             results[name] = _cli(["decode", str(log), "--dbc", str(tmp_path / name)], capsys)
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             tracebacks += 1
             results[name] = (None, f"{type(exc).__name__}: {exc}")
     bad = {}
@@ -95,13 +96,13 @@ def test_malformed_trajectory_file_named_by_a_scenario(tmp_path: Path, capsys: p
     out = tmp_path / "out"
     try:
         rc, err = _cli(["run", str(sc), "--out", str(out), "--no-progress", "--no-plot"], capsys)
-    except Exception as exc:  # noqa: BLE001 - the defect
+    except Exception as exc:
         pytest.fail(f"traceback: {type(exc).__name__}: {exc}")
     assert rc == 2 and len(err.splitlines()) == 1 and "traj.csv:3" in err and "'x'" in err
     assert not out.exists()
 
 
-def test_malformed_log_files(tmp_path: Path, capsys: pytest.CaptureFixture[str], row_record) -> None:  # type: ignore[no-untyped-def]
+def test_malformed_log_files(tmp_path: Path, capsys: pytest.CaptureFixture[str], row_record: RowRecord) -> None:
     logs = {
         "binary.log": bytes(range(256)) * 8,
         "truncated.log": (GOOD_LOG + "(0000000000.004000) vcan0 02").encode(),
@@ -113,10 +114,10 @@ def test_malformed_log_files(tmp_path: Path, capsys: pytest.CaptureFixture[str],
         path = tmp_path / name
         path.write_bytes(data)
         try:
-            rc, err = _cli(["decode", str(path)], capsys)
+            _rc, err = _cli(["decode", str(path)], capsys)
             assert "Traceback" not in err
             errs += _read_or_named_error(path)
-        except Exception:  # noqa: BLE001
+        except Exception:
             tracebacks += 1
     rec = row_record("malformed log files", 0, injected=len(logs), detected=errs, wrongly_accepted=0,
                      uncaught=tracebacks)

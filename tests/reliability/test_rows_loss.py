@@ -11,11 +11,11 @@ from __future__ import annotations
 from collections import defaultdict
 
 import pytest
-from rel_helpers import run, scenario, uncaught
+from rel_helpers import RowRecord, run, scenario, uncaught
 
 import dbc
 from dbc import NodeState
-from hil_sim.faultbus import Delay, Drop, Duplicate
+from hil_sim.faultbus import Delay, Drop, Duplicate, FaultRule
 from hil_sim.reliability import (
     LATCHED,
     SystemRun,
@@ -64,7 +64,7 @@ def loss(proto: dbc.Protocol) -> SystemRun:
     return run(scenario("loss"), seed=LOSS_SEED, faults={"host": rules})
 
 
-def test_frame_loss_random_and_bursts(loss: SystemRun, proto: dbc.Protocol, row_record) -> None:  # type: ignore[no-untyped-def]
+def test_frame_loss_random_and_bursts(loss: SystemRun, proto: dbc.Protocol, row_record: RowRecord) -> None:
     r = loss
     gaps, frames, seen, lost = 0, 0, 0, 0
     judged = [judge_commands(r, f, proto) for f in (1, 2, 3)]
@@ -105,7 +105,7 @@ def dup_delay(proto: dbc.Protocol) -> SystemRun:
     every = host_command_ids(proto, [1, 2, 3])
     f2 = host_command_ids(proto, [2], ("TipTarget",))
     f3 = host_command_ids(proto, [3], ("TipTarget",))
-    rules = [Duplicate(p=0.15, ids=every, copies=2)]
+    rules: list[FaultRule] = [Duplicate(p=0.15, ids=every, copies=2)]
     # finger 2: held back by 1 (a swap), 15, 16, 17, 32 and 48 newer frames of its TipTarget id
     for k, at in ((1, 5), (15, 10), (16, 30), (17, 50), (32, 70), (48, 100)):
         rules.append(Delay(at=frozenset({at}), frames=k, ids=f2))
@@ -113,7 +113,7 @@ def dup_delay(proto: dbc.Protocol) -> SystemRun:
     return run(scenario("dup-delay", duration_s=2.0), seed=DUP_SEED, faults={"host": rules})
 
 
-def test_duplicated_frames(dup_delay: SystemRun, proto: dbc.Protocol, row_record) -> None:  # type: ignore[no-untyped-def]
+def test_duplicated_frames(dup_delay: SystemRun, proto: dbc.Protocol, row_record: RowRecord) -> None:
     r = dup_delay
     judged = [judge_commands(r, f, proto) for f in (1, 2, 3)]
     rejected = sum(r.summaries[f"finger{f}"].rejected.get("e2e_repeated", 0) for f in (1, 2, 3))
@@ -129,7 +129,7 @@ def test_duplicated_frames(dup_delay: SystemRun, proto: dbc.Protocol, row_record
     assert rec["uncaught"] == 0
 
 
-def test_reordered_and_delayed_frames(dup_delay: SystemRun, proto: dbc.Protocol, row_record) -> None:  # type: ignore[no-untyped-def]
+def test_reordered_and_delayed_frames(dup_delay: SystemRun, proto: dbc.Protocol, row_record: RowRecord) -> None:
     r = dup_delay
     judged = [judge_commands(r, f, proto) for f in (1, 2, 3)]
     released = r.fault_counts("host")["release"]

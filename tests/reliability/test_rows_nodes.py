@@ -9,7 +9,7 @@ and go operational only by an accepted START (``spontaneous_resumes``).
 from __future__ import annotations
 
 import pytest
-from rel_helpers import run, scenario, uncaught
+from rel_helpers import RowRecord, run, scenario, uncaught
 
 import dbc
 from dbc import Accepted, NodeState
@@ -45,7 +45,7 @@ def busoff() -> SystemRun:
                actions=[Action(BUSOFF_TICK, "bus_off", "finger2", param=BUSOFF_S)])
 
 
-def test_one_node_bus_off_then_recovery(busoff: SystemRun, proto: dbc.Protocol, row_record) -> None:  # type: ignore[no-untyped-def]
+def test_one_node_bus_off_then_recovery(busoff: SystemRun, proto: dbc.Protocol, row_record: RowRecord) -> None:
     r = busoff
     counts = r.fault_counts("finger2")
     lost = host_events(r, "lost", 2)
@@ -77,7 +77,7 @@ def mcu_crash() -> SystemRun:
                actions=[Action(CRASH_TICK, "crash", "finger1"), Action(RESTART_TICK, "restart", "finger1")])
 
 
-def test_finger_mcu_crash_and_restart(mcu_crash: SystemRun, proto: dbc.Protocol, row_record) -> None:  # type: ignore[no-untyped-def]
+def test_finger_mcu_crash_and_restart(mcu_crash: SystemRun, proto: dbc.Protocol, row_record: RowRecord) -> None:
     r = mcu_crash
     new = r.probes["finger1"][-1]
     boot = [m for _t, m in new.sent if m.arbitration_id == proto.info("Heartbeat", 1).frame_id][:1]
@@ -137,7 +137,7 @@ def _latched_after(r: SystemRun, proto: dbc.Protocol, tick: int) -> tuple[int, f
     return n, (worst if n else None)
 
 
-def test_host_crash_and_return(host_down: SystemRun, proto: dbc.Protocol, row_record) -> None:  # type: ignore[no-untyped-def]
+def test_host_crash_and_return(host_down: SystemRun, proto: dbc.Protocol, row_record: RowRecord) -> None:
     r = host_down
     latched, worst = _latched_after(r, proto, HOST_CRASH)
     resumes = [x for f in (1, 2, 3) for x in spontaneous_resumes(r, f, proto)]
@@ -156,7 +156,7 @@ def test_host_crash_and_return(host_down: SystemRun, proto: dbc.Protocol, row_re
     assert rec["uncaught"] == 0
 
 
-def test_host_hang(host_down: SystemRun, proto: dbc.Protocol, row_record) -> None:  # type: ignore[no-untyped-def]
+def test_host_hang(host_down: SystemRun, proto: dbc.Protocol, row_record: RowRecord) -> None:
     r = host_down
     latched, worst = _latched_after(r, proto, HOST_HANG)
     resumes = [x for f in (1, 2, 3) for x in spontaneous_resumes(r, f, proto)]

@@ -8,7 +8,7 @@ report on the bus (Status.BlockedMask / Faults) and send (ActuatorTorque).
 from __future__ import annotations
 
 import pytest
-from rel_helpers import run, scenario, uncaught
+from rel_helpers import RowRecord, run, scenario, uncaught
 
 import dbc
 from dbc import Fault
@@ -43,7 +43,7 @@ def blocked() -> SystemRun:
 
 
 def test_blocked_joint_mid_trajectory(blocked: SystemRun, baseline: SystemRun, proto: dbc.Protocol,
-                                      row_record) -> None:  # type: ignore[no-untyped-def]
+                                      row_record: RowRecord) -> None:
     r = blocked
     f2, f3 = first_blocked(r, proto, 2), first_blocked(r, proto, 3)
     lat2 = None if f2 is None else (f2[0] - 150) / r.rate_hz
@@ -54,8 +54,9 @@ def test_blocked_joint_mid_trajectory(blocked: SystemRun, baseline: SystemRun, p
     false_alarms = sum(1 for f in (1, 2, 3) for _t, v in baseline.statuses(f, proto)
                        if int(v["BlockedMask"] or 0) or int(v["Faults"] or 0))
     others = [v for f in (1,) for _t, v in r.statuses(f, proto) if int(v["BlockedMask"] or 0)]
-    rec = row_record("blocked joint mid-trajectory", BLOCK_SEED, injected=2, detected=(f2 is not None) + (f3 is not None),
-                     wrongly_accepted=0, uncaught=uncaught(r), worst_safe_s=max(x for x in (lat2, lat3) if x is not None),
+    lats = [x for x in (lat2, lat3) if x is not None]
+    rec = row_record("blocked joint mid-trajectory", BLOCK_SEED, injected=2, detected=len(lats),
+                     wrongly_accepted=0, uncaught=uncaught(r), worst_safe_s=max(lats) if lats else None,
                      latency_transducer_s=lat2, latency_residual_only_s=lat3, peak_torque_nm=peak,
                      ik_resolves=sum(resolves.values()), host_decisions=len(decisions),
                      false_alarms_nominal=false_alarms, nan_on_bus=sum(r.node_frames_bad(proto).values()))
@@ -75,7 +76,7 @@ def sensors() -> SystemRun:
     return run(scenario("sensors", faults=SENSORS), seed=SENSOR_SEED)
 
 
-def test_transducer_and_encoder_faults(sensors: SystemRun, proto: dbc.Protocol, row_record) -> None:  # type: ignore[no-untyped-def]
+def test_transducer_and_encoder_faults(sensors: SystemRun, proto: dbc.Protocol, row_record: RowRecord) -> None:
     r = sensors
     bad = r.node_frames_bad(proto)
     st2 = r.statuses(2, proto)
