@@ -243,3 +243,29 @@ async def test_feeder_puts_host_frames_after_their_predecessors(vchannel: str) -
     assert got == want and forced == 0 and held
     got, forced, held = await run(send_status=False)
     assert got == want and forced == 2 and held
+
+
+async def test_mcus_built_with_another_estimator_tuning_are_named(recorded: tuple[Path, Path], tmp_path: Path) -> None:
+    """The other route to a firmware change: every MCU constructed with settings no ConfigWrite touches
+    (Kalman process noise x100): the drive runs, the diff names the estimates and what follows from them."""
+    from dataclasses import replace
+
+    from firmware_py.node import NodeConfig
+    from firmware_py.wire import default_settings
+    from hil_sim.drive import drive, load_host_script, scenario_for
+    from host.diff import diff_logs
+
+    log, sc = recorded
+    script = load_host_script(log, P)
+    scenario = scenario_for(log, sc, script)
+    base = default_settings(P.control_period_s, 0.02, 0.1)
+    est = base.mcu.estimator
+    tuned = replace(base, mcu=replace(base.mcu, estimator=replace(est, accel_psd=est.accel_psd * 100)))
+    result = await drive(script, scenario, tmp_path / "k", proto=P, mcu_config=NodeConfig(settings=tuned))
+    assert result.summaries["feeder"]["sent"] == script.frames
+    diff, bad = diff_logs(log, result.log_path, proto=P)
+    assert not bad and not diff.ok
+    failing = set(diff.failing())
+    assert {f"JointMeasured_F{f}.Q{j}" for f in (1, 2, 3) for j in (1, 2, 3)} & failing
+    # what the new tuning cannot change: the acknowledged configuration values
+    assert not {k for k in failing if k.startswith("ConfigAck")}
