@@ -1,0 +1,166 @@
+"""Whole-system speed: simulated s per wall and CPU s for 1-8 fingers; per-tick cost by node and layer.
+
+Runs the default scenario in one process (``hil_sim.launcher.run_inprocess``, lockstep, python-can virtual
+bus, the candump tap included) for a short simulated time per finger count, after a warm-up run that pays
+the imports and numba's compilation. The fault of the default scenario (finger 2, joint 2 seizes) is kept
+at half the run; a 1-finger run has none.
+
+Peer measured in the same run: a fixed pure-Python busy loop, timed as wall and CPU, gives the machine's
+load factor (wall / CPU: 1.0 on an idle core; the 2 cores here are shared), so the wall figures can be
+read against it; the CPU figures are what the code costs.
+
+The breakdown profiles one run with pyinstrument (sampling, 0.5 ms) and sorts every sample by the node
+task it belongs to (plant, MCUs, host, log tap, transport poll) and by layer: ``codec`` (dbc/codec.py,
+dbc/e2e.py, cantools), ``bus`` (dbc/transport.py and python-can, the virtual bus' per-receiver deepcopy
+included), ``asyncio`` (the event loop itself), ``compute`` (everything else: estimator, control law, IK,
+QP, plant). Shares are scaled to the CPU time per tick of the unprofiled run.
+
+    .venv/bin/python benchmarks/bench_system.py                 # 1,2,3,5,8 fingers, 2 s simulated each
+    .venv/bin/python benchmarks/bench_system.py --fingers 3 --sim-s 6
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+from hil_sim.launcher import run_inprocess
+from hil_sim.scenario import Scenario, load_scenario
+
+NODES = {
+    "McuNode.run": "MCUs",
+    "PlantNode.run": "plant",
+    "PlantNode._reader": "plant",
+    "HostNode.run": "host",
+    "SimTimeTap.run": "log tap",
+    "AsyncBus._poll": "bus poll",
+}
+LAYERS = ("compute", "codec", "bus", "asyncio")
+
+
+def scenario_for(fingers: int, sim_s: float) -> Scenario:
+    """The default scenario with ``fingers`` fingers and ``sim_s`` s simulated (its fault at half the run)."""
+    sc = load_scenario("default")
+    faults = [dataclasses.replace(f, at_s=sim_s / 2) for f in sc.faults if f.finger <= fingers]
+    return dataclasses.replace(sc, duration_s=sim_s, faults=faults,
+                               fingers=dataclasses.replace(sc.fingers, count=fingers))
+
+
+def load_factor(n: int = 300_000) -> float:
+    """Wall / CPU time of a fixed pure-Python loop (1.0 = this process had a core to itself)."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    acc = 0
+    for i in range(n):
+        acc += i * i % 7
+    return (time.perf_counter() - w0) / max(time.process_time() - c0, 1e-9)
+
+
+def run_once(sc: Scenario, out: Path) -> tuple[float, float, int]:
+    """(wall s, CPU s, frames) of one in-process run."""
+    c0 = time.process_time()
+    _, wall = asyncio.run(run_inprocess(sc, out, progress=False))
+    cpu = time.process_time() - c0
+    frames = len((out / "run.log").read_text("ascii").splitlines())
+    return wall, cpu, frames
+
+
+def _name(ident: str) -> str:
+    """'Class.function' (or 'function') of a pyinstrument frame identifier."""
+    fn, _, rest = ident.partition("\x00")
+    cls = next((a[1:] for a in rest.split("\x01")[1:] if a.startswith("c")), "")
+    return f"{cls}.{fn}" if cls else fn
+
+
+def _layer(stack: list[str]) -> str:
+    """The layer of one sample: the first codec/bus frame from the node's root down, else asyncio/compute."""
+    for ident in stack:
+        path = ident.split("\x00")[1]
+        if path.endswith(("dbc/codec.py", "dbc/e2e.py")) or "/cantools/" in path:
+            return "codec"
+        if path.endswith("dbc/transport.py") or "/can/" in path:
+            return "bus"
+    leaf_path = stack[-1].split("\x00")[1] if stack else ""
+    return "asyncio" if "/asyncio/" in leaf_path or "selectors" in leaf_path else "compute"
+
+
+def breakdown(sc: Scenario, out: Path) -> tuple[dict[tuple[str, str], float], float, float]:
+    """Profile one run: {(node, layer): share of samples}, CPU s of that run, profiled wall s."""
+    from pyinstrument import Profiler
+
+    prof = Profiler(interval=0.0005)
+    prof.start()
+    asyncio.run(run_inprocess(sc, out, progress=False))
+    session = prof.stop()
+    shares: dict[tuple[str, str], float] = defaultdict(float)
+    total = 0.0
+    for stack, dt in session.frame_records:
+        node = "other"
+        for k, ident in enumerate(stack):
+            name = _name(ident)
+            if name in NODES:
+                node = NODES[name]
+                sub = stack[k + 1:]
+                break
+        else:
+            sub = stack[-1:]
+        if node == "other":
+            leaf = stack[-1]
+            if "/asyncio/" in leaf or "selectors" in leaf or "epoll" in leaf:
+                node = "event loop"
+        layer = _layer(sub) if node != "event loop" else "asyncio"
+        shares[(node, layer)] += dt
+        total += dt
+    return {k: v / total for k, v in shares.items()}, session.cpu_time, session.duration
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fingers", default="1,2,3,5,8", help="comma-separated finger counts")
+    ap.add_argument("--sim-s", type=float, default=2.0, help="simulated seconds per run")
+    ap.add_argument("--profile-fingers", type=int, default=3, help="finger count of the profiled run (0: none)")
+    args = ap.parse_args()
+    counts = [int(x) for x in args.fingers.split(",")]
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        run_once(scenario_for(3, 0.1), root / "warm")  # imports, numba compile, DBC parse
+        print(f"simulated {args.sim_s} s per run at {scenario_for(3, 1).control_rate_hz:g} Hz, lockstep, "
+              "one process, python-can virtual bus + candump tap")
+        print(f"{'fingers':>7} {'frames/tick':>11} {'wall s':>7} {'CPU s':>6} {'sim/wall':>8} "
+              f"{'sim/CPU':>7} {'CPU ms/tick':>11} {'ms/tick/finger':>14} {'load':>5}")
+        per_tick: dict[int, float] = {}
+        for n in counts:
+            lf = load_factor()
+            sc = scenario_for(n, args.sim_s)
+            ticks = round(sc.duration_s * sc.control_rate_hz)
+            wall, cpu, frames = run_once(sc, root / f"f{n}")
+            per_tick[n] = cpu / ticks * 1e3
+            print(f"{n:>7} {frames / ticks:>11.1f} {wall:>7.2f} {cpu:>6.2f} {args.sim_s / wall:>8.2f} "
+                  f"{args.sim_s / cpu:>7.2f} {per_tick[n]:>11.3f} {per_tick[n] / n:>14.3f} {lf:>5.2f}")
+        if 8 in counts:
+            print("8 fingers: more frames per 4 ms tick than a 1 Mbit/s bus carries in real time; in lockstep "
+                  "on the virtual bus the run still completes (simulated time just runs slower)")
+        if args.profile_fingers:
+            n = args.profile_fingers
+            sc = scenario_for(n, args.sim_s)
+            ticks = round(sc.duration_s * sc.control_rate_hz)
+            _, cpu, _ = run_once(sc, root / "ref")
+            shares, _, _ = breakdown(sc, root / "prof")
+            ms = cpu / ticks * 1e3
+            print(f"\nper-tick CPU cost by node and layer, {n} fingers (pyinstrument shares x {ms:.3f} ms/tick "
+                  "unprofiled), ms")
+            nodes = sorted({k[0] for k in shares}, key=lambda x: -sum(v for k, v in shares.items() if k[0] == x))
+            print(f"{'node':>10} " + " ".join(f"{la:>8}" for la in LAYERS) + f" {'total':>8}")
+            for node in nodes:
+                row = [shares.get((node, la), 0.0) * ms for la in LAYERS]
+                print(f"{node:>10} " + " ".join(f"{v:>8.3f}" for v in row) + f" {sum(row):>8.3f}")
+            tot = [sum(shares.get((nd, la), 0.0) for nd in nodes) * ms for la in LAYERS]
+            print(f"{'all':>10} " + " ".join(f"{v:>8.3f}" for v in tot) + f" {sum(tot):>8.3f}")
+
+
+if __name__ == "__main__":
+    main()
