@@ -1,0 +1,151 @@
+"""Real-time mode: control-tick period jitter and late ticks, 3 fingers in one process and in a process per node.
+
+    .venv/bin/python benchmarks/bench_realtime.py [--duration-s 4] [--no-processes]
+
+The whole system (host, 3 MCUs, plant) runs a fault-free scenario with ``mode: realtime`` (the plant paces
+ticks by the wall clock, 4 ms): once as asyncio tasks of one process on a virtual channel
+(``hil_sim.launcher.run_inprocess``), once with one OS process per node over python-can-remote
+(``hil_sim.multiproc.run_processes``). Per row:
+
+- tick period jitter: the SYNC-to-SYNC interval minus 4 ms, from the run log's wall stamps (virtual: when
+  the plant sent each SYNC; remote: when the server's channel got it, so the websocket hop is included);
+  median, p99 and maximum of its absolute value;
+- tick start lateness (the plant's own summary: tick start minus its deadline), p50 / p99 / max;
+- late ticks: the plant's count of ticks starting more than 2 ms after their deadline, as a fraction;
+- missing torque frames: ticks whose ActuatorTorque had not come when the plant integrated;
+- CPU: user + system seconds of every node (this process, or the reaped node processes and the remote
+  server thread) over the run's wall time: above 100 % of a core the nodes need more than one core.
+
+The peer, measured in the same run just before each system row: a bare loop of ``asyncio.sleep`` to the same
+absolute 4 ms deadlines, doing nothing else, in this process; same statistics.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import dbc
+from dbc.candump import LogFrame, read_log
+from hil_sim.launcher import run_inprocess
+from hil_sim.scenario import Scenario, Trajectory
+
+PROTO = dbc.load_protocol()
+SYNC_ID = PROTO.info("SYNC").frame_id
+LATE_S = 0.002  # the plant node's late_threshold_s
+
+
+def scenario(duration_s: float) -> Scenario:
+    """3 fingers move a disc 5 mm in real time, no faults."""
+    return Scenario(name="realtime", duration_s=duration_s, seed=1, mode="realtime",
+                    trajectory=Trajectory(kind="line", delta=(0.005, 0.0, 0.0), start_s=0.2), faults=[])
+
+
+def sync_stamps(log: Path) -> np.ndarray:
+    """Wall stamps of the SYNC frames of a run log, s."""
+    return np.asarray([x.msg.timestamp for x in read_log(log)
+                       if isinstance(x, LogFrame) and x.msg.arbitration_id == SYNC_ID and not x.msg.is_extended_id])
+
+
+async def bare_sleeps(n: int, period_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The peer: asyncio.sleep to absolute deadlines; returns (wake-up times, lateness), s."""
+    loop = asyncio.get_running_loop()
+    t0 = loop.time()
+    wake, late = [], []
+    for k in range(1, n + 1):
+        target = t0 + k * period_s
+        d = target - loop.time()
+        await asyncio.sleep(d if d > 0 else 0)
+        now = loop.time()
+        wake.append(now)
+        late.append(now - target)
+    return np.asarray(wake), np.asarray(late)
+
+
+def _row(label: str, stamps: np.ndarray, period_s: float, late: dict[str, float] | None, n_late: int,
+         ticks: int, missing: str, peer_p99: float | None, cpu: str = "-") -> str:
+    jit = np.abs(np.diff(stamps) - period_s) * 1e6
+    lat = (f"{late['p50'] * 1e6:.0f} / {late['p99'] * 1e6:.0f} / {late['max'] * 1e6:.0f}" if late else "-")
+    p99 = float(np.percentile(jit, 99))
+    ratio = f"{p99 / peer_p99:.1f}" if peer_p99 else "1.0"
+    return (f"| {label} | {ticks} | {np.median(jit):.0f} | {p99:.0f} | {jit.max():.0f} | {ratio} | {lat} | "
+            f"{n_late} ({100 * n_late / max(ticks, 1):.1f} %) | {missing} | {cpu} |")
+
+
+def peer_row(ticks: int, period_s: float) -> tuple[str, float]:
+    wake, late = asyncio.run(bare_sleeps(ticks, period_s))
+    jit = np.abs(np.diff(wake) - period_s) * 1e6
+    lat = {"p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)), "max": float(late.max())}
+    n_late = int((late > LATE_S).sum())
+    return (_row("bare asyncio.sleep loop (peer)", wake, period_s, lat, n_late, ticks, "-", None),
+            float(np.percentile(jit, 99)))
+
+
+def system_row(label: str, plant: dict[str, Any], log: Path, period_s: float, peer_p99: float,
+               cpu_s: float) -> str:
+    """``cpu_s``: CPU seconds every node used (user + system), over the plant's wall time of the run."""
+    stamps = sync_stamps(log)
+    missing = plant.get("missing_torque", [])
+    wall = float(plant.get("wall_s", 0.0))
+    cpu = f"{100 * cpu_s / wall:.0f} % over {wall:.1f} s" if wall else "-"
+    return _row(label, stamps, period_s, plant.get("lateness_s") or None, int(plant.get("late_ticks", 0)),
+                int(plant.get("ticks", len(stamps))), f"{sum(missing)}", peer_p99, cpu)
+
+
+def _cpu_self() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
+def _cpu_children() -> float:
+    t = os.times()
+    return t.children_user + t.children_system
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration-s", type=float, default=4.0, help="seconds per run (default 4)")
+    ap.add_argument("--no-processes", action="store_true", help="skip the process-per-node run")
+    a = ap.parse_args()
+    sc = scenario(a.duration_s)
+    period = 1.0 / sc.control_rate_hz
+    ticks = round(a.duration_s / period)
+    rows: list[str] = []
+    with tempfile.TemporaryDirectory(prefix="bench-realtime-") as tmp:
+        root = Path(tmp)
+        peer, p99 = peer_row(ticks, period)
+        rows.append(peer)
+        c0 = _cpu_self()
+        summaries, _ = asyncio.run(run_inprocess(sc, root / "inproc", progress=False, proto=PROTO))
+        rows.append(system_row("one process, virtual bus (host + 3 MCUs + plant tasks)", summaries["plant"],
+                               root / "inproc" / "run.log", period, p99, _cpu_self() - c0))
+        if not a.no_processes:
+            from hil_sim.multiproc import run_processes
+
+            peer, p99 = peer_row(ticks, period)
+            rows.append(peer)
+            c0 = _cpu_self() + _cpu_children()
+            summaries, _ = run_processes(sc, "realtime", root / "procs", bus_spec="remote")
+            cpu = _cpu_self() + _cpu_children() - c0  # the forked nodes are reaped by then; includes the server
+            if "error" in summaries:
+                rows.append(f"| a process per node, python-can-remote | failed: {summaries['error']} |")
+            else:
+                rows.append(system_row("a process per node, python-can-remote", summaries["plant"],
+                                       root / "procs" / "run.log", period, p99, cpu))
+    print(f"### Real time, 3 fingers, {period * 1e3:g} ms ticks, {a.duration_s:g} s per row; {os.cpu_count()} CPUs, "
+          f"load average {os.getloadavg()[0]:.1f}")
+    print()
+    print("| what | ticks | period jitter p50 µs | p99 µs | max µs | p99 / peer p99 | tick start lateness "
+          "p50 / p99 / max µs | late ticks (> 2 ms) | missing torque frames | CPU (of one core) |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("\n".join(rows))
+
+
+if __name__ == "__main__":
+    main()
