@@ -313,6 +313,8 @@ class AsyncBus:
         self.bus = bus
         self._inner = innermost_bus(bus)
         self._wrapped = self._inner is not bus
+        #: a bare python-can VirtualBus: send with an immutable payload (see ``_send_frozen``)
+        self._frozen_payload = isinstance(bus, VirtualBus)
         self.rx_queue_size = rx_queue_size
         self.overflow: OverflowPolicy = overflow
         self.poll_interval_s = poll_interval_s
@@ -417,7 +419,10 @@ class AsyncBus:
             raise TransportClosed("AsyncBus.send: bus is closed")
         t0 = time.perf_counter()
         try:
-            self.bus.send(msg, timeout=0.0)
+            if self._frozen_payload and type(msg.data) is bytearray:
+                self._send_frozen(msg)
+            else:
+                self.bus.send(msg, timeout=0.0)
         except can.CanError as exc:
             self.stats.send_failed += 1
             self.stats.last_error = f"send {msg.arbitration_id:#x}: {exc}"
@@ -431,6 +436,21 @@ class AsyncBus:
         if block > self.stats.max_send_block_s:
             self.stats.max_send_block_s = block
         return ok
+
+    def _send_frozen(self, msg: can.Message) -> None:
+        """VirtualBus.send with the payload as immutable bytes for the duration of the call.
+
+        python-can's VirtualBus deep-copies the frame for every receiver; a bytearray payload is copied
+        through pickle's ``__reduce_ex__`` (about 6 µs a copy), immutable bytes are shared by deepcopy and
+        turned into each receiver's own bytearray by ``Message.__init__``. Every receiver still gets an
+        independent copy, with the same bytes; the caller's frame gets its own bytearray back.
+        """
+        data = msg.data
+        msg.data = bytes(data)  # type: ignore[assignment]  # only while VirtualBus copies it
+        try:
+            self.bus.send(msg, timeout=0.0)
+        finally:
+            msg.data = data
 
     async def send(self, msg: can.Message, timeout_s: float = 0.01) -> bool:
         """Send a frame; retry a full transmit buffer until ``timeout_s`` (s) has passed.
