@@ -57,12 +57,15 @@ class FaultRule:
     :param at: 0-based indices of matching frames (per direction) that always trigger it.
     :param ids: arbitration ids the rule applies to; None applies it to every frame.
     :param direction: ``"send"``, ``"recv"`` or ``"both"`` (each direction keeps its own count and state).
+    :param window: ``(start, end)`` in the bus's clock (s): the rule triggers only while
+        ``start <= now < end``; None = always. A drop burst started inside the window runs to its end.
     """
 
     p: float = 0.0
     at: frozenset[int] = field(default_factory=frozenset)
     ids: frozenset[int] | None = None
     direction: Direction = "send"
+    window: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         name = type(self).__name__
@@ -73,6 +76,12 @@ class FaultRule:
         object.__setattr__(self, "at", frozenset(self.at))
         if self.ids is not None:
             object.__setattr__(self, "ids", frozenset(self.ids))
+        if self.window is not None and not (len(self.window) == 2 and self.window[0] <= self.window[1]):
+            raise ValueError(f"{name}: window must be (start, end) with start <= end, got {self.window!r}")
+
+    def active(self, now: float) -> bool:
+        """True if the rule may trigger at time ``now`` (the bus's clock, s)."""
+        return self.window is None or self.window[0] <= now < self.window[1]
 
     def matches(self, msg: can.Message) -> bool:
         """True if the rule applies to this frame."""
@@ -307,7 +316,7 @@ class _Pipe:
         for rule, st in zip(self.rules, self.states, strict=True):
             out: list[tuple[can.Message, bool]] = []
             for f, live in frames:
-                if not live or not rule.matches(f):
+                if not live or not rule.matches(f) or not (rule.active(now) or st.burst_left > 0):
                     out.append((f, live))
                     continue
                 out.extend(self._apply(rule, st, f, now))

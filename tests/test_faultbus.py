@@ -347,3 +347,32 @@ def test_bad_rule_is_a_one_line_value_error_naming_the_rule(make: object) -> Non
         make()  # type: ignore[operator]
     assert "\n" not in str(info.value) and str(info.value).split(":")[0] in {
         "Drop", "Delay", "BitFlip", "WrongLength", "Foreign", "BusOff", "Duplicate", "Masquerade"}
+
+
+def test_rule_window_limits_triggers_to_its_time_span(vchannel: str) -> None:
+    """A windowed rule fires only inside [start, end) of the bus's clock; a burst begun inside runs on."""
+    from hil_sim.faultbus import Drop, FaultBus
+
+    now = [0.0]
+    tx = FaultBus(can.Bus(interface="virtual", channel=vchannel), [Drop(p=1.0, window=(1.0, 2.0)),
+                                                                  Drop(p=1.0, burst=3, window=(5.0, 5.5))],
+                  seed=1, clock=lambda: now[0])
+    rx = can.Bus(interface="virtual", channel=vchannel)
+    try:
+        got = []
+        for i in range(80):
+            now[0] = i * 0.1  # 0.0 .. 7.9 s
+            tx.send(can.Message(arbitration_id=0x100, data=[i], is_extended_id=False))
+            m = rx.recv(0)
+            if m is not None:
+                got.append(m.data[0])
+        lost = sorted(set(range(80)) - set(got))
+        # 1.0 <= t < 2.0: frames 10-19 by the first rule. The second fires at 5.0 (a burst of 50, 51, 52) and
+        # again at 5.3, inside its window (53, 54, 55: the burst runs on past 5.5); 5.6 and later pass.
+        assert lost == [*range(10, 20), *range(50, 56)]
+        assert tx.counts["drop"] == len(lost)
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+    with pytest.raises(ValueError, match="window"):
+        Drop(p=0.5, window=(2.0, 1.0))
