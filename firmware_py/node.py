@@ -78,12 +78,14 @@ class NodeConfig:
 
     :param settings: the configuration in force at (re)boot; ConfigWrite changes it in PREOP.
     :param control_period_s: control tick, s (None: the DBC's ControlPeriodMs; must match the plant's SYNC rate).
-    :param backend: the Kalman filter implementation of the core.
+    :param backend: the Kalman filter implementation of the core: SCALAR (the default, the 2-state
+        equations in floats, cross-checked against filterpy's KalmanFilter in tests/test_mcu_estimator.py)
+        costs the node's tick about a third less than FILTERPY (docs/performance.md).
     """
 
     settings: Settings | None = None
     control_period_s: float | None = None
-    backend: KalmanBackend = KalmanBackend.FILTERPY
+    backend: KalmanBackend = KalmanBackend.SCALAR
 
 
 @dataclass
