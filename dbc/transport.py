@@ -637,7 +637,8 @@ class AsyncBus:
             finally:
                 if handle is not None:
                     handle.cancel()
-            with contextlib.suppress(ValueError):  # timed out: still queued (woken ones were popped)
+            if fut in self._waiters:  # timed out: still queued (woken ones were popped)
+                # (a membership test first: deque.remove's ValueError would format repr(fut), ~10 µs)
                 self._waiters.remove(fut)
             if self._rxq:
                 return self._rxq.popleft()
