@@ -513,6 +513,9 @@ class AsyncBus:
         """Move every frame the bus has ready into the receive queue (non-blocking, never raises)."""
         if self._closed:
             return
+        if self._frozen_payload:
+            self._drain_virtual()
+            return
         bus = self.bus
         inner_queue = getattr(self._inner, "queue", None) if not self._wrapped else None
         got = False
@@ -532,6 +535,29 @@ class AsyncBus:
                 break
             self._push(msg)
             got = True
+        if got:
+            self._wake_one()
+
+    def _drain_virtual(self) -> None:
+        """``_drain`` for a bare VirtualBus: its receive queue read directly, python-can's filters applied.
+
+        This is what ``BusABC.recv(0)`` does on a VirtualBus (open check, ``queue.get``, the bus' own
+        filters) without its timing loop and per-frame debug log: a third of the cost of a frame here.
+        """
+        bus = self.bus
+        assert isinstance(bus, VirtualBus)
+        q = bus.queue
+        got = False
+        try:
+            bus._check_if_open()
+            while not q.empty():  # only this AsyncBus takes from the queue: a non-empty queue has a frame
+                msg = q.get_nowait()
+                if bus._matches_filters(msg):
+                    self._push(msg)
+                    got = True
+        except Exception as exc:  # a failing bus is counted, never kills the loop
+            self.stats.recv_errors += 1
+            self.stats.last_error = f"recv: {type(exc).__name__}: {exc}"
         if got:
             self._wake_one()
 
