@@ -13,6 +13,7 @@ import enum
 import json
 import time
 import uuid
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
@@ -95,11 +96,12 @@ async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = T
     Returns the node summaries (as JSON-able dicts) and the wall time of the run, s. Writes run.log.
     """
     from firmware_py.node import McuNode
+    from hil_sim.plant_node import PlantNode
     from host.node import HostNode
 
-    from hil_sim.plant_node import PlantNode
-
     proto = proto or dbc.load_protocol()
+    if scenario.bus_faults:
+        return await _run_with_bus_faults(scenario, out_dir, proto=proto)
     channel = f"cangrip-{uuid.uuid4().hex[:8]}"
     buses: list[can.BusABC] = []
 
@@ -154,6 +156,29 @@ async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = T
             if bar is not None:
                 bar.close()
     return summaries, wall
+
+
+async def _run_with_bus_faults(scenario: Scenario, out_dir: Path, *,
+                               proto: dbc.Protocol) -> tuple[dict[str, Any], float]:
+    """A run whose scenario has bus faults: every node's bus wrapped in a seeded FaultBus (simulated clock),
+    crashes, restarts, bus-offs and floods scripted by tick (hil_sim.reliability.run_system)."""
+    from hil_sim.busfaults import bus_fault_plan, describe
+    from hil_sim.reliability import run_system, summaries_json
+
+    faults, actions = bus_fault_plan(scenario)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    run = await run_system(scenario, faults=faults, actions=actions, seed=scenario.seed,
+                           log_path=out_dir / "run.log", proto=proto)
+    summaries = summaries_json(run)
+    summaries["bus_faults"] = {
+        "planned": describe(faults, actions),
+        "injected": {node: dict(sum((fb.counts for fb in fbs), start=Counter()))
+                     for node, fbs in run.faultbuses.items() if any(fb.counts for fb in fbs)},
+        "actions_done": [{"tick": t, "t_s": t / scenario.control_rate_hz, "action": what}
+                         for t, what in run.actions_done],
+        "exceptions": list(run.exceptions),
+    }
+    return summaries, run.wall_s
 
 
 def write_outputs(scenario: Scenario, out_dir: Path, summaries: dict[str, Any], wall_s: float,

@@ -188,6 +188,13 @@ def build_report(scenario: Scenario, log: LogData, *, wall_s: float, summaries: 
         obj["dropped"] = bool(plant["dropped"])
     rate_bits = bitrate or scenario.bus.bitrate
     injected = [e for e in log.plant_events if e["event"] == "fault_applied"]
+    bus_faults = summaries.get("bus_faults") or {}
+    for a in bus_faults.get("actions_done", []):
+        kind, _, node = str(a["action"]).partition(" ")
+        finger = int(node.removeprefix("finger")) if node.startswith("finger") else 0
+        injected.append({"t_s": a["t_s"], "tick": a["tick"], "event": "bus_fault", "kind": kind, "node": node,
+                         "finger": finger, "joint": 0})
+    injected.sort(key=lambda e: e["t_s"])
     detected = []
     for i in range(1, scenario.fingers.count + 1):
         s = log.fingers.get(i, FingerSeries())
@@ -225,6 +232,7 @@ def build_report(scenario: Scenario, log: LogData, *, wall_s: float, summaries: 
             "rejected": sum(rejected.values()),
             "rejected_by_reason": dict(sorted(rejected.items())),
             "bad_log_lines": log.bad_lines,
+            "faults_injected_by_node": bus_faults.get("injected", {}),
         },
         "faults_injected": injected,
         "faults_detected": sorted(detected, key=lambda d: d["t_s"]),

@@ -152,6 +152,12 @@ class Scenario:
     bus: BusConfig = field(default_factory=BusConfig)
 
     def __post_init__(self) -> None:
+        nodes = ["host", "plant", *(f"finger{i}" for i in range(1, self.fingers.count + 1))]
+        for i, b in enumerate(self.bus_faults):
+            if b.node and b.node not in nodes:
+                raise ValueError(f"bus_faults[{i}].node {b.node!r} is not one of {', '.join(nodes)}")
+            if b.kind in ("busoff", "crash", "flood") and not b.node:
+                raise ValueError(f"bus_faults[{i}] ({b.kind}) needs a node")
         for i, f in enumerate(self.faults):
             if f.finger > self.fingers.count:
                 raise ValueError(f"faults[{i}].finger {f.finger} > fingers.count {self.fingers.count}")
