@@ -16,7 +16,9 @@ ticks by the wall clock, 4 ms): once as asyncio tasks of one process on a virtua
 - CPU: user + system seconds of every node (this process, or the reaped node processes and the remote
   server thread) over the run's wall time: above 100 % of a core the nodes need more than one core.
 
-The peer, measured in the same run just before each system row: a bare loop of ``asyncio.sleep`` to the same
+A short lockstep run first pays the imports, numba's kernel load and the nodes' first calls in this
+process (the node processes are forked from it). The peer, measured in the same run just before each
+system row: a bare loop of ``asyncio.sleep`` to the same
 absolute 4 ms deadlines, doing nothing else, in this process; same statistics.
 """
 
@@ -119,6 +121,10 @@ def main() -> None:
     rows: list[str] = []
     with tempfile.TemporaryDirectory(prefix="bench-realtime-") as tmp:
         root = Path(tmp)
+        # warm-up: a short lockstep run pays the imports, numba's kernel load and first calls outside the rows
+        warm = Scenario(name="warm-up", duration_s=0.2, seed=1, faults=[],
+                        trajectory=Trajectory(kind="line", delta=(0.001, 0.0, 0.0), start_s=0.05))
+        asyncio.run(run_inprocess(warm, root / "warm", progress=False, proto=PROTO))
         peer, p99 = peer_row(ticks, period)
         rows.append(peer)
         c0 = _cpu_self()

@@ -28,15 +28,15 @@ ROOT = HERE.parent
 
 #: arguments for a quick run (the whole --quick set stays within about 10 minutes on 2 loaded cores)
 QUICK: dict[str, list[str]] = {
-    "bench_busload": ["--duration-s", "1"],
+    "bench_busload": ["--duration-s", "2"],
     "bench_codec": ["--frames", "5000"],
     "bench_forces": ["--ticks", "200", "--tc-ticks", "10"],
     "bench_ik": ["--n", "300"],
-    "bench_latency": ["--frames", "2000", "--duration-s", "1"],
+    "bench_latency": ["--frames", "3000", "--duration-s", "2"],
     "bench_mcu": ["--repeat", "3", "--calls", "200"],
     "bench_plant": ["--ticks", "500", "--skip-study"],
     "bench_plant_node": ["--ticks", "300", "--realtime-s", "1"],
-    "bench_realtime": ["--duration-s", "2"],
+    "bench_realtime": ["--duration-s", "4"],
     "bench_replay": ["--repeat", "1"],
     "bench_system": ["--fingers", "1,3,8", "--sim-s", "1"],
     "bench_transport": ["--n", "500"],
