@@ -90,7 +90,7 @@ class SimTimeTap:
 
 
 async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = True,
-                        proto: dbc.Protocol | None = None) -> tuple[dict[str, Any], float]:
+                        proto: dbc.Protocol | None = None, deadline_s: float = 0.5) -> tuple[dict[str, Any], float]:
     """Run every node as a task of this process on a python-can virtual channel.
 
     Returns the node summaries (as JSON-able dicts) and the wall time of the run, s. Writes run.log.
@@ -101,7 +101,7 @@ async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = T
 
     proto = proto or dbc.load_protocol()
     if scenario.bus_faults:
-        return await _run_with_bus_faults(scenario, out_dir, proto=proto)
+        return await _run_with_bus_faults(scenario, out_dir, proto=proto, deadline_s=deadline_s)
     channel = f"cangrip-{uuid.uuid4().hex[:8]}"
     buses: list[can.BusABC] = []
 
@@ -128,7 +128,7 @@ async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = T
                          sim_time=scenario.mode == "lockstep", on_tick=on_tick)
         host = HostNode(bus(), scenario, proto=proto)
         mcus = [McuNode(bus(), i, proto=proto) for i in range(1, scenario.fingers.count + 1)]
-        plant = PlantNode(bus(), scenario, proto=proto, mode=scenario.mode)
+        plant = PlantNode(bus(), scenario, proto=proto, mode=scenario.mode, deadline_s=deadline_s)
         tasks: dict[str, asyncio.Task[Any]] = {"tap": asyncio.create_task(tap.run())}
         t0 = time.perf_counter()
         try:
@@ -158,8 +158,8 @@ async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = T
     return summaries, wall
 
 
-async def _run_with_bus_faults(scenario: Scenario, out_dir: Path, *,
-                               proto: dbc.Protocol) -> tuple[dict[str, Any], float]:
+async def _run_with_bus_faults(scenario: Scenario, out_dir: Path, *, proto: dbc.Protocol,
+                               deadline_s: float) -> tuple[dict[str, Any], float]:
     """A run whose scenario has bus faults: every node's bus wrapped in a seeded FaultBus (simulated clock),
     crashes, restarts, bus-offs and floods scripted by tick (hil_sim.reliability.run_system)."""
     from hil_sim.busfaults import bus_fault_plan, describe
@@ -168,7 +168,7 @@ async def _run_with_bus_faults(scenario: Scenario, out_dir: Path, *,
     faults, actions = bus_fault_plan(scenario)
     out_dir.mkdir(parents=True, exist_ok=True)
     run = await run_system(scenario, faults=faults, actions=actions, seed=scenario.seed,
-                           log_path=out_dir / "run.log", proto=proto)
+                           log_path=out_dir / "run.log", proto=proto, deadline_s=deadline_s)
     summaries = summaries_json(run)
     summaries["bus_faults"] = {
         "planned": describe(faults, actions),

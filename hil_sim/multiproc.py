@@ -195,7 +195,8 @@ def stop_nodes(children: list[NodeProcess], timeout_s: float = 10.0) -> None:
 
 
 def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_spec: str,
-                  progress: bool = False, start: str | None = None) -> tuple[dict[str, Any], float]:
+                  progress: bool = False, start: str | None = None,
+                  deadline_s: float = 0.5) -> tuple[dict[str, Any], float]:
     """Run every node in its own process on ``bus_spec``; returns the node summaries and the wall time.
 
     ``start``: "fork" (default where os.fork exists) or "exec" (a fresh interpreter per node).
@@ -243,7 +244,8 @@ def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_s
                 children.append(spawn_node(f"finger{i}", ["mcu", "--finger", str(i), "--bus", bus_spec], start))
             for c in children[1:]:
                 wait_ready(c, deadline)
-            plant = spawn_node("plant", ["plant", "--bus", bus_spec, "--scenario", str(sc_path)], start)
+            plant = spawn_node("plant", ["plant", "--bus", bus_spec, "--scenario", str(sc_path),
+                                         "--deadline", str(deadline_s)], start)
             children.append(plant)
             wait_ready(plant, deadline)
             t0 = time.perf_counter()

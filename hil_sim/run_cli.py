@@ -24,6 +24,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="one OS process per node (needs --bus socketcan:IFACE or remote:...)")
     parser.add_argument("--bus", default="virtual", metavar="SPEC",
                         help="virtual (in-process), socketcan:vcan0, remote:ws://127.0.0.1:PORT")
+    parser.add_argument("--deadline", type=float, default=0.5, metavar="S",
+                        help="lockstep: longest wall-clock wait for a tick's frames before they count as "
+                             "missing, s (default 0.5; raise it on a slow or emulated machine)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--no-plot", action="store_true", help="skip run.png")
 
@@ -55,13 +58,14 @@ def main(args: argparse.Namespace) -> int:
     if args.processes:
         from hil_sim.multiproc import run_processes
 
-        summaries, wall = run_processes(scenario, args.scenario, out, bus_spec=args.bus, progress=progress)
+        summaries, wall = run_processes(scenario, args.scenario, out, bus_spec=args.bus, progress=progress,
+                                        deadline_s=args.deadline)
         mode = f"processes on {args.bus}"
     else:
         if args.bus != "virtual" and not args.bus.startswith("virtual"):
             print("cangrip run: a bus other than virtual needs --processes", file=sys.stderr)
             return 2
-        summaries, wall = asyncio.run(run_inprocess(scenario, out, progress=progress))
+        summaries, wall = asyncio.run(run_inprocess(scenario, out, progress=progress, deadline_s=args.deadline))
         mode = "in-process virtual bus"
     report = write_outputs(scenario, out, summaries, wall, mode=mode, plot=not args.no_plot)
     print(format_summary(report))

@@ -24,7 +24,7 @@ import dbc
 from dbc.candump import LogFrame, format_line, read_log
 from hil_sim import cli
 from hil_sim.multiproc import NodeProcess, node_summary, spawn_node, stop_nodes, wait_ready
-from hil_sim.vcan import wait_for_receivers
+from hil_sim.vcan import receivers_on, wait_for_receivers
 
 pytestmark = [pytest.mark.vcan, pytest.mark.usefixtures("can_utils")]
 
@@ -38,6 +38,7 @@ faults:
   - {at_s: 0.4, kind: seize, finger: 2, joint: 3}
 """
 READY_S = 300.0  # s: imports under software emulation are slow
+DEADLINE_S = "30"  # s: the plant's lockstep wait for a tick's frames (an emulated CPU is slow, not lossy)
 
 
 def _signals(path: Path) -> dict[str, list[Any]]:
@@ -66,11 +67,12 @@ def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
     root = runs["root"]
     dump = root / "candump.log"
     with open(dump, "w") as out:
+        before = receivers_on(vcan0)
         candump = subprocess.Popen(["candump", "-L", vcan0], stdout=out, stderr=subprocess.PIPE, text=True)
         try:
-            assert wait_for_receivers(vcan0, 1, timeout_s=60), "candump never bound its socket"
+            assert wait_for_receivers(vcan0, before + 1, timeout_s=60), "candump never bound its socket"
             rc = cli.main(["run", str(runs["scenario"]), "--processes", "--bus", f"socketcan:{vcan0}",
-                           "--out", str(root / "many"), "--no-progress", "--no-plot"])
+                           "--deadline", DEADLINE_S, "--out", str(root / "many"), "--no-progress", "--no-plot"])
             time.sleep(0.5)
         finally:
             candump.terminate()
@@ -117,9 +119,10 @@ def test_canplayer_replay_drives_a_fresh_mcu_to_the_recorded_torques(runs: dict[
     try:
         wait_ready(mcu, time.monotonic() + READY_S)
         with open(out, "w") as f:
-            candump = subprocess.Popen(["candump", "-L", f"{vcan0},022:7FF"], stdout=f, text=True)
+            before = receivers_on(vcan0)
+            candump = subprocess.Popen(["candump", "-L", vcan0], stdout=f, text=True)
             try:
-                assert wait_for_receivers(vcan0, 2, timeout_s=60)
+                assert wait_for_receivers(vcan0, before + 1, timeout_s=60), "candump never bound its socket"
                 # -t -g: pace by a fixed gap instead of the recorded times, slow enough for an emulated CPU
                 subprocess.run(["canplayer", "-t", "-g", "15", "-I", str(replay), f"{vcan0}=vcan0"], check=True,
                                timeout=1200)
@@ -130,7 +133,8 @@ def test_canplayer_replay_drives_a_fresh_mcu_to_the_recorded_torques(runs: dict[
     finally:
         stop_nodes([mcu])
     summary = node_summary(mcu)
-    got = [bytes(x.msg.data) for x in read_log(out) if isinstance(x, LogFrame)]
+    torque_id = proto.info("ActuatorTorque", 1).frame_id
+    got = [bytes(x.msg.data) for x in read_log(out) if isinstance(x, LogFrame) and x.msg.arbitration_id == torque_id]
     assert summary.get("rejected", {}) == {} or sum(summary["rejected"].values()) == 0, summary
     assert got == recorded, f"{len(got)} torque frames, {len(recorded)} recorded"
 
