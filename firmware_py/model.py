@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Protocol
@@ -32,16 +33,22 @@ def fk(q: ArrayLike, link_m: float = DEFAULT_LINK_M) -> FloatArray:
     return np.array([link_m * np.sin(phi).sum(), link_m * np.cos(phi).sum()])
 
 
+def _headings(q: FloatArray) -> tuple[float, float, float]:
+    """Absolute link headings phi = S q of a checked 3-vector, rad (plain floats: 3x faster than S @ q)."""
+    q0, q1, q2 = np.asarray(q, dtype=float).tolist()
+    p1 = q0 + q1
+    return q0, p1, p1 + q2
+
+
 def jacobian(q: ArrayLike, link_m: float = DEFAULT_LINK_M) -> FloatArray:
     """Tip Jacobian d(x, y)/dq (2x3, m/rad); angles from +y."""
-    qa = _vec3(q, "jacobian q")
-    phi = _S @ qa
-    c = np.cos(phi)
-    s = np.sin(phi)
+    p0, p1, p2 = _headings(_vec3(q, "jacobian q"))
+    c0, c1, c2 = math.cos(p0), math.cos(p1), math.cos(p2)
+    s0, s1, s2 = math.sin(p0), math.sin(p1), math.sin(p2)
     # column j collects the headings distal of (and including) link j
-    cx = np.cumsum(c[::-1])[::-1]
-    sx = np.cumsum(s[::-1])[::-1]
-    return link_m * np.vstack([cx, -sx])
+    c12, s12 = c2 + c1, s2 + s1
+    return np.array([[link_m * (c12 + c0), link_m * c12, link_m * c2],
+                     [-link_m * (s12 + s0), -link_m * s12, -link_m * s2]])
 
 
 class DynamicModel(Protocol):
@@ -142,21 +149,51 @@ class RigidModel:
     def _damping(self) -> FloatArray:
         return np.asarray(self.damping_nms, dtype=float)
 
+    @cached_property
+    def _consts(self) -> tuple[tuple[float, ...], ...]:
+        """(a row 0, a row 1, a row 2, inertia, armature, damping) as float tuples for the float paths."""
+        a = self._a.tolist()
+        return (tuple(a[0]), tuple(a[1]), tuple(a[2]), tuple(map(float, self.inertia_kgm2)),
+                tuple(map(float, self.armature_kgm2)), tuple(map(float, self.damping_nms)))
+
     def mass_matrix(self, q: FloatArray) -> FloatArray:
-        phi = _S @ q
-        h = self._a * np.cos(phi[:, None] - phi[None, :]) + self._diag_inertia
-        return np.asarray(_S.T @ h @ _S + self._diag_armature, dtype=float)
+        # M = Sᵀ H S with S lower-triangular ones: M_jk = Σ_{a>=j, b>=k} H_ab (suffix sums), in floats
+        p0, p1, p2 = _headings(q)
+        a0, a1, a2, inert, arm, _ = self._consts
+        c01, c02, c12 = math.cos(p0 - p1), math.cos(p0 - p2), math.cos(p1 - p2)
+        h00, h01, h02 = a0[0] + inert[0], a0[1] * c01, a0[2] * c02
+        h10, h11, h12 = a1[0] * c01, a1[1] + inert[1], a1[2] * c12
+        h20, h21, h22 = a2[0] * c02, a2[1] * c12, a2[2] + inert[2]
+        # column suffix sums over b >= k, then row suffix sums over a >= j
+        r0 = (h00 + h01 + h02, h01 + h02, h02)
+        r1 = (h10 + h11 + h12, h11 + h12, h12)
+        r2 = (h20 + h21 + h22, h21 + h22, h22)
+        m2 = r2
+        m1 = (r1[0] + m2[0], r1[1] + m2[1], r1[2] + m2[2])
+        m0 = (r0[0] + m1[0], r0[1] + m1[1], r0[2] + m1[2])
+        return np.array([[m0[0] + arm[0], m0[1], m0[2]],
+                         [m1[0], m1[1] + arm[1], m1[2]],
+                         [m2[0], m2[1], m2[2] + arm[2]]])
 
     def bias(self, q: FloatArray, qd: FloatArray) -> FloatArray:
-        phi = _S @ q
-        phid = _S @ qd
-        h = (self._a * np.sin(phi[:, None] - phi[None, :])) @ (phid**2)
-        return np.asarray(_S.T @ h + self._damping * qd, dtype=float)
+        # h_j = Σ_k a_jk sin(φ_j - φ_k) φ̇_k², C q̇ = Sᵀ h (suffix sums) + viscous friction, in floats
+        p0, p1, p2 = _headings(q)
+        w0, w1, w2 = _headings(qd)
+        a0, a1, a2, _, _, damp = self._consts
+        s01, s02, s12 = math.sin(p0 - p1), math.sin(p0 - p2), math.sin(p1 - p2)
+        v0, v1, v2 = w0 * w0, w1 * w1, w2 * w2
+        h0 = a0[1] * s01 * v1 + a0[2] * s02 * v2
+        h1 = -a1[0] * s01 * v0 + a1[2] * s12 * v2
+        h2 = -a2[0] * s02 * v0 - a2[1] * s12 * v1
+        d0, d1, d2 = np.asarray(qd, dtype=float).tolist()
+        t2 = h2
+        t1 = h1 + t2
+        return np.array([h0 + t1 + damp[0] * d0, t1 + damp[1] * d1, t2 + damp[2] * d2])
 
     def gravity(self, q: FloatArray) -> FloatArray:
-        gvec = np.asarray(self.gravity_mps2, dtype=float)
-        if not gvec.any():
+        if self.gravity_mps2 == (0.0, 0.0):
             return np.zeros(3)
+        gvec = np.asarray(self.gravity_mps2, dtype=float)
         phi = _S @ q
         # d p_i / d phi_j = L_ij (cos phi_j, -sin phi_j); V = -Σ m_i g·p_i
         dproj = gvec[0] * np.cos(phi) - gvec[1] * np.sin(phi)
