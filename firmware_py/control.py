@@ -298,6 +298,34 @@ def guard_torque(raw_nm: FloatArray, limit_nm: FloatArray) -> tuple[FloatArray, 
     return out, np.abs(raw) > limit_nm, False
 
 
+def solve_spd3(mass: FloatArray, rhs: FloatArray) -> FloatArray:
+    """x of M x = rhs for a symmetric positive-definite 3x3 M (a mass matrix), by Cholesky in floats.
+
+    A tenth of ``np.linalg.solve``'s cost at this size; a matrix that is not positive definite (never a
+    real mass matrix) goes to ``np.linalg.solve``.
+    """
+    (m00, m01, m02), (_, m11, m12), (_, _, m22) = mass.tolist()
+    b0, b1, b2 = rhs.tolist()
+    if m00 > 0.0:
+        l00 = math.sqrt(m00)
+        l10, l20 = m01 / l00, m02 / l00
+        d1 = m11 - l10 * l10
+        if d1 > 0.0:
+            l11 = math.sqrt(d1)
+            l21 = (m12 - l20 * l10) / l11
+            d2 = m22 - l20 * l20 - l21 * l21
+            if d2 > 0.0:
+                l22 = math.sqrt(d2)
+                y0 = b0 / l00
+                y1 = (b1 - l10 * y0) / l11
+                y2 = (b2 - l20 * y0 - l21 * y1) / l22
+                x2 = y2 / l22
+                x1 = (y1 - l21 * x2) / l11
+                x0 = (y0 - l10 * x1 - l20 * x2) / l00
+                return np.array([x0, x1, x2])
+    return np.asarray(np.linalg.solve(mass, rhs), dtype=float)
+
+
 class Controller:
     """The finger's control law, one call per control tick (pure: no I/O, time given by the tick index).
 
@@ -424,7 +452,7 @@ class Controller:
         torque, saturated, nonfinite = guard_torque(raw, self._limit)
         accel = np.zeros(3)
         if not nonfinite:
-            accel = np.linalg.solve(mass, torque - nonmodel - jt @ np.asarray(fm, dtype=float))
+            accel = solve_spd3(mass, torque - nonmodel - jt @ np.asarray(fm, dtype=float))
         return ControlOutput(
             torque_nm=torque,
             raw_torque_nm=np.asarray(raw, dtype=float),
