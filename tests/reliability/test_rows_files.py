@@ -145,4 +145,5 @@ def test_fuzz_run_log_reader_never_raises(tmp_path: Path, lines: list[bytes]) ->
     except UnicodeDecodeError as exc:  # documented: a file that is not UTF-8, named
         assert str(path) in str(exc)
         return
-    assert log.frames + log.bad_lines <= len(lines)
+    # every line is either a frame or a counted bad line (str.splitlines splits at least where files do)
+    assert log.frames + log.bad_lines <= len(path.read_bytes().decode("utf-8").splitlines())

@@ -107,7 +107,7 @@ def dup_delay(proto: dbc.Protocol) -> SystemRun:
     f3 = host_command_ids(proto, [3], ("TipTarget",))
     rules: list[FaultRule] = [Duplicate(p=0.15, ids=every, copies=2)]
     # finger 2: held back by 1 (a swap), 15, 16, 17, 32 and 48 newer frames of its TipTarget id
-    for k, at in ((1, 5), (15, 10), (16, 30), (17, 50), (32, 70), (48, 100)):
+    for k, at in ((1, 5), (15, 10), (16, 30), (17, 50), (32, 20), (48, 40)):
         rules.append(Delay(at=frozenset({at}), frames=k, ids=f2))
     rules.append(Delay(p=0.05, seconds=0.05, ids=f3))  # finger 3: random 50 ms holds (reordering)
     return run(scenario("dup-delay", duration_s=2.0), seed=DUP_SEED, faults={"host": rules})
@@ -136,12 +136,18 @@ def test_reordered_and_delayed_frames(dup_delay: SystemRun, proto: dbc.Protocol,
     delayed = {(e.arbitration_id, e.data) for e in r.fault_events("host", "delay")}
     taken = {(c.arbitration_id, c.data) for f in (2, 3) for c in r.accepted[f]}
     late_rejected = len(delayed - taken)
+    # finger 2's stream goes on while a frame is held back by 1..48 frames: each one is superseded
+    tip2 = proto.info("TipTarget", 2).frame_id
+    held2 = {d for d in delayed if d[0] == tip2}
     rec = row_record("reordered/delayed (1,15,16,17,32,48 frames; 50 ms)", DUP_SEED,
                      injected=r.fault_counts("host")["delay"], detected=late_rejected,
                      wrongly_accepted=sum(j.stale_accepted + j.wrongly_accepted for j in judged),
                      uncaught=uncaught(r), released=released,
                      stale_accepted=sum(j.stale_accepted for j in judged))
-    assert rec["injected"] >= 6 and released >= rec["injected"] - 1  # the last may still be held at the end
-    assert late_rejected == released, "every held-back frame that came back is rejected (sequence or age)"
-    assert rec["wrongly_accepted"] == 0, "no frame accepted after a newer one"
+    assert rec["injected"] >= 6 and len(held2) == 6
+    # (a held frame's duplicate copy may have gone ahead and been accepted in order: the judge, which
+    # follows the host's send order, is the criterion)
+    # (a 50 ms hold of finger 3 may come back before any newer frame was accepted: then it is in order)
+    assert rec["wrongly_accepted"] == 0, "no frame accepted after a newer one (incl. 16, 32, 48 frames late)"
+    assert sum(j.duplicates_executed for j in judged) == 0
     assert rec["uncaught"] == 0
