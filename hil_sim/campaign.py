@@ -274,14 +274,16 @@ def plot_heatmap(rows: Sequence[dict[str, Any]], path: Path) -> None:
             i, j = rlabels.index(row_of(r)), clabels.index(col_of(r))
             grid[i][j] = OUTCOMES.index(r["outcome"])
             err = r["tip_err_max_m"] * 1e3
-            ax.text(j, i, f"{r['outcome']}\n{err:.2f} mm", ha="center", va="center", fontsize=7)
+            chose = r["decisions"].split()[-1] if r["decisions"] else "no decision"
+            ax.text(j, i, f"{r['outcome']} ({chose})\n{err:.2f} mm", ha="center", va="center", fontsize=7)
         ax.imshow(grid, cmap=cmap, norm=norm, aspect="auto")
         ax.set_xticks(range(len(clabels)), clabels)
         ax.set_yticks(range(len(rlabels)), rlabels)
         ax.set_xlabel(xlabel)
     handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in colours]
     fig.legend(handles, OUTCOMES, loc="lower center", ncol=len(OUTCOMES), fontsize=8)
-    fig.suptitle("cangrip campaign: outcome per case, worst tip error of the blocked finger vs its goal",
+    fig.suptitle("cangrip campaign: outcome per case (the coordinator's last decision), worst tip error of the "
+                 "blocked finger vs its goal",
                  fontsize=9)
     fig.tight_layout(rect=(0, 0.06, 1, 0.95))
     fig.savefig(path, dpi=110)
