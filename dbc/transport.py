@@ -542,7 +542,8 @@ class AsyncBus:
         """``_drain`` for a bare VirtualBus: its receive queue read directly, python-can's filters applied.
 
         This is what ``BusABC.recv(0)`` does on a VirtualBus (open check, ``queue.get``, the bus' own
-        filters) without its timing loop and per-frame debug log: a third of the cost of a frame here.
+        filters) without its timing loop and per-frame debug log, and with the queue's lock taken once
+        for all the frames waiting (``queue.Queue.get`` takes it per frame): a third of the cost here.
         """
         bus = self.bus
         assert isinstance(bus, VirtualBus)
@@ -550,8 +551,13 @@ class AsyncBus:
         got = False
         try:
             bus._check_if_open()
-            while not q.empty():  # only this AsyncBus takes from the queue: a non-empty queue has a frame
-                msg = q.get_nowait()
+            if not q.qsize():
+                return
+            with q.mutex:  # every frame queued now, in one hold of the queue's lock (what get() takes)
+                frames = list(q.queue)
+                q.queue.clear()
+                q.not_full.notify_all()
+            for msg in frames:
                 if bus._matches_filters(msg):
                     self._push(msg)
                     got = True
