@@ -658,3 +658,88 @@ async def test_seizure_seen_by_the_motion_residual_alone_is_resolved_too(vchanne
         print(f"residual-only detection: tip {err * 1e3:.3f} mm from B with joints 1 and 3")
         assert err < 1.5e-3
         assert max(np.abs(t).max() for t in rig.torques) <= 0.5
+
+
+async def test_trajectory_tracked_then_a_seizure_follows_what_stays_reachable_and_the_nearest_point_elsewhere(
+    vchannel: str,
+) -> None:
+    """A tip trajectory streamed every host period: an arc, then joint 1 seizes and the path goes out of reach
+    and back.
+
+    Truth without the codec or the IK: the plant's joint angles through FK written out in this file, and the
+    closed-form reachable set with joint 1 fixed (joints 2 and 3 free: the disk of radius 2l about M1, the
+    paper's pattern 011; the stops of joints 2 and 3 do not cut it here) with its nearest point.
+    """
+    async with Session(vchannel) as s:
+        rig = s.rig
+        await rig.boot()
+        await rig.run(5, host=lambda k: [rig.force()])
+        centre, radius, n_arc = np.array([0.035, 0.07]), 0.025, 120
+        start = xy_of(rig.last("TipReport"))
+        arc = [centre + radius * np.array([math.cos(a), math.sin(a)])
+               for a in np.linspace(-0.9 * math.pi, 0.2 * math.pi, n_arc)]
+        lead_in = [start + (arc[0] - start) * (i + 1) / 25 for i in range(25)]  # reach the arc first
+        targets = [*lead_in, *arc]
+        sent: list[tuple[int, np.ndarray]] = []  # (tick, target): the k-th entry has E2E counter k
+        tips: dict[int, np.ndarray] = {}
+        k_seize: int | None = None
+        m1 = np.zeros(2)
+
+        def host(k: int) -> list[can.Message]:
+            p = targets[min(len(sent), len(targets) - 1)]
+            p = np.array([on_grid(p[0]), on_grid(p[1])])
+            sent.append((k, p))
+            return [rig.target(float(p[0]), float(p[1]))]
+
+        while len(sent) < len(targets) + 2:
+            if k_seize is None and len(sent) == len(targets):
+                k_seize = rig.tick
+                rig.plant.apply_fault(FaultEvent(k_seize, FaultKind.SEIZE, finger=0, joint=0))
+                t1 = float(rig.plant.state.q_rad[0][0])
+                m1 = L * np.array([math.sin(t1), math.cos(t1)])
+                # out to 0.112 m from the base, 0.6 rad past link 1's direction (82 mm from M1 > 2l), and back
+                here = targets[-1]
+                far = 0.112 * np.array([math.sin(t1 + 0.6), math.cos(t1 + 0.6)])
+                targets += [here + (far - here) * (i + 1) / 60 for i in range(60)] + [far] * 10
+                targets += [far + (here - far) * (i + 1) / 60 for i in range(60)] + [here] * 5
+            await rig.run(1, host=host)
+            tips[rig.tick] = rig.true_tip()
+        assert k_seize is not None
+
+        def goal(p: np.ndarray) -> tuple[bool, np.ndarray]:
+            d = p - m1
+            r = float(np.hypot(*d))
+            return (r <= 2 * L, p if r <= 2 * L else m1 + 2 * L * d / r)
+
+        status_by_seq = {int(g.acc.values["TargetSeq"] or 0): g for g in rig.frames("Status")}
+        report_at = {g.tick: g.acc for g in rig.frames("TipReport")}
+        before, after = [], []
+        n_unreachable = 0
+        for seq, (k, p) in enumerate(sent[: len(targets)]):
+            # every target's outcome is reported (a Status one host period later echoes its E2E counter)
+            st = status_by_seq.get(seq % 256)
+            assert st is not None, f"no Status for target {seq} (tick {k})"
+            reach_tick = k + 6  # sent after SYNC(k), applied at SYNC(k+1), reached one host period later
+            if seq < len(lead_in):
+                continue
+            if k < k_seize:
+                before.append(float(np.hypot(*(tips[reach_tick] - p))))
+                continue
+            if k < k_seize + 10:  # the target in flight while the seizure is detected
+                continue
+            reachable, g = goal(p)
+            n_unreachable += not reachable
+            status = IkStatus(int(st.acc.values["IkStatus"] or 0))
+            assert status == (IkStatus.OK if reachable else IkStatus.IMPOSSIBLE_BLOCKING), (seq, status)
+            assert int(st.acc.values["BlockedMask"] or 0) == JointMask.JOINT1
+            np.testing.assert_allclose(xy_of(report_at[st.tick]), g, atol=2e-4)
+            after.append(float(np.hypot(*(tips[reach_tick] - g))))
+        rms_before = math.sqrt(sum(e * e for e in before) / len(before))
+        rms_after = math.sqrt(sum(e * e for e in after) / len(after))
+        print(f"\narc: tip rms error {rms_before * 1e3:.3f} mm over {len(before)} targets before the seizure; "
+              f"after it {rms_after * 1e3:.3f} mm against the target or its nearest reachable point "
+              f"({len(after)} targets, {n_unreachable} unreachable)")
+        assert 10 <= n_unreachable < len(after) - 10  # out of the blocked finger's reach and back
+        assert rms_before < 0.6e-3  # measured 0.457 mm (a 36 mm/s arc)
+        assert rms_after < 1.0e-3  # measured 0.594 mm
+        assert max(np.abs(t).max() for t in rig.torques) <= 0.5
