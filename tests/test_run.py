@@ -99,3 +99,30 @@ def test_malformed_scenario_runs_nothing(tmp_path: Path, capsys: pytest.CaptureF
     err = capsys.readouterr().err.strip()
     assert err == f"cangrip run: {bad}:3: fingers.count: 12 is above the maximum 8"
     assert not out.exists()
+
+
+def test_object_carried_along_the_plan_and_the_seizure_handled(short_runs: tuple[Path, Path]) -> None:
+    """The object's pose (the plant's ObjectPose frames) against the planned minimum-jerk line written out
+    here, and the coordinator's decision for a finger that can still follow (joint 2 of finger 2 seized)."""
+    out, _ = short_runs
+    proto = dbc.load_protocol()
+    tick, errors = 0, []
+    dx, dy, t0, t1 = 0.01, 0.005, 0.4, 1.8
+    for item in read_log(out / "run.log"):
+        assert isinstance(item, LogFrame)
+        res = proto.decode(item.msg)
+        assert isinstance(res, dbc.Accepted)
+        if res.base == "SYNC":
+            tick = int(res.values["Tick"] or 0)
+        elif res.base == "ObjectPose":
+            tau = min(1.0, max(0.0, (tick / 250.0 - t0) / (t1 - t0)))
+            s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+            errors.append(float(np.hypot(float(res.values["X"] or 0) - s * dx, float(res.values["Y"] or 0) - s * dy)))
+    assert len(errors) >= 95
+    rms = float(np.sqrt(np.mean(np.square(errors))))
+    print(f"\nobject pose error against the plan: rms {rms * 1e3:.3f} mm, max {max(errors) * 1e3:.3f} mm")
+    assert rms < 0.5e-3 and max(errors) < 1.0e-3  # stated in the README: within 0.5 mm rms, 1 mm max
+    report = json.loads((out / "report.json").read_text())
+    assert report["object"]["pose_rms_error_m"] == pytest.approx(rms, rel=0.05, abs=2e-5)
+    assert [d["action"] for d in report["decisions"]] == ["continue"]
+    assert not report["object"]["dropped"]
