@@ -86,11 +86,15 @@ def run_one(script: Path, quick: bool, timeout_s: float) -> Outcome:
                    time.perf_counter() - t0, load, out, err)
 
 
-def _git_commit() -> str:
+def git_commit() -> str:
+    """The checked-out commit, with "+ changes" when benchmarks/ has uncommitted edits."""
     try:
         p = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
                            timeout=10)
-        return p.stdout.strip() or "unknown"
+        d = subprocess.run(["git", "status", "--porcelain", "--", str(HERE)], cwd=ROOT, capture_output=True,
+                           text=True, timeout=10)
+        dirty = any(line and not line.endswith("RESULTS.md") for line in d.stdout.splitlines())
+        return (p.stdout.strip() or "unknown") + (" + uncommitted changes in benchmarks/" if dirty else "")
     except OSError:
         return "unknown"
 
@@ -109,14 +113,14 @@ def _status(o: Outcome) -> str:
     return "timed out" if o.returncode is None else ("ok" if o.returncode == 0 else f"exit {o.returncode}")
 
 
-def render(outcomes: list[Outcome], quick: bool, started: dt.datetime) -> str:
+def render(outcomes: list[Outcome], quick: bool, started: dt.datetime, commit: str) -> str:
     """The markdown file."""
     u = platform.uname()
     lines = [
         "# Benchmark results",
         "",
         f"Written by `.venv/bin/python benchmarks/run_all.py{' --quick' if quick else ''}` on "
-        f"{started:%Y-%m-%d %H:%M} UTC, commit {_git_commit()}.",
+        f"{started:%Y-%m-%d %H:%M} UTC, commit {commit} (at the start).",
         "",
         f"Machine: {platform.platform()}, {u.machine}, {os.cpu_count()} CPUs (`os.cpu_count()`), "
         f"Python {platform.python_version()}; load average at the start "
@@ -150,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     timeout = a.timeout_s or (300.0 if a.quick else 1800.0)
     started = dt.datetime.now(dt.UTC)
+    commit = git_commit()
     outcomes = []
     for script in discover(a.only):
         print(f"== {script.name} ...", flush=True)
@@ -160,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         if o.returncode != 0:
             print("\n".join(o.stderr.rstrip().splitlines()[-5:]), file=sys.stderr)
         print()
-    a.out.write_text(render(outcomes, a.quick, started), encoding="utf-8")
+    a.out.write_text(render(outcomes, a.quick, started, commit), encoding="utf-8")
     print(f"wrote {a.out}")
     return 0 if all(o.returncode == 0 for o in outcomes) else 1
 
