@@ -69,6 +69,34 @@ def run_once(sc: Scenario, out: Path) -> tuple[float, float, int]:
     return wall, cpu, frames
 
 
+def bus_floor_ms(frames_per_tick: float, receivers: int, ticks: int = 400) -> tuple[float, float]:
+    """CPU ms per tick of python-can alone moving ``frames_per_tick`` 8-byte frames to ``receivers`` buses.
+
+    Bare ``VirtualBus.send`` + ``recv(0)`` on every receiver (no AsyncBus, codec or node): (bytearray
+    payload as python-can builds it, bytes payload as AsyncBus sends it). The floor of the bus layer.
+    """
+    import can
+
+    channel = f"floor-{time.perf_counter_ns()}"
+    buses = [can.Bus(interface="virtual", channel=channel) for _ in range(receivers + 1)]
+    try:
+        out = []
+        for payload in (bytearray(8), bytes(8)):
+            msg = can.Message(arbitration_id=0x101, data=bytearray(8), is_extended_id=False)
+            msg.data = payload  # type: ignore[assignment]  # what AsyncBus._send_frozen hands python-can
+            n = round(frames_per_tick * ticks)
+            c0 = time.process_time()
+            for _ in range(n):
+                buses[0].send(msg)
+                for b in buses[1:]:
+                    b.recv(0.0)
+            out.append((time.process_time() - c0) / ticks * 1e3)
+        return out[0], out[1]
+    finally:
+        for b in buses:
+            b.shutdown()
+
+
 def _name(ident: str) -> str:
     """'Class.function' (or 'function') of a pyinstrument frame identifier."""
     fn, _, rest = ident.partition("\x00")
@@ -148,7 +176,7 @@ def main() -> None:
             n = args.profile_fingers
             sc = scenario_for(n, args.sim_s)
             ticks = round(sc.duration_s * sc.control_rate_hz)
-            _, cpu, _ = run_once(sc, root / "ref")
+            _, cpu, frames = run_once(sc, root / "ref")
             shares, _, _ = breakdown(sc, root / "prof")
             ms = cpu / ticks * 1e3
             print(f"\nper-tick CPU cost by node and layer, {n} fingers (pyinstrument shares x {ms:.3f} ms/tick "
@@ -160,6 +188,13 @@ def main() -> None:
                 print(f"{node:>10} " + " ".join(f"{v:>8.3f}" for v in row) + f" {sum(row):>8.3f}")
             tot = [sum(shares.get((nd, la), 0.0) for nd in nodes) * ms for la in LAYERS]
             print(f"{'all':>10} " + " ".join(f"{v:>8.3f}" for v in tot) + f" {sum(tot):>8.3f}")
+            receivers = n + 2  # every frame reaches every other bus: n MCUs + host + plant + tap - sender
+            floor_ba, floor_b = bus_floor_ms(frames / ticks, receivers)
+            print(f"\npeer, same run: python-can alone moving {frames / ticks:.1f} frames/tick to {receivers} "
+                  f"receivers (VirtualBus.send + recv(0)): {floor_ba:.3f} ms/tick with bytearray payloads, "
+                  f"{floor_b:.3f} ms/tick with bytes payloads")
+            need = 1e3 / sc.control_rate_hz / 5
+            print(f"5x real time needs <= {need:.3f} ms CPU per tick (one core)")
 
 
 if __name__ == "__main__":
