@@ -9,6 +9,8 @@ an 11-bit id and n data bytes (``host.busload.frame_bits``). The rates are per s
 SYNC count / the control rate): that is the time a real bus would take. The prediction is
 ``host.busload.bus_load`` from the DBC's cycle times. Rows are per message; event-driven frames (config,
 node commands, plant events) have no predicted load, and the boot-up Heartbeats are extra Heartbeat frames.
+The summary's "cyclic frames only" counts the messages with a cycle time (Heartbeat at most at its cycle's
+load, so without the boot-up frames) against the prediction.
 """
 
 from __future__ import annotations
