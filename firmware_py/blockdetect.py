@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 
 @dataclass(frozen=True)
@@ -48,60 +48,69 @@ class BlockReport:
 
 
 class BlockDetector:
-    """Latched blocked-joint marks and transducer-fault marks for n joints."""
+    """Latched blocked-joint marks and transducer-fault marks for n joints.
+
+    The per-joint state is kept in plain lists: a tick is a handful of comparisons per joint, which
+    Python does several times faster than numpy does on 3-element arrays.
+    """
 
     def __init__(self, n_joints: int = 3, cfg: BlockConfig | None = None) -> None:
         self.cfg = cfg or BlockConfig()
         self.n = n_joints
-        self._blocked = np.zeros(n_joints, dtype=bool)
-        self._tfault = np.zeros(n_joints, dtype=bool)
-        self._resid_count = np.zeros(n_joints, dtype=int)
-        self._moving_count = np.zeros(n_joints, dtype=int)
-        self._last_transducer = np.zeros(n_joints, dtype=bool)
+        self._blocked = [False] * n_joints
+        self._tfault = [False] * n_joints
+        self._resid_count = [0] * n_joints
+        self._moving_count = [0] * n_joints
+        self._last_transducer = [False] * n_joints
 
-    def _arr(self, v: ArrayLike, name: str) -> NDArray[np.float64]:
+    def _arr(self, v: ArrayLike, name: str) -> list[float]:
         a = np.asarray(v, dtype=float).reshape(-1)
         if a.shape != (self.n,):
             raise ValueError(f"BlockDetector.update: {name} needs {self.n} values, got shape {a.shape}")
-        return a
+        return [abs(x) for x in a.tolist()]
 
     def update(
         self, transducer: ArrayLike, err_rad: ArrayLike, torque_nm: ArrayLike, qd_est_rad_s: ArrayLike
     ) -> BlockReport:
         """One tick: transducer flags, position error q_d - q (rad), applied torque (N·m), q̇ estimate."""
-        tr = np.asarray(transducer, dtype=bool).reshape(-1)
-        if tr.shape != (self.n,):
-            raise ValueError(f"BlockDetector.update: transducer needs {self.n} flags, got shape {tr.shape}")
-        err = np.abs(self._arr(err_rad, "err_rad"))
-        tau = np.abs(self._arr(torque_nm, "torque_nm"))
-        vel = np.abs(self._arr(qd_est_rad_s, "qd_est_rad_s"))
+        tr_a = np.asarray(transducer, dtype=bool).reshape(-1)
+        if tr_a.shape != (self.n,):
+            raise ValueError(f"BlockDetector.update: transducer needs {self.n} flags, got shape {tr_a.shape}")
+        tr: list[bool] = tr_a.tolist()
+        err = self._arr(err_rad, "err_rad")
+        tau = self._arr(torque_nm, "torque_nm")
+        vel = self._arr(qd_est_rad_s, "qd_est_rad_s")
         c = self.cfg
-        resid_now = (err >= c.err_rad) & (tau >= c.torque_nm) & (vel <= c.still_rad_s)
-        self._resid_count = np.where(resid_now, self._resid_count + 1, 0)
-        resid = self._resid_count >= c.detect_ticks
-        moving = vel >= c.moving_rad_s
-        self._moving_count = np.where(tr & moving, self._moving_count + 1, 0)
-        old_b, old_f = self._blocked.copy(), self._tfault.copy()
-        self._blocked |= tr | resid
-        self._tfault |= (self._moving_count >= c.moving_ticks) | (
-            (self._resid_count >= c.disagree_ticks) & ~tr
-        )
+        resid = [False] * self.n
+        newly_b = [False] * self.n
+        newly_f = [False] * self.n
+        for j in range(self.n):
+            resid_now = err[j] >= c.err_rad and tau[j] >= c.torque_nm and vel[j] <= c.still_rad_s
+            count = self._resid_count[j] + 1 if resid_now else 0
+            self._resid_count[j] = count
+            resid[j] = count >= c.detect_ticks
+            moving = self._moving_count[j] + 1 if tr[j] and vel[j] >= c.moving_rad_s else 0
+            self._moving_count[j] = moving
+            if not self._blocked[j] and (tr[j] or resid[j]):
+                self._blocked[j] = newly_b[j] = True
+            if not self._tfault[j] and (moving >= c.moving_ticks or (count >= c.disagree_ticks and not tr[j])):
+                self._tfault[j] = newly_f[j] = True
         self._last_transducer = tr
         return BlockReport(
-            blocked=tuple(self._blocked.tolist()),
-            transducer_fault=tuple(self._tfault.tolist()),
-            residual_blocked=tuple(resid.tolist()),
-            newly_blocked=tuple((self._blocked & ~old_b).tolist()),
-            newly_transducer_fault=tuple((self._tfault & ~old_f).tolist()),
+            blocked=tuple(self._blocked),
+            transducer_fault=tuple(self._tfault),
+            residual_blocked=tuple(resid),
+            newly_blocked=tuple(newly_b),
+            newly_transducer_fault=tuple(newly_f),
         )
 
     @property
     def blocked(self) -> tuple[bool, ...]:
-        return tuple(self._blocked.tolist())
+        return tuple(self._blocked)
 
     @property
     def transducer_fault(self) -> tuple[bool, ...]:
-        return tuple(self._tfault.tolist())
+        return tuple(self._tfault)
 
     def clear(self) -> tuple[bool, ...]:
         """Host clear: unmark joints whose last transducer reading is clear and whose residual is quiet.
@@ -109,8 +118,9 @@ class BlockDetector:
         Returns the joints that stay blocked. Transducer-fault marks are cleared on every joint that is
         unmarked (a joint still marked keeps its transducer-fault mark).
         """
-        release = ~self._last_transducer & (self._resid_count == 0)
-        self._blocked &= ~release
-        self._tfault &= ~release
-        self._moving_count[release] = 0
+        for j in range(self.n):
+            if not self._last_transducer[j] and self._resid_count[j] == 0:
+                self._blocked[j] = False
+                self._tfault[j] = False
+                self._moving_count[j] = 0
         return self.blocked

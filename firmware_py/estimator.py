@@ -57,7 +57,7 @@ class EstimatorConfig:
         return self.noise_rad**2 + self.lsb_rad**2 / 12.0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class JointUpdate:
     """Result of one reading: estimate after the update, and what happened to the reading."""
 
@@ -279,12 +279,12 @@ class JointEstimator:
         acc = np.zeros(n) if accel_rad_s2 is None else np.asarray(accel_rad_s2, dtype=float).reshape(-1)
         if acc.shape != (n,):
             raise ValueError(f"JointEstimator.step: expected {n} accelerations, got shape {acc.shape}")
-        ups = [jk.step(float(zj), float(aj)) for jk, zj, aj in zip(self.joints, z, acc, strict=True)]
+        ups = [jk.step(zj, aj) for jk, zj, aj in zip(self.joints, z.tolist(), acc.tolist(), strict=True)]
         return JointEstimate(
             q_rad=np.array([u.angle_rad for u in ups]),
             qd_rad_s=np.array([u.velocity_rad_s for u in ups]),
             accepted=np.array([u.accepted for u in ups]),
-            sensor_fault=any(jk.sensor_fault for jk in self.joints),
+            sensor_fault=any(u.sensor_fault for u in ups),
         )
 
     @property
