@@ -292,7 +292,7 @@ class ControlOutput:
 def guard_torque(raw_nm: FloatArray, limit_nm: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], bool]:
     """Final output guard: NaN/Inf anywhere -> all zeros, else clip to ±limit; returns (T, sat, nonfinite)."""
     raw = np.asarray(raw_nm, dtype=float)
-    if raw.shape != limit_nm.shape or not np.all(np.isfinite(raw)):
+    if raw.shape != limit_nm.shape or not np.isfinite(raw).all():
         return np.zeros_like(limit_nm), np.zeros(limit_nm.shape, dtype=bool), True
     out = np.clip(raw, -limit_nm, limit_nm)
     return out, np.abs(raw) > limit_nm, False

@@ -409,7 +409,7 @@ class McuProgram:
         if tick % self.heartbeat_every == 0:
             outs.append(("Heartbeat", heartbeat_values(self.state, self.faults)))
         torque = np.asarray(out.torque_nm, dtype=float)
-        if not np.all(np.isfinite(torque)):
+        if not np.isfinite(torque).all():
             self.summary.torque_nonfinite += 1
         outs.append(("ActuatorTorque", torque_values([float(t) for t in torque])))
         return outs

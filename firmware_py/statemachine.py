@@ -126,7 +126,7 @@ def _as_vec(values: object, n: int) -> FloatArray | None:
         a = np.asarray(values, dtype=float)
     except (TypeError, ValueError):
         return None
-    if a.shape != (n,) or not np.all(np.isfinite(a)):
+    if a.shape != (n,) or not np.isfinite(a).all():
         return None
     return a.copy()
 
@@ -146,7 +146,7 @@ def _as_flags(values: object, n: int) -> NDArray[np.bool_] | None:
         a = np.asarray(values).reshape(-1)
     except (TypeError, ValueError):
         return None
-    if a.shape != (n,) or a.dtype.kind not in "biuf" or (a.dtype.kind == "f" and not np.all(np.isfinite(a))):
+    if a.shape != (n,) or a.dtype.kind not in "biuf" or (a.dtype.kind == "f" and not np.isfinite(a).all()):
         return None
     return a.astype(bool)
 
@@ -440,7 +440,7 @@ def limit_status(
     if saturated:
         flags |= LimitStatus.TORQUE_SATURATED
     lo, hi = np.asarray(cfg.q_min_rad), np.asarray(cfg.q_max_rad)
-    if np.any(q_rad <= lo + cfg.stop_tol_rad) or np.any(q_rad >= hi - cfg.stop_tol_rad):
+    if (q_rad <= lo + cfg.stop_tol_rad).any() or (q_rad >= hi - cfg.stop_tol_rad).any():
         flags |= LimitStatus.ON_STOP
     if target_unreachable:
         flags |= LimitStatus.TARGET_UNREACHABLE
@@ -564,7 +564,7 @@ class FingerCore:
         force_meas_n = _as_vec(force_meas_n, 2) if force_meas_n is not None else None
         est = self.estimator.step(enc, self._accel)
         q, qd = est.q_rad, est.qd_rad_s
-        q_ok = bool(np.all(np.isfinite(q)))
+        q_ok = bool(np.isfinite(q).all())
         if q_ok:
             self._q, self._qd = q, qd
         if est.sensor_fault:
@@ -589,7 +589,7 @@ class FingerCore:
             else:
                 cap = self.sm.torque_cap_nm
                 torque = np.clip(out.torque_nm, -cap, cap)
-                capped = bool(np.any(np.abs(out.torque_nm) > cap))
+                capped = bool((np.abs(out.torque_nm) > cap).any())
                 saturated = bool(out.saturated.any() or capped)
                 accel = None if capped else out.model_accel_rad_s2
                 rep = self.detector.update(tr_flags, ref.q - q, torque, self._detector_velocity(qd))
@@ -612,7 +612,7 @@ class FingerCore:
         self._accel = np.zeros(3)
         if q_ok and self.controller is not None:
             if accel is None or self.sm.drive_mode == DriveMode.OFF:
-                f_tip = np.zeros(2) if fm is None or not np.all(np.isfinite(fm)) else fm
+                f_tip = np.zeros(2) if fm is None or not np.isfinite(fm).all() else fm
                 accel = forward_dynamics(self.cfg.model, q, qd, torque, f_tip)
             blocked = np.asarray(self.detector.blocked, dtype=bool)
             self._accel = np.where(np.isfinite(accel) & ~blocked, accel, 0.0)
