@@ -53,6 +53,13 @@ def main(args: argparse.Namespace) -> int:
         except (TypeError, ValueError) as exc:
             print(f"cangrip run: {exc}", file=sys.stderr)
             return 2
+    from host.scenario_map import host_setup
+
+    try:  # everything the scenario names (trajectory file, grasp within reach) before anything runs
+        host_setup(scenario)
+    except (ValueError, OSError) as exc:
+        print(f"cangrip run: {args.scenario}: {exc}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     progress = not args.no_progress and sys.stderr.isatty()
     if args.processes:

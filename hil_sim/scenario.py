@@ -6,6 +6,7 @@ raises :class:`hil_sim.yamlschema.SchemaError` with ``FILE:LINE: FIELD: reason``
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -173,7 +174,13 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
     if str(path) in shipped and not Path(path).exists():
         text = resources.files("hil_sim.scenarios").joinpath(f"{path}.yaml").read_text("utf-8")
         return load_text(Scenario, text, f"<builtin {path}>")
-    return load_file(Scenario, path)
+    sc = load_file(Scenario, path)
+    traj = sc.trajectory
+    if traj.kind == "file" and traj.path and not Path(traj.path).is_absolute():
+        # a trajectory file is named relative to the scenario file, wherever the run starts from
+        resolved = str((Path(path).parent / traj.path).resolve())
+        sc = dataclasses.replace(sc, trajectory=dataclasses.replace(traj, path=resolved))
+    return sc
 
 
 def builtin_scenarios() -> list[str]:

@@ -118,3 +118,15 @@ def test_fuzz_structured_values(doc: dict[str, object]) -> None:
 def test_unsafe_tag_is_refused() -> None:
     with pytest.raises(SchemaError, match=r"^t\.yaml:1: <yaml>: .*python/object"):
         load_text(Scenario, "name: !!python/object:os.system x\n", "t.yaml")
+
+
+def test_trajectory_file_is_relative_to_the_scenario_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    (tmp_path / "sub").mkdir()
+    sc_path = tmp_path / "sub" / "s.yaml"
+    sc_path.write_text("trajectory: {kind: file, path: paths/traj.csv}\n")
+    monkeypatch.chdir(tmp_path)  # run from elsewhere
+    sc = load_scenario(sc_path)
+    assert sc.trajectory.path == str(tmp_path / "sub" / "paths" / "traj.csv")
+    absolute = tmp_path / "abs.yaml"
+    absolute.write_text(f"trajectory: {{kind: file, path: {tmp_path / 'x.csv'}}}\n")
+    assert load_scenario(absolute).trajectory.path == str(tmp_path / "x.csv")

@@ -86,13 +86,10 @@ def test_malformed_files(tmp_path: Path, capsys: pytest.CaptureFixture[str], row
     assert rec["uncaught"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason="cangrip run: a malformed trajectory file named by the scenario raises "
-                   "ScenarioMapError as a traceback after run.log was opened (hil_sim/run_cli.py, launcher.py); "
-                   "reported to the lead")
 def test_malformed_trajectory_file_named_by_a_scenario(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     (tmp_path / "traj.csv").write_text(TRAJ_CSV)
     sc = tmp_path / "traj.yaml"
-    sc.write_text(f"duration_s: 0.5\ntrajectory: {{kind: file, path: {tmp_path / 'traj.csv'}}}\n")
+    sc.write_text("duration_s: 0.5\ntrajectory: {kind: file, path: traj.csv}\n")  # relative to the scenario
     out = tmp_path / "out"
     try:
         rc, err = _cli(["run", str(sc), "--out", str(out), "--no-progress", "--no-plot"], capsys)
