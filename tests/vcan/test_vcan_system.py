@@ -62,7 +62,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
-    runs: dict[str, Path], vcan0: str
+    runs: dict[str, Path], vcan0: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     root = runs["root"]
     dump = root / "candump.log"
@@ -85,11 +85,10 @@ def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
     heard = _signals(dump)
     assert [n for n in one if heard.get(n) != one[n]] == []
     # cangrip decode and the real cantools read candump's log
-    dec = subprocess.run([sys.executable, "-m", "hil_sim.cli", "decode", str(dump)], capture_output=True,
-                         text=True, timeout=600)
-    assert dec.returncode == 0, dec.stderr
-    assert "TipTarget_F1" in dec.stdout
-    assert re.search(r"-- (\d+) frames: \1 accepted, 0 rejected; 0 malformed lines", dec.stdout), dec.stdout[-300:]
+    assert cli.main(["decode", str(dump)]) == 0  # in this process: a fresh interpreter costs a minute here
+    out_text = capsys.readouterr().out
+    assert "TipTarget_F1" in out_text
+    assert re.search(r"-- (\d+) frames: \1 accepted, 0 rejected; 0 malformed lines", out_text), out_text[-300:]
     with open(dump) as f:
         ct = subprocess.run([sys.executable, "-m", "cantools", "decode", str(REPO / "dbc" / "gripper.dbc")],
                             stdin=f, capture_output=True, text=True, timeout=600)
@@ -124,7 +123,8 @@ def test_canplayer_replay_drives_a_fresh_mcu_to_the_recorded_torques(runs: dict[
             try:
                 assert wait_for_receivers(vcan0, before + 1, timeout_s=60), "candump never bound its socket"
                 # -t -g: pace by a fixed gap instead of the recorded times, slow enough for an emulated CPU
-                subprocess.run(["canplayer", "-t", "-g", "15", "-I", str(replay), f"{vcan0}=vcan0"], check=True,
+                # (an MCU tick there takes tens of ms; frames it cannot take in time would be lost)
+                subprocess.run(["canplayer", "-t", "-g", "60", "-I", str(replay), f"{vcan0}=vcan0"], check=True,
                                timeout=1200)
                 time.sleep(2.0)
             finally:
