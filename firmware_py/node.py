@@ -505,7 +505,11 @@ class McuNode:
         self.bus = bus
         self.finger = finger
         self.program = McuProgram(self.proto, finger, config)
-        self.receiver = self.proto.receiver(self.proto.names(MCU_FRAMES, [finger]) | {"SYNC"})
+        accept = self.proto.names(MCU_FRAMES, [finger]) | {"SYNC"}
+        self.receiver = self.proto.receiver(accept)
+        #: DBC ids this node does not take (the other fingers' frames, statuses): counted as ignored
+        #: without decoding or building a Rejected, exactly what the receiver would count (NOT_ACCEPTED)
+        self._ignored_ids = frozenset(m.frame_id for m in self.proto.messages.values() if m.name not in accept)
         self._encoders = {
             base: self.proto.encoder(base, finger)
             for base in ("ActuatorTorque", "Status", "JointAngles", "JointMeasured", "Elbows", "TipReport",
@@ -549,6 +553,10 @@ class McuNode:
                 self.program.summary.send_failed += 1
 
     def _handle(self, msg: can.Message) -> list[Out]:
+        if msg.arbitration_id in self._ignored_ids:
+            self.receiver.rejected[RejectReason.NOT_ACCEPTED] += 1
+            self.program.summary.ignored += 1
+            return []
         res = self.receiver.receive(msg, now=self.program.now_s)
         if isinstance(res, Rejected):
             self.program.on_rejected(res)
