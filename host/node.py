@@ -238,6 +238,9 @@ class HostCore:
         self._pose_meas: tuple[float, np.ndarray] | None = None  # (t_s, measured object pose)
         accept = self.proto.names(FINGER_FRAMES, self.fingers) | set(SYSTEM_FRAMES)
         self.rx = self.proto.receiver(accept)
+        #: DBC ids the host does not take (sensor and torque frames): counted as the receiver would
+        #: (NOT_ACCEPTED) without decoding or building a Rejected
+        self._ignored_ids = frozenset(m.frame_id for m in self.proto.messages.values() if m.name not in accept)
         self._enc: dict[tuple[str, int | None], dbc.Encoder] = {}
         for f in self.fingers:
             for base in ("NodeCommand", "ConfigWrite", "TipTarget", "ForceSetpoint"):
@@ -340,6 +343,9 @@ class HostCore:
     def on_frame(self, msg: can.Message) -> list[can.Message]:
         """Take one received frame; returns the frames to send now, in order (a host tick's batch)."""
         self.s.frames_received += 1
+        if msg.arbitration_id in self._ignored_ids:
+            self.rx.rejected[RejectReason.NOT_ACCEPTED] += 1
+            return []
         res = self.rx.receive(msg, now=self.t_s)
         if not isinstance(res, Accepted):
             return []
