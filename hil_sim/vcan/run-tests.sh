@@ -136,6 +136,8 @@ write_guest_script() {  # the guest runs this; it leaves rc, times and logs in $
 cut -d' ' -f1 /proc/uptime >$r/guest-boot-s
 (
   modprobe vcan || exit 1
+  # an emulated CPU falls behind a replay: let sockets queue ~9000 frames instead of ~200
+  sysctl -q -w net.core.rmem_default=8388608 net.core.rmem_max=8388608 || true
   for i in ${IFACES[*]}; do
     ip link add dev \$i type vcan && ip link set \$i mtu 72 && ip link set up \$i || exit 1
   done

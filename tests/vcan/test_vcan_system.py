@@ -18,6 +18,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+import can
 import pytest
 
 import dbc
@@ -111,30 +112,33 @@ def test_canplayer_replay_drives_a_fresh_mcu_to_the_recorded_torques(runs: dict[
             "Encoders_F1", "TipForce_F1", "TipTarget_F1", "ForceSetpoint_F1", "NodeCommand_F1", "ConfigWrite_F1"
         }:
             keep.append(m)
+    torque_id = proto.info("ActuatorTorque", 1).frame_id
     replay = root / "replay-f1.log"
     replay.write_text("".join(format_line(m, "vcan0") + "\n" for m in keep))
     mcu = spawn_node("finger1", ["mcu", "--finger", "1", "--bus", f"socketcan:{vcan0}"])
-    out = root / "replay-candump.log"
+    got: list[bytes] = []
     try:
         wait_ready(mcu, time.monotonic() + READY_S)
-        with open(out, "w") as f:
-            before = receivers_on(vcan0)
-            candump = subprocess.Popen(["candump", "-L", vcan0], stdout=f, text=True)
+        # the MCU's torques, heard on a kernel-filtered socket of this test's own
+        with can.Bus(interface="socketcan", channel=vcan0,
+                     can_filters=[{"can_id": torque_id, "can_mask": 0x7FF, "extended": False}]) as listen:
+            # -t -g 2: a fixed 2 ms gap instead of the recorded times; the MCU works through its socket's
+            # queue at its own pace (an emulated CPU is slow: the guest raises the socket buffers)
+            player = subprocess.Popen(["canplayer", "-t", "-g", "2", "-I", str(replay), f"{vcan0}=vcan0"])
             try:
-                assert wait_for_receivers(vcan0, before + 1, timeout_s=60), "candump never bound its socket"
-                # -t -g: pace by a fixed gap instead of the recorded times, slow enough for an emulated CPU
-                # (an MCU tick there takes tens of ms; frames it cannot take in time would be lost)
-                subprocess.run(["canplayer", "-t", "-g", "60", "-I", str(replay), f"{vcan0}=vcan0"], check=True,
-                               timeout=1200)
-                time.sleep(2.0)
+                deadline = time.monotonic() + 900
+                while len(got) < len(recorded) and time.monotonic() < deadline:
+                    msg = listen.recv(timeout=1.0)
+                    if msg is not None:
+                        got.append(bytes(msg.data))
+                assert player.wait(60) == 0
             finally:
-                candump.terminate()
-                candump.wait(10)
+                if player.poll() is None:
+                    player.kill()
+                    player.wait(10)
     finally:
         stop_nodes([mcu])
     summary = node_summary(mcu)
-    torque_id = proto.info("ActuatorTorque", 1).frame_id
-    got = [bytes(x.msg.data) for x in read_log(out) if isinstance(x, LogFrame) and x.msg.arbitration_id == torque_id]
     assert summary.get("rejected", {}) == {} or sum(summary["rejected"].values()) == 0, summary
     assert got == recorded, f"{len(got)} torque frames, {len(recorded)} recorded"
 
