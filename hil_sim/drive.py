@@ -17,7 +17,6 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import sys
-import time
 import uuid
 from collections import Counter
 from collections.abc import Iterable
@@ -247,7 +246,7 @@ async def drive(script: HostScript, scenario: Scenario, out_dir: Path, *, proto:
     :param mcu_config: a ``firmware_py.node.NodeConfig`` for every MCU (None = the default firmware).
     """
     from firmware_py.node import McuNode
-    from hil_sim.launcher import SimTimeTap, to_jsonable
+    from hil_sim.launcher import SimTimeTap, run_until_plant_ends
     from hil_sim.plant_node import PlantNode
 
     proto = proto or dbc.load_protocol()
@@ -278,30 +277,11 @@ async def drive(script: HostScript, scenario: Scenario, out_dir: Path, *, proto:
         feeder = HostFeeder(bus(), script, proto=proto)
         mcus = [McuNode(bus(), i, proto=proto, config=mcu_config) for i in range(1, scenario.fingers.count + 1)]
         plant = PlantNode(bus(), scenario, proto=proto, mode="lockstep", expect_host=script.has_host_tick)
-        tasks: dict[str, asyncio.Task[Any]] = {"tap": asyncio.create_task(tap.run())}
-        t0 = time.perf_counter()
+        # the feeder goes first, where the host's task was
+        nodes = [("feeder", feeder), *((f"finger{i}", m) for i, m in enumerate(mcus, 1))]
         try:
-            tasks["feeder"] = asyncio.create_task(feeder.run())  # before the MCUs, where the host's task was
-            for i, m in enumerate(mcus, 1):
-                tasks[f"finger{i}"] = asyncio.create_task(m.run())
-            await feeder.ready.wait()
-            for m in mcus:
-                await m.ready.wait()
-            summaries["plant"] = to_jsonable(await plant.run())
-            wall = time.perf_counter() - t0
-            feeder.stop()
-            for m in mcus:
-                m.stop()
-            for name in ["feeder", *(f"finger{i}" for i in range(1, len(mcus) + 1))]:
-                summaries[name] = to_jsonable(await asyncio.wait_for(tasks[name], timeout=10.0))
-            for _ in range(3):
-                await asyncio.sleep(0)
-            tap.drain()
+            summaries, wall = await run_until_plant_ends(tap, nodes, plant)
         finally:
-            for t in tasks.values():
-                t.cancel()
-            await asyncio.gather(*tasks.values(), return_exceptions=True)
-            await tap.abus.aclose()
             for b in buses:
                 b.shutdown()
             if bar is not None:

@@ -89,6 +89,41 @@ class SimTimeTap:
         self.writer.flush()
 
 
+async def run_until_plant_ends(tap: SimTimeTap, nodes: list[tuple[str, Any]], plant: Any
+                               ) -> tuple[dict[str, Any], float]:
+    """Start the tap, then ``nodes`` in order (each waited for until it listens, when it has ``ready``),
+    run the plant to its end, stop the others and collect every summary (as JSON values).
+
+    Returns the summaries and the plant's wall time, s; the buses stay open (the caller owns them).
+    """
+    tasks: dict[str, asyncio.Task[Any]] = {"tap": asyncio.create_task(tap.run())}
+    summaries: dict[str, Any] = {}
+    try:
+        for name, node in nodes:
+            tasks[name] = asyncio.create_task(node.run())
+        for _name, node in nodes:
+            ready = getattr(node, "ready", None)
+            if ready is not None:
+                await ready.wait()
+        await asyncio.sleep(0)
+        t0 = time.perf_counter()
+        summaries["plant"] = to_jsonable(await plant.run())
+        wall = time.perf_counter() - t0
+        for _name, node in nodes:
+            node.stop()
+        for name, _node in nodes:
+            summaries[name] = to_jsonable(await asyncio.wait_for(tasks[name], timeout=10.0))
+        for _ in range(3):
+            await asyncio.sleep(0)
+        tap.drain()
+    finally:
+        for t in tasks.values():
+            t.cancel()
+        await asyncio.gather(*tasks.values(), return_exceptions=True)
+        await tap.abus.aclose()
+    return summaries, wall
+
+
 async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = True,
                         proto: dbc.Protocol | None = None, deadline_s: float = 0.5) -> tuple[dict[str, Any], float]:
     """Run every node as a task of this process on a python-can virtual channel.
@@ -129,28 +164,10 @@ async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = T
         host = HostNode(bus(), scenario, proto=proto)
         mcus = [McuNode(bus(), i, proto=proto) for i in range(1, scenario.fingers.count + 1)]
         plant = PlantNode(bus(), scenario, proto=proto, mode=scenario.mode, deadline_s=deadline_s)
-        tasks: dict[str, asyncio.Task[Any]] = {"tap": asyncio.create_task(tap.run())}
-        t0 = time.perf_counter()
+        nodes = [("host", host), *((f"finger{i}", m) for i, m in enumerate(mcus, 1))]
         try:
-            tasks["host"] = asyncio.create_task(host.run())
-            for i, m in enumerate(mcus, 1):
-                tasks[f"finger{i}"] = asyncio.create_task(m.run())
-            await asyncio.sleep(0)
-            summaries["plant"] = to_jsonable(await plant.run())
-            wall = time.perf_counter() - t0
-            host.stop()
-            for m in mcus:
-                m.stop()
-            for name in ["host", *(f"finger{i}" for i in range(1, len(mcus) + 1))]:
-                summaries[name] = to_jsonable(await asyncio.wait_for(tasks[name], timeout=10.0))
-            for _ in range(3):
-                await asyncio.sleep(0)
-            tap.drain()
+            summaries, wall = await run_until_plant_ends(tap, nodes, plant)
         finally:
-            for t in tasks.values():
-                t.cancel()
-            await asyncio.gather(*tasks.values(), return_exceptions=True)
-            await tap.abus.aclose()
             for b in buses:
                 b.shutdown()
             if bar is not None:
