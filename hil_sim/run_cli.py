@@ -55,6 +55,11 @@ def main(args: argparse.Namespace) -> int:
             return 2
     from host.scenario_map import host_setup
 
+    if scenario.bus.layout == "split":  # the plant node has an io_bus; the MCU node and launchers not yet
+        print(f"cangrip run: {args.scenario}: bus.layout split is not supported by cangrip run yet "
+              "(the plant node takes --io-bus; the MCUs take one bus)", file=sys.stderr)
+        return 2
+
     try:  # everything the scenario names (trajectory file, grasp within reach) before anything runs
         host_setup(scenario)
     except (ValueError, OSError) as exc:
