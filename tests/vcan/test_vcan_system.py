@@ -75,8 +75,8 @@ def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
             candump.terminate()
             candump.wait(10)
     assert rc == 0
-    for out in (runs["one"], root / "many"):  # both runs meet the figures stated for the default scenario
-        report = json.loads((out / "report.json").read_text())
+    for run_dir in (runs["one"], root / "many"):  # both runs meet the figures stated for the default scenario
+        report = json.loads((run_dir / "report.json").read_text())
         assert report["ticks"] == 1500 and not report["object"]["dropped"]
         assert report["object"]["pose_rms_error_m"] < MAX_POSE_RMS_M, report["object"]
         assert all(f["tip_rms_error_m"] < MAX_TIP_RMS_M for f in report["fingers"]), report["fingers"]
