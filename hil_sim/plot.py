@@ -92,7 +92,7 @@ def plot_run(scenario: Scenario, log: LogData, report: dict[str, Any], path: str
         p0 = np.asarray(log.pose[0]) * 1e3
         if scenario.object.shape == "disc":
             ax_tip.add_patch(plt.Circle((p0[0], p0[1]), scenario.object.radius_m * 1e3, fill=False, color="grey"))
-    ax_tip.set(title="fingers at start (faint) and end, tip paths, targets (--)",
+    ax_tip.set(title="fingers: start (faint), end; tip paths",
                xlabel="x, mm", ylabel="y, mm")
     ax_tip.set_aspect("equal", adjustable="datalim")
     ax_tip.legend(fontsize=8)
