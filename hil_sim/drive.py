@@ -17,7 +17,6 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import sys
-import uuid
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -28,7 +27,7 @@ import can
 
 import dbc
 from dbc.candump import LogError, LogFrame, read_log
-from dbc.transport import AsyncBus, make_bus
+from dbc.transport import AsyncBus
 from hil_sim.scenario import Scenario
 
 #: the DBC node name of the host coordinator (BU_ and message senders)
@@ -246,46 +245,26 @@ async def drive(script: HostScript, scenario: Scenario, out_dir: Path, *, proto:
     :param mcu_config: a ``firmware_py.node.NodeConfig`` for every MCU (None = the default firmware).
     """
     from firmware_py.node import McuNode
-    from hil_sim.launcher import SimTimeTap, run_until_plant_ends
+    from hil_sim.launcher import SimTimeTap, VirtualRig, run_until_plant_ends
     from hil_sim.plant_node import PlantNode
 
     proto = proto or dbc.load_protocol()
-    channel = f"cangrip-drive-{uuid.uuid4().hex[:8]}"
-    buses: list[can.BusABC] = []
-
-    def bus() -> can.BusABC:
-        b = make_bus(f"virtual:{channel}")
-        buses.append(b)
-        return b
-
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=round(scenario.duration_s * scenario.control_rate_hz), unit="tick",
-                   desc=f"drive {scenario.name}", leave=False, mininterval=0.25)
-
-    def on_tick(tick: int) -> None:
-        if bar is not None and tick + 1 > bar.n:
-            bar.update(tick + 1 - bar.n)
-
+    rig = VirtualRig("cangrip-drive", scenario, desc=f"drive {scenario.name}", progress=progress)
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = out_dir / "run.log"
-    summaries: dict[str, Any] = {}
     with open(log_path, "w", encoding="ascii") as log_file:
-        tap = SimTimeTap(bus(), log_file, rate_hz=scenario.control_rate_hz, sim_time=True, on_tick=on_tick)
-        feeder = HostFeeder(bus(), script, proto=proto)
-        mcus = [McuNode(bus(), i, proto=proto, config=mcu_config) for i in range(1, scenario.fingers.count + 1)]
-        plant = PlantNode(bus(), scenario, proto=proto, mode="lockstep", expect_host=script.has_host_tick)
-        # the feeder goes first, where the host's task was
-        nodes = [("feeder", feeder), *((f"finger{i}", m) for i, m in enumerate(mcus, 1))]
         try:
+            tap = SimTimeTap(rig.bus(), log_file, rate_hz=scenario.control_rate_hz, sim_time=True,
+                             on_tick=rig.on_tick)
+            feeder = HostFeeder(rig.bus(), script, proto=proto)
+            mcus = [McuNode(rig.bus(), i, proto=proto, config=mcu_config)
+                    for i in range(1, scenario.fingers.count + 1)]
+            plant = PlantNode(rig.bus(), scenario, proto=proto, mode="lockstep", expect_host=script.has_host_tick)
+            # the feeder goes first, where the host's task was
+            nodes = [("feeder", feeder), *((f"finger{i}", m) for i, m in enumerate(mcus, 1))]
             summaries, wall = await run_until_plant_ends(tap, nodes, plant)
         finally:
-            for b in buses:
-                b.shutdown()
-            if bar is not None:
-                bar.close()
+            rig.close()
     return DriveResult(summaries, wall, log_path)
 
 

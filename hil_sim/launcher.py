@@ -89,6 +89,39 @@ class SimTimeTap:
         self.writer.flush()
 
 
+class VirtualRig:
+    """The buses of one in-process run, all on a fresh python-can virtual channel, and its progress bar.
+
+    ``bus()`` opens one more bus on the channel; ``on_tick`` advances the bar (a SYNC tick); ``close()``
+    shuts every bus down and closes the bar.
+    """
+
+    def __init__(self, prefix: str, scenario: Scenario, *, desc: str, progress: bool) -> None:
+        self.channel = f"{prefix}-{uuid.uuid4().hex[:8]}"
+        self.buses: list[can.BusABC] = []
+        self.bar: Any = None
+        if progress:
+            from tqdm import tqdm
+
+            total = round(scenario.duration_s * scenario.control_rate_hz)
+            self.bar = tqdm(total=total, unit="tick", desc=desc, leave=False, mininterval=0.25)
+
+    def bus(self) -> can.BusABC:
+        b = make_bus(f"virtual:{self.channel}")
+        self.buses.append(b)
+        return b
+
+    def on_tick(self, tick: int) -> None:
+        if self.bar is not None and tick + 1 > self.bar.n:
+            self.bar.update(tick + 1 - self.bar.n)
+
+    def close(self) -> None:
+        for b in self.buses:
+            b.shutdown()
+        if self.bar is not None:
+            self.bar.close()
+
+
 async def run_until_plant_ends(tap: SimTimeTap, nodes: list[tuple[str, Any]], plant: Any
                                ) -> tuple[dict[str, Any], float]:
     """Start the tap, then ``nodes`` in order (each waited for until it listens, when it has ``ready``),
@@ -137,41 +170,19 @@ async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = T
     proto = proto or dbc.load_protocol()
     if scenario.bus_faults:
         return await _run_with_bus_faults(scenario, out_dir, proto=proto, deadline_s=deadline_s)
-    channel = f"cangrip-{uuid.uuid4().hex[:8]}"
-    buses: list[can.BusABC] = []
-
-    def bus() -> can.BusABC:
-        b = make_bus(f"virtual:{channel}")
-        buses.append(b)
-        return b
-
-    n_ticks = round(scenario.duration_s * scenario.control_rate_hz)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=n_ticks, unit="tick", desc=scenario.name, leave=False, mininterval=0.25)
-
-    def on_tick(tick: int) -> None:
-        if bar is not None and tick + 1 > bar.n:
-            bar.update(tick + 1 - bar.n)
-
+    rig = VirtualRig("cangrip", scenario, desc=scenario.name, progress=progress)
     out_dir.mkdir(parents=True, exist_ok=True)
-    summaries: dict[str, Any] = {}
     with open(out_dir / "run.log", "w", encoding="ascii") as log_file:
-        tap = SimTimeTap(bus(), log_file, rate_hz=scenario.control_rate_hz,
-                         sim_time=scenario.mode == "lockstep", on_tick=on_tick)
-        host = HostNode(bus(), scenario, proto=proto)
-        mcus = [McuNode(bus(), i, proto=proto) for i in range(1, scenario.fingers.count + 1)]
-        plant = PlantNode(bus(), scenario, proto=proto, mode=scenario.mode, deadline_s=deadline_s)
-        nodes = [("host", host), *((f"finger{i}", m) for i, m in enumerate(mcus, 1))]
         try:
+            tap = SimTimeTap(rig.bus(), log_file, rate_hz=scenario.control_rate_hz,
+                             sim_time=scenario.mode == "lockstep", on_tick=rig.on_tick)
+            host = HostNode(rig.bus(), scenario, proto=proto)
+            mcus = [McuNode(rig.bus(), i, proto=proto) for i in range(1, scenario.fingers.count + 1)]
+            plant = PlantNode(rig.bus(), scenario, proto=proto, mode=scenario.mode, deadline_s=deadline_s)
+            nodes = [("host", host), *((f"finger{i}", m) for i, m in enumerate(mcus, 1))]
             summaries, wall = await run_until_plant_ends(tap, nodes, plant)
         finally:
-            for b in buses:
-                b.shutdown()
-            if bar is not None:
-                bar.close()
+            rig.close()
     return summaries, wall
 
 
