@@ -48,6 +48,18 @@ def _error(text: str) -> None:
     print(f"cangrip plant: {text}", file=sys.stderr)
 
 
+def _open(flag: str, spec: str) -> can.BusABC | int:
+    """The bus of ``spec``, or the exit status after a one-line error (2: bad spec, 1: cannot open)."""
+    try:
+        return make_bus(spec)
+    except ValueError as exc:
+        _error(f"{flag}: {exc}")
+        return 2
+    except can.CanError as exc:
+        _error(f"{flag} {spec}: cannot open: {exc}")
+        return 1
+
+
 def main(args: argparse.Namespace) -> int:
     """Run ``cangrip plant``; see the module docstring for the exit statuses."""
     try:
@@ -62,25 +74,16 @@ def main(args: argparse.Namespace) -> int:
     except (SchemaError, ValueError, OSError) as exc:
         _error(f"scenario: {exc}")
         return 2
-    try:
-        bus = make_bus(args.bus)
-    except ValueError as exc:
-        _error(f"--bus: {exc}")
-        return 2
-    except can.CanError as exc:
-        _error(f"--bus {args.bus}: cannot open: {exc}")
-        return 1
+    bus = _open("--bus", args.bus)
+    if isinstance(bus, int):
+        return bus
     io_bus = None
     try:
         if args.io_bus is not None:
-            try:
-                io_bus = make_bus(args.io_bus)
-            except ValueError as exc:
-                _error(f"--io-bus: {exc}")
-                return 2
-            except can.CanError as exc:
-                _error(f"--io-bus {args.io_bus}: cannot open: {exc}")
-                return 1
+            opened = _open("--io-bus", args.io_bus)
+            if isinstance(opened, int):
+                return opened
+            io_bus = opened
         try:
             node = PlantNode(bus, scenario, io_bus=io_bus, mode=args.mode or scenario.mode,
                              deadline_s=args.deadline, expect_host=not args.no_host)
