@@ -44,7 +44,7 @@ async def _serve(node: McuNode) -> dict[str, object]:
 
 
 def main(args: argparse.Namespace) -> int:
-    """Run the node; 0 at the end, 2 on a bad argument or bus."""
+    """Run the node; 0 at the end, 2 on a bad argument or bus spec, 1 when the bus cannot be opened."""
     logging.basicConfig(level=str(args.log_level).upper(), stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
     if args.rate is not None and not args.rate > 0:
@@ -54,12 +54,12 @@ def main(args: argparse.Namespace) -> int:
     cfg = NodeConfig(control_period_s=None if args.rate is None else 1.0 / args.rate, backend=backend)
     try:
         bus = make_bus(args.bus)
-    except (ValueError, OSError, ImportError) as exc:
-        print(f"cangrip mcu: --bus {args.bus}: {exc}", file=sys.stderr)
+    except ValueError as exc:  # a bad spec
+        print(f"cangrip mcu: --bus: {exc}", file=sys.stderr)
         return 2
-    except Exception as exc:  # can.CanError and friends: one line, no traceback
+    except Exception as exc:  # can.CanError and friends (no such interface, no server): one line, no traceback
         print(f"cangrip mcu: --bus {args.bus}: cannot open: {exc}", file=sys.stderr)
-        return 2
+        return 1
     try:
         try:
             node = McuNode(bus, args.finger, config=cfg)
