@@ -32,6 +32,10 @@ from dbc.transport import make_bus, start_remote_server
 from hil_sim.scenario import Scenario
 
 READY_TIMEOUT_S = 120.0  # imports inside an emulated VM take tens of seconds
+#: after the plant ends: the bus must be quiet this long (s) before the nodes are stopped, at most SETTLE_MAX
+TAP_SETTLE_QUIET_S, TAP_SETTLE_MAX_S = 0.3, 30.0
+#: once the nodes are stopped the tap reads on until one read waits this long (s) for nothing
+TAP_DRAIN_QUIET_S = 0.2
 
 
 class NodeFailed(RuntimeError):
@@ -218,14 +222,21 @@ def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_s
     stop_tap = threading.Event()
     frames = 0
 
+    last_frame_at = [time.monotonic()]
+
     def record(out: IO[str]) -> None:
         nonlocal frames
         writer = CandumpWriter(out, interface="vcan0")
-        while not stop_tap.is_set():
-            msg = tap.recv(0.05)
+        while True:
+            # once stopped, drain what the socket still holds (a tap behind a loaded CPU must not lose the
+            # last frames), then end on the first quiet read
+            msg = tap.recv(0.05 if not stop_tap.is_set() else TAP_DRAIN_QUIET_S)
             if msg is not None:
                 writer.write(msg)
                 frames += 1
+                last_frame_at[0] = time.monotonic()
+            elif stop_tap.is_set():
+                break
         writer.flush()
 
     t0 = time.perf_counter()
@@ -256,7 +267,11 @@ def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_s
                                      + (dead[0].stderr_tail[-1] if dead[0].stderr_tail else "no output"))
                 time.sleep(0.05)
             wall = time.perf_counter() - t0
-            time.sleep(0.2)  # let the last frames reach the tap
+            # the nodes' answers to the plant's last SYNC may still be on their way (a slow or loaded CPU):
+            # wait until the bus has been quiet for a while before stopping anyone (no SYNC, no traffic)
+            quiet_until = time.monotonic() + TAP_SETTLE_MAX_S
+            while time.monotonic() < quiet_until and time.monotonic() - last_frame_at[0] < TAP_SETTLE_QUIET_S:
+                time.sleep(0.05)
         except NodeFailed as exc:
             wall = time.perf_counter() - t0
             summaries["error"] = str(exc)
