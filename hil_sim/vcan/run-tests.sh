@@ -6,7 +6,7 @@
 # Env:   CANGRIP_VCAN_MODE=auto|native|vm   (default auto: native if vcan can be had here, else vm)
 #        CANGRIP_VCAN_RESULTS=DIR            where vcan.xml, pytest.log, vng.log go (default: a new temp dir)
 #        CANGRIP_VCAN_KERNEL=/boot/vmlinuz-X guest kernel (default: newest /boot/vmlinuz-*-amd64)
-#        CANGRIP_VCAN_TIMEOUT_S=900          kill the guest after this many seconds
+#        CANGRIP_VCAN_TIMEOUT_S=3600         kill the guest after this many seconds
 #        CANGRIP_VCAN_NO_INSTALL=1           never apt-get / pip install; fail if something is missing
 # Exit:  pytest's own status (from inside the guest), or 2 with a one-line reason if it could not run.
 # Needs no TTY and no stdin (CI runs it with neither).
@@ -15,7 +15,7 @@ set -uo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 VENV_PY="$ROOT/.venv/bin/python"
 MODE=${CANGRIP_VCAN_MODE:-auto}
-TIMEOUT_S=${CANGRIP_VCAN_TIMEOUT_S:-900}
+TIMEOUT_S=${CANGRIP_VCAN_TIMEOUT_S:-3600}
 RES=${CANGRIP_VCAN_RESULTS:-$(mktemp -d "${TMPDIR:-/tmp}/cangrip-vcan.XXXXXX")}
 mkdir -p "$RES" && RES=$(cd "$RES" && pwd)
 IFACES=(vcan0 vcan1)
@@ -128,7 +128,8 @@ vm_prepare() {
 
 write_guest_script() {  # the guest runs this; it leaves rc, times and logs in $RES (the rwdir)
   local args r root py
-  args=$(printf '%q ' "${PYTEST_ARGS[@]}")
+  # pytest's tmp_path folders go to the rwdir too: a failed run's logs can be read on the host afterwards
+  args=$(printf '%q ' "${PYTEST_ARGS[@]}" --basetemp "$RES/pytest-tmp")
   r=$(printf '%q' "$RES"); root=$(printf '%q' "$ROOT"); py=$(printf '%q' "$VENV_PY")
   cat >"$RES/guest.sh" <<EOF
 #!/bin/bash

@@ -1,10 +1,11 @@
 """The whole system on real SocketCAN: one process per node on vcan0, met by can-utils and cantools.
 
-- a short scenario, ``cangrip run --processes --bus socketcan:vcan0`` while ``candump -L`` records: it meets
-  the README's figures for the default scenario and decodes to the same signal values as the in-process
-  run; ``cangrip decode`` and ``cantools decode`` read candump's log;
-- ``canplayer`` replays a recorded run's plant and host frames onto vcan0 and a fresh MCU process answers
-  them with exactly the torques of the recording;
+- the default scenario (6 s, a seizure half-way), ``cangrip run --processes --bus socketcan:vcan0`` while
+  ``candump -L`` records, and in one process (on the virtual bus, in a forked child at the same time): both
+  meet the README's figures for the default scenario and decode to the same signal values;
+  ``cangrip decode`` and ``cantools decode`` read candump's log;
+- ``canplayer`` replays the first 0.8 s of the recorded run's plant and host frames onto vcan0 and a fresh
+  MCU process answers them with exactly the torques of the recording;
 - ``cansend`` with a command frame built by the codec: the MCU accepts it; the same frame with one bit
   flipped: it rejects it (e2e_crc).
 """
@@ -12,11 +13,14 @@
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
 import re
 import subprocess
 import sys
 import time
 from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -32,15 +36,12 @@ from hil_sim.vcan import receivers_on, wait_for_receivers
 pytestmark = [pytest.mark.vcan, pytest.mark.usefixtures("can_utils")]
 
 REPO = Path(__file__).resolve().parents[2]
-#: a short version of the default scenario (an emulated guest needs minutes per simulated second)
-SCENARIO_TEXT = """\
-name: vcan-system
-duration_s: 0.8
-seed: 5
-trajectory: {kind: line, delta: [0.006, 0.0, 0.0], start_s: 0.1, end_s: 0.7}
-faults:
-  - {at_s: 0.4, kind: seize, finger: 2, joint: 3}
-"""
+#: the shipped default scenario (6 s, 1500 ticks; finger 2's joint 2 seizes at 3 s), the one `cangrip run`
+#: runs with no arguments: the emulated guest needs 6-11 minutes for each of the two runs
+SCENARIO = "default"
+TICKS = 1500
+#: canplayer replays the first this many seconds of the recording (the MCU answers at the emulated pace)
+REPLAY_S = 0.8
 #: the figures the README states for the default scenario, which both runs must meet
 MAX_TIP_RMS_M, MAX_POSE_RMS_M = 0.5e-3, 0.5e-3
 READY_S = 300.0  # s: imports under software emulation are slow
@@ -58,44 +59,79 @@ def _signals(path: Path) -> dict[str, list[Any]]:
     return out
 
 
+def _differences(a: dict[str, list[Any]], b: dict[str, list[Any]]) -> list[str]:
+    """Per message whose values differ: the counts and the first differing frame (index, both values)."""
+    out = []
+    for name in sorted(set(a) | set(b)):
+        xs, ys = a.get(name, []), b.get(name, [])
+        if xs != ys:
+            i = next((k for k, (x, y) in enumerate(zip(xs, ys, strict=False)) if x != y), min(len(xs), len(ys)))
+            out.append(f"{name}: {len(xs)} vs {len(ys)} frames, first difference at #{i}: "
+                       f"{xs[i] if i < len(xs) else None} vs {ys[i] if i < len(ys) else None}")
+    return out
+
+
+def _run_in_process(out: str) -> None:
+    os._exit(cli.main(["run", SCENARIO, "--out", out, "--no-progress", "--no-plot"]))
+
+
+class Runs:
+    """The in-process run, made in a forked child while the multi-process run goes on (the guest has 2
+    emulated CPUs and a lockstep run keeps about one busy): :meth:`one` waits for it."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self._child = multiprocessing.get_context("fork").Process(
+            target=_run_in_process, args=(str(root / "one"),), name="in-process-run")
+        self._child.start()
+
+    def one(self) -> Path:
+        self._child.join(3600)
+        assert self._child.exitcode == 0, f"the in-process run exited {self._child.exitcode}"
+        return self.root / "one"
+
+    def close(self) -> None:
+        if self._child.is_alive():
+            self._child.kill()
+        self._child.join(10)
+
+
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("vcan-system")
-    sc = root / "s.yaml"
-    sc.write_text(SCENARIO_TEXT)
-    assert cli.main(["run", str(sc), "--out", str(root / "one"), "--no-progress", "--no-plot"]) == 0
-    return {"root": root, "scenario": sc, "one": root / "one"}
+def runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Runs]:
+    r = Runs(tmp_path_factory.mktemp("vcan-system"))
+    yield r
+    r.close()
 
 
 def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
-    runs: dict[str, Path], vcan0: str, capsys: pytest.CaptureFixture[str]
+    runs: Runs, vcan0: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    root = runs["root"]
+    root = runs.root
     dump = root / "candump.log"
     with open(dump, "w") as out:
         before = receivers_on(vcan0)
         candump = subprocess.Popen(["candump", "-L", vcan0], stdout=out, stderr=subprocess.PIPE, text=True)
         try:
             assert wait_for_receivers(vcan0, before + 1, timeout_s=60), "candump never bound its socket"
-            rc = cli.main(["run", str(runs["scenario"]), "--processes", "--bus", f"socketcan:{vcan0}",
+            rc = cli.main(["run", SCENARIO, "--processes", "--bus", f"socketcan:{vcan0}",
                            "--deadline", DEADLINE_S, "--out", str(root / "many"), "--no-progress", "--no-plot"])
             time.sleep(0.5)
         finally:
             candump.terminate()
             candump.wait(10)
     assert rc == 0
-    for run_dir in (runs["one"], root / "many"):  # both runs meet the figures stated for the default scenario
+    for run_dir in (runs.one(), root / "many"):  # both runs meet the figures stated for the default scenario
         report = json.loads((run_dir / "report.json").read_text())
-        assert report["ticks"] == 200 and not report["object"]["dropped"]
+        assert report["ticks"] == TICKS and not report["object"]["dropped"]
         assert report["object"]["pose_rms_error_m"] < MAX_POSE_RMS_M, report["object"]
         assert all(f["tip_rms_error_m"] < MAX_TIP_RMS_M for f in report["fingers"]), report["fingers"]
         assert report["decisions"], "the coordinator decided on the seizure"
-    one, many = _signals(runs["one"] / "run.log"), _signals(root / "many" / "run.log")
+    one, many = _signals(runs.one() / "run.log"), _signals(root / "many" / "run.log")
     assert set(one) == set(many)
-    assert [n for n in one if one[n] != many[n]] == []
+    assert _differences(one, many) == []
     # candump heard the same frames as the launcher's own tap, in the same order per message
     heard = _signals(dump)
-    assert [n for n in one if heard.get(n) != one[n]] == []
+    assert _differences(one, heard) == []
     # cangrip decode and the real cantools read candump's log
     assert cli.main(["decode", str(dump)]) == 0  # in this process: a fresh interpreter costs a minute here
     out_text = capsys.readouterr().out
@@ -108,11 +144,12 @@ def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
     assert "ActuatorTorque_F3(" in ct.stdout and "Status_F2(" in ct.stdout
 
 
-def test_canplayer_replay_drives_a_fresh_mcu_to_the_recorded_torques(runs: dict[str, Path], vcan0: str) -> None:
+def test_canplayer_replay_drives_a_fresh_mcu_to_the_recorded_torques(runs: Runs, vcan0: str) -> None:
     """Only the plant's and the host's frames for finger 1 are replayed; the MCU must answer as recorded."""
     proto = dbc.load_protocol()
-    root = runs["root"]
-    frames = [x.msg for x in read_log(runs["one"] / "run.log") if isinstance(x, LogFrame)]
+    root = runs.root
+    frames = [x.msg for x in read_log(runs.one() / "run.log") if isinstance(x, LogFrame)]
+    frames = [m for m in frames if m.timestamp < frames[0].timestamp + REPLAY_S]
     keep, recorded = [], []
     for m in frames:
         res = proto.decode(m)
@@ -160,7 +197,7 @@ def _start_mcu(vcan0: str) -> NodeProcess:
     return mcu
 
 
-def test_cansend_command_accepted_and_its_corruption_rejected(runs: dict[str, Path], vcan0: str) -> None:
+def test_cansend_command_accepted_and_its_corruption_rejected(runs: Runs, vcan0: str) -> None:
     proto = dbc.load_protocol()
     enc = proto.encoder("NodeCommand", 1)
     good = enc.encode({"Command": int(dbc.NodeCommand.STOP)})
