@@ -20,18 +20,31 @@ Receive check (:class:`SequenceChecker`, one per frame id):
 - first frame: INITIAL (accepted, becomes the reference);
 - ``now - t_ref > max_age_s`` (the stream was silent for longer than the age deadline): STALE, rejected;
   the counter relation to an old reference means nothing after a silence (a held-back frame arriving
-  late looks fresh), so this frame only re-synchronises the reference and the next in-sequence frame is
-  accepted. CAN carries no sender timestamp: ``now`` is the receiver's clock (by default the frame's
-  receive timestamp);
+  late looks fresh). CAN carries no sender timestamp: ``now`` is the receiver's clock (by default the
+  frame's receive timestamp). What the STALE frame does to the reference depends on its counter
+  against the *newest accepted* one (``newest``):
+
+  - ahead of it (``1 <= (counter - newest) mod 256 < 128``): it re-synchronises the reference forward
+    (a frame never accepted before); the next in-sequence frame is accepted;
+  - not ahead (a repeat of the newest, or older: a frame the bus held back, or a sender that restarted
+    from 0): the reference is **not** moved backwards. Only a run of ``resync_backward`` (default 3)
+    consecutive in-sequence such frames (each 1..max_delta after the one before; the run may begin
+    with WRONGSEQUENCE frames before the silence) re-synchronises it, on its last frame (still
+    rejected); the next in-sequence frame is accepted. So one or two late frames (n-1, n-2) after a
+    silence never make a repeat of n acceptable; a replay needs ``resync_backward + 1`` consecutive
+    old frames in order to get one repeat through.
+
 - delta = (counter - reference) mod 256: 0 -> REPEATED (rejected, never executed twice); 1 -> OK;
   2..max_delta -> OKSOMELOST (accepted, ``delta - 1`` frames lost); for a cyclic frame (``period_s``
   known) also any delta below 128 that the elapsed time explains, ``delta <= elapsed / period + 1.5``
   (a burst loss: the counter advanced no faster than the sender's clock, so the frame is not an old
   one); otherwise WRONGSEQUENCE (rejected, the reference is kept, so a stale frame in a live stream
   costs no fresh frame);
-- a sender that restarted (counter back to 0) is re-synchronised by the age rule once its old stream
-  has been silent for ``max_age_s``; for event-driven frames (no age deadline), after ``resync_after``
-  consecutive in-sequence frames that all disagree with the reference.
+- a sender that restarted (counter back to 0) is re-synchronised once its old stream has been silent
+  for ``max_age_s``: at once when its counter is ahead of the newest accepted one, else by the
+  backward run above (``resync_backward`` consecutive frames, counted from its first frame); for
+  event-driven frames (no age deadline), after ``resync_after`` consecutive in-sequence frames that
+  all disagree with the reference.
 
 Only accepted frames (and a STALE re-synchronisation) move the reference and its time, so invalid or
 unrelated traffic never makes a dead stream look alive.
@@ -118,13 +131,16 @@ class SequenceChecker:
         checker adopts their sequence (only used when ``max_age_s`` is None), >= 2.
     :param period_s: the sender's cycle time in seconds (None for event frames): lets a burst loss longer
         than ``max_delta`` frames be accepted when the elapsed time explains the counter step.
+    :param resync_backward: with an age deadline: consecutive in-sequence frames, none of them ahead of
+        the newest accepted counter, that re-synchronise a silent stream backwards (a restarted sender),
+        >= 2; the last of them is rejected too and the next in-sequence frame is the first accepted.
     """
 
-    __slots__ = ("_pending", "_pending_run", "_ref", "_t_ref", "lost", "max_age_s", "max_delta",
-                 "period_s", "resync_after")
+    __slots__ = ("_newest", "_pending", "_pending_run", "_ref", "_t_ref", "lost", "max_age_s", "max_delta",
+                 "period_s", "resync_after", "resync_backward")
 
     def __init__(self, max_delta: int = 3, max_age_s: float | None = None, resync_after: int = 2,
-                 period_s: float | None = None) -> None:
+                 period_s: float | None = None, resync_backward: int = 3) -> None:
         if not 1 <= max_delta <= 15:
             raise ValueError(f"SequenceChecker: max_delta must be 1..15, got {max_delta}")
         if max_age_s is not None and not max_age_s > 0:
@@ -133,12 +149,16 @@ class SequenceChecker:
             raise ValueError(f"SequenceChecker: resync_after must be >= 2, got {resync_after}")
         if period_s is not None and not period_s > 0:
             raise ValueError(f"SequenceChecker: period_s must be > 0 or None, got {period_s}")
+        if resync_backward < 2:
+            raise ValueError(f"SequenceChecker: resync_backward must be >= 2, got {resync_backward}")
         self.period_s = period_s
         self.max_delta = max_delta
         self.max_age_s = max_age_s
         self.resync_after = resync_after
+        self.resync_backward = resync_backward
         self._ref: int | None = None
         self._t_ref = 0.0
+        self._newest: int | None = None  # counter of the newest accepted (or backward-adopted) frame
         self._pending: int | None = None
         self._pending_run = 0
         #: frames lost according to the counter (sum of delta - 1 over accepted frames)
@@ -149,34 +169,57 @@ class SequenceChecker:
         """Counter of the last accepted (or re-synchronising) frame, None before the first."""
         return self._ref
 
+    @property
+    def newest(self) -> int | None:
+        """Counter of the newest accepted frame (or of a backward re-synchronisation), None before the first."""
+        return self._newest
+
+    def _run(self, counter: int) -> int:
+        """Extend (or restart) the run of consecutive in-sequence rejected frames with ``counter``."""
+        pending = self._pending
+        if pending is not None and 1 <= ((counter - pending) & 0xFF) <= self.max_delta:
+            self._pending_run += 1
+        else:
+            self._pending_run = 1
+        self._pending = counter
+        return self._pending_run
+
     def check(self, counter: int, now: float) -> E2EStatus:
         """Classify a frame whose CRC is right; ``counter`` 0..255, ``now`` receiver time in seconds."""
         ref = self._ref
         if ref is None:
-            self._ref, self._t_ref = counter, now
+            self._ref = self._newest = counter
+            self._t_ref = now
             return E2EStatus.INITIAL
         if self.max_age_s is not None and now - self._t_ref > self.max_age_s:
-            self._ref, self._t_ref = counter, now
-            self._pending = None
+            newest = ref if self._newest is None else self._newest
+            if 1 <= ((counter - newest) & 0xFF) < 128:  # ahead of every accepted frame: re-sync forward
+                self._ref, self._t_ref = counter, now
+                self._pending = None
+                self._pending_run = 0
+            elif self._run(counter) >= self.resync_backward:  # a restarted sender, shown by a run
+                self._ref = self._newest = counter
+                self._t_ref = now
+                self._pending = None
+                self._pending_run = 0
+            # else: a repeat or an older frame after a silence never moves the reference backwards
             return E2EStatus.STALE
         delta = (counter - ref) & 0xFF
         if delta == 0:
             return E2EStatus.REPEATED
         if delta <= self.max_delta or (self.period_s is not None and delta < 128
                                        and delta <= (now - self._t_ref) / self.period_s + 1.5):
-            self._ref, self._t_ref = counter, now
+            self._ref = self._newest = counter
+            self._t_ref = now
             self._pending = None
+            self._pending_run = 0
             self.lost += delta - 1
             return E2EStatus.OK if delta == 1 else E2EStatus.OKSOMELOST
-        if self.max_age_s is None:
-            pending = self._pending
-            if pending is not None and 1 <= ((counter - pending) & 0xFF) <= self.max_delta:
-                self._pending_run += 1
-            else:
-                self._pending_run = 1
-            self._pending = counter
-            if self._pending_run >= self.resync_after:
-                self._ref, self._t_ref = counter, now
-                self._pending = None
-                return E2EStatus.OKSOMELOST
+        run = self._run(counter)
+        if self.max_age_s is None and run >= self.resync_after:
+            self._ref = self._newest = counter
+            self._t_ref = now
+            self._pending = None
+            self._pending_run = 0
+            return E2EStatus.OKSOMELOST
         return E2EStatus.WRONGSEQUENCE

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import itertools
+
 import crccheck.crc
 import pytest
 from cantools.autosar.end_to_end import compute_profile2_crc
@@ -125,9 +127,57 @@ def test_silence_longer_than_age_rejects_then_resyncs() -> None:
     # the stream stops at t = 0.08; a held-back frame with the next counter arrives 1 s later
     assert chk.check(5, 1.08) is E2EStatus.STALE
     assert chk.check(6, 1.10) is E2EStatus.OK
-    # a restarted sender (counter from 0) after a silence
-    assert chk.check(0, 3.0) is E2EStatus.STALE
-    assert chk.check(1, 3.02) is E2EStatus.OK
+    # a restarted sender (counter from 0, behind the newest accepted 6) after a silence: its counter
+    # cannot be told from a held-back old frame, so it takes a run of resync_backward = 3 in-sequence
+    # frames (all rejected) before the next one is accepted
+    assert [chk.check(c, 3.0 + 0.02 * c) for c in range(4)] == [E2EStatus.STALE] * 3 + [E2EStatus.OK]
+    # a restarted sender whose counter is ahead of the newest accepted one re-synchronises at once
+    assert chk.check(100, 5.0) is E2EStatus.STALE
+    assert chk.check(101, 5.02) is E2EStatus.OK
+
+
+def _accept_then_silence(n: int) -> SequenceChecker:
+    """A live 20 ms stream whose last frame, counter ``n``, was accepted at t = 1 s; then silence."""
+    chk = SequenceChecker(max_delta=3, max_age_s=0.1, period_s=0.02)
+    for i, c in enumerate(range(n - 50, n + 1)):
+        assert chk.check(c & 0xFF, i * 0.02).accepted
+    return chk
+
+
+@pytest.mark.parametrize("n", [7, 100, 255, 0, 1])  # incl. a counter that wraps through 0
+@pytest.mark.parametrize("late", [(-1,), (-2,), (-2, -1), (-1, -2), (-3, -2), (-3, -1)])
+def test_late_older_frames_after_silence_never_let_a_repeat_through(n: int, late: tuple[int, ...]) -> None:
+    # the hostile sequence: n accepted, more than max_age_s of silence, one or two frames older than n
+    # (held back by the bus) arrive, then a repeat of n: every one of them is rejected, and the stream
+    # goes on with n + 1 as soon as it resumes
+    chk = _accept_then_silence(n)
+    t = 1.0 + 0.5
+    for d in late:
+        assert chk.check((n + d) & 0xFF, t) is E2EStatus.STALE
+        t += 0.003
+    assert not chk.check(n & 0xFF, t).accepted, "a repeat of the newest accepted frame after late older ones"
+    assert chk.newest == n & 0xFF  # never moved backwards
+    # the sender resumes with n + 1 (accepted, or only re-synchronising when the late frames left the
+    # reference silent), and from n + 2 on every frame is accepted
+    statuses = [chk.check((n + k) & 0xFF, t + 0.02 * k) for k in (1, 2, 3)]
+    assert statuses[0] in (E2EStatus.STALE, E2EStatus.OK)
+    assert statuses[1:] == [E2EStatus.OK, E2EStatus.OK]
+
+
+def test_old_frames_in_any_order_after_silence_accept_nothing() -> None:
+    # exhaustive over short replays: after n is accepted and the stream falls silent, no sequence of up
+    # to 3 frames from n-3..n (in any order, repeats allowed) accepts anything, so no repeat executes;
+    # only 4 consecutive old frames in order (resync_backward + 1, ending with a repeat) get one
+    # repeat through: the stated residual (a restarted sender looks exactly like that)
+    n = 40
+    olds = [n - 3, n - 2, n - 1, n]
+    for length in (1, 2, 3):
+        for seq in itertools.product(olds, repeat=length):
+            chk = _accept_then_silence(n)
+            got = [chk.check(c, 1.5 + 0.001 * i) for i, c in enumerate(seq)]
+            assert not any(s.accepted for s in got), seq
+    chk = _accept_then_silence(n)
+    assert [chk.check(c, 1.5 + 0.001 * i).accepted for i, c in enumerate(olds)] == [False, False, False, True]
 
 
 def test_restarted_cyclic_sender_recovers_after_age() -> None:

@@ -5,7 +5,10 @@ clears and the passing of control ticks, and checks them against a small model o
 
 - the receiver follows the documented sequence check, modelled on the counters: a frame 1-3 counts
   after the reference within the 0.1 s age deadline is accepted; a repeated or older one, and any frame
-  older than the deadline since the reference (which only re-synchronises it), is rejected;
+  older than the deadline since the reference, is rejected; after such a silence a frame ahead of the
+  newest accepted counter re-synchronises the reference forward, one that is not (a repeat or older)
+  never moves it backwards: only a run of 3 consecutive in-sequence such frames does (a restarted
+  sender), and only then may a repeat pass (counted as the documented residual, not asserted);
 - a corrupted (1-2 bits) frame is rejected; no frame is ever accepted twice, and the program executes
   exactly the accepted TipTarget/ForceSetpoint commands;
 - the watchdog is fed by accepted commands only: more than 0.2 s (+ 2 ticks) without one latches
@@ -49,7 +52,9 @@ class Intake(RuleBasedStateMachine):
         self.accepted = {b: 0 for b in STREAMS}
         self.executed: dict[str, set[bytes]] = {b: set() for b in STREAMS}
         self.ref: dict[str, int] = {}
-        self.newest: dict[str, int] = {}
+        self.newest: dict[str, int] = {}  # the receiver's newest accepted (or backward-adopted) counter
+        self.high: dict[str, int] = {}  # the newest counter ever accepted
+        self.run: dict[str, tuple[int, int]] = {}  # (last counter, length) of consecutive rejected frames
         self.window = {b: False for b in STREAMS}
         self.residual = 0
         self.ref_tick: dict[str, int] = {}
@@ -107,12 +112,20 @@ class Intake(RuleBasedStateMachine):
             return "either"
         if self._aged(base):
             return "reject"  # stale: older than the age deadline since the reference
-        if self.window[base]:
-            return "either"  # the documented residual after a stale resync to an older counter
         delta = (counter - ref) & 0xFF
         if delta == 0 or delta >= 128:
             return "reject"  # repeated or older
         return "accept" if delta <= 3 else "either"  # longer gaps: accepted if the elapsed time explains them
+
+    def _extend_run(self, base: str, counter: int) -> int:
+        last, n = self.run.get(base, (None, 0))
+        n = n + 1 if last is not None and 1 <= ((counter - last) & 0xFF) <= 3 else 1
+        self.run[base] = (counter, n)
+        return n
+
+    @staticmethod
+    def _ahead(counter: int, of: int | None) -> bool:
+        return of is None or 1 <= ((counter - of) & 0xFF) < 128
 
     def _deliver(self, base: str, msg: can.Message) -> None:
         counter = msg.data[1]
@@ -123,25 +136,29 @@ class Intake(RuleBasedStateMachine):
         assert want != "reject" or not ok, f"{base} counter {counter} (reference {self.ref.get(base)}) accepted"
         if ok:
             key = bytes(msg.data)
-            newest = self.newest.get(base)
-            if newest is None or 1 <= ((counter - newest) & 0xFF) < 128:
+            if self._ahead(counter, self.high.get(base)):
                 self.window[base] = False
-                self.newest[base] = counter
+                self.high[base] = counter
             if self.window[base]:
                 self.residual += key in self.executed[base]
             else:
                 assert key not in self.executed[base], "a frame accepted twice"
             self.executed[base].add(key)
             self.accepted[base] += 1
-            self.ref[base], self.ref_tick[base] = counter, self.tick
-        elif aged:  # a stale frame only re-synchronises the reference (and restarts its age)
-            newest = self.newest.get(base)
-            if newest is not None and not 1 <= ((counter - newest) & 0xFF) < 128:
-                # adopted a counter not newer than the newest accepted one: until a newer frame is
-                # accepted, old frames and repeats may pass (docs/protocol.md: "a backlog ... after a
-                # silence longer than the deadline"); counted as the residual, not asserted
+            self.ref[base], self.ref_tick[base], self.newest[base] = counter, self.tick, counter
+            self.run.pop(base, None)
+        elif aged:  # after a silence: forward re-sync, or (not ahead) only a run of 3 moves it backwards
+            if self._ahead(counter, self.newest.get(base)):
+                self.ref[base], self.ref_tick[base] = counter, self.tick
+                self.run.pop(base, None)
+            elif self._extend_run(base, counter) >= 3:
+                # adopted a counter not newer than the newest accepted one (what a restarted sender
+                # needs): until a newer frame is accepted, repeats may pass; counted, not asserted
                 self.window[base] = True
-            self.ref[base], self.ref_tick[base] = counter, self.tick
+                self.ref[base], self.ref_tick[base], self.newest[base] = counter, self.tick, counter
+                self.run.pop(base, None)
+        elif base in self.ref and (counter - self.ref[base]) & 0xFF:
+            self._extend_run(base, counter)  # a wrong sequence (not a repeat) may begin a restart run
 
     # ---- rules -----------------------------------------------------------------------------------
 
