@@ -86,6 +86,9 @@ class Msg:
     signals: tuple[Sig, ...]
     per_finger: bool = True
     e2e: bool = False
+    #: made E2E after the first data IDs were assigned: its IDs are assigned after every other frame's,
+    #: so that the existing frames keep theirs (logs recorded before still decode)
+    e2e_added: bool = False
     comment: str = ""
     extra: dict[str, str] = field(default_factory=dict)
 
@@ -145,10 +148,11 @@ SYSTEM: tuple[Msg, ...] = (
              comment="fault kind for fault_applied / fault_cleared, else none"),
          Sig("Tick", 24, 32, maximum=TICK_MAX, unit="tick", comment="plant tick of the event")),
         per_finger=False, comment="plant events (slip, contacts, faults applied), event-driven"),
-    Msg("HostTick", 5, 4, "Host", ("Plant",), HOST_PERIOD_MS,
-        (Sig("Tick", 0, 32, maximum=TICK_MAX, unit="tick",
+    Msg("HostTick", 5, 6, "Host", ("Plant",), HOST_PERIOD_MS,
+        (*E2E_HEADER,
+         Sig("Tick", 16, 32, maximum=TICK_MAX, unit="tick",
              comment="the SYNC tick whose host batch this frame closes"),),
-        per_finger=False,
+        per_finger=False, e2e=True, e2e_added=True,
         comment="end of the host's batch of commands for a SYNC tick; the plant waits for it in lockstep"),
 )
 
@@ -339,7 +343,10 @@ def render() -> str:
     vals: list[str] = []
     valtypes: list[str] = []
     instances = _instances()
-    e2e_ids = iter(assign_data_ids([m.length for _, _, m, _ in instances if m.e2e]))
+    # data IDs in id order, frames made E2E later (``e2e_added``) after the others
+    e2e_order = sorted((inst for inst in instances if inst[2].e2e), key=lambda inst: inst[2].e2e_added)
+    e2e_ids = dict(zip((inst[0] for inst in e2e_order),
+                       assign_data_ids([inst[2].length for inst in e2e_order]), strict=True))
     for fid, name, msg, finger in instances:
         sender = f"Finger{finger}" if msg.sender == "Finger" else msg.sender
         receivers = ",".join(_nodes(msg.receivers, finger))
@@ -364,7 +371,7 @@ def render() -> str:
         attrs.append(f'BA_ "GenMsgCycleTime" BO_ {fid} {msg.cycle_ms};')
         attrs.append(f'BA_ "GenMsgSendType" BO_ {fid} {0 if msg.cycle_ms else 1};')
         if msg.e2e:
-            ids = ",".join(str(d) for d in next(e2e_ids))
+            ids = ",".join(str(d) for d in e2e_ids[fid])
             attrs.append(f'BA_ "E2EDataIDs" BO_ {fid} "{ids}";')
     out += ["", *comments]
     out += ['BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;',

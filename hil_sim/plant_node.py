@@ -104,6 +104,9 @@ class PlantSummary:
     """Host ticks without HostTick(k) before the deadline (lockstep)."""
     host_tick_mismatch: int = 0
     """HostTick frames whose Tick is not the current tick."""
+    host_tick_rejected: int = 0
+    """HostTick frames the receiver rejected (E2E CRC, sequence, age, length): they close no tick (also
+    counted in ``rejected`` by reason)."""
     deadline_waits: int = 0
     """Lockstep ticks that ended by the wall-clock deadline."""
     silent: list[dict[str, Any]] = field(default_factory=list)
@@ -424,6 +427,8 @@ class PlantNode:
             return
         res = self._rx.receive(msg, now=self._now_s)
         if not isinstance(res, dbc.Accepted):
+            if res.name == "HostTick":  # a corrupted or stale batch marker closes nothing
+                self.summary.host_tick_rejected += 1
             return  # counted by the receiver, by reason
         self._received[res.base] += 1
         v = res.values

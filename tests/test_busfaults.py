@@ -86,8 +86,8 @@ bus_faults:
     kinds = [(e["kind"], e["node"], e["tick"]) for e in report["faults_injected"]]
     assert ("crash", "finger2", 125) in kinds and ("restart", "finger2", 175) in kinds
     # independent of the report: decode the log and count the host frames that fail their CRC
-    # (HostTick, the host's only unprotected frame, is corrupted undetected: there its Tick no longer
-    # matches the SYNC it closes)
+    # (every host frame is E2E-protected, HostTick included: a flipped HostTick must fail its CRC, never
+    # pass with a Tick that no longer matches the SYNC it closes)
     proto = dbc.load_protocol()
     bad_crc = bad_hosttick = 0
     tick = -1
@@ -101,7 +101,7 @@ bus_faults:
             tick = int(res.values["Tick"] or 0)
         elif res.base == "HostTick" and res.values["Tick"] != tick:
             bad_hosttick += 1
-    assert bad_crc + bad_hosttick == flips  # every 1-2 bit flip of a protected frame is caught by the CRC
+    assert bad_crc == flips and bad_hosttick == 0  # every 1-2 bit flip of a host frame is caught by the CRC
     # the restarted finger booted again: a second boot-up heartbeat on the bus
     boots = [x for x in read_log(out / "run.log") if isinstance(x, LogFrame)
              and (r := proto.decode(x.msg)) and isinstance(r, dbc.Accepted) and r.name == "Heartbeat_F2"

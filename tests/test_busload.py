@@ -35,18 +35,18 @@ def test_three_fingers_at_default_rates_hand_sum() -> None:
     # per tick: SYNC (4 B) + per finger ActuatorTorque (8 B), Encoders (7 B), TipForce (4 B)
     tick = _worst_case_bits(4) + 3 * (_worst_case_bits(8) + _worst_case_bits(7) + _worst_case_bits(4))
     # every 20 ms per finger: TipTarget 8, ForceSetpoint 6, Status 8, JointAngles 6, JointMeasured 6,
-    # Elbows 8, TipReport 4; ObjectPose 6 and HostTick 4 once; heartbeats (3 B) every 100 ms
-    host = 3 * sum(_worst_case_bits(n) for n in (8, 6, 8, 6, 6, 8, 4)) + _worst_case_bits(6) + _worst_case_bits(4)
+    # Elbows 8, TipReport 4; ObjectPose 6 and HostTick 6 (E2E) once; heartbeats (3 B) every 100 ms
+    host = 3 * sum(_worst_case_bits(n) for n in (8, 6, 8, 6, 6, 8, 4)) + _worst_case_bits(6) + _worst_case_bits(6)
     expected = tick * 250 + host * 50 + 3 * _worst_case_bits(3) * 10
     assert load.total_bps == pytest.approx(expected)
-    assert load.load == pytest.approx(0.4298)
+    assert load.load == pytest.approx(0.4308)
     assert load.fits and load.load <= 0.60
     assert load.max_rate_hz == pytest.approx((0.6e6 - host * 50 - 3 * _worst_case_bits(3) * 10) / tick)
 
 
 def test_eight_fingers_do_not_fit_at_250_hz_but_at_the_reported_rate() -> None:
     load = bus_load(PROTO, fingers=8)
-    assert not load.fits and load.load == pytest.approx(1.08905)
+    assert not load.fits and load.load == pytest.approx(1.09005)
     slower = bus_load(PROTO, fingers=8, rate_hz=load.max_rate_hz)
     assert slower.load == pytest.approx(0.60)
     assert not bus_load(PROTO, fingers=8, rate_hz=load.max_rate_hz * 1.01).fits
@@ -55,11 +55,11 @@ def test_eight_fingers_do_not_fit_at_250_hz_but_at_the_reported_rate() -> None:
 def test_busload_cli_prints_the_table(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["busload"]) == 0
     out = capsys.readouterr().out
-    assert "3 finger(s), control rate 250 Hz" in out and "fits: 43.0 %" in out
+    assert "3 finger(s), control rate 250 Hz" in out and "fits: 43.1 %" in out
     for base in ("SYNC", "ActuatorTorque", "Encoders", "TipTarget", "Heartbeat", "NodeCommand"):
         assert base in out
     assert cli.main(["busload", "--fingers", "8", "--check"]) == 1
     out = capsys.readouterr().out
-    assert "DOES NOT FIT: 108.9 %" in out and "83 Hz" in out
+    assert "DOES NOT FIT: 109.0 %" in out and "83 Hz" in out
     assert cli.main(["busload", "--fingers", "9"]) == 2
     assert "fingers must be 1..8" in capsys.readouterr().err

@@ -66,7 +66,7 @@ def test_fuzz_receive_never_raises_and_classifies_every_frame() -> None:
 
 
 def _valid_e2e_frames() -> list[can.Message]:
-    """Every E2E layout (finger 1 and FaultInject), each with all 16 data IDs (counters 16..31)."""
+    """Every E2E layout (finger 1, FaultInject and HostTick), each with all 16 data IDs (counters 16..31)."""
     frames = []
     specs: list[tuple[str, int | None, dict[str, float | None]]] = [
              ("TipTarget", 1, {"X": 0.031, "Y": -0.044, "Phi": 1.2}),
@@ -74,7 +74,8 @@ def _valid_e2e_frames() -> list[can.Message]:
              ("ForceSetpoint", 1, {"Fx": 2.5, "Fy": -9.75}),
              ("NodeCommand", 1, {"Command": dbc.NodeCommand.START}),
              ("ConfigWrite", 1, {"ParamId": dbc.ParamId.OMEGA, "Index": 1, "Value": 31.4}),
-             ("FaultInject", None, {"Finger": 2, "Joint": 3, "Kind": dbc.FaultKind.SEIZE, "Param": 0.0})]
+             ("FaultInject", None, {"Finger": 2, "Joint": 3, "Kind": dbc.FaultKind.SEIZE, "Param": 0.0}),
+             ("HostTick", None, {"Tick": 123_456})]
     assert {PROTO.info(b, f).name for b, f, _ in specs} == {
         i.name for i in PROTO.messages.values() if i.e2e and i.finger in (None, 1)}
     for base, finger, values in specs:

@@ -151,8 +151,8 @@ def test_e2e_on_exactly_the_command_frames(db: cantools.database.can.Database) -
         receivers = {r for s in msg.signals for r in s.receivers}
         is_command = (msg.senders[0] == "Host" and receivers != {"Host"}) or \
             (msg.senders[0].startswith("Finger") and receivers == {"Plant"})
-        # HostTick only closes the host's batch for the lockstep clock: it commands nothing
-        is_command = is_command and msg.name != "HostTick"
+        # (HostTick, which closes the host's batch for the lockstep clock, is protected too: a corrupted
+        # one must be rejected and counted by the plant, not taken for another tick)
         ids = _data_ids(msg)
         assert (ids is not None) == is_command, msg.name
         if ids is not None:
@@ -165,7 +165,7 @@ def test_e2e_on_exactly_the_command_frames(db: cantools.database.can.Database) -
 
 def test_data_ids_differ_between_frames_for_every_counter(db: cantools.database.can.Database) -> None:
     lists = [ids for m in db.messages if (ids := _data_ids(m)) is not None]
-    assert len(lists) == 5 * 8 + 1
+    assert len(lists) == 5 * 8 + 2  # per finger 5, FaultInject, HostTick
     for counter in range(16):
         column = [ids[counter] for ids in lists]
         assert len(set(column)) == len(column), counter
@@ -179,5 +179,5 @@ def test_default_rates_fit_60_percent_for_three_fingers(db: cantools.database.ca
         if node > 3 or not msg.cycle_time:
             continue
         total += (55 + 10 * msg.length) * 1000 / msg.cycle_time
-    assert total / 1e6 == pytest.approx(0.4298)
+    assert total / 1e6 == pytest.approx(0.4308)
     assert total / 1e6 <= 0.60

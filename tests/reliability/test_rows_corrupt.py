@@ -134,6 +134,32 @@ def test_masquerade(corrupt: SystemRun, proto: dbc.Protocol, row_record: RowReco
     assert crc == len(ev), "each masqueraded frame fails finger 2's CRC (other data ID)"
 
 
+HOSTTICK_SEED = 22
+
+
+def test_corrupted_host_tick(proto: dbc.Protocol, row_record: RowRecord) -> None:
+    """HostTick (the lockstep batch marker) is E2E-protected: a corrupted one is rejected and counted by
+    the plant, closes no tick (the plant waits for its deadline, as for a lost one), and the run goes on.
+    Truth: the host's fault bus's own record of the HostTick frames it flipped."""
+    ht = frozenset({proto.info("HostTick").frame_id})
+    r = run(scenario("corrupt-hosttick"), seed=HOSTTICK_SEED,
+            faults={"host": [BitFlip(p=0.15, ids=ht, min_bits=1, max_bits=3)]}, deadline_s=0.05)
+    flips = r.fault_events("host", "bitflip")
+    plant = r.summaries["plant"]
+    ticks = round(r.scenario.duration_s * r.rate_hz)
+    rec = row_record("corrupted HostTick (1-3 bit flips)", HOSTTICK_SEED, injected=len(flips),
+                     detected=plant.host_tick_rejected, wrongly_accepted=plant.host_tick_mismatch,
+                     uncaught=uncaught(r), ticks_run=plant.ticks, missing_host_ticks=plant.missing_host_ticks,
+                     e2e_crc=plant.rejected.get("e2e_crc", 0), dropped=plant.dropped)
+    assert len(flips) >= 5 and all(e.arbitration_id in ht for e in flips)
+    assert plant.host_tick_rejected == len(flips), "every corrupted HostTick rejected and counted"
+    assert plant.rejected.get("e2e_crc", 0) == len(flips), "... by its CRC"
+    assert plant.host_tick_mismatch == 0, "no corrupted HostTick taken for another tick"
+    assert plant.missing_host_ticks == len(flips), "each one closes no tick; every other one does"
+    assert plant.ticks == ticks and not plant.dropped, "the run completes, the object held"
+    assert rec["uncaught"] == 0
+
+
 def _program(proto: dbc.Protocol) -> tuple[McuProgram, dbc.Receiver]:
     prog = McuProgram(proto, 1)
     prog.boot()
