@@ -53,6 +53,10 @@ ClockMode = Literal["lockstep", "realtime"]
 #: the 20 ms-old object pose (measured in closed loop: a seized finger is 0.15 mm off its hold target).
 DECIDE_TOL_M = 2.5e-4
 
+#: latched faults after which a finger's MCU drives no torque (docs/mcu.md); with any other fault in FAULT,
+#: and in TIMEOUT, it holds its joints where they are under a torque cap
+_ZERO_TORQUE_FAULTS = int(dbc.Fault.SENSOR_FAULT | dbc.Fault.INTERNAL)
+
 #: frames the host listens to, per finger
 FINGER_FRAMES = ("Status", "JointAngles", "JointMeasured", "Elbows", "TipReport", "ConfigAck", "Heartbeat")
 #: system frames the host listens to
@@ -300,11 +304,17 @@ class HostCore:
 
     def planner_state(self, finger: int) -> FingerState:
         """What the planner is told about a finger: OPERATIONAL only when running, heard from and in
-        state operational; LOST when not armed or not heard from; FAULTED otherwise."""
+        state operational; LOST when not armed or not heard from; HOLDING when it reports TIMEOUT, or FAULT
+        without a zero-torque fault (its MCU then holds its joints where they are, on the object:
+        docs/mcu.md); FAULTED otherwise."""
         a, v = self.arming[finger], self.supervisor.views[finger]
         if a.arm is not Arm.RUNNING or v.presence is not Presence.ALIVE:
             return FingerState.LOST
-        return FingerState.OPERATIONAL if v.state is NodeState.OPERATIONAL else FingerState.FAULTED
+        if v.state is NodeState.OPERATIONAL:
+            return FingerState.OPERATIONAL
+        if v.state is NodeState.TIMEOUT or (v.state is NodeState.FAULT and not v.faults & _ZERO_TORQUE_FAULTS):
+            return FingerState.HOLDING
+        return FingerState.FAULTED
 
     def planner_q(self, finger: int) -> tuple[float, float, float]:
         """The finger's joint angles for the planner, rad: the IK's planned angles (they belong to the

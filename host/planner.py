@@ -18,6 +18,12 @@ preference, as a ``Decision`` (an event with a reason string):
 
 Fingers that are lost (heartbeat) or faulted are left out of the grasp: the decision is made with the
 remaining fingers if they still give force closure (a feasible distribution).
+
+A finger that HOLDS (timed out, COMMAND_TIMEOUT, or faulted with a capped position hold: its MCU keeps
+its joints where they are, on the object, and follows no command) is left out of the grasp too, but
+its tip stays where it is: any motion of the object, the nominal one or a re-planned one, would drag
+the object against it. So CONTINUE and REPLAN are not offered while a finger holds; the decision is HOLD
+with the other fingers (or RELEASE if they cannot hold the object).
 """
 
 from __future__ import annotations
@@ -54,7 +60,8 @@ class FingerState(enum.Enum):
 
     OPERATIONAL = "operational"
     LOST = "lost"  # no heartbeat
-    FAULTED = "faulted"  # the MCU reported a latched fault
+    FAULTED = "faulted"  # the MCU reported a latched fault (and drives no torque)
+    HOLDING = "holding"  # timed out or faulted holding its joints: out of the grasp, its tip stays put
 
 
 class Action(enum.Enum):
@@ -255,35 +262,44 @@ def decide(
         f_max[i] = min(f_max[i], blocked_f_max_n)
     f_max_t = tuple(float(v) for v in f_max)
     pose_now = trajectory.sample(t_now_s).pose
+    holding = [i for i, f in enumerate(fingers) if f.state is FingerState.HOLDING]
     ff = first_finger
     context = f"fingers out: {_names([i + ff for i in out])}; blocked: {_names([i + ff for i in blocked])}"
+    if holding:
+        context += f"; holding in place: {_names([i + ff for i in holding])}"
     if not any(active):
         return Decision(Action.RELEASE, f"no operational finger ({context})", None, active, f_max_t, 0.0, ())
 
     chk = _Checker(grasp, fingers, distributor, active, f_max, period_s, tol_m, torque_limits)
     plan = Rescaled(trajectory, t_now_s, 1.0)
-    misses, first, bad, t_bad = chk.check(plan)
-    if not misses and bad is None:
-        reason = f"every operational finger follows the rest of the trajectory, forces feasible ({context})"
-        return Decision(Action.CONTINUE, reason, plan, active, f_max_t, 1.0, (), first)
-    cannot = tuple(i for i, _, _ in misses)
-    if misses:
-        i, fc, t_miss = misses[0]
-        why = (f"finger {i + ff} misses its tip target at t = {t_now_s + t_miss:.3f} s by "
-               f"{fc.miss_distance_m * 1e3:.2f} mm")
+    lo = 0.0
+    if holding:  # any motion drags the object against the held tips: no CONTINUE, no REPLAN
+        cannot = tuple(holding)
+        why = (f"finger(s) {_names([i + ff for i in holding])} timed out or faulted holding their joints on "
+               f"the object: moving it would drag it against them")
     else:
-        assert bad is not None
-        why = f"no feasible force distribution at t = {t_now_s + t_bad:.3f} s ({bad.message})"
-
-    # REPLAN: the largest motion scale in [min_scale, 1) that passes every check
-    lo, hi = 0.0, 1.0
-    for _ in range(bisection_steps):
-        mid = 0.5 * (lo + hi)
-        if chk.ok(Rescaled(trajectory, t_now_s, mid)):
-            lo = mid
+        misses, first, bad, t_bad = chk.check(plan)
+        if not misses and bad is None:
+            reason = f"every operational finger follows the rest of the trajectory, forces feasible ({context})"
+            return Decision(Action.CONTINUE, reason, plan, active, f_max_t, 1.0, (), first)
+        cannot = tuple(i for i, _, _ in misses)
+        if misses:
+            i, fc, t_miss = misses[0]
+            why = (f"finger {i + ff} misses its tip target at t = {t_now_s + t_miss:.3f} s by "
+                   f"{fc.miss_distance_m * 1e3:.2f} mm")
         else:
-            hi = mid
-    if lo >= min_scale:
+            assert bad is not None
+            why = f"no feasible force distribution at t = {t_now_s + t_bad:.3f} s ({bad.message})"
+
+        # REPLAN: the largest motion scale in [min_scale, 1) that passes every check
+        hi = 1.0
+        for _ in range(bisection_steps):
+            mid = 0.5 * (lo + hi)
+            if chk.ok(Rescaled(trajectory, t_now_s, mid)):
+                lo = mid
+            else:
+                hi = mid
+    if not holding and lo >= min_scale:
         plan = Rescaled(trajectory, t_now_s, lo)
         _, first, _, _ = chk.check(plan)
         reason = (f"{why}: the rest of the motion is scaled to {lo:.3f} about the current pose, blocked "
@@ -298,8 +314,8 @@ def decide(
     else:
         res = res_hold
     if not hold_misses and res.ok:
-        reason = (f"{why}; no useful re-plan (scale {lo:.3f} < {min_scale:g}): holding the object at its "
-                  f"current pose ({context})")
+        how = "" if holding else f"; no useful re-plan (scale {lo:.3f} < {min_scale:g})"
+        reason = f"{why}{how}: holding the object at its current pose ({context})"
         return Decision(Action.HOLD, reason, hold, active, f_max_t, 0.0, cannot, res)
     if hold_misses:
         # the fingers that cannot stay on their contacts are left out of the hold if the others hold it

@@ -132,6 +132,39 @@ def test_lost_finger_with_force_closure_left_continues_with_the_others() -> None
     np.testing.assert_allclose(d.forces.forces_n.sum(axis=0), [0.0, M * 9.81], atol=1e-9)
 
 
+def test_finger_holding_in_place_turns_continue_into_hold_with_the_others() -> None:
+    """4 fingers, the top one out. LOST, the others can carry the object along the line (the witness of
+    the test above): CONTINUE. HOLDING (timed out on the object, its joints held), the same motion would
+    drag the object against its tip: HOLD at the current pose with the other three, never CONTINUE or
+    REPLAN; the same witness (bottom pushes m g up, left/right squeeze) holds the object still."""
+    grasp, dist = setup(4)
+    traj = Line((0.0, 0.0, 0.0), (0.01, 0.005, 0.0), 1.0)
+    lost = decide(grasp, [OK, OK, OK, FingerStatus(FingerState.LOST, Q_NOMINAL)], traj, 0.4, dist)
+    assert lost.action is Action.CONTINUE, lost.reason
+    d = decide(grasp, [OK, OK, OK, FingerStatus(FingerState.HOLDING, Q_NOMINAL)], traj, 0.4, dist,
+               first_finger=1)
+    assert d.action is Action.HOLD, d.reason
+    assert "finger(s) 4 timed out or faulted holding" in d.reason and "holding in place: 4" in d.reason
+    assert d.active == (True, True, True, False) and d.scale == 0.0 and d.cannot_follow == (3,)
+    assert isinstance(d.trajectory, Hold)
+    np.testing.assert_allclose(d.trajectory.sample(0.5).pose, traj.sample(0.4).pose, atol=1e-15)
+    assert d.forces is not None and d.forces.forces_n is not None
+    np.testing.assert_array_equal(d.forces.forces_n[3], [0.0, 0.0])
+    np.testing.assert_allclose(d.forces.forces_n.sum(axis=0), [0.0, M * 9.81], atol=1e-9)
+
+
+@pytest.mark.parametrize("left", [0, 1, 2])
+def test_holding_finger_with_too_few_others_against_gravity_releases(left: int) -> None:
+    """Three fingers, one holding in place and one lost: the single operational contact cannot hold the
+    weight (as in the two-fingers-out case above), so the hold is not possible: RELEASE."""
+    grasp, dist = setup()
+    traj = Line((0.0, 0.0, 0.0), (0.01, 0.0, 0.0), 1.0)
+    states = [FingerState.LOST, FingerState.HOLDING]
+    fingers = [FingerStatus(FingerState.OPERATIONAL if i == left else states.pop(), Q_NOMINAL) for i in range(3)]
+    d = decide(grasp, fingers, traj, 0.3, dist)
+    assert d.action is Action.RELEASE, d.reason
+
+
 def test_no_operational_finger_releases_and_bad_input_says_what() -> None:
     grasp, dist = setup()
     traj = Line((0.0, 0.0, 0.0), (0.01, 0.0, 0.0), 1.0)

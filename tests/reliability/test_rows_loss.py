@@ -3,11 +3,14 @@
 The truth is what the host sent (recorded before the fault bus): every command a finger accepted must be
 one of those frames, once, in the host's order; the gaps the fault bus made must be the gaps the
 receivers reported (E2E ``lost``); a finger whose commands stop must latch COMMAND_TIMEOUT within the
-watchdog timeout + one host period and stay latched until cleared.
+watchdog timeout + one host period and stay latched until cleared; and as that finger holds its joints on
+the object, the coordinator must HOLD the object with the others at its next host tick, never carry it
+on (the object and the held fingertip move at most 1 mm after the decision: the plant's truth).
 """
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 
 import pytest
@@ -82,14 +85,27 @@ def test_frame_loss_random_and_bursts(loss: SystemRun, proto: dbc.Protocol, row_
     to_safe = time_to_state_s(r, 3, proto, NodeState.TIMEOUT, last_ok)
     resumes = [x for f in (1, 2, 3) for x in spontaneous_resumes(r, f, proto)]
     states12 = {st for f in (1, 2) for _t, st in r.states(f, proto) if _t > 20}
-    # a finding, not a criterion of this row: the timed-out finger 3 holds its joints while the host
-    # carries on with fingers 1 and 2, so the object is dragged against it (blocked-joint reports follow)
+    # the timed-out finger 3 holds its joints on the object: the coordinator must not carry the object
+    # on with fingers 1 and 2 (it was dragged against finger 3: 7.3 mm, finger 3's tip dragged 7.5 mm
+    # along, false blocked-joint reports on fingers 1 and 2) but hold it where it is with them
     false_blocked = sum(bool(r.summaries[f"finger{f}"].ik_resolves) for f in (1, 2))
+    first_timeout = min(t for t, st in r.states(3, proto) if st is NodeState.TIMEOUT)
+    decisions = [d for d in r.summaries["host"].decisions if d.tick >= first_timeout]
+    truth = r.summaries["plant"].truth
+    drag = [0.0, 0.0]  # object displacement and finger 3's tip motion (world) since the decision, m
+    if decisions:
+        at = next(x for x in truth if x.tick >= decisions[0].tick)
+        for x in truth:
+            if x.tick >= at.tick:
+                drag[0] = max(drag[0], math.dist(x.object_pose[:2], at.object_pose[:2]))
+                drag[1] = max(drag[1], math.dist(x.tips_w_m[2], at.tips_w_m[2]))
     rec = row_record(
         "frame loss random+bursts", LOSS_SEED, injected=r.fault_counts("host")["drop"], detected=seen + 1,
         wrongly_accepted=sum(j.wrongly_accepted + j.duplicates_executed + j.stale_accepted for j in judged),
         uncaught=uncaught(r), worst_safe_s=to_safe, gaps_injected=gaps, gaps_detected=seen,
         frames_lost=frames, lost_reported=lost, spontaneous_resumes=len(resumes),
+        decision_after_timeout=decisions[0].action if decisions else None,
+        object_moved_after_mm=1e3 * drag[0], f3_tip_moved_after_mm=1e3 * drag[1],
         blocked_reports_f1_f2=false_blocked)
     assert rec["injected"] > 20
     assert seen == gaps and lost == frames, "every closed gap is reported with its length"
@@ -98,6 +114,13 @@ def test_frame_loss_random_and_bursts(loss: SystemRun, proto: dbc.Protocol, row_
     states3 = [st for t, st in r.states(3, proto) if t > last_ok + to_safe * r.rate_hz]
     assert states3 and all(st in LATCHED for st in states3), "latched until cleared"
     assert rec["wrongly_accepted"] == 0 and not resumes and rec["uncaught"] == 0
+    # the supervisor's reaction to a finger that times out on the object
+    assert decisions and decisions[0].action == "hold", [(d.tick, d.action, d.reason) for d in decisions]
+    assert decisions[0].tick - first_timeout <= HOST_PERIOD_S * r.rate_hz, "decided at the next host tick"
+    assert "finger 3" in decisions[0].trigger and decisions[0].active == (True, True, False)
+    assert all(d.action in ("hold", "release") for d in decisions), "never carried on while finger 3 holds"
+    assert drag[0] <= 1e-3 and drag[1] <= 1e-3, "the object is held, not dragged against finger 3"
+    assert false_blocked == 0 and not r.summaries["plant"].dropped
 
 
 @pytest.fixture(scope="module")
