@@ -103,6 +103,8 @@ class Probe(can.BusABC):
         self.max_send_s = 0.0
         #: sends that raised (bus-off, full queue)
         self.send_errors = 0
+        #: the ``timeout`` each send was called with -> sends (0.0: the bus call never waits)
+        self.send_timeouts: Counter[float | None] = Counter()
         self._can_protocol = inner.protocol
         self.channel_info = f"Probe over {inner.channel_info}"
         super().__init__(channel=self.channel_info, **kwargs)
@@ -113,6 +115,7 @@ class Probe(can.BusABC):
             arbitration_id=msg.arbitration_id, data=bytes(msg.data), is_extended_id=msg.is_extended_id,
             is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame, dlc=msg.dlc,
             check=False)))
+        self.send_timeouts[timeout] += 1
         t0 = time.perf_counter()
         try:
             self.inner.send(msg, timeout)
@@ -189,6 +192,8 @@ class SystemRun:
     actions_done: list[tuple[int, str]] = field(default_factory=list)
     #: the stalled reader's bus (when a stall_reader action ran): frames it never read
     stalled_pending: int = 0
+    #: frames every node had sent (over all probes) when the stalled reader joined the channel
+    stalled_joined_after: int = 0
 
     # ---- views ------------------------------------------------------------------------------------
 
@@ -429,6 +434,7 @@ async def run_system(
             elif act.kind == "stall_reader":
                 sb = make_bus(f"virtual:{channel}", rx_queue_size=max(1, act.count))
                 stalled.append(sb)
+                run.stalled_joined_after = sum(len(p.sent) for ps in run.probes.values() for p in ps)
 
     log_file = open(log_path, "w", encoding="ascii") if log_path is not None else None  # noqa: SIM115
     tap_bus = make_bus(f"virtual:{channel}")

@@ -7,6 +7,8 @@ longest send) are figures printed beside the nominal run's, never asserted.
 
 from __future__ import annotations
 
+from collections import Counter
+
 import pytest
 from rel_helpers import RowRecord, run, scenario, uncaught
 
@@ -71,18 +73,36 @@ def stall() -> SystemRun:
 
 def test_receiver_that_stops_reading(stall: SystemRun, baseline: SystemRun, proto: dbc.Protocol,
                                      row_record: RowRecord) -> None:
+    """The matrix's "max sender stall <= 1 period", shown by construction rather than by a wall clock
+    (which on shared cores measures the scheduler): every send reaches the bus with timeout 0 (python-can's
+    VirtualBus then puts into each receiver's queue with ``timeout=0``: a full queue raises at once, it
+    never waits), the sends into the full queue fail and are counted, one per frame, and no frame is sent a
+    tick later than without the stalled reader (the bus carries the same frames at the same simulated
+    ticks). The longest send in wall time is printed as a figure beside the nominal run's."""
     r = stall
     stall_max = max(p.max_send_s for ps in r.probes.values() for p in ps)
     base_max = max(p.max_send_s for ps in baseline.probes.values() for p in ps)
     send_errors = sum(p.send_errors for ps in r.probes.values() for p in ps)
+    timeouts: Counter[float | None] = Counter()
+    for ps in r.probes.values():
+        for p in ps:
+            timeouts.update(p.send_timeouts)
     same = all(rx_counts(r, n) == rx_counts(baseline, n) for n in NODES)
+    # the stalled reader joined at tick 10: it was offered every frame sent after that and took 16
+    offered = sum(len(p.sent) for ps in r.probes.values() for p in ps) - r.stalled_joined_after
+    on_bus = [(t, m.arbitration_id, bytes(m.data)) for t, m in r.frames]
+    on_bus0 = [(t, m.arbitration_id, bytes(m.data)) for t, m in baseline.frames]
     rec = row_record("a receiver that stops reading", STALL_SEED, injected=1, detected=send_errors,
                      wrongly_accepted=0, uncaught=uncaught(r), deadlines_met=deadlines_met(r),
-                     overflowed_queue=r.stalled_pending, max_send_ms=1e3 * stall_max,
+                     overflowed_queue=r.stalled_pending, sends=sum(timeouts.values()),
+                     sends_with_timeout_0=timeouts[0.0], frames_offered_to_stalled=offered,
+                     same_frames_same_ticks=on_bus == on_bus0, max_send_ms=1e3 * stall_max,
                      baseline_max_send_ms=1e3 * base_max, deadlocks=int(not deadlines_met(r)),
                      others_received_all=same)
     assert r.stalled_pending == 16, "the stalled reader's bounded queue is full"
-    assert send_errors > 100, "every send to the full queue is counted by its sender"
+    assert set(timeouts) == {0.0}, f"every send is non-blocking (timeout 0): {dict(timeouts)}"
+    assert send_errors == offered - 16, "every send into the full queue fails at once and is counted"
+    assert on_bus == on_bus0, "every frame sent at the same simulated tick as without the stalled reader"
     assert deadlines_met(r), "no deadlock: every tick completes in lockstep"
     assert same, "every other node receives exactly what it receives without the stalled reader"
     assert rec["uncaught"] == 0
