@@ -85,14 +85,15 @@ def _timestamp(ts_s: float) -> str:
     return f"({sec:010d}.{usec:06d})"
 
 
-def format_line(msg: can.Message, interface: str = "vcan0") -> str:
+def format_line(msg: can.Message, interface: str = "vcan0", timestamp: float | None = None) -> str:
     """One candump -L line for msg, without the newline, exactly as can-utils writes it.
 
+    :param timestamp: the stamp to write, s (None: ``msg.timestamp``).
     :raises CandumpLineError: the interface name contains blanks, or the timestamp is negative.
     """
     if not _IFACE_RE.match(interface):
         raise CandumpLineError(f"interface name {interface!r} must be non-empty without blanks")
-    head = f"{_timestamp(msg.timestamp or 0.0)} {interface} "
+    head = f"{_timestamp((msg.timestamp if timestamp is None else timestamp) or 0.0)} {interface} "
     data = bytes(msg.data or b"")
     if msg.is_error_frame:
         return f"{head}{(CAN_ERR_FLAG | (msg.arbitration_id & 0x1FFFFFFF)):08X}#{data.hex().upper()}"
@@ -252,11 +253,14 @@ class CandumpWriter(can.Listener):
             return f"can{ch}"
         return str(ch) if ch else "vcan0"
 
-    def write(self, msg: can.Message) -> None:
-        """Write one line. :raises CandumpLineError: the frame cannot be written."""
+    def write(self, msg: can.Message, timestamp: float | None = None) -> None:
+        """Write one line (stamped ``timestamp`` s, None: ``msg.timestamp``).
+
+        :raises CandumpLineError: the frame cannot be written.
+        """
         if self._closed:
             raise ValueError("CandumpWriter: write after stop()")
-        self._fh.write(format_line(msg, self._iface(msg)) + "\n")
+        self._fh.write(format_line(msg, self._iface(msg), timestamp) + "\n")
         self.written += 1
 
     def on_message_received(self, msg: can.Message) -> None:

@@ -421,6 +421,16 @@ class Protocol:
                     out.add(name)
         return out
 
+    def can_filters(self, accept: Iterable[str]) -> list[can.typechecking.CanFilter]:
+        """python-can ``can_filters`` passing exactly the frames of these full message names (11-bit ids).
+
+        For a receiving bus (SocketCAN kernel filter, python-can's software filter,
+        ``dbc.transport.FilteringVirtualBus`` at send time): it then never sees the DBC's other frames,
+        nor frames with ids outside the DBC.
+        """
+        return [can.typechecking.CanFilter(can_id=self.messages[name].frame_id, can_mask=0x7FF, extended=False)
+                for name in sorted(accept, key=lambda n: self.messages[n].frame_id)]
+
     # -- building blocks
     def encoder(self, base: str, finger: int | None = None) -> Encoder:
         """An :class:`Encoder` for one frame id (it owns that id's E2E alive counter)."""

@@ -27,11 +27,14 @@ import collections
 import contextlib
 import functools
 import ipaddress
+import queue
 import re
 import socket
 import threading
 import time
 import weakref
+from collections.abc import Callable
+from copy import deepcopy
 from dataclasses import dataclass
 from typing import Any, Literal, Self
 from urllib.parse import urlsplit
@@ -42,6 +45,7 @@ from can.interfaces.virtual import VirtualBus
 __all__ = [
     "AsyncBus",
     "AsyncBusStats",
+    "FilteringVirtualBus",
     "RemoteServerHandle",
     "TransportClosed",
     "innermost_bus",
@@ -113,7 +117,8 @@ def make_bus(spec: str, **kw: Any) -> can.BusABC:
     """Open a python-can bus from a spec string; extra keyword arguments go to ``can.Bus``.
 
     For entry points and test fixtures only (a node is handed its bus). ``virtual`` buses are opened with
-    ``receive_own_messages=False`` unless ``kw`` says otherwise.
+    ``receive_own_messages=False`` unless ``kw`` says otherwise, as a :class:`FilteringVirtualBus`
+    (python-can's VirtualBus applying each receiver's ``can_filters`` before it copies a frame to it).
 
     :raises ValueError: bad spec (one line naming it).
     :raises can.CanError: the interface could not be opened (e.g. no vcan0, no remote server).
@@ -124,6 +129,9 @@ def make_bus(spec: str, **kw: Any) -> can.BusABC:
         if config["interface"] == "remote":
             config.pop("interface")
             return _safe_remote_bus_class()(**config)
+        if config["interface"] == "virtual":
+            config.pop("interface")
+            return FilteringVirtualBus(**config)
         return can.Bus(**config)
     except (OSError, AssertionError) as exc:  # python-can-remote asserts on a bad handshake
         raise can.CanInitializationError(f"bus spec {spec!r}: cannot open: {exc}") from exc
@@ -149,6 +157,121 @@ def _safe_remote_bus_class() -> type[can.BusABC]:
                 can.BusABC.shutdown(self)
 
     return SafeRemoteBus
+
+
+# --------------------------------------------------------------------------------------------------------
+# python-can's virtual bus with acceptance filters applied by the sender
+
+#: channel id -> {id(queue): the FilteringVirtualBus owning that queue}
+_filtering_owners: dict[Any, dict[int, FilteringVirtualBus]] = {}
+#: channel id -> recording buses on that channel (copy-on-write tuples)
+_recorders: dict[Any, tuple[FilteringVirtualBus, ...]] = {}
+_filtering_lock = threading.Lock()
+
+Recorder = Callable[[can.Message, float], None]
+
+
+class FilteringVirtualBus(VirtualBus):
+    """python-can's ``VirtualBus``, with each receiver's acceptance filters applied when a frame is sent.
+
+    ``VirtualBus.send`` deep-copies every frame into every other bus' queue, and a receiver with
+    ``can_filters`` then throws most copies away in ``recv``. Here the sender skips a receiver whose
+    filters reject the frame, as a CAN controller's hardware filter or SocketCAN's kernel filter does: the
+    receiver gets exactly the frames it got before (python-can's own filter semantics, ``can_id`` /
+    ``can_mask`` / ``extended``; checked again on receive), without the copies it would have dropped.
+    Channels, queues, deep copies, timestamps and ``receive_own_messages`` are python-can's; a plain
+    ``VirtualBus`` on the same channel still gets (and sends) every frame.
+
+    A bus can also become the channel's **recorder** (:meth:`start_recording`): it then receives nothing
+    in its queue, and every frame sent on the channel by a ``FilteringVirtualBus`` is handed, once and
+    before it is delivered, to ``callback(msg, timestamp)`` (the timestamp the receivers' copies get). The
+    callback must not keep or change ``msg`` (the sender's frame): it copies what it needs. Frames that a
+    plain ``VirtualBus`` sends are not recorded.
+    """
+
+    def __init__(self, channel: Any = "channel-0", receive_own_messages: bool = False, **kwargs: Any) -> None:
+        self._accept_ids: frozenset[int] | None = None
+        self._recorder: Recorder | None = None
+        super().__init__(channel=channel, receive_own_messages=receive_own_messages, **kwargs)
+        with _filtering_lock:
+            owners = dict(_filtering_owners.get(self.channel_id, {}))
+            owners[id(self.queue)] = self
+            _filtering_owners[self.channel_id] = owners
+
+    def _apply_filters(self, filters: Any) -> None:
+        """Precompute a set of exact standard ids when every filter is one (the common case: a node's DBC ids)."""
+        ids: set[int] = set()
+        for f in filters or ():
+            if f.get("extended") is False and f["can_mask"] & 0x7FF == 0x7FF and 0 <= f["can_id"] <= 0x7FF:
+                ids.add(f["can_id"])
+            else:
+                self._accept_ids = None
+                return
+        self._accept_ids = frozenset(ids) if filters else None
+
+    def _matches_filters(self, msg: can.Message) -> bool:
+        ids = self._accept_ids
+        if ids is not None:
+            return not msg.is_extended_id and msg.arbitration_id in ids
+        return super()._matches_filters(msg)
+
+    def start_recording(self, callback: Recorder) -> None:
+        """Hand every frame sent on the channel to ``callback(msg, timestamp)`` instead of this bus' queue."""
+        self._check_if_open()
+        if not callable(callback):
+            raise TypeError(f"start_recording: callback must be callable, got {type(callback).__name__}")
+        self._recorder = callback
+        with _filtering_lock:
+            rest = tuple(b for b in _recorders.get(self.channel_id, ()) if b is not self)
+            _recorders[self.channel_id] = (*rest, self)
+
+    def stop_recording(self) -> None:
+        """Stop handing frames to the recorder (idempotent); the queue stays out of the channel's deliveries."""
+        with _filtering_lock:
+            rest = tuple(b for b in _recorders.get(self.channel_id, ()) if b is not self)
+            if rest:
+                _recorders[self.channel_id] = rest
+            else:
+                _recorders.pop(self.channel_id, None)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """``VirtualBus.send``, skipping receivers whose filters reject ``msg``, after the recorders saw it."""
+        self._check_if_open()
+        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
+        for rec in _recorders.get(self.channel_id, ()):
+            if rec._recorder is not None:
+                rec._recorder(msg, timestamp)
+        owners = _filtering_owners.get(self.channel_id, {})
+        own = self.queue
+        all_sent = True
+        for bus_queue in self.channel:
+            if bus_queue is own and not self.receive_own_messages:
+                continue
+            owner = owners.get(id(bus_queue))
+            if owner is not None and (owner._recorder is not None
+                                      or (owner._filters is not None and not owner._matches_filters(msg))):
+                continue
+            msg_copy = deepcopy(msg)
+            msg_copy.timestamp = timestamp
+            msg_copy.channel = self.channel_id
+            msg_copy.is_rx = bus_queue is not own
+            try:
+                bus_queue.put(msg_copy, block=True, timeout=timeout)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")
+
+    def shutdown(self) -> None:
+        if self._open:
+            self.stop_recording()
+            with _filtering_lock:
+                owners = {k: v for k, v in _filtering_owners.get(self.channel_id, {}).items() if v is not self}
+                if owners:
+                    _filtering_owners[self.channel_id] = owners
+                else:
+                    _filtering_owners.pop(self.channel_id, None)
+        super().shutdown()
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -510,6 +510,9 @@ class McuNode:
         #: DBC ids this node does not take (the other fingers' frames, statuses): counted as ignored
         #: without decoding or building a Rejected, exactly what the receiver would count (NOT_ACCEPTED)
         self._ignored_ids = frozenset(m.frame_id for m in self.proto.messages.values() if m.name not in accept)
+        #: python-can ``can_filters`` for this node's bus: the frames it takes (the launcher sets them on
+        #: its in-process buses, where they are applied before the copy; see FilteringVirtualBus)
+        self.can_filters = self.proto.can_filters(accept)
         self._encoders = {
             base: self.proto.encoder(base, finger)
             for base in ("ActuatorTorque", "Status", "JointAngles", "JointMeasured", "Elbows", "TipReport",

@@ -22,7 +22,7 @@ import can
 
 import dbc
 from dbc.candump import CandumpWriter
-from dbc.transport import AsyncBus, make_bus
+from dbc.transport import AsyncBus, FilteringVirtualBus, make_bus
 from hil_sim.scenario import Scenario
 
 SYNC_ID = 0x001
@@ -50,11 +50,14 @@ class SimTimeTap:
 
     A frame's stamp is ``tick / rate`` of the last SYNC seen, plus 1 µs per frame since that SYNC, so
     the log keeps the bus order and replays at the simulated timing.
+
+    On a :class:`~dbc.transport.FilteringVirtualBus` (what ``make_bus("virtual:...")`` opens) the tap is
+    the channel's recorder: each frame is written as it is sent, in the channel's send order, and no copy
+    is queued for the tap. On any other bus it is a receiver like the nodes (an ``AsyncBus``).
     """
 
     def __init__(self, bus: can.BusABC, out: IO[str], *, rate_hz: float, sim_time: bool = True,
                  on_tick: Callable[[int], None] | None = None) -> None:
-        self.abus = AsyncBus(bus, shutdown_bus=False)
         self.writer = CandumpWriter(out, interface="vcan0")
         self.rate_hz = rate_hz
         self.sim_time = sim_time
@@ -62,31 +65,62 @@ class SimTimeTap:
         self.frames = 0
         self.tick = -1
         self._since_sync = 0
+        self._recording: FilteringVirtualBus | None = None
+        self.abus: AsyncBus | None = None
+        if isinstance(bus, FilteringVirtualBus):
+            self._recording = bus
+            bus.start_recording(self._record)
+        else:
+            self.abus = AsyncBus(bus, shutdown_bus=False)
+        self._done = asyncio.Event()
 
-    def _stamp(self, msg: can.Message) -> None:
+    def _stamp(self, msg: can.Message, timestamp: float) -> float:
+        """The frame's stamp in the log (``timestamp``: its bus time, kept when not on simulated time)."""
         if msg.arbitration_id == SYNC_ID and not msg.is_extended_id and len(msg.data) == 4:
             self.tick = int.from_bytes(msg.data, "little")
             self._since_sync = 0
             if self.on_tick is not None:
                 self.on_tick(self.tick)
         if self.sim_time:
-            msg.timestamp = max(self.tick, 0) / self.rate_hz + self._since_sync * 1e-6
+            timestamp = max(self.tick, 0) / self.rate_hz + self._since_sync * 1e-6
         self._since_sync += 1
+        return timestamp
+
+    def _record(self, msg: can.Message, timestamp: float) -> None:
+        self.writer.write(msg, self._stamp(msg, timestamp))
+        self.frames += 1
 
     async def run(self) -> int:
+        if self.abus is None:
+            await self._done.wait()  # the frames are written as they are sent
+            return self.frames
         async for msg in self.abus:
-            self._stamp(msg)
-            self.writer.write(msg)
-            self.frames += 1
+            self._record(msg, msg.timestamp)
         return self.frames
 
     def drain(self) -> None:
-        """Write the frames still queued (call after the nodes have stopped)."""
-        while (msg := self.abus.recv_nowait()) is not None:
-            self._stamp(msg)
-            self.writer.write(msg)
-            self.frames += 1
+        """Write the frames still queued and stop recording (call after the nodes have stopped)."""
+        if self._recording is not None:
+            self._recording.stop_recording()
+        elif self.abus is not None:
+            while (msg := self.abus.recv_nowait()) is not None:
+                self._record(msg, msg.timestamp)
         self.writer.flush()
+
+    async def aclose(self) -> None:
+        """Stop recording or receiving (idempotent); ``run`` returns."""
+        if self._recording is not None:
+            self._recording.stop_recording()
+        if self.abus is not None:
+            await self.abus.aclose()
+        self._done.set()
+
+
+def plant_filters(proto: dbc.Protocol, plant: Any) -> list[can.typechecking.CanFilter]:
+    """python-can ``can_filters`` for the plant node's bus: the DBC frames it takes (torques, HostTick,
+    FaultInject), read from the node's own accept set so the two cannot drift apart."""
+    ids = plant._accept_ids  # hil_sim/plant_node.py keeps it private (owned elsewhere)
+    return proto.can_filters(m.name for m in proto.messages.values() if m.frame_id in ids)
 
 
 class VirtualRig:
@@ -153,7 +187,7 @@ async def run_until_plant_ends(tap: SimTimeTap, nodes: list[tuple[str, Any]], pl
         for t in tasks.values():
             t.cancel()
         await asyncio.gather(*tasks.values(), return_exceptions=True)
-        await tap.abus.aclose()
+        await tap.aclose()
     return summaries, wall
 
 
@@ -179,6 +213,11 @@ async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = T
             host = HostNode(rig.bus(), scenario, proto=proto)
             mcus = [McuNode(rig.bus(), i, proto=proto) for i in range(1, scenario.fingers.count + 1)]
             plant = PlantNode(rig.bus(), scenario, proto=proto, mode=scenario.mode, deadline_s=deadline_s)
+            # acceptance filters, as the nodes' CAN controllers would have: each bus gets only its frames
+            host.bus.set_filters(host.can_filters)
+            for mcu in mcus:
+                mcu.bus.set_filters(mcu.can_filters)
+            plant.bus.set_filters(plant_filters(proto, plant))
             nodes = [("host", host), *((f"finger{i}", m) for i, m in enumerate(mcus, 1))]
             summaries, wall = await run_until_plant_ends(tap, nodes, plant)
         finally:

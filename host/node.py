@@ -241,6 +241,8 @@ class HostCore:
         #: DBC ids the host does not take (sensor and torque frames): counted as the receiver would
         #: (NOT_ACCEPTED) without decoding or building a Rejected
         self._ignored_ids = frozenset(m.frame_id for m in self.proto.messages.values() if m.name not in accept)
+        #: python-can ``can_filters`` for the host's bus: the frames it takes (see McuNode.can_filters)
+        self.can_filters = self.proto.can_filters(accept)
         self._enc: dict[tuple[str, int | None], dbc.Encoder] = {}
         for f in self.fingers:
             for base in ("NodeCommand", "ConfigWrite", "TipTarget", "ForceSetpoint"):
@@ -687,6 +689,11 @@ class HostNode:
         self._future_req: DecisionRequest | None = None
         self.ready = asyncio.Event()
         self.abus: AsyncBus | None = None
+
+    @property
+    def can_filters(self) -> list[can.typechecking.CanFilter]:
+        """python-can ``can_filters`` for the host's bus: the frames it takes."""
+        return self.core.can_filters
 
     def stop(self) -> None:
         """Ask ``run`` to return (within its 50 ms poll)."""

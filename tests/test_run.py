@@ -61,6 +61,69 @@ def test_lockstep_logs_are_identical(short_runs: tuple[Path, Path]) -> None:
     assert (a / "run.log").read_bytes() == (b / "run.log").read_bytes()
 
 
+async def test_python_cans_plain_virtual_buses_give_the_same_log(
+        short_runs: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The run on plain python-can VirtualBuses (every frame copied to every bus, the nodes' filters applied
+    on receive, the tap a receiver): the log the sender-side filters and the recording tap write."""
+    from can.interfaces.virtual import VirtualBus
+
+    from hil_sim import launcher
+    from hil_sim.scenario import load_scenario
+
+    opened: list[VirtualBus] = []
+
+    def plain_bus(self: launcher.VirtualRig) -> VirtualBus:
+        b = VirtualBus(channel=self.channel)
+        self.buses.append(b)
+        opened.append(b)
+        return b
+
+    monkeypatch.setattr(launcher.VirtualRig, "bus", plain_bus)
+    sc = load_scenario(short_runs[0].parent / "short.yaml")
+    await launcher.run_inprocess(sc, tmp_path, progress=False)
+    assert len(opened) == 6 and all(type(b) is VirtualBus for b in opened)  # tap, host, 3 MCUs, plant
+    assert (tmp_path / "run.log").read_bytes() == (short_runs[1] / "run.log").read_bytes()
+
+
+def test_every_node_filter_passes_exactly_the_dbc_frames_its_receiver_takes() -> None:
+    """Each node's can_filters against its own receiver, for a frame of every DBC id: the filter (python-can's
+    rule) passes it iff the receiver does not answer NOT_ACCEPTED; frames outside the DBC do not pass."""
+    import can
+    from can.interfaces.virtual import VirtualBus
+
+    from dbc import Rejected, RejectReason
+    from firmware_py.node import McuNode
+    from hil_sim.launcher import plant_filters
+    from hil_sim.plant_node import PlantNode
+    from hil_sim.scenario import load_scenario
+    from host.node import HostNode
+
+    proto = dbc.load_protocol()
+    sc = load_scenario("default")
+    bus = VirtualBus(channel="node-filters")
+    try:
+        host, mcu, plant = HostNode(bus, sc, proto=proto), McuNode(bus, 2, proto=proto), PlantNode(bus, sc, proto=proto)
+        for name, filters, receiver in [("host", host.can_filters, host.core.rx),
+                                        ("mcu", mcu.can_filters, mcu.receiver),
+                                        ("plant", plant_filters(proto, plant), plant._rx)]:
+            probe = VirtualBus(channel="node-filters-probe", can_filters=filters)
+            try:
+                taken = 0
+                for info in proto.messages.values():
+                    msg = can.Message(arbitration_id=info.frame_id, data=bytes(info.length), is_extended_id=False)
+                    res = receiver.receive(msg, now=0.0)
+                    takes = not (isinstance(res, Rejected) and res.reason is RejectReason.NOT_ACCEPTED)
+                    assert probe._matches_filters(msg) == takes, (name, info.name)
+                    taken += takes
+                assert 0 < taken < len(proto.messages)
+                unknown = next(i for i in range(0x800) if proto.by_id(i) is None)
+                assert not probe._matches_filters(can.Message(arbitration_id=unknown, is_extended_id=False))
+            finally:
+                probe.shutdown()
+    finally:
+        bus.shutdown()
+
+
 def test_report_figures_follow_from_the_log(short_runs: tuple[Path, Path]) -> None:
     """Recompute a few figures straight from the candump log, independently of hil_sim.report."""
     out, _ = short_runs

@@ -10,7 +10,14 @@ import pytest
 from can.interfaces.virtual import VirtualBus
 from can.interfaces.virtual import channels as virtual_channels
 
-from dbc.transport import AsyncBus, TransportClosed, make_bus, parse_bus_spec, start_remote_server
+from dbc.transport import (
+    AsyncBus,
+    FilteringVirtualBus,
+    TransportClosed,
+    make_bus,
+    parse_bus_spec,
+    start_remote_server,
+)
 from hil_sim.faultbus import Delay, FaultBus
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
@@ -406,3 +413,90 @@ async def test_clients_close_cleanly_after_the_server_is_gone() -> None:
     await c1.aclose()  # python-can-remote's own shutdown raises OSError here; ours must not
     await c2.aclose()
     assert c1.bus._is_shutdown and c2.bus._is_shutdown
+
+
+# ---------------------------------------------------------------------------------------- FilteringVirtualBus
+
+FILTER_SETS = [
+    # exact standard ids (the nodes' filters: the fast path)
+    [{"can_id": 0x101, "can_mask": 0x7FF, "extended": False}, {"can_id": 0x245, "can_mask": 0x7FF, "extended": False}],
+    # masks, an extended filter and one without "extended" (python-can's general rule)
+    [{"can_id": 0x100, "can_mask": 0x7F0, "extended": False}, {"can_id": 0x1ABCDE00, "can_mask": 0x1FFFFF00,
+                                                              "extended": True}, {"can_id": 0x045, "can_mask": 0x0FF}],
+]
+
+
+def mixed_frames() -> list[can.Message]:
+    ids = [(0x101, False), (0x102, False), (0x10F, False), (0x245, False), (0x045, False), (0x145, False),
+           (0x101, True), (0x1ABCDE17, True), (0x1ABCDF17, True), (0x245, True), (0x7FF, False)]
+    return [frame(i, arb, ext) for i in range(3) for arb, ext in ids]
+
+
+def drain_all(bus: can.BusABC) -> list[tuple[int, bool, bytes]]:
+    out = []
+    while (m := bus.recv(0.0)) is not None or bus.queue.qsize():  # type: ignore[attr-defined]
+        if m is not None:
+            out.append((m.arbitration_id, m.is_extended_id, bytes(m.data)))
+    return out
+
+
+@pytest.mark.parametrize("filters", FILTER_SETS)
+def test_filtering_bus_gets_what_python_cans_own_filter_lets_through_and_queues_nothing_else(
+        vchannel: str, filters: list) -> None:
+    tx = make_bus(f"virtual:{vchannel}")
+    filtered = make_bus(f"virtual:{vchannel}", can_filters=filters)
+    truth = VirtualBus(channel=vchannel, can_filters=filters)  # python-can: copies every frame, filters in recv
+    try:
+        frames = mixed_frames()
+        for m in frames:
+            tx.send(m)
+        assert truth.queue.qsize() == len(frames)
+        want = drain_all(truth)
+        assert 0 < len(want) < len(frames)
+        assert filtered.queue.qsize() == len(want)  # the rejected frames were never copied
+        assert drain_all(filtered) == want
+    finally:
+        for b in (tx, filtered, truth):
+            b.shutdown()
+
+
+def test_filters_changed_later_apply_to_later_frames_and_plain_peers_get_everything(vchannel: str) -> None:
+    tx = make_bus(f"virtual:{vchannel}")
+    rx = make_bus(f"virtual:{vchannel}", can_filters=FILTER_SETS[0])
+    plain = VirtualBus(channel=vchannel)
+    try:
+        tx.send(frame(1, 0x101))
+        tx.send(frame(2, 0x102))
+        rx.set_filters(None)
+        tx.send(frame(3, 0x102))
+        assert [index(m) for m in iter(lambda: rx.recv(0.0), None)] == [1, 3]
+        assert [index(m) for m in iter(lambda: plain.recv(0.0), None)] == [1, 2, 3]
+        rx.set_filters(FILTER_SETS[0])
+        plain.send(frame(4, 0x102))  # a plain VirtualBus sender copies to everyone: rx's recv still filters
+        plain.send(frame(5, 0x101))
+        assert drain_all(rx) == [(0x101, False, (5).to_bytes(4, "little"))]
+    finally:
+        for b in (tx, rx, plain):
+            b.shutdown()
+
+
+def test_recorder_sees_each_frame_once_in_send_order_with_the_receivers_timestamp(vchannel: str) -> None:
+    a, b = make_bus(f"virtual:{vchannel}"), make_bus(f"virtual:{vchannel}")
+    rec_bus = make_bus(f"virtual:{vchannel}")
+    plain = VirtualBus(channel=vchannel)  # the truth: python-can's copy of every frame, in order
+    seen: list[tuple[int, bytes, float]] = []
+    try:
+        assert isinstance(rec_bus, FilteringVirtualBus)
+        rec_bus.start_recording(lambda m, ts: seen.append((m.arbitration_id, bytes(m.data), ts)))
+        for i in range(6):
+            (a if i % 2 else b).send(frame(i, 0x100 + i))
+        rec_bus.stop_recording()
+        a.send(frame(9))
+        got = [(m.arbitration_id, bytes(m.data), m.timestamp) for m in iter(lambda: plain.recv(0.0), None)]
+        assert seen == got[:6] and len(got) == 7
+        assert rec_bus.queue.qsize() == 0  # a recorder takes no copies
+        with pytest.raises(TypeError):
+            rec_bus.start_recording(None)  # type: ignore[arg-type]
+    finally:
+        for bus in (a, b, rec_bus, plain):
+            bus.shutdown()
