@@ -389,7 +389,7 @@ class AsyncBusStats:
     rx_overflow: int = 0  #: frames dropped by the receive queue's overflow policy
     rx_max_depth: int = 0  #: highest receive queue depth seen
     recv_errors: int = 0  #: exceptions raised by the bus while reading (counted, never propagated)
-    doorbells: int = 0  #: times a peer's send rang this bus's doorbell
+    doorbells: int = 0  #: times a peer's send rang this bus's doorbell (a bare virtual bus: with frames waiting)
     max_send_block_s: float = 0.0  #: longest time one send attempt held the event loop, s (peer drains too)
     last_error: str = ""  #: text of the last send/receive error
 
@@ -438,6 +438,8 @@ class AsyncBus:
         self._wrapped = self._inner is not bus
         #: a bare python-can VirtualBus: send with an immutable payload (see ``_send_frozen``)
         self._frozen_payload = isinstance(bus, VirtualBus)
+        #: its receive queue's deque (a bare VirtualBus): a peer's send rings this bus only if it holds frames
+        self._vqueue: collections.deque[can.Message] | None = bus.queue.queue if isinstance(bus, VirtualBus) else None
         self.rx_queue_size = rx_queue_size
         self.overflow: OverflowPolicy = overflow
         self.poll_interval_s = poll_interval_s
@@ -612,6 +614,8 @@ class AsyncBus:
         for peer in _doorbells.get(self._channel_key, ()):
             if peer is self and not self._ring_self:
                 continue
+            if peer._vqueue is not None and not peer._vqueue:
+                continue  # a bare VirtualBus that got nothing (its filters): its drain would find nothing
             if peer._loop is running:
                 peer._ring()
             else:  # same channel, other event loop (another thread)
