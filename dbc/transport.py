@@ -34,7 +34,6 @@ import threading
 import time
 import weakref
 from collections.abc import Callable
-from copy import deepcopy
 from dataclasses import dataclass
 from typing import Any, Literal, Self
 from urllib.parse import urlsplit
@@ -167,6 +166,8 @@ _filtering_owners: dict[Any, dict[int, FilteringVirtualBus]] = {}
 #: channel id -> recording buses on that channel (copy-on-write tuples)
 _recorders: dict[Any, tuple[FilteringVirtualBus, ...]] = {}
 _filtering_lock = threading.Lock()
+#: channel id -> (python-can's queues of the channel as last seen, their routes): see ``_routes``
+_routes_cache: dict[Any, tuple[tuple[Any, ...], tuple[Any, ...]]] = {}
 
 Recorder = Callable[[can.Message, float], None]
 
@@ -197,6 +198,7 @@ class FilteringVirtualBus(VirtualBus):
             owners = dict(_filtering_owners.get(self.channel_id, {}))
             owners[id(self.queue)] = self
             _filtering_owners[self.channel_id] = owners
+            _routes_cache.pop(self.channel_id, None)
 
     def _apply_filters(self, filters: Any) -> None:
         """Precompute a set of exact standard ids when every filter is one (the common case: a node's DBC ids)."""
@@ -241,17 +243,21 @@ class FilteringVirtualBus(VirtualBus):
         for rec in _recorders.get(self.channel_id, ()):
             if rec._recorder is not None:
                 rec._recorder(msg, timestamp)
-        owners = _filtering_owners.get(self.channel_id, {})
         own = self.queue
         all_sent = True
-        for bus_queue in self.channel:
+        for bus_queue, owner in self._routes():
             if bus_queue is own and not self.receive_own_messages:
                 continue
-            owner = owners.get(id(bus_queue))
-            if owner is not None and (owner._recorder is not None
-                                      or (owner._filters is not None and not owner._matches_filters(msg))):
-                continue
-            msg_copy = deepcopy(msg)
+            if owner is not None:
+                if owner._recorder is not None:
+                    continue
+                ids = owner._accept_ids
+                if ids is not None:
+                    if msg.is_extended_id or msg.arbitration_id not in ids:
+                        continue
+                elif owner._filters is not None and not owner._matches_filters(msg):
+                    continue
+            msg_copy = msg.__deepcopy__({})  # what copy.deepcopy(msg) calls, without its dispatch
             msg_copy.timestamp = timestamp
             msg_copy.channel = self.channel_id
             msg_copy.is_rx = bus_queue is not own
@@ -262,6 +268,18 @@ class FilteringVirtualBus(VirtualBus):
         if not all_sent:
             raise can.CanOperationError("Could not send message to one or more recipients")
 
+    def _routes(self) -> tuple[tuple[queue.Queue[can.Message], FilteringVirtualBus | None], ...]:
+        """(queue, its FilteringVirtualBus or None for a plain VirtualBus) for every queue of the channel,
+        in python-can's order; rebuilt whenever python-can's list of the channel's queues changed."""
+        chan = tuple(self.channel)
+        cached = _routes_cache.get(self.channel_id)
+        if cached is not None and cached[0] == chan:
+            return cached[1]
+        owners = _filtering_owners.get(self.channel_id, {})
+        routes = tuple((q, owners.get(id(q))) for q in chan)
+        _routes_cache[self.channel_id] = (chan, routes)
+        return routes
+
     def shutdown(self) -> None:
         if self._open:
             self.stop_recording()
@@ -271,6 +289,7 @@ class FilteringVirtualBus(VirtualBus):
                     _filtering_owners[self.channel_id] = owners
                 else:
                     _filtering_owners.pop(self.channel_id, None)
+                _routes_cache.pop(self.channel_id, None)
         super().shutdown()
 
 
