@@ -202,3 +202,49 @@ def test_fault_events_from_a_scenario_are_valid_for_the_plant() -> None:
         plant.step([np.zeros(3)] * 3)
     kinds = {e.kind for e in plant.events if e.tick == 250}
     assert kinds == {k.value for k in FaultKind if k is not FaultKind.TRANSDUCER_OK}
+
+
+def _initial_configuration_numpy(target_m, link_m, stops, n_headings=721):  # type: ignore[no-untyped-def]
+    """The numpy form initial_configuration had before it was written in floats (the reference)."""
+    p = np.asarray(target_m, dtype=float)
+    lo = np.array([s[0] for s in stops], dtype=float)
+    hi = np.array([s[1] for s in stops], dtype=float)
+    best = None
+    for psi in np.linspace(-math.pi, math.pi, n_headings):
+        w = p - link_m * np.array([math.sin(psi), math.cos(psi)])
+        for elbow in (1.0, -1.0):
+            r2 = float(w @ w)
+            c2 = (r2 - 2.0 * link_m**2) / (2.0 * link_m**2)
+            if not -1.0 <= c2 <= 1.0:
+                continue
+            t2 = elbow * math.acos(c2)
+            t1 = math.atan2(float(w[0]), float(w[1])) - t2 / 2.0
+            t3 = math.remainder(float(psi) - t1 - t2, 2 * math.pi)
+            t1 = math.remainder(t1, 2 * math.pi)
+            q = np.array([t1, t2, t3])
+            margin = float(np.min(np.minimum(q - lo, hi - q)))
+            if best is None or margin > best[0] + 1e-12:
+                best = (margin, (t1, t2, t3))
+    return None if best is None or best[0] < 0.0 else best[1]
+
+
+def test_initial_configuration_is_bit_identical_to_its_numpy_form() -> None:
+    import random
+
+    from host.scenario_map import ScenarioMapError, initial_configuration
+
+    rng = random.Random(3)
+    stop_sets = [((-3.2, 3.2),) * 3, ((-1.5, 1.5), (0.0, 2.4), (-2.0, 2.0)), ((-0.5, 2.0), (-2.5, 0.1), (-1.0, 1.0))]
+    found = 0
+    for _ in range(40):
+        link = rng.choice([0.035, 0.04, 0.05])
+        r, a = rng.uniform(0.0, 3.1 * link), rng.uniform(-math.pi, math.pi)
+        target, stops = (r * math.sin(a), r * math.cos(a)), rng.choice(stop_sets)
+        want = _initial_configuration_numpy(target, link, stops)
+        if want is None:
+            with pytest.raises(ScenarioMapError):
+                initial_configuration(target, link, stops)
+        else:
+            assert initial_configuration(target, link, stops) == want  # the same floats, bit for bit
+            found += 1
+    assert found >= 20
