@@ -244,6 +244,8 @@ class FilteringVirtualBus(VirtualBus):
             if rec._recorder is not None:
                 rec._recorder(msg, timestamp)
         own = self.queue
+        channel_id = self.channel_id
+        data = msg.data
         all_sent = True
         for bus_queue, owner in self._routes():
             if bus_queue is own and not self.receive_own_messages:
@@ -257,10 +259,15 @@ class FilteringVirtualBus(VirtualBus):
                         continue
                 elif owner._filters is not None and not owner._matches_filters(msg):
                     continue
-            msg_copy = msg.__deepcopy__({})  # what copy.deepcopy(msg) calls, without its dispatch
-            msg_copy.timestamp = timestamp
-            msg_copy.channel = self.channel_id
-            msg_copy.is_rx = bus_queue is not own
+            # VirtualBus' deepcopy(msg) + its three assignments, in one Message(): the same independent copy
+            # (channel and a bytes payload are immutable, shared by deepcopy; the payload becomes the copy's
+            # own bytearray; a bytearray payload is copied)
+            msg_copy = can.Message(
+                timestamp=timestamp, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame, channel=channel_id,
+                dlc=msg.dlc, data=None if data is None else bytearray(data), is_fd=msg.is_fd,
+                is_rx=bus_queue is not own, bitrate_switch=msg.bitrate_switch,
+                error_state_indicator=msg.error_state_indicator)
             try:
                 bus_queue.put(msg_copy, block=True, timeout=timeout)
             except queue.Full:
@@ -697,12 +704,13 @@ class AsyncBus:
         got = False
         try:
             bus._check_if_open()
-            if not q.qsize():
+            if not q.queue:  # the deque's length: exact under the GIL, no lock needed to see it is empty
                 return
             with q.mutex:  # every frame queued now, in one hold of the queue's lock (what get() takes)
                 frames = list(q.queue)
                 q.queue.clear()
-                q.not_full.notify_all()
+                if q.maxsize > 0:  # only a bounded queue can have a put() waiting for room
+                    q.not_full.notify_all()
             for msg in frames:
                 if bus._matches_filters(msg):
                     self._push(msg)

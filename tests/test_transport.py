@@ -500,3 +500,26 @@ def test_recorder_sees_each_frame_once_in_send_order_with_the_receivers_timestam
     finally:
         for bus in (a, b, rec_bus, plain):
             bus.shutdown()
+
+
+@pytest.mark.parametrize("payload", [bytearray(b"\x01\x02\x03"), b"\x01\x02\x03"])
+def test_filtering_bus_copies_are_python_cans_copies(vchannel: str, payload: bytes) -> None:
+    """Every slot of a receiver's copy equals the copy a plain python-can VirtualBus got from the same
+    send (same timestamp), and each copy owns its payload."""
+    tx = make_bus(f"virtual:{vchannel}")
+    rx = make_bus(f"virtual:{vchannel}")
+    plain = VirtualBus(channel=vchannel)
+    try:
+        for msg in (can.Message(arbitration_id=0x123, data=payload, is_extended_id=False),
+                    can.Message(arbitration_id=0x1ABCDE, data=b"\xff" * 12, is_fd=True, bitrate_switch=True),
+                    can.Message(arbitration_id=0x55, is_remote_frame=True, dlc=4, is_extended_id=False)):
+            msg.data = payload if msg.arbitration_id == 0x123 else msg.data  # type: ignore[assignment]
+            tx.send(msg)
+            got, want = rx.recv(0.0), plain.recv(0.0)
+            assert got is not None and want is not None
+            for slot in can.Message.__slots__:
+                assert getattr(got, slot) == getattr(want, slot), slot
+            assert type(got.data) is bytearray and got.data is not want.data and got.data is not msg.data
+    finally:
+        for b in (tx, rx, plain):
+            b.shutdown()
