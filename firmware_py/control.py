@@ -294,7 +294,7 @@ def guard_torque(raw_nm: FloatArray, limit_nm: FloatArray) -> tuple[FloatArray, 
     raw = np.asarray(raw_nm, dtype=float)
     if raw.shape != limit_nm.shape or not np.isfinite(raw).all():
         return np.zeros_like(limit_nm), np.zeros(limit_nm.shape, dtype=bool), True
-    out = np.clip(raw, -limit_nm, limit_nm)
+    out = np.minimum(np.maximum(raw, -limit_nm), limit_nm)  # np.clip's rule (finite here), without its wrapper
     return out, np.abs(raw) > limit_nm, False
 
 

@@ -439,8 +439,11 @@ def limit_status(
     flags = LimitStatus.NONE
     if saturated:
         flags |= LimitStatus.TORQUE_SATURATED
-    lo, hi = np.asarray(cfg.q_min_rad), np.asarray(cfg.q_max_rad)
-    if (q_rad <= lo + cfg.stop_tol_rad).any() or (q_rad >= hi - cfg.stop_tol_rad).any():
+    tol = cfg.stop_tol_rad
+    # the same float comparisons as on numpy arrays (q <= lo + tol, q >= hi - tol), without building them
+    if any(q <= float(lo) + tol or q >= float(hi) - tol
+           for q, lo, hi in zip(np.asarray(q_rad, dtype=float).tolist(), cfg.q_min_rad, cfg.q_max_rad,
+                                strict=True)):
         flags |= LimitStatus.ON_STOP
     if target_unreachable:
         flags |= LimitStatus.TARGET_UNREACHABLE
@@ -588,7 +591,7 @@ class FingerCore:
                 ).actions
             else:
                 cap = self.sm.torque_cap_nm
-                torque = np.clip(out.torque_nm, -cap, cap)
+                torque = np.minimum(np.maximum(out.torque_nm, -cap), cap)  # np.clip's rule, without its wrapper
                 capped = bool((np.abs(out.torque_nm) > cap).any())
                 saturated = bool(out.saturated.any() or capped)
                 accel = None if capped else out.model_accel_rad_s2
