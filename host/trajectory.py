@@ -241,6 +241,9 @@ class Rescaled(Trajectory):
     about: tuple[float, float, float] | None = None
     shift_m: tuple[float, float] = (0.0, 0.0)
     duration_s: float = field(init=False)
+    #: the pose scaled about (``about``, or base's pose at ``t_from_s``) and the shift, computed once: base is
+    #: a pure function of time, so these are the arrays every evaluate() built again
+    _about_shift: tuple[FloatArray, FloatArray] | None = field(init=False, default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.t_from_s) and 0.0 <= self.t_from_s <= self.base.duration_s):
@@ -255,9 +258,14 @@ class Rescaled(Trajectory):
 
     def evaluate(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         p, v, a = self.base.evaluate(np.asarray(t_s, dtype=float) + self.t_from_s)
-        about = (self.base.sample(self.t_from_s).pose if self.about is None
-                 else np.asarray(self.about, dtype=float))
-        shift = np.array([self.shift_m[0], self.shift_m[1], 0.0])
+        if self._about_shift is None:
+            about = (self.base.sample(self.t_from_s).pose if self.about is None
+                     else np.asarray(self.about, dtype=float))
+            about.setflags(write=False)
+            shift = np.array([self.shift_m[0], self.shift_m[1], 0.0])
+            shift.setflags(write=False)
+            object.__setattr__(self, "_about_shift", (about, shift))
+        about, shift = self._about_shift  # type: ignore[misc]
         return about + self.scale * (p - about) + shift, self.scale * v, self.scale * a
 
 

@@ -163,3 +163,24 @@ def test_bad_arguments_say_what() -> None:
         ViaPoints((0.0, 1.0, 1.0), (START, END, START))
     with pytest.raises(TrajectoryError, match="cannot read"):
         load_trajectory("/nonexistent/traj.csv")
+
+
+def test_rescaled_evaluates_to_its_formula_on_every_call() -> None:
+    """r(t) = about + scale (r_base(t_from + t) - about) + shift, bit for bit, before and after the pose it
+    scales about is cached, and the same on a copy."""
+    import copy
+
+    from host.trajectory import Line, Rescaled
+
+    base = Line(start=(0.0, 0.0, 0.0), end=(0.018, -0.004, 0.2), duration_s=3.0)
+    t = np.linspace(0.0, 2.0, 9)
+    for about in (None, (0.001, 0.002, 0.05)):
+        r = Rescaled(base, t_from_s=0.7, scale=0.4, about=about, shift_m=(0.003, -0.001))
+        a = base.sample(0.7).pose if about is None else np.asarray(about)
+        p, v, acc = base.evaluate(t + 0.7)
+        want = a + 0.4 * (p - a) + np.array([0.003, -0.001, 0.0])
+        for rr in (r, r, copy.deepcopy(r)):
+            got = rr.evaluate(t)
+            assert np.array_equal(got[0], want)
+            assert np.array_equal(got[1], 0.4 * v) and np.array_equal(got[2], 0.4 * acc)
+        assert r == Rescaled(base, t_from_s=0.7, scale=0.4, about=about, shift_m=(0.003, -0.001))
