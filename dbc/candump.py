@@ -53,6 +53,7 @@ _FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
 # candump pads interface names to the longest one ("%*s") when it logs several: accept any blank run
 _LINE_RE = re.compile(r"^\(([0-9]+)\.([0-9]{6})\)\s+(\S+)\s+([0-9A-Fa-f]+)#(\S*)$")
 _IFACE_RE = re.compile(r"^\S+$")
+_GOOD_IFACES: set[str] = set()  # interface names already checked against _IFACE_RE
 
 
 class CandumpLineError(ValueError):
@@ -91,10 +92,15 @@ def format_line(msg: can.Message, interface: str = "vcan0", timestamp: float | N
     :param timestamp: the stamp to write, s (None: ``msg.timestamp``).
     :raises CandumpLineError: the interface name contains blanks, or the timestamp is negative.
     """
-    if not _IFACE_RE.match(interface):
-        raise CandumpLineError(f"interface name {interface!r} must be non-empty without blanks")
+    if interface not in _GOOD_IFACES:
+        if not _IFACE_RE.match(interface):
+            raise CandumpLineError(f"interface name {interface!r} must be non-empty without blanks")
+        if len(_GOOD_IFACES) < 64:
+            _GOOD_IFACES.add(interface)
     head = f"{_timestamp((msg.timestamp if timestamp is None else timestamp) or 0.0)} {interface} "
-    data = bytes(msg.data or b"")
+    data = msg.data
+    if type(data) is not bytes:
+        data = bytes(data or b"")
     if msg.is_error_frame:
         return f"{head}{(CAN_ERR_FLAG | (msg.arbitration_id & 0x1FFFFFFF)):08X}#{data.hex().upper()}"
     ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
