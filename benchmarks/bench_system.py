@@ -10,7 +10,8 @@ load factor (wall / CPU: 1.0 on an idle core; the 2 cores here are shared), so t
 read against it; the CPU figures are what the code costs.
 
 The breakdown profiles one run with pyinstrument (sampling, 0.5 ms) and sorts every sample by the node
-task it belongs to (plant, MCUs, host, log tap, transport poll) and by layer: ``codec`` (dbc/codec.py,
+task it belongs to (plant, MCUs, host, log tap, transport poll; the log tap records inside each sender's
+bus send, ``SimTimeTap._record``, and gets those samples) and by layer: ``codec`` (dbc/codec.py,
 dbc/e2e.py, cantools), ``bus`` (dbc/transport.py and python-can, the virtual bus' per-receiver deepcopy
 included), ``asyncio`` (the event loop itself), ``compute`` (everything else: estimator, control law, IK,
 QP, plant). Shares are scaled to the CPU time per tick of the unprofiled run.
@@ -73,7 +74,9 @@ def bus_floor_ms(frames_per_tick: float, receivers: int, ticks: int = 400) -> tu
     """CPU ms per tick of python-can alone moving ``frames_per_tick`` 8-byte frames to ``receivers`` buses.
 
     Bare ``VirtualBus.send`` + ``recv(0)`` on every receiver (no AsyncBus, codec or node): (bytearray
-    payload as python-can builds it, bytes payload as AsyncBus sends it). The floor of the bus layer.
+    payload as python-can builds it, bytes payload as AsyncBus sends it). What python-can's own virtual
+    bus costs for this traffic; the run's FilteringVirtualBus copies each frame only to the receivers
+    whose filters take it (about 1.2 of the 5).
     """
     import can
 
@@ -128,6 +131,11 @@ def breakdown(sc: Scenario, out: Path) -> tuple[dict[tuple[str, str], float], fl
     total = 0.0
     for stack, dt in session.frame_records:
         node = "other"
+        rec = next((k for k, ident in enumerate(stack) if _name(ident) == "SimTimeTap._record"), None)
+        if rec is not None:  # the tap records inside the sender's bus send: its own row, as a receiver had
+            shares[("log tap", _layer(stack[rec + 1:]) if stack[rec + 1:] else "compute")] += dt
+            total += dt
+            continue
         for k, ident in enumerate(stack):
             name = _name(ident)
             if name in NODES:
@@ -188,11 +196,12 @@ def main() -> None:
                 print(f"{node:>10} " + " ".join(f"{v:>8.3f}" for v in row) + f" {sum(row):>8.3f}")
             tot = [sum(shares.get((nd, la), 0.0) for nd in nodes) * ms for la in LAYERS]
             print(f"{'all':>10} " + " ".join(f"{v:>8.3f}" for v in tot) + f" {sum(tot):>8.3f}")
-            receivers = n + 2  # every frame reaches every other bus: n MCUs + host + plant + tap - sender
+            receivers = n + 2  # python-can copies every frame to every other bus: n MCUs + host + plant + tap
             floor_ba, floor_b = bus_floor_ms(frames / ticks, receivers)
             print(f"\npeer, same run: python-can alone moving {frames / ticks:.1f} frames/tick to {receivers} "
-                  f"receivers (VirtualBus.send + recv(0)): {floor_ba:.3f} ms/tick with bytearray payloads, "
-                  f"{floor_b:.3f} ms/tick with bytes payloads")
+                  f"receivers each, as its VirtualBus does without acceptance filters (VirtualBus.send + "
+                  f"recv(0)): {floor_ba:.3f} ms/tick with bytearray payloads, {floor_b:.3f} ms/tick with bytes "
+                  "payloads")
             need = 1e3 / sc.control_rate_hz / 5
             print(f"5x real time needs <= {need:.3f} ms CPU per tick (one core)")
 

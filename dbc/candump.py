@@ -98,7 +98,7 @@ def format_line(msg: can.Message, interface: str = "vcan0", timestamp: float | N
         if len(_GOOD_IFACES) < 64:
             _GOOD_IFACES.add(interface)
     head = f"{_timestamp((msg.timestamp if timestamp is None else timestamp) or 0.0)} {interface} "
-    data = msg.data
+    data: bytes | bytearray = msg.data
     if type(data) is not bytes:
         data = bytes(data or b"")
     if msg.is_error_frame:
