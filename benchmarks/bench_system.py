@@ -18,6 +18,7 @@ QP, plant). Shares are scaled to the CPU time per tick of the unprofiled run.
 
     .venv/bin/python benchmarks/bench_system.py                 # 1,2,3,5,8 fingers, 2 s simulated each
     .venv/bin/python benchmarks/bench_system.py --fingers 3 --sim-s 6
+    .venv/bin/python benchmarks/bench_system.py --fingers 3 --repeat 3 --profile-fingers 0   # least-CPU of 3
 """
 
 from __future__ import annotations
@@ -159,6 +160,8 @@ def main() -> None:
     ap.add_argument("--fingers", default="1,2,3,5,8", help="comma-separated finger counts")
     ap.add_argument("--sim-s", type=float, default=2.0, help="simulated seconds per run")
     ap.add_argument("--profile-fingers", type=int, default=3, help="finger count of the profiled run (0: none)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="runs per finger count; the row shows the one with the least CPU (a loaded machine)")
     args = ap.parse_args()
     counts = [int(x) for x in args.fingers.split(",")]
     with tempfile.TemporaryDirectory() as tmp:
@@ -173,7 +176,8 @@ def main() -> None:
             lf = load_factor()
             sc = scenario_for(n, args.sim_s)
             ticks = round(sc.duration_s * sc.control_rate_hz)
-            wall, cpu, frames = run_once(sc, root / f"f{n}")
+            wall, cpu, frames = min((run_once(sc, root / f"f{n}-{k}") for k in range(max(args.repeat, 1))),
+                                    key=lambda r: r[1])
             per_tick[n] = cpu / ticks * 1e3
             print(f"{n:>7} {frames / ticks:>11.1f} {wall:>7.2f} {cpu:>6.2f} {args.sim_s / wall:>8.2f} "
                   f"{args.sim_s / cpu:>7.2f} {per_tick[n]:>11.3f} {per_tick[n] / n:>14.3f} {lf:>5.2f}")
