@@ -10,13 +10,15 @@ load factor (wall / CPU: 1.0 on an idle core; the 2 cores here are shared), so t
 read against it; the CPU figures are what the code costs.
 
 The breakdown profiles one run with pyinstrument (sampling, 0.5 ms) and sorts every sample by the node
-task it belongs to (plant, MCUs, host, log tap, transport poll) and by layer: ``codec`` (dbc/codec.py,
+task it belongs to (plant, MCUs, host, log tap, transport poll; the log tap records inside each sender's
+bus send, ``SimTimeTap._record``, and gets those samples) and by layer: ``codec`` (dbc/codec.py,
 dbc/e2e.py, cantools), ``bus`` (dbc/transport.py and python-can, the virtual bus' per-receiver deepcopy
 included), ``asyncio`` (the event loop itself), ``compute`` (everything else: estimator, control law, IK,
 QP, plant). Shares are scaled to the CPU time per tick of the unprofiled run.
 
     .venv/bin/python benchmarks/bench_system.py                 # 1,2,3,5,8 fingers, 2 s simulated each
     .venv/bin/python benchmarks/bench_system.py --fingers 3 --sim-s 6
+    .venv/bin/python benchmarks/bench_system.py --fingers 3 --repeat 3 --profile-fingers 0   # least-CPU of 3
 """
 
 from __future__ import annotations
@@ -73,7 +75,9 @@ def bus_floor_ms(frames_per_tick: float, receivers: int, ticks: int = 400) -> tu
     """CPU ms per tick of python-can alone moving ``frames_per_tick`` 8-byte frames to ``receivers`` buses.
 
     Bare ``VirtualBus.send`` + ``recv(0)`` on every receiver (no AsyncBus, codec or node): (bytearray
-    payload as python-can builds it, bytes payload as AsyncBus sends it). The floor of the bus layer.
+    payload as python-can builds it, bytes payload as AsyncBus sends it). What python-can's own virtual
+    bus costs for this traffic; the run's FilteringVirtualBus copies each frame only to the receivers
+    whose filters take it (about 1.2 of the 5).
     """
     import can
 
@@ -128,6 +132,11 @@ def breakdown(sc: Scenario, out: Path) -> tuple[dict[tuple[str, str], float], fl
     total = 0.0
     for stack, dt in session.frame_records:
         node = "other"
+        rec = next((k for k, ident in enumerate(stack) if _name(ident) == "SimTimeTap._record"), None)
+        if rec is not None:  # the tap records inside the sender's bus send: its own row, as a receiver had
+            shares[("log tap", _layer(stack[rec + 1:]) if stack[rec + 1:] else "compute")] += dt
+            total += dt
+            continue
         for k, ident in enumerate(stack):
             name = _name(ident)
             if name in NODES:
@@ -151,6 +160,8 @@ def main() -> None:
     ap.add_argument("--fingers", default="1,2,3,5,8", help="comma-separated finger counts")
     ap.add_argument("--sim-s", type=float, default=2.0, help="simulated seconds per run")
     ap.add_argument("--profile-fingers", type=int, default=3, help="finger count of the profiled run (0: none)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="runs per finger count; the row shows the one with the least CPU (a loaded machine)")
     args = ap.parse_args()
     counts = [int(x) for x in args.fingers.split(",")]
     with tempfile.TemporaryDirectory() as tmp:
@@ -165,7 +176,8 @@ def main() -> None:
             lf = load_factor()
             sc = scenario_for(n, args.sim_s)
             ticks = round(sc.duration_s * sc.control_rate_hz)
-            wall, cpu, frames = run_once(sc, root / f"f{n}")
+            wall, cpu, frames = min((run_once(sc, root / f"f{n}-{k}") for k in range(max(args.repeat, 1))),
+                                    key=lambda r: r[1])
             per_tick[n] = cpu / ticks * 1e3
             print(f"{n:>7} {frames / ticks:>11.1f} {wall:>7.2f} {cpu:>6.2f} {args.sim_s / wall:>8.2f} "
                   f"{args.sim_s / cpu:>7.2f} {per_tick[n]:>11.3f} {per_tick[n] / n:>14.3f} {lf:>5.2f}")
@@ -188,11 +200,12 @@ def main() -> None:
                 print(f"{node:>10} " + " ".join(f"{v:>8.3f}" for v in row) + f" {sum(row):>8.3f}")
             tot = [sum(shares.get((nd, la), 0.0) for nd in nodes) * ms for la in LAYERS]
             print(f"{'all':>10} " + " ".join(f"{v:>8.3f}" for v in tot) + f" {sum(tot):>8.3f}")
-            receivers = n + 2  # every frame reaches every other bus: n MCUs + host + plant + tap - sender
+            receivers = n + 2  # python-can copies every frame to every other bus: n MCUs + host + plant + tap
             floor_ba, floor_b = bus_floor_ms(frames / ticks, receivers)
             print(f"\npeer, same run: python-can alone moving {frames / ticks:.1f} frames/tick to {receivers} "
-                  f"receivers (VirtualBus.send + recv(0)): {floor_ba:.3f} ms/tick with bytearray payloads, "
-                  f"{floor_b:.3f} ms/tick with bytes payloads")
+                  f"receivers each, as its VirtualBus does without acceptance filters (VirtualBus.send + "
+                  f"recv(0)): {floor_ba:.3f} ms/tick with bytearray payloads, {floor_b:.3f} ms/tick with bytes "
+                  "payloads")
             need = 1e3 / sc.control_rate_hz / 5
             print(f"5x real time needs <= {need:.3f} ms CPU per tick (one core)")
 
