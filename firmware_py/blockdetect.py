@@ -2,15 +2,33 @@
 
 A joint is marked blocked when its transducer says so, or when the motion residual says so for
 ``detect_ticks`` consecutive ticks: the controller demands motion (|Δq| >= ``err_rad``), the torque is
-high (|T| >= ``torque_nm``) and the estimated velocity is near zero (|q̇| <= ``still_rad_s``).
+high (|T| >= ``torque_nm``) and the estimated velocity is near zero (|q̇| <= ``still_rad_s``), and over
+those ticks the demand has grown by at least ``grow_rad`` (the reference moved on and the joint did not
+follow). A joint held still by a steady load — the finger pushing on the object, or its own weight
+against a model without gravity — sits at a steady error, which is an equilibrium of the servo, not a
+seizure; a seized joint's error grows as long as its reference moves.
+
 A TRANSDUCER_FAULT is raised for a joint when the transducer says blocked while the joint moves
-(|q̇| >= ``moving_rad_s`` for ``moving_ticks`` ticks), or when the residual has said blocked for
-``disagree_ticks`` ticks while the transducer says free. Marks are latched: ``clear`` (on the host's
-clear) unmarks only joints whose transducer is clear and whose residual is quiet.
+(|q̇| >= ``moving_rad_s`` for ``moving_ticks`` ticks, or the probe below), or when the residual has said
+blocked for ``disagree_ticks - detect_ticks`` ticks more (``disagree_ticks`` from the start of its count for a
+seizure under a moving reference) while the transducer says free.
+
+The probe: a joint marked by its transducer alone (the residual had not seen it) is marked on the same
+tick (so the IK re-solves at once, as for a real seizure) and then probed: for ``probe_ticks`` ticks its
+reference gets a smooth bump of ``probe_rad`` (``probe_offset``, added by the MCU to the re-solved
+target). A seized joint does not move; a free one follows the bump, and when the encoder moved by at
+least ``probe_moved_frac`` of it the transducer is disproved: TRANSDUCER_FAULT, and the joint's blocked
+mark is withdrawn (the encoder showed it free). Without the probe a false alarm is never disproved: the
+re-solved IK stops driving the joint, so the motion that would contradict the transducer never comes.
+
+Marks are latched: ``clear`` (on the host's clear) unmarks only joints whose transducer is clear and
+whose residual is quiet.
 """
 
 from __future__ import annotations
 
+import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +52,10 @@ class BlockConfig:
     moving_rad_s: float = 0.3  # |q̇| that counts as "moving" against a transducer saying blocked, rad/s
     moving_ticks: int = 10  # 40 ms
     disagree_ticks: int = 75  # 300 ms of residual "blocked" with the transducer saying free
+    grow_rad: float = 0.005  # growth of |Δq| over the detect_ticks window (13 encoder LSB; 0.05 rad/s)
+    probe_rad: float = 0.01  # the probe's bump on a joint marked by its transducer alone, rad
+    probe_ticks: int = 15  # its length (60 ms at 250 Hz); the verdict comes at its last tick
+    probe_moved_frac: float = 0.3  # encoder motion, as a fraction of probe_rad, that disproves the transducer
 
 
 @dataclass(frozen=True)
@@ -62,6 +84,11 @@ class BlockDetector:
         self._resid_count = [0] * n_joints
         self._moving_count = [0] * n_joints
         self._last_transducer = [False] * n_joints
+        self._resid_seen = [0] * n_joints  # ticks the residual has said blocked in this run of its count
+        self._err_hist: list[deque[float]] = [deque(maxlen=self.cfg.detect_ticks) for _ in range(n_joints)]
+        self._probe_k = [-1] * n_joints  # ticks into the probe (-1: none)
+        self._probe_q0 = [0.0] * n_joints  # the joint's angle when its probe started, rad
+        self._probe_moved = [0.0] * n_joints  # the largest |q - q0| seen during the probe, rad
 
     def _arr(self, v: ArrayLike, name: str) -> list[float]:
         a = np.asarray(v, dtype=float).reshape(-1)
@@ -69,15 +96,47 @@ class BlockDetector:
             raise ValueError(f"BlockDetector.update: {name} needs {self.n} values, got shape {a.shape}")
         return [abs(x) for x in a.tolist()]
 
+    def probe_offset(self) -> tuple[list[float], list[float], list[float]]:
+        """The probe's reference offset for the coming tick: (Δq rad, Δq̇ rad/s, Δq̈ rad/s²) per joint.
+
+        A raised cosine bump ``probe_rad (1 - cos 2πs) / 2`` with s = (k + 1) / probe_ticks, in ticks
+        (the MCU scales the derivatives by its tick); zero on joints not being probed.
+        """
+        c = self.cfg
+        off, vel, acc = [0.0] * self.n, [0.0] * self.n, [0.0] * self.n
+        w = 2.0 * math.pi / c.probe_ticks
+        for j in range(self.n):
+            k = self._probe_k[j]
+            if k >= 0:
+                x = w * (k + 1)
+                off[j] = 0.5 * c.probe_rad * (1.0 - math.cos(x))
+                vel[j] = 0.5 * c.probe_rad * w * math.sin(x)
+                acc[j] = 0.5 * c.probe_rad * w * w * math.cos(x)
+        return off, vel, acc
+
+    @property
+    def probing(self) -> tuple[bool, ...]:
+        return tuple(k >= 0 for k in self._probe_k)
+
     def update(
-        self, transducer: ArrayLike, err_rad: ArrayLike, torque_nm: ArrayLike, qd_est_rad_s: ArrayLike
+        self,
+        transducer: ArrayLike,
+        err_rad: ArrayLike,
+        torque_nm: ArrayLike,
+        qd_est_rad_s: ArrayLike,
+        q_rad: ArrayLike | None = None,
     ) -> BlockReport:
-        """One tick: transducer flags, position error q_d - q (rad), applied torque (N·m), q̇ estimate."""
+        """One tick: transducer flags, position error q_d - q (rad), applied torque (N·m), q̇ estimate,
+        and the measured angles (rad; without them no probe runs)."""
         tr_a = np.asarray(transducer, dtype=bool).reshape(-1)
         if tr_a.shape != (self.n,):
             raise ValueError(f"BlockDetector.update: transducer needs {self.n} flags, got shape {tr_a.shape}")
         tr: list[bool] = tr_a.tolist()
+        err_signed = np.asarray(err_rad, dtype=float).reshape(-1).tolist()
         err = self._arr(err_rad, "err_rad")
+        q = None if q_rad is None else np.asarray(q_rad, dtype=float).reshape(-1).tolist()
+        if q is not None and len(q) != self.n:
+            raise ValueError(f"BlockDetector.update: q_rad needs {self.n} values, got {len(q)}")
         tau = self._arr(torque_nm, "torque_nm")
         vel = self._arr(qd_est_rad_s, "qd_est_rad_s")
         c = self.cfg
@@ -86,15 +145,39 @@ class BlockDetector:
         newly_f = [False] * self.n
         for j in range(self.n):
             resid_now = err[j] >= c.err_rad and tau[j] >= c.torque_nm and vel[j] <= c.still_rad_s
+            hist = self._err_hist[j]
+            if resid_now:
+                hist.append(err_signed[j])
+            else:
+                hist.clear()
             count = self._resid_count[j] + 1 if resid_now else 0
             self._resid_count[j] = count
-            resid[j] = count >= c.detect_ticks
+            # the window's demand grew: the reference went on and the joint stayed (not a steady load)
+            grew = len(hist) == c.detect_ticks and abs(hist[-1]) - abs(hist[0]) >= c.grow_rad
+            seen = count > 0 and (self._resid_seen[j] > 0 or (count >= c.detect_ticks and grew))
+            self._resid_seen[j] = self._resid_seen[j] + 1 if seen else 0
+            resid[j] = seen
             moving = self._moving_count[j] + 1 if tr[j] and vel[j] >= c.moving_rad_s else 0
             self._moving_count[j] = moving
-            if not self._blocked[j] and (tr[j] or resid[j]):
+            probe_disproves = False
+            if self._probe_k[j] >= 0 and q is not None:
+                self._probe_k[j] += 1
+                if math.isfinite(q[j]):
+                    self._probe_moved[j] = max(self._probe_moved[j], abs(q[j] - self._probe_q0[j]))
+                if self._probe_k[j] >= c.probe_ticks:
+                    self._probe_k[j] = -1
+                    probe_disproves = self._probe_moved[j] >= c.probe_moved_frac * c.probe_rad
+            trusted = tr[j] and not self._tfault[j]  # a transducer found wrong no longer marks its joint
+            if not self._blocked[j] and (trusted or resid[j]):
                 self._blocked[j] = newly_b[j] = True
-            if not self._tfault[j] and (moving >= c.moving_ticks or (count >= c.disagree_ticks and not tr[j])):
+                if trusted and not resid[j] and q is not None and math.isfinite(q[j]) and c.probe_ticks > 0:
+                    self._probe_k[j], self._probe_q0[j], self._probe_moved[j] = 0, q[j], 0.0
+            if not self._tfault[j] and (moving >= c.moving_ticks or probe_disproves
+                                        or (self._resid_seen[j] > c.disagree_ticks - c.detect_ticks
+                                            and not tr[j])):
                 self._tfault[j] = newly_f[j] = True
+            if probe_disproves and not resid[j]:
+                self._blocked[j] = False  # the encoder showed the joint free: only the transducer is wrong
         self._last_transducer = tr
         return BlockReport(
             blocked=tuple(self._blocked),
@@ -123,4 +206,5 @@ class BlockDetector:
                 self._blocked[j] = False
                 self._tfault[j] = False
                 self._moving_count[j] = 0
+                self._probe_k[j] = -1
         return self.blocked

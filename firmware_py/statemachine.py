@@ -580,8 +580,15 @@ class FingerCore:
         fm = None if force_meas_n is None else np.asarray(force_meas_n, dtype=float)
         if mode != DriveMode.OFF and self.controller is not None and self.interp is not None and q_ok:
             ref = self.interp.sample(now_s)
+            ref_q, ref_qd, ref_qdd = ref.q, ref.qd, ref.qdd
+            if mode == DriveMode.TRACK and any(self.detector.probing):
+                # the transducer probe: a small bump on the reference of a joint its transducer alone marked
+                off, dv, da = self.detector.probe_offset()
+                ref_q = ref_q + np.asarray(off)
+                ref_qd = ref_qd + np.asarray(dv) / self.dt_s
+                ref_qdd = ref_qdd + np.asarray(da) / (self.dt_s * self.dt_s)
             fd = self.sm.force_setpoint_n if mode == DriveMode.TRACK else np.zeros(2)
-            out = self.controller.step(q, qd, ref.q, ref.qd, ref.qdd, fd, fm if fm is not None else fd)
+            out = self.controller.step(q, qd, ref_q, ref_qd, ref_qdd, fd, fm if fm is not None else fd)
             if out.nonfinite:
                 events += self._apply(
                     self.sm.on_fault(LatchedFault.INTERNAL, now_s, "control law: non-finite torque", q), now_s
@@ -592,7 +599,8 @@ class FingerCore:
                 capped = bool((np.abs(out.torque_nm) > cap).any())
                 saturated = bool(out.saturated.any() or capped)
                 accel = None if capped else out.model_accel_rad_s2
-                rep = self.detector.update(tr_flags, ref.q - q, torque, self._detector_velocity(qd))
+                rep = self.detector.update(tr_flags, ref_q - q, torque, self._detector_velocity(qd),
+                                           enc if mode == DriveMode.TRACK else None)  # the probe reads the encoder
                 if any(rep.newly_blocked):
                     js = [j for j, b in enumerate(rep.newly_blocked) if b]
                     events += self._apply(

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import pytest
 
 from firmware_py.blockdetect import BlockConfig, BlockDetector
 from firmware_py.control import Controller, GainSet
@@ -113,22 +114,70 @@ def test_transducer_says_blocked_while_joint_moves_is_a_transducer_fault() -> No
 
 
 def test_residual_needs_every_condition_for_the_stated_ticks() -> None:
+    """Demanded motion that grows (the reference goes on at 0.125 rad/s), torque, no motion: marked on the
+    25th tick; without the demand, the torque, or with one tick of motion: not."""
     c = BlockConfig()
     det = BlockDetector(cfg=c)
-    still: dict[str, Any] = dict(
-        transducer=[False] * 3, err_rad=[0.05, 0.0, 0.05], torque_nm=[0.01, 0.01, 0.0], qd_est_rad_s=[0.0] * 3
-    )
+
+    def still(k: int) -> dict[str, Any]:
+        e = 0.05 + 0.0005 * k  # 0.5 mrad per tick: 12 mrad over the window, above grow_rad
+        return dict(transducer=[False] * 3, err_rad=[e, 0.0, e], torque_nm=[0.01, 0.01, 0.0],
+                    qd_est_rad_s=[0.0] * 3)
+
     for k in range(c.detect_ticks):
-        rep = det.update(**still)
+        rep = det.update(**still(k))
         assert rep.blocked[0] == (k == c.detect_ticks - 1)
         assert not rep.blocked[1]  # no demanded motion
         assert not rep.blocked[2]  # no torque
     # one tick of motion resets the count on a fresh detector
     det = BlockDetector(cfg=c)
-    for _ in range(c.detect_ticks - 1):
-        det.update(**still)
+    for k in range(c.detect_ticks - 1):
+        det.update(**still(k))
     det.update([False] * 3, [0.05] * 3, [0.01] * 3, [0.5] * 3)
-    assert not det.update(**still).blocked[0]
+    assert not det.update(**still(0)).blocked[0]
+
+
+def test_a_steady_error_under_a_steady_load_is_not_a_seizure() -> None:
+    """A joint held still at a constant error by a load (the servo's equilibrium: pushing on the object, or
+    the finger's weight that the MCU's model leaves out) is not marked, however long it lasts, nor taken
+    for a transducer disagreement; once the reference moves on and the joint stays, it is marked 25 ticks
+    after the growth starts."""
+    c = BlockConfig()
+    det = BlockDetector(cfg=c)
+    steady = dict(transducer=[False] * 3, err_rad=[0.0245, -0.03, 0.0], torque_nm=[0.032, -0.02, 0.0],
+                  qd_est_rad_s=[0.0] * 3)
+    for _ in range(4 * c.disagree_ticks):
+        rep = det.update(**steady)
+        assert not any(rep.blocked) and not any(rep.transducer_fault)
+    # the reference now moves away at 0.1 rad/s (0.4 mrad per tick) and the joint does not follow
+    for k in range(c.detect_ticks):
+        rep = det.update([False] * 3, [0.0245 + 0.0004 * (k + 1), -0.03, 0.0], [0.032, -0.02, 0.0], [0.0] * 3)
+        assert rep.blocked[0] == (k >= 12), k
+        assert not rep.blocked[1]
+
+
+def test_a_transducer_false_alarm_is_disproved_by_the_probe() -> None:
+    """The transducer says blocked on a free joint: marked at once, probed, and at the probe's last tick the
+    encoder's motion makes it a TRANSDUCER_FAULT and withdraws the mark. On a seized joint (the encoder
+    does not move) the mark stays and no fault is raised. Truth: the joint follows (free) or not
+    (seized) the probe offset, written here as the plant would."""
+    c = BlockConfig()
+    for free in (True, False):
+        det = BlockDetector(cfg=c)
+        q = [0.3, 0.2, 0.1]
+        rep = det.update([True, False, False], [0.0] * 3, [0.0] * 3, [0.0] * 3, q)
+        assert rep.newly_blocked[0] and det.probing[0]
+        offs = []
+        for k in range(c.probe_ticks):
+            off = det.probe_offset()[0][0]
+            offs.append(off)
+            q_now = [0.3 + (off if free else 0.0), 0.2, 0.1]
+            rep = det.update([True, False, False], [off if not free else 0.0, 0, 0], [0.01, 0, 0], [0.0] * 3,
+                             q_now)
+            last = k == c.probe_ticks - 1
+            assert rep.newly_transducer_fault[0] == (free and last), (free, k)
+        assert max(offs) == pytest.approx(c.probe_rad, rel=0.02) and not det.probing[0]  # the bump peaks at probe_rad
+        assert rep.transducer_fault[0] == free and rep.blocked[0] == (not free)
 
 
 def test_marks_are_latched_until_host_clear_and_clear_needs_transducer_free() -> None:

@@ -92,19 +92,27 @@ def test_transducer_and_encoder_faults(sensors: SystemRun, proto: dbc.Protocol, 
             after.append(max(abs(float(x or 0.0)) for x in res.values.values()))
     f1 = first_blocked(r, proto, 1)
     f1_faults = sorted({dbc.Fault(int(v["Faults"] or 0)).name or "0" for _t, v in r.statuses(1, proto)})
+    # the false alarm (finger 1 joint 1 at 0.4 s = tick 100): marked blocked, then the probe disproves it
+    st1 = r.statuses(1, proto)
+    tf1 = [(t, int(v["BlockedMask"] or 0)) for t, v in st1 if int(v["Faults"] or 0) & Fault.TRANSDUCER_FAULT]
+    tf_latency = None if not tf1 else (tf1[0][0] - 100) / r.rate_hz
     f3_faults = {int(v["Faults"] or 0) for _t, v in r.statuses(3, proto)}
     rec = row_record("transducer faults, encoder noise/spikes/NaN", SENSOR_SEED, injected=5,
                      detected=(f1 is not None) + bool(sensor_fault), wrongly_accepted=0, uncaught=uncaught(r),
                      worst_safe_s=None if not sensor_fault else (sensor_fault[0] - 250) / r.rate_hz,
                      nan_on_bus=sum(bad.values()), spikes_faulted=int(faults_before_nan != {0}),
                      noise_faulted=int(f3_faults != {0}), false_alarm_reported_as=",".join(f1_faults),
+                     transducer_fault_latency_s=tf_latency,
                      torque_after_sensor_fault_nm=max(after) if after else None,
                      peak_torque_nm=r.peak_torque_nm(proto))
     assert not bad, f"NaN/Inf or refused values in the nodes' own frames: {bad}"
     assert faults_before_nan == {0}, "spikes of 0.3 and 0.5 rad are gated by the estimator (no fault)"
     assert sensor_fault and (sensor_fault[0] - 250) / r.rate_hz <= 0.05, "a NaN reading latches SENSOR_FAULT"
     assert after and max(after) == 0.0, "and the finger's torque is zero: NaN never reaches an actuator"
-    assert f1 is not None, "the transducer's (false) alarm is reported"
+    assert f1 is not None and f1[1] == 0b001, "the transducer's (false) alarm is reported at once"
+    # probe of 15 ticks + the verdict tick + the next Status (every 5 ticks): within 25 ticks = 0.1 s
+    assert tf_latency is not None and tf_latency <= 0.1, "and within 0.1 s disproved: TRANSDUCER_FAULT"
+    assert tf1[0][1] == 0, "the joint's blocked mark is withdrawn (the encoder showed it free)"
     assert f3_faults == {0}, "0.5 mrad encoder noise is tolerated"
     assert rec["figures"]["peak_torque_nm"] <= torque_limit(proto) + 1e-9
     assert rec["uncaught"] == 0
