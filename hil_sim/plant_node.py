@@ -127,6 +127,11 @@ class PlantSummary:
     point of the run; ``dropped_at_tick`` is the first time, ``dropped_at_end`` whether it still was."""
     dropped_at_tick: int | None = None
     dropped_at_end: bool = False
+    fixture: str = "none"
+    """The scenario's boot fixture (``object.fixture``): none, operational or time."""
+    fixture_released_tick: int | None = None
+    """The tick the fixture released the object (None: no fixture, or still clamped at the end); the
+    step from that tick on is the first the object makes free."""
     final_object_pose: list[float] = field(default_factory=list)
     """x m, y m, theta rad (not wrapped) after the last step."""
     truth: list[TruthRecord] = field(default_factory=list)
@@ -204,6 +209,18 @@ class PlantNode:
         self._schedule: list[FaultEvent] = fault_schedule(scenario, self.plant.config.actuator.torque_limit_Nm)
         fingers = range(1, self.n + 1)
         accept = p.names(["ActuatorTorque"], fingers) | {"HostTick", "FaultInject"}
+        # the boot fixture (scenario.object.fixture): the object clamped until it releases
+        self._fixture = scenario.object.fixture
+        self._fixture_s = scenario.object.fixture_s
+        self._operational = np.zeros(self.n, dtype=bool)  # each finger's last Status said OPERATIONAL
+        self._all_operational_since: int | None = None
+        self._status_index: dict[int, int] = {}
+        self._state_operational = dbc.NodeState.OPERATIONAL.value
+        if self._fixture != "none":
+            self.plant.fix_object(True)
+        if self._fixture == "operational":  # the rig watches the fingers' Status frames on the bus
+            accept |= p.names(["Status"], fingers)
+            self._status_index = {p.info("Status", f).frame_id: f - 1 for f in fingers}
         self._rx = p.receiver(accept)
         self._accept_ids = {p.messages[name].frame_id for name in accept}
         self._known_ids = {m.frame_id for m in p.messages.values()}
@@ -236,7 +253,8 @@ class PlantNode:
         self._received: Counter[str] = Counter()
         self._handler_errors = 0
         self._sent: Counter[str] = Counter()
-        self.summary = PlantSummary(mode=mode, missing_torque=[0] * self.n, extra_torque=[0] * self.n)
+        self.summary = PlantSummary(mode=mode, missing_torque=[0] * self.n, extra_torque=[0] * self.n,
+                                    fixture=self._fixture)
         self._tasks: set[asyncio.Task[None]] = set()
 
     # ------------------------------------------------------------------ public
@@ -282,6 +300,8 @@ class PlantNode:
                 self.summary.stopped = True
                 break
             self._tick, self._now_s = k, k * self.dt_s
+            if self.plant.object_fixed:
+                self._update_fixture(k)
             self._apply_faults(k)
             host_tick = k % self.host_every == 0
             self._got[:] = False
@@ -362,6 +382,23 @@ class PlantNode:
                     self._host_silent = True
                     s.silent.append({"tick": self._tick, "node": "host", "silent": True})
 
+    def _update_fixture(self, k: int) -> None:
+        """Release the clamped object at tick k when the scenario's fixture condition holds."""
+        if self._fixture == "time":
+            release = k * self.dt_s >= self._fixture_s - 1e-9
+        elif self._fixture == "operational":
+            if not self._operational.all():
+                self._all_operational_since = None
+                return
+            if self._all_operational_since is None:
+                self._all_operational_since = k
+            release = (k - self._all_operational_since) * self.dt_s >= self._fixture_s - 1e-9
+        else:
+            return
+        if release:
+            self.plant.fix_object(False)
+            self.summary.fixture_released_tick = k
+
     def _apply_faults(self, k: int) -> None:
         while self._schedule and self._schedule[0].tick <= k:
             ev = self._schedule.pop(0)
@@ -436,6 +473,8 @@ class PlantNode:
             if self._silent[i]:
                 self._silent[i] = False
                 self.summary.silent.append({"tick": self._tick, "node": f"finger{i + 1}", "silent": False})
+        elif res.base == "Status":
+            self._operational[self._status_index[fid]] = v["State"] == self._state_operational
         elif res.base == "HostTick":
             if v["Tick"] == self._tick:
                 self._host_done = True

@@ -63,6 +63,12 @@ class ObjectSetup:
     size_m: tuple[float, float] = (0.05, 0.05)
     mass_kg: float = field(default=0.1, metadata={"min": 1e-4, "max": 100.0})
     friction: float = field(default=0.8, metadata={"min": 0.0, "max": 5.0})
+    #: the rig's boot fixture, which holds the object still at its initial pose (as a test bench's
+    #: clamp would) while the fingers boot: "none" (no fixture), "operational" (released ``fixture_s``
+    #: after every finger's Status reports OPERATIONAL), "time" (released at ``fixture_s``)
+    fixture: Literal["none", "operational", "time"] = "none"
+    #: "operational": extra hold after the last finger is operational, s; "time": the release time, s
+    fixture_s: float = field(default=0.0, metadata={"min": 0.0, "max": 3600.0})
 
 
 @dataclass(frozen=True)

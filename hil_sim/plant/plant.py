@@ -197,6 +197,9 @@ class Plant:
         self._schedule: list[FaultEvent] = []
         self._no_contact_ticks = 0
         self._dropped = False
+        self.object_fixed = False
+        """The rig's fixture holds the object (``fix_object``): it neither moves nor falls; the contacts
+        still press on it and the fingers feel their forces."""
         self._prev_active = self._active.copy()
         self._prev_slip = np.zeros(n, dtype=bool)
         self._prev_moving_seized = np.zeros((n, 3), dtype=bool)
@@ -244,6 +247,13 @@ class Plant:
         """Apply a fault now (it is logged at the current tick, whatever ``event.tick`` says)."""
         event.validate(self.n)
         self._apply(event)
+
+    def fix_object(self, fixed: bool) -> None:
+        """Clamp the object in the rig's fixture at its current pose (True: it stays there, at rest,
+        whatever the contacts and gravity do: an infinitely stiff mount), or release it (False: it
+        starts at rest from where the fixture held it)."""
+        self.object_fixed = bool(fixed)
+        self.obj_vel[:] = 0.0
 
     def step(self, torques: Sequence[Array]) -> None:
         """Advance one control tick with the commanded torques (one (3,) array per finger, N*m).
@@ -363,6 +373,7 @@ class Plant:
 
         cfg = self.config
         obj = cfg.obj
+        fixed = self.object_fixed
         size = np.zeros(2)
         if obj is not None:
             size[: len(obj.size_m)] = obj.size_m
@@ -372,10 +383,12 @@ class Plant:
             self.q, self.qd, self.tau_act, self.tau_cmd, self.seized, self.stuck, self._break_dir,
             self._base_pos, self._base_R, self._model.h, self._model.rotor, self._model.gcoef,
             self._rigid, np.ascontiguousarray(np.diag(self._diag_M)), self._diag_C, self._viscous,
-            self._g_f is not None, self._g_f_arr, self._g_w_arr,
+            self._g_f is not None, self._g_f_arr, np.zeros(2) if fixed else self._g_w_arr,
             cfg.links.coulomb_Nm, cfg.seize.slip_Nm, cfg.seize.breakaway_Nm,
             obj is not None, 0 if obj is None or obj.shape == "circle" else 1, size,
-            1.0 if obj is None else obj.mass_kg, 1.0 if obj is None else obj.inertia,
+            # the fixture: an infinite mass that gravity does not move (the kernel then adds nothing)
+            math.inf if fixed else (1.0 if obj is None else obj.mass_kg),
+            math.inf if fixed else (1.0 if obj is None else obj.inertia),
             self.obj_pose, self.obj_vel, self._anchor_b, self._active, self._slipped,
             self._f_on_finger, self._fn, self._ft,
             c.normal_stiffness_Npm, c.normal_damping_Nspm, c.tangential_stiffness_Npm,
@@ -428,7 +441,7 @@ class Plant:
             self._break_dir = np.where(crossed, 0.0, self._break_dir)
         self.qd = qd_new
         self.q = q + h * qd_new
-        if cfg.obj is not None:
+        if cfg.obj is not None and not self.object_fixed:
             f_obj_w = -self._f_on_finger
             r = tip_w - self.obj_pose[:2]
             force = f_obj_w.sum(0)
@@ -506,7 +519,7 @@ class Plant:
                 for i in np.flatnonzero(self._slipped != self._prev_slip):
                     ev.append(PlantEvent(t, "slip_start" if self._slipped[i] else "slip_end", int(i)))
                 self._prev_slip = self._slipped.copy()
-            if self._active.any():
+            if self._active.any() or self.object_fixed:  # a clamped object is held, not dropped
                 self._no_contact_ticks = 0
                 if self._dropped:
                     self._dropped = False
