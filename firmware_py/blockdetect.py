@@ -53,6 +53,8 @@ class BlockConfig:
     moving_ticks: int = 10  # 40 ms
     disagree_ticks: int = 75  # 300 ms of residual "blocked" with the transducer saying free
     grow_rad: float = 0.005  # growth of |Δq| over the detect_ticks window (13 encoder LSB; 0.05 rad/s)
+    grow_nm: float = 0.003  # growth of the unexplained torque T - load towards the error over the window
+    grow_avg_ticks: int = 5  # the window's first and last this many ticks are averaged (force-sensor noise)
     probe_rad: float = 0.01  # the probe's bump on a joint marked by its transducer alone, rad
     probe_ticks: int = 15  # its length (60 ms at 250 Hz); the verdict comes at its last tick
     probe_moved_frac: float = 0.3  # encoder motion, as a fraction of probe_rad, that disproves the transducer
@@ -86,6 +88,7 @@ class BlockDetector:
         self._last_transducer = [False] * n_joints
         self._resid_seen = [0] * n_joints  # ticks the residual has said blocked in this run of its count
         self._err_hist: list[deque[float]] = [deque(maxlen=self.cfg.detect_ticks) for _ in range(n_joints)]
+        self._tau_hist: list[deque[float]] = [deque(maxlen=self.cfg.detect_ticks) for _ in range(n_joints)]
         self._probe_k = [-1] * n_joints  # ticks into the probe (-1: none)
         self._probe_q0 = [0.0] * n_joints  # the joint's angle when its probe started, rad
         self._probe_moved = [0.0] * n_joints  # the largest |q - q0| seen during the probe, rad
@@ -125,15 +128,23 @@ class BlockDetector:
         torque_nm: ArrayLike,
         qd_est_rad_s: ArrayLike,
         q_rad: ArrayLike | None = None,
+        load_nm: ArrayLike | None = None,
     ) -> BlockReport:
         """One tick: transducer flags, position error q_d - q (rad), applied torque (N·m), q̇ estimate,
-        and the measured angles (rad; without them no probe runs)."""
+        the measured angles (rad; without them no probe runs) and the joint torques the MCU's model
+        explains by the load (N·m: Jᵀ F of the measured tip force, + g(q); None: no load known)."""
         tr_a = np.asarray(transducer, dtype=bool).reshape(-1)
         if tr_a.shape != (self.n,):
             raise ValueError(f"BlockDetector.update: transducer needs {self.n} flags, got shape {tr_a.shape}")
         tr: list[bool] = tr_a.tolist()
         err_signed = np.asarray(err_rad, dtype=float).reshape(-1).tolist()
         err = self._arr(err_rad, "err_rad")
+        tau_signed = np.asarray(torque_nm, dtype=float).reshape(-1).tolist()
+        if load_nm is not None:
+            ld = np.asarray(load_nm, dtype=float).reshape(-1).tolist()
+            if len(ld) != self.n:
+                raise ValueError(f"BlockDetector.update: load_nm needs {self.n} values, got {len(ld)}")
+            tau_signed = [t - x if math.isfinite(x) else t for t, x in zip(tau_signed, ld, strict=True)]
         q = None if q_rad is None else np.asarray(q_rad, dtype=float).reshape(-1).tolist()
         if q is not None and len(q) != self.n:
             raise ValueError(f"BlockDetector.update: q_rad needs {self.n} values, got {len(q)}")
@@ -145,15 +156,21 @@ class BlockDetector:
         newly_f = [False] * self.n
         for j in range(self.n):
             resid_now = err[j] >= c.err_rad and tau[j] >= c.torque_nm and vel[j] <= c.still_rad_s
-            hist = self._err_hist[j]
+            hist, thist = self._err_hist[j], self._tau_hist[j]
             if resid_now:
                 hist.append(err_signed[j])
+                thist.append(tau_signed[j])
             else:
                 hist.clear()
+                thist.clear()
             count = self._resid_count[j] + 1 if resid_now else 0
             self._resid_count[j] = count
             # the window's demand grew: the reference went on and the joint stayed (not a steady load)
             grew = len(hist) == c.detect_ticks and abs(hist[-1]) - abs(hist[0]) >= c.grow_rad
+            if grew:  # ... and the torque the load does not explain rose with it (nothing takes it: seized)
+                m = min(c.grow_avg_ticks, c.detect_ticks)
+                rise = (sum(list(thist)[-m:]) - sum(list(thist)[:m])) / m
+                grew = math.copysign(1.0, hist[-1]) * rise >= c.grow_nm
             seen = count > 0 and (self._resid_seen[j] > 0 or (count >= c.detect_ticks and grew))
             self._resid_seen[j] = self._resid_seen[j] + 1 if seen else 0
             resid[j] = seen

@@ -33,7 +33,7 @@ from firmware_py.control import DEFAULT_TORQUE_LIMIT_NM, Controller, GainSet, ch
 from firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
 from firmware_py.faults import STOPPING_FAULTS, ZERO_TORQUE_FAULTS, LatchedFault, LimitStatus, NodeState
 from firmware_py.interp import DEFAULT_HOST_PERIOD_S, InterpMode, TargetInterpolator
-from firmware_py.model import DEFAULT_LINK_M, DiagonalModel, RigidModel, forward_dynamics
+from firmware_py.model import DEFAULT_LINK_M, DiagonalModel, RigidModel, forward_dynamics, jacobian
 
 FloatArray = NDArray[np.float64]
 
@@ -599,8 +599,14 @@ class FingerCore:
                 capped = bool((np.abs(out.torque_nm) > cap).any())
                 saturated = bool(out.saturated.any() or capped)
                 accel = None if capped else out.model_accel_rad_s2
-                rep = self.detector.update(tr_flags, ref_q - q, torque, self._detector_velocity(qd),
-                                           enc if mode == DriveMode.TRACK else None)  # the probe reads the encoder
+                err = ref_q - q
+                load = None
+                if fm is not None and bool((np.abs(err) >= self.cfg.block.err_rad).any()):
+                    # what the load explains (only needed while the residual may count): Jᵀ F + g(q)
+                    load = jacobian(q, self.cfg.model.link_m).T @ fm + self.cfg.model.gravity(q)
+                rep = self.detector.update(tr_flags, err, torque, self._detector_velocity(qd),
+                                           enc if mode == DriveMode.TRACK else None,  # the probe reads the encoder
+                                           load)
                 if any(rep.newly_blocked):
                     js = [j for j, b in enumerate(rep.newly_blocked) if b]
                     events += self._apply(

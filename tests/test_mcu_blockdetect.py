@@ -114,14 +114,15 @@ def test_transducer_says_blocked_while_joint_moves_is_a_transducer_fault() -> No
 
 
 def test_residual_needs_every_condition_for_the_stated_ticks() -> None:
-    """Demanded motion that grows (the reference goes on at 0.125 rad/s), torque, no motion: marked on the
-    25th tick; without the demand, the torque, or with one tick of motion: not."""
+    """Demanded motion that grows (the reference goes on at 0.125 rad/s), a torque that grows with it, no
+    motion: marked on the 25th tick; without the demand, the torque, or with one tick of motion: not."""
     c = BlockConfig()
     det = BlockDetector(cfg=c)
 
     def still(k: int) -> dict[str, Any]:
         e = 0.05 + 0.0005 * k  # 0.5 mrad per tick: 12 mrad over the window, above grow_rad
-        return dict(transducer=[False] * 3, err_rad=[e, 0.0, e], torque_nm=[0.01, 0.01, 0.0],
+        t = 0.01 + 1.0 * (e - 0.05)  # the servo pushes harder as the error grows (1 N·m/rad)
+        return dict(transducer=[False] * 3, err_rad=[e, 0.0, e], torque_nm=[t, 0.01, 0.0],
                     qd_est_rad_s=[0.0] * 3)
 
     for k in range(c.detect_ticks):
@@ -151,9 +152,27 @@ def test_a_steady_error_under_a_steady_load_is_not_a_seizure() -> None:
         assert not any(rep.blocked) and not any(rep.transducer_fault)
     # the reference now moves away at 0.1 rad/s (0.4 mrad per tick) and the joint does not follow
     for k in range(c.detect_ticks):
-        rep = det.update([False] * 3, [0.0245 + 0.0004 * (k + 1), -0.03, 0.0], [0.032, -0.02, 0.0], [0.0] * 3)
+        e = 0.0004 * (k + 1)
+        rep = det.update([False] * 3, [0.0245 + e, -0.03, 0.0], [0.032 + 1.3 * e, -0.02, 0.0], [0.0] * 3)
         assert rep.blocked[0] == (k >= 12), k
         assert not rep.blocked[1]
+
+
+def test_a_growing_error_whose_torque_the_contact_takes_is_not_a_seizure() -> None:
+    """A finger pushing on an object that lags its plan: the error grows, the servo's torque grows, and the
+    measured tip force takes all of it (load = Jᵀ F rises with T): not marked. The same torques with no
+    load known (or a load that stays put while T rises: the torque goes nowhere, a seizure) are marked."""
+    c = BlockConfig()
+    for load_follows, marked in ((True, False), (False, True), (None, True)):
+        det = BlockDetector(cfg=c)
+        hit = False
+        for k in range(3 * c.detect_ticks):
+            e = 0.0004 * k
+            tau = [0.06 + 1.3 * e, 0.0, 0.0]
+            load = None if load_follows is None else [0.042 + (1.3 * e if load_follows else 0.0), 0.0, 0.0]
+            rep = det.update([False] * 3, [0.025 + e, 0.0, 0.0], tau, [0.0] * 3, None, load)
+            hit = hit or rep.blocked[0]
+        assert hit == marked, load_follows
 
 
 def test_a_transducer_false_alarm_is_disproved_by_the_probe() -> None:
