@@ -21,7 +21,7 @@ from dbc.transport import AsyncBus, make_bus
 from hil_sim.plant import FaultEvent, FaultKind
 from hil_sim.plant_map import build_plant
 from hil_sim.plant_node import PlantNode, PlantSummary
-from hil_sim.scenario import Scenario, ScheduledFault
+from hil_sim.scenario import ObjectSetup, Scenario, ScheduledFault
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 
@@ -396,3 +396,38 @@ async def test_run_is_safe_to_cancel(vchannel: str) -> None:
     assert not node._tasks and 10 <= node.summary.ticks < 2500
     # cancelled while waiting for tick k's torques: SYNC(k) went out, step k did not happen
     assert node.summary.frames_sent["SYNC"] == node.summary.ticks + 1
+
+
+def _gravity_fixture(fixture: str, fixture_s: float) -> Scenario:
+    return Scenario(duration_s=0.2, seed=1, gravity=True,
+                    object=ObjectSetup(fixture=fixture, fixture_s=fixture_s))  # type: ignore[arg-type]
+
+
+async def test_boot_fixture_released_when_every_finger_reports_operational(vchannel: str) -> None:
+    """The fixture watches the fingers' Status frames: fingers 1 and 2 say OPERATIONAL from tick 10,
+    finger 3 from tick 20 (preop before); with fixture_s 0.02 s (5 ticks) the object is released at tick
+    20 + 1 (the Status of tick 20 arrives during that tick's wait) + 5 = 26, and not moved before."""
+    sc = _gravity_fixture("operational", 0.02)
+    status = {f: PROTO.encoder("Status", f) for f in (1, 2, 3)}
+
+    def on_sync(tick: int, ctl: AsyncBus) -> None:
+        for f in (1, 2, 3):
+            op = tick >= (20 if f == 3 else 10)
+            ctl.send_nowait(status[f].encode({"State": 2 if op else 1, "IkStatus": 0, "Faults": 0, "Limits": 0,
+                                              "MovedPattern": 0, "BlockedMask": 0, "TargetSeq": 0,
+                                              "Distance": 0.0}))
+
+    s = await run_node(vchannel, sc, Driver(holding(sc), on_sync=on_sync))
+    assert s.fixture == "operational" and s.fixture_released_tick == 26
+    poses = {rec.tick: rec.object_pose for rec in s.truth}
+    assert all(p == [0.0, 0.0, 0.0] for k, p in poses.items() if k <= 26)
+    assert poses[max(poses)] != [0.0, 0.0, 0.0]  # free afterwards: it moves under gravity
+    assert s.frames_received["Status"] == 3 * s.ticks  # one per finger per SYNC, all read
+
+
+async def test_boot_fixture_by_time_and_none(vchannel: str) -> None:
+    s = await run_node(vchannel, _gravity_fixture("time", 0.04), Driver(holding(_gravity_fixture("time", 0.04))))
+    assert s.fixture_released_tick == 10  # 0.04 s at 250 Hz
+    s = await run_node(vchannel, _gravity_fixture("none", 0.0), Driver(holding(_gravity_fixture("none", 0.0))))
+    assert s.fixture_released_tick is None and "Status" not in s.frames_received
+    assert s.truth[1].object_pose != [0.0, 0.0, 0.0]  # unclamped: moves from the first step
