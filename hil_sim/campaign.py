@@ -45,6 +45,10 @@ duration_s: {duration}
 seed: {seed}
 trajectory: {{kind: line, delta: [0.012, 0.006, 0.0], start_s: 0.2, end_s: {end}}}
 """
+#: added to SCENARIO for the gravity variant (--gravity): a vertical plane and the rig's boot fixture
+GRAVITY = """gravity: true
+object: {fixture: operational}
+"""
 
 
 @dataclass(frozen=True)
@@ -59,6 +63,7 @@ class Case:
     rate: float = 0.0
     duration_s: float = 2.0
     seed: int = 1
+    gravity: bool = False  # a vertical plane (gravity -y), the object clamped until the fingers are operational
 
 
 def seizure_times(grid: int, duration_s: float) -> list[float]:
@@ -70,11 +75,15 @@ def seizure_times(grid: int, duration_s: float) -> list[float]:
 
 
 def default_grid(grid: int = 2, *, duration_s: float = 2.0, fingers: int = 3,
-                 rates: Sequence[float] = DEFAULT_RATES, seed: int = 1) -> list[Case]:
-    """Every single-joint seizure of every finger at ``grid`` times, then every bus kind at every rate."""
-    cases = [Case(f"seize F{f} J{j} @{t:.3f}s", "seize", f, j, t, duration_s=duration_s, seed=seed)
+                 rates: Sequence[float] = DEFAULT_RATES, seed: int = 1, gravity: bool = False) -> list[Case]:
+    """Every single-joint seizure of every finger at ``grid`` times, then every bus kind at every rate
+    (with ``gravity``: each under gravity, names prefixed "g ")."""
+    g = "g " if gravity else ""
+    cases = [Case(f"{g}seize F{f} J{j} @{t:.3f}s", "seize", f, j, t, duration_s=duration_s, seed=seed,
+                  gravity=gravity)
              for f in range(1, fingers + 1) for j in (1, 2, 3) for t in seizure_times(grid, duration_s)]
-    cases += [Case(f"{k} {r:g}", k, rate=r, duration_s=duration_s, seed=seed) for k in BUS_KINDS for r in rates]
+    cases += [Case(f"{g}{k} {r:g}", k, rate=r, duration_s=duration_s, seed=seed, gravity=gravity)
+              for k in BUS_KINDS for r in rates]
     return cases
 
 
@@ -111,8 +120,8 @@ def _run_case(case: Case) -> dict[str, Any]:
     from hil_sim.yamlschema import load_text
 
     proto = dbc.load_protocol()
-    sc = load_text(Scenario, SCENARIO.format(duration=case.duration_s, seed=case.seed,
-                                             end=round(case.duration_s - 0.1, 3)), f"<campaign {case.name}>")
+    text = SCENARIO.format(duration=case.duration_s, seed=case.seed, end=round(case.duration_s - 0.1, 3))
+    sc = load_text(Scenario, text + (GRAVITY if case.gravity else ""), f"<campaign {case.name}>")
     faults: dict[str, list[Any]] = {}
     if case.kind == "seize":
         sc = dataclasses.replace(sc, faults=[ScheduledFault(at_s=case.at_s, kind="seize", finger=case.finger,
@@ -308,6 +317,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scheduler", default=None, metavar="ADDR",
                         help="with --dask: an existing scheduler, e.g. tcp://127.0.0.1:8786")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--gravity", action="store_true",
+                        help="every case in a vertical plane (gravity -y) with the rig's boot fixture")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -319,7 +330,8 @@ def main(args: argparse.Namespace) -> int:
         rates = [float(x) for x in args.rates.split(",") if x.strip()]
         if any(not 0 < r <= 1 for r in rates):
             raise ValueError(f"--rates must be within (0, 1], got {args.rates!r}")
-        cases = default_grid(args.grid, duration_s=args.duration, rates=rates, seed=args.seed)
+        cases = default_grid(args.grid, duration_s=args.duration, rates=rates, seed=args.seed,
+                             gravity=args.gravity)
     except ValueError as exc:
         print(f"cangrip campaign: {exc}", file=sys.stderr)
         return 2

@@ -76,3 +76,17 @@ def test_same_campaign_on_dask_localcluster(pool_run: tuple[Path, list[dict[str,
     got = run_dask(CASES, 2, progress=False)
     strip = [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
     assert [{k: v for k, v in r.items() if k != "wall_s"} for r in got] == strip, "lockstep: same rows anywhere"
+
+
+def test_gravity_variant_runs_every_case_under_gravity_with_the_boot_fixture() -> None:
+    """--gravity: the same grid, names prefixed "g ", each case a vertical plane with the boot fixture; a
+    seizure under gravity is carried (the plant's drop flag off, the coordinator continues)."""
+    from hil_sim.campaign import run_case
+
+    grid = default_grid(1, duration_s=1.5, rates=(0.1,), gravity=True)
+    assert all(c.gravity and c.name.startswith("g ") for c in grid)
+    assert [c.name[2:] for c in grid] == [c.name for c in default_grid(1, duration_s=1.5, rates=(0.1,))]
+    case = next(c for c in grid if c.kind == "seize" and c.finger == 2 and c.joint == 2)
+    row = run_case(case)
+    assert row["outcome"] == "carried" and not row["dropped"], row
+    assert row["decisions"].startswith("continue") and row["blocked_reported"] == "2"
