@@ -16,7 +16,8 @@ seizure under a moving reference) while the transducer says free.
 The probe: a joint marked by its transducer alone (the residual had not seen it) is marked on the same
 tick (so the IK re-solves at once, as for a real seizure) and then probed: for ``probe_ticks`` ticks its
 reference gets a smooth bump of ``probe_rad`` (``probe_offset``, added by the MCU to the re-solved
-target). A seized joint does not move; a free one follows the bump, and when the encoder moved by at
+target, position and velocity). A free joint follows about 60 % of it (5.8 mrad of 10 in the reliability
+row). A seized joint does not move; a free one follows the bump, and when the encoder moved by at
 least ``probe_moved_frac`` of it the transducer is disproved: TRANSDUCER_FAULT, and the joint's blocked
 mark is withdrawn (the encoder showed it free). Without the probe a false alarm is never disproved: the
 re-solved IK stops driving the joint, so the motion that would contradict the transducer never comes.
@@ -99,14 +100,14 @@ class BlockDetector:
             raise ValueError(f"BlockDetector.update: {name} needs {self.n} values, got shape {a.shape}")
         return [abs(x) for x in a.tolist()]
 
-    def probe_offset(self) -> tuple[list[float], list[float], list[float]]:
-        """The probe's reference offset for the coming tick: (Δq rad, Δq̇ rad/s, Δq̈ rad/s²) per joint.
+    def probe_offset(self) -> tuple[list[float], list[float]]:
+        """The probe's reference offset for the coming tick: (Δq rad, dΔq/dk rad per tick) per joint.
 
-        A raised cosine bump ``probe_rad (1 - cos 2πs) / 2`` with s = (k + 1) / probe_ticks, in ticks
-        (the MCU scales the derivatives by its tick); zero on joints not being probed.
+        A raised cosine bump ``probe_rad (1 - cos 2πs) / 2`` with s = (k + 1) / probe_ticks (the MCU
+        divides the derivative by its tick); zero on joints not being probed.
         """
         c = self.cfg
-        off, vel, acc = [0.0] * self.n, [0.0] * self.n, [0.0] * self.n
+        off, vel = [0.0] * self.n, [0.0] * self.n
         w = 2.0 * math.pi / c.probe_ticks
         for j in range(self.n):
             k = self._probe_k[j]
@@ -114,8 +115,7 @@ class BlockDetector:
                 x = w * (k + 1)
                 off[j] = 0.5 * c.probe_rad * (1.0 - math.cos(x))
                 vel[j] = 0.5 * c.probe_rad * w * math.sin(x)
-                acc[j] = 0.5 * c.probe_rad * w * w * math.cos(x)
-        return off, vel, acc
+        return off, vel
 
     @property
     def probing(self) -> tuple[bool, ...]:
@@ -155,7 +155,8 @@ class BlockDetector:
         newly_b = [False] * self.n
         newly_f = [False] * self.n
         for j in range(self.n):
-            resid_now = err[j] >= c.err_rad and tau[j] >= c.torque_nm and vel[j] <= c.still_rad_s
+            # "pushing": the torque the load does not explain (with no load known: the torque itself)
+            resid_now = err[j] >= c.err_rad and abs(tau_signed[j]) >= c.torque_nm and vel[j] <= c.still_rad_s
             hist, thist = self._err_hist[j], self._tau_hist[j]
             if resid_now:
                 hist.append(err_signed[j])

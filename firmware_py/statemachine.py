@@ -583,10 +583,11 @@ class FingerCore:
             ref_q, ref_qd, ref_qdd = ref.q, ref.qd, ref.qdd
             if mode == DriveMode.TRACK and any(self.detector.probing):
                 # the transducer probe: a small bump on the reference of a joint its transducer alone marked
-                off, dv, da = self.detector.probe_offset()
+                # (position and velocity only: no acceleration feed-forward, which the inverse model would
+                # couple into the other joints' torques when the joint is in fact seized)
+                off, dv = self.detector.probe_offset()
                 ref_q = ref_q + np.asarray(off)
                 ref_qd = ref_qd + np.asarray(dv) / self.dt_s
-                ref_qdd = ref_qdd + np.asarray(da) / (self.dt_s * self.dt_s)
             fd = self.sm.force_setpoint_n if mode == DriveMode.TRACK else np.zeros(2)
             out = self.controller.step(q, qd, ref_q, ref_qd, ref_qdd, fd, fm if fm is not None else fd)
             if out.nonfinite:
