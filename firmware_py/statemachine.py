@@ -516,6 +516,12 @@ class FingerCore:
             js = [j for j, b in enumerate(still) if b]
             again = self.sm.on_fault(LatchedFault.JOINT_BLOCKED, now_s, f"joints {js} still blocked", self._q)
             tr = Transition(again.state, again.faults, tr.actions + again.actions)
+        if clearing and any(self.detector.transducer_fault):
+            # a transducer found wrong that still says blocked stays untrusted: the fault is still present
+            js = [j for j, b in enumerate(self.detector.transducer_fault) if b]
+            again = self.sm.on_fault(LatchedFault.TRANSDUCER_FAULT, now_s, f"joints {js}: transducer still wrong",
+                                     self._q)
+            tr = Transition(again.state, again.faults, tr.actions + again.actions)
         return tr
 
     def _detector_velocity(self, qd: FloatArray) -> FloatArray:

@@ -173,3 +173,37 @@ def test_malformed_tick_inputs_never_raise_and_fail_safe() -> None:
     assert np.all(np.isfinite(out.torque_nm))
     out = core.tick(52 * DT, "garbage", [False] * 3)
     assert out.faults & LatchedFault.SENSOR_FAULT and not out.torque_nm.any()
+
+
+def test_transducer_false_alarm_on_a_still_joint_is_disproved_by_the_probe_and_stays_latched_while_wrong() -> None:
+    """The joint holds still (constant target, no motion to contradict the transducer); its transducer
+    starts saying blocked at tick 100: JOINT_BLOCKED on that tick, then the probe moves the free joint and
+    TRANSDUCER_FAULT latches on the probe's last tick (FAULT: hold under the cap). A CLEAR while the
+    transducer still says blocked re-latches it; once the transducer is healthy, a CLEAR clears all."""
+    plant = Plant()
+    core = started(plant)
+    c = core.cfg.block
+    flags = np.zeros(3, dtype=bool)
+    outs = []
+    for k in range(1, 200):
+        t = k * DT
+        if k % 5 == 0:
+            core.on_command(CommandKind.TARGET, Q0, t)
+        if k == 100:
+            flags[1] = True  # the false alarm: joint 2 is free
+        out = core.tick(t, plant.encoders(), flags.copy())
+        assert np.all(np.isfinite(out.torque_nm)) and np.all(np.abs(out.torque_nm) <= 0.5)
+        outs.append((k, out))
+        plant.step(out.torque_nm)
+    k_b = next(k for k, o in outs if o.faults & LatchedFault.JOINT_BLOCKED)
+    k_f = next(k for k, o in outs if o.faults & LatchedFault.TRANSDUCER_FAULT)
+    assert k_b == 100 and k_f == 100 + c.probe_ticks
+    last = outs[-1][1]
+    assert last.state == NodeState.FAULT and last.blocked == (False, False, False)
+    assert np.abs(last.torque_nm).max() <= core.cfg.hold_cap_nm + 1e-12
+    tr = core.on_command(CommandKind.CLEAR, None, 200 * DT)
+    assert tr.faults & LatchedFault.TRANSDUCER_FAULT  # still wrong: re-latched
+    flags[1] = False  # the transducer is healthy again
+    core.tick(200 * DT, plant.encoders(), flags.copy())
+    tr = core.on_command(CommandKind.CLEAR, None, 201 * DT)
+    assert tr.faults == LatchedFault.NONE and tr.state == NodeState.OPERATIONAL
