@@ -139,6 +139,7 @@ class BlockDetector:
         tr: list[bool] = tr_a.tolist()
         err_signed = np.asarray(err_rad, dtype=float).reshape(-1).tolist()
         err = self._arr(err_rad, "err_rad")
+        self._arr(torque_nm, "torque_nm")  # its shape, checked
         tau_signed = np.asarray(torque_nm, dtype=float).reshape(-1).tolist()
         if load_nm is not None:
             ld = np.asarray(load_nm, dtype=float).reshape(-1).tolist()
@@ -148,7 +149,6 @@ class BlockDetector:
         q = None if q_rad is None else np.asarray(q_rad, dtype=float).reshape(-1).tolist()
         if q is not None and len(q) != self.n:
             raise ValueError(f"BlockDetector.update: q_rad needs {self.n} values, got {len(q)}")
-        tau = self._arr(torque_nm, "torque_nm")
         vel = self._arr(qd_est_rad_s, "qd_est_rad_s")
         c = self.cfg
         resid = [False] * self.n
