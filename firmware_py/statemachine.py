@@ -33,7 +33,7 @@ from firmware_py.control import DEFAULT_TORQUE_LIMIT_NM, Controller, GainSet, ch
 from firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
 from firmware_py.faults import STOPPING_FAULTS, ZERO_TORQUE_FAULTS, LatchedFault, LimitStatus, NodeState
 from firmware_py.interp import DEFAULT_HOST_PERIOD_S, InterpMode, TargetInterpolator
-from firmware_py.model import DEFAULT_LINK_M, DiagonalModel, RigidModel, forward_dynamics
+from firmware_py.model import DEFAULT_LINK_M, DiagonalModel, RigidModel, forward_dynamics, jacobian
 
 FloatArray = NDArray[np.float64]
 
@@ -519,6 +519,12 @@ class FingerCore:
             js = [j for j, b in enumerate(still) if b]
             again = self.sm.on_fault(LatchedFault.JOINT_BLOCKED, now_s, f"joints {js} still blocked", self._q)
             tr = Transition(again.state, again.faults, tr.actions + again.actions)
+        if clearing and any(self.detector.transducer_fault):
+            # a transducer found wrong that still says blocked stays untrusted: the fault is still present
+            js = [j for j, b in enumerate(self.detector.transducer_fault) if b]
+            again = self.sm.on_fault(LatchedFault.TRANSDUCER_FAULT, now_s, f"joints {js}: transducer still wrong",
+                                     self._q)
+            tr = Transition(again.state, again.faults, tr.actions + again.actions)
         return tr
 
     def _detector_velocity(self, qd: FloatArray) -> FloatArray:
@@ -583,8 +589,16 @@ class FingerCore:
         fm = None if force_meas_n is None else np.asarray(force_meas_n, dtype=float)
         if mode != DriveMode.OFF and self.controller is not None and self.interp is not None and q_ok:
             ref = self.interp.sample(now_s)
+            ref_q, ref_qd, ref_qdd = ref.q, ref.qd, ref.qdd
+            if mode == DriveMode.TRACK and any(self.detector.probing):
+                # the transducer probe: a small bump on the reference of a joint its transducer alone marked
+                # (position and velocity only: no acceleration feed-forward, which the inverse model would
+                # couple into the other joints' torques when the joint is in fact seized)
+                off, dv = self.detector.probe_offset()
+                ref_q = ref_q + np.asarray(off)
+                ref_qd = ref_qd + np.asarray(dv) / self.dt_s
             fd = self.sm.force_setpoint_n if mode == DriveMode.TRACK else np.zeros(2)
-            out = self.controller.step(q, qd, ref.q, ref.qd, ref.qdd, fd, fm if fm is not None else fd)
+            out = self.controller.step(q, qd, ref_q, ref_qd, ref_qdd, fd, fm if fm is not None else fd)
             if out.nonfinite:
                 events += self._apply(
                     self.sm.on_fault(LatchedFault.INTERNAL, now_s, "control law: non-finite torque", q), now_s
@@ -595,7 +609,14 @@ class FingerCore:
                 capped = bool((np.abs(out.torque_nm) > cap).any())
                 saturated = bool(out.saturated.any() or capped)
                 accel = None if capped else out.model_accel_rad_s2
-                rep = self.detector.update(tr_flags, ref.q - q, torque, self._detector_velocity(qd))
+                err = ref_q - q
+                load = None
+                if fm is not None and bool((np.abs(err) >= self.cfg.block.err_rad).any()):
+                    # what the load explains (only needed while the residual may count): Jᵀ F + g(q)
+                    load = jacobian(q, self.cfg.model.link_m).T @ fm + self.cfg.model.gravity(q)
+                rep = self.detector.update(tr_flags, err, torque, self._detector_velocity(qd),
+                                           enc if mode == DriveMode.TRACK else None,  # the probe reads the encoder
+                                           load)
                 if any(rep.newly_blocked):
                     js = [j for j, b in enumerate(rep.newly_blocked) if b]
                     events += self._apply(
