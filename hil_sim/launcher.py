@@ -21,7 +21,7 @@ from typing import IO, Any
 import can
 
 import dbc
-from dbc.candump import CandumpWriter
+from dbc.candump import CandumpLineError, CandumpWriter
 from dbc.transport import AsyncBus, FilteringVirtualBus, make_bus
 from hil_sim.scenario import Scenario
 
@@ -63,6 +63,9 @@ class SimTimeTap:
         self.sim_time = sim_time
         self.on_tick = on_tick
         self.frames = 0
+        #: frames that could not be written (a bad timestamp, a closed file), and the last reason
+        self.errors = 0
+        self.last_error = ""
         self.tick = -1
         self._since_sync = 0
         self._recording: FilteringVirtualBus | None = None
@@ -87,7 +90,12 @@ class SimTimeTap:
         return timestamp
 
     def _record(self, msg: can.Message, timestamp: float) -> None:
-        self.writer.write(msg, self._stamp(msg, timestamp))
+        try:
+            self.writer.write(msg, self._stamp(msg, timestamp))
+        except (CandumpLineError, ValueError, OSError) as exc:  # in a sender's send: count, never raise there
+            self.errors += 1
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            return
         self.frames += 1
 
     async def run(self) -> int:

@@ -189,3 +189,22 @@ def test_object_carried_along_the_plan_and_the_seizure_handled(short_runs: tuple
     assert report["object"]["pose_rms_error_m"] == pytest.approx(rms, rel=0.05, abs=2e-5)
     assert [d["action"] for d in report["decisions"]] == ["continue"]
     assert not report["object"]["dropped"]
+
+
+def test_recording_tap_that_cannot_write_counts_it_and_never_breaks_a_send(tmp_path: Path) -> None:
+    import can
+
+    from dbc.transport import make_bus
+    from hil_sim.launcher import SimTimeTap
+
+    tap_bus, tx = make_bus("virtual:tap-errors"), make_bus("virtual:tap-errors")
+    try:
+        with open(tmp_path / "run.log", "w", encoding="ascii") as fh:
+            tap = SimTimeTap(tap_bus, fh, rate_hz=250.0)
+            tx.send(can.Message(arbitration_id=0x001, data=(7).to_bytes(4, "little"), is_extended_id=False))
+        tx.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))  # the file is closed
+        assert (tap.frames, tap.errors, tap.tick) == (1, 1, 7) and "closed file" in tap.last_error
+        assert (tmp_path / "run.log").read_text() == "(0000000000.028000) vcan0 001#07000000\n"
+    finally:
+        tap_bus.shutdown()
+        tx.shutdown()
