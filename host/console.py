@@ -52,6 +52,9 @@ FINGER_FRAMES = ("Status", "JointAngles", "JointMeasured", "Elbows", "TipReport"
                  "Encoders", "TipForce")
 #: how long ``config`` waits for its ConfigAck, simulated s (wall s without a plant)
 ACK_TIMEOUT_S = 0.5
+#: how long ``arm`` waits for each finger's ConfigAcks (25 per finger), s: on a real-time rig whose nodes share
+#: loaded cores the acks of a 2 s window were seen to come late, and a slow arm is not a failed one
+ARM_ACK_TIMEOUT_S = 5.0
 #: default timeout of ``wait blocked|unblocked|state|done|tip``, simulated s
 UNTIL_TIMEOUT_S = 5.0
 #: default ``object`` move duration, s
@@ -1072,7 +1075,7 @@ class Console:
         expect = [(int(it.param), it.index) for it in items]
         bad = []
         for f in fingers:  # the acks of every finger come in the same tick; wait for each in turn
-            acks = await self._acks(f, starts[f], expect, 2 * ACK_TIMEOUT_S)
+            acks = await self._acks(f, starts[f], expect, ARM_ACK_TIMEOUT_S)
             refused = [self.core.ack_text(f, x) for x in acks if int(x["Result"] or 0) != 0]
             if len(acks) < len(items) or refused:
                 bad.append(f"F{f}: {len(acks)}/{len(items)} acks" + (f", refused: {'; '.join(refused)}"

@@ -28,6 +28,12 @@ def rx_counts(r: SystemRun, node: str) -> tuple[int, int]:
     return sum(s.accepted.values()), sum(s.rejected.values()) + s.ignored
 
 
+#: no node dies and no frame for the plant is lost in these rows, so the plant's lockstep wait can be long:
+#: a tick's frames behind 1200 flood frames on a loaded shared core took more than the usual 0.5 s of wall
+#: time; "a deadline was needed" then meant the machine, not the row
+LOADED_DEADLINE_S = 30.0
+
+
 def deadlines_met(r: SystemRun) -> bool:
     p = r.summaries["plant"]
     return (p.ticks == round(r.scenario.duration_s * r.rate_hz) and p.deadline_waits == 0
@@ -38,7 +44,7 @@ def deadlines_met(r: SystemRun) -> bool:
 def flood() -> SystemRun:
     actions = [Action(t, "flood", node, count=300) for t in (40, 120, 200, 280) for node in NODES]
     rules = {"plant": [Foreign(p=0.01, count=10, kind="mixed")]}  # random bursts onto the bus for all
-    return run(scenario("baseline"), seed=FLOOD_SEED, faults=rules, actions=actions)
+    return run(scenario("baseline"), seed=FLOOD_SEED, faults=rules, actions=actions, deadline_s=LOADED_DEADLINE_S)
 
 
 def test_unknown_ids_remote_error_frames_floods(flood: SystemRun, baseline: SystemRun, row_record: RowRecord) -> None:
@@ -68,7 +74,8 @@ def test_unknown_ids_remote_error_frames_floods(flood: SystemRun, baseline: Syst
 
 @pytest.fixture(scope="module")
 def stall() -> SystemRun:
-    return run(scenario("baseline"), seed=STALL_SEED, actions=[Action(10, "stall_reader", count=16)])
+    return run(scenario("baseline"), seed=STALL_SEED, actions=[Action(10, "stall_reader", count=16)],
+               deadline_s=LOADED_DEADLINE_S)
 
 
 def test_receiver_that_stops_reading(stall: SystemRun, baseline: SystemRun, proto: dbc.Protocol,
