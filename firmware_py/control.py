@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -298,14 +299,9 @@ def guard_torque(raw_nm: FloatArray, limit_nm: FloatArray) -> tuple[FloatArray, 
     return out, np.abs(raw) > limit_nm, False
 
 
-def solve_spd3(mass: FloatArray, rhs: FloatArray) -> FloatArray:
-    """x of M x = rhs for a symmetric positive-definite 3x3 M (a mass matrix), by Cholesky in floats.
-
-    A tenth of ``np.linalg.solve``'s cost at this size; a matrix that is not positive definite (never a
-    real mass matrix) goes to ``np.linalg.solve``.
-    """
-    (m00, m01, m02), (_, m11, m12), (_, _, m22) = mass.tolist()
-    b0, b1, b2 = rhs.tolist()
+def _cholesky_solve3(m: list[list[float]], b0: float, b1: float, b2: float) -> tuple[float, float, float] | None:
+    """x of M x = b for a symmetric 3x3 M given as rows of floats, by Cholesky; None if M is not SPD."""
+    (m00, m01, m02), (_, m11, m12), (_, _, m22) = m
     if m00 > 0.0:
         l00 = math.sqrt(m00)
         l10, l20 = m01 / l00, m02 / l00
@@ -322,7 +318,20 @@ def solve_spd3(mass: FloatArray, rhs: FloatArray) -> FloatArray:
                 x2 = y2 / l22
                 x1 = (y1 - l21 * x2) / l11
                 x0 = (y0 - l10 * x1 - l20 * x2) / l00
-                return np.array([x0, x1, x2])
+                return x0, x1, x2
+    return None
+
+
+def solve_spd3(mass: FloatArray, rhs: FloatArray) -> FloatArray:
+    """x of M x = rhs for a symmetric positive-definite 3x3 M (a mass matrix), by Cholesky in floats.
+
+    A tenth of ``np.linalg.solve``'s cost at this size; a matrix that is not positive definite (never a
+    real mass matrix) goes to ``np.linalg.solve``.
+    """
+    b0, b1, b2 = rhs.tolist()
+    x = _cholesky_solve3(mass.tolist(), b0, b1, b2)
+    if x is not None:
+        return np.array(x)
     return np.asarray(np.linalg.solve(mass, rhs), dtype=float)
 
 
@@ -341,6 +350,7 @@ class Controller:
         self.gains = gains
         self.dt_s = dt_s
         self._limit = np.asarray(gains.torque_limit_nm, dtype=float)
+        self._limit_f = tuple(self._limit.tolist())
         mg = gains.motion
         self._om2 = np.asarray(mg.omega2, dtype=float)
         self._xi1 = np.asarray(mg.xi, dtype=float)
@@ -348,18 +358,29 @@ class Controller:
         self._p = None if mg.p is None else np.asarray(mg.p, dtype=float)
         self._eta = np.asarray(gains.robust.eta, dtype=float)
         self._phi = np.asarray(gains.robust.phi, dtype=float)
+        # the float path (``step``) covers the inverse-model law with α = 1, the project's only configuration;
+        # the others run the array form
+        self._float_path = gains.law == LawKind.COMPUTED_TORQUE and mg.alpha == 1.0
+        self._om2_f = tuple(self._om2.tolist())
+        self._xi1_f = tuple(self._xi1.tolist())
+        self._xi2_f = tuple(np.asarray(self._xi2, dtype=float).tolist())
+        self._p_f = None if self._p is None else tuple(self._p.tolist())
+        fg = gains.force
+        self._kf2_sliding = fg.kf2_sliding()
         self.reset()
 
     def reset(self) -> None:
         """Back to phase 1 on every joint and force component; forget the force-difference filters."""
         self._phase = [Phase.REACHING] * 3
-        self._s_prev: FloatArray | None = None
+        # float tuples on the float path, arrays on the array form
+        self._s_prev: Any = None
         self._fphase = [Phase.REACHING] * 2
-        self._sf_prev: FloatArray | None = None
-        self._df_prev: FloatArray | None = None
-        self._dfd = np.zeros(2)  # filtered ΔḞ, N/s
-        self._dfd_prev = np.zeros(2)
-        self._dfdd = np.zeros(2)  # filtered ΔF̈, N/s²
+        self._sf_prev: Any = None
+        self._df_prev: Any = None
+        zero2: Any = (0.0, 0.0) if self._float_path else np.zeros(2)
+        self._dfd = zero2  # filtered ΔḞ, N/s
+        self._dfd_prev = zero2
+        self._dfdd = zero2  # filtered ΔF̈, N/s²
 
     @property
     def phase(self) -> tuple[Phase, Phase, Phase]:
@@ -394,7 +415,7 @@ class Controller:
                     kf2[i] = fg.kf2_sliding()
         return np.asarray(f_d + fg.kf1 * df + kf2 * self._dfd + fg.kf3 * self._dfdd, dtype=float)
 
-    def step(
+    def _step_array(
         self,
         q: FloatArray,
         qd: FloatArray,
@@ -405,10 +426,7 @@ class Controller:
         force_meas_n: FloatArray | None = None,
         qdd_meas: FloatArray | None = None,
     ) -> ControlOutput:
-        """One control tick: estimated state (q rad, q̇ rad/s), reference (q_d, q̇_d, q̈_d), tip forces (N).
-
-        ``qdd_meas`` (rad/s²) is needed only when α != 1 (acceleration feedback).
-        """
+        """``step`` on numpy arrays: every law (the robust one, α != 1); the reference of the float path."""
         mg = self.gains.motion
         inputs = [q, qd, q_des, qd_des, qdd_des]
         inputs += [v for v in (force_des_n, force_meas_n, qdd_meas) if v is not None]
@@ -462,6 +480,143 @@ class Controller:
             s=s,
             force_cmd_n=f_cmd,
             model_accel_rad_s2=np.asarray(accel, dtype=float),
+        )
+
+
+    def _force_command_f(self, fd0: float, fd1: float, fm0: float, fm1: float) -> tuple[float, float]:
+        """``_force_command`` on floats: the same element-wise operations in the same order."""
+        fg = self.gains.force
+        dt = self.dt_s
+        df0, df1 = fd0 - fm0, fd1 - fm1
+        a = dt / (fg.tau_s + dt)
+        prev = self._df_prev
+        if prev is not None:
+            p0, p1 = prev
+            r0, r1 = (df0 - p0) / dt, (df1 - p1) / dt
+            o0, o1 = self._dfd
+            n0, n1 = o0 + a * (r0 - o0), o1 + a * (r1 - o1)
+            dd0, dd1 = self._dfdd
+            self._dfd_prev = (o0, o1)
+            self._dfd = (n0, n1)
+            self._dfdd = (dd0 + a * ((n0 - o0) / dt - dd0), dd1 + a * ((n1 - o1) / dt - dd1))
+        self._df_prev = (df0, df1)
+        v0, v1 = self._dfd
+        k0 = k1 = fg.kf2
+        if fg.p_f is not None:
+            sf0, sf1 = v0 + fg.p_f * df0, v1 + fg.p_f * df1
+            sp = self._sf_prev
+            ph = self._fphase
+            if sp is not None:
+                if ph[0] == Phase.REACHING and sp[0] * sf0 <= 0.0:
+                    ph[0] = Phase.SLIDING
+                if ph[1] == Phase.REACHING and sp[1] * sf1 <= 0.0:
+                    ph[1] = Phase.SLIDING
+            self._sf_prev = (sf0, sf1)
+            if ph[0] == Phase.SLIDING:
+                k0 = self._kf2_sliding
+            if ph[1] == Phase.SLIDING:
+                k1 = self._kf2_sliding
+        w0, w1 = self._dfdd
+        return (fd0 + fg.kf1 * df0 + k0 * v0 + fg.kf3 * w0, fd1 + fg.kf1 * df1 + k1 * v1 + fg.kf3 * w1)
+
+    def step(
+        self,
+        q: FloatArray,
+        qd: FloatArray,
+        q_des: FloatArray,
+        qd_des: FloatArray,
+        qdd_des: FloatArray,
+        force_des_n: FloatArray | None = None,
+        force_meas_n: FloatArray | None = None,
+        qdd_meas: FloatArray | None = None,
+    ) -> ControlOutput:
+        """One control tick: estimated state (q rad, q̇ rad/s), reference (q_d, q̇_d, q̈_d), tip forces (N).
+
+        ``qdd_meas`` (rad/s²) is needed only when α != 1 (acceleration feedback). The inverse-model law
+        with α = 1 runs on floats (the element-wise operations of ``_step_array`` in the same order; the
+        matrix-vector products summed left to right, within 1e-12 of numpy's, see
+        tests/test_mcu_control_floats.py); the other laws run ``_step_array``.
+        """
+        if not self._float_path:
+            return self._step_array(q, qd, q_des, qd_des, qdd_des, force_des_n, force_meas_n, qdd_meas)
+        q0, q1, q2 = np.asarray(q, dtype=float).tolist()
+        w0, w1, w2 = np.asarray(qd, dtype=float).tolist()
+        r0, r1, r2 = np.asarray(q_des, dtype=float).tolist()
+        v0, v1, v2 = np.asarray(qd_des, dtype=float).tolist()
+        a0, a1, a2 = np.asarray(qdd_des, dtype=float).tolist()
+        fd0, fd1 = (0.0, 0.0) if force_des_n is None else np.asarray(force_des_n, dtype=float).tolist()
+        fm0, fm1 = (fd0, fd1) if force_meas_n is None else np.asarray(force_meas_n, dtype=float).tolist()
+        isf = math.isfinite
+        if not (isf(q0) and isf(q1) and isf(q2) and isf(w0) and isf(w1) and isf(w2) and isf(r0) and isf(r1)
+                and isf(r2) and isf(v0) and isf(v1) and isf(v2) and isf(a0) and isf(a1) and isf(a2)
+                and isf(fd0) and isf(fd1) and isf(fm0) and isf(fm1)) or (
+                qdd_meas is not None and not np.isfinite(np.asarray(qdd_meas, dtype=float)).all()):
+            # a NaN/Inf input never reaches the actuator (and never enters the phase/filter memory)
+            z = np.zeros(3)
+            return ControlOutput(
+                z, np.full(3, np.nan), np.zeros(3, dtype=bool), True, self.phase, z, np.zeros(2)
+            )
+        e0, e1, e2 = r0 - q0, r1 - q1, r2 - q2
+        d0, d1, d2 = v0 - w0, v1 - w1, v2 - w2
+        x0, x1, x2 = self._xi1_f
+        pp = self._p_f
+        s = (0.0, 0.0, 0.0)
+        if pp is not None:
+            s = (d0 + pp[0] * e0, d1 + pp[1] * e1, d2 + pp[2] * e2)
+            ph = self._phase
+            sp = self._s_prev
+            if sp is not None:
+                for j in range(3):
+                    if ph[j] == Phase.REACHING and sp[j] * s[j] <= 0.0:
+                        ph[j] = Phase.SLIDING
+            self._s_prev = s
+            if Phase.SLIDING in ph:
+                y0, y1, y2 = self._xi2_f
+                if ph[0] == Phase.SLIDING:
+                    x0 = y0
+                if ph[1] == Phase.SLIDING:
+                    x1 = y1
+                if ph[2] == Phase.SLIDING:
+                    x2 = y2
+        model = self.model
+        mass = model.mass_matrix(q)
+        m = mass.tolist()
+        b0, b1, b2 = model.bias(q, qd).tolist()
+        g0, g1, g2 = model.gravity(q).tolist()
+        n0, n1, n2 = b0 + g0, b1 + g1, b2 + g2
+        (j00, j01, j02), (j10, j11, j12) = jacobian(q, model.link_m).tolist()
+        o0, o1, o2 = self._om2_f
+        c0 = a0 + 2.0 * x0 * d0 + o0 * e0
+        c1 = a1 + 2.0 * x1 * d1 + o1 * e1
+        c2 = a2 + 2.0 * x2 * d2 + o2 * e2
+        f0, f1 = self._force_command_f(fd0, fd1, fm0, fm1)
+        m0, m1, m2 = m
+        t0 = (m0[0] * c0 + m0[1] * c1 + m0[2] * c2) + n0 + (j00 * f0 + j10 * f1)
+        t1 = (m1[0] * c0 + m1[1] * c1 + m1[2] * c2) + n1 + (j01 * f0 + j11 * f1)
+        t2 = (m2[0] * c0 + m2[1] * c1 + m2[2] * c2) + n2 + (j02 * f0 + j12 * f1)
+        raw = (t0, t1, t2)
+        if not (isf(t0) and isf(t1) and isf(t2)):
+            return ControlOutput(np.zeros(3), np.array(raw), np.zeros(3, dtype=bool), True, self.phase,
+                                 np.array(s), np.array((f0, f1)), np.zeros(3))
+        l0, l1, l2 = self._limit_f
+        # np.clip's rule (finite here): min(max(raw, -limit), limit)
+        u0, u1, u2 = min(max(t0, -l0), l0), min(max(t1, -l1), l1), min(max(t2, -l2), l2)
+        sat = (abs(t0) > l0, abs(t1) > l1, abs(t2) > l2)
+        k0 = u0 - n0 - (j00 * fm0 + j10 * fm1)
+        k1 = u1 - n1 - (j01 * fm0 + j11 * fm1)
+        k2 = u2 - n2 - (j02 * fm0 + j12 * fm1)
+        acc = _cholesky_solve3(m, k0, k1, k2)
+        accel = np.array(acc) if acc is not None else np.asarray(
+            np.linalg.solve(mass, np.array((k0, k1, k2))), dtype=float)
+        return ControlOutput(
+            torque_nm=np.array((u0, u1, u2)),
+            raw_torque_nm=np.array(raw),
+            saturated=np.array(sat),
+            nonfinite=False,
+            phase=(ph[0], ph[1], ph[2]) if pp is not None else self.phase,
+            s=np.array(s),
+            force_cmd_n=np.array((f0, f1)),
+            model_accel_rad_s2=accel,
         )
 
 
