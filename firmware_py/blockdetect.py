@@ -94,11 +94,16 @@ class BlockDetector:
         self._probe_q0 = [0.0] * n_joints  # the joint's angle when its probe started, rad
         self._probe_moved = [0.0] * n_joints  # the largest |q - q0| seen during the probe, rad
 
-    def _arr(self, v: ArrayLike, name: str) -> list[float]:
+    def _floats(self, v: ArrayLike, name: str) -> list[float]:
+        """v as n Python floats (signed); a list of n floats or a float64 n-vector is taken as it is."""
+        if type(v) is list and len(v) == self.n and all(type(x) is float for x in v):
+            return v
+        if type(v) is np.ndarray and v.shape == (self.n,) and v.dtype == np.float64:
+            return v.tolist()
         a = np.asarray(v, dtype=float).reshape(-1)
         if a.shape != (self.n,):
             raise ValueError(f"BlockDetector.update: {name} needs {self.n} values, got shape {a.shape}")
-        return [abs(x) for x in a.tolist()]
+        return a.tolist()
 
     def probe_offset(self) -> tuple[list[float], list[float]]:
         """The probe's reference offset for the coming tick: (Δq rad, dΔq/dk rad per tick) per joint.
@@ -133,14 +138,16 @@ class BlockDetector:
         """One tick: transducer flags, position error q_d - q (rad), applied torque (N·m), q̇ estimate,
         the measured angles (rad; without them no probe runs) and the joint torques the MCU's model
         explains by the load (N·m: Jᵀ F of the measured tip force, + g(q); None: no load known)."""
-        tr_a = np.asarray(transducer, dtype=bool).reshape(-1)
-        if tr_a.shape != (self.n,):
-            raise ValueError(f"BlockDetector.update: transducer needs {self.n} flags, got shape {tr_a.shape}")
-        tr: list[bool] = tr_a.tolist()
-        err_signed = np.asarray(err_rad, dtype=float).reshape(-1).tolist()
-        err = self._arr(err_rad, "err_rad")
-        self._arr(torque_nm, "torque_nm")  # its shape, checked
-        tau_signed = np.asarray(torque_nm, dtype=float).reshape(-1).tolist()
+        if type(transducer) is np.ndarray and transducer.shape == (self.n,) and transducer.dtype == np.bool_:
+            tr: list[bool] = transducer.tolist()
+        else:
+            tr_a = np.asarray(transducer, dtype=bool).reshape(-1)
+            if tr_a.shape != (self.n,):
+                raise ValueError(f"BlockDetector.update: transducer needs {self.n} flags, got shape {tr_a.shape}")
+            tr = tr_a.tolist()
+        err_signed = self._floats(err_rad, "err_rad")
+        err = [abs(x) for x in err_signed]
+        tau_signed = self._floats(torque_nm, "torque_nm")
         if load_nm is not None:
             ld = np.asarray(load_nm, dtype=float).reshape(-1).tolist()
             if len(ld) != self.n:
@@ -149,7 +156,7 @@ class BlockDetector:
         q = None if q_rad is None else np.asarray(q_rad, dtype=float).reshape(-1).tolist()
         if q is not None and len(q) != self.n:
             raise ValueError(f"BlockDetector.update: q_rad needs {self.n} values, got {len(q)}")
-        vel = self._arr(qd_est_rad_s, "qd_est_rad_s")
+        vel = [abs(x) for x in self._floats(qd_est_rad_s, "qd_est_rad_s")]
         c = self.cfg
         resid = [False] * self.n
         newly_b = [False] * self.n

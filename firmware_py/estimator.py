@@ -252,6 +252,16 @@ class JointEstimate:
     sensor_fault: bool  # latched: any joint had a NaN/Inf reading or too many consecutive rejections
 
 
+def _floats(v: ArrayLike, n: int, what: str) -> list[float]:
+    """v as n Python floats (a float64 n-vector directly), or a one-line ValueError."""
+    if type(v) is np.ndarray and v.shape == (n,) and v.dtype == np.float64:
+        return v.tolist()
+    a = np.asarray(v, dtype=float).reshape(-1)
+    if a.shape != (n,):
+        raise ValueError(f"JointEstimator.step: expected {n} {what}, got shape {a.shape}")
+    return a.tolist()
+
+
 class JointEstimator:
     """A JointKalman per joint; ``step`` takes the tick's encoder angles (rad)."""
 
@@ -272,14 +282,10 @@ class JointEstimator:
 
     def step(self, z_rad: ArrayLike, accel_rad_s2: ArrayLike | None = None) -> JointEstimate:
         """Fuse one tick's encoder angles (rad), given the known accelerations over the tick (rad/s²)."""
-        z = np.asarray(z_rad, dtype=float).reshape(-1)
         n = len(self.joints)
-        if z.shape != (n,):
-            raise ValueError(f"JointEstimator.step: expected {n} encoder angles, got shape {z.shape}")
-        acc = np.zeros(n) if accel_rad_s2 is None else np.asarray(accel_rad_s2, dtype=float).reshape(-1)
-        if acc.shape != (n,):
-            raise ValueError(f"JointEstimator.step: expected {n} accelerations, got shape {acc.shape}")
-        ups = [jk.step(zj, aj) for jk, zj, aj in zip(self.joints, z.tolist(), acc.tolist(), strict=True)]
+        zl = _floats(z_rad, n, "encoder angles")
+        al = [0.0] * n if accel_rad_s2 is None else _floats(accel_rad_s2, n, "accelerations")
+        ups = [jk.step(zj, aj) for jk, zj, aj in zip(self.joints, zl, al, strict=True)]
         return JointEstimate(
             q_rad=np.array([u.angle_rad for u in ups]),
             qd_rad_s=np.array([u.velocity_rad_s for u in ups]),

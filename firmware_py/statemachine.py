@@ -36,6 +36,7 @@ from firmware_py.interp import DEFAULT_HOST_PERIOD_S, InterpMode, TargetInterpol
 from firmware_py.model import DEFAULT_LINK_M, DiagonalModel, RigidModel, forward_dynamics, jacobian
 
 FloatArray = NDArray[np.float64]
+_F64 = np.dtype(np.float64)
 
 #: Default watchdog timeout: 10 host periods of 20 ms, s.
 DEFAULT_WATCHDOG_S = 0.200
@@ -122,6 +123,8 @@ def check_config(cfg: McuConfig, dt_s: float = 0.004) -> str:
 
 def _as_vec(values: object, n: int) -> FloatArray | None:
     """values as a finite float vector of length n, or None (never raises)."""
+    if type(values) is np.ndarray and values.shape == (n,) and values.dtype == _F64:  # the usual case
+        return values.copy() if all(map(math.isfinite, values.tolist())) else None
     try:
         a = np.asarray(values, dtype=float)
     except (TypeError, ValueError):
@@ -133,6 +136,8 @@ def _as_vec(values: object, n: int) -> FloatArray | None:
 
 def _as_vec_any(values: object, n: int) -> FloatArray:
     """values as a float vector of length n (NaN/Inf kept), or n NaNs when malformed (never raises)."""
+    if type(values) is np.ndarray and values.shape == (n,) and values.dtype == _F64:  # the usual case
+        return values.copy()
     try:
         a = np.asarray(values, dtype=float).reshape(-1)
     except (TypeError, ValueError):
@@ -142,6 +147,8 @@ def _as_vec_any(values: object, n: int) -> FloatArray:
 
 def _as_flags(values: object, n: int) -> NDArray[np.bool_] | None:
     """values as n booleans, or None when malformed (never raises)."""
+    if type(values) is np.ndarray and values.shape == (n,) and values.dtype == np.bool_:  # the usual case
+        return values.copy()
     try:
         a = np.asarray(values).reshape(-1)
     except (TypeError, ValueError):
@@ -538,8 +545,9 @@ class FingerCore:
         """
         if len(self._enc_hist) <= RAW_VEL_TICKS:
             return qd
-        raw = (self._enc_hist[-1] - self._enc_hist[0]) / (RAW_VEL_TICKS * self.dt_s)
-        return np.where(np.isfinite(raw), raw, qd)
+        span = RAW_VEL_TICKS * self.dt_s
+        raw = [(a - b) / span for a, b in zip(self._enc_hist[-1].tolist(), self._enc_hist[0].tolist(), strict=True)]
+        return np.array([r if math.isfinite(r) else v for r, v in zip(raw, qd.tolist(), strict=True)])
 
     def retarget(self, theta_rad: object, now_s: float) -> Transition:
         """A new joint target (rad) planned by the node (IK re-solve): a TARGET that does not feed the watchdog."""
@@ -573,7 +581,9 @@ class FingerCore:
         force_meas_n = _as_vec(force_meas_n, 2) if force_meas_n is not None else None
         est = self.estimator.step(enc, self._accel)
         q, qd = est.q_rad, est.qd_rad_s
-        q_ok = bool(np.isfinite(q).all())
+        ql = q.tolist()
+        isf = math.isfinite
+        q_ok = isf(ql[0]) and isf(ql[1]) and isf(ql[2])
         if q_ok:
             self._q, self._qd = q, qd
         if est.sensor_fault:
@@ -582,11 +592,11 @@ class FingerCore:
                 self.sm.on_fault(LatchedFault.SENSOR_FAULT, now_s, f"encoder: joints {bad}", q), now_s
             ).actions
         events += self._apply(self.sm.tick(now_s, q_now=self._q), now_s).actions
-        torque = np.zeros(3)
+        torque_l = [0.0, 0.0, 0.0]
         saturated = False
         accel: FloatArray | None = None  # the model's q̈ for the torque sent (None: compute it below)
         mode = self.sm.drive_mode
-        fm = None if force_meas_n is None else np.asarray(force_meas_n, dtype=float)
+        fm = force_meas_n  # a finite 2-vector or None
         if mode != DriveMode.OFF and self.controller is not None and self.interp is not None and q_ok:
             ref = self.interp.sample(now_s)
             ref_q, ref_qd, ref_qdd = ref.q, ref.qd, ref.qdd
@@ -605,16 +615,20 @@ class FingerCore:
                 ).actions
             else:
                 cap = self.sm.torque_cap_nm
-                torque = np.minimum(np.maximum(out.torque_nm, -cap), cap)  # np.clip's rule, without its wrapper
-                capped = bool((np.abs(out.torque_nm) > cap).any())
-                saturated = bool(out.saturated.any() or capped)
+                tl = out.torque_nm.tolist()
+                # np.clip's rule (finite here): min(max(t, -cap), cap)
+                torque_l = [min(max(t, -cap), cap) for t in tl]
+                capped = abs(tl[0]) > cap or abs(tl[1]) > cap or abs(tl[2]) > cap
+                saturated = bool(out.saturated.any()) or capped
                 accel = None if capped else out.model_accel_rad_s2
-                err = ref_q - q
+                rl = ref_q.tolist()
+                err = [rl[0] - ql[0], rl[1] - ql[1], rl[2] - ql[2]]
                 load = None
-                if fm is not None and bool((np.abs(err) >= self.cfg.block.err_rad).any()):
+                e_th = self.cfg.block.err_rad
+                if fm is not None and (abs(err[0]) >= e_th or abs(err[1]) >= e_th or abs(err[2]) >= e_th):
                     # what the load explains (only needed while the residual may count): Jᵀ F + g(q)
                     load = jacobian(q, self.cfg.model.link_m).T @ fm + self.cfg.model.gravity(q)
-                rep = self.detector.update(tr_flags, err, torque, self._detector_velocity(qd),
+                rep = self.detector.update(tr_flags, err, torque_l, self._detector_velocity(qd),
                                            enc if mode == DriveMode.TRACK else None,  # the probe reads the encoder
                                            load)
                 if any(rep.newly_blocked):
@@ -630,16 +644,19 @@ class FingerCore:
                         ),
                         now_s,
                     ).actions
-        if self.sm.drive_mode == DriveMode.OFF:
-            torque = np.zeros(3)
-        torque = np.where(np.isfinite(torque), torque, 0.0)  # the last guard before the actuator
+        drive_off = self.sm.drive_mode == DriveMode.OFF
+        if drive_off:
+            torque_l = [0.0, 0.0, 0.0]
+        torque_l = [t if isf(t) else 0.0 for t in torque_l]  # the last guard before the actuator
+        torque = np.array(torque_l)
         self._accel = np.zeros(3)
         if q_ok and self.controller is not None:
-            if accel is None or self.sm.drive_mode == DriveMode.OFF:
-                f_tip = np.zeros(2) if fm is None or not np.isfinite(fm).all() else fm
+            if accel is None or drive_off:
+                f_tip = np.zeros(2) if fm is None else fm
                 accel = forward_dynamics(self.cfg.model, q, qd, torque, f_tip)
-            blocked = np.asarray(self.detector.blocked, dtype=bool)
-            self._accel = np.where(np.isfinite(accel) & ~blocked, accel, 0.0)
+            blocked = self.detector.blocked
+            self._accel = np.array([a if isf(a) and not b else 0.0
+                                    for a, b in zip(accel.tolist(), blocked, strict=True)])
         q_rep = q if q_ok else (self._q if self._q is not None else np.zeros(3))
         return TickOutput(
             torque_nm=torque,
