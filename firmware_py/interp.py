@@ -82,6 +82,7 @@ class TargetInterpolator:
         self._end = q
         self._end_v = np.zeros_like(q)
         self._coef: FloatArray | None = None
+        self._coef_cols: list[tuple[float, ...]] = []
         self._t0 = 0.0
         self._t_end = -np.inf  # when the last segment ended (s); -inf: at rest since reset
 
@@ -110,6 +111,7 @@ class TargetInterpolator:
             a0 = ref.qdd
             v1 = (th - ref.q) / t
         self._coef = quintic_coeffs(ref.q, v0, a0, th, v1, np.zeros(self._n), t)
+        self._coef_cols = [tuple(col) for col in self._coef.T.tolist()]  # per joint: c_0..c_5
         self._t0 = now_s
         self._end = th
         self._end_v = v1
@@ -126,9 +128,14 @@ class TargetInterpolator:
             z = np.zeros(self._n)
             return Reference(self._end.copy(), z, z.copy())
         tau = max(tau, 0.0)
-        c = self._coef
-        powers = tau ** np.arange(6)
-        q = powers @ c
-        qd = (np.arange(1, 6) * powers[:5]) @ c[1:]
-        qdd = (np.array([2.0, 6.0, 12.0, 20.0]) * powers[:4]) @ c[2:]
-        return Reference(q, qd, qdd)
+        # Σ_i c_i τ^i and its derivatives on floats, summed in i order (numpy's ``powers @ c`` form is the
+        # reference: tests/test_mcu_interp_floats.py, within 1e-12)
+        p1, p2, p3, p4, p5 = tau, tau**2, tau**3, tau**4, tau**5
+        w1, w2, w3, w4 = 2.0 * p1, 3.0 * p2, 4.0 * p3, 5.0 * p4
+        u1, u2, u3 = 6.0 * p1, 12.0 * p2, 20.0 * p3
+        q, qd, qdd = [], [], []
+        for c0, c1, c2, c3, c4, c5 in self._coef_cols:
+            q.append(c0 + p1 * c1 + p2 * c2 + p3 * c3 + p4 * c4 + p5 * c5)
+            qd.append(c1 + w1 * c2 + w2 * c3 + w3 * c4 + w4 * c5)
+            qdd.append(2.0 * c2 + u1 * c3 + u2 * c4 + u3 * c5)
+        return Reference(np.array(q), np.array(qd), np.array(qdd))
