@@ -408,10 +408,10 @@ class McuProgram:
             outs += self.status_frames(out)
         if tick % self.heartbeat_every == 0:
             outs.append(("Heartbeat", heartbeat_values(self.state, self.faults)))
-        torque = np.asarray(out.torque_nm, dtype=float)
-        if not np.isfinite(torque).all():
+        torque = np.asarray(out.torque_nm, dtype=float).tolist()
+        if not all(map(math.isfinite, torque)):
             self.summary.torque_nonfinite += 1
-        outs.append(("ActuatorTorque", torque_values([float(t) for t in torque])))
+        outs.append(("ActuatorTorque", torque_values(torque)))
         return outs
 
     def limits(self, out: TickOutput) -> int:

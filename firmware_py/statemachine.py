@@ -121,10 +121,18 @@ def check_config(cfg: McuConfig, dt_s: float = 0.004) -> str:
     return "" if gc.ok else gc.reason
 
 
+def _float_list(values: object, n: int) -> bool:
+    """True for a list or tuple of n Python floats (which numpy would convert as they are)."""
+    return isinstance(values, (list, tuple)) and len(values) == n and all(type(v) is float for v in values)
+
+
 def _as_vec(values: object, n: int) -> FloatArray | None:
     """values as a finite float vector of length n, or None (never raises)."""
     if type(values) is np.ndarray and values.shape == (n,) and values.dtype == _F64:  # the usual case
         return values.copy() if all(map(math.isfinite, values.tolist())) else None
+    if _float_list(values, n):  # the node's decoded values
+        a = np.array(values)
+        return a if all(map(math.isfinite, a.tolist())) else None
     try:
         a = np.asarray(values, dtype=float)
     except (TypeError, ValueError):
@@ -138,6 +146,8 @@ def _as_vec_any(values: object, n: int) -> FloatArray:
     """values as a float vector of length n (NaN/Inf kept), or n NaNs when malformed (never raises)."""
     if type(values) is np.ndarray and values.shape == (n,) and values.dtype == _F64:  # the usual case
         return values.copy()
+    if _float_list(values, n):  # the node's decoded values
+        return np.array(values)
     try:
         a = np.asarray(values, dtype=float).reshape(-1)
     except (TypeError, ValueError):
@@ -149,6 +159,8 @@ def _as_flags(values: object, n: int) -> NDArray[np.bool_] | None:
     """values as n booleans, or None when malformed (never raises)."""
     if type(values) is np.ndarray and values.shape == (n,) and values.dtype == np.bool_:  # the usual case
         return values.copy()
+    if isinstance(values, (tuple, list)) and len(values) == n and all(type(v) is bool for v in values):
+        return np.array(values, dtype=bool)
     try:
         a = np.asarray(values).reshape(-1)
     except (TypeError, ValueError):
