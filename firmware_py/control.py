@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from firmware_py.model import DynamicModel, jacobian
+from firmware_py.model import DynamicModel, RigidModel, jacobian, jacobian_rows
 
 FloatArray = NDArray[np.float64]
 
@@ -579,12 +579,16 @@ class Controller:
                 if ph[2] == Phase.SLIDING:
                     x2 = y2
         model = self.model
-        mass = model.mass_matrix(q)
-        m = mass.tolist()
-        b0, b1, b2 = model.bias(q, qd).tolist()
-        g0, g1, g2 = model.gravity(q).tolist()
+        if isinstance(model, RigidModel):  # its float forms: the same values, without the arrays
+            m: Any = model.mass_rows(q)
+            b0, b1, b2 = model.bias_floats(q, qd)
+            g0, g1, g2 = (0.0, 0.0, 0.0) if model.gravity_mps2 == (0.0, 0.0) else model.gravity(q).tolist()
+        else:
+            m = model.mass_matrix(q).tolist()
+            b0, b1, b2 = model.bias(q, qd).tolist()
+            g0, g1, g2 = model.gravity(q).tolist()
         n0, n1, n2 = b0 + g0, b1 + g1, b2 + g2
-        (j00, j01, j02), (j10, j11, j12) = jacobian(q, model.link_m).tolist()
+        (j00, j01, j02), (j10, j11, j12) = jacobian_rows(q, model.link_m)
         o0, o1, o2 = self._om2_f
         c0 = a0 + 2.0 * x0 * d0 + o0 * e0
         c1 = a1 + 2.0 * x1 * d1 + o1 * e1
@@ -607,7 +611,7 @@ class Controller:
         k2 = u2 - n2 - (j02 * fm0 + j12 * fm1)
         acc = _cholesky_solve3(m, k0, k1, k2)
         accel = np.array(acc) if acc is not None else np.asarray(
-            np.linalg.solve(mass, np.array((k0, k1, k2))), dtype=float)
+            np.linalg.solve(np.array(m), np.array((k0, k1, k2))), dtype=float)
         return ControlOutput(
             torque_nm=np.array((u0, u1, u2)),
             raw_torque_nm=np.array(raw),

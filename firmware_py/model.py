@@ -42,13 +42,18 @@ def _headings(q: FloatArray) -> tuple[float, float, float]:
 
 def jacobian(q: ArrayLike, link_m: float = DEFAULT_LINK_M) -> FloatArray:
     """Tip Jacobian d(x, y)/dq (2x3, m/rad); angles from +y."""
-    p0, p1, p2 = _headings(_vec3(q, "jacobian q"))
+    return np.array(jacobian_rows(_vec3(q, "jacobian q"), link_m))
+
+
+def jacobian_rows(q: FloatArray, link_m: float = DEFAULT_LINK_M) -> tuple[tuple[float, float, float], ...]:
+    """``jacobian`` of a checked 3-vector as two rows of floats (for the float paths)."""
+    p0, p1, p2 = _headings(q)
     c0, c1, c2 = math.cos(p0), math.cos(p1), math.cos(p2)
     s0, s1, s2 = math.sin(p0), math.sin(p1), math.sin(p2)
     # column j collects the headings distal of (and including) link j
     c12, s12 = c2 + c1, s2 + s1
-    return np.array([[link_m * (c12 + c0), link_m * c12, link_m * c2],
-                     [-link_m * (s12 + s0), -link_m * s12, -link_m * s2]])
+    return ((link_m * (c12 + c0), link_m * c12, link_m * c2),
+            (-link_m * (s12 + s0), -link_m * s12, -link_m * s2))
 
 
 class DynamicModel(Protocol):
@@ -157,6 +162,10 @@ class RigidModel:
                 tuple(map(float, self.armature_kgm2)), tuple(map(float, self.damping_nms)))
 
     def mass_matrix(self, q: FloatArray) -> FloatArray:
+        return np.array(self.mass_rows(q))
+
+    def mass_rows(self, q: FloatArray) -> tuple[tuple[float, float, float], ...]:
+        """M(q) as three rows of floats (``mass_matrix`` is this as an array)."""
         # M = Sᵀ H S with S lower-triangular ones: M_jk = Σ_{a>=j, b>=k} H_ab (suffix sums), in floats
         p0, p1, p2 = _headings(q)
         a0, a1, a2, inert, arm, _ = self._consts
@@ -171,11 +180,15 @@ class RigidModel:
         m2 = r2
         m1 = (r1[0] + m2[0], r1[1] + m2[1], r1[2] + m2[2])
         m0 = (r0[0] + m1[0], r0[1] + m1[1], r0[2] + m1[2])
-        return np.array([[m0[0] + arm[0], m0[1], m0[2]],
-                         [m1[0], m1[1] + arm[1], m1[2]],
-                         [m2[0], m2[1], m2[2] + arm[2]]])
+        return ((m0[0] + arm[0], m0[1], m0[2]),
+                (m1[0], m1[1] + arm[1], m1[2]),
+                (m2[0], m2[1], m2[2] + arm[2]))
 
     def bias(self, q: FloatArray, qd: FloatArray) -> FloatArray:
+        return np.array(self.bias_floats(q, qd))
+
+    def bias_floats(self, q: FloatArray, qd: FloatArray) -> tuple[float, float, float]:
+        """``bias`` as three floats."""
         # h_j = Σ_k a_jk sin(φ_j - φ_k) φ̇_k², C q̇ = Sᵀ h (suffix sums) + viscous friction, in floats
         p0, p1, p2 = _headings(q)
         w0, w1, w2 = _headings(qd)
@@ -188,7 +201,7 @@ class RigidModel:
         d0, d1, d2 = np.asarray(qd, dtype=float).tolist()
         t2 = h2
         t1 = h1 + t2
-        return np.array([h0 + t1 + damp[0] * d0, t1 + damp[1] * d1, t2 + damp[2] * d2])
+        return h0 + t1 + damp[0] * d0, t1 + damp[1] * d1, t2 + damp[2] * d2
 
     def gravity(self, q: FloatArray) -> FloatArray:
         if self.gravity_mps2 == (0.0, 0.0):
