@@ -115,6 +115,7 @@ class ParamId(IntEnum):
     BLOCKED_POLICY = 15
     HEARTBEAT_PERIOD = 16
     IK_TOLERANCE = 17
+    GRAVITY = 18  # Index 1 = g_x, 2 = g_y in the finger's base frame, m/s^2
 
 
 class ConfigResult(IntEnum):

@@ -271,7 +271,7 @@ def test_every_rejection_reason_is_reached_and_counted() -> None:
     body = bytes([0, 1, 0]) + struct.pack("<f", math.nan)
     got = rx.receive(_frame(0x02C, _with_crc("ConfigWrite_F1", body)))
     assert _reason(got) is RejectReason.NON_FINITE
-    # enum raw beyond the signal's range (ParamId 99, range [1|17])
+    # enum raw beyond the signal's range (ParamId 99, range [1|18])
     body = bytes([1, 99, 0]) + struct.pack("<f", 1.0)
     got = rx.receive(_frame(0x02C, _with_crc("ConfigWrite_F1", body)))
     assert _reason(got) is RejectReason.OUT_OF_RANGE
