@@ -44,6 +44,8 @@ DEFAULT_WATCHDOG_S = 0.200
 WATCHDOG_SLACK_S = 1e-9
 #: Default hold torque cap as a fraction of the actuator limit.
 DEFAULT_HOLD_FRACTION = 0.30
+#: largest |g| the MCU's model accepts, m/s^2 (twice the Earth's: beyond it a wrong unit or a slip, not a tilt)
+MAX_GRAVITY_MPS2 = 20.0
 #: Window of the encoder-difference speed the block detector uses, ticks (20 ms at 250 Hz: a 14-bit
 #: encoder's LSB over it is 0.019 rad/s, well under the detector's 0.15 rad/s "still" threshold).
 RAW_VEL_TICKS = 5
@@ -107,6 +109,9 @@ def check_config(cfg: McuConfig, dt_s: float = 0.004) -> str:
         return f"q_min_rad[{j}]: must be below q_max_rad[{j}], got {lo[j]} >= {hi[j]}"
     if not math.isclose(cfg.model.link_m, cfg.link_m, rel_tol=1e-12):
         return f"model.link_m: {cfg.model.link_m} m differs from link_m {cfg.link_m} m"
+    g = cfg.model.gravity_mps2 if isinstance(cfg.model, RigidModel) else (0.0, 0.0)
+    if not (len(g) == 2 and all(map(math.isfinite, g)) and math.hypot(*g) <= MAX_GRAVITY_MPS2):
+        return f"model.gravity_mps2: must be 2 finite components with |g| <= {MAX_GRAVITY_MPS2:g} m/s^2, got {g}"
     if not (math.isfinite(cfg.host_period_s) and cfg.host_period_s > 0.0):
         return f"host_period_s: must be > 0 s, got {cfg.host_period_s}"
     if not math.isclose(cfg.estimator.dt_s, dt_s, rel_tol=1e-9):

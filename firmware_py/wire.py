@@ -24,7 +24,8 @@ from dbc import NodeState as WireState
 from firmware_py.control import GainSet, MotionGains
 from firmware_py.faults import NodeState
 from firmware_py.kinematics import IKResult, fk, solve
-from firmware_py.statemachine import McuConfig
+from firmware_py.model import RigidModel
+from firmware_py.statemachine import MAX_GRAVITY_MPS2, McuConfig
 
 Point = tuple[float, float]
 Q3 = tuple[float, float, float]
@@ -101,7 +102,8 @@ def apply_param(
     as ω²), ``xi_*`` 1/s, ``p_*`` 1/s (0 = no sliding-mode scheme), stops rad, ``torque_limit`` N·m (at most
     ``torque_max_nm``, the actuator frame's range), ``command_timeout`` and ``heartbeat_period`` s
     (the latter rounded to whole ticks of ``dt_s``), ``blocked_policy`` 0 = nearest / 1 = stay,
-    ``ik_tolerance`` relative to the link length.
+    ``ik_tolerance`` relative to the link length, ``gravity`` m/s^2 (Index 1 = g_x, 2 = g_y in the finger's
+    base frame, |g| <= ``MAX_GRAVITY_MPS2``).
     """
 
     def bad(why: str) -> ParamOutcome:
@@ -115,6 +117,8 @@ def apply_param(
     v = float(value)
     if not math.isfinite(v):
         return bad(f"{name}: value {v} is not finite")
+    if p == ParamId.GRAVITY:
+        return _gravity(s, int(index), v)
     joints = _joints(int(index))
     if joints is None:
         return bad(f"{name}: Index {index} is not 0 (every joint) or a joint 1..3")
@@ -127,9 +131,9 @@ def apply_param(
         ParamId.P_SWITCH,
         ParamId.TORQUE_LIMIT,
     )
+    cfg = s.mcu
     if not per_joint and index != 0:
         return bad(f"{name}: not a per-joint parameter, Index must be 0, got {index}")
-    cfg = s.mcu
     m = cfg.gains.motion
     f = cfg.gains.force
 
@@ -212,6 +216,26 @@ def apply_param(
     return ParamOutcome(ConfigResult.UNKNOWN, s, f"ConfigWrite: ParamId {p.name} not handled")  # pragma: no cover
 
 
+def _gravity(s: Settings, index: int, v: float) -> ParamOutcome:
+    """ParamId.gravity: component ``index`` (1 = g_x, 2 = g_y) of the gravity vector in the finger's base
+    frame, m/s^2, applied to the MCU's rigid model (the control law's and the residual's g(q)). The vector
+    with the other component in effect must stay within ``MAX_GRAVITY_MPS2``."""
+    cfg = s.mcu
+    if index not in (1, 2):
+        return ParamOutcome(ConfigResult.OUT_OF_RANGE, s, f"gravity: Index {index} is not 1 (g_x) or 2 (g_y)")
+    model = cfg.model
+    if not isinstance(model, RigidModel):
+        if v == 0.0:
+            return ParamOutcome(ConfigResult.OK, s)  # the diagonal model has no gravity term: nothing to set
+        return ParamOutcome(ConfigResult.OUT_OF_RANGE, s, "gravity: the MCU's diagonal model has no gravity term")
+    gx, gy = model.gravity_mps2
+    g = (v, gy) if index == 1 else (gx, v)
+    if math.hypot(*g) > MAX_GRAVITY_MPS2:
+        return ParamOutcome(ConfigResult.OUT_OF_RANGE, s, f"gravity: |({g[0]}, {g[1]})| = {math.hypot(*g):.3g} "
+                                                          f"m/s^2 is above {MAX_GRAVITY_MPS2:g} m/s^2")
+    return ParamOutcome(ConfigResult.OK, replace(s, mcu=replace(cfg, model=replace(model, gravity_mps2=g))))
+
+
 def param_value(s: Settings, pid: int, index: int) -> float:
     """The value of a parameter now in effect (ConfigAck.Value), in the units of :func:`apply_param`.
 
@@ -226,6 +250,9 @@ def param_value(s: Settings, pid: int, index: int) -> float:
         return math.nan
     cfg = s.mcu
     m, f = cfg.gains.motion, cfg.gains.force
+    if p == ParamId.GRAVITY:
+        g = cfg.model.gravity_mps2 if isinstance(cfg.model, RigidModel) else (0.0, 0.0)
+        return float(g[index - 1]) if index in (1, 2) else math.nan
     table: dict[ParamId, float] = {
         ParamId.LINK_LENGTH: cfg.link_m,
         ParamId.JOINT_STOP_LO: cfg.q_min_rad[j],
