@@ -1061,8 +1061,9 @@ class Console:
     async def _arm(self, finger: int) -> None:
         from host.scenario_map import mcu_config_items
 
-        items = mcu_config_items(self.scenario)
         fingers = self.core._targets(finger)
+        per = {f: mcu_config_items(self.scenario, finger=f) for f in fingers}  # with its gravity when vertical
+        items = per[fingers[0]] if fingers else mcu_config_items(self.scenario)
         starts = {f: len(self.core.fingers[f].acks) for f in fingers}
         for f in fingers:
             # stop, clear, stop as the host node: a finger latched in TIMEOUT refuses the first stop, and the
@@ -1070,11 +1071,12 @@ class Console:
             self.core.node_command(f, NodeCommand.STOP)
             self.core.node_command(f, NodeCommand.CLEAR_FAULTS)
             self.core.node_command(f, NodeCommand.STOP)
-            for it in items:
+            for it in per[f]:
                 self.core.config_write(f, int(it.param), it.index, it.value)
-        expect = [(int(it.param), it.index) for it in items]
         bad = []
         for f in fingers:  # the acks of every finger come in the same tick; wait for each in turn
+            items = per[f]
+            expect = [(int(it.param), it.index) for it in items]
             acks = await self._acks(f, starts[f], expect, ARM_ACK_TIMEOUT_S)
             refused = [self.core.ack_text(f, x) for x in acks if int(x["Result"] or 0) != 0]
             if len(acks) < len(items) or refused:

@@ -227,6 +227,8 @@ class HostCore:
         self.stops = setup.stops_rad
         self.q0 = setup.q0_rad
         self.config_items: tuple[ConfigItem, ...] = setup.config
+        # each finger's whole list (the common items, then its gravity in its base frame when the plane is vertical)
+        self.finger_config: dict[int, tuple[ConfigItem, ...]] = setup.finger_config
         self.supervisor = Supervisor(self.fingers, hb_period_s, boot_deadline_s=boot_deadline_s)
         self.inline = inline_decisions
         # decide() runs in another thread in real-time mode: give it its own distributor (solver caches)
@@ -457,13 +459,14 @@ class HostCore:
                 # restarted host, whose first command the finger's E2E re-sync drops (docs/reliability.md).
                 self._command(out, f, NodeCommand.STOP)
                 a.pending = {}
-                for it in self.config_items:
+                items = self.finger_config.get(f, self.config_items)
+                for it in items:
                     self._encode(out, "ConfigWrite", f,
                                  {"ParamId": int(it.param), "Index": it.index, "Value": it.value})
                     a.pending[(int(it.param), it.index)] = it.value
                 a.arm, a.since_s, a.retries, a.failure = Arm.CONFIGURING, t, 0, ""
                 a.cycles += 1
-                self._event(f, "configure", f"stop, clear, stop, {len(self.config_items)} ConfigWrites")
+                self._event(f, "configure", f"stop, clear, stop, {len(items)} ConfigWrites")
             elif a.arm is Arm.CONFIGURING:
                 if a.failure:
                     a.arm = Arm.FAILED

@@ -21,7 +21,7 @@ from firmware_py.kinematics.geometry import tip
 from firmware_py.statemachine import McuConfig
 from hil_sim.scenario import Scenario
 from host.forces import F_MAX_N, F_MIN_N, GRAVITY_MPS2, TAU_MAX_NM, ForceDistributor
-from host.grasp import Box, Disc, Grasp, make_grasp
+from host.grasp import Box, Disc, Grasp, base_matrix, make_grasp
 from host.trajectory import Circle, Hold, Line, Trajectory, ViaPoints, load_trajectory
 
 FloatArray = NDArray[np.float64]
@@ -40,6 +40,7 @@ __all__ = [
     "base_poses_ccw",
     "distributor_from_scenario",
     "grasp_from_scenario",
+    "gravity_in_base",
     "host_setup",
     "initial_configuration",
     "initial_configurations",
@@ -296,12 +297,28 @@ class ConfigItem:
     value: float
 
 
+def gravity_in_base(scenario: Scenario, finger: int, grasp: Grasp | None = None) -> tuple[float, float]:
+    """The scenario's gravity (``GRAVITY_MPS2`` when ``scenario.gravity``, else zero) in the base frame of
+    ``finger`` (1-based, as on the bus), m/s^2: g_b = B(h)ᵀ g_world for the base heading h."""
+    g = grasp_from_scenario(scenario) if grasp is None else grasp
+    if not 1 <= finger <= g.n_fingers:
+        raise ScenarioMapError(f"finger {finger}: not a finger of this scenario (1..{g.n_fingers})")
+    if not scenario.gravity:
+        return (0.0, 0.0)
+    gb = base_matrix(g.bases[finger - 1].heading_rad).T @ np.asarray(GRAVITY_MPS2, dtype=float)
+    return (float(gb[0]), float(gb[1]))
+
+
 def mcu_config_items(scenario: Scenario, *, heartbeat_period_s: float = 0.1,
-                     config: McuConfig | None = None) -> tuple[ConfigItem, ...]:
+                     config: McuConfig | None = None, finger: int | None = None,
+                     grasp: Grasp | None = None) -> tuple[ConfigItem, ...]:
     """What the host writes to every finger in PREOP, in this order: link length, stops (lo, hi per joint),
     motion gains (ω_j = sqrt(ω²_j), ξ phase 1, sliding slope p_j, α), force gains K_F1..K_F3 (and p_F
-    when set), torque limit per joint, command timeout (s), heartbeat period (s). The MCU's IK tolerance
-    (relative, ``ik_tolerance``) and blocked policy keep the MCU's defaults.
+    when set), torque limit per joint, command timeout (s), heartbeat period (s); then, for a ``finger``
+    (1-based) of a scenario with ``gravity``, the gravity in that finger's base frame (g_x as Index 1, g_y
+    as Index 2, m/s^2: :func:`gravity_in_base`, from ``grasp``, default the scenario's). Without gravity
+    nothing more is written (the MCU's model keeps its default, no gravity), so those runs' frames do not
+    change. The MCU's IK tolerance (relative, ``ik_tolerance``) and blocked policy keep the MCU's defaults.
     Gains and timeouts are the MCU's defaults (``McuConfig()``) unless ``config`` is given; link length
     and stops come from the scenario."""
     cfg = McuConfig() if config is None else config
@@ -327,6 +344,9 @@ def mcu_config_items(scenario: Scenario, *, heartbeat_period_s: float = 0.1,
         items.append(ConfigItem(ParamId.TORQUE_LIMIT, j + 1, cfg.gains.torque_limit_nm[j]))
     items.append(ConfigItem(ParamId.COMMAND_TIMEOUT, 0, cfg.watchdog_timeout_s))
     items.append(ConfigItem(ParamId.HEARTBEAT_PERIOD, 0, heartbeat_period_s))
+    if finger is not None and scenario.gravity:
+        gx, gy = gravity_in_base(scenario, finger, grasp)
+        items += [ConfigItem(ParamId.GRAVITY, 1, gx), ConfigItem(ParamId.GRAVITY, 2, gy)]
     return tuple(items)
 
 
@@ -339,13 +359,16 @@ class HostSetup:
     distributor: ForceDistributor
     stops_rad: tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
     q0_rad: FloatArray
-    config: tuple[ConfigItem, ...]
+    config: tuple[ConfigItem, ...]  # the items every finger gets
+    finger_config: dict[int, tuple[ConfigItem, ...]] = field(default_factory=dict)  # each finger's whole list
 
 
 def host_setup(scenario: Scenario, *, base_dir: str | Path | None = None,
                heartbeat_period_s: float = 0.1) -> HostSetup:
     """Grasp, trajectory, distributor, stops, initial angles and MCU configuration of a scenario."""
     g = grasp_from_scenario(scenario)
+    per_finger = {f: mcu_config_items(scenario, heartbeat_period_s=heartbeat_period_s, finger=f, grasp=g)
+                  for f in range(1, g.n_fingers + 1)}
     return HostSetup(g, trajectory_from_scenario(scenario, base_dir), distributor_from_scenario(scenario, g),
                      stops_from_scenario(scenario), initial_configurations(scenario, g),
-                     mcu_config_items(scenario, heartbeat_period_s=heartbeat_period_s))
+                     mcu_config_items(scenario, heartbeat_period_s=heartbeat_period_s), per_finger)
