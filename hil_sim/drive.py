@@ -245,7 +245,7 @@ async def drive(script: HostScript, scenario: Scenario, out_dir: Path, *, proto:
     :param mcu_config: a ``firmware_py.node.NodeConfig`` for every MCU (None = the default firmware).
     """
     from firmware_py.node import McuNode
-    from hil_sim.launcher import SimTimeTap, VirtualRig, plant_filters, run_until_plant_ends
+    from hil_sim.launcher import SimTimeTap, VirtualRig, run_until_plant_ends
     from hil_sim.plant_node import PlantNode
 
     proto = proto or dbc.load_protocol()
@@ -262,7 +262,7 @@ async def drive(script: HostScript, scenario: Scenario, out_dir: Path, *, proto:
             plant = PlantNode(rig.bus(), scenario, proto=proto, mode="lockstep", expect_host=script.has_host_tick)
             for mcu in mcus:  # acceptance filters as in run_inprocess (the feeder takes every frame)
                 mcu.bus.set_filters(mcu.can_filters)
-            plant.bus.set_filters(plant_filters(proto, plant))
+            plant.bus.set_filters(plant.can_filters)
             # the feeder goes first, where the host's task was
             nodes = [("feeder", feeder), *((f"finger{i}", m) for i, m in enumerate(mcus, 1))]
             summaries, wall = await run_until_plant_ends(tap, nodes, plant)

@@ -124,13 +124,6 @@ class SimTimeTap:
         self._done.set()
 
 
-def plant_filters(proto: dbc.Protocol, plant: Any) -> list[can.typechecking.CanFilter]:
-    """python-can ``can_filters`` for the plant node's bus: the DBC frames it takes (torques, HostTick,
-    FaultInject), read from the node's own accept set so the two cannot drift apart."""
-    ids = plant._accept_ids  # hil_sim/plant_node.py keeps it private (owned elsewhere)
-    return proto.can_filters(m.name for m in proto.messages.values() if m.frame_id in ids)
-
-
 class VirtualRig:
     """The buses of one in-process run, all on a fresh python-can virtual channel, and its progress bar.
 
@@ -225,7 +218,7 @@ async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = T
             host.bus.set_filters(host.can_filters)
             for mcu in mcus:
                 mcu.bus.set_filters(mcu.can_filters)
-            plant.bus.set_filters(plant_filters(proto, plant))
+            plant.bus.set_filters(plant.can_filters)
             nodes = [("host", host), *((f"finger{i}", m) for i, m in enumerate(mcus, 1))]
             summaries, wall = await run_until_plant_ends(tap, nodes, plant)
         finally:

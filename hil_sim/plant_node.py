@@ -226,6 +226,9 @@ class PlantNode:
             self._status_index = {p.info("Status", f).frame_id: f - 1 for f in fingers}
         self._rx = p.receiver(accept)
         self._accept_ids = {p.messages[name].frame_id for name in accept}
+        #: python-can ``can_filters`` for the plant's bus: the frames it takes (torques, HostTick, FaultInject,
+        #: the fingers' Status with the boot fixture), as McuNode.can_filters and HostNode.can_filters
+        self.can_filters = p.can_filters(accept)
         self._known_ids = {m.frame_id for m in p.messages.values()}
         self._enc_sync = p.encoder("SYNC")
         self._enc_pose = p.encoder("ObjectPose")

@@ -892,6 +892,15 @@ class Console:
     def say(self, text: str) -> None:
         print(text, file=self.out, flush=True)
 
+    async def _run_line(self, text: str, lineno: int) -> bool:
+        """Parse and execute one line; False on quit/exit. :raises ConsoleError: a bad or failed command."""
+        cmd = parse_line(text, lineno, self.core.n)
+        if cmd is not None:
+            if cmd.name in ("quit", "exit"):
+                return False
+            await self.execute(cmd)
+        return True
+
     async def run_lines(self, lines: Iterable[str], source: str = "<script>") -> int:
         """Run script lines (one command each, ``#`` comments); returns the exit status: 0, or 1 if a line
         failed (a bad line is reported as ``SOURCE:LINE: message`` and the script goes on unless strict)."""
@@ -902,12 +911,8 @@ class Console:
         try:
             for lineno, text in enumerate(lines, 1):
                 try:
-                    cmd = parse_line(text, lineno, self.core.n)
-                    if cmd is None:
-                        continue
-                    if cmd.name in ("quit", "exit"):
+                    if not await self._run_line(text, lineno):
                         break
-                    await self.execute(cmd)
                 except ConsoleError as exc:
                     self.errors += 1
                     status = 1
@@ -941,12 +946,8 @@ class Console:
                     break
                 lineno += 1
                 try:
-                    cmd = parse_line(text, lineno, self.core.n)
-                    if cmd is None:
-                        continue
-                    if cmd.name in ("quit", "exit"):
+                    if not await self._run_line(text, lineno):
                         break
-                    await self.execute(cmd)
                 except ConsoleError as exc:
                     print(f"error: {exc}", file=self.err, flush=True)
         finally:

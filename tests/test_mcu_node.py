@@ -488,24 +488,34 @@ async def test_restart_and_reset_never_resume_the_old_command(vchannel: str) -> 
     assert s.summary.resets == 1
 
 
+async def _seize_joint2_on_the_way_to_b(rig: Rig, *, ticks_after: int, transducer_stuck: bool = False
+                                       ) -> tuple[np.ndarray, int]:
+    """Boot, then ramp finger 1's tip towards B = (70, 50) mm over 100 host ticks; 20 ticks in, joint 2
+    seizes (its transducer stuck at "free" too when asked); run ``ticks_after`` more. Returns B, the tick."""
+    await rig.boot()
+    await rig.run(5, host=lambda k: [rig.force()])
+    b = np.array([0.07, 0.05])
+    t0 = rig.tick
+    start = xy_of(rig.last("TipReport"))
+
+    def host(k: int) -> list[can.Message]:
+        p = ramp_point(start, b, k, t0, 100)
+        return [rig.target(float(p[0]), float(p[1]))]
+
+    await rig.run(20, host=host)
+    k_seize = rig.tick
+    if transducer_stuck:
+        rig.plant.apply_fault(FaultEvent(k_seize, FaultKind.TRANSDUCER_STUCK, finger=0, joint=1))
+    rig.plant.apply_fault(FaultEvent(k_seize, FaultKind.SEIZE, finger=0, joint=1))
+    await rig.run(ticks_after, host=host)
+    return b, k_seize
+
+
 async def test_blocked_joint_resolved_with_the_new_mask_and_reported(vchannel: str) -> None:
     async with Session(vchannel) as s:
         rig = s.rig
-        await rig.boot()
-        await rig.run(5, host=lambda k: [rig.force()])
         # joint 2 seizes (bent at about its start angle) while the finger moves towards B
-        b = np.array([0.07, 0.05])
-        t0 = rig.tick
-        start = xy_of(rig.last("TipReport"))
-
-        def host(k: int) -> list[can.Message]:
-            p = ramp_point(start, b, k, t0, 100)
-            return [rig.target(float(p[0]), float(p[1]))]
-
-        await rig.run(20, host=host)
-        k_seize = rig.tick
-        rig.plant.apply_fault(FaultEvent(k_seize, FaultKind.SEIZE, finger=0, joint=1))
-        await rig.run(210, host=host)
+        b, k_seize = await _seize_joint2_on_the_way_to_b(rig, ticks_after=210)
         seized = float(rig.plant.state.q_rad[0][1])
         after = [g for g in rig.frames("Status") if g.tick > k_seize]
         first = after[0]
@@ -628,21 +638,7 @@ async def test_run_is_safe_to_cancel_and_stop_before_run_returns(vchannel: str) 
 async def test_seizure_seen_by_the_motion_residual_alone_is_resolved_too(vchannel: str) -> None:
     async with Session(vchannel) as s:
         rig = s.rig
-        await rig.boot()
-        await rig.run(5, host=lambda k: [rig.force()])
-        b = np.array([0.07, 0.05])
-        t0 = rig.tick
-        start = xy_of(rig.last("TipReport"))
-
-        def host(k: int) -> list[can.Message]:
-            p = ramp_point(start, b, k, t0, 100)
-            return [rig.target(float(p[0]), float(p[1]))]
-
-        await rig.run(20, host=host)
-        k_seize = rig.tick
-        rig.plant.apply_fault(FaultEvent(k_seize, FaultKind.TRANSDUCER_STUCK, finger=0, joint=1))
-        rig.plant.apply_fault(FaultEvent(k_seize, FaultKind.SEIZE, finger=0, joint=1))
-        await rig.run(300, host=host)
+        b, k_seize = await _seize_joint2_on_the_way_to_b(rig, ticks_after=300, transducer_stuck=True)
         seized = float(rig.plant.state.q_rad[0][1])
         first = next(g for g in rig.frames("Status") if g.acc.values["BlockedMask"])
         print(f"\nresidual-only detection: reported {first.tick - k_seize} ticks after the seizure")

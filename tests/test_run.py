@@ -93,7 +93,6 @@ def test_every_node_filter_passes_exactly_the_dbc_frames_its_receiver_takes() ->
 
     from dbc import Rejected, RejectReason
     from firmware_py.node import McuNode
-    from hil_sim.launcher import plant_filters
     from hil_sim.plant_node import PlantNode
     from hil_sim.scenario import load_scenario
     from host.node import HostNode
@@ -105,7 +104,7 @@ def test_every_node_filter_passes_exactly_the_dbc_frames_its_receiver_takes() ->
         host, mcu, plant = HostNode(bus, sc, proto=proto), McuNode(bus, 2, proto=proto), PlantNode(bus, sc, proto=proto)
         for name, filters, receiver in [("host", host.can_filters, host.core.rx),
                                         ("mcu", mcu.can_filters, mcu.receiver),
-                                        ("plant", plant_filters(proto, plant), plant._rx)]:
+                                        ("plant", plant.can_filters, plant._rx)]:
             probe = VirtualBus(channel="node-filters-probe", can_filters=filters)
             try:
                 taken = 0
