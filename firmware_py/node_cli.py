@@ -10,7 +10,7 @@ import logging
 import signal
 import sys
 
-from dbc.transport import make_bus
+from dbc.transport import open_cli_bus
 from firmware_py.estimator import KalmanBackend
 from firmware_py.node import McuNode, NodeConfig
 
@@ -52,14 +52,9 @@ def main(args: argparse.Namespace) -> int:
         return 2
     backend = KalmanBackend.SCALAR if args.backend == "scalar" else KalmanBackend.FILTERPY
     cfg = NodeConfig(control_period_s=None if args.rate is None else 1.0 / args.rate, backend=backend)
-    try:
-        bus = make_bus(args.bus)
-    except ValueError as exc:  # a bad spec
-        print(f"cangrip mcu: --bus: {exc}", file=sys.stderr)
-        return 2
-    except Exception as exc:  # can.CanError and friends (no such interface, no server): one line, no traceback
-        print(f"cangrip mcu: --bus {args.bus}: cannot open: {exc}", file=sys.stderr)
-        return 1
+    bus = open_cli_bus("cangrip mcu", "--bus", args.bus)
+    if isinstance(bus, int):
+        return bus
     try:
         try:
             node = McuNode(bus, args.finger, config=cfg)

@@ -17,9 +17,7 @@ import json
 import signal
 import sys
 
-import can
-
-from dbc.transport import make_bus
+from dbc.transport import open_cli_bus
 from hil_sim.plant_node import PlantNode, PlantSummary
 from hil_sim.scenario import SchemaError, load_scenario
 
@@ -48,18 +46,6 @@ def _error(text: str) -> None:
     print(f"cangrip plant: {text}", file=sys.stderr)
 
 
-def _open(flag: str, spec: str) -> can.BusABC | int:
-    """The bus of ``spec``, or the exit status after a one-line error (2: bad spec, 1: cannot open)."""
-    try:
-        return make_bus(spec)
-    except ValueError as exc:
-        _error(f"{flag}: {exc}")
-        return 2
-    except can.CanError as exc:
-        _error(f"{flag} {spec}: cannot open: {exc}")
-        return 1
-
-
 def main(args: argparse.Namespace) -> int:
     """Run ``cangrip plant``; see the module docstring for the exit statuses."""
     try:
@@ -74,13 +60,13 @@ def main(args: argparse.Namespace) -> int:
     except (SchemaError, ValueError, OSError) as exc:
         _error(f"scenario: {exc}")
         return 2
-    bus = _open("--bus", args.bus)
+    bus = open_cli_bus("cangrip plant", "--bus", args.bus)
     if isinstance(bus, int):
         return bus
     io_bus = None
     try:
         if args.io_bus is not None:
-            opened = _open("--io-bus", args.io_bus)
+            opened = open_cli_bus("cangrip plant", "--io-bus", args.io_bus)
             if isinstance(opened, int):
                 return opened
             io_bus = opened

@@ -19,9 +19,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import can
-
-from dbc.transport import make_bus
+from dbc.transport import open_cli_bus
 from hil_sim.scenario import SchemaError, load_scenario
 
 if TYPE_CHECKING:  # the node (scipy, quadprog) is imported only when the command runs
@@ -60,14 +58,9 @@ def main(args: argparse.Namespace) -> int:
         _error(f"scenario: {exc}")
         return 2
     base_dir = Path(args.scenario).parent if args.scenario and Path(args.scenario).exists() else None
-    try:
-        bus = make_bus(args.bus)
-    except ValueError as exc:
-        _error(f"--bus: {exc}")
-        return 2
-    except can.CanError as exc:
-        _error(f"--bus {args.bus}: cannot open: {exc}")
-        return 1
+    bus = open_cli_bus("cangrip host", "--bus", args.bus)
+    if isinstance(bus, int):
+        return bus
     try:
         try:
             node = HostNode(bus, scenario, clock_mode=args.mode, base_dir=base_dir)
