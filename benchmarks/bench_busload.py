@@ -22,11 +22,11 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
-import dbc
-from dbc.candump import LogFrame, read_log
-from hil_sim.launcher import run_inprocess
-from hil_sim.scenario import FingerSetup, Scenario, Trajectory
-from host.busload import BusLoad, bus_load, frame_bits
+from cangrip import dbc
+from cangrip.dbc.candump import LogFrame, read_log
+from cangrip.hil_sim.launcher import run_inprocess
+from cangrip.hil_sim.scenario import FingerSetup, Scenario, Trajectory
+from cangrip.host.busload import BusLoad, bus_load, frame_bits
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import can
 
-import dbc
+from cangrip import dbc
 
 CASES: list[tuple[str, dict[str, float | None]]] = [
     ("ActuatorTorque", {"T1": 0.1, "T2": -0.2, "T3": 0.3}),

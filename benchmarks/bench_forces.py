@@ -18,10 +18,10 @@ import time
 import numpy as np
 from scipy.optimize import Bounds, LinearConstraint, minimize
 
-from host.forces import GRAVITY_MPS2, ForceDistributor, Method
-from host.grasp import knuckle_configuration, make_grasp
-from host.planner import FingerState, FingerStatus, decide
-from host.trajectory import Circle, Line
+from cangrip.host.forces import GRAVITY_MPS2, ForceDistributor, Method
+from cangrip.host.grasp import knuckle_configuration, make_grasp
+from cangrip.host.planner import FingerState, FingerStatus, decide
+from cangrip.host.trajectory import Circle, Line
 
 
 def stats(samples: list[float]) -> tuple[float, float]:

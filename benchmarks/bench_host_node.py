@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-import host.node as hn
-from hil_sim.launcher import run_inprocess
-from hil_sim.scenario import load_scenario
+import cangrip.host.node as hn
+from cangrip.hil_sim.launcher import run_inprocess
+from cangrip.hil_sim.scenario import load_scenario
 
 
 def main() -> None:

@@ -27,8 +27,8 @@ from scipy.optimize import least_squares
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from firmware_py.kinematics import family_refiner, solve
-from firmware_py.kinematics.workspace import MASKS, grid, mask_blocked, reachable_mask
+from cangrip.firmware_py.kinematics import family_refiner, solve
+from cangrip.firmware_py.kinematics.workspace import MASKS, grid, mask_blocked, reachable_mask
 
 L = 0.04
 Case = dict[str, object]

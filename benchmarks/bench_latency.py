@@ -34,11 +34,11 @@ from typing import Any, cast
 import can
 import numpy as np
 
-import dbc
-from dbc.candump import LogFrame, read_log
-from dbc.transport import AsyncBus, make_bus
-from hil_sim import launcher
-from hil_sim.scenario import Scenario, Trajectory
+from cangrip import dbc
+from cangrip.dbc.candump import LogFrame, read_log
+from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.hil_sim import launcher
+from cangrip.hil_sim.scenario import Scenario, Trajectory
 
 PROTO = dbc.load_protocol()
 VALUES: dict[str, float] = {"T1": 0.1, "T2": -0.2, "T3": 0.3}
@@ -210,7 +210,7 @@ def run_virtual(sc: Scenario, out: Path) -> Latency:
 
 def run_procs(sc: Scenario, out: Path, spec: str) -> Latency:
     """One OS process per node on ``spec`` (``cangrip run --processes --bus SPEC``)."""
-    from hil_sim.multiproc import run_processes
+    from cangrip.hil_sim.multiproc import run_processes
 
     summaries, _ = run_processes(sc, "latency", out, bus_spec=spec)
     if "error" in summaries:

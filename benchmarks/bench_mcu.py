@@ -15,12 +15,12 @@ from collections.abc import Callable
 
 import numpy as np
 
-from firmware_py.blockdetect import BlockDetector
-from firmware_py.control import Controller, GainSet
-from firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
-from firmware_py.interp import TargetInterpolator
-from firmware_py.model import RigidModel, diagonal_from_rigid
-from firmware_py.statemachine import CommandKind, FingerCore
+from cangrip.firmware_py.blockdetect import BlockDetector
+from cangrip.firmware_py.control import Controller, GainSet
+from cangrip.firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
+from cangrip.firmware_py.interp import TargetInterpolator
+from cangrip.firmware_py.model import RigidModel, diagonal_from_rigid
+from cangrip.firmware_py.statemachine import CommandKind, FingerCore
 
 TICK_S = 0.004
 

@@ -9,11 +9,11 @@ import time
 
 import numpy as np
 
-import dbc
-from dbc import Accepted, NodeCommand
-from dbc.transport import AsyncBus, make_bus
-from firmware_py.node import McuNode, McuProgram
-from firmware_py.statemachine import CommandKind, FingerCore
+from cangrip import dbc
+from cangrip.dbc import Accepted, NodeCommand
+from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.firmware_py.node import McuNode, McuProgram
+from cangrip.firmware_py.statemachine import CommandKind, FingerCore
 
 P = dbc.load_protocol()
 N = 2000

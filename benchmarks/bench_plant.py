@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from hil_sim.plant import (
+from cangrip.hil_sim.plant import (
     ContactParams,
     FingerBase,
     FingerModel,

@@ -33,10 +33,10 @@ from typing import Any
 
 import numpy as np
 
-import dbc
-from dbc.candump import LogFrame, read_log
-from hil_sim.launcher import run_inprocess
-from hil_sim.scenario import Scenario, Trajectory
+from cangrip import dbc
+from cangrip.dbc.candump import LogFrame, read_log
+from cangrip.hil_sim.launcher import run_inprocess
+from cangrip.hil_sim.scenario import Scenario, Trajectory
 
 PROTO = dbc.load_protocol()
 SYNC_ID = PROTO.info("SYNC").frame_id
@@ -132,7 +132,7 @@ def main() -> None:
         rows.append(system_row("one process, virtual bus (host + 3 MCUs + plant tasks)", summaries["plant"],
                                root / "inproc" / "run.log", period, p99, _cpu_self() - c0))
         if not a.no_processes:
-            from hil_sim.multiproc import run_processes
+            from cangrip.hil_sim.multiproc import run_processes
 
             peer, p99 = peer_row(ticks, period)
             rows.append(peer)

@@ -31,8 +31,8 @@ import can
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from dbc.transport import AsyncBus, make_bus  # noqa: E402
-from host.replay import read_frames, replay  # noqa: E402
+from cangrip.dbc.transport import AsyncBus, make_bus  # noqa: E402
+from cangrip.host.replay import read_frames, replay  # noqa: E402
 
 PY = sys.executable
 
@@ -43,7 +43,7 @@ def _record(tmp: Path) -> tuple[Path, Path]:
     sc.write_text("name: bench\nduration_s: 2.0\nseed: 3\n"
                   "trajectory: {kind: line, delta: [0.01, 0.005, 0.0], start_s: 0.3, end_s: 1.8}\n"
                   "faults:\n  - {at_s: 1.0, kind: seize, finger: 2, joint: 2}\n")
-    subprocess.run([PY, "-m", "hil_sim.cli", "run", str(sc), "--out", str(out), "--no-progress",
+    subprocess.run([PY, "-m", "cangrip", "run", str(sc), "--out", str(out), "--no-progress",
                     "--no-plot"], cwd=ROOT, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     return out / "run.log", sc
 
@@ -150,14 +150,14 @@ def main() -> None:
         dbc_path = str(ROOT / "dbc" / "gripper.dbc")
         sub = {
             "python -c 'import can, cantools' (start-up peer)": [PY, "-c", "import can, cantools"],
-            "cangrip replay --fast --bus virtual:x": [PY, "-m", "hil_sim.cli", "replay", str(log), "--bus",
+            "cangrip replay --fast --bus virtual:x": [PY, "-m", "cangrip", "replay", str(log), "--bus",
                                                       "virtual:x", "--fast"],
             "python -m can.player -i virtual --ignore-timestamps -g 0": [PY, "-m", "can.player", "-i", "virtual",
                                                                        "-c", "x", "--ignore-timestamps", "-g", "0",
                                                                        str(log)],
             "python -m can.player -i virtual --ignore-timestamps (default gap 0.1 ms)": [
                 PY, "-m", "can.player", "-i", "virtual", "-c", "x", "--ignore-timestamps", str(log)],
-            "cangrip decode LOG": [PY, "-m", "hil_sim.cli", "decode", str(log)],
+            "cangrip decode LOG": [PY, "-m", "cangrip", "decode", str(log)],
         }
         inproc: dict[str, list[float]] = {k: [] for k in ("ours", "ours32", "bare", "player")}
         subt: dict[str, list[float]] = {k: [] for k in sub}
@@ -206,9 +206,9 @@ def main() -> None:
         if sc is not None:
             run_t, drive_t = [], []
             for i in range(args.repeat):
-                run_t.append(_run([PY, "-m", "hil_sim.cli", "run", str(sc), "--out", str(tmp / f"r{i}"),
+                run_t.append(_run([PY, "-m", "cangrip", "run", str(sc), "--out", str(tmp / f"r{i}"),
                                    "--no-progress", "--no-plot"]))
-                drive_t.append(_run([PY, "-m", "hil_sim.cli", "replay", str(log), "--drive", "--scenario", str(sc),
+                drive_t.append(_run([PY, "-m", "cangrip", "replay", str(log), "--drive", "--scenario", str(sc),
                                      "--out", str(tmp / f"d{i}")]))
             same = all((tmp / f"d{i}" / "run.log").read_bytes() == log.read_bytes() for i in range(args.repeat))
             print(f"\n| the recorded 2 s scenario ({n} frames) | wall s (best of {args.repeat}) |")

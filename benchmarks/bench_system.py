@@ -31,8 +31,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-from hil_sim.launcher import run_inprocess
-from hil_sim.scenario import Scenario, load_scenario
+from cangrip.hil_sim.launcher import run_inprocess
+from cangrip.hil_sim.scenario import Scenario, load_scenario
 
 NODES = {
     "McuNode.run": "MCUs",

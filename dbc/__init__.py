@@ -4,7 +4,7 @@
 builds a frame; ``proto.receiver(accept).receive(msg)`` validates one; see docs/protocol.md.
 """
 
-from dbc.codec import (
+from cangrip.dbc.codec import (
     DEFAULT_DBC,
     Accepted,
     ConfigResult,
@@ -26,8 +26,8 @@ from dbc.codec import (
     SignalInfo,
     load_protocol,
 )
-from dbc.e2e import E2EStatus, SequenceChecker, crc8h2f, profile2_crc
-from dbc.errors import DbcError, EncodeError, ProtocolError, UnknownMessageError
+from cangrip.dbc.e2e import E2EStatus, SequenceChecker, crc8h2f, profile2_crc
+from cangrip.dbc.errors import DbcError, EncodeError, ProtocolError, UnknownMessageError
 
 __all__ = [
     "DEFAULT_DBC",

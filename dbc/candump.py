@@ -29,7 +29,7 @@ from typing import IO, TYPE_CHECKING, Self
 import can
 
 if TYPE_CHECKING:
-    from dbc.transport import AsyncBus
+    from cangrip.dbc.transport import AsyncBus
 
 __all__ = [
     "CandumpLineError",

@@ -26,8 +26,8 @@ from pathlib import Path
 import can
 import cantools
 
-from dbc.e2e import E2EStatus, SequenceChecker, profile2_crc
-from dbc.errors import DbcError, EncodeError, UnknownMessageError
+from cangrip.dbc.e2e import E2EStatus, SequenceChecker, profile2_crc
+from cangrip.dbc.errors import DbcError, EncodeError, UnknownMessageError
 
 #: the committed DBC, the single source of truth for every frame
 DEFAULT_DBC = Path(__file__).with_name("gripper.dbc")

@@ -1,6 +1,6 @@
 """Writes dbc/gripper.dbc from the tables below (the committed DBC is the source of truth code reads).
 
-Run ``.venv/bin/python -m dbc.generate`` after editing a table; ``tests/test_dbc.py`` fails when the
+Run ``.venv/bin/python -m cangrip.dbc.generate`` after editing a table; ``tests/test_dbc.py`` fails when the
 committed DBC and this generator disagree. Every number here is SI (m, rad, N, N*m, s; cycle times ms).
 
 Layout: 11-bit ids, ``id = (node << 5) | cmd`` (ODrive style); node 0 = system/broadcast, nodes 1..8 =
@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from decimal import Decimal
 from pathlib import Path
 
-from dbc.e2e import profile2_crc
+from cangrip.dbc.e2e import profile2_crc
 
 MAX_FINGERS = 8
 BITRATE_BPS = 1_000_000

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from firmware_py.model import DynamicModel, RigidModel, jacobian, jacobian_rows
+from cangrip.firmware_py.model import DynamicModel, RigidModel, jacobian, jacobian_rows
 
 FloatArray = NDArray[np.float64]
 

@@ -16,7 +16,7 @@ import math
 import sys
 from typing import IO, Any
 
-from firmware_py.kinematics import IKResult, solve
+from cangrip.firmware_py.kinematics import IKResult, solve
 
 HELP = "inverse kinematics with blocked joints and stops: one target from flags or a JSON-lines batch"
 

@@ -20,13 +20,13 @@ from typing import Any
 import can
 import numpy as np
 
-import dbc
-from dbc import Accepted, ConfigResult, Fault, Limit, NodeCommand, Protocol, Rejected, RejectReason
-from dbc.transport import AsyncBus, TransportClosed
-from firmware_py.estimator import KalmanBackend
-from firmware_py.faults import NodeState
-from firmware_py.kinematics import fk
-from firmware_py.statemachine import (
+from cangrip import dbc
+from cangrip.dbc import Accepted, ConfigResult, Fault, Limit, NodeCommand, Protocol, Rejected, RejectReason
+from cangrip.dbc.transport import AsyncBus, TransportClosed
+from cangrip.firmware_py.estimator import KalmanBackend
+from cangrip.firmware_py.faults import NodeState
+from cangrip.firmware_py.kinematics import fk
+from cangrip.firmware_py.statemachine import (
     CommandKind,
     FaultLatched,
     FingerCore,
@@ -35,7 +35,7 @@ from firmware_py.statemachine import (
     Transition,
     check_config,
 )
-from firmware_py.wire import (
+from cangrip.firmware_py.wire import (
     BlockedPolicy,
     IkBook,
     IkReport,
@@ -53,7 +53,7 @@ from firmware_py.wire import (
     torque_values,
 )
 
-log = logging.getLogger("firmware_py.node")
+log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())  # a library: silent unless the application configures logging
 
 #: host command frames (queued, applied at the next SYNC)

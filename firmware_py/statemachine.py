@@ -28,12 +28,12 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from firmware_py.blockdetect import BlockConfig, BlockDetector
-from firmware_py.control import DEFAULT_TORQUE_LIMIT_NM, Controller, GainSet, check_gains
-from firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
-from firmware_py.faults import STOPPING_FAULTS, ZERO_TORQUE_FAULTS, LatchedFault, LimitStatus, NodeState
-from firmware_py.interp import DEFAULT_HOST_PERIOD_S, InterpMode, TargetInterpolator
-from firmware_py.model import DEFAULT_LINK_M, DiagonalModel, RigidModel, forward_dynamics, jacobian
+from cangrip.firmware_py.blockdetect import BlockConfig, BlockDetector
+from cangrip.firmware_py.control import DEFAULT_TORQUE_LIMIT_NM, Controller, GainSet, check_gains
+from cangrip.firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
+from cangrip.firmware_py.faults import STOPPING_FAULTS, ZERO_TORQUE_FAULTS, LatchedFault, LimitStatus, NodeState
+from cangrip.firmware_py.interp import DEFAULT_HOST_PERIOD_S, InterpMode, TargetInterpolator
+from cangrip.firmware_py.model import DEFAULT_LINK_M, DiagonalModel, RigidModel, forward_dynamics, jacobian
 
 FloatArray = NDArray[np.float64]
 _F64 = np.dtype(np.float64)

@@ -19,13 +19,13 @@ from enum import IntEnum
 
 import numpy as np
 
-from dbc import ConfigResult, IkStatus, ParamId
-from dbc import NodeState as WireState
-from firmware_py.control import GainSet, MotionGains
-from firmware_py.faults import NodeState
-from firmware_py.kinematics import IKResult, fk, solve
-from firmware_py.model import RigidModel
-from firmware_py.statemachine import MAX_GRAVITY_MPS2, McuConfig
+from cangrip.dbc import ConfigResult, IkStatus, ParamId
+from cangrip.dbc import NodeState as WireState
+from cangrip.firmware_py.control import GainSet, MotionGains
+from cangrip.firmware_py.faults import NodeState
+from cangrip.firmware_py.kinematics import IKResult, fk, solve
+from cangrip.firmware_py.model import RigidModel
+from cangrip.firmware_py.statemachine import MAX_GRAVITY_MPS2, McuConfig
 
 Point = tuple[float, float]
 Q3 = tuple[float, float, float]

@@ -9,8 +9,8 @@ import sys
 
 import numpy as np
 
-from firmware_py.kinematics import fk
-from firmware_py.kinematics.workspace import MASKS, grid, mask_blocked, reachable_mask, single_joint_curve
+from cangrip.firmware_py.kinematics import fk
+from cangrip.firmware_py.kinematics.workspace import MASKS, grid, mask_blocked, reachable_mask, single_joint_curve
 
 HELP = "draw the reachable workspace of a finger for every blocking status (8 panels, PNG) and print areas"
 

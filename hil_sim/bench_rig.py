@@ -13,7 +13,7 @@ they answer; a console then only monitors and injects.
 
 As its own process (for a console in another process)::
 
-    python -m hil_sim.bench_rig --bus remote:ws://127.0.0.1:PORT [--scenario NAME|FILE] [--no-host-ticks]
+    python -m cangrip.hil_sim.bench_rig --bus remote:ws://127.0.0.1:PORT [--scenario NAME|FILE] [--no-host-ticks]
 
 prints ``READY`` once the nodes listen, runs until SIGINT/SIGTERM (or the duration), then prints one JSON
 line with the node summaries; exit 0, 2 for a bad argument.
@@ -33,8 +33,8 @@ from typing import Any
 
 import can
 
-import dbc
-from hil_sim.scenario import Scenario
+from cangrip import dbc
+from cangrip.hil_sim.scenario import Scenario
 
 #: the longest rig run the scenario schema allows, s
 RIG_DURATION_S = 3600.0
@@ -61,8 +61,8 @@ class BenchRig:
     def __init__(self, bus_factory: Callable[[], can.BusABC], scenario: Scenario, *,
                  proto: dbc.Protocol | None = None, expect_host: bool = True, deadline_s: float = 0.5,
                  mode: str | None = None, duration_s: float = RIG_DURATION_S) -> None:
-        from firmware_py.node import McuNode
-        from hil_sim.plant_node import PlantNode
+        from cangrip.firmware_py.node import McuNode
+        from cangrip.hil_sim.plant_node import PlantNode
 
         self.proto = proto or dbc.load_protocol()
         self.scenario = rig_scenario(scenario, duration_s=duration_s)
@@ -97,7 +97,7 @@ class BenchRig:
 
     async def stop(self, timeout_s: float = 10.0) -> dict[str, Any]:
         """Stop the plant, then the MCUs; returns their summaries as JSON-able dicts (wall timeout, s)."""
-        from hil_sim.launcher import to_jsonable
+        from cangrip.hil_sim.launcher import to_jsonable
 
         out: dict[str, Any] = {}
         self.plant.stop()
@@ -120,15 +120,15 @@ class BenchRig:
 
 def virtual_factory(channel: str | None = None) -> tuple[str, Callable[[], can.BusABC]]:
     """A fresh in-process virtual channel name and a factory of buses on it."""
-    from dbc.transport import make_bus
+    from cangrip.dbc.transport import make_bus
 
     name = channel or f"cangrip-rig-{uuid.uuid4().hex[:8]}"
     return name, lambda: make_bus(f"virtual:{name}")
 
 
 async def _amain(args: argparse.Namespace) -> int:
-    from dbc.transport import make_bus
-    from hil_sim.scenario import load_scenario
+    from cangrip.dbc.transport import make_bus
+    from cangrip.hil_sim.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
     rig = BenchRig(lambda: make_bus(args.bus), scenario, expect_host=not args.no_host_ticks,
@@ -154,10 +154,10 @@ async def _amain(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m hil_sim.bench_rig``: the rig as its own process; returns the exit status."""
-    from hil_sim.scenario import SchemaError
+    """``python -m cangrip.hil_sim.bench_rig``: the rig as its own process; returns the exit status."""
+    from cangrip.hil_sim.scenario import SchemaError
 
-    ap = argparse.ArgumentParser(prog="python -m hil_sim.bench_rig", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m cangrip.hil_sim.bench_rig", description=__doc__.splitlines()[0])
     ap.add_argument("--bus", required=True, metavar="SPEC", help="socketcan:vcan0 or remote:ws://127.0.0.1:PORT")
     ap.add_argument("--scenario", default="default", help="a scenario file or built-in name")
     ap.add_argument("--no-host-ticks", action="store_true", help="the plant does not wait for HostTick")

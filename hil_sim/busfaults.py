@@ -23,9 +23,9 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
-from hil_sim.faultbus import BitFlip, Delay, Drop, Duplicate, FaultRule, Foreign, WrongLength
-from hil_sim.reliability import Action
-from hil_sim.scenario import BusFault, Scenario
+from cangrip.hil_sim.faultbus import BitFlip, Delay, Drop, Duplicate, FaultRule, Foreign, WrongLength
+from cangrip.hil_sim.reliability import Action
+from cangrip.hil_sim.scenario import BusFault, Scenario
 
 __all__ = ["bus_fault_plan", "describe", "node_names"]
 

@@ -88,8 +88,8 @@ def default_grid(grid: int = 2, *, duration_s: float = 2.0, fingers: int = 3,
 
 
 def _bus_rules(case: Case, proto: Any) -> dict[str, list[Any]]:
-    from hil_sim.faultbus import BitFlip, Delay, Drop, Duplicate, WrongLength
-    from hil_sim.reliability import host_command_ids
+    from cangrip.hil_sim.faultbus import BitFlip, Delay, Drop, Duplicate, WrongLength
+    from cangrip.hil_sim.reliability import host_command_ids
 
     ids = host_command_ids(proto, [1, 2, 3], ("TipTarget", "ForceSetpoint"))
     p = case.rate
@@ -113,11 +113,11 @@ def run_case(case: Case) -> dict[str, Any]:
 
 
 def _run_case(case: Case) -> dict[str, Any]:
-    import dbc
-    from hil_sim.reliability import run_system, summaries_json
-    from hil_sim.report import build_report, read_run_log
-    from hil_sim.scenario import Scenario, ScheduledFault
-    from hil_sim.yamlschema import load_text
+    from cangrip import dbc
+    from cangrip.hil_sim.reliability import run_system, summaries_json
+    from cangrip.hil_sim.report import build_report, read_run_log
+    from cangrip.hil_sim.scenario import Scenario, ScheduledFault
+    from cangrip.hil_sim.yamlschema import load_text
 
     proto = dbc.load_protocol()
     text = SCENARIO.format(duration=case.duration_s, seed=case.seed, end=round(case.duration_s - 0.1, 3))
@@ -167,7 +167,7 @@ def _run_case(case: Case) -> dict[str, Any]:
     if log.pose:
         import numpy as np
 
-        from hil_sim.report import desired_pose
+        from cangrip.hil_sim.report import desired_pose
 
         want = desired_pose(sc, np.array([log.t_pose[-1]]))[0]
         end_err = math.hypot(log.pose[-1][0] - want[0], log.pose[-1][1] - want[1])

@@ -18,18 +18,18 @@ from collections.abc import Sequence
 
 #: subcommand -> module that implements it (see the module docstring for the protocol)
 COMMANDS: dict[str, str] = {
-    "run": "hil_sim.run_cli",
-    "ik": "firmware_py.ik_cli",
-    "workspace": "firmware_py.workspace_cli",
-    "decode": "host.decode",
-    "busload": "host.busload",
-    "plant": "hil_sim.plant_cli",
-    "mcu": "firmware_py.node_cli",
-    "host": "host.node_cli",
-    "console": "host.console",
-    "replay": "host.replay",
-    "diff": "host.diff",
-    "campaign": "hil_sim.campaign",
+    "run": "cangrip.hil_sim.run_cli",
+    "ik": "cangrip.firmware_py.ik_cli",
+    "workspace": "cangrip.firmware_py.workspace_cli",
+    "decode": "cangrip.host.decode",
+    "busload": "cangrip.host.busload",
+    "plant": "cangrip.hil_sim.plant_cli",
+    "mcu": "cangrip.firmware_py.node_cli",
+    "host": "cangrip.host.node_cli",
+    "console": "cangrip.host.console",
+    "replay": "cangrip.host.replay",
+    "diff": "cangrip.host.diff",
+    "campaign": "cangrip.hil_sim.campaign",
 }
 
 

@@ -25,10 +25,10 @@ from typing import Any
 
 import can
 
-import dbc
-from dbc.candump import LogError, LogFrame, read_log
-from dbc.transport import AsyncBus
-from hil_sim.scenario import Scenario
+from cangrip import dbc
+from cangrip.dbc.candump import LogError, LogFrame, read_log
+from cangrip.dbc.transport import AsyncBus
+from cangrip.hil_sim.scenario import Scenario
 
 #: the DBC node name of the host coordinator (BU_ and message senders)
 HOST_SENDER = "Host"
@@ -216,7 +216,7 @@ def scenario_for(log_path: str | Path, scenario: str | Path | None, script: Host
 
     :raises hil_sim.yamlschema.SchemaError: the scenario file is bad.
     """
-    from hil_sim.scenario import load_scenario
+    from cangrip.hil_sim.scenario import load_scenario
 
     if scenario is None:
         beside = Path(log_path).parent / "scenario.yaml"
@@ -244,9 +244,9 @@ async def drive(script: HostScript, scenario: Scenario, out_dir: Path, *, proto:
 
     :param mcu_config: a ``firmware_py.node.NodeConfig`` for every MCU (None = the default firmware).
     """
-    from firmware_py.node import McuNode
-    from hil_sim.launcher import SimTimeTap, VirtualRig, run_until_plant_ends
-    from hil_sim.plant_node import PlantNode
+    from cangrip.firmware_py.node import McuNode
+    from cangrip.hil_sim.launcher import SimTimeTap, VirtualRig, run_until_plant_ends
+    from cangrip.hil_sim.plant_node import PlantNode
 
     proto = proto or dbc.load_protocol()
     rig = VirtualRig("cangrip-drive", scenario, desc=f"drive {scenario.name}", progress=progress)
@@ -278,7 +278,7 @@ def drive_main(log: str, *, out: str | None, scenario: str | None, proto: dbc.Pr
     """
     import json
 
-    from hil_sim.yamlschema import SchemaError
+    from cangrip.hil_sim.yamlschema import SchemaError
 
     if not out:
         print("cangrip replay --drive: --out DIR is needed", file=sys.stderr)
@@ -303,11 +303,11 @@ def drive_main(log: str, *, out: str | None, scenario: str | None, proto: dbc.Pr
         print(f"cangrip replay --drive: --out {out} would overwrite the log being replayed", file=sys.stderr)
         return 2
     result = asyncio.run(drive(script, sc, out_dir, proto=proto, progress=sys.stderr.isatty()))
-    from hil_sim.multiproc import write_scenario
+    from cangrip.hil_sim.multiproc import write_scenario
 
     write_scenario(sc, out_dir / "scenario.yaml")  # so that a drive of this log finds its plant
     try:  # the run report of the new log, as `cangrip run` writes it (no plot)
-        from hil_sim.launcher import write_outputs
+        from cangrip.hil_sim.launcher import write_outputs
 
         write_outputs(sc, out_dir, result.summaries, result.wall_s, mode="closed-loop replay", plot=False)
     except Exception as exc:  # the log is the product; a report that cannot be built must not hide it

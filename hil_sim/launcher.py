@@ -20,10 +20,10 @@ from typing import IO, Any
 
 import can
 
-import dbc
-from dbc.candump import CandumpLineError, CandumpWriter
-from dbc.transport import AsyncBus, FilteringVirtualBus, make_bus
-from hil_sim.scenario import Scenario
+from cangrip import dbc
+from cangrip.dbc.candump import CandumpLineError, CandumpWriter
+from cangrip.dbc.transport import AsyncBus, FilteringVirtualBus, make_bus
+from cangrip.hil_sim.scenario import Scenario
 
 SYNC_ID = 0x001
 
@@ -198,9 +198,9 @@ async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = T
 
     Returns the node summaries (as JSON-able dicts) and the wall time of the run, s. Writes run.log.
     """
-    from firmware_py.node import McuNode
-    from hil_sim.plant_node import PlantNode
-    from host.node import HostNode
+    from cangrip.firmware_py.node import McuNode
+    from cangrip.hil_sim.plant_node import PlantNode
+    from cangrip.host.node import HostNode
 
     proto = proto or dbc.load_protocol()
     if scenario.bus_faults:
@@ -230,8 +230,8 @@ async def _run_with_bus_faults(scenario: Scenario, out_dir: Path, *, proto: dbc.
                                deadline_s: float) -> tuple[dict[str, Any], float]:
     """A run whose scenario has bus faults: every node's bus wrapped in a seeded FaultBus (simulated clock),
     crashes, restarts, bus-offs and floods scripted by tick (hil_sim.reliability.run_system)."""
-    from hil_sim.busfaults import bus_fault_plan, describe
-    from hil_sim.reliability import run_system, summaries_json
+    from cangrip.hil_sim.busfaults import bus_fault_plan, describe
+    from cangrip.hil_sim.reliability import run_system, summaries_json
 
     faults, actions = bus_fault_plan(scenario)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -252,13 +252,13 @@ async def _run_with_bus_faults(scenario: Scenario, out_dir: Path, *, proto: dbc.
 def write_outputs(scenario: Scenario, out_dir: Path, summaries: dict[str, Any], wall_s: float,
                   *, mode: str, plot: bool = True) -> dict[str, Any]:
     """Decode run.log, write report.json and run.png; returns the report."""
-    from hil_sim.report import build_report, read_run_log
+    from cangrip.hil_sim.report import build_report, read_run_log
 
     log = read_run_log(out_dir / "run.log", scenario)
     report = build_report(scenario, log, wall_s=wall_s, summaries=summaries, mode=mode)
     (out_dir / "report.json").write_text(json.dumps(to_jsonable(report), indent=2) + "\n")
     if plot:
-        from hil_sim.plot import plot_run
+        from cangrip.hil_sim.plot import plot_run
 
         plot_run(scenario, log, report, out_dir / "run.png")
     return report

@@ -2,7 +2,7 @@
 
 Each node runs ``cangrip <node> --bus SPEC ...`` in its own process and prints ``READY`` once it listens,
 then one JSON summary line when it ends. Two ways to start the processes: ``exec`` (a fresh
-``python -m hil_sim.cli <node>`` each) and ``fork`` (the default on Linux: the launcher imports the
+``python -m cangrip <node>`` each) and ``fork`` (the default on Linux: the launcher imports the
 nodes' code once, then forks a child per node that runs the same command line; in an emulated VM every
 fresh interpreter pays tens of seconds of imports, a fork pays none). Start order: host, the MCUs, the
 plant (the plant's first SYNC starts the clock). The launcher records every frame with its own bus
@@ -27,9 +27,9 @@ from typing import IO, Any
 
 import yaml
 
-from dbc.candump import CandumpWriter
-from dbc.transport import make_bus, start_remote_server
-from hil_sim.scenario import Scenario
+from cangrip.dbc.candump import CandumpWriter
+from cangrip.dbc.transport import make_bus, start_remote_server
+from cangrip.hil_sim.scenario import Scenario
 
 READY_TIMEOUT_S = 120.0  # imports inside an emulated VM take tens of seconds
 #: after the plant ends: the bus must be quiet this long (s) before the nodes are stopped, at most SETTLE_MAX
@@ -85,7 +85,7 @@ class _ForkedProcess:
                 sys.stderr = open(2, "w", buffering=1, closefd=False)  # noqa: SIM115
                 signal.signal(signal.SIGINT, signal.default_int_handler)
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
-                from hil_sim import cli
+                from cangrip.hil_sim import cli
 
                 code = cli.main(argv)
             except SystemExit as exc:
@@ -133,9 +133,9 @@ class _ForkedProcess:
 
 def _preload() -> None:
     """Import (and JIT-compile) what every node needs, so forked children start at once."""
-    import firmware_py.node_cli  # noqa: F401
-    import hil_sim.plant_cli  # noqa: F401
-    import host.node_cli  # noqa: F401
+    import cangrip.firmware_py.node_cli
+    import cangrip.hil_sim.plant_cli
+    import cangrip.host.node_cli  # noqa: F401
 
 
 def spawn_node(name: str, argv: list[str], start: str = "fork") -> NodeProcess:
@@ -145,7 +145,7 @@ def spawn_node(name: str, argv: list[str], start: str = "fork") -> NodeProcess:
         proc = _ForkedProcess(argv)
     else:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        proc = subprocess.Popen([sys.executable, "-m", "hil_sim.cli", *argv], stdin=subprocess.DEVNULL,
+        proc = subprocess.Popen([sys.executable, "-m", "cangrip", *argv], stdin=subprocess.DEVNULL,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     child = NodeProcess(name, proc)
 

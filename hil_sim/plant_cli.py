@@ -17,9 +17,9 @@ import json
 import signal
 import sys
 
-from dbc.transport import open_cli_bus
-from hil_sim.plant_node import PlantNode, PlantSummary
-from hil_sim.scenario import SchemaError, load_scenario
+from cangrip.dbc.transport import open_cli_bus
+from cangrip.hil_sim.plant_node import PlantNode, PlantSummary
+from cangrip.hil_sim.scenario import SchemaError, load_scenario
 
 HELP = "the plant emulator node: SYNC time master, sensor frames, integrates on ActuatorTorque"
 

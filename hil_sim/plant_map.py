@@ -17,9 +17,9 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-import host.grasp as hg
-import host.scenario_map as hsm
-from hil_sim.plant import (
+import cangrip.host.grasp as hg
+import cangrip.host.scenario_map as hsm
+from cangrip.hil_sim.plant import (
     ContactParams,
     FaultEvent,
     FaultKind,
@@ -31,8 +31,8 @@ from hil_sim.plant import (
     PlantConfig,
     PlantEvent,
 )
-from hil_sim.plant.dynamics import FingerModel, gravity, jacobian
-from hil_sim.scenario import Scenario, ScheduledFault
+from cangrip.hil_sim.plant.dynamics import FingerModel, gravity, jacobian
+from cangrip.hil_sim.scenario import Scenario, ScheduledFault
 
 Array = NDArray[np.float64]
 

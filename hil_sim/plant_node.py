@@ -30,10 +30,10 @@ from typing import Any, Literal
 import can
 import numpy as np
 
-import dbc
-from dbc.transport import AsyncBus
-from hil_sim.plant import FaultEvent
-from hil_sim.plant_map import (
+from cangrip import dbc
+from cangrip.dbc.transport import AsyncBus
+from cangrip.hil_sim.plant import FaultEvent
+from cangrip.hil_sim.plant_map import (
     DEFAULT_SQUEEZE_N,
     PlantMapError,
     build_plant,
@@ -43,7 +43,7 @@ from hil_sim.plant_map import (
     host_every_ticks,
     wrap_angle,
 )
-from hil_sim.scenario import Scenario
+from cangrip.hil_sim.scenario import Scenario
 
 Mode = Literal["lockstep", "realtime"]
 

@@ -11,9 +11,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from firmware_py.kinematics import fk
-from hil_sim.report import LogData, desired_pose
-from hil_sim.scenario import Scenario
+from cangrip.firmware_py.kinematics import fk
+from cangrip.hil_sim.report import LogData, desired_pose
+from cangrip.hil_sim.scenario import Scenario
 
 _COLOURS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 
@@ -29,7 +29,7 @@ def _markers(ax: Any, report: dict[str, Any]) -> None:
 
 def plot_run(scenario: Scenario, log: LogData, report: dict[str, Any], path: str | Path) -> None:
     """Write the run figure to ``path`` (PNG)."""
-    from host.scenario_map import grasp_from_scenario
+    from cangrip.host.scenario_map import grasp_from_scenario
 
     grasp = grasp_from_scenario(scenario)
     n = scenario.fingers.count

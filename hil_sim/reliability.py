@@ -30,13 +30,13 @@ from typing import IO, Any, Literal
 
 import can
 
-import dbc
-from dbc import Accepted, NodeState
-from dbc.candump import CandumpWriter
-from dbc.transport import AsyncBus, make_bus
-from hil_sim.faultbus import FaultBus, FaultRule, ForeignKind
-from hil_sim.launcher import to_jsonable
-from hil_sim.scenario import Scenario
+from cangrip import dbc
+from cangrip.dbc import Accepted, NodeState
+from cangrip.dbc.candump import CandumpWriter
+from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.hil_sim.faultbus import FaultBus, FaultRule, ForeignKind
+from cangrip.hil_sim.launcher import to_jsonable
+from cangrip.hil_sim.scenario import Scenario
 
 __all__ = [
     "Action",
@@ -336,9 +336,9 @@ async def run_system(
     :param deadline_s: the plant's lockstep wait for a missing frame, wall s (short for runs with dead nodes).
     :param log_path: also write the tap's candump -L log there (simulated timestamps).
     """
-    from firmware_py.node import McuNode
-    from hil_sim.plant_node import PlantNode
-    from host.node import HostNode
+    from cangrip.firmware_py.node import McuNode
+    from cangrip.hil_sim.plant_node import PlantNode
+    from cangrip.host.node import HostNode
 
     proto = proto or dbc.load_protocol()
     faults = dict(faults or {})

@@ -15,10 +15,10 @@ from typing import Any
 
 import numpy as np
 
-import dbc
-from dbc.candump import LogError, read_log
-from firmware_py.kinematics import fk
-from hil_sim.scenario import Scenario
+from cangrip import dbc
+from cangrip.dbc.candump import LogError, read_log
+from cangrip.firmware_py.kinematics import fk
+from cangrip.hil_sim.scenario import Scenario
 
 #: candump-L frame bits on the wire, worst case with stuffing: 55 + 10 n for an 11-bit id (canframelen.h)
 _BASE_BITS, _BITS_PER_BYTE = 55, 10
@@ -140,7 +140,7 @@ def _enum_name(enum: Any, value: float | None) -> str:
 
 def desired_pose(scenario: Scenario, times: np.ndarray) -> np.ndarray:
     """The scenario's planned object pose (x, y, θ) at ``times`` (n, 3), before any re-planning."""
-    from host.scenario_map import trajectory_from_scenario
+    from cangrip.host.scenario_map import trajectory_from_scenario
 
     traj = trajectory_from_scenario(scenario)
     poses, _vel, _acc = traj.evaluate(np.asarray(times, dtype=float))

@@ -8,7 +8,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from hil_sim.scenario import SchemaError, builtin_scenarios, load_scenario
+from cangrip.hil_sim.scenario import SchemaError, builtin_scenarios, load_scenario
 
 HELP = "run a scenario (default: the built-in one): summary, DIR/run.log, DIR/report.json, DIR/run.png"
 
@@ -32,8 +32,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from hil_sim.launcher import run_inprocess, write_outputs
-    from hil_sim.report import format_summary
+    from cangrip.hil_sim.launcher import run_inprocess, write_outputs
+    from cangrip.hil_sim.report import format_summary
 
     try:
         scenario = load_scenario(args.scenario)
@@ -53,7 +53,7 @@ def main(args: argparse.Namespace) -> int:
         except (TypeError, ValueError) as exc:
             print(f"cangrip run: {exc}", file=sys.stderr)
             return 2
-    from host.scenario_map import host_setup
+    from cangrip.host.scenario_map import host_setup
 
     if scenario.bus.layout == "split":  # the plant node has an io_bus; the MCU node and launchers not yet
         print(f"cangrip run: {args.scenario}: bus.layout split is not supported by cangrip run yet "
@@ -68,7 +68,7 @@ def main(args: argparse.Namespace) -> int:
     out = Path(args.out)
     progress = not args.no_progress and sys.stderr.isatty()
     if args.processes:
-        from hil_sim.multiproc import run_processes
+        from cangrip.hil_sim.multiproc import run_processes
 
         summaries, wall = run_processes(scenario, args.scenario, out, bus_spec=args.bus, progress=progress,
                                         deadline_s=args.deadline)

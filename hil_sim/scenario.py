@@ -12,7 +12,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-from hil_sim.yamlschema import SchemaError, load_file, load_text
+from cangrip.hil_sim.yamlschema import SchemaError, load_file, load_text
 
 __all__ = [
     "BusConfig",
@@ -178,7 +178,7 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
         path = "default"
     shipped = builtin_scenarios()
     if str(path) in shipped and not Path(path).exists():
-        text = resources.files("hil_sim.scenarios").joinpath(f"{path}.yaml").read_text("utf-8")
+        text = resources.files("cangrip.hil_sim.scenarios").joinpath(f"{path}.yaml").read_text("utf-8")
         return load_text(Scenario, text, f"<builtin {path}>")
     sc = load_file(Scenario, path)
     traj = sc.trajectory
@@ -191,5 +191,5 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
 
 def builtin_scenarios() -> list[str]:
     """Names of the scenarios shipped in hil_sim/scenarios/."""
-    folder = resources.files("hil_sim.scenarios")
+    folder = resources.files("cangrip.hil_sim.scenarios")
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".yaml"))

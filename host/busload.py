@@ -14,7 +14,7 @@ import argparse
 import sys
 from dataclasses import dataclass
 
-import dbc
+from cangrip import dbc
 
 HELP = "worst-case bus load of the DBC's cyclic frames for --fingers N at --rate HZ, and whether it fits"
 

@@ -42,8 +42,8 @@ from typing import IO, Any
 import can
 import numpy as np
 
-import dbc
-from dbc import Accepted, NodeCommand, Rejected
+from cangrip import dbc
+from cangrip.dbc import Accepted, NodeCommand, Rejected
 
 HELP = "host console on the bus: status, watch, move, force, object, traj, start/stop, config, inject, log, wait"
 
@@ -536,7 +536,7 @@ class ConsoleCore:
 
     def move_object(self, delta: Sequence[float], duration_s: float) -> None:
         """Move the commanded object pose by delta (dx m, dy m, dtheta rad) in ``duration_s`` (min-jerk)."""
-        from host.trajectory import Line
+        from cangrip.host.trajectory import Line
 
         start = tuple(float(a) for a in self.pose_cmd)
         end = tuple(float(a) + float(d) for a, d in zip(start, delta, strict=True))
@@ -556,7 +556,7 @@ class ConsoleCore:
 
     def measured_tip(self, finger: int) -> tuple[float, float] | None:
         """The tip from the plant's Encoders through FK, base frame, m (None: no valid reading yet)."""
-        from firmware_py.kinematics import fk
+        from cangrip.firmware_py.kinematics import fk
 
         enc = self.fingers[finger].frames.get("Encoders")
         if enc is None or any(enc.get(k) is None for k in ("Q1", "Q2", "Q3")):
@@ -701,14 +701,14 @@ class Console:
     def __init__(self, bus: can.BusABC, *, proto: dbc.Protocol | None = None, scenario: Any = None,
                  host: bool = False, out: IO[str] | None = None, err: IO[str] | None = None,
                  strict: bool = False, sync_timeout_s: float = 1.0) -> None:
-        from hil_sim.scenario import load_scenario
+        from cangrip.hil_sim.scenario import load_scenario
 
         self.bus = bus
         self.proto = proto or dbc.load_protocol()
         self.scenario = scenario if scenario is not None else load_scenario("default")
         grasp = None
         with contextlib.suppress(ValueError):
-            from host.scenario_map import grasp_from_scenario
+            from cangrip.host.scenario_map import grasp_from_scenario
 
             grasp = grasp_from_scenario(self.scenario)
         self.core = ConsoleCore(self.proto, n_fingers=self.scenario.fingers.count,
@@ -741,7 +741,7 @@ class Console:
 
     async def open(self) -> None:
         """Start listening (the reader task)."""
-        from dbc.transport import AsyncBus
+        from cangrip.dbc.transport import AsyncBus
 
         self._abus = AsyncBus(self.bus, shutdown_bus=False)
         self._first_sync = asyncio.get_running_loop().create_future()
@@ -985,7 +985,7 @@ class Console:
         elif name == "object":
             core.move_object((a["dx_m"], a["dy_m"], a["dtheta_rad"]), a["duration_s"])
         elif name == "traj":
-            from host.trajectory import TrajectoryError, load_trajectory
+            from cangrip.host.trajectory import TrajectoryError, load_trajectory
 
             try:
                 traj = load_trajectory(a["path"])
@@ -1013,7 +1013,7 @@ class Console:
             raise ConsoleError(f"no handler for {name!r}")
 
     def _log_cmd(self, a: dict[str, Any]) -> None:
-        from dbc.candump import CandumpWriter
+        from cangrip.dbc.candump import CandumpWriter
 
         if a["action"] == "start":
             if self._log is not None:
@@ -1060,7 +1060,7 @@ class Console:
         self.say(self.core.ack_text(finger, acks[0]))
 
     async def _arm(self, finger: int) -> None:
-        from host.scenario_map import mcu_config_items
+        from cangrip.host.scenario_map import mcu_config_items
 
         fingers = self.core._targets(finger)
         per = {f: mcu_config_items(self.scenario, finger=f) for f in fingers}  # with its gravity when vertical
@@ -1196,8 +1196,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 async def _amain(args: argparse.Namespace) -> int:
-    from dbc.transport import make_bus
-    from hil_sim.scenario import load_scenario
+    from cangrip.dbc.transport import make_bus
+    from cangrip.hil_sim.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
     if args.script in (None, "-") and not (args.script is None and sys.stdin.isatty()):
@@ -1216,7 +1216,7 @@ async def _amain(args: argparse.Namespace) -> int:
     buses: list[can.BusABC] = []
     try:
         if args.rig:
-            from hil_sim.bench_rig import BenchRig, virtual_factory
+            from cangrip.hil_sim.bench_rig import BenchRig, virtual_factory
 
             name, factory = virtual_factory()
             rig = BenchRig(factory, scenario)
@@ -1241,7 +1241,7 @@ async def _amain(args: argparse.Namespace) -> int:
 
 def main(args: argparse.Namespace) -> int:
     """`cangrip console`: exit 0, 1 when a script line failed, 2 for a bad argument."""
-    from hil_sim.scenario import SchemaError
+    from cangrip.hil_sim.scenario import SchemaError
 
     if not args.rig and not args.bus:
         print("cangrip console: --bus SPEC is required (or --rig)", file=sys.stderr)

@@ -18,8 +18,8 @@ from collections.abc import Iterable
 
 import can
 
-import dbc
-from dbc.candump import LogError, read_log
+from cangrip import dbc
+from cangrip.dbc.candump import LogError, read_log
 
 HELP = "decode a candump -L log through gripper.dbc; bad lines and rejected frames are named, never fatal"
 

@@ -33,8 +33,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import dbc
-from dbc.candump import LogError, LogFrame, read_log
+from cangrip import dbc
+from cangrip.dbc.candump import LogError, LogFrame, read_log
 
 HELP = "compare two run logs signal by signal (aligned by SYNC tick), within per-signal tolerances"
 

@@ -39,8 +39,8 @@ import quadprog
 from numpy.typing import NDArray
 from scipy.optimize import linprog
 
-from firmware_py.kinematics import jacobian
-from host.grasp import Grasp, base_matrix, rot_ccw
+from cangrip.firmware_py.kinematics import jacobian
+from cangrip.host.grasp import Grasp, base_matrix, rot_ccw
 
 FloatArray = NDArray[np.float64]
 

@@ -32,16 +32,16 @@ from typing import Literal
 import can
 import numpy as np
 
-import dbc
-from dbc import Accepted, ConfigResult, NodeCommand, NodeState, RejectReason
-from dbc.transport import AsyncBus
-from hil_sim.scenario import Scenario
-from host.forces import ForceDistributor
-from host.grasp import Grasp
-from host.planner import TOL_M, Action, Decision, FingerState, FingerStatus, decide, setpoints
-from host.scenario_map import ConfigItem, Offset, host_setup
-from host.supervisor import EventKind, Presence, Supervisor, SupervisorEvent
-from host.trajectory import Hold, Trajectory
+from cangrip import dbc
+from cangrip.dbc import Accepted, ConfigResult, NodeCommand, NodeState, RejectReason
+from cangrip.dbc.transport import AsyncBus
+from cangrip.hil_sim.scenario import Scenario
+from cangrip.host.forces import ForceDistributor
+from cangrip.host.grasp import Grasp
+from cangrip.host.planner import TOL_M, Action, Decision, FingerState, FingerStatus, decide, setpoints
+from cangrip.host.scenario_map import ConfigItem, Offset, host_setup
+from cangrip.host.supervisor import EventKind, Presence, Supervisor, SupervisorEvent
+from cangrip.host.trajectory import Hold, Trajectory
 
 LOG = logging.getLogger("cangrip.host")
 

@@ -19,11 +19,11 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from dbc.transport import open_cli_bus
-from hil_sim.scenario import SchemaError, load_scenario
+from cangrip.dbc.transport import open_cli_bus
+from cangrip.hil_sim.scenario import SchemaError, load_scenario
 
 if TYPE_CHECKING:  # the node (scipy, quadprog) is imported only when the command runs
-    from host.node import HostNode, HostSummary
+    from cangrip.host.node import HostNode, HostSummary
 
 HELP = "the host coordinator node: arms the fingers, streams tip targets and forces, decides on faults"
 
@@ -47,8 +47,8 @@ def _error(text: str) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run ``cangrip host``; see the module docstring for the exit statuses."""
-    from hil_sim.launcher import to_jsonable
-    from host.node import HostNode
+    from cangrip.hil_sim.launcher import to_jsonable
+    from cangrip.host.node import HostNode
 
     logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")

@@ -36,10 +36,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from firmware_py.kinematics import solve
-from host.forces import ForceDistributor, ForceResult
-from host.grasp import Grasp
-from host.trajectory import HOST_PERIOD_S, Hold, Rescaled, Trajectory
+from cangrip.firmware_py.kinematics import solve
+from cangrip.host.forces import ForceDistributor, ForceResult
+from cangrip.host.grasp import Grasp
+from cangrip.host.trajectory import HOST_PERIOD_S, Hold, Rescaled, Trajectory
 
 FloatArray = NDArray[np.float64]
 

@@ -28,9 +28,9 @@ from pathlib import Path
 
 import can
 
-import dbc
-from dbc.candump import LogError, LogFrame, read_log
-from dbc.transport import AsyncBus
+from cangrip import dbc
+from cangrip.dbc.candump import LogError, LogFrame, read_log
+from cangrip.dbc.transport import AsyncBus
 
 HELP = "play a candump -L log onto a bus (recorded timing x speed, --fast, --loop), or --drive it closed-loop"
 
@@ -279,7 +279,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     """Run ``cangrip replay``: 0 when every frame went out (or the drive ran clean), 1 on send failures, 2 bad input."""
     if args.drive:
-        from hil_sim.drive import drive_main
+        from cangrip.hil_sim.drive import drive_main
 
         return drive_main(args.log, out=args.out, scenario=args.scenario)
     if not args.bus:
@@ -325,14 +325,14 @@ def main(args: argparse.Namespace) -> int:
 
 
 async def _play(args: argparse.Namespace, frames: list[can.Message], stats: ReplayStats) -> ReplayStats:
-    from dbc.transport import make_bus
+    from cangrip.dbc.transport import make_bus
 
     bus = make_bus(args.bus)
     abus = AsyncBus(bus)
     try:
         on_send = None
         if args.verbose:
-            from dbc.candump import format_line
+            from cangrip.dbc.candump import format_line
 
             def on_send(m: can.Message) -> None:
                 print(format_line(m))

@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from dbc import ParamId
-from firmware_py.kinematics.geometry import tip
-from firmware_py.statemachine import McuConfig
-from hil_sim.scenario import Scenario
-from host.forces import F_MAX_N, F_MIN_N, GRAVITY_MPS2, TAU_MAX_NM, ForceDistributor
-from host.grasp import Box, Disc, Grasp, base_matrix, make_grasp
-from host.trajectory import Circle, Hold, Line, Trajectory, ViaPoints, load_trajectory
+from cangrip.dbc import ParamId
+from cangrip.firmware_py.kinematics.geometry import tip
+from cangrip.firmware_py.statemachine import McuConfig
+from cangrip.hil_sim.scenario import Scenario
+from cangrip.host.forces import F_MAX_N, F_MIN_N, GRAVITY_MPS2, TAU_MAX_NM, ForceDistributor
+from cangrip.host.grasp import Box, Disc, Grasp, base_matrix, make_grasp
+from cangrip.host.trajectory import Circle, Hold, Line, Trajectory, ViaPoints, load_trajectory
 
 FloatArray = NDArray[np.float64]
 

@@ -22,7 +22,7 @@ import enum
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-from dbc import Accepted, Fault, IkStatus, NodeState
+from cangrip.dbc import Accepted, Fault, IkStatus, NodeState
 
 #: Default heartbeat timeout, in heartbeat periods.
 TIMEOUT_PERIODS = 3

@@ -7,13 +7,13 @@ from pathlib import Path
 
 import pytest
 
-import dbc
-from dbc.candump import LogFrame, read_log
-from hil_sim import cli
-from hil_sim.busfaults import bus_fault_plan
-from hil_sim.faultbus import BitFlip, Delay, Drop, Duplicate, Foreign, WrongLength
-from hil_sim.scenario import Scenario
-from hil_sim.yamlschema import SchemaError, load_text
+from cangrip import dbc
+from cangrip.dbc.candump import LogFrame, read_log
+from cangrip.hil_sim import cli
+from cangrip.hil_sim.busfaults import bus_fault_plan
+from cangrip.hil_sim.faultbus import BitFlip, Delay, Drop, Duplicate, Foreign, WrongLength
+from cangrip.hil_sim.scenario import Scenario
+from cangrip.hil_sim.yamlschema import SchemaError, load_text
 
 
 def _sc(text: str) -> Scenario:

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-import dbc
-from hil_sim import cli
-from host.busload import bus_load, frame_bits
+from cangrip import dbc
+from cangrip.hil_sim import cli
+from cangrip.host.busload import bus_load, frame_bits
 
 PROTO = dbc.load_protocol()
 

@@ -11,8 +11,8 @@ from typing import Any
 
 import pytest
 
-from hil_sim import cli
-from hil_sim.campaign import BUS_KINDS, OUTCOMES, default_grid, run_dask, seizure_times
+from cangrip.hil_sim import cli
+from cangrip.hil_sim.campaign import BUS_KINDS, OUTCOMES, default_grid, run_dask, seizure_times
 
 ONLY = "F2 J2,bitflip 0.1"
 CASES = [c for c in default_grid(1, duration_s=0.8, rates=(0.1,)) if any(w in c.name for w in ONLY.split(","))]
@@ -81,7 +81,7 @@ def test_same_campaign_on_dask_localcluster(pool_run: tuple[Path, list[dict[str,
 def test_gravity_variant_runs_every_case_under_gravity_with_the_boot_fixture() -> None:
     """--gravity: the same grid, names prefixed "g ", each case a vertical plane with the boot fixture; a
     seizure under gravity is carried (the plant's drop flag off, the coordinator continues)."""
-    from hil_sim.campaign import run_case
+    from cangrip.hil_sim.campaign import run_case
 
     grid = default_grid(1, duration_s=1.5, rates=(0.1,), gravity=True)
     assert all(c.gravity and c.name.startswith("g ") for c in grid)

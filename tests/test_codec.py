@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import dbc
-from dbc import EncodeError, RejectReason, UnknownMessageError
+from cangrip import dbc
+from cangrip.dbc import EncodeError, RejectReason, UnknownMessageError
 
 PROTO = dbc.load_protocol()
 DB = PROTO.db

@@ -8,8 +8,8 @@ from collections import Counter
 
 import can
 
-import dbc
-from dbc import RejectReason
+from cangrip import dbc
+from cangrip.dbc import RejectReason
 
 PROTO = dbc.load_protocol()
 IDS = sorted(info.frame_id for info in PROTO.messages.values())

@@ -13,10 +13,10 @@ import cantools
 import numpy as np
 import pytest
 
-import dbc
-from dbc.transport import make_bus
-from host import console as con
-from host.console import Console, ConsoleError, parse_line
+from cangrip import dbc
+from cangrip.dbc.transport import make_bus
+from cangrip.host import console as con
+from cangrip.host.console import Console, ConsoleError, parse_line
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 
@@ -253,8 +253,8 @@ def _expected_local_targets(pose: tuple[float, float, float], n: int = 3, r: flo
 
 
 def test_object_move_streams_every_fingers_target_through_the_grasp() -> None:
-    from hil_sim.scenario import load_scenario
-    from host.scenario_map import grasp_from_scenario
+    from cangrip.hil_sim.scenario import load_scenario
+    from cangrip.host.scenario_map import grasp_from_scenario
 
     proto = dbc.load_protocol()
     core = con.ConsoleCore(proto, host=True, grasp=grasp_from_scenario(load_scenario("default")))
@@ -314,7 +314,7 @@ async def test_traj_loads_a_file_and_names_a_bad_one(vchannel: str, tmp_path: Pa
 
 
 def test_cli_runs_a_script_on_its_own_rig(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from hil_sim import cli
+    from cangrip.hil_sim import cli
 
     script = tmp_path / "s.txt"
     script.write_text("arm all\nwait 0.1\nstatus 1\n")
@@ -333,7 +333,7 @@ def test_cli_runs_a_script_on_its_own_rig(tmp_path: Path, capsys: pytest.Capture
 
 async def _mini_plant(bus: can.BusABC, ticks: int, batches: dict[int, list[str]]) -> None:
     """SYNC(k) every tick; on host ticks (k % 5 == 0) wait for HostTick(k), recording the frames before it."""
-    from dbc.transport import AsyncBus
+    from cangrip.dbc.transport import AsyncBus
 
     sync = dbc.load_protocol().encoder("SYNC")
     async with AsyncBus(bus, shutdown_bus=False) as ab:

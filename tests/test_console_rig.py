@@ -13,11 +13,11 @@ import cantools
 import numpy as np
 import pytest
 
-import dbc
-from dbc.transport import make_bus
-from hil_sim.bench_rig import BenchRig
-from hil_sim.scenario import load_scenario
-from host.console import Console
+from cangrip import dbc
+from cangrip.dbc.transport import make_bus
+from cangrip.hil_sim.bench_rig import BenchRig
+from cangrip.hil_sim.scenario import load_scenario
+from cangrip.host.console import Console
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 
@@ -183,20 +183,20 @@ async def test_a_lockstep_script_repeats_byte_for_byte(tmp_path: Path) -> None:
 
 
 def test_console_and_rig_as_processes_over_python_can_remote() -> None:
-    """`python -m hil_sim.bench_rig` and `cangrip console --host` as two OS processes on one remote server."""
+    """`python -m cangrip.hil_sim.bench_rig` and `cangrip console --host` as two OS processes on one remote server."""
     import json
     import subprocess
     import sys
 
-    from dbc.transport import start_remote_server
+    from cangrip.dbc.transport import start_remote_server
 
     root = Path(__file__).resolve().parent.parent
     with start_remote_server(0, "virtual:remote") as srv:
-        rig = subprocess.Popen([sys.executable, "-m", "hil_sim.bench_rig", "--bus", srv.spec], cwd=root,
+        rig = subprocess.Popen([sys.executable, "-m", "cangrip.hil_sim.bench_rig", "--bus", srv.spec], cwd=root,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             assert rig.stdout is not None and rig.stdout.readline().strip() == "READY"
-            con = subprocess.run([sys.executable, "-m", "hil_sim.cli", "console", "--bus", srv.spec, "--host",
+            con = subprocess.run([sys.executable, "-m", "cangrip", "console", "--bus", srv.spec, "--host",
                                   "--script", "-"], cwd=root, input="arm all\ninject seize 1 2\nwait blocked 1 2 1\n",
                                  capture_output=True, text=True, timeout=120)
         finally:
@@ -216,9 +216,9 @@ async def test_monitoring_beside_a_host_node_injects_without_disturbing_it() -> 
     import asyncio
     import dataclasses
 
-    from firmware_py.node import McuNode
-    from hil_sim.plant_node import PlantNode
-    from host.node import HostNode
+    from cangrip.firmware_py.node import McuNode
+    from cangrip.hil_sim.plant_node import PlantNode
+    from cangrip.host.node import HostNode
 
     scenario = dataclasses.replace(load_scenario("default"), faults=[], duration_s=1.6)
     channel = "console-monitor"

@@ -12,8 +12,8 @@ from pathlib import Path
 import cantools
 import pytest
 
-import dbc
-from dbc import generate
+from cangrip import dbc
+from cangrip.dbc import generate
 
 ROOT = Path(__file__).resolve().parents[1]
 DBC_PATH = ROOT / "dbc" / "gripper.dbc"

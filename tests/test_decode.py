@@ -11,8 +11,8 @@ from typing import Any
 import can
 import pytest
 
-import dbc
-from hil_sim import cli
+from cangrip import dbc
+from cangrip.hil_sim import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTO = dbc.load_protocol()

@@ -10,9 +10,9 @@ from typing import Any
 import can
 import pytest
 
-import dbc
-from dbc.candump import format_line
-from hil_sim import cli
+from cangrip import dbc
+from cangrip.dbc.candump import format_line
+from cangrip.hil_sim import cli
 
 P = dbc.load_protocol()
 LSB_RAD = 1e-4  # Encoders.Q* resolution, from docs/protocol.md (the DBC's scale)

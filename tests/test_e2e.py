@@ -11,7 +11,7 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 from hypothesis import given
 from hypothesis import strategies as st
 
-from dbc.e2e import E2EStatus, SequenceChecker, crc8h2f, crc_ok, profile2_crc, protect
+from cangrip.dbc.e2e import E2EStatus, SequenceChecker, crc8h2f, crc_ok, profile2_crc, protect
 
 
 def test_crc8h2f_check_value() -> None:

@@ -8,8 +8,8 @@ import uuid
 import can
 import pytest
 
-import dbc
-from hil_sim.faultbus import Delay, Drop, Duplicate, FaultBus
+from cangrip import dbc
+from cangrip.hil_sim.faultbus import Delay, Drop, Duplicate, FaultBus
 
 PROTO = dbc.load_protocol()
 PERIOD_S = 0.02

@@ -14,11 +14,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-import dbc
-from dbc import Fault
-from hil_sim.reliability import SystemRun, run_system
-from hil_sim.scenario import Scenario, ScheduledFault, load_scenario
-from hil_sim.yamlschema import SchemaError, load_text
+from cangrip import dbc
+from cangrip.dbc import Fault
+from cangrip.hil_sim.reliability import SystemRun, run_system
+from cangrip.hil_sim.scenario import Scenario, ScheduledFault, load_scenario
+from cangrip.hil_sim.yamlschema import SchemaError, load_text
 
 #: the sag figure: the disc stays within this of its plan (measured 1.80 mm carried, 2.19 mm with a seizure)
 SAG_MAX_M = 0.0025

@@ -18,13 +18,13 @@ import can
 import numpy as np
 import pytest
 
-import dbc
-from dbc import Accepted, ConfigResult, Fault, NodeCommand, NodeState
-from dbc.transport import AsyncBus, make_bus
-from firmware_py.kinematics import solve
-from hil_sim.scenario import Scenario, Trajectory
-from host.node import DECIDE_TOL_M, HostNode, HostSummary
-from host.scenario_map import initial_configurations, stops_from_scenario
+from cangrip import dbc
+from cangrip.dbc import Accepted, ConfigResult, Fault, NodeCommand, NodeState
+from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.firmware_py.kinematics import solve
+from cangrip.hil_sim.scenario import Scenario, Trajectory
+from cangrip.host.node import DECIDE_TOL_M, HostNode, HostSummary
+from cangrip.host.scenario_map import initial_configurations, stops_from_scenario
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 

@@ -7,10 +7,10 @@ import math
 
 import pytest
 
-from host.forces import ForceDistributor
-from host.grasp import Disc, knuckle_configuration, make_grasp
-from host.planner import Action, FingerState, FingerStatus, decide
-from host.trajectory import Hold, Line
+from cangrip.host.forces import ForceDistributor
+from cangrip.host.grasp import Disc, knuckle_configuration, make_grasp
+from cangrip.host.planner import Action, FingerState, FingerStatus, decide
+from cangrip.host.trajectory import Hold, Line
 
 L = 0.04
 

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-import dbc
-from hil_sim.scenario import FingerSetup, ObjectSetup, Scenario, Trajectory, load_scenario
-from host.scenario_map import (
+from cangrip import dbc
+from cangrip.hil_sim.scenario import FingerSetup, ObjectSetup, Scenario, Trajectory, load_scenario
+from cangrip.host.scenario_map import (
     NO_STOP_RAD,
     Offset,
     ScenarioMapError,

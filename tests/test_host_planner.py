@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from host.forces import GRAVITY_MPS2, ForceDistributor
-from host.grasp import Disc, Grasp, knuckle_configuration, make_grasp
-from host.planner import Action, FingerState, FingerStatus, PlannerError, decide, setpoints
-from host.trajectory import Hold, Line
+from cangrip.host.forces import GRAVITY_MPS2, ForceDistributor
+from cangrip.host.grasp import Disc, Grasp, knuckle_configuration, make_grasp
+from cangrip.host.planner import Action, FingerState, FingerStatus, PlannerError, decide, setpoints
+from cangrip.host.trajectory import Hold, Line
 
 L = 0.04
 M = 0.1

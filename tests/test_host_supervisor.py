@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import pytest
 
-import dbc
-from dbc import Accepted, Fault, NodeState
-from host.supervisor import EventKind, Presence, Supervisor, SupervisorEvent
+from cangrip import dbc
+from cangrip.dbc import Accepted, Fault, NodeState
+from cangrip.host.supervisor import EventKind, Presence, Supervisor, SupervisorEvent
 
 PROTO = dbc.load_protocol()
 PERIOD = float(PROTO.info("Heartbeat", 1).cycle_time_s or 0.0)  # 0.1 s from the DBC

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from host.trajectory import (
+from cangrip.host.trajectory import (
     Circle,
     Hold,
     Line,
@@ -170,7 +170,7 @@ def test_rescaled_evaluates_to_its_formula_on_every_call() -> None:
     scales about is cached, and the same on a copy."""
     import copy
 
-    from host.trajectory import Line, Rescaled
+    from cangrip.host.trajectory import Line, Rescaled
 
     base = Line(start=(0.0, 0.0, 0.0), end=(0.018, -0.004, 0.2), duration_s=3.0)
     t = np.linspace(0.0, 2.0, 9)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from ik_reference import fk_tip
 
-from firmware_py import ik_cli
+from cangrip.firmware_py import ik_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -123,7 +123,7 @@ def test_bad_flags_are_a_one_line_error() -> None:
 
 def test_registered_subcommand_runs_as_a_process() -> None:
     p = subprocess.run(
-        [sys.executable, "-m", "hil_sim.cli", "ik", "--target", "0", "0.12"],
+        [sys.executable, "-m", "cangrip", "ik", "--target", "0", "0.12"],
         capture_output=True,
         text=True,
         cwd=ROOT,

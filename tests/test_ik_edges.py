@@ -12,7 +12,7 @@ import pytest
 from ik_reference import fk_tip, tip_columns
 from test_ik_properties import check_against_reference
 
-from firmware_py.kinematics import IKWalker, fk, jacobian, solve, solver
+from cangrip.firmware_py.kinematics import IKWalker, fk, jacobian, solve, solver
 
 L = 0.04
 EPS = 1e-9 * L

@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from ik_reference import fk_tip, reference_batch
 
-from firmware_py.kinematics import PATTERN_ORDER, solve
+from cangrip.firmware_py.kinematics import PATTERN_ORDER, solve
 
 PAPER_RANK = {s: i for i, s in enumerate(PATTERN_ORDER)}
 

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from ik_reference import batch_min_distance
 
-from firmware_py import workspace_cli
-from firmware_py.kinematics import fk
-from firmware_py.kinematics.workspace import MASKS, mask_blocked, reachable_area, reachable_mask
+from cangrip.firmware_py import workspace_cli
+from cangrip.firmware_py.kinematics import fk
+from cangrip.firmware_py.kinematics.workspace import MASKS, mask_blocked, reachable_area, reachable_mask
 
 L = 0.04
 Q = (0.3, 0.8, 0.6)

@@ -7,11 +7,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from firmware_py.blockdetect import BlockConfig, BlockDetector
-from firmware_py.control import Controller, GainSet
-from firmware_py.estimator import DEFAULT_ENCODER_LSB_RAD, JointEstimator
-from firmware_py.interp import TargetInterpolator
-from firmware_py.model import RigidModel
+from cangrip.firmware_py.blockdetect import BlockConfig, BlockDetector
+from cangrip.firmware_py.control import Controller, GainSet
+from cangrip.firmware_py.estimator import DEFAULT_ENCODER_LSB_RAD, JointEstimator
+from cangrip.firmware_py.interp import TargetInterpolator
+from cangrip.firmware_py.model import RigidModel
 
 DT = 0.004
 PLANT = RigidModel()

@@ -10,7 +10,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
-from firmware_py.control import (
+from cangrip.firmware_py.control import (
     Controller,
     ForceGains,
     GainSet,
@@ -22,7 +22,7 @@ from firmware_py.control import (
     guard_torque,
     hold_torque,
 )
-from firmware_py.model import DiagonalModel, RigidModel, diagonal_from_rigid, forward_dynamics, jacobian
+from cangrip.firmware_py.model import DiagonalModel, RigidModel, diagonal_from_rigid, forward_dynamics, jacobian
 
 DT = 0.004
 PLANT = RigidModel(gravity_mps2=(0.0, -9.81))

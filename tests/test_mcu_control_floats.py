@@ -14,8 +14,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from firmware_py.control import Controller, ControlOutput, ForceGains, GainSet
-from firmware_py.model import DiagonalModel, RigidModel, diagonal_from_rigid
+from cangrip.firmware_py.control import Controller, ControlOutput, ForceGains, GainSet
+from cangrip.firmware_py.model import DiagonalModel, RigidModel, diagonal_from_rigid
 
 RTOL = 1e-12
 

@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 
-from firmware_py.estimator import DEFAULT_ENCODER_LSB_RAD
-from firmware_py.faults import LatchedFault, LimitStatus, NodeState
-from firmware_py.model import RigidModel
-from firmware_py.statemachine import CommandKind, FingerCore, McuConfig, limit_status
+from cangrip.firmware_py.estimator import DEFAULT_ENCODER_LSB_RAD
+from cangrip.firmware_py.faults import LatchedFault, LimitStatus, NodeState
+from cangrip.firmware_py.model import RigidModel
+from cangrip.firmware_py.statemachine import CommandKind, FingerCore, McuConfig, limit_status
 
 DT = 0.004
 PLANT = RigidModel(gravity_mps2=(0.0, -9.81))

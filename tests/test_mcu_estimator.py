@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from firmware_py.control import Controller, GainSet
-from firmware_py.estimator import EstimatorConfig, JointEstimator, JointKalman, KalmanBackend
-from firmware_py.model import RigidModel
+from cangrip.firmware_py.control import Controller, GainSet
+from cangrip.firmware_py.estimator import EstimatorConfig, JointEstimator, JointKalman, KalmanBackend
+from cangrip.firmware_py.model import RigidModel
 
 CFG = EstimatorConfig()
 DT = CFG.dt_s

@@ -15,16 +15,16 @@ import math
 import numpy as np
 import pytest
 
-import dbc
-from dbc import Accepted, ConfigResult, NodeCommand, ParamId
-from firmware_py.model import DiagonalModel, RigidModel
-from firmware_py.node import McuProgram
-from firmware_py.statemachine import MAX_GRAVITY_MPS2, McuConfig, check_config
-from firmware_py.wire import apply_param, default_settings, param_value
-from hil_sim.scenario import Scenario
-from hil_sim.yamlschema import load_text
-from host.grasp import FingerBase
-from host.scenario_map import grasp_from_scenario, gravity_in_base, host_setup, mcu_config_items
+from cangrip import dbc
+from cangrip.dbc import Accepted, ConfigResult, NodeCommand, ParamId
+from cangrip.firmware_py.model import DiagonalModel, RigidModel
+from cangrip.firmware_py.node import McuProgram
+from cangrip.firmware_py.statemachine import MAX_GRAVITY_MPS2, McuConfig, check_config
+from cangrip.firmware_py.wire import apply_param, default_settings, param_value
+from cangrip.hil_sim.scenario import Scenario
+from cangrip.hil_sim.yamlschema import load_text
+from cangrip.host.grasp import FingerBase
+from cangrip.host.scenario_map import grasp_from_scenario, gravity_in_base, host_setup, mcu_config_items
 
 DT = 0.004
 S0 = default_settings(DT, 0.02, 0.1)
@@ -204,7 +204,7 @@ def test_gravity_for_a_finger_the_scenario_lacks_is_one_line() -> None:
 def test_gravity_campaign_reports_only_the_seized_joints() -> None:
     """`cangrip campaign --gravity` (one seizure time per joint, the bus rows at 10 %): the finger's weight is
     explained by its model, so each seizure case reports exactly its seized joint and a bus fault none."""
-    from hil_sim.campaign import default_grid, run_pool
+    from cangrip.hil_sim.campaign import default_grid, run_pool
 
     grid = default_grid(1, rates=(0.1,), gravity=True)
     rows = run_pool(grid, 2, progress=False)

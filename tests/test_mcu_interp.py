@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_py.interp import InterpMode, TargetInterpolator
+from cangrip.firmware_py.interp import InterpMode, TargetInterpolator
 
 T = 0.020
 DT = 0.004

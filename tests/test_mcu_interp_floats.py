@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from firmware_py.interp import InterpMode, TargetInterpolator
+from cangrip.firmware_py.interp import InterpMode, TargetInterpolator
 
 RTOL = 1e-12
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from firmware_py.model import DiagonalModel, RigidModel, diagonal_from_rigid, fk, forward_dynamics, jacobian
+from cangrip.firmware_py.model import DiagonalModel, RigidModel, diagonal_from_rigid, fk, forward_dynamics, jacobian
 
 L = 0.04
 RNG = np.random.default_rng(5)

@@ -18,14 +18,14 @@ import can
 import numpy as np
 import pytest
 
-import dbc
-from dbc import Accepted, ConfigResult, Fault, IkStatus, JointMask, NodeCommand, NodeState, ParamId
-from dbc.transport import AsyncBus, make_bus
-from firmware_py.kinematics import fk, solve
-from firmware_py.node import McuNode
-from hil_sim.plant import Plant
-from hil_sim.plant.config import FingerBase, PlantConfig
-from hil_sim.plant.faults import FaultEvent, FaultKind
+from cangrip import dbc
+from cangrip.dbc import Accepted, ConfigResult, Fault, IkStatus, JointMask, NodeCommand, NodeState, ParamId
+from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.firmware_py.kinematics import fk, solve
+from cangrip.firmware_py.node import McuNode
+from cangrip.hil_sim.plant import Plant
+from cangrip.hil_sim.plant.config import FingerBase, PlantConfig
+from cangrip.hil_sim.plant.faults import FaultEvent, FaultKind
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 

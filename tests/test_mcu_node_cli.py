@@ -11,9 +11,9 @@ from pathlib import Path
 
 import can
 
-import dbc
-from dbc import Accepted, NodeState
-from dbc.transport import make_bus, start_remote_server
+from cangrip import dbc
+from cangrip.dbc import Accepted, NodeState
+from cangrip.dbc.transport import make_bus, start_remote_server
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTO = dbc.load_protocol()
@@ -36,7 +36,7 @@ def test_cli_ready_boot_frame_tick_and_json_summary(vchannel: str) -> None:
         client = make_bus(srv.spec)
         try:
             proc = subprocess.Popen(
-                [sys.executable, "-m", "firmware_py.node_cli", "--finger", "2", "--bus", srv.spec],
+                [sys.executable, "-m", "cangrip.firmware_py.node_cli", "--finger", "2", "--bus", srv.spec],
                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             )
             try:
@@ -69,7 +69,7 @@ def test_cli_ready_boot_frame_tick_and_json_summary(vchannel: str) -> None:
 
 def test_cli_bad_bus_is_one_line_exit_2() -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "firmware_py.node_cli", "--finger", "1", "--bus", "remote:ws://10.0.0.1:1/"],
+        [sys.executable, "-m", "cangrip.firmware_py.node_cli", "--finger", "1", "--bus", "remote:ws://10.0.0.1:1/"],
         cwd=ROOT, capture_output=True, text=True, timeout=60,
     )
     assert proc.returncode == 2

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_py.control import GainSet, MotionGains
-from firmware_py.faults import LatchedFault, NodeState
-from firmware_py.statemachine import (
+from cangrip.firmware_py.control import GainSet, MotionGains
+from cangrip.firmware_py.faults import LatchedFault, NodeState
+from cangrip.firmware_py.statemachine import (
     AnnounceBoot,
     ApplyConfig,
     CommandKind,

@@ -12,12 +12,12 @@ import math
 import numpy as np
 import pytest
 
-import dbc
-from dbc import Accepted, ConfigResult, IkStatus, NodeCommand, ParamId
-from firmware_py.kinematics import IKWalker, fk
-from firmware_py.node import McuProgram, NodeConfig
-from firmware_py.statemachine import check_config
-from firmware_py.wire import (
+from cangrip import dbc
+from cangrip.dbc import Accepted, ConfigResult, IkStatus, NodeCommand, ParamId
+from cangrip.firmware_py.kinematics import IKWalker, fk
+from cangrip.firmware_py.node import McuProgram, NodeConfig
+from cangrip.firmware_py.statemachine import check_config
+from cangrip.firmware_py.wire import (
     BlockedPolicy,
     IkBook,
     Settings,
@@ -185,7 +185,7 @@ def test_frame_value_helpers() -> None:
                             "Transducer3": 0})
     assert math.isnan(q[0]) and q[1:] == [0.5, -0.25] and tr == (False, True, False)
     assert mask_of((True, False, True)) == 0b101
-    from firmware_py.faults import NodeState
+    from cangrip.firmware_py.faults import NodeState
 
     v = status_values(NodeState.PREOP, None, 0, 0, (False, False, False))
     assert v["IkStatus"] == IkStatus.NO_TARGET and v["State"] == dbc.NodeState.PREOP

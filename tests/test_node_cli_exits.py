@@ -21,7 +21,7 @@ def _free_port() -> int:
 
 
 def _run(node: str, bus: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "hil_sim.cli", node, *NODES[node], "--bus", bus],
+    return subprocess.run([sys.executable, "-m", "cangrip", node, *NODES[node], "--bus", bus],
                           cwd=ROOT, capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
 
 

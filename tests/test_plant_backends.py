@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hil_sim.plant import (
+from cangrip.hil_sim.plant import (
     FaultEvent,
     FaultKind,
     LinkParams,

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from hil_sim.plant import (
+from cangrip.hil_sim.plant import (
     ContactParams,
     FaultEvent,
     FaultKind,
@@ -19,7 +19,7 @@ from hil_sim.plant import (
     grasp_at,
     ring_grasp,
 )
-from hil_sim.plant.dynamics import jacobian, rotation
+from cangrip.hil_sim.plant.dynamics import jacobian, rotation
 
 K = ContactParams().normal_stiffness_Npm
 MU = ContactParams().friction_coefficient
@@ -235,7 +235,7 @@ def brute_force_depth(p_w: np.ndarray, pos: np.ndarray, theta: float, obj: Objec
 
 @pytest.mark.parametrize("shape", ["circle", "box"])
 def test_penetration_depth_matches_a_brute_force_distance(shape: str) -> None:
-    from hil_sim.plant.contact import penetration
+    from cangrip.hil_sim.plant.contact import penetration
 
     obj = ObjectParams() if shape == "circle" else ObjectParams(shape="box", size_m=(0.02, 0.012))
     rng = np.random.default_rng(4)

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from hil_sim.plant import (
+from cangrip.hil_sim.plant import (
     ActuatorParams,
     FingerBase,
     FingerModel,
@@ -229,8 +229,8 @@ def test_rigid_step_response_follows_the_mass_matrix_at_small_times() -> None:
 def test_the_plant_accelerates_as_model_terms_say(model: str) -> None:
     # one tiny tick of the (compiled) plant from a moving state, gravity on and rotated base:
     # (qd1 - qd0)/dt ~ M^-1 (T - c - g), the terms from the pure functions an MCU would use
-    from hil_sim.plant import model_terms
-    from hil_sim.plant.dynamics import rotation
+    from cangrip.hil_sim.plant import model_terms
+    from cangrip.hil_sim.plant.dynamics import rotation
 
     links = LinkParams(coulomb_Nm=0.0, model=model)  # type: ignore[arg-type]
     q0, qd0 = np.array([0.4, 0.9, -0.7]), np.array([2.0, -3.0, 4.0])

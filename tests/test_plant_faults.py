@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hil_sim.plant import (
+from cangrip.hil_sim.plant import (
     ActuatorParams,
     EncoderParams,
     FaultEvent,

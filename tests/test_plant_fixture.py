@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil_sim.plant import FingerBase, Plant, PlantConfig
+from cangrip.hil_sim.plant import FingerBase, Plant, PlantConfig
 
 BACKENDS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
     __import__("importlib").util.find_spec("numba") is None, reason="numba not installed"))]

@@ -16,12 +16,12 @@ import can
 import numpy as np
 import pytest
 
-import dbc
-from dbc.transport import AsyncBus, make_bus
-from hil_sim.plant import FaultEvent, FaultKind
-from hil_sim.plant_map import build_plant
-from hil_sim.plant_node import PlantNode, PlantSummary
-from hil_sim.scenario import ObjectSetup, Scenario, ScheduledFault
+from cangrip import dbc
+from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.hil_sim.plant import FaultEvent, FaultKind
+from cangrip.hil_sim.plant_map import build_plant
+from cangrip.hil_sim.plant_node import PlantNode, PlantSummary
+from cangrip.hil_sim.scenario import ObjectSetup, Scenario, ScheduledFault
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 

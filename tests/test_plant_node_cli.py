@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from hil_sim import plant_cli
+from cangrip.hil_sim import plant_cli
 
 RUNNER = ("import argparse, sys; from hil_sim import plant_cli as m; p = argparse.ArgumentParser(); "
           "m.configure(p); sys.exit(m.main(p.parse_args(sys.argv[1:])))")
@@ -73,8 +73,8 @@ async def _drive_remote_plant(srv_spec: str, scenario_file: Path, seed: int) -> 
     """The plant in its own process on a python-can-remote bus; the driver here plays the MCUs and host."""
     from test_plant_node import DELTA_NM, Driver, holding
 
-    from dbc.transport import make_bus
-    from hil_sim.scenario import load_scenario
+    from cangrip.dbc.transport import make_bus
+    from cangrip.hil_sim.scenario import load_scenario
 
     drv = Driver(holding(load_scenario(scenario_file)) + DELTA_NM)
     bus = make_bus(srv_spec)
@@ -99,8 +99,8 @@ async def _drive_remote_plant(srv_spec: str, scenario_file: Path, seed: int) -> 
 async def test_lockstep_across_processes_is_bit_identical_to_one_process(tmp_path: Path, vchannel: str) -> None:
     from test_plant_node import DELTA_NM, Driver, holding, run_node
 
-    from dbc.transport import start_remote_server
-    from hil_sim.scenario import load_scenario
+    from cangrip.dbc.transport import start_remote_server
+    from cangrip.hil_sim.scenario import load_scenario
 
     sc_file = tmp_path / "short.yaml"
     sc_file.write_text("name: short\nduration_s: 0.06\nseed: 3\n")

@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-import dbc
-import host.grasp as hg
-from firmware_py.kinematics import fk
-from hil_sim.plant import FaultKind, LinkParams, Plant, PlantEvent
-from hil_sim.plant_map import (
+import cangrip.host.grasp as hg
+from cangrip import dbc
+from cangrip.firmware_py.kinematics import fk
+from cangrip.hil_sim.plant import FaultKind, LinkParams, Plant, PlantEvent
+from cangrip.hil_sim.plant_map import (
     FOREVER_S,
     PlantMapError,
     build_plant,
@@ -25,8 +25,8 @@ from hil_sim.plant_map import (
     plant_config,
     wrap_angle,
 )
-from hil_sim.scenario import FingerSetup, ObjectSetup, Scenario, ScheduledFault
-from host.scenario_map import stops_from_scenario
+from cangrip.hil_sim.scenario import FingerSetup, ObjectSetup, Scenario, ScheduledFault
+from cangrip.host.scenario_map import stops_from_scenario
 
 PROTO = dbc.load_protocol()
 
@@ -231,7 +231,7 @@ def _initial_configuration_numpy(target_m, link_m, stops, n_headings=721):  # ty
 def test_initial_configuration_is_bit_identical_to_its_numpy_form() -> None:
     import random
 
-    from host.scenario_map import ScenarioMapError, initial_configuration
+    from cangrip.host.scenario_map import ScenarioMapError, initial_configuration
 
     rng = random.Random(3)
     stop_sets = [((-3.2, 3.2),) * 3, ((-1.5, 1.5), (0.0, 2.4), (-2.0, 2.0)), ((-0.5, 2.0), (-2.5, 0.1), (-1.0, 1.0))]

@@ -9,11 +9,11 @@ import can
 import numpy as np
 import pytest
 
-import dbc
-from dbc.transport import AsyncBus, make_bus
-from firmware_py.node import McuNode
-from hil_sim.plant_node import PlantNode, PlantSummary
-from hil_sim.scenario import Scenario
+from cangrip import dbc
+from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.firmware_py.node import McuNode
+from cangrip.hil_sim.plant_node import PlantNode, PlantSummary
+from cangrip.hil_sim.scenario import Scenario
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 

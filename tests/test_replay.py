@@ -9,11 +9,11 @@ from pathlib import Path
 import can
 import pytest
 
-import dbc
-from dbc.candump import format_line
-from dbc.transport import AsyncBus, make_bus
-from hil_sim import cli
-from host.replay import ReplayError, parse_ids, replay, schedule
+from cangrip import dbc
+from cangrip.dbc.candump import format_line
+from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.hil_sim import cli
+from cangrip.host.replay import ReplayError, parse_ids, replay, schedule
 
 P = dbc.load_protocol()
 
@@ -239,14 +239,14 @@ def test_replay_process_over_python_can_remote(tmp_path: Path, vchannel: str) ->
     import sys
     import time
 
-    from dbc.transport import start_remote_server
+    from cangrip.dbc.transport import start_remote_server
 
     frames = _log_frames(60, span_s=0.2)
     log = _write(tmp_path / "a.log", frames)
     with start_remote_server(0, f"virtual:{vchannel}") as server:
         rx = make_bus(f"virtual:{vchannel}")  # the server's side of the channel
         try:
-            proc = subprocess.run([sys.executable, "-m", "hil_sim.cli", "replay", str(log), "--bus", server.spec,
+            proc = subprocess.run([sys.executable, "-m", "cangrip", "replay", str(log), "--bus", server.spec,
                                    "--speed", "2", "--json"], capture_output=True, text=True, timeout=60,
                                   cwd=Path(__file__).resolve().parents[1])
             got: list[can.Message] = []

@@ -14,10 +14,10 @@ import can
 import cantools
 import pytest
 
-import dbc
-from dbc.candump import LogFrame, format_line, read_log
-from hil_sim import cli
-from hil_sim.drive import host_script, reencode
+from cangrip import dbc
+from cangrip.dbc.candump import LogFrame, format_line, read_log
+from cangrip.hil_sim import cli
+from cangrip.hil_sim.drive import host_script, reencode
 
 P = dbc.load_protocol()
 # the host's frames according to the DBC's senders, read with cantools directly (not through the codec)
@@ -200,8 +200,8 @@ async def test_feeder_puts_host_frames_after_their_predecessors(vchannel: str) -
     comes, after the grace time (counted as forced); HostTick last either way."""
     import asyncio
 
-    from dbc.transport import make_bus
-    from hil_sim.drive import HostFeeder
+    from cangrip.dbc.transport import make_bus
+    from cangrip.hil_sim.drive import HostFeeder
 
     sync, st, tt, ht = P.encoder("SYNC"), P.encoder("Status", 1), P.encoder("TipTarget", 1), P.encoder("HostTick")
     status = st.encode({"State": 2, "IkStatus": 0, "Faults": 0, "Limits": 0, "MovedPattern": 0, "BlockedMask": 0,
@@ -250,10 +250,10 @@ async def test_mcus_built_with_another_estimator_tuning_are_named(recorded: tupl
     (Kalman process noise x100): the drive runs, the diff names the estimates and what follows from them."""
     from dataclasses import replace
 
-    from firmware_py.node import NodeConfig
-    from firmware_py.wire import default_settings
-    from hil_sim.drive import drive, load_host_script, scenario_for
-    from host.diff import diff_logs
+    from cangrip.firmware_py.node import NodeConfig
+    from cangrip.firmware_py.wire import default_settings
+    from cangrip.hil_sim.drive import drive, load_host_script, scenario_for
+    from cangrip.host.diff import diff_logs
 
     log, sc = recorded
     script = load_host_script(log, P)

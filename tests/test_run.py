@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import dbc
-from dbc.candump import LogFrame, read_log
-from firmware_py.kinematics import fk
-from hil_sim import cli
+from cangrip import dbc
+from cangrip.dbc.candump import LogFrame, read_log
+from cangrip.firmware_py.kinematics import fk
+from cangrip.hil_sim import cli
 
 SHORT = """\
 name: short
@@ -67,8 +67,8 @@ async def test_python_cans_plain_virtual_buses_give_the_same_log(
     on receive, the tap a receiver): the log the sender-side filters and the recording tap write."""
     from can.interfaces.virtual import VirtualBus
 
-    from hil_sim import launcher
-    from hil_sim.scenario import load_scenario
+    from cangrip.hil_sim import launcher
+    from cangrip.hil_sim.scenario import load_scenario
 
     opened: list[VirtualBus] = []
 
@@ -91,11 +91,11 @@ def test_every_node_filter_passes_exactly_the_dbc_frames_its_receiver_takes() ->
     import can
     from can.interfaces.virtual import VirtualBus
 
-    from dbc import Rejected, RejectReason
-    from firmware_py.node import McuNode
-    from hil_sim.plant_node import PlantNode
-    from hil_sim.scenario import load_scenario
-    from host.node import HostNode
+    from cangrip.dbc import Rejected, RejectReason
+    from cangrip.firmware_py.node import McuNode
+    from cangrip.hil_sim.plant_node import PlantNode
+    from cangrip.hil_sim.scenario import load_scenario
+    from cangrip.host.node import HostNode
 
     proto = dbc.load_protocol()
     sc = load_scenario("default")
@@ -193,8 +193,8 @@ def test_object_carried_along_the_plan_and_the_seizure_handled(short_runs: tuple
 def test_recording_tap_that_cannot_write_counts_it_and_never_breaks_a_send(tmp_path: Path) -> None:
     import can
 
-    from dbc.transport import make_bus
-    from hil_sim.launcher import SimTimeTap
+    from cangrip.dbc.transport import make_bus
+    from cangrip.hil_sim.launcher import SimTimeTap
 
     tap_bus, tx = make_bus("virtual:tap-errors"), make_bus("virtual:tap-errors")
     try:

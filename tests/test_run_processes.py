@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-import dbc
-from dbc.candump import LogFrame, read_log
-from hil_sim import cli
+from cangrip import dbc
+from cangrip.dbc.candump import LogFrame, read_log
+from cangrip.hil_sim import cli
 
 SCENARIO = """\
 name: mp
@@ -42,7 +42,7 @@ def _our_children() -> list[str]:
             cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
         except OSError:
             continue
-        if b"hil_sim.cli" in cmd and any(a in cmd for a in (b"mcu", b"plant", b"host")) and int(pid) != os.getpid():
+        if b"cangrip" in cmd and any(a in cmd for a in (b"mcu", b"plant", b"host")) and int(pid) != os.getpid():
             with open(f"/proc/{pid}/stat") as f:
                 ppid = int(f.read().rsplit(")", 1)[1].split()[1])
             if ppid == os.getpid():

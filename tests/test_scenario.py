@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil_sim.scenario import Scenario, builtin_scenarios, load_scenario
-from hil_sim.yamlschema import SchemaError, load_file, load_text
+from cangrip.hil_sim.scenario import Scenario, builtin_scenarios, load_scenario
+from cangrip.hil_sim.yamlschema import SchemaError, load_file, load_text
 
 ERROR_RE = re.compile(r"^[^\n]+:(\d+|\?): [^\n]+: [^\n]+$")
 

@@ -10,7 +10,7 @@ import pytest
 from can.interfaces.virtual import VirtualBus
 from can.interfaces.virtual import channels as virtual_channels
 
-from dbc.transport import (
+from cangrip.dbc.transport import (
     AsyncBus,
     FilteringVirtualBus,
     TransportClosed,
@@ -18,7 +18,7 @@ from dbc.transport import (
     parse_bus_spec,
     start_remote_server,
 )
-from hil_sim.faultbus import Delay, FaultBus
+from cangrip.hil_sim.faultbus import Delay, FaultBus
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 

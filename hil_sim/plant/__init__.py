@@ -1,6 +1,6 @@
 """The plant emulator's physics core: RRR finger dynamics, actuators, sensors, faults, object, contacts."""
 
-from hil_sim.plant.config import (
+from cangrip.hil_sim.plant.config import (
     ActuatorParams,
     ContactParams,
     EncoderParams,
@@ -12,7 +12,7 @@ from hil_sim.plant.config import (
     PlantConfigError,
     SeizeParams,
 )
-from hil_sim.plant.dynamics import (
+from cangrip.hil_sim.plant.dynamics import (
     FingerModel,
     coriolis,
     coriolis_matrix,
@@ -25,9 +25,9 @@ from hil_sim.plant.dynamics import (
     potential_energy,
     tip_position,
 )
-from hil_sim.plant.faults import FaultEvent, FaultKind, PlantEvent
-from hil_sim.plant.grasp import Grasp, GraspError, grasp_at, ring_bases, ring_grasp
-from hil_sim.plant.plant import Plant, PlantState, SensorReading
+from cangrip.hil_sim.plant.faults import FaultEvent, FaultKind, PlantEvent
+from cangrip.hil_sim.plant.grasp import Grasp, GraspError, grasp_at, ring_bases, ring_grasp
+from cangrip.hil_sim.plant.plant import Plant, PlantState, SensorReading
 
 __all__ = [
     "ActuatorParams",

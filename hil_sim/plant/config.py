@@ -199,7 +199,7 @@ class FingerBase:
 
 
 def _default_bases() -> tuple[FingerBase, ...]:
-    from hil_sim.plant.grasp import ring_bases  # local import: grasp imports config
+    from cangrip.hil_sim.plant.grasp import ring_bases  # local import: grasp imports config
 
     return ring_bases(3)
 

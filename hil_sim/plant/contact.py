@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from hil_sim.plant.config import ContactParams, ObjectParams
+from cangrip.hil_sim.plant.config import ContactParams, ObjectParams
 
 Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

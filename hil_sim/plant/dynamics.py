@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from hil_sim.plant.config import LinkParams
+from cangrip.hil_sim.plant.config import LinkParams
 
 Array = NDArray[np.float64]
 

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from hil_sim.plant.config import FingerBase, LinkParams
-from hil_sim.plant.dynamics import FingerModel, gravity, jacobian, rotation, tip_position
+from cangrip.hil_sim.plant.config import FingerBase, LinkParams
+from cangrip.hil_sim.plant.dynamics import FingerModel, gravity, jacobian, rotation, tip_position
 
 Array = NDArray[np.float64]
 

@@ -14,9 +14,9 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from hil_sim.plant.config import ContactParams, LinkParams, ObjectParams, PlantConfig
-from hil_sim.plant.contact import contact_forces, penetration
-from hil_sim.plant.dynamics import (
+from cangrip.hil_sim.plant.config import ContactParams, LinkParams, ObjectParams, PlantConfig
+from cangrip.hil_sim.plant.contact import contact_forces, penetration
+from cangrip.hil_sim.plant.dynamics import (
     FingerModel,
     coriolis_matrix,
     gravity,
@@ -25,8 +25,8 @@ from hil_sim.plant.dynamics import (
     rotation,
     tip_position,
 )
-from hil_sim.plant.faults import FaultEvent, FaultKind, PlantEvent
-from hil_sim.plant.grasp import Grasp, ring_grasp
+from cangrip.hil_sim.plant.faults import FaultEvent, FaultKind, PlantEvent
+from cangrip.hil_sim.plant.grasp import Grasp, ring_grasp
 
 Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -369,7 +369,7 @@ class Plant:
         self._ft = np.sqrt((cf.tangential_N**2).sum(-1))
 
     def _integrate_numba(self) -> None:
-        from hil_sim.plant._kernel import integrate
+        from cangrip.hil_sim.plant._kernel import integrate
 
         cfg = self.config
         obj = cfg.obj

@@ -1,8 +1,8 @@
-"""Diagnostic for people: ``python -m hil_sim.vcan`` says whether vcan0/vcan1 and can-utils are usable."""
+"""Diagnostic for people: ``python -m cangrip.hil_sim.vcan`` says whether vcan0/vcan1 and can-utils are usable."""
 
 from __future__ import annotations
 
-from hil_sim.vcan import missing_tools, vcan_skip_reason
+from cangrip.hil_sim.vcan import missing_tools, vcan_skip_reason
 
 
 def main() -> int:

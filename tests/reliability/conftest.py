@@ -14,8 +14,8 @@ from typing import Any
 import pytest
 from rel_helpers import JSON_PATH, ROWS, format_table, run, scenario
 
-import dbc
-from hil_sim.reliability import SystemRun
+from cangrip import dbc
+from cangrip.hil_sim.reliability import SystemRun
 
 
 @pytest.fixture(scope="session")

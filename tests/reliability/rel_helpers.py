@@ -8,10 +8,10 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from hil_sim.faultbus import FaultRule
-from hil_sim.reliability import Action, SystemRun, run_system
-from hil_sim.scenario import Scenario
-from hil_sim.yamlschema import load_text
+from cangrip.hil_sim.faultbus import FaultRule
+from cangrip.hil_sim.reliability import Action, SystemRun, run_system
+from cangrip.hil_sim.scenario import Scenario
+from cangrip.hil_sim.yamlschema import load_text
 
 #: the ``row_record`` fixture: ``row_record(row, seed, injected=, detected=, wrongly_accepted=, uncaught=, ...)``
 RowRecord = Callable[..., dict[str, Any]]

@@ -22,10 +22,10 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, precondition, rule
 
-import dbc
-from dbc import Accepted, NodeCommand, NodeState
-from firmware_py.kinematics import fk
-from firmware_py.node import MCU_FRAMES, McuProgram
+from cangrip import dbc
+from cangrip.dbc import Accepted, NodeCommand, NodeState
+from cangrip.firmware_py.kinematics import fk
+from cangrip.firmware_py.node import MCU_FRAMES, McuProgram
 
 PROTO = dbc.load_protocol()
 Q0 = (0.3, 0.5, 0.4)  # the constant encoder reading, rad (the finger holds still)

@@ -12,9 +12,9 @@ from collections import Counter
 import pytest
 from rel_helpers import RowRecord, run, scenario, uncaught
 
-import dbc
-from hil_sim.faultbus import Foreign
-from hil_sim.reliability import Action, SystemRun
+from cangrip import dbc
+from cangrip.hil_sim.faultbus import Foreign
+from cangrip.hil_sim.reliability import Action, SystemRun
 
 FLOOD_SEED, STALL_SEED = 51, 52
 NODES = ("host", "finger1", "finger2", "finger3")

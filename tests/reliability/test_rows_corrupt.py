@@ -19,12 +19,12 @@ import can
 import pytest
 from rel_helpers import RowRecord, run, scenario, uncaught
 
-import dbc
-from dbc import Accepted, NodeState
-from dbc.e2e import protect
-from firmware_py.node import MCU_FRAMES, McuProgram
-from hil_sim.faultbus import BitFlip, Masquerade, WrongLength
-from hil_sim.reliability import SystemRun, host_command_ids
+from cangrip import dbc
+from cangrip.dbc import Accepted, NodeState
+from cangrip.dbc.e2e import protect
+from cangrip.firmware_py.node import MCU_FRAMES, McuProgram
+from cangrip.hil_sim.faultbus import BitFlip, Masquerade, WrongLength
+from cangrip.hil_sim.reliability import SystemRun, host_command_ids
 
 SEED = 21
 

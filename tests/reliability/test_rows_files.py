@@ -16,9 +16,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from rel_helpers import RowRecord
 
-from hil_sim import cli
-from hil_sim.report import read_run_log
-from hil_sim.scenario import Scenario
+from cangrip.hil_sim import cli
+from cangrip.hil_sim.report import read_run_log
+from cangrip.hil_sim.scenario import Scenario
 
 DBC = Path(__file__).resolve().parents[2] / "dbc" / "gripper.dbc"
 GOOD_LOG = "(0000000000.000000) vcan0 001#00000000\n"

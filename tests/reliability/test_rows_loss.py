@@ -16,10 +16,10 @@ from collections import defaultdict
 import pytest
 from rel_helpers import RowRecord, run, scenario, uncaught
 
-import dbc
-from dbc import NodeState
-from hil_sim.faultbus import Delay, Drop, Duplicate, FaultRule
-from hil_sim.reliability import (
+from cangrip import dbc
+from cangrip.dbc import NodeState
+from cangrip.hil_sim.faultbus import Delay, Drop, Duplicate, FaultRule
+from cangrip.hil_sim.reliability import (
     LATCHED,
     SystemRun,
     host_command_ids,

@@ -11,9 +11,9 @@ from __future__ import annotations
 import pytest
 from rel_helpers import RowRecord, run, scenario, uncaught
 
-import dbc
-from dbc import Accepted, NodeState
-from hil_sim.reliability import (
+from cangrip import dbc
+from cangrip.dbc import Accepted, NodeState
+from cangrip.hil_sim.reliability import (
     LATCHED,
     Action,
     SystemRun,

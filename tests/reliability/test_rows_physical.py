@@ -10,9 +10,9 @@ from __future__ import annotations
 import pytest
 from rel_helpers import RowRecord, run, scenario, uncaught
 
-import dbc
-from dbc import Fault
-from hil_sim.reliability import SystemRun
+from cangrip import dbc
+from cangrip.dbc import Fault
+from cangrip.hil_sim.reliability import SystemRun
 
 BLOCK_SEED, SENSOR_SEED = 42, 41
 BLOCKED = ("[{at_s: 0.6, kind: seize, finger: 2, joint: 2},"

@@ -23,7 +23,7 @@ from typing import Any
 import can
 import pytest
 
-from hil_sim.vcan import all_registrations_on, missing_tools, vcan_skip_reason
+from cangrip.hil_sim.vcan import all_registrations_on, missing_tools, vcan_skip_reason
 
 #: interfaces the leak check watches
 WATCHED = ("vcan0", "vcan1")

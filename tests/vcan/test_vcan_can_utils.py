@@ -11,7 +11,7 @@ from pathlib import Path
 import can
 import pytest
 
-from hil_sim.vcan import receivers_on, wait_for_receivers
+from cangrip.hil_sim.vcan import receivers_on, wait_for_receivers
 
 pytestmark = [pytest.mark.vcan, pytest.mark.usefixtures("can_utils")]
 

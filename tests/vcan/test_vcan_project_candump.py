@@ -9,8 +9,8 @@ from pathlib import Path
 import can
 import pytest
 
-from dbc.candump import CandumpWriter, LogError, LogFrame, format_line, parse_line, read_log
-from hil_sim.vcan import receivers_on, wait_for_receivers
+from cangrip.dbc.candump import CandumpWriter, LogError, LogFrame, format_line, parse_line, read_log
+from cangrip.hil_sim.vcan import receivers_on, wait_for_receivers
 
 pytestmark = [pytest.mark.vcan, pytest.mark.usefixtures("can_utils")]
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import can
 import pytest
 
-from hil_sim.vcan import all_registrations_on, count_receivers, receivers_on, vcan_skip_reason
+from cangrip.hil_sim.vcan import all_registrations_on, count_receivers, receivers_on, vcan_skip_reason
 
 pytestmark = pytest.mark.vcan
 

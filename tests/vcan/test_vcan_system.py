@@ -27,11 +27,11 @@ from typing import Any
 import can
 import pytest
 
-import dbc
-from dbc.candump import LogFrame, format_line, read_log
-from hil_sim import cli
-from hil_sim.multiproc import NodeProcess, node_summary, spawn_node, stop_nodes, wait_ready
-from hil_sim.vcan import receivers_on, wait_for_receivers
+from cangrip import dbc
+from cangrip.dbc.candump import LogFrame, format_line, read_log
+from cangrip.hil_sim import cli
+from cangrip.hil_sim.multiproc import NodeProcess, node_summary, spawn_node, stop_nodes, wait_ready
+from cangrip.hil_sim.vcan import receivers_on, wait_for_receivers
 
 pytestmark = [pytest.mark.vcan, pytest.mark.usefixtures("can_utils")]
 

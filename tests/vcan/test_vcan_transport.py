@@ -8,7 +8,7 @@ from collections.abc import AsyncIterator, Callable
 import can
 import pytest
 
-from dbc.transport import AsyncBus, OverflowPolicy, make_bus
+from cangrip.dbc.transport import AsyncBus, OverflowPolicy, make_bus
 
 pytestmark = pytest.mark.vcan
 
