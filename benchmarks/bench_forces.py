@@ -18,8 +18,8 @@ import time
 import numpy as np
 from scipy.optimize import Bounds, LinearConstraint, minimize
 
-from cangrip.host.forces import GRAVITY_MPS2, ForceDistributor, Method
-from cangrip.host.grasp import knuckle_configuration, make_grasp
+from cangrip.hil_sim.geometry import GRAVITY_MPS2, knuckle_configuration, make_grasp
+from cangrip.host.forces import ForceDistributor, Method
 from cangrip.host.planner import FingerState, FingerStatus, decide
 from cangrip.host.trajectory import Circle, Line
 

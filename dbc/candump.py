@@ -14,22 +14,18 @@ then the frame, no trailing space. python-can's ``CanutilsLogWriter`` differs fr
 at the first bad line with an exception, so both are wrapped here: ``format_line`` / ``CandumpWriter``
 write can-utils' bytes; ``read_log`` yields a ``LogFrame`` per good line and a ``LogError`` (line number and
 reason) per bad one. ``CandumpWriter`` is also a python-can ``Listener`` (for ``can.Notifier``) and
-``record`` is an asyncio task that taps an ``AsyncBus`` into a log.
+``cangrip.dbc.transport.record`` is the asyncio task that taps an ``AsyncBus`` into such a log.
 """
 
 from __future__ import annotations
 
-import asyncio
 import re
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Self
+from typing import IO, Self
 
 import can
-
-if TYPE_CHECKING:
-    from cangrip.dbc.transport import AsyncBus
 
 __all__ = [
     "CandumpLineError",
@@ -39,7 +35,6 @@ __all__ = [
     "format_line",
     "parse_line",
     "read_log",
-    "record",
 ]
 
 CAN_EFF_FLAG = 0x80000000
@@ -294,23 +289,3 @@ class CandumpWriter(can.Listener):
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
-
-
-async def record(abus: AsyncBus, writer: CandumpWriter, *, flush_every: int = 256) -> int:
-    """Write every frame received on abus to writer until abus is closed or the task is cancelled.
-
-    Give the tap its own ``AsyncBus`` on the channel (on a virtual channel it then sees every other
-    node's frames). Returns the number of frames written; the writer is flushed, not stopped.
-    """
-    n = 0
-    try:
-        async for msg in abus:
-            writer.on_message_received(msg)
-            n += 1
-            if n % flush_every == 0:
-                writer.flush()
-    except asyncio.CancelledError:
-        writer.flush()
-        raise
-    writer.flush()
-    return n

@@ -42,6 +42,8 @@ from urllib.parse import urlsplit
 import can
 from can.interfaces.virtual import VirtualBus
 
+from cangrip.dbc.candump import CandumpWriter
+
 __all__ = [
     "AsyncBus",
     "AsyncBusStats",
@@ -52,6 +54,7 @@ __all__ = [
     "make_bus",
     "open_cli_bus",
     "parse_bus_spec",
+    "record",
     "start_remote_server",
 ]
 
@@ -866,3 +869,23 @@ class AsyncBus:
 def _set_if_pending(fut: asyncio.Future[None]) -> None:
     if not fut.done():
         fut.set_result(None)
+
+
+async def record(abus: AsyncBus, writer: CandumpWriter, *, flush_every: int = 256) -> int:
+    """Write every frame received on abus to writer until abus is closed or the task is cancelled.
+
+    Give the tap its own ``AsyncBus`` on the channel (on a virtual channel it then sees every other
+    node's frames). Returns the number of frames written; the writer is flushed, not stopped.
+    """
+    n = 0
+    try:
+        async for msg in abus:
+            writer.on_message_received(msg)
+            n += 1
+            if n % flush_every == 0:
+                writer.flush()
+    except asyncio.CancelledError:
+        writer.flush()
+        raise
+    writer.flush()
+    return n

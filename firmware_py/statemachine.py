@@ -29,9 +29,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cangrip.firmware_py.blockdetect import BlockConfig, BlockDetector
-from cangrip.firmware_py.control import DEFAULT_TORQUE_LIMIT_NM, Controller, GainSet, check_gains
+from cangrip.firmware_py.control import Controller, check_gains
 from cangrip.firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
 from cangrip.firmware_py.faults import STOPPING_FAULTS, ZERO_TORQUE_FAULTS, LatchedFault, LimitStatus, NodeState
+from cangrip.firmware_py.gains import DEFAULT_TORQUE_LIMIT_NM, DEFAULT_WATCHDOG_S, GainSet
 from cangrip.firmware_py.interp import DEFAULT_HOST_PERIOD_S, InterpMode, TargetInterpolator
 from cangrip.firmware_py.model import DEFAULT_LINK_M, DiagonalModel, RigidModel, forward_dynamics, jacobian
 
@@ -39,7 +40,6 @@ FloatArray = NDArray[np.float64]
 _F64 = np.dtype(np.float64)
 
 #: Default watchdog timeout: 10 host periods of 20 ms, s.
-DEFAULT_WATCHDOG_S = 0.200
 #: Slack on the watchdog comparison, s (so that float sums of tick times do not fire it one tick early).
 WATCHDOG_SLACK_S = 1e-9
 #: Default hold torque cap as a fraction of the actuator limit.

@@ -21,8 +21,8 @@ import numpy as np
 
 from cangrip.dbc import ConfigResult, IkStatus, ParamId
 from cangrip.dbc import NodeState as WireState
-from cangrip.firmware_py.control import GainSet, MotionGains
 from cangrip.firmware_py.faults import NodeState
+from cangrip.firmware_py.gains import GainSet, MotionGains
 from cangrip.firmware_py.kinematics import IKResult, fk, solve
 from cangrip.firmware_py.model import RigidModel
 from cangrip.firmware_py.statemachine import MAX_GRAVITY_MPS2, McuConfig

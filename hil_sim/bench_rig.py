@@ -97,7 +97,7 @@ class BenchRig:
 
     async def stop(self, timeout_s: float = 10.0) -> dict[str, Any]:
         """Stop the plant, then the MCUs; returns their summaries as JSON-able dicts (wall timeout, s)."""
-        from cangrip.hil_sim.launcher import to_jsonable
+        from cangrip.hil_sim.jsonout import to_jsonable
 
         out: dict[str, Any] = {}
         self.plant.stop()

@@ -22,10 +22,34 @@ with neither for the whole run. ``node: ""`` puts a rate fault on every node.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Literal
 
-from cangrip.hil_sim.faultbus import BitFlip, Delay, Drop, Duplicate, FaultRule, Foreign, WrongLength
-from cangrip.hil_sim.reliability import Action
+from cangrip.hil_sim.faultbus import BitFlip, Delay, Drop, Duplicate, FaultRule, Foreign, ForeignKind, WrongLength
 from cangrip.hil_sim.scenario import BusFault, Scenario
+
+ActionKind = Literal["crash", "restart", "bus_off", "flood", "stall_reader"]
+
+
+@dataclass(frozen=True)
+class Action:
+    """Something done to a node at SYNC tick ``tick``.
+
+    :param kind: ``crash`` (the node's task is cancelled and its bus closed: silent at once),
+        ``restart`` (a fresh node on a fresh bus: boots as after power-up), ``bus_off`` (its FaultBus goes
+        bus-off for ``param`` s, silent when ``silent``), ``flood`` (``count`` foreign frames of kind
+        ``flood_kind`` into the node's reader), ``stall_reader`` (a bus on the channel whose
+        ``count``-frame queue nobody reads, from this tick on).
+    :param node: "host", "plant" or "finger1".."finger8".
+    """
+
+    tick: int
+    kind: ActionKind
+    node: str = ""
+    param: float = 0.0
+    count: int = 0
+    silent: bool = False
+    flood_kind: ForeignKind = "mixed"
 
 __all__ = ["bus_fault_plan", "describe", "node_names"]
 

@@ -8,8 +8,6 @@ the simulated time (the plant's SYNC tick), so the same scenario and seed give t
 from __future__ import annotations
 
 import asyncio
-import dataclasses
-import enum
 import json
 import time
 import uuid
@@ -23,26 +21,10 @@ import can
 from cangrip import dbc
 from cangrip.dbc.candump import CandumpLineError, CandumpWriter
 from cangrip.dbc.transport import AsyncBus, FilteringVirtualBus, make_bus
+from cangrip.hil_sim.jsonout import to_jsonable
 from cangrip.hil_sim.scenario import Scenario
 
 SYNC_ID = 0x001
-
-
-def to_jsonable(obj: Any) -> Any:
-    """Dataclasses, enums, numpy values and containers -> plain JSON values."""
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, enum.Enum):
-        return obj.name.lower() if isinstance(obj.name, str) else obj.value
-    if isinstance(obj, dict):
-        return {str(to_jsonable(k)): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple | set | frozenset):
-        return [to_jsonable(v) for v in obj]
-    if hasattr(obj, "tolist"):
-        return obj.tolist()
-    if isinstance(obj, float | int | str | bool) or obj is None:
-        return obj
-    return str(obj)
 
 
 class SimTimeTap:

@@ -17,8 +17,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-import cangrip.host.grasp as hg
-import cangrip.host.scenario_map as hsm
+import cangrip.hil_sim.geometry as geo
 from cangrip.hil_sim.plant import (
     ContactParams,
     FaultEvent,
@@ -36,8 +35,7 @@ from cangrip.hil_sim.scenario import Scenario, ScheduledFault
 
 Array = NDArray[np.float64]
 
-GRAVITY_MPS2 = (0.0, -9.81)
-"""In-plane gravity when ``scenario.gravity`` is set (a vertical plane), m/s^2."""
+GRAVITY_MPS2 = geo.GRAVITY_MPS2
 DEFAULT_SQUEEZE_N = 1.0
 """Initial normal force of each fingertip on the object, N (a small squeeze: the tip touches its
 contact pressed ``squeeze / k_n`` = 50 um into the surface)."""
@@ -53,18 +51,18 @@ class PlantMapError(ValueError):
 
 
 # ------------------------------------------------------------------------------------------- geometry
-def host_grasp(scenario: Scenario) -> hg.Grasp:
-    """The grasp the host coordinator plans with (``host.scenario_map.grasp_from_scenario``)."""
-    return hsm.grasp_from_scenario(scenario)
+def host_grasp(scenario: Scenario) -> geo.Grasp:
+    """The grasp the host coordinator plans with (``cangrip.hil_sim.geometry.grasp_from_scenario``)."""
+    return geo.grasp_from_scenario(scenario)
 
 
-def plant_bases(grasp: hg.Grasp) -> tuple[FingerBase, ...]:
-    """The host grasp's finger bases as the plant's (``host.scenario_map.base_poses_ccw``: world
+def plant_bases(grasp: geo.Grasp) -> tuple[FingerBase, ...]:
+    """The host grasp's finger bases as the plant's (``cangrip.hil_sim.geometry.base_poses_ccw``: world
     position, m, and the CCW frame angle = -paper heading, rad)."""
-    return tuple(FingerBase(x, y, a) for x, y, a in hsm.base_poses_ccw(grasp))
+    return tuple(FingerBase(x, y, a) for x, y, a in geo.base_poses_ccw(grasp))
 
 
-def plant_config(scenario: Scenario, grasp: hg.Grasp | None = None) -> PlantConfig:
+def plant_config(scenario: Scenario, grasp: geo.Grasp | None = None) -> PlantConfig:
     """The PlantConfig of a scenario: bases from the host grasp, link length, object, friction, rate,
     gravity; every other number is the plant's default (docs/plant.md)."""
     grasp = host_grasp(scenario) if grasp is None else grasp
@@ -86,11 +84,11 @@ def plant_config(scenario: Scenario, grasp: hg.Grasp | None = None) -> PlantConf
 Stops = Sequence[tuple[float, float]]
 
 
-def initial_grasp(grasp: hg.Grasp, config: PlantConfig, stops: Stops,
+def initial_grasp(grasp: geo.Grasp, config: PlantConfig, stops: Stops,
                   squeeze_N: float = DEFAULT_SQUEEZE_N) -> Grasp:
     """The plant's initial state for the host's grasp: each tip on its contact (object at rest at the
     origin pose) pressed ``squeeze_N / k_n`` along the inward normal, in the host's initial
-    configuration for that point (``host.scenario_map.initial_configuration``: the joint angles furthest
+    configuration for that point (``cangrip.hil_sim.geometry.initial_configuration``: the joint angles furthest
     inside ``stops``, rad), and the holding torques ``g(q) + J^T F`` with F = ``squeeze_N`` along the
     inward normal (finger frame), N*m."""
     if not (math.isfinite(squeeze_N) and squeeze_N >= 0.0):
@@ -104,11 +102,11 @@ def initial_grasp(grasp: hg.Grasp, config: PlantConfig, stops: Stops,
     qs, taus = [], []
     for i in range(grasp.n_fingers):
         try:
-            q = np.array(hsm.initial_configuration(targets[i] + depth * n_in[i], link, stops))
-        except hsm.ScenarioMapError as exc:
+            q = np.array(geo.initial_configuration(targets[i] + depth * n_in[i], link, stops))
+        except geo.ScenarioMapError as exc:
             raise PlantMapError(f"finger {i + 1}: {exc}") from exc
         g_f = (np.zeros(2) if config.gravity_mps2 is None
-               else hg.base_matrix(grasp.bases[i].heading_rad).T @ np.asarray(config.gravity_mps2))
+               else geo.base_matrix(grasp.bases[i].heading_rad).T @ np.asarray(config.gravity_mps2))
         taus.append(gravity(q, g_f, model) + jacobian(q, link).T @ (squeeze_N * n_in[i]))
         qs.append(q)
     return Grasp(config.bases, np.array(qs), np.array(taus), grasp.contact_points_world(pose0),
@@ -116,12 +114,12 @@ def initial_grasp(grasp: hg.Grasp, config: PlantConfig, stops: Stops,
 
 
 def build_plant(scenario: Scenario, *, seed: int | None = None, squeeze_N: float = DEFAULT_SQUEEZE_N,
-                backend: str = "auto", schedule: bool = True) -> tuple[Plant, Grasp, hg.Grasp]:
+                backend: str = "auto", schedule: bool = True) -> tuple[Plant, Grasp, geo.Grasp]:
     """The plant of a scenario holding its object (seed: the scenario's unless given); with
     ``schedule`` the scenario's faults are queued. Returns (plant, plant grasp, host grasp)."""
     hgrasp = host_grasp(scenario)
     cfg = plant_config(scenario, hgrasp)
-    pgrasp = initial_grasp(hgrasp, cfg, hsm.stops_from_scenario(scenario), squeeze_N)
+    pgrasp = initial_grasp(hgrasp, cfg, geo.stops_from_scenario(scenario), squeeze_N)
     plant = Plant(cfg, seed=scenario.seed if seed is None else seed, grasp=pgrasp,
                   backend=backend)  # type: ignore[arg-type]
     if schedule:

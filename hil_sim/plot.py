@@ -29,7 +29,7 @@ def _markers(ax: Any, report: dict[str, Any]) -> None:
 
 def plot_run(scenario: Scenario, log: LogData, report: dict[str, Any], path: str | Path) -> None:
     """Write the run figure to ``path`` (PNG)."""
-    from cangrip.host.scenario_map import grasp_from_scenario
+    from cangrip.hil_sim.geometry import grasp_from_scenario
 
     grasp = grasp_from_scenario(scenario)
     n = scenario.fingers.count

@@ -26,7 +26,7 @@ from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Literal
+from typing import IO, Any
 
 import can
 
@@ -34,8 +34,9 @@ from cangrip import dbc
 from cangrip.dbc import Accepted, NodeState
 from cangrip.dbc.candump import CandumpWriter
 from cangrip.dbc.transport import AsyncBus, make_bus
-from cangrip.hil_sim.faultbus import FaultBus, FaultRule, ForeignKind
-from cangrip.hil_sim.launcher import to_jsonable
+from cangrip.hil_sim.busfaults import Action
+from cangrip.hil_sim.faultbus import FaultBus, FaultRule
+from cangrip.hil_sim.jsonout import to_jsonable
 from cangrip.hil_sim.scenario import Scenario
 
 __all__ = [
@@ -51,30 +52,6 @@ __all__ = [
 SYNC_ID = 0x001
 #: the host's command frames to a finger (E2E-protected, executed by the MCU)
 HOST_COMMANDS = ("TipTarget", "ForceSetpoint", "NodeCommand", "ConfigWrite")
-
-ActionKind = Literal["crash", "restart", "bus_off", "flood", "stall_reader"]
-
-
-@dataclass(frozen=True)
-class Action:
-    """Something done to a node at SYNC tick ``tick``.
-
-    :param kind: ``crash`` (the node's task is cancelled and its bus closed: silent at once),
-        ``restart`` (a fresh node on a fresh bus: boots as after power-up), ``bus_off`` (its FaultBus goes
-        bus-off for ``param`` s, silent when ``silent``), ``flood`` (``count`` foreign frames of kind
-        ``flood_kind`` into the node's reader), ``stall_reader`` (a bus on the channel whose
-        ``count``-frame queue nobody reads, from this tick on).
-    :param node: "host", "plant" or "finger1".."finger8".
-    """
-
-    tick: int
-    kind: ActionKind
-    node: str = ""
-    param: float = 0.0
-    count: int = 0
-    silent: bool = False
-    flood_kind: ForeignKind = "mixed"
-
 
 class SimClock:
     """The simulated time of the last SYNC the tap saw: ``tick / rate_hz``, s."""

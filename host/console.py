@@ -708,7 +708,7 @@ class Console:
         self.scenario = scenario if scenario is not None else load_scenario("default")
         grasp = None
         with contextlib.suppress(ValueError):
-            from cangrip.host.scenario_map import grasp_from_scenario
+            from cangrip.hil_sim.geometry import grasp_from_scenario
 
             grasp = grasp_from_scenario(self.scenario)
         self.core = ConsoleCore(self.proto, n_fingers=self.scenario.fingers.count,

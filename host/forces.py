@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linprog
 
 from cangrip.firmware_py.kinematics import jacobian
-from cangrip.host.grasp import Grasp, base_matrix, rot_ccw
+from cangrip.hil_sim.geometry import Grasp, base_matrix, rot_ccw
 
 FloatArray = NDArray[np.float64]
 
@@ -48,8 +48,6 @@ F_MAX_N = 10.0
 """Default upper bound of each contact's normal force, N."""
 F_MIN_N = 0.2
 """Default internal squeeze: the smallest normal force that keeps each contact loaded, N."""
-GRAVITY_MPS2 = (0.0, -9.81)
-"""Gravity along world -y for a gripper working in a vertical plane, m/s^2 (pass as ``gravity_mps2``)."""
 CONSTRAINT_TOL_N = 1e-7
 """Slack allowed on every cone and limit check of a returned distribution, N (N*m for torques)."""
 TAU_MAX_NM = 0.5

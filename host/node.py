@@ -35,9 +35,9 @@ import numpy as np
 from cangrip import dbc
 from cangrip.dbc import Accepted, ConfigResult, NodeCommand, NodeState, RejectReason
 from cangrip.dbc.transport import AsyncBus
+from cangrip.hil_sim.geometry import Grasp
 from cangrip.hil_sim.scenario import Scenario
 from cangrip.host.forces import ForceDistributor
-from cangrip.host.grasp import Grasp
 from cangrip.host.planner import TOL_M, Action, Decision, FingerState, FingerStatus, decide, setpoints
 from cangrip.host.scenario_map import ConfigItem, Offset, host_setup
 from cangrip.host.supervisor import EventKind, Presence, Supervisor, SupervisorEvent

@@ -47,7 +47,7 @@ def _error(text: str) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run ``cangrip host``; see the module docstring for the exit statuses."""
-    from cangrip.hil_sim.launcher import to_jsonable
+    from cangrip.hil_sim.jsonout import to_jsonable
     from cangrip.host.node import HostNode
 
     logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,

@@ -37,8 +37,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cangrip.firmware_py.kinematics import solve
+from cangrip.hil_sim.geometry import Grasp
 from cangrip.host.forces import ForceDistributor, ForceResult
-from cangrip.host.grasp import Grasp
 from cangrip.host.trajectory import HOST_PERIOD_S, Hold, Rescaled, Trajectory
 
 FloatArray = NDArray[np.float64]

@@ -1,15 +1,11 @@
-"""Scenario -> the host's objects: grasp geometry, initial joint angles, object trajectory, force
-distributor and the MCU configuration written over ConfigWrite (pure, SI units).
-
-The plant node uses the SAME geometry (``grasp_from_scenario``, ``initial_configurations``,
-``base_poses_ccw``) to place its finger bases and start the fingers on their contacts, so host and plant
-agree on where everything is.
+"""Scenario -> the host's objects: object trajectory, force distributor and the MCU configuration
+written over ConfigWrite (pure, SI units). The rig's geometry (grasp, stops, initial joint angles), which
+the plant shares, is :mod:`cangrip.hil_sim.geometry`.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,171 +13,33 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cangrip.dbc import ParamId
-from cangrip.firmware_py.kinematics.geometry import tip
-from cangrip.firmware_py.statemachine import McuConfig
+from cangrip.firmware_py.gains import DEFAULT_WATCHDOG_S, GainSet
+from cangrip.hil_sim.geometry import (
+    GRAVITY_MPS2,
+    Grasp,
+    ScenarioMapError,
+    base_matrix,
+    grasp_from_scenario,
+    initial_configurations,
+    stops_from_scenario,
+)
 from cangrip.hil_sim.scenario import Scenario
-from cangrip.host.forces import F_MAX_N, F_MIN_N, GRAVITY_MPS2, TAU_MAX_NM, ForceDistributor
-from cangrip.host.grasp import Box, Disc, Grasp, base_matrix, make_grasp
+from cangrip.host.forces import F_MAX_N, F_MIN_N, TAU_MAX_NM, ForceDistributor
 from cangrip.host.trajectory import Circle, Hold, Line, Trajectory, ViaPoints, load_trajectory
 
 FloatArray = NDArray[np.float64]
 
-NO_STOP_RAD = 2.0 * math.pi
-"""What a stop given as None (no stop) becomes, rad: a full turn (ConfigWrite needs a finite value and the
-MCU takes stops up to 2 pi)."""
-
 __all__ = [
-    "NO_STOP_RAD",
     "ConfigItem",
     "HostSetup",
     "Offset",
-    "ScenarioMapError",
     "Shifted",
-    "base_poses_ccw",
     "distributor_from_scenario",
-    "grasp_from_scenario",
     "gravity_in_base",
     "host_setup",
-    "initial_configuration",
-    "initial_configurations",
     "mcu_config_items",
-    "stops_from_scenario",
     "trajectory_from_scenario",
 ]
-
-
-class ScenarioMapError(ValueError):
-    """A scenario cannot be turned into a grasp / trajectory (the message names the field)."""
-
-
-# ---- geometry -------------------------------------------------------------------------------------
-
-
-def _shape(scenario: Scenario) -> Disc | Box:
-    obj = scenario.object
-    if obj.shape == "disc":
-        return Disc(obj.radius_m)
-    return Box(0.5 * float(obj.size_m[0]), 0.5 * float(obj.size_m[1]))
-
-
-def _inscribed_m(scenario: Scenario) -> float:
-    obj = scenario.object
-    return obj.radius_m if obj.shape == "disc" else 0.5 * min(obj.size_m)
-
-
-def grasp_from_scenario(scenario: Scenario) -> Grasp:
-    """The grasp of the scenario: ``fingers.count`` fingers evenly around the object at the origin
-    (pose (0, 0, 0)), finger 0 (the bus's finger 1) on the left, as ``host.grasp.make_grasp`` places them.
-
-    Each base stands ``fingers.base_radius_m - r`` out from its contact along the outward normal, with
-    ``r`` the disc's radius (for a box: half its shorter side, so a base on a face's middle is at
-    ``base_radius_m`` from the centre). Raises ScenarioMapError when that stand-off is not positive or a
-    tip target is out of reach."""
-    standoff = scenario.fingers.base_radius_m - _inscribed_m(scenario)
-    if not standoff > 0.0:
-        raise ScenarioMapError(
-            f"fingers.base_radius_m: {scenario.fingers.base_radius_m} m leaves no stand-off outside the "
-            f"object (inscribed radius {_inscribed_m(scenario)} m)"
-        )
-    try:
-        return make_grasp(
-            scenario.fingers.count,
-            _shape(scenario),
-            pose0=(0.0, 0.0, 0.0),
-            standoff_m=standoff,
-            mass_kg=scenario.object.mass_kg,
-            mu=scenario.object.friction,
-            link_m=scenario.fingers.link_length_m,
-        )
-    except ValueError as exc:
-        raise ScenarioMapError(f"scenario {scenario.name!r} grasp: {exc}") from exc
-
-
-def base_poses_ccw(grasp: Grasp) -> list[tuple[float, float, float]]:
-    """Each finger base as (x_m, y_m, angle_rad) with the angle the COUNTER-CLOCKWISE rotation of the
-    finger frame (the plant's ``FingerBase`` convention): ``angle = -heading_rad`` of the host's bases
-    (whose heading is measured from +y towards +x, i.e. clockwise)."""
-    return [(b.position_m[0], b.position_m[1], math.remainder(-b.heading_rad, 2 * math.pi))
-            for b in grasp.bases]
-
-
-def stops_from_scenario(scenario: Scenario) -> tuple[tuple[float, float], tuple[float, float],
-                                                     tuple[float, float]]:
-    """The joint stops (lo, hi) per joint, rad; a None bound becomes -/+ NO_STOP_RAD."""
-    out = []
-    for lo, hi in scenario.fingers.limits_rad:
-        out.append((-NO_STOP_RAD if lo is None else float(lo), NO_STOP_RAD if hi is None else float(hi)))
-    return (out[0], out[1], out[2])
-
-
-def _two_link(w: FloatArray, link_m: float, elbow: float) -> tuple[float, float] | None:
-    return _two_link_r2(float(w[0]), float(w[1]), float(w @ w), link_m, elbow)
-
-
-def _two_link_r2(wx: float, wy: float, r2: float, link_m: float, elbow: float) -> tuple[float, float] | None:
-    """``_two_link`` on the point's coordinates and its squared norm (``w @ w``), in floats."""
-    c2 = (r2 - 2.0 * link_m**2) / (2.0 * link_m**2)
-    if not -1.0 <= c2 <= 1.0:
-        return None
-    t2 = elbow * math.acos(c2)
-    # tip of links 1+2 at angle t1 (+y towards +x): l(sin t1 + sin(t1+t2), cos t1 + cos(t1+t2))
-    t1 = math.atan2(wx, wy) - t2 / 2.0
-    return t1, t2
-
-
-def initial_configuration(target_m: Sequence[float], link_m: float,
-                          stops: Sequence[tuple[float, float]], n_headings: int = 721) -> tuple[
-        float, float, float]:
-    """Joint angles (rad) putting the tip of a three-equal-link finger on ``target_m`` (base frame, m)
-    that stay furthest inside the stops: a scan over the last link's heading (``n_headings`` values over
-    the circle) and both elbows, with the closed-form two-link solution for the first two links.
-    Raises ScenarioMapError when no configuration reaches the target inside the stops.
-
-    In floats (the same operations, in the same order, as the numpy form it replaced; ``w @ w`` is still
-    numpy's, once per heading): a sixth of the time."""
-    p = np.asarray(target_m, dtype=float)
-    px, py = (float(v) for v in p)
-    (lo0, hi0), (lo1, hi1), (lo2, hi2) = ((float(s[0]), float(s[1])) for s in stops)
-    best: tuple[float, tuple[float, float, float]] | None = None
-    tau = 2 * math.pi
-    for psi in np.linspace(-math.pi, math.pi, n_headings).tolist():
-        wx, wy = px - link_m * math.sin(psi), py - link_m * math.cos(psi)
-        r2 = float(np.array([wx, wy]) @ np.array([wx, wy]))
-        for elbow in (1.0, -1.0):
-            sol = _two_link_r2(wx, wy, r2, link_m, elbow)
-            if sol is None:
-                continue
-            t1, t2 = sol
-            t3 = math.remainder(psi - t1 - t2, tau)
-            t1 = math.remainder(t1, tau)
-            margin = min(t1 - lo0, t2 - lo1, t3 - lo2, hi0 - t1, hi1 - t2, hi2 - t3)
-            if best is None or margin > best[0] + 1e-12:
-                best = (margin, (t1, t2, t3))
-    if best is None or best[0] < 0.0:
-        raise ScenarioMapError(
-            f"initial configuration: no joint angles reach the tip target {p.tolist()} m inside the stops "
-            f"{[tuple(s) for s in stops]}"
-        )
-    return best[1]
-
-
-def initial_configurations(scenario: Scenario, grasp: Grasp | None = None) -> FloatArray:
-    """(n, 3) joint angles, rad, that put every fingertip on its contact at the initial pose, as far
-    inside the scenario's stops as possible (see ``initial_configuration``)."""
-    g = grasp_from_scenario(scenario) if grasp is None else grasp
-    stops = stops_from_scenario(scenario)
-    targets = g.tip_targets((0.0, 0.0, 0.0))
-    out = []
-    for i, t in enumerate(targets):
-        try:
-            out.append(initial_configuration(t, g.link_m, stops))
-        except ScenarioMapError as exc:
-            raise ScenarioMapError(f"finger {i + 1}: {exc}") from exc
-    q = np.array(out, dtype=float)
-    for i, (qi, t) in enumerate(zip(q, targets, strict=True)):
-        if math.dist(tip(tuple(qi), g.link_m), tuple(t)) > 1e-9:  # the closed form must land on it
-            raise ScenarioMapError(f"finger {i + 1}: initial configuration misses its contact")
-    return q
 
 
 # ---- trajectory -----------------------------------------------------------------------------------
@@ -310,7 +168,8 @@ def gravity_in_base(scenario: Scenario, finger: int, grasp: Grasp | None = None)
 
 
 def mcu_config_items(scenario: Scenario, *, heartbeat_period_s: float = 0.1,
-                     config: McuConfig | None = None, finger: int | None = None,
+                     gains: GainSet | None = None, command_timeout_s: float = DEFAULT_WATCHDOG_S,
+                     finger: int | None = None,
                      grasp: Grasp | None = None) -> tuple[ConfigItem, ...]:
     """What the host writes to every finger in PREOP, in this order: link length, stops (lo, hi per joint),
     motion gains (ω_j = sqrt(ω²_j), ξ phase 1, sliding slope p_j, α), force gains K_F1..K_F3 (and p_F
@@ -319,14 +178,14 @@ def mcu_config_items(scenario: Scenario, *, heartbeat_period_s: float = 0.1,
     as Index 2, m/s^2: :func:`gravity_in_base`, from ``grasp``, default the scenario's). Without gravity
     nothing more is written (the MCU's model keeps its default, no gravity), so those runs' frames do not
     change. The MCU's IK tolerance (relative, ``ik_tolerance``) and blocked policy keep the MCU's defaults.
-    Gains and timeouts are the MCU's defaults (``McuConfig()``) unless ``config`` is given; link length
-    and stops come from the scenario."""
-    cfg = McuConfig() if config is None else config
+    Gains are the project's defaults (``GainSet()``, the same the MCU boots with) unless ``gains`` is
+    given; link length and stops come from the scenario."""
+    gs = GainSet() if gains is None else gains
     items = [ConfigItem(ParamId.LINK_LENGTH, 0, scenario.fingers.link_length_m)]
     for j, (lo, hi) in enumerate(stops_from_scenario(scenario), 1):
         items.append(ConfigItem(ParamId.JOINT_STOP_LO, j, lo))
         items.append(ConfigItem(ParamId.JOINT_STOP_HI, j, hi))
-    m = cfg.gains.motion
+    m = gs.motion
     for j in range(3):
         items.append(ConfigItem(ParamId.OMEGA, j + 1, math.sqrt(m.omega2[j])))
         items.append(ConfigItem(ParamId.XI_PHASE1, j + 1, m.xi[j]))
@@ -335,14 +194,14 @@ def mcu_config_items(scenario: Scenario, *, heartbeat_period_s: float = 0.1,
         if m.xi2 is not None:
             items.append(ConfigItem(ParamId.XI_PHASE2, j + 1, m.xi2[j]))
     items.append(ConfigItem(ParamId.ALPHA, 0, m.alpha))
-    f = cfg.gains.force
+    f = gs.force
     items += [ConfigItem(ParamId.FORCE_GAIN_K1, 0, f.kf1), ConfigItem(ParamId.FORCE_GAIN_K2, 0, f.kf2),
               ConfigItem(ParamId.FORCE_GAIN_K3, 0, f.kf3)]
     if f.p_f is not None:
         items.append(ConfigItem(ParamId.P_FORCE, 0, f.p_f))
     for j in range(3):
-        items.append(ConfigItem(ParamId.TORQUE_LIMIT, j + 1, cfg.gains.torque_limit_nm[j]))
-    items.append(ConfigItem(ParamId.COMMAND_TIMEOUT, 0, cfg.watchdog_timeout_s))
+        items.append(ConfigItem(ParamId.TORQUE_LIMIT, j + 1, gs.torque_limit_nm[j]))
+    items.append(ConfigItem(ParamId.COMMAND_TIMEOUT, 0, command_timeout_s))
     items.append(ConfigItem(ParamId.HEARTBEAT_PERIOD, 0, heartbeat_period_s))
     if finger is not None and scenario.gravity:
         gx, gy = gravity_in_base(scenario, finger, grasp)

@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from cangrip.dbc.candump import CandumpWriter, LogError, LogFrame, format_line, parse_line, read_log, record
-from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.dbc.candump import CandumpWriter, LogError, LogFrame, format_line, parse_line, read_log
+from cangrip.dbc.transport import AsyncBus, make_bus, record
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 

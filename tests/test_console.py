@@ -253,8 +253,8 @@ def _expected_local_targets(pose: tuple[float, float, float], n: int = 3, r: flo
 
 
 def test_object_move_streams_every_fingers_target_through_the_grasp() -> None:
+    from cangrip.hil_sim.geometry import grasp_from_scenario
     from cangrip.hil_sim.scenario import load_scenario
-    from cangrip.host.scenario_map import grasp_from_scenario
 
     proto = dbc.load_protocol()
     core = con.ConsoleCore(proto, host=True, grasp=grasp_from_scenario(load_scenario("default")))

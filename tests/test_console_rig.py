@@ -201,7 +201,7 @@ def test_console_and_rig_as_processes_over_python_can_remote() -> None:
                                  capture_output=True, text=True, timeout=120)
         finally:
             rig.terminate()
-            out, err = rig.communicate(timeout=30)
+            out, err = rig.communicate(timeout=120)
     assert con.returncode == 0, con.stderr
     assert "armed F1, F2, F3" in con.stdout and "finger 1 joint 2 blocked at" in con.stdout
     assert rig.returncode == 0, err

@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
 
+from cangrip.hil_sim.geometry import Box, Contact, Disc, FingerBase, Grasp, knuckle_configuration, make_grasp
 from cangrip.host.forces import ForceDistributor, ForceStatus, Method
-from cangrip.host.grasp import Box, Contact, Disc, FingerBase, Grasp, knuckle_configuration, make_grasp
 
 G = np.array([0.0, -9.81])
 R = 0.025

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from cangrip.host.grasp import Box, Disc, GraspError, knuckle_configuration, make_grasp
+from cangrip.hil_sim.geometry import Box, Disc, GraspError, knuckle_configuration, make_grasp
 
 L = 0.04
 

@@ -22,9 +22,9 @@ from cangrip import dbc
 from cangrip.dbc import Accepted, ConfigResult, Fault, NodeCommand, NodeState
 from cangrip.dbc.transport import AsyncBus, make_bus
 from cangrip.firmware_py.kinematics import solve
+from cangrip.hil_sim.geometry import initial_configurations, stops_from_scenario
 from cangrip.hil_sim.scenario import Scenario, Trajectory
 from cangrip.host.node import DECIDE_TOL_M, HostNode, HostSummary
-from cangrip.host.scenario_map import initial_configurations, stops_from_scenario
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 

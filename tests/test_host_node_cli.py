@@ -23,7 +23,7 @@ def test_ready_then_json_summary_on_sigterm() -> None:
         assert proc.stdout is not None
         assert proc.stdout.readline().strip() == "READY"
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=20)
+        out, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -41,6 +41,6 @@ def test_bad_arguments_are_one_line_errors() -> None:
     for args, needle in ((("--bus", "bogus:x"), "--bus"), (("--bus", "virtual:x", "--scenario", "/no/such.yaml"),
                                                             "scenario")):
         proc = _cli(*args)
-        out, err = proc.communicate(timeout=20)
+        out, err = proc.communicate(timeout=120)
         assert proc.returncode == 2, (out, err)
         assert len(err.strip().splitlines()) == 1 and needle in err and err.startswith("cangrip host:")

@@ -11,10 +11,10 @@ from typing import Any
 
 import pytest
 
+from cangrip.hil_sim.geometry import initial_configurations
 from cangrip.hil_sim.launcher import run_inprocess
 from cangrip.hil_sim.scenario import Scenario, ScheduledFault, Trajectory
 from cangrip.host.node import DECIDE_TOL_M
-from cangrip.host.scenario_map import initial_configurations
 
 L = 0.04
 

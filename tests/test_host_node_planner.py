@@ -7,8 +7,8 @@ import math
 
 import pytest
 
+from cangrip.hil_sim.geometry import Disc, knuckle_configuration, make_grasp
 from cangrip.host.forces import ForceDistributor
-from cangrip.host.grasp import Disc, knuckle_configuration, make_grasp
 from cangrip.host.planner import Action, FingerState, FingerStatus, decide
 from cangrip.host.trajectory import Hold, Line
 

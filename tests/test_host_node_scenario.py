@@ -9,18 +9,15 @@ import numpy as np
 import pytest
 
 from cangrip import dbc
-from cangrip.hil_sim.scenario import FingerSetup, ObjectSetup, Scenario, Trajectory, load_scenario
-from cangrip.host.scenario_map import (
+from cangrip.hil_sim.geometry import (
     NO_STOP_RAD,
-    Offset,
     ScenarioMapError,
     base_poses_ccw,
-    distributor_from_scenario,
     grasp_from_scenario,
     initial_configurations,
-    mcu_config_items,
-    trajectory_from_scenario,
 )
+from cangrip.hil_sim.scenario import FingerSetup, ObjectSetup, Scenario, Trajectory, load_scenario
+from cangrip.host.scenario_map import Offset, distributor_from_scenario, mcu_config_items, trajectory_from_scenario
 
 
 def _tip_world(base_xy: tuple[float, float], ccw: float, q: np.ndarray, link: float) -> np.ndarray:

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from cangrip.host.forces import GRAVITY_MPS2, ForceDistributor
-from cangrip.host.grasp import Disc, Grasp, knuckle_configuration, make_grasp
+from cangrip.hil_sim.geometry import GRAVITY_MPS2, Disc, Grasp, knuckle_configuration, make_grasp
+from cangrip.host.forces import ForceDistributor
 from cangrip.host.planner import Action, FingerState, FingerStatus, PlannerError, decide, setpoints
 from cangrip.host.trajectory import Hold, Line
 

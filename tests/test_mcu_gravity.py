@@ -21,10 +21,10 @@ from cangrip.firmware_py.model import DiagonalModel, RigidModel
 from cangrip.firmware_py.node import McuProgram
 from cangrip.firmware_py.statemachine import MAX_GRAVITY_MPS2, McuConfig, check_config
 from cangrip.firmware_py.wire import apply_param, default_settings, param_value
+from cangrip.hil_sim.geometry import FingerBase, grasp_from_scenario
 from cangrip.hil_sim.scenario import Scenario
 from cangrip.hil_sim.yamlschema import load_text
-from cangrip.host.grasp import FingerBase
-from cangrip.host.scenario_map import grasp_from_scenario, gravity_in_base, host_setup, mcu_config_items
+from cangrip.host.scenario_map import gravity_in_base, host_setup, mcu_config_items
 
 DT = 0.004
 S0 = default_settings(DT, 0.02, 0.1)

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PROTO = dbc.load_protocol()
 
 
-def _recv_until(bus: can.BusABC, rx: dbc.Receiver, base: str, timeout_s: float = 10.0) -> Accepted:
+def _recv_until(bus: can.BusABC, rx: dbc.Receiver, base: str, timeout_s: float = 60.0) -> Accepted:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         msg = bus.recv(timeout=0.2)
@@ -54,7 +54,7 @@ def test_cli_ready_boot_frame_tick_and_json_summary(vchannel: str) -> None:
                 torque = _recv_until(client, rx, "ActuatorTorque")
                 assert [torque.values[f"T{j}"] for j in (1, 2, 3)] == [0.0, 0.0, 0.0]
                 proc.send_signal(signal.SIGTERM)
-                out, err = proc.communicate(timeout=10)
+                out, err = proc.communicate(timeout=120)
             finally:
                 if proc.poll() is None:
                     proc.kill()

@@ -8,9 +8,10 @@ import math
 import numpy as np
 import pytest
 
-import cangrip.host.grasp as hg
+import cangrip.hil_sim.geometry as hg
 from cangrip import dbc
 from cangrip.firmware_py.kinematics import fk
+from cangrip.hil_sim.geometry import stops_from_scenario
 from cangrip.hil_sim.plant import FaultKind, LinkParams, Plant, PlantEvent
 from cangrip.hil_sim.plant_map import (
     FOREVER_S,
@@ -26,7 +27,6 @@ from cangrip.hil_sim.plant_map import (
     wrap_angle,
 )
 from cangrip.hil_sim.scenario import FingerSetup, ObjectSetup, Scenario, ScheduledFault
-from cangrip.host.scenario_map import stops_from_scenario
 
 PROTO = dbc.load_protocol()
 
@@ -231,7 +231,7 @@ def _initial_configuration_numpy(target_m, link_m, stops, n_headings=721):  # ty
 def test_initial_configuration_is_bit_identical_to_its_numpy_form() -> None:
     import random
 
-    from cangrip.host.scenario_map import ScenarioMapError, initial_configuration
+    from cangrip.hil_sim.geometry import ScenarioMapError, initial_configuration
 
     rng = random.Random(3)
     stop_sets = [((-3.2, 3.2),) * 3, ((-1.5, 1.5), (0.0, 2.4), (-2.0, 2.0)), ((-0.5, 2.0), (-2.5, 0.1), (-1.0, 1.0))]

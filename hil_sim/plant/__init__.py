@@ -11,6 +11,7 @@ from cangrip.hil_sim.plant.config import (
     PlantConfig,
     PlantConfigError,
     SeizeParams,
+    ring_bases,
 )
 from cangrip.hil_sim.plant.dynamics import (
     FingerModel,
@@ -26,7 +27,7 @@ from cangrip.hil_sim.plant.dynamics import (
     tip_position,
 )
 from cangrip.hil_sim.plant.faults import FaultEvent, FaultKind, PlantEvent
-from cangrip.hil_sim.plant.grasp import Grasp, GraspError, grasp_at, ring_bases, ring_grasp
+from cangrip.hil_sim.plant.grasp import Grasp, GraspError, grasp_at, ring_grasp
 from cangrip.hil_sim.plant.plant import Plant, PlantState, SensorReading
 
 __all__ = [

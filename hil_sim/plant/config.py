@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -198,9 +199,38 @@ class FingerBase:
     angle_rad: float = 0.0
 
 
-def _default_bases() -> tuple[FingerBase, ...]:
-    from cangrip.hil_sim.plant.grasp import ring_bases  # local import: grasp imports config
+DEFAULT_BASE_OFFSET_M = 0.08
+"""Default distance from a contact point to its finger's base, m."""
 
+
+def ring_angles(n: int, first_rad: float = math.pi / 2) -> list[float]:
+    """n contact directions equally spaced on the circle, rad (counter-clockwise from +x)."""
+    return [first_rad + 2.0 * math.pi * i / n for i in range(n)]
+
+
+def base_facing(point_w: Sequence[float], normal_w: Sequence[float], offset_m: float) -> FingerBase:
+    """The base of a finger whose +y axis points along -normal at distance ``offset_m`` from ``point_w``."""
+    nx, ny = normal_w
+    psi = math.atan2(ny, nx)
+    return FingerBase(point_w[0] + offset_m * nx, point_w[1] + offset_m * ny, psi + math.pi / 2)
+
+
+def ring_bases(
+    n: int,
+    radius_m: float = 0.025,
+    offset_m: float = DEFAULT_BASE_OFFSET_M,
+    center_w: Sequence[float] = (0.0, 0.0),
+) -> tuple[FingerBase, ...]:
+    """Bases of n fingers around a disc of ``radius_m`` centred at ``center_w``, each facing the centre."""
+    out = []
+    for psi in ring_angles(n):
+        nrm = (math.cos(psi), math.sin(psi))
+        pt = (center_w[0] + radius_m * nrm[0], center_w[1] + radius_m * nrm[1])
+        out.append(base_facing(pt, nrm, offset_m))
+    return tuple(out)
+
+
+def _default_bases() -> tuple[FingerBase, ...]:
     return ring_bases(3)
 
 

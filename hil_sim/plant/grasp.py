@@ -9,44 +9,22 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from cangrip.hil_sim.plant.config import FingerBase, LinkParams
+from cangrip.hil_sim.plant.config import (
+    DEFAULT_BASE_OFFSET_M,
+    FingerBase,
+    LinkParams,
+    base_facing,
+    ring_angles,
+)
 from cangrip.hil_sim.plant.dynamics import FingerModel, gravity, jacobian, rotation, tip_position
 
 Array = NDArray[np.float64]
 
-DEFAULT_BASE_OFFSET_M = 0.08
 """Distance from the contact point to the finger base along the contact normal, m (2 links)."""
 
 
 class GraspError(ValueError):
     """A requested grasp cannot be built (the message says which finger and why)."""
-
-
-def ring_angles(n: int, first_rad: float = math.pi / 2) -> list[float]:
-    """n contact directions equally spaced on the circle, rad (counter-clockwise from +x)."""
-    return [first_rad + 2.0 * math.pi * i / n for i in range(n)]
-
-
-def base_facing(point_w: Sequence[float], normal_w: Sequence[float], offset_m: float) -> FingerBase:
-    """The base of a finger whose +y axis points along -normal at distance ``offset_m`` from ``point_w``."""
-    nx, ny = normal_w
-    psi = math.atan2(ny, nx)
-    return FingerBase(point_w[0] + offset_m * nx, point_w[1] + offset_m * ny, psi + math.pi / 2)
-
-
-def ring_bases(
-    n: int,
-    radius_m: float = 0.025,
-    offset_m: float = DEFAULT_BASE_OFFSET_M,
-    center_w: Sequence[float] = (0.0, 0.0),
-) -> tuple[FingerBase, ...]:
-    """Bases of n fingers around a disc of ``radius_m`` centred at ``center_w``, each facing the centre."""
-    out = []
-    for psi in ring_angles(n):
-        nrm = (math.cos(psi), math.sin(psi))
-        pt = (center_w[0] + radius_m * nrm[0], center_w[1] + radius_m * nrm[1])
-        out.append(base_facing(pt, nrm, offset_m))
-    return tuple(out)
 
 
 def world_to_finger(base: FingerBase, p_w: Array) -> Array:

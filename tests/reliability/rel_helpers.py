@@ -8,8 +8,9 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from cangrip.hil_sim.busfaults import Action
 from cangrip.hil_sim.faultbus import FaultRule
-from cangrip.hil_sim.reliability import Action, SystemRun, run_system
+from cangrip.hil_sim.reliability import SystemRun, run_system
 from cangrip.hil_sim.scenario import Scenario
 from cangrip.hil_sim.yamlschema import load_text
 
