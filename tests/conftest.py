@@ -1,4 +1,8 @@
-"""Shared pytest fixtures: unique virtual channels and a leak check for buses and threads."""
+"""Shared pytest fixtures: unique virtual channels and a leak check for buses and threads.
+
+Hypothesis runs derandomized (a fixed seed per test) so that a failure re-runs as it failed, on any
+machine; ``--hypothesis-profile explore`` searches with fresh random examples instead.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +13,11 @@ from collections.abc import Iterator
 
 import pytest
 from can.interfaces.virtual import channels as _virtual_channels
+from hypothesis import settings
+
+settings.register_profile("cangrip", derandomize=True, database=None, print_blob=True)
+settings.register_profile("explore", derandomize=False, print_blob=True)
+settings.load_profile("cangrip")
 
 _channel_ids = itertools.count()
 

@@ -1,15 +1,22 @@
 #!/usr/bin/env bash
-# The whole test suite on a fresh machine: make the venv, install the project with its test extras,
-# run ruff, mypy and the fast pytest suite, then the vcan tests (natively or in a VM, see hil_sim/vcan/).
+# The whole test suite on a fresh machine: make the venv, install the project with its test extras at the
+# versions CI passed with (requirements/ci.txt), run ruff, mypy and the fast pytest suite on every core,
+# then the vcan tests (natively or in a VM, see hil_sim/vcan/). Each phase prints its wall time.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
+phase() { printf 'run.sh: %-12s %5d s\n' "$1" "$(( $(date +%s) - $2 ))"; }
+t=$(date +%s)
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e '.[test,remote,campaign]'
+.venv/bin/python -m pip install -q -c requirements/ci.txt -e '.[test,remote,campaign]'
+phase install "$t"; t=$(date +%s)
 .venv/bin/ruff check .
 .venv/bin/mypy
-.venv/bin/python -m pytest -q "$@"
+phase lint "$t"; t=$(date +%s)
+.venv/bin/python -m pytest -q -n "${CANGRIP_TEST_WORKERS:-auto}" --dist worksteal "$@"
+phase fast-suite "$t"; t=$(date +%s)
 if [ -f hil_sim/vcan/run-tests.sh ]; then
   bash hil_sim/vcan/run-tests.sh
+  phase vcan "$t"
 fi

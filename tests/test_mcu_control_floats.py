@@ -9,6 +9,7 @@ differ, in the last bits. Two controllers with the same gains run the same rando
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import replace
 
 import numpy as np
@@ -66,7 +67,8 @@ def _agree(fl: ControlOutput, ar: ControlOutput, limit: np.ndarray) -> None:
 @pytest.mark.parametrize("gains_name", list(GAINS))
 def test_float_path_equals_the_array_form_on_random_sequences(model_name: str, gains_name: str) -> None:
     model, gains = MODELS[model_name], GAINS[gains_name]
-    rng = np.random.default_rng(abs(hash((model_name, gains_name))) % 2**32)
+    # a constant seed per case (zlib.crc32, not hash(): str hashing changes with PYTHONHASHSEED)
+    rng = np.random.default_rng(zlib.crc32(f"{model_name}/{gains_name}".encode()))
     limit = np.asarray(gains.torque_limit_nm, dtype=float)
     for _ in range(10):  # 10 sequences of 300 ticks per case: 3000 ticks
         fl, ar = _pair(model, gains)

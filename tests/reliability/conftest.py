@@ -2,7 +2,8 @@
 
 Every row test calls ``row_record(...)`` once with its figures before it asserts; at the end of the
 session the table of rows is printed (``pytest_terminal_summary``) and written as JSON to the pytest
-cache (key ``cangrip/reliability``) and to ``$TMPDIR/cangrip-reliability.json``.
+cache of this checkout (key ``cangrip/reliability``: ``pytest --cache-show cangrip/reliability``). Under
+pytest-xdist each worker hands its rows to the controller, which prints the one table.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from collections.abc import Callable
 from typing import Any
 
 import pytest
-from rel_helpers import JSON_PATH, ROWS, format_table, run, scenario
+from rel_helpers import ROWS, format_table, run, scenario
 
 from cangrip import dbc
 from cangrip.hil_sim.reliability import SystemRun
@@ -45,16 +46,27 @@ def row_record(request: pytest.FixtureRequest) -> Callable[..., dict[str, Any]]:
     return record
 
 
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    workeroutput = getattr(session.config, "workeroutput", None)
+    if workeroutput is not None:  # a pytest-xdist worker: its rows go to the controller
+        workeroutput["cangrip_rows"] = json.dumps(ROWS, default=str)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node: Any, error: Any) -> None:
+    """pytest-xdist's controller: collect a finished worker's rows."""
+    ROWS.extend(json.loads(getattr(node, "workeroutput", {}).get("cangrip_rows", "[]")))
+
+
 def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: pytest.Config) -> None:
     if not ROWS:
         return
+    rows = sorted(ROWS, key=lambda r: str(r["test"]))  # the same order however the rows were spread
     tr = terminalreporter
     tr.section("cangrip fault matrix")
-    for line in format_table(ROWS):
+    for line in format_table(rows):
         tr.write_line(line)
-    text = json.dumps(ROWS, indent=1, default=str)
-    JSON_PATH.write_text(text + "\n")
     cache = getattr(config, "cache", None)
     if cache is not None:
-        cache.set("cangrip/reliability", json.loads(text))
-    tr.write_line(f"(also in {JSON_PATH} and the pytest cache key cangrip/reliability)")
+        cache.set("cangrip/reliability", json.loads(json.dumps(rows, default=str)))
+        tr.write_line("(also in the pytest cache: pytest --cache-show cangrip/reliability)")

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import asyncio
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 from cangrip.hil_sim.busfaults import Action
@@ -19,7 +17,6 @@ RowRecord = Callable[..., dict[str, Any]]
 
 #: the records of this session's rows, in the order they ran
 ROWS: list[dict[str, Any]] = []
-JSON_PATH = Path(tempfile.gettempdir()) / "cangrip-reliability.json"
 
 #: the short nominal scenario every row starts from (a 10 mm line from 0.2 s to 0.1 s before the end)
 SHORT = """\
