@@ -1,4 +1,10 @@
-"""Property tests of firmware_py.kinematics.solve against forward kinematics and the brute-force reference."""
+"""Property tests of firmware_py.kinematics.solve against forward kinematics and the exact reference.
+
+The reference (tests/ik_exact.py) is an exact finite enumeration, not a search, so the comparisons are
+two-sided: the same status, the same minimal number of moving joints and minimal patterns, the same nearest
+distance (within solve's tie rule), the same fewest moving joints among nearest configurations. Every result
+is also verified directly: FK, dq, blocked joints exactly kept, stops respected.
+"""
 
 # ruff: noqa: E741  (l is the paper's link length)
 
@@ -11,11 +17,14 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from ik_reference import fk_tip, reference_batch
+from ik_exact import TIE, exact_reference, fk_tip
 
 from firmware_py.kinematics import PATTERN_ORDER, solve
 
 PAPER_RANK = {s: i for i, s in enumerate(PATTERN_ORDER)}
+#: solve's nearest may exceed the exact minimum by its tie allowance (TIE·l: fewer moving joints win) and
+#: both may round by ~1e-15·l
+NEAREST_TOL = 2 * TIE
 
 
 def make_cases(n: int, seed: int) -> dict[str, np.ndarray]:
@@ -46,46 +55,74 @@ def limits_of(lo: np.ndarray, hi: np.ndarray) -> list[tuple[float | None, float 
 
 
 def check_against_reference(c: dict[str, np.ndarray], tie_break: str = "paper") -> Counter[str]:
-    """Solve every case, compare with the reference; returns the tally (fails on the first disagreement)."""
+    """Solve every case, compare with the exact reference; returns the tally (fails on the first disagreement).
+
+    Cases on a knife edge of the tolerance test (a deciding distance within a factor ik_exact.KNIFE of tol·l,
+    or a nearest tie within that factor of TIE·l) are counted as "ambiguous" and only verified directly.
+    """
     n = len(c["l"])
-    ref = reference_batch(c["l"], c["q"], c["lo"], c["hi"], c["blocked"], c["target"])
-    tally: Counter[str] = Counter()
-    for i in range(n):
-        l = float(c["l"][i])
-        eps = 1e-9 * l
-        qp = c["q"][i]
-        lo, hi, bl, tg = c["lo"][i], c["hi"][i], c["blocked"][i], c["target"][i]
-        res = solve(qp, l, tg, limits=limits_of(lo, hi), blocked=tuple(bool(b) for b in bl), tie_break=tie_break)
-        q = np.array(res.q)
-        where = (
-            f"case {i}: l={l} q_prev={qp.tolist()} lo={lo.tolist()} hi={hi.tolist()}"
-            f" blocked={bl.tolist()} P={tg.tolist()}"
+    l, qp, lo, hi, bl, tg = c["l"], c["q"], c["lo"], c["hi"], c["blocked"], c["target"]
+    ref = exact_reference(l, qp, lo, hi, bl, tg)
+    results = [
+        solve(qp[i], float(l[i]), tg[i], limits=limits_of(lo[i], hi[i]), blocked=tuple(bool(b) for b in bl[i]),
+              tie_break=tie_break)
+        for i in range(n)
+    ]
+
+    def where(i: int) -> str:
+        return (
+            f"case {i}: l={float(l[i])} q_prev={qp[i].tolist()} lo={lo[i].tolist()} hi={hi[i].tolist()}"
+            f" blocked={bl[i].tolist()} P={tg[i].tolist()}: {results[i]}"
         )
-        tip = fk_tip(q, l)
-        # invariants of every result, checked against FK and the inputs
-        assert np.allclose(res.dq, q - qp, rtol=0, atol=1e-15), where
-        assert np.allclose(res.tip, tip, rtol=0, atol=1e-12 * l), where
-        assert abs(res.distance - float(np.hypot(*(tip - tg)))) <= 1e-12 * l, where
-        assert all(res.q[j] == qp[j] for j in range(3) if bl[j]), f"{where}: a blocked joint moved"
-        free = ~bl
-        assert np.all(q[free] >= lo[free]) and np.all(q[free] <= hi[free]), f"{where}: outside stops {res}"
-        assert res.n_moving == res.pattern.count("1"), where
+
+    def first(bad: np.ndarray) -> str:
+        return where(int(np.flatnonzero(bad)[0])) if bad.any() else ""
+
+    # invariants of every result, checked against FK and the inputs (vectorised)
+    q = np.array([r.q for r in results])
+    dq = np.array([r.dq for r in results])
+    tip = fk_tip(q, l)
+    dist = np.hypot(*(tip - tg).T)
+    res_tip = np.array([r.tip for r in results])
+    res_dist = np.array([r.distance for r in results])
+    moving = np.array([[ch == "1" for ch in r.pattern] for r in results])
+    n_moving = np.array([r.n_moving for r in results])
+    bad = np.any(np.abs(dq - (q - qp)) > 1e-15, axis=1)
+    assert not bad.any(), f"dq != q - q_prev: {first(bad)}"
+    bad = np.any(np.abs(res_tip - tip) > 1e-12 * l[:, None], axis=1) | (np.abs(res_dist - dist) > 1e-12 * l)
+    assert not bad.any(), f"tip or distance != FK: {first(bad)}"
+    bad = np.any(bl & (q != qp), axis=1)
+    assert not bad.any(), f"a blocked joint moved: {first(bad)}"
+    bad = np.any(~bl & ((q < lo) | (q > hi)), axis=1)
+    assert not bad.any(), f"outside the stops: {first(bad)}"
+    bad = np.any(moving != (np.abs(dq) > 1e-12), axis=1) | (n_moving != moving.sum(axis=1))
+    assert not bad.any(), f"pattern or n_moving != the joints that moved: {first(bad)}"
+    # never nearer than the exact minimum (no configuration inside the stops can be), knife edge or not
+    bad = res_dist < ref.nearest - 1e-14 * l
+    assert not bad.any(), f"nearer than the exact minimum: {first(bad)}"
+    # the verdicts, two-sided against the exact reference
+    tally: Counter[str] = Counter()
+    for i, res in enumerate(results):
         tally["ambiguous" if ref.ambiguous[i] else res.status] += 1
         if ref.ambiguous[i]:
             continue
-        assert res.status == ref.status[i], f"{where}: {res.status} vs reference {ref.status[i]} ({res})"
+        assert res.status == ref.status[i], f"status vs reference {ref.status[i]}: {where(i)}"
+        li = float(l[i])
         if res.status == "ok":
-            assert res.distance <= eps, where
-            assert res.n_moving == ref.n_min[i], f"{where}: {res.pattern} vs reference minimum {ref.n_min[i]}"
+            assert res.distance <= 1e-9 * li, where(i)
+            assert res.n_moving == ref.n_min[i], f"not the reference minimum {ref.n_min[i]}: {where(i)}"
             s = tuple(j for j in range(3) if res.pattern[j] == "1")
             if s:
-                assert s in ref.minimal[i], f"{where}: pattern {res.pattern} not minimal {ref.minimal[i]}"
+                assert s in ref.minimal[i], f"pattern not minimal {ref.minimal[i]}: {where(i)}"
                 if tie_break == "paper":
-                    first = min(ref.minimal[i], key=PAPER_RANK.__getitem__)
-                    assert s == first, f"{where}: paper order wants {first}, got {s}"
+                    want = min(ref.minimal[i], key=PAPER_RANK.__getitem__)
+                    assert s == want, f"paper order wants {want}: {where(i)}"
         else:
-            assert abs(res.distance - ref.nearest[i]) <= eps, (
-                f"{where}: nearest {res.distance / l} l vs reference {ref.nearest[i] / l} l"
+            assert abs(res.distance - ref.nearest[i]) <= NEAREST_TOL * li, (
+                f"nearest {res.distance / li} l vs exact {ref.nearest[i] / li} l: {where(i)}"
+            )
+            assert res.n_moving == ref.fewest[i], (
+                f"moves more joints than a nearest configuration needs ({ref.fewest[i]}): {where(i)}"
             )
     return tally
 
@@ -93,7 +130,8 @@ def check_against_reference(c: dict[str, np.ndarray], tie_break: str = "paper") 
 def test_bulk_20000_random_cases_agree_with_reference() -> None:
     cases = make_cases(20_000, seed=20261212)
     tally = check_against_reference(cases)
-    assert tally["ambiguous"] <= 20, tally  # a numerical reference cannot decide a knife-edge case
+    # knife edges of the tolerance test: random targets essentially never land within 10x of tol·l
+    assert tally["ambiguous"] <= 2, tally
     for status in ("ok", "unreachable_workspace", "impossible_blocking", "joint_limits"):
         assert tally[status] > 500, tally  # every status is exercised in bulk
 
@@ -136,7 +174,7 @@ def edgy_case(draw: st.DrawFn) -> dict[str, np.ndarray]:
     }
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(edgy_case())
 def test_edge_ish_cases_agree_with_reference(case: dict[str, np.ndarray]) -> None:
     check_against_reference(case)
