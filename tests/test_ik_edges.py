@@ -1,5 +1,9 @@
 """Named edge cases of the IK (degenerate links, circles, stops, ±π, θ*), each against a closed-form truth
-and the brute-force reference; plus FK, the Jacobian and the IKWalker bookkeeping."""
+and the exact reference; plus FK, the Jacobian and the IKWalker bookkeeping.
+
+The 3-joint member (min ΣΔθ² over a 1-D family) has no exact reference: there the comparisons with searches
+(scipy SLSQP, a dense sampling of the family, scipy's bounded refiner) are one-sided (solve never worse), and
+solve's result is verified directly (FK, stops, pattern)."""
 
 # ruff: noqa: E741  (l is the paper's link length)
 
@@ -9,7 +13,8 @@ import math
 
 import numpy as np
 import pytest
-from ik_reference import fk_tip, tip_columns
+from ik_exact import fk_tip
+from ik_reference import tip_columns
 from test_ik_properties import check_against_reference
 
 from firmware_py.kinematics import IKWalker, fk, jacobian, solve, solver
@@ -204,7 +209,7 @@ def test_named_edge_case(name: str) -> None:
         assert res.status == status, res
     if pattern is not None:
         assert res.pattern == pattern, res
-    # the brute-force reference agrees on status, minimal size and nearest distance
+    # the exact reference agrees on status, minimal size and patterns, nearest distance and fewest moving joints
     check_against_reference(ref_case(q, target, blocked, lo, hi))
     # closed-form truths per case
     if name == "outside 3l AAA nearest is stretched":
@@ -342,18 +347,62 @@ def _three_joint_cases(n: int, seed: int, stops: bool) -> list[tuple[np.ndarray,
     return out
 
 
+def verify_111(res: solver.IKResult, q: np.ndarray, p: np.ndarray, lims: list) -> float:
+    """solve's 3-joint answer checked directly (ok, every joint moved, FK on P, inside the stops); its ΣΔθ²."""
+    assert res.ok and res.pattern == "111", res
+    assert float(np.hypot(*(tip(res.q) - p))) <= EPS, res
+    for j, (a, b) in enumerate(lims):
+        assert (a is None or res.q[j] >= a) and (b is None or res.q[j] <= b), (j, res)
+    assert res.dq == pytest.approx(tuple(np.array(res.q) - q), abs=1e-15)
+    return float(np.sum(np.square(res.dq)))
+
+
+def nearest_rep(theta: np.ndarray, prev: float, lo: float, hi: float) -> np.ndarray:
+    """The representative θ + 2πk inside [lo, hi] nearest prev (prev inside), NaN where there is none."""
+    c = prev + (theta - prev + PI) % (2 * PI) - PI
+    best = np.full_like(c, np.nan)
+    for cand in (c + 2 * PI, c - 2 * PI, c):  # c last: |c - prev| <= π is the nearest when admissible
+        best = np.where((cand >= lo) & (cand <= hi), cand, best)
+    return best
+
+
+def family_samples_min_cost(q: np.ndarray, p: np.ndarray, lims: list, n: int = 20_001) -> float:
+    """min ΣΔθ² over a dense sampling of the family FK(t) = P: t1 on n points of the circle, both elbows,
+    every joint at its representative nearest q_prev inside the stops. Each sample is verified by FK, so
+    this is an upper bound of the optimum (inf when no sample is admissible)."""
+    lo = [-np.inf if a is None else a for a, _ in lims]
+    hi = [np.inf if b is None else b for _, b in lims]
+    t1 = q[0] + np.linspace(-PI, PI, n)
+    w = p[None, :] - L * np.stack([np.sin(t1), np.cos(t1)], axis=1)
+    c3 = (np.sum(w * w, axis=1) - 2 * L * L) / (2 * L * L)
+    inside = np.abs(c3) <= 1.0
+    best = math.inf
+    for sign in (1.0, -1.0):
+        t3 = sign * np.arccos(np.clip(c3, -1.0, 1.0))
+        t2 = np.arctan2(w[:, 0], w[:, 1]) - t1 - 0.5 * t3
+        cand = np.stack([nearest_rep(t, q[j], lo[j], hi[j]) for j, t in enumerate((t1, t2, t3))], axis=1)
+        good = inside & ~np.isnan(cand).any(axis=1)
+        good &= np.hypot(*(fk_tip(np.nan_to_num(cand), L) - p).T) <= EPS
+        if good.any():
+            best = min(best, float(np.min(np.sum((cand[good] - q) ** 2, axis=1))))
+    return best
+
+
 @pytest.mark.parametrize("stops", [False, True])
-def test_three_joint_choice_is_near_optimal_against_slsqp(stops: bool) -> None:
-    """min ΣΔθ² s.t. FK(q) = P within the stops, by scipy SLSQP from many starts, is never clearly lower."""
+def test_three_joint_choice_is_never_worse_than_searches(stops: bool) -> None:
+    """min ΣΔθ² s.t. FK(q) = P within the stops: neither scipy SLSQP from many starts nor a dense sampling of
+    the family finds a clearly lower value (one-sided: a search may miss, it never beats the optimum)."""
     from scipy.optimize import minimize
 
     rng = np.random.default_rng(11)
-    compared = 0
+    sampled = 0
     for q, p, lims in _three_joint_cases(8, 21 + stops, stops):
         res = solve(q, L, p, limits=lims)
-        mine = float(np.sum(np.square(res.dq)))
+        mine = verify_111(res, q, p, lims)
+        dense = family_samples_min_cost(q, p, lims)
+        assert mine <= dense + 1e-6, (q, p, mine, dense)
+        sampled += math.isfinite(dense)
         bounds = [(a if a is not None else -10.0, b if b is not None else 10.0) for a, b in lims]
-        best = math.inf
         for _ in range(25):
             x0 = np.array([rng.uniform(lo_, hi_) for lo_, hi_ in bounds]) if stops else q + rng.uniform(-PI, PI, 3)
             r = minimize(
@@ -371,14 +420,20 @@ def test_three_joint_choice_is_near_optimal_against_slsqp(stops: bool) -> None:
                 ],
                 options={"ftol": 1e-14, "maxiter": 200},
             )
-            if r.success and float(np.hypot(*(tip(r.x) - p))) <= 1e-9 * L:
-                best = min(best, float(r.fun))
-        assert mine <= best + 1e-6, (q, p, mine, best)
-        compared += math.isfinite(best)
-    assert compared >= 6  # SLSQP found feasible optima to compare with
+            # a comparison point only if it is one: on P and inside the bounds (whatever SLSQP reports)
+            feasible = float(np.hypot(*(tip(r.x) - p))) <= EPS and all(
+                a <= x <= b for x, (a, b) in zip(r.x, bounds, strict=True)
+            )
+            if feasible:
+                assert mine <= float(np.sum((r.x - q) ** 2)) + 1e-6, (q, p, mine, r.x)
+    # the dense sampling of the family is a deterministic geometric construction, not a search: with these
+    # seeds every case has admissible samples (so the comparison above is never vacuous)
+    assert sampled == 8
 
 
-def test_golden_and_scipy_refiners_choose_the_same_member() -> None:
+def test_golden_refiner_is_never_worse_than_scipys() -> None:
+    """The default refiner (own golden section) against scipy's bounded minimize_scalar on the same bracket:
+    both results verified, the default's ΣΔθ² never above scipy's (one-sided: scipy is a search too)."""
     for q, p, lims in _three_joint_cases(20, 5, True):
         old = solver.family_refiner()
         try:
@@ -388,5 +443,6 @@ def test_golden_and_scipy_refiners_choose_the_same_member() -> None:
             b = solve(q, L, p, limits=lims)
         finally:
             solver.family_refiner(old)
-        assert a.ok and b.ok
-        assert float(np.sum(np.square(a.dq))) == pytest.approx(float(np.sum(np.square(b.dq))), abs=1e-9)
+        scipy_cost = verify_111(a, q, p, lims)
+        golden_cost = verify_111(b, q, p, lims)
+        assert golden_cost <= scipy_cost + 1e-9, (q, p, golden_cost, scipy_cost)
