@@ -1,5 +1,5 @@
-"""Workspace analysis: areas against the closed-form sets of §4.2, masks with stops against brute force,
-and the `cangrip workspace` PNG."""
+"""Workspace analysis: areas against the closed-form sets of §4.2, masks with stops against the exact
+nearest-point reference, and the `cangrip workspace` PNG."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ik_reference import batch_min_distance
+from ik_exact import min_distance
 
 from firmware_py import workspace_cli
 from firmware_py.kinematics import fk
@@ -43,7 +43,7 @@ LIMS_FREE_T1 = [(-np.inf, np.inf), (0.0, 1.5), (-1.0, 1.0)]  # joint 1 without s
     ("mask", "lims"),
     [("AAA", LIMS), ("AAB", LIMS), ("ABA", LIMS), ("BAA", LIMS), ("AAA", LIMS_FREE_T1), ("ABA", LIMS_FREE_T1)],
 )
-def test_mask_with_stops_agrees_with_brute_force(mask: str, lims: list[tuple[float, float]]) -> None:
+def test_mask_with_stops_agrees_with_the_exact_reference(mask: str, lims: list[tuple[float, float]]) -> None:
     rng = np.random.default_rng(5)
     n = 600
     blocked = mask_blocked(mask)
@@ -62,9 +62,10 @@ def test_mask_with_stops_agrees_with_brute_force(mask: str, lims: list[tuple[flo
     got = reachable_mask(Q, L, blocked, pts[:, 0], pts[:, 1], limits=limits)
     lo = np.tile([s[0] for s in lims], (n, 1))
     hi = np.tile([s[1] for s in lims], (n, 1))
-    d, _ = batch_min_distance(np.full(n, L), np.tile(np.array(Q), (n, 1)), lo, hi, pts, free)
-    decided = (d <= 1e-10 * L) | (d >= 1e-7 * L)  # leave out knife edges the brute force cannot decide
-    assert decided.sum() > 0.98 * n
+    d, _ = min_distance(np.full(n, L), np.tile(np.array(Q), (n, 1)), lo, hi, pts, free)
+    # reachable_mask decides with tol·l = 1e-9·l; leave out the knife edges within 10x of it
+    decided = (d <= 1e-10 * L) | (d >= 1e-8 * L)
+    assert decided.sum() >= n - 2
     assert np.array_equal(got[decided], d[decided] <= 1e-10 * L)
     assert got[: n // 2].all()  # FK of admissible configurations is always inside
 
