@@ -1,23 +1,25 @@
-"""Brute-force numerical IK reference for the tests only: dense grid + local refinement per subset of joints.
+"""Brute-force numerical IK search for the tests only: dense grid + local refinement per subset of joints.
 
 It knows nothing of the closed forms of firmware_py.kinematics: it minimises |FK(q) - P| (m) over the
 joints allowed to move (the others fixed at q_prev), within the stops, by a dense grid followed by a
 bounded local refinement. ``batch_min_distance`` is vectorised across many cases (numpy projected
-Levenberg-Marquardt); ``case_min_distance`` refines one case with scipy's L-BFGS-B (for the edge tables).
+Levenberg-Marquardt).
+
+A search can miss the optimum (issue 13: case 3113 on a fresh machine), so it is only ever compared
+one-sidedly: what it finds is attained inside the stops and so is never below the true minimum. The
+solver is held to the exact reference of tests/ik_exact.py; this search validates that reference
+(tests/test_ik_exact.py).
 """
 
 # ruff: noqa: E741  (l is the paper's link length, kept as the public parameter name)
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import minimize
 
 F = npt.NDArray[np.float64]
 TWO_PI = 2.0 * math.pi
@@ -188,126 +190,3 @@ def _refine(x: F, l: F, p: F, lo: F, hi: F, joints: tuple[int, ...], iters: int)
         f = np.where(better, fn, f)
         lam = np.where(better, np.maximum(lam * 0.3, 1e-12), np.minimum(lam * 10.0, 1e8))
     return x
-
-
-def case_min_distance(
-    l: float,
-    q_prev: Sequence[float],
-    lo: Sequence[float],
-    hi: Sequence[float],
-    target: Sequence[float],
-    joints: Sequence[int],
-) -> tuple[float, F]:
-    """One case: dense grid (numpy) then scipy L-BFGS-B from the best grid points; (distance m, q)."""
-    d0, q0 = batch_min_distance(
-        np.array([l], float),
-        np.array([q_prev], float),
-        np.array([lo], float),
-        np.array([hi], float),
-        np.array([target], float),
-        joints,
-    )
-    joints = tuple(joints)
-    if not joints:
-        return float(d0[0]), q0[0]
-    qp = np.array(q_prev, float)
-    tp = np.array(target, float)
-
-    def fun(x: F) -> float:
-        q = qp.copy()
-        q[list(joints)] = x
-        return float(np.sum((fk_tip(q, l) - tp) ** 2)) / l**2
-
-    bounds = [
-        (None if not math.isfinite(lo[j]) else lo[j], None if not math.isfinite(hi[j]) else hi[j]) for j in joints
-    ]
-    res = minimize(fun, q0[0][list(joints)], method="L-BFGS-B", bounds=bounds, options={"ftol": 1e-30, "gtol": 1e-14})
-    q = qp.copy()
-    q[list(joints)] = res.x
-    d = float(np.linalg.norm(fk_tip(q, l) - tp))
-    if d < d0[0]:
-        return d, q
-    return float(d0[0]), q0[0]
-
-
-@dataclass(frozen=True)
-class Reference:
-    """Reference verdicts for a batch of cases."""
-
-    status: list[str]
-    #: minimal number of moving joints for reachable cases (-1 otherwise)
-    n_min: npt.NDArray[np.int64]
-    #: nearest distance within the stops over the free joints (m)
-    nearest: F
-    #: per case, the subsets of moving joints of the minimal size that reach the target
-    minimal: list[set[tuple[int, ...]]]
-    #: cases a numerical reference cannot decide (a deciding distance within 10x of tol·l)
-    ambiguous: npt.NDArray[np.bool_]
-
-
-def reference_batch(
-    l: F, q_prev: F, lo: F, hi: F, blocked: npt.NDArray[np.bool_], target: F, tol: float = 1e-9
-) -> Reference:
-    """Status, minimal number of moving joints and nearest distance for every case, by brute force.
-
-    A distance is "reaching" when <= tol·l; cases whose deciding distance is within a factor 10 of the
-    threshold (tol·l/10 < d < 10·tol·l) are flagged ambiguous (a numerical reference cannot decide them).
-    """
-    n = len(l)
-    eps = tol * l
-    free_sets = [tuple(j for j in range(3) if not blocked[i, j]) for i in range(n)]
-    r = np.hypot(target[:, 0], target[:, 1])
-    inf3 = np.full((n, 3), np.inf)
-    # nearest over the whole free set, with stops and (where it can change the verdict) without
-    near = np.empty(n)
-    near_ns = np.full(n, np.inf)
-    for fs in set(free_sets):
-        idx = np.array([i for i in range(n) if free_sets[i] == fs])
-        near[idx] = batch_min_distance(l[idx], q_prev[idx], lo[idx], hi[idx], target[idx], fs)[0]
-        has_stop = np.isfinite(lo[idx][:, list(fs)]).any(axis=1) | np.isfinite(hi[idx][:, list(fs)]).any(axis=1)
-        need = idx[(near[idx] > eps[idx] / 10) & (r[idx] <= 3 * l[idx] + eps[idx] * 10) & has_stop]
-        near_ns[idx] = near[idx]
-        if len(need):
-            near_ns[need] = batch_min_distance(l[need], q_prev[need], -inf3[need], inf3[need], target[need], fs)[0]
-    # minimal size of a reaching subset of moving joints, size by size, for the reachable cases only
-    n_min = np.full(n, -1, dtype=np.int64)
-    amb = np.zeros(n, dtype=bool)
-    todo = near <= eps * 10
-    minimal: list[set[tuple[int, ...]]] = [set() for _ in range(n)]
-    for size in range(0, 4):
-        best = np.full(n, np.inf)
-        for sub in itertools.combinations(range(3), size):
-            idx = np.array([i for i in range(n) if todo[i] and set(sub) <= set(free_sets[i])], dtype=np.int64)
-            if len(idx) == 0:
-                continue
-            whole = np.array([free_sets[i] == sub for i in idx], dtype=bool)
-            d = np.empty(len(idx))
-            d[whole] = near[idx[whole]]
-            part = idx[~whole]
-            if len(part):
-                d[~whole] = batch_min_distance(l[part], q_prev[part], lo[part], hi[part], target[part], sub)[0]
-            best[idx] = np.minimum(best[idx], d)
-            for i, di in zip(idx, d, strict=True):
-                if di <= eps[i]:
-                    minimal[i].add(sub)
-                elif di < 10 * eps[i]:
-                    amb[i] = True
-        amb |= todo & (eps / 10 < best) & (best < 10 * eps)
-        hit = todo & (best <= eps)
-        n_min[hit] = size
-        todo &= ~hit
-    status = []
-    for i in range(n):
-        if r[i] > 3 * l[i] + eps[i]:
-            status.append("unreachable_workspace")
-            amb[i] |= abs(r[i] - 3 * l[i]) < 10 * eps[i]
-        elif near_ns[i] > eps[i]:
-            status.append("impossible_blocking")
-            amb[i] |= near_ns[i] < 10 * eps[i]
-        elif near[i] > eps[i]:
-            status.append("joint_limits")
-            amb[i] |= near[i] < 10 * eps[i]
-        else:
-            status.append("ok")
-            amb[i] |= near[i] > eps[i] / 10
-    return Reference(status=status, n_min=n_min, nearest=near, minimal=minimal, ambiguous=amb)
