@@ -1,15 +1,16 @@
 """Force distribution checked against the object's equilibrium equations, the friction cones and an
-independent reference optimiser (the test's own world-frame formulation), plus infeasible cases."""
+exact reference optimum (the test's own world-frame formulation, solved by a finite enumeration of
+vertices / active sets, not by a search), plus infeasible cases."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.optimize import minimize
 
 from host.forces import ForceDistributor, ForceStatus, Method
 from host.grasp import Box, Contact, Disc, FingerBase, Grasp, knuckle_configuration, make_grasp
@@ -80,46 +81,61 @@ def test_holds_against_gravity(method: Method, shape: str, n: int, acc: np.ndarr
 
 def reference_optimum(p: np.ndarray, nrm: np.ndarray, wrench: np.ndarray, mu: float, f_min: float,
                       f_max: float, quadratic: bool) -> float:
-    """The same problem written in world-frame forces and solved by SLSQP from a neutral start."""
+    """The same problem written in world-frame forces x = (F_1, ..., F_n), solved exactly by enumeration.
+
+    A x = wrench (3 rows), G x <= h (per contact: f_min <= n.F <= f_max, |t.F| <= mu n.F), a bounded set.
+    LP (sum n.F): the optimum is attained at a vertex, where 2n - 3 inequalities with A make a regular
+    system: every choice is solved and the feasible ones compared. QP (sum |F|^2, strictly convex): the
+    optimum is the minimum-norm point of the affine set of its active constraints (KKT: x is a combination
+    of their rows), reducible to a linearly independent subset of at most 2n - 3 of them: every subset's
+    minimum-norm point is computed and the feasible ones compared. Either way the minimum over the feasible
+    candidates is the optimum (each is a feasible point, and the optimum is one of them).
+    """
     n = len(p)
     tng = np.stack([-nrm[:, 1], nrm[:, 0]], axis=1)
-
-    def w_of(x: np.ndarray) -> np.ndarray:
-        f = x.reshape(n, 2)
-        return np.array([f[:, 0].sum(), f[:, 1].sum(), np.sum(p[:, 0] * f[:, 1] - p[:, 1] * f[:, 0])])
-
-    def ineq(x: np.ndarray) -> np.ndarray:
-        f = x.reshape(n, 2)
-        fn = np.sum(f * nrm, axis=1)
-        ft = np.sum(f * tng, axis=1)
-        return np.concatenate([fn - f_min, f_max - fn, mu * fn - ft, mu * fn + ft])
-
-    def cost(x: np.ndarray) -> float:
-        f = x.reshape(n, 2)
-        return float(np.sum(f * f)) if quadratic else float(np.sum(f * nrm))
-
-    x0 = (nrm * 2.0).ravel()
-    sol = minimize(cost, x0, method="SLSQP", constraints=[
-        {"type": "eq", "fun": lambda x: (w_of(x) - wrench) * np.array([1.0, 1.0, 40.0])},
-        {"type": "ineq", "fun": ineq}], options={"ftol": 1e-12, "maxiter": 500})
-    assert sol.success, sol.message
-    return float(sol.fun)
+    a = np.zeros((3, 2 * n))
+    g = np.zeros((4 * n, 2 * n))
+    h = np.zeros(4 * n)
+    for i in range(n):
+        sl = slice(2 * i, 2 * i + 2)
+        a[0, 2 * i] = a[1, 2 * i + 1] = 1.0
+        a[2, sl] = [-p[i, 1], p[i, 0]]  # p x F
+        g[4 * i, sl], h[4 * i] = -nrm[i], -f_min
+        g[4 * i + 1, sl], h[4 * i + 1] = nrm[i], f_max
+        g[4 * i + 2, sl] = tng[i] - mu * nrm[i]
+        g[4 * i + 3, sl] = -tng[i] - mu * nrm[i]
+    cost_lp = nrm.ravel()
+    sizes = [2 * n - 3] if not quadratic else range(2 * n - 2)
+    best = math.inf
+    for k in sizes:
+        for w_set in itertools.combinations(range(4 * n), k):
+            m = np.vstack([a, g[list(w_set)]])
+            rhs = np.concatenate([wrench, h[list(w_set)]])
+            if np.linalg.matrix_rank(m, tol=1e-9) < len(m):
+                continue
+            x = m.T @ np.linalg.solve(m @ m.T, rhs)  # the minimum-norm point (the vertex when m is square)
+            if np.max(g @ x - h) > 1e-9 or np.max(np.abs(a @ x - wrench)) > 1e-9:
+                continue
+            best = min(best, float(x @ x) if quadratic else float(cost_lp @ x))
+    assert math.isfinite(best), "no feasible candidate: the case has no distribution"
+    return best
 
 
 @pytest.mark.parametrize("method", [Method.QP, Method.LP])
 @pytest.mark.parametrize(("n", "shape"), [(2, "disc"), (3, "disc"), (3, "box")])
-def test_cost_is_optimal_against_independent_optimiser(method: Method, n: int, shape: str) -> None:
+def test_cost_is_optimal_against_an_exact_enumeration(method: Method, n: int, shape: str) -> None:
     grasp = make_grasp(n, Disc(R) if shape == "disc" else Box(), mass_kg=M)
     dist = ForceDistributor(grasp, gravity_mps2=(0.0, -9.81), method=method)
     acc, theta = np.array([0.5, 1.0, 3.0]), 0.3
     res = dist.solve(acc, theta_rad=theta)
     assert res.ok and res.forces_n is not None
     p, nrm, inertia = known_contacts(n, shape, theta)
+    check_equilibrium_and_cones(res.forces_n, p, nrm, acc, inertia, 0.8, dist.f_min_n, 10.0)
     wrench = np.array([M * acc[0] - M * G[0], M * acc[1] - M * G[1], inertia * acc[2]])
     ref = reference_optimum(p, nrm, wrench, 0.8, dist.f_min_n, 10.0, method is Method.QP)
     f = res.forces_n
     mine = float(np.sum(f * f)) if method is Method.QP else float(np.sum(f * nrm))
-    assert mine == pytest.approx(ref, rel=1e-5, abs=1e-7)
+    assert mine == pytest.approx(ref, rel=1e-6, abs=1e-7)  # two-sided: the reference is exact
     assert res.cost == pytest.approx(mine, rel=1e-9)
 
 
@@ -282,7 +298,7 @@ def test_actuator_torque_limit_binds_and_keeps_equilibrium(method: Method) -> No
     assert res.ok
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(
     n=st.integers(2, 8),
     shape_is_disc=st.booleans(),
