@@ -70,15 +70,17 @@ def test_box_contacts_on_faces_with_face_normals() -> None:
 
 
 def test_nominal_target_is_reached_by_a_finger_configuration() -> None:
-    """A finger configuration touches the nominal target (0, 0.06): a brute-force grid over t1, t2 with
-    t3 = -t1 - t2 (last link along +y, so it meets the object end-on) comes within the grid's error."""
-    target = make_grasp(3).tip_targets((0.0, 0.0, 0.0))[0]
-    best = min(
-        (np.hypot(*(fk_tip(np.array([a, b, -a - b])) - target)), a, b)
-        for a in np.linspace(-math.pi, math.pi, 73)
-        for b in np.linspace(-math.pi, math.pi, 73)
-    )
-    assert best[0] < 2e-3
+    """A finger configuration touches the nominal target (0, 0.06) with its last link along +y (so it meets
+    the object end-on): t1 + t2 + t3 = 0 puts M2 at target - (0, l), which the first two links reach when
+    |M2| <= 2l; the two-link closed form gives the configuration, checked by FK (no grid search)."""
+    target = np.asarray(make_grasp(3).tip_targets((0.0, 0.0, 0.0))[0])
+    m2 = target - np.array([0.0, L])
+    d = float(np.hypot(*m2))
+    assert d <= 2 * L
+    t2 = math.acos((d * d - 2 * L * L) / (2 * L * L))
+    t1 = math.atan2(m2[0], m2[1]) - t2 / 2
+    q = np.array([t1, t2, -t1 - t2])
+    np.testing.assert_allclose(fk_tip(q), target, atol=1e-15)
 
 
 def test_knuckle_configuration_reaches_every_nominal_target() -> None:
