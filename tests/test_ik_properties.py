@@ -136,6 +136,17 @@ def test_bulk_20000_random_cases_agree_with_reference() -> None:
         assert tally[status] > 500, tally  # every status is exercised in bulk
 
 
+def test_degenerate_cases_agree_with_reference() -> None:
+    """Folds (angles 0, ±π, ±2π/3...), zero-width, touching and wider-than-2π stops, targets on O, M1, M2 and
+    on the l, 2l, 3l circles: the exact reference's continua, where a search would be least reliable."""
+    from test_ik_exact import validation_cases
+
+    tally = check_against_reference(validation_cases(4000, seed=2027))
+    assert tally["ambiguous"] <= 2, tally
+    for status in ("ok", "unreachable_workspace", "impossible_blocking", "joint_limits"):
+        assert tally[status] > 50, tally
+
+
 def test_min_displacement_tie_break_agrees_with_reference() -> None:
     tally = check_against_reference(make_cases(2_000, seed=7), tie_break="min_displacement")
     assert tally["ok"] > 500
