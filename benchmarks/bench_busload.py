@@ -5,9 +5,9 @@
 For each finger count, one lockstep run of every node in one process (``hil_sim.launcher.run_inprocess``,
 the engine of ``cangrip run``; no faults, a 5 mm line) writes its candump -L log; the log is read back
 with ``dbc.candump.read_log`` and every frame costs its worst-case bit-stuffed length, 55 + 10 n bits for
-an 11-bit id and n data bytes (``host.busload.frame_bits``). The rates are per simulated second (the
+an 11-bit id and n data bytes (``hil_sim.busload.frame_bits``). The rates are per simulated second (the
 SYNC count / the control rate): that is the time a real bus would take. The prediction is
-``host.busload.bus_load`` from the DBC's cycle times. Rows are per message; event-driven frames (config,
+``hil_sim.busload.bus_load`` from the DBC's cycle times. Rows are per message; event-driven frames (config,
 node commands, plant events) have no predicted load, and the boot-up Heartbeats are extra Heartbeat frames.
 The summary's "cyclic frames only" counts the messages with a cycle time (Heartbeat at most at its cycle's
 load, so without the boot-up frames) against the prediction.
@@ -24,9 +24,9 @@ from pathlib import Path
 
 from cangrip import dbc
 from cangrip.dbc.candump import LogFrame, read_log
+from cangrip.hil_sim.busload import BusLoad, bus_load, frame_bits
 from cangrip.hil_sim.launcher import run_inprocess
 from cangrip.hil_sim.scenario import FingerSetup, Scenario, Trajectory
-from cangrip.host.busload import BusLoad, bus_load, frame_bits
 
 
 @dataclass(frozen=True)

@@ -20,8 +20,8 @@ import can
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from cangrip.dbc.faultbus import BitFlip, Drop, Duplicate, FaultBus
 from cangrip.dbc.transport import AsyncBus, make_bus
-from cangrip.hil_sim.faultbus import BitFlip, Drop, Duplicate, FaultBus
 
 Send = Callable[[can.Message], Awaitable[object]]
 Recv = Callable[[], Awaitable[can.Message | None]]

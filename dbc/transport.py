@@ -30,7 +30,6 @@ import ipaddress
 import queue
 import re
 import socket
-import sys
 import threading
 import time
 import weakref
@@ -52,7 +51,6 @@ __all__ = [
     "TransportClosed",
     "innermost_bus",
     "make_bus",
-    "open_cli_bus",
     "parse_bus_spec",
     "record",
     "start_remote_server",
@@ -139,19 +137,6 @@ def make_bus(spec: str, **kw: Any) -> can.BusABC:
         return can.Bus(**config)
     except (OSError, AssertionError) as exc:  # python-can-remote asserts on a bad handshake
         raise can.CanInitializationError(f"bus spec {spec!r}: cannot open: {exc}") from exc
-
-
-def open_cli_bus(prog: str, flag: str, spec: str) -> can.BusABC | int:
-    """:func:`make_bus` for a command-line node: the bus, or the exit status after one line on stderr
-    naming the program and the flag (2: a bad spec, 1: the bus cannot be opened)."""
-    try:
-        return make_bus(spec)
-    except ValueError as exc:
-        print(f"{prog}: {flag}: {exc}", file=sys.stderr)
-        return 2
-    except can.CanError as exc:
-        print(f"{prog}: {flag} {spec}: cannot open: {exc}", file=sys.stderr)
-        return 1
 
 
 @functools.cache

@@ -10,9 +10,9 @@ import logging
 import signal
 import sys
 
-from cangrip.dbc.transport import open_cli_bus
 from cangrip.firmware_py.estimator import KalmanBackend
 from cangrip.firmware_py.node import McuNode, NodeConfig
+from cangrip.hil_sim.cli_bus import open_cli_bus
 
 HELP = "run one finger MCU node on a bus until SIGTERM/SIGINT (prints READY, then a JSON summary)"
 

@@ -22,7 +22,7 @@ import numpy as np
 from cangrip.dbc import ConfigResult, IkStatus, ParamId
 from cangrip.dbc import NodeState as WireState
 from cangrip.firmware_py.faults import NodeState
-from cangrip.firmware_py.gains import GainSet, MotionGains
+from cangrip.firmware_py.gains import MotionGains
 from cangrip.firmware_py.kinematics import IKResult, fk, solve
 from cangrip.firmware_py.model import RigidModel
 from cangrip.firmware_py.statemachine import MAX_GRAVITY_MPS2, McuConfig
@@ -280,11 +280,6 @@ def default_settings(dt_s: float, host_period_s: float, heartbeat_period_s: floa
     base = McuConfig()
     mcu = replace(base, host_period_s=host_period_s, estimator=replace(base.estimator, dt_s=dt_s))
     return Settings(mcu=mcu, heartbeat_period_s=heartbeat_period_s)
-
-
-def gains_of(s: Settings) -> GainSet:
-    """The gain set of the settings (for reporting)."""
-    return s.mcu.gains
 
 
 # ---- IK bookkeeping -------------------------------------------------------------------------------

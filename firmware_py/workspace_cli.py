@@ -51,17 +51,6 @@ def _limits(specs: list[list[str]]) -> list[tuple[float | None, float | None] | 
     return lims
 
 
-def areas_mm2(
-    q: list[float], l: float, limits: list[tuple[float | None, float | None] | None], n: int
-) -> dict[str, float]:
-    """Reachable area (mm²) per blocking status, by grid-cell counting."""
-    xg, yg, cell = grid(l, n)
-    return {
-        m: float(reachable_mask(q, l, mask_blocked(m), xg, yg, limits=limits).sum() * cell * 1e6)
-        for m in MASKS
-    }
-
-
 def main(args: argparse.Namespace) -> int:
     """Draw the 8 panels into args.out and print each status's area; 2 on bad input."""
     try:

@@ -25,7 +25,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
-from cangrip.hil_sim.faultbus import BitFlip, Delay, Drop, Duplicate, FaultRule, Foreign, ForeignKind, WrongLength
+from cangrip.dbc.faultbus import BitFlip, Delay, Drop, Duplicate, FaultRule, Foreign, ForeignKind, WrongLength
 from cangrip.hil_sim.scenario import BusFault, Scenario
 
 ActionKind = Literal["crash", "restart", "bus_off", "flood", "stall_reader"]

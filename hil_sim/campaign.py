@@ -88,7 +88,7 @@ def default_grid(grid: int = 2, *, duration_s: float = 2.0, fingers: int = 3,
 
 
 def _bus_rules(case: Case, proto: Any) -> dict[str, list[Any]]:
-    from cangrip.hil_sim.faultbus import BitFlip, Delay, Drop, Duplicate, WrongLength
+    from cangrip.dbc.faultbus import BitFlip, Delay, Drop, Duplicate, WrongLength
     from cangrip.hil_sim.reliability import host_command_ids
 
     ids = host_command_ids(proto, [1, 2, 3], ("TipTarget", "ForceSetpoint"))

@@ -17,7 +17,7 @@ import json
 import signal
 import sys
 
-from cangrip.dbc.transport import open_cli_bus
+from cangrip.hil_sim.cli_bus import open_cli_bus
 from cangrip.hil_sim.plant_node import PlantNode, PlantSummary
 from cangrip.hil_sim.scenario import SchemaError, load_scenario
 

@@ -4,7 +4,7 @@
 per finger and the host as asyncio tasks on one python-can virtual channel (like
 :func:`hil_sim.launcher.run_inprocess`), with each node's bus wrapped as ``Probe(FaultBus(virtual))``:
 
-- ``FaultBus`` (hil_sim.faultbus) injects the seeded, counted faults of that node's rules; its clock is
+- ``FaultBus`` (dbc.faultbus) injects the seeded, counted faults of that node's rules; its clock is
   the simulated time (``tick / rate``, s), so ``Delay(seconds=)`` and bus-off durations are simulated s;
 - ``Probe`` (outermost) records every frame the node *meant* to send (before any fault: the truth the
   receivers are judged against) and how long each send held the caller, s.
@@ -33,9 +33,9 @@ import can
 from cangrip import dbc
 from cangrip.dbc import Accepted, NodeState
 from cangrip.dbc.candump import CandumpWriter
+from cangrip.dbc.faultbus import FaultBus, FaultRule
 from cangrip.dbc.transport import AsyncBus, make_bus
 from cangrip.hil_sim.busfaults import Action
-from cangrip.hil_sim.faultbus import FaultBus, FaultRule
 from cangrip.hil_sim.jsonout import to_jsonable
 from cangrip.hil_sim.scenario import Scenario
 

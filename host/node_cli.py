@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from cangrip.dbc.transport import open_cli_bus
+from cangrip.hil_sim.cli_bus import open_cli_bus
 from cangrip.hil_sim.scenario import SchemaError, load_scenario
 
 if TYPE_CHECKING:  # the node (scipy, quadprog) is imported only when the command runs

@@ -24,7 +24,7 @@ FOLDERS = ("dbc", "firmware_py", "host", "hil_sim")
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("protocol", ("cangrip.dbc", "cangrip.dbc.errors", "cangrip.dbc.e2e", "cangrip.dbc.codec",
                   "cangrip.dbc.generate", "cangrip.dbc.candump")),
-    ("transport", ("cangrip.dbc.transport", "cangrip.hil_sim.faultbus")),
+    ("transport", ("cangrip.dbc.transport", "cangrip.dbc.faultbus")),
     ("shared", ("cangrip.hil_sim.yamlschema", "cangrip.hil_sim.scenario", "cangrip.hil_sim.geometry",
                 "cangrip.hil_sim.jsonout",
                 "cangrip.firmware_py.kinematics", "cangrip.firmware_py.kinematics.*", "cangrip.firmware_py.gains")),
@@ -34,7 +34,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
                   "cangrip.firmware_py.node")),
     ("plant", ("cangrip.hil_sim.plant", "cangrip.hil_sim.plant.*", "cangrip.hil_sim.plant_map",
                "cangrip.hil_sim.plant_node")),
-    ("host", ("cangrip.host", "cangrip.host.forces", "cangrip.host.grasp", "cangrip.host.planner",
+    ("host", ("cangrip.host", "cangrip.host.forces", "cangrip.host.planner",
               "cangrip.host.trajectory", "cangrip.host.supervisor", "cangrip.host.scenario_map",
               "cangrip.host.node")),
     ("tools", ("cangrip.*", "cangrip")),

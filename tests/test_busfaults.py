@@ -9,9 +9,9 @@ import pytest
 
 from cangrip import dbc
 from cangrip.dbc.candump import LogFrame, read_log
+from cangrip.dbc.faultbus import BitFlip, Delay, Drop, Duplicate, Foreign, WrongLength
 from cangrip.hil_sim import cli
 from cangrip.hil_sim.busfaults import bus_fault_plan
-from cangrip.hil_sim.faultbus import BitFlip, Delay, Drop, Duplicate, Foreign, WrongLength
 from cangrip.hil_sim.scenario import Scenario
 from cangrip.hil_sim.yamlschema import SchemaError, load_text
 

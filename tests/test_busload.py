@@ -6,7 +6,7 @@ import pytest
 
 from cangrip import dbc
 from cangrip.hil_sim import cli
-from cangrip.host.busload import bus_load, frame_bits
+from cangrip.hil_sim.busload import bus_load, frame_bits
 
 PROTO = dbc.load_protocol()
 

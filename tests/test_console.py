@@ -15,8 +15,8 @@ import pytest
 
 from cangrip import dbc
 from cangrip.dbc.transport import make_bus
-from cangrip.host import console as con
-from cangrip.host.console import Console, ConsoleError, parse_line
+from cangrip.hil_sim import console as con
+from cangrip.hil_sim.console import Console, ConsoleError, parse_line
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 

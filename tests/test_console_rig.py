@@ -16,8 +16,8 @@ import pytest
 from cangrip import dbc
 from cangrip.dbc.transport import make_bus
 from cangrip.hil_sim.bench_rig import BenchRig
+from cangrip.hil_sim.console import Console
 from cangrip.hil_sim.scenario import load_scenario
-from cangrip.host.console import Console
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 

@@ -172,7 +172,7 @@ def test_data_ids_differ_between_frames_for_every_counter(db: cantools.database.
 
 
 def test_default_rates_fit_60_percent_for_three_fingers(db: cantools.database.can.Database) -> None:
-    # independent of host.busload: 55 + 10 n bits per frame, rates from the attributes, ticks at 250 Hz
+    # independent of hil_sim.busload: 55 + 10 n bits per frame, rates from the attributes, ticks at 250 Hz
     total = 0.0
     for msg in db.messages:
         node = msg.frame_id >> 5

@@ -80,7 +80,7 @@ def test_losses_within_max_delta_accepted_beyond_rejected() -> None:
 
 def _delayed_stream(delay: int, n: int = 600, delayed_at: int = 300) -> list[tuple[int, bool]]:
     """Counters as a receiver sees them when frame ``delayed_at`` is released right after ``delayed_at +
-    delay`` (what hil_sim.faultbus.Delay(frames=...) does); the flag marks the stale frame."""
+    delay`` (what dbc.faultbus.Delay(frames=...) does); the flag marks the stale frame."""
     order: list[tuple[int, bool]] = []
     for k in range(n):
         if k == delayed_at:

@@ -9,7 +9,7 @@ import can
 import pytest
 
 from cangrip import dbc
-from cangrip.hil_sim.faultbus import Delay, Drop, Duplicate, FaultBus
+from cangrip.dbc.faultbus import Delay, Drop, Duplicate, FaultBus
 
 PROTO = dbc.load_protocol()
 PERIOD_S = 0.02

@@ -1,4 +1,4 @@
-"""Tests of hil_sim/faultbus.py: each fault kind seen from a real receiver on a python-can virtual channel."""
+"""Tests of dbc/faultbus.py: each fault kind seen from a real receiver on a python-can virtual channel."""
 
 from __future__ import annotations
 
@@ -8,8 +8,7 @@ from collections.abc import Sequence
 import can
 import pytest
 
-from cangrip.dbc.transport import make_bus
-from cangrip.hil_sim.faultbus import (
+from cangrip.dbc.faultbus import (
     BitFlip,
     BusOff,
     Delay,
@@ -21,6 +20,7 @@ from cangrip.hil_sim.faultbus import (
     Masquerade,
     WrongLength,
 )
+from cangrip.dbc.transport import make_bus
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 
@@ -351,7 +351,7 @@ def test_bad_rule_is_a_one_line_value_error_naming_the_rule(make: object) -> Non
 
 def test_rule_window_limits_triggers_to_its_time_span(vchannel: str) -> None:
     """A windowed rule fires only inside [start, end) of the bus's clock; a burst begun inside runs on."""
-    from cangrip.hil_sim.faultbus import Drop, FaultBus
+    from cangrip.dbc.faultbus import Drop, FaultBus
 
     now = [0.0]
     tx = FaultBus(can.Bus(interface="virtual", channel=vchannel), [Drop(p=1.0, window=(1.0, 2.0)),

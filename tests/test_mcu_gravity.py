@@ -3,7 +3,7 @@
 
 Truths: the potential energy of the link masses computed here from the finger's geometry (link i's centre
 of mass at the sum of the earlier links plus r_i along link i, headings summed from +y towards +x) and
-differentiated by central differences; the world positions of the links through ``host.grasp``'s own
+differentiated by central differences; the world positions of the links through ``hil_sim.geometry``'s own
 base placement (``FingerBase.to_world``) with world gravity (0, -9.81); the seized joint each campaign
 case injects.
 """

@@ -13,7 +13,7 @@ from cangrip import dbc
 from cangrip.dbc.candump import format_line
 from cangrip.dbc.transport import AsyncBus, make_bus
 from cangrip.hil_sim import cli
-from cangrip.host.replay import ReplayError, parse_ids, replay, schedule
+from cangrip.hil_sim.replay import ReplayError, parse_ids, replay, schedule
 
 P = dbc.load_protocol()
 

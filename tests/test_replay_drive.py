@@ -252,8 +252,8 @@ async def test_mcus_built_with_another_estimator_tuning_are_named(recorded: tupl
 
     from cangrip.firmware_py.node import NodeConfig
     from cangrip.firmware_py.wire import default_settings
+    from cangrip.hil_sim.diff import diff_logs
     from cangrip.hil_sim.drive import drive, load_host_script, scenario_for
-    from cangrip.host.diff import diff_logs
 
     log, sc = recorded
     script = load_host_script(log, P)

@@ -10,6 +10,7 @@ import pytest
 from can.interfaces.virtual import VirtualBus
 from can.interfaces.virtual import channels as virtual_channels
 
+from cangrip.dbc.faultbus import Delay, FaultBus
 from cangrip.dbc.transport import (
     AsyncBus,
     FilteringVirtualBus,
@@ -18,7 +19,6 @@ from cangrip.dbc.transport import (
     parse_bus_spec,
     start_remote_server,
 )
-from cangrip.hil_sim.faultbus import Delay, FaultBus
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 

@@ -33,12 +33,6 @@ def world_to_finger(base: FingerBase, p_w: Array) -> Array:
     return np.asarray(R.T @ (np.asarray(p_w, dtype=float) - np.array([base.x_m, base.y_m])))
 
 
-def finger_to_world(base: FingerBase, p_f: Array) -> Array:
-    """A finger-frame point, m, in the world."""
-    R = rotation(base.angle_rad)
-    return np.asarray(R @ np.asarray(p_f, dtype=float) + np.array([base.x_m, base.y_m]))
-
-
 def ik_with_heading(p_f: Array, heading_rad: float, link_m: float, elbow: int = 1) -> Array:
     """Joint angles (rad) putting the tip at ``p_f`` (finger frame) with the last link heading
     t1+t2+t3 = ``heading_rad`` (from +y towards +x). Raises GraspError when unreachable."""

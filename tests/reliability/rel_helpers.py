@@ -6,8 +6,8 @@ import asyncio
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
+from cangrip.dbc.faultbus import FaultRule
 from cangrip.hil_sim.busfaults import Action
-from cangrip.hil_sim.faultbus import FaultRule
 from cangrip.hil_sim.reliability import SystemRun, run_system
 from cangrip.hil_sim.scenario import Scenario
 from cangrip.hil_sim.yamlschema import load_text

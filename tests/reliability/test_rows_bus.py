@@ -13,8 +13,8 @@ import pytest
 from rel_helpers import RowRecord, run, scenario, uncaught
 
 from cangrip import dbc
+from cangrip.dbc.faultbus import Foreign
 from cangrip.hil_sim.busfaults import Action
-from cangrip.hil_sim.faultbus import Foreign
 from cangrip.hil_sim.reliability import SystemRun
 
 FLOOD_SEED, STALL_SEED = 51, 52

@@ -22,8 +22,8 @@ from rel_helpers import RowRecord, run, scenario, uncaught
 from cangrip import dbc
 from cangrip.dbc import Accepted, NodeState
 from cangrip.dbc.e2e import protect
+from cangrip.dbc.faultbus import BitFlip, Masquerade, WrongLength
 from cangrip.firmware_py.node import MCU_FRAMES, McuProgram
-from cangrip.hil_sim.faultbus import BitFlip, Masquerade, WrongLength
 from cangrip.hil_sim.reliability import SystemRun, host_command_ids
 
 SEED = 21

@@ -18,7 +18,7 @@ from rel_helpers import RowRecord, run, scenario, uncaught
 
 from cangrip import dbc
 from cangrip.dbc import NodeState
-from cangrip.hil_sim.faultbus import Delay, Drop, Duplicate, FaultRule
+from cangrip.dbc.faultbus import Delay, Drop, Duplicate, FaultRule
 from cangrip.hil_sim.reliability import (
     LATCHED,
     SystemRun,
