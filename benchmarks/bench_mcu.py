@@ -16,8 +16,9 @@ from collections.abc import Callable
 import numpy as np
 
 from cangrip.firmware_py.blockdetect import BlockDetector
-from cangrip.firmware_py.control import Controller, GainSet
+from cangrip.firmware_py.control import Controller
 from cangrip.firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
+from cangrip.firmware_py.gains import GainSet
 from cangrip.firmware_py.interp import TargetInterpolator
 from cangrip.firmware_py.model import RigidModel, diagonal_from_rigid
 from cangrip.firmware_py.statemachine import CommandKind, FingerCore

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from cangrip.firmware_py.blockdetect import BlockConfig, BlockDetector
-from cangrip.firmware_py.control import Controller, GainSet
+from cangrip.firmware_py.control import Controller
 from cangrip.firmware_py.estimator import DEFAULT_ENCODER_LSB_RAD, JointEstimator
+from cangrip.firmware_py.gains import GainSet
 from cangrip.firmware_py.interp import TargetInterpolator
 from cangrip.firmware_py.model import RigidModel
 

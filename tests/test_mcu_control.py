@@ -10,18 +10,8 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
-from cangrip.firmware_py.control import (
-    Controller,
-    ForceGains,
-    GainSet,
-    LawKind,
-    MotionGains,
-    Phase,
-    RobustGains,
-    check_gains,
-    guard_torque,
-    hold_torque,
-)
+from cangrip.firmware_py.control import Controller, Phase, check_gains, guard_torque, hold_torque
+from cangrip.firmware_py.gains import ForceGains, GainSet, LawKind, MotionGains, RobustGains
 from cangrip.firmware_py.model import DiagonalModel, RigidModel, diagonal_from_rigid, forward_dynamics, jacobian
 
 DT = 0.004

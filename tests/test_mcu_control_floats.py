@@ -15,7 +15,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from cangrip.firmware_py.control import Controller, ControlOutput, ForceGains, GainSet
+from cangrip.firmware_py.control import Controller, ControlOutput
+from cangrip.firmware_py.gains import ForceGains, GainSet
 from cangrip.firmware_py.model import DiagonalModel, RigidModel, diagonal_from_rigid
 
 RTOL = 1e-12

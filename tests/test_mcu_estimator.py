@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from cangrip.firmware_py.control import Controller, GainSet
+from cangrip.firmware_py.control import Controller
 from cangrip.firmware_py.estimator import EstimatorConfig, JointEstimator, JointKalman, KalmanBackend
+from cangrip.firmware_py.gains import GainSet
 from cangrip.firmware_py.model import RigidModel
 
 CFG = EstimatorConfig()

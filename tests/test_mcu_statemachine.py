@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cangrip.firmware_py.control import GainSet, MotionGains
 from cangrip.firmware_py.faults import LatchedFault, NodeState
+from cangrip.firmware_py.gains import GainSet, MotionGains
 from cangrip.firmware_py.statemachine import (
     AnnounceBoot,
     ApplyConfig,
