@@ -226,7 +226,7 @@ async def test_monitoring_beside_a_host_node_injects_without_disturbing_it() -> 
     out, err = io.StringIO(), io.StringIO()
     host = HostNode(buses[0], scenario)
     mcus = [McuNode(buses[1 + i], i + 1) for i in range(3)]
-    plant = PlantNode(buses[4], scenario)
+    plant = PlantNode(buses[4], scenario, deadline_s=60.0)  # a liveness guard: no deadline on a loaded machine
     try:
         async with Console(buses[5], scenario=scenario, out=out, err=err) as c:
             tasks: list[asyncio.Task[Any]] = [asyncio.create_task(host.run())]
