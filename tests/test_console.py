@@ -17,6 +17,7 @@ from cangrip import dbc
 from cangrip.dbc.transport import make_bus
 from cangrip.hil_sim import console as con
 from cangrip.hil_sim.console import Console, ConsoleError, parse_line
+from cangrip.hil_sim.console.shell import _completer
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 
@@ -96,7 +97,7 @@ def test_help_lists_every_command_and_shows_one() -> None:
 def test_completion_offers_commands_then_their_words(monkeypatch: pytest.MonkeyPatch) -> None:
     import readline
 
-    complete = con._completer(3)
+    complete = _completer(3)
     monkeypatch.setattr(readline, "get_line_buffer", lambda: "inj")
     assert complete("inj", 0) == "inject " and complete("inj", 1) is None
     monkeypatch.setattr(readline, "get_line_buffer", lambda: "inject se")

@@ -1,0 +1,90 @@
+"""``cangrip console``: the command line of the console (its options, the rig it may start, the exit status).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+from pathlib import Path
+
+import can
+
+from cangrip.hil_sim.console.shell import Console
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--bus", metavar="SPEC", help="virtual[:CH] (in-process), socketcan:vcan0, "
+                        "remote:ws://127.0.0.1:PORT (required unless --rig)")
+    parser.add_argument("--script", metavar="FILE", help="run the commands of FILE ('-': standard input); "
+                        "default: interactive on a terminal, else standard input")
+    parser.add_argument("--host", action="store_true", help="act as the host: stream set-points, send HostTick "
+                        "(for a rig without a host node)")
+    parser.add_argument("--rig", action="store_true", help="start a bench rig (plant + MCUs, no host) in this "
+                        "process on a fresh virtual channel; implies --host")
+    parser.add_argument("--scenario", default="default", metavar="FILE|NAME",
+                        help="fingers, rate and grasp geometry (and the rig's plant), default: default")
+    parser.add_argument("--strict", action="store_true", help="stop a script at its first bad line")
+    parser.add_argument("--sync-timeout", type=float, default=1.0, metavar="S",
+                        help="no SYNC for this long (wall s) = no plant: waits in wall time (default 1)")
+
+
+async def _amain(args: argparse.Namespace) -> int:
+    from cangrip.dbc.transport import make_bus
+    from cangrip.hil_sim.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    if args.script in (None, "-") and not (args.script is None and sys.stdin.isatty()):
+        lines: list[str] | None = sys.stdin.read().splitlines()
+        source = "<stdin>"
+    elif args.script is not None:
+        try:
+            lines = Path(args.script).read_text(encoding="utf-8").splitlines()
+        except (OSError, UnicodeDecodeError) as exc:
+            print(f"cangrip console: cannot read {args.script}: {exc}", file=sys.stderr)
+            return 1
+        source = args.script
+    else:
+        lines, source = None, ""
+    rig = None
+    buses: list[can.BusABC] = []
+    try:
+        if args.rig:
+            from cangrip.hil_sim.bench_rig import BenchRig, virtual_factory
+
+            name, factory = virtual_factory()
+            rig = BenchRig(factory, scenario)
+            buses += rig.buses
+            bus = make_bus(f"virtual:{name}")
+        else:
+            bus = make_bus(args.bus)
+        buses.append(bus)
+        async with Console(bus, scenario=scenario, host=args.host or args.rig, strict=args.strict,
+                           sync_timeout_s=args.sync_timeout) as console:
+            if rig is not None:
+                await rig.start()
+            if lines is None:
+                return await console.interactive()
+            return await console.run_lines(lines, source)
+    finally:
+        if rig is not None:
+            await rig.stop()
+        for b in buses:
+            b.shutdown()
+
+
+def main(args: argparse.Namespace) -> int:
+    """`cangrip console`: exit 0, 1 when a script line failed, 2 for a bad argument."""
+    from cangrip.hil_sim.scenario import SchemaError
+
+    if not args.rig and not args.bus:
+        print("cangrip console: --bus SPEC is required (or --rig)", file=sys.stderr)
+        return 2
+    try:
+        return asyncio.run(_amain(args))
+    except SchemaError as exc:
+        print(f"cangrip console: {exc}", file=sys.stderr)
+        return 2
+    except (ValueError, can.CanError, OSError) as exc:
+        print(f"cangrip console: {exc}", file=sys.stderr)
+        return 2

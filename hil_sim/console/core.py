@@ -1,0 +1,329 @@
+"""``ConsoleCore`` (pure, no I/O, no asyncio): decodes every frame it is given through the DBC, holds the
+console's own encoders (one E2E counter per frame id), the targets it streams and the commands it has
+queued, and builds the batch of each host tick.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+
+from cangrip import dbc
+from cangrip.dbc import Accepted, NodeCommand, Rejected
+from cangrip.hil_sim.console.parse import FINGER_FRAMES, ConsoleError
+
+
+@dataclass
+class FingerView:
+    """What one finger last said (decoded SI values, None = not heard yet) and what the console streams."""
+
+    frames: dict[str, dict[str, float | None]] = field(default_factory=dict)
+    """Latest accepted values by base name (Status, JointAngles, ..., Encoders, TipForce)."""
+    ticks: dict[str, int] = field(default_factory=dict)
+    """SYNC tick when each base was last heard (-1 before any SYNC)."""
+    acks: list[dict[str, float | None]] = field(default_factory=list)
+    """Every ConfigAck, in order."""
+    target: tuple[float, float, float | None] | None = None
+    """The TipTarget the console streams: x m, y m, phi rad (None = no θ*), base frame."""
+    force: tuple[float, float] | None = None
+    """The ForceSetpoint the console streams, N, base frame."""
+    hold: bool = False
+    """Started without a target: the next batch takes the measured tip (FK of Encoders) as its target."""
+
+
+class ConsoleCore:
+    """The console's state and frame logic (pure: no I/O, no asyncio, no clock).
+
+    :param proto: the loaded DBC.
+    :param n_fingers: fingers on the bus (1..8).
+    :param link_m: link length for FK of the measured angles, m.
+    :param rate_hz: control rate (SYNC ticks per simulated s).
+    :param host: act as the host: stream targets every host tick and close each batch with HostTick.
+    :param grasp: the host's grasp geometry (``host.grasp.Grasp``) for ``object`` / ``traj`` (None: refused).
+    """
+
+    def __init__(self, proto: dbc.Protocol, *, n_fingers: int = 3, link_m: float = 0.04, rate_hz: float = 250.0,
+                 host: bool = False, grasp: Any = None) -> None:
+        self.proto = proto
+        self.n = n_fingers
+        self.link_m = link_m
+        self.rate_hz = rate_hz
+        self.host = host
+        self.grasp = grasp
+        sync_s = proto.info("SYNC").cycle_time_s
+        host_s = proto.info("HostTick").cycle_time_s
+        if sync_s is None or host_s is None:
+            raise ConsoleError(f"{proto.path.name}: SYNC and HostTick need a cycle time")
+        self.host_every = max(1, round(host_s / sync_s))
+        self.fingers = {f: FingerView() for f in range(1, n_fingers + 1)}
+        self.tick: int | None = None
+        self.object_pose: dict[str, float | None] | None = None
+        self.plant_events: list[dict[str, float | None]] = []
+        self.frames = 0
+        self.accepted: Counter[str] = Counter()
+        self.rejected: Counter[str] = Counter()
+        self.sent: Counter[str] = Counter()
+        self.encode_errors = 0
+        self._encoders: dict[tuple[str, int | None], dbc.Encoder] = {}
+        self._queue: list[can.Message] = []
+        self.plan: Any = None  # host.trajectory.Trajectory being streamed
+        self.plan_t0_s = 0.0
+        self.pose_cmd = np.zeros(3)
+        """The object pose the console last commanded (x m, y m, theta rad), from the initial pose."""
+        self.lead_s = host_s
+        """A host tick at t streams the plan's pose at t + lead_s (one host period, as the host node)."""
+
+    # ---- time -----------------------------------------------------------------------------------
+
+    @property
+    def now_s(self) -> float:
+        """Simulated time of the last SYNC, s (0 before any)."""
+        return 0.0 if self.tick is None else self.tick / self.rate_hz
+
+    def is_host_tick(self, tick: int) -> bool:
+        return tick % self.host_every == 0
+
+    # ---- receiving ------------------------------------------------------------------------------
+
+    def on_frame(self, msg: can.Message) -> Accepted | Rejected:
+        """Decode one frame (every check but the sequence) and remember what it says; never raises."""
+        self.frames += 1
+        try:
+            res = self.proto.decode(msg)
+        except Exception as exc:  # the codec never raises; if it did, count it, never crash the loop
+            self.rejected["malformed"] += 1
+            return Rejected(dbc.RejectReason.MALFORMED, msg.arbitration_id, msg.timestamp, detail=str(exc))
+        if isinstance(res, Rejected):
+            self.rejected[res.reason.value] += 1
+            return res
+        self.accepted[res.base] += 1
+        v = res.values
+        if res.base == "SYNC":
+            self.tick = int(v["Tick"] or 0)
+        elif res.base == "ObjectPose":
+            self.object_pose = dict(v)
+        elif res.base == "PlantEvent":
+            self.plant_events.append(dict(v))
+            del self.plant_events[:-200]
+        elif res.finger is not None and res.finger in self.fingers and res.base in FINGER_FRAMES:
+            fv = self.fingers[res.finger]
+            fv.frames[res.base] = dict(v)
+            fv.ticks[res.base] = -1 if self.tick is None else self.tick
+            if res.base == "ConfigAck":
+                fv.acks.append(dict(v))
+                del fv.acks[:-500]
+        return res
+
+    # ---- sending --------------------------------------------------------------------------------
+
+    def encode(self, base: str, finger: int | None, values: dict[str, Any]) -> can.Message:
+        """A frame from the console's own encoder of that frame id (its E2E counter advances)."""
+        key = (base, finger)
+        enc = self._encoders.get(key)
+        if enc is None:
+            enc = self._encoders[key] = self.proto.encoder(base, finger)
+        try:
+            msg = enc.encode(values, timestamp=self.now_s)
+        except dbc.EncodeError as exc:
+            self.encode_errors += 1
+            raise ConsoleError(f"cannot encode {base}: {exc}") from exc
+        self.sent[base] += 1
+        return msg
+
+    def _targets(self, finger: int) -> list[int]:
+        return list(self.fingers) if finger == 0 else [finger]
+
+    def node_command(self, finger: int, command: NodeCommand) -> None:
+        """Queue a NodeCommand to one finger (0 = every finger). stop/reset drop the streamed set-points;
+        start without a target makes the finger hold its measured tip."""
+        for f in self._targets(finger):
+            self._queue.append(self.encode("NodeCommand", f, {"Command": int(command)}))
+            fv = self.fingers[f]
+            if command in (NodeCommand.STOP, NodeCommand.RESET, NodeCommand.ENTER_PREOP):
+                fv.target, fv.force, fv.hold = None, None, False
+            elif command == NodeCommand.START and fv.target is None:
+                fv.hold = True
+
+    def config_write(self, finger: int, param: int, index: int, value: float) -> None:
+        """Queue a ConfigWrite (value SI)."""
+        self._queue.append(self.encode("ConfigWrite", finger, {"ParamId": param, "Index": index, "Value": value}))
+
+    def fault_inject(self, kind: int, finger: int, joint: int, param: float) -> None:
+        """Queue a FaultInject to the plant (finger 0 = every finger, joint 0 = every joint / n.a.)."""
+        self._queue.append(self.encode("FaultInject", None, {"Finger": finger, "Joint": joint, "Kind": kind,
+                                                             "Param": param}))
+
+    def set_target(self, finger: int, x_m: float, y_m: float, phi_rad: float | None = None) -> None:
+        """Stream this TipTarget (base frame) from the next host tick on; cancels an object plan."""
+        self._check_frame("TipTarget", finger, {"X": x_m, "Y": y_m})
+        self.plan = None
+        fv = self.fingers[finger]
+        fv.target, fv.hold = (x_m, y_m, phi_rad), False
+
+    def set_force(self, finger: int, fx_n: float, fy_n: float) -> None:
+        """Stream this ForceSetpoint (base frame, N) from the next host tick on."""
+        self._check_frame("ForceSetpoint", finger, {"Fx": fx_n, "Fy": fy_n})
+        self.fingers[finger].force = (fx_n, fy_n)
+
+    def _check_frame(self, base: str, finger: int, values: dict[str, float]) -> None:
+        for sig in self.proto.info(base, finger).signals:
+            if sig.name in values and not sig.minimum <= values[sig.name] <= sig.maximum:
+                raise ConsoleError(f"{base}.{sig.name} = {values[sig.name]:g} {sig.unit} outside the DBC's "
+                                   f"[{sig.minimum:g}, {sig.maximum:g}]")
+
+    def start_plan(self, trajectory: Any) -> None:
+        """Stream the object trajectory (poses from the initial pose) through the grasp from now on."""
+        if self.grasp is None:
+            raise ConsoleError("no grasp geometry (give --scenario)")
+        self.plan, self.plan_t0_s = trajectory, self.now_s
+        for fv in self.fingers.values():
+            fv.hold = False
+
+    def move_object(self, delta: Sequence[float], duration_s: float) -> None:
+        """Move the commanded object pose by delta (dx m, dy m, dtheta rad) in ``duration_s`` (min-jerk)."""
+        from cangrip.host.trajectory import Line
+
+        start = tuple(float(a) for a in self.pose_cmd)
+        end = tuple(float(a) + float(d) for a, d in zip(start, delta, strict=True))
+        self.start_plan(Line(start, end, duration_s))  # type: ignore[arg-type]
+
+    def _plan_step(self, tick: int) -> None:
+        if self.plan is None:
+            return
+        t = tick / self.rate_hz - self.plan_t0_s + self.lead_s
+        pose = np.asarray(self.plan.sample(min(t, self.plan.duration_s)).pose, dtype=float)
+        tips = self.grasp.tip_targets(pose)
+        for f, fv in self.fingers.items():
+            fv.target = (float(tips[f - 1][0]), float(tips[f - 1][1]), None)
+        self.pose_cmd = pose
+        if t >= self.plan.duration_s:
+            self.plan = None
+
+    def measured_tip(self, finger: int) -> tuple[float, float] | None:
+        """The tip from the plant's Encoders through FK, base frame, m (None: no valid reading yet)."""
+        from cangrip.firmware_py.kinematics import fk
+
+        enc = self.fingers[finger].frames.get("Encoders")
+        if enc is None or any(enc.get(k) is None for k in ("Q1", "Q2", "Q3")):
+            return None
+        q = [float(enc[k] or 0.0) for k in ("Q1", "Q2", "Q3")]
+        return fk(q, self.link_m)[2]
+
+    def batch(self, tick: int) -> list[can.Message]:
+        """The frames of host tick ``tick``: the queued commands in order, then (host mode) every streamed
+        TipTarget and ForceSetpoint, then HostTick(tick)."""
+        out, self._queue = self._queue, []
+        if self.host:
+            self._plan_step(tick)
+            for f, fv in self.fingers.items():
+                if fv.target is None and fv.hold:
+                    tip = self.measured_tip(f)
+                    if tip is not None:
+                        fv.target, fv.hold = (tip[0], tip[1], None), False
+                if fv.target is not None:
+                    x, y, phi = fv.target
+                    out.append(self.encode("TipTarget", f, {"X": x, "Y": y, "Phi": phi}))
+                if fv.force is not None:
+                    out.append(self.encode("ForceSetpoint", f, {"Fx": fv.force[0], "Fy": fv.force[1]}))
+            out.append(self.encode("HostTick", None, {"Tick": tick}))
+        return out
+
+    def flush(self) -> list[can.Message]:
+        """The queued commands, to send now (no plant clock: there is no host tick to wait for)."""
+        out, self._queue = self._queue, []
+        return out
+
+    # ---- conditions (for wait) ------------------------------------------------------------------
+
+    def status_value(self, finger: int, signal: str) -> float | None:
+        st = self.fingers[finger].frames.get("Status")
+        return None if st is None else st.get(signal)
+
+    def blocked(self, finger: int, joint: int) -> bool | None:
+        """Status.BlockedMask bit joint-1 of the finger's last Status (None: no Status yet)."""
+        m = self.status_value(finger, "BlockedMask")
+        return None if m is None else bool(int(m) & (1 << (joint - 1)))
+
+    def tip_error_m(self, finger: int) -> float | None:
+        """|measured tip - streamed target|, m (None without both)."""
+        tip, tgt = self.measured_tip(finger), self.fingers[finger].target
+        if tip is None or tgt is None:
+            return None
+        return math.hypot(tip[0] - tgt[0], tip[1] - tgt[1])
+
+    # ---- display --------------------------------------------------------------------------------
+
+    def _name(self, base: str, signal: str, value: float | None, finger: int | None = 1) -> str:
+        if value is None:
+            return "none"
+        sig = next(s for s in self.proto.info(base, finger).signals if s.name == signal)
+        if sig.kind == "enum":
+            return sig.choices.get(int(value), str(int(value)))
+        if sig.kind == "bitfield":
+            names = [nm for bit, nm in sorted(sig.choices.items()) if int(value) & bit]
+            return "|".join(names) if names else "-"
+        return f"{value:g}"
+
+    @staticmethod
+    def _q(values: dict[str, float | None] | None, keys: Sequence[str]) -> str:
+        if values is None:
+            return "-"
+        return " ".join("none" if values.get(k) is None else f"{float(values[k] or 0.0):+.4f}" for k in keys) + " rad"
+
+    @staticmethod
+    def _mm(p: Sequence[float | None] | None) -> str:
+        if p is None or any(c is None for c in p):
+            return "-"
+        return f"({float(p[0] or 0.0) * 1e3:+.2f}, {float(p[1] or 0.0) * 1e3:+.2f}) mm"
+
+    def status_text(self, finger: int | None = None) -> str:
+        """The decoded status of every finger (or one), the object pose and the bus counts."""
+        lines = []
+        if self.tick is None:
+            lines.append("clock: no SYNC seen (no plant on the bus?)")
+        else:
+            lines.append(f"tick {self.tick} = {self.now_s:.3f} s simulated")
+        if self.object_pose is not None:
+            p = self.object_pose
+            lines.append(f"object: x {float(p['X'] or 0) * 1e3:+.3f} mm, y {float(p['Y'] or 0) * 1e3:+.3f} mm, "
+                         f"theta {float(p['Theta'] or 0):+.4f} rad (ObjectPose)")
+        for f in [finger] if finger else list(self.fingers):
+            fv = self.fingers[f]
+            st = fv.frames.get("Status")
+            if st is None:
+                hb = fv.frames.get("Heartbeat")
+                state = self._name("Heartbeat", "State", hb.get("State"), f) if hb else "not heard"
+                lines.append(f"F{f} {state} (no Status yet)")
+            else:
+                lines.append(
+                    f"F{f} {self._name('Status', 'State', st['State'], f)}  "
+                    f"ik={self._name('Status', 'IkStatus', st['IkStatus'], f)}  "
+                    f"faults={self._name('Status', 'Faults', st['Faults'], f)}  "
+                    f"limits={self._name('Status', 'Limits', st['Limits'], f)}  "
+                    f"blocked={self._name('Status', 'BlockedMask', st['BlockedMask'], f)}  "
+                    f"moved={self._name('Status', 'MovedPattern', st['MovedPattern'], f)}  "
+                    f"seq={int(st['TargetSeq'] or 0)}  dist={float(st['Distance'] or 0) * 1e3:.3f} mm")
+            lines.append(f"   planned  {self._q(fv.frames.get('JointAngles'), ('Theta1', 'Theta2', 'Theta3'))}"
+                         f"   measured {self._q(fv.frames.get('JointMeasured'), ('Q1', 'Q2', 'Q3'))}"
+                         f"   encoders {self._q(fv.frames.get('Encoders'), ('Q1', 'Q2', 'Q3'))}")
+            rep = fv.frames.get("TipReport")
+            lines.append(f"   tip: measured {self._mm(self.measured_tip(f))}   "
+                         f"reported {self._mm(None if rep is None else (rep['X'], rep['Y']))}   "
+                         f"target {self._mm(None if fv.target is None else fv.target[:2])}")
+        rej = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected.items())) or "none"
+        lines.append(f"bus: {self.frames} frames heard, rejected: {rej}")
+        return "\n".join(lines)
+
+    def ack_text(self, finger: int, ack: dict[str, float | None]) -> str:
+        pid = self._name("ConfigAck", "ParamId", ack["ParamId"], finger)
+        idx = int(ack["Index"] or 0)
+        res = self._name("ConfigAck", "Result", ack["Result"], finger)
+        return f"F{finger} ConfigAck {pid}{f'[{idx}]' if idx else ''}: {res}, value in effect {ack['Value']:g}"
+
+

@@ -1,0 +1,335 @@
+"""The console's command language (pure): ``parse_line(text, lineno, n_fingers) -> Command | None``, the
+argument parsers with their units, the help text. A bad line raises ``ConsoleError`` naming the line,
+the command and the argument.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import shlex
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from cangrip import dbc
+
+HELP = "host console on the bus: status, watch, move, force, object, traj, start/stop, config, inject, log, wait"
+
+#: frames a finger sends that the console shows
+FINGER_FRAMES = ("Status", "JointAngles", "JointMeasured", "Elbows", "TipReport", "ConfigAck", "Heartbeat",
+                 "Encoders", "TipForce")
+#: how long ``config`` waits for its ConfigAck, simulated s (wall s without a plant)
+ACK_TIMEOUT_S = 0.5
+#: how long ``arm`` waits for each finger's ConfigAcks (25 per finger), s: on a real-time rig whose nodes share
+#: loaded cores the acks of a 2 s window were seen to come late, and a slow arm is not a failed one
+ARM_ACK_TIMEOUT_S = 5.0
+#: default timeout of ``wait blocked|unblocked|state|done|tip``, simulated s
+UNTIL_TIMEOUT_S = 5.0
+#: default ``object`` move duration, s
+OBJECT_DURATION_S = 1.0
+#: ``wait`` without a plant polls its condition this often, wall s
+POLL_S = 0.01
+
+_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_LENGTH_UNITS = {"": 1e-3, "mm": 1e-3, "m": 1.0}
+_ANGLE_UNITS = {"": 1.0, "rad": 1.0, "deg": math.pi / 180.0}
+_FORCE_UNITS = {"": 1.0, "n": 1.0}
+_TIME_UNITS = {"": 1.0, "s": 1.0, "ms": 1e-3}
+
+
+class ConsoleError(ValueError):
+    """A console line that cannot be parsed or executed; the message is one line."""
+
+
+
+
+@dataclass(frozen=True)
+class Command:
+    """One parsed console line: the command name, its arguments (SI units) and where it came from."""
+
+    name: str
+    args: dict[str, Any]
+    lineno: int
+    text: str
+
+
+@dataclass(frozen=True)
+class Spec:
+    """A console command: usage line, one-line help, and its argument parser."""
+
+    usage: str
+    help: str
+    parse: Callable[[list[str], int], dict[str, Any]]
+
+
+def _number(tok: str, what: str, units: dict[str, float], unit_names: str) -> float:
+    m = re.fullmatch(f"({_NUM})([A-Za-z]*)", tok)
+    if m is None or m.group(2).lower() not in units:
+        raise ConsoleError(f"{what}: expected a number ({unit_names}), got {tok!r}")
+    value = float(m.group(1)) * units[m.group(2).lower()]
+    if not math.isfinite(value):
+        raise ConsoleError(f"{what}: {tok!r} is not finite")
+    return value
+
+
+def _length(tok: str, what: str) -> float:
+    return _number(tok, what, _LENGTH_UNITS, "mm, or with a unit mm/m")
+
+
+def _angle(tok: str, what: str) -> float:
+    return _number(tok, what, _ANGLE_UNITS, "rad, or with a unit rad/deg")
+
+
+def _force(tok: str, what: str) -> float:
+    return _number(tok, what, _FORCE_UNITS, "N")
+
+
+def _seconds(tok: str, what: str) -> float:
+    v = _number(tok, what, _TIME_UNITS, "s, or with a unit s/ms")
+    if v < 0:
+        raise ConsoleError(f"{what}: must be >= 0 s, got {tok!r}")
+    return v
+
+
+def _int(tok: str, what: str, lo: int, hi: int) -> int:
+    if not re.fullmatch(r"\d+", tok) or not lo <= int(tok) <= hi:
+        raise ConsoleError(f"{what}: expected an integer {lo}..{hi}, got {tok!r}")
+    return int(tok)
+
+
+def _finger(tok: str, n: int, *, allow_all: bool = False) -> int:
+    """1..n, or 0 for ``all`` when allowed."""
+    if allow_all and tok.lower() == "all":
+        return 0
+    return _int(tok, "FINGER" + (" (or all)" if allow_all else ""), 1, n)
+
+
+def _joint(tok: str, *, allow_all: bool = False) -> int:
+    if allow_all and tok.lower() == "all":
+        return 0
+    return _int(tok, "JOINT" + (" (or all)" if allow_all else ""), 1, 3)
+
+
+def _nargs(toks: list[str], lo: int, hi: int) -> None:
+    if not lo <= len(toks) <= hi:
+        want = f"{lo}" if lo == hi else f"{lo}..{hi}"
+        raise ConsoleError(f"expected {want} argument(s), got {len(toks)}")
+
+
+def _choices(signal_base: str, signal: str, finger: int | None = None) -> dict[str, int]:
+    """name -> raw of an enum signal, from the DBC."""
+    p = dbc.load_protocol()
+    sig = next(s for s in p.info(signal_base, finger).signals if s.name == signal)
+    return {name: raw for raw, name in sig.choices.items()}
+
+
+def fault_kinds() -> dict[str, int]:
+    """FaultInject.Kind names -> raw values (from the DBC)."""
+    return _choices("FaultInject", "Kind")
+
+
+def param_ids() -> dict[str, int]:
+    """ConfigWrite.ParamId names -> raw values (from the DBC)."""
+    return _choices("ConfigWrite", "ParamId", 1)
+
+
+def node_states() -> dict[str, int]:
+    """Status.State names -> raw values (from the DBC)."""
+    return _choices("Status", "State", 1)
+
+
+def _p_help(toks: list[str], n: int) -> dict[str, Any]:
+    _nargs(toks, 0, 1)
+    if toks and toks[0] not in SPECS:
+        raise ConsoleError(f"unknown command {toks[0]!r} (try: help)")
+    return {"topic": toks[0] if toks else None}
+
+
+def _p_status(toks: list[str], n: int) -> dict[str, Any]:
+    _nargs(toks, 0, 1)
+    return {"finger": _finger(toks[0], n) if toks else None}
+
+
+def _p_watch(toks: list[str], n: int) -> dict[str, Any]:
+    _nargs(toks, 0, 2)
+    every = _int(toks[0], "N (host periods)", 1, 100000) if toks else 5
+    count = _int(toks[1], "COUNT", 1, 100000) if len(toks) > 1 else 10
+    return {"every": every, "count": count}
+
+
+def _p_move(toks: list[str], n: int) -> dict[str, Any]:
+    _nargs(toks, 3, 4)
+    return {"finger": _finger(toks[0], n), "x_m": _length(toks[1], "X"), "y_m": _length(toks[2], "Y"),
+            "phi_rad": _angle(toks[3], "PHI") if len(toks) > 3 else None}
+
+
+def _p_force(toks: list[str], n: int) -> dict[str, Any]:
+    _nargs(toks, 3, 3)
+    return {"finger": _finger(toks[0], n), "fx_n": _force(toks[1], "FX"), "fy_n": _force(toks[2], "FY")}
+
+
+def _p_object(toks: list[str], n: int) -> dict[str, Any]:
+    _nargs(toks, 2, 4)
+    dur = _seconds(toks[3], "DURATION") if len(toks) > 3 else OBJECT_DURATION_S
+    if dur <= 0:
+        raise ConsoleError("DURATION: must be > 0 s")
+    return {"dx_m": _length(toks[0], "DX"), "dy_m": _length(toks[1], "DY"),
+            "dtheta_rad": _angle(toks[2], "DTHETA") if len(toks) > 2 else 0.0, "duration_s": dur}
+
+
+def _p_traj(toks: list[str], n: int) -> dict[str, Any]:
+    _nargs(toks, 1, 1)
+    return {"path": toks[0]}
+
+
+def _p_node(toks: list[str], n: int) -> dict[str, Any]:
+    _nargs(toks, 1, 1)
+    return {"finger": _finger(toks[0], n, allow_all=True)}
+
+
+def _p_config(toks: list[str], n: int) -> dict[str, Any]:
+    _nargs(toks, 3, 4)
+    ids = param_ids()
+    if toks[1].lower() not in ids:
+        raise ConsoleError(f"PARAM: unknown {toks[1]!r} (one of {', '.join(sorted(ids))})")
+    value = _number(toks[2], "VALUE", {"": 1.0}, "SI units")
+    return {"finger": _finger(toks[0], n), "param": toks[1].lower(), "value": value,
+            "index": _joint(toks[3]) if len(toks) > 3 else 0}
+
+
+def _p_inject(toks: list[str], n: int) -> dict[str, Any]:
+    _nargs(toks, 2, 4)
+    kinds = fault_kinds()
+    if toks[0].lower() not in kinds:
+        raise ConsoleError(f"KIND: unknown {toks[0]!r} (one of {', '.join(sorted(kinds))})")
+    return {"kind": toks[0].lower(), "finger": _finger(toks[1], n, allow_all=True),
+            "joint": _joint(toks[2], allow_all=True) if len(toks) > 2 else 0,
+            "param": _number(toks[3], "PARAM", {"": 1.0}, "SI units") if len(toks) > 3 else 0.0}
+
+
+def _p_log(toks: list[str], n: int) -> dict[str, Any]:
+    if not toks or toks[0] not in ("start", "stop"):
+        raise ConsoleError("expected 'log start FILE' or 'log stop'")
+    if toks[0] == "start":
+        _nargs(toks, 2, 2)
+        return {"action": "start", "path": toks[1]}
+    _nargs(toks, 1, 1)
+    return {"action": "stop"}
+
+
+def _p_wait(toks: list[str], n: int) -> dict[str, Any]:
+    if not toks:
+        raise ConsoleError("expected 'wait SECONDS' or 'wait blocked|unblocked|state|tip|done ...'")
+    what = toks[0].lower()
+    rest = toks[1:]
+    if what in ("blocked", "unblocked"):
+        _nargs(rest, 2, 3)
+        return {"until": what, "finger": _finger(rest[0], n), "joint": _joint(rest[1]),
+                "timeout_s": _seconds(rest[2], "TIMEOUT") if len(rest) > 2 else UNTIL_TIMEOUT_S}
+    if what == "state":
+        _nargs(rest, 2, 3)
+        states = node_states()
+        if rest[1].lower() not in states:
+            raise ConsoleError(f"STATE: unknown {rest[1]!r} (one of {', '.join(sorted(states))})")
+        return {"until": what, "finger": _finger(rest[0], n), "state": rest[1].lower(),
+                "timeout_s": _seconds(rest[2], "TIMEOUT") if len(rest) > 2 else UNTIL_TIMEOUT_S}
+    if what == "tip":
+        _nargs(rest, 2, 3)
+        tol = _length(rest[1], "TOL")
+        if tol <= 0:
+            raise ConsoleError("TOL: must be > 0")
+        return {"until": what, "finger": _finger(rest[0], n), "tol_m": tol,
+                "timeout_s": _seconds(rest[2], "TIMEOUT") if len(rest) > 2 else UNTIL_TIMEOUT_S}
+    if what == "done":
+        _nargs(rest, 0, 1)
+        return {"until": what, "timeout_s": _seconds(rest[0], "TIMEOUT") if rest else UNTIL_TIMEOUT_S}
+    _nargs(toks, 1, 1)
+    return {"until": None, "seconds": _seconds(toks[0], "SECONDS")}
+
+
+def _p_echo(toks: list[str], n: int) -> dict[str, Any]:
+    return {"text": " ".join(toks)}
+
+
+def _p_none(toks: list[str], n: int) -> dict[str, Any]:
+    _nargs(toks, 0, 0)
+    return {}
+
+
+SPECS: dict[str, Spec] = {
+    "help": Spec("help [COMMAND]", "list the commands, or show one", _p_help),
+    "status": Spec("status [FINGER]", "every finger's decoded state (or one), the object pose, bus counts",
+                   _p_status),
+    "watch": Spec("watch [N] [COUNT]", "print status every N host periods (default 5), COUNT times (10)",
+                  _p_watch),
+    "move": Spec("move FINGER X Y [PHI]", "stream a TipTarget in the finger's base frame (mm; PHI rad)"
+                 " [--host]", _p_move),
+    "force": Spec("force FINGER FX FY", "stream a ForceSetpoint in the finger's base frame, N [--host]",
+                  _p_force),
+    "object": Spec("object DX DY [DTHETA] [DURATION]",
+                   "move the object by (DX, DY) mm and DTHETA rad in DURATION s (1): every finger's tip "
+                   "target from the scenario's grasp [--host]", _p_object),
+    "traj": Spec("traj FILE", "stream an object trajectory file (t,x,y,theta CSV or JSON lines; poses in m, rad"
+                 " from the initial pose) through the grasp [--host]", _p_traj),
+    "start": Spec("start FINGER|all", "NodeCommand start (a finger without a target holds its tip)", _p_node),
+    "stop": Spec("stop FINGER|all", "NodeCommand stop (its target is dropped)", _p_node),
+    "clear": Spec("clear FINGER|all", "NodeCommand clear_faults", _p_node),
+    "reset": Spec("reset FINGER|all", "NodeCommand reset (the MCU reboots to preop; its target is dropped)",
+                  _p_node),
+    "preop": Spec("preop FINGER|all", "NodeCommand enter_preop", _p_node),
+    "arm": Spec("arm FINGER|all", "what the host does at boot: stop, clear, stop, the scenario's ConfigWrites "
+                "(acks checked), start", _p_node),
+    "config": Spec("config FINGER PARAM VALUE [JOINT]", "ConfigWrite (SI units) and show its ConfigAck",
+                   _p_config),
+    "inject": Spec("inject KIND FINGER|all [JOINT|all] [PARAM]",
+                   "FaultInject to the plant (seize, release, transducer_stuck, ..., clear)", _p_inject),
+    "log": Spec("log start FILE | log stop", "candump -L of every frame the console hears and sends", _p_log),
+    "wait": Spec("wait SECONDS | wait blocked|unblocked FINGER JOINT [TIMEOUT] | wait state FINGER STATE "
+                 "[TIMEOUT] | wait tip FINGER TOL [TIMEOUT] | wait done [TIMEOUT]",
+                 "simulated s (SYNC ticks) with a plant, else wall s; 'until' waits fail after TIMEOUT (5 s)",
+                 _p_wait),
+    "echo": Spec("echo TEXT", "print TEXT", _p_echo),
+    "quit": Spec("quit", "end the session (also: exit, end of script, Ctrl-D)", _p_none),
+    "exit": Spec("exit", "end the session", _p_none),
+}
+
+#: commands that stream set-points: the console must be the host
+HOST_ONLY = frozenset({"move", "force", "object", "traj"})
+
+
+def parse_line(text: str, lineno: int = 0, n_fingers: int = 3) -> Command | None:
+    """One console line -> a Command (None for a blank or comment line). ``#`` starts a comment.
+
+    :raises ConsoleError: one line, ``CMD: ARG: reason``.
+    """
+    try:
+        toks = shlex.split(text, comments=True)
+    except ValueError as exc:
+        raise ConsoleError(f"cannot split the line: {exc}") from exc
+    if not toks:
+        return None
+    name = toks[0].lower()
+    spec = SPECS.get(name)
+    if spec is None:
+        raise ConsoleError(f"unknown command {toks[0]!r} (try: help)")
+    try:
+        args = spec.parse(toks[1:], n_fingers)
+    except ConsoleError as exc:
+        raise ConsoleError(f"{name}: {exc} (usage: {spec.usage})") from exc
+    return Command(name, args, lineno, text.strip())
+
+
+def help_text(topic: str | None = None) -> str:
+    """The help of one command, or the list of every command."""
+    if topic is not None:
+        s = SPECS[topic]
+        return f"{s.usage}\n  {s.help}"
+    width = max(len(s.usage) for s in SPECS.values() if len(s.usage) < 44)
+    lines = ["commands (lengths mm unless suffixed m, angles rad unless deg, forces N, times s):"]
+    for s in SPECS.values():
+        u = s.usage if len(s.usage) < 44 else s.usage.split(" | ")[0] + " | ..."
+        lines.append(f"  {u:<{width}}  {s.help}")
+    return "\n".join(lines)
+
+

@@ -1,0 +1,533 @@
+"""``Console``, the asyncio shell: handed its bus, a reader task feeds the core and sends each host tick's
+batch; a runner executes script lines or interactive input (readline: tab completion and history).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import sys
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import can
+
+from cangrip import dbc
+from cangrip.dbc import Accepted, NodeCommand
+from cangrip.hil_sim.console.core import ConsoleCore
+from cangrip.hil_sim.console.parse import (
+    ACK_TIMEOUT_S,
+    ARM_ACK_TIMEOUT_S,
+    HOST_ONLY,
+    POLL_S,
+    SPECS,
+    Command,
+    ConsoleError,
+    fault_kinds,
+    help_text,
+    node_states,
+    param_ids,
+    parse_line,
+)
+
+
+@dataclass
+class _Waiter:
+    pred: Callable[[], bool]
+    deadline_tick: int | None
+    fut: asyncio.Future[bool]
+
+
+class Console:
+    """The console on a bus: ``async with Console(bus, ...) as c: status = await c.run_lines(lines)``.
+
+    :param bus: the python-can bus (handed in; never created or shut down here).
+    :param proto: the loaded DBC (default ``dbc.load_protocol()``).
+    :param scenario: fingers, link length, rate and the grasp geometry (default: the built-in default).
+    :param host: act as the host (HostTick after each host tick's batch; set-points streamed).
+    :param out: where output goes (default stdout); errors go to ``err`` (default stderr).
+    :param strict: a script stops at its first bad line.
+    :param sync_timeout_s: without a SYNC for this long (wall s) there is no plant clock: waits are wall time.
+    """
+
+    def __init__(self, bus: can.BusABC, *, proto: dbc.Protocol | None = None, scenario: Any = None,
+                 host: bool = False, out: IO[str] | None = None, err: IO[str] | None = None,
+                 strict: bool = False, sync_timeout_s: float = 1.0) -> None:
+        from cangrip.hil_sim.scenario import load_scenario
+
+        self.bus = bus
+        self.proto = proto or dbc.load_protocol()
+        self.scenario = scenario if scenario is not None else load_scenario("default")
+        grasp = None
+        with contextlib.suppress(ValueError):
+            from cangrip.hil_sim.geometry import grasp_from_scenario
+
+            grasp = grasp_from_scenario(self.scenario)
+        self.core = ConsoleCore(self.proto, n_fingers=self.scenario.fingers.count,
+                                link_m=self.scenario.fingers.link_length_m,
+                                rate_hz=self.scenario.control_rate_hz, host=host, grasp=grasp)
+        self.out = out or sys.stdout
+        self.err = err or sys.stderr
+        self.strict = strict
+        self.sync_timeout_s = sync_timeout_s
+        self.errors = 0
+        self._abus: Any = None
+        self._reader_task: asyncio.Task[None] | None = None
+        self._parked = asyncio.Event()
+        self._waiters: list[_Waiter] = []
+        self._last_sync_wall: float | None = None
+        self._first_sync: asyncio.Future[None] | None = None
+        self._log: Any = None  # CandumpWriter
+        self._log_since_sync = 0
+        self.handler_errors = 0
+        self.send_failed = 0
+
+    # ---- life cycle -----------------------------------------------------------------------------
+
+    async def __aenter__(self) -> Console:
+        await self.open()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.aclose()
+
+    async def open(self) -> None:
+        """Start listening (the reader task)."""
+        from cangrip.dbc.transport import AsyncBus
+
+        self._abus = AsyncBus(self.bus, shutdown_bus=False)
+        self._first_sync = asyncio.get_running_loop().create_future()
+        self._reader_task = asyncio.create_task(self._reader(), name="console-reader")
+
+    async def aclose(self) -> None:
+        """Stop the reader, close the log; the bus itself is the caller's."""
+        self._parked.set()
+        if self._reader_task is not None:
+            self._reader_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._reader_task
+            self._reader_task = None
+        if self._abus is not None:
+            await self._abus.aclose()
+        self._stop_log()
+
+    @property
+    def sim_clock(self) -> bool:
+        """True while a plant's SYNC is the clock (one seen within ``sync_timeout_s`` wall s)."""
+        t = self._last_sync_wall
+        return t is not None and asyncio.get_running_loop().time() - t < self.sync_timeout_s
+
+    # ---- the reader -----------------------------------------------------------------------------
+
+    async def _reader(self) -> None:
+        loop = asyncio.get_running_loop()
+        async for msg in self._abus:
+            try:
+                res = self.core.on_frame(msg)
+                self._write_log(msg, is_sync=isinstance(res, Accepted) and res.base == "SYNC")
+                if isinstance(res, Accepted) and res.base == "SYNC":
+                    self._last_sync_wall = loop.time()
+                    tick = int(res.values["Tick"] or 0)
+                    first = self._first_sync is not None and not self._first_sync.done()
+                    if first:
+                        self._first_sync.set_result(None)  # type: ignore[union-attr]
+                    if self.core.is_host_tick(tick):
+                        await self._host_tick(tick, woke=first)
+            except ConsoleError as exc:  # an encode error of a streamed set-point: say it, go on
+                self.handler_errors += 1
+                print(f"console: {exc}", file=self.err)
+            except Exception as exc:  # a bad frame never kills the loop: count it
+                self.handler_errors += 1
+                print(f"console: internal error on frame {msg.arbitration_id:#x}: {exc!r}", file=self.err)
+
+    async def _host_tick(self, tick: int, *, woke: bool = False) -> None:
+        for w in list(self._waiters):
+            hit = w.pred()
+            if hit or (w.deadline_tick is not None and tick >= w.deadline_tick):
+                self._waiters.remove(w)
+                if not w.fut.done():
+                    w.fut.set_result(hit)
+                    woke = True
+        if woke:
+            self._parked.clear()  # the runner goes on: its next commands belong to this tick's batch
+        await self._parked.wait()
+        for msg in self.core.batch(tick):
+            await self._send(msg)
+
+    async def _send(self, msg: can.Message) -> None:
+        ok = await self._abus.send(msg)
+        if not ok:
+            self.send_failed += 1
+        self._write_log(msg, is_sync=False)
+
+    async def _send_now(self) -> None:
+        """Without a plant clock, send the queued commands at once."""
+        if not self.sim_clock:
+            for msg in self.core.flush():
+                await self._send(msg)
+
+    # ---- the log --------------------------------------------------------------------------------
+
+    def _write_log(self, msg: can.Message, *, is_sync: bool) -> None:
+        if self._log is None:
+            return
+        if self.core.tick is not None:  # simulated stamps: the SYNC tick, +1 us per frame since that SYNC
+            if is_sync:
+                self._log_since_sync = 0
+            msg = can.Message(timestamp=self.core.now_s + self._log_since_sync * 1e-6,
+                              arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                              is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
+                              dlc=msg.dlc, data=msg.data, is_fd=msg.is_fd, check=False)
+            self._log_since_sync += 1
+        self._log.on_message_received(msg)
+
+    def _stop_log(self) -> int:
+        if self._log is None:
+            return 0
+        n = int(self._log.written)
+        self._log.stop()
+        self._log = None
+        return n
+
+    # ---- waiting ----------------------------------------------------------------------------------
+
+    async def _park(self, aw: Any) -> Any:
+        """Await while parked: the reader may close host ticks meanwhile."""
+        self._parked.set()
+        try:
+            return await aw
+        finally:
+            self._parked.clear()
+
+    async def wait_until(self, pred: Callable[[], bool], timeout_s: float | None) -> bool:
+        """Until ``pred()`` holds at a host tick, or ``timeout_s`` passes (simulated s with a plant, wall s
+        without); True if it held. Raises ConsoleError when the plant's SYNC stops during the wait."""
+        loop = asyncio.get_running_loop()
+        if not self.sim_clock:
+            end = None if timeout_s is None else loop.time() + timeout_s
+            while not pred():
+                if end is not None and loop.time() >= end:
+                    return False
+                await self._park(asyncio.sleep(POLL_S))
+            return True
+        now = self.core.tick or 0
+        deadline = None if timeout_s is None else now + max(1, math.ceil(timeout_s * self.core.rate_hz - 1e-9))
+        w = _Waiter(pred, deadline, loop.create_future())
+        self._waiters.append(w)
+        try:
+            while not w.fut.done():
+                await self._park(asyncio.wait({w.fut}, timeout=self.sync_timeout_s))
+                if not w.fut.done() and not self.sim_clock:
+                    raise ConsoleError(f"no SYNC for {self.sync_timeout_s:g} s: the plant stopped")
+        finally:
+            if w in self._waiters:
+                self._waiters.remove(w)
+        return w.fut.result()
+
+    async def wait_seconds(self, seconds: float) -> None:
+        """Wait ``seconds``: SYNC ticks (rounded up to a host tick) with a plant, else wall time."""
+        if not self.sim_clock:
+            await self._park(asyncio.sleep(seconds))
+            return
+        end = (self.core.tick or 0) + math.ceil(seconds * self.core.rate_hz - 1e-9)
+        await self.wait_until(lambda: (self.core.tick or 0) >= end, None)
+
+    async def wait_clock(self) -> bool:
+        """Wait up to ``sync_timeout_s`` wall s for a first SYNC; True if a plant is on the bus. When the
+        first SYNC is a host tick the runner's first commands go into its batch (a lockstep run repeats)."""
+        if self._first_sync is not None and not self._first_sync.done():
+            await self._park(asyncio.wait({self._first_sync}, timeout=self.sync_timeout_s))
+        return self.sim_clock
+
+    # ---- running lines ----------------------------------------------------------------------------
+
+    def say(self, text: str) -> None:
+        print(text, file=self.out, flush=True)
+
+    async def _run_line(self, text: str, lineno: int) -> bool:
+        """Parse and execute one line; False on quit/exit. :raises ConsoleError: a bad or failed command."""
+        cmd = parse_line(text, lineno, self.core.n)
+        if cmd is not None:
+            if cmd.name in ("quit", "exit"):
+                return False
+            await self.execute(cmd)
+        return True
+
+    async def run_lines(self, lines: Iterable[str], source: str = "<script>") -> int:
+        """Run script lines (one command each, ``#`` comments); returns the exit status: 0, or 1 if a line
+        failed (a bad line is reported as ``SOURCE:LINE: message`` and the script goes on unless strict)."""
+        clock = await self.wait_clock()
+        self.say(f"clock: {'simulated (SYNC ticks)' if clock else 'wall (no SYNC seen)'}"
+                 f"{'; acting as the host (HostTick)' if self.core.host else ''}")
+        status = 0
+        try:
+            for lineno, text in enumerate(lines, 1):
+                try:
+                    if not await self._run_line(text, lineno):
+                        break
+                except ConsoleError as exc:
+                    self.errors += 1
+                    status = 1
+                    print(f"{source}:{lineno}: {exc}", file=self.err, flush=True)
+                    if self.strict:
+                        break
+        finally:
+            self._parked.set()
+        return status
+
+    async def interactive(self) -> int:
+        """Read commands with readline (tab completion, history) until quit / Ctrl-D; returns 0."""
+        import readline
+
+        readline.set_completer(_completer(self.core.n))
+        readline.set_completer_delims(" \t")
+        readline.parse_and_bind("tab: complete")
+        hist = Path.home() / ".cangrip_console_history"
+        with contextlib.suppress(OSError):
+            readline.read_history_file(hist)
+        clock = await self.wait_clock()
+        self.say(f"cangrip console ({'simulated clock' if clock else 'wall clock'}"
+                 f"{', acting as the host' if self.core.host else ', monitoring'}); 'help' lists the commands")
+        loop = asyncio.get_running_loop()
+        lineno = 0
+        try:
+            while True:
+                try:
+                    text = await self._park(_read_line(loop, "cangrip> "))
+                except (EOFError, KeyboardInterrupt):
+                    break
+                lineno += 1
+                try:
+                    if not await self._run_line(text, lineno):
+                        break
+                except ConsoleError as exc:
+                    print(f"error: {exc}", file=self.err, flush=True)
+        finally:
+            self._parked.set()
+            with contextlib.suppress(OSError):
+                readline.write_history_file(hist)
+        return 0
+
+    async def execute(self, cmd: Command) -> None:
+        """Execute one parsed command; raises ConsoleError (one line) when it fails."""
+        a, core = cmd.args, self.core
+        try:
+            await self._execute(cmd.name, a, core)
+        except ConsoleError as exc:
+            raise ConsoleError(f"{cmd.name}: {exc}") from exc
+
+    async def _execute(self, name: str, a: dict[str, Any], core: ConsoleCore) -> None:
+        if name in HOST_ONLY and not core.host:
+            raise ConsoleError("needs --host (without it the console only monitors and injects; a host node "
+                               "streams the set-points)")
+        if name == "help":
+            self.say(help_text(a["topic"]))
+        elif name == "echo":
+            self.say(a["text"])
+        elif name == "status":
+            self.say(core.status_text(a["finger"]))
+        elif name == "watch":
+            for _ in range(a["count"]):
+                await self.wait_seconds(a["every"] * core.host_every / core.rate_hz)
+                self.say(core.status_text())
+        elif name == "move":
+            core.set_target(a["finger"], a["x_m"], a["y_m"], a["phi_rad"])
+        elif name == "force":
+            core.set_force(a["finger"], a["fx_n"], a["fy_n"])
+        elif name == "object":
+            core.move_object((a["dx_m"], a["dy_m"], a["dtheta_rad"]), a["duration_s"])
+        elif name == "traj":
+            from cangrip.host.trajectory import TrajectoryError, load_trajectory
+
+            try:
+                traj = load_trajectory(a["path"])
+            except (OSError, TrajectoryError, ValueError) as exc:
+                raise ConsoleError(str(exc)) from exc
+            core.start_plan(traj)
+            self.say(f"streaming {a['path']}: {traj.duration_s:g} s")
+        elif name in ("start", "stop", "clear", "reset", "preop"):
+            command = {"start": NodeCommand.START, "stop": NodeCommand.STOP, "clear": NodeCommand.CLEAR_FAULTS,
+                       "reset": NodeCommand.RESET, "preop": NodeCommand.ENTER_PREOP}[name]
+            core.node_command(a["finger"], command)
+            await self._send_now()
+        elif name == "arm":
+            await self._arm(a["finger"])
+        elif name == "config":
+            await self._config(a["finger"], a["param"], a["index"], a["value"])
+        elif name == "inject":
+            core.fault_inject(fault_kinds()[a["kind"]], a["finger"], a["joint"], a["param"])
+            await self._send_now()
+        elif name == "log":
+            self._log_cmd(a)
+        elif name == "wait":
+            await self._wait(a)
+        else:  # pragma: no cover - every spec has a branch
+            raise ConsoleError(f"no handler for {name!r}")
+
+    def _log_cmd(self, a: dict[str, Any]) -> None:
+        from cangrip.dbc.candump import CandumpWriter
+
+        if a["action"] == "start":
+            if self._log is not None:
+                raise ConsoleError("a log is already being written (log stop first)")
+            try:
+                self._log = CandumpWriter(a["path"], interface="vcan0")
+            except OSError as exc:
+                raise ConsoleError(f"cannot write {a['path']}: {exc.strerror or exc}") from exc
+            self._log_since_sync = 0
+            self.say(f"logging to {a['path']}")
+        else:
+            if self._log is None:
+                raise ConsoleError("no log is being written")
+            n = self._stop_log()
+            self.say(f"log stopped: {n} frames")
+
+    async def _acks(self, finger: int, start: int, expect: list[tuple[int, int]],
+                    timeout_s: float) -> list[dict[str, Any]]:
+        """The finger's ConfigAcks (from ``fv.acks[start]`` on) matching ``expect`` (ParamId, Index), waiting
+        up to ``timeout_s`` for all of them."""
+        fv = self.core.fingers[finger]
+
+        def got() -> list[dict[str, Any]]:
+            want = list(expect)
+            found = []
+            for ack in fv.acks[start:]:
+                key = (int(ack["ParamId"] or 0), int(ack["Index"] or 0))
+                if key in want:
+                    want.remove(key)
+                    found.append(ack)
+            return found
+
+        await self._send_now()
+        await self.wait_until(lambda: len(got()) == len(expect), timeout_s)
+        return got()
+
+    async def _config(self, finger: int, param: str, index: int, value: float) -> None:
+        pid = param_ids()[param]
+        start = len(self.core.fingers[finger].acks)
+        self.core.config_write(finger, pid, index, value)
+        acks = await self._acks(finger, start, [(pid, index)], ACK_TIMEOUT_S)
+        if not acks:
+            raise ConsoleError(f"F{finger}: no ConfigAck for {param} within {ACK_TIMEOUT_S:g} s")
+        self.say(self.core.ack_text(finger, acks[0]))
+
+    async def _arm(self, finger: int) -> None:
+        from cangrip.host.scenario_map import mcu_config_items
+
+        fingers = self.core._targets(finger)
+        per = {f: mcu_config_items(self.scenario, finger=f) for f in fingers}  # with its gravity when vertical
+        items = per[fingers[0]] if fingers else mcu_config_items(self.scenario)
+        starts = {f: len(self.core.fingers[f].acks) for f in fingers}
+        for f in fingers:
+            # stop, clear, stop as the host node: a finger latched in TIMEOUT refuses the first stop, and the
+            # clear returns it to operational, where ConfigWrites would be refused_state
+            self.core.node_command(f, NodeCommand.STOP)
+            self.core.node_command(f, NodeCommand.CLEAR_FAULTS)
+            self.core.node_command(f, NodeCommand.STOP)
+            for it in per[f]:
+                self.core.config_write(f, int(it.param), it.index, it.value)
+        bad = []
+        for f in fingers:  # the acks of every finger come in the same tick; wait for each in turn
+            items = per[f]
+            expect = [(int(it.param), it.index) for it in items]
+            acks = await self._acks(f, starts[f], expect, ARM_ACK_TIMEOUT_S)
+            refused = [self.core.ack_text(f, x) for x in acks if int(x["Result"] or 0) != 0]
+            if len(acks) < len(items) or refused:
+                bad.append(f"F{f}: {len(acks)}/{len(items)} acks" + (f", refused: {'; '.join(refused)}"
+                                                                        if refused else ""))
+            else:
+                self.core.node_command(f, NodeCommand.START)
+        await self._send_now()
+        if bad:
+            raise ConsoleError(" | ".join(bad))
+        self.say(f"armed {', '.join(f'F{f}' for f in fingers)}: {len(items)} ConfigWrites acked ok, start sent")
+
+    async def _wait(self, a: dict[str, Any]) -> None:
+        core = self.core
+        until = a["until"]
+        if until is None:
+            await self.wait_seconds(a["seconds"])
+            return
+        if until == "blocked":
+            def pred() -> bool:
+                return core.blocked(a["finger"], a["joint"]) is True
+            what = f"finger {a['finger']} joint {a['joint']} blocked"
+        elif until == "unblocked":
+            def pred() -> bool:
+                return core.blocked(a["finger"], a["joint"]) is False
+            what = f"finger {a['finger']} joint {a['joint']} not blocked"
+        elif until == "state":
+            raw = node_states()[a["state"]]
+
+            def pred() -> bool:
+                return core.status_value(a["finger"], "State") == raw
+            what = f"finger {a['finger']} in state {a['state']}"
+        elif until == "tip":
+            def pred() -> bool:
+                e = core.tip_error_m(a["finger"])
+                return e is not None and e <= a["tol_m"]
+            what = f"finger {a['finger']} tip within {a['tol_m'] * 1e3:g} mm of its target"
+        else:  # done
+            def pred() -> bool:
+                return core.plan is None
+            what = "the object plan done"
+        if not await self.wait_until(pred, a["timeout_s"]):
+            raise ConsoleError(f"{what}: not reached within {a['timeout_s']:g} s "
+                               f"({'simulated' if self.sim_clock else 'wall'})")
+        self.say(f"{what} at {core.now_s:.3f} s" if self.sim_clock else f"{what}")
+
+
+def _read_line(loop: asyncio.AbstractEventLoop, prompt: str) -> asyncio.Future[str]:
+    """``input(prompt)`` in a daemon thread (readline editing works there); a pending prompt never keeps the
+    process alive at exit, as a thread of the loop's default executor would after Ctrl-C."""
+    import threading
+
+    fut: asyncio.Future[str] = loop.create_future()
+
+    def done(text: str | None, exc: BaseException | None) -> None:
+        if fut.done():
+            return
+        if exc is not None:
+            fut.set_exception(exc)
+        else:
+            fut.set_result(text or "")
+
+    def work() -> None:
+        try:
+            text = input(prompt)
+        except BaseException as exc:  # EOFError / KeyboardInterrupt end the session
+            loop.call_soon_threadsafe(done, None, EOFError() if not isinstance(exc, EOFError) else exc)
+            return
+        loop.call_soon_threadsafe(done, text, None)
+
+    threading.Thread(target=work, name="console-input", daemon=True).start()
+    return fut
+
+
+def _completer(n_fingers: int) -> Callable[[str, int], str | None]:
+    """A readline completer: command names first, then the words each command takes."""
+    import readline
+
+    fingers = [str(i) for i in range(1, n_fingers + 1)]
+    words: dict[str, list[str]] = {
+        "help": list(SPECS), "status": fingers, "move": fingers, "force": fingers,
+        "start": [*fingers, "all"], "stop": [*fingers, "all"], "clear": [*fingers, "all"],
+        "reset": [*fingers, "all"], "preop": [*fingers, "all"], "arm": [*fingers, "all"],
+        "config": [*fingers, *param_ids()], "inject": [*fault_kinds(), *fingers, "all"],
+        "log": ["start", "stop"], "wait": ["blocked", "unblocked", "state", "tip", "done", *node_states()],
+    }
+
+    def complete(text: str, state: int) -> str | None:
+        buf = readline.get_line_buffer().lstrip()
+        toks = buf.split()
+        first = not toks or (len(toks) == 1 and not buf.endswith(" "))
+        pool = list(SPECS) if first else words.get(toks[0].lower(), [])
+        hits = [w + " " for w in pool if w.startswith(text)]
+        return hits[state] if state < len(hits) else None
+
+    return complete
+
+
