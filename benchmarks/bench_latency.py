@@ -35,8 +35,9 @@ import can
 import numpy as np
 
 from cangrip import dbc
+from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.candump import LogFrame, read_log
-from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.dbc.transport import make_bus
 from cangrip.hil_sim import launcher
 from cangrip.hil_sim.scenario import Scenario, Trajectory
 

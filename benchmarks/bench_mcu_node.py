@@ -11,7 +11,8 @@ import numpy as np
 
 from cangrip import dbc
 from cangrip.dbc import Accepted, NodeCommand
-from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.dbc.asyncbus import AsyncBus
+from cangrip.dbc.transport import make_bus
 from cangrip.firmware_py.node import McuNode, McuProgram
 from cangrip.firmware_py.statemachine import CommandKind, FingerCore
 

@@ -16,7 +16,8 @@ import can
 import numpy as np
 
 from cangrip import dbc
-from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.dbc.asyncbus import AsyncBus
+from cangrip.dbc.transport import make_bus
 from cangrip.firmware_py.node import McuNode
 from cangrip.hil_sim.plant_map import build_plant
 from cangrip.hil_sim.plant_node import PlantNode, PlantSummary

@@ -31,7 +31,8 @@ import can
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from cangrip.dbc.transport import AsyncBus, make_bus  # noqa: E402
+from cangrip.dbc.asyncbus import AsyncBus  # noqa: E402
+from cangrip.dbc.transport import make_bus  # noqa: E402
 from cangrip.hil_sim.replay import read_frames, replay  # noqa: E402
 
 PY = sys.executable

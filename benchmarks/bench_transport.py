@@ -20,8 +20,9 @@ import can
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.faultbus import BitFlip, Drop, Duplicate, FaultBus
-from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.dbc.transport import make_bus
 
 Send = Callable[[can.Message], Awaitable[object]]
 Recv = Callable[[], Awaitable[can.Message | None]]

@@ -22,7 +22,7 @@ import numpy as np
 
 from cangrip import dbc
 from cangrip.dbc import Accepted, ConfigResult, Fault, Limit, NodeCommand, Protocol, Rejected, RejectReason
-from cangrip.dbc.transport import AsyncBus, TransportClosed
+from cangrip.dbc.asyncbus import AsyncBus, TransportClosed
 from cangrip.firmware_py.estimator import KalmanBackend
 from cangrip.firmware_py.faults import NodeState
 from cangrip.firmware_py.kinematics import fk

@@ -26,8 +26,8 @@ from typing import Any
 import can
 
 from cangrip import dbc
+from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.candump import LogError, LogFrame, read_log
-from cangrip.dbc.transport import AsyncBus
 from cangrip.hil_sim.scenario import Scenario
 
 #: the DBC node name of the host coordinator (BU_ and message senders)

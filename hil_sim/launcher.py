@@ -19,8 +19,10 @@ from typing import IO, Any
 import can
 
 from cangrip import dbc
+from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.candump import CandumpLineError, CandumpWriter
-from cangrip.dbc.transport import AsyncBus, FilteringVirtualBus, make_bus
+from cangrip.dbc.transport import make_bus
+from cangrip.dbc.virtual import FilteringVirtualBus
 from cangrip.hil_sim.jsonout import to_jsonable
 from cangrip.hil_sim.scenario import Scenario
 
@@ -33,7 +35,7 @@ class SimTimeTap:
     A frame's stamp is ``tick / rate`` of the last SYNC seen, plus 1 µs per frame since that SYNC, so
     the log keeps the bus order and replays at the simulated timing.
 
-    On a :class:`~dbc.transport.FilteringVirtualBus` (what ``make_bus("virtual:...")`` opens) the tap is
+    On a :class:`~cangrip.dbc.virtual.FilteringVirtualBus` (what ``make_bus("virtual:...")`` opens) the tap is
     the channel's recorder: each frame is written as it is sent, in the channel's send order, and no copy
     is queued for the tap. On any other bus it is a receiver like the nodes (an ``AsyncBus``).
     """

@@ -28,7 +28,8 @@ from typing import IO, Any
 import yaml
 
 from cangrip.dbc.candump import CandumpWriter
-from cangrip.dbc.transport import make_bus, start_remote_server
+from cangrip.dbc.remote import start_remote_server
+from cangrip.dbc.transport import make_bus
 from cangrip.hil_sim.scenario import Scenario
 
 READY_TIMEOUT_S = 120.0  # imports inside an emulated VM take tens of seconds

@@ -31,7 +31,7 @@ import can
 import numpy as np
 
 from cangrip import dbc
-from cangrip.dbc.transport import AsyncBus
+from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.hil_sim.plant import FaultEvent
 from cangrip.hil_sim.plant_map import (
     DEFAULT_SQUEEZE_N,

@@ -32,9 +32,10 @@ import can
 
 from cangrip import dbc
 from cangrip.dbc import Accepted, NodeState
+from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.candump import CandumpWriter
 from cangrip.dbc.faultbus import FaultBus, FaultRule
-from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.dbc.transport import make_bus
 from cangrip.hil_sim.busfaults import Action
 from cangrip.hil_sim.jsonout import to_jsonable
 from cangrip.hil_sim.scenario import Scenario

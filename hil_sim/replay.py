@@ -29,8 +29,8 @@ from pathlib import Path
 import can
 
 from cangrip import dbc
+from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.candump import LogError, LogFrame, read_log
-from cangrip.dbc.transport import AsyncBus
 
 HELP = "play a candump -L log onto a bus (recorded timing x speed, --fast, --loop), or --drive it closed-loop"
 

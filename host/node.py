@@ -34,7 +34,7 @@ import numpy as np
 
 from cangrip import dbc
 from cangrip.dbc import Accepted, ConfigResult, NodeCommand, NodeState, RejectReason
-from cangrip.dbc.transport import AsyncBus
+from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.hil_sim.geometry import Grasp
 from cangrip.hil_sim.scenario import Scenario
 from cangrip.host.forces import ForceDistributor

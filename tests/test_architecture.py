@@ -24,7 +24,8 @@ FOLDERS = ("dbc", "firmware_py", "host", "hil_sim")
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("protocol", ("cangrip.dbc", "cangrip.dbc.errors", "cangrip.dbc.e2e", "cangrip.dbc.codec",
                   "cangrip.dbc.generate", "cangrip.dbc.candump")),
-    ("transport", ("cangrip.dbc.transport", "cangrip.dbc.faultbus")),
+    ("transport", ("cangrip.dbc.transport", "cangrip.dbc.virtual", "cangrip.dbc.remote", "cangrip.dbc.asyncbus",
+                   "cangrip.dbc.faultbus")),
     ("shared", ("cangrip.hil_sim.yamlschema", "cangrip.hil_sim.scenario", "cangrip.hil_sim.geometry",
                 "cangrip.hil_sim.jsonout",
                 "cangrip.firmware_py.kinematics", "cangrip.firmware_py.kinematics.*", "cangrip.firmware_py.gains")),

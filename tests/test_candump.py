@@ -12,8 +12,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from cangrip.dbc.asyncbus import AsyncBus, record
 from cangrip.dbc.candump import CandumpWriter, LogError, LogFrame, format_line, parse_line, read_log
-from cangrip.dbc.transport import AsyncBus, make_bus, record
+from cangrip.dbc.transport import make_bus
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 

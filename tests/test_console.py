@@ -334,7 +334,7 @@ def test_cli_runs_a_script_on_its_own_rig(tmp_path: Path, capsys: pytest.Capture
 
 async def _mini_plant(bus: can.BusABC, ticks: int, batches: dict[int, list[str]]) -> None:
     """SYNC(k) every tick; on host ticks (k % 5 == 0) wait for HostTick(k), recording the frames before it."""
-    from cangrip.dbc.transport import AsyncBus
+    from cangrip.dbc.asyncbus import AsyncBus
 
     sync = dbc.load_protocol().encoder("SYNC")
     async with AsyncBus(bus, shutdown_bus=False) as ab:

@@ -188,7 +188,7 @@ def test_console_and_rig_as_processes_over_python_can_remote() -> None:
     import subprocess
     import sys
 
-    from cangrip.dbc.transport import start_remote_server
+    from cangrip.dbc.remote import start_remote_server
 
     root = Path(__file__).resolve().parent.parent
     with start_remote_server(0, "virtual:remote") as srv:

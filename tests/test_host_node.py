@@ -20,7 +20,8 @@ import pytest
 
 from cangrip import dbc
 from cangrip.dbc import Accepted, ConfigResult, Fault, NodeCommand, NodeState
-from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.dbc.asyncbus import AsyncBus
+from cangrip.dbc.transport import make_bus
 from cangrip.firmware_py.kinematics import solve
 from cangrip.hil_sim.geometry import initial_configurations, stops_from_scenario
 from cangrip.hil_sim.scenario import Scenario, Trajectory

@@ -20,7 +20,8 @@ import pytest
 
 from cangrip import dbc
 from cangrip.dbc import Accepted, ConfigResult, Fault, IkStatus, JointMask, NodeCommand, NodeState, ParamId
-from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.dbc.asyncbus import AsyncBus
+from cangrip.dbc.transport import make_bus
 from cangrip.firmware_py.kinematics import fk, solve
 from cangrip.firmware_py.node import McuNode
 from cangrip.hil_sim.plant import Plant

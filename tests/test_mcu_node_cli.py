@@ -13,7 +13,8 @@ import can
 
 from cangrip import dbc
 from cangrip.dbc import Accepted, NodeState
-from cangrip.dbc.transport import make_bus, start_remote_server
+from cangrip.dbc.remote import start_remote_server
+from cangrip.dbc.transport import make_bus
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTO = dbc.load_protocol()

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from cangrip import dbc
-from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.dbc.asyncbus import AsyncBus
+from cangrip.dbc.transport import make_bus
 from cangrip.hil_sim.plant import FaultEvent, FaultKind
 from cangrip.hil_sim.plant_map import build_plant
 from cangrip.hil_sim.plant_node import PlantNode, PlantSummary

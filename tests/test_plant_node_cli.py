@@ -99,7 +99,7 @@ async def _drive_remote_plant(srv_spec: str, scenario_file: Path, seed: int) -> 
 async def test_lockstep_across_processes_is_bit_identical_to_one_process(tmp_path: Path, vchannel: str) -> None:
     from test_plant_node import DELTA_NM, Driver, holding, run_node
 
-    from cangrip.dbc.transport import start_remote_server
+    from cangrip.dbc.remote import start_remote_server
     from cangrip.hil_sim.scenario import load_scenario
 
     sc_file = tmp_path / "short.yaml"

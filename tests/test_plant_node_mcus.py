@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from cangrip import dbc
-from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.dbc.asyncbus import AsyncBus
+from cangrip.dbc.transport import make_bus
 from cangrip.firmware_py.node import McuNode
 from cangrip.hil_sim.plant_node import PlantNode, PlantSummary
 from cangrip.hil_sim.scenario import Scenario

@@ -10,8 +10,9 @@ import can
 import pytest
 
 from cangrip import dbc
+from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.candump import format_line
-from cangrip.dbc.transport import AsyncBus, make_bus
+from cangrip.dbc.transport import make_bus
 from cangrip.hil_sim import cli
 from cangrip.hil_sim.replay import ReplayError, parse_ids, replay, schedule
 
@@ -239,7 +240,7 @@ def test_replay_process_over_python_can_remote(tmp_path: Path, vchannel: str) ->
     import sys
     import time
 
-    from cangrip.dbc.transport import start_remote_server
+    from cangrip.dbc.remote import start_remote_server
 
     frames = _log_frames(60, span_s=0.2)
     log = _write(tmp_path / "a.log", frames)

@@ -10,15 +10,11 @@ import pytest
 from can.interfaces.virtual import VirtualBus
 from can.interfaces.virtual import channels as virtual_channels
 
+from cangrip.dbc.asyncbus import AsyncBus, TransportClosed
 from cangrip.dbc.faultbus import Delay, FaultBus
-from cangrip.dbc.transport import (
-    AsyncBus,
-    FilteringVirtualBus,
-    TransportClosed,
-    make_bus,
-    parse_bus_spec,
-    start_remote_server,
-)
+from cangrip.dbc.remote import start_remote_server
+from cangrip.dbc.transport import make_bus, parse_bus_spec
+from cangrip.dbc.virtual import FilteringVirtualBus
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 

@@ -96,7 +96,7 @@ class Console:
 
     async def open(self) -> None:
         """Start listening (the reader task)."""
-        from cangrip.dbc.transport import AsyncBus
+        from cangrip.dbc.asyncbus import AsyncBus
 
         self._abus = AsyncBus(self.bus, shutdown_bus=False)
         self._first_sync = asyncio.get_running_loop().create_future()

@@ -8,7 +8,8 @@ from collections.abc import AsyncIterator, Callable
 import can
 import pytest
 
-from cangrip.dbc.transport import AsyncBus, OverflowPolicy, make_bus
+from cangrip.dbc.asyncbus import AsyncBus, OverflowPolicy
+from cangrip.dbc.transport import make_bus
 
 pytestmark = pytest.mark.vcan
 
