@@ -5,20 +5,31 @@ Batch format (public, one JSON object per line). Input keys: ``l`` (m), ``q_prev
 for a missing stop or a missing bound; absent = no stops), ``tol`` (relative to l), ``phi`` (θ*, rad).
 Output keys: ``status``, ``pattern`` ("010"), ``q``, ``dq`` (rad), ``tip`` ([x, y], m), ``distance`` (m),
 ``elbows`` ([[x1, y1], [x2, y2]], m). A bad line gives ``{"error": "line N: ..."}`` in its place; the
-other lines still run, and the exit status is then 2.
+other lines still run, and the exit status is then 2. A line is at most ``MAX_LINE_BYTES`` of UTF-8 and
+its JSON at most ``MAX_DEPTH`` deep. ``--out`` is written under a temporary name and renamed when done.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+import os
 import sys
-from typing import IO, Any
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any, BinaryIO
 
 from cangrip.firmware_py.kinematics import IKResult, solve
 
 HELP = "inverse kinematics with blocked joints and stops: one target from flags or a JSON-lines batch"
+
+#: the longest batch line taken, bytes (a longer one is an error line, read past without holding it)
+MAX_LINE_BYTES = 64 * 1024
+#: the deepest JSON nesting taken in a batch line
+MAX_DEPTH = 32
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -71,15 +82,28 @@ def result_json(res: IKResult) -> dict[str, Any]:
     }
 
 
+def _finite(x: object, what: str) -> float:
+    """A JSON number as a finite float (an integer too large for a float is refused, not an OverflowError)."""
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        raise ValueError(f"{what} must be a number, got {_short(x)}")
+    try:
+        v = float(x)
+    except OverflowError:
+        raise ValueError(f"{what} = {_short(x)} is too large for a float") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{what} must be finite, got {v}")
+    return v
+
+
+def _short(x: object) -> str:
+    text = repr(x)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def _numbers(v: object, n: int, what: str) -> list[float]:
     if not isinstance(v, list) or len(v) != n:
         raise ValueError(f"{what} must be a list of {n} numbers")
-    out = []
-    for x in v:
-        if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
-            raise ValueError(f"{what} must be a list of {n} finite numbers, got {v!r}")
-        out.append(float(x))
-    return out
+    return [_finite(x, f"{what}[{i}]") for i, x in enumerate(v)]
 
 
 def _limits(v: object) -> list[tuple[float | None, float | None] | None]:
@@ -92,11 +116,7 @@ def _limits(v: object) -> list[tuple[float | None, float | None] | None]:
             continue
         if not isinstance(pair, list) or len(pair) != 2:
             raise ValueError(f"limits[{j}] must be [lo, hi] or null")
-        b: list[float | None] = []
-        for x in pair:
-            if x is not None and (isinstance(x, bool) or not isinstance(x, int | float)):
-                raise ValueError(f"limits[{j}] bounds must be numbers or null, got {pair!r}")
-            b.append(None if x is None else float(x))
+        b = [None if x is None else _finite(x, f"limits[{j}][{i}]") for i, x in enumerate(pair)]
         out.append((b[0], b[1]))
     return out
 
@@ -108,40 +128,102 @@ def solve_line(obj: object) -> dict[str, Any]:
     for key in ("l", "q_prev", "blocked", "target"):
         if key not in obj:
             raise KeyError(key)
-    length = obj["l"]
-    if isinstance(length, bool) or not isinstance(length, int | float):
-        raise ValueError(f"l must be a number, got {length!r}")
+    length = _finite(obj["l"], "l")
     bl = obj["blocked"]
     if not isinstance(bl, list) or len(bl) != 3 or not all(isinstance(b, bool) for b in bl):
-        raise ValueError(f"blocked must be a list of 3 booleans, got {bl!r}")
-    tol = obj.get("tol", 1e-9)
-    if isinstance(tol, bool) or not isinstance(tol, int | float):
-        raise ValueError(f"tol must be a number, got {tol!r}")
+        raise ValueError(f"blocked must be a list of 3 booleans, got {_short(bl)}")
+    tol = _finite(obj.get("tol", 1e-9), "tol")
     phi = obj.get("phi")
-    if phi is not None and (isinstance(phi, bool) or not isinstance(phi, int | float)):
-        raise ValueError(f"phi must be a number or null, got {phi!r}")
     res = solve(
         _numbers(obj["q_prev"], 3, "q_prev"),
-        float(length),
+        length,
         _numbers(obj["target"], 2, "target"),
         limits=_limits(obj["limits"]) if obj.get("limits") is not None else None,
         blocked=(bl[0], bl[1], bl[2]),
-        phi=None if phi is None else float(phi),
-        tol=float(tol),
+        phi=None if phi is None else _finite(phi, "phi"),
+        tol=tol,
     )
     return result_json(res)
 
 
-def run_batch(lines: IO[str], out: IO[str]) -> int:
+def _lines(src: BinaryIO) -> Iterator[bytes | None]:
+    """The lines of ``src`` (bytes, without the newline); None for one longer than ``MAX_LINE_BYTES``, which
+    is read past in bounded chunks (never held whole)."""
+    while True:
+        line = src.readline(MAX_LINE_BYTES + 1)
+        if not line:
+            return
+        if len(line) > MAX_LINE_BYTES and not line.endswith(b"\n"):
+            while (rest := src.readline(MAX_LINE_BYTES)) and not rest.endswith(b"\n"):
+                pass
+            yield None
+            continue
+        yield line.rstrip(b"\r\n")
+
+
+def _depth(obj: object, limit: int) -> bool:
+    """True when ``obj`` nests at most ``limit`` lists / objects deep."""
+    stack: list[tuple[object, int]] = [(obj, 1)]
+    while stack:
+        o, d = stack.pop()
+        if isinstance(o, dict | list):
+            if d > limit:
+                return False
+            stack.extend((v, d + 1) for v in (o.values() if isinstance(o, dict) else o))
+    return True
+
+
+def parse_line(raw: bytes | None) -> object:
+    """One batch line as a JSON value; ValueError names what is wrong (size, UTF-8, JSON, depth)."""
+    if raw is None:
+        raise ValueError(f"longer than {MAX_LINE_BYTES} bytes")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"not UTF-8 (byte {exc.start + 1})") from None
+    if text.count("[") + text.count("{") > 4 * MAX_DEPTH and not _depth_ok_fast(text):
+        raise ValueError(f"JSON nested deeper than {MAX_DEPTH}")
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"not valid JSON ({exc.msg} at column {exc.colno})") from None
+    except RecursionError:
+        raise ValueError(f"JSON nested deeper than {MAX_DEPTH}") from None
+    if not _depth(obj, MAX_DEPTH):
+        raise ValueError(f"JSON nested deeper than {MAX_DEPTH}")
+    return obj
+
+
+def _depth_ok_fast(text: str) -> bool:
+    """The bracket depth of ``text`` outside strings stays within ``MAX_DEPTH`` (before ``json.loads``
+    recurses into it)."""
+    depth = 0
+    in_str = esc = False
+    for ch in text:
+        if in_str:
+            if esc:
+                esc = False
+            elif ch == "\\":
+                esc = True
+            elif ch == '"':
+                in_str = False
+        elif ch == '"':
+            in_str = True
+        elif ch in "[{":
+            depth += 1
+            if depth > MAX_DEPTH:
+                return False
+        elif ch in "]}":
+            depth -= 1
+    return True
+
+
+def run_batch(lines: BinaryIO, out: IO[str]) -> int:
     """One output line per input line, in order; returns the number of bad lines."""
     bad = 0
-    for n, line in enumerate(lines, start=1):
+    for n, line in enumerate(_lines(lines), start=1):
         try:
-            try:
-                obj = json.loads(line)
-            except json.JSONDecodeError as exc:
-                raise ValueError(f"not valid JSON ({exc.msg} at column {exc.colno})") from None
-            rec = solve_line(obj)
+            rec = solve_line(parse_line(line))
         except KeyError as exc:
             bad += 1
             rec = {"error": f"line {n}: missing key {exc.args[0]!r}"}
@@ -166,38 +248,66 @@ def _flag_limits(specs: list[list[str]]) -> list[tuple[float | None, float | Non
     return lims
 
 
-def main(args: argparse.Namespace) -> int:
-    """Run `cangrip ik`; exit status 0, or 2 for bad input (bad batch lines are reported in place)."""
-    out: IO[str] = open(args.out, "w", encoding="utf-8") if args.out else sys.stdout  # noqa: SIM115
+@contextlib.contextmanager
+def _output(path: str | None) -> Iterator[IO[str]]:
+    """Standard output, or ``path`` written under a temporary name in its folder and renamed on success
+    (an error leaves any earlier file of that name as it was)."""
+    if path is None:
+        yield sys.stdout
+        return
+    folder = Path(path).resolve().parent
+    fd, tmp = tempfile.mkstemp(prefix=f".{Path(path).name}.", suffix=".tmp", dir=folder)
     try:
-        if args.batch:
-            src: IO[str] = sys.stdin if args.batch == "-" else open(args.batch, encoding="utf-8")  # noqa: SIM115
-            try:
-                return 2 if run_batch(src, out) else 0
-            finally:
-                if src is not sys.stdin:
-                    src.close()
-        if args.target is None:
-            print("cangrip ik: give --target X Y or --batch IN.jsonl", file=sys.stderr)
-            return 2
-        try:
-            if len(args.blocked) != 3 or set(args.blocked) - {"0", "1"}:
-                raise ValueError(f"--blocked must be 3 digits 0/1 (joint 1 first), got {args.blocked!r}")
-            res = solve(
-                args.q_prev,
-                args.l,
-                args.target,
-                limits=_flag_limits(args.limit) if args.limit else None,
-                blocked=tuple(c == "1" for c in args.blocked),
-                phi=args.phi,
-                tol=args.tol,
-                tie_break=args.tie_break,
-            )
-        except ValueError as exc:
-            print(f"cangrip ik: {exc}", file=sys.stderr)
-            return 2
-        out.write(json.dumps(result_json(res)) + "\n")
-        return 0
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            yield f
+        os.replace(tmp, path)
     finally:
-        if out is not sys.stdout:
-            out.close()
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
+def _single(args: argparse.Namespace) -> str:
+    """The output line of the flags' one target; ValueError names a bad flag."""
+    if args.target is None:
+        raise ValueError("give --target X Y or --batch IN.jsonl")
+    if len(args.blocked) != 3 or set(args.blocked) - {"0", "1"}:
+        raise ValueError(f"--blocked must be 3 digits 0/1 (joint 1 first), got {args.blocked!r}")
+    res = solve(
+        args.q_prev,
+        args.l,
+        args.target,
+        limits=_flag_limits(args.limit) if args.limit else None,
+        blocked=tuple(c == "1" for c in args.blocked),
+        phi=args.phi,
+        tol=args.tol,
+        tie_break=args.tie_break,
+    )
+    return json.dumps(result_json(res)) + "\n"
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run `cangrip ik`; exit status 0, or 2 for bad input (bad batch lines are reported in place). A bad
+    flag, a missing batch file or a bad ``--out`` stops before anything is written."""
+    src: BinaryIO | None = None
+    try:
+        line = ""
+        if args.batch:
+            src = sys.stdin.buffer if args.batch == "-" else open(args.batch, "rb")  # noqa: SIM115
+        else:
+            line = _single(args)
+        if args.out is not None and (Path(args.out).is_dir() or not Path(args.out).resolve().parent.is_dir()):
+            raise ValueError(f"--out {args.out}: not a file in an existing folder")
+        with _output(args.out) as out:
+            if src is not None:
+                return 2 if run_batch(src, out) else 0
+            out.write(line)
+            return 0
+    except ValueError as exc:
+        print(f"cangrip ik: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"cangrip ik: {exc.filename or args.batch}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    finally:
+        if src is not None and src is not sys.stdin.buffer:
+            src.close()

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from ik_reference import fk_tip
 
 from cangrip.firmware_py import ik_cli
@@ -25,7 +26,8 @@ def run(argv: list[str], stdin: str = "") -> tuple[int, list[dict], str]:
     ik_cli.configure(parser)
     ns = parser.parse_args(argv)
     old_in, old_out, old_err = sys.stdin, sys.stdout, sys.stderr
-    sys.stdin, sys.stdout, sys.stderr = io.StringIO(stdin), io.StringIO(), io.StringIO()
+    sys.stdin = io.TextIOWrapper(io.BytesIO(stdin.encode()), encoding="utf-8")  # a real stdin has .buffer
+    sys.stdout, sys.stderr = io.StringIO(), io.StringIO()
     try:
         rc = ik_cli.main(ns)
         out, err = sys.stdout.getvalue(), sys.stderr.getvalue()
@@ -133,3 +135,53 @@ def test_registered_subcommand_runs_as_a_process() -> None:
     assert p.returncode == 0, p.stderr
     rec = json.loads(p.stdout)
     assert rec["status"] == "ok" and rec["pattern"] == "000"  # the stretched default finger's tip
+
+
+# ---- hostile inputs: one clear error each, the other lines still answered, nothing half-written
+
+
+def test_hostile_batch_lines_are_error_lines_and_the_good_ones_still_answer(tmp_path: Path) -> None:
+    good = line(target=[0.0, 0.1])
+    raw = b"\n".join([
+        line(l=int("9" * 400), target=[0.0, 0.1]).encode(),  # an integer no float holds
+        b"[" * 30_000 + b"]" * 30_000,  # nesting that would exhaust the recursion limit
+        b"\xff\xfe{}",  # not UTF-8
+        b"a" * 200_000,  # longer than MAX_LINE_BYTES
+        line(l=1e-200, target=[0.0, 1e-200]).encode(),  # a length whose tolerance underflows
+        good.encode(),
+    ]) + b"\n"
+    src = tmp_path / "in.jsonl"
+    src.write_bytes(raw)
+    rc, recs, _ = run(["--batch", str(src)])
+    assert rc == 2 and len(recs) == 6
+    assert "too large for a float" in recs[0]["error"] and recs[0]["error"].startswith("line 1:")
+    assert "nested deeper than" in recs[1]["error"]
+    assert "not UTF-8" in recs[2]["error"]
+    assert "longer than" in recs[3]["error"]
+    assert "outside [1e-06, 1000] m" in recs[4]["error"]
+    assert recs[5]["status"] == "ok"
+    np.testing.assert_allclose(fk_tip(np.array(recs[5]["q"]), 0.04), [0.0, 0.1], atol=1e-12)
+
+
+def test_a_missing_batch_file_or_a_bad_out_stops_before_anything_is_written(tmp_path: Path) -> None:
+    out = tmp_path / "out.jsonl"
+    out.write_text("earlier results\n")
+    rc, recs, err = run(["--batch", str(tmp_path / "no-such.jsonl"), "--out", str(out)])
+    assert rc == 2 and recs == [] and err.count("\n") == 1 and "No such file" in err
+    rc, _, err = run(["--out", str(out)])  # no --target: a bad flag
+    assert rc == 2 and "--target" in err
+    assert out.read_text() == "earlier results\n"  # untouched, no temporary left beside it
+    assert [p.name for p in tmp_path.iterdir()] == ["out.jsonl"]
+    rc, _, err = run(["--target", "0", "0.1", "--out", str(tmp_path / "no" / "dir" / "x.jsonl")])
+    assert rc == 2 and "not a file in an existing folder" in err
+
+
+@pytest.mark.parametrize("huge", [1e8, 1e10, -3e15])
+def test_huge_previous_angles_are_reduced_by_whole_turns_not_searched(huge: float) -> None:
+    """q_prev far beyond 2π (no stops): the same answer as for its reduced angle, the turns kept."""
+    rc, recs, _ = run(["--target", "0.05", "0.05", "--q-prev", repr(huge), "0", "0"])
+    assert rc == 0 and recs[0]["status"] == "ok"
+    q = np.array(recs[0]["q"])
+    assert q[0] == huge  # joint 1 did not move: returned exactly
+    reduced = huge - 2 * np.pi * round(huge / (2 * np.pi))
+    np.testing.assert_allclose(fk_tip(np.array([reduced, q[1], q[2]]), 0.04), [0.05, 0.05], atol=1e-9)

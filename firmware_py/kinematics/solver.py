@@ -13,7 +13,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -48,6 +48,12 @@ MOVE_EPS_RAD = 1e-12
 FAMILY_SAMPLES = 1441
 #: bracket width (rad) at which the golden-section refinement of t1 stops (ΣΔθ² is then within ~1e-16)
 GOLDEN_XTOL_RAD = 1e-7
+#: iterations of the golden section at most (the interval shrinks by 0.618 each: far below any tolerance)
+GOLDEN_MAX_ITERS = 200
+#: an angle beyond this (rad) is reduced by whole turns before any search, and the turns added back after
+REDUCE_ABOVE_RAD = 64.0 * math.pi
+#: the link lengths ``solve`` takes, m (beyond them the tolerances underflow or overflow)
+L_RANGE_M = (1e-6, 1e3)
 
 Q = tuple[float, float, float]
 
@@ -331,7 +337,9 @@ def _golden(fn: Callable[[float], float], a: float, b: float, xtol: float) -> fl
     d = a + invphi * (b - a)
     fc = fn(c)
     fd = fn(d)
-    while b - a > xtol:
+    for _ in range(GOLDEN_MAX_ITERS):
+        if not b - a > xtol:
+            break
         if fc < fd:
             b, d, fd = d, c, fc
             c = b - invphi * (b - a)
@@ -699,6 +707,8 @@ def solve(
     l = float(l)
     if not (math.isfinite(l) and l > 0.0):
         raise ValueError(f"solve: link length l must be finite and > 0, got {l}")
+    if not L_RANGE_M[0] <= l <= L_RANGE_M[1]:
+        raise ValueError(f"solve: link length l = {l} m is outside [{L_RANGE_M[0]:g}, {L_RANGE_M[1]:g}] m")
     if not (math.isfinite(p0 + p1 + p2) and math.isfinite(px + py)):  # a sum of finite floats stays finite
         raise ValueError(f"solve: non-finite q_prev {q_prev!r} or target {target!r}")
     if not (math.isfinite(tol) and tol >= 0.0):
@@ -711,6 +721,16 @@ def solve(
     for j in free:
         if p[j] < lo[j] - tol or p[j] > hi[j] + tol:
             raise ValueError(f"solve: q_prev[{j}] = {p[j]} is outside its stops [{lo[j]}, {hi[j]}]")
+    if max(abs(p0), abs(p1), abs(p2)) > REDUCE_ABOVE_RAD:
+        # FK is 2π-periodic: solve on q_prev (and the stops) less whole turns, then add the turns back, so
+        # that no search runs on angles whose float spacing is coarser than its tolerance
+        turns = tuple(TWO_PI * round(v / TWO_PI) if abs(v) > REDUCE_ABOVE_RAD else 0.0 for v in p)
+        res = solve((p0 - turns[0], p1 - turns[1], p2 - turns[2]), l, (px, py),
+                    limits=[(lo[j] - turns[j], hi[j] - turns[j]) for j in range(3)], blocked=(b0, b1, b2), phi=phi,
+                    tol=tol, tie_break=tie_break)
+        q = (p[0] if res.dq[0] == 0.0 else res.q[0] + turns[0], p[1] if res.dq[1] == 0.0 else res.q[1] + turns[1],
+             p[2] if res.dq[2] == 0.0 else res.q[2] + turns[2])
+        return replace(res, q=q)
     eps = tol * l
     ctx = _Ctx(p, lo, hi, l, px, py, eps, tol)
     # 000: the target is the current tip (valid for every mask, D5)
