@@ -112,7 +112,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    """Run ``cangrip decode``; 0 unless the log (or the DBC) cannot be read."""
+    """Run ``cangrip decode``; 0, or 1 when the log (or the DBC) cannot be read or holds no CAN frame."""
     try:
         proto = dbc.load_protocol(args.dbc)
     except dbc.ProtocolError as exc:
@@ -126,6 +126,10 @@ def main(args: argparse.Namespace) -> int:
                 counts = decode_stream(proto, fh, as_json=args.json, sequence=args.sequence)
     except OSError as exc:
         print(f"cangrip decode: cannot read {args.log}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    if counts["frames"] == 0:  # nothing decoded is an error, never "0 frames" with exit 0
+        print(f"cangrip decode: {args.log}: no CAN frame in it ({counts['malformed_line']} malformed lines; "
+              "expected candump -L lines like '(1.000000) vcan0 123#DEADBEEF')", file=sys.stderr)
         return 1
     by_reason = {k.split(".", 1)[1]: v for k, v in sorted(counts.items()) if k.startswith("rejected.")}
     if args.json:

@@ -305,11 +305,17 @@ def main(args: argparse.Namespace) -> int:
     for line in errors:
         print(f"cangrip replay: skipped {line}", file=sys.stderr)
     keep, filtered, err_skipped = select(frames, ids=ids, error_frames=args.error_frames)
+    if not keep:  # a replay that sends nothing is an error, never "sent 0 frames" with exit 0
+        what = (f"no CAN frame in {args.log} ({len(errors)} bad lines; expected candump -L lines)" if not frames
+                else f"nothing to send from {args.log}: {filtered} frames filtered out, {err_skipped} error frames")
+        print(f"cangrip replay: {what}", file=sys.stderr)
+        return 2
     stats = ReplayStats(bad_lines=len(errors), filtered=filtered, error_frames_skipped=err_skipped, errors=errors)
+    interrupted = False
     try:
         stats = asyncio.run(_play(args, keep, stats))
     except KeyboardInterrupt:
-        pass
+        interrupted = True
     except (ValueError, can.CanError, OSError) as exc:
         print(f"cangrip replay: bus {args.bus}: {exc}", file=sys.stderr)
         return 2
@@ -321,6 +327,9 @@ def main(args: argparse.Namespace) -> int:
               f"skipped {s.bad_lines} bad lines, {s.error_frames_skipped} error frames, {s.filtered} filtered out; "
               f"send failed {s.send_failed}"
               + ("" if args.fast else f"; late p99 {s.late_p99_s * 1e3:.2f} ms, max {s.late_max_s * 1e3:.2f} ms"))
+    if interrupted:
+        print(f"cangrip replay: interrupted after {s.sent} of {len(keep)} frames", file=sys.stderr)
+        return 130
     return 1 if s.send_failed else 0
 
 

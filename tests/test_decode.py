@@ -149,3 +149,16 @@ def test_cantools_own_cli_decodes_a_project_log(tmp_path: Path) -> None:
     assert "ActuatorTorque_F2(" in lines[2] and "T1: 0.125 N*m, T2: -0.5 N*m, T3: 0.0 N*m" in lines[2]
     assert "State: operational, IkStatus: joint_limits" in lines[3]
     assert "Q1: 0.5 rad, Q2: NoValue, Q3: -1.25 rad, Transducer1: 1" in lines[4]
+
+
+@pytest.mark.parametrize("text", ["", "date Sun Dec 20\n   0.000 1  123  Rx   d 2 00 01\n"])
+def test_a_log_without_a_single_frame_is_an_error_not_zero_frames(tmp_path: Path, text: str,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """An empty log or one of another format (a Vector .asc here) decodes nothing: exit 1, one line saying so."""
+    log = tmp_path / "field.asc"
+    log.write_text(text)
+    assert cli.main(["decode", str(log)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith(f"cangrip decode: {log}: no CAN frame in it")
+    assert cli.main(["replay", str(log), "--bus", "virtual:nothing-to-replay", "--fast"]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1].startswith(f"cangrip replay: no CAN frame in {log}")
