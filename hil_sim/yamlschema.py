@@ -173,15 +173,23 @@ def load_text(cls: type[T], text: str, src: str = "<string>") -> T:
     return _load_dataclass(cls, node, src, "")
 
 
+def read_bounded(path: Path, max_bytes: int) -> bytes | None:
+    """The bytes of the file at ``path``, or None when it holds more than ``max_bytes`` (read no further:
+    a device such as /dev/zero or a huge file is never read whole). OSError as ``open`` raises it."""
+    with open(path, "rb") as f:
+        raw = f.read(max_bytes + 1)
+    return None if len(raw) > max_bytes else raw
+
+
 def load_file(cls: type[T], path: str | Path) -> T:
     """Read and parse the YAML file at ``path`` into ``cls`` (see :func:`load_text`)."""
     p = Path(path)
     try:
-        raw = p.read_bytes()
+        raw = read_bounded(p, MAX_FILE_BYTES)
     except OSError as exc:
         raise SchemaError(f"{p}:?: <file>: cannot read: {exc.strerror or exc}") from exc
-    if len(raw) > MAX_FILE_BYTES:
-        raise SchemaError(f"{p}:?: <file>: {len(raw)} bytes is larger than the {MAX_FILE_BYTES} allowed")
+    if raw is None:
+        raise SchemaError(f"{p}:?: <file>: larger than the {MAX_FILE_BYTES} bytes allowed")
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:

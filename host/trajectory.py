@@ -30,6 +30,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.interpolate import CubicSpline
 
+from cangrip.hil_sim.yamlschema import read_bounded
+
 FloatArray = NDArray[np.float64]
 
 HOST_PERIOD_S = 0.02
@@ -270,6 +272,8 @@ class Rescaled(Trajectory):
 
 
 FIELDS = ("t", "x", "y", "theta")
+#: the largest trajectory file read, bytes (16 MiB: about 300,000 timed poses)
+MAX_TRAJECTORY_BYTES = 16 * 1024 * 1024
 
 
 def _number(text: object, where: str, name: str) -> float:
@@ -289,9 +293,16 @@ def load_trajectory(path: str | Path) -> Spline:
     path = Path(path)
     rows: list[tuple[float, ...]] = []
     try:
-        text = path.read_text(encoding="utf-8")
+        raw = read_bounded(path, MAX_TRAJECTORY_BYTES)
     except OSError as exc:
         raise TrajectoryError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    if raw is None:
+        raise TrajectoryError(f"{path}: larger than the {MAX_TRAJECTORY_BYTES} bytes a trajectory file may have")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise TrajectoryError(f"{path}:{line}: not UTF-8 text") from None
     if path.suffix.lower() in (".jsonl", ".ndjson"):
         for lineno, line in enumerate(text.splitlines(), start=1):
             if not line.strip():

@@ -184,3 +184,20 @@ def test_rescaled_evaluates_to_its_formula_on_every_call() -> None:
             assert np.array_equal(got[0], want)
             assert np.array_equal(got[1], 0.4 * v) and np.array_equal(got[2], 0.4 * acc)
         assert r == Rescaled(base, t_from_s=0.7, scale=0.4, about=about, shift_m=(0.003, -0.001))
+
+
+def test_a_trajectory_file_is_read_within_a_bound_never_whole(tmp_path: Path) -> None:
+    """/dev/zero (endless) and a file over the bound are refused after reading at most the bound + 1 byte;
+    a file that is not UTF-8 is refused with its line."""
+    from cangrip.host.trajectory import MAX_TRAJECTORY_BYTES
+
+    with pytest.raises(TrajectoryError, match=r"/dev/zero: larger than the \d+ bytes"):
+        load_trajectory("/dev/zero")
+    big = tmp_path / "big.csv"
+    big.write_bytes(b"t,x,y,theta\n" + b"0,0,0,0\n" * (MAX_TRAJECTORY_BYTES // 8))
+    with pytest.raises(TrajectoryError, match="larger than"):
+        load_trajectory(big)
+    bad = tmp_path / "bad.csv"
+    bad.write_bytes(b"t,x,y,theta\n0,0,0,0\n\xff1,0,0,0\n")
+    with pytest.raises(TrajectoryError, match=r"bad.csv:3: not UTF-8"):
+        load_trajectory(bad)

@@ -130,3 +130,8 @@ def test_trajectory_file_is_relative_to_the_scenario_file(tmp_path: Path, monkey
     absolute = tmp_path / "abs.yaml"
     absolute.write_text(f"trajectory: {{kind: file, path: {tmp_path / 'x.csv'}}}\n")
     assert load_scenario(absolute).trajectory.path == str(tmp_path / "x.csv")
+
+
+def test_an_endless_scenario_file_is_refused_after_the_bound() -> None:
+    with pytest.raises(SchemaError, match=r"/dev/zero:\?: <file>: larger than the \d+ bytes allowed"):
+        load_file(Scenario, "/dev/zero")
