@@ -5,12 +5,39 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
+import math
+import os
 import sys
+import tempfile
 from pathlib import Path
 
-from cangrip.hil_sim.scenario import SchemaError, builtin_scenarios, load_scenario
+from cangrip.dbc.transport import parse_bus_spec
+from cangrip.hil_sim.scenario import Scenario, SchemaError, builtin_scenarios, load_scenario
+from cangrip.hil_sim.yamlschema import check_number
 
 HELP = "run a scenario (default: the built-in one): summary, DIR/run.log, DIR/report.json, DIR/run.png"
+
+#: the longest lockstep deadline ``--deadline`` takes, s
+MAX_DEADLINE_S = 3600.0
+
+
+def check_out_dir(out: Path) -> None:
+    """Make ``out`` (a folder) and prove it writable, or ValueError in one line: a file there, a file on its
+    path, a folder this user cannot write, a full or read-only disk are found before the simulation runs."""
+    probe = out
+    while not probe.exists() and probe.parent != probe:
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        what = "is a file" if probe == out else f"is under {probe}, which is not a folder"
+        raise ValueError(f"--out {out}: {what}")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out) as f:
+            f.write(b"\0" * 4096)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as exc:
+        raise ValueError(f"--out {out}: cannot write there: {exc.strerror or exc}") from None
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -41,10 +68,24 @@ def main(args: argparse.Namespace) -> int:
         print(f"cangrip run: {exc}", file=sys.stderr)
         return 2
     changes: dict[str, object] = {}
-    if args.seed is not None:
-        changes["seed"] = args.seed
-    if args.duration is not None:
-        changes["duration_s"] = args.duration
+    try:  # every flag checked, like the file's values, before anything runs or is written
+        if args.seed is not None:
+            changes["seed"] = int(check_number(Scenario, "seed", args.seed, "--seed"))
+        if args.duration is not None:
+            changes["duration_s"] = check_number(Scenario, "duration_s", args.duration, "--duration")
+        if not (math.isfinite(args.deadline) and 0.0 < args.deadline <= MAX_DEADLINE_S):
+            raise SchemaError(f"--deadline {args.deadline!r}: expected a number of seconds in (0, {MAX_DEADLINE_S:g}]")
+        in_process = parse_bus_spec(args.bus)["interface"] == "virtual"
+        if not args.processes and not in_process:
+            raise SchemaError(f"--bus {args.bus}: a bus other than virtual needs --processes")
+        if args.processes and in_process:
+            raise SchemaError(f"--processes --bus {args.bus}: a virtual bus does not cross processes; use "
+                              "socketcan:IFACE (Linux vcan, see python -m cangrip.hil_sim.vcan) or "
+                              "remote:ws://127.0.0.1:PORT")
+        check_out_dir(Path(args.out))
+    except (SchemaError, ValueError) as exc:
+        print(f"cangrip run: {exc}", file=sys.stderr)
+        return 2
     if args.realtime:
         changes["mode"] = "realtime"
     if changes:
@@ -74,9 +115,6 @@ def main(args: argparse.Namespace) -> int:
                                         deadline_s=args.deadline)
         mode = f"processes on {args.bus}"
     else:
-        if args.bus != "virtual" and not args.bus.startswith("virtual"):
-            print("cangrip run: a bus other than virtual needs --processes", file=sys.stderr)
-            return 2
         summaries, wall = asyncio.run(run_inprocess(scenario, out, progress=progress, deadline_s=args.deadline))
         mode = "in-process virtual bus"
     report = write_outputs(scenario, out, summaries, wall, mode=mode, plot=not args.no_plot)

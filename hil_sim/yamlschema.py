@@ -173,6 +173,24 @@ def load_text(cls: type[T], text: str, src: str = "<string>") -> T:
     return _load_dataclass(cls, node, src, "")
 
 
+def check_number(cls: type, name: str, value: float, where: str) -> float:
+    """``value`` for the number field ``name`` of the dataclass ``cls`` (a flag overriding a file's value):
+    finite, a whole number for an int field, within the field's ``min`` / ``max``; else SchemaError naming
+    ``where`` (e.g. ``--duration``), the value and the range."""
+    f = next((f for f in dataclasses.fields(cls) if f.name == name), None)
+    if f is None:
+        raise TypeError(f"check_number: {cls.__name__} has no field {name!r}")
+    lo, hi = f.metadata.get("min"), f.metadata.get("max")
+    rng = f" (allowed {lo!r} to {hi!r})" if lo is not None and hi is not None else ""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise SchemaError(f"{where} {value!r}: expected a finite number{rng}")
+    if f.type in (int, "int") and not float(value).is_integer():
+        raise SchemaError(f"{where} {value!r}: expected a whole number{rng}")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise SchemaError(f"{where} {value!r}: out of range{rng}")
+    return value
+
+
 def read_bounded(path: Path, max_bytes: int) -> bytes | None:
     """The bytes of the file at ``path``, or None when it holds more than ``max_bytes`` (read no further:
     a device such as /dev/zero or a huge file is never read whole). OSError as ``open`` raises it."""

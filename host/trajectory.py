@@ -301,8 +301,8 @@ def load_trajectory(path: str | Path) -> Spline:
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
-        line = raw[: exc.start].count(b"\n") + 1
-        raise TrajectoryError(f"{path}:{line}: not UTF-8 text") from None
+        at = raw[: exc.start].count(b"\n") + 1
+        raise TrajectoryError(f"{path}:{at}: not UTF-8 text") from None
     if path.suffix.lower() in (".jsonl", ".ndjson"):
         for lineno, line in enumerate(text.splitlines(), start=1):
             if not line.strip():

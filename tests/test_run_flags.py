@@ -1,0 +1,47 @@
+"""`cangrip run` refuses a bad flag or output folder in one line, exit 2, before anything runs or is written."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from cangrip.hil_sim import cli
+
+BAD_FLAGS = [
+    (["--duration", "nan"], "--duration nan: expected a finite number (allowed 0.01 to 3600.0)"),
+    (["--duration", "-1"], "--duration -1.0: out of range (allowed 0.01 to 3600.0)"),
+    (["--duration", "0"], "--duration 0.0: out of range"),
+    (["--seed", "-5"], "--seed -5: out of range (allowed 0 to 4294967295)"),
+    (["--seed", str(2**40)], "out of range"),
+    (["--deadline", "0"], "--deadline 0.0: expected a number of seconds in (0, 3600]"),
+    (["--deadline", "inf"], "--deadline inf"),
+    (["--processes"], "--processes --bus virtual: a virtual bus does not cross processes"),
+    (["--processes", "--bus", "virtual:x"], "a virtual bus does not cross processes"),
+    (["--bus", "pigeon:x"], "unknown kind 'pigeon'"),
+]
+
+
+@pytest.mark.parametrize(("flags", "needle"), BAD_FLAGS, ids=[" ".join(f) for f, _ in BAD_FLAGS])
+def test_a_bad_flag_is_one_line_exit_2_and_the_previous_output_is_kept(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], flags: list[str], needle: str) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "run.log").write_text("(0.000000) vcan0 001#00000000\n")  # a previous run's log
+    assert cli.main(["run", "--out", str(out), "--no-progress", "--no-plot", *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("cangrip run: ") and needle in err[0], err
+    assert sorted(p.name for p in out.iterdir()) == ["run.log"]
+    assert (out / "run.log").read_text() == "(0.000000) vcan0 001#00000000\n"
+
+
+def test_an_output_folder_that_cannot_be_one_is_found_before_the_run(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    a_file = tmp_path / "a-file"
+    a_file.write_text("x")
+    for out, needle in ((a_file, "is a file"), (a_file / "below", f"is under {a_file}, which is not a folder"),
+                        (Path("/proc/cangrip-out"), "cannot write there")):
+        assert cli.main(["run", "--out", str(out), "--no-progress", "--no-plot"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err
+    assert a_file.read_text() == "x"
