@@ -394,3 +394,26 @@ async def test_a_wait_fails_when_the_plant_stops(vchannel: str) -> None:
         bus.shutdown()
         plant_bus.shutdown()
     assert status == 1 and "s:1: wait: no SYNC for 0.2 s: the plant stopped" in err.getvalue()
+
+
+def test_values_out_of_range_are_refused_with_the_range_never_clamped() -> None:
+    """`inject encoder_noise 1 1 1e30` was saturated to 1000 and `object 1e9 0` sent the fingers out of
+    reach; both are refused, and nothing is queued."""
+    from cangrip.hil_sim.geometry import grasp_from_scenario
+    from cangrip.hil_sim.scenario import load_scenario
+
+    proto = dbc.load_protocol()
+    core = con.ConsoleCore(proto, host=True, grasp=grasp_from_scenario(load_scenario("default")))
+    core.on_frame(proto.encoder("SYNC").encode({"Tick": 0}))
+    param = next(s for s in proto.info("FaultInject", None).signals if s.name == "Param")
+    with pytest.raises(ConsoleError, match=rf"FaultInject.Param = 1e\+30 .*outside the DBC's \[{param.minimum:g}, "):
+        core.fault_inject(con.fault_kinds()["encoder_noise"], 1, 1, 1e30)
+    with pytest.raises(ConsoleError, match=r"object: the end pose \(1e\+12 mm, 0 mm, 0 rad\) is out of the fingers'"):
+        core.move_object((1e9, 0.0, 0.0), 1.0)
+    assert core.plan is None
+    assert [DB.get_message_by_frame_id(m.arbitration_id).name for m in core.batch(0)] == ["HostTick"]
+
+
+def test_an_overlong_line_is_refused_before_it_is_split() -> None:
+    with pytest.raises(ConsoleError, match=r"line of 2000000 characters: at most 4096"):
+        parse_line("status " + "x" * (2_000_000 - 7))

@@ -10,7 +10,9 @@ from pathlib import Path
 
 import can
 
+from cangrip.hil_sim.console.parse import MAX_SCRIPT_BYTES
 from cangrip.hil_sim.console.shell import Console
+from cangrip.hil_sim.yamlschema import read_bounded
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -34,18 +36,22 @@ async def _amain(args: argparse.Namespace) -> int:
     from cangrip.hil_sim.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
-    if args.script in (None, "-") and not (args.script is None and sys.stdin.isatty()):
-        lines: list[str] | None = sys.stdin.read().splitlines()
-        source = "<stdin>"
-    elif args.script is not None:
+    lines: list[str] | None = None
+    source = ""
+    if args.script is not None or not sys.stdin.isatty():
+        source = "<stdin>" if args.script in (None, "-") else args.script
         try:
-            lines = Path(args.script).read_text(encoding="utf-8").splitlines()
-        except (OSError, UnicodeDecodeError) as exc:
-            print(f"cangrip console: cannot read {args.script}: {exc}", file=sys.stderr)
+            if source == "<stdin>":
+                got = sys.stdin.buffer.read(MAX_SCRIPT_BYTES + 1)
+                raw: bytes | None = None if len(got) > MAX_SCRIPT_BYTES else got
+            else:
+                raw = read_bounded(Path(args.script), MAX_SCRIPT_BYTES)
+            if raw is None:
+                raise ValueError(f"larger than the {MAX_SCRIPT_BYTES} bytes a script may have")
+            lines = raw.decode("utf-8").splitlines()
+        except (OSError, ValueError) as exc:  # UnicodeDecodeError is a ValueError
+            print(f"cangrip console: cannot read {source}: {getattr(exc, 'strerror', None) or exc}", file=sys.stderr)
             return 1
-        source = args.script
-    else:
-        lines, source = None, ""
     rig = None
     buses: list[can.BusABC] = []
     try:

@@ -17,6 +17,7 @@ import numpy as np
 from cangrip import dbc
 from cangrip.dbc import Accepted, NodeCommand, Rejected
 from cangrip.hil_sim.console.parse import FINGER_FRAMES, ConsoleError
+from cangrip.hil_sim.geometry import GraspError
 
 
 @dataclass
@@ -156,6 +157,7 @@ class ConsoleCore:
 
     def fault_inject(self, kind: int, finger: int, joint: int, param: float) -> None:
         """Queue a FaultInject to the plant (finger 0 = every finger, joint 0 = every joint / n.a.)."""
+        self._check_frame("FaultInject", None, {"Param": param})  # refused, never saturated to the range
         self._queue.append(self.encode("FaultInject", None, {"Finger": finger, "Joint": joint, "Kind": kind,
                                                              "Param": param}))
 
@@ -171,7 +173,7 @@ class ConsoleCore:
         self._check_frame("ForceSetpoint", finger, {"Fx": fx_n, "Fy": fy_n})
         self.fingers[finger].force = (fx_n, fy_n)
 
-    def _check_frame(self, base: str, finger: int, values: dict[str, float]) -> None:
+    def _check_frame(self, base: str, finger: int | None, values: dict[str, float]) -> None:
         for sig in self.proto.info(base, finger).signals:
             if sig.name in values and not sig.minimum <= values[sig.name] <= sig.maximum:
                 raise ConsoleError(f"{base}.{sig.name} = {values[sig.name]:g} {sig.unit} outside the DBC's "
@@ -191,6 +193,12 @@ class ConsoleCore:
 
         start = tuple(float(a) for a in self.pose_cmd)
         end = tuple(float(a) + float(d) for a, d in zip(start, delta, strict=True))
+        if self.grasp is not None:  # the fingers must be able to follow: refused like an unreachable move
+            try:
+                self.grasp.check_reach(end)
+            except GraspError as exc:
+                raise ConsoleError(f"object: the end pose ({end[0] * 1e3:g} mm, {end[1] * 1e3:g} mm, "
+                                   f"{end[2]:g} rad) is out of the fingers' reach: {exc}") from None
         self.start_plan(Line(start, end, duration_s))  # type: ignore[arg-type]
 
     def _plan_step(self, tick: int) -> None:

@@ -30,6 +30,10 @@ UNTIL_TIMEOUT_S = 5.0
 OBJECT_DURATION_S = 1.0
 #: ``wait`` without a plant polls its condition this often, wall s
 POLL_S = 0.01
+#: the longest console line taken, characters
+MAX_LINE_CHARS = 4096
+#: the largest console script taken, bytes
+MAX_SCRIPT_BYTES = 1024 * 1024
 
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _LENGTH_UNITS = {"": 1e-3, "mm": 1e-3, "m": 1.0}
@@ -303,6 +307,8 @@ def parse_line(text: str, lineno: int = 0, n_fingers: int = 3) -> Command | None
 
     :raises ConsoleError: one line, ``CMD: ARG: reason``.
     """
+    if len(text) > MAX_LINE_CHARS:  # refused before shlex sees it (a 2 MB line held the event loop 79 s)
+        raise ConsoleError(f"line of {len(text)} characters: at most {MAX_LINE_CHARS}")
     try:
         toks = shlex.split(text, comments=True)
     except ValueError as exc:
