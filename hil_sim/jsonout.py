@@ -1,26 +1,49 @@
-"""Plain JSON values from the project's results (dataclasses, enums, numpy values, containers)."""
+"""Plain, strict JSON values from the project's results (dataclasses, enums, numpy values, containers).
+
+JSON has no NaN or infinity: a non-finite number becomes ``null``, and its path is added to the list the
+caller passes as ``non_finite`` (a report says which figures had no finite value, instead of writing
+``Infinity``, which is not JSON).
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import enum
+import json
+import math
 from typing import Any
 
-__all__ = ["to_jsonable"]
+__all__ = ["dumps_strict", "to_jsonable"]
 
 
-def to_jsonable(obj: Any) -> Any:
-    """Dataclasses, enums, numpy values and containers -> plain JSON values."""
+def to_jsonable(obj: Any, non_finite: list[str] | None = None, path: str = "") -> Any:
+    """Dataclasses, enums, numpy values and containers -> plain JSON values; a non-finite float -> None,
+    its path (``a.b[2]``) appended to ``non_finite`` when given."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {f.name: to_jsonable(getattr(obj, f.name), non_finite, f"{path}.{f.name}".lstrip("."))
+                for f in dataclasses.fields(obj)}
     if isinstance(obj, enum.Enum):
         return obj.name.lower() if isinstance(obj.name, str) else obj.value
     if isinstance(obj, dict):
-        return {str(to_jsonable(k)): to_jsonable(v) for k, v in obj.items()}
+        return {str(to_jsonable(k)): to_jsonable(v, non_finite, f"{path}.{k}".lstrip(".")) for k, v in obj.items()}
     if isinstance(obj, list | tuple | set | frozenset):
-        return [to_jsonable(v) for v in obj]
+        return [to_jsonable(v, non_finite, f"{path}[{i}]") for i, v in enumerate(obj)]
     if hasattr(obj, "tolist"):
-        return obj.tolist()
+        return to_jsonable(obj.tolist(), non_finite, path)
+    if isinstance(obj, float) and not math.isfinite(obj):
+        if non_finite is not None:
+            non_finite.append(f"{path}: {obj}")
+        return None
     if isinstance(obj, float | int | str | bool) or obj is None:
         return obj
     return str(obj)
+
+
+def dumps_strict(obj: Any, **kw: Any) -> str:
+    """``json.dumps`` of :func:`to_jsonable` (``allow_nan=False``); a mapping gains ``"non_finite"``: the
+    paths of the values written as null because they were NaN or infinite (empty when none)."""
+    bad: list[str] = []
+    value = to_jsonable(obj, bad)
+    if isinstance(value, dict):
+        value["non_finite"] = bad
+    return json.dumps(value, allow_nan=False, **kw)

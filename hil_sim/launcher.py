@@ -8,7 +8,6 @@ the simulated time (the plant's SYNC tick), so the same scenario and seed give t
 from __future__ import annotations
 
 import asyncio
-import json
 import time
 import uuid
 from collections import Counter
@@ -23,7 +22,7 @@ from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.candump import CandumpLineError, CandumpWriter
 from cangrip.dbc.transport import make_bus
 from cangrip.dbc.virtual import FilteringVirtualBus
-from cangrip.hil_sim.jsonout import to_jsonable
+from cangrip.hil_sim.jsonout import dumps_strict, to_jsonable
 from cangrip.hil_sim.scenario import Scenario
 
 SYNC_ID = 0x001
@@ -240,7 +239,7 @@ def write_outputs(scenario: Scenario, out_dir: Path, summaries: dict[str, Any], 
 
     log = read_run_log(out_dir / "run.log", scenario)
     report = build_report(scenario, log, wall_s=wall_s, summaries=summaries, mode=mode)
-    (out_dir / "report.json").write_text(json.dumps(to_jsonable(report), indent=2) + "\n")
+    (out_dir / "report.json").write_text(dumps_strict(report, indent=2) + "\n")  # strict JSON: no Infinity
     if plot:
         from cangrip.hil_sim.plot import plot_run
 
