@@ -30,6 +30,8 @@ HELP = "inverse kinematics with blocked joints and stops: one target from flags 
 MAX_LINE_BYTES = 64 * 1024
 #: the deepest JSON nesting taken in a batch line
 MAX_DEPTH = 32
+#: an overlong line is read past up to this many bytes; beyond, the input is refused whole
+MAX_SKIP_BYTES = 16 * 1024 * 1024
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -154,8 +156,11 @@ def _lines(src: BinaryIO) -> Iterator[bytes | None]:
         if not line:
             return
         if len(line) > MAX_LINE_BYTES and not line.endswith(b"\n"):
+            skipped = len(line)
             while (rest := src.readline(MAX_LINE_BYTES)) and not rest.endswith(b"\n"):
-                pass
+                skipped += len(rest)
+                if skipped > MAX_SKIP_BYTES:  # an endless line (/dev/zero): not a JSON-lines input at all
+                    raise ValueError(f"no end of line within {MAX_SKIP_BYTES} bytes: not a JSON-lines input")
             yield None
             continue
         yield line.rstrip(b"\r\n")
