@@ -49,7 +49,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Dispatch ``cangrip <command> ...``; returns the process exit status."""
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] in {"-h", "--help", "help"}:
-        print(_usage())
+        print(_usage(), file=sys.stdout if args else sys.stderr)  # no command at all is a usage error
         return 0 if args else 2
     name, rest = args[0], args[1:]
     if name not in COMMANDS:

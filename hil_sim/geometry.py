@@ -257,7 +257,7 @@ class Grasp:
         for i, di in enumerate(d):
             if di > margin * self.reach_m:
                 raise GraspError(
-                    f"finger {i}: tip target at {di:.4f} m from its base is beyond {margin:g} x reach "
+                    f"finger {i + 1}: tip target at {di:.4f} m from its base is beyond {margin:g} x reach "
                     f"{self.reach_m:.4f} m"
                 )
 

@@ -168,6 +168,8 @@ def load_text(cls: type[T], text: str, src: str = "<string>") -> T:
         raise SchemaError(_one_line(f"{src}:{line}: <yaml>: {what}")) from exc
     except yaml.YAMLError as exc:
         raise SchemaError(_one_line(f"{src}:?: <yaml>: {exc}")) from exc
+    except RecursionError:  # PyYAML composes nested collections recursively
+        raise SchemaError(f"{src}:?: <yaml>: nested too deep") from None
     if node is None:
         raise SchemaError(f"{src}:1: <top>: the file is empty")
     return _load_dataclass(cls, node, src, "")

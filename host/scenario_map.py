@@ -222,12 +222,32 @@ class HostSetup:
     finger_config: dict[int, tuple[ConfigItem, ...]] = field(default_factory=dict)  # each finger's whole list
 
 
+#: poses of the plan checked against the fingers' reach before a run
+REACH_SAMPLES = 400
+
+
+def check_plan_reach(grasp: Grasp, plan: Trajectory, samples: int = REACH_SAMPLES) -> None:
+    """ScenarioMapError naming the first sampled time (s) at which a planned pose puts a fingertip target
+    beyond its finger's reach: such a plan is refused before the run, not run into a RELEASE."""
+    for k in range(samples + 1):
+        t = plan.duration_s * k / samples
+        pose = plan.sample(t).pose
+        try:
+            grasp.check_reach(pose, margin=1.0)
+        except ValueError as exc:
+            raise ScenarioMapError(f"trajectory: at t = {t:.3f} s the object pose ({pose[0]:.4g} m, "
+                                   f"{pose[1]:.4g} m, {pose[2]:.4g} rad) is out of reach: {exc}") from None
+
+
 def host_setup(scenario: Scenario, *, base_dir: str | Path | None = None,
                heartbeat_period_s: float = 0.1) -> HostSetup:
-    """Grasp, trajectory, distributor, stops, initial angles and MCU configuration of a scenario."""
+    """Grasp, trajectory, distributor, stops, initial angles and MCU configuration of a scenario; a plan
+    whose poses leave the fingers' reach is refused (:func:`check_plan_reach`)."""
     g = grasp_from_scenario(scenario)
     per_finger = {f: mcu_config_items(scenario, heartbeat_period_s=heartbeat_period_s, finger=f, grasp=g)
                   for f in range(1, g.n_fingers + 1)}
-    return HostSetup(g, trajectory_from_scenario(scenario, base_dir), distributor_from_scenario(scenario, g),
+    plan = trajectory_from_scenario(scenario, base_dir)
+    check_plan_reach(g, plan)
+    return HostSetup(g, plan, distributor_from_scenario(scenario, g),
                      stops_from_scenario(scenario), initial_configurations(scenario, g),
                      mcu_config_items(scenario, heartbeat_period_s=heartbeat_period_s), per_finger)

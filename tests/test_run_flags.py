@@ -45,3 +45,21 @@ def test_an_output_folder_that_cannot_be_one_is_found_before_the_run(
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0], err
     assert a_file.read_text() == "x"
+
+
+def test_a_plan_out_of_the_fingers_reach_is_refused_before_the_run(tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """A 1 m line (the fingers reach 0.12 m) ran into a RELEASE with exit 0; now it is refused, naming when."""
+    sc = tmp_path / "far.yaml"
+    sc.write_text("trajectory: {kind: line, delta: [1.0, 0, 0], start_s: 0.5, end_s: 2}\n")
+    assert cli.main(["run", str(sc), "--out", str(tmp_path / "out"), "--no-progress", "--no-plot"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "trajectory: at t = " in err[0] and "is out of reach: finger 1: tip target" in err[0]
+    assert not (tmp_path / "out" / "run.log").exists()
+
+
+def test_yaml_nested_beyond_the_parser_is_a_schema_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    sc = tmp_path / "deep.yaml"
+    sc.write_text("[" * 5000 + "]" * 5000)
+    assert cli.main(["run", str(sc), "--out", str(tmp_path / "out"), "--no-progress", "--no-plot"]) == 2
+    assert capsys.readouterr().err.strip() == f"cangrip run: {sc}:?: <yaml>: nested too deep"
