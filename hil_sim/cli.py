@@ -12,7 +12,10 @@ Importing only the chosen module keeps ``cangrip decode`` from paying for scipy 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import importlib
+import os
+import signal
 import sys
 from collections.abc import Sequence
 
@@ -45,8 +48,23 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+def die_with_parent(parent_pid: int) -> None:
+    """Linux: this process gets SIGTERM when the process that started it dies, whatever killed it (even
+    SIGKILL), so no node outlives its launcher; if the parent is already gone, exit now."""
+    if not sys.platform.startswith("linux"):
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    pr_set_pdeathsig = 1
+    libc.prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os._exit(1)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Dispatch ``cangrip <command> ...``; returns the process exit status."""
+    """Dispatch ``cangrip <command> ...``; returns the process exit status. A node started by a launcher
+    (``CANGRIP_DIE_WITH`` = the launcher's pid) dies with it."""
+    if os.environ.get("CANGRIP_DIE_WITH", "").isdigit():
+        die_with_parent(int(os.environ.pop("CANGRIP_DIE_WITH")))
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] in {"-h", "--help", "help"}:
         print(_usage(), file=sys.stdout if args else sys.stderr)  # no command at all is a usage error

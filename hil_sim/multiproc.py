@@ -71,6 +71,7 @@ class _ForkedProcess:
     def __init__(self, argv: list[str]) -> None:
         out_r, out_w = os.pipe()
         err_r, err_w = os.pipe()
+        parent = os.getpid()
         pid = os.fork()
         if pid == 0:  # the child: never returns
             code = 1
@@ -87,6 +88,8 @@ class _ForkedProcess:
                 signal.signal(signal.SIGINT, signal.default_int_handler)
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
                 from cangrip.hil_sim import cli
+
+                cli.die_with_parent(parent)
 
                 code = cli.main(argv)
             except SystemExit as exc:
@@ -145,7 +148,7 @@ def spawn_node(name: str, argv: list[str], start: str = "fork") -> NodeProcess:
     if start == "fork":
         proc = _ForkedProcess(argv)
     else:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", CANGRIP_DIE_WITH=str(os.getpid()))
         proc = subprocess.Popen([sys.executable, "-m", "cangrip", *argv], stdin=subprocess.DEVNULL,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     child = NodeProcess(name, proc)

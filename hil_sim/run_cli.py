@@ -50,7 +50,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--processes", action="store_true",
                         help="one OS process per node (needs --bus socketcan:IFACE or remote:...)")
     parser.add_argument("--bus", default="virtual", metavar="SPEC",
-                        help="virtual (in-process), socketcan:vcan0, remote:ws://127.0.0.1:PORT")
+                        help="virtual (in-process), socketcan:vcan0, remote:ws://127.0.0.1:PORT, or remote "
+                             "(with --processes: the launcher serves its own channel on 127.0.0.1)")
     parser.add_argument("--deadline", type=float, default=0.5, metavar="S",
                         help="lockstep: longest wall-clock wait for a tick's frames before they count as "
                              "missing, s (default 0.5; raise it on a slow or emulated machine)")
@@ -75,7 +76,9 @@ def main(args: argparse.Namespace) -> int:
             changes["duration_s"] = check_number(Scenario, "duration_s", args.duration, "--duration")
         if not (math.isfinite(args.deadline) and 0.0 < args.deadline <= MAX_DEADLINE_S):
             raise SchemaError(f"--deadline {args.deadline!r}: expected a number of seconds in (0, {MAX_DEADLINE_S:g}]")
-        in_process = parse_bus_spec(args.bus)["interface"] == "virtual"
+        # "remote" alone: the launcher serves its own python-can-remote channel on 127.0.0.1
+        own_server = args.bus == "remote" or args.bus.startswith("remote:auto")
+        in_process = not own_server and parse_bus_spec(args.bus)["interface"] == "virtual"
         if not args.processes and not in_process:
             raise SchemaError(f"--bus {args.bus}: a bus other than virtual needs --processes")
         if args.processes and in_process:

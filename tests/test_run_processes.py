@@ -63,3 +63,57 @@ def test_processes_over_remote_match_in_process(tmp_path: Path) -> None:
     assert differing == [], f"signals differ between one process and several: {differing[:5]}"
     assert len(one["SYNC"]) == 300
     assert _our_children() == []
+
+
+def test_node_processes_die_with_their_launcher_whatever_killed_it(tmp_path: Path) -> None:
+    """SIGKILL to a `--processes` launcher: its node processes (forked, with PR_SET_PDEATHSIG) end within 2 s
+    instead of living on re-parented to PID 1."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    sc = tmp_path / "long.yaml"
+    sc.write_text(SCENARIO.replace("duration_s: 1.2", "duration_s: 600"))
+    launcher = subprocess.Popen([sys.executable, "-m", "cangrip", "run", str(sc), "--processes", "--bus", "remote",
+                                 "--out", str(tmp_path / "out"), "--no-progress", "--no-plot"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        nodes: list[int] = []
+        while time.monotonic() < deadline and len(nodes) < 5:  # plant, 3 MCUs and the host
+            time.sleep(0.2)
+            nodes = _children_of(launcher.pid)
+        assert len(nodes) >= 5, f"the launcher started {len(nodes)} node processes"
+        launcher.send_signal(signal.SIGKILL)
+        launcher.wait(30)
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end and any(_alive(p) for p in nodes):
+            time.sleep(0.05)
+        assert [p for p in nodes if _alive(p)] == [], "node processes outlived their launcher"
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait(30)
+
+
+def _children_of(pid: int) -> list[int]:
+    out = []
+    for p in os.listdir("/proc"):
+        if p.isdigit():
+            try:
+                with open(f"/proc/{p}/stat") as f:
+                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            except OSError:
+                continue
+            if ppid == pid:
+                out.append(int(p))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
