@@ -29,7 +29,7 @@ import json
 import math
 import sys
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -56,35 +56,49 @@ class Frame:
     raw: bytes
 
 
-@dataclass
-class LogIndex:
-    """A log's frames by (tick, message name, n-th in that tick)."""
+#: one SYNC tick of a log: (tick, {(message name, n-th in the tick): Frame})
+TickGroup = tuple[int, dict[tuple[str, int], Frame]]
 
-    frames: dict[tuple[int, str, int], Frame] = field(default_factory=dict)
+
+@dataclass
+class LogCounts:
+    """What reading one log found (filled while its frames stream through the comparison)."""
+
     bad_lines: list[str] = field(default_factory=list)
     total: int = 0
     """frames read"""
+    kept: int = 0
+    """frames compared or unmatched (the host's left out without ``--all``)"""
     skipped_host: int = 0
     """host frames left out (without ``--all``)"""
 
 
-def index_log(entries: Iterable[LogFrame | LogError], proto: dbc.Protocol, *, include_host: bool = False,
-              name: str = "log") -> LogIndex:
-    """Decode and file every frame of a log (``read_log`` output). Pure; never raises on a line or frame."""
-    idx = LogIndex()
+#: bad lines kept per log for the report (the rest are only counted)
+MAX_BAD_LINES_KEPT = 100
+
+
+def tick_groups(entries: Iterable[LogFrame | LogError], proto: dbc.Protocol, counts: LogCounts, *,
+                include_host: bool = False, name: str = "log") -> Iterator[TickGroup]:
+    """Decode a log (``read_log`` output) and yield its frames one SYNC tick at a time, as
+    ``(tick, {(message name, n-th in the tick): Frame})``, so that memory holds one tick, not the log.
+    Pure; never raises on a line or frame. A log's ticks are taken in log order (they only grow in a run)."""
     host_ids = {m.frame_id for m in proto.messages.values() if m.sender == HOST_SENDER}
     tick = -1
-    seen: Counter[tuple[int, str]] = Counter()
+    group: dict[tuple[str, int], Frame] = {}
+    seen: Counter[str] = Counter()
     for e in entries:
         if isinstance(e, LogError):
-            idx.bad_lines.append(f"{name}:{e.line_no}: {e.reason}")
+            if len(counts.bad_lines) < MAX_BAD_LINES_KEPT:
+                counts.bad_lines.append(f"{name}:{e.line_no}: {e.reason}")
             continue
         m = e.msg
-        idx.total += 1
+        counts.total += 1
         res = proto.decode(m)
         if isinstance(res, dbc.Accepted):
-            if res.base == "SYNC" and res.values["Tick"] is not None:
-                tick = int(res.values["Tick"])
+            if res.base == "SYNC" and res.values["Tick"] is not None and int(res.values["Tick"]) != tick:
+                if group:
+                    yield tick, group
+                tick, group, seen = int(res.values["Tick"]), {}, Counter()
             msg_name, values = res.name, dict(res.values)
         else:
             info = proto.by_id(m.arbitration_id) if not m.is_extended_id else None
@@ -93,12 +107,14 @@ def index_log(entries: Iterable[LogFrame | LogError], proto: dbc.Protocol, *, in
             msg_name = (info.name if info else ident) + (f"[{kind}]" if kind else "")
             values = None
         if not include_host and not m.is_extended_id and m.arbitration_id in host_ids:
-            idx.skipped_host += 1
+            counts.skipped_host += 1
             continue
-        n = seen[(tick, msg_name)]
-        seen[(tick, msg_name)] += 1
-        idx.frames[(tick, msg_name, n)] = Frame(e.line_no, tick, values, bytes(m.data))
-    return idx
+        n = seen[msg_name]
+        seen[msg_name] += 1
+        group[(msg_name, n)] = Frame(e.line_no, tick, values, bytes(m.data))
+        counts.kept += 1
+    if group:
+        yield tick, group
 
 
 def default_tolerance(sig: dbc.SignalInfo) -> float:
@@ -221,8 +237,9 @@ def _tolerance_for(msg: str, base: str, sig: str, unit: str, default: float, tol
     return default
 
 
-def compare(a: LogIndex, b: LogIndex, proto: dbc.Protocol, tolerances: dict[str, float] | None = None) -> DiffResult:
-    """Compare two indexed logs. Pure."""
+def compare(a: Iterable[TickGroup], b: Iterable[TickGroup],
+            proto: dbc.Protocol, tolerances: dict[str, float] | None = None) -> DiffResult:
+    """Compare two logs given as tick groups (:func:`tick_groups`), merged by tick as they stream. Pure."""
     tols = tolerances or {}
     signals: dict[str, SignalDiff] = {}
     unmatched: dict[str, MessageCount] = {}
@@ -254,37 +271,58 @@ def compare(a: LogIndex, b: LogIndex, proto: dbc.Protocol, tolerances: dict[str,
             if sd.first_tick is None or tick < sd.first_tick:
                 sd.first_tick, sd.first_values = tick, (_short(va), _short(vb))
 
-    for key in sorted(a.frames.keys() | b.frames.keys(), key=lambda k: (k[0], k[1], k[2])):
-        fa, fb = a.frames.get(key), b.frames.get(key)
-        if fa is None:
-            note_unmatched(key, "b")
-            continue
-        if fb is None:
-            note_unmatched(key, "a")
-            continue
-        pairs += 1
-        tick, msg = key[0], key[1]
-        base, sigs = sig_info.get(msg, (msg, {}))
-        if fa.values is None or fb.values is None or set(fa.values) != set(fb.values):
-            tol = _tolerance_for(msg, base, RAW, "", 0.0, tols)
-            same = fa.raw == fb.raw
-            record(entry(f"{msg}.{RAW}", "", tol), tick, 0.0 if same else math.inf, fa.raw.hex().upper(),
-                   fb.raw.hex().upper())
-            continue
-        for name, va in fa.values.items():
-            vb = fb.values[name]
-            info = sigs.get(name)
-            unit = info.unit if info else ""
-            tol = _tolerance_for(msg, base, name, unit, default_tolerance(info) if info else 0.0, tols)
-            if va is None or vb is None:
-                diff = 0.0 if va is vb else math.inf
-            else:
-                diff = abs(float(va) - float(vb))
-                if math.isnan(diff):
-                    diff = math.inf
-            record(entry(f"{msg}.{name}", unit, tol), tick, diff, va, vb)
-    return DiffResult(dict(sorted(signals.items())), dict(sorted(unmatched.items())), len(a.frames),
-                      len(b.frames), pairs)
+    frames_a = frames_b = 0
+    for tick, ga, gb in _merge_ticks(iter(a), iter(b)):
+        frames_a += len(ga)
+        frames_b += len(gb)
+        for key2 in sorted(ga.keys() | gb.keys()):
+            key = (tick, key2[0], key2[1])
+            fa, fb = ga.get(key2), gb.get(key2)
+            if fa is None:
+                note_unmatched(key, "b")
+                continue
+            if fb is None:
+                note_unmatched(key, "a")
+                continue
+            pairs += 1
+            tick, msg = key[0], key[1]
+            base, sigs = sig_info.get(msg, (msg, {}))
+            if fa.values is None or fb.values is None or set(fa.values) != set(fb.values):
+                tol = _tolerance_for(msg, base, RAW, "", 0.0, tols)
+                same = fa.raw == fb.raw
+                record(entry(f"{msg}.{RAW}", "", tol), tick, 0.0 if same else math.inf, fa.raw.hex().upper(),
+                       fb.raw.hex().upper())
+                continue
+            for name, va in fa.values.items():
+                vb = fb.values[name]
+                info = sigs.get(name)
+                unit = info.unit if info else ""
+                tol = _tolerance_for(msg, base, name, unit, default_tolerance(info) if info else 0.0, tols)
+                if va is None or vb is None:
+                    diff = 0.0 if va is vb else math.inf
+                else:
+                    diff = abs(float(va) - float(vb))
+                    if math.isnan(diff):
+                        diff = math.inf
+                record(entry(f"{msg}.{name}", unit, tol), tick, diff, va, vb)
+    return DiffResult(dict(sorted(signals.items())), dict(sorted(unmatched.items())), frames_a, frames_b, pairs)
+
+
+def _merge_ticks(a: Iterator[TickGroup], b: Iterator[TickGroup]
+                 ) -> Iterator[tuple[int, dict[tuple[str, int], Frame], dict[tuple[str, int], Frame]]]:
+    """(tick, A's frames of that tick, B's) in tick order, a tick missing on one side as an empty group."""
+    ca, cb = next(a, None), next(b, None)
+    while ca is not None or cb is not None:
+        if cb is None or (ca is not None and ca[0] < cb[0]):
+            assert ca is not None
+            yield ca[0], ca[1], {}
+            ca = next(a, None)
+        elif ca is None or cb[0] < ca[0]:
+            yield cb[0], {}, cb[1]
+            cb = next(b, None)
+        else:
+            yield ca[0], ca[1], cb[1]
+            ca, cb = next(a, None), next(b, None)
 
 
 def _short(v: float | str | None) -> float | str | None:
@@ -300,9 +338,10 @@ def diff_logs(path_a: str | Path, path_b: str | Path, *, tolerances: Sequence[st
     """
     p = proto or dbc.load_protocol()
     tols = parse_tolerances(tolerances, p)
-    ia = index_log(read_log(path_a), p, include_host=include_host, name=str(path_a))
-    ib = index_log(read_log(path_b), p, include_host=include_host, name=str(path_b))
-    return compare(ia, ib, p, tols), ia.bad_lines + ib.bad_lines
+    ca, cb = LogCounts(), LogCounts()
+    result = compare(tick_groups(read_log(path_a), p, ca, include_host=include_host, name=str(path_a)),
+                     tick_groups(read_log(path_b), p, cb, include_host=include_host, name=str(path_b)), p, tols)
+    return result, ca.bad_lines + cb.bad_lines
 
 
 # ---------------------------------------------------------------------------------------------- CLI

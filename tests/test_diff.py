@@ -31,7 +31,7 @@ def _frames(n_ticks: int = 5, *, q2_change: dict[int, float] | None = None, stat
         out.append(enc["Encoders"].encode({"Q1": 0.3, "Q2": q2, "Q3": None if k == q3_none_at else 0.2,
                                            "Transducer1": 0, "Transducer2": 0, "Transducer3": 0}, timestamp=t))
         out.append(enc["Status"].encode({"State": (state_at or {}).get(k, 2), "IkStatus": 0, "Faults": 0, "Limits": 0,
-                                         "MovedPattern": 7, "BlockedMask": 0, "TargetSeq": k, "Distance": 0.0},
+                                         "MovedPattern": 7, "BlockedMask": 0, "TargetSeq": k % 256, "Distance": 0.0},
                                         timestamp=t))
         out.append(enc["TipTarget"].encode({"X": target_x, "Y": 0.05, "Phi": None}, timestamp=t))
         out.append(enc["HostTick"].encode({"Tick": k}, timestamp=t))
@@ -196,3 +196,28 @@ def test_unreadable_input_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[s
     empty.write_text("not a frame\n")
     rc, _, err = _diff(str(empty), str(empty), capsys=capsys)
     assert rc == 2 and "no frame" in err
+
+
+def test_memory_does_not_grow_with_the_length_of_the_logs(tmp_path: Path) -> None:
+    """The logs stream through the comparison one SYNC tick at a time: the peak of Python allocations for
+    logs four times as long stays within a small margin of the shorter ones' (tracemalloc counts bytes,
+    not time; 200 MB logs peaked at 5.3 GB when both were indexed whole)."""
+    import tracemalloc
+
+    from cangrip.hil_sim.diff import diff_logs
+
+    def peak(n_ticks: int) -> tuple[int, int]:
+        a = _write(tmp_path / f"a{n_ticks}.log", _frames(n_ticks))
+        b = _write(tmp_path / f"b{n_ticks}.log", _frames(n_ticks, q2_change={n_ticks - 1: 0.01}))
+        diff_logs(a, b, proto=P)  # warm the caches (DBC lookups) outside the measurement
+        tracemalloc.start()
+        try:
+            result, _ = diff_logs(a, b, proto=P)
+            return tracemalloc.get_traced_memory()[1], result.pairs
+        finally:
+            tracemalloc.stop()
+
+    small, pairs_small = peak(500)
+    large, pairs_large = peak(2000)
+    assert pairs_large == 4 * pairs_small  # the long logs were compared whole
+    assert large < 1.25 * small + 64_000, (small, large)
