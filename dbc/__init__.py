@@ -7,18 +7,8 @@ builds a frame; ``proto.receiver(accept).receive(msg)`` validates one; see docs/
 from cangrip.dbc.codec import (
     DEFAULT_DBC,
     Accepted,
-    ConfigResult,
     Encoder,
-    Fault,
-    FaultKind,
-    IkStatus,
-    JointMask,
-    Limit,
     MessageInfo,
-    NodeCommand,
-    NodeState,
-    ParamId,
-    PlantEventKind,
     Protocol,
     Receiver,
     Rejected,
@@ -27,6 +17,18 @@ from cangrip.dbc.codec import (
     load_protocol,
 )
 from cangrip.dbc.e2e import E2EStatus, SequenceChecker, crc8h2f, profile2_crc
+from cangrip.dbc.enums import (
+    ConfigResult,
+    Fault,
+    FaultKind,
+    IkStatus,
+    JointMask,
+    Limit,
+    NodeCommand,
+    NodeState,
+    ParamId,
+    PlantEventKind,
+)
 from cangrip.dbc.errors import DbcError, EncodeError, ProtocolError, UnknownMessageError
 
 __all__ = [

@@ -1,7 +1,8 @@
 """Writes dbc/gripper.dbc from the tables below (the committed DBC is the source of truth code reads).
 
-Run ``.venv/bin/python -m cangrip.dbc.generate`` after editing a table; ``tests/test_dbc.py`` fails when the
-committed DBC and this generator disagree. Every number here is SI (m, rad, N, N*m, s; cycle times ms).
+Run ``.venv/bin/python -m cangrip.dbc.generate`` after editing a table: it writes ``gripper.dbc`` and the
+Python enums of its value tables (``enums.py``); ``tests/test_dbc.py`` fails when either committed file and
+this generator disagree. Every number here is SI (m, rad, N, N*m, s; cycle times ms).
 
 Layout: 11-bit ids, ``id = (node << 5) | cmd`` (ODrive style); node 0 = system/broadcast, nodes 1..8 =
 fingers. All signals are little endian (Intel), the codec relies on it. E2E-protected frames start with
@@ -396,11 +397,51 @@ def render() -> str:
     return "\n".join(out)
 
 
+#: the Python enums generated from the value tables: (class, base, table, docstring)
+ENUMS: tuple[tuple[str, str, dict[int, str], str], ...] = (
+    ("NodeState", "IntEnum", NODE_STATE, "Finger MCU state (Status.State, Heartbeat.State)."),
+    ("IkStatus", "IntEnum", IK_STATUS, "Result of the finger's inverse kinematics (Status.IkStatus)."),
+    ("NodeCommand", "IntEnum", NODE_COMMAND, "NMT-like command to a finger (NodeCommand.Command)."),
+    ("FaultKind", "IntEnum", {0: "none", **FAULT_KIND},
+     "Fault injected into the plant (FaultInject.Kind, PlantEvent.Kind; 0 = none in PlantEvent)."),
+    ("PlantEventKind", "IntEnum", PLANT_EVENT, "Plant event (PlantEvent.Event)."),
+    ("ParamId", "IntEnum", PARAM_ID,
+     "Finger parameter addressed by ConfigWrite / ConfigAck (Index = joint 1..3 or 0; gravity: 1 = g_x, 2 = g_y)."),
+    ("ConfigResult", "IntEnum", CONFIG_RESULT, "Answer of a finger to a ConfigWrite (ConfigAck.Result)."),
+    ("Fault", "IntFlag", FAULTS,
+     "Latched fault bits (Status.Faults, Heartbeat.Faults); only clear_faults / reset clears them."),
+    ("Limit", "IntFlag", LIMITS, "Currently-limiting statuses (Status.Limits), recomputed, never latched."),
+    ("JointMask", "IntFlag", JOINT_MASK,
+     "Joint bit masks (Status.MovedPattern, Status.BlockedMask): bit j-1 = joint j."),
+)
+ENUMS_PATH = Path(__file__).with_name("enums.py")
+
+
+def render_enums() -> str:
+    """The Python source of ``dbc/enums.py``: one class per value table, members as the DBC names them."""
+    out = ['"""The enums of gripper.dbc\'s value tables, written by ``python -m cangrip.dbc.generate``: do not edit.',
+           "",
+           "Each member is the DBC's name in upper case with its raw value; ``tests/test_dbc.py`` checks them against",
+           "the committed DBC as cantools reads it.", '"""', "", "from enum import IntEnum, IntFlag", "",
+           "__all__ = [", *(f'    "{name}",' for name, *_ in sorted(ENUMS)), "]"]
+    for name, base, table, doc in ENUMS:
+        out += ["", "", f"class {name}({base}):", f'    """{doc}"""', ""]
+        width = 4 if base == "IntFlag" else 0
+        for raw, member in sorted(table.items()):
+            value = f"0x{raw:0{width}X}" if base == "IntFlag" else str(raw)
+            out.append(f"    {member.upper()} = {value}")
+    return "\n".join(out) + "\n"
+
+
 def main() -> int:
-    """Write the DBC next to this file (or to the path given as the only argument)."""
+    """Write the DBC and its Python enums next to this file (or the DBC to the path given as the only
+    argument)."""
     path = Path(sys.argv[1]) if len(sys.argv) > 1 else DBC_PATH
     path.write_text(render(), encoding="ascii")
     print(f"wrote {path}")
+    if len(sys.argv) <= 1:
+        ENUMS_PATH.write_text(render_enums(), encoding="ascii")
+        print(f"wrote {ENUMS_PATH}")
     return 0
 
 

@@ -181,3 +181,8 @@ def test_default_rates_fit_60_percent_for_three_fingers(db: cantools.database.ca
         total += (55 + 10 * msg.length) * 1000 / msg.cycle_time
     assert total / 1e6 == pytest.approx(0.4308)
     assert total / 1e6 <= 0.60
+
+
+def test_the_committed_enums_are_what_the_generator_writes() -> None:
+    """dbc/enums.py is generated from the same tables as the DBC (python -m cangrip.dbc.generate)."""
+    assert generate.ENUMS_PATH.read_text(encoding="ascii") == generate.render_enums()
