@@ -28,7 +28,11 @@ import can
 from cangrip import dbc
 from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.candump import LogError, LogFrame, read_log
+from cangrip.firmware_py.node import NodeConfig
+from cangrip.hil_sim.jsonout import to_jsonable
+from cangrip.hil_sim.launcher import SimTimeTap, VirtualRig, write_outputs
 from cangrip.hil_sim.scenario import Scenario
+from cangrip.hil_sim.wiring import Wiring, node_makers
 
 #: the DBC node name of the host coordinator (BU_ and message senders)
 HOST_SENDER = "Host"
@@ -239,36 +243,30 @@ class DriveResult:
 
 
 async def drive(script: HostScript, scenario: Scenario, out_dir: Path, *, proto: dbc.Protocol | None = None,
-                mcu_config: Any = None, progress: bool = False) -> DriveResult:
+                mcu_config: NodeConfig | None = None, progress: bool = False) -> DriveResult:
     """Run fresh MCUs and a fresh plant in lockstep, fed by ``script`` instead of a host; writes out_dir/run.log.
 
     :param mcu_config: a ``firmware_py.node.NodeConfig`` for every MCU (None = the default firmware).
     """
-    from cangrip.firmware_py.node import McuNode
-    from cangrip.hil_sim.launcher import SimTimeTap, VirtualRig, run_until_plant_ends
-    from cangrip.hil_sim.plant_node import PlantNode
-
     proto = proto or dbc.load_protocol()
     rig = VirtualRig("cangrip-drive", scenario, desc=f"drive {scenario.name}", progress=progress)
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = out_dir / "run.log"
+    # the feeder goes first, where the host's task was; the MCUs and the plant get their acceptance filters
+    # as in run_inprocess (the feeder has none: it takes every frame)
+    makers = {"feeder": lambda bus: HostFeeder(bus, script, proto=proto),
+              **node_makers(scenario, proto=proto, host=False, mcu_config=mcu_config, plant_mode="lockstep",
+                            expect_host=script.has_host_tick)}
     with open(log_path, "w", encoding="ascii") as log_file:
         try:
             tap = SimTimeTap(rig.bus(), log_file, rate_hz=scenario.control_rate_hz, sim_time=True,
                              on_tick=rig.on_tick)
-            feeder = HostFeeder(rig.bus(), script, proto=proto)
-            mcus = [McuNode(rig.bus(), i, proto=proto, config=mcu_config)
-                    for i in range(1, scenario.fingers.count + 1)]
-            plant = PlantNode(rig.bus(), scenario, proto=proto, mode="lockstep", expect_host=script.has_host_tick)
-            for mcu in mcus:  # acceptance filters as in run_inprocess (the feeder takes every frame)
-                mcu.bus.set_filters(mcu.can_filters)
-            plant.bus.set_filters(plant.can_filters)
-            # the feeder goes first, where the host's task was
-            nodes = [("feeder", feeder), *((f"finger{i}", m) for i, m in enumerate(mcus, 1))]
-            summaries, wall = await run_until_plant_ends(tap, nodes, plant)
+            wiring = Wiring(makers, lambda _name: rig.bus(), recorder=tap)
+            wiring.build_all()
+            summaries, wall = await wiring.run_to_end()
         finally:
             rig.close()
-    return DriveResult(summaries, wall, log_path)
+    return DriveResult({name: to_jsonable(s) for name, s in summaries.items()}, wall, log_path)
 
 
 def drive_main(log: str, *, out: str | None, scenario: str | None, proto: dbc.Protocol | None = None) -> int:
@@ -307,8 +305,6 @@ def drive_main(log: str, *, out: str | None, scenario: str | None, proto: dbc.Pr
 
     write_scenario(sc, out_dir / "scenario.yaml")  # so that a drive of this log finds its plant
     try:  # the run report of the new log, as `cangrip run` writes it (no plot)
-        from cangrip.hil_sim.launcher import write_outputs
-
         write_outputs(sc, out_dir, result.summaries, result.wall_s, mode="closed-loop replay", plot=False)
     except Exception as exc:  # the log is the product; a report that cannot be built must not hide it
         print(f"cangrip replay --drive: no report.json: {type(exc).__name__}: {exc}", file=sys.stderr)

@@ -1,15 +1,15 @@
-"""The launcher: start the host, the finger MCUs and the plant on one bus, record every frame, report.
+"""The launcher: run the host, the finger MCUs and the plant in this process on one bus, record every frame, report.
 
-In one process (the default) every node is an asyncio task on its own python-can ``virtual`` bus of one
-channel, and a tap on a further bus writes the candump -L log. In lockstep mode the log's timestamps are
-the simulated time (the plant's SYNC tick), so the same scenario and seed give the same log.
+Every node is an asyncio task on its own python-can ``virtual`` bus of one channel (wired by
+:class:`cangrip.hil_sim.wiring.Wiring`), and a tap on a further bus writes the candump -L log. In lockstep
+mode the log's timestamps are the simulated time (the plant's SYNC tick), so the same scenario and seed give
+the same log.
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
-import time
 import uuid
 from collections import Counter
 from collections.abc import Callable
@@ -25,6 +25,7 @@ from cangrip.dbc.transport import make_bus
 from cangrip.dbc.virtual import FilteringVirtualBus
 from cangrip.hil_sim.jsonout import to_jsonable
 from cangrip.hil_sim.scenario import Scenario
+from cangrip.hil_sim.wiring import Wiring, node_makers
 
 SYNC_ID = 0x001
 
@@ -141,51 +142,12 @@ class VirtualRig:
             self.bar.close()
 
 
-async def run_until_plant_ends(tap: SimTimeTap, nodes: list[tuple[str, Any]], plant: Any
-                               ) -> tuple[dict[str, Any], float]:
-    """Start the tap, then ``nodes`` in order (each waited for until it listens, when it has ``ready``),
-    run the plant to its end, stop the others and collect every summary (as JSON values).
-
-    Returns the summaries and the plant's wall time, s; the buses stay open (the caller owns them).
-    """
-    tasks: dict[str, asyncio.Task[Any]] = {"tap": asyncio.create_task(tap.run())}
-    summaries: dict[str, Any] = {}
-    try:
-        for name, node in nodes:
-            tasks[name] = asyncio.create_task(node.run())
-        for _name, node in nodes:
-            ready = getattr(node, "ready", None)
-            if ready is not None:
-                await ready.wait()
-        await asyncio.sleep(0)
-        t0 = time.perf_counter()
-        summaries["plant"] = to_jsonable(await plant.run())
-        wall = time.perf_counter() - t0
-        for _name, node in nodes:
-            node.stop()
-        for name, _node in nodes:
-            summaries[name] = to_jsonable(await asyncio.wait_for(tasks[name], timeout=10.0))
-        for _ in range(3):
-            await asyncio.sleep(0)
-        tap.drain()
-    finally:
-        for t in tasks.values():
-            t.cancel()
-        await asyncio.gather(*tasks.values(), return_exceptions=True)
-        await tap.aclose()
-    return summaries, wall
-
-
 async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = True,
                         proto: dbc.Protocol | None = None, deadline_s: float = 0.5) -> tuple[dict[str, Any], float]:
     """Run every node as a task of this process on a python-can virtual channel.
 
     Returns the node summaries (as JSON-able dicts) and the wall time of the run, s. Writes run.log.
     """
-    from cangrip.firmware_py.node import McuNode
-    from cangrip.hil_sim.plant_node import PlantNode
-    from cangrip.host.node import HostNode
-
     proto = proto or dbc.load_protocol()
     if scenario.bus_faults:
         return await _run_with_bus_faults(scenario, out_dir, proto=proto, deadline_s=deadline_s)
@@ -195,19 +157,15 @@ async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = T
         try:
             tap = SimTimeTap(rig.bus(), log_file, rate_hz=scenario.control_rate_hz,
                              sim_time=scenario.mode == "lockstep", on_tick=rig.on_tick)
-            host = HostNode(rig.bus(), scenario, proto=proto)
-            mcus = [McuNode(rig.bus(), i, proto=proto) for i in range(1, scenario.fingers.count + 1)]
-            plant = PlantNode(rig.bus(), scenario, proto=proto, mode=scenario.mode, deadline_s=deadline_s)
-            # acceptance filters, as the nodes' CAN controllers would have: each bus gets only its frames
-            host.bus.set_filters(host.can_filters)
-            for mcu in mcus:
-                mcu.bus.set_filters(mcu.can_filters)
-            plant.bus.set_filters(plant.can_filters)
-            nodes = [("host", host), *((f"finger{i}", m) for i, m in enumerate(mcus, 1))]
-            summaries, wall = await run_until_plant_ends(tap, nodes, plant)
+            # every bus on the channel (tap, host, MCUs, plant) before any node sends; each with its node's
+            # acceptance filters, as the nodes' CAN controllers would have them
+            wiring = Wiring(node_makers(scenario, proto=proto, deadline_s=deadline_s), lambda _name: rig.bus(),
+                            recorder=tap)
+            wiring.build_all()
+            summaries, wall = await wiring.run_to_end()
         finally:
             rig.close()
-    return summaries, wall
+    return {name: to_jsonable(s) for name, s in summaries.items()}, wall
 
 
 async def _run_with_bus_faults(scenario: Scenario, out_dir: Path, *, proto: dbc.Protocol,
