@@ -1,10 +1,10 @@
 """A bench rig for the console: the plant and the finger MCUs on one bus, no host node.
 
 ``BenchRig(bus_factory, scenario)`` starts one ``McuNode`` per finger and the ``PlantNode`` as asyncio tasks
-of this process, each on its own bus from ``bus_factory`` (for a python-can ``virtual`` channel every node
-needs its own bus object). The scenario's scheduled faults are dropped (the console injects faults) and its
-duration is made long (``duration_s``, default 3600 s, the schema's maximum), so the rig runs until
-:meth:`BenchRig.stop`.
+of this process (wired by :class:`hil_sim.wiring.Wiring`), each on its own bus from ``bus_factory`` (for a
+python-can ``virtual`` channel every node needs its own bus object). The scenario's scheduled faults are
+dropped (the console injects faults) and its duration is made long (``duration_s``, default 3600 s, the
+schema's maximum), so the rig runs until :meth:`BenchRig.stop`.
 
 Lockstep with ``expect_host=True`` (the default): the plant waits for HostTick(k) on host ticks, so whoever
 drives the rig (``cangrip console --host``) sends it after its batch, as the host node does
@@ -29,12 +29,17 @@ import signal
 import sys
 import uuid
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import can
 
 from cangrip import dbc
-from cangrip.hil_sim.scenario import Scenario
+from cangrip.dbc.transport import make_bus
+from cangrip.firmware_py.node import McuNode
+from cangrip.hil_sim.jsonout import to_jsonable
+from cangrip.hil_sim.plant_node import PlantNode
+from cangrip.hil_sim.scenario import Scenario, SchemaError, load_scenario
+from cangrip.hil_sim.wiring import PLANT, Wiring, node_makers
 
 #: the longest rig run the scenario schema allows, s
 RIG_DURATION_S = 3600.0
@@ -61,75 +66,59 @@ class BenchRig:
     def __init__(self, bus_factory: Callable[[], can.BusABC], scenario: Scenario, *,
                  proto: dbc.Protocol | None = None, expect_host: bool = True, deadline_s: float = 0.5,
                  mode: str | None = None, duration_s: float = RIG_DURATION_S) -> None:
-        from cangrip.firmware_py.node import McuNode
-        from cangrip.hil_sim.plant_node import PlantNode
-
         self.proto = proto or dbc.load_protocol()
         self.scenario = rig_scenario(scenario, duration_s=duration_s)
         self.buses: list[can.BusABC] = []
+        run_mode = mode or self.scenario.mode
+        if run_mode not in ("lockstep", "realtime"):
+            raise ValueError(f"BenchRig: mode must be 'lockstep' or 'realtime', got {run_mode!r}")
 
-        def bus() -> can.BusABC:
+        def bus(_name: str) -> can.BusABC:
             b = bus_factory()
             self.buses.append(b)
             return b
 
-        self.mcus = [McuNode(bus(), i, proto=self.proto) for i in range(1, self.scenario.fingers.count + 1)]
-        run_mode = mode or self.scenario.mode
-        if run_mode not in ("lockstep", "realtime"):
-            raise ValueError(f"BenchRig: mode must be 'lockstep' or 'realtime', got {run_mode!r}")
-        self.plant = PlantNode(bus(), self.scenario, proto=self.proto, mode=run_mode,  # type: ignore[arg-type]
-                               deadline_s=deadline_s, expect_host=expect_host)
-        self._tasks: dict[str, asyncio.Task[Any]] = {}
+        # no acceptance filters: the rig's nodes see every frame on the bus (the console's too)
+        makers = node_makers(self.scenario, proto=self.proto, host=False,
+                             plant_mode=run_mode,  # type: ignore[arg-type]
+                             deadline_s=deadline_s, expect_host=expect_host)
+        self.wiring = Wiring(makers, bus, filters=False)
+        self.wiring.build_all()
+        self.mcus = [cast(McuNode, self.wiring.nodes[f"finger{i}"])
+                     for i in range(1, self.scenario.fingers.count + 1)]
+        self.plant = cast(PlantNode, self.wiring.nodes[PLANT])
 
     async def start(self) -> None:
         """Start the MCUs (each listening once its boot-up frame is out), then the plant (SYNC(0) next)."""
-        for m in self.mcus:
-            self._tasks[f"finger{m.finger}"] = asyncio.create_task(m.run(), name=f"rig-finger{m.finger}")
-        for m in self.mcus:
-            await m.ready.wait()
-        self._tasks["plant"] = asyncio.create_task(self.plant.run(), name="rig-plant")
+        await self.wiring.start()
+        self.wiring.start_node(PLANT)
 
     @property
     def running(self) -> bool:
         """True while the plant task runs."""
-        t = self._tasks.get("plant")
-        return t is not None and not t.done()
+        return self.wiring.plant_running
 
     async def stop(self, timeout_s: float = 10.0) -> dict[str, Any]:
         """Stop the plant, then the MCUs; returns their summaries as JSON-able dicts (wall timeout, s)."""
-        from cangrip.hil_sim.jsonout import to_jsonable
-
-        out: dict[str, Any] = {}
-        self.plant.stop()
-        if "plant" in self._tasks:
-            out["plant"] = to_jsonable(await asyncio.wait_for(self._tasks["plant"], timeout_s))
-            out["plant"].pop("truth", None)
-        for m in self.mcus:
-            m.stop()
-        for m in self.mcus:
-            task = self._tasks.get(f"finger{m.finger}")
-            if task is not None:
-                out[f"finger{m.finger}"] = to_jsonable(await asyncio.wait_for(task, timeout_s))
+        out = {name: to_jsonable(s) for name, s in (await self.wiring.stop(timeout_s=timeout_s)).items()}
+        if PLANT in out:
+            out[PLANT].pop("truth", None)
         return out
 
     async def wait(self) -> None:
         """Until the plant's run ends (its duration, or :meth:`stop`)."""
-        if "plant" in self._tasks:
-            await asyncio.shield(self._tasks["plant"])
+        task = self.wiring.tasks.get(PLANT)
+        if task is not None:
+            await asyncio.shield(task)
 
 
 def virtual_factory(channel: str | None = None) -> tuple[str, Callable[[], can.BusABC]]:
     """A fresh in-process virtual channel name and a factory of buses on it."""
-    from cangrip.dbc.transport import make_bus
-
     name = channel or f"cangrip-rig-{uuid.uuid4().hex[:8]}"
     return name, lambda: make_bus(f"virtual:{name}")
 
 
 async def _amain(args: argparse.Namespace) -> int:
-    from cangrip.dbc.transport import make_bus
-    from cangrip.hil_sim.scenario import load_scenario
-
     scenario = load_scenario(args.scenario)
     rig = BenchRig(lambda: make_bus(args.bus), scenario, expect_host=not args.no_host_ticks,
                    deadline_s=args.deadline, mode="realtime" if args.realtime else None,
@@ -155,8 +144,6 @@ async def _amain(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m cangrip.hil_sim.bench_rig``: the rig as its own process; returns the exit status."""
-    from cangrip.hil_sim.scenario import SchemaError
-
     ap = argparse.ArgumentParser(prog="python -m cangrip.hil_sim.bench_rig", description=__doc__.splitlines()[0])
     ap.add_argument("--bus", required=True, metavar="SPEC", help="socketcan:vcan0 or remote:ws://127.0.0.1:PORT")
     ap.add_argument("--scenario", default="default", help="a scenario file or built-in name")

@@ -1,8 +1,9 @@
 """Whole-system runs with fault-injecting buses in front of chosen nodes, and the figures they yield.
 
 ``run_system(scenario, faults={"host": [...], "finger2": [...]}, actions=[...])`` starts the plant, one MCU
-per finger and the host as asyncio tasks on one python-can virtual channel (like
-:func:`hil_sim.launcher.run_inprocess`), with each node's bus wrapped as ``Probe(FaultBus(virtual))``:
+per finger and the host as asyncio tasks on one python-can virtual channel (wired by
+:class:`hil_sim.wiring.Wiring`, like :func:`hil_sim.launcher.run_inprocess`, but without acceptance filters),
+with each node's bus wrapped as ``Probe(FaultBus(virtual))``:
 
 - ``FaultBus`` (dbc.faultbus) injects the seeded, counted faults of that node's rules; its clock is
   the simulated time (``tick / rate``, s), so ``Delay(seconds=)`` and bus-off durations are simulated s;
@@ -18,6 +19,7 @@ in tests/reliability/ compare these records with the truth. Time: simulated s un
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import math
 import time
@@ -39,6 +41,7 @@ from cangrip.dbc.transport import make_bus
 from cangrip.hil_sim.busfaults import Action
 from cangrip.hil_sim.jsonout import to_jsonable
 from cangrip.hil_sim.scenario import Scenario
+from cangrip.hil_sim.wiring import Node, NodeMaker, Wiring, node_makers
 
 __all__ = [
     "Action",
@@ -282,6 +285,9 @@ class _Tap:
         if self.writer is not None:
             self.writer.flush()
 
+    async def aclose(self) -> None:
+        await self.abus.aclose()
+
 
 class _ExcCounter(logging.Handler):
     """Counts log records that carry a traceback (a node's safety net caught an exception: a defect)."""
@@ -314,10 +320,6 @@ async def run_system(
     :param deadline_s: the plant's lockstep wait for a missing frame, wall s (short for runs with dead nodes).
     :param log_path: also write the tap's candump -L log there (simulated timestamps).
     """
-    from cangrip.firmware_py.node import McuNode
-    from cangrip.hil_sim.plant_node import PlantNode
-    from cangrip.host.node import HostNode
-
     proto = proto or dbc.load_protocol()
     faults = dict(faults or {})
     n = scenario.fingers.count
@@ -342,6 +344,12 @@ async def run_system(
         run.probes.setdefault(name, []).append(probe)
         return probe
 
+    makers = node_makers(scenario, proto=proto, host_options=host_options, plant_mode="lockstep",
+                         deadline_s=deadline_s)
+    for finger in range(1, n + 1):  # each MCU's receiver keeps the host commands it accepted
+        makers[f"finger{finger}"] = functools.partial(_recording_mcu, makers[f"finger{finger}"], clock,
+                                                      run.accepted[finger])
+
     loop = asyncio.get_running_loop()
     old_handler = loop.get_exception_handler()
 
@@ -352,41 +360,13 @@ async def run_system(
     exc_handler = _ExcCounter(run.exceptions)
     logging.getLogger().addHandler(exc_handler)
 
-    tasks: dict[str, asyncio.Task[Any]] = {}
-    nodes: dict[str, Any] = {}
-    node_bus_of: dict[str, can.BusABC] = {}
     pending_actions = sorted(actions, key=lambda a: a.tick)
     stalled: list[can.BusABC] = []
     background: set[asyncio.Task[Any]] = set()
 
-    def start_mcu(finger: int) -> None:
-        name = f"finger{finger}"
-        b = node_bus(name)
-        node = McuNode(b, finger, proto=proto)
-        node.receiver = _RecordingReceiver(node.receiver, clock, run.accepted[finger])  # type: ignore[assignment]
-        nodes[name], node_bus_of[name] = node, b
-        tasks[name] = asyncio.create_task(node.run(), name=name)
-
-    def start_host() -> None:
-        b = node_bus("host")
-        node = HostNode(b, scenario, proto=proto, **dict(host_options or {}))
-        nodes["host"], node_bus_of["host"] = node, b
-        tasks["host"] = asyncio.create_task(node.run(), name="host")
-
     async def crash(name: str) -> None:
-        task = tasks.pop(name)
-        task.cancel()
-        res = await asyncio.gather(task, return_exceptions=True)
-        node = nodes.pop(name)
-        if not isinstance(res[0], BaseException):
-            run.summaries[f"{name}#{incarnation[name] - 1}"] = res[0]
-        else:
-            summary = getattr(node, "summary", None)
-            s = summary() if callable(summary) else summary
-            if s is None and hasattr(node, "core"):
-                s = node.core.summary()
-            run.summaries[f"{name}#{incarnation[name] - 1}"] = s
-        node_bus_of.pop(name).shutdown()
+        key = f"{name}#{incarnation[name] - 1}"  # the incarnation that dies (a restart may count the next)
+        run.summaries[key] = await wiring.crash(name)
 
     def on_tick(tick: int) -> None:
         while pending_actions and pending_actions[0].tick <= tick:
@@ -397,12 +377,9 @@ async def run_system(
                 background.add(t)
             elif act.kind == "restart":
                 async def restart(a: Action = act) -> None:
-                    while a.node in tasks:  # a crash of the same tick finishes first
+                    while a.node in wiring.tasks:  # a crash of the same tick finishes first
                         await asyncio.sleep(0)
-                    if a.node == "host":
-                        start_host()
-                    else:
-                        start_mcu(int(a.node.removeprefix("finger")))
+                    wiring.start_node(a.node)
                 t = asyncio.ensure_future(restart())
                 background.add(t)
             elif act.kind == "bus_off":
@@ -418,36 +395,26 @@ async def run_system(
     tap_bus = make_bus(f"virtual:{channel}")
     raw_buses.append(tap_bus)
     tap = _Tap(tap_bus, clock, run.frames, log_file, on_tick)
-    tap_task = asyncio.create_task(tap.run(), name="tap")
+    # no acceptance filters: every node's FaultBus sees (and may corrupt or flood) every frame; the plant's
+    # bus joins the channel only when it starts, after the others booted
+    wiring = Wiring(makers, node_bus, filters=False, recorder=tap)
     t0 = time.perf_counter()
     try:
-        start_host()
-        for i in range(1, n + 1):
-            start_mcu(i)
+        await wiring.start(wait_ready=False)
         await asyncio.sleep(0)
-        plant = PlantNode(node_bus("plant"), scenario, proto=proto, mode="lockstep", deadline_s=deadline_s)
         try:
-            run.summaries["plant"] = await plant.run()
+            run.summaries["plant"], _ = await wiring.run_plant()
         except Exception as exc:
             run.exceptions.append(f"plant: {type(exc).__name__}: {exc}")
         run.wall_s = time.perf_counter() - t0
         for t in list(background):
             await t
-        for name in list(tasks):
-            nodes[name].stop()
-        for name, task in list(tasks.items()):
-            try:
-                run.summaries[name] = await asyncio.wait_for(task, timeout=10.0)
-            except Exception as exc:
-                run.exceptions.append(f"{name}: {type(exc).__name__}: {exc}")
-        for _ in range(3):
-            await asyncio.sleep(0)
-        tap.drain()
+        run.summaries.update(await wiring.stop(errors=run.exceptions))
     finally:
-        for t in [*tasks.values(), tap_task, *background]:
+        for t in background:
             t.cancel()
-        await asyncio.gather(*tasks.values(), tap_task, *background, return_exceptions=True)
-        await tap.abus.aclose()
+        await wiring.aclose()
+        await asyncio.gather(*background, return_exceptions=True)
         for sb in stalled:
             q = getattr(sb, "queue", None)
             run.stalled_pending += q.qsize() if q is not None else 0
@@ -462,6 +429,13 @@ async def run_system(
         logging.getLogger().removeHandler(exc_handler)
         loop.set_exception_handler(old_handler)
     return run
+
+
+def _recording_mcu(make: NodeMaker, clock: SimClock, out: list[CmdRecord], bus: can.BusABC) -> Node:
+    """An MCU from ``make`` whose receiver also keeps every host command it accepts in ``out``."""
+    node = make(bus)
+    node.receiver = _RecordingReceiver(node.receiver, clock, out)  # type: ignore[attr-defined]
+    return node
 
 
 def summaries_json(run: SystemRun) -> dict[str, Any]:
