@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 import cangrip.host.node as hn
+import cangrip.host.stream as hs
 from cangrip.hil_sim.launcher import run_inprocess
 from cangrip.hil_sim.scenario import load_scenario
 
@@ -25,7 +26,7 @@ def main() -> None:
     tick_t: list[float] = []
     sp_t: list[float] = []
     other_t: list[float] = []
-    orig_sync, orig_sp = hn.HostCore._on_sync, hn.setpoints
+    orig_sync, orig_sp = hn.HostCore._on_sync, hs.setpoints  # the set-point stream's planner.setpoints
 
     def on_sync(self: Any, tick: int) -> Any:
         t0 = time.perf_counter()
@@ -39,7 +40,7 @@ def main() -> None:
         sp_t.append(time.perf_counter() - t0)
         return r
 
-    hn.HostCore._on_sync, hn.setpoints = on_sync, sp  # type: ignore[method-assign]
+    hn.HostCore._on_sync, hs.setpoints = on_sync, sp  # type: ignore[method-assign]
     with tempfile.TemporaryDirectory() as out:
         asyncio.run(run_inprocess(load_scenario("default"), Path(out), progress=False))
     print(f"{'per tick (µs)':<48} {'n':>6} {'median':>8} {'p99':>9} {'max':>9}")

@@ -37,6 +37,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
                "cangrip.hil_sim.plant_node")),
     ("host", ("cangrip.host", "cangrip.host.forces", "cangrip.host.planner",
               "cangrip.host.trajectory", "cangrip.host.supervisor", "cangrip.host.scenario_map",
+              "cangrip.host.outbox", "cangrip.host.arming", "cangrip.host.decisions", "cangrip.host.stream",
               "cangrip.host.node")),
     ("tools", ("cangrip.*", "cangrip")),
 )

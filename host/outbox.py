@@ -1,0 +1,67 @@
+"""The host's outgoing frames: its encoders, one batch of frames per host tick, every frame counted by message."""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Sequence
+
+import can
+
+from cangrip import dbc
+from cangrip.dbc import NodeCommand
+
+LOG = logging.getLogger("cangrip.host")
+
+#: the host's command frames to each finger
+FINGER_COMMANDS = ("NodeCommand", "ConfigWrite", "TipTarget", "ForceSetpoint")
+
+
+class Outbox:
+    """The host's encoders (one per message and finger, so each keeps its own E2E counter) and the counts
+    of what they encoded.
+
+    :param proto: the protocol.
+    :param fingers: the finger numbers (1..8) the host commands.
+    """
+
+    def __init__(self, proto: dbc.Protocol, fingers: Sequence[int]) -> None:
+        self._enc: dict[tuple[str, int | None], dbc.Encoder] = {}
+        for f in fingers:
+            for base in FINGER_COMMANDS:
+                self._enc[(base, f)] = proto.encoder(base, f)
+        self._enc[("HostTick", None)] = proto.encoder("HostTick")
+        #: frames encoded, by message base name
+        self.sent: Counter[str] = Counter()
+        #: frames that could not be encoded (a bad value; logged, left out of the batch)
+        self.encode_errors = 0
+
+    def batch(self, tick: int, t_s: float) -> Batch:
+        """An empty batch for host tick ``tick`` at simulated time ``t_s`` (s, the frames' timestamp)."""
+        return Batch(self, tick, t_s)
+
+
+class Batch:
+    """The frames of one host tick, in the order they are put (the order they go on the bus)."""
+
+    def __init__(self, outbox: Outbox, tick: int, t_s: float) -> None:
+        self._outbox = outbox
+        self.tick = tick
+        self.t_s = t_s
+        self.frames: list[can.Message] = []
+
+    def put(self, base: str, finger: int | None, values: dict[str, float | None]) -> None:
+        """Encode message ``base`` (of ``finger``; None for a system message) and append it; a value that
+        cannot be encoded is counted and logged, never raised (one bad value must not stop the batch)."""
+        ob = self._outbox
+        try:
+            self.frames.append(ob._enc[(base, finger)].encode(values, timestamp=self.t_s))
+        except dbc.EncodeError as exc:
+            ob.encode_errors += 1
+            LOG.error("tick %s: %s", self.tick, exc)
+            return
+        ob.sent[base] += 1
+
+    def command(self, finger: int, cmd: NodeCommand) -> None:
+        """Append a NodeCommand to ``finger``."""
+        self.put("NodeCommand", finger, {"Command": int(cmd)})
