@@ -23,7 +23,9 @@ from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.candump import CandumpLineError, CandumpWriter
 from cangrip.dbc.transport import make_bus
 from cangrip.dbc.virtual import FilteringVirtualBus
+from cangrip.hil_sim.busfaults import bus_fault_plan, describe
 from cangrip.hil_sim.jsonout import to_jsonable
+from cangrip.hil_sim.reliability import run_system, summaries_json
 from cangrip.hil_sim.scenario import Scenario
 from cangrip.hil_sim.wiring import Wiring, node_makers
 
@@ -172,9 +174,6 @@ async def _run_with_bus_faults(scenario: Scenario, out_dir: Path, *, proto: dbc.
                                deadline_s: float) -> tuple[dict[str, Any], float]:
     """A run whose scenario has bus faults: every node's bus wrapped in a seeded FaultBus (simulated clock),
     crashes, restarts, bus-offs and floods scripted by tick (hil_sim.reliability.run_system)."""
-    from cangrip.hil_sim.busfaults import bus_fault_plan, describe
-    from cangrip.hil_sim.reliability import run_system, summaries_json
-
     faults, actions = bus_fault_plan(scenario)
     out_dir.mkdir(parents=True, exist_ok=True)
     run = await run_system(scenario, faults=faults, actions=actions, seed=scenario.seed,
