@@ -23,8 +23,8 @@ import numpy as np
 from cangrip import dbc
 from cangrip.dbc import Accepted, ConfigResult, Fault, Limit, NodeCommand, Protocol, Rejected, RejectReason
 from cangrip.dbc.asyncbus import AsyncBus, TransportClosed
+from cangrip.dbc.enums import NodeState
 from cangrip.firmware_py.estimator import KalmanBackend
-from cangrip.firmware_py.faults import NodeState
 from cangrip.firmware_py.kinematics import fk
 from cangrip.firmware_py.statemachine import (
     CommandKind,
@@ -327,7 +327,7 @@ class McuProgram:
             self._note(self.core.on_command(CommandKind.CLEAR, None, now))
         elif cmd == NodeCommand.ENTER_PREOP:
             kind = CommandKind.STOP if self.state == NodeState.OPERATIONAL else CommandKind.KEEPALIVE
-            if self.state in (NodeState.FAULT, NodeState.COMMAND_TIMEOUT):
+            if self.state in (NodeState.FAULT, NodeState.TIMEOUT):
                 self._refusal(f"enter_preop: refused in {self.state.name} (clear the faults first)")
             self._note(self.core.on_command(kind, None, now))
         self._sync_ik(was)

@@ -28,10 +28,11 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cangrip.dbc.enums import Fault, Limit, NodeState
 from cangrip.firmware_py.blockdetect import BlockConfig, BlockDetector
 from cangrip.firmware_py.control import Controller, check_gains
 from cangrip.firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
-from cangrip.firmware_py.faults import STOPPING_FAULTS, ZERO_TORQUE_FAULTS, LatchedFault, LimitStatus, NodeState
+from cangrip.firmware_py.faults import STOPPING_FAULTS, ZERO_TORQUE_FAULTS
 from cangrip.firmware_py.gains import DEFAULT_TORQUE_LIMIT_NM, DEFAULT_WATCHDOG_S, GainSet
 from cangrip.firmware_py.interp import DEFAULT_HOST_PERIOD_S, InterpMode, TargetInterpolator
 from cangrip.firmware_py.model import DEFAULT_LINK_M, DiagonalModel, RigidModel, forward_dynamics, jacobian
@@ -202,7 +203,7 @@ class Refused:
 class FaultLatched:
     """New latched fault bits (report them; EMCY-like)."""
 
-    faults: LatchedFault
+    faults: Fault
     detail: str
 
 
@@ -234,7 +235,7 @@ class Transition:
     """The state after an event, the latched faults, and what the node must do."""
 
     state: NodeState
-    faults: LatchedFault
+    faults: Fault
     actions: tuple[Action, ...] = ()
 
 
@@ -244,7 +245,7 @@ class McuStateMachine:
     def __init__(self, dt_s: float = 0.004) -> None:
         self.dt_s = dt_s
         self.state = NodeState.BOOT
-        self.faults = LatchedFault.NONE
+        self.faults = Fault(0)
         self.config: McuConfig | None = None
         self.last_command_s: float | None = None
         self.hold_q: FloatArray | None = None
@@ -262,13 +263,13 @@ class McuStateMachine:
     @property
     def drive_mode(self) -> DriveMode:
         """OFF, HOLD (``hold_q`` under ``torque_cap_nm``) or TRACK, derived from the state."""
-        if self.state in (NodeState.OPERATIONAL, NodeState.COMMAND_TIMEOUT, NodeState.FAULT) and (
+        if self.state in (NodeState.OPERATIONAL, NodeState.TIMEOUT, NodeState.FAULT) and (
             self.hold_q is None and self.target is None
         ):
             return DriveMode.OFF
         if self.state == NodeState.OPERATIONAL:
             return DriveMode.TRACK if self.target is not None else DriveMode.HOLD
-        if self.state == NodeState.COMMAND_TIMEOUT:
+        if self.state == NodeState.TIMEOUT:
             return DriveMode.HOLD
         if self.state == NodeState.FAULT:
             if self.faults & ZERO_TORQUE_FAULTS or self.hold_q is None or self.config is None:
@@ -361,8 +362,8 @@ class McuStateMachine:
             reason = check_config(cfg, self.dt_s)
         if reason:
             self.refused_reason = reason
-            new = LatchedFault.CONFIG_REFUSED & ~self.faults
-            self.faults |= LatchedFault.CONFIG_REFUSED
+            new = Fault.CONFIG_REFUSED & ~self.faults
+            self.faults |= Fault.CONFIG_REFUSED
             self._resume = NodeState.PREOP
             self.state = NodeState.FAULT
             return self._t(Refused(CommandKind.CONFIGURE, reason), FaultLatched(new, reason), TorqueOff())
@@ -399,13 +400,13 @@ class McuStateMachine:
         return self._t(NewTarget(th.copy()))
 
     def _clear(self, now_s: float, q_now: ArrayLike | None) -> Transition:
-        if self.state not in (NodeState.FAULT, NodeState.COMMAND_TIMEOUT) and not self.faults:
+        if self.state not in (NodeState.FAULT, NodeState.TIMEOUT) and not self.faults:
             return self._t()
         if self.state in (NodeState.OPERATIONAL, NodeState.PREOP):
             # only non-stopping bits (JOINT_BLOCKED) were latched: clear them and carry on as before
-            self.faults = LatchedFault.NONE
+            self.faults = Fault(0)
             return self._t()
-        self.faults = LatchedFault.NONE
+        self.faults = Fault(0)
         self.refused_reason = ""
         if self.config is None or self._resume == NodeState.PREOP:
             self.state = NodeState.PREOP
@@ -416,7 +417,7 @@ class McuStateMachine:
         return self._t(self._hold_here(q_now))
 
     def on_fault(
-        self, faults: LatchedFault, now_s: float, detail: str, q_now: ArrayLike | None = None
+        self, faults: Fault, now_s: float, detail: str, q_now: ArrayLike | None = None
     ) -> Transition:
         """A detector reports fault bits; stopping ones enter FAULT, JOINT_BLOCKED is only latched."""
         new = faults & ~self.faults
@@ -425,7 +426,7 @@ class McuStateMachine:
         self.faults |= faults
         actions: list[Action] = [FaultLatched(new, detail)]
         if new & STOPPING_FAULTS and self.state != NodeState.BOOT:
-            was_holding = self.state in (NodeState.OPERATIONAL, NodeState.COMMAND_TIMEOUT)
+            was_holding = self.state in (NodeState.OPERATIONAL, NodeState.TIMEOUT)
             if self.state != NodeState.FAULT:
                 self._resume = NodeState.OPERATIONAL if was_holding else NodeState.PREOP
             self.state = NodeState.FAULT
@@ -443,13 +444,13 @@ class McuStateMachine:
             return self._t()
         last = self.last_command_s
         if last is None or now_s - last > self.config.watchdog_timeout_s + WATCHDOG_SLACK_S:
-            self.faults |= LatchedFault.COMMAND_TIMEOUT
+            self.faults |= Fault.COMMAND_TIMEOUT
             self._resume = NodeState.OPERATIONAL
-            self.state = NodeState.COMMAND_TIMEOUT
+            self.state = NodeState.TIMEOUT
             age = math.inf if last is None else now_s - last
             hold = self._hold_here(q_now if q_now is not None else self.hold_q)
             detail = f"watchdog: no valid command for {age:.3f} s"
-            return self._t(FaultLatched(LatchedFault.COMMAND_TIMEOUT, detail), hold)
+            return self._t(FaultLatched(Fault.COMMAND_TIMEOUT, detail), hold)
         return self._t()
 
 
@@ -458,19 +459,19 @@ class McuStateMachine:
 
 def limit_status(
     q_rad: FloatArray, cfg: McuConfig, saturated: bool, target_unreachable: bool = False
-) -> LimitStatus:
+) -> Limit:
     """The currently-limiting statuses of this tick (never latched)."""
-    flags = LimitStatus.NONE
+    flags = Limit(0)
     if saturated:
-        flags |= LimitStatus.TORQUE_SATURATED
+        flags |= Limit.TORQUE_SATURATED
     tol = cfg.stop_tol_rad
     # the same float comparisons as on numpy arrays (q <= lo + tol, q >= hi - tol), without building them
     if any(q <= float(lo) + tol or q >= float(hi) - tol
            for q, lo, hi in zip(np.asarray(q_rad, dtype=float).tolist(), cfg.q_min_rad, cfg.q_max_rad,
                                 strict=True)):
-        flags |= LimitStatus.ON_STOP
+        flags |= Limit.ON_STOP
     if target_unreachable:
-        flags |= LimitStatus.TARGET_UNREACHABLE
+        flags |= Limit.TARGET_UNREACHABLE
     return flags
 
 
@@ -480,8 +481,8 @@ class TickOutput:
 
     torque_nm: FloatArray  # finite, within the limit (or the hold cap)
     state: NodeState
-    faults: LatchedFault
-    limits: LimitStatus
+    faults: Fault
+    limits: Limit
     blocked: tuple[bool, ...]  # latched blocked-joint marks (for the IK and the host)
     q_rad: FloatArray  # estimated joint angles
     qd_rad_s: FloatArray  # estimated joint velocities
@@ -536,17 +537,17 @@ class FingerCore:
         clearing = kind == CommandKind.CLEAR and bool(self.sm.faults)
         if clearing:
             still = self.detector.clear()
-            if self.sm.faults & LatchedFault.SENSOR_FAULT:
+            if self.sm.faults & Fault.SENSOR_FAULT:
                 self.estimator.reset(self._q)
         tr = self._apply(self.sm.on_command(kind, values, now_s, q_now=self._q), now_s)
         if clearing and any(still):
             js = [j for j, b in enumerate(still) if b]
-            again = self.sm.on_fault(LatchedFault.JOINT_BLOCKED, now_s, f"joints {js} still blocked", self._q)
+            again = self.sm.on_fault(Fault.JOINT_BLOCKED, now_s, f"joints {js} still blocked", self._q)
             tr = Transition(again.state, again.faults, tr.actions + again.actions)
         if clearing and any(self.detector.transducer_fault):
             # a transducer found wrong that still says blocked stays untrusted: the fault is still present
             js = [j for j, b in enumerate(self.detector.transducer_fault) if b]
-            again = self.sm.on_fault(LatchedFault.TRANSDUCER_FAULT, now_s, f"joints {js}: transducer still wrong",
+            again = self.sm.on_fault(Fault.TRANSDUCER_FAULT, now_s, f"joints {js}: transducer still wrong",
                                      self._q)
             tr = Transition(again.state, again.faults, tr.actions + again.actions)
         return tr
@@ -591,7 +592,7 @@ class FingerCore:
             tr_flags = np.zeros(3, dtype=bool)
             events += self._apply(
                 self.sm.on_fault(
-                    LatchedFault.TRANSDUCER_FAULT, now_s, "transducer: malformed flags", self._q
+                    Fault.TRANSDUCER_FAULT, now_s, "transducer: malformed flags", self._q
                 ),
                 now_s,
             ).actions
@@ -606,7 +607,7 @@ class FingerCore:
         if est.sensor_fault:
             bad = [j for j, jk in enumerate(self.estimator.joints) if jk.sensor_fault]
             events += self._apply(
-                self.sm.on_fault(LatchedFault.SENSOR_FAULT, now_s, f"encoder: joints {bad}", q), now_s
+                self.sm.on_fault(Fault.SENSOR_FAULT, now_s, f"encoder: joints {bad}", q), now_s
             ).actions
         events += self._apply(self.sm.tick(now_s, q_now=self._q), now_s).actions
         torque_l = [0.0, 0.0, 0.0]
@@ -628,7 +629,7 @@ class FingerCore:
             out = self.controller.step(q, qd, ref_q, ref_qd, ref_qdd, fd, fm if fm is not None else fd)
             if out.nonfinite:
                 events += self._apply(
-                    self.sm.on_fault(LatchedFault.INTERNAL, now_s, "control law: non-finite torque", q), now_s
+                    self.sm.on_fault(Fault.INTERNAL, now_s, "control law: non-finite torque", q), now_s
                 ).actions
             else:
                 cap = self.sm.torque_cap_nm
@@ -651,13 +652,13 @@ class FingerCore:
                 if any(rep.newly_blocked):
                     js = [j for j, b in enumerate(rep.newly_blocked) if b]
                     events += self._apply(
-                        self.sm.on_fault(LatchedFault.JOINT_BLOCKED, now_s, f"joints {js} blocked", q), now_s
+                        self.sm.on_fault(Fault.JOINT_BLOCKED, now_s, f"joints {js} blocked", q), now_s
                     ).actions
                 if any(rep.newly_transducer_fault):
                     js = [j for j, b in enumerate(rep.newly_transducer_fault) if b]
                     events += self._apply(
                         self.sm.on_fault(
-                            LatchedFault.TRANSDUCER_FAULT, now_s, f"joints {js}: transducer disagrees", q
+                            Fault.TRANSDUCER_FAULT, now_s, f"joints {js}: transducer disagrees", q
                         ),
                         now_s,
                     ).actions

@@ -20,8 +20,7 @@ from enum import IntEnum
 import numpy as np
 
 from cangrip.dbc import ConfigResult, IkStatus, ParamId
-from cangrip.dbc import NodeState as WireState
-from cangrip.firmware_py.faults import NodeState
+from cangrip.dbc.enums import NodeState
 from cangrip.firmware_py.gains import MotionGains
 from cangrip.firmware_py.kinematics import IKResult, fk, solve
 from cangrip.firmware_py.model import RigidModel
@@ -416,11 +415,6 @@ class IkBook:
 # ---- frame values -------------------------------------------------------------------------------
 
 
-def wire_state(state: NodeState) -> WireState:
-    """The core's life-cycle state as Status.State / Heartbeat.State (same numbering for 0..4)."""
-    return WireState(int(state))
-
-
 def encoder_inputs(values: Mapping[str, float | None]) -> tuple[list[float], tuple[bool, bool, bool]]:
     """Encoders frame values -> (3 angles, rad, NaN for NoValue; 3 transducer flags)."""
     raw = [values[f"Q{j}"] for j in (1, 2, 3)]
@@ -438,7 +432,7 @@ def status_values(
 ) -> dict[str, float | None]:
     """Status frame values."""
     return {
-        "State": int(wire_state(state)),
+        "State": int(state),
         "IkStatus": int(IkStatus.NO_TARGET if report is None else report.status),
         "Faults": int(faults),
         "Limits": int(limits),
@@ -468,7 +462,7 @@ def tip_values(tip: Point) -> dict[str, float | None]:
     return {"X": _f(tip[0]), "Y": _f(tip[1])}
 
 
-def heartbeat_values(state: WireState | NodeState, faults: int) -> dict[str, float | None]:
+def heartbeat_values(state: NodeState, faults: int) -> dict[str, float | None]:
     """Heartbeat frame values."""
     return {"State": int(state), "Faults": int(faults)}
 

@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
+from cangrip.dbc.enums import Fault, Limit, NodeState
 from cangrip.firmware_py.estimator import DEFAULT_ENCODER_LSB_RAD
-from cangrip.firmware_py.faults import LatchedFault, LimitStatus, NodeState
 from cangrip.firmware_py.model import RigidModel
 from cangrip.firmware_py.statemachine import CommandKind, FingerCore, McuConfig, limit_status
 
@@ -84,20 +84,20 @@ def test_tracks_then_host_dies_latches_timeout_holds_under_cap_and_needs_clear()
     plant = Plant()
     core = started(plant)
     outs = run(core, plant, 1, 250)
-    assert all(o.state == NodeState.OPERATIONAL and o.faults == LatchedFault.NONE for o in outs)
+    assert all(o.state == NodeState.OPERATIONAL and o.faults == Fault(0) for o in outs)
     assert np.abs(plant.q - target(249 * DT + 0.004)).max() < 0.01  # tracking (one tick of lag allowed)
     # the host dies after its target at tick 250
     outs = run(core, plant, 250, 400, host_alive=lambda k: k == 250)
     states = [o.state for o in outs]
-    k_to = 250 + states.index(NodeState.COMMAND_TIMEOUT)
+    k_to = 250 + states.index(NodeState.TIMEOUT)
     assert k_to == 250 + 51  # last command at tick 250; 0.200 s later is tick 300; latched at 301
     q_at = plant.q.copy()
     held = outs[k_to - 250 :]
-    assert all(o.state == NodeState.COMMAND_TIMEOUT for o in held)
+    assert all(o.state == NodeState.TIMEOUT for o in held)
     assert all(np.abs(o.torque_nm).max() <= 0.15 + 1e-12 for o in held)  # 30 % of 0.5 N·m
     # the host comes back: targets are refused, the finger keeps holding
     run(core, plant, 400, 450)
-    assert core.sm.state == NodeState.COMMAND_TIMEOUT
+    assert core.sm.state == NodeState.TIMEOUT
     assert np.abs(plant.q - q_at).max() < 0.02
     q_clear = plant.q.copy()
     core.on_command(CommandKind.CLEAR, None, 450 * DT)
@@ -115,7 +115,7 @@ def test_encoder_nan_gives_zero_torque_at_once_and_sensor_fault() -> None:
     enc = plant.encoders()
     enc[1] = math.nan
     out = core.tick(100 * DT, enc, [False] * 3)
-    assert out.state == NodeState.FAULT and out.faults & LatchedFault.SENSOR_FAULT
+    assert out.state == NodeState.FAULT and out.faults & Fault.SENSOR_FAULT
     assert not out.torque_nm.any()
     outs = run(core, plant, 101, 150)
     assert all(not o.torque_nm.any() and o.state == NodeState.FAULT for o in outs)
@@ -131,16 +131,16 @@ def test_seized_joint_latches_joint_blocked_keeps_working_and_clear_relatches_wh
             plant.qd[2] = 0.0
 
     outs = run(core, plant, 1, 300, hook=seize)
-    k_b = next(k for k, o in enumerate(outs, start=1) if o.faults & LatchedFault.JOINT_BLOCKED)
+    k_b = next(k for k, o in enumerate(outs, start=1) if o.faults & Fault.JOINT_BLOCKED)
     assert k_b == 150  # the transducer reports it on the same tick
     assert outs[-1].blocked == (False, False, True) and outs[-1].state == NodeState.OPERATIONAL
     tr = core.on_command(CommandKind.CLEAR, None, 300 * DT)
-    assert tr.faults & LatchedFault.JOINT_BLOCKED  # still seized: re-latched at once
+    assert tr.faults & Fault.JOINT_BLOCKED  # still seized: re-latched at once
     plant.locked[2] = False  # the joint frees itself
     outs = run(core, plant, 301, 400)
     assert np.abs(plant.q - target(399 * DT + 0.004)).max() < 0.01  # it caught up with the targets
     tr = core.on_command(CommandKind.CLEAR, None, 400 * DT)
-    assert tr.faults == LatchedFault.NONE and core.detector.blocked == (False, False, False)
+    assert tr.faults == Fault(0) and core.detector.blocked == (False, False, False)
 
 
 def test_restarted_mcu_moves_nothing_while_host_streams_old_targets() -> None:
@@ -156,10 +156,10 @@ def test_restarted_mcu_moves_nothing_while_host_streams_old_targets() -> None:
 
 def test_limit_status_flags_saturation_stops_and_unreachable() -> None:
     cfg = McuConfig()
-    assert limit_status(np.zeros(3), cfg, False) == LimitStatus.NONE
+    assert limit_status(np.zeros(3), cfg, False) == Limit(0)
     on_stop = np.array([cfg.q_max_rad[0], 0.0, 0.0])
     flags = limit_status(on_stop, cfg, True, True)
-    assert flags == LimitStatus.TORQUE_SATURATED | LimitStatus.ON_STOP | LimitStatus.TARGET_UNREACHABLE
+    assert flags == Limit.TORQUE_SATURATED | Limit.ON_STOP | Limit.TARGET_UNREACHABLE
 
 
 def test_malformed_tick_inputs_never_raise_and_fail_safe() -> None:
@@ -167,12 +167,12 @@ def test_malformed_tick_inputs_never_raise_and_fail_safe() -> None:
     core = started(plant)
     run(core, plant, 1, 50)
     out = core.tick(50 * DT, plant.encoders(), [False, True])  # 2 transducer flags
-    assert out.faults & LatchedFault.TRANSDUCER_FAULT and out.state == NodeState.FAULT
+    assert out.faults & Fault.TRANSDUCER_FAULT and out.state == NodeState.FAULT
     assert np.abs(out.torque_nm).max() <= 0.15  # holds under the cap
     out = core.tick(51 * DT, plant.encoders(), [False] * 3, force_meas_n=[math.nan, 1.0])
     assert np.all(np.isfinite(out.torque_nm))
     out = core.tick(52 * DT, "garbage", [False] * 3)
-    assert out.faults & LatchedFault.SENSOR_FAULT and not out.torque_nm.any()
+    assert out.faults & Fault.SENSOR_FAULT and not out.torque_nm.any()
 
 
 def test_transducer_false_alarm_on_a_still_joint_is_disproved_by_the_probe_and_stays_latched_while_wrong() -> None:
@@ -195,15 +195,15 @@ def test_transducer_false_alarm_on_a_still_joint_is_disproved_by_the_probe_and_s
         assert np.all(np.isfinite(out.torque_nm)) and np.all(np.abs(out.torque_nm) <= 0.5)
         outs.append((k, out))
         plant.step(out.torque_nm)
-    k_b = next(k for k, o in outs if o.faults & LatchedFault.JOINT_BLOCKED)
-    k_f = next(k for k, o in outs if o.faults & LatchedFault.TRANSDUCER_FAULT)
+    k_b = next(k for k, o in outs if o.faults & Fault.JOINT_BLOCKED)
+    k_f = next(k for k, o in outs if o.faults & Fault.TRANSDUCER_FAULT)
     assert k_b == 100 and k_f == 100 + c.probe_ticks
     last = outs[-1][1]
     assert last.state == NodeState.FAULT and last.blocked == (False, False, False)
     assert np.abs(last.torque_nm).max() <= core.cfg.hold_cap_nm + 1e-12
     tr = core.on_command(CommandKind.CLEAR, None, 200 * DT)
-    assert tr.faults & LatchedFault.TRANSDUCER_FAULT  # still wrong: re-latched
+    assert tr.faults & Fault.TRANSDUCER_FAULT  # still wrong: re-latched
     flags[1] = False  # the transducer is healthy again
     core.tick(200 * DT, plant.encoders(), flags.copy())
     tr = core.on_command(CommandKind.CLEAR, None, 201 * DT)
-    assert tr.faults == LatchedFault.NONE and tr.state == NodeState.OPERATIONAL
+    assert tr.faults == Fault(0) and tr.state == NodeState.OPERATIONAL

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cangrip.firmware_py.faults import LatchedFault, NodeState
+from cangrip.dbc.enums import Fault, NodeState
 from cangrip.firmware_py.gains import GainSet, MotionGains
 from cangrip.firmware_py.statemachine import (
     AnnounceBoot,
@@ -70,7 +70,7 @@ def test_watchdog_latches_after_timeout_and_holds_under_30_percent_cap() -> None
     last = 19 * HP
     assert sm.tick(last + 0.200, q_now=Q).state == NodeState.OPERATIONAL  # exactly the timeout: still ok
     tr = sm.tick(last + 0.204, q_now=TH)
-    assert tr.state == NodeState.COMMAND_TIMEOUT and tr.faults == LatchedFault.COMMAND_TIMEOUT
+    assert tr.state == NodeState.TIMEOUT and tr.faults == Fault.COMMAND_TIMEOUT
     assert kinds(tr) == [FaultLatched, Hold]
     hold = tr.actions[1]
     assert isinstance(hold, Hold) and np.array_equal(hold.q_rad, TH) and hold.cap_nm == pytest.approx(0.15)
@@ -81,9 +81,9 @@ def test_only_commands_feed_the_watchdog_ticks_and_faults_do_not() -> None:
     """The node calls on_command only for accepted frames; ticks and fault reports never feed the dog."""
     sm = operational(0.0)
     for k in range(1, 60):
-        sm.on_fault(LatchedFault.NONE, k * 0.004, "nothing")  # no-op reports
+        sm.on_fault(Fault(0), k * 0.004, "nothing")  # no-op reports
         tr = sm.tick(k * 0.004, q_now=Q)
-    assert tr.state == NodeState.COMMAND_TIMEOUT
+    assert tr.state == NodeState.TIMEOUT
     assert sm.commands_accepted == 2  # CONFIGURE and START
 
 
@@ -92,16 +92,16 @@ def test_timeout_stays_latched_when_host_returns_until_clear_then_holds_until_ne
     sm.on_command(CommandKind.TARGET, TH, 0.01)
     sm.on_command(CommandKind.FORCE, [2.0, -1.0], 0.01)
     sm.tick(0.5, q_now=Q)
-    assert sm.state == NodeState.COMMAND_TIMEOUT
+    assert sm.state == NodeState.TIMEOUT
     assert not sm.force_setpoint_n.any()  # the force set-point is dropped with the target
     # the host comes back and streams targets again: refused, still latched
     for k in range(10):
         tr = sm.on_command(CommandKind.TARGET, TH + 0.01 * k, 0.6 + k * HP)
-        assert kinds(tr) == [Refused] and tr.state == NodeState.COMMAND_TIMEOUT
+        assert kinds(tr) == [Refused] and tr.state == NodeState.TIMEOUT
         sm.tick(0.6 + k * HP, q_now=Q)
-    assert sm.state == NodeState.COMMAND_TIMEOUT and sm.target is None
+    assert sm.state == NodeState.TIMEOUT and sm.target is None
     tr = sm.on_command(CommandKind.CLEAR, None, 0.9, q_now=Q + 0.05)
-    assert tr.state == NodeState.OPERATIONAL and tr.faults == LatchedFault.NONE and kinds(tr) == [Hold]
+    assert tr.state == NodeState.OPERATIONAL and tr.faults == Fault(0) and kinds(tr) == [Hold]
     assert sm.drive_mode == DriveMode.HOLD and sm.target is None  # the old target is not resumed
     assert sm.tick(0.9 + 0.1, q_now=Q).state == NodeState.OPERATIONAL  # watchdog fed by the clear
     tr = sm.on_command(CommandKind.TARGET, TH, 0.95)
@@ -111,13 +111,13 @@ def test_timeout_stays_latched_when_host_returns_until_clear_then_holds_until_ne
 @pytest.mark.parametrize(
     ("fault", "mode"),
     [
-        (LatchedFault.SENSOR_FAULT, DriveMode.OFF),
-        (LatchedFault.INTERNAL, DriveMode.OFF),
-        (LatchedFault.TRANSDUCER_FAULT, DriveMode.HOLD),
+        (Fault.SENSOR_FAULT, DriveMode.OFF),
+        (Fault.INTERNAL, DriveMode.OFF),
+        (Fault.TRANSDUCER_FAULT, DriveMode.HOLD),
     ],
 )
 def test_stopping_faults_latch_fault_state_and_only_clear_leaves(
-    fault: LatchedFault, mode: DriveMode
+    fault: Fault, mode: DriveMode
 ) -> None:
     sm = operational()
     sm.on_command(CommandKind.TARGET, TH, 0.01)
@@ -130,20 +130,20 @@ def test_stopping_faults_latch_fault_state_and_only_clear_leaves(
     for k in range(100):
         assert sm.tick(0.05 + k * 0.004, q_now=Q).state == NodeState.FAULT
     tr = sm.on_command(CommandKind.CLEAR, None, 1.0, q_now=Q)
-    assert tr.state == NodeState.OPERATIONAL and tr.faults == LatchedFault.NONE
+    assert tr.state == NodeState.OPERATIONAL and tr.faults == Fault(0)
     assert sm.target is None and sm.drive_mode == DriveMode.HOLD
 
 
 def test_joint_blocked_is_latched_but_finger_keeps_working() -> None:
     sm = operational()
-    tr = sm.on_fault(LatchedFault.JOINT_BLOCKED, 0.01, "joint 2 blocked", q_now=Q)
-    assert tr.state == NodeState.OPERATIONAL and tr.faults == LatchedFault.JOINT_BLOCKED
+    tr = sm.on_fault(Fault.JOINT_BLOCKED, 0.01, "joint 2 blocked", q_now=Q)
+    assert tr.state == NodeState.OPERATIONAL and tr.faults == Fault.JOINT_BLOCKED
     assert kinds(sm.on_command(CommandKind.TARGET, TH, 0.02)) == [NewTarget]
-    assert sm.faults & LatchedFault.JOINT_BLOCKED  # still latched
-    assert sm.on_fault(LatchedFault.JOINT_BLOCKED, 0.03, "again").actions == ()  # reported once
+    assert sm.faults & Fault.JOINT_BLOCKED  # still latched
+    assert sm.on_fault(Fault.JOINT_BLOCKED, 0.03, "again").actions == ()  # reported once
     tr = sm.on_command(CommandKind.CLEAR, None, 0.04, q_now=Q)
     # nothing had stopped: the clear only resets the bit, the finger keeps following its target
-    assert tr.state == NodeState.OPERATIONAL and sm.faults == LatchedFault.NONE
+    assert tr.state == NodeState.OPERATIONAL and sm.faults == Fault(0)
     assert sm.drive_mode == DriveMode.TRACK
 
 
@@ -152,13 +152,13 @@ def test_refused_config_latches_config_refused_with_reason_and_clear_returns_to_
     sm.boot(0.0)
     bad = McuConfig(gains=GainSet(motion=MotionGains(xi=(-1.0, 9.0, 9.0), p=None)))
     tr = sm.on_command(CommandKind.CONFIGURE, bad, 0.0)
-    assert tr.state == NodeState.FAULT and tr.faults == LatchedFault.CONFIG_REFUSED
+    assert tr.state == NodeState.FAULT and tr.faults == Fault.CONFIG_REFUSED
     refused = tr.actions[0]
     assert isinstance(refused, Refused) and "Hurwitz" in refused.reason and "\n" not in refused.reason
     assert sm.refused_reason == refused.reason and sm.drive_mode == DriveMode.OFF
     assert kinds(sm.on_command(CommandKind.CONFIGURE, McuConfig(), 0.1)) == [Refused]  # latched
     tr = sm.on_command(CommandKind.CLEAR, None, 0.2, q_now=Q)
-    assert tr.state == NodeState.PREOP and tr.faults == LatchedFault.NONE
+    assert tr.state == NodeState.PREOP and tr.faults == Fault(0)
     assert kinds(sm.on_command(CommandKind.CONFIGURE, McuConfig(), 0.3)) == [ApplyConfig]
 
 

@@ -185,7 +185,7 @@ def test_frame_value_helpers() -> None:
                             "Transducer3": 0})
     assert math.isnan(q[0]) and q[1:] == [0.5, -0.25] and tr == (False, True, False)
     assert mask_of((True, False, True)) == 0b101
-    from cangrip.firmware_py.faults import NodeState
+    from cangrip.dbc.enums import NodeState
 
     v = status_values(NodeState.PREOP, None, 0, 0, (False, False, False))
     assert v["IkStatus"] == IkStatus.NO_TARGET and v["State"] == dbc.NodeState.PREOP
@@ -262,10 +262,10 @@ def test_enter_preop_leaves_operational_and_is_refused_while_latched() -> None:
     tick(cmd(NodeCommand.START))
     for _ in range(60):  # no command for 0.24 s > 0.2 s: COMMAND_TIMEOUT
         tick()
-    assert prog.state.name == "COMMAND_TIMEOUT" and not prog.ik.armed
+    assert prog.state.name == "TIMEOUT" and not prog.ik.armed
     n = prog.summary.refusals
     tick(cmd(NodeCommand.ENTER_PREOP))
-    assert prog.state.name == "COMMAND_TIMEOUT" and prog.summary.refusals == n + 1
+    assert prog.state.name == "TIMEOUT" and prog.summary.refusals == n + 1
     assert "enter_preop" in prog.summary.refusal_reasons[-1]
 
 
