@@ -215,17 +215,30 @@ class HostFeeder:
 
 
 def scenario_for(log_path: str | Path, scenario: str | Path | None, script: HostScript) -> Scenario:
-    """The plant's scenario for a drive: ``scenario`` (file or built-in name), else ``scenario.yaml`` beside
-    the log, else the default; its duration set to the recording's ticks, faults after that dropped.
+    """The plant's scenario for a drive: the ``scenario.yaml`` a run writes beside its log (what ran, seed
+    included), or ``scenario`` (file or built-in name) for a log without one; both given, they must agree.
+    Its duration is set to the recording's ticks, faults after that dropped. Never a silent default.
 
     :raises hil_sim.yamlschema.SchemaError: the scenario file is bad.
+    :raises ValueError: no scenario for the log, or one that is not the log's.
     """
     from cangrip.hil_sim.scenario import load_scenario
 
+    beside = Path(log_path).parent / "scenario.yaml"
+    recorded = load_scenario(beside) if beside.exists() else None
     if scenario is None:
-        beside = Path(log_path).parent / "scenario.yaml"
-        scenario = beside if beside.exists() else "default"
-    sc = load_scenario(scenario)
+        if recorded is None:
+            raise ValueError(f"{log_path}: no scenario.yaml beside it: give --scenario FILE|NAME, the scenario "
+                             "it was recorded with")
+        sc = recorded
+    else:
+        sc = load_scenario(scenario)
+        if recorded is not None:
+            differ = [f.name for f in dataclasses.fields(sc) if f.name not in ("name", "description")
+                      and getattr(sc, f.name) != getattr(recorded, f.name)]
+            if differ:
+                raise ValueError(f"--scenario {scenario} is not what {log_path} was recorded with ({beside}): "
+                                 f"{', '.join(differ)} differ")
     if script.last_tick >= 0:
         duration = (script.last_tick + 1) / sc.control_rate_hz
         faults = [f for f in sc.faults if f.at_s <= duration]
@@ -301,7 +314,7 @@ def drive_main(log: str, *, out: str | None, scenario: str | None, proto: dbc.Pr
         print(f"cangrip replay --drive: --out {out} would overwrite the log being replayed", file=sys.stderr)
         return 2
     result = asyncio.run(drive(script, sc, out_dir, proto=proto, progress=sys.stderr.isatty()))
-    from cangrip.hil_sim.multiproc import write_scenario
+    from cangrip.hil_sim.scenario import write_scenario
 
     write_scenario(sc, out_dir / "scenario.yaml")  # so that a drive of this log finds its plant
     try:  # the run report of the new log, as `cangrip run` writes it (no plot)

@@ -190,12 +190,13 @@ async def _run_with_bus_faults(scenario: Scenario, out_dir: Path, *, proto: dbc.
 
 
 def write_outputs(scenario: Scenario, out_dir: Path, summaries: dict[str, Any], wall_s: float,
-                  *, mode: str, plot: bool = True) -> dict[str, Any]:
-    """Decode run.log, write report.json and run.png; returns the report."""
+                  *, mode: str, plot: bool = True, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Decode run.log, write report.json (with ``extra``'s keys first, e.g. ``complete``) and run.png;
+    returns the report."""
     from cangrip.hil_sim.report import build_report, read_run_log
 
     log = read_run_log(out_dir / "run.log", scenario)
-    report = build_report(scenario, log, wall_s=wall_s, summaries=summaries, mode=mode)
+    report = dict(extra or {}) | build_report(scenario, log, wall_s=wall_s, summaries=summaries, mode=mode)
     (out_dir / "report.json").write_text(dumps_strict(report, indent=2) + "\n")  # strict JSON: no Infinity
     if plot:
         from cangrip.hil_sim.plot import plot_run

@@ -25,12 +25,10 @@ import time
 from pathlib import Path
 from typing import IO, Any
 
-import yaml
-
 from cangrip.dbc.candump import CandumpWriter
 from cangrip.dbc.remote import start_remote_server
 from cangrip.dbc.transport import make_bus
-from cangrip.hil_sim.scenario import Scenario
+from cangrip.hil_sim.scenario import Scenario, write_scenario
 
 READY_TIMEOUT_S = 120.0  # imports inside an emulated VM take tens of seconds
 #: after the plant ends: the bus must be quiet this long (s) before the nodes are stopped, at most SETTLE_MAX
@@ -49,20 +47,6 @@ class NodeProcess:
     proc: Any  # subprocess.Popen[str] or _ForkedProcess
     stdout_lines: list[str] = dataclasses.field(default_factory=list)
     stderr_tail: list[str] = dataclasses.field(default_factory=list)
-
-
-def write_scenario(scenario: Scenario, path: Path) -> Path:
-    """Write the effective scenario (overrides applied) as YAML, for the node processes."""
-
-    def plain(obj: Any) -> Any:
-        if isinstance(obj, tuple | list):
-            return [plain(v) for v in obj]
-        if isinstance(obj, dict):
-            return {k: plain(v) for k, v in obj.items()}
-        return obj
-
-    path.write_text(yaml.safe_dump(plain(dataclasses.asdict(scenario)), sort_keys=False))
-    return path
 
 
 class _ForkedProcess:

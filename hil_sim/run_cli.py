@@ -6,13 +6,14 @@ import argparse
 import asyncio
 import dataclasses
 import math
-import os
+import signal
 import sys
-import tempfile
+import time
 from pathlib import Path
 
 from cangrip.dbc.transport import parse_bus_spec
-from cangrip.hil_sim.scenario import Scenario, SchemaError, builtin_scenarios, load_scenario
+from cangrip.hil_sim.outdir import OutputBusy, OutputDir, check_out_dir
+from cangrip.hil_sim.scenario import Scenario, SchemaError, builtin_scenarios, load_scenario, write_scenario
 from cangrip.hil_sim.yamlschema import check_number
 
 HELP = "run a scenario (default: the built-in one): summary, DIR/run.log, DIR/report.json, DIR/run.png"
@@ -21,23 +22,13 @@ HELP = "run a scenario (default: the built-in one): summary, DIR/run.log, DIR/re
 MAX_DEADLINE_S = 3600.0
 
 
-def check_out_dir(out: Path) -> None:
-    """Make ``out`` (a folder) and prove it writable, or ValueError in one line: a file there, a file on its
-    path, a folder this user cannot write, a full or read-only disk are found before the simulation runs."""
-    probe = out
-    while not probe.exists() and probe.parent != probe:
-        probe = probe.parent
-    if probe.exists() and not probe.is_dir():
-        what = "is a file" if probe == out else f"is under {probe}, which is not a folder"
-        raise ValueError(f"--out {out}: {what}")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=out) as f:
-            f.write(b"\0" * 4096)
-            f.flush()
-            os.fsync(f.fileno())
-    except OSError as exc:
-        raise ValueError(f"--out {out}: cannot write there: {exc.strerror or exc}") from None
+class RunInterrupted(KeyboardInterrupt):
+    """SIGTERM asked the run to stop. A KeyboardInterrupt, so that asyncio stops the loop for it as for
+    SIGINT (any other exception raised by a signal handler would only end the task that happened to run)."""
+
+
+def _raise_interrupted(signum: int, _frame: object) -> None:
+    raise RunInterrupted(signal.Signals(signum).name)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -85,7 +76,7 @@ def main(args: argparse.Namespace) -> int:
             raise SchemaError(f"--processes --bus {args.bus}: a virtual bus does not cross processes; use "
                               "socketcan:IFACE (Linux vcan, see python -m cangrip.hil_sim.vcan) or "
                               "remote:ws://127.0.0.1:PORT")
-        check_out_dir(Path(args.out))
+        check_out_dir(Path(args.out))  # again under the lock: found here before the scenario's checks
     except (SchemaError, ValueError) as exc:
         print(f"cangrip run: {exc}", file=sys.stderr)
         return 2
@@ -111,18 +102,45 @@ def main(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out)
     progress = not args.no_progress and sys.stderr.isatty()
-    if args.processes:
-        from cangrip.hil_sim.multiproc import run_processes
+    mode = f"processes on {args.bus}" if args.processes else "in-process virtual bus"
+    previous = signal.signal(signal.SIGTERM, _raise_interrupted)
+    t0 = time.perf_counter()
+    try:
+        with OutputDir(out) as od:
+            write_scenario(scenario, od.staging / "scenario.yaml")  # what ran, seed included: replay --drive reads it
+            try:
+                if args.processes:
+                    from cangrip.hil_sim.multiproc import run_processes
 
-        summaries, wall = run_processes(scenario, args.scenario, out, bus_spec=args.bus, progress=progress,
-                                        deadline_s=args.deadline)
-        mode = f"processes on {args.bus}"
-    else:
-        summaries, wall = asyncio.run(run_inprocess(scenario, out, progress=progress, deadline_s=args.deadline))
-        mode = "in-process virtual bus"
-    report = write_outputs(scenario, out, summaries, wall, mode=mode, plot=not args.no_plot)
+                    summaries, wall = run_processes(scenario, args.scenario, od.staging, bus_spec=args.bus,
+                                                    progress=progress, deadline_s=args.deadline)
+                else:
+                    summaries, wall = asyncio.run(run_inprocess(scenario, od.staging, progress=progress,
+                                                                deadline_s=args.deadline))
+            except KeyboardInterrupt as exc:  # SIGINT, or SIGTERM as RunInterrupted
+                why = str(exc) if isinstance(exc, RunInterrupted) else "SIGINT"
+                report = write_outputs(scenario, od.staging, {}, time.perf_counter() - t0, mode=mode, plot=False,
+                                       extra={"complete": False, "interrupted_by": why})
+                od.commit()
+                print(f"cangrip run: interrupted by {why} at {report['duration_s']:.3f} s of {scenario.duration_s:g} s "
+                      f"simulated; {out / 'run.log'} and {out / 'report.json'} hold what ran (complete: false)",
+                      file=sys.stderr)
+                return 130 if why == "SIGINT" else 143
+            report = write_outputs(scenario, od.staging, summaries, wall, mode=mode, plot=not args.no_plot,
+                                   extra={"complete": True})
+            od.commit()
+    except OutputBusy as exc:
+        print(f"cangrip run: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a full disk or a folder gone mid-run: an error, never a silently short log
+        print(f"cangrip run: --out {out}: cannot write {exc.filename or ''}: {exc.strerror or exc}".replace("  ", " "),
+              file=sys.stderr)
+        return 1
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     print(format_summary(report))
-    print(f"\nwrote {out / 'run.log'}, {out / 'report.json'}" + ("" if args.no_plot else f", {out / 'run.png'}"))
+    print(f"\nwrote {out / 'run.log'}, {out / 'report.json'}, {out / 'scenario.yaml'}"
+          + ("" if args.no_plot else f", {out / 'run.png'}"))
     failed = {n: s["error"] for n, s in summaries.items() if isinstance(s, dict) and s.get("error")}
     if "error" in summaries:
         failed["launcher"] = summaries["error"]

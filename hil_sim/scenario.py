@@ -10,7 +10,9 @@ import dataclasses
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
+
+import yaml
 
 from cangrip.hil_sim.yamlschema import SchemaError, load_file, load_text
 
@@ -193,3 +195,18 @@ def builtin_scenarios() -> list[str]:
     """Names of the scenarios shipped in hil_sim/scenarios/."""
     folder = resources.files("cangrip.hil_sim.scenarios")
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".yaml"))
+
+
+def write_scenario(scenario: Scenario, path: Path) -> Path:
+    """Write the effective scenario (overrides applied) as YAML that :func:`load_scenario` reads back: for
+    the node processes, and beside a run's log (what ran, its seed included)."""
+
+    def plain(obj: Any) -> Any:
+        if isinstance(obj, tuple | list):
+            return [plain(v) for v in obj]
+        if isinstance(obj, dict):
+            return {k: plain(v) for k, v in obj.items()}
+        return obj
+
+    path.write_text(yaml.safe_dump(plain(dataclasses.asdict(scenario)), sort_keys=False))
+    return path

@@ -186,8 +186,14 @@ def test_drive_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
     assert "missing.log" in capsys.readouterr().err
     one = tmp_path / "one.log"
     one.write_text(format_line(P.encoder("SYNC").encode({"Tick": 0})) + "\n")
-    assert cli.main(["replay", str(one), "--drive", "--out", str(tmp_path)]) == 2
+    assert cli.main(["replay", str(one), "--drive", "--scenario", "default", "--out", str(tmp_path)]) == 2
     assert "would overwrite" in capsys.readouterr().err
+    assert cli.main(["replay", str(one), "--drive", "--out", str(tmp_path / "o")]) == 2  # no silent default
+    assert "no scenario.yaml beside it: give --scenario" in capsys.readouterr().err
+    (tmp_path / "scenario.yaml").write_text("name: recorded\nseed: 7\n")
+    assert cli.main(["replay", str(one), "--drive", "--scenario", "hold", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "--scenario hold is not what" in err and "was recorded with" in err and "seed" in err
     bad_sc = tmp_path / "bad.yaml"
     bad_sc.write_text("duration_s: fast\n")
     assert cli.main(["replay", str(one), "--drive", "--scenario", str(bad_sc), "--out", str(tmp_path / "o")]) == 2

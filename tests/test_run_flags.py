@@ -63,3 +63,45 @@ def test_yaml_nested_beyond_the_parser_is_a_schema_error(tmp_path: Path, capsys:
     sc.write_text("[" * 5000 + "]" * 5000)
     assert cli.main(["run", str(sc), "--out", str(tmp_path / "out"), "--no-progress", "--no-plot"]) == 2
     assert capsys.readouterr().err.strip() == f"cangrip run: {sc}:?: <yaml>: nested too deep"
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_an_interrupted_run_keeps_its_log_and_says_so_and_the_folder_is_its_own(tmp_path: Path, sig: str) -> None:
+    """A signal half-way: run.log holds what ran, report.json says complete: false and why, the exit status is
+    the conventional one; meanwhile a second run into the same folder is refused, and nothing is mixed."""
+    import json
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "cangrip", "run", "--duration", "600", "--out", str(out), "--no-progress",
+           "--no-plot"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # until the run has written a few hundred frames
+            logs = list(out.glob(".partial-*/run.log"))
+            if logs and logs[0].stat().st_size > 50_000:
+                break
+            time.sleep(0.1)
+        else:
+            raise AssertionError("the run wrote nothing within 120 s")
+        second = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        assert second.returncode == 2 and second.stderr.count("\n") == 1
+        assert f"--out {out}: another cangrip run (pid {proc.pid}) is writing there" in second.stderr
+        proc.send_signal(getattr(signal, sig))
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == (143 if sig == "SIGTERM" else 130), err
+    assert f"interrupted by {sig} at " in err and "complete: false" in err
+    report = json.loads((out / "report.json").read_text())
+    assert report["complete"] is False and report["interrupted_by"] == sig
+    lines = (out / "run.log").read_text().splitlines()
+    assert len(lines) > 100 and all(line.startswith("(") for line in lines)  # no half-written last line
+    assert report["ticks"] > 0 and 0 < report["duration_s"] < 600
+    assert (out / "scenario.yaml").exists() and not list(out.glob(".partial-*"))
