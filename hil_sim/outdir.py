@@ -17,24 +17,24 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, Self
 
-__all__ = ["OutputBusy", "OutputDir", "check_out_dir"]
+__all__ = ["OutputDir", "OutputError", "check_out_dir"]
 
 LOCK_NAME = ".cangrip.lock"
 
 
-class OutputBusy(ValueError):
-    """Another run holds the output folder."""
+class OutputError(ValueError):
+    """The output folder cannot be the run's: not a folder, not writable, or another run holds it."""
 
 
 def check_out_dir(out: Path) -> None:
-    """Make ``out`` (a folder) and prove it writable, or ValueError in one line: a file there, a file on its
+    """Make ``out`` (a folder) and prove it writable, or OutputError in one line: a file there, a file on its
     path, a folder this user cannot write, a full or read-only disk are found before the simulation runs."""
     probe = out
     while not probe.exists() and probe.parent != probe:
         probe = probe.parent
     if probe.exists() and not probe.is_dir():
         what = "is a file" if probe == out else f"is under {probe}, which is not a folder"
-        raise ValueError(f"--out {out}: {what}")
+        raise OutputError(f"--out {out}: {what}")
     try:
         out.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryFile(dir=out) as f:
@@ -42,7 +42,7 @@ def check_out_dir(out: Path) -> None:
             f.flush()
             os.fsync(f.fileno())
     except OSError as exc:
-        raise ValueError(f"--out {out}: cannot write there: {exc.strerror or exc}") from None
+        raise OutputError(f"--out {out}: cannot write there: {exc.strerror or exc}") from None
 
 
 class OutputDir:
@@ -62,7 +62,7 @@ class OutputDir:
             lock.seek(0)
             holder = lock.read().strip() or "?"
             lock.close()
-            raise OutputBusy(f"--out {self.out}: another cangrip run (pid {holder}) is writing there") from None
+            raise OutputError(f"--out {self.out}: another cangrip run (pid {holder}) is writing there") from None
         lock.seek(0)
         lock.truncate()
         lock.write(f"{os.getpid()}\n")

@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 from cangrip.dbc.transport import parse_bus_spec
-from cangrip.hil_sim.outdir import OutputBusy, OutputDir, check_out_dir
+from cangrip.hil_sim.outdir import OutputDir, OutputError
 from cangrip.hil_sim.scenario import Scenario, SchemaError, builtin_scenarios, load_scenario, write_scenario
 from cangrip.hil_sim.yamlschema import check_number
 
@@ -76,7 +76,6 @@ def main(args: argparse.Namespace) -> int:
             raise SchemaError(f"--processes --bus {args.bus}: a virtual bus does not cross processes; use "
                               "socketcan:IFACE (Linux vcan, see python -m cangrip.hil_sim.vcan) or "
                               "remote:ws://127.0.0.1:PORT")
-        check_out_dir(Path(args.out))  # again under the lock: found here before the scenario's checks
     except (SchemaError, ValueError) as exc:
         print(f"cangrip run: {exc}", file=sys.stderr)
         return 2
@@ -129,7 +128,7 @@ def main(args: argparse.Namespace) -> int:
             report = write_outputs(scenario, od.staging, summaries, wall, mode=mode, plot=not args.no_plot,
                                    extra={"complete": True})
             od.commit()
-    except OutputBusy as exc:
+    except OutputError as exc:
         print(f"cangrip run: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a full disk or a folder gone mid-run: an error, never a silently short log

@@ -14,8 +14,6 @@ import fnmatch
 import subprocess
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parent.parent
 #: the design card's folders, installed as cangrip.<folder>
 FOLDERS = ("dbc", "firmware_py", "host", "hil_sim")
@@ -152,8 +150,7 @@ def _tracked_python_files() -> list[Path]:
     return [ROOT / f for f in out.stdout.split()]
 
 
-@pytest.mark.parametrize("old", FOLDERS)
-def test_no_code_imports_the_old_top_level_names(old: str) -> None:
+def test_no_code_imports_the_old_top_level_names() -> None:
     bad = []
     for p in _tracked_python_files():
         if not p.exists() or (p.parent == ROOT / "cangrip" and p.is_symlink()):
@@ -161,6 +158,7 @@ def test_no_code_imports_the_old_top_level_names(old: str) -> None:
         for node in ast.walk(ast.parse(p.read_text("utf-8"), str(p))):
             names = ([a.name for a in node.names] if isinstance(node, ast.Import)
                      else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
-            if any(n == old or n.startswith(old + ".") for n in names):
-                bad.append(f"{p.relative_to(ROOT)}:{node.lineno}: imports {old!r} (use cangrip.{old})")
+            for old in FOLDERS:
+                if any(n == old or n.startswith(old + ".") for n in names):
+                    bad.append(f"{p.relative_to(ROOT)}:{node.lineno}: imports {old!r} (use cangrip.{old})")
     assert not bad, "\n".join(bad)

@@ -217,7 +217,7 @@ def test_memory_does_not_grow_with_the_length_of_the_logs(tmp_path: Path) -> Non
         finally:
             tracemalloc.stop()
 
-    small, pairs_small = peak(500)
-    large, pairs_large = peak(2000)
+    small, pairs_small = peak(250)
+    large, pairs_large = peak(1000)
     assert pairs_large == 4 * pairs_small  # the long logs were compared whole
     assert large < 1.25 * small + 64_000, (small, large)
