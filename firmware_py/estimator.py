@@ -19,8 +19,6 @@ from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
 from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
@@ -79,6 +77,11 @@ class _FilterpyCore:
     """Constant-velocity filter on filterpy's KalmanFilter."""
 
     def __init__(self, cfg: EstimatorConfig) -> None:
+        # imported here, not at module level: filterpy pulls in scipy.stats (most of an MCU process's
+        # import time, tens of seconds under emulation) and only this reference backend needs it
+        from filterpy.common import Q_discrete_white_noise
+        from filterpy.kalman import KalmanFilter
+
         kf = KalmanFilter(dim_x=2, dim_z=1, dim_u=1)
         kf.F = np.array([[1.0, cfg.dt_s], [0.0, 1.0]])
         kf.B = np.array([[0.5 * cfg.dt_s**2], [cfg.dt_s]])
