@@ -1,17 +1,20 @@
 """The whole system on real SocketCAN: one process per node on vcan0, met by can-utils and cantools.
 
-- the default scenario (6 s, a seizure half-way), ``cangrip run --processes --bus socketcan:vcan0`` while
-  ``candump -L`` records, and in one process (on the virtual bus, in a forked child at the same time): both
-  meet the README's figures for the default scenario and decode to the same signal values;
-  ``cangrip decode`` and ``cantools decode`` read candump's log;
-- ``canplayer`` replays the first 0.8 s of the recorded run's plant and host frames onto vcan0 and a fresh
-  MCU process answers them with exactly the torques of the recording;
+- the shipped ``quick`` scenario (the default one in 1 s: boot, grasp, carry, finger 2's joint 2 seizing at
+  0.3 s, the coordinator's CONTINUE, every message kind of a run), ``cangrip run --processes --bus
+  socketcan:vcan0`` while ``candump -L`` records, and in one process (on the virtual bus, in a forked child at
+  the same time): both meet the README's figures for the default scenario and decode to the same signal
+  values; ``cangrip decode`` and ``cantools decode`` read candump's log;
+- ``canplayer`` replays the first 0.8 s of the recorded run's plant and host frames onto vcan0 (the seizure
+  and the decision included) and a fresh MCU process answers them with exactly the torques of the
+  recording;
 - ``cansend`` with a command frame built by the codec: the MCU accepts it; the same frame with one bit
   flipped: it rejects it (e2e_crc).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import multiprocessing
 import os
@@ -26,26 +29,39 @@ from typing import Any
 
 import can
 import pytest
+from cantools.subparsers import decode as decode_subparser
 
 import dbc
 from dbc.candump import LogFrame, format_line, read_log
 from hil_sim import cli
 from hil_sim.multiproc import NodeProcess, node_summary, spawn_node, stop_nodes, wait_ready
-from hil_sim.vcan import receivers_on, wait_for_receivers
+from hil_sim.vcan import receivers_on, vcan_skip_reason, wait_for_receivers
 
 pytestmark = [pytest.mark.vcan, pytest.mark.usefixtures("can_utils")]
 
 REPO = Path(__file__).resolve().parents[2]
-#: the shipped default scenario (6 s, 1500 ticks; finger 2's joint 2 seizes at 3 s), the one `cangrip run`
-#: runs with no arguments: the emulated guest needs 6-11 minutes for each of the two runs
-SCENARIO = "default"
-TICKS = 1500
+#: the shipped quick scenario (1 s, 250 ticks; finger 2's joint 2 seizes at 0.3 s): the default scenario's
+#: paths (boot, seizure, decision, all 46 message kinds of a 3-finger run) in a sixth of its ticks; the
+#: default scenario itself takes the emulated guest 6-11 minutes per run
+SCENARIO = "quick"
+TICKS = 250
 #: canplayer replays the first this many seconds of the recording (the MCU answers at the emulated pace)
 REPLAY_S = 0.8
-#: the figures the README states for the default scenario, which both runs must meet
+#: the figures the README states for the default scenario, which both runs of the quick one must meet too
+#: (on the host: tips 0.12-0.16 mm, object pose 0.22 mm RMS)
 MAX_TIP_RMS_M, MAX_POSE_RMS_M = 0.5e-3, 0.5e-3
+#: every message kind a 3-finger run sends (all but FaultInject, which only a test harness or console sends)
+KINDS = 46
 READY_S = 300.0  # s: imports under software emulation are slow
+#: s to wait for candump to have written every frame of the run, or for the MCU's answer to a probe
+#: (conditions, not pauses: the waits end as soon as they are met)
+HEARD_S = 120.0
 DEADLINE_S = "30"  # s: the plant's lockstep wait for a tick's frames (an emulated CPU is slow, not lossy)
+
+
+def _lines(path: Path) -> int:
+    with open(path, "rb") as f:
+        return sum(1 for line in f if line.strip())
 
 
 def _signals(path: Path) -> dict[str, list[Any]]:
@@ -75,12 +91,28 @@ def _run_in_process(out: str) -> None:
     os._exit(cli.main(["run", SCENARIO, "--out", out, "--no-progress", "--no-plot"]))
 
 
+def _preload() -> None:
+    """Import every node's code and load the plant's compiled kernel once, in this process, before the
+    in-process run and the node processes are forked from it: each fork then starts with them (in the
+    emulated guest an import of the lot, or numba loading the kernel, costs tens of seconds of CPU)."""
+    import numpy as np
+
+    from hil_sim.multiproc import _preload as preload_nodes
+    from hil_sim.plant_map import build_plant
+    from hil_sim.scenario import load_scenario
+
+    preload_nodes()
+    plant = build_plant(load_scenario(SCENARIO))[0]
+    plant.step([np.zeros(3)] * plant.n)  # numba: the first call compiles, or loads the cached kernel
+
+
 class Runs:
     """The in-process run, made in a forked child while the multi-process run goes on (the guest has 2
     emulated CPUs and a lockstep run keeps about one busy): :meth:`one` waits for it."""
 
     def __init__(self, root: Path) -> None:
         self.root = root
+        _preload()
         self._child = multiprocessing.get_context("fork").Process(
             target=_run_in_process, args=(str(root / "one"),), name="in-process-run")
         self._child.start()
@@ -98,13 +130,16 @@ class Runs:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Runs]:
+    reason = vcan_skip_reason("vcan0")  # before the runs: a module fixture is set up before the vcan0 one
+    if reason is not None:
+        pytest.skip(reason)
     r = Runs(tmp_path_factory.mktemp("vcan-system"))
     yield r
     r.close()
 
 
 def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
-    runs: Runs, vcan0: str, capsys: pytest.CaptureFixture[str]
+    runs: Runs, vcan0: str, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     root = runs.root
     dump = root / "candump.log"
@@ -115,7 +150,12 @@ def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
             assert wait_for_receivers(vcan0, before + 1, timeout_s=60), "candump never bound its socket"
             rc = cli.main(["run", SCENARIO, "--processes", "--bus", f"socketcan:{vcan0}",
                            "--deadline", DEADLINE_S, "--out", str(root / "many"), "--no-progress", "--no-plot"])
-            time.sleep(0.5)
+            # candump may still be working through its socket's queue: wait until it has written as many
+            # lines as the launcher's tap recorded (a shortfall or an excess shows in the comparison below)
+            tapped = _lines(root / "many" / "run.log") if rc == 0 else 0
+            deadline = time.monotonic() + HEARD_S
+            while _lines(dump) < tapped and time.monotonic() < deadline and candump.poll() is None:
+                time.sleep(0.05)
         finally:
             candump.terminate()
             candump.wait(10)
@@ -126,8 +166,12 @@ def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
         assert report["object"]["pose_rms_error_m"] < MAX_POSE_RMS_M, report["object"]
         assert all(f["tip_rms_error_m"] < MAX_TIP_RMS_M for f in report["fingers"]), report["fingers"]
         assert report["decisions"], "the coordinator decided on the seizure"
+        # the seizure early in the run: finger 2's joint 2 reported blocked, then the host's CONTINUE on it
+        assert {(f["finger"], f["fault"]) for f in report["faults_detected"]} >= {(2, "JOINT_BLOCKED")}
+        assert [d["action"] for d in report["decisions"]] == ["continue"], report["decisions"]
+        assert "finger 2" in report["decisions"][0]["trigger"], report["decisions"]
     one, many = _signals(runs.one() / "run.log"), _signals(root / "many" / "run.log")
-    assert set(one) == set(many)
+    assert set(one) == set(many) and len(one) == KINDS, sorted(one)
     assert _differences(one, many) == []
     # candump heard the same frames as the launcher's own tap, in the same order per message
     heard = _signals(dump)
@@ -137,11 +181,19 @@ def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
     out_text = capsys.readouterr().out
     assert "TipTarget_F1" in out_text
     assert re.search(r"-- (\d+) frames: \1 accepted, 0 rejected; 0 malformed lines", out_text), out_text[-300:]
-    with open(dump) as f:
-        ct = subprocess.run([sys.executable, "-m", "cantools", "decode", str(REPO / "dbc" / "gripper.dbc")],
-                            stdin=f, capture_output=True, text=True, timeout=600)
-    assert ct.returncode == 0, ct.stderr
-    assert "ActuatorTorque_F3(" in ct.stdout and "Status_F2(" in ct.stdout
+    # `cantools decode dbc/gripper.dbc < candump.log`, in this process too: cantools' own decode subcommand
+    # (its parser and function), without the fresh interpreter `python -m cantools` costs in the guest, where
+    # it imports matplotlib for cantools' plot subcommand as well (a minute or more under emulation)
+    ct_parser = argparse.ArgumentParser(prog="cantools")
+    decode_subparser.add_subparser(ct_parser.add_subparsers(dest="subcommand", required=True))
+    ct_args = ct_parser.parse_args(["decode", str(REPO / "dbc" / "gripper.dbc")])
+    with open(dump) as f, monkeypatch.context() as mp:
+        mp.setattr(sys, "stdin", f)
+        ct_args.func(ct_args)
+    ct_out = capsys.readouterr().out
+    decoded = re.findall(r"^\(\d+\.\d+\) vcan0 [0-9A-F]{3}#[0-9A-F]* ::\n([A-Za-z0-9_]+)\($", ct_out, re.M)
+    assert len(decoded) == _lines(dump), "cantools decoded every frame of candump's log by name"
+    assert set(decoded) == set(heard) and {"ActuatorTorque_F3", "Status_F2"} <= set(decoded)
 
 
 def test_canplayer_replay_drives_a_fresh_mcu_to_the_recorded_torques(runs: Runs, vcan0: str) -> None:
@@ -204,18 +256,28 @@ def test_cansend_command_accepted_and_its_corruption_rejected(runs: Runs, vcan0:
     bad = enc.encode({"Command": int(dbc.NodeCommand.STOP)})
     data = bytearray(bad.data)
     data[2] ^= 0x04  # one bit of the command byte: the CRC must catch it
+    # the probe after them: a SYNC and finger 1's Encoders make the MCU run a tick and answer with its
+    # ActuatorTorque; it reads its socket in order, so by then it has handled both commands
+    probe = [proto.encoder("SYNC").encode({"Tick": 1}),
+             proto.encoder("Encoders", 1).encode({"Q1": 0.0, "Q2": 0.0, "Q3": 0.0, "Transducer1": 0,
+                                                  "Transducer2": 0, "Transducer3": 0})]
+    torque_id = proto.info("ActuatorTorque", 1).frame_id
     mcu = _start_mcu(vcan0)
     try:
-        for frame in (good, None):
-            if frame is None:
-                line = f"{bad.arbitration_id:03X}#{bytes(data).hex().upper()}"
-            else:
-                line = f"{frame.arbitration_id:03X}#{bytes(frame.data).hex().upper()}"
-            subprocess.run(["cansend", vcan0, line], check=True, timeout=60)
-            time.sleep(1.0)
-        time.sleep(3.0)
+        with can.Bus(interface="socketcan", channel=vcan0,
+                     can_filters=[{"can_id": torque_id, "can_mask": 0x7FF, "extended": False}]) as bus:
+            for frame in (good, None):
+                if frame is None:
+                    line = f"{bad.arbitration_id:03X}#{bytes(data).hex().upper()}"
+                else:
+                    line = f"{frame.arbitration_id:03X}#{bytes(frame.data).hex().upper()}"
+                subprocess.run(["cansend", vcan0, line], check=True, timeout=60)
+            for m in probe:
+                bus.send(m)
+            answer = bus.recv(timeout=HEARD_S)
     finally:
         stop_nodes([mcu])
+    assert answer is not None and answer.arbitration_id == torque_id, "the MCU never answered the probe tick"
     summary = node_summary(mcu)
     assert summary.get("accepted", {}).get("NodeCommand") == 1, summary
     assert summary.get("rejected", {}).get("e2e_crc") == 1, summary
