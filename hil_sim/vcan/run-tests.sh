@@ -33,7 +33,9 @@ if [ "$(id -u)" = 0 ]; then SUDO=(); else SUDO=(sudo -n); fi
 # The pytest command, the same natively and in the guest (one process for every vcan test: the imports
 # alone take ~15-50 s under emulation). The repo is read-only in the guest: no cache, no .pyc writes.
 # Hypothesis' plugin is not needed here and is more than half of pytest's start-up (9p reads are slow).
-PYTEST_ARGS=(-m vcan tests/vcan -q -p no:cacheprovider -p no:hypothesispytest "--junitxml=$RES/vcan.xml" "$@")
+# --durations: every run shows where the guest's time goes (each test's setup, call and teardown).
+PYTEST_ARGS=(-m vcan tests/vcan -q -p no:cacheprovider -p no:hypothesispytest --durations=15
+             "--junitxml=$RES/vcan.xml" "$@")
 
 summary_line() {  # the last pytest summary line of a log ("== 12 passed, 1 skipped in 3.2s ==")
   grep -E '(passed|failed|error|skipped|no tests ran|deselected)' "$1" 2>/dev/null | tail -n 1
@@ -126,6 +128,22 @@ vm_prepare() {
     || die "kernel $KVER has no vcan module under /lib/modules/$KVER (need CONFIG_CAN_VCAN=m)"
 }
 
+warm_numba() {  # compile the plant's numba kernel here, into the cache the guest will read
+  # The guest would compile it itself (LLVM under software emulation: minutes of CPU). NUMBA_CPU_NAME=generic
+  # makes numba key its cache on a generic x86-64 CPU instead of this host's model, which the emulated CPU
+  # is not, so the guest (given the same setting) loads this host's compiled kernel. A short in-process run
+  # of the scenario the system test runs compiles exactly the kernels the guest needs.
+  local t0 t1
+  t0=$(date +%s.%N)
+  if (cd "$ROOT" && NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR="$RES/numba-cache" "$VENV_PY" -m hil_sim.cli run quick \
+        --out "$RES/numba-warm" --no-progress --no-plot) >"$RES/numba-warm.log" 2>&1 </dev/null; then
+    t1=$(date +%s.%N)
+    say "plant kernel compiled for the guest in $(elapsed "$t0" "$t1") s (numba cache $RES/numba-cache)"
+  else
+    say "could not precompile the plant kernel (see $RES/numba-warm.log); the guest compiles it, slower"
+  fi
+}
+
 write_guest_script() {  # the guest runs this; it leaves rc, times and logs in $RES (the rwdir)
   local args r root py
   # pytest's tmp_path folders go to the rwdir too: a failed run's logs can be read on the host afterwards
@@ -147,8 +165,9 @@ cut -d' ' -f1 /proc/uptime >$r/guest-boot-s
   echo "vcan bring-up failed in the guest: \$(tail -n 1 $r/bringup.log)" >$r/guest-error; exit 3; }
 cd $root || { echo "the guest cannot see the repo at $root" >$r/guest-error; exit 4; }
 t0=\$(cut -d' ' -f1 /proc/uptime)
-# numba caches compiled kernels beside the sources, which are read-only in the guest: use the rwdir
-NUMBA_CACHE_DIR=$r/numba-cache PYTHONDONTWRITEBYTECODE=1 PATH=$root/.venv/bin:\$PATH $py -m pytest $args </dev/null 2>&1 | tee $r/pytest.log
+# numba caches compiled kernels beside the sources, which are read-only in the guest: use the rwdir, where
+# the host has put the plant's kernel compiled for a generic CPU (warm_numba)
+NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR=$r/numba-cache PYTHONDONTWRITEBYTECODE=1 PATH=$root/.venv/bin:\$PATH $py -m pytest $args </dev/null 2>&1 | tee $r/pytest.log
 rc=\${PIPESTATUS[0]}
 t1=\$(cut -d' ' -f1 /proc/uptime)
 echo "\$t0 \$t1" >$r/guest-pytest-s
@@ -165,6 +184,7 @@ run_vm() {
     case "$ROOT/" in "$hidden"/*) die "repo $ROOT is under $hidden, which the virtme-ng guest cannot see" ;; esac
   done
   vm_prepare
+  warm_numba
   write_guest_script
   rm -f "$RES/rc" "$RES/guest-error" "$RES/guest-boot-s" "$RES/guest-pytest-s"
   say "booting $KERNEL under emulation (virtme-ng, no KVM); results in $RES"
