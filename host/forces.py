@@ -33,11 +33,11 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import quadprog
 from numpy.typing import NDArray
-from scipy.optimize import linprog
 
 from firmware_py.kinematics import jacobian
 from host.grasp import Grasp, base_matrix, rot_ccw
@@ -113,6 +113,14 @@ class ForceResult:
     @property
     def ok(self) -> bool:
         return self.status is ForceStatus.OPTIMAL
+
+
+def _linprog() -> Any:
+    """scipy's ``linprog``, imported on the first LP: scipy.optimize is most of the host's import time (about
+    a minute in the emulated vcan guest) and the default QP method and a feasible grasp never need it."""
+    from scipy.optimize import linprog
+
+    return linprog
 
 
 def _cross(p: FloatArray, f: FloatArray) -> FloatArray:
@@ -291,8 +299,8 @@ class ForceDistributor:
                 message = f"quadprog: {exc}"
         else:
             bounds = [(self.f_min_n, fmax_k[j // 2]) if j % 2 == 0 else (None, None) for j in range(2 * k)]
-            res = linprog(mats.lp_c, A_ub=lp_a_ub, b_ub=lp_b_ub, A_eq=mats.a_eq, b_eq=w_obj,
-                          bounds=bounds, method="highs")
+            res = _linprog()(mats.lp_c, A_ub=lp_a_ub, b_ub=lp_b_ub, A_eq=mats.a_eq, b_eq=w_obj,
+                             bounds=bounds, method="highs")
             message = f"HiGHS status {res.status}: {res.message}"
             if res.status == 0:
                 x = np.asarray(res.x, dtype=float)
@@ -376,7 +384,7 @@ class ForceDistributor:
         a_ub = np.hstack([a_ub_m, np.zeros((m_ub, 2 * m_eq)), -np.eye(m_ub)])
         c = np.concatenate([np.zeros(nx), np.ones(2 * m_eq + m_ub)])
         bounds = [(None, None)] * nx + [(0.0, None)] * (2 * m_eq + m_ub)
-        res = linprog(c, A_ub=a_ub, b_ub=b_ub, A_eq=a_eq, b_eq=w_obj, bounds=bounds, method="highs")
+        res = _linprog()(c, A_ub=a_ub, b_ub=b_ub, A_eq=a_eq, b_eq=w_obj, bounds=bounds, method="highs")
         if res.status != 0:
             nan = math.nan
             return Certificate(nan, (nan, nan, nan), nan, nan, int(res.status), str(res.message))

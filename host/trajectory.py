@@ -28,7 +28,6 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.interpolate import CubicSpline
 
 FloatArray = NDArray[np.float64]
 
@@ -199,6 +198,9 @@ class Spline(Trajectory):
 
     def __init__(self, times_s: Sequence[float] | FloatArray, poses: Sequence[Sequence[float]] | FloatArray,
                  what: str = "Spline") -> None:
+        # imported here: only splines need scipy.interpolate (seconds of imports in the emulated vcan guest)
+        from scipy.interpolate import CubicSpline
+
         t, p = _knots(times_s, poses, what)
         self.duration_s = float(t[-1])
         self._spline = CubicSpline(t, p, axis=0, bc_type="clamped")
