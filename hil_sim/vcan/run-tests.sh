@@ -129,19 +129,18 @@ vm_prepare() {
 }
 
 warm_numba() {  # compile the plant's numba kernel here, into the cache the guest will read
-  # The guest would compile it itself (LLVM under software emulation: minutes of CPU). NUMBA_CPU_NAME=generic
+  # The guest would compile it itself (LLVM under software emulation: about 5 minutes). NUMBA_CPU_NAME=generic
   # makes numba key its cache on a generic x86-64 CPU instead of this host's model, which the emulated CPU
   # is not, so the guest (given the same setting) loads this host's compiled kernel. A short in-process run
-  # of the scenario the system test runs compiles exactly the kernels the guest needs.
-  local t0 t1
+  # of the scenario the system test runs compiles exactly the kernels the guest needs. It runs while the
+  # guest boots; the guest script waits for its status file before it starts pytest.
+  local t0 t1 rc
   t0=$(date +%s.%N)
-  if (cd "$ROOT" && NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR="$RES/numba-cache" "$VENV_PY" -m hil_sim.cli run quick \
-        --out "$RES/numba-warm" --no-progress --no-plot) >"$RES/numba-warm.log" 2>&1 </dev/null; then
-    t1=$(date +%s.%N)
-    say "plant kernel compiled for the guest in $(elapsed "$t0" "$t1") s (numba cache $RES/numba-cache)"
-  else
-    say "could not precompile the plant kernel (see $RES/numba-warm.log); the guest compiles it, slower"
-  fi
+  (cd "$ROOT" && NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR="$RES/numba-cache" "$VENV_PY" -m hil_sim.cli run quick \
+      --out "$RES/numba-warm" --no-progress --no-plot) >"$RES/numba-warm.log" 2>&1 </dev/null
+  rc=$?
+  t1=$(date +%s.%N)
+  echo "$rc $(elapsed "$t0" "$t1")" >"$RES/numba-warm.status"
 }
 
 write_guest_script() {  # the guest runs this; it leaves rc, times and logs in $RES (the rwdir)
@@ -164,6 +163,8 @@ cut -d' ' -f1 /proc/uptime >$r/guest-boot-s
 ) >$r/bringup.log 2>&1 || {
   echo "vcan bring-up failed in the guest: \$(tail -n 1 $r/bringup.log)" >$r/guest-error; exit 3; }
 cd $root || { echo "the guest cannot see the repo at $root" >$r/guest-error; exit 4; }
+# the host compiles the plant's kernel meanwhile (warm_numba): wait for it (it usually ends before the boot)
+for i in \$(seq 600); do [ -e $r/numba-warm.status ] && break; sleep 1; done
 t0=\$(cut -d' ' -f1 /proc/uptime)
 # numba caches compiled kernels beside the sources, which are read-only in the guest: use the rwdir, where
 # the host has put the plant's kernel compiled for a generic CPU (warm_numba)
@@ -184,9 +185,10 @@ run_vm() {
     case "$ROOT/" in "$hidden"/*) die "repo $ROOT is under $hidden, which the virtme-ng guest cannot see" ;; esac
   done
   vm_prepare
-  warm_numba
   write_guest_script
-  rm -f "$RES/rc" "$RES/guest-error" "$RES/guest-boot-s" "$RES/guest-pytest-s"
+  rm -f "$RES/rc" "$RES/guest-error" "$RES/guest-boot-s" "$RES/guest-pytest-s" "$RES/numba-warm.status"
+  warm_numba &
+  local warm_pid=$!
   say "booting $KERNEL under emulation (virtme-ng, no KVM); results in $RES"
   local t0 t1 vng_rc rc
   t0=$(date +%s.%N)
@@ -196,6 +198,14 @@ run_vm() {
     --exec "bash $(printf '%q' "$RES/guest.sh")" </dev/null 2>&1 | tee "$RES/vng.log"
   vng_rc=${PIPESTATUS[0]}
   t1=$(date +%s.%N)
+  wait "$warm_pid"
+  local warm warm_rc warm_s
+  read -r warm_rc warm_s <"$RES/numba-warm.status" 2>/dev/null || warm_rc=none
+  if [ "$warm_rc" = 0 ]; then
+    warm="plant kernel compiled on the host in ${warm_s} s, during the boot"
+  else
+    warm="the host could not compile the plant kernel (see $RES/numba-warm.log): the guest compiled it"
+  fi
   [ ! -s "$RES/guest-error" ] || die "$(cat "$RES/guest-error")"
   if [ ! -s "$RES/rc" ]; then
     [ "$vng_rc" = 124 ] && die "the guest did not finish within ${TIMEOUT_S} s (see $RES/vng.log)"
@@ -206,7 +216,7 @@ run_vm() {
   boot=$(cat "$RES/guest-boot-s" 2>/dev/null || echo '?')
   tests=$(awk '{ printf "%.1f", $2 - $1 }' "$RES/guest-pytest-s" 2>/dev/null || echo '?')
   say "total $(elapsed "$t0" "$t1") s: guest boot ${boot} s (kernel start to guest script), pytest ${tests} s" \
-    "(imports included), the rest is qemu start, vcan bring-up and shutdown"
+    "(imports included), the rest is qemu start, vcan bring-up and shutdown; $warm"
   say "pytest in the guest: $(summary_line "$RES/pytest.log") (exit $rc; vng exit $vng_rc);" \
     "whole script $(elapsed "$T_START" "$(date +%s.%N)") s"
   exit "$rc"

@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing
 import os
@@ -73,6 +74,38 @@ def _signals(path: Path) -> dict[str, list[Any]]:
         assert isinstance(res, dbc.Accepted), res
         out[res.name].append(tuple(sorted(res.values.items())))
     return out
+
+
+def _payloads(path: Path) -> dict[tuple[int, bool], list[bytes]]:
+    """Every frame's bytes, per frame id, in the log's order (no decoding: cheap under emulation)."""
+    out: dict[tuple[int, bool], list[bytes]] = defaultdict(list)
+    for item in read_log(path):
+        assert isinstance(item, LogFrame), item
+        out[item.msg.arbitration_id, item.msg.is_extended_id].append(bytes(item.msg.data))
+    return out
+
+
+def _signal_differences(one: dict[str, list[Any]], one_payloads: dict[tuple[int, bool], list[bytes]],
+                        path: Path) -> list[str]:
+    """How the log at ``path`` differs from the run ``one`` in decoded signal values, message by message.
+
+    None when every frame id carries byte for byte the payloads of ``one`` in the same order (the same bytes
+    decode to the same values); else the log is decoded and compared value by value (bits outside every
+    signal may differ without a signal value differing)."""
+    if _payloads(path) == one_payloads:
+        return []
+    return _differences(one, _signals(path))
+
+
+def _cantools_decode(dump: str, out: str) -> None:
+    """`cantools decode dbc/gripper.dbc < dump > out`, run by cantools' own decode subcommand (its parser
+    and function) in this (forked) process."""
+    parser = argparse.ArgumentParser(prog="cantools")
+    decode_subparser.add_subparser(parser.add_subparsers(dest="subcommand", required=True))
+    args = parser.parse_args(["decode", str(REPO / "dbc" / "gripper.dbc")])
+    with open(dump) as log, open(out, "w") as f, contextlib.redirect_stdout(f):
+        sys.stdin = log  # what the subcommand reads
+        args.func(args)
 
 
 def _differences(a: dict[str, list[Any]], b: dict[str, list[Any]]) -> list[str]:
@@ -139,7 +172,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Runs]:
 
 
 def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
-    runs: Runs, vcan0: str, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+    runs: Runs, vcan0: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     root = runs.root
     dump = root / "candump.log"
@@ -170,30 +203,36 @@ def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
         assert {(f["finger"], f["fault"]) for f in report["faults_detected"]} >= {(2, "JOINT_BLOCKED")}
         assert [d["action"] for d in report["decisions"]] == ["continue"], report["decisions"]
         assert "finger 2" in report["decisions"][0]["trigger"], report["decisions"]
-    one, many = _signals(runs.one() / "run.log"), _signals(root / "many" / "run.log")
-    assert set(one) == set(many) and len(one) == KINDS, sorted(one)
-    assert _differences(one, many) == []
-    # candump heard the same frames as the launcher's own tap, in the same order per message
-    heard = _signals(dump)
-    assert _differences(one, heard) == []
-    # cangrip decode and the real cantools read candump's log
-    assert cli.main(["decode", str(dump)]) == 0  # in this process: a fresh interpreter costs a minute here
-    out_text = capsys.readouterr().out
-    assert "TipTarget_F1" in out_text
-    assert re.search(r"-- (\d+) frames: \1 accepted, 0 rejected; 0 malformed lines", out_text), out_text[-300:]
-    # `cantools decode dbc/gripper.dbc < candump.log`, in this process too: cantools' own decode subcommand
-    # (its parser and function), without the fresh interpreter `python -m cantools` costs in the guest, where
-    # it imports matplotlib for cantools' plot subcommand as well (a minute or more under emulation)
-    ct_parser = argparse.ArgumentParser(prog="cantools")
-    decode_subparser.add_subparser(ct_parser.add_subparsers(dest="subcommand", required=True))
-    ct_args = ct_parser.parse_args(["decode", str(REPO / "dbc" / "gripper.dbc")])
-    with open(dump) as f, monkeypatch.context() as mp:
-        mp.setattr(sys, "stdin", f)
-        ct_args.func(ct_args)
-    ct_out = capsys.readouterr().out
-    decoded = re.findall(r"^\(\d+\.\d+\) vcan0 [0-9A-F]{3}#[0-9A-F]* ::\n([A-Za-z0-9_]+)\($", ct_out, re.M)
+    # the real cantools reads candump's log, in a forked child while this process checks the rest (the guest
+    # has 2 CPUs): `cantools decode dbc/gripper.dbc < candump.log` by cantools' own decode subcommand, without
+    # the fresh interpreter `python -m cantools` costs there (it imports matplotlib too: a minute or more)
+    ct_out = root / "cantools-decode.txt"
+    cantools = multiprocessing.get_context("fork").Process(
+        target=_cantools_decode, args=(str(dump), str(ct_out)), name="cantools-decode")
+    cantools.start()
+    try:
+        one = _signals(runs.one() / "run.log")  # every frame decodes (accepted), and the values per message
+        assert len(one) == KINDS, sorted(one)
+        one_payloads = _payloads(runs.one() / "run.log")
+        # the multi-process run gives the same signal values, message by message
+        assert _signal_differences(one, one_payloads, root / "many" / "run.log") == []
+        # candump heard the same frames as the launcher's own tap, in the same order per message
+        assert _signal_differences(one, one_payloads, dump) == []
+        # cangrip decode reads candump's log (in this process: a fresh interpreter costs a minute here)
+        assert cli.main(["decode", str(dump)]) == 0
+        out_text = capsys.readouterr().out
+        assert "TipTarget_F1" in out_text
+        assert re.search(r"-- (\d+) frames: \1 accepted, 0 rejected; 0 malformed lines", out_text), out_text[-300:]
+        cantools.join(600)
+        assert cantools.exitcode == 0, f"cantools decode exited {cantools.exitcode}"
+    finally:
+        if cantools.is_alive():
+            cantools.kill()
+        cantools.join(10)
+    decoded = re.findall(r"^\(\d+\.\d+\) vcan0 [0-9A-F]{3}#[0-9A-F]* ::\n([A-Za-z0-9_]+)\($", ct_out.read_text(),
+                         re.M)
     assert len(decoded) == _lines(dump), "cantools decoded every frame of candump's log by name"
-    assert set(decoded) == set(heard) and {"ActuatorTorque_F3", "Status_F2"} <= set(decoded)
+    assert set(decoded) == set(one) and {"ActuatorTorque_F3", "Status_F2"} <= set(decoded)
 
 
 def test_canplayer_replay_drives_a_fresh_mcu_to_the_recorded_torques(runs: Runs, vcan0: str) -> None:
