@@ -131,13 +131,19 @@ vm_prepare() {
 warm_numba() {  # compile the plant's numba kernel here, into the cache the guest will read
   # The guest would compile it itself (LLVM under software emulation: about 5 minutes). NUMBA_CPU_NAME=generic
   # makes numba key its cache on a generic x86-64 CPU instead of this host's model, which the emulated CPU
-  # is not, so the guest (given the same setting) loads this host's compiled kernel. A short in-process run
-  # of the scenario the system test runs compiles exactly the kernels the guest needs. It runs while the
-  # guest boots; the guest script waits for its status file before it starts pytest.
+  # is not, so the guest (given the same setting) loads this host's compiled kernel. One step of a plant
+  # built for the scenario the system test runs compiles exactly the kernels its runs need (the same cache
+  # index as a whole run's, 8 s instead of 17 here). It runs while the guest boots; the guest script waits
+  # for its status file before it starts pytest.
   local t0 t1 rc
   t0=$(date +%s.%N)
-  (cd "$ROOT" && NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR="$RES/numba-cache" "$VENV_PY" -m hil_sim.cli run quick \
-      --out "$RES/numba-warm" --no-progress --no-plot) >"$RES/numba-warm.log" 2>&1 </dev/null
+  (cd "$ROOT" && NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR="$RES/numba-cache" "$VENV_PY" -c '
+import numpy as np
+from hil_sim.plant_map import build_plant
+from hil_sim.scenario import load_scenario
+plant = build_plant(load_scenario("quick"))[0]
+plant.step([np.zeros(3)] * plant.n)
+') >"$RES/numba-warm.log" 2>&1 </dev/null
   rc=$?
   t1=$(date +%s.%N)
   echo "$rc $(elapsed "$t0" "$t1")" >"$RES/numba-warm.status"

@@ -85,16 +85,17 @@ def _payloads(path: Path) -> dict[tuple[int, bool], list[bytes]]:
     return out
 
 
-def _signal_differences(one: dict[str, list[Any]], one_payloads: dict[tuple[int, bool], list[bytes]],
-                        path: Path) -> list[str]:
-    """How the log at ``path`` differs from the run ``one`` in decoded signal values, message by message.
+def _signal_differences(one: Path, one_payloads: dict[tuple[int, bool], list[bytes]], other: Path) -> list[str]:
+    """How the log ``other`` differs from the log ``one`` (whose payloads are given) in decoded signal values,
+    message by message.
 
-    None when every frame id carries byte for byte the payloads of ``one`` in the same order (the same bytes
-    decode to the same values); else the log is decoded and compared value by value (bits outside every
-    signal may differ without a signal value differing)."""
-    if _payloads(path) == one_payloads:
+    None when every frame id carries byte for byte the same payloads in the same order (the same bytes
+    decode to the same values: no decoding needed, which takes tens of seconds per log under emulation);
+    else both logs are decoded and compared value by value (bits outside every signal may differ without a
+    signal value differing)."""
+    if _payloads(other) == one_payloads:
         return []
-    return _differences(one, _signals(path))
+    return _differences(_signals(one), _signals(other))
 
 
 def _cantools_decode(dump: str, out: str) -> None:
@@ -211,18 +212,22 @@ def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
         target=_cantools_decode, args=(str(dump), str(ct_out)), name="cantools-decode")
     cantools.start()
     try:
-        one = _signals(runs.one() / "run.log")  # every frame decodes (accepted), and the values per message
-        assert len(one) == KINDS, sorted(one)
-        one_payloads = _payloads(runs.one() / "run.log")
+        one = runs.one() / "run.log"
+        names = {info.frame_id: name for name, info in dbc.load_protocol().messages.items()}
+        one_payloads = _payloads(one)
+        kinds = {names.get(arb_id, hex(arb_id)) for arb_id, _ext in one_payloads}
+        assert len(kinds) == KINDS, sorted(kinds)
         # the multi-process run gives the same signal values, message by message
         assert _signal_differences(one, one_payloads, root / "many" / "run.log") == []
         # candump heard the same frames as the launcher's own tap, in the same order per message
         assert _signal_differences(one, one_payloads, dump) == []
-        # cangrip decode reads candump's log (in this process: a fresh interpreter costs a minute here)
+        # cangrip decode reads candump's log (in this process: a fresh interpreter costs a minute here) and
+        # accepts every frame: so does it every frame of both runs, the same bytes
         assert cli.main(["decode", str(dump)]) == 0
         out_text = capsys.readouterr().out
         assert "TipTarget_F1" in out_text
-        assert re.search(r"-- (\d+) frames: \1 accepted, 0 rejected; 0 malformed lines", out_text), out_text[-300:]
+        summary = re.search(r"-- (\d+) frames: \1 accepted, 0 rejected; 0 malformed lines", out_text)
+        assert summary and int(summary[1]) == _lines(dump), out_text[-300:]
         cantools.join(600)
         assert cantools.exitcode == 0, f"cantools decode exited {cantools.exitcode}"
     finally:
@@ -232,7 +237,7 @@ def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
     decoded = re.findall(r"^\(\d+\.\d+\) vcan0 [0-9A-F]{3}#[0-9A-F]* ::\n([A-Za-z0-9_]+)\($", ct_out.read_text(),
                          re.M)
     assert len(decoded) == _lines(dump), "cantools decoded every frame of candump's log by name"
-    assert set(decoded) == set(one) and {"ActuatorTorque_F3", "Status_F2"} <= set(decoded)
+    assert set(decoded) == kinds and {"ActuatorTorque_F3", "Status_F2"} <= set(decoded)
 
 
 def test_canplayer_replay_drives_a_fresh_mcu_to_the_recorded_torques(runs: Runs, vcan0: str) -> None:
