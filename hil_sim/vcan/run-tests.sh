@@ -33,7 +33,9 @@ if [ "$(id -u)" = 0 ]; then SUDO=(); else SUDO=(sudo -n); fi
 # The pytest command, the same natively and in the guest (one process for every vcan test: the imports
 # alone take ~15-50 s under emulation). The repo is read-only in the guest: no cache, no .pyc writes.
 # Hypothesis' plugin is not needed here and is more than half of pytest's start-up (9p reads are slow).
-PYTEST_ARGS=(-m vcan tests/vcan -q -p no:cacheprovider -p no:hypothesispytest "--junitxml=$RES/vcan.xml" "$@")
+# --durations: every run shows where the guest's time goes (each test's setup, call and teardown).
+PYTEST_ARGS=(-m vcan tests/vcan -q -p no:cacheprovider -p no:hypothesispytest --durations=15
+             "--junitxml=$RES/vcan.xml" "$@")
 
 summary_line() {  # the last pytest summary line of a log ("== 12 passed, 1 skipped in 3.2s ==")
   grep -E '(passed|failed|error|skipped|no tests ran|deselected)' "$1" 2>/dev/null | tail -n 1
@@ -126,6 +128,27 @@ vm_prepare() {
     || die "kernel $KVER has no vcan module under /lib/modules/$KVER (need CONFIG_CAN_VCAN=m)"
 }
 
+warm_numba() {  # compile the plant's numba kernel here, into the cache the guest will read
+  # The guest would compile it itself (LLVM under software emulation: about 5 minutes). NUMBA_CPU_NAME=generic
+  # makes numba key its cache on a generic x86-64 CPU instead of this host's model, which the emulated CPU
+  # is not, so the guest (given the same setting) loads this host's compiled kernel. One step of a plant
+  # built for the scenario the system test runs compiles exactly the kernels its runs need (the same cache
+  # index as a whole run's, 8 s instead of 17 here). It runs while the guest boots; the guest script waits
+  # for its status file before it starts pytest.
+  local t0 t1 rc
+  t0=$(date +%s.%N)
+  (cd "$ROOT" && NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR="$RES/numba-cache" "$VENV_PY" -c '
+import numpy as np
+from cangrip.hil_sim.plant_map import build_plant
+from cangrip.hil_sim.scenario import load_scenario
+plant = build_plant(load_scenario("quick"))[0]
+plant.step([np.zeros(3)] * plant.n)
+') >"$RES/numba-warm.log" 2>&1 </dev/null
+  rc=$?
+  t1=$(date +%s.%N)
+  echo "$rc $(elapsed "$t0" "$t1")" >"$RES/numba-warm.status"
+}
+
 write_guest_script() {  # the guest runs this; it leaves rc, times and logs in $RES (the rwdir)
   local args r root py
   # pytest's tmp_path folders go to the rwdir too: a failed run's logs can be read on the host afterwards
@@ -146,9 +169,12 @@ cut -d' ' -f1 /proc/uptime >$r/guest-boot-s
 ) >$r/bringup.log 2>&1 || {
   echo "vcan bring-up failed in the guest: \$(tail -n 1 $r/bringup.log)" >$r/guest-error; exit 3; }
 cd $root || { echo "the guest cannot see the repo at $root" >$r/guest-error; exit 4; }
+# the host compiles the plant's kernel meanwhile (warm_numba): wait for it (it usually ends before the boot)
+for i in \$(seq 600); do [ -e $r/numba-warm.status ] && break; sleep 1; done
 t0=\$(cut -d' ' -f1 /proc/uptime)
-# numba caches compiled kernels beside the sources, which are read-only in the guest: use the rwdir
-NUMBA_CACHE_DIR=$r/numba-cache PYTHONDONTWRITEBYTECODE=1 PATH=$root/.venv/bin:\$PATH $py -m pytest $args </dev/null 2>&1 | tee $r/pytest.log
+# numba caches compiled kernels beside the sources, which are read-only in the guest: use the rwdir, where
+# the host has put the plant's kernel compiled for a generic CPU (warm_numba)
+NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR=$r/numba-cache PYTHONDONTWRITEBYTECODE=1 PATH=$root/.venv/bin:\$PATH $py -m pytest $args </dev/null 2>&1 | tee $r/pytest.log
 rc=\${PIPESTATUS[0]}
 t1=\$(cut -d' ' -f1 /proc/uptime)
 echo "\$t0 \$t1" >$r/guest-pytest-s
@@ -166,7 +192,9 @@ run_vm() {
   done
   vm_prepare
   write_guest_script
-  rm -f "$RES/rc" "$RES/guest-error" "$RES/guest-boot-s" "$RES/guest-pytest-s"
+  rm -f "$RES/rc" "$RES/guest-error" "$RES/guest-boot-s" "$RES/guest-pytest-s" "$RES/numba-warm.status"
+  warm_numba &
+  local warm_pid=$!
   say "booting $KERNEL under emulation (virtme-ng, no KVM); results in $RES"
   local t0 t1 vng_rc rc
   t0=$(date +%s.%N)
@@ -176,6 +204,14 @@ run_vm() {
     --exec "bash $(printf '%q' "$RES/guest.sh")" </dev/null 2>&1 | tee "$RES/vng.log"
   vng_rc=${PIPESTATUS[0]}
   t1=$(date +%s.%N)
+  wait "$warm_pid"
+  local warm warm_rc warm_s
+  read -r warm_rc warm_s <"$RES/numba-warm.status" 2>/dev/null || warm_rc=none
+  if [ "$warm_rc" = 0 ]; then
+    warm="plant kernel compiled on the host in ${warm_s} s, during the boot"
+  else
+    warm="the host could not compile the plant kernel (see $RES/numba-warm.log): the guest compiled it"
+  fi
   [ ! -s "$RES/guest-error" ] || die "$(cat "$RES/guest-error")"
   if [ ! -s "$RES/rc" ]; then
     [ "$vng_rc" = 124 ] && die "the guest did not finish within ${TIMEOUT_S} s (see $RES/vng.log)"
@@ -186,7 +222,7 @@ run_vm() {
   boot=$(cat "$RES/guest-boot-s" 2>/dev/null || echo '?')
   tests=$(awk '{ printf "%.1f", $2 - $1 }' "$RES/guest-pytest-s" 2>/dev/null || echo '?')
   say "total $(elapsed "$t0" "$t1") s: guest boot ${boot} s (kernel start to guest script), pytest ${tests} s" \
-    "(imports included), the rest is qemu start, vcan bring-up and shutdown"
+    "(imports included), the rest is qemu start, vcan bring-up and shutdown; $warm"
   say "pytest in the guest: $(summary_line "$RES/pytest.log") (exit $rc; vng exit $vng_rc);" \
     "whole script $(elapsed "$T_START" "$(date +%s.%N)") s"
   exit "$rc"
