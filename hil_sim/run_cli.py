@@ -11,7 +11,9 @@ import sys
 import time
 from pathlib import Path
 
-from cangrip.dbc.transport import parse_bus_spec
+import can
+
+from cangrip.dbc.transport import make_bus, parse_bus_spec
 from cangrip.hil_sim.outdir import OutputDir, OutputError
 from cangrip.hil_sim.scenario import Scenario, SchemaError, builtin_scenarios, load_scenario, write_scenario
 from cangrip.hil_sim.yamlschema import check_number
@@ -20,6 +22,20 @@ HELP = "run a scenario (default: the built-in one): summary, DIR/run.log, DIR/re
 
 #: the longest lockstep deadline ``--deadline`` takes, s
 MAX_DEADLINE_S = 3600.0
+
+
+def probe_bus(spec: str) -> None:
+    """Open and close the bus once, so that a bus that cannot be had is one line with a hint before any node
+    process starts. :raises can.CanError: it cannot be opened (the message says why and what to do)."""
+    try:
+        make_bus(spec).shutdown()
+    except can.CanError as exc:
+        kind = parse_bus_spec(spec)["interface"]
+        hint = {"socketcan": "on Linux: sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && sudo ip link "
+                             "set up vcan0 (python -m cangrip.hil_sim.vcan says what is missing here)",
+                "remote": "no python-can-remote server there; --bus remote makes the launcher serve its own"}
+        raise can.CanInitializationError(f"--bus {spec}: cannot open it ({exc}); {hint.get(kind, 'check the bus')}"
+                                         ) from None
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -76,9 +92,14 @@ def main(args: argparse.Namespace) -> int:
             raise SchemaError(f"--processes --bus {args.bus}: a virtual bus does not cross processes; use "
                               "socketcan:IFACE (Linux vcan, see python -m cangrip.hil_sim.vcan) or "
                               "remote:ws://127.0.0.1:PORT")
+        if args.processes and not own_server:
+            probe_bus(args.bus)
     except (SchemaError, ValueError) as exc:
         print(f"cangrip run: {exc}", file=sys.stderr)
         return 2
+    except can.CanError as exc:
+        print(f"cangrip run: {exc}", file=sys.stderr)
+        return 1
     if args.realtime:
         changes["mode"] = "realtime"
     if changes:

@@ -105,3 +105,14 @@ def test_an_interrupted_run_keeps_its_log_and_says_so_and_the_folder_is_its_own(
     assert len(lines) > 100 and all(line.startswith("(") for line in lines)  # no half-written last line
     assert report["ticks"] > 0 and 0 < report["duration_s"] < 600
     assert (out / "scenario.yaml").exists() and not list(out.glob(".partial-*"))
+
+
+@pytest.mark.parametrize(("bus", "hint"), [("socketcan:nosuchcan0", "sudo modprobe vcan"),
+                                           ("remote:ws://127.0.0.1:1", "no python-can-remote server there")])
+def test_a_bus_that_cannot_be_opened_is_one_line_with_a_hint_before_any_node_starts(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], bus: str, hint: str) -> None:
+    assert cli.main(["run", "--processes", "--bus", bus, "--out", str(tmp_path / "out"), "--no-progress",
+                     "--no-plot"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"cangrip run: --bus {bus}: cannot open it") and hint in err[0]
+    assert not (tmp_path / "out").exists()

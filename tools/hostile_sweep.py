@@ -75,7 +75,9 @@ def cases() -> list[Case]:
                        (["--bus", "remote:http://127.0.0.1:1"], "remote not ws"),
                        (["--out", "/proc/cangrip-sweep"], "out unwritable"),
                        (["--out", "{dir}/a-file"], "out is a file"), (["--out", "{dir}/a-file/x"], "out under a file"),
-                       (["no-such-scenario"], "missing scenario"), (["--seed", "x"], "seed not a number")):
+                       (["no-such-scenario"], "missing scenario"), (["--seed", "x"], "seed not a number"),
+                       (["--processes", "--bus", "socketcan:nosuchcan0"], "processes on a missing socketcan"),
+                       (["--processes", "--bus", "remote:ws://127.0.0.1:1"], "processes on no remote server")):
         add(Case("run flags", why, ["run", *flags, "--no-progress", "--no-plot", "--out", "{dir}/out"]
                  if "--out" not in flags else ["run", *flags, "--no-progress", "--no-plot"],
                  files={"a-file": b"x"}, timeout_s=60))
