@@ -183,6 +183,13 @@ def build_report(scenario: Scenario, log: LogData, *, wall_s: float, summaries: 
         dth = np.angle(np.exp(1j * (actual[:, 2] - want[:, 2])))
         obj.update(pose_rms_error_m=_rms(d), pose_max_error_m=float(d.max()), theta_rms_error_rad=_rms(dth),
                    final_pose=[float(x) for x in actual[-1]])
+        plan = np.asarray((summaries.get("host") or {}).get("plan_in_force") or [], dtype=float)
+        if len(plan):  # against the plan in force (the held pose after HOLD, the new plan after REPLAN)
+            tp = plan[:, 0]
+            live = t >= tp[0]
+            ref = np.stack([np.interp(t[live], tp, plan[:, k]) for k in (1, 2, 3)], axis=1)
+            dp = np.hypot(actual[live, 0] - ref[:, 0], actual[live, 1] - ref[:, 1])
+            obj.update(plan_rms_error_m=_rms(dp), plan_max_error_m=float(dp.max()) if len(dp) else 0.0)
     plant = summaries.get("plant") or {}
     if "dropped" in plant:
         obj["dropped"] = bool(plant["dropped"])
@@ -261,8 +268,11 @@ def format_summary(report: dict[str, Any]) -> str:
     o, b = report["object"], report["bus"]
     lines += [
         "",
-        f"object: pose rms error {o['pose_rms_error_m'] * 1e3:.3f} mm, max {o['pose_max_error_m'] * 1e3:.3f} mm, "
-        f"theta rms {o['theta_rms_error_rad'] * 1e3:.2f} mrad, dropped: {'YES' if o['dropped'] else 'no'}",
+        f"object: pose rms error {o['pose_rms_error_m'] * 1e3:.3f} mm, max {o['pose_max_error_m'] * 1e3:.3f} mm "
+        f"(against the original plan), theta rms {o['theta_rms_error_rad'] * 1e3:.2f} mrad, "
+        f"dropped: {'YES' if o['dropped'] else 'no'}",
+        *([f"        against the plan in force: rms {o['plan_rms_error_m'] * 1e3:.3f} mm, "
+           f"max {o['plan_max_error_m'] * 1e3:.3f} mm"] if "plan_rms_error_m" in o else []),
         f"bus: {b['frames']} frames, load {b['load_percent']:.1f} % of {b['bitrate'] / 1e6:g} Mbit/s, "
         f"rejected {b['rejected']}" + (f" {b['rejected_by_reason']}" if b["rejected"] else ""),
         f"faults injected: {len(report['faults_injected'])}, detected: {len(report['faults_detected'])}",

@@ -110,6 +110,9 @@ class HostSummary:
     decide_wall_max_s: float = 0.0
     #: host ticks that repeated the last set-points while a decision was under way (real-time mode)
     frozen_ticks: int = 0
+    #: the object pose of the plan in force at each host tick: [t_s, x_m, y_m, theta_rad] (the held pose
+    #: after HOLD, the new plan after REPLAN), so that a report measures the object against it
+    plan_in_force: list[list[float]] = field(default_factory=list)
 
 
 class HostCore:
@@ -275,6 +278,8 @@ class HostCore:
         course, stream = self.course, self.stream
         if course.mode == "released":
             return
+        pose = course.plan.sample(max(self.t_s - course.plan_t0, 0.0)).pose
+        self.s.plan_in_force.append([round(self.t_s, 9), float(pose[0]), float(pose[1]), float(pose[2])])
         if course.mode == "release":
             sp = stream.release(self.t_s)
             if sp is None:  # the forces are down: stop every finger

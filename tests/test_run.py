@@ -207,3 +207,24 @@ def test_recording_tap_that_cannot_write_counts_it_and_never_breaks_a_send(tmp_p
     finally:
         tap_bus.shutdown()
         tx.shutdown()
+
+
+def test_after_hold_the_object_is_measured_against_the_held_pose(tmp_path: Path) -> None:
+    """The shipped hold scenario: two joints of finger 1 seize at 1 s, the coordinator HOLDs. Against the
+    original plan (a 20 mm line) the object is centimetres off; against the plan in force, which after the
+    decision is one constant pose, it stays within the README's 0.35 mm."""
+    out = tmp_path / "hold"
+    assert cli.main(["run", "hold", "--out", str(out), "--no-progress", "--no-plot"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    (hold,) = [d for d in report["decisions"] if d["action"] == "hold"]
+    plan = np.array(report["nodes"]["host"]["plan_in_force"])
+    after = plan[plan[:, 0] > hold["t_s"] + 0.02]
+    assert len(after) > 50 and np.ptp(after[:, 1:], axis=0).max() == 0.0  # a held pose: it does not move
+    # the object measured independently: ObjectPose in the log, against that held pose
+    proto = dbc.load_protocol()
+    poses = [proto.decode(x.msg) for x in read_log(out / "run.log") if isinstance(x, LogFrame)]
+    late = [(r.values["X"], r.values["Y"]) for r in poses
+            if isinstance(r, dbc.Accepted) and r.base == "ObjectPose" and r.values["X"] is not None]
+    err = np.hypot(*(np.array(late[-100:]) - after[-1, 1:3]).T)
+    assert err.max() < 0.35e-3
+    assert report["object"]["plan_max_error_m"] < 0.35e-3 < 5e-3 < report["object"]["pose_rms_error_m"]
