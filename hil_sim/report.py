@@ -64,6 +64,9 @@ def read_run_log(path: str | Path, scenario: Scenario, proto: dbc.Protocol | Non
     data = LogData(rate_hz=rate)
     tick = 0
     last_target: dict[int, tuple[float, float]] = {}
+    #: TipTargets heard in the current tick: in force from the next SYNC on, as the MCU applies them, so the
+    #: figures do not depend on how a multi-process log interleaves the host's and the MCUs' frames
+    pending_target: dict[int, tuple[float, float]] = {}
     last_goal: dict[int, tuple[float, float]] = {}
     last_q: dict[int, tuple[float, float, float]] = {}
     last_seq: dict[int, int] = {}
@@ -80,6 +83,8 @@ def read_run_log(path: str | Path, scenario: Scenario, proto: dbc.Protocol | Non
             continue
         v, f = res.values, res.finger
         if res.base == "SYNC":
+            last_target.update(pending_target)
+            pending_target.clear()
             tick = int(v["Tick"] or 0)
             data.ticks = max(data.ticks, tick + 1)
             continue
@@ -105,7 +110,7 @@ def read_run_log(path: str | Path, scenario: Scenario, proto: dbc.Protocol | Non
                 s.t_enc.append(t)
                 s.q_meas.append(q)
         elif res.base == "TipTarget":
-            last_target[f] = (float(v["X"] or 0.0), float(v["Y"] or 0.0))
+            pending_target[f] = (float(v["X"] or 0.0), float(v["Y"] or 0.0))
         elif res.base == "TipReport":
             last_goal[f] = (float(v["X"] or 0.0), float(v["Y"] or 0.0))
         elif res.base == "Status":

@@ -63,6 +63,13 @@ def test_processes_over_remote_match_in_process(tmp_path: Path) -> None:
     assert differing == [], f"signals differ between one process and several: {differing[:5]}"
     assert len(one["SYNC"]) == 300
     assert _our_children() == []
+    # the figures come from the frames on the simulated clock, not from the order the log interleaves them
+    import json
+
+    r1, rn = (json.loads((tmp_path / d / "report.json").read_text()) for d in ("one", "many"))
+    for key in ("tip_rms_error_m", "target_rms_error_m", "target_max_error_m"):
+        assert [f[key] for f in r1["fingers"]] == [f[key] for f in rn["fingers"]], key
+    assert r1["object"]["pose_rms_error_m"] == rn["object"]["pose_rms_error_m"]
 
 
 def test_node_processes_die_with_their_launcher_whatever_killed_it(tmp_path: Path) -> None:
