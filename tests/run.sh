@@ -14,7 +14,7 @@ phase install "$t"; t=$(date +%s)
 .venv/bin/ruff check .
 .venv/bin/mypy
 phase lint "$t"; t=$(date +%s)
-.venv/bin/python -m pytest -q -n "${CANGRIP_TEST_WORKERS:-auto}" --dist worksteal "$@"
+.venv/bin/python -m pytest -q -n "${CANGRIP_TEST_WORKERS:-auto}" --dist worksteal --durations=12 "$@"
 phase fast-suite "$t"; t=$(date +%s)
 if [ -f hil_sim/vcan/run-tests.sh ]; then
   bash hil_sim/vcan/run-tests.sh
