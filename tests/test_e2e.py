@@ -163,20 +163,21 @@ def test_late_older_frames_after_silence_never_let_a_repeat_through(n: int, late
     assert statuses[1:] == [E2EStatus.OK, E2EStatus.OK]
 
 
-def test_old_frames_in_any_order_after_silence_accept_nothing() -> None:
+@pytest.mark.parametrize("n", [40, 1])  # 1: n-3..n wraps through 0 (254, 255, 0, 1)
+def test_old_frames_in_any_order_after_silence_accept_nothing(n: int) -> None:
     # exhaustive over short replays: after n is accepted and the stream falls silent, no sequence of up
-    # to 3 frames from n-3..n (in any order, repeats allowed) accepts anything, so no repeat executes;
-    # only 4 consecutive old frames in order (resync_backward + 1, ending with a repeat) get one
-    # repeat through: the stated residual (a restarted sender looks exactly like that)
-    n = 40
-    olds = [n - 3, n - 2, n - 1, n]
-    for length in (1, 2, 3):
+    # to 4 frames from n-3..n (in any order, repeats allowed) accepts anything, so no repeat executes,
+    # except one: 4 consecutive old frames in order (resync_backward + 1, ending with a repeat) get one
+    # repeat through, the stated residual (a restarted sender looks exactly like that). A repeated
+    # frame does not extend a run (each frame of it is 1..max_delta after the one before), so e.g.
+    # [n-1, n-1, n-1, n] accepts nothing.
+    olds = [(n + d) & 0xFF for d in (-3, -2, -1, 0)]
+    for length in (1, 2, 3, 4):
         for seq in itertools.product(olds, repeat=length):
             chk = _accept_then_silence(n)
-            got = [chk.check(c, 1.5 + 0.001 * i) for i, c in enumerate(seq)]
-            assert not any(s.accepted for s in got), seq
-    chk = _accept_then_silence(n)
-    assert [chk.check(c, 1.5 + 0.001 * i).accepted for i, c in enumerate(olds)] == [False, False, False, True]
+            got = [chk.check(c, 1.5 + 0.001 * i).accepted for i, c in enumerate(seq)]
+            expected = [False, False, False, True] if list(seq) == olds else [False] * length
+            assert got == expected, seq
 
 
 def test_restarted_cyclic_sender_recovers_after_age() -> None:
@@ -214,7 +215,16 @@ def test_event_frames_resync_after_consecutive_frames() -> None:
 
 def test_checker_rejects_bad_parameters() -> None:
     kwargs: dict[str, Any]
-    for kwargs in ({"max_delta": 0}, {"max_delta": 16}, {"max_age_s": 0.0}, {"resync_after": 1},
-                   {"period_s": 0.0}):
+    for kwargs in ({"max_delta": 0}, {"max_delta": 16}, {"max_age_s": 0.0}, {"max_age_s": -1.0},
+                   {"resync_after": 1}, {"resync_after": 0}, {"period_s": 0.0}, {"period_s": -0.02},
+                   {"resync_backward": 1}, {"resync_backward": 0}):
         with pytest.raises(ValueError, match="SequenceChecker"):
             SequenceChecker(**kwargs)
+
+
+def test_checker_accepts_the_edges_of_its_parameter_ranges() -> None:
+    # the documented ranges: max_delta 1..15, max_age_s and period_s > 0 (or None), resync_after >= 2,
+    # resync_backward >= 2
+    for kwargs in ({"max_delta": 1}, {"max_delta": 15}, {"max_age_s": 0.001}, {"max_age_s": None},
+                   {"resync_after": 2}, {"period_s": 0.001}, {"period_s": None}, {"resync_backward": 2}):
+        SequenceChecker(**kwargs)
