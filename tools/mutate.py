@@ -24,7 +24,7 @@ A mutant is *killed* when pytest fails (or the collection breaks), or when it ru
 timeout (a hang: "timeout"); it *survives* when the tests pass. Mutants judged equivalent (no test can
 tell them from the original, or the difference is harmless by design) are listed in
 ``tools/mutants-equivalent.txt`` by a stable id (a hash of the module, the enclosing function, the line's
-text, the operator and the mutation), each with a one-line reason; they still run, and one that gets
+code without its comment, the operator and the mutation), each with a one-line reason; they still run, and one that gets
 killed is counted as killed with a warning (the file is wrong about it). Score = killed / (mutants -
 equivalent).
 
@@ -48,6 +48,7 @@ import copy
 import datetime as _dt
 import difflib
 import hashlib
+import io
 import json
 import os
 import queue
@@ -58,6 +59,7 @@ import sys
 import tempfile
 import threading
 import time
+import tokenize
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -117,7 +119,7 @@ class Mutant:
     op: str  # operator name, e.g. "cmp-boundary"
     before: str  # the original node, unparsed
     after: str  # the mutated node, unparsed
-    line_text: str  # the original line, stripped
+    line_text: str  # the original line without its comment, stripped
     id: str  # stable id (see _mutant_id)
 
     @property
@@ -359,6 +361,19 @@ class _Walker:
                 self.expr(child.value, qual)
 
 
+def _code_of_line(line: str) -> str:
+    """The line without its comment and surrounding blanks (so that editing a comment keeps the ids)."""
+    cut = len(line)
+    try:
+        for tok in tokenize.generate_tokens(io.StringIO(line).readline):
+            if tok.type == tokenize.COMMENT:
+                cut = tok.start[1]
+                break
+    except (tokenize.TokenError, SyntaxError):  # a line of a longer statement: the comment came first anyway
+        pass
+    return line[:cut].strip()
+
+
 def _in_scope(qual: str, scope: tuple[str, ...] | None) -> bool:
     return scope is None or any(qual == s or qual.startswith(s + ".") for s in scope)
 
@@ -400,7 +415,7 @@ def mutants_of(module: str, source: str, scope: tuple[str, ...] | None) -> list[
             for op, new in _expr_mutations(node):
                 after = ast.unparse(new)
                 cands.append((op, f"({after})", after))
-        line_text = lines[node.lineno - 1].strip()
+        line_text = _code_of_line(lines[node.lineno - 1])
         for op, text, after in cands:
             new_src_b = src_b[:start] + text.encode() + src_b[end:]
             try:
@@ -649,7 +664,8 @@ def report(per_module: dict[str, list[Result]], equivalents: dict[str, str], com
 
 
 def equivalent_stub(m: Mutant) -> str:
-    return f"# {m.where} ({m.qualname}) {m.line_text}\n#   {m.describe()}\n{m.id} <reason>"
+    """An entry of the equivalents file (no line number: the id does not depend on it either)."""
+    return f"# {m.module} {m.qualname}: {m.line_text}\n#   {m.describe()}\n{m.id} <reason>"
 
 
 def plan(root: Path, modules: list[str]) -> dict[str, list[Mutant]]:
@@ -745,7 +761,11 @@ def main(argv: list[str] | None = None) -> int:
             runner.close()
         signal.signal(signal.SIGTERM, old_term)
         signal.signal(signal.SIGINT, old_int)
-    command = ".venv/bin/python tools/mutate.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    words = list(argv if argv is not None else sys.argv[1:])
+    if args.only and len(args.only) > 5 and "--only" in words:  # the report names the run, not every id
+        i = words.index("--only")
+        words[i + 1:i + 1 + len(args.only)] = [f"<{len(args.only)} ids>"]
+    command = ".venv/bin/python tools/mutate.py " + " ".join(words)
     print(report(results, equivalents, command.strip(), revision))
     print(f"\n{progress[1]} mutants in {time.monotonic() - t0:.0f} s with {args.jobs} worker(s)")
     if args.stubs:
