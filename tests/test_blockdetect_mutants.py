@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import pytest
 
-from firmware_py.blockdetect import BlockConfig, BlockDetector, BlockReport
+from cangrip.firmware_py.blockdetect import BlockConfig, BlockDetector, BlockReport
 
 BIN = BlockConfig(err_rad=1 / 64, torque_nm=1 / 128, still_rad_s=1 / 8, detect_ticks=8, moving_rad_s=1 / 4,
                   moving_ticks=4, disagree_ticks=20, grow_rad=1 / 64, grow_nm=1 / 256, grow_avg_ticks=2,

@@ -16,8 +16,8 @@ import can
 import crccheck.crc
 import pytest
 
-import dbc
-from dbc import RejectReason
+from cangrip import dbc
+from cangrip.dbc import RejectReason
 
 PROTO = dbc.load_protocol()
 TIP = PROTO.info("TipTarget", 1)  # E2E, cycle 20 ms, id 0x025, 8 bytes

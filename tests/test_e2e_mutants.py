@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import crccheck.crc
 
-from dbc.e2e import E2EStatus, SequenceChecker, crc_ok, profile2_crc
+from cangrip.dbc.e2e import E2EStatus, SequenceChecker, crc_ok, profile2_crc
 
 IDS = list(range(100, 116))
 ST, OK, LOST, REP, WRONG = (E2EStatus.STALE, E2EStatus.OK, E2EStatus.OKSOMELOST, E2EStatus.REPEATED,

@@ -10,9 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_py.control import GainSet
-from firmware_py.faults import LatchedFault, NodeState
-from firmware_py.statemachine import (
+from cangrip.dbc.enums import NodeState
+from cangrip.firmware_py.faults import Fault
+from cangrip.firmware_py.gains import GainSet
+from cangrip.firmware_py.statemachine import (
     ApplyConfig,
     CommandKind,
     DriveMode,
@@ -45,7 +46,7 @@ def operational(t0: float = 0.0, cfg: McuConfig | None = None) -> McuStateMachin
 
 def test_fresh_mcu_has_no_command_no_reason_and_a_zero_force() -> None:
     sm = McuStateMachine()
-    assert sm.state == NodeState.BOOT and sm.faults == LatchedFault.NONE and sm.config is None
+    assert sm.state == NodeState.BOOT and sm.faults == Fault(0) and sm.config is None
     assert sm.last_command_s is None and sm.refused_reason == "" and sm.commands_accepted == 0
     assert sm.target is None and sm.hold_q is None
     assert np.array_equal(sm.force_setpoint_n, np.zeros(2))
@@ -60,16 +61,16 @@ def test_watchdog_deadline_is_timeout_plus_1_ns() -> None:
     # the last command at t = 0 (START): "no command for more than 0.2 s (+ 1 ns slack)" latches
     for elapsed, fires in ((0.2 + 1e-9, False), (0.2 + 0.7e-9, False), (0.2 + 1.5e-9, True)):
         sm = operational(0.0)
-        assert (sm.tick(elapsed, q_now=Q).state == NodeState.COMMAND_TIMEOUT) == fires, elapsed
+        assert (sm.tick(elapsed, q_now=Q).state == NodeState.TIMEOUT) == fires, elapsed
 
 
 def test_watchdog_reports_the_age_of_the_last_command_and_holds_where_the_joint_is() -> None:
     sm = operational(1.0)
     sm.on_command(CommandKind.FORCE, [2.0, -1.0], 1.0)
     tr = sm.tick(1.25, q_now=Q2)
-    assert tr.state == NodeState.COMMAND_TIMEOUT and kinds(tr) == [FaultLatched, Hold]
+    assert tr.state == NodeState.TIMEOUT and kinds(tr) == [FaultLatched, Hold]
     latched, hold = tr.actions
-    assert isinstance(latched, FaultLatched) and latched.faults == LatchedFault.COMMAND_TIMEOUT
+    assert isinstance(latched, FaultLatched) and latched.faults == Fault.COMMAND_TIMEOUT
     assert latched.detail == "watchdog: no valid command for 0.250 s"
     assert isinstance(hold, Hold) and np.array_equal(hold.q_rad, Q2) and hold.cap_nm == pytest.approx(0.15)
     assert np.array_equal(sm.hold_q, Q2) and np.array_equal(sm.force_setpoint_n, np.zeros(2))
@@ -97,7 +98,7 @@ def test_retarget_is_checked_like_a_target_but_does_not_feed_the_watchdog() -> N
     tr = sm.retarget(TH, 0.1)
     assert kinds(tr) == [NewTarget] and np.array_equal(sm.target, TH)
     assert sm.last_command_s == 0.0 and sm.commands_accepted == 2
-    assert sm.tick(0.25, q_now=Q).state == NodeState.COMMAND_TIMEOUT
+    assert sm.tick(0.25, q_now=Q).state == NodeState.TIMEOUT
 
 
 # ---------------------------------------------------------------------------------------------- commands
@@ -140,7 +141,7 @@ def test_stop_drops_the_target_and_start_holds() -> None:
 def test_what_each_stopping_fault_does_to_the_actuators() -> None:
     # SENSOR_FAULT / INTERNAL: torque off (and the target is dropped at once); TRANSDUCER_FAULT: hold where
     # the joint is under the 30 % cap
-    for fault in (LatchedFault.SENSOR_FAULT, LatchedFault.INTERNAL):
+    for fault in (Fault.SENSOR_FAULT, Fault.INTERNAL):
         sm = operational()
         sm.on_command(CommandKind.TARGET, TH, 0.01)
         tr = sm.on_fault(fault, 0.02, "detector", q_now=Q2)
@@ -148,7 +149,7 @@ def test_what_each_stopping_fault_does_to_the_actuators() -> None:
         assert tr.actions[0] == FaultLatched(fault, "detector")
     sm = operational()
     sm.on_command(CommandKind.TARGET, TH, 0.01)
-    tr = sm.on_fault(LatchedFault.TRANSDUCER_FAULT, 0.02, "detector", q_now=Q2)
+    tr = sm.on_fault(Fault.TRANSDUCER_FAULT, 0.02, "detector", q_now=Q2)
     assert kinds(tr) == [FaultLatched, Hold] and sm.target is None
     hold = tr.actions[1]
     assert isinstance(hold, Hold) and np.array_equal(hold.q_rad, Q2) and hold.cap_nm == pytest.approx(0.15)
@@ -157,11 +158,11 @@ def test_what_each_stopping_fault_does_to_the_actuators() -> None:
 
 def test_a_fault_in_boot_is_latched_and_a_fault_in_preop_clears_back_to_preop() -> None:
     sm = McuStateMachine()
-    tr = sm.on_fault(LatchedFault.SENSOR_FAULT, 0.0, "early")
-    assert tr.state == NodeState.BOOT and tr.faults == LatchedFault.SENSOR_FAULT and kinds(tr) == [FaultLatched]
+    tr = sm.on_fault(Fault.SENSOR_FAULT, 0.0, "early")
+    assert tr.state == NodeState.BOOT and tr.faults == Fault.SENSOR_FAULT and kinds(tr) == [FaultLatched]
     sm = operational()
     sm.on_command(CommandKind.STOP, None, 0.01)
-    tr = sm.on_fault(LatchedFault.TRANSDUCER_FAULT, 0.02, "detector", q_now=Q2)
+    tr = sm.on_fault(Fault.TRANSDUCER_FAULT, 0.02, "detector", q_now=Q2)
     assert tr.state == NodeState.FAULT and kinds(tr) == [FaultLatched, TorqueOff]
     tr = sm.on_command(CommandKind.CLEAR, None, 0.03, q_now=Q2)
     assert tr.state == NodeState.PREOP and kinds(tr) == [TorqueOff] and sm.hold_q is None
@@ -170,12 +171,12 @@ def test_a_fault_in_boot_is_latched_and_a_fault_in_preop_clears_back_to_preop() 
 def test_a_second_fault_keeps_where_clear_returns_to() -> None:
     # FAULT entered from OPERATIONAL; a second stopping fault while in FAULT does not make it "from FAULT"
     sm = operational()
-    sm.on_fault(LatchedFault.TRANSDUCER_FAULT, 0.01, "a", q_now=Q)
-    tr = sm.on_fault(LatchedFault.SENSOR_FAULT, 0.02, "b", q_now=Q)
-    assert tr.faults == LatchedFault.TRANSDUCER_FAULT | LatchedFault.SENSOR_FAULT
-    assert tr.actions[0] == FaultLatched(LatchedFault.SENSOR_FAULT, "b")  # only the new bit is reported
+    sm.on_fault(Fault.TRANSDUCER_FAULT, 0.01, "a", q_now=Q)
+    tr = sm.on_fault(Fault.SENSOR_FAULT, 0.02, "b", q_now=Q)
+    assert tr.faults == Fault.TRANSDUCER_FAULT | Fault.SENSOR_FAULT
+    assert tr.actions[0] == FaultLatched(Fault.SENSOR_FAULT, "b")  # only the new bit is reported
     tr = sm.on_command(CommandKind.CLEAR, None, 0.03, q_now=Q2)
-    assert tr.state == NodeState.OPERATIONAL and tr.faults == LatchedFault.NONE and kinds(tr) == [Hold]
+    assert tr.state == NodeState.OPERATIONAL and tr.faults == Fault(0) and kinds(tr) == [Hold]
 
 
 def test_refused_config_reports_only_its_own_bit_and_clears_to_preop_after_an_earlier_timeout() -> None:
@@ -183,11 +184,11 @@ def test_refused_config_reports_only_its_own_bit_and_clears_to_preop_after_an_ea
     sm.tick(0.5, q_now=Q)  # COMMAND_TIMEOUT: CLEAR would return to OPERATIONAL
     sm.on_command(CommandKind.CLEAR, None, 0.6, q_now=Q)
     sm.on_command(CommandKind.STOP, None, 0.7)
-    sm.on_fault(LatchedFault.JOINT_BLOCKED, 0.75, "joint 1")  # latched, PREOP goes on
+    sm.on_fault(Fault.JOINT_BLOCKED, 0.75, "joint 1")  # latched, PREOP goes on
     tr = sm.on_command(CommandKind.CONFIGURE, McuConfig(hold_fraction=2.0), 0.8)
     assert tr.state == NodeState.FAULT and kinds(tr) == [Refused, FaultLatched, TorqueOff]
     latched = tr.actions[1]
-    assert isinstance(latched, FaultLatched) and latched.faults == LatchedFault.CONFIG_REFUSED
+    assert isinstance(latched, FaultLatched) and latched.faults == Fault.CONFIG_REFUSED
     assert "hold_fraction" in sm.refused_reason
     tr = sm.on_command(CommandKind.CLEAR, None, 0.9, q_now=Q)
     assert tr.state == NodeState.PREOP and kinds(tr) == [TorqueOff] and sm.refused_reason == ""
@@ -230,13 +231,13 @@ def test_only_clear_clears_the_detector_marks() -> None:
     core.on_command(CommandKind.START, None, 0.0)
     core.on_command(CommandKind.TARGET, Q, 0.004)
     out = core.tick(0.004, Q, [False, True, False])
-    assert out.blocked == (False, True, False) and out.faults == LatchedFault.JOINT_BLOCKED
+    assert out.blocked == (False, True, False) and out.faults == Fault.JOINT_BLOCKED
     out = core.tick(0.008, Q, [False] * 3)  # the transducer clears; the mark is latched
     for kind, values in ((CommandKind.TARGET, Q), (CommandKind.KEEPALIVE, None), (CommandKind.FORCE, [0.0, 0.0])):
         core.on_command(kind, values, 0.012)
-        assert core.detector.blocked == (False, True, False) and core.sm.faults == LatchedFault.JOINT_BLOCKED
+        assert core.detector.blocked == (False, True, False) and core.sm.faults == Fault.JOINT_BLOCKED
     tr = core.on_command(CommandKind.CLEAR, None, 0.016)
-    assert tr.faults == LatchedFault.NONE and core.detector.blocked == (False, False, False)
+    assert tr.faults == Fault(0) and core.detector.blocked == (False, False, False)
 
 
 def test_clear_after_an_encoder_nan_forgets_the_sensor_fault() -> None:
@@ -248,10 +249,10 @@ def test_clear_after_an_encoder_nan_forgets_the_sensor_fault() -> None:
     core.on_command(CommandKind.CONFIGURE, None, 0.0)
     core.on_command(CommandKind.START, None, 0.0)
     out = core.tick(0.004, [0.1, float("nan"), 0.3], [False] * 3)
-    assert out.state == NodeState.FAULT and out.faults == LatchedFault.SENSOR_FAULT and not out.torque_nm.any()
+    assert out.state == NodeState.FAULT and out.faults == Fault.SENSOR_FAULT and not out.torque_nm.any()
     core.tick(0.008, Q, [False] * 3)
     tr = core.on_command(CommandKind.CLEAR, None, 0.012)
-    assert tr.state == NodeState.OPERATIONAL and tr.faults == LatchedFault.NONE
+    assert tr.state == NodeState.OPERATIONAL and tr.faults == Fault(0)
     for k in range(1, 6):
         out = core.tick(0.012 + 0.004 * k, Q, [False] * 3)
-        assert out.state == NodeState.OPERATIONAL and out.faults == LatchedFault.NONE, k
+        assert out.state == NodeState.OPERATIONAL and out.faults == Fault(0), k
