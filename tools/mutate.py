@@ -498,6 +498,9 @@ class Runner:
         self.spaces = [Workspace(self._tmp / f"w{i}") for i in range(jobs)]
         #: the snapshot every mutant is made from (the working tree may change during a long run)
         self.root = self.spaces[0].tree
+        #: the unmutated text of every mutated module, read before any worker writes: a worker must never
+        #: take its "original" from a copy, where another worker may have a mutant in place
+        self.pristine = {mod: (self.root / mod).read_text() for mod in TARGETS}
 
     def close(self) -> None:
         self.stop.set()
@@ -517,7 +520,10 @@ class Runner:
                timeout_s: float) -> tuple[str, float, str]:
         """Run ``tests`` in ``ws`` with ``module`` replaced by ``source``; (status, seconds, output tail)."""
         path = ws.tree / module
-        original = (self.root / module).read_text()
+        original = self.pristine[module]
+        for other, text in self.pristine.items():  # every other module of this copy is the original one
+            if other != module and (ws.tree / other).read_text() != text:
+                raise RuntimeError(f"{ws.tree / other} is not the original source: the runner is broken")
         hyp = ws.tree / ".hypothesis"
         if hyp.exists():
             shutil.rmtree(hyp)  # no example database carried from one mutant to the next
@@ -549,7 +555,7 @@ class Runner:
 
     def preflight(self, module: str, target: Target) -> float:
         """The unmutated copy passes, the sanity mutant is killed; returns the baseline seconds."""
-        source = (self.root / module).read_text()
+        source = self.pristine[module]
         insane = source + '\nraise RuntimeError("tools/mutate.py sanity mutant: this copy is imported")\n'
         results: dict[str, tuple[str, float, str]] = {}
 
@@ -583,7 +589,7 @@ class Runner:
         tests = " ".join(target.present_tests(self.root))
         log(f"{module}: {len(mutants)} mutants, tests {tests}; baseline {baseline:.1f} s, "
             f"timeout {timeout:.0f} s per mutant")
-        source = (self.root / module).read_text()
+        source = self.pristine[module]
         todo: queue.Queue[Mutant] = queue.Queue()
         for m in mutants:
             todo.put(m)
