@@ -134,8 +134,12 @@ def test_seized_joint_latches_joint_blocked_keeps_working_and_clear_relatches_wh
     k_b = next(k for k, o in enumerate(outs, start=1) if o.faults & LatchedFault.JOINT_BLOCKED)
     assert k_b == 150  # the transducer reports it on the same tick
     assert outs[-1].blocked == (False, False, True) and outs[-1].state == NodeState.OPERATIONAL
+    moving = [(jk.angle_rad, jk.velocity_rad_s) for jk in core.estimator.joints]
+    assert abs(moving[0][1]) > 0.1  # joint 1 is moving
     tr = core.on_command(CommandKind.CLEAR, None, 300 * DT)
     assert tr.faults & LatchedFault.JOINT_BLOCKED  # still seized: re-latched at once
+    # only a SENSOR_FAULT restarts the estimator: this clear leaves its angles and velocities as they were
+    assert [(jk.angle_rad, jk.velocity_rad_s) for jk in core.estimator.joints] == moving
     plant.locked[2] = False  # the joint frees itself
     outs = run(core, plant, 301, 400)
     assert np.abs(plant.q - target(399 * DT + 0.004)).max() < 0.01  # it caught up with the targets
