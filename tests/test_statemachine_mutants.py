@@ -10,8 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cangrip.dbc.enums import NodeState
-from cangrip.firmware_py.faults import Fault
+from cangrip.dbc.enums import Fault, NodeState
 from cangrip.firmware_py.gains import GainSet
 from cangrip.firmware_py.statemachine import (
     ApplyConfig,
