@@ -201,21 +201,36 @@ def read_bounded(path: Path, max_bytes: int) -> bytes | None:
     return None if len(raw) > max_bytes else raw
 
 
+class TextFileError(ValueError):
+    """A text file that cannot be taken: ``line`` (1-based, 0 = the whole file) and the reason."""
+
+    def __init__(self, line: int, reason: str) -> None:
+        super().__init__(reason)
+        self.line, self.reason = line, reason
+
+
+def read_text_bounded(path: Path, max_bytes: int) -> str:
+    """The UTF-8 text of the file at ``path``, read within ``max_bytes``. OSError as ``open`` raises it;
+    TextFileError for a file over the bound, not UTF-8, or holding a NUL byte (with the line)."""
+    raw = read_bounded(path, max_bytes)
+    if raw is None:
+        raise TextFileError(0, f"larger than the {max_bytes} bytes allowed")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise TextFileError(raw[: exc.start].count(b"\n") + 1, f"not UTF-8 text (byte {exc.start})") from None
+    if "\x00" in text:
+        raise TextFileError(text[: text.index("\x00")].count("\n") + 1, "binary data (a NUL byte)")
+    return text
+
+
 def load_file(cls: type[T], path: str | Path) -> T:
     """Read and parse the YAML file at ``path`` into ``cls`` (see :func:`load_text`)."""
     p = Path(path)
     try:
-        raw = read_bounded(p, MAX_FILE_BYTES)
+        text = read_text_bounded(p, MAX_FILE_BYTES)
     except OSError as exc:
         raise SchemaError(f"{p}:?: <file>: cannot read: {exc.strerror or exc}") from exc
-    if raw is None:
-        raise SchemaError(f"{p}:?: <file>: larger than the {MAX_FILE_BYTES} bytes allowed")
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        line = raw[: exc.start].count(b"\n") + 1
-        raise SchemaError(f"{p}:{line}: <file>: not UTF-8 text (byte {exc.start})") from exc
-    if "\x00" in text:
-        line = text[: text.index("\x00")].count("\n") + 1
-        raise SchemaError(f"{p}:{line}: <file>: binary data (a NUL byte)")
+    except TextFileError as exc:
+        raise SchemaError(f"{p}:{exc.line or '?'}: <file>: {exc.reason}") from None
     return load_text(cls, text, str(p))

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from cangrip.hil_sim.yamlschema import read_bounded
+from cangrip.hil_sim.yamlschema import TextFileError, read_text_bounded
 
 FloatArray = NDArray[np.float64]
 
@@ -295,16 +295,11 @@ def load_trajectory(path: str | Path) -> Spline:
     path = Path(path)
     rows: list[tuple[float, ...]] = []
     try:
-        raw = read_bounded(path, MAX_TRAJECTORY_BYTES)
+        text = read_text_bounded(path, MAX_TRAJECTORY_BYTES)
     except OSError as exc:
         raise TrajectoryError(f"{path}: cannot read: {exc.strerror or exc}") from exc
-    if raw is None:
-        raise TrajectoryError(f"{path}: larger than the {MAX_TRAJECTORY_BYTES} bytes a trajectory file may have")
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        at = raw[: exc.start].count(b"\n") + 1
-        raise TrajectoryError(f"{path}:{at}: not UTF-8 text") from None
+    except TextFileError as exc:
+        raise TrajectoryError(f"{path}{f':{exc.line}' if exc.line else ''}: {exc.reason}") from None
     if path.suffix.lower() in (".jsonl", ".ndjson"):
         for lineno, line in enumerate(text.splitlines(), start=1):
             if not line.strip():
