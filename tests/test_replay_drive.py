@@ -129,8 +129,11 @@ def test_drive_reproduces_the_recorded_run(recorded: tuple[Path, Path], tmp_path
     # the report computed from the new log gives the recorded run's figures; the scenario is kept beside it
     old_r = json.loads((log.parent / "report.json").read_text())
     new_r = json.loads((tmp_path / "e" / "report.json").read_text())
-    for key in ("fingers", "object", "faults_injected", "faults_detected", "ticks", "bus"):
+    for key in ("fingers", "faults_injected", "faults_detected", "ticks", "bus"):
         assert new_r[key] == old_r[key], key
+    # the object against the original plan; the plan in force is the host's, and a drive has no host
+    assert new_r["object"] == {k: v for k, v in old_r["object"].items() if not k.startswith("plan_")}
+    assert "plan_rms_error_m" in old_r["object"]
     assert (tmp_path / "e" / "scenario.yaml").exists()
     rc = cli.main(["replay", str(new), "--drive", "--out", str(tmp_path / "e2")])  # finds e/scenario.yaml
     assert rc == 0 and (tmp_path / "e2" / "run.log").read_bytes() == new.read_bytes()
