@@ -204,12 +204,12 @@ def test_gravity_for_a_finger_the_scenario_lacks_is_one_line() -> None:
 def test_gravity_campaign_reports_only_the_seized_joints() -> None:
     """`cangrip campaign --gravity` (one seizure time per joint, the bus rows at 10 %): the finger's weight is
     explained by its model, so each seizure case reports exactly its seized joint and a bus fault none."""
-    from cangrip.hil_sim.campaign import default_grid, run_pool
+    from cangrip.hil_sim.campaign import default_grid, run_case
 
     # every joint of the middle finger and two bus kinds: the whole grid is `cangrip campaign --gravity`
     grid = [c for c in default_grid(1, rates=(0.1,), gravity=True) if c.finger == 2 or c.kind in ("bitflip", "delay16")]
     assert [c.joint for c in grid if c.kind == "seize"] == [1, 2, 3] and len(grid) == 5
-    rows = run_pool(grid, 2, progress=False)
+    rows = [run_case(c) for c in grid]  # in this process: the pool itself is tested in test_campaign.py
     for case, row in zip(grid, rows, strict=True):
         want = str(case.joint) if case.kind == "seize" else ""
         assert row["blocked_reported"] == want, (case.name, row)
