@@ -9,11 +9,14 @@ phase() { printf 'run.sh: %-12s %5d s\n' "$1" "$(( $(date +%s) - $2 ))"; }
 t=$(date +%s)
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -c requirements/ci.txt -e '.[test,remote,campaign]'
+.venv/bin/python -m pip install -q -c requirements/ci.txt -e '.[test,remote,campaign,docs]'
 phase install "$t"; t=$(date +%s)
 .venv/bin/ruff check .
 .venv/bin/mypy
 phase lint "$t"; t=$(date +%s)
+.venv/bin/python tools/gen_ref_docs.py --check
+.venv/bin/mkdocs build --strict -q -d site
+phase docs "$t"; t=$(date +%s)
 .venv/bin/python -m pytest -q -n "${CANGRIP_TEST_WORKERS:-auto}" --dist worksteal --durations=12 "$@"
 phase fast-suite "$t"; t=$(date +%s)
 if [ -f hil_sim/vcan/run-tests.sh ]; then
