@@ -14,7 +14,9 @@ phase install "$t"; t=$(date +%s)
 .venv/bin/ruff check .
 .venv/bin/mypy
 phase lint "$t"; t=$(date +%s)
-.venv/bin/python tools/gen_ref_docs.py --check
+.venv/bin/python tools/gen_cli_docs.py --check
+.venv/bin/python tools/gen_dbc_docs.py --check
+.venv/bin/python tools/gen_scenario_docs.py --check
 .venv/bin/mkdocs build --strict -q -d site
 phase docs "$t"; t=$(date +%s)
 .venv/bin/python -m pytest -q -n "${CANGRIP_TEST_WORKERS:-auto}" --dist worksteal --durations=12 "$@"
