@@ -1,7 +1,5 @@
 site_name: cangrip
 site_description: Hardware-in-the-loop simulation of a fault-tolerant multi-finger gripper's firmware over CAN
-repo_url: https://github.com/cangrip/cangrip
-edit_uri: ""
 docs_dir: docs
 strict: true
 
