@@ -17,7 +17,7 @@ phase lint "$t"; t=$(date +%s)
 .venv/bin/python tools/gen_cli_docs.py --check
 .venv/bin/python tools/gen_dbc_docs.py --check
 .venv/bin/python tools/gen_scenario_docs.py --check
-.venv/bin/mkdocs build --strict -q -d site
+NO_MKDOCS_2_WARNING=1 .venv/bin/mkdocs build --strict -q -d site
 phase docs "$t"; t=$(date +%s)
 .venv/bin/python -m pytest -q -n "${CANGRIP_TEST_WORKERS:-auto}" --dist worksteal --durations=12 "$@"
 phase fast-suite "$t"; t=$(date +%s)
