@@ -24,7 +24,7 @@ from cangrip.firmware_py.gains import (
     GainSet,
     LawKind,
 )
-from cangrip.firmware_py.model import DynamicModel, RigidModel, jacobian, jacobian_rows
+from cangrip.firmware_py.model import DynamicModel, RigidModel, jacobian_rows
 
 FloatArray = NDArray[np.float64]
 
@@ -236,19 +236,6 @@ def _cholesky_solve3(m: list[list[float]], b0: float, b1: float, b2: float) -> t
     return None
 
 
-def solve_spd3(mass: FloatArray, rhs: FloatArray) -> FloatArray:
-    """x of M x = rhs for a symmetric positive-definite 3x3 M (a mass matrix), by Cholesky in floats.
-
-    A tenth of ``np.linalg.solve``'s cost at this size; a matrix that is not positive definite (never a
-    real mass matrix) goes to ``np.linalg.solve``.
-    """
-    b0, b1, b2 = rhs.tolist()
-    x = _cholesky_solve3(mass.tolist(), b0, b1, b2)
-    if x is not None:
-        return np.array(x)
-    return np.asarray(np.linalg.solve(mass, rhs), dtype=float)
-
-
 class Controller:
     """The finger's control law, one call per control tick (pure: no I/O, time given by the tick index).
 
@@ -272,13 +259,14 @@ class Controller:
         self._p = None if mg.p is None else np.asarray(mg.p, dtype=float)
         self._eta = np.asarray(gains.robust.eta, dtype=float)
         self._phi = np.asarray(gains.robust.phi, dtype=float)
-        # the float path (``step``) covers the inverse-model law with α = 1, the project's only configuration;
-        # the others run the array form
-        self._float_path = gains.law == LawKind.COMPUTED_TORQUE and mg.alpha == 1.0
+        self._robust = gains.law == LawKind.ROBUST_SLIDING
+        self._alpha = float(mg.alpha)
         self._om2_f = tuple(self._om2.tolist())
         self._xi1_f = tuple(self._xi1.tolist())
         self._xi2_f = tuple(np.asarray(self._xi2, dtype=float).tolist())
         self._p_f = None if self._p is None else tuple(self._p.tolist())
+        self._eta_f = tuple(self._eta.tolist())
+        self._phi_f = tuple(self._phi.tolist())
         fg = gains.force
         self._kf2_sliding = fg.kf2_sliding()
         self.reset()
@@ -286,15 +274,13 @@ class Controller:
     def reset(self) -> None:
         """Back to phase 1 on every joint and force component; forget the force-difference filters."""
         self._phase = [Phase.REACHING] * 3
-        # float tuples on the float path, arrays on the array form
-        self._s_prev: Any = None
+        self._s_prev: tuple[float, float, float] | None = None
         self._fphase = [Phase.REACHING] * 2
-        self._sf_prev: Any = None
-        self._df_prev: Any = None
-        zero2: Any = (0.0, 0.0) if self._float_path else np.zeros(2)
-        self._dfd = zero2  # filtered ΔḞ, N/s
-        self._dfd_prev = zero2
-        self._dfdd = zero2  # filtered ΔF̈, N/s²
+        self._sf_prev: tuple[float, float] | None = None
+        self._df_prev: tuple[float, float] | None = None
+        self._dfd = (0.0, 0.0)  # filtered ΔḞ, N/s
+        self._dfd_prev = (0.0, 0.0)
+        self._dfdd = (0.0, 0.0)  # filtered ΔF̈, N/s²
 
     @property
     def phase(self) -> tuple[Phase, Phase, Phase]:
@@ -306,99 +292,11 @@ class Controller:
         """Current sliding-mode phase of the x and y force loops."""
         return (self._fphase[0], self._fphase[1])
 
-    def _force_command(self, f_d: FloatArray, f_meas: FloatArray) -> FloatArray:
-        fg = self.gains.force
-        df = f_d - f_meas
-        a = self.dt_s / (fg.tau_s + self.dt_s)  # first-order low-pass on the difference quotient
-        if self._df_prev is not None:
-            raw = (df - self._df_prev) / self.dt_s
-            self._dfd_prev = self._dfd
-            self._dfd = self._dfd + a * (raw - self._dfd)
-            self._dfdd = self._dfdd + a * ((self._dfd - self._dfd_prev) / self.dt_s - self._dfdd)
-        self._df_prev = df
-        kf2 = np.full(2, fg.kf2)
-        if fg.p_f is not None:
-            sf = self._dfd + fg.p_f * df
-            if self._sf_prev is not None:
-                for i in range(2):
-                    if self._fphase[i] == Phase.REACHING and self._sf_prev[i] * sf[i] <= 0.0:
-                        self._fphase[i] = Phase.SLIDING
-            self._sf_prev = sf
-            for i in range(2):
-                if self._fphase[i] == Phase.SLIDING:
-                    kf2[i] = fg.kf2_sliding()
-        return np.asarray(f_d + fg.kf1 * df + kf2 * self._dfd + fg.kf3 * self._dfdd, dtype=float)
-
-    def _step_array(
-        self,
-        q: FloatArray,
-        qd: FloatArray,
-        q_des: FloatArray,
-        qd_des: FloatArray,
-        qdd_des: FloatArray,
-        force_des_n: FloatArray | None = None,
-        force_meas_n: FloatArray | None = None,
-        qdd_meas: FloatArray | None = None,
-    ) -> ControlOutput:
-        """``step`` on numpy arrays: every law (the robust one, α != 1); the reference of the float path."""
-        mg = self.gains.motion
-        inputs = [q, qd, q_des, qd_des, qdd_des]
-        inputs += [v for v in (force_des_n, force_meas_n, qdd_meas) if v is not None]
-        if not np.isfinite(np.concatenate(inputs)).all():
-            # a NaN/Inf input never reaches the actuator (and never enters the phase/filter memory)
-            z = np.zeros(3)
-            return ControlOutput(
-                z, np.full(3, np.nan), np.zeros(3, dtype=bool), True, self.phase, z, np.zeros(2)
-            )
-        e = q_des - q
-        ed = qd_des - qd
-        fd = np.zeros(2) if force_des_n is None else force_des_n
-        fm = fd if force_meas_n is None else force_meas_n
-        s = np.zeros(3)
-        xi = self._xi1
-        if self._p is not None:
-            s = ed + self._p * e
-            if self._s_prev is not None:
-                for j in range(3):
-                    if self._phase[j] == Phase.REACHING and self._s_prev[j] * s[j] <= 0.0:
-                        self._phase[j] = Phase.SLIDING
-            self._s_prev = s
-            if Phase.SLIDING in self._phase:
-                xi = np.where(np.array(self._phase) == Phase.SLIDING, self._xi2, self._xi1)
-        mass = self.model.mass_matrix(q)
-        nonmodel = self.model.bias(q, qd) + self.model.gravity(q)
-        jt = jacobian(q, self.model.link_m).T
-        if self.gains.law == LawKind.ROBUST_SLIDING:
-            assert self._p is not None  # guaranteed by check_gains
-            sat = np.clip(s / self._phi, -1.0, 1.0)
-            acc = qdd_des + self._p * ed + self._eta * sat
-            f_cmd = np.asarray(fm, dtype=float)
-        else:
-            acc = qdd_des + 2.0 * xi * ed + self._om2 * e
-            if mg.alpha != 1.0:
-                if qdd_meas is None:
-                    raise ValueError("Controller.step: alpha != 1 needs qdd_meas (rad/s^2)")
-                acc = acc - (1.0 - mg.alpha) * (qdd_des - qdd_meas)
-            f_cmd = self._force_command(np.asarray(fd, dtype=float), np.asarray(fm, dtype=float))
-        raw = mass @ acc + nonmodel + jt @ f_cmd
-        torque, saturated, nonfinite = guard_torque(raw, self._limit)
-        accel = np.zeros(3)
-        if not nonfinite:
-            accel = solve_spd3(mass, torque - nonmodel - jt @ np.asarray(fm, dtype=float))
-        return ControlOutput(
-            torque_nm=torque,
-            raw_torque_nm=np.asarray(raw, dtype=float),
-            saturated=saturated,
-            nonfinite=nonfinite,
-            phase=self.phase,
-            s=s,
-            force_cmd_n=f_cmd,
-            model_accel_rad_s2=np.asarray(accel, dtype=float),
-        )
-
-
     def _force_command_f(self, fd0: float, fd1: float, fm0: float, fm1: float) -> tuple[float, float]:
-        """``_force_command`` on floats: the same element-wise operations in the same order."""
+        """F̃ = F_d + K_F1 ΔF + K_F2 ΔḞ + K_F3 ΔF̈ (K_F2 per component by its sliding phase), N.
+
+        ΔḞ and ΔF̈ are the difference quotients of ΔF = F_d - F through a first-order low-pass (τ_s).
+        """
         fg = self.gains.force
         dt = self.dt_s
         df0, df1 = fd0 - fm0, fd1 - fm1
@@ -446,13 +344,10 @@ class Controller:
     ) -> ControlOutput:
         """One control tick: estimated state (q rad, q̇ rad/s), reference (q_d, q̇_d, q̈_d), tip forces (N).
 
-        ``qdd_meas`` (rad/s²) is needed only when α != 1 (acceleration feedback). The inverse-model law
-        with α = 1 runs on floats (the element-wise operations of ``_step_array`` in the same order; the
-        matrix-vector products summed left to right, within 1e-12 of numpy's, see
-        tests/test_mcu_control_floats.py); the other laws run ``_step_array``.
+        ``qdd_meas`` (rad/s²) is needed only when α != 1 (acceleration feedback of the inverse-model law).
+        Every law runs on floats, the matrix-vector products summed left to right (the array form of the
+        same law is the oracle in tests/oracles/control_array.py, see tests/test_mcu_control_floats.py).
         """
-        if not self._float_path:
-            return self._step_array(q, qd, q_des, qd_des, qdd_des, force_des_n, force_meas_n, qdd_meas)
         q0, q1, q2 = np.asarray(q, dtype=float).tolist()
         w0, w1, w2 = np.asarray(qd, dtype=float).tolist()
         r0, r1, r2 = np.asarray(q_des, dtype=float).tolist()
@@ -470,6 +365,12 @@ class Controller:
             return ControlOutput(
                 z, np.full(3, np.nan), np.zeros(3, dtype=bool), True, self.phase, z, np.zeros(2)
             )
+        alpha = self._alpha
+        feedback = alpha != 1.0 and not self._robust
+        if feedback:
+            if qdd_meas is None:
+                raise ValueError("Controller.step: alpha != 1 needs qdd_meas (rad/s^2)")
+            qm0, qm1, qm2 = np.asarray(qdd_meas, dtype=float).tolist()
         e0, e1, e2 = r0 - q0, r1 - q1, r2 - q2
         d0, d1, d2 = v0 - w0, v1 - w1, v2 - w2
         x0, x1, x2 = self._xi1_f
@@ -503,11 +404,25 @@ class Controller:
             g0, g1, g2 = model.gravity(q).tolist()
         n0, n1, n2 = b0 + g0, b1 + g1, b2 + g2
         (j00, j01, j02), (j10, j11, j12) = jacobian_rows(q, model.link_m)
-        o0, o1, o2 = self._om2_f
-        c0 = a0 + 2.0 * x0 * d0 + o0 * e0
-        c1 = a1 + 2.0 * x1 * d1 + o1 * e1
-        c2 = a2 + 2.0 * x2 * d2 + o2 * e2
-        f0, f1 = self._force_command_f(fd0, fd1, fm0, fm1)
+        if self._robust:
+            # q̈_d + pΔq̇ + η sat(s/φ), the measured force fed forward (p is given: check_gains)
+            assert pp is not None
+            h0, h1, h2 = self._eta_f
+            z0, z1, z2 = self._phi_f
+            c0 = a0 + pp[0] * d0 + h0 * min(max(s[0] / z0, -1.0), 1.0)
+            c1 = a1 + pp[1] * d1 + h1 * min(max(s[1] / z1, -1.0), 1.0)
+            c2 = a2 + pp[2] * d2 + h2 * min(max(s[2] / z2, -1.0), 1.0)
+            f0, f1 = fm0, fm1
+        else:
+            o0, o1, o2 = self._om2_f
+            c0 = a0 + 2.0 * x0 * d0 + o0 * e0
+            c1 = a1 + 2.0 * x1 * d1 + o1 * e1
+            c2 = a2 + 2.0 * x2 * d2 + o2 * e2
+            if feedback:  # - (1 - α) Δq̈
+                c0 = c0 - (1.0 - alpha) * (a0 - qm0)
+                c1 = c1 - (1.0 - alpha) * (a1 - qm1)
+                c2 = c2 - (1.0 - alpha) * (a2 - qm2)
+            f0, f1 = self._force_command_f(fd0, fd1, fm0, fm1)
         m0, m1, m2 = m
         t0 = (m0[0] * c0 + m0[1] * c1 + m0[2] * c2) + n0 + (j00 * f0 + j10 * f1)
         t1 = (m1[0] * c0 + m1[1] * c1 + m1[2] * c2) + n1 + (j01 * f0 + j11 * f1)

@@ -1,10 +1,12 @@
-"""The control law's float path (``Controller.step``) against its numpy array form (``_step_array``).
+"""The control law's float path (``Controller.step``) against its numpy array form (tests/oracles).
 
-The array form is the law as it was written on numpy vectors and matrices (``mass @ acc + nonmodel +
-jt @ f_cmd``, ``np.minimum(np.maximum(...))``, ``solve_spd3``); the float path does the same element-wise
-operations in the same order and sums the matrix-vector products left to right, so only those sums may
-differ, in the last bits. Two controllers with the same gains run the same random sequences of ticks
-(phase switches, force filters, saturation, NaN inputs, resets) and must agree to 1e-12 relative.
+The oracle ``ArrayController`` is the law as written on numpy vectors and matrices (``mass @ acc +
+nonmodel + jt @ f_cmd``, ``np.clip``, ``np.linalg.solve``); the float path does the same element-wise
+operations in the same order and sums the matrix-vector products left to right, so only those sums (and
+the solve) may differ, in the last bits. Both run the same random sequences of ticks (phase switches,
+force filters, saturation, NaN inputs, resets) for every law the firmware offers (the inverse-model law
+with α = 1 and with acceleration feedback α != 1, single- and two-phase force schemes, the robust sliding
+law) and must agree to 1e-12 relative.
 """
 
 from __future__ import annotations
@@ -14,9 +16,10 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from oracles.control_array import ArrayController
 
 from cangrip.firmware_py.control import Controller, ControlOutput
-from cangrip.firmware_py.gains import ForceGains, GainSet
+from cangrip.firmware_py.gains import ForceGains, GainSet, LawKind, MotionGains, RobustGains
 from cangrip.firmware_py.model import DiagonalModel, RigidModel, diagonal_from_rigid
 
 RTOL = 1e-12
@@ -26,6 +29,10 @@ GAINS = {
     "force two-phase": replace(GainSet(), force=ForceGains(kf1=0.5, kf2=0.01, kf3=1e-4, p_f=30.0, tau_s=0.02)),
     "force single-phase": replace(GainSet(), force=ForceGains(kf1=0.2, kf2=0.005, tau_s=0.01)),
     "low limit": replace(GainSet(), torque_limit_nm=(0.05, 0.08, 0.03)),
+    "single-phase motion": replace(GainSet(), motion=MotionGains(p=None, xi=(30.0, 25.0, 40.0))),
+    "alpha 0.5": replace(GainSet(), motion=MotionGains(alpha=0.5),
+                         force=ForceGains(kf1=0.5, kf2=0.01, kf3=1e-4, p_f=30.0, tau_s=0.02)),
+    "robust": GainSet(law=LawKind.ROBUST_SLIDING, robust=RobustGains(eta=(150.0, 80.0, 40.0), phi=(1.0, 0.3, 2.0))),
 }
 MODELS: dict[str, RigidModel | DiagonalModel] = {
     "rigid": RigidModel(),
@@ -38,13 +45,9 @@ def _close(a: np.ndarray, b: np.ndarray, what: str, scale: float) -> None:
     np.testing.assert_allclose(a, b, rtol=RTOL, atol=RTOL * scale, err_msg=what)
 
 
-def _pair(model: RigidModel | DiagonalModel, gains: GainSet) -> tuple[Controller, Controller]:
-    """A controller on the float path and one kept on the array form (its memory in arrays)."""
-    fl, ar = Controller(model, gains), Controller(model, gains)
-    assert fl._float_path
-    ar._float_path = False
-    ar.reset()
-    return fl, ar
+def _pair(model: RigidModel | DiagonalModel, gains: GainSet) -> tuple[Controller, ArrayController]:
+    """The firmware's controller and the array oracle with the same gains."""
+    return Controller(model, gains), ArrayController(model, gains)
 
 
 def _agree(fl: ControlOutput, ar: ControlOutput, limit: np.ndarray) -> None:
@@ -85,8 +88,9 @@ def test_float_path_equals_the_array_form_on_random_sequences(model_name: str, g
             if k % 97 == 50:  # a NaN input: never reaches the actuator, never enters the memory
                 qd = qd.copy()
                 qd[k % 3] = np.nan
-            args = (q, qd, q_des, qd_des, qdd_des, fd, fm)
-            _agree(fl.step(*args), ar._step_array(*args), limit)
+            qdd_meas = qdd_des + rng.normal(0.0, 2.0, 3)
+            args = (q, qd, q_des, qd_des, qdd_des, fd, fm, qdd_meas)
+            _agree(fl.step(*args), ar.step(*args), limit)
             if k == 200:
                 fl.reset()
                 ar.reset()
@@ -98,9 +102,27 @@ def test_float_path_without_force_arguments_equals_the_array_form() -> None:
     for _ in range(1000):
         q, qd, qdes = rng.uniform(-2, 2, 3), rng.normal(0, 1, 3), rng.uniform(-2, 2, 3)
         z = np.zeros(3)
-        _agree(fl.step(q, qd, qdes, z, z), ar._step_array(q, qd, qdes, z, z), np.full(3, 0.5))
+        _agree(fl.step(q, qd, qdes, z, z), ar.step(q, qd, qdes, z, z), np.full(3, 0.5))
 
 
-def test_other_laws_run_the_array_form() -> None:
-    alpha = replace(GainSet(), motion=replace(GainSet().motion, alpha=0.5))
-    assert not Controller(RigidModel(), alpha)._float_path
+def test_the_comparison_sees_a_changed_law() -> None:
+    """The comparison is not vacuous: a sign or a term changed in the law makes the two disagree."""
+    rng = np.random.default_rng(3)
+    q, qd, qdes = rng.uniform(-2, 2, 3), rng.normal(0, 1, 3), rng.uniform(-2, 2, 3)
+    z = np.zeros(3)
+    for gains in (GainSet(), GAINS["robust"], GAINS["alpha 0.5"]):
+        fl, ar = _pair(RigidModel(), gains)
+        ar.gains = replace(gains, motion=replace(gains.motion, omega2=(901.0, 900.0, 900.0)))
+        ar._om2 = np.asarray(ar.gains.motion.omega2)
+        ar._eta = ar._eta * 1.01
+        with pytest.raises(AssertionError):
+            _agree(fl.step(q, qd, qdes, z, z, None, None, z), ar.step(q, qd, qdes, z, z, None, None, z),
+                   np.full(3, 1e9))
+
+
+def test_alpha_below_one_needs_the_measured_acceleration_and_changes_nothing_without_it() -> None:
+    ctl = Controller(RigidModel(), GAINS["alpha 0.5"])
+    z = np.zeros(3)
+    with pytest.raises(ValueError, match="qdd_meas"):
+        ctl.step(z, z, np.full(3, 0.1), z, z)
+    assert ctl._s_prev is None  # nothing half-done: the phase memory did not move
