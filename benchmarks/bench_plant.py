@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -25,6 +27,10 @@ from cangrip.hil_sim.plant import (
     ring_grasp,
 )
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+# the numpy peer of the kernel: the tests' oracle
+from oracles.plant_numpy import NumpyPlant
+
 K = ContactParams().normal_stiffness_Npm
 
 
@@ -36,7 +42,8 @@ def make_plant(n: int, backend: str, substeps: int = 16) -> tuple[Plant, np.ndar
     g = ring_grasp(n, 0.025, 2.0, LinkParams(), K)
     # one finger alone would push the disc away: give it an immovable one
     obj = ObjectParams(mass_kg=1e9, inertia_kgm2=1e9) if n == 1 else ObjectParams()
-    p = Plant(PlantConfig(bases=g.bases, obj=obj, substeps=substeps), seed=1, grasp=g, backend=backend)  # type: ignore[arg-type]
+    cls = NumpyPlant if backend == "numpy" else Plant
+    p = cls(PlantConfig(bases=g.bases, obj=obj, substeps=substeps), seed=1, grasp=g)
     return p, g.holding_torques, g.q0
 
 

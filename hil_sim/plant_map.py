@@ -114,14 +114,13 @@ def initial_grasp(grasp: geo.Grasp, config: PlantConfig, stops: Stops,
 
 
 def build_plant(scenario: Scenario, *, seed: int | None = None, squeeze_N: float = DEFAULT_SQUEEZE_N,
-                backend: str = "auto", schedule: bool = True) -> tuple[Plant, Grasp, geo.Grasp]:
+                schedule: bool = True) -> tuple[Plant, Grasp, geo.Grasp]:
     """The plant of a scenario holding its object (seed: the scenario's unless given); with
     ``schedule`` the scenario's faults are queued. Returns (plant, plant grasp, host grasp)."""
     hgrasp = host_grasp(scenario)
     cfg = plant_config(scenario, hgrasp)
     pgrasp = initial_grasp(hgrasp, cfg, geo.stops_from_scenario(scenario), squeeze_N)
-    plant = Plant(cfg, seed=scenario.seed if seed is None else seed, grasp=pgrasp,
-                  backend=backend)  # type: ignore[arg-type]
+    plant = Plant(cfg, seed=scenario.seed if seed is None else seed, grasp=pgrasp)
     if schedule:
         plant.schedule(fault_schedule(scenario))
     return plant, pgrasp, hgrasp

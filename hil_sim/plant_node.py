@@ -180,7 +180,6 @@ class PlantNode:
         squeeze_N: float = DEFAULT_SQUEEZE_N,
         late_threshold_s: float = 0.002,
         silent_after: int = 3,
-        backend: str = "auto",
     ) -> None:
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"PlantNode: mode must be 'lockstep' or 'realtime', got {mode!r}")
@@ -199,7 +198,7 @@ class PlantNode:
         self.proto = dbc.load_protocol() if proto is None else proto
         p = self.proto
         self.plant, self.grasp, self.host_grasp = build_plant(scenario, squeeze_N=squeeze_N,
-                                                              backend=backend, schedule=False)
+                                                              schedule=False)
         self.n = self.plant.n
         self.rate_hz = scenario.control_rate_hz
         self.dt_s = 1.0 / self.rate_hz

@@ -1,4 +1,4 @@
-"""The compiled (numba) substep loop against the numpy reference built on the pure dynamics functions."""
+"""The plant's compiled (numba) substep loop against the numpy oracle built on the pure dynamics functions."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from oracles.plant_numpy import NumpyPlant
 
 from cangrip.hil_sim.plant import (
     FaultEvent,
@@ -18,8 +19,6 @@ from cangrip.hil_sim.plant import (
     grasp_at,
     ring_grasp,
 )
-
-pytest.importorskip("numba")
 
 
 def scenario(
@@ -37,7 +36,7 @@ def scenario(
     cfg = PlantConfig(
         bases=g.bases, obj=obj, gravity_mps2=gvec, seize=SeizeParams(breakaway_Nm=0.15, slip_Nm=0.1)
     )
-    p = Plant(cfg, seed=5, grasp=g, backend=backend)  # type: ignore[arg-type]
+    p = (NumpyPlant if backend == "numpy" else Plant)(cfg, seed=5, grasp=g)
     p.schedule(
         [
             FaultEvent(20, FaultKind.SEIZE, finger=1, joint=1),

@@ -6,17 +6,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from oracles.plant_numpy import NumpyPlant
 
 from cangrip.hil_sim.plant import FingerBase, Plant, PlantConfig
 
-BACKENDS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
-    __import__("importlib").util.find_spec("numba") is None, reason="numba not installed"))]
+BACKENDS = ["numpy", "numba"]  # the numpy oracle and the plant's compiled kernel
 
 
 def far_plant(backend: str) -> Plant:
     """One finger 1 m away (no contact ever), the default disc, gravity along -y."""
     cfg = PlantConfig(bases=(FingerBase(1.0, 0.0, 0.0),), gravity_mps2=(0.0, -9.81))
-    return Plant(cfg, seed=0, backend=backend)  # type: ignore[arg-type]
+    return (NumpyPlant if backend == "numpy" else Plant)(cfg, seed=0)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

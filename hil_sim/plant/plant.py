@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,10 +18,6 @@ from cangrip.hil_sim.plant.config import ContactParams, LinkParams, ObjectParams
 from cangrip.hil_sim.plant.contact import contact_forces, penetration
 from cangrip.hil_sim.plant.dynamics import (
     FingerModel,
-    coriolis_matrix,
-    gravity,
-    jacobian,
-    mass_matrix,
     rotation,
     tip_position,
 )
@@ -32,16 +28,6 @@ Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 _T_OK, _T_STUCK, _T_FALSE, _T_LATE = 0, 1, 2, 3
-
-Backend = Literal["auto", "numba", "numpy"]
-
-
-def _numba_available() -> bool:
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return False
-    return True
 
 
 @dataclass(frozen=True)
@@ -102,8 +88,10 @@ class Plant:
     :param grasp: initial joint angles and actuator torques (e.g. from :func:`ring_grasp`); its bases
         must be the config's. Without it the fingers start at ``q0`` (default zeros) with zero torque.
     :param object_pose: initial (x, y, theta) of the object, m and rad.
-    :param backend: "numba" (the compiled substep loop), "numpy" (the reference implementation built
-        on the pure functions of :mod:`hil_sim.plant.dynamics`), or "auto" (numba when importable).
+
+    The substeps run in the compiled loop of :mod:`hil_sim.plant._kernel` (numba, a dependency); the
+    same algorithm on the pure functions of :mod:`hil_sim.plant.dynamics` is the tests' oracle
+    (tests/oracles/plant_numpy.py).
     """
 
     def __init__(
@@ -113,14 +101,8 @@ class Plant:
         grasp: Grasp | None = None,
         q0: Array | None = None,
         object_pose: Sequence[float] = (0.0, 0.0, 0.0),
-        backend: Backend = "auto",
     ) -> None:
         self.config = config
-        if backend not in ("auto", "numba", "numpy"):
-            raise ValueError(f"Plant: backend must be 'auto', 'numba' or 'numpy', got {backend!r}")
-        if backend == "auto":
-            backend = "numba" if _numba_available() else "numpy"
-        self.backend: Backend = backend
         n = config.n_fingers
         self.n = n
         self._model = FingerModel.from_params(config.links)
@@ -214,7 +196,6 @@ class Plant:
         n_fingers: int = 3,
         squeeze_N: float = 2.0,
         seed: int = 0,
-        backend: Backend = "auto",
         **config_fields: Any,
     ) -> tuple[Plant, Grasp]:
         """A plant holding its disc (``config_fields['obj']`` or the default) with n fingers equally
@@ -234,7 +215,7 @@ class Plant:
             gravity_mps2=config_fields.get("gravity_mps2"),
         )
         cfg = PlantConfig(bases=g.bases, **config_fields)
-        return cls(cfg, seed=seed, grasp=g, backend=backend), g
+        return cls(cfg, seed=seed, grasp=g), g
 
     def schedule(self, events: Iterable[FaultEvent]) -> None:
         """Queue faults; each takes effect at the start of its tick (see :class:`FaultEvent`)."""
@@ -282,11 +263,7 @@ class Plant:
         while self._schedule and self._schedule[0].tick <= self.tick:
             self._apply(self._schedule.pop(0))
         self._slipped[:] = False
-        if self.backend == "numba":
-            self._integrate_numba()
-        else:
-            for _ in range(self.config.substeps):
-                self._substep_numpy()
+        self._integrate()
         self.tick += 1
         self._tick_events()
         self._sample_sensors()
@@ -368,7 +345,9 @@ class Plant:
         self._fn = cf.normal_N
         self._ft = np.sqrt((cf.tangential_N**2).sum(-1))
 
-    def _integrate_numba(self) -> None:
+    def _integrate(self) -> None:
+        """The tick's ``substeps`` steps of the state arrays, in place (numba is imported at the first tick:
+        a process that only builds plants does not pay its import)."""
         from cangrip.hil_sim.plant._kernel import integrate
 
         cfg = self.config
@@ -394,77 +373,6 @@ class Plant:
             c.normal_stiffness_Npm, c.normal_damping_Nspm, c.tangential_stiffness_Npm,
             c.tangential_damping_Nspm, c.friction_coefficient,
         )  # fmt: skip
-
-    def _substep_numpy(self) -> None:
-        h, n = self._h, self.n
-        cfg = self.config
-        self.tau_act += (self.tau_cmd - self.tau_act) * self._lag
-        q, qd = self.q, self.qd
-        J = jacobian(q, self._l)  # (n, 2, 3) finger frame
-        R = self._base_R
-        if cfg.obj is not None:
-            tip_f = tip_position(q, self._l)
-            tip_w = self._base_pos + np.einsum("nij,nj->ni", R, tip_f)
-            tipvel_w = np.einsum("nij,njk,nk->ni", R, J, qd)
-            self._contact(tip_w, tipvel_w)
-            f_obj_f = -np.einsum("nji,nj->ni", R, self._f_on_finger)  # tip on object, finger frame
-            bias = np.einsum("nji,nj->ni", J, f_obj_f)  # J^T F
-        else:
-            bias = np.zeros((n, 3))
-        if self._rigid:
-            M = mass_matrix(q, self._model)
-            A = M + h * coriolis_matrix(q, qd, self._model) + (h * self._viscous) * np.eye(3)
-        else:
-            M = np.broadcast_to(self._diag_M, (n, 3, 3))
-            A = M + h * np.diag(self._diag_C)
-        if self._g_f is not None:
-            bias = bias + gravity(q, self._g_f, self._model)
-        seize = cfg.seize
-        coul = cfg.links.coulomb_Nm
-        kin = np.where(self.seized, seize.slip_Nm, coul)
-        limit = np.where(self.seized, seize.breakaway_Nm, coul)
-        # linearly implicit Euler: A v' = M v + h (T - bias - friction), A = M + h (C(q, v) + b I)
-        base_rhs = np.einsum("nij,nj->ni", M, qd) + h * (self.tau_act - bias)
-        sgn = np.where(qd != 0.0, np.sign(qd), self._break_dir)
-        qd_new, lam = self._solve(A, base_rhs - (h * kin) * sgn, base_rhs, self.stuck)
-        lam /= h
-        breaking = self.stuck & (np.abs(lam) > limit)
-        if breaking.any():
-            self._break_dir = np.where(breaking, -np.sign(lam), self._break_dir)
-            self.stuck = self.stuck & ~breaking
-            sgn = np.where(qd != 0.0, np.sign(qd), self._break_dir)
-            qd_new, lam = self._solve(A, base_rhs - (h * kin) * sgn, base_rhs, self.stuck)
-        crossed = ~self.stuck & (kin > 0.0) & (sgn * qd_new < 0.0)
-        if crossed.any():
-            qd_new = np.where(crossed, 0.0, qd_new)
-            self.stuck = self.stuck | crossed
-            self._break_dir = np.where(crossed, 0.0, self._break_dir)
-        self.qd = qd_new
-        self.q = q + h * qd_new
-        if cfg.obj is not None and not self.object_fixed:
-            f_obj_w = -self._f_on_finger
-            r = tip_w - self.obj_pose[:2]
-            force = f_obj_w.sum(0)
-            torque = float((r[:, 0] * f_obj_w[:, 1] - r[:, 1] * f_obj_w[:, 0]).sum())
-            acc = np.array([force[0] / cfg.obj.mass_kg, force[1] / cfg.obj.mass_kg, torque / cfg.obj.inertia])
-            if self._g_w is not None:
-                acc[:2] += self._g_w
-            self.obj_vel = self.obj_vel + h * acc
-            self.obj_pose = self.obj_pose + h * self.obj_vel
-
-    @staticmethod
-    def _solve(M: Array, rhs_moving: Array, rhs_static: Array, stuck: BoolArray) -> tuple[Array, Array]:
-        """Solve M x = rhs with x forced to zero on the stuck joints; also return lambda = M x - rhs on
-        the stuck joints (zero elsewhere): the impulse the holding friction or seizure must supply."""
-        if stuck.any():
-            eye = np.eye(3, dtype=bool)
-            Mm = np.where(stuck[:, :, None], eye, M)
-            rhs = np.where(stuck, 0.0, rhs_moving)
-            qdd = np.asarray(np.linalg.solve(Mm, rhs[..., None])[..., 0], dtype=float)
-            lam = np.where(stuck, np.einsum("nij,nj->ni", M, qdd) - rhs_static, 0.0)
-            return qdd, lam
-        qdd = np.asarray(np.linalg.solve(M, rhs_moving[..., None])[..., 0], dtype=float)
-        return qdd, np.zeros_like(rhs_moving)
 
     def _apply(self, ev: FaultEvent) -> None:
         i, j, k = ev.finger, ev.joint, ev.kind
