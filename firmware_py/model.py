@@ -1,4 +1,9 @@
-"""The finger MCU's own dynamic model: M(q), C(q,q̇)q̇, g(q) and the tip Jacobian (SI units)."""
+"""The finger MCU's own dynamic model: M(q), C(q,q̇)q̇, g(q) (SI units).
+
+The finger's kinematics (headings, tip, Jacobian) are the shared ones of :mod:`firmware_py.kinematics`
+(``jacobian`` and ``jacobian_rows`` are re-exported here for the control law); the MCU's model does not
+know the world (no object, no contact), so its dynamics are its own, not the plant's.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +15,12 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cangrip.firmware_py.kinematics.geometry import headings, jacobian, jacobian_rows
+
 FloatArray = NDArray[np.float64]
+
+__all__ = ["DEFAULT_LINK_M", "DiagonalModel", "DynamicModel", "RigidModel", "diagonal_from_rigid",
+           "forward_dynamics", "jacobian", "jacobian_rows"]
 
 #: Default link length of the three equal links, m.
 DEFAULT_LINK_M = 0.04
@@ -24,36 +34,6 @@ def _vec3(v: ArrayLike, name: str) -> FloatArray:
     if a.shape != (3,):
         raise ValueError(f"{name}: expected 3 joint values, got shape {a.shape}")
     return a
-
-
-def fk(q: ArrayLike, link_m: float = DEFAULT_LINK_M) -> FloatArray:
-    """Tip position (x, y) in m; angles in rad measured from +y towards +x."""
-    qa = _vec3(q, "fk q")
-    phi = _S @ qa
-    return np.array([link_m * np.sin(phi).sum(), link_m * np.cos(phi).sum()])
-
-
-def _headings(q: FloatArray) -> tuple[float, float, float]:
-    """Absolute link headings phi = S q of a checked 3-vector, rad (plain floats: 3x faster than S @ q)."""
-    q0, q1, q2 = np.asarray(q, dtype=float).tolist()
-    p1 = q0 + q1
-    return q0, p1, p1 + q2
-
-
-def jacobian(q: ArrayLike, link_m: float = DEFAULT_LINK_M) -> FloatArray:
-    """Tip Jacobian d(x, y)/dq (2x3, m/rad); angles from +y."""
-    return np.array(jacobian_rows(_vec3(q, "jacobian q"), link_m))
-
-
-def jacobian_rows(q: FloatArray, link_m: float = DEFAULT_LINK_M) -> tuple[tuple[float, float, float], ...]:
-    """``jacobian`` of a checked 3-vector as two rows of floats (for the float paths)."""
-    p0, p1, p2 = _headings(q)
-    c0, c1, c2 = math.cos(p0), math.cos(p1), math.cos(p2)
-    s0, s1, s2 = math.sin(p0), math.sin(p1), math.sin(p2)
-    # column j collects the headings distal of (and including) link j
-    c12, s12 = c2 + c1, s2 + s1
-    return ((link_m * (c12 + c0), link_m * c12, link_m * c2),
-            (-link_m * (s12 + s0), -link_m * s12, -link_m * s2))
 
 
 class DynamicModel(Protocol):
@@ -167,7 +147,7 @@ class RigidModel:
     def mass_rows(self, q: FloatArray) -> tuple[tuple[float, float, float], ...]:
         """M(q) as three rows of floats (``mass_matrix`` is this as an array)."""
         # M = Sᵀ H S with S lower-triangular ones: M_jk = Σ_{a>=j, b>=k} H_ab (suffix sums), in floats
-        p0, p1, p2 = _headings(q)
+        p0, p1, p2 = headings(q)
         a0, a1, a2, inert, arm, _ = self._consts
         c01, c02, c12 = math.cos(p0 - p1), math.cos(p0 - p2), math.cos(p1 - p2)
         h00, h01, h02 = a0[0] + inert[0], a0[1] * c01, a0[2] * c02
@@ -190,8 +170,8 @@ class RigidModel:
     def bias_floats(self, q: FloatArray, qd: FloatArray) -> tuple[float, float, float]:
         """``bias`` as three floats."""
         # h_j = Σ_k a_jk sin(φ_j - φ_k) φ̇_k², C q̇ = Sᵀ h (suffix sums) + viscous friction, in floats
-        p0, p1, p2 = _headings(q)
-        w0, w1, w2 = _headings(qd)
+        p0, p1, p2 = headings(q)
+        w0, w1, w2 = headings(qd)
         a0, a1, a2, _, _, damp = self._consts
         s01, s02, s12 = math.sin(p0 - p1), math.sin(p0 - p2), math.sin(p1 - p2)
         v0, v1, v2 = w0 * w0, w1 * w1, w2 * w2

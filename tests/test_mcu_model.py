@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from cangrip.firmware_py.model import DiagonalModel, RigidModel, diagonal_from_rigid, fk, forward_dynamics, jacobian
+from cangrip.firmware_py.kinematics import tip
+from cangrip.firmware_py.model import DiagonalModel, RigidModel, diagonal_from_rigid, forward_dynamics, jacobian
 
 L = 0.04
 RNG = np.random.default_rng(5)
@@ -41,8 +42,8 @@ def num_jac(f, q: np.ndarray, h: float = 1e-6) -> np.ndarray:
 def test_fk_matches_link_chain_and_jacobian_matches_finite_differences(q: np.ndarray) -> None:
     x = L * (math.sin(q[0]) + math.sin(q[0] + q[1]) + math.sin(q.sum()))
     y = L * (math.cos(q[0]) + math.cos(q[0] + q[1]) + math.cos(q.sum()))
-    assert np.allclose(fk(q, L), [x, y], atol=1e-15)
-    assert np.allclose(jacobian(q, L), num_jac(lambda v: fk(v, L), q), atol=1e-9)
+    assert np.allclose(np.array(tip(q, L)), [x, y], atol=1e-15)
+    assert np.allclose(jacobian(q, L), num_jac(lambda v: tip(v, L), q), atol=1e-9)
 
 
 @pytest.mark.parametrize("q", QS)
@@ -109,7 +110,7 @@ def test_tip_force_balanced_by_jacobian_transpose_virtual_work() -> None:
     tau = jacobian(q, L).T @ f
     assert np.allclose(forward_dynamics(m, q, np.zeros(3), tau, f), 0.0, atol=1e-9)
     dq = np.array([1e-6, -2e-6, 1.5e-6])
-    assert tau @ dq == pytest.approx(f @ (fk(q + dq, L) - fk(q, L)), rel=1e-4)
+    assert tau @ dq == pytest.approx(f @ (np.array(tip(q + dq, L)) - np.array(tip(q, L))), rel=1e-4)
 
 
 def test_diagonal_model_is_constant_and_matches_rigid_diagonal_at_reference() -> None:
@@ -122,5 +123,5 @@ def test_diagonal_model_is_constant_and_matches_rigid_diagonal_at_reference() ->
 
 
 def test_bad_shape_is_a_one_line_error() -> None:
-    with pytest.raises(ValueError, match="fk q: expected 3 joint values"):
-        fk([0.1, 0.2], L)
+    with pytest.raises(ValueError, match="q_ref: expected 3 joint values"):
+        diagonal_from_rigid(RigidModel(), [0.1, 0.2])

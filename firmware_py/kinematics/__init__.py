@@ -1,6 +1,6 @@
 """The paper's inverse kinematics for a planar RRR finger with blocked joints and stops (pure, no I/O)."""
 
-from .geometry import fk, fk_batch, jacobian, tip, wrap
+from .geometry import fk, fk_batch, headings, jacobian, jacobian_batch, jacobian_rows, tip, wrap
 from .solver import PATTERN_ORDER, STATUSES, IKResult, family_refiner, reachable_ignoring_stops, solve
 from .walker import MESSAGES, IKWalker, WalkStep
 
@@ -14,7 +14,10 @@ __all__ = [
     "family_refiner",
     "fk",
     "fk_batch",
+    "headings",
     "jacobian",
+    "jacobian_batch",
+    "jacobian_rows",
     "reachable_ignoring_stops",
     "solve",
     "tip",

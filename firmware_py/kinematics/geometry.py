@@ -48,22 +48,29 @@ def tip(q: Vec, l: float) -> Point:
     return fk(q, l)[2]
 
 
+def headings(q: Vec) -> tuple[float, float, float]:
+    """Absolute link headings ``(t1, t1+t2, t1+t2+t3)`` (rad) of the joint angles ``q`` (rad)."""
+    a1 = float(q[0])
+    a2 = a1 + float(q[1])
+    return a1, a2, a2 + float(q[2])
+
+
+def jacobian_rows(q: Vec, l: float) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """:func:`jacobian` as two rows of floats (for the float paths: the MCU's control law, the host)."""
+    a1, a2, a3 = headings(q)
+    c1, c2, c3 = math.cos(a1), math.cos(a2), math.cos(a3)
+    s1, s2, s3 = math.sin(a1), math.sin(a2), math.sin(a3)
+    # column j sums the headings distal of (and including) link j, from the tip inwards
+    c23, s23 = c3 + c2, s3 + s2
+    return ((l * (c23 + c1), l * c23, l * c3), (-l * (s23 + s1), -l * s23, -l * s3))
+
+
 def jacobian(q: Vec, l: float) -> npt.NDArray[np.float64]:
     """Tip Jacobian d(x, y)/d(t1, t2, t3) (2x3, m/rad) at ``q`` (rad), links of length ``l`` (m).
 
     ``J = [[l(c1+c12+c123), l(c12+c123), l c123], [-l(s1+s12+s123), -l(s12+s123), -l s123]]``.
     """
-    a1 = float(q[0])
-    a2 = a1 + float(q[1])
-    a3 = a2 + float(q[2])
-    c1, c2, c3 = math.cos(a1), math.cos(a2), math.cos(a3)
-    s1, s2, s3 = math.sin(a1), math.sin(a2), math.sin(a3)
-    return np.array(
-        [
-            [l * (c1 + c2 + c3), l * (c2 + c3), l * c3],
-            [-l * (s1 + s2 + s3), -l * (s2 + s3), -l * s3],
-        ]
-    )
+    return np.array(jacobian_rows(q, l))
 
 
 def fk_batch(q: npt.ArrayLike, l: float) -> npt.NDArray[np.float64]:
@@ -75,3 +82,20 @@ def fk_batch(q: npt.ArrayLike, l: float) -> npt.NDArray[np.float64]:
     x = l * (np.sin(a1) + np.sin(a2) + np.sin(a3))
     y = l * (np.cos(a1) + np.cos(a2) + np.cos(a3))
     return np.stack([x, y], axis=-1)
+
+
+def jacobian_batch(q: npt.ArrayLike, l: float) -> npt.NDArray[np.float64]:
+    """Tip Jacobians (m/rad) of many configurations: ``q`` has shape (..., 3) in rad; returns (..., 2, 3).
+
+    The same sums as :func:`jacobian_rows` (from the tip inwards), element-wise over the batch.
+    """
+    qa = np.asarray(q, dtype=float)
+    a1 = qa[..., 0]
+    a2 = a1 + qa[..., 1]
+    a3 = a2 + qa[..., 2]
+    c1, c2, c3 = np.cos(a1), np.cos(a2), np.cos(a3)
+    s1, s2, s3 = np.sin(a1), np.sin(a2), np.sin(a3)
+    c23, s23 = c3 + c2, s3 + s2
+    return np.stack(
+        [np.stack([l * (c23 + c1), l * c23, l * c3], -1), np.stack([-l * (s23 + s1), -l * s23, -l * s3], -1)], -2
+    )

@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .geometry import PI, TWO_PI, Point, Vec, wrap
+from .geometry import PI, TWO_PI, Point, Vec, fk, wrap
 
 __all__ = [
     "PATTERN_ORDER",
@@ -168,15 +168,9 @@ class _Ctx:
 
 
 def _points(q: Sequence[float], l: float) -> tuple[float, float, float, float, float, float]:
-    """(x1, y1, x2, y2, x3, y3) of FK(q)."""
-    a1 = q[0]
-    a2 = a1 + q[1]
-    a3 = a2 + q[2]
-    x1 = l * sin(a1)
-    y1 = l * cos(a1)
-    x2 = x1 + l * sin(a2)
-    y2 = y1 + l * cos(a2)
-    return x1, y1, x2, y2, x2 + l * sin(a3), y2 + l * cos(a3)
+    """(x1, y1, x2, y2, x3, y3) of FK(q): :func:`geometry.fk` flat."""
+    (x1, y1), (x2, y2), (x3, y3) = fk(q, l)
+    return x1, y1, x2, y2, x3, y3
 
 
 def _pivot(j: int, pts: tuple[float, float, float, float, float, float]) -> tuple[float, float]:

@@ -1,4 +1,5 @@
-"""Pure RRR finger mechanics (angles from +y towards +x): kinematics, Jacobian, M(q), C(q,qd)qd, g(q).
+"""Pure RRR finger mechanics (angles from +y towards +x): M(q), C(q,qd)qd, g(q); the tip and its Jacobian are
+the shared kinematics' (:mod:`firmware_py.kinematics.geometry`, batch forms).
 
 Every function accepts one finger (``q`` of shape (3,)) or a batch (shape (n, 3)); lengths in m,
 angles in rad, masses in kg, torques in N*m. The equation of motion in the finger frame is
@@ -25,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from cangrip.firmware_py.kinematics.geometry import fk_batch, jacobian_batch
 from cangrip.hil_sim.plant.config import LinkParams
 
 Array = NDArray[np.float64]
@@ -78,26 +80,14 @@ def headings(q: Array) -> Array:
     return np.cumsum(q, axis=-1)
 
 
-def joint_points(q: Array, link_m: float) -> Array:
-    """M1, M2, M3 (tip) in the finger frame, m: shape (..., 3, 2)."""
-    phi = headings(q)
-    seg = link_m * np.stack([np.sin(phi), np.cos(phi)], axis=-1)
-    return np.cumsum(seg, axis=-2)
-
-
 def tip_position(q: Array, link_m: float) -> Array:
-    """Fingertip position in the finger frame, m (paper eq. 3): shape (..., 2)."""
-    phi = headings(q)
-    return link_m * np.stack([np.sin(phi).sum(-1), np.cos(phi).sum(-1)], axis=-1)
+    """Fingertip position in the finger frame, m (paper eq. 3): shape (..., 2) (the shared kinematics)."""
+    return fk_batch(q, link_m)
 
 
 def jacobian(q: Array, link_m: float) -> Array:
-    """Tip Jacobian d(tip)/dq in the finger frame, m/rad: shape (..., 2, 3).
-
-    J = [[l(c1+c12+c123), l(c12+c123), l c123], [-l(s1+s12+s123), -l(s12+s123), -l s123]].
-    """
-    phi = headings(q)
-    return link_m * np.stack([_rsum_last(np.cos(phi)), -_rsum_last(np.sin(phi))], axis=-2)
+    """Tip Jacobian d(tip)/dq in the finger frame, m/rad: shape (..., 2, 3) (the shared kinematics)."""
+    return jacobian_batch(q, link_m)
 
 
 def mass_matrix(q: Array, model: FingerModel | None = None) -> Array:
