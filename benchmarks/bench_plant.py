@@ -105,7 +105,7 @@ def energy_study(rotor_kgm2: float) -> None:
     print(f"{'substeps':>8} | {'h ms':>6} | {'linearly implicit (used)':>26} | {'semi-implicit Euler':>24}")
     print("-" * 75)
     for sub in (1, 4, 16, 32):
-        cfg = PlantConfig(bases=(FingerBase(0, 0, 0),), links=links, obj=None, substeps=sub)
+        cfg = PlantConfig(bases=(FingerBase.ccw(0, 0, 0),), links=links, obj=None, substeps=sub)
         p = Plant(cfg, 0, q0=q0[None, :])
         p.qd[:] = v0
         devs = []
@@ -126,7 +126,7 @@ def energy_study(rotor_kgm2: float) -> None:
         print(f"{sub:>8} | {h * 1e3:>6.3f} | {a:>26} | {b:>24}")
     if rotor_kgm2 != LinkParams().rotor_inertia_kgm2:
         return
-    cfg = PlantConfig(bases=(FingerBase(0, 0, 0),), links=links, obj=None)
+    cfg = PlantConfig(bases=(FingerBase.ccw(0, 0, 0),), links=links, obj=None)
     p = Plant(cfg, 0, q0=q0[None, :])
     p.qd[:] = v0
     devs = []

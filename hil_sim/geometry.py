@@ -156,6 +156,27 @@ class FingerBase:
     position_m: tuple[float, float]
     heading_rad: float
 
+    @classmethod
+    def ccw(cls, x_m: float, y_m: float, angle_rad: float = 0.0) -> FingerBase:
+        """The base at (``x_m``, ``y_m``) whose frame is rotated counter-clockwise by ``angle_rad`` (the
+        plant's convention): ``heading_rad = -angle_rad``."""
+        return cls((x_m, y_m), -angle_rad)
+
+    @property
+    def x_m(self) -> float:
+        """World x of the base, m."""
+        return self.position_m[0]
+
+    @property
+    def y_m(self) -> float:
+        """World y of the base, m."""
+        return self.position_m[1]
+
+    @property
+    def angle_rad(self) -> float:
+        """The counter-clockwise rotation of the finger frame, rad (the plant's convention): -heading."""
+        return -self.heading_rad
+
     def to_local(self, p_world: Sequence[float] | FloatArray) -> FloatArray:
         """World point(s) (..., 2) -> the same point(s) in this finger's base frame, m."""
         d = np.asarray(p_world, dtype=float) - np.asarray(self.position_m)

@@ -23,14 +23,15 @@ from cangrip.hil_sim.plant import (
     FaultEvent,
     FaultKind,
     FingerBase,
-    Grasp,
+    GraspStart,
     LinkParams,
     ObjectParams,
     Plant,
     PlantConfig,
     PlantEvent,
 )
-from cangrip.hil_sim.plant.dynamics import FingerModel, gravity, jacobian
+from cangrip.hil_sim.plant.dynamics import FingerModel
+from cangrip.hil_sim.plant.grasp import holding_torques
 from cangrip.hil_sim.scenario import Scenario, ScheduledFault
 
 Array = NDArray[np.float64]
@@ -59,7 +60,7 @@ def host_grasp(scenario: Scenario) -> geo.Grasp:
 def plant_bases(grasp: geo.Grasp) -> tuple[FingerBase, ...]:
     """The host grasp's finger bases as the plant's (``cangrip.hil_sim.geometry.base_poses_ccw``: world
     position, m, and the CCW frame angle = -paper heading, rad)."""
-    return tuple(FingerBase(x, y, a) for x, y, a in geo.base_poses_ccw(grasp))
+    return tuple(FingerBase.ccw(x, y, a) for x, y, a in geo.base_poses_ccw(grasp))
 
 
 def plant_config(scenario: Scenario, grasp: geo.Grasp | None = None) -> PlantConfig:
@@ -85,7 +86,7 @@ Stops = Sequence[tuple[float, float]]
 
 
 def initial_grasp(grasp: geo.Grasp, config: PlantConfig, stops: Stops,
-                  squeeze_N: float = DEFAULT_SQUEEZE_N) -> Grasp:
+                  squeeze_N: float = DEFAULT_SQUEEZE_N) -> GraspStart:
     """The plant's initial state for the host's grasp: each tip on its contact (object at rest at the
     origin pose) pressed ``squeeze_N / k_n`` along the inward normal, in the host's initial
     configuration for that point (``cangrip.hil_sim.geometry.initial_configuration``: the joint angles furthest
@@ -107,14 +108,14 @@ def initial_grasp(grasp: geo.Grasp, config: PlantConfig, stops: Stops,
             raise PlantMapError(f"finger {i + 1}: {exc}") from exc
         g_f = (np.zeros(2) if config.gravity_mps2 is None
                else geo.base_matrix(grasp.bases[i].heading_rad).T @ np.asarray(config.gravity_mps2))
-        taus.append(gravity(q, g_f, model) + jacobian(q, link).T @ (squeeze_N * n_in[i]))
+        taus.append(holding_torques(q, squeeze_N * n_in[i], g_f, model))
         qs.append(q)
-    return Grasp(config.bases, np.array(qs), np.array(taus), grasp.contact_points_world(pose0),
+    return GraspStart(config.bases, np.array(qs), np.array(taus), grasp.contact_points_world(pose0),
                  -grasp.normals_world(pose0), squeeze_N)
 
 
 def build_plant(scenario: Scenario, *, seed: int | None = None, squeeze_N: float = DEFAULT_SQUEEZE_N,
-                schedule: bool = True) -> tuple[Plant, Grasp, geo.Grasp]:
+                schedule: bool = True) -> tuple[Plant, GraspStart, geo.Grasp]:
     """The plant of a scenario holding its object (seed: the scenario's unless given); with
     ``schedule`` the scenario's faults are queued. Returns (plant, plant grasp, host grasp)."""
     hgrasp = host_grasp(scenario)

@@ -165,7 +165,7 @@ class Rig:
 
 
 def free_plant(q0: Sequence[float] = Q0, seed: int = 1) -> Plant:
-    cfg = PlantConfig(bases=(FingerBase(0.0, 0.0, 0.0),), obj=None)
+    cfg = PlantConfig(bases=(FingerBase.ccw(0.0, 0.0, 0.0),), obj=None)
     return Plant(cfg, seed=seed, q0=np.array([q0], dtype=float))
 
 

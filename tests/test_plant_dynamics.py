@@ -135,7 +135,7 @@ def test_batched_calls_agree_with_single_calls() -> None:
 
 # ---------------------------------------------------------------- the integrator inside the Plant
 def free_plant(links: LinkParams, q0: np.ndarray, qd0: np.ndarray, **kw: object) -> Plant:
-    cfg = PlantConfig(bases=(FingerBase(0.0, 0.0, 0.0),), links=links, obj=None, **kw)  # type: ignore[arg-type]
+    cfg = PlantConfig(bases=(FingerBase.ccw(0.0, 0.0, 0.0),), links=links, obj=None, **kw)  # type: ignore[arg-type]
     p = Plant(cfg, seed=0, q0=q0[None, :])
     p.qd[:] = qd0
     return p
@@ -235,7 +235,7 @@ def test_the_plant_accelerates_as_model_terms_say(model: str) -> None:
     links = LinkParams(coulomb_Nm=0.0, model=model)  # type: ignore[arg-type]
     q0, qd0 = np.array([0.4, 0.9, -0.7]), np.array([2.0, -3.0, 4.0])
     torque = np.array([0.05, -0.02, 0.01])
-    base = FingerBase(0.01, -0.02, 0.6)
+    base = FingerBase.ccw(0.01, -0.02, 0.6)
     gw = np.array([0.0, -9.81])
     dt = 1e-6
     cfg = PlantConfig(

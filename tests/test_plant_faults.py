@@ -26,7 +26,7 @@ from cangrip.hil_sim.plant import (
 
 
 def one_finger(**kw: object) -> Plant:
-    cfg = PlantConfig(bases=(FingerBase(0.0, 0.0, 0.0),), obj=None, **kw)  # type: ignore[arg-type]
+    cfg = PlantConfig(bases=(FingerBase.ccw(0.0, 0.0, 0.0),), obj=None, **kw)  # type: ignore[arg-type]
     return Plant(cfg, seed=3, q0=np.array([[0.2, 0.9, 0.6]]))
 
 

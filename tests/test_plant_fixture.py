@@ -15,7 +15,7 @@ BACKENDS = ["numpy", "numba"]  # the numpy oracle and the plant's compiled kerne
 
 def far_plant(backend: str) -> Plant:
     """One finger 1 m away (no contact ever), the default disc, gravity along -y."""
-    cfg = PlantConfig(bases=(FingerBase(1.0, 0.0, 0.0),), gravity_mps2=(0.0, -9.81))
+    cfg = PlantConfig(bases=(FingerBase.ccw(1.0, 0.0, 0.0),), gravity_mps2=(0.0, -9.81))
     return (NumpyPlant if backend == "numpy" else Plant)(cfg, seed=0)
 
 

@@ -26,7 +26,7 @@ from cangrip.hil_sim.plant.dynamics import (
     tip_position,
 )
 from cangrip.hil_sim.plant.faults import FaultEvent, FaultKind, PlantEvent
-from cangrip.hil_sim.plant.grasp import Grasp, GraspError, grasp_at, ring_grasp
+from cangrip.hil_sim.plant.grasp import GraspError, GraspStart, grasp_at, holding_torques, ring_grasp
 from cangrip.hil_sim.plant.plant import Plant, PlantState, SensorReading
 
 __all__ = [
@@ -38,8 +38,8 @@ __all__ = [
     "FingerBase",
     "FingerModel",
     "ForceSensorParams",
-    "Grasp",
     "GraspError",
+    "GraspStart",
     "LinkParams",
     "ObjectParams",
     "Plant",
@@ -53,6 +53,7 @@ __all__ = [
     "coriolis_matrix",
     "grasp_at",
     "gravity",
+    "holding_torques",
     "jacobian",
     "kinetic_energy",
     "mass_matrix",

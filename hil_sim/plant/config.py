@@ -7,6 +7,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
+from cangrip.hil_sim.geometry import FingerBase
+
 DynamicsModel = Literal["rigid", "diagonal"]
 ShapeKind = Literal["circle", "box"]
 
@@ -188,17 +190,6 @@ class ObjectParams:
         return self.mass_kg * ((2 * a) ** 2 + (2 * b) ** 2) / 12.0
 
 
-@dataclass(frozen=True)
-class FingerBase:
-    """Pose of a finger's base in the world (object) plane: position, m, and the counter-clockwise
-    rotation of the finger frame, rad. In the finger frame joint angles are measured from +y towards
-    +x (the paper's convention)."""
-
-    x_m: float
-    y_m: float
-    angle_rad: float = 0.0
-
-
 DEFAULT_BASE_OFFSET_M = 0.08
 """Default distance from a contact point to its finger's base, m."""
 
@@ -212,7 +203,7 @@ def base_facing(point_w: Sequence[float], normal_w: Sequence[float], offset_m: f
     """The base of a finger whose +y axis points along -normal at distance ``offset_m`` from ``point_w``."""
     nx, ny = normal_w
     psi = math.atan2(ny, nx)
-    return FingerBase(point_w[0] + offset_m * nx, point_w[1] + offset_m * ny, psi + math.pi / 2)
+    return FingerBase.ccw(point_w[0] + offset_m * nx, point_w[1] + offset_m * ny, psi + math.pi / 2)
 
 
 def ring_bases(

@@ -5,32 +5,24 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from cangrip.hil_sim.plant.config import (
-    DEFAULT_BASE_OFFSET_M,
-    FingerBase,
-    LinkParams,
-    base_facing,
-    ring_angles,
-)
+from cangrip.hil_sim.geometry import FingerBase, GraspError
+from cangrip.hil_sim.plant.config import DEFAULT_BASE_OFFSET_M, LinkParams, base_facing, ring_angles
 from cangrip.hil_sim.plant.dynamics import FingerModel, gravity, jacobian, rotation, tip_position
 
 Array = NDArray[np.float64]
 
-"""Distance from the contact point to the finger base along the contact normal, m (2 links)."""
+__all__ = ["GraspError", "GraspStart", "grasp_at", "holding_torques", "ik_with_heading", "ring_grasp"]
 
 
-class GraspError(ValueError):
-    """A requested grasp cannot be built (the message says which finger and why)."""
-
-
-def world_to_finger(base: FingerBase, p_w: Array) -> Array:
-    """A world point, m, in the finger frame of ``base``."""
-    R = rotation(base.angle_rad)
-    return np.asarray(R.T @ (np.asarray(p_w, dtype=float) - np.array([base.x_m, base.y_m])))
+def holding_torques(q: Array, f_obj_f: Array, g_f: Array, model: FingerModel) -> Array:
+    """g(q) + J(q)^T F, N*m: the joint torques that hold the tip pushing ``f_obj_f`` (N, finger frame) on
+    the object at rest, against the in-plane gravity ``g_f`` (m/s^2, finger frame; zeros: none)."""
+    return gravity(q, g_f, model) + jacobian(q, model.link_length_m).T @ f_obj_f
 
 
 def ik_with_heading(p_f: Array, heading_rad: float, link_m: float, elbow: int = 1) -> Array:
@@ -53,8 +45,9 @@ def ik_with_heading(p_f: Array, heading_rad: float, link_m: float, elbow: int = 
 
 
 @dataclass(frozen=True)
-class Grasp:
-    """An initial grasp: bases, joint angles (rad), and the static torques (N*m) that hold the squeeze."""
+class GraspStart:
+    """The plant's start in a grasp: bases, joint angles (rad), and the static torques (N*m) that hold the
+    squeeze (the grasp's geometry itself is the shared :class:`hil_sim.geometry.Grasp`)."""
 
     bases: tuple[FingerBase, ...]
     q0: Array
@@ -78,7 +71,7 @@ def grasp_at(
     tip_heading_rad: float = 0.0,
     elbow: int = 1,
     gravity_mps2: tuple[float, float] | None = None,
-) -> Grasp:
+) -> GraspStart:
     """Place one finger per contact (its base ``offset_m`` out along the normal, facing the object) and
     solve the configuration whose tip presses ``squeeze_N / k_n`` into the surface (the spring then
     gives ``squeeze_N``). ``tip_heading_rad`` tilts the last link from the inward normal."""
@@ -95,20 +88,21 @@ def grasp_at(
         nrm = nrm / np.linalg.norm(nrm)
         base = base_facing(pt, nrm, offset_m)
         target_w = np.asarray(pt, dtype=float) - depth * nrm
+        target_f = base.to_local(target_w)
         try:
-            q = ik_with_heading(world_to_finger(base, target_w), tip_heading_rad, link_m, elbow)
+            q = ik_with_heading(target_f, tip_heading_rad, link_m, elbow)
         except GraspError as exc:
             raise GraspError(f"finger {i}: {exc}") from exc
         R = rotation(base.angle_rad)
         f_obj_f = R.T @ (-squeeze_N * nrm)  # the tip pushes into the object
         g_f = np.zeros(2) if gravity_mps2 is None else R.T @ np.asarray(gravity_mps2, dtype=float)
-        tau = gravity(q, g_f, model) + jacobian(q, link_m).T @ f_obj_f
-        if not np.allclose(tip_position(q, link_m), world_to_finger(base, target_w), atol=1e-9):
+        tau = holding_torques(q, f_obj_f, g_f, model)
+        if not np.allclose(tip_position(q, link_m), target_f, atol=1e-9):
             raise GraspError(f"finger {i}: the configuration misses the contact point")
         bases.append(base)
         qs.append(q)
         taus.append(tau)
-    return Grasp(
+    return GraspStart(
         tuple(bases),
         np.array(qs),
         np.array(taus),
@@ -124,23 +118,10 @@ def ring_grasp(
     squeeze_N: float,
     links: LinkParams,
     normal_stiffness_Npm: float,
-    offset_m: float = DEFAULT_BASE_OFFSET_M,
-    tip_heading_rad: float = 0.0,
-    elbow: int = 1,
-    gravity_mps2: tuple[float, float] | None = None,
-) -> Grasp:
-    """n fingers equally spaced around a disc of ``radius_m`` at the origin (see :func:`grasp_at`)."""
-    angles = ring_angles(n)
-    normals = [(math.cos(a), math.sin(a)) for a in angles]
+    **placement: Any,
+) -> GraspStart:
+    """n fingers equally spaced around a disc of ``radius_m`` at the origin; ``placement``: the keyword
+    options of :func:`grasp_at` (``offset_m``, ``tip_heading_rad``, ``elbow``, ``gravity_mps2``)."""
+    normals = [(math.cos(a), math.sin(a)) for a in ring_angles(n)]
     points = [(radius_m * c, radius_m * s) for c, s in normals]
-    return grasp_at(
-        points,
-        normals,
-        squeeze_N,
-        links,
-        normal_stiffness_Npm,
-        offset_m,
-        tip_heading_rad,
-        elbow,
-        gravity_mps2,
-    )
+    return grasp_at(points, normals, squeeze_N, links, normal_stiffness_Npm, **placement)

@@ -22,7 +22,7 @@ from cangrip.hil_sim.plant.dynamics import (
     tip_position,
 )
 from cangrip.hil_sim.plant.faults import FaultEvent, FaultKind, PlantEvent
-from cangrip.hil_sim.plant.grasp import Grasp, ring_grasp
+from cangrip.hil_sim.plant.grasp import GraspStart, ring_grasp
 
 Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -98,7 +98,7 @@ class Plant:
         self,
         config: PlantConfig,
         seed: int = 0,
-        grasp: Grasp | None = None,
+        grasp: GraspStart | None = None,
         q0: Array | None = None,
         object_pose: Sequence[float] = (0.0, 0.0, 0.0),
     ) -> None:
@@ -197,7 +197,7 @@ class Plant:
         squeeze_N: float = 2.0,
         seed: int = 0,
         **config_fields: Any,
-    ) -> tuple[Plant, Grasp]:
+    ) -> tuple[Plant, GraspStart]:
         """A plant holding its disc (``config_fields['obj']`` or the default) with n fingers equally
         spaced around it, each pressing ``squeeze_N``; the actuators start at the holding torques.
         Other ``config_fields`` go to :class:`PlantConfig` (not ``bases``: they come from the grasp)."""
