@@ -13,10 +13,12 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import NDArray
 
+from cangrip.firmware_py.kinematics.finger import FINGER
+
 FloatArray = NDArray[np.float64]
 
 #: Default actuator torque limit, N·m.
-DEFAULT_TORQUE_LIMIT_NM = 0.5
+DEFAULT_TORQUE_LIMIT_NM = FINGER.torque_limit_nm
 #: Default command timeout (the MCU's watchdog), s.
 DEFAULT_WATCHDOG_S = 0.200
 

@@ -22,7 +22,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any, BinaryIO
 
-from cangrip.firmware_py.kinematics import IKResult, solve
+from cangrip.firmware_py.kinematics import FINGER, IKResult, solve
 
 HELP = "inverse kinematics with blocked joints and stops: one target from flags or a JSON-lines batch"
 
@@ -34,11 +34,42 @@ MAX_DEPTH = 32
 MAX_SKIP_BYTES = 16 * 1024 * 1024
 
 
+def add_link_argument(parser: argparse.ArgumentParser) -> None:
+    """``--l``: the link length, m (default: the shared ``FINGER``'s); for `cangrip ik` and `workspace`."""
+    parser.add_argument("--l", type=float, default=FINGER.link_m, help=f"link length in m (default {FINGER.link_m:g})")
+
+
+def add_limit_argument(parser: argparse.ArgumentParser) -> None:
+    """``--limit J LO HI`` (repeatable): joint stops, read by :func:`flag_limits`."""
+    parser.add_argument(
+        "--limit",
+        nargs=3,
+        action="append",
+        metavar=("J", "LO", "HI"),
+        default=[],
+        help="stops of joint J (1-3) in rad; 'none' for a missing bound; repeatable",
+    )
+
+
+def flag_limits(specs: list[list[str]]) -> list[tuple[float | None, float | None] | None]:
+    """The stops of ``--limit`` flags per joint (None: no stop given); ValueError names a bad flag."""
+    lims: list[tuple[float | None, float | None] | None] = [None, None, None]
+    for j_s, lo_s, hi_s in specs:
+        if j_s not in ("1", "2", "3"):
+            raise ValueError(f"--limit: joint must be 1, 2 or 3, got {j_s!r}")
+        lo = None if lo_s.lower() == "none" else float(lo_s)
+        hi = None if hi_s.lower() == "none" else float(hi_s)
+        if lo is not None and hi is not None and lo > hi:
+            raise ValueError(f"--limit {j_s}: lo {lo} > hi {hi}")
+        lims[int(j_s) - 1] = (lo, hi)
+    return lims
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     """Add the `cangrip ik` arguments."""
     parser.add_argument("--batch", metavar="IN.jsonl", help="JSON-lines input ('-' for stdin)")
     parser.add_argument("--out", metavar="FILE", help="write the JSON lines here instead of stdout")
-    parser.add_argument("--l", type=float, default=0.04, help="link length in m (default 0.04)")
+    add_link_argument(parser)
     parser.add_argument(
         "--q-prev",
         type=float,
@@ -51,14 +82,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--blocked", default="000", help="blocked joints, joint 1 first, e.g. 010 (default 000)"
     )
-    parser.add_argument(
-        "--limit",
-        nargs=3,
-        action="append",
-        metavar=("J", "LO", "HI"),
-        default=[],
-        help="stops of joint J (1-3) in rad; 'none' for a missing bound; repeatable",
-    )
+    add_limit_argument(parser)
     parser.add_argument(
         "--tol", type=float, default=1e-9, help="length tolerance relative to l (default 1e-9)"
     )
@@ -239,20 +263,6 @@ def run_batch(lines: BinaryIO, out: IO[str]) -> int:
     return bad
 
 
-def _flag_limits(specs: list[list[str]]) -> list[tuple[float | None, float | None] | None]:
-    lims: list[tuple[float | None, float | None] | None] = [None, None, None]
-    for j_s, lo_s, hi_s in specs:
-        j = int(j_s)
-        if j not in (1, 2, 3):
-            raise ValueError(f"--limit: joint must be 1, 2 or 3, got {j_s}")
-
-        def val(s: str) -> float | None:
-            return None if s.lower() == "none" else float(s)
-
-        lims[j - 1] = (val(lo_s), val(hi_s))
-    return lims
-
-
 @contextlib.contextmanager
 def _output(path: str | None) -> Iterator[IO[str]]:
     """Standard output, or ``path`` written under a temporary name in its folder and renamed on success
@@ -281,7 +291,7 @@ def _single(args: argparse.Namespace) -> str:
         args.q_prev,
         args.l,
         args.target,
-        limits=_flag_limits(args.limit) if args.limit else None,
+        limits=flag_limits(args.limit) if args.limit else None,
         blocked=tuple(c == "1" for c in args.blocked),
         phi=args.phi,
         tol=args.tol,

@@ -15,6 +15,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cangrip.firmware_py.kinematics.finger import FINGER
 from cangrip.firmware_py.kinematics.geometry import headings, jacobian, jacobian_rows
 
 FloatArray = NDArray[np.float64]
@@ -22,8 +23,8 @@ FloatArray = NDArray[np.float64]
 __all__ = ["DEFAULT_LINK_M", "DiagonalModel", "DynamicModel", "RigidModel", "diagonal_from_rigid",
            "forward_dynamics", "jacobian", "jacobian_rows"]
 
-#: Default link length of the three equal links, m.
-DEFAULT_LINK_M = 0.04
+#: Default link length of the three equal links, m (the shared ``FINGER``).
+DEFAULT_LINK_M = FINGER.link_m
 
 # Lower-triangular map from joint angles to absolute link headings: phi = S q.
 _S = np.tril(np.ones((3, 3)))

@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 
+from cangrip.firmware_py.ik_cli import add_limit_argument, add_link_argument, flag_limits
 from cangrip.firmware_py.kinematics import fk
 from cangrip.firmware_py.kinematics.workspace import MASKS, grid, mask_blocked, reachable_mask, single_joint_curve
 
@@ -17,7 +18,7 @@ HELP = "draw the reachable workspace of a finger for every blocking status (8 pa
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Add the `cangrip workspace` arguments."""
-    parser.add_argument("--l", type=float, default=0.04, help="link length in m (default 0.04)")
+    add_link_argument(parser)
     parser.add_argument(
         "--q",
         type=float,
@@ -26,35 +27,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
         metavar=("T1", "T2", "T3"),
         help="current joint angles in rad (default 0.3 0.8 0.6)",
     )
-    parser.add_argument(
-        "--limit",
-        nargs=3,
-        action="append",
-        metavar=("J", "LO", "HI"),
-        default=[],
-        help="stops of joint J (1-3) in rad, 'none' for a missing bound; repeatable",
-    )
+    add_limit_argument(parser)
     parser.add_argument("--grid", type=int, default=400, help="grid points per axis (default 400)")
     parser.add_argument("--out", default="workspace.png", help="PNG file to write (default workspace.png)")
-
-
-def _limits(specs: list[list[str]]) -> list[tuple[float | None, float | None] | None]:
-    lims: list[tuple[float | None, float | None] | None] = [None, None, None]
-    for j_s, lo_s, hi_s in specs:
-        if j_s not in ("1", "2", "3"):
-            raise ValueError(f"--limit: joint must be 1, 2 or 3, got {j_s!r}")
-        lo = None if lo_s.lower() == "none" else float(lo_s)
-        hi = None if hi_s.lower() == "none" else float(hi_s)
-        if lo is not None and hi is not None and lo > hi:
-            raise ValueError(f"--limit {j_s}: lo {lo} > hi {hi}")
-        lims[int(j_s) - 1] = (lo, hi)
-    return lims
 
 
 def main(args: argparse.Namespace) -> int:
     """Draw the 8 panels into args.out and print each status's area; 2 on bad input."""
     try:
-        lims = _limits(args.limit)
+        lims = flag_limits(args.limit)
         if not (args.l > 0 and args.grid >= 10):
             raise ValueError(f"--l must be > 0 and --grid >= 10, got {args.l}, {args.grid}")
         for j in range(3):

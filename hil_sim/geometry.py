@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from cangrip.firmware_py.kinematics.finger import FINGER
 from cangrip.firmware_py.kinematics.geometry import tip
 from cangrip.hil_sim.scenario import Scenario
 
@@ -36,9 +37,9 @@ NO_STOP_RAD = 2.0 * math.pi
 """What a stop given as None (no stop) becomes, rad: a full turn (ConfigWrite needs a finite value and the
 MCU takes stops up to 2 pi)."""
 
-LINK_M = 0.04
-"""Default link length of the three equal links of a finger, m."""
-N_LINKS = 3
+LINK_M = FINGER.link_m
+"""Default link length of the three equal links of a finger, m (the shared ``FINGER``)."""
+N_LINKS = FINGER.n_links
 MAX_FINGERS = 8
 
 

@@ -14,6 +14,7 @@ from typing import Any, Literal
 
 import yaml
 
+from cangrip.firmware_py.kinematics.finger import FINGER
 from cangrip.hil_sim.yamlschema import SchemaError, load_file, load_text
 
 __all__ = [
@@ -36,7 +37,7 @@ class FingerSetup:
 
     count: int = field(default=3, metadata={"min": 1, "max": 8})
     #: length of each of the three equal links, m
-    link_length_m: float = field(default=0.04, metadata={"min": 0.005, "max": 0.5})
+    link_length_m: float = field(default=FINGER.link_m, metadata={"min": 0.005, "max": 0.5})
     #: distance of each finger base from the object's initial centre, m
     base_radius_m: float = field(default=0.085, metadata={"min": 0.0, "max": 1.0})
     #: joint stops [lo, hi] per joint, rad (null for no stop)

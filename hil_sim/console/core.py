@@ -16,6 +16,7 @@ import numpy as np
 
 from cangrip import dbc
 from cangrip.dbc import Accepted, NodeCommand, Rejected
+from cangrip.firmware_py.kinematics.finger import FINGER
 from cangrip.hil_sim.console.parse import FINGER_FRAMES, ConsoleError
 from cangrip.hil_sim.geometry import GraspError
 
@@ -49,8 +50,8 @@ class ConsoleCore:
     :param grasp: the host's grasp geometry (``host.grasp.Grasp``) for ``object`` / ``traj`` (None: refused).
     """
 
-    def __init__(self, proto: dbc.Protocol, *, n_fingers: int = 3, link_m: float = 0.04, rate_hz: float = 250.0,
-                 host: bool = False, grasp: Any = None) -> None:
+    def __init__(self, proto: dbc.Protocol, *, n_fingers: int = 3, link_m: float = FINGER.link_m,
+                 rate_hz: float = 250.0, host: bool = False, grasp: Any = None) -> None:
         self.proto = proto
         self.n = n_fingers
         self.link_m = link_m

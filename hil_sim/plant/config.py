@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
+from cangrip.firmware_py.kinematics.finger import FINGER
 from cangrip.hil_sim.geometry import FingerBase
 
 DynamicsModel = Literal["rigid", "diagonal"]
@@ -42,7 +43,7 @@ class LinkParams:
     ``diag_damping_Nms`` are used instead, and ``viscous_Nms`` is not added again.
     """
 
-    link_length_m: float = 0.04
+    link_length_m: float = FINGER.link_m
     link_mass_kg: float = 0.03
     rotor_inertia_kgm2: float = 1.0e-3
     viscous_Nms: float = 1.0e-3
@@ -73,7 +74,7 @@ class LinkParams:
 class ActuatorParams:
     """Joint actuators: saturation and a first-order torque lag (current loop), exact ZOH discretisation."""
 
-    torque_limit_Nm: float = 0.5
+    torque_limit_Nm: float = FINGER.torque_limit_nm
     time_constant_s: float = 1.0e-3
 
     def __post_init__(self) -> None:
