@@ -39,6 +39,12 @@ def add_link_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--l", type=float, default=FINGER.link_m, help=f"link length in m (default {FINGER.link_m:g})")
 
 
+def add_angles_argument(parser: argparse.ArgumentParser, flag: str, default: list[float], which: str) -> None:
+    """``flag T1 T2 T3``: ``which`` joint angles, rad (default ``default``)."""
+    parser.add_argument(flag, type=float, nargs=3, default=default, metavar=("T1", "T2", "T3"),
+                        help=f"{which} joint angles in rad (default {' '.join(f'{v:g}' for v in default)})")
+
+
 def add_limit_argument(parser: argparse.ArgumentParser) -> None:
     """``--limit J LO HI`` (repeatable): joint stops, read by :func:`flag_limits`."""
     parser.add_argument(
@@ -70,14 +76,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", metavar="IN.jsonl", help="JSON-lines input ('-' for stdin)")
     parser.add_argument("--out", metavar="FILE", help="write the JSON lines here instead of stdout")
     add_link_argument(parser)
-    parser.add_argument(
-        "--q-prev",
-        type=float,
-        nargs=3,
-        default=[0.0, 0.0, 0.0],
-        metavar=("T1", "T2", "T3"),
-        help="previous joint angles in rad (default 0 0 0)",
-    )
+    add_angles_argument(parser, "--q-prev", [0.0, 0.0, 0.0], "previous")
     parser.add_argument("--target", type=float, nargs=2, metavar=("X", "Y"), help="tip target in m")
     parser.add_argument(
         "--blocked", default="000", help="blocked joints, joint 1 first, e.g. 010 (default 000)"

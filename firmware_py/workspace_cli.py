@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 
-from cangrip.firmware_py.ik_cli import add_limit_argument, add_link_argument, flag_limits
+from cangrip.firmware_py.ik_cli import add_angles_argument, add_limit_argument, add_link_argument, flag_limits
 from cangrip.firmware_py.kinematics import fk
 from cangrip.firmware_py.kinematics.workspace import MASKS, grid, mask_blocked, reachable_mask, single_joint_curve
 
@@ -19,14 +19,7 @@ HELP = "draw the reachable workspace of a finger for every blocking status (8 pa
 def configure(parser: argparse.ArgumentParser) -> None:
     """Add the `cangrip workspace` arguments."""
     add_link_argument(parser)
-    parser.add_argument(
-        "--q",
-        type=float,
-        nargs=3,
-        default=[0.3, 0.8, 0.6],
-        metavar=("T1", "T2", "T3"),
-        help="current joint angles in rad (default 0.3 0.8 0.6)",
-    )
+    add_angles_argument(parser, "--q", [0.3, 0.8, 0.6], "current")
     add_limit_argument(parser)
     parser.add_argument("--grid", type=int, default=400, help="grid points per axis (default 400)")
     parser.add_argument("--out", default="workspace.png", help="PNG file to write (default workspace.png)")

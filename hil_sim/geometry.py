@@ -47,6 +47,10 @@ class GraspError(ValueError):
     """A grasp cannot be built as asked (bad argument, target out of reach)."""
 
 
+POSE_EXPECTED = "(x_m, y_m, theta_rad) as 3 finite numbers"
+"""What an object pose must be (the error messages' words)."""
+
+
 def rot_ccw(theta_rad: float) -> FloatArray:
     """The counter-clockwise rotation matrix R(theta) used for the object's orientation."""
     c, s = math.cos(theta_rad), math.sin(theta_rad)
@@ -64,17 +68,26 @@ def heading(v: Sequence[float] | FloatArray) -> float:
     return math.atan2(float(v[0]), float(v[1]))
 
 
-def _vec2(value: Sequence[float] | FloatArray, what: str) -> FloatArray:
+def finite_array(value: Sequence[float] | FloatArray, shape: tuple[int, ...], what: str, expected: str,
+                 error: type[ValueError] = GraspError) -> FloatArray:
+    """``value`` as a float array of ``shape`` with finite entries; else ``error``
+    ``"<what>: expected <expected>, got <value>"``."""
     arr = np.asarray(value, dtype=float)
-    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
-        raise GraspError(f"{what}: expected 2 finite numbers, got {value!r}")
+    if arr.shape != shape or not np.all(np.isfinite(arr)):
+        raise error(f"{what}: expected {expected}, got {value!r}")
     return arr
 
 
-def _positive(value: float, what: str) -> float:
+def positive(value: float, what: str, expected: str = "a finite number > 0",
+             error: type[ValueError] = GraspError) -> float:
+    """``value`` as a float if finite and > 0; else ``error`` ``"<what>: expected <expected>, got <value>"``."""
     if not (math.isfinite(value) and value > 0.0):
-        raise GraspError(f"{what}: expected a finite number > 0, got {value!r}")
+        raise error(f"{what}: expected {expected}, got {value!r}")
     return float(value)
+
+
+def _vec2(value: Sequence[float] | FloatArray, what: str) -> FloatArray:
+    return finite_array(value, (2,), what, "2 finite numbers")
 
 
 @dataclass(frozen=True)
@@ -84,7 +97,7 @@ class Disc:
     radius_m: float = 0.025
 
     def __post_init__(self) -> None:
-        _positive(self.radius_m, "Disc.radius_m")
+        positive(self.radius_m, "Disc.radius_m")
 
     def inertia_kgm2(self, mass_kg: float) -> float:
         """Moment of inertia about the centre, kg*m^2 (uniform disc: m r^2 / 2)."""
@@ -106,8 +119,8 @@ class Box:
     half_height_m: float = 0.025
 
     def __post_init__(self) -> None:
-        _positive(self.half_width_m, "Box.half_width_m")
-        _positive(self.half_height_m, "Box.half_height_m")
+        positive(self.half_width_m, "Box.half_width_m")
+        positive(self.half_height_m, "Box.half_height_m")
 
     def inertia_kgm2(self, mass_kg: float) -> float:
         """Moment of inertia about the centre, kg*m^2 (uniform plate: m (w^2 + h^2) / 12, full sizes)."""
@@ -192,10 +205,7 @@ class FingerBase:
 
 def pose_array(pose: Sequence[float] | FloatArray, what: str = "pose") -> FloatArray:
     """Validate an object pose (x_m, y_m, theta_rad)."""
-    arr = np.asarray(pose, dtype=float)
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        raise GraspError(f"{what}: expected (x_m, y_m, theta_rad) as 3 finite numbers, got {pose!r}")
-    return arr
+    return finite_array(pose, (3,), what, POSE_EXPECTED)
 
 
 @dataclass(frozen=True)
@@ -217,12 +227,12 @@ class Grasp:
             raise GraspError(
                 f"Grasp.contacts: expected one per finger ({len(self.bases)}), got {len(self.contacts)}"
             )
-        _positive(self.mass_kg, "Grasp.mass_kg")
-        _positive(self.link_m, "Grasp.link_m")
+        positive(self.mass_kg, "Grasp.mass_kg")
+        positive(self.link_m, "Grasp.link_m")
         if self.inertia_kgm2 is None:
             object.__setattr__(self, "inertia_kgm2", self.shape.inertia_kgm2(self.mass_kg))
         else:
-            _positive(self.inertia_kgm2, "Grasp.inertia_kgm2")
+            positive(self.inertia_kgm2, "Grasp.inertia_kgm2")
 
     @property
     def n_fingers(self) -> int:
@@ -323,7 +333,7 @@ def make_grasp(
         raise GraspError(f"make_grasp n_fingers: expected an integer 1..{MAX_FINGERS}, got {n_fingers!r}")
     shape = Disc() if shape is None else shape
     r0 = pose_array(pose0, "make_grasp pose0")
-    _positive(standoff_m, "make_grasp standoff_m")
+    positive(standoff_m, "make_grasp standoff_m")
     rot0 = rot_ccw(r0[2])
     bases = []
     contacts = []

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from cangrip.hil_sim.geometry import POSE_EXPECTED, finite_array, positive
 from cangrip.hil_sim.yamlschema import TextFileError, read_text_bounded
 
 FloatArray = NDArray[np.float64]
@@ -62,16 +63,11 @@ def min_jerk(tau: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
 
 
 def _pose(value: Sequence[float] | FloatArray, what: str) -> FloatArray:
-    arr = np.asarray(value, dtype=float)
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        raise TrajectoryError(f"{what}: expected (x_m, y_m, theta_rad) as 3 finite numbers, got {value!r}")
-    return arr
+    return finite_array(value, (3,), what, POSE_EXPECTED, TrajectoryError)
 
 
 def _duration(value: float, what: str) -> float:
-    if not (math.isfinite(value) and value > 0.0):
-        raise TrajectoryError(f"{what}: expected a duration > 0 s, got {value!r}")
-    return float(value)
+    return positive(value, what, "a duration > 0 s", TrajectoryError)
 
 
 class Trajectory(ABC):

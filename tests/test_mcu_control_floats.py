@@ -112,9 +112,9 @@ def test_the_comparison_sees_a_changed_law() -> None:
     z = np.zeros(3)
     for gains in (GainSet(), GAINS["robust"], GAINS["alpha 0.5"]):
         fl, ar = _pair(RigidModel(), gains)
-        ar.gains = replace(gains, motion=replace(gains.motion, omega2=(901.0, 900.0, 900.0)))
-        ar._om2 = np.asarray(ar.gains.motion.omega2)
-        ar._eta = ar._eta * 1.01
+        ar.gains = replace(gains, motion=replace(gains.motion, omega2=(901.0, 900.0, 900.0)),
+                           robust=RobustGains(eta=tuple(1.01 * e for e in gains.robust.eta),  # type: ignore[arg-type]
+                                              phi=gains.robust.phi))
         with pytest.raises(AssertionError):
             _agree(fl.step(q, qd, qdes, z, z, None, None, z), ar.step(q, qd, qdes, z, z, None, None, z),
                    np.full(3, 1e9))

@@ -13,7 +13,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -91,21 +91,22 @@ class IKResult:
         return self.status == "ok"
 
 
+@dataclass(slots=True)
 class _Ctx:
     """The data of one solve: previous angles, stops, target and tolerances."""
 
-    __slots__ = ("atol", "eps", "hi", "l", "lo", "p", "pts0", "px", "py")
+    p: Q
+    lo: Q
+    hi: Q
+    l: float
+    px: float
+    py: float
+    eps: float
+    atol: float
+    pts0: tuple[float, float, float, float, float, float] = field(init=False)
 
-    def __init__(self, p: Q, lo: Q, hi: Q, l: float, px: float, py: float, eps: float, atol: float) -> None:
-        self.p = p
-        self.lo = lo
-        self.hi = hi
-        self.l = l
-        self.px = px
-        self.py = py
-        self.eps = eps
-        self.atol = atol
-        self.pts0 = _points(p, l)  # joint points of q_prev, shared by every pattern
+    def __post_init__(self) -> None:
+        self.pts0 = _points(self.p, self.l)  # joint points of q_prev, shared by every pattern
 
     def rep(self, j: int, theta: float) -> float | None:
         """The representative θ + 2πn of joint j inside its stops closest to q_prev[j], or None."""

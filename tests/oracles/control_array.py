@@ -23,14 +23,6 @@ class ArrayController:
 
     def __init__(self, model: DynamicModel, gains: GainSet, dt_s: float = DT_S) -> None:
         self.model, self.gains, self.dt_s = model, gains, dt_s
-        mg = gains.motion
-        self._limit = np.asarray(gains.torque_limit_nm, dtype=float)
-        self._om2 = np.asarray(mg.omega2, dtype=float)
-        self._xi1 = np.asarray(mg.xi, dtype=float)
-        self._xi2 = mg.xi_phase2()
-        self._p = None if mg.p is None else np.asarray(mg.p, dtype=float)
-        self._eta = np.asarray(gains.robust.eta, dtype=float)
-        self._phi = np.asarray(gains.robust.phi, dtype=float)
         self.reset()
 
     def reset(self) -> None:
@@ -81,7 +73,9 @@ class ArrayController:
         force_meas_n: np.ndarray | None = None,
         qdd_meas: np.ndarray | None = None,
     ) -> ControlOutput:
-        mg = self.gains.motion
+        mg, rg = self.gains.motion, self.gains.robust
+        limit = np.asarray(self.gains.torque_limit_nm, dtype=float)
+        p = None if mg.p is None else np.asarray(mg.p, dtype=float)
         inputs = [q, qd, q_des, qd_des, qdd_des]
         inputs += [v for v in (force_des_n, force_meas_n, qdd_meas) if v is not None]
         if not np.isfinite(np.concatenate(inputs)).all():
@@ -94,26 +88,26 @@ class ArrayController:
         fd = np.zeros(2) if force_des_n is None else force_des_n
         fm = fd if force_meas_n is None else force_meas_n
         s = np.zeros(3)
-        xi = self._xi1
-        if self._p is not None:
-            s = ed + self._p * e
+        xi = np.asarray(mg.xi, dtype=float)
+        if p is not None:
+            s = ed + p * e
             if self._s_prev is not None:
                 for j in range(3):
                     if self._phase[j] == Phase.REACHING and self._s_prev[j] * s[j] <= 0.0:
                         self._phase[j] = Phase.SLIDING
             self._s_prev = s
             if Phase.SLIDING in self._phase:
-                xi = np.where(np.array(self._phase) == Phase.SLIDING, self._xi2, self._xi1)
+                xi = np.where(np.array(self._phase) == Phase.SLIDING, mg.xi_phase2(), xi)
         mass = self.model.mass_matrix(q)
         nonmodel = self.model.bias(q, qd) + self.model.gravity(q)
         jt = jacobian(q, self.model.link_m).T
         if self.gains.law == LawKind.ROBUST_SLIDING:
-            assert self._p is not None
-            sat = np.clip(s / self._phi, -1.0, 1.0)
-            acc = qdd_des + self._p * ed + self._eta * sat
+            assert p is not None
+            sat = np.clip(s / np.asarray(rg.phi, dtype=float), -1.0, 1.0)
+            acc = qdd_des + p * ed + np.asarray(rg.eta, dtype=float) * sat
             f_cmd = np.asarray(fm, dtype=float)
         else:
-            acc = qdd_des + 2.0 * xi * ed + self._om2 * e
+            acc = qdd_des + 2.0 * xi * ed + np.asarray(mg.omega2, dtype=float) * e
             if mg.alpha != 1.0:
                 assert qdd_meas is not None
                 acc = acc - (1.0 - mg.alpha) * (qdd_des - qdd_meas)
@@ -121,12 +115,12 @@ class ArrayController:
         raw = mass @ acc + nonmodel + jt @ f_cmd
         if not np.isfinite(raw).all():
             return ControlOutput(np.zeros(3), raw, np.zeros(3, dtype=bool), True, self.phase, s, f_cmd)
-        torque = np.clip(raw, -self._limit, self._limit)
+        torque = np.clip(raw, -limit, limit)
         accel = np.linalg.solve(mass, torque - nonmodel - jt @ np.asarray(fm, dtype=float))
         return ControlOutput(
             torque_nm=torque,
             raw_torque_nm=np.asarray(raw, dtype=float),
-            saturated=np.abs(raw) > self._limit,
+            saturated=np.abs(raw) > limit,
             nonfinite=False,
             phase=self.phase,
             s=s,
