@@ -8,17 +8,10 @@ import numpy as np
 import pytest
 from oracles.plant_numpy import NumpyPlant
 
-from cangrip.hil_sim.plant import (
-    FaultEvent,
-    FaultKind,
-    LinkParams,
-    ObjectParams,
-    Plant,
-    PlantConfig,
-    SeizeParams,
-    grasp_at,
-    ring_grasp,
-)
+from cangrip.hil_sim.plant.config import LinkParams, ObjectParams, PlantConfig, SeizeParams
+from cangrip.hil_sim.plant.faults import FaultEvent, FaultKind
+from cangrip.hil_sim.plant.grasp import grasp_at, ring_grasp
+from cangrip.hil_sim.plant.plant import Plant
 
 
 def scenario(

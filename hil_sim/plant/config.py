@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Literal
 
 from cangrip.firmware_py.kinematics.finger import FINGER
@@ -21,6 +21,16 @@ class PlantConfigError(ValueError):
 def _positive(where: str, value: float) -> None:
     if not (math.isfinite(value) and value > 0.0):
         raise PlantConfigError(f"{where} must be a finite number > 0, got {value!r}")
+
+
+def _check(obj: object, positive: str = "", non_negative: str = "") -> None:
+    """Check the named scalar fields of a parameter dataclass (space-separated names), in field order;
+    the error names ``<Class>.<field>``."""
+    rules = dict.fromkeys(positive.split(), _positive) | dict.fromkeys(non_negative.split(), _non_negative)
+    for f in fields(obj):  # type: ignore[arg-type]
+        rule = rules.get(f.name)
+        if rule is not None:
+            rule(f"{type(obj).__name__}.{f.name}", getattr(obj, f.name))
 
 
 def _non_negative(where: str, value: float) -> None:
@@ -57,11 +67,7 @@ class LinkParams:
     """The paper's constant diagonal C, N*m*s/rad."""
 
     def __post_init__(self) -> None:
-        _positive("LinkParams.link_length_m", self.link_length_m)
-        _positive("LinkParams.link_mass_kg", self.link_mass_kg)
-        _non_negative("LinkParams.rotor_inertia_kgm2", self.rotor_inertia_kgm2)
-        _non_negative("LinkParams.viscous_Nms", self.viscous_Nms)
-        _non_negative("LinkParams.coulomb_Nm", self.coulomb_Nm)
+        _check(self, "link_length_m link_mass_kg", "rotor_inertia_kgm2 viscous_Nms coulomb_Nm")
         if self.model not in ("rigid", "diagonal"):
             raise PlantConfigError(f"LinkParams.model must be 'rigid' or 'diagonal', got {self.model!r}")
         for i, v in enumerate(self.diag_inertia_kgm2):
@@ -78,8 +84,7 @@ class ActuatorParams:
     time_constant_s: float = 1.0e-3
 
     def __post_init__(self) -> None:
-        _positive("ActuatorParams.torque_limit_Nm", self.torque_limit_Nm)
-        _non_negative("ActuatorParams.time_constant_s", self.time_constant_s)
+        _check(self, "torque_limit_Nm", "time_constant_s")
 
 
 @dataclass(frozen=True)
@@ -91,8 +96,7 @@ class SeizeParams:
     slip_Nm: float = 1.6
 
     def __post_init__(self) -> None:
-        _positive("SeizeParams.breakaway_Nm", self.breakaway_Nm)
-        _non_negative("SeizeParams.slip_Nm", self.slip_Nm)
+        _check(self, "breakaway_Nm", "slip_Nm")
         if self.slip_Nm > self.breakaway_Nm:
             raise PlantConfigError(
                 f"SeizeParams.slip_Nm ({self.slip_Nm}) must not exceed breakaway_Nm ({self.breakaway_Nm})"
@@ -127,9 +131,7 @@ class ForceSensorParams:
     range_N: float = 20.0
 
     def __post_init__(self) -> None:
-        _non_negative("ForceSensorParams.noise_std_N", self.noise_std_N)
-        _positive("ForceSensorParams.resolution_N", self.resolution_N)
-        _positive("ForceSensorParams.range_N", self.range_N)
+        _check(self, "resolution_N range_N", "noise_std_N")
 
 
 @dataclass(frozen=True)
@@ -146,11 +148,8 @@ class ContactParams:
     friction_coefficient: float = 0.8
 
     def __post_init__(self) -> None:
-        _positive("ContactParams.normal_stiffness_Npm", self.normal_stiffness_Npm)
-        _non_negative("ContactParams.normal_damping_Nspm", self.normal_damping_Nspm)
-        _positive("ContactParams.tangential_stiffness_Npm", self.tangential_stiffness_Npm)
-        _non_negative("ContactParams.tangential_damping_Nspm", self.tangential_damping_Nspm)
-        _non_negative("ContactParams.friction_coefficient", self.friction_coefficient)
+        _check(self, "normal_stiffness_Npm tangential_stiffness_Npm",
+               "normal_damping_Nspm tangential_damping_Nspm friction_coefficient")
 
 
 @dataclass(frozen=True)
