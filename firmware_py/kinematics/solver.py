@@ -13,11 +13,11 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .geometry import PI, TWO_PI, Point, Vec, wrap
+from .geometry import PI, TWO_PI, Point, Vec, fk, wrap
 
 __all__ = [
     "PATTERN_ORDER",
@@ -91,21 +91,22 @@ class IKResult:
         return self.status == "ok"
 
 
+@dataclass(slots=True)
 class _Ctx:
     """The data of one solve: previous angles, stops, target and tolerances."""
 
-    __slots__ = ("atol", "eps", "hi", "l", "lo", "p", "pts0", "px", "py")
+    p: Q
+    lo: Q
+    hi: Q
+    l: float
+    px: float
+    py: float
+    eps: float
+    atol: float
+    pts0: tuple[float, float, float, float, float, float] = field(init=False)
 
-    def __init__(self, p: Q, lo: Q, hi: Q, l: float, px: float, py: float, eps: float, atol: float) -> None:
-        self.p = p
-        self.lo = lo
-        self.hi = hi
-        self.l = l
-        self.px = px
-        self.py = py
-        self.eps = eps
-        self.atol = atol
-        self.pts0 = _points(p, l)  # joint points of q_prev, shared by every pattern
+    def __post_init__(self) -> None:
+        self.pts0 = _points(self.p, self.l)  # joint points of q_prev, shared by every pattern
 
     def rep(self, j: int, theta: float) -> float | None:
         """The representative θ + 2πn of joint j inside its stops closest to q_prev[j], or None."""
@@ -168,15 +169,9 @@ class _Ctx:
 
 
 def _points(q: Sequence[float], l: float) -> tuple[float, float, float, float, float, float]:
-    """(x1, y1, x2, y2, x3, y3) of FK(q)."""
-    a1 = q[0]
-    a2 = a1 + q[1]
-    a3 = a2 + q[2]
-    x1 = l * sin(a1)
-    y1 = l * cos(a1)
-    x2 = x1 + l * sin(a2)
-    y2 = y1 + l * cos(a2)
-    return x1, y1, x2, y2, x2 + l * sin(a3), y2 + l * cos(a3)
+    """(x1, y1, x2, y2, x3, y3) of FK(q): :func:`geometry.fk` flat."""
+    (x1, y1), (x2, y2), (x3, y3) = fk(q, l)
+    return x1, y1, x2, y2, x3, y3
 
 
 def _pivot(j: int, pts: tuple[float, float, float, float, float, float]) -> tuple[float, float]:
