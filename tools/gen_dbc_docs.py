@@ -9,13 +9,13 @@ The per-finger messages (``Name_F1`` .. ``Name_F8``) share one layout; the page 
 
 from __future__ import annotations
 
-import argparse
 import re
 import sys
 from pathlib import Path
 
 import cantools
 from cantools.database.can import Message, Signal
+from docpage import page_main
 
 ROOT = Path(__file__).resolve().parent.parent
 DBC = ROOT / "dbc" / "gripper.dbc"
@@ -133,17 +133,7 @@ def render() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--check", action="store_true", help="fail when the page is stale instead of writing it")
-    args = ap.parse_args(argv)
-    text = render()
-    if args.check:
-        if not PAGE.exists() or PAGE.read_text(encoding="utf-8") != text:
-            print(f"{PAGE.relative_to(ROOT)} is stale: run python tools/gen_dbc_docs.py", file=sys.stderr)
-            return 1
-        return 0
-    PAGE.write_text(text, encoding="utf-8")
-    return 0
+    return page_main(PAGE, render, description=__doc__.splitlines()[0], script="gen_dbc_docs.py", argv=argv)
 
 
 if __name__ == "__main__":

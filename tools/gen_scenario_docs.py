@@ -7,13 +7,14 @@ with its type, default, bounds and the ``#:`` comment above it in the source, so
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import inspect
 import re
 import sys
 import typing
 from pathlib import Path
+
+from docpage import page_main
 
 from cangrip.hil_sim import scenario as sc
 
@@ -159,17 +160,7 @@ def render() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--check", action="store_true", help="fail when the page is stale instead of writing it")
-    args = ap.parse_args(argv)
-    text = render()
-    if args.check:
-        if not PAGE.exists() or PAGE.read_text(encoding="utf-8") != text:
-            print(f"{PAGE.relative_to(ROOT)} is stale: run python tools/gen_scenario_docs.py", file=sys.stderr)
-            return 1
-        return 0
-    PAGE.write_text(text, encoding="utf-8")
-    return 0
+    return page_main(PAGE, render, description=__doc__.splitlines()[0], script="gen_scenario_docs.py", argv=argv)
 
 
 if __name__ == "__main__":
