@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from oracles.rk4 import rk4
 
 from cangrip.firmware_py.blockdetect import BlockConfig, BlockDetector
 from cangrip.firmware_py.control import Controller
@@ -34,12 +35,7 @@ def plant_tick(q, qd, torque, locked, sub=8):
         return np.concatenate([vv, acc])
 
     y = np.concatenate([q, qd])
-    for _ in range(sub):
-        k1 = f(y)
-        k2 = f(y + h / 2 * k1)
-        k3 = f(y + h / 2 * k2)
-        k4 = f(y + h * k3)
-        y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    y = rk4(f, y, h, sub)
     return y[:3], y[3:]
 
 

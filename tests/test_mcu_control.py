@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from oracles.rk4 import rk4
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
@@ -28,12 +29,7 @@ def rk4_tick(model, q, qd, torque, dt=DT, sub=8, force=None):
     def f(v):
         return np.concatenate([v[3:], forward_dynamics(model, v[:3], v[3:], torque, f_tip)])
 
-    for _ in range(sub):
-        k1 = f(y)
-        k2 = f(y + h / 2 * k1)
-        k3 = f(y + h / 2 * k2)
-        k4 = f(y + h * k3)
-        y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    y = rk4(f, y, h, sub)
     return y[:3], y[3:]
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from oracles.rk4 import rk4
 
 from cangrip.dbc.enums import Fault, Limit, NodeState
 from cangrip.firmware_py.estimator import DEFAULT_ENCODER_LSB_RAD
@@ -42,12 +43,7 @@ class Plant:
             return np.concatenate([v, acc])
 
         y = np.concatenate([self.q, self.qd])
-        for _ in range(sub):
-            k1 = f(y)
-            k2 = f(y + h / 2 * k1)
-            k3 = f(y + h / 2 * k2)
-            k4 = f(y + h * k3)
-            y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        y = rk4(f, y, h, sub)
         self.q, self.qd = y[:3], y[3:]
 
 
