@@ -15,13 +15,28 @@ at the first bad line with an exception, so both are wrapped here: ``format_line
 write can-utils' bytes; ``read_log`` yields a ``LogFrame`` per good line and a ``LogError`` (line number and
 reason) per bad one. ``CandumpWriter`` is also a python-can ``Listener`` (for ``can.Notifier``) and
 ``cangrip.dbc.transport.record`` is the asyncio task that taps an ``AsyncBus`` into such a log.
+
+Classic candump output (``candump vcan0``, without ``-L``; ``lib.c:snprintf_long_canframe``), which
+python-can has no reader for, is read by ``parse_classic_line`` / ``read_classic_log`` and written by
+``format_classic_line``::
+
+     (1436509052.249713)  vcan0  123   [4]  DE AD BE EF          -ta (or -tz / -td: "(000.000100)")
+      vcan0  12345678   [2]  11 22                               no -t: no timestamp (read as 0.0)
+      vcan0  123   [5]  remote request                           remote frame, DLC 5
+      vcan0  123  [16]  11 22 ... 10                             CAN FD: two-digit length
+      vcan0  RX B -  123  [02]  11 22                            -x: direction, BRS, ESI
+      vcan0  20000080   [8]  00 00 00 00 00 00 00 00   ERRORFRAME  error frame (-e adds indented lines)
+     (2015-07-10 08:17:32.249713)  vcan0  123   [1]  11          -tA: local date and time
+
+A ``'...'`` ASCII column (``-a``) after the data is ignored; binary data (``-b``) is not read.
 """
 
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 from typing import IO, Self
 
@@ -32,8 +47,12 @@ __all__ = [
     "CandumpWriter",
     "LogError",
     "LogFrame",
+    "format_classic_line",
     "format_line",
+    "parse_classic_line",
     "parse_line",
+    "read_any_candump",
+    "read_classic_log",
     "read_log",
 ]
 
@@ -57,20 +76,35 @@ class CandumpLineError(ValueError):
 
 @dataclass(frozen=True)
 class LogFrame:
-    """A frame read from a log: 1-based line number, interface name, the message (timestamp in s)."""
+    """A frame read from a log: 1-based line number, interface name, the message (timestamp in s).
+
+    ``unit`` says what ``line_no`` counts: ``"line"`` in a text log, ``"record"`` (the n-th frame) in a
+    binary one (BLF, MF4, SQLite)."""
 
     line_no: int
     interface: str
     msg: can.Message
+    unit: str = "line"
+
+    def where(self, name: str) -> str:
+        """``NAME:LINE`` (a text log) or ``NAME: record N`` (a binary one)."""
+        return f"{name}:{self.line_no}" if self.unit == "line" else f"{name}: {self.unit} {self.line_no}"
 
 
 @dataclass(frozen=True)
 class LogError:
-    """A line that could not be read: 1-based line number, the line (stripped), the reason."""
+    """A line that could not be read: 1-based line number, the line (stripped), the reason.
+
+    ``unit`` as in :class:`LogFrame` (``"record"``: the record of a binary log where reading failed)."""
 
     line_no: int
     line: str
     reason: str
+    unit: str = "line"
+
+    def where(self, name: str) -> str:
+        """``NAME:LINE`` (a text log) or ``NAME: record N`` (a binary one)."""
+        return f"{name}:{self.line_no}" if self.unit == "line" else f"{name}: {self.unit} {self.line_no}"
 
 
 def _timestamp(ts_s: float) -> str:
@@ -173,6 +207,126 @@ def parse_line(line: str) -> tuple[str, can.Message]:
     return iface, can.Message(timestamp=timestamp, arbitration_id=can_id, is_extended_id=extended, data=data,
                               channel=iface, is_rx=is_rx)
 
+# classic candump: [(stamp)] iface [RX|TX B|- E|-] id [len] data|remote request [ERRORFRAME] ['ascii']
+_CLASSIC_RE = re.compile(
+    r"^(?:\((?P<ts>[^)]*)\)\s+)?(?P<iface>\S+)\s+(?:(?P<dir>RX|TX)\s+(?P<brs>[B-])\s+(?P<esi>[E-])\s+)?"
+    r"(?P<id>[0-9A-Fa-f]+)\s+\[(?P<len>[0-9]{1,2})\]\s*(?P<rest>.*)$")
+_CLASSIC_DATA_RE = re.compile(r"^((?:[0-9A-Fa-f]{2}(?: |$))*)\s*(?P<tail>.*)$")
+_STAMP_RE = re.compile(r"^[0-9]+\.[0-9]{6}$")
+_DATE_STAMP_RE = re.compile(r"^[0-9]{4}-[0-9]{2}-[0-9]{2} [0-9]{2}:[0-9]{2}:[0-9]{2}\.[0-9]{6}$")
+
+
+def _classic_stamp(text: str | None) -> float:
+    if text is None:
+        return 0.0
+    if _STAMP_RE.match(text):
+        sec, usec = text.split(".")
+        return int(sec) + int(usec) / 1_000_000
+    if _DATE_STAMP_RE.match(text):  # -tA: local time, as candump prints it (localtime_r)
+        return datetime.strptime(text, "%Y-%m-%d %H:%M:%S.%f").timestamp()
+    raise CandumpLineError(f"timestamp ({text}) is neither (<sec>.<usec>) nor (YYYY-MM-DD hh:mm:ss.<usec>)")
+
+
+def parse_classic_line(line: str) -> tuple[str, can.Message]:
+    """(interface, message) from one line of classic candump output (see the module docstring).
+
+    Without a timestamp the message is stamped 0.0. A ``-td`` (delta) stamp is read as it is written.
+
+    :raises CandumpLineError: with the reason.
+    """
+    text = line.strip()
+    m = _CLASSIC_RE.match(text)
+    if m is None:
+        raise CandumpLineError("not '[(<stamp>)] <iface> <id> [<len>] <data>' (classic candump)")
+    timestamp = _classic_stamp(m["ts"])
+    iface, ident, length_text, rest = m["iface"], m["id"], m["len"], m["rest"].strip()
+    is_rx = m["dir"] != "TX"
+    if len(ident) == 3:
+        extended, can_id = False, int(ident, 16)
+        if can_id > 0x7FF:
+            raise CandumpLineError(f"standard id {ident} above 7FF")
+    elif len(ident) == 8:
+        extended, can_id = True, int(ident, 16)
+    else:
+        raise CandumpLineError(f"id {ident!r} must have 3 (standard) or 8 (extended) hex digits")
+    fd = len(length_text) == 2  # candump prints " [%d] " for classic CAN, "[%02d] " for CAN FD
+    length = int(length_text)
+    if rest.startswith("remote request"):
+        if fd or length > 8:
+            raise CandumpLineError("a remote frame is classic CAN with a length of at most 8")
+        if extended and can_id & CAN_ERR_FLAG:
+            raise CandumpLineError("an error frame cannot be a remote frame")
+        return iface, can.Message(timestamp=timestamp, arbitration_id=can_id, is_extended_id=extended,
+                                  is_remote_frame=True, dlc=length, channel=iface, is_rx=is_rx)
+    dm = _CLASSIC_DATA_RE.match(rest)
+    assert dm is not None  # every string matches: the data group may be empty
+    data = _hex_bytes(dm[1].replace(" ", ""), 64 if fd else 8)
+    tail = dm["tail"]
+    if len(data) != length:
+        raise CandumpLineError(f"[{length_text}] but {len(data)} data bytes"
+                               + (f" (then {tail[:20]!r})" if tail else ""))
+    if extended and can_id & CAN_ERR_FLAG:
+        if tail and not tail.startswith("ERRORFRAME"):
+            raise CandumpLineError(f"unexpected {tail[:20]!r} after the data of an error frame")
+        return iface, can.Message(timestamp=timestamp, arbitration_id=can_id & 0x1FFFFFFF, is_error_frame=True,
+                                  dlc=len(data), data=data, channel=iface, is_rx=is_rx, check=False)
+    if extended and can_id > 0x1FFFFFFF:
+        raise CandumpLineError(f"extended id {ident} has flag bits other than CAN_ERR_FLAG")
+    if tail and not (tail.startswith("'") and tail.endswith("'")):
+        raise CandumpLineError(f"unexpected {tail[:20]!r} after the data")
+    if fd:
+        if len(data) not in _FD_LENGTHS:
+            raise CandumpLineError(f"CAN FD data length {len(data)} is not a valid FD length")
+        return iface, can.Message(timestamp=timestamp, arbitration_id=can_id, is_extended_id=extended, is_fd=True,
+                                  bitrate_switch=m["brs"] == "B", error_state_indicator=m["esi"] == "E",
+                                  data=data, channel=iface, is_rx=is_rx)
+    return iface, can.Message(timestamp=timestamp, arbitration_id=can_id, is_extended_id=extended, data=data,
+                              channel=iface, is_rx=is_rx)
+
+
+def format_classic_line(msg: can.Message, interface: str = "vcan0", timestamp: float | None = None) -> str:
+    """One line of classic candump output for msg (``candump -ta``: the stamp, then the frame), no newline.
+
+    Written as can-utils' ``candump -ta`` prints it (without ``-x``: the direction and the FD flags BRS /
+    ESI are not written, so they do not survive a round trip).
+
+    :raises CandumpLineError: the interface name contains blanks, or the timestamp is negative.
+    """
+    if not _IFACE_RE.match(interface):
+        raise CandumpLineError(f"interface name {interface!r} must be non-empty without blanks")
+    head = f" {_timestamp((msg.timestamp if timestamp is None else timestamp) or 0.0)}  {interface}  "
+    data = bytes(msg.data or b"")
+    if msg.is_error_frame:
+        ident = f"{(CAN_ERR_FLAG | (msg.arbitration_id & 0x1FFFFFFF)):08X}"
+    else:
+        ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
+    if msg.is_fd:
+        return f"{head}{ident}  [{len(data):02d}] " + "".join(f" {b:02X}" for b in data)
+    if msg.is_remote_frame:
+        dlc = msg.dlc if 0 <= msg.dlc <= 8 else 0
+        return f"{head}{ident}   [{dlc}]  remote request"
+    body = f"{head}{ident}   [{len(data)}] " + "".join(f" {b:02X}" for b in data)
+    if msg.is_error_frame:
+        body += f"{'ERRORFRAME':>{3 * (8 - len(data)) + 13}}"
+    return body
+
+
+def read_classic_log(source: str | Path | Iterable[str]) -> Iterator[LogFrame | LogError]:
+    """Every line of classic candump output as a LogFrame or a LogError (as :func:`read_log`).
+
+    Blank lines are skipped, and so are the indented lines ``candump -e`` prints under an error frame.
+    """
+    if isinstance(source, str | Path):
+        path = Path(source)
+        with path.open(encoding="utf-8", errors="strict") as fh:
+            try:
+                yield from _read_lines(fh, parse_classic_line)
+            except UnicodeDecodeError as exc:
+                raise UnicodeDecodeError(exc.encoding, exc.object, exc.start, exc.end,
+                                         f"{path}: {exc.reason}") from exc
+    else:
+        yield from _read_lines(source, parse_classic_line)
+
 
 def _hex_bytes(text: str, max_len: int) -> bytes:
     if len(text) % 2:
@@ -204,17 +358,42 @@ def read_log(source: str | Path | Iterable[str]) -> Iterator[LogFrame | LogError
         yield from _read_lines(source)
 
 
-def _read_lines(lines: Iterable[str]) -> Iterator[LogFrame | LogError]:
+def read_any_candump(source: Iterable[str]) -> Iterator[LogFrame | LogError]:
+    """Lines of candump -L or of classic candump output, told apart by the first line that reads as either
+    (then every line is read as that one; a line before it that reads as neither is a LogError)."""
+    yield from _read_lines(source, None)
+
+
+def _read_lines(lines: Iterable[str], parse: Callable[[str], tuple[str, can.Message]] | None = parse_line
+                ) -> Iterator[LogFrame | LogError]:
+    """parse None: candump -L or classic, whichever the first readable line is."""
+    after_error_frame = False
     for no, line in enumerate(lines, start=1):
         if not line.strip():
             continue
+        if after_error_frame and line.startswith("\t"):
+            continue  # candump -e: the error frame explained on indented lines below it
+        after_error_frame = False
         try:
-            iface, msg = parse_line(line)
+            if parse is None:
+                try:
+                    iface, msg = parse_line(line)
+                    parse = parse_line
+                except CandumpLineError as exc_l:
+                    try:
+                        iface, msg = parse_classic_line(line)
+                        parse = parse_classic_line
+                    except CandumpLineError as exc_c:
+                        raise CandumpLineError(f"neither candump -L ({exc_l}) nor classic candump ({exc_c})"
+                                               ) from None
+            else:
+                iface, msg = parse(line)
         except CandumpLineError as exc:
             yield LogError(no, line.strip(), str(exc))
         except ValueError as exc:  # can.Message's own checks
             yield LogError(no, line.strip(), f"invalid frame: {exc}")
         else:
+            after_error_frame = msg.is_error_frame and parse is parse_classic_line
             yield LogFrame(no, iface, msg)
 
 
