@@ -18,7 +18,6 @@ with the header it needs (ASC: the number base; TRC: the ``;$`` header lines; CS
 
 from __future__ import annotations
 
-import codecs
 import importlib.util
 import itertools
 import struct
@@ -274,17 +273,20 @@ def _sniff_text(head: str) -> str:
     return "candump"
 
 
-def _check_text(path: Path, head: bytes) -> str:
-    """The head of a text file as text, or LogReadError: it is binary (NUL bytes, not UTF-8)."""
+#: the bytes of text: printable, UTF-8 lead and continuation bytes, tab, newlines, form feed, ESC (colours)
+_TEXT_BYTES = bytes(range(32, 256)) + b"\t\n\r\f\v\x1b"
+
+
+def _check_text(path: Path, head: bytes) -> None:
+    """LogReadError when the head of a file given as text is binary: a known binary magic, or more than
+    1 in 20 of its bytes NUL / control characters / not UTF-8 (a few, e.g. a corrupt line, are a bad line)."""
     magic = next((name for m, name in _MAGIC.items() if head.startswith(m)), None)
     hint = f" (it is {FORMATS[magic].title}: name it *{FORMATS[magic].ext})" if magic else ""
-    if b"\0" in head:
-        raise LogReadError(f"{path}: a binary file, not a text log{hint or ' (NUL bytes)'}")
-    decoder = codecs.getincrementaldecoder("utf-8")("strict")
-    try:
-        return decoder.decode(head, final=False)  # a character cut at the end of the head is not an error
-    except UnicodeDecodeError as exc:
-        raise LogReadError(f"{path}: not a text log: byte {exc.start} is not UTF-8{hint}") from None
+    bad = len(head.translate(None, delete=_TEXT_BYTES))
+    bad += head.decode("utf-8", errors="replace").count("\ufffd")
+    if magic or bad > len(head) // 20:
+        why = hint or f" ({bad} of its first {len(head)} bytes are not text)"
+        raise LogReadError(f"{path}: a binary file, not a text log{why}")
 
 
 class LogReader:
@@ -325,9 +327,9 @@ class LogReader:
             return
         with path.open("rb") as fb:
             head = fb.read(SNIFF_BYTES)
-        text = _check_text(path, head)
+        _check_text(path, head)
         if fmt is None or fmt.name in ("candump", "classic"):  # .log, .txt, anything else: by content
-            fmt = FORMATS[_sniff_text(text)]
+            fmt = FORMATS[_sniff_text(head.decode("utf-8", errors="replace"))]
         self.format = fmt
         # past the head a bad byte only spoils its line (shown as U+FFFD, a bad line), as decode always did
         with path.open(encoding="utf-8", errors="replace", newline=None) as fh:

@@ -1,27 +1,31 @@
-"""`cangrip decode LOG`: every frame of a candump -L log decoded through gripper.dbc, bad lines named.
+"""`cangrip decode LOG`: every frame of a CAN log decoded through gripper.dbc, bad lines named.
 
-The log is read with ``dbc.candump.read_log`` (python-can's ``CanutilsLogReader`` stops at the first
-malformed line; ``read_log`` yields a ``LogError`` with the line number and reason instead and accepts
-both can-utils' and python-can's variant of the format). A line that does not parse is reported and
-skipped; a frame goes through :meth:`dbc.Protocol.decode` (or a stateful receiver with ``--sequence``)
-and is printed accepted or rejected with its reason. Exit status 0, or 1 with a
-one-line error when the file cannot be read at all.
+The log is read with ``dbc.logs.open_log``: candump -L, classic candump output, Vector ASC and BLF, PEAK
+TRC, python-can CSV and SQLite, MF4 (python-can's ``CanutilsLogReader`` stops at the first malformed line;
+``open_log`` yields a ``LogError`` with the line (or record) number and reason instead). A line that does
+not parse is reported and skipped; a frame goes through :meth:`dbc.Protocol.decode` (or a stateful
+receiver with ``--sequence``) and is printed accepted or rejected with its reason. Exit status 0; 1 with a
+one-line error when the file cannot be opened or holds no CAN frame; 2 when it is no log at all (a binary
+file where text is expected, a ``.blf`` that is not BLF).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 
 import can
 
 from cangrip import dbc
-from cangrip.dbc.candump import LogError, read_log
+from cangrip.dbc.candump import LogError, LogFrame
+from cangrip.dbc.logs import LogReadError, open_log
 
-HELP = "decode a candump -L log through gripper.dbc; bad lines and rejected frames are named, never fatal"
+HELP = ("decode a CAN log (candump, ASC, BLF, TRC, CSV, ...) through gripper.dbc; bad lines and rejected frames "
+        "are named, never fatal")
 
 def _fmt_value(value: float | None, sig: dbc.SignalInfo | None) -> str:
     if value is None:
@@ -45,9 +49,10 @@ def _fmt_id(msg: can.Message) -> str:
     return f"0x{msg.arbitration_id:08X}" if msg.is_extended_id else f"0x{msg.arbitration_id:03X}"
 
 
-def decode_stream(proto: dbc.Protocol, lines: Iterable[str], *, as_json: bool, sequence: bool,
-                  out: list[str] | None = None) -> Counter[str]:
-    """Decode every line, print (or append to ``out``) one result per line, return the counts."""
+def decode_stream(proto: dbc.Protocol, lines: Iterable[str] | Iterable[LogFrame | LogError], *, as_json: bool,
+                  sequence: bool, out: list[str] | None = None) -> Counter[str]:
+    """Decode every line (candump text) or item of :func:`open_log`, print (or append to ``out``) one result
+    per line, return the counts."""
     counts: Counter[str] = Counter()
     receiver = proto.receiver() if sequence else None
 
@@ -57,16 +62,17 @@ def decode_stream(proto: dbc.Protocol, lines: Iterable[str], *, as_json: bool, s
         else:
             out.append(text)
 
-    for item in read_log(lines):
+    for item in _items(lines):
         if isinstance(item, LogError):
             counts["malformed_line"] += 1
             if as_json:
-                emit(json.dumps({"line": item.line_no, "malformed": item.reason, "text": item.line[:200]}))
+                emit(json.dumps({item.unit: item.line_no, "malformed": item.reason, "text": item.line[:200]}))
             else:
                 shown = "".join(c if c.isprintable() else "?" for c in item.line[:120])
-                emit(f"line {item.line_no}: MALFORMED LINE ({item.reason}): {shown}")
+                what = "LINE" if item.unit == "line" else item.unit.upper()
+                emit(f"{item.unit} {item.line_no}: MALFORMED {what} ({item.reason}){': ' + shown if shown else ''}")
             continue
-        msg, line_no, channel = item.msg, item.line_no, item.interface
+        msg, line_no, channel, unit = item.msg, item.line_no, item.interface, item.unit
         counts["frames"] += 1
         result = receiver.receive(msg) if receiver is not None else proto.decode(msg)
         data_hex = bytes(msg.data).hex().upper()
@@ -74,21 +80,21 @@ def decode_stream(proto: dbc.Protocol, lines: Iterable[str], *, as_json: bool, s
             counts["rejected"] += 1
             counts[f"rejected.{result.reason.value}"] += 1
             if as_json:
-                emit(json.dumps({"line": line_no, "t": msg.timestamp, "channel": channel,
+                emit(json.dumps({unit: line_no, "t": msg.timestamp, "channel": channel,
                                  "id": msg.arbitration_id, "name": result.name,
                                  "rejected": result.reason.value, "detail": result.detail,
                                  "data": data_hex}))
             else:
                 what = f" {result.name}" if result.name else ""
                 detail = f" ({result.detail})" if result.detail else ""
-                emit(f"line {line_no}: {msg.timestamp:.6f} {channel} {_fmt_id(msg)}{what} "
+                emit(f"{unit} {line_no}: {msg.timestamp:.6f} {channel} {_fmt_id(msg)}{what} "
                      f"REJECTED {result.reason.value}{detail} data={data_hex or '-'}")
             continue
         counts["accepted"] += 1
         info = proto.messages[result.name]
         sigs = {s.name: s for s in info.signals}
         if as_json:
-            obj: dict[str, object] = {"line": line_no, "t": msg.timestamp, "channel": channel,
+            obj: dict[str, object] = {unit: line_no, "t": msg.timestamp, "channel": channel,
                                       "id": msg.arbitration_id, "name": result.name, "base": result.base,
                                       "finger": result.finger, "values": result.values}
             if result.counter is not None:
@@ -97,14 +103,28 @@ def decode_stream(proto: dbc.Protocol, lines: Iterable[str], *, as_json: bool, s
         else:
             body = " ".join(f"{k}={_fmt_value(v, sigs.get(k))}" for k, v in result.values.items())
             ctr = f" [ctr {result.counter}]" if result.counter is not None else ""
-            emit(f"line {line_no}: {msg.timestamp:.6f} {channel} {_fmt_id(msg)} {result.name}{ctr} "
+            emit(f"{unit} {line_no}: {msg.timestamp:.6f} {channel} {_fmt_id(msg)} {result.name}{ctr} "
                  f"{body}")
     return counts
 
 
+def _items(source: Iterable[str] | Iterable[LogFrame | LogError]) -> Iterator[LogFrame | LogError]:
+    """The items of an ``open_log`` stream as they are; lines of text read as candump (-L or classic)."""
+    it = iter(source)
+    first = next(it, None)
+    if first is None:
+        return
+    if isinstance(first, LogFrame | LogError):
+        yield first
+        yield from (x for x in it if not isinstance(x, str))
+    else:
+        yield from open_log(itertools.chain([first], (x for x in it if isinstance(x, str))))
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``cangrip decode``."""
-    parser.add_argument("log", help="candump -L log file ('-' = standard input)")
+    parser.add_argument("log", help="log file: .log/.txt (candump -L or classic), .asc, .blf, .trc, .csv, .db, "
+                                    ".mf4 ('-' = standard input, a text format)")
     parser.add_argument("--json", action="store_true", help="one JSON object per line, then a summary object")
     parser.add_argument("--sequence", action="store_true",
                         help="also check E2E counters and age per frame id, as a receiving node does")
@@ -118,18 +138,24 @@ def main(args: argparse.Namespace) -> int:
     except dbc.ProtocolError as exc:
         print(f"cangrip decode: {exc}", file=sys.stderr)
         return 1
+    reader = open_log(args.log)
     try:
-        if args.log == "-":
-            counts = decode_stream(proto, sys.stdin, as_json=args.json, sequence=args.sequence)
-        else:
-            with open(args.log, encoding="utf-8", errors="replace") as fh:
-                counts = decode_stream(proto, fh, as_json=args.json, sequence=args.sequence)
+        counts = decode_stream(proto, reader, as_json=args.json, sequence=args.sequence)
+    except LogReadError as exc:
+        print(f"cangrip decode: {exc}", file=sys.stderr)
+        return 2
     except OSError as exc:
         print(f"cangrip decode: cannot read {args.log}: {exc.strerror or exc}", file=sys.stderr)
         return 1
+    except UnicodeDecodeError as exc:  # standard input that is not UTF-8
+        print(f"cangrip decode: cannot read {args.log}: not UTF-8 text ({exc.reason})", file=sys.stderr)
+        return 2
     if counts["frames"] == 0:  # nothing decoded is an error, never "0 frames" with exit 0
-        print(f"cangrip decode: {args.log}: no CAN frame in it ({counts['malformed_line']} malformed lines; "
-              "expected candump -L lines like '(1.000000) vcan0 123#DEADBEEF')", file=sys.stderr)
+        fmt = reader.format.title if reader.format else "a log"
+        hint = ("; expected candump -L lines like '(1.000000) vcan0 123#DEADBEEF' or classic candump lines"
+                if reader.format is None or reader.format.name in ("candump", "classic") else "")
+        print(f"cangrip decode: {args.log}: no CAN frame in it (read as {fmt}; {counts['malformed_line']} "
+              f"malformed lines{hint})", file=sys.stderr)
         return 1
     by_reason = {k.split(".", 1)[1]: v for k, v in sorted(counts.items()) if k.startswith("rejected.")}
     if args.json:

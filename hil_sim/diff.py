@@ -34,7 +34,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cangrip import dbc
-from cangrip.dbc.candump import LogError, LogFrame, read_log
+from cangrip.dbc.candump import LogError, LogFrame
+from cangrip.dbc.logs import LogReadError, open_log
 
 HELP = "compare two run logs signal by signal (aligned by SYNC tick), within per-signal tolerances"
 
@@ -79,7 +80,7 @@ MAX_BAD_LINES_KEPT = 100
 
 def tick_groups(entries: Iterable[LogFrame | LogError], proto: dbc.Protocol, counts: LogCounts, *,
                 include_host: bool = False, name: str = "log") -> Iterator[TickGroup]:
-    """Decode a log (``read_log`` output) and yield its frames one SYNC tick at a time, as
+    """Decode a log (``dbc.logs.open_log`` output) and yield its frames one SYNC tick at a time, as
     ``(tick, {(message name, n-th in the tick): Frame})``, so that memory holds one tick, not the log.
     Pure; never raises on a line or frame. A log's ticks are taken in log order (they only grow in a run)."""
     host_ids = {m.frame_id for m in proto.messages.values() if m.sender == HOST_SENDER}
@@ -89,7 +90,7 @@ def tick_groups(entries: Iterable[LogFrame | LogError], proto: dbc.Protocol, cou
     for e in entries:
         if isinstance(e, LogError):
             if len(counts.bad_lines) < MAX_BAD_LINES_KEPT:
-                counts.bad_lines.append(f"{name}:{e.line_no}: {e.reason}")
+                counts.bad_lines.append(f"{e.where(name)}: {e.reason}")
             continue
         m = e.msg
         counts.total += 1
@@ -334,13 +335,16 @@ def diff_logs(path_a: str | Path, path_b: str | Path, *, tolerances: Sequence[st
               proto: dbc.Protocol | None = None) -> tuple[DiffResult, list[str]]:
     """Read, index and compare two log files; returns the result and the bad lines of both.
 
-    :raises OSError, UnicodeDecodeError: a log cannot be read. :raises DiffError: a bad ``--tol`` item.
+    Each log is any format ``dbc.logs.open_log`` reads (candump, ASC, BLF, TRC, CSV, ...).
+
+    :raises OSError, UnicodeDecodeError: a log cannot be read. :raises LogReadError: a file is no log at all.
+    :raises DiffError: a bad ``--tol`` item.
     """
     p = proto or dbc.load_protocol()
     tols = parse_tolerances(tolerances, p)
     ca, cb = LogCounts(), LogCounts()
-    result = compare(tick_groups(read_log(path_a), p, ca, include_host=include_host, name=str(path_a)),
-                     tick_groups(read_log(path_b), p, cb, include_host=include_host, name=str(path_b)), p, tols)
+    result = compare(tick_groups(open_log(path_a), p, ca, include_host=include_host, name=str(path_a)),
+                     tick_groups(open_log(path_b), p, cb, include_host=include_host, name=str(path_b)), p, tols)
     return result, ca.bad_lines + cb.bad_lines
 
 
@@ -349,7 +353,8 @@ def diff_logs(path_a: str | Path, path_b: str | Path, *, tolerances: Sequence[st
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``cangrip diff``."""
-    parser.add_argument("a", metavar="A.log", help="the reference log (e.g. the recorded run)")
+    parser.add_argument("a", metavar="A.log", help="the reference log (e.g. the recorded run; any format "
+                                                   "decode reads: .log, .txt, .asc, .blf, .trc, .csv, .db, .mf4)")
     parser.add_argument("b", metavar="B.log", help="the log to check (e.g. its closed-loop replay)")
     parser.add_argument("--tol", action="append", default=[], metavar="SIGNAL=VALUE",
                         help="tolerance in SI units for Signal, Message.Signal, Message_Fn.Signal or unit:UNIT "
@@ -363,7 +368,7 @@ def main(args: argparse.Namespace) -> int:
     """Run ``cangrip diff``: 0 = same within tolerance, 1 = differences, 2 = unreadable input or bad argument."""
     try:
         result, bad = diff_logs(args.a, args.b, tolerances=args.tol, include_host=args.all)
-    except DiffError as exc:
+    except (DiffError, LogReadError) as exc:
         print(f"cangrip diff: {exc}", file=sys.stderr)
         return 2
     except (OSError, UnicodeDecodeError) as exc:

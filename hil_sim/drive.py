@@ -27,7 +27,8 @@ import can
 
 from cangrip import dbc
 from cangrip.dbc.asyncbus import AsyncBus
-from cangrip.dbc.candump import LogError, LogFrame, read_log
+from cangrip.dbc.candump import LogError, LogFrame
+from cangrip.dbc.logs import LogReadError, open_log
 from cangrip.firmware_py.node import NodeConfig
 from cangrip.hil_sim.jsonout import to_jsonable
 from cangrip.hil_sim.launcher import SimTimeTap, VirtualRig, write_outputs
@@ -59,7 +60,7 @@ class HostScript:
 
 
 def host_script(entries: Iterable[LogFrame | LogError], proto: dbc.Protocol | None = None) -> HostScript:
-    """The host's frames of a log (``dbc.candump.read_log`` output), by SYNC tick. Pure; never raises on a line.
+    """The host's frames of a log (``dbc.logs.open_log`` output), by SYNC tick. Pure; never raises on a line.
 
     A frame is the host's when its id is a DBC message whose sender is ``Host`` (kept even if its CRC is
     bad: the point is to resend what the host sent). A SYNC is a frame the DBC decodes as SYNC. Each host
@@ -75,7 +76,7 @@ def host_script(entries: Iterable[LogFrame | LogError], proto: dbc.Protocol | No
     since_sync: Counter[int] = Counter()
     for e in entries:
         if isinstance(e, LogError):
-            script.bad_lines.append(f"{e.line_no}: {e.reason}")
+            script.bad_lines.append(f"{e.where('')[1:]}: {e.reason}")  # "LINE: why" or " record N: why"
             continue
         m = e.msg
         if m.is_extended_id or m.is_error_frame or m.is_remote_frame:
@@ -100,8 +101,10 @@ def host_script(entries: Iterable[LogFrame | LogError], proto: dbc.Protocol | No
 
 
 def load_host_script(path: str | Path, proto: dbc.Protocol | None = None) -> HostScript:
-    """:func:`host_script` of a log file. :raises OSError: the file cannot be read."""
-    return host_script(read_log(path), proto)
+    """:func:`host_script` of a log file (any format of ``dbc.logs``).
+
+    :raises OSError: the file cannot be read. :raises LogReadError: it is no log at all."""
+    return host_script(open_log(path), proto)
 
 
 @dataclass
@@ -296,6 +299,9 @@ def drive_main(log: str, *, out: str | None, scenario: str | None, proto: dbc.Pr
         return 2
     try:
         script = load_host_script(log, proto)
+    except LogReadError as exc:
+        print(f"cangrip replay --drive: {exc}", file=sys.stderr)
+        return 2
     except (OSError, UnicodeDecodeError) as exc:
         print(f"cangrip replay --drive: cannot read {log}: {exc}", file=sys.stderr)
         return 2

@@ -1,4 +1,7 @@
-"""`cangrip replay LOG --bus SPEC`: play a candump -L log onto a bus at its recorded timing, or closed-loop.
+"""`cangrip replay LOG --bus SPEC`: play a CAN log onto a bus at its recorded timing, or closed-loop.
+
+LOG is any format ``dbc.logs.open_log`` reads: candump -L or classic candump, Vector ASC / BLF, PEAK TRC,
+python-can CSV / SQLite, MF4 (``-``: standard input, a text format).
 
 Open loop (like can-utils' ``canplayer`` and python-can's ``python -m can.player``): every frame of the log
 is sent at ``t0 + (timestamp - first timestamp) / speed`` (absolute deadlines from one wall clock, so the
@@ -30,9 +33,11 @@ import can
 
 from cangrip import dbc
 from cangrip.dbc.asyncbus import AsyncBus
-from cangrip.dbc.candump import LogError, LogFrame, read_log
+from cangrip.dbc.candump import LogError, LogFrame
+from cangrip.dbc.logs import LogReadError, open_log
 
-HELP = "play a candump -L log onto a bus (recorded timing x speed, --fast, --loop), or --drive it closed-loop"
+HELP = ("play a CAN log (candump, ASC, BLF, TRC, CSV, ...) onto a bus (recorded timing x speed, --fast, --loop), "
+        "or --drive it closed-loop")
 
 
 class ReplayError(ValueError):
@@ -77,17 +82,18 @@ class ReplayStats:
 
 
 def read_frames(source: str | Path | Iterable[str], *, name: str = "log") -> tuple[list[can.Message], list[str]]:
-    """The frames of a candump -L log and one ``NAME:LINE: reason`` per bad line (never raises on a line).
+    """The frames of a log (any format of ``dbc.logs``) and one ``NAME:LINE: reason`` per bad line (never
+    raises on a line).
 
-    :raises OSError: the file cannot be read.
+    :raises OSError: the file cannot be read. :raises LogReadError: it is no log at all.
     """
     frames: list[can.Message] = []
     errors: list[str] = []
-    for item in read_log(source):
+    for item in open_log(source, name=name):
         if isinstance(item, LogFrame):
             frames.append(item.msg)
         elif isinstance(item, LogError):
-            errors.append(f"{name}:{item.line_no}: {item.reason}")
+            errors.append(f"{item.where(name)}: {item.reason}")
     return frames, errors
 
 
@@ -253,7 +259,8 @@ async def replay(abus: AsyncBus, frames: Sequence[can.Message], *, speed: float 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``cangrip replay``."""
-    parser.add_argument("log", help="candump -L log file (- = standard input)")
+    parser.add_argument("log", help="log file: .log/.txt (candump -L or classic), .asc, .blf, .trc, .csv, .db, "
+                                    ".mf4 (- = standard input, a text format)")
     parser.add_argument("--bus", metavar="SPEC",
                         help="where to play it: virtual:CH, socketcan:vcan0, remote:ws://127.0.0.1:PORT")
     pace = parser.add_mutually_exclusive_group()
@@ -291,12 +298,9 @@ def main(args: argparse.Namespace) -> int:
             raise ReplayError(f"--loop must be >= 0, got {args.loop}")
         if args.count is not None and args.count < 0:
             raise ReplayError(f"--count must be >= 0, got {args.count}")
-        if args.log == "-":
-            frames, errors = read_frames(sys.stdin, name="<stdin>")
-        else:
-            frames, errors = read_frames(args.log, name=args.log)
+        frames, errors = read_frames(args.log, name="<stdin>" if args.log == "-" else args.log)
         schedule([0.0, 1.0], speed=args.speed, gap_s=args.gap, skip_s=args.skip)  # argument checks
-    except (ReplayError, dbc.ProtocolError) as exc:
+    except (ReplayError, dbc.ProtocolError, LogReadError) as exc:
         print(f"cangrip replay: {exc}", file=sys.stderr)
         return 2
     except (OSError, UnicodeDecodeError) as exc:
@@ -306,7 +310,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"cangrip replay: skipped {line}", file=sys.stderr)
     keep, filtered, err_skipped = select(frames, ids=ids, error_frames=args.error_frames)
     if not keep:  # a replay that sends nothing is an error, never "sent 0 frames" with exit 0
-        what = (f"no CAN frame in {args.log} ({len(errors)} bad lines; expected candump -L lines)" if not frames
+        what = (f"no CAN frame in {args.log} ({len(errors)} bad lines)" if not frames
                 else f"nothing to send from {args.log}: {filtered} frames filtered out, {err_skipped} error frames")
         print(f"cangrip replay: {what}", file=sys.stderr)
         return 2

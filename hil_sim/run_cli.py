@@ -13,8 +13,10 @@ from pathlib import Path
 
 import can
 
+from cangrip.dbc.candump import LogFrame
+from cangrip.dbc.logs import LogReadError, format_for_write, open_log, write_log
 from cangrip.dbc.transport import make_bus, parse_bus_spec
-from cangrip.hil_sim.outdir import OutputDir, OutputError
+from cangrip.hil_sim.outdir import LOCK_NAME, OutputDir, OutputError
 from cangrip.hil_sim.scenario import Scenario, SchemaError, builtin_scenarios, load_scenario, write_scenario
 from cangrip.hil_sim.yamlschema import check_number
 
@@ -36,6 +38,34 @@ def probe_bus(spec: str) -> None:
                 "remote": "no python-can-remote server there; --bus remote makes the launcher serve its own"}
         raise can.CanInitializationError(f"--bus {spec}: cannot open it ({exc}); {hint.get(kind, 'check the bus')}"
                                          ) from None
+
+
+#: the files a run writes itself: ``--log`` may not name one
+RUN_FILES = ("run.log", "report.json", "scenario.yaml", "run.png")
+
+
+def check_log_name(name: str) -> None:
+    """``--log NAME.EXT``: a plain file name (written into --out) with an extension of a writable log format.
+    :raises ValueError: one line saying what is wrong."""
+    if not name or Path(name).name != name or name in (".", ".."):
+        raise ValueError(f"--log {name!r}: a file name without a folder (it is written into --out)")
+    if name in RUN_FILES or name.startswith(".partial-") or name == LOCK_NAME:
+        raise ValueError(f"--log {name!r}: the run writes that file itself")
+    try:
+        format_for_write(name)
+    except LogReadError as exc:
+        raise ValueError(f"--log {exc}") from None
+
+
+def export_log(folder: Path, name: str) -> None:
+    """Write folder/run.log's frames again as folder/NAME in the format NAME's extension names; a frame the
+    format cannot hold (e.g. an error frame in TRC) is left out and counted on standard error."""
+    frames = (e.msg for e in open_log(folder / "run.log") if isinstance(e, LogFrame))
+    result = write_log(frames, folder / name)
+    if result.dropped:
+        what = ", ".join(f"{n} {why}s" for why, n in sorted(result.dropped.items()))
+        print(f"cangrip run: --log {name}: {result.format.title} cannot hold {what}: left out "
+              f"({result.written} frames written)", file=sys.stderr)
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -64,6 +94,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "missing, s (default 0.5; raise it on a slow or emulated machine)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--no-plot", action="store_true", help="skip run.png")
+    parser.add_argument("--log", metavar="NAME.EXT",
+                        help="also write the run's frames to DIR/NAME.EXT in the format its extension names: .asc, "
+                             ".blf, .trc, .csv, .db, .mf4 (asammdf), .txt (classic candump), .log (candump -L); "
+                             "run.log is written as always")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -94,6 +128,8 @@ def main(args: argparse.Namespace) -> int:
                               "remote:ws://127.0.0.1:PORT")
         if args.processes and not own_server:
             probe_bus(args.bus)
+        if args.log is not None:
+            check_log_name(args.log)
     except (SchemaError, ValueError) as exc:
         print(f"cangrip run: {exc}", file=sys.stderr)
         return 2
@@ -148,6 +184,8 @@ def main(args: argparse.Namespace) -> int:
                 return 130 if why == "SIGINT" else 143
             report = write_outputs(scenario, od.staging, summaries, wall, mode=mode, plot=not args.no_plot,
                                    extra={"complete": True})
+            if args.log is not None:
+                export_log(od.staging, args.log)
             od.commit()
     except OutputError as exc:
         print(f"cangrip run: {exc}", file=sys.stderr)
@@ -160,7 +198,7 @@ def main(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, previous)
     print(format_summary(report))
     print(f"\nwrote {out / 'run.log'}, {out / 'report.json'}, {out / 'scenario.yaml'}"
-          + ("" if args.no_plot else f", {out / 'run.png'}"))
+          + ("" if args.no_plot else f", {out / 'run.png'}") + ("" if args.log is None else f", {out / args.log}"))
     failed = {n: s["error"] for n, s in summaries.items() if isinstance(s, dict) and s.get("error")}
     if "error" in summaries:
         failed["launcher"] = summaries["error"]

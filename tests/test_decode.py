@@ -151,10 +151,10 @@ def test_cantools_own_cli_decodes_a_project_log(tmp_path: Path) -> None:
     assert "Q1: 0.5 rad, Q2: NoValue, Q3: -1.25 rad, Transducer1: 1" in lines[4]
 
 
-@pytest.mark.parametrize("text", ["", "date Sun Dec 20\n   0.000 1  123  Rx   d 2 00 01\n"])
+@pytest.mark.parametrize("text", ["", "date Sun Dec 20\nbase hex  timestamps absolute\n", "hello\nworld\n"])
 def test_a_log_without_a_single_frame_is_an_error_not_zero_frames(tmp_path: Path, text: str,
                                                                    capsys: pytest.CaptureFixture[str]) -> None:
-    """An empty log or one of another format (a Vector .asc here) decodes nothing: exit 1, one line saying so."""
+    """An empty log, a Vector .asc header without a frame, or text that is no log: exit 1, one line saying so."""
     log = tmp_path / "field.asc"
     log.write_text(text)
     assert cli.main(["decode", str(log)]) == 1
