@@ -269,7 +269,7 @@ def _sniff_text(head: str) -> str:
             return "csv"
         if text.startswith("//"):
             continue  # an ASC comment before the header, or anything
-        return "candump"
+        return "candump" if "#" in text else "classic"  # (either is read by read_any_candump)
     return "candump"
 
 
