@@ -93,7 +93,8 @@ FORMATS: dict[str, LogFormat] = {f.name: f for f in (
               "id, extended/remote/error flags, DLC, data; not FD flags, direction nor channel"),
     LogFormat("db", ".db", "python-can SQLite (binary)", True, "exact (a REAL)",
               "id, flags, DLC, data; not FD flags, direction nor channel"),
-    LogFormat("mf4", ".mf4", "ASAM MDF 4 (binary; needs asammdf)", True, "1 ns",
+    LogFormat("mf4", ".mf4", "ASAM MDF 4 (binary; needs asammdf)", True,
+              "float64 offset from the time of writing: 1 ns for stamps near it, 0.25 us for a run's sim time",
               "id, flags, DLC, data, FD flags, direction, channel number", needs="asammdf"),
 )}
 _BY_EXT = {f.ext: f for f in FORMATS.values()}

@@ -25,7 +25,7 @@ from cangrip.hil_sim import cli
 #: first frame (the format's resolution, docs/replay.md's table)
 RESOLUTION = {"candump": (0.5e-6, False), "classic": (0.5e-6, False), "asc": (0.5e-6, True),
               "blf": (1.5e-9, True), "trc": (0.5e-6, False), "csv": (0.0, False), "db": (0.0, False),
-              "mf4": (1.5e-9, False)}
+              "mf4": (0.5e-6, False)}
 
 
 @pytest.fixture(scope="module")
