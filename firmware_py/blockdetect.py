@@ -1,9 +1,9 @@
 """Blocked-joint detection from the transducer and from the motion residual, and their disagreement.
 
 A joint is marked blocked when its transducer says so, or when the motion residual says so for
-``detect_ticks`` consecutive ticks: the controller demands motion (|Δq| >= ``err_rad``), the torque is
-high (|T| >= ``torque_nm``) and the estimated velocity is near zero (|q̇| <= ``still_rad_s``), and over
-those ticks the demand has grown by at least ``grow_rad`` (the reference moved on and the joint did not
+``detect_s`` (``detect_ticks`` consecutive ticks of the control period): the controller demands motion
+(|Δq| >= ``err_rad``), the torque is high (|T| >= ``torque_nm``) and the estimated velocity is near zero
+(|q̇| <= ``still_rad_s``), and over those ticks the demand has grown by at least ``grow_rad`` (the reference moved on and the joint did not
 follow). A joint held still by a steady load — the finger pushing on the object, or its own weight
 against a model without gravity — sits at a steady error, which is an equilibrium of the servo, not a
 seizure; a seized joint's error grows as long as its reference moves.
@@ -35,10 +35,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from cangrip.firmware_py.control import DEFAULT_DT_S
+
 
 @dataclass(frozen=True)
 class BlockConfig:
-    """Thresholds (SI) and detection times (control ticks, 4 ms each by default).
+    """Thresholds (SI) and detection times (s: the detector counts them in ticks of its control period,
+    :meth:`ticks`, so that they mean the same at any control rate).
 
     The torque threshold is low because the default finger is light (M ~ 1.1e-3..1.3e-3 kg·m², mostly
     the reflected rotor inertia): a 0.02 rad error on a seized joint asks for about 0.02 N·m with the
@@ -49,16 +52,52 @@ class BlockConfig:
     err_rad: float = 0.02  # |q_d - q| that counts as "the controller demands motion", rad
     torque_nm: float = 0.005  # |T| that counts as "pushing", N·m
     still_rad_s: float = 0.15  # |q̇ estimate| that counts as "not moving", rad/s
-    detect_ticks: int = 25  # consecutive ticks of all three: 100 ms at 250 Hz
+    detect_s: float = 0.1  # how long all three must hold (25 ticks at 250 Hz)
     moving_rad_s: float = 0.3  # |q̇| that counts as "moving" against a transducer saying blocked, rad/s
-    moving_ticks: int = 10  # 40 ms
-    disagree_ticks: int = 75  # 300 ms of residual "blocked" with the transducer saying free
-    grow_rad: float = 0.005  # growth of |Δq| over the detect_ticks window (13 encoder LSB; 0.05 rad/s)
+    moving_s: float = 0.04  # how long the joint must move against its transducer
+    disagree_s: float = 0.3  # residual "blocked" with the transducer saying free for this long: TRANSDUCER_FAULT
+    grow_rad: float = 0.005  # growth of |Δq| over the detect_s window (13 encoder LSB; 0.05 rad/s)
     grow_nm: float = 0.003  # growth of the unexplained torque T - load towards the error over the window
-    grow_avg_ticks: int = 5  # the window's first and last this many ticks are averaged (force-sensor noise)
+    grow_avg_s: float = 0.02  # the window's first and last this long are averaged (force-sensor noise)
     probe_rad: float = 0.01  # the probe's bump on a joint marked by its transducer alone, rad
-    probe_ticks: int = 15  # its length (60 ms at 250 Hz); the verdict comes at its last tick
+    probe_s: float = 0.06  # its length (15 ticks at 250 Hz; 0: no probe); the verdict comes at its last tick
     probe_moved_frac: float = 0.3  # encoder motion, as a fraction of probe_rad, that disproves the transducer
+
+    def ticks(self, dt_s: float) -> BlockTicks:
+        """The same configuration with its times as whole ticks of ``dt_s`` (rounded; at least one tick,
+        the probe's 0 s excepted)."""
+        if not (math.isfinite(dt_s) and dt_s > 0.0):
+            raise ValueError(f"BlockConfig.ticks: dt_s must be > 0 s, got {dt_s}")
+
+        def n(t_s: float, least: int = 1) -> int:
+            return max(least, round(t_s / dt_s))
+
+        detect = n(self.detect_s)
+        return BlockTicks(
+            err_rad=self.err_rad, torque_nm=self.torque_nm, still_rad_s=self.still_rad_s, detect_ticks=detect,
+            moving_rad_s=self.moving_rad_s, moving_ticks=n(self.moving_s),
+            disagree_ticks=max(detect, n(self.disagree_s)), grow_rad=self.grow_rad, grow_nm=self.grow_nm,
+            grow_avg_ticks=n(self.grow_avg_s), probe_rad=self.probe_rad, probe_ticks=n(self.probe_s, 0),
+            probe_moved_frac=self.probe_moved_frac)
+
+
+@dataclass(frozen=True)
+class BlockTicks:
+    """A :class:`BlockConfig` as the detector runs it: its times in control ticks."""
+
+    err_rad: float
+    torque_nm: float
+    still_rad_s: float
+    detect_ticks: int
+    moving_rad_s: float
+    moving_ticks: int
+    disagree_ticks: int
+    grow_rad: float
+    grow_nm: float
+    grow_avg_ticks: int
+    probe_rad: float
+    probe_ticks: int
+    probe_moved_frac: float
 
 
 @dataclass(frozen=True)
@@ -79,8 +118,11 @@ class BlockDetector:
     Python does several times faster than numpy does on 3-element arrays.
     """
 
-    def __init__(self, n_joints: int = 3, cfg: BlockConfig | None = None) -> None:
-        self.cfg = cfg or BlockConfig()
+    def __init__(self, n_joints: int = 3, cfg: BlockConfig | None = None, dt_s: float = DEFAULT_DT_S) -> None:
+        #: the configuration as given (times in s)
+        self.config = cfg or BlockConfig()
+        #: the configuration the detector runs: its times in ticks of ``dt_s``
+        self.cfg = self.config.ticks(dt_s)
         self.n = n_joints
         self._blocked = [False] * n_joints
         self._tfault = [False] * n_joints

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cangrip.dbc import load_protocol
 from cangrip.firmware_py.gains import (
     ForceGains,
     GainSet,
@@ -28,8 +29,8 @@ from cangrip.firmware_py.model import DynamicModel, RigidModel, jacobian, jacobi
 
 FloatArray = NDArray[np.float64]
 
-#: Default control tick, s (250 Hz).
-DEFAULT_DT_S = 0.004
+#: Default control tick, s: the DBC's ControlPeriodMs (4 ms, 250 Hz), the one place the default tick is held.
+DEFAULT_DT_S = load_protocol().control_period_s
 #: Largest |eigenvalue|·dt accepted for the closed-loop error dynamics (the law is applied at discrete ticks).
 MAX_POLE_DT = 0.5
 

@@ -21,6 +21,8 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cangrip.firmware_py.control import DEFAULT_DT_S
+
 FloatArray = NDArray[np.float64]
 
 #: Default encoder resolution: 2^14 counts per turn, rad.
@@ -34,21 +36,27 @@ class EstimatorConfig:
     :param dt_s: sample period, s (one encoder reading per control tick).
     :param lsb_rad: encoder quantisation step, rad (contributes lsb²/12 to R).
     :param noise_rad: encoder white noise standard deviation, rad.
-    :param accel_psd: white-acceleration process noise variance, (rad/s²)² (Q_discrete_white_noise var).
+    :param accel_psd: white-acceleration process noise spectral density, (rad/s²)²·s: the model error as
+        a continuous-time acceleration noise, so the filter keeps its bandwidth at any tick. Each tick's
+        Q_discrete_white_noise ``var`` is ``accel_psd / dt_s`` (:meth:`accel_var`: 100 (rad/s²)² at 4 ms).
     :param gate_sigma: innovation gate, Mahalanobis distance (σ units).
     :param max_rejects: consecutive rejected (and mutually inconsistent) readings that raise SENSOR_FAULT.
     :param reacquire_n: consecutive rejected readings on a line that re-initialise the filter (>= 3).
     :param init_vel_var: initial velocity variance, (rad/s)².
     """
 
-    dt_s: float = 0.004
+    dt_s: float = DEFAULT_DT_S
     lsb_rad: float = DEFAULT_ENCODER_LSB_RAD
     noise_rad: float = 2.0e-4
-    accel_psd: float = 100.0
+    accel_psd: float = 0.4
     gate_sigma: float = 5.0
     max_rejects: int = 5
     reacquire_n: int = 3
     init_vel_var: float = 1.0
+
+    def accel_var(self) -> float:
+        """Variance of the acceleration over one tick, (rad/s²)² (Q_discrete_white_noise's ``var``)."""
+        return self.accel_psd / self.dt_s
 
     def r_var(self) -> float:
         """Measurement variance R, rad²."""
@@ -87,7 +95,7 @@ class _FilterpyCore:
         kf.B = np.array([[0.5 * cfg.dt_s**2], [cfg.dt_s]])
         kf.H = np.array([[1.0, 0.0]])
         kf.R = np.array([[cfg.r_var()]])
-        kf.Q = Q_discrete_white_noise(dim=2, dt=cfg.dt_s, var=cfg.accel_psd)
+        kf.Q = Q_discrete_white_noise(dim=2, dt=cfg.dt_s, var=cfg.accel_var())
         self.kf = kf
 
     def set(self, x0: float, x1: float, p11: float, p12: float, p22: float) -> None:
@@ -116,7 +124,7 @@ class _ScalarCore:
         dt = cfg.dt_s
         self.dt = dt
         self.r = cfg.r_var()
-        v = cfg.accel_psd
+        v = cfg.accel_var()
         # Q_discrete_white_noise(2, dt, var) = var * [[dt^4/4, dt^3/2], [dt^3/2, dt^2]]
         self.q11, self.q12, self.q22 = 0.25 * dt**4 * v, 0.5 * dt**3 * v, dt**2 * v
         self.x0 = self.x1 = 0.0
@@ -196,7 +204,7 @@ class JointKalman:
             return False
         dt = self.cfg.dt_s
         vel = (z[-1] - z[-3]) / (2.0 * dt)  # central difference: variance r / (2 dt²)
-        self.core.set(z[-1], vel, r, r / (2.0 * dt), r / (2.0 * dt * dt) + self.cfg.accel_psd * dt)
+        self.core.set(z[-1], vel, r, r / (2.0 * dt), r / (2.0 * dt * dt) + self.cfg.accel_var() * dt)
         self.reacquired_total += 1
         self.consecutive_rejects = 0
         self._rejected.clear()

@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cangrip.dbc.enums import Fault, Limit, NodeState
 from cangrip.firmware_py.blockdetect import BlockConfig, BlockDetector
-from cangrip.firmware_py.control import Controller, check_gains
+from cangrip.firmware_py.control import DEFAULT_DT_S, Controller, check_gains
 from cangrip.firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
 from cangrip.firmware_py.faults import STOPPING_FAULTS, ZERO_TORQUE_FAULTS
 from cangrip.firmware_py.gains import DEFAULT_TORQUE_LIMIT_NM, DEFAULT_WATCHDOG_S, GainSet
@@ -47,9 +47,15 @@ WATCHDOG_SLACK_S = 1e-9
 DEFAULT_HOLD_FRACTION = 0.30
 #: largest |g| the MCU's model accepts, m/s^2 (twice the Earth's: beyond it a wrong unit or a slip, not a tilt)
 MAX_GRAVITY_MPS2 = 20.0
-#: Window of the encoder-difference speed the block detector uses, ticks (20 ms at 250 Hz: a 14-bit
-#: encoder's LSB over it is 0.019 rad/s, well under the detector's 0.15 rad/s "still" threshold).
-RAW_VEL_TICKS = 5
+#: Span of the encoder-difference speed the block detector uses, s (5 ticks at 250 Hz: a 14-bit encoder's
+#: LSB over it is 0.019 rad/s, well under the detector's 0.15 rad/s "still" threshold); whole ticks of the
+#: control period, at least one (:func:`raw_vel_ticks`).
+RAW_VEL_S = 0.02
+
+
+def raw_vel_ticks(dt_s: float) -> int:
+    """The encoder-difference span :data:`RAW_VEL_S` in ticks of ``dt_s`` (rounded, at least 1)."""
+    return max(1, round(RAW_VEL_S / dt_s))
 
 
 class CommandKind(IntEnum):
@@ -95,7 +101,7 @@ class McuConfig:
         return self.hold_fraction * min(self.gains.torque_limit_nm)
 
 
-def check_config(cfg: McuConfig, dt_s: float = 0.004) -> str:
+def check_config(cfg: McuConfig, dt_s: float = DEFAULT_DT_S) -> str:
     """Empty string when the configuration is acceptable, else a one-line reason naming the field."""
     if not (math.isfinite(cfg.link_m) and cfg.link_m > 0.0):
         return f"link_m: must be a finite length > 0 m, got {cfg.link_m}"
@@ -242,7 +248,7 @@ class Transition:
 class McuStateMachine:
     """The node's life cycle and watchdog. Time ``now_s`` is always passed in (s, monotonic)."""
 
-    def __init__(self, dt_s: float = 0.004) -> None:
+    def __init__(self, dt_s: float = DEFAULT_DT_S) -> None:
         self.dt_s = dt_s
         self.state = NodeState.BOOT
         self.faults = Fault(0)
@@ -496,20 +502,21 @@ class FingerCore:
     once per control tick with the sensor frame's values; it sends ``TickOutput.torque_nm``.
     """
 
-    def __init__(self, dt_s: float = 0.004, backend: KalmanBackend = KalmanBackend.FILTERPY) -> None:
+    def __init__(self, dt_s: float = DEFAULT_DT_S, backend: KalmanBackend = KalmanBackend.FILTERPY) -> None:
         self.dt_s = dt_s
         self.backend = backend
         self.sm = McuStateMachine(dt_s)
         self.cfg = McuConfig()
         self.estimator = JointEstimator(cfg=self.cfg.estimator, backend=backend)
-        self.detector = BlockDetector(cfg=self.cfg.block)
+        self.detector = BlockDetector(cfg=self.cfg.block, dt_s=dt_s)
         self.controller: Controller | None = None
         self.interp: TargetInterpolator | None = None
         self.target_unreachable = False
         self._q: FloatArray | None = None
         self._qd = np.zeros(3)
         self._accel = np.zeros(3)  # model acceleration of the torque applied over the coming tick, rad/s²
-        self._enc_hist: deque[FloatArray] = deque(maxlen=RAW_VEL_TICKS + 1)  # last encoder readings, rad
+        self._raw_vel_ticks = raw_vel_ticks(dt_s)
+        self._enc_hist: deque[FloatArray] = deque(maxlen=self._raw_vel_ticks + 1)  # last encoder readings, rad
 
     def _apply(self, tr: Transition, now_s: float) -> Transition:
         for act in tr.actions:
@@ -520,7 +527,7 @@ class FingerCore:
                 est = JointEstimator(cfg=cfg.estimator, backend=self.backend)
                 est.reset(self._q)  # keep the running estimate: the sensors did not change
                 self.estimator = est
-                self.detector = BlockDetector(cfg=cfg.block)
+                self.detector = BlockDetector(cfg=cfg.block, dt_s=self.dt_s)
             elif isinstance(act, Hold):
                 self.interp = TargetInterpolator(act.q_rad, self.cfg.host_period_s, self.cfg.interp_mode)
                 if self.controller is not None:
@@ -553,7 +560,7 @@ class FingerCore:
         return tr
 
     def _detector_velocity(self, qd: FloatArray) -> FloatArray:
-        """Joint speeds for the block detector, rad/s: the encoder difference over RAW_VEL_TICKS ticks.
+        """Joint speeds for the block detector, rad/s: the encoder difference over RAW_VEL_S (whole ticks).
 
         The Kalman estimate is not usable there: its known input is the model acceleration of the torque,
         so for a seized joint under torque it predicts motion, gates the still readings and re-acquires
@@ -561,9 +568,9 @@ class FingerCore:
         with the transducer stuck: the residual never fired). Falls back to the estimate per joint while
         the window holds a non-finite reading.
         """
-        if len(self._enc_hist) <= RAW_VEL_TICKS:
+        if len(self._enc_hist) <= self._raw_vel_ticks:
             return qd
-        span = RAW_VEL_TICKS * self.dt_s
+        span = self._raw_vel_ticks * self.dt_s
         raw = [(a - b) / span for a, b in zip(self._enc_hist[-1].tolist(), self._enc_hist[0].tolist(), strict=True)]
         return np.array([r if math.isfinite(r) else v for r, v in zip(raw, qd.tolist(), strict=True)])
 

@@ -66,12 +66,16 @@ class Case:
     gravity: bool = False  # a vertical plane (gravity -y), the object clamped until the fingers are operational
 
 
-def seizure_times(grid: int, duration_s: float) -> list[float]:
-    """``grid`` seizure times spread over the motion (0.2 s .. duration - 0.1 s), s, rounded to a tick."""
+def seizure_times(grid: int, duration_s: float, tick_s: float | None = None) -> list[float]:
+    """``grid`` seizure times spread over the motion (0.2 s .. duration - 0.1 s), s, rounded to a tick of
+    ``tick_s`` (None: the DBC's ControlPeriodMs, the cases' control period)."""
     if grid < 1:
         raise ValueError(f"campaign: --grid must be >= 1, got {grid}")
+    from cangrip import dbc  # imported where used, as the cases' modules are: the CLI starts without them
+
+    tick = dbc.load_protocol().control_period_s if tick_s is None else tick_s
     t0, t1 = 0.2, duration_s - 0.1
-    return [round((t0 + (t1 - t0) * (i + 0.5) / grid) / 0.004) * 0.004 for i in range(grid)]
+    return [round((t0 + (t1 - t0) * (i + 0.5) / grid) / tick) * tick for i in range(grid)]
 
 
 def default_grid(grid: int = 2, *, duration_s: float = 2.0, fingers: int = 3,

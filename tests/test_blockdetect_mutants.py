@@ -3,7 +3,7 @@ sides, every comparison at its boundary, the sign of a seizure's error, the prob
 
 Two kinds of configuration: the defaults (the spec values in BlockConfig's docstring: 0.02 rad, 0.005 N·m,
 0.15 rad/s, 25 ticks, 0.3 rad/s, 10 ticks, 75 ticks, 0.005 rad, 0.003 N·m, 5 ticks, 0.01 rad, 15 ticks,
-0.3), tested a few percent on each side of each value and with literal tick counts; and ``BIN``, whose
+0.3; the times as ticks of the default 4 ms), tested a few percent on each side of each value and with literal tick counts; and ``BIN``, whose
 values are binary fractions, so that a boundary case is an exact float equality.
 """
 
@@ -16,10 +16,13 @@ import numpy as np
 import pytest
 
 from cangrip.firmware_py.blockdetect import BlockConfig, BlockDetector, BlockReport
+from cangrip.firmware_py.control import DEFAULT_DT_S
 
-BIN = BlockConfig(err_rad=1 / 64, torque_nm=1 / 128, still_rad_s=1 / 8, detect_ticks=8, moving_rad_s=1 / 4,
-                  moving_ticks=4, disagree_ticks=20, grow_rad=1 / 64, grow_nm=1 / 256, grow_avg_ticks=2,
-                  probe_rad=1 / 64, probe_ticks=4, probe_moved_frac=1 / 4)
+#: the detector's tick (its default: the DBC's control period, 4 ms); BlockConfig's times are in s
+DT = DEFAULT_DT_S
+BIN = BlockConfig(err_rad=1 / 64, torque_nm=1 / 128, still_rad_s=1 / 8, detect_s=8 * DT, moving_rad_s=1 / 4,
+                  moving_s=4 * DT, disagree_s=20 * DT, grow_rad=1 / 64, grow_nm=1 / 256, grow_avg_s=2 * DT,
+                  probe_rad=1 / 64, probe_s=4 * DT, probe_moved_frac=1 / 4)
 Z3 = [0.0, 0.0, 0.0]
 FREE = [False, False, False]
 
@@ -194,7 +197,7 @@ def test_angles_alone_start_no_probe() -> None:
     # angles every tick, transducer free, nothing pushed: no probe runs, so nothing is ever disproved
     reps = run(BlockDetector(), 40, lambda k: 0.0, lambda k: 0.0, q=lambda k: 0.5)
     assert not any(any(r.blocked) or any(r.transducer_fault) for r in reps)
-    det = BlockDetector(cfg=BlockConfig(probe_ticks=1))  # the shortest probe still runs, for one tick
+    det = BlockDetector(cfg=BlockConfig(probe_s=DT))  # the shortest probe still runs, for one tick
     det.update([True, False, False], Z3, Z3, Z3, [0.5, 0.2, 0.1])
     assert det.probing == (True, False, False)
     rep = det.update([True, False, False], Z3, Z3, Z3, [0.5 + 0.005, 0.2, 0.1])
@@ -205,7 +208,7 @@ def test_no_probe_without_angles_with_zero_probe_ticks_or_with_a_residual() -> N
     det = BlockDetector()
     det.update([True, False, False], Z3, Z3, Z3)  # no angles: nothing to probe with
     assert det.probing == (False, False, False) and det.blocked[0]
-    det = BlockDetector(cfg=BlockConfig(probe_ticks=0))
+    det = BlockDetector(cfg=BlockConfig(probe_s=0.0))
     det.update([True, False, False], Z3, Z3, Z3, [0.5, 0.2, 0.1])
     assert det.probing == (False, False, False) and det.blocked[0]
     det = BlockDetector()
@@ -234,7 +237,7 @@ def test_boundaries_are_inclusive_where_the_docstring_says_at_least_or_at_most()
 def test_one_detect_tick_marks_on_the_first_tick() -> None:
     # "for detect_ticks consecutive ticks": with 1 (and no growth asked for) the first tick that meets the
     # three conditions marks the joint
-    cfg = BlockConfig(detect_ticks=1, grow_rad=0.0, grow_nm=0.0)
+    cfg = BlockConfig(detect_s=DT, grow_rad=0.0, grow_nm=0.0)
     assert first(run(BlockDetector(cfg=cfg), 5, lambda k: 0.03, lambda k: 0.01)) == 0
 
 

@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from cangrip.firmware_py.blockdetect import BlockConfig, BlockDetector
+from cangrip.firmware_py.blockdetect import BlockDetector
 from cangrip.firmware_py.control import Controller
 from cangrip.firmware_py.estimator import DEFAULT_ENCODER_LSB_RAD, JointEstimator
 from cangrip.firmware_py.gains import GainSet
@@ -99,9 +99,9 @@ def test_seized_joint_detected_by_residual_alone_when_transducer_stuck_free() ->
     k_res = first(reports, "blocked", 1)
     k_tf0 = first(reports, "transducer_fault", 1)
     print(f"seized at tick 100: residual marks it at {k_res}, transducer fault at {k_tf0}")
-    assert k_res is not None and 100 + BlockConfig().detect_ticks <= k_res <= 160
+    assert k_res is not None and 100 + BlockDetector().cfg.detect_ticks <= k_res <= 160
     k_tf = first(reports, "transducer_fault", 1)
-    assert k_tf is not None and k_tf - k_res == BlockConfig().disagree_ticks - BlockConfig().detect_ticks
+    assert k_tf is not None and k_tf - k_res == BlockDetector().cfg.disagree_ticks - BlockDetector().cfg.detect_ticks
     assert not any(r.blocked[0] or r.blocked[2] for r in reports)
 
 
@@ -117,8 +117,8 @@ def test_transducer_says_blocked_while_joint_moves_is_a_transducer_fault() -> No
 def test_residual_needs_every_condition_for_the_stated_ticks() -> None:
     """Demanded motion that grows (the reference goes on at 0.125 rad/s), a torque that grows with it, no
     motion: marked on the 25th tick; without the demand, the torque, or with one tick of motion: not."""
-    c = BlockConfig()
-    det = BlockDetector(cfg=c)
+    c = BlockDetector().cfg  # the default configuration in ticks of the DBC's period
+    det = BlockDetector()
 
     def still(k: int) -> dict[str, Any]:
         e = 0.05 + 0.0005 * k  # 0.5 mrad per tick: 12 mrad over the window, above grow_rad
@@ -132,7 +132,7 @@ def test_residual_needs_every_condition_for_the_stated_ticks() -> None:
         assert not rep.blocked[1]  # no demanded motion
         assert not rep.blocked[2]  # no torque
     # one tick of motion resets the count on a fresh detector
-    det = BlockDetector(cfg=c)
+    det = BlockDetector()
     for k in range(c.detect_ticks - 1):
         det.update(**still(k))
     det.update([False] * 3, [0.05] * 3, [0.01] * 3, [0.5] * 3)
@@ -144,8 +144,8 @@ def test_a_steady_error_under_a_steady_load_is_not_a_seizure() -> None:
     the finger's weight that the MCU's model leaves out) is not marked, however long it lasts, nor taken
     for a transducer disagreement; once the reference moves on and the joint stays, it is marked 25 ticks
     after the growth starts."""
-    c = BlockConfig()
-    det = BlockDetector(cfg=c)
+    c = BlockDetector().cfg  # the default configuration in ticks of the DBC's period
+    det = BlockDetector()
     steady = dict(transducer=[False] * 3, err_rad=[0.0245, -0.03, 0.0], torque_nm=[0.032, -0.02, 0.0],
                   qd_est_rad_s=[0.0] * 3)
     for _ in range(4 * c.disagree_ticks):
@@ -163,9 +163,9 @@ def test_a_growing_error_whose_torque_the_contact_takes_is_not_a_seizure() -> No
     """A finger pushing on an object that lags its plan: the error grows, the servo's torque grows, and the
     measured tip force takes all of it (load = Jᵀ F rises with T): not marked. The same torques with no
     load known (or a load that stays put while T rises: the torque goes nowhere, a seizure) are marked."""
-    c = BlockConfig()
+    c = BlockDetector().cfg  # the default configuration in ticks of the DBC's period
     for load_follows, marked in ((True, False), (False, True), (None, True)):
-        det = BlockDetector(cfg=c)
+        det = BlockDetector()
         hit = False
         for k in range(3 * c.detect_ticks):
             e = 0.0004 * k
@@ -181,9 +181,9 @@ def test_a_transducer_false_alarm_is_disproved_by_the_probe() -> None:
     encoder's motion makes it a TRANSDUCER_FAULT and withdraws the mark. On a seized joint (the encoder
     does not move) the mark stays and no fault is raised. Truth: the joint follows (free) or not
     (seized) the probe offset, written here as the plant would."""
-    c = BlockConfig()
+    c = BlockDetector().cfg  # the default configuration in ticks of the DBC's period
     for free in (True, False):
-        det = BlockDetector(cfg=c)
+        det = BlockDetector()
         q = [0.3, 0.2, 0.1]
         rep = det.update([True, False, False], [0.0] * 3, [0.0] * 3, [0.0] * 3, q)
         assert rep.newly_blocked[0] and det.probing[0]

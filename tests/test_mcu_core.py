@@ -186,7 +186,7 @@ def test_transducer_false_alarm_on_a_still_joint_is_disproved_by_the_probe_and_s
     transducer still says blocked re-latches it; once the transducer is healthy, a CLEAR clears all."""
     plant = Plant()
     core = started(plant)
-    c = core.cfg.block
+    c = core.detector.cfg  # in ticks
     flags = np.zeros(3, dtype=bool)
     outs = []
     for k in range(1, 200):
