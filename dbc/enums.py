@@ -98,6 +98,7 @@ class ParamId(IntEnum):
     HEARTBEAT_PERIOD = 16
     IK_TOLERANCE = 17
     GRAVITY = 18
+    CONTROL_PERIOD = 19
 
 
 class ConfigResult(IntEnum):

@@ -49,7 +49,8 @@ JOINT_MASK = {0x1: "joint1", 0x2: "joint2", 0x4: "joint3"}
 PARAM_ID = {1: "link_length", 2: "joint_stop_lo", 3: "joint_stop_hi", 4: "omega", 5: "xi_phase1",
             6: "xi_phase2", 7: "p_switch", 8: "alpha", 9: "force_gain_k1", 10: "force_gain_k2",
             11: "force_gain_k3", 12: "p_force", 13: "torque_limit", 14: "command_timeout",
-            15: "blocked_policy", 16: "heartbeat_period", 17: "ik_tolerance", 18: "gravity"}
+            15: "blocked_policy", 16: "heartbeat_period", 17: "ik_tolerance", 18: "gravity",
+            19: "control_period"}
 CONFIG_RESULT = {0: "ok", 1: "out_of_range", 2: "refused_unstable", 3: "refused_state", 4: "unknown"}
 NO_VALUE = "NoValue"  # the VAL_ entry that marks the reserved "no value" raw of a signal
 
@@ -214,14 +215,14 @@ FINGER: tuple[Msg, ...] = (
         comment="tip = FK(theta_k): the target, or the nearest reachable point when not reachable"),
     Msg("ConfigWrite", 12, 8, "Host", ("Finger",), 0,
         (*E2E_HEADER,
-         Sig("ParamId", 16, 8, minimum=1, maximum=18, choices=PARAM_ID),
+         Sig("ParamId", 16, 8, minimum=1, maximum=19, choices=PARAM_ID),
          Sig("Index", 24, 8, maximum=3,
              comment="joint 1..3, 0 = not indexed / every joint (gravity: 1 = g_x, 2 = g_y, base frame)"),
          Sig("Value", 32, 32, is_float=True, minimum=-1e6, maximum=1e6,
              comment="float32: parameters span decades (0.04 m .. 100 rad/s), one fixed scale cannot")),
         e2e=True, comment="SDO-like parameter write"),
     Msg("ConfigAck", 13, 7, "Finger", ("Host",), 0,
-        (Sig("ParamId", 0, 8, minimum=1, maximum=18, choices=PARAM_ID),
+        (Sig("ParamId", 0, 8, minimum=1, maximum=19, choices=PARAM_ID),
          Sig("Index", 8, 8, maximum=3),
          Sig("Result", 16, 8, maximum=4, choices=CONFIG_RESULT),
          Sig("Value", 24, 32, is_float=True, minimum=-1e6, maximum=1e6, comment="value now in effect")),

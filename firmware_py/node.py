@@ -21,7 +21,17 @@ import can
 import numpy as np
 
 from cangrip import dbc
-from cangrip.dbc import Accepted, ConfigResult, Fault, Limit, NodeCommand, Protocol, Rejected, RejectReason
+from cangrip.dbc import (
+    Accepted,
+    ConfigResult,
+    Fault,
+    Limit,
+    NodeCommand,
+    ParamId,
+    Protocol,
+    Rejected,
+    RejectReason,
+)
 from cangrip.dbc.asyncbus import AsyncBus, TransportClosed
 from cangrip.dbc.enums import NodeState
 from cangrip.firmware_py.estimator import KalmanBackend
@@ -36,9 +46,11 @@ from cangrip.firmware_py.statemachine import (
     check_config,
 )
 from cangrip.firmware_py.wire import (
+    PERIOD_REL_TOL,
     BlockedPolicy,
     IkBook,
     IkReport,
+    ParamOutcome,
     Settings,
     ack_values,
     angles_values,
@@ -77,7 +89,11 @@ class NodeConfig:
     """Start-up settings of one finger MCU node (None = from the DBC / the core's defaults).
 
     :param settings: the configuration in force at (re)boot; ConfigWrite changes it in PREOP.
-    :param control_period_s: control tick, s (None: the DBC's ControlPeriodMs; must match the plant's SYNC rate).
+    :param control_period_s: control tick at boot, s (None: the DBC's ControlPeriodMs; must match the plant's
+        SYNC rate). Unpinned (None), the node takes the period the host configures (ConfigWrite
+        control_period, which the host writes when its rate is not the DBC's); pinned, a host that
+        configures another period is refused, and a pinned period other than the DBC's that no host
+        confirmed refuses START (CONFIG_REFUSED): an MCU never runs at a period nobody agreed on.
     :param backend: the Kalman filter implementation of the core: SCALAR (the default, the 2-state
         equations in floats, cross-checked against filterpy's KalmanFilter in tests/test_mcu_estimator.py)
         costs the node's tick about a third less than FILTERPY (docs/performance.md).
@@ -140,13 +156,17 @@ class McuProgram:
         cfg = config or NodeConfig()
         self.proto = proto
         self.finger = finger
-        self.dt_s = cfg.control_period_s if cfg.control_period_s is not None else proto.control_period_s
+        #: the period the node boots with, s, and whether it was given (pinned) rather than the DBC's
+        self.boot_dt_s = cfg.control_period_s if cfg.control_period_s is not None else proto.control_period_s
+        self.period_pinned = cfg.control_period_s is not None
+        self.dt_s = self.boot_dt_s
         if not (math.isfinite(self.dt_s) and self.dt_s > 0):
             raise ValueError(f"McuNode F{finger}: control_period_s must be > 0 s, got {self.dt_s}")
         host_s = proto.info("Status", finger).cycle_time_s
         hb_s = proto.info("Heartbeat", finger).cycle_time_s
         if host_s is None or hb_s is None:
             raise ValueError(f"{proto.path.name}: Status/Heartbeat of finger {finger} need a cycle time")
+        self.host_cycle_s = host_s
         self.host_every = max(1, round(host_s / self.dt_s))
         self.initial = cfg.settings or default_settings(self.dt_s, self.host_every * self.dt_s, hb_s)
         reason = check_config(self.initial.mcu, self.dt_s)
@@ -162,6 +182,10 @@ class McuProgram:
     # ---- life cycle ------------------------------------------------------------------------
 
     def _reboot(self) -> None:
+        self.dt_s = self.boot_dt_s  # a reset forgets a configured period, as every other parameter
+        self.host_every = max(1, round(self.host_cycle_s / self.dt_s))
+        #: the period in force is agreed on: the DBC's, or one the host's ConfigWrite control_period set
+        self.period_confirmed = math.isclose(self.dt_s, self.proto.control_period_s, rel_tol=PERIOD_REL_TOL)
         self.core = FingerCore(self.dt_s, self.backend)
         self.settings = self.initial
         self.ik = IkBook(self.settings)
@@ -317,6 +341,12 @@ class McuProgram:
             self.tick, self.ran_tick = tick, ran
             return self.boot()
         if cmd == NodeCommand.START:
+            if not self.period_confirmed and self.state == NodeState.PREOP:
+                reason = (f"control_period: this MCU runs at {self.dt_s:g} s (--rate {1 / self.dt_s:g} Hz) but "
+                          f"the host configured none, so its period is the DBC's {self.proto.control_period_s:g} s")
+                self._refusal(f"start: {reason}")
+                self._note(self.core.sm.on_fault(Fault.CONFIG_REFUSED, now, reason))
+                return []
             if self.core.sm.config is None and self.state == NodeState.PREOP:
                 self._note(self.core.on_command(CommandKind.CONFIGURE, self.settings.mcu, now))
             self._note(self.core.on_command(CommandKind.START, None, now))
@@ -359,7 +389,25 @@ class McuProgram:
             self._note(self.core.on_command(CommandKind.KEEPALIVE, None, now))
         else:
             out = apply_param(self.settings, pid, index, value, dt_s=self.dt_s, torque_max_nm=self.torque_max_nm)
-            if out.result != ConfigResult.OK:
+            new_dt = out.settings.mcu.estimator.dt_s
+            if out.result == ConfigResult.OK and pid == ParamId.CONTROL_PERIOD and self.period_pinned and (
+                    new_dt != self.dt_s):
+                out = ParamOutcome(ConfigResult.OUT_OF_RANGE, self.settings,
+                                   f"control_period: the host configures {value:g} s but this MCU was started "
+                                   f"at {self.dt_s:g} s (--rate {1 / self.dt_s:g} Hz)")
+            if out.result == ConfigResult.OK and pid == ParamId.CONTROL_PERIOD:
+                unstable = check_config(out.settings.mcu, new_dt) if new_dt != self.dt_s else ""
+                if unstable:  # the configuration in force would not run at that tick (a pole too fast for it)
+                    result = ConfigResult.REFUSED_UNSTABLE
+                    self._refusal(f"control_period: {value:g} s: {unstable}")
+                    self._note(self.core.on_command(CommandKind.KEEPALIVE, None, now))
+                else:
+                    self.period_confirmed = True
+                    if new_dt != self.dt_s:
+                        self._adopt_period(out.settings)
+                    else:
+                        self._note(self.core.on_command(CommandKind.KEEPALIVE, None, now))
+            elif out.result != ConfigResult.OK:
                 result = out.result
                 self._refusal(out.reason)
                 self._note(self.core.on_command(CommandKind.KEEPALIVE, None, now))
@@ -374,6 +422,20 @@ class McuProgram:
                 self._take(out.settings)
         self.summary.config_acks[result.name.lower()] += 1
         return [("ConfigAck", ack_values(pid, index, result, param_value(self.settings, pid, index)))]
+
+    def _adopt_period(self, settings: Settings) -> None:
+        """Run at the control period of ``settings`` from now on (PREOP): a new core for the new tick, with
+        the configuration the old one had (its estimator's and interpolator's tick the new one)."""
+        was_configured = self.core.sm.config is not None
+        self.dt_s = settings.mcu.estimator.dt_s
+        self.host_every = max(1, round(self.host_cycle_s / self.dt_s))
+        self.core = FingerCore(self.dt_s, self.backend)
+        now = self.now_s
+        self._note(self.core.boot(now))
+        self._note(self.core.on_command(CommandKind.KEEPALIVE, None, now))
+        if was_configured:
+            self._note(self.core.on_command(CommandKind.CONFIGURE, settings.mcu, now))
+        self._take(settings)
 
     def _take(self, settings: Settings) -> None:
         self.settings = settings

@@ -47,6 +47,18 @@ MAX_PERIOD_S = 10.0
 MAX_IK_TOL = 1e-2
 #: relative agreement under which a written xi_phase2 counts as the invariant-line value (float32 rounding)
 XI2_REL_TOL = 1e-6
+#: control periods a ConfigWrite control_period may set, s (5000 Hz .. 10 Hz: the scenario's rate range is
+#: narrower, hil_sim/scenario.py)
+MIN_CONTROL_PERIOD_S = 2e-4
+MAX_CONTROL_PERIOD_S = 0.1
+#: relative agreement under which a written control period counts as the one in force (float32 carries it)
+PERIOD_REL_TOL = 1e-6
+
+
+def control_period_of(value_s: float) -> float:
+    """The control period a ConfigWrite value (float32, s) stands for: 1 / the rate rounded to 1 mHz, so
+    that the MCU's period is the plant's 1/rate to the last bit for any rate of up to 7 digits."""
+    return 1.0 / (round(1.0 / value_s * 1000.0) / 1000.0)
 
 
 class BlockedPolicy(IntEnum):
@@ -102,7 +114,9 @@ def apply_param(
     ``torque_max_nm``, the actuator frame's range), ``command_timeout`` and ``heartbeat_period`` s
     (the latter rounded to whole ticks of ``dt_s``), ``blocked_policy`` 0 = nearest / 1 = stay,
     ``ik_tolerance`` relative to the link length, ``gravity`` m/s^2 (Index 1 = g_x, 2 = g_y in the finger's
-    base frame, |g| <= ``MAX_GRAVITY_MPS2``).
+    base frame, |g| <= ``MAX_GRAVITY_MPS2``), ``control_period`` s (the tick the plant's SYNC runs at, like
+    CANopen's communication cycle period 0x1006: the candidate's ``mcu.estimator.dt_s``, with the host
+    period kept in s as whole ticks; the node rebuilds its core for it, ``firmware_py.node``).
     """
 
     def bad(why: str) -> ParamOutcome:
@@ -208,6 +222,16 @@ def apply_param(
         if ticks < 1 or v > MAX_PERIOD_S:
             return bad(f"heartbeat_period: {v} s outside [{dt_s}, {MAX_PERIOD_S}] s")
         return ParamOutcome(ConfigResult.OK, replace(s, heartbeat_period_s=ticks * dt_s))
+    if p == ParamId.CONTROL_PERIOD:
+        if not MIN_CONTROL_PERIOD_S <= v <= MAX_CONTROL_PERIOD_S:
+            return bad(f"control_period: {v} s outside [{MIN_CONTROL_PERIOD_S}, {MAX_CONTROL_PERIOD_S}] s")
+        if math.isclose(v, dt_s, rel_tol=PERIOD_REL_TOL):
+            return ParamOutcome(ConfigResult.OK, s)  # the period in force (up to float32 rounding)
+        new_dt = control_period_of(v)
+        host_s = max(1, round(cfg.host_period_s / dt_s)) * dt_s
+        mcu = replace(cfg, estimator=replace(cfg.estimator, dt_s=new_dt),
+                      host_period_s=max(1, round(host_s / new_dt)) * new_dt)
+        return ParamOutcome(ConfigResult.OK, replace(s, mcu=mcu))
     if p == ParamId.IK_TOLERANCE:
         if not 0.0 <= v <= MAX_IK_TOL:
             return bad(f"ik_tolerance: {v} outside [0, {MAX_IK_TOL}] (relative to the link length)")
@@ -270,6 +294,7 @@ def param_value(s: Settings, pid: int, index: int) -> float:
         ParamId.BLOCKED_POLICY: float(s.blocked_policy),
         ParamId.HEARTBEAT_PERIOD: s.heartbeat_period_s,
         ParamId.IK_TOLERANCE: s.ik_tol,
+        ParamId.CONTROL_PERIOD: cfg.estimator.dt_s,
     }
     return float(table.get(p, math.nan))
 

@@ -240,7 +240,8 @@ def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_s
             children.append(spawn_node("host", ["host", "--bus", bus_spec, "--scenario", str(sc_path)], start))
             wait_ready(children[-1], deadline)
             for i in range(1, scenario.fingers.count + 1):
-                children.append(spawn_node(f"finger{i}", ["mcu", "--finger", str(i), "--bus", bus_spec], start))
+                children.append(spawn_node(f"finger{i}", ["mcu", "--finger", str(i), "--bus", bus_spec,
+                                                                   "--rate", repr(scenario.control_rate_hz)], start))
             for c in children[1:]:
                 wait_ready(c, deadline)
             plant = spawn_node("plant", ["plant", "--bus", bus_spec, "--scenario", str(sc_path),

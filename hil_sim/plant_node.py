@@ -208,7 +208,7 @@ class PlantNode:
         host_cycle = p.info("HostTick").cycle_time_s
         if sync_cycle is None or host_cycle is None:
             raise PlantMapError("the DBC gives SYNC or HostTick no cycle time")
-        self.host_every = host_every_ticks(host_cycle, sync_cycle)
+        self.host_every = host_every_ticks(host_cycle, self.dt_s)  # the DBC's host period at this rate
         self._schedule: list[FaultEvent] = fault_schedule(scenario, self.plant.config.actuator.torque_limit_Nm)
         fingers = range(1, self.n + 1)
         accept = p.names(["ActuatorTorque"], fingers) | {"HostTick", "FaultInject"}

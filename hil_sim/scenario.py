@@ -14,9 +14,12 @@ from typing import Any, Literal
 
 import yaml
 
+from cangrip import dbc
 from cangrip.hil_sim.yamlschema import SchemaError, load_file, load_text
 
 __all__ = [
+    "MAX_RATE_HZ",
+    "MIN_RATE_HZ",
     "BusConfig",
     "BusFault",
     "FingerSetup",
@@ -27,7 +30,27 @@ __all__ = [
     "Trajectory",
     "builtin_scenarios",
     "load_scenario",
+    "rate_problem",
 ]
+
+
+#: the control rates a scenario may ask for, Hz: from 100 Hz (the default gains' fastest closed-loop pole,
+#: 40 1/s, needs |pole|·dt <= 0.5: 80 Hz, and the 20 ms host period at least two ticks) to 5000 Hz
+#: (docs/runtime.md: the CAN load is the scenario's to judge, `cangrip busload --rate`)
+MIN_RATE_HZ = 100.0
+MAX_RATE_HZ = 5000.0
+
+
+def rate_problem(rate_hz: float) -> str:
+    """Empty when ``rate_hz`` is a control rate every node runs at, else the one-line reason: within
+    [MIN_RATE_HZ, MAX_RATE_HZ] and a whole number of ticks per host period (the DBC's HostTick cycle)."""
+    host_s = dbc.load_protocol().info("HostTick").cycle_time_s or 0.0
+    per_host = rate_hz * host_s
+    rule = (f"the control rate must be within [{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}] Hz and a multiple of "
+            f"{1.0 / host_s:g} Hz (the host period {host_s * 1e3:g} ms in whole ticks)")
+    if not (MIN_RATE_HZ <= rate_hz <= MAX_RATE_HZ) or abs(per_host - round(per_host)) > 1e-6:
+        return f"control_rate_hz: {rate_hz:g} Hz: {rule}"
+    return ""
 
 
 @dataclass(frozen=True)
@@ -150,7 +173,10 @@ class Scenario:
     description: str = ""
     duration_s: float = field(default=6.0, metadata={"min": 0.01, "max": 3600.0})
     seed: int = field(default=1, metadata={"min": 0, "max": 2**32 - 1})
-    control_rate_hz: float = field(default=250.0, metadata={"min": 10.0, "max": 5000.0})
+    #: the plant's SYNC rate, Hz (default: the DBC's ControlPeriodMs); every node runs at it. A multiple of
+    #: the host rate (the DBC's HostTick, 50 Hz): the host period and the heartbeat are whole ticks
+    control_rate_hz: float = field(default=1.0 / dbc.load_protocol().control_period_s,
+                                   metadata={"min": MIN_RATE_HZ, "max": MAX_RATE_HZ})
     mode: Literal["lockstep", "realtime"] = "lockstep"
     gravity: bool = False
     fingers: FingerSetup = field(default_factory=FingerSetup)
@@ -161,6 +187,9 @@ class Scenario:
     bus: BusConfig = field(default_factory=BusConfig)
 
     def __post_init__(self) -> None:
+        reason = rate_problem(self.control_rate_hz)
+        if reason:
+            raise ValueError(reason)
         nodes = ["host", "plant", *(f"finger{i}" for i in range(1, self.fingers.count + 1))]
         for i, b in enumerate(self.bus_faults):
             if b.node and b.node not in nodes:

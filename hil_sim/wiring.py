@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import time
 from collections.abc import Callable, Mapping
 from typing import Any, Protocol
@@ -63,7 +64,8 @@ def node_makers(scenario: Scenario, *, proto: dbc.Protocol, host: bool = True,
     """The makers of a scenario's nodes, in start order: "host" (when ``host``), "finger1".."fingerN", "plant".
 
     :param host_options: keywords for ``HostNode`` (and so ``HostCore``).
-    :param mcu_config: every MCU's ``NodeConfig`` (None: the default firmware).
+    :param mcu_config: every MCU's ``NodeConfig`` (None: the default firmware); its ``control_period_s``,
+        when None, is the scenario's 1 / control_rate_hz.
     :param plant_mode: "lockstep" or "realtime" (None: the scenario's).
     :param deadline_s: lockstep: the plant's longest wall-clock wait for one tick's frames, s.
     :param expect_host: lockstep: the plant waits for HostTick(k) on host ticks.
@@ -74,8 +76,13 @@ def node_makers(scenario: Scenario, *, proto: dbc.Protocol, host: bool = True,
         options = dict(host_options or {})
         makers["host"] = lambda bus: HostNode(bus, scenario, proto=proto, **options)
 
+    # every MCU runs at the scenario's rate (a given config keeps its own period when it names one)
+    cfg = mcu_config or NodeConfig()
+    if cfg.control_period_s is None:
+        cfg = dataclasses.replace(cfg, control_period_s=1.0 / scenario.control_rate_hz)
+
     def mcu(finger: int) -> NodeMaker:
-        return lambda bus: McuNode(bus, finger, proto=proto, config=mcu_config)
+        return lambda bus: McuNode(bus, finger, proto=proto, config=cfg)
 
     for i in range(1, scenario.fingers.count + 1):
         makers[f"finger{i}"] = mcu(i)

@@ -144,13 +144,14 @@ class HostCore:
         self.scenario = scenario
         self.fingers = tuple(range(1, scenario.fingers.count + 1))
         self.rate_hz = float(scenario.control_rate_hz)
-        sync_s = self._cycle("SYNC", None)
-        self.host_every = max(1, round(self._cycle("HostTick", None) / sync_s))
-        self.heartbeat_every = max(1, round(self._cycle("Heartbeat", 1) / sync_s))
+        # the DBC's cycle times are in s: at the scenario's rate they are whole ticks (the scenario checks it)
+        self.host_every = max(1, round(self._cycle("HostTick", None) * self.rate_hz))
+        self.heartbeat_every = max(1, round(self._cycle("Heartbeat", 1) * self.rate_hz))
         self.host_period_s = self.host_every / self.rate_hz
         self.lead_s = self.host_period_s if lead_s is None else float(lead_s)
         hb_period_s = self.heartbeat_every / self.rate_hz
-        setup = host_setup(scenario, base_dir=base_dir, heartbeat_period_s=hb_period_s)
+        setup = host_setup(scenario, base_dir=base_dir, heartbeat_period_s=hb_period_s,
+                           default_period_s=self.proto.control_period_s)
         self.grasp = setup.grasp
         self.distributor = setup.distributor
         self.config_items: tuple[ConfigItem, ...] = setup.config

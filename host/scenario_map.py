@@ -170,9 +170,12 @@ def gravity_in_base(scenario: Scenario, finger: int, grasp: Grasp | None = None)
 def mcu_config_items(scenario: Scenario, *, heartbeat_period_s: float = 0.1,
                      gains: GainSet | None = None, command_timeout_s: float = DEFAULT_WATCHDOG_S,
                      finger: int | None = None,
-                     grasp: Grasp | None = None) -> tuple[ConfigItem, ...]:
-    """What the host writes to every finger in PREOP, in this order: link length, stops (lo, hi per joint),
-    motion gains (ω_j = sqrt(ω²_j), ξ phase 1, sliding slope p_j, α), force gains K_F1..K_F3 (and p_F
+                     grasp: Grasp | None = None,
+                     default_period_s: float | None = None) -> tuple[ConfigItem, ...]:
+    """What the host writes to every finger in PREOP, in this order: the control period 1 / control_rate_hz
+    (s) first, only when it is not ``default_period_s`` (the DBC's ControlPeriodMs, which an MCU boots
+    with: so the runs at the DBC's rate write nothing more; None: never written), then link length, stops
+    (lo, hi per joint), motion gains (ω_j = sqrt(ω²_j), ξ phase 1, sliding slope p_j, α), force gains K_F1..K_F3 (and p_F
     when set), torque limit per joint, command timeout (s), heartbeat period (s); then, for a ``finger``
     (1-based) of a scenario with ``gravity``, the gravity in that finger's base frame (g_x as Index 1, g_y
     as Index 2, m/s^2: :func:`gravity_in_base`, from ``grasp``, default the scenario's). Without gravity
@@ -181,7 +184,11 @@ def mcu_config_items(scenario: Scenario, *, heartbeat_period_s: float = 0.1,
     Gains are the project's defaults (``GainSet()``, the same the MCU boots with) unless ``gains`` is
     given; link length and stops come from the scenario."""
     gs = GainSet() if gains is None else gains
-    items = [ConfigItem(ParamId.LINK_LENGTH, 0, scenario.fingers.link_length_m)]
+    items = []
+    period_s = 1.0 / scenario.control_rate_hz
+    if default_period_s is not None and not math.isclose(period_s, default_period_s, rel_tol=1e-9):
+        items.append(ConfigItem(ParamId.CONTROL_PERIOD, 0, period_s))  # first: the other items' ticks follow it
+    items.append(ConfigItem(ParamId.LINK_LENGTH, 0, scenario.fingers.link_length_m))
     for j, (lo, hi) in enumerate(stops_from_scenario(scenario), 1):
         items.append(ConfigItem(ParamId.JOINT_STOP_LO, j, lo))
         items.append(ConfigItem(ParamId.JOINT_STOP_HI, j, hi))
@@ -240,14 +247,17 @@ def check_plan_reach(grasp: Grasp, plan: Trajectory, samples: int = REACH_SAMPLE
 
 
 def host_setup(scenario: Scenario, *, base_dir: str | Path | None = None,
-               heartbeat_period_s: float = 0.1) -> HostSetup:
-    """Grasp, trajectory, distributor, stops, initial angles and MCU configuration of a scenario; a plan
+               heartbeat_period_s: float = 0.1, default_period_s: float | None = None) -> HostSetup:
+    """Grasp, trajectory, distributor, stops, initial angles and MCU configuration of a scenario (the
+    control period written when it is not ``default_period_s``: :func:`mcu_config_items`); a plan
     whose poses leave the fingers' reach is refused (:func:`check_plan_reach`)."""
     g = grasp_from_scenario(scenario)
-    per_finger = {f: mcu_config_items(scenario, heartbeat_period_s=heartbeat_period_s, finger=f, grasp=g)
+    per_finger = {f: mcu_config_items(scenario, heartbeat_period_s=heartbeat_period_s, finger=f, grasp=g,
+                                      default_period_s=default_period_s)
                   for f in range(1, g.n_fingers + 1)}
     plan = trajectory_from_scenario(scenario, base_dir)
     check_plan_reach(g, plan)
     return HostSetup(g, plan, distributor_from_scenario(scenario, g),
                      stops_from_scenario(scenario), initial_configurations(scenario, g),
-                     mcu_config_items(scenario, heartbeat_period_s=heartbeat_period_s), per_finger)
+                     mcu_config_items(scenario, heartbeat_period_s=heartbeat_period_s,
+                                      default_period_s=default_period_s), per_finger)

@@ -49,19 +49,19 @@ class ConsoleCore:
     :param grasp: the host's grasp geometry (``host.grasp.Grasp``) for ``object`` / ``traj`` (None: refused).
     """
 
-    def __init__(self, proto: dbc.Protocol, *, n_fingers: int = 3, link_m: float = 0.04, rate_hz: float = 250.0,
+    def __init__(self, proto: dbc.Protocol, *, n_fingers: int = 3, link_m: float = 0.04, rate_hz: float | None = None,
                  host: bool = False, grasp: Any = None) -> None:
         self.proto = proto
         self.n = n_fingers
         self.link_m = link_m
-        self.rate_hz = rate_hz
+        self.rate_hz = 1.0 / proto.control_period_s if rate_hz is None else rate_hz
         self.host = host
         self.grasp = grasp
         sync_s = proto.info("SYNC").cycle_time_s
         host_s = proto.info("HostTick").cycle_time_s
         if sync_s is None or host_s is None:
             raise ConsoleError(f"{proto.path.name}: SYNC and HostTick need a cycle time")
-        self.host_every = max(1, round(host_s / sync_s))
+        self.host_every = max(1, round(host_s * self.rate_hz))  # the DBC's host period in ticks of this rate
         self.fingers = {f: FingerView() for f in range(1, n_fingers + 1)}
         self.tick: int | None = None
         self.object_pose: dict[str, float | None] | None = None

@@ -418,8 +418,10 @@ class Console:
         from cangrip.host.scenario_map import mcu_config_items
 
         fingers = self.core._targets(finger)
-        per = {f: mcu_config_items(self.scenario, finger=f) for f in fingers}  # with its gravity when vertical
-        items = per[fingers[0]] if fingers else mcu_config_items(self.scenario)
+        dbc_s = self.core.proto.control_period_s  # the period is written when the scenario's rate is not the DBC's
+        per = {f: mcu_config_items(self.scenario, finger=f, default_period_s=dbc_s)
+               for f in fingers}  # with its gravity when vertical
+        items = per[fingers[0]] if fingers else mcu_config_items(self.scenario, default_period_s=dbc_s)
         starts = {f: len(self.core.fingers[f].acks) for f in fingers}
         for f in fingers:
             # stop, clear, stop as the host node: a finger latched in TIMEOUT refuses the first stop, and the
