@@ -1,12 +1,12 @@
 """Blocked-joint detection from the transducer and from the motion residual, and their disagreement.
 
-A joint is marked blocked when its transducer says so, or when the motion residual says so for
-``detect_s`` (``detect_ticks`` consecutive ticks of the control period): the controller demands motion
-(|Δq| >= ``err_rad``), the torque is high (|T| >= ``torque_nm``) and the estimated velocity is near zero
-(|q̇| <= ``still_rad_s``), and over those ticks the demand has grown by at least ``grow_rad`` (the reference moved on and the joint did not
-follow). A joint held still by a steady load — the finger pushing on the object, or its own weight
-against a model without gravity — sits at a steady error, which is an equilibrium of the servo, not a
-seizure; a seized joint's error grows as long as its reference moves.
+A joint is marked blocked when its transducer says so, or when the motion residual says so for ``detect_s``
+(``detect_ticks`` consecutive ticks of the control period): the controller demands motion (|Δq| >=
+``err_rad``), the torque is high (|T| >= ``torque_nm``) and the estimated velocity is near zero (|q̇| <=
+``still_rad_s``), and over those ticks the demand has grown by at least ``grow_rad`` (the reference moved on
+and the joint did not follow). A joint held still by a steady load — the finger pushing on the object, or
+its own weight against a model without gravity — sits at a steady error, which is an equilibrium of the
+servo, not a seizure; a seized joint's error grows as long as its reference moves.
 
 A TRANSDUCER_FAULT is raised for a joint when the transducer says blocked while the joint moves
 (|q̇| >= ``moving_rad_s`` for ``moving_ticks`` ticks, or the probe below), or when the residual has said

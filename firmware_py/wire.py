@@ -223,7 +223,8 @@ def apply_param(
             return bad(f"heartbeat_period: {v} s outside [{dt_s}, {MAX_PERIOD_S}] s")
         return ParamOutcome(ConfigResult.OK, replace(s, heartbeat_period_s=ticks * dt_s))
     if p == ParamId.CONTROL_PERIOD:
-        if not MIN_CONTROL_PERIOD_S <= v <= MAX_CONTROL_PERIOD_S:
+        p_lo, p_hi = MIN_CONTROL_PERIOD_S * (1 - PERIOD_REL_TOL), MAX_CONTROL_PERIOD_S * (1 + PERIOD_REL_TOL)
+        if not p_lo <= v <= p_hi:  # the bounds as float32 carries them
             return bad(f"control_period: {v} s outside [{MIN_CONTROL_PERIOD_S}, {MAX_CONTROL_PERIOD_S}] s")
         if math.isclose(v, dt_s, rel_tol=PERIOD_REL_TOL):
             return ParamOutcome(ConfigResult.OK, s)  # the period in force (up to float32 rounding)

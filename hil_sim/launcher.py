@@ -189,6 +189,25 @@ async def _run_with_bus_faults(scenario: Scenario, out_dir: Path, *, proto: dbc.
     return summaries, run.wall_s
 
 
+#: outcomes of a run in which the object stays in the fingers (:func:`run_outcome`)
+SUCCESS_OUTCOMES = ("carried", "held")
+
+
+def run_outcome(report: dict[str, Any]) -> str:
+    """What became of the object: "dropped" (the plant lost every contact), "released" (the host decided
+    RELEASE: it set the object down), "held" (the host decided HOLD: kept still in the fingers) or
+    "carried" (to the end of the plan in force, replanned or not). Only the first two are failures
+    (:data:`SUCCESS_OUTCOMES`): ``cangrip run`` exits 3 for them."""
+    actions = {d.get("action") for d in report.get("decisions", [])}
+    if report.get("object", {}).get("dropped"):
+        return "dropped"
+    if "release" in actions:
+        return "released"
+    if "hold" in actions:
+        return "held"
+    return "carried"
+
+
 def write_outputs(scenario: Scenario, out_dir: Path, summaries: dict[str, Any], wall_s: float,
                   *, mode: str, plot: bool = True, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Decode run.log, write report.json (with ``extra``'s keys first, e.g. ``complete``) and run.png;
@@ -197,6 +216,7 @@ def write_outputs(scenario: Scenario, out_dir: Path, summaries: dict[str, Any], 
 
     log = read_run_log(out_dir / "run.log", scenario)
     report = dict(extra or {}) | build_report(scenario, log, wall_s=wall_s, summaries=summaries, mode=mode)
+    report["outcome"] = run_outcome(report)
     (out_dir / "report.json").write_text(dumps_strict(report, indent=2) + "\n")  # strict JSON: no Infinity
     if plot:
         from cangrip.hil_sim.plot import plot_run

@@ -20,6 +20,8 @@ from cangrip.hil_sim.yamlschema import check_number
 
 HELP = "run a scenario (default: the built-in one): summary, DIR/run.log, DIR/report.json, DIR/run.png"
 
+#: exit status of a run that ran to its end but whose object was dropped or released (not a success)
+EXIT_OBJECT_LOST = 3
 #: the longest lockstep deadline ``--deadline`` takes, s
 MAX_DEADLINE_S = 3600.0
 
@@ -67,7 +69,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from cangrip.hil_sim.launcher import run_inprocess, write_outputs
+    from cangrip.hil_sim.launcher import SUCCESS_OUTCOMES, run_inprocess, write_outputs
     from cangrip.hil_sim.report import format_summary
 
     try:
@@ -166,4 +168,12 @@ def main(args: argparse.Namespace) -> int:
         failed["launcher"] = summaries["error"]
     for name, why in failed.items():
         print(f"cangrip run: {name}: {why}", file=sys.stderr)
-    return 1 if failed else 0
+    if failed:
+        return 1
+    outcome = report["outcome"]
+    if outcome not in SUCCESS_OUTCOMES:  # the run ran to its end, but the object did not stay in the fingers
+        why = next((f"t={d['t_s']:.3f} s {d['action']}: {d['reason']}" for d in report.get("decisions", [])
+                    if d.get("action") == "release"), "no RELEASE decision")
+        print(f"cangrip run: the object was {outcome} ({why}); exit {EXIT_OBJECT_LOST}", file=sys.stderr)
+        return EXIT_OBJECT_LOST
+    return 0

@@ -172,17 +172,17 @@ def mcu_config_items(scenario: Scenario, *, heartbeat_period_s: float = 0.1,
                      finger: int | None = None,
                      grasp: Grasp | None = None,
                      default_period_s: float | None = None) -> tuple[ConfigItem, ...]:
-    """What the host writes to every finger in PREOP, in this order: the control period 1 / control_rate_hz
-    (s) first, only when it is not ``default_period_s`` (the DBC's ControlPeriodMs, which an MCU boots
-    with: so the runs at the DBC's rate write nothing more; None: never written), then link length, stops
-    (lo, hi per joint), motion gains (ω_j = sqrt(ω²_j), ξ phase 1, sliding slope p_j, α), force gains K_F1..K_F3 (and p_F
-    when set), torque limit per joint, command timeout (s), heartbeat period (s); then, for a ``finger``
-    (1-based) of a scenario with ``gravity``, the gravity in that finger's base frame (g_x as Index 1, g_y
-    as Index 2, m/s^2: :func:`gravity_in_base`, from ``grasp``, default the scenario's). Without gravity
-    nothing more is written (the MCU's model keeps its default, no gravity), so those runs' frames do not
-    change. The MCU's IK tolerance (relative, ``ik_tolerance``) and blocked policy keep the MCU's defaults.
-    Gains are the project's defaults (``GainSet()``, the same the MCU boots with) unless ``gains`` is
-    given; link length and stops come from the scenario."""
+    """What the host writes to every finger in PREOP, in this order: the control period 1 / control_rate_hz (s) first,
+    only when it is not ``default_period_s`` (the DBC's ControlPeriodMs, which an MCU boots with: so the runs at
+    the DBC's rate write nothing more; None: never written), then link length, stops (lo, hi per joint), motion
+    gains (ω_j = sqrt(ω²_j), ξ phase 1, sliding slope p_j, α), force gains K_F1..K_F3 (and p_F when set), torque
+    limit per joint, command timeout (s), heartbeat period (s); then, for a ``finger`` (1-based) of a scenario
+    with ``gravity``, the gravity in that finger's base frame (g_x as Index 1, g_y as Index 2, m/s^2:
+    :func:`gravity_in_base`, from ``grasp``, default the scenario's). Without gravity nothing more is written
+    (the MCU's model keeps its default, no gravity), so those runs' frames do not change. The MCU's IK tolerance
+    (relative, ``ik_tolerance``) and blocked policy keep the MCU's defaults. Gains are the project's defaults
+    (``GainSet()``, the same the MCU boots with) unless ``gains`` is given; link length and stops come from the
+    scenario."""
     gs = GainSet() if gains is None else gains
     items = []
     period_s = 1.0 / scenario.control_rate_hz

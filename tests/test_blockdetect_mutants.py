@@ -2,9 +2,9 @@
 sides, every comparison at its boundary, the sign of a seizure's error, the probe's shape, and clear.
 
 Two kinds of configuration: the defaults (the spec values in BlockConfig's docstring: 0.02 rad, 0.005 N·m,
-0.15 rad/s, 25 ticks, 0.3 rad/s, 10 ticks, 75 ticks, 0.005 rad, 0.003 N·m, 5 ticks, 0.01 rad, 15 ticks,
-0.3; the times as ticks of the default 4 ms), tested a few percent on each side of each value and with literal tick counts; and ``BIN``, whose
-values are binary fractions, so that a boundary case is an exact float equality.
+0.15 rad/s, 25 ticks, 0.3 rad/s, 10 ticks, 75 ticks, 0.005 rad, 0.003 N·m, 5 ticks, 0.01 rad, 15 ticks, 0.3;
+the times as ticks of the default 4 ms), tested a few percent on each side of each value and with literal tick
+counts; and ``BIN``, whose values are binary fractions, so that a boundary case is an exact float equality.
 """
 
 from __future__ import annotations
