@@ -78,8 +78,10 @@ bus_faults:
   - {kind: crash, node: finger2, at_s: 0.5, duration_s: 0.2}
 """)
     out = tmp_path / "out"
-    assert cli.main(["run", str(sc), "--out", str(out), "--no-progress", "--no-plot"]) == 0
+    rc = cli.main(["run", str(sc), "--out", str(out), "--no-progress", "--no-plot"])
     report = json.loads((out / "report.json").read_text())
+    # the run is complete; it exits 3 when the object was lost meanwhile (finger 2 down for 0.2 s drops it)
+    assert rc == (0 if report["outcome"] in ("carried", "held") else 3)
     injected = report["bus"]["faults_injected_by_node"]
     flips = injected["host"]["bitflip"]
     assert flips > 0

@@ -3,7 +3,8 @@
 Each case is a ``cangrip`` command line (with optional standard input and files made for it), what it must
 do (``refuse``: exit non-zero with one clear line on stderr; ``run``: exit 0), and a time bound. A case
 fails on a traceback, a hang (past its bound), a wrong exit status (a refused input with exit 0, a good one
-that fails), a multi-line error, or a process it left running. Prints a table and a summary, and with
+that fails), a multi-line error, a process it left running (2 s after it ended), or an interrupted run whose
+report.json claims it completed. Prints a table and a summary, and with
 ``--markdown FILE`` writes the table for the docs.
 
     python tools/hostile_sweep.py [--jobs 2] [--only SUBSTRING] [--markdown docs/hostile-sweep.md]
@@ -42,8 +43,12 @@ class Case:
     stdin: bytes = b""
     files: dict[str, bytes] = field(default_factory=dict)  # name -> content, made in the case's folder
     timeout_s: float = 120.0
-    signal_after_s: float | None = None  # send SIGINT this long after start (an interrupted run)
-    expect_rc: int | None = None  # an exact exit status (e.g. 130 for SIGINT)
+    signal_after_s: float | None = None  # send ``sig`` this long after start (an interrupted run)
+    expect_rc: int | None = None  # an exact exit status (e.g. 130 for SIGINT, -9 for SIGKILL)
+    sig: int = signal.SIGINT
+    #: "incomplete": {dir}/out/report.json must say complete: false; "none": there must be no report.json
+    #: claiming a complete run (a killed launcher writes none)
+    report: str = ""
 
 
 @dataclass
@@ -179,9 +184,27 @@ def cases() -> list[Case]:
         add(Case("signals", "SIGINT during a run", ["run", "--duration", "60", "--out", "{dir}/out", "--no-progress",
                                                      "--no-plot"], signal_after_s=sig_after, timeout_s=90,
                  expect_rc=130))
+    # ---- signals to a running multi-process run (the launcher only, not its process group): its exit
+    # status, what the report says, and no node process left within ORPHAN_WAIT_S
+    procs = ["run", "--processes", "--bus", "remote", "--duration", "60", "--out", "{dir}/out", "--no-progress",
+             "--no-plot"]
+    for sig, rc, rep in ((signal.SIGINT, 130, "incomplete"), (signal.SIGTERM, 143, "incomplete"),
+                         (signal.SIGKILL, -9, "none")):
+        add(Case("signals", f"{sig.name} to a --processes run", procs, signal_after_s=6.0, timeout_s=90,
+                 expect_rc=rc, sig=sig, report=rep))
+    # ---- control rates: the scenario's rule (multiples of 50 Hz in 100..5000) refused before anything
+    # runs, and every accepted rate carries the object (exit 0; 3 if it were dropped or released)
+    for hz in (10, 20, 100, 500, 1000, 2000, 5000):
+        add(Case("rates", f"control_rate_hz {hz}", ["run", "{dir}/s.yaml", "--out", "{dir}/out", "--no-progress",
+                                                    "--no-plot"], expect="refuse" if hz < 100 else "run",
+                 files={"s.yaml": _yaml(SHORT + f"control_rate_hz: {hz}\n")}, timeout_s=120))
     add(Case("cli", "unknown subcommand", ["frobnicate"], timeout_s=30))
     add(Case("cli", "no subcommand", [], timeout_s=30))
     return c
+
+
+#: how long a case's processes may take to end after it returned (or was killed), s
+ORPHAN_WAIT_S = 2.0
 
 
 def _orphans(marker: str) -> list[int]:
@@ -199,6 +222,19 @@ def _orphans(marker: str) -> list[int]:
     return found
 
 
+def _report_problem(path: Path, want: str) -> str:
+    """What is wrong with the report of an interrupted run ("" when nothing, or nothing was asked)."""
+    if not want:
+        return ""
+    if not path.exists():
+        return "" if want == "none" else "no report.json"
+    try:
+        complete = json.loads(path.read_text()).get("complete")
+    except (OSError, ValueError) as exc:
+        return f"report.json unreadable: {exc}"
+    return "" if complete is False else f"report.json says complete: {complete}"
+
+
 def run_case(case: Case) -> Outcome:
     with tempfile.TemporaryDirectory(prefix="cangrip-sweep-") as d:
         for name, content in case.files.items():
@@ -212,7 +248,7 @@ def run_case(case: Case) -> Outcome:
         try:
             if case.signal_after_s is not None:
                 time.sleep(case.signal_after_s)
-                proc.send_signal(signal.SIGINT)
+                proc.send_signal(case.sig)
             _, err = proc.communicate(case.stdin, timeout=case.timeout_s)
             rc: int | None = proc.returncode
         except subprocess.TimeoutExpired:
@@ -220,8 +256,13 @@ def run_case(case: Case) -> Outcome:
             _, err = proc.communicate()
             rc = None
         wall = time.monotonic() - t0
+        gone_by = time.monotonic() + ORPHAN_WAIT_S
         time.sleep(0.2)
         left = _orphans(marker.split("=", 1)[1])
+        while left and time.monotonic() < gone_by:
+            time.sleep(0.1)
+            left = _orphans(marker.split("=", 1)[1])
+        report_problem = _report_problem(Path(d, "out", "report.json"), case.report)
         for pid in left:
             with contextlib.suppress(OSError):
                 os.kill(pid, signal.SIGKILL)
@@ -234,6 +275,8 @@ def run_case(case: Case) -> Outcome:
         verdict = "traceback"
     elif left:
         verdict = f"left {len(left)} processes running"
+    elif report_problem:
+        verdict = report_problem
     elif case.expect_rc is not None and rc != case.expect_rc:
         verdict = f"exit {rc}, expected {case.expect_rc}"
     elif case.expect == "refuse" and rc == 0:
