@@ -22,7 +22,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--finger", type=int, required=True, help="finger number 1..8")
     parser.add_argument("--bus", default="virtual", help="bus spec: virtual[:CH], socketcan:IF, remote:ws://127.0.0.1:PORT/")
     parser.add_argument("--rate", type=float, default=None, metavar="HZ",
-                        help="control rate of the plant's SYNC, Hz (default: the DBC's ControlPeriodMs)")
+                        help="control rate of the plant's SYNC, Hz, pinned: a host configuring another is "
+                             "refused (default: the DBC's ControlPeriodMs until the host's ConfigWrite "
+                             "control_period sets the scenario's)")
     parser.add_argument("--backend", choices=("filterpy", "scalar"), default="scalar",
                         help="Kalman filter implementation (default scalar; filterpy is the reference)")
     parser.add_argument("--log-level", default="WARNING", help="logging level on stderr (default WARNING)")

@@ -23,6 +23,7 @@ from cangrip.firmware_py.node import McuProgram, NodeConfig
 from cangrip.hil_sim import cli
 from cangrip.hil_sim.scenario import Scenario, SchemaError, load_scenario
 from cangrip.hil_sim.yamlschema import load_text
+from cangrip.host.scenario_map import mcu_config_items
 
 PROTO = dbc.load_protocol()
 
@@ -251,3 +252,11 @@ faults:
     assert rc == 3
     assert "exit 3" in capsys.readouterr().err
     assert math.isfinite(report["object"]["pose_rms_error_m"])
+
+
+def test_the_host_writes_the_period_first_and_only_off_the_dbc_rate() -> None:
+    dbc_s = PROTO.control_period_s
+    at_250 = mcu_config_items(Scenario(), default_period_s=dbc_s)
+    at_100 = mcu_config_items(Scenario(control_rate_hz=100.0), default_period_s=dbc_s)
+    assert ParamId.CONTROL_PERIOD not in {it.param for it in at_250}
+    assert at_100[0].param == ParamId.CONTROL_PERIOD and at_100[0].value == 0.01 and at_100[1:] == at_250
