@@ -19,6 +19,8 @@ import signal
 import sys
 from collections.abc import Sequence
 
+from cangrip.hil_sim.interrupts import exit_status, on_sigterm_raise, signal_name
+
 #: subcommand -> module that implements it (see the module docstring for the protocol)
 COMMANDS: dict[str, str] = {
     "run": "cangrip.hil_sim.run_cli",
@@ -73,14 +75,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"cangrip: unknown command {name!r} (known: {', '.join(COMMANDS)})", file=sys.stderr)
         return 2
-    module = importlib.import_module(COMMANDS[name])
-    parser = argparse.ArgumentParser(prog=f"cangrip {name}", description=getattr(module, "HELP", None))
-    module.configure(parser)
-    ns = parser.parse_args(rest)
+    previous = on_sigterm_raise()  # a command stopped by SIGINT or SIGTERM says so, whenever it came
     try:
+        module = importlib.import_module(COMMANDS[name])
+        parser = argparse.ArgumentParser(prog=f"cangrip {name}", description=getattr(module, "HELP", None))
+        module.configure(parser)
+        ns = parser.parse_args(rest)
         return int(module.main(ns) or 0)
-    except KeyboardInterrupt:
-        return 130
+    except KeyboardInterrupt as exc:
+        why = signal_name(exc)
+        print(f"cangrip {name}: interrupted by {why}", file=sys.stderr)
+        return exit_status(why)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

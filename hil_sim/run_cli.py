@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import dataclasses
 import math
 import signal
@@ -16,6 +15,7 @@ import can
 from cangrip.dbc.candump import LogFrame
 from cangrip.dbc.logs import LogReadError, format_for_write, open_log, write_log
 from cangrip.dbc.transport import make_bus, parse_bus_spec
+from cangrip.hil_sim.interrupts import exit_status, on_sigterm_raise, run_stoppable, signal_name
 from cangrip.hil_sim.outdir import LOCK_NAME, OutputDir, OutputError
 from cangrip.hil_sim.scenario import Scenario, SchemaError, builtin_scenarios, load_scenario, write_scenario
 from cangrip.hil_sim.yamlschema import check_number
@@ -68,15 +68,6 @@ def export_log(folder: Path, name: str) -> None:
         what = ", ".join(f"{n} {why}s" for why, n in sorted(result.dropped.items()))
         print(f"cangrip run: --log {name}: {result.format.title} cannot hold {what}: left out "
               f"({result.written} frames written)", file=sys.stderr)
-
-
-class RunInterrupted(KeyboardInterrupt):
-    """SIGTERM asked the run to stop. A KeyboardInterrupt, so that asyncio stops the loop for it as for
-    SIGINT (any other exception raised by a signal handler would only end the task that happened to run)."""
-
-
-def _raise_interrupted(signum: int, _frame: object) -> None:
-    raise RunInterrupted(signal.Signals(signum).name)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -161,7 +152,7 @@ def main(args: argparse.Namespace) -> int:
     out = Path(args.out)
     progress = not args.no_progress and sys.stderr.isatty()
     mode = f"processes on {args.bus}" if args.processes else "in-process virtual bus"
-    previous = signal.signal(signal.SIGTERM, _raise_interrupted)
+    previous = on_sigterm_raise()
     t0 = time.perf_counter()
     try:
         with OutputDir(out) as od:
@@ -173,17 +164,17 @@ def main(args: argparse.Namespace) -> int:
                     summaries, wall = run_processes(scenario, args.scenario, od.staging, bus_spec=args.bus,
                                                     progress=progress, deadline_s=args.deadline)
                 else:
-                    summaries, wall = asyncio.run(run_inprocess(scenario, od.staging, progress=progress,
+                    summaries, wall = run_stoppable(run_inprocess(scenario, od.staging, progress=progress,
                                                                 deadline_s=args.deadline))
-            except KeyboardInterrupt as exc:  # SIGINT, or SIGTERM as RunInterrupted
-                why = str(exc) if isinstance(exc, RunInterrupted) else "SIGINT"
+            except KeyboardInterrupt as exc:  # SIGINT, or SIGTERM as Interrupted
+                why = signal_name(exc)
                 report = write_outputs(scenario, od.staging, {}, time.perf_counter() - t0, mode=mode, plot=False,
                                        extra={"complete": False, "interrupted_by": why})
                 od.commit()
                 print(f"cangrip run: interrupted by {why} at {report['duration_s']:.3f} s of {scenario.duration_s:g} s "
                       f"simulated; {out / 'run.log'} and {out / 'report.json'} hold what ran (complete: false)",
                       file=sys.stderr)
-                return 130 if why == "SIGINT" else 143
+                return exit_status(why)
             report = write_outputs(scenario, od.staging, summaries, wall, mode=mode, plot=not args.no_plot,
                                    extra={"complete": True})
             if args.log is not None:

@@ -116,3 +116,32 @@ def test_a_bus_that_cannot_be_opened_is_one_line_with_a_hint_before_any_node_sta
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"cangrip run: --bus {bus}: cannot open it") and hint in err[0]
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(("sig", "status"), [("SIGTERM", 143), ("SIGINT", 130)])
+def test_any_command_a_signal_stops_says_so_in_one_line(sig: str, status: int) -> None:
+    """A command that has no interruption of its own (here ``decode -`` waiting on its input) still ends with
+    one line naming the signal and the conventional status, never a traceback or a silent exit."""
+    import os
+    import select
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "cangrip", "decode", "-"], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        assert proc.stdin is not None and proc.stdout is not None
+        proc.stdin.write("(0.000000) vcan0 001#00000000\n")
+        proc.stdin.flush()
+        assert select.select([proc.stdout], [], [], 60)[0], "decode printed nothing within 60 s"
+        assert "SYNC" in proc.stdout.readline()  # decoding, and waiting for the next line
+        proc.send_signal(getattr(signal, sig))
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == status
+    assert err.strip().splitlines() == [f"cangrip decode: interrupted by {sig}"]
