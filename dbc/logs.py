@@ -254,23 +254,32 @@ def _binary_reader(fmt: LogFormat, path: Path) -> Iterator[LogFrame | LogError]:
         reader.stop()
 
 
+def _sniff_line(line: str) -> str | None:
+    """The format one line of a text log shows (asc, trc, csv, candump -L or classic), or None if it shows none."""
+    text = line.strip()
+    if not text or text.startswith("//"):
+        return None  # blank, or an ASC comment before the header, or anything
+    low = text.lower()
+    if low.startswith(("date ", "base ", "begin triggerblock", "internal events logged",
+                       "no internal events logged")):
+        return "asc"
+    if text.startswith(";"):
+        return "trc"
+    if low.startswith("timestamp,arbitration_id"):
+        return "csv"
+    return "candump" if "#" in text else "classic"  # (either is read by read_any_candump)
+
+
+#: how many lines may pass before a text log's format is decided (then: candump)
+SNIFF_LINES = 50
+
+
 def _sniff_text(head: str) -> str:
     """The format of a text log from its first lines: asc, trc, csv, or candump (-L or classic)."""
-    for line in head.splitlines()[:50]:
-        text = line.strip()
-        if not text:
-            continue
-        low = text.lower()
-        if low.startswith(("date ", "base ", "begin triggerblock", "internal events logged",
-                           "no internal events logged")):
-            return "asc"
-        if text.startswith(";"):
-            return "trc"
-        if low.startswith("timestamp,arbitration_id"):
-            return "csv"
-        if text.startswith("//"):
-            continue  # an ASC comment before the header, or anything
-        return "candump" if "#" in text else "classic"  # (either is read by read_any_candump)
+    for line in head.splitlines()[:SNIFF_LINES]:
+        fmt = _sniff_line(line)
+        if fmt is not None:
+            return fmt
     return "candump"
 
 
@@ -310,8 +319,14 @@ class LogReader:
             return
         lines: Iterable[str] = sys.stdin if src == "-" else src  # type: ignore[assignment]
         it = iter(lines)
-        head_lines = list(itertools.islice(it, 50))
-        fmt = self.format or FORMATS[_sniff_text("".join(head_lines))]
+        head_lines: list[str] = []
+        sniffed = None
+        for line in it:  # line by line, so that a live pipe (candump | cangrip decode -) streams from its first frame
+            head_lines.append(line)
+            sniffed = _sniff_line(line)
+            if sniffed is not None or len(head_lines) >= SNIFF_LINES:
+                break
+        fmt = self.format or FORMATS[sniffed or "candump"]
         if fmt.binary:
             raise LogReadError(f"{self.name}: {fmt.title} cannot be read from a stream; give the file")
         self.format = fmt
