@@ -26,7 +26,7 @@ from pathlib import Path
 import can
 import cantools
 
-from cangrip.dbc.e2e import E2EStatus, SequenceChecker, profile2_crc
+from cangrip.dbc.e2e import E2EStatus, SequenceChecker, crc_ok, protect
 from cangrip.dbc.errors import DbcError, EncodeError, UnknownMessageError
 
 #: the committed DBC, the single source of truth for every frame
@@ -377,7 +377,7 @@ def _decode(info: MessageInfo, rows: tuple[_Row, ...], msg: can.Message
         return Rejected(RejectReason.WRONG_LENGTH, msg.arbitration_id, msg.timestamp, info.name, info.finger,
                         f"{len(data)} bytes (dlc {msg.dlc}), expected {info.length}")
     ids = info.e2e_data_ids
-    if ids is not None and data[0] != profile2_crc(data, ids[data[1] & 0x0F]):
+    if ids is not None and not crc_ok(data, ids):
         return Rejected(RejectReason.E2E_CRC, msg.arbitration_id, msg.timestamp, info.name, info.finger)
     bits = int.from_bytes(data, "little")
     values: dict[str, float | None] = {}
@@ -488,8 +488,7 @@ class Encoder:
         ids = self._ids
         if ids is not None:
             counter = self.counter
-            data[1] = counter
-            data[0] = profile2_crc(data, ids[counter & 0x0F])
+            protect(data, counter, ids)
             self.counter = (counter + 1) & 0xFF
         return can.Message(arbitration_id=self.info.frame_id, is_extended_id=False, data=data,
                            dlc=self.info.length, timestamp=0.0 if timestamp is None else timestamp,
