@@ -1,16 +1,20 @@
 """The asyncio transport: ``AsyncBus`` moves raw
 ``can.Message`` frames between such a bus and asyncio code without a thread hop per frame where it can:
 
-* ``doorbell`` mode (python-can ``virtual`` bus, all users in one process): ``VirtualBus.send`` puts the frame
-  straight into every peer's python-can queue, so after a send the sending ``AsyncBus`` rings the doorbell
-  of every ``AsyncBus`` on the same channel; the rung peer drains its python-can queue at once (in the
-  sender's call, no thread, no extra loop iteration) into its own bounded queue and wakes its reader.
-  Frames put on the channel by anything that is not an ``AsyncBus`` (a raw bus in a test, a thread, a
-  ``FaultBus`` releasing a delayed frame) are picked up by a poll every ``poll_interval_s`` (default
-  2 ms), so they arrive late by at most that much.
+* ``doorbell`` mode, the project's in-process channel (:class:`cangrip.dbc.virtual.ChannelBus`, also under
+  a wrapper such as ``FaultBus``): the AsyncBus sets the bus's wake-up hook (``ChannelBus.set_notify``), so
+  every frame queued for it, whoever sent it (another AsyncBus, a raw bus in a test, a thread, a
+  ``FaultBus`` releasing a delayed frame), rings it at once: in the sender's call when the sender runs in
+  this event loop's thread (no thread hop, no extra loop iteration), else through
+  ``loop.call_soon_threadsafe``. The rung AsyncBus drains the bus (``ChannelBus.recv_batch``, or ``recv(0)``
+  through a wrapper) into its own bounded queue and wakes its reader. A wrapper that may release frames by
+  time is also polled every ``poll_interval_s`` (default 2 ms).
+* python-can's own ``VirtualBus`` (no wake-up hook of its own): an AsyncBus that sends on it rings the
+  AsyncBuses of the same channel (same ``channel_info``) in this process after the send; frames from other
+  senders arrive by the poll.
 * ``fd`` mode (socketcan and anything else python-can gives a selectable ``fileno()``): ``loop.add_reader``.
-* ``thread`` mode (remote and other buses without a usable file descriptor): a reader thread hands frames
-  over with ``loop.call_soon_threadsafe`` (one thread hop per batch of frames).
+* ``thread`` mode (remote, slcan, serial and other buses without a usable file descriptor): a reader thread
+  hands frames over with ``loop.call_soon_threadsafe`` (one thread hop per batch of frames).
 
 Every ``AsyncBus`` has a bounded receive queue; when it is full the policy ``"drop-oldest"`` (default: the
 freshest frame is kept, which is what a controller wants) or ``"drop-newest"`` applies, and every dropped
@@ -31,6 +35,7 @@ import can
 from can.interfaces.virtual import VirtualBus
 
 from cangrip.dbc.candump import CandumpWriter
+from cangrip.dbc.virtual import ChannelBus
 
 __all__ = [
     "AsyncBus",
@@ -70,12 +75,12 @@ class AsyncBusStats:
     rx_overflow: int = 0  #: frames dropped by the receive queue's overflow policy
     rx_max_depth: int = 0  #: highest receive queue depth seen
     recv_errors: int = 0  #: exceptions raised by the bus while reading (counted, never propagated)
-    doorbells: int = 0  #: times a peer's send rang this bus's doorbell (a bare virtual bus: with frames waiting)
+    doorbells: int = 0  #: wake-ups: frames the channel announced (ChannelBus), or a peer's send (python-can virtual)
     max_send_block_s: float = 0.0  #: longest time one send attempt held the event loop, s (peer drains too)
     last_error: str = ""  #: text of the last send/receive error
 
 
-# channel id -> AsyncBuses in doorbell mode on that channel (copy-on-write tuples, safe to read anywhere)
+# python-can VirtualBus channel_info -> AsyncBuses in doorbell mode on it (copy-on-write tuples, safe to read anywhere)
 _doorbells: dict[Any, tuple[AsyncBus, ...]] = {}
 _doorbells_lock = threading.Lock()
 
@@ -90,9 +95,11 @@ class AsyncBus:
     :param bus: the python-can bus (or a wrapper such as ``FaultBus``) to move frames on.
     :param rx_queue_size: bound of the receive queue, frames.
     :param overflow: ``"drop-oldest"`` or ``"drop-newest"`` when the receive queue is full.
-    :param poll_interval_s: period of the fallback poll in doorbell mode (frames from non-AsyncBus
-        senders) and for wrapped buses that may release frames by time; ``None`` disables it.
-    :param mode: ``"auto"`` (doorbell for virtual, fd for socketcan, thread otherwise) or a forced mode.
+    :param poll_interval_s: period of the fallback poll for wrapped buses that may release frames by time
+        and for python-can's own VirtualBus (frames from non-AsyncBus senders); ``None`` disables it. A
+        bare ChannelBus is never polled: it announces every frame.
+    :param mode: ``"auto"`` (doorbell for the in-process channel, fd for socketcan, thread otherwise) or a
+        forced mode.
     """
 
     def __init__(
@@ -119,8 +126,11 @@ class AsyncBus:
         self._wrapped = self._inner is not bus
         #: a bare python-can VirtualBus: send with an immutable payload (see ``_send_frozen``)
         self._frozen_payload = isinstance(bus, VirtualBus)
-        #: its receive queue's deque (a bare VirtualBus): a peer's send rings this bus only if it holds frames
-        self._vqueue: collections.deque[can.Message] | None = bus.queue.queue if isinstance(bus, VirtualBus) else None
+        #: the bus itself when it is a bare ChannelBus: drained with its recv_batch()
+        self._batch_bus: ChannelBus | None = bus if isinstance(bus, ChannelBus) else None
+        self._thread_id = threading.get_ident()
+        self._draining = False
+        self._drain_again = False
         self.rx_queue_size = rx_queue_size
         self.overflow: OverflowPolicy = overflow
         self.poll_interval_s = poll_interval_s
@@ -133,8 +143,9 @@ class AsyncBus:
         self._fd: int | None = None
         self._thread: threading.Thread | None = None
         self._thread_stop = threading.Event()
-        self._channel_key: Any = None
+        self._channel_key: Any = None  # python-can VirtualBus only: its channel_info, the peers' doorbell key
         self._ring_self = False
+        self._notified_bus: ChannelBus | None = None
         self.mode: Mode = self._pick_mode(mode)
         self._start()
 
@@ -144,11 +155,11 @@ class AsyncBus:
         if mode not in ("auto", "doorbell", "fd", "thread"):
             raise ValueError(f"AsyncBus: mode must be auto, doorbell, fd or thread, got {mode!r}")
         inner = self._inner
-        if mode == "doorbell" and not isinstance(inner, VirtualBus):
-            raise ValueError(f"AsyncBus: doorbell mode needs a virtual bus, got {type(inner).__name__}")
+        if mode == "doorbell" and not isinstance(inner, (ChannelBus, VirtualBus)):
+            raise ValueError(f"AsyncBus: doorbell mode needs an in-process bus, got {type(inner).__name__}")
         if mode != "auto":
             return mode
-        if isinstance(inner, VirtualBus):
+        if isinstance(inner, (ChannelBus, VirtualBus)):
             return "doorbell"
         if type(inner).__name__ == "SocketcanBus":
             return "fd"
@@ -157,11 +168,15 @@ class AsyncBus:
     def _start(self) -> None:
         if self.mode == "doorbell":
             inner = self._inner
-            assert isinstance(inner, VirtualBus)
-            self._channel_key = inner.channel_id
-            self._ring_self = bool(inner.receive_own_messages)
-            with _doorbells_lock:
-                _doorbells[self._channel_key] = (*_doorbells.get(self._channel_key, ()), self)
+            if isinstance(inner, ChannelBus):
+                inner.set_notify(self._notified)
+                self._notified_bus = inner
+            else:
+                assert isinstance(inner, VirtualBus)
+                self._channel_key = inner.channel_info
+                self._ring_self = bool(inner.receive_own_messages)
+                with _doorbells_lock:
+                    _doorbells[self._channel_key] = (*_doorbells.get(self._channel_key, ()), self)
         elif self.mode == "fd":
             self._fd = self.bus.fileno()
             self._loop.add_reader(self._fd, self._drain)
@@ -171,7 +186,10 @@ class AsyncBus:
         # in thread mode only the reader thread touches bus.recv (a wrapper need not be thread-safe)
         if self.mode == "thread":
             return
-        if self.poll_interval_s is not None and (self.mode == "doorbell" or self._wrapped):
+        # a bare ChannelBus announces every frame: no poll; a wrapper may release frames by time, and
+        # python-can's VirtualBus announces nothing itself
+        if self.poll_interval_s is not None and (self._wrapped or (self.mode == "doorbell"
+                                                                   and self._batch_bus is None)):
             self._poll_handle = self._loop.call_later(self.poll_interval_s, self._poll)
         self._drain()
 
@@ -188,6 +206,8 @@ class AsyncBus:
         if self._poll_handle is not None:
             self._poll_handle.cancel()
             self._poll_handle = None
+        if self._notified_bus is not None:
+            self._notified_bus.set_notify(None)
         if self._channel_key is not None:
             with _doorbells_lock:
                 rest = tuple(b for b in _doorbells.get(self._channel_key, ()) if b is not self)
@@ -295,8 +315,6 @@ class AsyncBus:
         for peer in _doorbells.get(self._channel_key, ()):
             if peer is self and not self._ring_self:
                 continue
-            if peer._vqueue is not None and not peer._vqueue:
-                continue  # a bare VirtualBus that got nothing (its filters): its drain would find nothing
             if peer._loop is running:
                 peer._ring()
             else:  # same channel, other event loop (another thread)
@@ -306,6 +324,14 @@ class AsyncBus:
     def _ring(self) -> None:
         self.stats.doorbells += 1
         self._drain()
+
+    def _notified(self) -> None:
+        """The ChannelBus's wake-up hook: drain now in this loop's thread, else from this loop."""
+        if threading.get_ident() == self._thread_id:
+            self._ring()
+        else:  # a sender in another thread
+            with contextlib.suppress(RuntimeError):  # the loop is closed
+                self._loop.call_soon_threadsafe(self._ring)
 
     # ---------------------------------------------------------------- receiving
 
@@ -318,18 +344,69 @@ class AsyncBus:
             self._poll_handle = self._loop.call_later(self.poll_interval_s, self._poll)
 
     def _drain(self) -> None:
-        """Move every frame the bus has ready into the receive queue (non-blocking, never raises)."""
+        """Move every frame the bus has ready into the receive queue (non-blocking, never raises).
+
+        Re-entered from within (a wrapper's recv that sends, e.g. a ``FaultBus`` releasing a delayed
+        frame onto a channel that rings this bus), it only asks the running drain for one more pass.
+        """
         if self._closed:
             return
-        if self._frozen_payload:
-            self._drain_virtual()
+        if self._draining:
+            self._drain_again = True
             return
+        self._draining = True
+        try:
+            got = False
+            while True:
+                self._drain_again = False
+                if self._batch_bus is not None:
+                    got = self._drain_batch(self._batch_bus) or got
+                elif self._frozen_payload:
+                    got = self._drain_contract() or got
+                else:
+                    got = self._drain_recv() or got
+                if not self._drain_again or self._closed:
+                    break
+        finally:
+            self._draining = False
+        if got:
+            self._wake_one()
+
+    def _drain_batch(self, bus: ChannelBus) -> bool:
+        try:
+            frames = bus.recv_batch()
+        except Exception as exc:  # a failing bus is counted, never kills the loop
+            self.stats.recv_errors += 1
+            self.stats.last_error = f"recv: {type(exc).__name__}: {exc}"
+            return False
+        for msg in frames:
+            self._push(msg)
+        return bool(frames)
+
+    def _drain_contract(self) -> bool:
+        """A bare python-can bus read through ``can.BusABC``'s implementer contract: ``_recv_internal(0)``
+        until it has nothing, each frame through ``_matches_filters`` unless the bus filtered it already
+        (what ``recv(0)`` does, without stopping at the first frame the filters reject)."""
         bus = self.bus
-        inner_queue = getattr(self._inner, "queue", None) if not self._wrapped else None
+        got = False
+        try:
+            while True:
+                msg, filtered = bus._recv_internal(0.0)
+                if msg is None:
+                    break
+                if filtered or bus._matches_filters(msg):
+                    self._push(msg)
+                    got = True
+        except Exception as exc:  # a failing bus is counted, never kills the loop
+            self.stats.recv_errors += 1
+            self.stats.last_error = f"recv: {type(exc).__name__}: {exc}"
+        return got
+
+    def _drain_recv(self) -> bool:
+        """Any other bus (a wrapper, an fd bus): ``recv(0)`` until it returns None."""
+        bus = self.bus
         got = False
         while True:
-            if got and inner_queue is not None and inner_queue.empty():
-                break  # spare the trailing empty recv (an exception inside queue.get): half the calls
             try:
                 msg = bus.recv(timeout=0.0)
             except Exception as exc:  # a failing bus is counted, never kills the loop
@@ -337,44 +414,10 @@ class AsyncBus:
                 self.stats.last_error = f"recv: {type(exc).__name__}: {exc}"
                 break
             if msg is None:
-                # BusABC.recv(0) returns None after one frame rejected by the bus's own filters
-                if inner_queue is not None and not inner_queue.empty():
-                    continue
                 break
             self._push(msg)
             got = True
-        if got:
-            self._wake_one()
-
-    def _drain_virtual(self) -> None:
-        """``_drain`` for a bare VirtualBus: its receive queue read directly, python-can's filters applied.
-
-        This is what ``BusABC.recv(0)`` does on a VirtualBus (open check, ``queue.get``, the bus' own
-        filters) without its timing loop and per-frame debug log, and with the queue's lock taken once
-        for all the frames waiting (``queue.Queue.get`` takes it per frame): a third of the cost here.
-        """
-        bus = self.bus
-        assert isinstance(bus, VirtualBus)
-        q = bus.queue
-        got = False
-        try:
-            bus._check_if_open()
-            if not q.queue:  # the deque's length: exact under the GIL, no lock needed to see it is empty
-                return
-            with q.mutex:  # every frame queued now, in one hold of the queue's lock (what get() takes)
-                frames = list(q.queue)
-                q.queue.clear()
-                if q.maxsize > 0:  # only a bounded queue can have a put() waiting for room
-                    q.not_full.notify_all()
-            for msg in frames:
-                if bus._matches_filters(msg):
-                    self._push(msg)
-                    got = True
-        except Exception as exc:  # a failing bus is counted, never kills the loop
-            self.stats.recv_errors += 1
-            self.stats.last_error = f"recv: {type(exc).__name__}: {exc}"
-        if got:
-            self._wake_one()
+        return got
 
     def _push(self, msg: can.Message) -> None:
         q = self._rxq

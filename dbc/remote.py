@@ -65,6 +65,10 @@ def start_remote_server(port: int = 0, channel_spec: str = "virtual:remote") -> 
     config = parse_bus_spec(channel_spec)
     if config["interface"] == "remote":
         raise ValueError(f"start_remote_server: channel spec {channel_spec!r} cannot itself be remote")
+    if config["interface"] == "virtual":  # the project's in-process channel: make_bus("virtual:ch") sees it
+        config = {"interface": "cangrip", "channel": config["channel"], "ignore_config": True}
+    else:  # exactly the spec's bus, not merged with python-can's configuration
+        config["ignore_config"] = True
 
     class _TrackedServer(RemoteServer):
         """RemoteServer that remembers its handler threads and client sockets so stop() can join them."""

@@ -15,6 +15,8 @@ import pytest
 from can.interfaces.virtual import channels as _virtual_channels
 from hypothesis import settings
 
+from cangrip.dbc.virtual import open_channels
+
 settings.register_profile("cangrip", derandomize=True, database=None, print_blob=True)
 settings.register_profile("explore", derandomize=False, print_blob=True)
 settings.load_profile("cangrip")
@@ -30,12 +32,13 @@ def vchannel(request: pytest.FixtureRequest) -> str:
 
 @pytest.fixture
 def no_leaks() -> Iterator[None]:
-    """Fail the test if it leaves a python-can virtual channel or a thread open (as python-can's conftest).
+    """Fail the test if it leaves a virtual channel (the project's or python-can's) or a thread open.
 
     Opt in with ``@pytest.mark.usefixtures("no_leaks")`` or ``pytestmark``. Threads get 2 s to end.
     """
     threads_before = set(threading.enumerate())
     channels_before = set(_virtual_channels)
+    ours_before = open_channels()
     yield
     deadline = time.monotonic() + 2.0
     while True:
@@ -43,7 +46,7 @@ def no_leaks() -> Iterator[None]:
         if not extra or time.monotonic() > deadline:
             break
         time.sleep(0.01)
-    leaked_channels = set(_virtual_channels) - channels_before
+    leaked_channels = (set(_virtual_channels) - channels_before) | (open_channels() - ours_before)
     names = sorted(map(str, leaked_channels))
     assert not leaked_channels, f"test left python-can virtual channel(s) open: {names}"
     assert not extra, f"test left thread(s) running: {[t.name for t in extra]}"

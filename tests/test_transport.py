@@ -1,4 +1,5 @@
-"""Tests of dbc/transport.py over real python-can virtual buses (and a real python-can-remote server)."""
+"""Tests of dbc/transport.py, dbc/virtual.py and dbc/asyncbus.py over real buses: the project's in-process
+channel, python-can's own VirtualBus as the independent truth, and a real python-can-remote server."""
 
 from __future__ import annotations
 
@@ -8,13 +9,12 @@ import threading
 import can
 import pytest
 from can.interfaces.virtual import VirtualBus
-from can.interfaces.virtual import channels as virtual_channels
 
 from cangrip.dbc.asyncbus import AsyncBus, TransportClosed
 from cangrip.dbc.faultbus import Delay, FaultBus
 from cangrip.dbc.remote import start_remote_server
 from cangrip.dbc.transport import make_bus, parse_bus_spec
-from cangrip.dbc.virtual import FilteringVirtualBus
+from cangrip.dbc.virtual import ChannelBus, open_channels
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 
@@ -64,7 +64,7 @@ def test_specs_map_to_python_can_interfaces() -> None:
 def test_virtual_bus_does_not_receive_its_own_frames(vchannel: str) -> None:
     a, b = make_bus(f"virtual:{vchannel}"), make_bus(f"virtual:{vchannel}")
     try:
-        assert isinstance(a, VirtualBus)
+        assert isinstance(a, ChannelBus) and not isinstance(a, VirtualBus)
         a.send(frame(7))
         got = b.recv(timeout=1.0)
         assert got is not None and index(got) == 7
@@ -118,18 +118,40 @@ async def test_several_buses_on_one_channel_each_get_the_others_frames(vchannel:
             await ab.aclose()
 
 
-async def test_frames_from_a_raw_bus_and_a_thread_arrive_by_the_poll(vchannel: str) -> None:
+async def test_frames_from_a_raw_bus_and_a_thread_ring_the_reader_without_a_poll(vchannel: str) -> None:
     raw = make_bus(f"virtual:{vchannel}")
     try:
-        async with AsyncBus(make_bus(f"virtual:{vchannel}"), poll_interval_s=0.001) as ab:
-            raw.send(frame(1))
-            t = threading.Thread(target=lambda: raw.send(frame(2)))
+        async with AsyncBus(make_bus(f"virtual:{vchannel}"), poll_interval_s=None) as ab:
+            raw.send(frame(1))  # this thread: drained inside the send
+            assert ab.pending() == 1
+            t = threading.Thread(target=lambda: raw.send(frame(2)))  # another thread: via the loop
             t.start()
             t.join()
             first, second = await ab.recv(2.0), await ab.recv(2.0)
             assert first is not None and second is not None
             assert [index(first), index(second)] == [1, 2]
-            assert ab.stats.doorbells == 0
+            assert ab.stats.doorbells == 2
+    finally:
+        raw.shutdown()
+
+
+async def test_python_cans_own_virtual_bus_still_works_under_asyncbus(vchannel: str) -> None:
+    """python-can's VirtualBus (no wake-up hook): peers rung by an AsyncBus sender, a raw sender by the
+    poll, and its own filters applied to every waiting frame (not only up to the first rejected one)."""
+    raw = VirtualBus(channel=vchannel)
+    try:
+        async with (
+            AsyncBus(VirtualBus(channel=vchannel), poll_interval_s=None) as tx,
+            AsyncBus(VirtualBus(channel=vchannel, can_filters=[{"can_id": 0x101, "can_mask": 0x7FF}]),
+                     poll_interval_s=0.001) as rx,
+        ):
+            assert tx.mode == rx.mode == "doorbell"
+            for i, arb in enumerate([0x100, 0x101, 0x102, 0x101]):
+                await tx.send(frame(i, arb))
+            assert [index(m) for m in [rx.recv_nowait(), rx.recv_nowait()] if m] == [1, 3]
+            raw.send(frame(7, 0x101))
+            got = await rx.recv(2.0)
+            assert got is not None and index(got) == 7
     finally:
         raw.shutdown()
 
@@ -274,7 +296,7 @@ async def test_close_shuts_the_bus_wakes_readers_and_refuses_use(vchannel: str) 
         await ab.send(frame(3))
     await ab.aclose()  # idempotent
     await peer.aclose()
-    assert vchannel not in virtual_channels
+    assert vchannel not in open_channels()
 
 
 async def test_pending_reader_gets_transport_closed(vchannel: str) -> None:
@@ -411,7 +433,7 @@ async def test_clients_close_cleanly_after_the_server_is_gone() -> None:
     assert c1.bus._is_shutdown and c2.bus._is_shutdown
 
 
-# ---------------------------------------------------------------------------------------- FilteringVirtualBus
+# ---------------------------------------------------------------------------------------- ChannelBus
 
 FILTER_SETS = [
     # exact standard ids (the nodes' filters: the fast path)
@@ -429,93 +451,181 @@ def mixed_frames() -> list[can.Message]:
 
 
 def drain_all(bus: can.BusABC) -> list[tuple[int, bool, bytes]]:
+    """Every frame the bus lets through now (a python-can VirtualBus's recv(0) returns None at a frame its
+    filters reject, with more queued: its queue says when it is empty)."""
     out = []
-    while (m := bus.recv(0.0)) is not None or bus.queue.qsize():  # type: ignore[attr-defined]
+    while (m := bus.recv(0.0)) is not None or (isinstance(bus, VirtualBus) and bus.queue.qsize()):
         if m is not None:
             out.append((m.arbitration_id, m.is_extended_id, bytes(m.data)))
     return out
 
 
 @pytest.mark.parametrize("filters", FILTER_SETS)
-def test_filtering_bus_gets_what_python_cans_own_filter_lets_through_and_queues_nothing_else(
+def test_channel_bus_gets_what_python_cans_own_filter_lets_through_and_queues_nothing_else(
         vchannel: str, filters: list) -> None:
     tx = make_bus(f"virtual:{vchannel}")
     filtered = make_bus(f"virtual:{vchannel}", can_filters=filters)
-    truth = VirtualBus(channel=vchannel, can_filters=filters)  # python-can: copies every frame, filters in recv
+    # the truth: python-can's VirtualBus world (its own registry), which copies every frame, filters in recv
+    truth_tx, truth = VirtualBus(channel=vchannel), VirtualBus(channel=vchannel, can_filters=filters)
     try:
         frames = mixed_frames()
         for m in frames:
             tx.send(m)
+            truth_tx.send(m)
         assert truth.queue.qsize() == len(frames)
         want = drain_all(truth)
         assert 0 < len(want) < len(frames)
-        assert filtered.queue.qsize() == len(want)  # the rejected frames were never copied
+        assert isinstance(filtered, ChannelBus)
+        assert filtered.pending() == len(want)  # the rejected frames were never copied
         assert drain_all(filtered) == want
     finally:
-        for b in (tx, filtered, truth):
+        for b in (tx, filtered, truth_tx, truth):
             b.shutdown()
 
 
-def test_filters_changed_later_apply_to_later_frames_and_plain_peers_get_everything(vchannel: str) -> None:
+def test_filters_changed_later_apply_to_later_frames_and_unfiltered_peers_get_everything(vchannel: str) -> None:
     tx = make_bus(f"virtual:{vchannel}")
     rx = make_bus(f"virtual:{vchannel}", can_filters=FILTER_SETS[0])
-    plain = VirtualBus(channel=vchannel)
+    peer = make_bus(f"virtual:{vchannel}")
+    other_world = VirtualBus(channel=vchannel)  # python-can's registry: never sees the channel
     try:
         tx.send(frame(1, 0x101))
         tx.send(frame(2, 0x102))
         rx.set_filters(None)
         tx.send(frame(3, 0x102))
         assert [index(m) for m in iter(lambda: rx.recv(0.0), None)] == [1, 3]
-        assert [index(m) for m in iter(lambda: plain.recv(0.0), None)] == [1, 2, 3]
+        assert [index(m) for m in iter(lambda: peer.recv(0.0), None)] == [1, 2, 3]
         rx.set_filters(FILTER_SETS[0])
-        plain.send(frame(4, 0x102))  # a plain VirtualBus sender copies to everyone: rx's recv still filters
-        plain.send(frame(5, 0x101))
+        peer.send(frame(4, 0x102))
+        peer.send(frame(5, 0x101))
         assert drain_all(rx) == [(0x101, False, (5).to_bytes(4, "little"))]
+        assert other_world.recv(0.0) is None
     finally:
-        for b in (tx, rx, plain):
+        for b in (tx, rx, peer, other_world):
             b.shutdown()
 
 
 def test_recorder_sees_each_frame_once_in_send_order_with_the_receivers_timestamp(vchannel: str) -> None:
     a, b = make_bus(f"virtual:{vchannel}"), make_bus(f"virtual:{vchannel}")
     rec_bus = make_bus(f"virtual:{vchannel}")
-    plain = VirtualBus(channel=vchannel)  # the truth: python-can's copy of every frame, in order
+    listener = make_bus(f"virtual:{vchannel}")
     seen: list[tuple[int, bytes, float]] = []
     try:
-        assert isinstance(rec_bus, FilteringVirtualBus)
+        assert isinstance(rec_bus, ChannelBus)
         rec_bus.start_recording(lambda m, ts: seen.append((m.arbitration_id, bytes(m.data), ts)))
-        for i in range(6):
-            (a if i % 2 else b).send(frame(i, 0x100 + i))
+        sent = [frame(i, 0x100 + i) for i in range(6)]
+        for i, m in enumerate(sent):
+            (a if i % 2 else b).send(m)
         rec_bus.stop_recording()
         a.send(frame(9))
-        got = [(m.arbitration_id, bytes(m.data), m.timestamp) for m in iter(lambda: plain.recv(0.0), None)]
+        got = [(m.arbitration_id, bytes(m.data), m.timestamp) for m in iter(lambda: listener.recv(0.0), None)]
+        assert [(s, d) for s, d, _ in seen] == [(m.arbitration_id, bytes(m.data)) for m in sent]
         assert seen == got[:6] and len(got) == 7
-        assert rec_bus.queue.qsize() == 0  # a recorder takes no copies
+        assert rec_bus.pending() == 0  # a recorder takes no copies
         with pytest.raises(TypeError):
             rec_bus.start_recording(None)  # type: ignore[arg-type]
     finally:
-        for bus in (a, b, rec_bus, plain):
+        for bus in (a, b, rec_bus, listener):
             bus.shutdown()
 
 
 @pytest.mark.parametrize("payload", [bytearray(b"\x01\x02\x03"), b"\x01\x02\x03"])
-def test_filtering_bus_copies_are_python_cans_copies(vchannel: str, payload: bytes) -> None:
-    """Every slot of a receiver's copy equals the copy a plain python-can VirtualBus got from the same
-    send (same timestamp), and each copy owns its payload."""
-    tx = make_bus(f"virtual:{vchannel}")
+def test_channel_bus_copies_are_python_cans_copies(vchannel: str, payload: bytes) -> None:
+    """Every slot of a receiver's copy equals the copy python-can's VirtualBus makes of the same frame
+    (both senders keep the frame's timestamp), and each copy owns its payload."""
+    tx = make_bus(f"virtual:{vchannel}", preserve_timestamps=True)
     rx = make_bus(f"virtual:{vchannel}")
-    plain = VirtualBus(channel=vchannel)
+    plain_tx, plain = VirtualBus(channel=vchannel, preserve_timestamps=True), VirtualBus(channel=vchannel)
     try:
-        for msg in (can.Message(arbitration_id=0x123, data=payload, is_extended_id=False),
+        for msg in (can.Message(arbitration_id=0x123, data=payload, is_extended_id=False, timestamp=12.5),
                     can.Message(arbitration_id=0x1ABCDE, data=b"\xff" * 12, is_fd=True, bitrate_switch=True),
                     can.Message(arbitration_id=0x55, is_remote_frame=True, dlc=4, is_extended_id=False)):
             msg.data = payload if msg.arbitration_id == 0x123 else msg.data  # type: ignore[assignment]
             tx.send(msg)
+            plain_tx.send(msg)
             got, want = rx.recv(0.0), plain.recv(0.0)
             assert got is not None and want is not None
             for slot in can.Message.__slots__:
                 assert getattr(got, slot) == getattr(want, slot), slot
             assert type(got.data) is bytearray and got.data is not want.data and got.data is not msg.data
     finally:
-        for b in (tx, rx, plain):
+        for b in (tx, rx, plain_tx, plain):
             b.shutdown()
+
+
+def test_notify_hook_runs_once_per_frame_queued_for_the_bus(vchannel: str) -> None:
+    tx = make_bus(f"virtual:{vchannel}")
+    rx = make_bus(f"virtual:{vchannel}", can_filters=FILTER_SETS[0])
+    assert isinstance(rx, ChannelBus)
+    calls: list[int] = []
+    try:
+        rx.set_notify(lambda: calls.append(rx.pending()))
+        for arb in (0x101, 0x102, 0x245, 0x300):
+            tx.send(frame(0, arb))
+        assert calls == [1, 2]  # the accepted frames, each announced once it is queued
+        assert [m.arbitration_id for m in rx.recv_batch()] == [0x101, 0x245] and rx.recv_batch() == []
+        rx.set_notify(None)
+        tx.send(frame(1, 0x101))
+        assert calls == [1, 2] and rx.pending() == 1
+        with pytest.raises(TypeError):
+            rx.set_notify(3)  # type: ignore[arg-type]
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+
+
+def test_blocking_recv_is_woken_by_a_send_from_another_thread(vchannel: str) -> None:
+    rx = make_bus(f"virtual:{vchannel}")
+    tx = make_bus(f"virtual:{vchannel}")
+    started = threading.Event()
+
+    def later() -> None:
+        started.wait(5.0)
+        tx.send(frame(5))
+
+    t = threading.Thread(target=later)
+    t.start()
+    try:
+        started.set()
+        got = rx.recv(timeout=10.0)
+        assert got is not None and index(got) == 5 and got.is_rx and got.channel == vchannel
+    finally:
+        t.join()
+        rx.shutdown()
+        tx.shutdown()
+
+
+def test_bounded_queue_refuses_at_once_with_timeout_0_and_waits_for_room_otherwise(vchannel: str) -> None:
+    small = make_bus(f"virtual:{vchannel}", rx_queue_size=1)
+    other = make_bus(f"virtual:{vchannel}")
+    tx = make_bus(f"virtual:{vchannel}")
+    try:
+        tx.send(frame(0), timeout=0)
+        with pytest.raises(can.CanOperationError, match="one or more recipients"):
+            tx.send(frame(1), timeout=0)  # small is full; other still got it
+        assert [index(m) for m in iter(lambda: other.recv(0.0), None)] == [0, 1]
+        t = threading.Thread(target=lambda: tx.send(frame(2), timeout=30.0))  # waits for small to have room
+        t.start()
+        first = small.recv(5.0)
+        t.join()
+        second = small.recv(5.0)
+        assert first is not None and second is not None and [index(first), index(second)] == [0, 2]
+        with pytest.raises(ValueError, match="rx_queue_size"):
+            ChannelBus(vchannel, rx_queue_size=-1)
+    finally:
+        for b in (small, other, tx):
+            b.shutdown()
+
+
+def test_shut_down_bus_refuses_use_and_the_last_one_ends_the_channel(vchannel: str) -> None:
+    a, b = make_bus(f"virtual:{vchannel}"), make_bus(f"virtual:{vchannel}")
+    assert vchannel in open_channels() and a.state is can.BusState.ACTIVE
+    a.shutdown()
+    a.shutdown()  # idempotent
+    with pytest.raises(can.CanOperationError):
+        a.recv(0.0)
+    with pytest.raises(can.CanOperationError):
+        a.send(frame(0))
+    assert vchannel in open_channels()
+    b.shutdown()
+    assert vchannel not in open_channels()
