@@ -12,7 +12,7 @@ import sys
 
 from cangrip.firmware_py.estimator import KalmanBackend
 from cangrip.firmware_py.node import McuNode, NodeConfig
-from cangrip.hil_sim.cli_bus import open_cli_bus
+from cangrip.hil_sim.cli_bus import add_bus_argument, open_cli_bus
 
 HELP = "run one finger MCU node on a bus until SIGTERM/SIGINT (prints READY, then a JSON summary)"
 
@@ -20,7 +20,7 @@ HELP = "run one finger MCU node on a bus until SIGTERM/SIGINT (prints READY, the
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of `cangrip mcu`."""
     parser.add_argument("--finger", type=int, required=True, help="finger number 1..8")
-    parser.add_argument("--bus", default="virtual", help="bus spec: virtual[:CH], socketcan:IF, remote:ws://127.0.0.1:PORT/")
+    add_bus_argument(parser)
     parser.add_argument("--rate", type=float, default=None, metavar="HZ",
                         help="control rate of the plant's SYNC, Hz (default: the DBC's ControlPeriodMs)")
     parser.add_argument("--backend", choices=("filterpy", "scalar"), default="scalar",

@@ -36,6 +36,7 @@ import can
 from cangrip import dbc
 from cangrip.dbc.transport import make_bus
 from cangrip.firmware_py.node import McuNode
+from cangrip.hil_sim.cli_bus import add_bus_argument
 from cangrip.hil_sim.jsonout import to_jsonable
 from cangrip.hil_sim.plant_node import PlantNode
 from cangrip.hil_sim.scenario import Scenario, SchemaError, load_scenario
@@ -145,7 +146,7 @@ async def _amain(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """``python -m cangrip.hil_sim.bench_rig``: the rig as its own process; returns the exit status."""
     ap = argparse.ArgumentParser(prog="python -m cangrip.hil_sim.bench_rig", description=__doc__.splitlines()[0])
-    ap.add_argument("--bus", required=True, metavar="SPEC", help="socketcan:vcan0 or remote:ws://127.0.0.1:PORT")
+    add_bus_argument(ap)
     ap.add_argument("--scenario", default="default", help="a scenario file or built-in name")
     ap.add_argument("--no-host-ticks", action="store_true", help="the plant does not wait for HostTick")
     ap.add_argument("--realtime", action="store_true", help="pace ticks by the wall clock")

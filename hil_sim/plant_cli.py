@@ -17,7 +17,7 @@ import json
 import signal
 import sys
 
-from cangrip.hil_sim.cli_bus import open_cli_bus
+from cangrip.hil_sim.cli_bus import BUS_HELP, add_bus_argument, open_cli_bus
 from cangrip.hil_sim.plant_node import PlantNode, PlantSummary
 from cangrip.hil_sim.scenario import SchemaError, load_scenario
 
@@ -26,10 +26,9 @@ HELP = "the plant emulator node: SYNC time master, sensor frames, integrates on 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``cangrip plant``."""
-    parser.add_argument("--bus", required=True, help="bus spec, e.g. virtual:cangrip, socketcan:vcan0, "
-                        "remote:ws://127.0.0.1:PORT/ (the control bus; also the plant I/O unless --io-bus)")
-    parser.add_argument("--io-bus", default=None,
-                        help="bus spec of a separate plant I/O bus (SYNC, Encoders, TipForce, ActuatorTorque)")
+    add_bus_argument(parser, help=f"the control bus; also the plant I/O unless --io-bus. {BUS_HELP}")
+    add_bus_argument(parser, "--io-bus", help="bus spec of a separate plant I/O bus (SYNC, Encoders, TipForce, "
+                     "ActuatorTorque); default: none, the I/O is on --bus")
     parser.add_argument("--scenario", default=None, help="scenario YAML file or built-in name (default: default)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
                         help="override the scenario's mode")

@@ -31,6 +31,8 @@ import can
 from cangrip import dbc
 from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.candump import LogError, LogFrame, read_log
+from cangrip.dbc.transport import configured_spec
+from cangrip.hil_sim.cli_bus import BUS_HELP, add_bus_argument
 
 HELP = "play a candump -L log onto a bus (recorded timing x speed, --fast, --loop), or --drive it closed-loop"
 
@@ -254,8 +256,8 @@ async def replay(abus: AsyncBus, frames: Sequence[can.Message], *, speed: float 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``cangrip replay``."""
     parser.add_argument("log", help="candump -L log file (- = standard input)")
-    parser.add_argument("--bus", metavar="SPEC",
-                        help="where to play it: virtual:CH, socketcan:vcan0, remote:ws://127.0.0.1:PORT")
+    add_bus_argument(parser, help=f"where to play it. {BUS_HELP}; without --bus and without a python-can "
+                     "configuration: --drive is needed")
     pace = parser.add_mutually_exclusive_group()
     pace.add_argument("--speed", type=float, default=1.0, metavar="X",
                       help="play at X times the recorded speed (default 1)")
@@ -283,8 +285,14 @@ def main(args: argparse.Namespace) -> int:
 
         return drive_main(args.log, out=args.out, scenario=args.scenario)
     if not args.bus:
-        print("cangrip replay: --bus SPEC is needed (or --drive)", file=sys.stderr)
-        return 2
+        try:
+            args.bus = configured_spec()
+        except ValueError as exc:
+            print(f"cangrip replay: --bus: {exc}", file=sys.stderr)
+            return 2
+        if args.bus is None:
+            print("cangrip replay: --bus SPEC is needed (or --drive, or a python-can configuration)", file=sys.stderr)
+            return 2
     try:
         ids = parse_ids(args.ids, dbc.load_protocol()) if args.ids else None  # the DBC parse only when needed
         if args.loop < 0:

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import can
 
-from cangrip.dbc.transport import make_bus, parse_bus_spec
+from cangrip.dbc.transport import configured_spec, make_bus, parse_bus_spec
+from cangrip.hil_sim.cli_bus import add_bus_argument
 from cangrip.hil_sim.outdir import OutputDir, OutputError
 from cangrip.hil_sim.scenario import Scenario, SchemaError, builtin_scenarios, load_scenario, write_scenario
 from cangrip.hil_sim.yamlschema import check_number
@@ -56,9 +57,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realtime", action="store_true", help="pace ticks by the wall clock")
     parser.add_argument("--processes", action="store_true",
                         help="one OS process per node (needs --bus socketcan:IFACE or remote:...)")
-    parser.add_argument("--bus", default="virtual", metavar="SPEC",
-                        help="virtual (in-process), socketcan:vcan0, remote:ws://127.0.0.1:PORT, or remote "
-                             "(with --processes: the launcher serves its own channel on 127.0.0.1)")
+    add_bus_argument(parser, help="virtual (in-process, the default without --processes), or with --processes: "
+                     "remote (the launcher serves its own channel on 127.0.0.1), remote:ws://127.0.0.1:PORT, "
+                     "socketcan:vcan0 or any python-can INTERFACE[:CHANNEL][,KEY=VALUE...] (docs/buses.md); "
+                     "--processes without --bus: python-can's configuration (CAN_INTERFACE, ~/.canrc)")
     parser.add_argument("--deadline", type=float, default=0.5, metavar="S",
                         help="lockstep: longest wall-clock wait for a tick's frames before they count as "
                              "missing, s (default 0.5; raise it on a slow or emulated machine)")
@@ -83,6 +85,8 @@ def main(args: argparse.Namespace) -> int:
             changes["duration_s"] = check_number(Scenario, "duration_s", args.duration, "--duration")
         if not (math.isfinite(args.deadline) and 0.0 < args.deadline <= MAX_DEADLINE_S):
             raise SchemaError(f"--deadline {args.deadline!r}: expected a number of seconds in (0, {MAX_DEADLINE_S:g}]")
+        if args.bus is None:  # in-process unless --processes; then python-can's configuration, if any
+            args.bus = (configured_spec() if args.processes else None) or "virtual"
         # "remote" alone: the launcher serves its own python-can-remote channel on 127.0.0.1
         own_server = args.bus == "remote" or args.bus.startswith("remote:auto")
         in_process = not own_server and parse_bus_spec(args.bus)["interface"] == "virtual"

@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from cangrip.hil_sim.cli_bus import open_cli_bus
+from cangrip.hil_sim.cli_bus import add_bus_argument, open_cli_bus
 from cangrip.hil_sim.scenario import SchemaError, load_scenario
 
 if TYPE_CHECKING:  # the node (scipy, quadprog) is imported only when the command runs
@@ -30,8 +30,7 @@ HELP = "the host coordinator node: arms the fingers, streams tip targets and for
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``cangrip host``."""
-    parser.add_argument("--bus", required=True,
-                        help="bus spec, e.g. virtual:cangrip, socketcan:vcan0, remote:ws://127.0.0.1:PORT/")
+    add_bus_argument(parser)
     parser.add_argument("--scenario", default=None, help="scenario YAML file or built-in name (default: default)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
                         help="override the scenario's mode (realtime: decisions off the loop, in an executor)")

@@ -10,14 +10,16 @@ from pathlib import Path
 
 import can
 
+from cangrip.dbc.transport import configured_spec
+from cangrip.hil_sim.cli_bus import BUS_HELP, add_bus_argument
 from cangrip.hil_sim.console.parse import MAX_SCRIPT_BYTES
 from cangrip.hil_sim.console.shell import Console
 from cangrip.hil_sim.yamlschema import read_bounded
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--bus", metavar="SPEC", help="virtual[:CH] (in-process), socketcan:vcan0, "
-                        "remote:ws://127.0.0.1:PORT (required unless --rig)")
+    add_bus_argument(parser, help=f"{BUS_HELP}; without --bus and without a python-can configuration: --rig "
+                     "is needed")
     parser.add_argument("--script", metavar="FILE", help="run the commands of FILE ('-': standard input); "
                         "default: interactive on a terminal, else standard input")
     parser.add_argument("--host", action="store_true", help="act as the host: stream set-points, send HostTick "
@@ -84,8 +86,14 @@ def main(args: argparse.Namespace) -> int:
     from cangrip.hil_sim.scenario import SchemaError
 
     if not args.rig and not args.bus:
-        print("cangrip console: --bus SPEC is required (or --rig)", file=sys.stderr)
-        return 2
+        try:
+            args.bus = configured_spec()
+        except ValueError as exc:
+            print(f"cangrip console: --bus: {exc}", file=sys.stderr)
+            return 2
+        if args.bus is None:
+            print("cangrip console: --bus SPEC is required (or --rig, or a python-can configuration)", file=sys.stderr)
+            return 2
     try:
         return asyncio.run(_amain(args))
     except SchemaError as exc:
