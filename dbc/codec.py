@@ -307,7 +307,7 @@ class Protocol:
         """python-can ``can_filters`` passing exactly the frames of these full message names (11-bit ids).
 
         For a receiving bus (SocketCAN kernel filter, python-can's software filter,
-        ``cangrip.dbc.virtual.FilteringVirtualBus`` at send time): it then never sees the DBC's other frames,
+        ``cangrip.dbc.virtual.ChannelBus`` at send time): it then never sees the DBC's other frames,
         nor frames with ids outside the DBC.
         """
         return [can.typechecking.CanFilter(can_id=self.messages[name].frame_id, can_mask=0x7FF, extended=False)
