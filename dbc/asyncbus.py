@@ -206,8 +206,8 @@ class AsyncBus:
         if self._poll_handle is not None:
             self._poll_handle.cancel()
             self._poll_handle = None
-        if self._notified_bus is not None:
-            self._notified_bus.set_notify(None)
+        if self._notified_bus is not None and self._notified_bus.notify == self._notified:
+            self._notified_bus.set_notify(None)  # (unless another AsyncBus took the bus's hook since)
         if self._channel_key is not None:
             with _doorbells_lock:
                 rest = tuple(b for b in _doorbells.get(self._channel_key, ()) if b is not self)

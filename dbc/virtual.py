@@ -165,6 +165,11 @@ class ChannelBus(can.BusABC):
             raise TypeError(f"set_notify: callback must be callable or None, got {type(callback).__name__}")
         self._notify = callback
 
+    @property
+    def notify(self) -> Notify | None:
+        """The wake-up hook :meth:`set_notify` set (None: none)."""
+        return self._notify
+
     # ---------------------------------------------------------------- python-can interface
 
     def _check_if_open(self) -> None:
