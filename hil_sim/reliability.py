@@ -416,8 +416,8 @@ async def run_system(
         await wiring.aclose()
         await asyncio.gather(*background, return_exceptions=True)
         for sb in stalled:
-            q = getattr(sb, "queue", None)
-            run.stalled_pending += q.qsize() if q is not None else 0
+            pending = getattr(sb, "pending", None)  # ChannelBus.pending(): the frames queued, never read
+            run.stalled_pending += pending() if callable(pending) else 0
             sb.shutdown()
         for probes in run.probes.values():
             for p in probes:
