@@ -191,13 +191,24 @@ async def _run_with_bus_faults(scenario: Scenario, out_dir: Path, *, proto: dbc.
 
 def write_outputs(scenario: Scenario, out_dir: Path, summaries: dict[str, Any], wall_s: float,
                   *, mode: str, plot: bool = True, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Decode run.log, write report.json (with ``extra``'s keys first, e.g. ``complete``) and run.png;
-    returns the report."""
-    from cangrip.hil_sim.report import build_report, read_run_log
+    """Decode run.log, write report.json (the summary, with ``extra``'s keys first, e.g. ``complete``),
+    series.csv (the per-tick series: the plant's truth, the host's plan in force) and run.png; returns the
+    report (its ``nodes`` with the series, as handed in)."""
+    from cangrip.hil_sim.report import (
+        SERIES_FILE,
+        build_report,
+        read_run_log,
+        series_columns,
+        without_series,
+        write_series,
+    )
 
     log = read_run_log(out_dir / "run.log", scenario)
     report = dict(extra or {}) | build_report(scenario, log, wall_s=wall_s, summaries=summaries, mode=mode)
-    (out_dir / "report.json").write_text(dumps_strict(report, indent=2) + "\n")  # strict JSON: no Infinity
+    rows = write_series(out_dir / SERIES_FILE, scenario, summaries)
+    series = {"file": SERIES_FILE, "rows": rows, "columns": series_columns(scenario.fingers.count)}
+    summary = report | {"nodes": without_series(summaries), "series": series}
+    (out_dir / "report.json").write_text(dumps_strict(summary, indent=2) + "\n")  # strict JSON: no Infinity
     if plot:
         from cangrip.hil_sim.plot import plot_run
 

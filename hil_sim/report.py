@@ -3,15 +3,26 @@
 Everything here reads the log through the DBC codec; node summaries (plant truth, host decisions) are
 merged in when the nodes ran in this process or printed them. Time is the plant's SYNC clock: a frame's
 time is the tick of the last SYNC before it divided by the control rate, whatever its timestamp says.
+
+A run folder holds ``report.json``, the summary (:class:`Report`; its JSON Schema is
+``report.schema.json`` beside this module, :func:`report_schema`), and ``series.csv``, the per-host-tick
+series (the plant's truth and the host's plan in force, :data:`SERIES_COLUMNS`; :func:`read_series`).
 """
 
 from __future__ import annotations
 
+import csv
+import dataclasses
+import json
 import math
+import types
+import typing
 from collections import Counter, defaultdict
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 
@@ -289,3 +300,362 @@ def format_summary(report: dict[str, Any]) -> str:
     for d in report["decisions"]:
         lines.append(f"  t={float(d.get('t_s', 0.0)):.3f} s {d.get('action', '?')}: {d.get('reason', '')}")
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the per-tick series beside the report
+
+
+#: the series file of a run folder, beside report.json
+SERIES_FILE = "series.csv"
+#: the per-finger columns of series.csv, ``f{finger}_`` + name (SI units; booleans 0/1)
+SERIES_FINGER_COLUMNS = ("q1_rad", "q2_rad", "q3_rad", "tip_x_m", "tip_y_m", "normal_force_N", "force_x_N",
+                         "force_y_N", "contact", "slipping", "seized1", "seized2", "seized3")
+#: the columns of series.csv for ``fingers`` fingers, in order: the tick, its time, the true object pose, the
+#: plant's dropped flag, each finger's truth, and the host's plan in force (empty where the plant or the host
+#: gave no value for that tick)
+def series_columns(fingers: int) -> list[str]:
+    """The column names of series.csv for a run of ``fingers`` fingers (see :data:`SERIES_FINGER_COLUMNS`)."""
+    cols = ["tick", "t_s", "object_x_m", "object_y_m", "object_theta_rad", "dropped"]
+    for i in range(1, fingers + 1):
+        cols += [f"f{i}_{c}" for c in SERIES_FINGER_COLUMNS]
+    return [*cols, "plan_x_m", "plan_y_m", "plan_theta_rad"]
+
+
+def _truth_row(rec: Mapping[str, Any], n: int) -> dict[str, Any]:
+    row: dict[str, Any] = {}
+    pose = rec.get("object_pose") or [None] * 3
+    row.update(object_x_m=pose[0], object_y_m=pose[1], object_theta_rad=pose[2], dropped=rec.get("dropped"))
+    for i in range(n):
+        def at(key: str, k: int | None = None, i: int = i) -> Any:
+            v = rec.get(key)
+            if not isinstance(v, list) or i >= len(v):
+                return None
+            return v[i] if k is None else (v[i][k] if isinstance(v[i], list) and k < len(v[i]) else None)
+
+        p = f"f{i + 1}_"
+        for j in range(3):
+            row[f"{p}q{j + 1}_rad"] = at("q_rad", j)
+            row[f"{p}seized{j + 1}"] = at("seized", j)
+        row.update({f"{p}tip_x_m": at("tips_w_m", 0), f"{p}tip_y_m": at("tips_w_m", 1),
+                    f"{p}normal_force_N": at("normal_force_N"), f"{p}force_x_N": at("force_on_object_w_N", 0),
+                    f"{p}force_y_N": at("force_on_object_w_N", 1), f"{p}contact": at("contact"),
+                    f"{p}slipping": at("slipping")})
+    return row
+
+
+def series_rows(scenario: Scenario, summaries: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The rows of series.csv from the node summaries (JSON-able dicts): one per tick on which the plant
+    recorded its truth (``plant.truth``) or the host its plan in force (``host.plan_in_force``), in tick
+    order; an empty list when the summaries hold neither."""
+    rate = scenario.control_rate_hz
+    n = scenario.fingers.count
+    rows: dict[int, dict[str, Any]] = {}
+    for rec in (summaries.get("plant") or {}).get("truth") or []:
+        k = int(rec["tick"])
+        rows.setdefault(k, {"tick": k, "t_s": k / rate}).update(_truth_row(rec, n))
+    for t, x, y, th in (summaries.get("host") or {}).get("plan_in_force") or []:
+        k = round(t * rate)
+        rows.setdefault(k, {"tick": k, "t_s": k / rate}).update(plan_x_m=x, plan_y_m=y, plan_theta_rad=th)
+    return [rows[k] for k in sorted(rows)]
+
+
+def _cell(v: Any) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return ""
+    if isinstance(v, bool):
+        return "1" if v else "0"
+    return repr(float(v)) if isinstance(v, float) else str(v)
+
+
+def write_series(path: str | Path, scenario: Scenario, summaries: Mapping[str, Any]) -> int:
+    """Write series.csv (:func:`series_columns`, one row per :func:`series_rows` entry; a value the run did
+    not give, or a non-finite one, is an empty cell); returns the number of rows."""
+    rows = series_rows(scenario, summaries)
+    cols = series_columns(scenario.fingers.count)
+    with open(path, "w", encoding="ascii", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(cols)
+        for r in rows:
+            w.writerow([_cell(r.get(c)) for c in cols])
+    return len(rows)
+
+
+def read_series(path: str | Path) -> dict[str, np.ndarray]:
+    """series.csv as column name -> float array (an empty cell is NaN; booleans are 0.0 / 1.0)."""
+    with open(path, encoding="ascii", newline="") as fh:
+        reader = csv.reader(fh)
+        header = next(reader)
+        data = [[float(c) if c else math.nan for c in row] for row in reader]
+    arr = np.asarray(data, dtype=float).reshape(len(data), len(header))
+    return {name: arr[:, i] for i, name in enumerate(header)}
+
+
+#: per-tick lists moved out of the node summaries into series.csv: node -> key
+SERIES_KEYS = {"plant": "truth", "host": "plan_in_force"}
+
+
+def without_series(summaries: Mapping[str, Any]) -> dict[str, Any]:
+    """The node summaries without the per-tick lists that go to series.csv (:data:`SERIES_KEYS`); the
+    summaries handed in are not changed."""
+    out = dict(summaries)
+    for node, key in SERIES_KEYS.items():
+        s = out.get(node)
+        if isinstance(s, dict) and key in s:
+            out[node] = {k: v for k, v in s.items() if k != key}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the typed report (report.json)
+
+
+def report_schema() -> dict[str, Any]:
+    """The JSON Schema (draft 2020-12) of report.json, shipped as ``cangrip/hil_sim/report.schema.json``."""
+    text = resources.files("cangrip.hil_sim").joinpath("report.schema.json").read_text("utf-8")
+    return dict(json.loads(text))
+
+
+#: the metadata of a field that report.json leaves out when it has no value (None)
+_OMIT = types.MappingProxyType({"omit_none": True})
+
+
+def _convert(tp: Any, value: Any) -> Any:
+    """``value`` (from JSON) as type ``tp`` (a report dataclass, list/dict/tuple of them, or a plain type)."""
+    if value is None:
+        return None
+    origin = typing.get_origin(tp)
+    if origin in (types.UnionType, typing.Union):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _convert(args[0], value) if len(args) == 1 else value
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        return _from_dict(tp, value)
+    if origin is list:
+        (arg,) = typing.get_args(tp)
+        return [_convert(arg, v) for v in value]
+    if origin is dict:
+        _k, arg = typing.get_args(tp)
+        return {k: _convert(arg, v) for k, v in value.items()}
+    if tp is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+def _from_dict(cls: type[Any], d: Mapping[str, Any]) -> Any:
+    if not isinstance(d, Mapping):
+        raise ValueError(f"{cls.__name__}: expected a JSON object, got {type(d).__name__}")
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {name: _convert(hints[name], d[name]) for name in known if name in d}
+    extra = {k: v for k, v in d.items() if k not in known}
+    if extra and "extra" in known:
+        kwargs["extra"] = extra
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:
+        raise ValueError(f"{cls.__name__}: {exc}") from None
+
+
+def _to_dict(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(obj):
+            v = getattr(obj, f.name)
+            if f.name == "extra":
+                out.update(v)
+            elif not (v is None and f.metadata.get("omit_none")):
+                out[f.name] = _to_dict(v)
+        return out
+    if isinstance(obj, list | tuple):
+        return [_to_dict(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: _to_dict(v) for k, v in obj.items()}
+    return obj
+
+
+class _Record:
+    """from_dict / to_dict for the report's dataclasses (the JSON object of report.json, key for key)."""
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Self:
+        """Build it from its JSON object (as report.json holds it). :raises ValueError: a key is missing."""
+        return typing.cast(Self, _from_dict(cls, d))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Its JSON object, as report.json holds it (keys without a value left out, as there)."""
+        return typing.cast(dict[str, Any], _to_dict(self))
+
+
+@dataclass(frozen=True)
+class FingerReport(_Record):
+    """One finger over the run, from its frames in the log (m; counts are Status frames)."""
+
+    finger: int
+    #: the measured tip (forward kinematics of the Encoders) against the MCU's TipReport goal, m
+    tip_rms_error_m: float
+    tip_max_error_m: float
+    #: the measured tip against the host's TipTarget in force, m
+    target_rms_error_m: float
+    target_max_error_m: float
+    #: Status.Faults bit names seen during the run (sorted)
+    faults: list[str]
+    #: joints (1..3) Status.BlockedMask reported blocked
+    blocked_joints: list[int]
+    #: IK outcome name -> new targets with that outcome
+    ik_status_counts: dict[str, int]
+    #: node state name -> Status frames in that state
+    states: dict[str, int]
+
+
+@dataclass(frozen=True)
+class ObjectReport(_Record):
+    """The object over the run, from its ObjectPose frames (m, rad)."""
+
+    #: against the scenario's original plan
+    pose_rms_error_m: float
+    pose_max_error_m: float
+    theta_rms_error_rad: float
+    #: the plant dropped the object (its summary; False when it is not in the report)
+    dropped: bool
+    #: the last ObjectPose (x m, y m, θ rad); absent without ObjectPose
+    final_pose: list[float] | None = field(default=None, metadata=_OMIT)
+    #: against the host's plan in force (the held pose after HOLD, the new plan after REPLAN); absent
+    #: without the host's summary
+    plan_rms_error_m: float | None = field(default=None, metadata=_OMIT)
+    plan_max_error_m: float | None = field(default=None, metadata=_OMIT)
+
+
+@dataclass(frozen=True)
+class BusReport(_Record):
+    """The bus over the run, from the log."""
+
+    frames: int
+    #: frame bits on the wire, worst case with stuffing
+    bits: int
+    load_percent: float
+    bitrate: int
+    #: frames rejected by the log's decoder and by the nodes' receivers
+    rejected: int
+    #: reason -> frames (``rx:REASON``: counted by a node's receiver)
+    rejected_by_reason: dict[str, int]
+    bad_log_lines: int
+    #: node -> fault kind -> frames, for bus faults (scenario ``bus_faults``)
+    faults_injected_by_node: dict[str, dict[str, int]]
+
+
+@dataclass(frozen=True)
+class FaultInjected(_Record):
+    """A fault put into the run: a plant fault (its PlantEvent) or a scripted bus action."""
+
+    t_s: float
+    tick: int
+    #: "fault_applied" (plant) or "bus_fault"
+    event: str
+    kind: str
+    finger: int
+    joint: int
+    #: the node a bus action concerned (bus faults only)
+    node: str | None = field(default=None, metadata=_OMIT)
+
+
+@dataclass(frozen=True)
+class FaultDetected(_Record):
+    """A fault a finger reported: a Status.Faults bit or a blocked joint, first time seen."""
+
+    finger: int
+    #: the Faults bit name, or ``blocked_joint_J``
+    fault: str
+    t_s: float
+    tick: int
+    #: the joint (blocked joints only)
+    joint: int | None = field(default=None, metadata=_OMIT)
+    #: time since the last fault injected into that finger before it, s (absent when none was)
+    latency_s: float | None = field(default=None, metadata=_OMIT)
+
+
+@dataclass(frozen=True)
+class Decision(_Record):
+    """One of the host's fault decisions (docs/host.md)."""
+
+    tick: int
+    t_s: float
+    #: "continue", "replan", "hold" or "release"
+    action: str
+    reason: str
+    trigger: str
+    scale: float
+    #: the fingers that carry load, in finger order
+    active: list[bool]
+    #: the normal-force limit per finger from then on, N
+    f_max_n: list[float]
+    #: wall time the planner took, s (diagnostic: not part of the deterministic run)
+    wall_s: float
+    #: the host tick it took effect
+    applied_tick: int
+
+
+@dataclass(frozen=True)
+class SeriesInfo(_Record):
+    """Where the run's per-tick series is: a CSV file beside report.json (:func:`read_series`)."""
+
+    file: str
+    rows: int
+    columns: list[str]
+
+
+@dataclass(frozen=True)
+class Report(_Record):
+    """A run's report: what report.json holds (its schema: :func:`report_schema`).
+
+    Times are simulated s on the plant's SYNC clock unless named ``wall``; lengths m, angles rad.
+    ``nodes`` holds each node's own summary as it returned it (their keys are not part of the stable
+    report: see docs/api.md).
+    """
+
+    scenario: str
+    seed: int
+    #: how the nodes ran, e.g. "in-process virtual bus", "processes on socketcan:vcan0"
+    mode: str
+    #: the scenario's clock: "lockstep" or "realtime"
+    clock: str
+    duration_s: float
+    wall_s: float
+    #: duration_s / wall_s (null if the run took no wall time)
+    speed_x_realtime: float | None
+    ticks: int
+    fingers: list[FingerReport]
+    object: ObjectReport
+    bus: BusReport
+    faults_injected: list[FaultInjected]
+    faults_detected: list[FaultDetected]
+    decisions: list[Decision]
+    nodes: dict[str, Any]
+    #: paths of the figures written as null because they were not finite
+    non_finite: list[str] = field(default_factory=list)
+    #: False when the run was interrupted (``cangrip run``; absent from a report built otherwise)
+    complete: bool | None = field(default=None, metadata=_OMIT)
+    #: the signal that interrupted it
+    interrupted_by: str | None = field(default=None, metadata=_OMIT)
+    #: the series file beside it
+    series: SeriesInfo | None = field(default=None, metadata=_OMIT)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Self:
+        """Read a report.json. :raises ValueError: it is not one (the message names the file)."""
+        p = Path(path)
+        try:
+            return cls.from_dict(json.loads(p.read_text("utf-8")))
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{p}: not a cangrip report: {exc}") from None
+
+    def finger(self, n: int) -> FingerReport:
+        """The report of finger ``n`` (1-based). :raises KeyError: no such finger."""
+        for f in self.fingers:
+            if f.finger == n:
+                return f
+        raise KeyError(f"no finger {n} in the report (fingers {[f.finger for f in self.fingers]})")
+
+    @property
+    def actions(self) -> list[str]:
+        """The host's decisions' actions, in order (e.g. ``["continue"]``)."""
+        return [d.action for d in self.decisions]

@@ -12,6 +12,7 @@ from cangrip import dbc
 from cangrip.dbc.candump import LogFrame, read_log
 from cangrip.firmware_py.kinematics import fk
 from cangrip.hil_sim import cli
+from cangrip.hil_sim.report import read_series
 
 SHORT = """\
 name: short
@@ -217,7 +218,8 @@ def test_after_hold_the_object_is_measured_against_the_held_pose(tmp_path: Path)
     assert cli.main(["run", "hold", "--out", str(out), "--no-progress", "--no-plot"]) == 0
     report = json.loads((out / "report.json").read_text())
     (hold,) = [d for d in report["decisions"] if d["action"] == "hold"]
-    plan = np.array(report["nodes"]["host"]["plan_in_force"])
+    series = read_series(out / "series.csv")  # the host's plan in force, per host tick
+    plan = np.column_stack([series[c] for c in ("t_s", "plan_x_m", "plan_y_m", "plan_theta_rad")])
     after = plan[plan[:, 0] > hold["t_s"] + 0.02]
     assert len(after) > 50 and np.ptp(after[:, 1:], axis=0).max() == 0.0  # a held pose: it does not move
     # the object measured independently: ObjectPose in the log, against that held pose
