@@ -46,11 +46,12 @@ from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.codec import MessageInfo, SignalInfo
 from cangrip.dbc.transport import make_bus
 from cangrip.firmware_py.node import McuNode, McuProgram
+from cangrip.hil_sim.api import load_scenario
 from cangrip.hil_sim.jsonout import to_jsonable
 from cangrip.hil_sim.launcher import SimTimeTap, write_outputs
 from cangrip.hil_sim.plant_node import PlantNode
 from cangrip.hil_sim.report import Report
-from cangrip.hil_sim.scenario import Scenario, load_scenario, write_scenario
+from cangrip.hil_sim.scenario import Scenario, write_scenario
 from cangrip.hil_sim.wiring import PLANT, Node, NodeMaker, Wiring, node_makers
 
 __all__ = [
