@@ -11,16 +11,19 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 from pathlib import Path
+from typing import Any
+
+import yaml
 
 from cangrip.hil_sim.launcher import run_inprocess, write_outputs
 from cangrip.hil_sim.outdir import OutputDir
 from cangrip.hil_sim.report import Report
 from cangrip.hil_sim.scenario import Scenario, write_scenario
 from cangrip.hil_sim.scenario import load_scenario as _load
-from cangrip.hil_sim.yamlschema import SchemaError, check_number
+from cangrip.hil_sim.yamlschema import SchemaError, load_text
 from cangrip.host.scenario_map import host_setup
 
-__all__ = ["ScenarioError", "load_scenario", "run"]
+__all__ = ["ScenarioError", "check_scenario", "load_scenario", "replace_scenario", "run"]
 
 #: a scenario that cannot run: a malformed file (``FILE:LINE: FIELD: reason``), a trajectory file that
 #: cannot be read, a grasp out of reach. A ``ValueError``; its message is one line.
@@ -33,12 +36,44 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
 
     :raises ScenarioError: the file is malformed, or names what cannot run (one line, naming the file).
     """
-    sc = _load(path)
+    return check_scenario(_load(path), path if path is not None else "default")
+
+
+def check_scenario(scenario: Scenario, where: str | Path | None = None) -> Scenario:
+    """``scenario`` if everything it names can run (the trajectory and its file, the grasp within reach),
+    as ``cangrip run`` checks before it starts.
+
+    :raises ScenarioError: one line, starting with ``where`` (default: the scenario's name).
+    """
     try:
-        host_setup(sc)
+        host_setup(scenario)
     except (ValueError, OSError) as exc:
-        raise ScenarioError(f"{path if path is not None else 'default'}: {exc}") from None
-    return sc
+        raise ScenarioError(f"{where if where is not None else scenario.name}: {exc}") from None
+    return scenario
+
+
+def _plain(obj: Any) -> Any:
+    if isinstance(obj, tuple | list):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return _plain(dataclasses.asdict(obj))
+    return obj
+
+
+def replace_scenario(scenario: Scenario, where: str | Path | None = None, **fields: Any) -> Scenario:
+    """``scenario`` with some top-level fields replaced (``duration_s=2.0``, ``faults=[...]``; a nested one
+    as a mapping or its dataclass), checked as a scenario file is (the schema, then :func:`check_scenario`).
+
+    :raises ScenarioError: one line, starting with ``where`` (default: the scenario's name).
+    """
+    src = f"{where if where is not None else scenario.name} with {', '.join(fields)} replaced"
+    unknown = sorted(set(fields) - {f.name for f in dataclasses.fields(Scenario)})
+    if unknown:
+        raise ScenarioError(f"{src}: no scenario field {', '.join(unknown)}")
+    text = yaml.safe_dump(_plain(dataclasses.asdict(scenario)) | _plain(fields), sort_keys=False)
+    return check_scenario(load_text(Scenario, text, f"<{src}>"), where)
 
 
 def run(scenario: Scenario | str | Path | None = None, out: str | Path = "out", *, seed: int | None = None,
@@ -54,17 +89,14 @@ def run(scenario: Scenario | str | Path | None = None, out: str | Path = "out", 
     :returns: the report (as written to report.json).
     :raises ScenarioError: a bad scenario or override. :raises OutputError: ``out`` cannot be written.
     """
-    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-    changes: dict[str, object] = {}
+    sc = check_scenario(scenario) if isinstance(scenario, Scenario) else load_scenario(scenario)
+    changes: dict[str, Any] = {}
     if seed is not None:
-        changes["seed"] = int(check_number(Scenario, "seed", seed, "seed"))
+        changes["seed"] = seed
     if duration_s is not None:
-        changes["duration_s"] = check_number(Scenario, "duration_s", duration_s, "duration_s")
+        changes["duration_s"] = duration_s
     if changes:
-        try:
-            sc = dataclasses.replace(sc, **changes)  # type: ignore[arg-type]
-        except (TypeError, ValueError) as exc:
-            raise ScenarioError(f"{sc.name}: {exc}") from None
+        sc = replace_scenario(sc, **changes)
     if sc.bus.layout != "single":
         raise ScenarioError(f"{sc.name}: bus.layout {sc.bus.layout!r} is not supported by an in-process run")
     with OutputDir(Path(out)) as od:

@@ -20,8 +20,9 @@ of the user's (a :class:`~cangrip.firmware_py.node.McuProgram` subclass, or anyt
 :meth:`Rig.open_bus`, or another process on a socketcan or remote bus given as ``bus``).
 
 Simulated time: ``t = tick / control_rate_hz``, s. A frame is stamped with the tick of the last SYNC before
-it. A frame the rig sends at time t is taken by the nodes in the tick after (the plant applies a
-FaultInject at the next tick, as the host's would be).
+it. A frame the rig sends at time t = k / rate (the plant waiting at the start of tick k) is in the log
+before SYNC(k) and is taken as it would be in a run without the rig: the plant applies a FaultInject at
+the start of tick k, an MCU a host command at SYNC(k).
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.codec import MessageInfo, SignalInfo
 from cangrip.dbc.transport import make_bus
 from cangrip.firmware_py.node import McuNode, McuProgram
-from cangrip.hil_sim.api import load_scenario
+from cangrip.hil_sim.api import check_scenario, load_scenario
 from cangrip.hil_sim.jsonout import to_jsonable
 from cangrip.hil_sim.launcher import SimTimeTap, write_outputs
 from cangrip.hil_sim.plant_node import PlantNode
@@ -159,17 +160,27 @@ class _Closed(Exception):
 
 
 class _GatedPlantNode(PlantNode):
-    """The plant node, waiting at the rig's gate before each tick's SYNC (and ending there when it closes)."""
+    """The plant node, waiting at the rig's gate at the start of each tick (and ending there when it closes).
+
+    The gate is where the tick's SYNC is sent; the faults of the tick (scheduled, and the FaultInject frames
+    received since the last tick) are applied after the gate, just before that SYNC, as the plant applies
+    them when nothing waits. So a frame the rig sends while the plant waits at tick k is in the log before
+    SYNC(k), and the plant takes it at tick k, as it would in a run without a gate.
+    """
 
     def __init__(self, *args: Any, gate: _Gate, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._gate = gate
+
+    def _apply_faults(self, k: int) -> None:
+        """Deferred to :meth:`_send` of tick k's SYNC (nothing observable happens in between)."""
 
     async def _send(self, ab: AsyncBus, msg: can.Message, base: str) -> None:
         if base == "SYNC":
             await self._gate.wait(self._tick)
             if self._gate.closed:
                 raise _Closed
+            super()._apply_faults(self._tick)
         await super()._send(ab, msg, base)
 
     async def run(self) -> Any:
@@ -215,7 +226,7 @@ class Rig:
     :param scenario: a :class:`~cangrip.hil_sim.scenario.Scenario`, a scenario file or a built-in name
         (None: the built-in default). The rig runs it in lockstep whatever its ``mode``; its duration is
         the longest the rig can run. Scenarios with ``bus_faults`` or ``bus.layout: split`` are not
-        supported (use ``cangrip run``).
+        supported (use ``cangrip run``). :raises ScenarioError: it cannot run (as :func:`cangrip.load_scenario`).
     :param bus: ``"virtual"`` (default: a fresh in-process channel), a bus spec (``"socketcan:vcan0"``,
         ``"remote:ws://127.0.0.1:PORT"``), or a callable returning a new python-can bus on the rig's
         channel (one per node and one for the rig: each needs its own receive queue).
@@ -234,7 +245,7 @@ class Rig:
                  external: Iterable[str] = (), programs: Mapping[int, McuProgramFactory] | None = None,
                  nodes: Mapping[str, NodeMaker] | None = None, deadline_s: float = 0.5,
                  out: str | Path | None = None, proto: dbc.Protocol | None = None) -> None:
-        sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+        sc = check_scenario(scenario) if isinstance(scenario, Scenario) else load_scenario(scenario)
         if sc.bus_faults:
             raise ValueError(f"Rig: scenario {sc.name!r} has bus_faults; the rig does not inject them "
                              "(use cangrip.run)")

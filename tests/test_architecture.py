@@ -37,7 +37,9 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
               "cangrip.host.trajectory", "cangrip.host.supervisor", "cangrip.host.scenario_map",
               "cangrip.host.outbox", "cangrip.host.arming", "cangrip.host.decisions", "cangrip.host.stream",
               "cangrip.host.node")),
-    ("tools", ("cangrip.*", "cangrip")),
+    # the public API (cangrip's __all__) and the pytest plugin sit on top, with the other tools
+    ("tools", ("cangrip.hil_sim.api", "cangrip.hil_sim.rig", "cangrip.hil_sim.pytest_plugin", "cangrip.*",
+               "cangrip")),
 )
 #: layers that sit side by side: none of them imports another
 SIDE_BY_SIDE = ("firmware", "plant", "host")
