@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The whole test suite on a fresh machine: make the venv, install the project with its test extras at the
 # versions CI passed with (requirements/ci.txt), run ruff, mypy and the fast pytest suite on every core,
-# then the examples/ tests, then the vcan tests (natively or in a VM, see hil_sim/vcan/). Each phase prints its wall time.
+# then the examples/ tests, then the vcan tests (natively or in a VM, see hil_sim/vcan/). Each phase prints
+# its wall time.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -17,7 +18,7 @@ phase lint "$t"; t=$(date +%s)
 .venv/bin/python -m pytest -q -n "${CANGRIP_TEST_WORKERS:-auto}" --dist worksteal --durations=12 "$@"
 phase fast-suite "$t"; t=$(date +%s)
 # the examples a user writes (examples/README.md), through the pytest plugin the install registered
-.venv/bin/python -m pytest -q -p no:randomly examples/
+.venv/bin/python -m pytest -q examples/
 phase examples "$t"; t=$(date +%s)
 if [ -f hil_sim/vcan/run-tests.sh ]; then
   bash hil_sim/vcan/run-tests.sh
