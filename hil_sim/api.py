@@ -25,9 +25,9 @@ from cangrip.host.scenario_map import host_setup
 
 __all__ = ["ScenarioError", "check_scenario", "load_scenario", "replace_scenario", "run"]
 
-#: a scenario that cannot run: a malformed file (``FILE:LINE: FIELD: reason``), a trajectory file that
-#: cannot be read, a grasp out of reach. A ``ValueError``; its message is one line.
 ScenarioError = SchemaError
+"""A scenario that cannot run: a malformed file (``FILE:LINE: FIELD: reason``), a trajectory file that cannot
+be read, a grasp out of reach. A ``ValueError``; its message is one line."""
 
 
 def load_scenario(path: str | Path | None = None) -> Scenario:

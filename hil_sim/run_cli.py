@@ -18,7 +18,7 @@ from cangrip.hil_sim.outdir import OutputDir, OutputError
 from cangrip.hil_sim.scenario import Scenario, SchemaError, builtin_scenarios, load_scenario, write_scenario
 from cangrip.hil_sim.yamlschema import check_number
 
-HELP = "run a scenario (default: the built-in one): summary, DIR/run.log, DIR/report.json, DIR/run.png"
+HELP = "run a scenario (default: the built-in one): summary, DIR/run.log, report.json, series.csv, run.png"
 
 #: the longest lockstep deadline ``--deadline`` takes, s
 MAX_DEADLINE_S = 3600.0
@@ -159,7 +159,7 @@ def main(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGTERM, previous)
     print(format_summary(report))
-    print(f"\nwrote {out / 'run.log'}, {out / 'report.json'}, {out / 'scenario.yaml'}"
+    print(f"\nwrote {out / 'run.log'}, {out / 'report.json'}, {out / 'series.csv'}, {out / 'scenario.yaml'}"
           + ("" if args.no_plot else f", {out / 'run.png'}"))
     failed = {n: s["error"] for n, s in summaries.items() if isinstance(s, dict) and s.get("error")}
     if "error" in summaries:
