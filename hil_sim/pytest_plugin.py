@@ -28,7 +28,6 @@ from typing import TYPE_CHECKING
 import pytest
 
 import cangrip
-from cangrip.hil_sim.api import replace_scenario
 
 if TYPE_CHECKING:
     from cangrip.hil_sim.rig import Rig
@@ -60,6 +59,10 @@ def scenario(request: pytest.FixtureRequest) -> Scenario:
     fields = dict(marker.kwargs) if marker is not None else {}
     if len(args) > 1:
         pytest.fail("cangrip_scenario takes one scenario (a file or a built-in name)", pytrace=False)
+    # imported here, not at the top: the plugin loads with every pytest run of every project that installs
+    # cangrip, and must not make them import the simulator
+    from cangrip.hil_sim.api import replace_scenario
+
     source = _source(request, args[0]) if args else "default"
     try:
         sc = cangrip.load_scenario(source)

@@ -50,9 +50,10 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     return path, tmp / "run"
 
 
-def test_import_cangrip_loads_nothing_of_the_simulator_until_a_name_is_used() -> None:
-    code = ("import sys, cangrip; heavy = [m for m in ('numpy', 'can', 'cantools', 'cangrip.hil_sim.rig') "
-            "if m in sys.modules]; print(heavy); cangrip.Rig; print('cangrip.hil_sim.rig' in sys.modules)")
+def test_import_cangrip_and_its_plugin_load_nothing_of_the_simulator_until_a_name_is_used() -> None:
+    code = ("import sys, cangrip, cangrip.hil_sim.pytest_plugin; heavy = [m for m in ('numpy', 'can', 'cantools', "
+            "'cangrip.hil_sim.rig') if m in sys.modules]; print(heavy); cangrip.Rig; "
+            "print('cangrip.hil_sim.rig' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split("\n")[:2] == ["[]", "True"]
     assert set(cangrip.__all__) <= set(dir(cangrip))
