@@ -105,6 +105,10 @@ class Frame:
         return self.values[signal]
 
 
+def _message(frame_id: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, check=False)
+
+
 def _named(sig: SignalInfo, v: float | None) -> Any:
     """A signal's value as :class:`Frame` holds it."""
     if v is None:
@@ -210,7 +214,7 @@ class _Watch:
     def __init__(self, frame_id: int, match: Callable[[can.Message, int], bool]) -> None:
         self.frame_id = frame_id
         self.match = match
-        self.hit: tuple[int, can.Message] | None = None
+        self.hit: tuple[int, bytes] | None = None
 
 
 BusOption = str | Callable[[], can.BusABC]
@@ -295,8 +299,8 @@ class Rig:
         self._runner: asyncio.Runner | None = None
         #: the tick of the last SYNC the tap saw
         self._sync_tick = 0
-        #: frame id -> (tick, frame) of every frame recorded, in order
-        self._frames: dict[int, list[tuple[int, can.Message]]] = {}
+        #: frame id -> (tick, payload) of every standard frame recorded, in order (kept for the whole run)
+        self._frames: dict[int, list[tuple[int, bytes]]] = {}
         self._watch: _Watch | None = None
         self._state = "new"  # new -> open -> closed
         self._summaries: dict[str, Any] | None = None
@@ -473,13 +477,15 @@ class Rig:
     # ------------------------------------------------------------------ the frames
 
     def _observe(self, msg: can.Message, tick: int) -> None:
-        if msg.arbitration_id == 0x001 and len(msg.data) == 4:
+        if msg.is_extended_id:  # no DBC frame is: not the rig's to decode (run.log has it)
+            return
+        fid = msg.arbitration_id
+        if fid == 0x001 and len(msg.data) == 4:
             self._sync_tick = tick
-        data = can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data), is_extended_id=False,
-                           dlc=msg.dlc, check=False)
-        self._frames.setdefault(msg.arbitration_id, []).append((tick, data))
+        data = bytes(msg.data)
+        self._frames.setdefault(fid, []).append((tick, data))
         w = self._watch
-        if w is not None and w.hit is None and msg.arbitration_id == w.frame_id and w.match(data, tick):
+        if w is not None and w.hit is None and fid == w.frame_id and w.match(_message(fid, data), tick):
             w.hit = (tick, data)
             if self._gate is not None:  # stop at the end of this tick
                 self._gate.limit = min(self._gate.limit, tick + 1)
@@ -493,9 +499,10 @@ class Rig:
             hint = f"; did you mean {', '.join(close)}?" if close else ""
             raise KeyError(f"no message {name!r} in {self.proto.path.name}{hint}") from None
 
-    def _decode(self, tick: int, msg: can.Message) -> Frame:
+    def _frame(self, frame_id: int, tick: int, data: bytes) -> Frame:
+        msg = _message(frame_id, data)
         res = self.proto.decode(msg)
-        info = self.proto.by_id(msg.arbitration_id)
+        info = self.proto.by_id(frame_id)
         assert info is not None
         if not isinstance(res, dbc.Accepted):
             return Frame(info.name, tick, tick / self.rate_hz, {}, {}, None)
@@ -504,14 +511,15 @@ class Rig:
 
     def last(self, name: str) -> Frame | None:
         """The last ``name`` frame on the bus, decoded (None if none came yet)."""
-        frames = self._frames.get(self.info(name).frame_id)
-        return self._decode(*frames[-1]) if frames else None
+        fid = self.info(name).frame_id
+        frames = self._frames.get(fid)
+        return self._frame(fid, *frames[-1]) if frames else None
 
     def history(self, name: str, *, since_s: float = 0.0) -> list[Frame]:
         """Every ``name`` frame on the bus from simulated time ``since_s`` on, decoded, in order."""
-        frames = self._frames.get(self.info(name).frame_id, [])
+        fid = self.info(name).frame_id
         first = math.ceil(since_s * self.rate_hz - 1e-9)
-        return [self._decode(k, m) for k, m in frames if k >= first]
+        return [self._frame(fid, k, d) for k, d in self._frames.get(fid, []) if k >= first]
 
     # ------------------------------------------------------------------ sending
 
@@ -542,7 +550,7 @@ class Rig:
             raise ValueError(str(exc)) from None
         if not self._sender.send_nowait(msg):
             raise RigError(f"Rig.send {name}: the bus did not take it ({self._sender.stats.last_error})")
-        return self._decode(self._sync_tick, msg)
+        return self._frame(info.frame_id, self._sync_tick, bytes(msg.data))
 
     # ------------------------------------------------------------------ advancing time
 
@@ -604,8 +612,8 @@ class Rig:
         finally:
             self._watch = None
         if watch.hit is not None:
-            return self._decode(*watch.hit)
-        seen = [self._decode(k, m) for k, m in self._frames.get(info.frame_id, []) if k >= start]
+            return self._frame(info.frame_id, *watch.hit)
+        seen = [self._frame(info.frame_id, k, d) for k, d in self._frames.get(info.frame_id, []) if k >= start]
         raise AssertionError(_not_seen(name, wanted, within_s, start / self.rate_hz, self.t_s, seen,
                                        ended=limit >= self.end_tick and start + n > self.end_tick))
 
