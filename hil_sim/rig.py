@@ -62,6 +62,9 @@ __all__ = [
     "RigError",
 ]
 
+#: on a bus whose frames reach the rig's tap through another transport (remote, socketcan), the rig waits
+#: after each advance until the tap has seen no new frame for this long, wall s
+SETTLE_S = 0.005
 #: a python-can filter no DBC frame passes (the rig's sending bus receives nothing)
 _NOTHING = [can.typechecking.CanFilter(can_id=0x7FF, can_mask=0x7FF, extended=False)]
 
@@ -391,8 +394,7 @@ class Rig:
         await self._wiring.start()
         await asyncio.sleep(0)  # one loop turn for the listening nodes before the plant's first SYNC
         self._plant_task = self._wiring.start_node(PLANT)
-        await self._gate.parked(self._plant_task)
-        self._check_plant()
+        await self._parked()
 
     async def aclose(self) -> None:
         """Stop every node and collect their summaries (the async form of leaving the ``with`` block)."""
@@ -572,7 +574,21 @@ class Rig:
     async def _advance(self, limit: int) -> None:
         assert self._gate is not None and self._plant_task is not None
         self._gate.allow(limit)
-        await self._gate.parked(self._plant_task)
+        await self._parked()
+
+    async def _parked(self) -> None:
+        """Until the plant waits at the gate (or has ended), then until the tap has the frames sent so far."""
+        gate, task = self._gate, self._plant_task
+        assert gate is not None and task is not None
+        await gate.parked(task)
+        if gate.at is not None:  # an expect() that lowered the limit late (a tap behind the nodes)
+            gate.limit = gate.at
+        tap = self._tap
+        if tap is not None and tap.abus is not None:  # a tap receiving from another transport: let it catch up
+            seen = -1
+            while tap.frames != seen:
+                seen = tap.frames
+                await asyncio.sleep(SETTLE_S)
         self._check_plant()
 
     async def astep(self, ticks: int = 1) -> None:

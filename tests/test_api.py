@@ -15,6 +15,7 @@ import json
 import math
 import subprocess
 import sys
+from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +24,7 @@ import pytest
 
 import cangrip
 from cangrip import dbc
+from cangrip.dbc.remote import start_remote_server
 from cangrip.firmware_py.node import McuNode, McuProgram
 from cangrip.hil_sim import cli
 from cangrip.hil_sim.plant.config import EncoderParams
@@ -93,6 +95,29 @@ def test_run_returns_the_report_it_wrote_and_the_rig_in_pieces_writes_cangrip_ru
     assert (tmp_path / "rig" / "run.log").read_bytes() == (ref / "run.log").read_bytes()
     assert rig.report.actions == report.actions and rig.report.complete is True
     assert rig.report.faults_detected == report.faults_detected
+
+
+def _frames_by_tick(log: Path) -> dict[int, Counter[str]]:
+    out: dict[int, Counter[str]] = defaultdict(Counter)
+    for line in log.read_text().splitlines():
+        stamp, _iface, frame = line.split()
+        out[int(float(stamp.strip("()")) * 250 + 1e-3)][frame] += 1  # tick / rate + 1 µs per frame
+    return out
+
+
+def test_on_a_remote_bus_the_rig_sees_every_tick_as_the_in_process_run(reference: tuple[Path, Path],
+                                                                         tmp_path: Path) -> None:
+    """Over a python-can-remote server (127.0.0.1) the frames of every tick are cangrip run's (their order
+    within a tick is the server's)."""
+    path, ref = reference
+    with start_remote_server(0) as server, cangrip.Rig(path, bus=server.spec, out=tmp_path) as rig:
+        rig.run_for(0.6)
+        assert rig.last("Status_F3") is not None and rig.last("Status_F3").tick == 145  # the last host tick
+        blocked = rig.expect("Status_F2", BlockedMask="joint2", within_s=0.5)
+        assert rig.tick == blocked.tick + 1
+        rig.run_for(1.2 - rig.t_s)
+    assert _frames_by_tick(tmp_path / "run.log") == _frames_by_tick(ref / "run.log")
+    assert rig.report.mode == "rig on remote bus" and rig.report.actions == ["continue"]
 
 
 def test_the_rigs_decoded_frames_are_the_plants_truth(tmp_path: Path) -> None:
