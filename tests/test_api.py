@@ -120,6 +120,25 @@ def test_on_a_remote_bus_the_rig_sees_every_tick_as_the_in_process_run(reference
     assert rig.report.mode == "rig on remote bus" and rig.report.actions == ["continue"]
 
 
+def test_an_external_mcu_process_plays_the_finger_the_rig_leaves_out(tmp_path: Path) -> None:
+    """``cangrip mcu --finger 3`` as its own OS process on a remote bus (127.0.0.1) in place of the rig's."""
+    with start_remote_server(0) as server:
+        proc = subprocess.Popen([sys.executable, "-m", "cangrip", "mcu", "--finger", "3", "--bus", server.spec],
+                                stdout=subprocess.PIPE, text=True)
+        try:
+            assert proc.stdout is not None and proc.stdout.readline().strip() == "READY"
+            with cangrip.Rig(short(faults=[]), bus=server.spec, external={"finger3"}) as rig:
+                status = rig.expect("Status_F3", State="operational", within_s=0.6)
+                rig.run_for(0.2)
+        finally:
+            proc.terminate()
+            out, _ = proc.communicate(timeout=30)
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert status.t_s <= 0.6 and "finger3" not in rig.summaries
+    assert summary["finger"] == 3 and summary["ticks"] == rig.summaries["plant"]["ticks"] == rig.tick
+    assert rig.summaries["plant"]["missing_torque"] == [0, 0, 0]
+
+
 def test_the_rigs_decoded_frames_are_the_plants_truth(tmp_path: Path) -> None:
     with cangrip.Rig(short(), out=tmp_path) as rig:
         rig.run_for(1.0)
