@@ -21,7 +21,7 @@ from cangrip.hil_sim.outdir import LOCK_NAME, OutputDir, OutputError
 from cangrip.hil_sim.scenario import Scenario, SchemaError, builtin_scenarios, load_scenario, write_scenario
 from cangrip.hil_sim.yamlschema import check_number
 
-HELP = "run a scenario (default: the built-in one): summary, DIR/run.log, DIR/report.json, DIR/run.png"
+HELP = "run a scenario (default: the built-in one): summary, DIR/run.log, report.json, series.csv, run.png"
 
 #: exit status of a run that ran to its end but whose object was dropped or released (not a success)
 EXIT_OBJECT_LOST = 3
@@ -96,8 +96,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from cangrip.hil_sim.launcher import SUCCESS_OUTCOMES, run_inprocess, write_outputs
-    from cangrip.hil_sim.report import format_summary
+    from cangrip.hil_sim.launcher import run_inprocess, write_outputs
+    from cangrip.hil_sim.report import SUCCESS_OUTCOMES, format_summary
 
     try:
         scenario = load_scenario(args.scenario)
@@ -194,7 +194,7 @@ def main(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGTERM, previous)
     print(format_summary(report))
-    print(f"\nwrote {out / 'run.log'}, {out / 'report.json'}, {out / 'scenario.yaml'}"
+    print(f"\nwrote {out / 'run.log'}, {out / 'report.json'}, {out / 'series.csv'}, {out / 'scenario.yaml'}"
           + ("" if args.no_plot else f", {out / 'run.png'}") + ("" if args.log is None else f", {out / args.log}"))
     failed = {n: s["error"] for n, s in summaries.items() if isinstance(s, dict) and s.get("error")}
     if "error" in summaries:
