@@ -1,15 +1,35 @@
 """The plant's substep loop compiled with numba: the same algorithm as ``Plant._substep_numpy``, per finger
-in scalars (about 1 us per finger-substep instead of ~200 us of small-array numpy calls)."""
+in scalars (about 1 us per finger-substep instead of ~200 us of small-array numpy calls).
+
+The machine code is cached on disk (numba ``cache=True``), so only the first run on a machine compiles it
+(seconds); later processes load it. numba picks the folder: ``$NUMBA_CACHE_DIR`` if set, else
+``__pycache__`` beside this file if writable, else the user's cache folder (``~/.cache/numba``). An entry
+is keyed on this file's content, the numba version, the Python version, the argument types and the CPU,
+so an edit here or an upgrade recompiles. numba keys a function only on its own file: every jitted
+function the kernel calls must stay in this file. Where no folder is writable the kernel is compiled in
+memory each run (``_jit``), never an import error.
+"""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+def _jit(fn: Callable[..., Any]) -> Any:
+    """``njit(cache=True)``, or plain ``njit`` when numba finds no writable cache folder (it raises
+    RuntimeError "no locator available" at decoration then)."""
+    try:
+        return njit(cache=True)(fn)
+    except RuntimeError:
+        return njit(fn)
+
+
+@_jit
 def _solve3(A: np.ndarray, b: np.ndarray, x: np.ndarray) -> None:  # pragma: no cover - compiled
     """x = A^-1 b for a 3x3 system (Gaussian elimination with partial pivoting); A, b are scratch."""
     for c in range(3):
@@ -37,7 +57,7 @@ def _solve3(A: np.ndarray, b: np.ndarray, x: np.ndarray) -> None:  # pragma: no 
         x[r] = s / A[r, r]
 
 
-@njit(cache=True)
+@_jit
 def _constrained(
     A: np.ndarray,
     rhs_mov: np.ndarray,
@@ -69,7 +89,7 @@ def _constrained(
             lam[r] = 0.0
 
 
-@njit(cache=True)
+@_jit
 def integrate(  # pragma: no cover - compiled
     n_sub: int,
     h: float,
