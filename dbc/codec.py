@@ -15,8 +15,14 @@ receiver; they are not in ``values`` (``Accepted.counter`` holds the counter).
 from __future__ import annotations
 
 import functools
+import hashlib
+import io
 import math
+import os
+import pickle
 import struct
+import sys
+import tempfile
 from collections import Counter
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -583,17 +589,87 @@ class Receiver:
                         checker.lost - lost_before)
 
 
+#: the folder of the parsed-DBC cache (see :func:`_load`); unset: ``$XDG_CACHE_HOME/cangrip`` or
+#: ``~/.cache/cangrip``; set but empty: no cache
+CACHE_DIR_ENV = "CANGRIP_CACHE_DIR"
+
+
+def _cache_file(path: str, text: bytes) -> Path | None:
+    """Where the parsed DBC of ``text`` (read from ``path``) is cached, or None (the cache is off).
+
+    The name is keyed on everything the pickled :class:`Protocol` depends on: the DBC's bytes and path,
+    this module's source (the tables and the classes pickled), cantools' and Python's versions.
+    """
+    folder = os.environ.get(CACHE_DIR_ENV)
+    if folder is None:
+        folder = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "cangrip")
+    if not folder:
+        return None
+    key = hashlib.sha256()
+    for part in (text, path.encode(), Path(__file__).read_bytes(), cantools.__version__.encode(),
+                 sys.version.encode(), str(pickle.HIGHEST_PROTOCOL).encode()):
+        key.update(len(part).to_bytes(8, "little") + part)
+    where = hashlib.sha256(path.encode()).hexdigest()[:16]
+    return Path(folder) / "dbc" / f"{Path(path).stem}-{where}-{key.hexdigest()[:32]}.pickle"
+
+
+def _read_cached(entry: Path) -> Protocol | None:
+    """The Protocol pickled at ``entry``, or None: no entry, or one that cannot be read (rewritten then)."""
+    try:
+        with open(entry, "rb") as f:
+            proto = pickle.load(f)
+    except FileNotFoundError:
+        return None
+    except Exception:  # a truncated or foreign file: a miss, never an error
+        return None
+    return proto if isinstance(proto, Protocol) else None
+
+
+def _write_cached(entry: Path, proto: Protocol) -> None:
+    """Pickle ``proto`` to ``entry`` atomically (a temporary file renamed into place) and remove the entries
+    of older versions of the same DBC; a folder that cannot be written only means no cache."""
+    try:
+        entry.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=entry.parent, prefix=".tmp-", suffix=".pickle")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                pickle.dump(proto, f, protocol=pickle.HIGHEST_PROTOCOL)
+            os.replace(tmp, entry)
+        except BaseException:
+            os.unlink(tmp)
+            raise
+        prefix = entry.name.rsplit("-", 1)[0] + "-"
+        for old in entry.parent.glob(f"{prefix}*.pickle"):
+            if old != entry:
+                old.unlink(missing_ok=True)
+    except (OSError, pickle.PicklingError):
+        pass
+
+
 @functools.lru_cache(maxsize=8)
 def _load(path: str) -> Protocol:
+    """The DBC at ``path`` parsed into a :class:`Protocol`, once per process and once per machine: the
+    parsed Protocol is pickled in the user's cache folder (``$CANGRIP_CACHE_DIR``) under a key of the DBC's
+    bytes (:func:`_cache_file`), so an edited DBC is parsed again; the cache never changes what is loaded,
+    and a cache that cannot be read or written only costs the parse."""
     try:
-        db = cantools.database.load_file(path, database_format="dbc", strict=True)
+        text = Path(path).read_bytes()
     except OSError as exc:
         raise DbcError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    entry = _cache_file(path, text)
+    if entry is not None and (cached := _read_cached(entry)) is not None:
+        return cached
+    try:  # what cantools.database.load_file does with the file: cp1252, undecodable bytes replaced
+        db = cantools.database.load(io.TextIOWrapper(io.BytesIO(text), encoding="cp1252", errors="replace"),
+                                    database_format="dbc", strict=True)
     except Exception as exc:  # cantools raises its own parse errors
         raise DbcError(f"{path}: not a valid DBC: {exc}") from exc
     if not isinstance(db, cantools.database.can.Database):
         raise DbcError(f"{path}: not a CAN database")
-    return Protocol(db, Path(path))
+    proto = Protocol(db, Path(path))
+    if entry is not None:
+        _write_cached(entry, proto)
+    return proto
 
 
 def load_protocol(path: str | Path | None = None) -> Protocol:
