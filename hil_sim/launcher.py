@@ -40,11 +40,15 @@ class SimTimeTap:
     On a :class:`~cangrip.dbc.virtual.FilteringVirtualBus` (what ``make_bus("virtual:...")`` opens) the tap is
     the channel's recorder: each frame is written as it is sent, in the channel's send order, and no copy
     is queued for the tap. On any other bus it is a receiver like the nodes (an ``AsyncBus``).
+
+    ``keep``: a list that also gets a copy of every frame written, in the log's order (for the report,
+    which then need not read the log again).
     """
 
     def __init__(self, bus: can.BusABC, out: IO[str], *, rate_hz: float, sim_time: bool = True,
-                 on_tick: Callable[[int], None] | None = None) -> None:
+                 on_tick: Callable[[int], None] | None = None, keep: list[can.Message] | None = None) -> None:
         self.writer = CandumpWriter(out, interface="vcan0")
+        self.keep = keep
         self.rate_hz = rate_hz
         self.sim_time = sim_time
         self.on_tick = on_tick
@@ -83,6 +87,12 @@ class SimTimeTap:
             self.last_error = f"{type(exc).__name__}: {exc}"
             return
         self.frames += 1
+        if self.keep is not None:  # a copy: a sender may reuse its Message
+            self.keep.append(can.Message(
+                timestamp=0.0, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame, dlc=msg.dlc,
+                data=bytes(msg.data), is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch,
+                error_state_indicator=msg.error_state_indicator, check=False))
 
     async def run(self) -> int:
         if self.abus is None:
@@ -144,20 +154,26 @@ class VirtualRig:
 
 
 async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = True,
-                        proto: dbc.Protocol | None = None, deadline_s: float = 0.5) -> tuple[dict[str, Any], float]:
+                        proto: dbc.Protocol | None = None, deadline_s: float = 0.5,
+                        frames: list[can.Message] | None = None) -> tuple[dict[str, Any], float]:
     """Run every node as a task of this process on a python-can virtual channel.
 
-    Returns the node summaries (as JSON-able dicts) and the wall time of the run, s. Writes run.log.
+    Returns the node summaries (as JSON-able dicts) and the wall time of the run, s. Writes run.log;
+    ``frames``, if given, also gets every frame of run.log, in its order, as it is written (so also what an
+    interrupted run wrote): ``write_outputs(frames=...)`` then reports without reading run.log again. A
+    scenario with bus faults has its log written by :func:`hil_sim.reliability.run_system`: no ``frames``.
     """
     proto = proto or dbc.load_protocol()
     if scenario.bus_faults:
+        if frames is not None:
+            raise ValueError("run_inprocess: frames= is not kept for a scenario with bus faults; read run.log")
         return await _run_with_bus_faults(scenario, out_dir, proto=proto, deadline_s=deadline_s)
     rig = VirtualRig("cangrip", scenario, desc=scenario.name, progress=progress)
     out_dir.mkdir(parents=True, exist_ok=True)
     with open(out_dir / "run.log", "w", encoding="ascii") as log_file:
         try:
             tap = SimTimeTap(rig.bus(), log_file, rate_hz=scenario.control_rate_hz,
-                             sim_time=scenario.mode == "lockstep", on_tick=rig.on_tick)
+                             sim_time=scenario.mode == "lockstep", on_tick=rig.on_tick, keep=frames)
             # every bus on the channel (tap, host, MCUs, plant) before any node sends; each with its node's
             # acceptance filters, as the nodes' CAN controllers would have them
             wiring = Wiring(node_makers(scenario, proto=proto, deadline_s=deadline_s), lambda _name: rig.bus(),
@@ -190,12 +206,14 @@ async def _run_with_bus_faults(scenario: Scenario, out_dir: Path, *, proto: dbc.
 
 
 def write_outputs(scenario: Scenario, out_dir: Path, summaries: dict[str, Any], wall_s: float,
-                  *, mode: str, plot: bool = True, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Decode run.log, write report.json (with ``extra``'s keys first, e.g. ``complete``) and run.png;
+                  *, mode: str, plot: bool = True, extra: dict[str, Any] | None = None,
+                  frames: list[can.Message] | None = None) -> dict[str, Any]:
+    """Decode run.log (or ``frames``, its frames as ``run_inprocess`` kept them: the same figures without
+    reading the file again), write report.json (with ``extra``'s keys first, e.g. ``complete``) and run.png;
     returns the report."""
-    from cangrip.hil_sim.report import build_report, read_run_log
+    from cangrip.hil_sim.report import build_report, log_from_frames, read_run_log
 
-    log = read_run_log(out_dir / "run.log", scenario)
+    log = read_run_log(out_dir / "run.log", scenario) if frames is None else log_from_frames(frames, scenario)
     report = dict(extra or {}) | build_report(scenario, log, wall_s=wall_s, summaries=summaries, mode=mode)
     (out_dir / "report.json").write_text(dumps_strict(report, indent=2) + "\n")  # strict JSON: no Infinity
     if plot:

@@ -9,14 +9,16 @@ from __future__ import annotations
 
 import math
 from collections import Counter, defaultdict
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 
 from cangrip import dbc
-from cangrip.dbc.candump import LogError, read_log
+from cangrip.dbc.candump import LogError, LogFrame, read_log
 from cangrip.firmware_py.kinematics import fk
 from cangrip.hil_sim.scenario import Scenario
 
@@ -58,6 +60,14 @@ class LogData:
 
 def read_run_log(path: str | Path, scenario: Scenario, proto: dbc.Protocol | None = None) -> LogData:
     """Decode a candump -L log of a run (stateless decode: CRC checked, sequence not)."""
+    return log_from_frames(read_log(path), scenario, proto)
+
+
+def log_from_frames(items: Iterable[can.Message | LogFrame | LogError], scenario: Scenario,
+                    proto: dbc.Protocol | None = None) -> LogData:
+    """What :func:`read_run_log` makes of a log, from its frames: the frames a run wrote to its log, in the
+    log's order (``run_inprocess(frames=...)``), or the items of :func:`~cangrip.dbc.candump.read_log`
+    (a ``LogError`` is a bad line). A frame's timestamp is not used: time is the SYNC tick."""
     proto = proto or dbc.load_protocol()
     rate = scenario.control_rate_hz
     link = scenario.fingers.link_length_m
@@ -70,11 +80,11 @@ def read_run_log(path: str | Path, scenario: Scenario, proto: dbc.Protocol | Non
     last_goal: dict[int, tuple[float, float]] = {}
     last_q: dict[int, tuple[float, float, float]] = {}
     last_seq: dict[int, int] = {}
-    for item in read_log(path):
+    for item in items:
         if isinstance(item, LogError):
             data.bad_lines += 1
             continue
-        msg = item.msg
+        msg = item.msg if isinstance(item, LogFrame) else item
         data.frames += 1
         data.bits += _BASE_BITS + _BITS_PER_BYTE * len(msg.data)
         res = proto.decode(msg)

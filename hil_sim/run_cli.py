@@ -161,6 +161,7 @@ def main(args: argparse.Namespace) -> int:
     mode = f"processes on {args.bus}" if args.processes else "in-process virtual bus"
     previous = signal.signal(signal.SIGTERM, _raise_interrupted)
     t0 = time.perf_counter()
+    frames: list[can.Message] | None = None  # the frames of run.log as they are written (in-process runs)
     try:
         with OutputDir(out) as od:
             write_scenario(scenario, od.staging / "scenario.yaml")  # what ran, seed included: replay --drive reads it
@@ -170,20 +171,21 @@ def main(args: argparse.Namespace) -> int:
 
                     summaries, wall = run_processes(scenario, args.scenario, od.staging, bus_spec=args.bus,
                                                     progress=progress, deadline_s=args.deadline)
-                else:
+                else:  # a run with bus faults has its log written by hil_sim.reliability: the report reads it
+                    frames = None if scenario.bus_faults else []
                     summaries, wall = asyncio.run(run_inprocess(scenario, od.staging, progress=progress,
-                                                                deadline_s=args.deadline))
+                                                                deadline_s=args.deadline, frames=frames))
             except KeyboardInterrupt as exc:  # SIGINT, or SIGTERM as RunInterrupted
                 why = str(exc) if isinstance(exc, RunInterrupted) else "SIGINT"
                 report = write_outputs(scenario, od.staging, {}, time.perf_counter() - t0, mode=mode, plot=False,
-                                       extra={"complete": False, "interrupted_by": why})
+                                       extra={"complete": False, "interrupted_by": why}, frames=frames)
                 od.commit()
                 print(f"cangrip run: interrupted by {why} at {report['duration_s']:.3f} s of {scenario.duration_s:g} s "
                       f"simulated; {out / 'run.log'} and {out / 'report.json'} hold what ran (complete: false)",
                       file=sys.stderr)
                 return 130 if why == "SIGINT" else 143
             report = write_outputs(scenario, od.staging, summaries, wall, mode=mode, plot=not args.no_plot,
-                                   extra={"complete": True})
+                                   extra={"complete": True}, frames=frames)
             if args.log is not None:
                 export_log(od.staging, args.log)
             od.commit()
