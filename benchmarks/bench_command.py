@@ -1,0 +1,284 @@
+"""The whole `cangrip run` command, cold and warm, where its time goes; the loop for 1-8 fingers; a bare peer.
+
+**Command.** ``python -m cangrip run default --out DIR --no-progress`` (report and run.png included) in a
+fresh interpreter, timed from outside: wall s (``perf_counter`` around the child) and CPU s (the child's
+user + sys, ``resource.getrusage(RUSAGE_CHILDREN)``). *Cold* is the first run after install: the caches
+the command fills point to new empty folders through environment variables: ``NUMBA_CACHE_DIR`` (the
+plant kernel's machine code), ``CANGRIP_CACHE_DIR`` (the parsed DBC) and ``MPLCONFIGDIR`` (matplotlib's
+font list). The installed packages' ``.pyc`` files exist, as pip writes them. *Warm* is the same command
+again on the filled caches. The row is the run with the least CPU of ``--repeat`` (a loaded machine).
+
+**Phases.** One more cold and one warm command, run in a child from its first ``cangrip`` import under a
+sampling thread (:class:`Sampler`, about 1 ms: the main thread's stack and the process CPU since the last
+sample; no tracing hook, so the run keeps its speed): every sample goes to the first phase found in its
+stack (numba compiling or loading its cache, importing the kernel module and numba, parsing the DBC,
+importing matplotlib for the plot, drawing run.png, decoding the frames for the report, other imports,
+the loop), scaled to that child's CPU. The interpreter's own start (before the first import) is the
+difference to the unprofiled command's CPU.
+
+**Loop.** ``bench_system.run_once`` (``run_inprocess``, as in benchmarks/bench_system.py) for
+``--fingers``, ``--sim-s`` simulated each: simulated s per wall s and per CPU s.
+
+**Peer, same run.** python-can's ``virtual`` bus and cantools moving the frames the warm command logged,
+tick by tick: for every frame, cantools encodes it from its values (``Message.encode``), one bus sends it,
+another receives it (``recv(0)``), cantools decodes it (``Database.decode_message``); no computation, no
+E2E, one receiver per frame (the run delivers a frame to the nodes whose filters take it and to the log
+tap). Printed: its CPU per tick and the ratio of the run's CPU per tick (the ``--sim-s`` loop with the
+default scenario's fingers) to it.
+
+    .venv/bin/python benchmarks/bench_command.py                     # 3 cold + 3 warm commands, loop, peer
+    .venv/bin/python benchmarks/bench_command.py --repeat 1 --fingers 3 --no-phases
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, cast
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+COMMAND = ["-m", "cangrip", "run", "default", "--no-progress"]
+
+#: (phase, test on a stack frame's (function, file)): a sample counts for the first phase any frame matches
+PHASES: list[tuple[str, str, str]] = [  # (phase, function, file suffix; "" = any file)
+    ("numba: compile / load cache", "_compile_for_args", "numba/core/dispatcher.py"),
+    ("import kernel + numba", "<module>", "plant/_kernel.py"),
+    ("DBC: parse or load cache", "_load", "dbc/codec.py"),
+    ("import matplotlib (plot)", "<module>", "hil_sim/plot.py"),
+    ("plot: draw + save run.png", "plot_run", "hil_sim/plot.py"),
+    ("report: decode the frames", "log_from_frames", "hil_sim/report.py"),
+    ("report: decode the frames", "read_run_log", "hil_sim/report.py"),
+    ("other imports", "_find_and_load", ""),
+    ("loop (asyncio.run)", "run", "asyncio/runners.py"),
+]
+PHASE_NAMES = [*dict.fromkeys(p[0] for p in PHASES), "other: CLI, scenario, output folder, report"]
+
+
+def fresh_env(root: Path) -> dict[str, str]:
+    """The environment of a cold command: every cache it fills in a new empty folder under ``root``."""
+    for name in ("numba", "cangrip", "mpl"):
+        (root / name).mkdir(parents=True, exist_ok=True)
+    return dict(os.environ, NUMBA_CACHE_DIR=str(root / "numba"), CANGRIP_CACHE_DIR=str(root / "cangrip"),
+                MPLCONFIGDIR=str(root / "mpl"), PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+                TQDM_DISABLE="1")
+
+
+def run_command(argv: list[str], env: dict[str, str]) -> tuple[float, float, str]:
+    """(wall s, CPU s, stdout) of one child process."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    w0 = time.perf_counter()
+    p = subprocess.run([sys.executable, *argv], env=env, cwd=ROOT, capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - w0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if p.returncode != 0:
+        raise SystemExit(f"bench_command: {' '.join(argv)}: exit {p.returncode}\n{p.stderr[-2000:]}")
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu, p.stdout
+
+
+def command_times(root: Path, repeat: int) -> dict[str, tuple[float, float]]:
+    """{"cold": (wall, CPU), "warm": (wall, CPU)}: the least-CPU run of ``repeat`` each."""
+    cold, warm = [], []
+    for k in range(repeat):
+        env = fresh_env(root / f"caches-{k}")
+        out = ["--out", str(root / f"cmd-{k}")]
+        cold.append(run_command([*COMMAND, *out], env)[:2])
+        warm.append(run_command([*COMMAND, *out], env)[:2])
+    return {"cold": min(cold, key=lambda r: r[1]), "warm": min(warm, key=lambda r: r[1])}
+
+
+class Sampler:
+    """A low-overhead sampling profiler of one thread: every ``interval_s`` a daemon thread takes that
+    thread's stack (``sys._current_frames``) and charges it the process CPU time used since the last
+    sample. No per-call hook (pyinstrument's and cProfile's tracing slows a call-heavy loop ~2x): the
+    sampler only waits for the GIL, which the running thread hands over every switch interval (set to
+    ``interval_s`` while sampling)."""
+
+    def __init__(self, interval_s: float = 0.001) -> None:
+        self.interval_s = interval_s
+        self.samples: list[tuple[list[tuple[str, str]], float]] = []
+        self._target = threading.get_ident()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        last = time.process_time()
+        while not self._stop.wait(self.interval_s):
+            frame = sys._current_frames().get(self._target)
+            now = time.process_time()
+            stack = []
+            while frame is not None:
+                stack.append((frame.f_code.co_name, frame.f_code.co_filename))
+                frame = frame.f_back
+            self.samples.append((stack, now - last))
+            last = now
+
+    def __enter__(self) -> Sampler:
+        # the GIL changes hands every switch interval at most; at the default 5 ms the sampler seldom gets it
+        self._switch = sys.getswitchinterval()
+        sys.setswitchinterval(self.interval_s)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        sys.setswitchinterval(self._switch)
+
+
+def profile_child(argv: list[str]) -> None:
+    """In the child: run ``cangrip`` with ``argv`` under :class:`Sampler`, print {phase: CPU s} and totals."""
+    c0, w0 = time.process_time(), time.perf_counter()
+    with Sampler() as sampler, open(os.devnull, "w") as devnull:
+        from cangrip.hil_sim import cli
+
+        stdout, sys.stdout = sys.stdout, devnull
+        try:
+            rc = cli.main(argv)
+        finally:
+            sys.stdout = stdout
+    cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    shares: dict[str, float] = defaultdict(float)
+    for stack, dt in sampler.samples:
+        name = next((ph for ph, fn, suffix in PHASES
+                     if any(f == fn and p.endswith(suffix) for f, p in stack)), PHASE_NAMES[-1])
+        shares[name] += dt
+    total = sum(shares.values()) or 1.0
+    print(json.dumps({"rc": rc, "cpu": cpu, "wall": wall, "samples": len(sampler.samples),
+                      "phases": {k: v / total * cpu for k, v in shares.items()}}))
+
+
+def phases(root: Path) -> dict[str, dict[str, float]]:
+    """The profiled cold and warm command: {"cold": {phase: CPU s, "total": ...}, "warm": ...}."""
+    env = fresh_env(root / "caches-prof")
+    out: dict[str, dict[str, float]] = {}
+    for kind in ("cold", "warm"):
+        argv = [str(Path(__file__).resolve()), "--profile-child", *COMMAND[2:], "--out", str(root / "prof")]
+        _, _, stdout = run_command(argv, env)
+        res = json.loads(stdout.strip().splitlines()[-1])
+        out[kind] = dict(res["phases"], total=res["cpu"], wall=res["wall"])
+    return out
+
+
+def peer_ms_per_tick(log_path: Path, max_ticks: int = 500) -> tuple[float, float, int]:
+    """(CPU ms per tick, frames per tick, ticks) of python-can virtual + cantools moving the log's frames."""
+    import can
+
+    from cangrip import dbc
+    from cangrip.dbc.candump import LogFrame, read_log
+
+    db = dbc.load_protocol().db
+    ticks: list[list[tuple[Any, dict[str, Any]]]] = []
+    for item in read_log(log_path):
+        if not isinstance(item, LogFrame):
+            continue
+        msg = item.msg
+        if msg.arbitration_id == 0x001 or not ticks:  # SYNC opens a tick
+            if len(ticks) == max_ticks:
+                break
+            ticks.append([])
+        cmsg = db.get_message_by_frame_id(msg.arbitration_id)
+        values: Any = cmsg.decode(bytes(msg.data), decode_choices=False)
+        ticks[-1].append((cmsg, values))
+    channel = f"peer-{time.perf_counter_ns()}"
+    tx, rx = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+    try:
+        c0 = time.process_time()
+        for frames in ticks:
+            for cmsg, values in frames:
+                data = cmsg.encode(values)
+                tx.send(can.Message(arbitration_id=cmsg.frame_id, data=data, is_extended_id=False))
+                got = rx.recv(0.0)
+                assert got is not None
+                db.decode_message(got.arbitration_id, cast(bytes, got.data))
+        cpu = time.process_time() - c0
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+    n = sum(len(f) for f in ticks)
+    return cpu / len(ticks) * 1e3, n / len(ticks), len(ticks)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=3, help="cold + warm commands; the rows show the least CPU")
+    ap.add_argument("--fingers", default="1,2,3,5,8", help="comma-separated finger counts of the loop table")
+    ap.add_argument("--sim-s", type=float, default=2.0, help="simulated s per loop run")
+    ap.add_argument("--no-phases", action="store_true", help="skip the profiled cold and warm command")
+    if sys.argv[1:2] == ["--profile-child"]:  # the profiled child of ``phases``: the rest is cangrip's argv
+        profile_child(sys.argv[2:])
+        return
+    args = ap.parse_args()
+    sys.path.insert(0, str(HERE))
+    from bench_system import load_factor, run_once, scenario_for
+
+    with tempfile.TemporaryDirectory(prefix="bench-command-") as tmp:
+        root = Path(tmp)
+        lf = load_factor()
+        times = command_times(root, max(args.repeat, 1))
+        print(f"`python -m cangrip run default --no-progress` (6 s simulated, report.json and run.png), a fresh "
+              f"interpreter each; least CPU of {max(args.repeat, 1)}; machine load factor {lf:.2f} before "
+              "(wall / CPU of a busy loop, 1.0 = a core to itself)")
+        print()
+        print("| command | wall s | CPU s |")
+        print("|---|---:|---:|")
+        for kind in ("cold", "warm"):
+            wall, cpu = times[kind]
+            what = "cold (fresh numba, DBC and matplotlib caches)" if kind == "cold" else "warm (caches filled)"
+            print(f"| {what} | {wall:.2f} | {cpu:.2f} |")
+        if not args.no_phases:
+            ph = phases(root)
+            print()
+            print("where the CPU goes (one more cold and warm command, sampled about every 1 ms), CPU s")
+            print()
+            print("| phase | cold | warm |")
+            print("|---|---:|---:|")
+            for name in PHASE_NAMES:
+                print(f"| {name} | {ph['cold'].get(name, 0.0):.3f} | {ph['warm'].get(name, 0.0):.3f} |")
+            print(f"| **total CPU** from the first import | {ph['cold']['total']:.3f} | {ph['warm']['total']:.3f} |")
+            print(f"| wall from the first import | {ph['cold']['wall']:.3f} | {ph['warm']['wall']:.3f} |")
+        counts = [int(x) for x in args.fingers.split(",")]
+        run_once(scenario_for(3, 0.1), root / "warmup")
+        print()
+        print(f"the loop alone (`run_inprocess`, {args.sim_s:g} s simulated, lockstep, after a warm-up run)")
+        print()
+        print("| fingers | frames/tick | wall s | CPU s | sim s / wall s | sim s / CPU s | CPU ms/tick |")
+        print("|---:|---:|---:|---:|---:|---:|---:|")
+        per_tick: dict[int, float] = {}
+        for n in counts:
+            sc = scenario_for(n, args.sim_s)
+            ticks = round(sc.duration_s * sc.control_rate_hz)
+            wall, cpu, frames = run_once(sc, root / f"loop-{n}")
+            per_tick[n] = cpu / ticks * 1e3
+            print(f"| {n} | {frames / ticks:.1f} | {wall:.2f} | {cpu:.2f} | {args.sim_s / wall:.2f} | "
+                  f"{args.sim_s / cpu:.2f} | {per_tick[n]:.3f} |")
+        default_n = scenario_for(3, 1).fingers.count
+        ours = per_tick.get(default_n)
+        if ours is None:
+            sc = scenario_for(default_n, args.sim_s)
+            _, cpu, _ = run_once(sc, root / "loop-ref")
+            ours = cpu / round(sc.duration_s * sc.control_rate_hz) * 1e3
+        peer, fpt, nt = peer_ms_per_tick(root / "cmd-0" / "run.log")
+        print()
+        print(f"peer, same run: python-can virtual bus + cantools moving the warm command's frames ({nt} ticks, "
+              f"{fpt:.1f} frames/tick): encode, send, receive, decode, one receiver per frame")
+        print()
+        print("| | CPU ms/tick |")
+        print("|---|---:|")
+        print(f"| peer: python-can + cantools, frames only | {peer:.3f} |")
+        print(f"| cangrip loop, {default_n} fingers | {ours:.3f} |")
+        print(f"| ratio cangrip / peer | {ours / peer:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
