@@ -1,6 +1,6 @@
 """Run every benchmark in benchmarks/ as a subprocess, print its tables, and write them all to a markdown file.
 
-    .venv/bin/python benchmarks/run_all.py [--quick] [--out FILE] [--only NAME ...] [--timeout-s S]
+    .venv/bin/python benchmarks/run_all.py [--quick] [--out FILE] [--only NAME ...] [--update] [--timeout-s S]
 
 Each ``bench_*.py`` runs in its own interpreter (this one's, ``sys.executable``), one after the other (the
 cores are shared), with its own short arguments under ``--quick`` (``QUICK`` below; a benchmark not listed
@@ -144,12 +144,39 @@ def render(outcomes: list[Outcome], quick: bool, started: dt.datetime, commit: s
     return "\n".join(lines) + "\n"
 
 
+def update(old: str, outcomes: list[Outcome], quick: bool, started: dt.datetime, commit: str) -> str:
+    """``old`` (a file :func:`render` wrote) with the summary rows and sections of ``outcomes`` replaced (or
+    added, in name order); each new section names its own date, commit and load, as the file's header
+    speaks for the other sections only."""
+    fresh = render(outcomes, quick, started, commit)
+    new_rows = {o.name: line for o in outcomes for line in fresh.splitlines()
+                if line.startswith(f"| [{o.name}](")}
+    new_sections = {part.split("\n", 1)[0]: part for part in fresh.split("\n## ")[1:]}
+    head, *sections = old.split("\n## ")
+    rows = [line for line in head.splitlines() if line.startswith("| [")]
+    by_name = {line.split("]", 1)[0][3:]: line for line in rows} | new_rows
+    head_lines = [line for line in head.splitlines() if not line.startswith("| [")]
+    table_at = next(i for i, line in enumerate(head_lines) if line.startswith("|---"))
+    head = "\n".join([*head_lines[:table_at + 1], *(by_name[n] for n in sorted(by_name)),
+                      *head_lines[table_at + 1:]])
+    parts = {part.split("\n", 1)[0]: part for part in sections}
+    for name, part in new_sections.items():
+        title, _, body = part.partition("\n")
+        how = f"run_all.py{' --quick' if quick else ''} --only {name.removesuffix('.py')} --update"
+        parts[name] = (f"{title}\n\nUpdated alone by `.venv/bin/python benchmarks/{how}` on {started:%Y-%m-%d %H:%M} "
+                       f"UTC, commit {commit}; load average at the end {os.getloadavg()[0]:.2f}.\n{body.rstrip()}\n")
+    return "\n## ".join([head.rstrip("\n") + "\n", *(parts[n].rstrip("\n") + "\n" for n in sorted(parts))])
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short arguments per benchmark (about 10 minutes)")
     ap.add_argument("--out", type=Path, default=HERE / "RESULTS.md", help="markdown file (default "
                     "benchmarks/RESULTS.md)")
     ap.add_argument("--only", nargs="+", default=None, help="run only these benchmarks (bench_x or bench_x.py)")
+    ap.add_argument("--update", action="store_true",
+                    help="with --only: replace only those benchmarks' rows and sections in the existing --out file "
+                         "(each updated section says when and at which commit it ran), keep the rest as it is")
     ap.add_argument("--timeout-s", type=float, default=None,
                     help="per benchmark (default 300 with --quick, 1800 without)")
     a = ap.parse_args(argv)
@@ -166,7 +193,13 @@ def main(argv: list[str] | None = None) -> int:
         if o.returncode != 0:
             print("\n".join(o.stderr.rstrip().splitlines()[-5:]), file=sys.stderr)
         print()
-    a.out.write_text(render(outcomes, a.quick, started, commit), encoding="utf-8")
+    if a.update:
+        if not a.only or not a.out.exists():
+            raise SystemExit("run_all: --update needs --only and an existing --out file")
+        text = update(a.out.read_text(encoding="utf-8"), outcomes, a.quick, started, commit)
+    else:
+        text = render(outcomes, a.quick, started, commit)
+    a.out.write_text(text, encoding="utf-8")
     print(f"wrote {a.out}")
     return 0 if all(o.returncode == 0 for o in outcomes) else 1
 
