@@ -613,6 +613,10 @@ def _cache_file(path: str, text: bytes) -> Path | None:
     return Path(folder) / "dbc" / f"{Path(path).stem}-{where}-{key.hexdigest()[:32]}.pickle"
 
 
+#: the most parsed DBCs the cache folder keeps (the least recently written go first)
+_CACHE_KEEP = 16
+
+
 def _read_cached(entry: Path) -> Protocol | None:
     """The Protocol pickled at ``entry``, or None: no entry, or one that cannot be read (rewritten then)."""
     try:
@@ -626,8 +630,9 @@ def _read_cached(entry: Path) -> Protocol | None:
 
 
 def _write_cached(entry: Path, proto: Protocol) -> None:
-    """Pickle ``proto`` to ``entry`` atomically (a temporary file renamed into place) and remove the entries
-    of older versions of the same DBC; a folder that cannot be written only means no cache."""
+    """Pickle ``proto`` to ``entry`` atomically (a temporary file renamed into place), remove the entries of
+    older versions of the same DBC and all but the newest ``_CACHE_KEEP``; a folder that cannot be written
+    only means no cache."""
     try:
         entry.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=entry.parent, prefix=".tmp-", suffix=".pickle")
@@ -642,6 +647,9 @@ def _write_cached(entry: Path, proto: Protocol) -> None:
         for old in entry.parent.glob(f"{prefix}*.pickle"):
             if old != entry:
                 old.unlink(missing_ok=True)
+        others = sorted((f for f in entry.parent.glob("*.pickle") if f != entry), key=lambda f: f.stat().st_mtime)
+        for old in others[:max(0, len(others) - _CACHE_KEEP + 1)]:  # DBCs at many paths (tests' temp copies)
+            old.unlink(missing_ok=True)
     except (OSError, pickle.PicklingError):
         pass
 

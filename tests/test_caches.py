@@ -88,6 +88,16 @@ def test_an_edited_dbc_is_parsed_again_and_replaces_its_entry(dbc_copy: Path, tm
     assert len(new) == 1 and new != old  # the old version's entry is gone
 
 
+def test_the_cache_keeps_the_newest_dbcs_only(dbc_copy: Path, tmp_path: Path) -> None:
+    for k in range(codec._CACHE_KEEP + 3):
+        other = tmp_path / f"other-{k}.dbc"
+        shutil.copyfile(dbc_copy, other)
+        codec.load_protocol(other)
+    kept = entries(tmp_path / "cache")
+    assert len(kept) == codec._CACHE_KEEP
+    assert any(e.name.startswith(f"other-{codec._CACHE_KEEP + 2}-") for e in kept)  # the last one written
+
+
 def test_a_corrupt_entry_is_a_miss_and_is_rewritten(dbc_copy: Path, tmp_path: Path) -> None:
     codec.load_protocol(dbc_copy)
     (entry,) = entries(tmp_path / "cache")
