@@ -657,7 +657,8 @@ class Rig:
     def expect(self, name: str, /, *, within_s: float = 1.0, tolerance: float | None = None,
                **signals: Any) -> Frame:
         """Run until a ``name`` frame whose signals have these values comes, at most ``within_s`` simulated
-        s; returns it (the rig stops at the end of that frame's tick).
+        s; returns it (the rig stops at the end of that frame's tick; on a bus between processes, where a tick's
+        frames may still come after the next SYNC, at most one tick later).
 
         Only frames sent from now on count (:meth:`last` and :meth:`history` look back). A value is an
         enum's choice name (``State="fault"``), for a bit field a name or a list of names that must be set

@@ -114,7 +114,8 @@ def test_on_a_remote_bus_the_rig_sees_every_tick_as_the_in_process_run(reference
         rig.run_for(0.6)
         assert rig.last("Status_F3") is not None and rig.last("Status_F3").tick == 145  # the last host tick
         blocked = rig.expect("Status_F2", BlockedMask="joint2", within_s=0.5)
-        assert rig.tick == blocked.tick + 1
+        # on a real bus a tick's frames may come after the next SYNC went out: the rig stops at most a tick late
+        assert blocked.tick + 1 <= rig.tick <= blocked.tick + 2
         rig.run_for(1.2 - rig.t_s)
     assert _frames_by_tick(tmp_path / "run.log") == _frames_by_tick(ref / "run.log")
     assert rig.report.mode == "rig on remote bus" and rig.report.actions == ["continue"]

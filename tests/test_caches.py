@@ -192,9 +192,13 @@ def test_cangrip_runs_report_json_is_the_report_of_its_log(tmp_path: Path) -> No
     assert cli.main(["run", "quick", "--out", str(out), "--no-progress", "--no-plot"]) == 0
     written = json.loads((out / "report.json").read_text())
     sc = load_scenario(out / "scenario.yaml")
-    again = build_report(sc, read_run_log(out / "run.log", sc), wall_s=written["wall_s"],
-                         summaries=written["nodes"], mode=written["mode"])
-    assert json.loads(dumps_strict({"complete": True} | again)) == written
+    again = json.loads(dumps_strict(build_report(sc, read_run_log(out / "run.log", sc), wall_s=written["wall_s"],
+                                                 summaries=written["nodes"], mode=written["mode"])))
+    # report.json's nodes no longer carry the host's plan in force (it is in series.csv), so the figures
+    # against it cannot be rebuilt from report.json alone: every other figure must be the log's
+    plan = ("plan_rms_error_m", "plan_max_error_m")
+    assert {k: v for k, v in written["object"].items() if k not in plan} == again.pop("object")
+    assert {k: v for k, v in written.items() if k not in ("complete", "series", "object")} == again
 
 
 def test_frames_are_not_kept_for_a_run_with_bus_faults(tmp_path: Path) -> None:
