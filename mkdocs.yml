@@ -62,7 +62,7 @@ nav:
   - Reference:
       - reference/index.md
       - Command line: reference/cli.md
-      - Python API: reference/python-api.md
+      - Python API and pytest plugin: api.md
       - Scenario files: reference/scenario.md
       - report.json: reference/report.md
       - DBC messages and signals: reference/dbc.md

@@ -29,9 +29,25 @@ One entry point, `cangrip` (also `python -m cangrip`), with one subcommand per t
 lists them; `cangrip COMMAND --help` prints the options of one. Every command checks its arguments before
 it does anything: a bad value is one line on stderr naming the argument, and exit status 2.
 
-Bus specs (`--bus`): `virtual[:channel]` (python-can's in-process bus), `socketcan:vcan0` (Linux
-SocketCAN), `remote:ws://127.0.0.1:PORT` (python-can-remote; loopback hosts only); `cangrip run
---processes --bus remote` starts a server on 127.0.0.1 for the run.
+Bus specs (`--bus`, the same for every command that opens a bus): `INTERFACE[:CHANNEL][,KEY=VALUE...]`.
+`virtual[:channel]` is the project's in-process channel, `socketcan:vcan0` Linux SocketCAN,
+`remote:ws://127.0.0.1:PORT` python-can-remote (loopback hosts only; `cangrip run --processes --bus remote`
+starts a server on 127.0.0.1 for the run), and any other python-can interface is handed to `can.Bus`
+with its options (`pcan:PCAN_USBBUS1,bitrate=500000`). Without `--bus` a command uses python-can's own
+configuration (`CAN_INTERFACE`, `~/.canrc`, ...), else the in-process channel.
+[Buses and logs](../buses.md) has the grammar, the configuration and recipes per adapter.
+
+## Exit status
+
+| status | meaning |
+|---|---|
+| 0 | done (a node command stopped by SIGTERM/SIGINT after its READY line ends with its JSON summary and 0) |
+| 1 | it ran and failed: a node raised, a bus or file could not be opened |
+| 2 | a refused input: a bad argument, scenario, bus spec or file (one line naming it); nothing ran |
+| 3 | `cangrip run` ran to its end, but the object was released or dropped ([report.json's `outcome`](report.md#outcome-and-the-exit-status)) |
+| 130, 143 | stopped by SIGINT or SIGTERM: any command says so in one line, `cangrip COMMAND: interrupted by SIGINT`, also while its modules load; an interrupted `cangrip run` keeps its log and writes `report.json` with `"complete": false` |
+
+## Commands
 
 | command | what |
 |---|---|
