@@ -1,6 +1,7 @@
 """Inverse-model (computed-torque) control law, its gain checks and the two-phase sliding-mode scheme.
 
-Built from ALGORITHM-NOTES.md section 6 (not from the paper's printed (21)-(32), whose signs are wrong):
+Built from docs/explanation/algorithm.md, "The control law (inverse model, corrected)" (not from the paper's
+printed (21)-(32), whose signs are wrong):
 
     T = M(q)(q̈_d - (1-α)Δq̈ + 2Ξ Δq̇ + Ω Δq) + C(q,q̇)q̇ + g(q) + J(q)ᵀ F̃,
     F̃ = F_d + K_F1 ΔF + K_F2 ΔḞ (+ K_F3 ΔF̈),     Δq = q_d - q,  ΔF = F_d - F,

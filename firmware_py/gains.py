@@ -36,8 +36,9 @@ __all__ = [
 class LawKind(IntEnum):
     """Which control law the MCU runs."""
 
-    COMPUTED_TORQUE = 0  # two-phase (or single-phase) inverse-model law of notes 6.3/6.4
-    ROBUST_SLIDING = 1  # T = M(q̈_d + pΔq̇ + η sat(s/φ)) + C q̇ + g + Jᵀ F_measured (notes 6.4)
+    # the laws of docs/explanation/algorithm.md ("The control law", "The two-phase sliding-mode scheme")
+    COMPUTED_TORQUE = 0  # two-phase (or single-phase) inverse-model law
+    ROBUST_SLIDING = 1  # T = M(q̈_d + pΔq̇ + η sat(s/φ)) + C q̇ + g + Jᵀ F_measured
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,8 @@
 """Contact-force distribution: the fingertip forces (world frame, N) that realise the object's motion.
 
-The problem (paper eqs. 9-13, as corrected in ALGORITHM-NOTES 5): find the forces ``F_i`` that finger i
-exerts ON the object at contact point ``p_i`` (object centre to contact, m) such that
+The problem (paper eqs. 9-13, as corrected in docs/explanation/algorithm.md, "The force distribution"):
+find the forces ``F_i`` that finger i exerts ON the object at contact point ``p_i`` (object centre to contact,
+m) such that
 
     sum_i F_i = m * a - m * g          (force balance, N; g only when gravity is enabled)
     sum_i p_i x F_i = I0 * alpha        (moment about the centre, N*m; p x F = p_x F_y - p_y F_x)
@@ -12,8 +13,8 @@ inside each contact's friction cone and force limits (eq. 12, exact in the plane
 
 minimising either the paper's linear cost ``sum n_i.F_i`` (the total squeeze, an LP solved by
 ``scipy.optimize.linprog(method="highs")``) or ``sum |F_i|^2`` (a strictly convex QP solved by
-``quadprog``'s dual active-set method: unique, so the set-points are continuous in time, and about 50x
-faster than linprog here; the default, as ALGORITHM-NOTES 5 recommends).
+``quadprog``'s dual active-set method: unique, so the set-points are continuous in time, and faster
+than linprog here; the default, as that section recommends).
 
 The unknowns are each force's normal and tangential components in the OBJECT frame, where contact points
 and normals are constant: the constraint matrices are built once per grasp (and per set of active

@@ -253,7 +253,7 @@ def test_bad_solve_input_names_the_field() -> None:
 
 
 def jac_notes(q: tuple[float, float, float], link: float = 0.04) -> np.ndarray:
-    """The tip Jacobian as ALGORITHM-NOTES 5 writes it (angles from +y)."""
+    """The tip Jacobian as docs/explanation/algorithm.md writes it (angles from +y)."""
     a1, a2, a3 = q[0], q[0] + q[1], q[0] + q[1] + q[2]
     c1, c12, c123 = math.cos(a1), math.cos(a2), math.cos(a3)
     s1, s12, s123 = math.sin(a1), math.sin(a2), math.sin(a3)

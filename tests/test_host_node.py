@@ -2,7 +2,7 @@
 and the fingers' frames (real codec frames; the fingers run the project's IK on the targets they get).
 
 Truths are independent of the node: the scenario's numbers, the grasp geometry written out here, the
-min-jerk closed form, the equilibrium equations, and the reachable sets of ALGORITHM-NOTES 4.2.
+min-jerk closed form, the equilibrium equations, and the reachable sets of docs/explanation/algorithm.md.
 """
 
 from __future__ import annotations
@@ -393,7 +393,7 @@ async def test_reset_is_flagged_and_rearmed_never_resumed_silently(vchannel: str
 
 def m1_reach_scale(q1: float, dx_total: float, tol: float = DECIDE_TOL_M) -> float:
     """Joint 1 of finger 1 (left, base frame +y = world +x) blocked at q1: its tip reaches the disc of
-    radius 2l about M1 = l (sin q1, cos q1) (notes 4.2); the target (0, 0.06 + dx) stays in it while
+    radius 2l about M1 = l (sin q1, cos q1) (docs/explanation/algorithm.md); the target (0, 0.06 + dx) stays in it while
     dx <= dx_max. Returns the largest fraction of dx_total it can follow."""
     m1 = L * np.array([math.sin(q1), math.cos(q1)])
     dx_max = math.sqrt((2 * L + tol) ** 2 - m1[0] ** 2) + m1[1] - 0.06

@@ -29,7 +29,8 @@ def test_joint1_seized_before_a_long_move_replans_to_the_reachable_fraction(tmp_
     sc = Scenario(duration_s=1.7, trajectory=Trajectory(kind="line", delta=(dx, 0.0, 0.0), start_s=0.3, end_s=1.5),
                   faults=[ScheduledFault(at_s=0.2, kind="seize", finger=1, joint=1)])
     # joint 1 seized at q1: the tip reaches the disc of radius 2l about M1 = l (sin q1, cos q1); finger 1's
-    # target (0, 0.06 + x) in its base frame stays in it while x <= x_max (ALGORITHM-NOTES 4.2)
+    # target (0, 0.06 + x) in its base frame stays in it while x <= x_max (docs/explanation/algorithm.md,
+    # "What each motion pattern can reach")
     q1 = float(initial_configurations(sc)[0][0])
     m1x, m1y = L * math.sin(q1), L * math.cos(q1)
     s_star = (math.sqrt((2 * L + DECIDE_TOL_M) ** 2 - m1x**2) + m1y - 0.06) / dx

@@ -1,5 +1,5 @@
 """Fault-handling decisions on constructed cases whose right answer follows from closed-form geometry
-(the reachable sets of ALGORITHM-NOTES 4.2, computed here by hand) and from explicit force witnesses."""
+(the reachable sets of docs/explanation/algorithm.md, computed here by hand) and from explicit force witnesses."""
 
 from __future__ import annotations
 
@@ -47,7 +47,7 @@ def finger0_local_targets(dx: np.ndarray) -> np.ndarray:
 def test_blocked_finger_that_can_still_follow_continues() -> None:
     grasp, dist = setup()
     traj = Line((0.0, 0.0, 0.0), (0.01, 0.0, 0.0), 1.0)
-    # joint 1 blocked: the tip can reach the disk of radius 2l about M1 (notes 4.2, BAA)
+    # joint 1 blocked: the tip can reach the disk of radius 2l about M1 (docs/explanation/algorithm.md, BAA)
     m1 = fk(Q_NOMINAL)[0]
     dx = np.linspace(0.0, 0.01, 51)
     assert np.all(np.hypot(*(finger0_local_targets(dx) - m1).T) <= 2 * L)  # so it can follow: CONTINUE

@@ -37,21 +37,28 @@ with its options (`pcan:PCAN_USBBUS1,bitrate=500000`). Without `--bus` a command
 configuration (`CAN_INTERFACE`, `~/.canrc`, ...), else the in-process channel.
 [Buses and logs](../buses.md) has the grammar, the configuration and recipes per adapter.
 
-## Exit status
-
-| status | meaning |
-|---|---|
-| 0 | done (a node command stopped by SIGTERM/SIGINT after its READY line ends with its JSON summary and 0) |
-| 1 | it ran and failed: a node raised, a bus or file could not be opened |
-| 2 | a refused input: a bad argument, scenario, bus spec or file (one line naming it); nothing ran |
-| 3 | `cangrip run` ran to its end, but the object was released or dropped ([report.json's `outcome`](report.md#outcome-and-the-exit-status)) |
-| 130, 143 | stopped by SIGINT or SIGTERM: any command says so in one line, `cangrip COMMAND: interrupted by SIGINT`, also while its modules load; an interrupted `cangrip run` keeps its log and writes `report.json` with `"complete": false` |
-
-## Commands
+{exit_status}## Commands
 
 | command | what |
 |---|---|
 """
+
+#: every command's exit statuses (status, meaning), the table under "Exit status"
+EXIT_STATUS = (
+    ("0", "done (a node command stopped by SIGTERM/SIGINT after its READY line ends with its JSON summary and 0)"),
+    ("1", "it ran and failed: a node raised, a bus or file could not be opened"),
+    ("2", "a refused input: a bad argument, scenario, bus spec or file (one line naming it); nothing ran"),
+    ("3", "`cangrip run` ran to its end, but the object was released or dropped "
+          "([report.json's `outcome`](report.md#outcome-and-the-exit-status))"),
+    ("130, 143", "stopped by SIGINT or SIGTERM: any command says so in one line, `cangrip COMMAND: interrupted by "
+                 "SIGINT`, also while its modules load; an interrupted `cangrip run` keeps its log and writes "
+                 "`report.json` with `\"complete\": false`"),
+)
+
+
+def _exit_status() -> str:
+    rows = "".join(f"| {status} | {meaning} |\n" for status, meaning in EXIT_STATUS)
+    return "## Exit status\n\n| status | meaning |\n|---|---|\n" + rows + "\n"
 
 
 def _cell(text: object) -> str:
@@ -111,7 +118,7 @@ def render() -> str:
             lines += [f"| {_flags(a)} | {_default(a)} | {_help(a)} |" for a in actions]
             lines.append("")
         sections.append("\n".join(lines))
-    return HEADER + "\n".join(rows) + "\n\n" + "\n".join(sections)
+    return HEADER.format(exit_status=_exit_status()) + "\n".join(rows) + "\n\n" + "\n".join(sections)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,9 +1,11 @@
-"""The paper's inverse kinematics with blocked joints and stops (ALGORITHM-NOTES.md §2-4), pure and fast.
+"""The paper's inverse kinematics with blocked joints and stops, pure and fast.
+
+The algorithm: docs/explanation/algorithm.md, "Inverse kinematics with blocked joints".
 
 Lengths in m, angles in rad (from +y towards +x). ``solve`` never raises for an unreachable target: the
-result says why (``status``) and carries the nearest reachable configuration (§4.5). It raises
-``ValueError`` only for malformed input (non-finite numbers, ``l <= 0``, a stop pair with lo > hi, a free
-joint outside its stops, an unknown tie-break).
+result says why (``status``) and carries the nearest reachable configuration (algorithm.md, "Status, and
+the nearest reachable point"). It raises ``ValueError`` only for malformed input (non-finite numbers,
+``l <= 0``, a stop pair with lo > hi, a free joint outside its stops, an unknown tie-break).
 """
 
 # ruff: noqa: E741  (l is the paper's link length, kept as the public parameter name)
@@ -42,9 +44,9 @@ PATTERN_ORDER: tuple[tuple[int, ...], ...] = ((2,), (1,), (0,), (1, 2), (0, 2), 
 _BY_SIZE: dict[int, tuple[tuple[int, ...], ...]] = {
     k: tuple(s for s in PATTERN_ORDER if len(s) == k) for k in (1, 2, 3)
 }
-#: a joint "moves" iff |dq| exceeds this (rad), §4.1
+#: a joint "moves" iff |dq| exceeds this (rad): algorithm.md, "Minimal joint motion"
 MOVE_EPS_RAD = 1e-12
-#: samples of t1 per elbow for the 3-joint family (§4.3 item 4)
+#: samples of t1 per elbow for the 3-joint family (algorithm.md, "Minimal joint motion", item 4)
 FAMILY_SAMPLES = 1441
 #: bracket width (rad) at which the golden-section refinement of t1 stops (ΣΔθ² is then within ~1e-16)
 GOLDEN_XTOL_RAD = 1e-7
@@ -203,7 +205,8 @@ def _single(ctx: _Ctx, j: int) -> list[Q]:
 def _pair(ctx: _Ctx, i: int, j: int, qb: Sequence[float]) -> list[Q]:
     """Joints i < j from the base configuration qb (the others fixed there): admissible solutions.
 
-    Generic solver of §3 (Ad011, Ad101, Ad110) with both elbows ('+' first) and its degenerate cases.
+    Generic solver (algorithm.md, "Solving a pattern") of the pairs (Ad011, Ad101, Ad110) with both elbows
+    ('+' first) and its degenerate cases.
     """
     eps = ctx.eps
     pts = ctx.pts0 if qb is ctx.p else _points(qb, ctx.l)
@@ -385,8 +388,9 @@ def family_refiner(name: str | None = None) -> str:
 
 
 def _three(ctx: _Ctx) -> list[Q]:
-    """All three joints free, θ* not imposed: exact existence by the candidate set of §4.2, plus the
-    sampled and refined near-optimal member of the 1-D family (§4.3 item 4)."""
+    """All three joints free, θ* not imposed: exact existence by the candidate set (algorithm.md, "Joint stops
+    and angle representatives"), plus the
+    sampled and refined near-optimal member of the 1-D family ("Minimal joint motion", item 4)."""
     l = ctx.l
     px, py = ctx.px, ctx.py
     p = ctx.p
@@ -502,7 +506,8 @@ def _ad111(ctx: _Ctx, phi: float) -> list[Q]:
 
 
 def reachable_ignoring_stops(q_prev: Vec, l: float, target: Vec, free: Sequence[int], eps: float) -> bool:
-    """Whether the target (m) lies in the reachable set of the free joints, stops ignored (§4.2 table)."""
+    """Whether the target (m) lies in the reachable set of the free joints, stops ignored
+    (algorithm.md, "What each motion pattern can reach")."""
     pts = _points((float(q_prev[0]), float(q_prev[1]), float(q_prev[2])), l)
     px, py = float(target[0]), float(target[1])
     x1, y1, x2, y2, x3, y3 = pts
@@ -528,7 +533,8 @@ def reachable_ignoring_stops(q_prev: Vec, l: float, target: Vec, free: Sequence[
 
 
 def _nearest(ctx: _Ctx, free: Sequence[int]) -> Q:
-    """Nearest reachable configuration (§4.5): exact KKT enumeration over {keep, lo, hi, interior}."""
+    """Nearest reachable configuration (algorithm.md, "Status, and the nearest reachable point"): exact KKT
+    enumeration over {keep, lo, hi, interior}."""
     p = ctx.p
     lo, hi = ctx.lo, ctx.hi
     l = ctx.l
@@ -689,7 +695,7 @@ def solve(
             111) or "min_displacement" (smallest ΣΔθ²).
 
     Returns:
-        An IKResult; for a target not reachable exactly, the nearest reachable configuration (§4.5).
+        An IKResult; for a target not reachable exactly, the nearest reachable configuration.
     """
     try:
         if len(q_prev) != 3 or len(target) != 2 or len(blocked) != 3:

@@ -1,8 +1,9 @@
 """Workspace analysis (paper §1): the set the tip can still reach for a finger state, mask and stops (m, rad).
 
-Vectorised over a grid of points with numpy. The sets are those of ALGORITHM-NOTES §4.2: a point, circles
-(one free joint), the 011 disk, the 101/110 annuli and the 3l disk; with stops, the exact image of the box
-(pairs: both elbows with the representative test; three joints: the candidate set of §4.2).
+Vectorised over a grid of points with numpy. The sets are those of docs/explanation/algorithm.md, "What each
+motion pattern can reach": a point, circles (one free joint), the 011 disk, the 101/110 annuli and the 3l
+disk; with stops, the exact image of the box (pairs: both elbows with the representative test; three
+joints: the candidate set of "Joint stops and angle representatives").
 """
 
 # ruff: noqa: E741  (l is the paper's link length)
@@ -125,7 +126,8 @@ def reachable_mask(
     disk = r <= 3.0 * l + eps
     if not any(_bounded(lo[j], hi[j]) for j in range(3)):
         return disk
-    # three joints within stops: the candidate set of §4.2, evaluated only where still undecided
+    # three joints within stops: the candidate set (algorithm.md, "Joint stops and angle representatives"),
+    # evaluated only where still undecided
     out = np.zeros(x.shape, dtype=bool)
     idx = np.flatnonzero(disk.ravel())
     if _bounded(lo[0], hi[0]):
@@ -144,7 +146,7 @@ def reachable_mask(
 
     others = ((1, 2), (0, 2), (0, 1))
     # t1 = t1_prev (011 with stops) is needed only when t1 is unbounded: with t1 stops every admissible
-    # interval of the family has an endpoint among the other candidates (§4.2 proof sketch)
+    # interval of the family has an endpoint among the other candidates (algorithm.md, the same section)
     bases: list[tuple[list[float], tuple[int, int]]] = [] if _bounded(lo[0], hi[0]) else [(list(qq), (1, 2))]
     for j in range(3):
         for s in (lo[j], hi[j]):
@@ -207,7 +209,8 @@ def single_joint_curve(
     limits: Sequence[Sequence[float | None] | None] | None = None,
     n: int = 721,
 ) -> F:
-    """Tip positions (n, 2) (m) swept by one joint alone within its stops (the circle or arc of §4.2)."""
+    """Tip positions (n, 2) (m) swept by one joint alone within its stops (a circle or arc:
+    algorithm.md, "What each motion pattern can reach")."""
     lo, hi = _stops(limits)
     p = float(q[joint])
     a = lo[joint] if math.isfinite(lo[joint]) else p - PI

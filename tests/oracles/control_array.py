@@ -1,6 +1,7 @@
 """The control law of firmware_py/control.py written on numpy arrays: the oracle of ``Controller.step``.
 
-This was ``Controller._step_array``: the law of ALGORITHM-NOTES.md section 6 as vectors and matrices
+This was ``Controller._step_array``: the law of
+docs/explanation/algorithm.md ("The control law") as vectors and matrices
 (``mass @ acc + nonmodel + jt @ f_cmd``, ``np.clip``, ``np.linalg.solve``), every law the firmware offers
 (the inverse-model law with α = 1 or α != 1 and acceleration feedback, the two-phase schemes, the robust
 sliding law). ``Controller.step`` runs the same law on floats; tests/test_mcu_control_floats.py runs both
