@@ -11,10 +11,12 @@ per-tick sensor and actuator frames) run at ``--rate`` instead. Event-driven fra
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from dataclasses import dataclass
 
 from cangrip import dbc
+from cangrip.hil_sim.scenario import MAX_RATE_HZ, MIN_RATE_HZ, rate_problem
 
 HELP = "worst-case bus load of the DBC's cyclic frames for --fingers N at --rate HZ, and whether it fits"
 
@@ -76,6 +78,13 @@ class BusLoad:
         spare = self.limit * self.bitrate - other
         return max(0.0, spare / tick_bits) if tick_bits else float("inf")
 
+    def max_scenario_rate_hz(self, step_hz: float) -> float:
+        """Highest control rate a scenario accepts (``MIN_RATE_HZ`` .. ``MAX_RATE_HZ``, a multiple of
+        ``step_hz``, the host rate) at which the load stays within the limit; 0 if none does."""
+        top = min(MAX_RATE_HZ, self.max_rate_hz)
+        rate = math.floor(top / step_hz + 1e-9) * step_hz
+        return rate if rate >= MIN_RATE_HZ and not rate_problem(rate) else 0.0
+
 
 def bus_load(proto: dbc.Protocol, fingers: int = 3, rate_hz: float | None = None, bitrate: int | None = None,
              limit: float = 0.6) -> BusLoad:
@@ -102,8 +111,9 @@ def bus_load(proto: dbc.Protocol, fingers: int = 3, rate_hz: float | None = None
     return BusLoad(tuple(ordered), fingers, rate, bitrate or proto.bitrate, limit)
 
 
-def format_table(load: BusLoad) -> str:
-    """The table ``cangrip busload`` prints."""
+def format_table(load: BusLoad, host_rate_hz: float = 50.0) -> str:
+    """The table ``cangrip busload`` prints (``host_rate_hz``: the DBC's HostTick rate, the step of the
+    control rates a scenario accepts)."""
     lines = [f"bus load, {load.fingers} finger(s), control rate {load.rate_hz:g} Hz, "
              f"{load.bitrate / 1e6:g} Mbit/s, worst-case stuffed frames (55 + 10*n bits)",
              f"{'message':<16}{'ids':>4}{'bytes':>6}{'bits':>6}{'rate Hz':>9}{'kbit/s':>10}{'load %':>8}"]
@@ -116,6 +126,11 @@ def format_table(load: BusLoad) -> str:
                  f"{100 * load.load:>8.2f}")
     lines.append(f"{verdict}: {100 * load.load:.1f} % of {load.bitrate / 1e6:g} Mbit/s, limit "
                  f"{100 * load.limit:g} %; highest control rate within the limit: {load.max_rate_hz:.0f} Hz")
+    best = load.max_scenario_rate_hz(host_rate_hz)
+    lines.append(f"a scenario can run at up to {best:g} Hz (control_rate_hz: {MIN_RATE_HZ:g}..{MAX_RATE_HZ:g} Hz in "
+                 f"steps of {host_rate_hz:g} Hz)" if best else
+                 f"no control rate a scenario accepts ({MIN_RATE_HZ:g}..{MAX_RATE_HZ:g} Hz in steps of "
+                 f"{host_rate_hz:g} Hz) fits within the limit")
     return "\n".join(lines)
 
 
@@ -137,5 +152,6 @@ def main(args: argparse.Namespace) -> int:
     except (dbc.ProtocolError, ValueError) as exc:
         print(f"cangrip busload: {exc}", file=sys.stderr)
         return 2
-    print(format_table(load))
+    host_s = proto.info("HostTick").cycle_time_s
+    print(format_table(load, 1.0 / host_s if host_s else 50.0))
     return 1 if args.check and not load.fits else 0

@@ -6,7 +6,8 @@ import pytest
 
 from cangrip import dbc
 from cangrip.hil_sim import cli
-from cangrip.hil_sim.busload import bus_load, frame_bits
+from cangrip.hil_sim.busload import bus_load, format_table, frame_bits
+from cangrip.hil_sim.scenario import MAX_RATE_HZ, MIN_RATE_HZ, rate_problem
 
 PROTO = dbc.load_protocol()
 
@@ -63,3 +64,16 @@ def test_busload_cli_prints_the_table(capsys: pytest.CaptureFixture[str]) -> Non
     assert "DOES NOT FIT: 109.0 %" in out and "83 Hz" in out
     assert cli.main(["busload", "--fingers", "9"]) == 2
     assert "fingers must be 1..8" in capsys.readouterr().err
+
+
+def test_the_highest_rate_a_scenario_can_run_is_one_the_scenario_schema_accepts() -> None:
+    """busload's advice is a rate a scenario accepts (a multiple of the host rate in 100..5000 Hz) and fits;
+    the next accepted rate up does not fit; when even the lowest does not fit, it says so."""
+    for fingers in (1, 3, 5):
+        load = bus_load(PROTO, fingers=fingers)
+        best = load.max_scenario_rate_hz(50.0)
+        assert best and not rate_problem(best) and bus_load(PROTO, fingers=fingers, rate_hz=best).fits
+        assert best == MAX_RATE_HZ or not bus_load(PROTO, fingers=fingers, rate_hz=best + 50).fits
+    eight = bus_load(PROTO, fingers=8)
+    assert eight.max_rate_hz < MIN_RATE_HZ and eight.max_scenario_rate_hz(50.0) == 0.0
+    assert "no control rate a scenario accepts" in format_table(eight)
