@@ -62,6 +62,16 @@ def die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
+def _drop_stdout() -> None:
+    """Point standard output at /dev/null, so that Python's flush at exit does not fail on the closed pipe
+    again ('Exception ignored ... BrokenPipeError')."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, sys.stdout.fileno())
+    finally:
+        os.close(devnull)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Dispatch ``cangrip <command> ...``; returns the process exit status. A node started by a launcher
     (``CANGRIP_DIE_WITH`` = the launcher's pid) dies with it."""
@@ -82,6 +92,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         module.configure(parser)
         ns = parser.parse_args(rest)
         return int(module.main(ns) or 0)
+    except BrokenPipeError:  # `cangrip decode x.log | head`: the reader has what it wanted; stop quietly, as cat does
+        _drop_stdout()
+        return exit_status("SIGPIPE")
     except KeyboardInterrupt as exc:
         why = signal_name(exc)
         print(f"cangrip {name}: interrupted by {why}", file=sys.stderr)

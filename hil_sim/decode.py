@@ -144,6 +144,8 @@ def main(args: argparse.Namespace) -> int:
     except LogReadError as exc:
         print(f"cangrip decode: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader of standard output left (`| head`): not a fault of the log
+        raise
     except OSError as exc:
         print(f"cangrip decode: cannot read {args.log}: {exc.strerror or exc}", file=sys.stderr)
         return 1
