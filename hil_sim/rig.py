@@ -667,7 +667,11 @@ class Rig:
         :raises AssertionError: no such frame came in time; the message says what came instead.
         :raises ValueError: an unknown signal or choice name (before anything runs).
         """
-        result: Frame = self._run(self.aexpect(name, within_s=within_s, tolerance=tolerance, **signals))
+        __tracebackhide__ = True  # pytest: a failed expect points at the test's line, not into the rig
+        try:
+            result: Frame = self._run(self.aexpect(name, within_s=within_s, tolerance=tolerance, **signals))
+        except AssertionError as exc:  # the same message without the event loop's frames under it
+            raise AssertionError(str(exc)) from None
         return result
 
 
