@@ -132,7 +132,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    """Run ``cangrip decode``; 0, or 1 when the log (or the DBC) cannot be read or holds no CAN frame."""
+    """Run ``cangrip decode``; 0, or 1 when the log (or the DBC) cannot be read or holds no frame the DBC
+    decodes, 2 when it is not a log."""
     try:
         proto = dbc.load_protocol(args.dbc)
     except dbc.ProtocolError as exc:
@@ -160,6 +161,11 @@ def main(args: argparse.Namespace) -> int:
               f"malformed lines{hint})", file=sys.stderr)
         return 1
     by_reason = {k.split(".", 1)[1]: v for k, v in sorted(counts.items()) if k.startswith("rejected.")}
+    if counts["accepted"] == 0:  # frames, but none of this DBC's: nothing was decoded, an error
+        why = ", ".join(f"{reason} {n}" for reason, n in by_reason.items())
+        print(f"cangrip decode: {args.log}: no frame of the DBC in it ({counts['frames']} frames, all rejected: "
+              f"{why})", file=sys.stderr)
+        return 1
     if args.json:
         summary = {"frames": counts["frames"], "accepted": counts["accepted"], "rejected": counts["rejected"],
                    "malformed_lines": counts["malformed_line"], "rejected_by_reason": by_reason}

@@ -140,13 +140,18 @@ def cases() -> list[Case]:
                  timeout_s=30, expect_rc=2))
     add(Case("ik batch", "batch /dev/zero", ["ik", "--batch", "/dev/zero"], timeout_s=60, expect_rc=2))
     # ---- logs: decode, replay, diff
-    logs = {"empty log": b"", "asc log": b"date Sun Dec 20\n   0.000 1  123  Rx   d 2 00 01\n",
+    logs = {"empty log": b"", "asc log of foreign frames": b"date Sun Dec 20\n   0.000 1  123  Rx   d 2 00 01\n",
             "binary log": bytes(range(256)) * 10, "only garbage": b"hello\nworld\n",
             "huge line": b"(0.0) vcan0 " + b"1" * 100_000 + b"\n"}
     for why, text in logs.items():
         add(Case("logs", f"decode {why}", ["decode", "{dir}/x.log"], files={"x.log": text}, timeout_s=30))
-        add(Case("logs", f"replay {why}", ["replay", "{dir}/x.log", "--bus", "virtual:sweep", "--fast"],
-                 files={"x.log": text}, timeout_s=30))
+        if why != "asc log of foreign frames":  # replay plays any frame (as canplayer does): see below
+            add(Case("logs", f"replay {why}", ["replay", "{dir}/x.log", "--bus", "virtual:sweep", "--fast"],
+                     files={"x.log": text}, timeout_s=30))
+    asc = b"date Sun Dec 20\n   0.000 1  1  Rx   d 4 00 00 00 00\n"  # a SYNC frame in Vector ASC
+    add(Case("logs", "decode asc log", ["decode", "{dir}/x.asc"], files={"x.asc": asc}, expect="run", timeout_s=30))
+    add(Case("logs", "replay asc log", ["replay", "{dir}/x.asc", "--bus", "virtual:sweep", "--fast"],
+             files={"x.asc": asc}, expect="run", timeout_s=30))
     add(Case("logs", "decode missing", ["decode", "/no/such.log"], timeout_s=30))
     add(Case("logs", "decode a folder", ["decode", "{dir}"], timeout_s=30))
     add(Case("logs", "diff missing", ["diff", "/no/a.log", "/no/b.log"], timeout_s=30))
