@@ -10,10 +10,8 @@ the frames on a project channel (``virtual:CH``), and the channel's frames on th
 
 from __future__ import annotations
 
-import json
 import os
 import select
-import signal
 import struct
 import subprocess
 import sys
@@ -25,9 +23,8 @@ from typing import Literal
 
 import can
 import pytest
+from proc_helpers import ROOT, last_json, play_one_mcu_tick, reaped, start, stop
 
-from cangrip import dbc
-from cangrip.dbc import Accepted, NodeState
 from cangrip.dbc.transport import configured_spec, format_bus_spec, make_bus, parse_bus_spec
 from cangrip.dbc.virtual import ChannelBus, open_channels
 
@@ -35,8 +32,6 @@ pytest.importorskip("serial", reason="pyserial (the 'serial' extra) runs python-
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 
-ROOT = Path(__file__).resolve().parents[1]
-PROTO = dbc.load_protocol()
 Wire = Literal["slcan", "serial"]
 
 #: LAWICEL / CANUSB "Sn" bit-rate codes (the protocol's table, not python-can's)
@@ -393,30 +388,11 @@ def test_an_mcu_node_process_runs_a_lockstep_tick_over_the_interface(wire: Wire,
     with PtyAdapter(vchannel, wire) as adapter:
         plant = make_bus(f"virtual:{vchannel}")
         try:
-            proc = subprocess.Popen([sys.executable, "-m", "cangrip", "mcu", "--finger", "2", "--bus",
-                                     client_spec(adapter)], cwd=ROOT, stdout=subprocess.PIPE,
-                                    stderr=subprocess.PIPE, text=True)
-            try:
-                assert proc.stdout is not None
-                assert proc.stdout.readline().strip() == "READY"
-                rx = PROTO.receiver(PROTO.names(["Heartbeat", "ActuatorTorque", "Status"], [2]))
-                boot = _recv_until(plant, rx, "Heartbeat")
-                assert NodeState(int(boot.values["State"] or 0)) == NodeState.BOOT
-                plant.send(PROTO.encoder("SYNC").encode({"Tick": 0}))
-                plant.send(PROTO.encoder("Encoders", 2).encode(
-                    {"Q1": 0.1, "Q2": 0.2, "Q3": 0.3, "Transducer1": 0, "Transducer2": 0, "Transducer3": 0}))
-                st = _recv_until(plant, rx, "Status")
-                assert NodeState(int(st.values["State"] or 0)) == NodeState.PREOP
-                torque = _recv_until(plant, rx, "ActuatorTorque")
-                assert [torque.values[f"T{j}"] for j in (1, 2, 3)] == [0.0, 0.0, 0.0]
-                proc.send_signal(signal.SIGTERM)
-                out, err = proc.communicate(timeout=120)
-            finally:
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.communicate()
+            with reaped(start("mcu", "--finger", "2", "--bus", client_spec(adapter))) as proc:
+                play_one_mcu_tick(proc, plant, 2)
+                out, err = stop(proc)
             assert proc.returncode == 0, err
-            summary = json.loads(out.strip().splitlines()[-1])
+            summary = last_json(out)
             assert summary["finger"] == 2 and summary["ticks"] == 1 and summary["state"] == "PREOP"
             assert adapter.bad == []
         finally:
@@ -429,15 +405,3 @@ def test_a_missing_device_is_one_line_exit_1(tmp_path: Path) -> None:
                           capture_output=True, text=True, timeout=120)
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 1 and len(lines) == 1 and "cannot open" in lines[0] and "no-such-tty" in lines[0]
-
-
-def _recv_until(bus: can.BusABC, rx: dbc.Receiver, base: str, timeout_s: float = 60.0) -> Accepted:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        msg = bus.recv(timeout=0.2)
-        if msg is None:
-            continue
-        res = rx.receive(msg, now=0.0)
-        if isinstance(res, Accepted) and res.base == base:
-            return res
-    raise AssertionError(f"no {base} within {timeout_s} s")

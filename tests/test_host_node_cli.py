@@ -4,30 +4,14 @@ a bad bus spec or scenario is a one-line error with exit 2."""
 from __future__ import annotations
 
 import json
-import signal
-import subprocess
-import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _cli(*args: str) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, "-m", "cangrip", "host", *args], cwd=ROOT, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+from proc_helpers import reaped, start, stop, wait_ready
 
 
 def test_ready_then_json_summary_on_sigterm() -> None:
-    proc = _cli("--bus", "virtual:host-cli-test", "--scenario", "default")
-    try:
-        assert proc.stdout is not None
-        assert proc.stdout.readline().strip() == "READY"
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+    with reaped(start("host", "--bus", "virtual:host-cli-test", "--scenario", "default")) as proc:
+        wait_ready(proc)
+        out, err = stop(proc)
     assert proc.returncode == 0, err
     lines = out.strip().splitlines()
     assert len(lines) == 1
@@ -40,7 +24,7 @@ def test_ready_then_json_summary_on_sigterm() -> None:
 def test_bad_arguments_are_one_line_errors() -> None:
     for args, needle in ((("--bus", "bogus:x"), "--bus"), (("--bus", "virtual:x", "--scenario", "/no/such.yaml"),
                                                             "scenario")):
-        proc = _cli(*args)
+        proc = start("host", *args)
         out, err = proc.communicate(timeout=120)
         assert proc.returncode == 2, (out, err)
         assert len(err.strip().splitlines()) == 1 and needle in err and err.startswith("cangrip host:")

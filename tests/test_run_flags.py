@@ -2,9 +2,17 @@
 
 from __future__ import annotations
 
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
+from proc_helpers import reaped, start, stop
 
 from cangrip.hil_sim import cli
 
@@ -69,17 +77,9 @@ def test_yaml_nested_beyond_the_parser_is_a_schema_error(tmp_path: Path, capsys:
 def test_an_interrupted_run_keeps_its_log_and_says_so_and_the_folder_is_its_own(tmp_path: Path, sig: str) -> None:
     """A signal half-way: run.log holds what ran, report.json says complete: false and why, the exit status is
     the conventional one; meanwhile a second run into the same folder is refused, and nothing is mixed."""
-    import json
-    import signal
-    import subprocess
-    import sys
-    import time
-
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "cangrip", "run", "--duration", "600", "--out", str(out), "--no-progress",
-           "--no-plot"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
+    args = ["run", "--duration", "600", "--out", str(out), "--no-progress", "--no-plot"]
+    with reaped(start(*args)) as proc:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:  # until the run has written a few hundred frames
             logs = list(out.glob(".partial-*/run.log"))
@@ -88,15 +88,10 @@ def test_an_interrupted_run_keeps_its_log_and_says_so_and_the_folder_is_its_own(
             time.sleep(0.1)
         else:
             raise AssertionError("the run wrote nothing within 120 s")
-        second = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        second = subprocess.run([sys.executable, "-m", "cangrip", *args], capture_output=True, text=True, timeout=120)
         assert second.returncode == 2 and second.stderr.count("\n") == 1
         assert f"--out {out}: another cangrip run (pid {proc.pid}) is writing there" in second.stderr
-        proc.send_signal(getattr(signal, sig))
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+        _, err = stop(proc, getattr(signal, sig))
     assert proc.returncode == (143 if sig == "SIGTERM" else 130), err
     assert f"interrupted by {sig} at " in err and "complete: false" in err
     report = json.loads((out / "report.json").read_text())
@@ -122,26 +117,12 @@ def test_a_bus_that_cannot_be_opened_is_one_line_with_a_hint_before_any_node_sta
 def test_any_command_a_signal_stops_says_so_in_one_line(sig: str, status: int) -> None:
     """A command that has no interruption of its own (here ``decode -`` waiting on its input) still ends with
     one line naming the signal and the conventional status, never a traceback or a silent exit."""
-    import os
-    import select
-    import signal
-    import subprocess
-    import sys
-
-    proc = subprocess.Popen([sys.executable, "-m", "cangrip", "decode", "-"], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    try:
+    with reaped(start("decode", "-", stdin=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"})) as proc:
         assert proc.stdin is not None and proc.stdout is not None
         proc.stdin.write("(0.000000) vcan0 001#00000000\n")
         proc.stdin.flush()
         assert select.select([proc.stdout], [], [], 60)[0], "decode printed nothing within 60 s"
         assert "SYNC" in proc.stdout.readline()  # decoding, and waiting for the next line
-        proc.send_signal(getattr(signal, sig))
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+        _, err = stop(proc, getattr(signal, sig), timeout_s=60)
     assert proc.returncode == status
     assert err.strip().splitlines() == [f"cangrip decode: interrupted by {sig}"]
