@@ -8,9 +8,9 @@ import sys
 
 import can
 
-from cangrip.dbc.transport import make_bus
+from cangrip.dbc.transport import configured_spec, make_bus
 
-__all__ = ["BUS_HELP", "add_bus_argument", "open_cli_bus"]
+__all__ = ["BUS_HELP", "add_bus_argument", "configured_cli_bus", "open_cli_bus"]
 
 #: the help of ``--bus`` (docs/buses.md has the whole grammar)
 BUS_HELP = ("INTERFACE[:CHANNEL][,KEY=VALUE...]: virtual[:CH] (in-process), remote:ws://127.0.0.1:PORT, or any "
@@ -37,3 +37,19 @@ def open_cli_bus(prog: str, flag: str, spec: str | None) -> can.BusABC | int:
         shown = f"{flag} {spec}" if spec is not None else f"{flag} (python-can's configuration)"
         print(f"{prog}: {shown}: cannot open: {exc}", file=sys.stderr)
         return 1
+
+
+def configured_cli_bus(prog: str, missing: str) -> str | int:
+    """python-can's configured bus as a spec, for a command whose ``--bus`` was left out and that has no bus
+    of its own to fall back on; or the exit status 2 after one line on stderr naming the program: the
+    configuration's error, or ``missing`` when it names no bus."""
+    try:
+        spec = configured_spec()
+    except ValueError as exc:
+        problem = f"--bus: {exc}"
+    else:
+        if spec is not None:
+            return spec
+        problem = missing
+    print(f"{prog}: {problem}", file=sys.stderr)
+    return 2

@@ -35,8 +35,7 @@ from cangrip import dbc
 from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.candump import LogError, LogFrame
 from cangrip.dbc.logs import LogReadError, open_log
-from cangrip.dbc.transport import configured_spec
-from cangrip.hil_sim.cli_bus import BUS_HELP, add_bus_argument
+from cangrip.hil_sim.cli_bus import BUS_HELP, add_bus_argument, configured_cli_bus
 
 HELP = ("play a CAN log (candump, ASC, BLF, TRC, CSV, ...) onto a bus (recorded timing x speed, --fast, --loop), "
         "or --drive it closed-loop")
@@ -292,14 +291,10 @@ def main(args: argparse.Namespace) -> int:
 
         return drive_main(args.log, out=args.out, scenario=args.scenario)
     if not args.bus:
-        try:
-            args.bus = configured_spec()
-        except ValueError as exc:
-            print(f"cangrip replay: --bus: {exc}", file=sys.stderr)
-            return 2
-        if args.bus is None:
-            print("cangrip replay: --bus SPEC is needed (or --drive, or a python-can configuration)", file=sys.stderr)
-            return 2
+        spec = configured_cli_bus("cangrip replay", "--bus SPEC is needed (or --drive, or a python-can configuration)")
+        if isinstance(spec, int):
+            return spec
+        args.bus = spec
     try:
         ids = parse_ids(args.ids, dbc.load_protocol()) if args.ids else None  # the DBC parse only when needed
         if args.loop < 0:

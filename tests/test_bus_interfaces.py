@@ -27,6 +27,7 @@ from proc_helpers import ROOT, last_json, play_one_mcu_tick, reaped, start, stop
 
 from cangrip.dbc.transport import configured_spec, format_bus_spec, make_bus, parse_bus_spec
 from cangrip.dbc.virtual import ChannelBus, open_channels
+from cangrip.hil_sim import cli
 
 pytest.importorskip("serial", reason="pyserial (the 'serial' extra) runs python-can's slcan and serial interfaces")
 
@@ -322,6 +323,23 @@ def test_cli_without_bus_names_the_unknown_configured_interface_and_exits_2(tmp_
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "pigeon" in lines[0]
     assert lines[0].startswith("cangrip mcu: --bus: python-can configuration")
+
+
+@pytest.mark.parametrize(("argv", "missing"), [
+    (["console"], "--bus SPEC is required (or --rig, or a python-can configuration)"),
+    (["replay", "no-such.log"], "--bus SPEC is needed (or --drive, or a python-can configuration)")])
+def test_a_command_with_no_bus_of_its_own_needs_one_configured(
+        no_python_can_config: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], argv: list[str],
+        missing: str) -> None:
+    """``console`` and ``replay`` without ``--bus`` take python-can's configuration, never the project's default
+    channel (nobody would be on it): none configured, or one python-can does not know, is one line, exit 2."""
+    assert cli.main(argv) == 2
+    assert capsys.readouterr().err == f"cangrip {argv[0]}: {missing}\n"
+    no_python_can_config.setenv("CAN_INTERFACE", "pigeon")
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"cangrip {argv[0]}: --bus: python-can configuration") and "pigeon" in err
+    assert err.count("\n") == 1
 
 
 def test_the_cangrip_entry_point_opens_the_channel_through_can_bus(tmp_path: Path, vchannel: str) -> None:

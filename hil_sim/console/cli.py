@@ -10,8 +10,7 @@ from pathlib import Path
 
 import can
 
-from cangrip.dbc.transport import configured_spec
-from cangrip.hil_sim.cli_bus import BUS_HELP, add_bus_argument
+from cangrip.hil_sim.cli_bus import BUS_HELP, add_bus_argument, configured_cli_bus
 from cangrip.hil_sim.console.parse import MAX_SCRIPT_BYTES
 from cangrip.hil_sim.console.shell import Console
 from cangrip.hil_sim.yamlschema import read_bounded
@@ -86,14 +85,10 @@ def main(args: argparse.Namespace) -> int:
     from cangrip.hil_sim.scenario import SchemaError
 
     if not args.rig and not args.bus:
-        try:
-            args.bus = configured_spec()
-        except ValueError as exc:
-            print(f"cangrip console: --bus: {exc}", file=sys.stderr)
-            return 2
-        if args.bus is None:
-            print("cangrip console: --bus SPEC is required (or --rig, or a python-can configuration)", file=sys.stderr)
-            return 2
+        spec = configured_cli_bus("cangrip console", "--bus SPEC is required (or --rig, or a python-can configuration)")
+        if isinstance(spec, int):
+            return spec
+        args.bus = spec
     try:
         return asyncio.run(_amain(args))
     except SchemaError as exc:
