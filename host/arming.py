@@ -89,6 +89,17 @@ class ArmingSequence:
         return (a.arm in (Arm.STARTING, Arm.RUNNING) and view.presence is Presence.ALIVE
                 and view.state not in (NodeState.FAULT, NodeState.TIMEOUT))
 
+    def _retry(self, f: int, a: FingerArming, t: float, failed: str, failure: str) -> bool:
+        """The finger's step timed out at ``t``: True when it is to be resent (a retry counted, the step's clock
+        restarted); False when its retries are spent: then it is FAILED with ``failure`` (event ``failed``)."""
+        if a.retries >= self.config_retries:
+            a.arm, a.failure = Arm.FAILED, failure
+            self._note(f, failed, a.failure, logging.ERROR)
+            return False
+        a.retries += 1
+        a.since_s = t
+        return True
+
     def step(self, batch: Batch, t_s: float, views: Mapping[int, FingerView], *, may_arm: bool) -> None:
         """One host tick of node management at simulated time ``t_s`` (s); commands go into ``batch``.
         ``may_arm``: a waiting finger may be armed now (not while the object is being released)."""
@@ -118,28 +129,18 @@ class ArmingSequence:
                     batch.command(f, NodeCommand.START)
                     a.arm, a.since_s, a.retries = Arm.STARTING, t, 0
                     self._note(f, "start", "every ConfigAck ok: start", logging.INFO)
-                elif t - a.since_s > self.config_timeout_s + 1e-9:
-                    if a.retries >= self.config_retries:
-                        a.arm, a.failure = Arm.FAILED, f"{len(a.pending)} ConfigAcks missing after {a.retries} resends"
-                        self._note(f, "config_failed", a.failure, logging.ERROR)
-                    else:
-                        a.retries += 1
-                        a.since_s = t
-                        for (pid, idx), val in a.pending.items():
-                            batch.put("ConfigWrite", f, {"ParamId": pid, "Index": idx, "Value": val})
-                        self._note(f, "config_resend", f"{len(a.pending)} ConfigWrites without ack", logging.INFO)
+                elif t - a.since_s > self.config_timeout_s + 1e-9 and self._retry(
+                        f, a, t, "config_failed", f"{len(a.pending)} ConfigAcks missing after {a.retries} resends"):
+                    for (pid, idx), val in a.pending.items():
+                        batch.put("ConfigWrite", f, {"ParamId": pid, "Index": idx, "Value": val})
+                    self._note(f, "config_resend", f"{len(a.pending)} ConfigWrites without ack", logging.INFO)
             elif a.arm is Arm.STARTING:
                 if v.state is NodeState.OPERATIONAL and v.state_s is not None and v.state_s > a.since_s:
                     a.arm = Arm.RUNNING
                     self._note(f, "running", "reports operational", logging.INFO)
-                elif t - a.since_s > self.config_timeout_s + 1e-9:
-                    if a.retries >= self.config_retries:
-                        a.arm, a.failure = Arm.FAILED, f"not operational after {a.retries + 1} starts"
-                        self._note(f, "start_failed", a.failure, logging.ERROR)
-                    else:
-                        a.retries += 1
-                        a.since_s = t
-                        batch.command(f, NodeCommand.START)
+                elif t - a.since_s > self.config_timeout_s + 1e-9 and self._retry(
+                        f, a, t, "start_failed", f"not operational after {a.retries + 1} starts"):
+                    batch.command(f, NodeCommand.START)
         if not self.operating and all(
                 self.by_finger[f].arm in (Arm.RUNNING, Arm.FAILED)
                 or views[f].presence is Presence.LOST for f in self.fingers):
