@@ -14,12 +14,15 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
+from functools import partial
+from typing import Any
 
 import numpy as np
 from scipy.optimize import Bounds, LinearConstraint, minimize
 
 from cangrip.hil_sim.geometry import GRAVITY_MPS2, knuckle_configuration, make_grasp
-from cangrip.host.forces import ForceDistributor, Method
+from cangrip.host.forces import ForceDistributor, ForceResult, Method
 from cangrip.host.planner import FingerState, FingerStatus, decide
 from cangrip.host.trajectory import Circle, Line
 
@@ -27,6 +30,27 @@ from cangrip.host.trajectory import Circle, Line
 def stats(samples: list[float]) -> tuple[float, float]:
     arr = np.array(samples) * 1e6
     return float(np.median(arr)), float(np.percentile(arr, 99))
+
+
+def time_per_tick(solve: Callable[[np.ndarray, float], Any], poses: np.ndarray, accs: np.ndarray,
+                  check: Callable[[Any], None] | None = None) -> tuple[float, float]:
+    """Median and p99 (us) of ``solve(acc, theta)``, one call a tick; ``check(result)`` after each (not timed)."""
+    spent = []
+    for p, a in zip(poses, accs, strict=True):
+        t0 = time.perf_counter()
+        res = solve(a, float(p[2]))
+        spent.append(time.perf_counter() - t0)
+        if check is not None:
+            check(res)
+    return stats(spent)
+
+
+def _feasible(res: ForceResult) -> None:
+    assert res.ok, res.message
+
+
+def _infeasible_certified(res: ForceResult) -> None:
+    assert not res.ok and res.certificate is not None
 
 
 def trust_constr_qp(dist: ForceDistributor, acc: np.ndarray, theta: float) -> np.ndarray:
@@ -63,37 +87,15 @@ def main() -> None:
         row: dict[str, tuple[float, float]] = {}
         for method in (Method.QP, Method.LP):
             dist.solve(accs[0], float(poses[0, 2]), method=method)  # warm the matrix cache
-            spent = []
-            for p, a in zip(poses, accs, strict=True):
-                t0 = time.perf_counter()
-                res = dist.solve(a, float(p[2]), method=method)
-                spent.append(time.perf_counter() - t0)
-                assert res.ok, res.message
-            row[method.value] = stats(spent)
+            row[method.value] = time_per_tick(partial(dist.solve, method=method), poses, accs, check=_feasible)
         # the QP with the actuator torque rows |J^T F| <= tau_max, rebuilt every call from the joint angles
         qs = [knuckle_configuration(t) for t in grasp.tip_targets((0.0, 0.0, 0.0))]
-        spent = []
-        for p, a in zip(poses, accs, strict=True):
-            t0 = time.perf_counter()
-            res = dist.solve(a, float(p[2]), joint_angles_rad=qs)
-            spent.append(time.perf_counter() - t0)
-            assert res.ok, res.message
-        row["qp_tau"] = stats(spent)
-        spent = []
-        for p, a in list(zip(poses, accs, strict=True))[: args.tc_ticks]:
-            t0 = time.perf_counter()
-            trust_constr_qp(dist, a, float(p[2]))
-            spent.append(time.perf_counter() - t0)
-        row["tc"] = stats(spent)
+        row["qp_tau"] = time_per_tick(partial(dist.solve, joint_angles_rad=qs), poses, accs, check=_feasible)
+        tc = args.tc_ticks
+        row["tc"] = time_per_tick(partial(trust_constr_qp, dist), poses[:tc], accs[:tc])
         # the infeasible path: force limits too low to hold the weight (solve + phase-1 certificate)
         weak = ForceDistributor(grasp, f_min_n=0.01, f_max_n=0.05, gravity_mps2=GRAVITY_MPS2)
-        spent = []
-        for p, a in list(zip(poses, accs, strict=True))[:200]:
-            t0 = time.perf_counter()
-            res = weak.solve(a, float(p[2]))
-            spent.append(time.perf_counter() - t0)
-            assert not res.ok and res.certificate is not None
-        row["infeasible"] = stats(spent)
+        row["infeasible"] = time_per_tick(weak.solve, poses[:200], accs[:200], check=_infeasible_certified)
         rows.append((n, row))
 
     print(f"force distribution per tick, {args.ticks} ticks of a disc on a circle against gravity "

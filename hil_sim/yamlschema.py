@@ -210,9 +210,13 @@ class TextFileError(ValueError):
 
 
 def read_text_bounded(path: Path, max_bytes: int) -> str:
-    """The UTF-8 text of the file at ``path``, read within ``max_bytes``. OSError as ``open`` raises it;
-    TextFileError for a file over the bound, not UTF-8, or holding a NUL byte (with the line)."""
-    raw = read_bounded(path, max_bytes)
+    """The UTF-8 text of the file at ``path``, read within ``max_bytes``; else TextFileError for a file that
+    cannot be read (line 0, "cannot read: " and the reason), over the bound, not UTF-8, or holding a NUL byte
+    (with the line)."""
+    try:
+        raw = read_bounded(path, max_bytes)
+    except OSError as exc:
+        raise TextFileError(0, f"cannot read: {exc.strerror or exc}") from exc
     if raw is None:
         raise TextFileError(0, f"larger than the {max_bytes} bytes allowed")
     try:
@@ -229,8 +233,6 @@ def load_file(cls: type[T], path: str | Path) -> T:
     p = Path(path)
     try:
         text = read_text_bounded(p, MAX_FILE_BYTES)
-    except OSError as exc:
-        raise SchemaError(f"{p}:?: <file>: cannot read: {exc.strerror or exc}") from exc
     except TextFileError as exc:
-        raise SchemaError(f"{p}:{exc.line or '?'}: <file>: {exc.reason}") from None
+        raise SchemaError(f"{p}:{exc.line or '?'}: <file>: {exc.reason}") from exc
     return load_text(cls, text, str(p))

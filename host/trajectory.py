@@ -292,10 +292,8 @@ def load_trajectory(path: str | Path) -> Spline:
     rows: list[tuple[float, ...]] = []
     try:
         text = read_text_bounded(path, MAX_TRAJECTORY_BYTES)
-    except OSError as exc:
-        raise TrajectoryError(f"{path}: cannot read: {exc.strerror or exc}") from exc
     except TextFileError as exc:
-        raise TrajectoryError(f"{path}{f':{exc.line}' if exc.line else ''}: {exc.reason}") from None
+        raise TrajectoryError(f"{path}{f':{exc.line}' if exc.line else ''}: {exc.reason}") from exc
     if path.suffix.lower() in (".jsonl", ".ndjson"):
         for lineno, line in enumerate(text.splitlines(), start=1):
             if not line.strip():

@@ -553,6 +553,16 @@ class Runner:
         tail = "\n".join(out.decode(errors="replace").strip().splitlines()[-15:])
         return status, time.monotonic() - t0, tail
 
+    def _run_threads(self, threads: list[threading.Thread]) -> None:
+        """Start the threads and wait for them all; joined in short steps so that Ctrl-C still reaches the
+        main thread, and kept in ``_threads`` for :meth:`close`."""
+        self._threads = threads
+        for t in threads:
+            t.start()
+        while any(t.is_alive() for t in threads):
+            for t in threads:
+                t.join(0.2)
+
     def preflight(self, module: str, target: Target) -> float:
         """The unmutated copy passes, the sanity mutant is killed; returns the baseline seconds."""
         source = self.pristine[module]
@@ -566,12 +576,7 @@ class Runner:
         ws2 = self.spaces[1] if len(self.spaces) > 1 else None
         if ws2 is not None:
             threads.append(threading.Thread(target=run, args=("sanity", ws2, insane), daemon=True))
-        self._threads = threads
-        for t in threads:
-            t.start()
-        while any(t.is_alive() for t in threads):
-            for t in threads:
-                t.join(0.2)
+        self._run_threads(threads)
         if ws2 is None:
             run("sanity", self.spaces[0], insane)
         status, secs, tail = results["base"]
@@ -620,12 +625,7 @@ class Runner:
                 self.stop.set()
 
         threads = [threading.Thread(target=worker, args=(ws,), daemon=True) for ws in self.spaces]
-        self._threads = threads
-        for t in threads:
-            t.start()
-        while any(t.is_alive() for t in threads):
-            for t in threads:
-                t.join(0.2)
+        self._run_threads(threads)
         if errors:
             raise errors[0]
         if self.stop.is_set():
