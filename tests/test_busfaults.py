@@ -67,16 +67,7 @@ def test_bad_bus_fault_stops_at_load(text: str, words: str) -> None:
 
 
 def test_run_applies_the_faults_and_the_fingers_reject_what_was_corrupted(tmp_path: Path) -> None:
-    sc = tmp_path / "bf.yaml"
-    sc.write_text("""\
-name: bf
-duration_s: 1.0
-seed: 11
-trajectory: {kind: line, delta: [0.004, 0.0, 0.0], start_s: 0.2, end_s: 0.9}
-bus_faults:
-  - {kind: bitflip, node: host, rate: 0.05, count: 2}
-  - {kind: crash, node: finger2, at_s: 0.5, duration_s: 0.2}
-""")
+    sc = Path(__file__).parent / "scenarios" / "bus_faults.yaml"
     out = tmp_path / "out"
     rc = cli.main(["run", str(sc), "--out", str(out), "--no-progress", "--no-plot"])
     report = json.loads((out / "report.json").read_text())

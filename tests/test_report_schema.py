@@ -32,15 +32,8 @@ trajectory: {kind: line, delta: [0.006, 0.004, 0.0], start_s: 0.3, end_s: 1.1}
 faults:
   - {at_s: 0.7, kind: seize, finger: 2, joint: 2}
 """
-BUS_FAULTS = """\
-name: bf
-duration_s: 1.0
-seed: 11
-trajectory: {kind: line, delta: [0.004, 0.0, 0.0], start_s: 0.2, end_s: 0.9}
-bus_faults:
-  - {kind: bitflip, node: host, rate: 0.05, count: 2}
-  - {kind: crash, node: finger2, at_s: 0.5, duration_s: 0.2}
-"""
+#: the bus-fault run of tests/test_busfaults.py
+BUS_FAULTS = (Path(__file__).parent / "scenarios" / "bus_faults.yaml").read_text()
 
 
 @pytest.fixture(scope="module")
