@@ -42,6 +42,7 @@ __all__ = [
     "FaultRule",
     "Foreign",
     "Masquerade",
+    "WrapperBus",
     "WrongLength",
 ]
 
@@ -420,13 +421,36 @@ class _Pipe:
                            data=bytes(rng.randrange(256) for _ in range(n)), check=False)
 
 
-class FaultBus(can.BusABC):
+class WrapperBus(can.BusABC):
+    """A ``can.BusABC`` in front of another one, ``inner`` (which ``asyncbus.innermost_bus`` looks through):
+    its file descriptor is the inner bus's, and it shuts the inner bus down with itself unless
+    ``_owns_inner`` is false. A subclass sets ``inner`` (and ``_owns_inner`` False for a bus it does not own)."""
+
+    inner: can.BusABC
+    _owns_inner: bool = True
+
+    def fileno(self) -> int:
+        """The inner bus's file descriptor."""
+        return self.inner.fileno()
+
+    def shutdown(self) -> None:
+        """Shut down; also the inner bus if owned."""
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        if self._owns_inner:
+            self.inner.shutdown()
+
+
+class FaultBus(WrapperBus):
     """A ``can.BusABC`` that forwards to ``inner`` through seeded fault rules (see the module docstring).
 
     :param inner: the real bus; ``shutdown()`` shuts it down too unless ``owns_inner=False``.
     :param rules: fault rules, applied in order.
     :param seed: seed of the fault sequence (same seed, same frames -> same faults).
     :param clock: time source for delays and bus-off, seconds (default ``time.monotonic``).
+
+    Its ``fileno()`` is the inner bus's: frames held back by time (delay, release) still need a periodic recv.
     """
 
     def __init__(
@@ -598,14 +622,3 @@ class FaultBus(can.BusABC):
                     continue
                 self._rx_out.extend(self._pipes["recv"].process(msg, now))
 
-    def fileno(self) -> int:
-        """The inner bus's file descriptor (frames held by time still need a periodic recv)."""
-        return self.inner.fileno()
-
-    def shutdown(self) -> None:
-        """Shut down; also the inner bus if owned."""
-        if self._is_shutdown:
-            return
-        super().shutdown()
-        if self._owns_inner:
-            self.inner.shutdown()

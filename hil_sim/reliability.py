@@ -36,7 +36,7 @@ from cangrip import dbc
 from cangrip.dbc import Accepted, NodeState
 from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.candump import CandumpWriter
-from cangrip.dbc.faultbus import FaultBus, FaultRule
+from cangrip.dbc.faultbus import FaultBus, FaultRule, WrapperBus
 from cangrip.dbc.transport import make_bus
 from cangrip.hil_sim.busfaults import Action
 from cangrip.hil_sim.jsonout import to_jsonable
@@ -68,7 +68,7 @@ class SimClock:
         return self.tick / self.rate_hz
 
 
-class Probe(can.BusABC):
+class Probe(WrapperBus):
     """A pass-through bus that records what its node sends (before faults) and each send's wall duration.
 
     :param inner: the bus to forward to (shut down with this one).
@@ -108,15 +108,6 @@ class Probe(can.BusABC):
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         return self.inner.recv(timeout), False
-
-    def fileno(self) -> int:
-        return self.inner.fileno()
-
-    def shutdown(self) -> None:
-        if self._is_shutdown:
-            return
-        super().shutdown()
-        self.inner.shutdown()
 
 
 @dataclass(frozen=True)
