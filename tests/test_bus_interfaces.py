@@ -10,10 +10,8 @@ the frames on a project channel (``virtual:CH``), and the channel's frames on th
 
 from __future__ import annotations
 
-import json
 import os
 import select
-import signal
 import struct
 import subprocess
 import sys
@@ -25,18 +23,16 @@ from typing import Literal
 
 import can
 import pytest
+from proc_helpers import ROOT, last_json, play_one_mcu_tick, reaped, start, stop
 
-from cangrip import dbc
-from cangrip.dbc import Accepted, NodeState
 from cangrip.dbc.transport import configured_spec, format_bus_spec, make_bus, parse_bus_spec
 from cangrip.dbc.virtual import ChannelBus, open_channels
+from cangrip.hil_sim import cli
 
 pytest.importorskip("serial", reason="pyserial (the 'serial' extra) runs python-can's slcan and serial interfaces")
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 
-ROOT = Path(__file__).resolve().parents[1]
-PROTO = dbc.load_protocol()
 Wire = Literal["slcan", "serial"]
 
 #: LAWICEL / CANUSB "Sn" bit-rate codes (the protocol's table, not python-can's)
@@ -329,6 +325,23 @@ def test_cli_without_bus_names_the_unknown_configured_interface_and_exits_2(tmp_
     assert lines[0].startswith("cangrip mcu: --bus: python-can configuration")
 
 
+@pytest.mark.parametrize(("argv", "missing"), [
+    (["console"], "--bus SPEC is required (or --rig, or a python-can configuration)"),
+    (["replay", "no-such.log"], "--bus SPEC is needed (or --drive, or a python-can configuration)")])
+def test_a_command_with_no_bus_of_its_own_needs_one_configured(
+        no_python_can_config: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], argv: list[str],
+        missing: str) -> None:
+    """``console`` and ``replay`` without ``--bus`` take python-can's configuration, never the project's default
+    channel (nobody would be on it): none configured, or one python-can does not know, is one line, exit 2."""
+    assert cli.main(argv) == 2
+    assert capsys.readouterr().err == f"cangrip {argv[0]}: {missing}\n"
+    no_python_can_config.setenv("CAN_INTERFACE", "pigeon")
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"cangrip {argv[0]}: --bus: python-can configuration") and "pigeon" in err
+    assert err.count("\n") == 1
+
+
 def test_the_cangrip_entry_point_opens_the_channel_through_can_bus(tmp_path: Path, vchannel: str) -> None:
     """python-can finds the interface through the ``can.interface`` entry point that pyproject.toml
     declares: here installed as a bare distribution on a fresh interpreter's path (what ``pip install``
@@ -393,30 +406,11 @@ def test_an_mcu_node_process_runs_a_lockstep_tick_over_the_interface(wire: Wire,
     with PtyAdapter(vchannel, wire) as adapter:
         plant = make_bus(f"virtual:{vchannel}")
         try:
-            proc = subprocess.Popen([sys.executable, "-m", "cangrip", "mcu", "--finger", "2", "--bus",
-                                     client_spec(adapter)], cwd=ROOT, stdout=subprocess.PIPE,
-                                    stderr=subprocess.PIPE, text=True)
-            try:
-                assert proc.stdout is not None
-                assert proc.stdout.readline().strip() == "READY"
-                rx = PROTO.receiver(PROTO.names(["Heartbeat", "ActuatorTorque", "Status"], [2]))
-                boot = _recv_until(plant, rx, "Heartbeat")
-                assert NodeState(int(boot.values["State"] or 0)) == NodeState.BOOT
-                plant.send(PROTO.encoder("SYNC").encode({"Tick": 0}))
-                plant.send(PROTO.encoder("Encoders", 2).encode(
-                    {"Q1": 0.1, "Q2": 0.2, "Q3": 0.3, "Transducer1": 0, "Transducer2": 0, "Transducer3": 0}))
-                st = _recv_until(plant, rx, "Status")
-                assert NodeState(int(st.values["State"] or 0)) == NodeState.PREOP
-                torque = _recv_until(plant, rx, "ActuatorTorque")
-                assert [torque.values[f"T{j}"] for j in (1, 2, 3)] == [0.0, 0.0, 0.0]
-                proc.send_signal(signal.SIGTERM)
-                out, err = proc.communicate(timeout=120)
-            finally:
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.communicate()
+            with reaped(start("mcu", "--finger", "2", "--bus", client_spec(adapter))) as proc:
+                play_one_mcu_tick(proc, plant, 2)
+                out, err = stop(proc)
             assert proc.returncode == 0, err
-            summary = json.loads(out.strip().splitlines()[-1])
+            summary = last_json(out)
             assert summary["finger"] == 2 and summary["ticks"] == 1 and summary["state"] == "PREOP"
             assert adapter.bad == []
         finally:
@@ -429,15 +423,3 @@ def test_a_missing_device_is_one_line_exit_1(tmp_path: Path) -> None:
                           capture_output=True, text=True, timeout=120)
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 1 and len(lines) == 1 and "cannot open" in lines[0] and "no-such-tty" in lines[0]
-
-
-def _recv_until(bus: can.BusABC, rx: dbc.Receiver, base: str, timeout_s: float = 60.0) -> Accepted:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        msg = bus.recv(timeout=0.2)
-        if msg is None:
-            continue
-        res = rx.receive(msg, now=0.0)
-        if isinstance(res, Accepted) and res.base == base:
-            return res
-    raise AssertionError(f"no {base} within {timeout_s} s")
