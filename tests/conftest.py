@@ -15,8 +15,6 @@ import pytest
 from can.interfaces.virtual import channels as _virtual_channels
 from hypothesis import settings
 
-from cangrip.dbc.virtual import open_channels
-
 settings.register_profile("cangrip", derandomize=True, database=None, print_blob=True)
 settings.register_profile("explore", derandomize=False, print_blob=True)
 settings.load_profile("cangrip")
@@ -36,6 +34,10 @@ def no_leaks() -> Iterator[None]:
 
     Opt in with ``@pytest.mark.usefixtures("no_leaks")`` or ``pytestmark``. Threads get 2 s to end.
     """
+    # imported here, not at the top: conftest must not import the package, or a mutant of cangrip.dbc
+    # (tools/mutate.py) breaks conftest itself and pytest exits 4, which the tool cannot count as a kill
+    from cangrip.dbc.virtual import open_channels
+
     threads_before = set(threading.enumerate())
     channels_before = set(_virtual_channels)
     ours_before = open_channels()
