@@ -74,9 +74,12 @@ def test_one_signal_beyond_tolerance_is_named(tmp_path: Path, capsys: pytest.Cap
     b = _write(tmp_path / "b.log", _frames(q2_change={2: 3 * LSB_RAD, 4: -2 * LSB_RAD}))
     rc, out, _ = _diff(str(a), str(b), capsys=capsys)
     assert rc == 1
-    verdicts = [line for line in out.splitlines() if "OUT OF TOLERANCE" in line]
-    assert len(verdicts) == 1 and verdicts[0].startswith("Encoders_F1.Q2:")
-    assert "first at tick 2" in verdicts[0] and "in 2 of 5 frames" in verdicts[0]
+    lines = out.splitlines()
+    # the headline: tick 2, 2 x the DBC's 4 ms (no scenario.yaml beside the logs), the signal, A, B, the tolerance
+    assert lines[0].startswith("first divergence: tick 2 (0.008 s) at 250 Hz from the DBC's ControlPeriodMs")
+    assert "Encoders_F1.Q2 A=-0.498 B=-0.4977 (tol 0.0001 rad)" in lines[0]
+    rows = [line.split() for line in lines[2:] if "out of tolerance" not in line and "(tol" in line]
+    assert len(rows) == 1 and rows[0][:3] == ["2", "0.008", "Encoders_F1.Q2"] and "2 of 5 frames" in lines[2]
     rc, js = _json(str(a), str(b), capsys=capsys)
     assert js["failing"] == ["Encoders_F1.Q2"]
     q2 = next(s for s in js["signals"] if s["signal"] == "Encoders_F1.Q2")
@@ -139,7 +142,10 @@ def test_order_inside_a_tick_does_not_matter(tmp_path: Path, capsys: pytest.Capt
     c = _write(tmp_path / "c.log", moved)
     rc, js = _json(str(a), str(c), capsys=capsys)
     assert rc == 1 and js["failing"] == ["Status_F1"]
-    assert js["unmatched"] == [{"name": "Status_F1", "only_in_a": 1, "only_in_b": 0, "first_tick": 2}]
+    assert js["unmatched"] == [{"name": "Status_F1", "only_in_a": 1, "only_in_b": 0, "first_tick": 2,
+                                "first_s": 0.008, "first_side": "A", "event": False,
+                                "first_frame": "State=operational IkStatus=ok Faults=0 Limits=0 MovedPattern=7 "
+                                               "BlockedMask=0 TargetSeq=2 Distance=0.0"}]
 
 
 def test_host_frames_compared_only_with_all(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
