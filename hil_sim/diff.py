@@ -482,7 +482,9 @@ def compare(a: Iterable[TickGroup], b: Iterable[TickGroup], proto: dbc.Protocol,
             out.append((f"{msg}.{name}", unit, tol, diff, va, vb))
         return out
 
-    def record(msg: str, fa: Frame, fb: Frame) -> None:
+    def record(msg: str, fa: Frame, fb: Frame, window: int = 0) -> None:
+        """Compare a pair signal by signal; tick signals of events matched ``window`` ticks apart may differ
+        by that much."""
         nonlocal pairs
         pairs += 1
         tick, pos = fa.tick, min(fa.pos, fb.pos)
@@ -493,7 +495,7 @@ def compare(a: Iterable[TickGroup], b: Iterable[TickGroup], proto: dbc.Protocol,
             sd.compared += 1
             if diff > sd.max_diff:
                 sd.max_diff = diff
-            if _beyond(diff, sd.tolerance):
+            if _beyond(diff, max(sd.tolerance, window) if unit == TICK_UNIT else sd.tolerance):
                 sd.out_of_tolerance += 1
                 if sd.first_tick is None or (tick, pos) < (sd.first_tick, sd.first_pos):
                     sd.first_tick, sd.first_values, sd.first_pos = tick, (_short(va), _short(vb)), pos
@@ -519,7 +521,7 @@ def compare(a: Iterable[TickGroup], b: Iterable[TickGroup], proto: dbc.Protocol,
         candidates.remove(best)
         nonlocal events_matched
         events_matched += 1
-        record(msg, *((fr, best) if side == "A" else (best, fr)))
+        record(msg, *((fr, best) if side == "A" else (best, fr)), window=event_window)
         return True
 
     def expire(before: float) -> None:
