@@ -39,6 +39,7 @@ from cangrip.firmware_py.node import McuNode
 from cangrip.hil_sim.cli_bus import add_bus_argument
 from cangrip.hil_sim.jsonout import to_jsonable
 from cangrip.hil_sim.plant_node import PlantNode
+from cangrip.hil_sim.rig import _Gate, _GatedPlantNode
 from cangrip.hil_sim.scenario import Scenario, SchemaError, load_scenario
 from cangrip.hil_sim.wiring import PLANT, Wiring, node_makers
 
@@ -62,11 +63,13 @@ class BenchRig:
     :param deadline_s: lockstep: the plant's longest wall-clock wait for one tick's frames, s.
     :param mode: "lockstep" or "realtime" (None: the scenario's).
     :param duration_s: how long the plant runs, simulated s.
+    :param gate: lockstep: hold the plant at this gate (``hil_sim.rig``'s) before each tick's SYNC, so that
+        whoever holds the gate owns the simulated time (``cangrip console --rig``).
     """
 
     def __init__(self, bus_factory: Callable[[], can.BusABC], scenario: Scenario, *,
                  proto: dbc.Protocol | None = None, expect_host: bool = True, deadline_s: float = 0.5,
-                 mode: str | None = None, duration_s: float = RIG_DURATION_S) -> None:
+                 mode: str | None = None, duration_s: float = RIG_DURATION_S, gate: _Gate | None = None) -> None:
         self.proto = proto or dbc.load_protocol()
         self.scenario = rig_scenario(scenario, duration_s=duration_s)
         self.buses: list[can.BusABC] = []
@@ -83,6 +86,12 @@ class BenchRig:
         makers = node_makers(self.scenario, proto=self.proto, host=False,
                              plant_mode=run_mode,  # type: ignore[arg-type]
                              deadline_s=deadline_s, expect_host=expect_host)
+        if gate is not None:
+            if run_mode != "lockstep":
+                raise ValueError("BenchRig: a gate holds a lockstep plant only")
+            sc, proto = self.scenario, self.proto
+            makers[PLANT] = lambda bus: _GatedPlantNode(bus, sc, proto=proto, mode="lockstep", deadline_s=deadline_s,
+                                                        expect_host=expect_host, gate=gate)
         self.wiring = Wiring(makers, bus, filters=False)
         self.wiring.build_all()
         self.mcus = [cast(McuNode, self.wiring.nodes[f"finger{i}"])

@@ -146,7 +146,7 @@ async def test_strict_stops_at_the_first_bad_line(vchannel: str) -> None:
 async def test_clean_script_exits_0_and_says_the_clock(vchannel: str) -> None:
     status, out, err, _ = await _run(vchannel, "echo hi\nwait 0.02\nquit\necho never\n")
     assert status == 0 and err == ""
-    assert out.splitlines() == ["clock: wall (no SYNC seen)", "hi"]
+    assert out.splitlines() == ["clock: wall (no SYNC seen)", "hi", "waited 0.02 s (wall)"]  # each command says
 
 
 async def test_setpoints_need_host_mode(vchannel: str) -> None:

@@ -12,8 +12,11 @@ import can
 
 from cangrip.dbc.transport import configured_spec
 from cangrip.hil_sim.cli_bus import BUS_HELP, add_bus_argument
+from cangrip.hil_sim.console.clock import RigClock
 from cangrip.hil_sim.console.parse import MAX_SCRIPT_BYTES
 from cangrip.hil_sim.console.shell import Console
+from cangrip.hil_sim.rig import _Gate
+from cangrip.hil_sim.wiring import PLANT
 from cangrip.hil_sim.yamlschema import read_bounded
 
 
@@ -25,7 +28,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", action="store_true", help="act as the host: stream set-points, send HostTick "
                         "(for a rig without a host node)")
     parser.add_argument("--rig", action="store_true", help="start a bench rig (plant + MCUs, no host) in this "
-                        "process on a fresh virtual channel; implies --host")
+                        "process on a fresh virtual channel; implies --host; in lockstep the console owns its "
+                        "clock (paused until step/run/wait)")
     parser.add_argument("--scenario", default="default", metavar="FILE|NAME",
                         help="fingers, rate and grasp geometry (and the rig's plant), default: default")
     parser.add_argument("--strict", action="store_true", help="stop a script at its first bad line")
@@ -55,26 +59,38 @@ async def _amain(args: argparse.Namespace) -> int:
             print(f"cangrip console: cannot read {source}: {getattr(exc, 'strerror', None) or exc}", file=sys.stderr)
             return 1
     rig = None
+    clock: RigClock | None = None
     buses: list[can.BusABC] = []
     try:
         if args.rig:
             from cangrip.hil_sim.bench_rig import BenchRig, virtual_factory
 
             name, factory = virtual_factory()
-            rig = BenchRig(factory, scenario)
+            if scenario.mode == "lockstep":  # the console owns its clock: the plant waits at its gate
+                gate = _Gate()
+                rig = BenchRig(factory, scenario, gate=gate)
+                clock = RigClock(gate, rig.scenario.control_rate_hz,
+                                 round(rig.scenario.duration_s * rig.scenario.control_rate_hz))
+            else:
+                rig = BenchRig(factory, scenario)
             buses += rig.buses
             bus = make_bus(f"virtual:{name}")
         else:
             bus = make_bus(args.bus)
         buses.append(bus)
         async with Console(bus, scenario=scenario, host=args.host or args.rig, strict=args.strict,
-                           sync_timeout_s=args.sync_timeout) as console:
+                           sync_timeout_s=args.sync_timeout, clock=clock) as console:
             if rig is not None:
                 await rig.start()
+            if clock is not None and rig is not None:
+                clock.attach(rig.wiring.tasks[PLANT])
+                await clock.parked()  # before tick 0's SYNC
             if lines is None:
                 return await console.interactive()
             return await console.run_lines(lines, source)
     finally:
+        if clock is not None:
+            clock.close()  # the plant ends at its gate
         if rig is not None:
             await rig.stop()
         for b in buses:

@@ -67,6 +67,8 @@ class ConsoleCore:
         self.tick: int | None = None
         self.object_pose: dict[str, float | None] | None = None
         self.plant_events: list[dict[str, float | None]] = []
+        self.events_seen = 0
+        """PlantEvent frames heard in all (``plant_events`` keeps the last 200)."""
         self.frames = 0
         self.accepted: Counter[str] = Counter()
         self.rejected: Counter[str] = Counter()
@@ -112,6 +114,7 @@ class ConsoleCore:
             self.object_pose = dict(v)
         elif res.base == "PlantEvent":
             self.plant_events.append(dict(v))
+            self.events_seen += 1
             del self.plant_events[:-200]
         elif res.finger is not None and res.finger in self.fingers and res.base in FINGER_FRAMES:
             fv = self.fingers[res.finger]
@@ -259,6 +262,16 @@ class ConsoleCore:
         m = self.status_value(finger, "BlockedMask")
         return None if m is None else bool(int(m) & (1 << (joint - 1)))
 
+    def faults(self, finger: int) -> int:
+        """The latched fault bits of the finger's last Status (0 before one)."""
+        m = self.status_value(finger, "Faults")
+        return 0 if m is None else int(m)
+
+    def events_since(self, seen: int) -> list[dict[str, float | None]]:
+        """The PlantEvents heard after the first ``seen`` (at most the last 200)."""
+        new = self.events_seen - seen
+        return self.plant_events[-new:] if new > 0 else []
+
     def tip_error_m(self, finger: int) -> float | None:
         """|measured tip - streamed target|, m (None without both)."""
         tip, tgt = self.measured_tip(finger), self.fingers[finger].target
@@ -290,6 +303,25 @@ class ConsoleCore:
         if p is None or any(c is None for c in p):
             return "-"
         return f"({float(p[0] or 0.0) * 1e3:+.2f}, {float(p[1] or 0.0) * 1e3:+.2f}) mm"
+
+    def state_name(self, finger: int) -> str:
+        """The finger's node state by its DBC name (Status, else Heartbeat; "?" before either)."""
+        fv = self.fingers[finger]
+        for base in ("Status", "Heartbeat"):
+            got = fv.frames.get(base)
+            if got is not None:
+                return self._name(base, "State", got.get("State"), finger)
+        return "?"
+
+    def faults_text(self, finger: int, bits: int) -> str:
+        return self._name("Status", "Faults", float(bits), finger)
+
+    def event_text(self, ev: dict[str, float | None]) -> str:
+        """One PlantEvent by its DBC names: ``fault_applied seize F1 J2 (tick 510)``."""
+        kind = int(ev.get("Kind") or 0)
+        return (f"{self._name('PlantEvent', 'Event', ev.get('Event'), None)}"
+                f"{' ' + self._name('PlantEvent', 'Kind', float(kind), None) if kind else ''}"
+                f" F{int(ev.get('Finger') or 0)} J{int(ev.get('Joint') or 0)} (tick {int(ev.get('Tick') or 0)})")
 
     def status_text(self, finger: int | None = None) -> str:
         """The decoded status of every finger (or one), the object pose and the bus counts."""

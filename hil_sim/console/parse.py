@@ -5,6 +5,7 @@ the command and the argument.
 
 from __future__ import annotations
 
+import difflib
 import math
 import re
 import shlex
@@ -14,7 +15,8 @@ from typing import Any
 
 from cangrip import dbc
 
-HELP = "host console on the bus: status, watch, move, force, object, traj, start/stop, config, inject, log, wait"
+HELP = ("host console on the bus: status, watch, move, force, object, traj, start/stop, config, inject, log, wait; "
+        "on its own lockstep rig it owns the clock: pause, step, run, speed")
 
 #: frames a finger sends that the console shows
 FINGER_FRAMES = ("Status", "JointAngles", "JointMeasured", "Elbows", "TipReport", "ConfigAck", "Heartbeat",
@@ -26,6 +28,12 @@ ACK_TIMEOUT_S = 0.5
 ARM_ACK_TIMEOUT_S = 5.0
 #: default timeout of ``wait blocked|unblocked|state|done|tip``, simulated s
 UNTIL_TIMEOUT_S = 5.0
+#: default timeout of ``run until ...``, simulated s
+RUN_UNTIL_TIMEOUT_S = 60.0
+#: the fastest pace ``speed`` takes, real-time multiple
+MAX_SPEED = 1000.0
+#: the most ticks one ``step`` runs
+MAX_STEP = 10_000_000
 #: default ``object`` move duration, s
 OBJECT_DURATION_S = 1.0
 #: ``wait`` without a plant polls its condition this often, wall s
@@ -44,9 +52,6 @@ _TIME_UNITS = {"": 1.0, "s": 1.0, "ms": 1e-3}
 
 class ConsoleError(ValueError):
     """A console line that cannot be parsed or executed; the message is one line."""
-
-
-
 
 @dataclass(frozen=True)
 class Command:
@@ -143,11 +148,23 @@ def node_states() -> dict[str, int]:
     return _choices("Status", "State", 1)
 
 
+def plant_events() -> dict[str, int]:
+    """PlantEvent.Event names -> raw values (from the DBC)."""
+    return _choices("PlantEvent", "Event")
+
+
+def unknown_command(word: str) -> ConsoleError:
+    """The error for a word that is no command, with the closest commands (difflib) when some are close."""
+    close = difflib.get_close_matches(word.lower(), list(SPECS), n=3, cutoff=0.6)
+    hint = f"; did you mean {' or '.join(close)}?" if close else ""
+    return ConsoleError(f"unknown command {word!r}{hint} (try: help)")
+
+
 def _p_help(toks: list[str], n: int) -> dict[str, Any]:
     _nargs(toks, 0, 1)
-    if toks and toks[0] not in SPECS:
-        raise ConsoleError(f"unknown command {toks[0]!r} (try: help)")
-    return {"topic": toks[0] if toks else None}
+    if toks and toks[0].lower() not in SPECS:
+        raise unknown_command(toks[0])
+    return {"topic": toks[0].lower() if toks else None}
 
 
 def _p_status(toks: list[str], n: int) -> dict[str, Any]:
@@ -222,34 +239,85 @@ def _p_log(toks: list[str], n: int) -> dict[str, Any]:
     return {"action": "stop"}
 
 
-def _p_wait(toks: list[str], n: int) -> dict[str, Any]:
-    if not toks:
-        raise ConsoleError("expected 'wait SECONDS' or 'wait blocked|unblocked|state|tip|done ...'")
-    what = toks[0].lower()
-    rest = toks[1:]
+UNTIL_FORMS = ("blocked FINGER JOINT", "unblocked FINGER JOINT", "state FINGER STATE", "tip FINGER TOL", "done",
+               "fault FINGER|all", "event KIND|any")
+
+
+def _until(what: str, rest: list[str], n: int, timeout_s: float) -> dict[str, Any] | None:
+    """A condition (``blocked 1 2``, ``fault all``, ...) and its TIMEOUT; None when ``what`` names none."""
+    def timeout(i: int) -> float:
+        return _seconds(rest[i], "TIMEOUT") if len(rest) > i else timeout_s
+
     if what in ("blocked", "unblocked"):
         _nargs(rest, 2, 3)
-        return {"until": what, "finger": _finger(rest[0], n), "joint": _joint(rest[1]),
-                "timeout_s": _seconds(rest[2], "TIMEOUT") if len(rest) > 2 else UNTIL_TIMEOUT_S}
+        return {"until": what, "finger": _finger(rest[0], n), "joint": _joint(rest[1]), "timeout_s": timeout(2)}
     if what == "state":
         _nargs(rest, 2, 3)
         states = node_states()
         if rest[1].lower() not in states:
             raise ConsoleError(f"STATE: unknown {rest[1]!r} (one of {', '.join(sorted(states))})")
-        return {"until": what, "finger": _finger(rest[0], n), "state": rest[1].lower(),
-                "timeout_s": _seconds(rest[2], "TIMEOUT") if len(rest) > 2 else UNTIL_TIMEOUT_S}
+        return {"until": what, "finger": _finger(rest[0], n), "state": rest[1].lower(), "timeout_s": timeout(2)}
     if what == "tip":
         _nargs(rest, 2, 3)
         tol = _length(rest[1], "TOL")
         if tol <= 0:
             raise ConsoleError("TOL: must be > 0")
-        return {"until": what, "finger": _finger(rest[0], n), "tol_m": tol,
-                "timeout_s": _seconds(rest[2], "TIMEOUT") if len(rest) > 2 else UNTIL_TIMEOUT_S}
+        return {"until": what, "finger": _finger(rest[0], n), "tol_m": tol, "timeout_s": timeout(2)}
     if what == "done":
         _nargs(rest, 0, 1)
-        return {"until": what, "timeout_s": _seconds(rest[0], "TIMEOUT") if rest else UNTIL_TIMEOUT_S}
+        return {"until": what, "timeout_s": timeout(0)}
+    if what == "fault":
+        _nargs(rest, 1, 2)
+        return {"until": what, "finger": _finger(rest[0], n, allow_all=True), "timeout_s": timeout(1)}
+    if what == "event":
+        _nargs(rest, 1, 2)
+        kinds = plant_events()
+        if rest[0].lower() != "any" and rest[0].lower() not in kinds:
+            raise ConsoleError(f"KIND: unknown {rest[0]!r} (any, or one of {', '.join(sorted(kinds))})")
+        return {"until": what, "event": rest[0].lower(), "timeout_s": timeout(1)}
+    return None
+
+
+def _p_wait(toks: list[str], n: int) -> dict[str, Any]:
+    if not toks:
+        raise ConsoleError("expected 'wait SECONDS' or 'wait blocked|unblocked|state|tip|done|fault|event ...'")
+    cond = _until(toks[0].lower(), toks[1:], n, UNTIL_TIMEOUT_S)
+    if cond is not None:
+        return cond
     _nargs(toks, 1, 1)
     return {"until": None, "seconds": _seconds(toks[0], "SECONDS")}
+
+
+def _p_step(toks: list[str], n: int) -> dict[str, Any]:
+    _nargs(toks, 0, 1)
+    return {"ticks": _int(toks[0], "N (ticks)", 1, MAX_STEP) if toks else 1}
+
+
+def _p_run(toks: list[str], n: int) -> dict[str, Any]:
+    if not toks:
+        return {"mode": "free"}
+    how = toks[0].lower()
+    if how == "for":
+        _nargs(toks, 2, 2)
+        return {"mode": "for", "seconds": _seconds(toks[1], "SECONDS")}
+    if how == "until":
+        if len(toks) < 2:
+            raise ConsoleError(f"until: expected a condition: {' | '.join(UNTIL_FORMS)} [TIMEOUT]")
+        cond = _until(toks[1].lower(), toks[2:], n, RUN_UNTIL_TIMEOUT_S)
+        if cond is None:
+            raise ConsoleError(f"until: unknown condition {toks[1]!r} (one of {' | '.join(UNTIL_FORMS)})")
+        return {"mode": "until", **cond}
+    raise ConsoleError(f"expected 'run', 'run for SECONDS' or 'run until CONDITION', got {toks[0]!r}")
+
+
+def _p_speed(toks: list[str], n: int) -> dict[str, Any]:
+    _nargs(toks, 1, 1)
+    if toks[0].lower() == "max":
+        return {"speed": None}
+    v = _number(toks[0].rstrip("xX"), "X (real-time multiple)", {"": 1.0}, "a real-time multiple, or max")
+    if not 0 < v <= MAX_SPEED:
+        raise ConsoleError(f"X (real-time multiple): must be in (0, {MAX_SPEED:g}], or max, got {toks[0]!r}")
+    return {"speed": v}
 
 
 def _p_echo(toks: list[str], n: int) -> dict[str, Any]:
@@ -290,9 +358,17 @@ SPECS: dict[str, Spec] = {
                    "FaultInject to the plant (seize, release, transducer_stuck, ..., clear)", _p_inject),
     "log": Spec("log start FILE | log stop", "candump -L of every frame the console hears and sends", _p_log),
     "wait": Spec("wait SECONDS | wait blocked|unblocked FINGER JOINT [TIMEOUT] | wait state FINGER STATE "
-                 "[TIMEOUT] | wait tip FINGER TOL [TIMEOUT] | wait done [TIMEOUT]",
+                 "[TIMEOUT] | wait tip FINGER TOL [TIMEOUT] | wait done [TIMEOUT] | wait fault FINGER|all "
+                 "[TIMEOUT] | wait event KIND|any [TIMEOUT]",
                  "simulated s (SYNC ticks) with a plant, else wall s; 'until' waits fail after TIMEOUT (5 s)",
                  _p_wait),
+    "pause": Spec("pause", "stop the simulated time (own lockstep rig: --rig)", _p_none),
+    "step": Spec("step [N]", "run N control ticks (1), then pause (--rig)", _p_step),
+    "run": Spec("run | run for SECONDS | run until CONDITION [TIMEOUT]",
+                "run freely until 'pause', or SECONDS, or until a condition as 'wait' takes (60 s), at 'speed' "
+                "(--rig)", _p_run),
+    "speed": Spec("speed X|max", "pace of 'run': X times real time (1), max = as fast as the nodes answer (--rig)",
+                  _p_speed),
     "echo": Spec("echo TEXT", "print TEXT", _p_echo),
     "quit": Spec("quit", "end the session (also: exit, end of script, Ctrl-D)", _p_none),
     "exit": Spec("exit", "end the session", _p_none),
@@ -300,6 +376,8 @@ SPECS: dict[str, Spec] = {
 
 #: commands that stream set-points: the console must be the host
 HOST_ONLY = frozenset({"move", "force", "object", "traj"})
+#: commands that move the simulated time of the console's own rig
+CLOCK_ONLY = frozenset({"pause", "step", "run", "speed"})
 
 
 def parse_line(text: str, lineno: int = 0, n_fingers: int = 3) -> Command | None:
@@ -318,7 +396,7 @@ def parse_line(text: str, lineno: int = 0, n_fingers: int = 3) -> Command | None
     name = toks[0].lower()
     spec = SPECS.get(name)
     if spec is None:
-        raise ConsoleError(f"unknown command {toks[0]!r} (try: help)")
+        raise unknown_command(toks[0])
     try:
         args = spec.parse(toks[1:], n_fingers)
     except ConsoleError as exc:

@@ -17,10 +17,12 @@ import can
 
 from cangrip import dbc
 from cangrip.dbc import Accepted, NodeCommand
+from cangrip.hil_sim.console.clock import RigClock
 from cangrip.hil_sim.console.core import ConsoleCore
 from cangrip.hil_sim.console.parse import (
     ACK_TIMEOUT_S,
     ARM_ACK_TIMEOUT_S,
+    CLOCK_ONLY,
     HOST_ONLY,
     POLL_S,
     SPECS,
@@ -31,6 +33,7 @@ from cangrip.hil_sim.console.parse import (
     node_states,
     param_ids,
     parse_line,
+    plant_events,
 )
 
 
@@ -51,11 +54,13 @@ class Console:
     :param out: where output goes (default stdout); errors go to ``err`` (default stderr).
     :param strict: a script stops at its first bad line.
     :param sync_timeout_s: without a SYNC for this long (wall s) there is no plant clock: waits are wall time.
+    :param clock: the gate of the console's own lockstep rig (``--rig``): the console owns the simulated time
+        (``pause``, ``step``, ``run``, ``speed``; ``wait`` runs the ticks it waits; paused at the prompt).
     """
 
     def __init__(self, bus: can.BusABC, *, proto: dbc.Protocol | None = None, scenario: Any = None,
                  host: bool = False, out: IO[str] | None = None, err: IO[str] | None = None,
-                 strict: bool = False, sync_timeout_s: float = 1.0) -> None:
+                 strict: bool = False, sync_timeout_s: float = 1.0, clock: RigClock | None = None) -> None:
         from cangrip.hil_sim.scenario import load_scenario
 
         self.bus = bus
@@ -73,6 +78,7 @@ class Console:
         self.err = err or sys.stderr
         self.strict = strict
         self.sync_timeout_s = sync_timeout_s
+        self.clock = clock
         self.errors = 0
         self._abus: Any = None
         self._reader_task: asyncio.Task[None] | None = None
@@ -84,6 +90,7 @@ class Console:
         self._log_since_sync = 0
         self.handler_errors = 0
         self.send_failed = 0
+        self._pending_tick: int | None = None  # a host tick whose batch waits for the runner
 
     # ---- life cycle -----------------------------------------------------------------------------
 
@@ -116,7 +123,10 @@ class Console:
 
     @property
     def sim_clock(self) -> bool:
-        """True while a plant's SYNC is the clock (one seen within ``sync_timeout_s`` wall s)."""
+        """True while a plant's SYNC is the clock (one seen within ``sync_timeout_s`` wall s, or the console's
+        own rig: its plant waits at the console's gate)."""
+        if self.clock is not None:
+            return True
         t = self._last_sync_wall
         return t is not None and asyncio.get_running_loop().time() - t < self.sync_timeout_s
 
@@ -134,8 +144,8 @@ class Console:
                     first = self._first_sync is not None and not self._first_sync.done()
                     if first:
                         self._first_sync.set_result(None)  # type: ignore[union-attr]
-                    if self.core.is_host_tick(tick):
-                        await self._host_tick(tick, woke=first)
+                    if self.core.is_host_tick(tick):  # the console's own rig: the first SYNC wakes nobody
+                        await self._host_tick(tick, woke=first and self.clock is None)
             except ConsoleError as exc:  # an encode error of a streamed set-point: say it, go on
                 self.handler_errors += 1
                 print(f"console: {exc}", file=self.err)
@@ -151,9 +161,15 @@ class Console:
                 if not w.fut.done():
                     w.fut.set_result(hit)
                     woke = True
+                    if self.clock is not None:  # nothing runs past this tick: the plant waits at the next
+                        self.clock.stop_at(tick + 1)
         if woke:
             self._parked.clear()  # the runner goes on: its next commands belong to this tick's batch
-        await self._parked.wait()
+        self._pending_tick = tick
+        try:
+            await self._parked.wait()
+        finally:
+            self._pending_tick = None
         for msg in self.core.batch(tick):
             await self._send(msg)
 
@@ -206,6 +222,8 @@ class Console:
         """Until ``pred()`` holds at a host tick, or ``timeout_s`` passes (simulated s with a plant, wall s
         without); True if it held. Raises ConsoleError when the plant's SYNC stops during the wait."""
         loop = asyncio.get_running_loop()
+        if self.clock is not None:
+            return await self._clock_until(pred, timeout_s, paced=False)
         if not self.sim_clock:
             end = None if timeout_s is None else loop.time() + timeout_s
             while not pred():
@@ -227,8 +245,93 @@ class Console:
                 self._waiters.remove(w)
         return w.fut.result()
 
+    async def _clock_until(self, pred: Callable[[], bool], timeout_s: float | None, *, paced: bool) -> bool:
+        """The console's own rig: run until ``pred()`` holds at a host tick (the plant then stops at the end
+        of that tick) or ``timeout_s`` simulated s have run; True if it held."""
+        clock = self.clock
+        assert clock is not None and clock.plant is not None
+        await self._stop_free()
+        start, he = clock.tick, self.core.host_every
+        n = clock.end_tick if timeout_s is None else max(1, math.ceil(timeout_s * self.core.rate_hz - 1e-9))
+        w = _Waiter(pred, start + n, asyncio.get_running_loop().create_future())
+        self._waiters.append(w)
+        clock.allow(math.ceil((start + n) / he) * he + 1, paced=paced)  # the first host tick from the deadline on
+        try:
+            await self._park(asyncio.wait({w.fut, clock.plant}, return_when=asyncio.FIRST_COMPLETED))
+        finally:
+            if w in self._waiters:
+                self._waiters.remove(w)
+        if not w.fut.done():
+            w.fut.cancel()
+            raise ConsoleError(f"the rig's run ended at {clock.t_s:g} s (tick {clock.tick})")
+        return w.fut.result()
+
+    async def _advance(self, ticks: int, *, paced: bool = False) -> None:
+        """The console's own rig: run ``ticks`` ticks, then wait until the plant waits again."""
+        clock = self.clock
+        assert clock is not None
+        await self._stop_free()
+        if clock.tick + ticks > clock.end_tick:
+            raise ConsoleError(f"the rig runs {clock.end_tick / clock.rate_hz:g} s (tick {clock.end_tick}); it is "
+                               f"at tick {clock.tick}, {ticks} more would pass its end")
+        await self._park(clock.advance(ticks, paced=paced))
+        await self._settle()
+        if clock.ended:
+            raise ConsoleError(f"the rig's run ended at {clock.t_s:g} s (tick {clock.tick})")
+
+    async def _stop_free(self) -> None:
+        if self.clock is not None and self.clock.free:
+            await self._park(self.clock.pause())
+
+    async def _settle(self) -> None:
+        """The console's own rig: until its plant waits at the gate and the reader has every frame sent so far."""
+        if self.clock is None or self.clock.free:
+            return
+        await self._park(self.clock.parked())
+        for _ in range(10_000):  # the in-process channel hands frames over without a thread: a few loop turns
+            await asyncio.sleep(0)
+            if self._abus is None or not self._abus._rxq:
+                break
+        await asyncio.sleep(0)
+
+    def when(self) -> str:
+        """Simulated time now, as the console shows it: ``t=0.200 s (tick 100)``."""
+        if self.clock is not None:
+            return f"t={self.clock.t_s:.3f} s (tick {self.clock.tick})"
+        if self.core.tick is None:
+            return "no plant clock"
+        return f"t={self.core.now_s:.3f} s (tick {self.core.tick})"
+
+    def batch_note(self) -> str:
+        """Where a queued command goes: the batch of which host tick (or at once, without a plant clock)."""
+        if not self.sim_clock:
+            return "sent at once (no plant clock)"
+        he = self.core.host_every
+        k = self._pending_tick
+        if k is None:
+            if self.clock is not None and not self.clock.free:
+                k = math.ceil(self.clock.tick / he) * he
+            else:
+                k = ((self.core.tick or 0) // he + 1) * he
+        return f"in the batch of host tick {k} (t={k / self.core.rate_hz:.3f} s)"
+
+    def prompt(self) -> str:
+        """The interactive prompt: the simulated time, running or paused, and each finger's state (DBC names)."""
+        fingers = " ".join(f"F{f} {self.core.state_name(f)}" for f in self.core.fingers)
+        if self.clock is not None:
+            head = f"{self.clock.t_s:.3f} s {'running' if self.clock.free else 'paused'}"
+        elif self.sim_clock:
+            head = f"{self.core.now_s:.3f} s"
+        else:
+            head = "wall clock"
+        return f"[{head} | {fingers}] cangrip> "
+
     async def wait_seconds(self, seconds: float) -> None:
-        """Wait ``seconds``: SYNC ticks (rounded up to a host tick) with a plant, else wall time."""
+        """Wait ``seconds``: SYNC ticks (rounded up to a host tick) with a plant, else wall time; on the
+        console's own rig exactly that many ticks run."""
+        if self.clock is not None:
+            await self._advance(math.ceil(seconds * self.core.rate_hz - 1e-9))
+            return
         if not self.sim_clock:
             await self._park(asyncio.sleep(seconds))
             return
@@ -238,6 +341,8 @@ class Console:
     async def wait_clock(self) -> bool:
         """Wait up to ``sync_timeout_s`` wall s for a first SYNC; True if a plant is on the bus. When the
         first SYNC is a host tick the runner's first commands go into its batch (a lockstep run repeats)."""
+        if self.clock is not None:
+            return True
         if self._first_sync is not None and not self._first_sync.done():
             await self._park(asyncio.wait({self._first_sync}, timeout=self.sync_timeout_s))
         return self.sim_clock
@@ -256,12 +361,16 @@ class Console:
             await self.execute(cmd)
         return True
 
+    def _clock_name(self, clock: bool) -> str:
+        if self.clock is not None:
+            return f"simulated, owned by the console (paused at {self.when()}: step, run and wait advance it)"
+        return "simulated (SYNC ticks)" if clock else "wall (no SYNC seen)"
+
     async def run_lines(self, lines: Iterable[str], source: str = "<script>") -> int:
         """Run script lines (one command each, ``#`` comments); returns the exit status: 0, or 1 if a line
         failed (a bad line is reported as ``SOURCE:LINE: message`` and the script goes on unless strict)."""
         clock = await self.wait_clock()
-        self.say(f"clock: {'simulated (SYNC ticks)' if clock else 'wall (no SYNC seen)'}"
-                 f"{'; acting as the host (HostTick)' if self.core.host else ''}")
+        self.say(f"clock: {self._clock_name(clock)}{'; acting as the host (HostTick)' if self.core.host else ''}")
         status = 0
         try:
             for lineno, text in enumerate(lines, 1):
@@ -289,14 +398,15 @@ class Console:
         with contextlib.suppress(OSError):
             readline.read_history_file(hist)
         clock = await self.wait_clock()
-        self.say(f"cangrip console ({'simulated clock' if clock else 'wall clock'}"
-                 f"{', acting as the host' if self.core.host else ', monitoring'}); 'help' lists the commands")
+        self.say(f"cangrip console (clock: {self._clock_name(clock)}"
+                 f"{'; acting as the host' if self.core.host else '; monitoring'}); 'help' lists the commands")
         loop = asyncio.get_running_loop()
         lineno = 0
         try:
             while True:
                 try:
-                    text = await self._park(_read_line(loop, "cangrip> "))
+                    await self._settle()  # paused: the prompt shows where the plant waits
+                    text = await self._park(_read_line(loop, self.prompt()))
                 except (EOFError, KeyboardInterrupt):
                     break
                 lineno += 1
@@ -323,22 +433,37 @@ class Console:
         if name in HOST_ONLY and not core.host:
             raise ConsoleError("needs --host (without it the console only monitors and injects; a host node "
                                "streams the set-points)")
+        if name in CLOCK_ONLY:
+            await self._clock_cmd(name, a)
+            return
         if name == "help":
             self.say(help_text(a["topic"]))
         elif name == "echo":
             self.say(a["text"])
         elif name == "status":
-            self.say(core.status_text(a["finger"]))
+            text = core.status_text(a["finger"])
+            if self.clock is not None:  # the console's own clock: where it stands, not "no SYNC seen"
+                head = f"clock: {'running' if self.clock.free else 'paused'} at {self.when()}, owned by the console"
+                text = head + "\n" + (text.split("\n", 1)[1] if core.tick is None else text)
+            self.say(text)
         elif name == "watch":
             for _ in range(a["count"]):
                 await self.wait_seconds(a["every"] * core.host_every / core.rate_hz)
                 self.say(core.status_text())
         elif name == "move":
             core.set_target(a["finger"], a["x_m"], a["y_m"], a["phi_rad"])
+            phi = "" if a["phi_rad"] is None else f", phi {a['phi_rad']:+.4f} rad"
+            self.say(f"F{a['finger']} target ({a['x_m'] * 1e3:+.2f}, {a['y_m'] * 1e3:+.2f}) mm{phi}: streamed "
+                     f"every host tick from the batch of {self._next_batch()}")
         elif name == "force":
             core.set_force(a["finger"], a["fx_n"], a["fy_n"])
+            self.say(f"F{a['finger']} force set-point ({a['fx_n']:+g}, {a['fy_n']:+g}) N: streamed every host "
+                     f"tick from the batch of {self._next_batch()}")
         elif name == "object":
             core.move_object((a["dx_m"], a["dy_m"], a["dtheta_rad"]), a["duration_s"])
+            self.say(f"object move by ({a['dx_m'] * 1e3:+g}, {a['dy_m'] * 1e3:+g}) mm, {a['dtheta_rad']:+g} rad in "
+                     f"{a['duration_s']:g} s: every finger's target from the grasp, from the batch of "
+                     f"{self._next_batch()}")
         elif name == "traj":
             from cangrip.host.trajectory import TrajectoryError, load_trajectory
 
@@ -352,20 +477,63 @@ class Console:
             command = {"start": NodeCommand.START, "stop": NodeCommand.STOP, "clear": NodeCommand.CLEAR_FAULTS,
                        "reset": NodeCommand.RESET, "preop": NodeCommand.ENTER_PREOP}[name]
             core.node_command(a["finger"], command)
+            note = self.batch_note()
             await self._send_now()
+            self.say(f"NodeCommand {command.name.lower()} to {self._fingers(a['finger'])}: {note}")
         elif name == "arm":
             await self._arm(a["finger"])
         elif name == "config":
             await self._config(a["finger"], a["param"], a["index"], a["value"])
         elif name == "inject":
             core.fault_inject(fault_kinds()[a["kind"]], a["finger"], a["joint"], a["param"])
+            note = self.batch_note()
             await self._send_now()
+            param = f", param {a['param']:g}" if a["param"] else ""
+            self.say(f"FaultInject {a['kind']} to {self._fingers(a['finger'])}, "
+                     f"{'every joint' if a['joint'] == 0 else 'joint ' + str(a['joint'])}{param}: {note}")
         elif name == "log":
             self._log_cmd(a)
         elif name == "wait":
             await self._wait(a)
         else:  # pragma: no cover - every spec has a branch
             raise ConsoleError(f"no handler for {name!r}")
+
+    def _fingers(self, finger: int) -> str:
+        return ", ".join(f"F{f}" for f in self.core._targets(finger))
+
+    def _next_batch(self) -> str:
+        note = self.batch_note()
+        return note.removeprefix("in the batch of ") if note.startswith("in the batch of ") else "the next host tick"
+
+    async def _clock_cmd(self, name: str, a: dict[str, Any]) -> None:
+        clock = self.clock
+        if clock is None:
+            raise ConsoleError("the console owns the clock only on its own lockstep rig (cangrip console --rig); "
+                               "here the plant's SYNC is the clock")
+        if name == "speed":
+            clock.speed = a["speed"]
+            if clock.free:  # re-paced from now
+                clock.run_free()
+            pace = "as fast as the nodes answer" if clock.speed is None else f"{clock.speed:g}x real time"
+            self.say(f"speed: {pace}")
+        elif name == "pause":
+            await self._stop_free()
+            await self._settle()
+            self.say(f"paused at {self.when()}")
+        elif name == "step":
+            await self._advance(a["ticks"])
+            self.say(f"stepped {a['ticks']} tick{'s' if a['ticks'] != 1 else ''}: paused at {self.when()}")
+        elif a["mode"] == "free":
+            await self._stop_free()
+            clock.run_free()
+            self.say(f"running freely from {self.when()} at "
+                     f"{'full speed' if clock.speed is None else f'{clock.speed:g}x real time'}; 'pause' stops")
+        elif a["mode"] == "for":
+            n = math.ceil(a["seconds"] * self.core.rate_hz - 1e-9)
+            await self._advance(n, paced=True)
+            self.say(f"ran {a['seconds']:g} s ({n} ticks): paused at {self.when()}")
+        else:
+            await self._until(a, paced=True)
 
     def _log_cmd(self, a: dict[str, Any]) -> None:
         from cangrip.dbc.candump import CandumpWriter
@@ -448,11 +616,19 @@ class Console:
         self.say(f"armed {', '.join(f'F{f}' for f in fingers)}: {len(items)} ConfigWrites acked ok, start sent")
 
     async def _wait(self, a: dict[str, Any]) -> None:
+        if a["until"] is None:
+            await self.wait_seconds(a["seconds"])
+            if self.clock is not None:
+                self.say(f"waited {a['seconds']:g} s: paused at {self.when()}")
+            else:
+                self.say(f"waited {a['seconds']:g} s " + (f"simulated: {self.when()}" if self.sim_clock else "(wall)"))
+            return
+        await self._until(a, paced=False)
+
+    async def _until(self, a: dict[str, Any], *, paced: bool) -> None:
         core = self.core
         until = a["until"]
-        if until is None:
-            await self.wait_seconds(a["seconds"])
-            return
+        found: list[str] = []
         if until == "blocked":
             def pred() -> bool:
                 return core.blocked(a["finger"], a["joint"]) is True
@@ -472,14 +648,40 @@ class Console:
                 e = core.tip_error_m(a["finger"])
                 return e is not None and e <= a["tol_m"]
             what = f"finger {a['finger']} tip within {a['tol_m'] * 1e3:g} mm of its target"
+        elif until == "fault":
+            fingers = core._targets(a["finger"])
+            before = {f: core.faults(f) for f in fingers}
+
+            def pred() -> bool:
+                found[:] = [f"F{f} {core.faults_text(f, core.faults(f) & ~before[f])}" for f in fingers
+                            if core.faults(f) & ~before[f]]
+                return bool(found)
+            what = f"a fault latched on {self._fingers(a['finger'])}"
+        elif until == "event":
+            seen, want = core.events_seen, a["event"]
+            event_raw = None if want == "any" else plant_events()[want]
+
+            def pred() -> bool:
+                found[:] = [core.event_text(ev) for ev in core.events_since(seen)
+                            if event_raw is None or int(ev.get("Event") or 0) == event_raw]
+                return bool(found)
+            what = f"PlantEvent {want}"
         else:  # done
             def pred() -> bool:
                 return core.plan is None
             what = "the object plan done"
-        if not await self.wait_until(pred, a["timeout_s"]):
+        if self.clock is not None:
+            ok = await self._clock_until(pred, a["timeout_s"], paced=paced)
+        else:
+            ok = await self.wait_until(pred, a["timeout_s"])
+        if not ok:
             raise ConsoleError(f"{what}: not reached within {a['timeout_s']:g} s "
                                f"({'simulated' if self.sim_clock else 'wall'})")
-        self.say(f"{what} at {core.now_s:.3f} s" if self.sim_clock else f"{what}")
+        detail = f" ({'; '.join(found)})" if found else ""
+        if self.clock is not None:
+            self.say(f"{what}{detail} at t={core.now_s:.3f} s (tick {core.tick}): paused at the end of that tick")
+        else:
+            self.say(f"{what}{detail} at {core.now_s:.3f} s" if self.sim_clock else f"{what}{detail}")
 
 
 def _read_line(loop: asyncio.AbstractEventLoop, prompt: str) -> asyncio.Future[str]:
