@@ -125,7 +125,7 @@ def _named(sig: SignalInfo, v: float | None) -> Any:
     return float(v)
 
 
-class _Gate:
+class Gate:
     """Holds the plant at the start of tick ``limit`` (before its SYNC) until the rig allows more ticks."""
 
     def __init__(self) -> None:
@@ -166,7 +166,7 @@ class _Closed(Exception):
     """The rig closed while the plant waited at its gate."""
 
 
-class _GatedPlantNode(PlantNode):
+class GatedPlantNode(PlantNode):
     """The plant node, waiting at the rig's gate at the start of each tick (and ending there when it closes).
 
     The gate is where the tick's SYNC is sent; the faults of the tick (scheduled, and the FaultInject frames
@@ -175,7 +175,7 @@ class _GatedPlantNode(PlantNode):
     SYNC(k), and the plant takes it at tick k, as it would in a run without a gate.
     """
 
-    def __init__(self, *args: Any, gate: _Gate, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, gate: Gate, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._gate = gate
 
@@ -293,7 +293,7 @@ class Rig:
             raise TypeError(f"Rig: bus must be a bus spec string or a callable returning a python-can bus, got {bus!r}")
         self._buses: list[can.BusABC] = []
         self._log = io.StringIO()
-        self._gate: _Gate | None = None
+        self._gate: Gate | None = None
         self._wiring: Wiring | None = None
         self._tap: _RigTap | None = None
         self._plant_task: asyncio.Task[Any] | None = None
@@ -373,7 +373,7 @@ class Rig:
             makers[f"finger{finger}"] = program(finger, factory)
         makers.update(self._node_makers)
         sc, deadline = self.scenario, self.deadline_s
-        makers[PLANT] = lambda bus: _GatedPlantNode(bus, sc, proto=proto, mode="lockstep", deadline_s=deadline,
+        makers[PLANT] = lambda bus: GatedPlantNode(bus, sc, proto=proto, mode="lockstep", deadline_s=deadline,
                                                     gate=gate)
         order = [n for n in makers if n != PLANT]
         return {n: makers[n] for n in [*order, PLANT]}
@@ -383,7 +383,7 @@ class Rig:
         if self._state != "new":
             raise RigError("Rig: a rig starts once")
         self._state = "open"
-        self._gate = _Gate()
+        self._gate = Gate()
         self._tap = _RigTap(self._new_bus(), self._log, rate_hz=self.rate_hz, observe=self._observe)
         self._wiring = Wiring(self._makers(), self._new_bus, recorder=self._tap)
         self._wiring.build_all()

@@ -228,7 +228,7 @@ async def test_monitoring_beside_a_host_node_injects_without_disturbing_it() -> 
     mcus = [McuNode(buses[1 + i], i + 1) for i in range(3)]
     plant = PlantNode(buses[4], scenario, deadline_s=60.0)  # a liveness guard: no deadline on a loaded machine
     try:
-        async with Console(buses[5], scenario=scenario, out=out, err=err) as c:
+        async with Console(buses[5], scenario=scenario, out=out, err=err, sync_timeout_s=30.0) as c:  # loaded CPU
             tasks: list[asyncio.Task[Any]] = [asyncio.create_task(host.run())]
             tasks += [asyncio.create_task(m.run()) for m in mcus]
             await asyncio.sleep(0)
