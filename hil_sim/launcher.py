@@ -231,5 +231,6 @@ def write_outputs(scenario: Scenario, out_dir: Path, summaries: dict[str, Any], 
     if plot:
         from cangrip.hil_sim.plot import plot_run
 
-        plot_run(scenario, log, report, out_dir / "run.png")
+        plot_run(scenario, log, report, out_dir / "run.png",
+                 plan=(summaries.get("host") or {}).get("plan_in_force"))
     return report
