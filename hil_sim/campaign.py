@@ -32,7 +32,7 @@ from typing import Any
 
 HELP = "a parallel grid of seizures and bus faults: outcome per case, DIR/campaign.csv and campaign.png"
 
-#: outcome labels, from best to worst (the heat map's colour order)
+#: outcome labels, from best to worst (the heat map's marks, in this order)
 OUTCOMES = ("carried", "replanned", "held", "set down", "dropped", "error")
 #: bus-fault rows of the grid: name -> FaultBus rule factory (host's command frames to every finger)
 BUS_KINDS = ("drop", "bitflip", "duplicate", "delay16", "length")
@@ -261,46 +261,72 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+#: the heat map's mark per outcome (matplotlib marker), in OUTCOMES order
+OUTCOME_MARKS = ("o", "^", "s", "v", "D", "x")
+
+
 def plot_heatmap(rows: Sequence[dict[str, Any]], path: Path) -> None:
-    """Two panels: seizures (finger x joint rows, seizure time columns) and bus faults (kind x rate),
-    coloured by outcome and annotated with the worst tip error, mm."""
+    """Write :func:`heatmap_figure` of ``rows`` to ``path`` (PNG)."""
+    import matplotlib.pyplot as plt
+
+    fig = heatmap_figure(rows)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def heatmap_figure(rows: Sequence[dict[str, Any]]) -> Any:
+    """The campaign's figure (a matplotlib Figure, Agg): two panels, seizures (finger x joint rows, seizure
+    time columns) and bus faults (kind x rate), each cell coloured by the case's worst tip error, mm (one
+    colour bar for both panels, from the campaign's least to its largest error; grey: no error measured),
+    its outcome a mark (:data:`OUTCOME_MARKS`, legend below) and its last decision and error as text."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.colors import BoundaryNorm, ListedColormap
+    from matplotlib.colors import Normalize
+    from matplotlib.lines import Line2D
 
-    colours = ["#2e7d32", "#9ccc65", "#fdd835", "#fb8c00", "#c62828", "#616161"]
-    cmap = ListedColormap(colours)
-    norm = BoundaryNorm([i - 0.5 for i in range(len(OUTCOMES) + 1)], cmap.N)
+    errs = [r["tip_err_max_m"] * 1e3 for r in rows if math.isfinite(r["tip_err_max_m"])]
+    lo, hi = (min(errs), max(errs)) if errs else (0.0, 1.0)
+    norm = Normalize(vmin=lo, vmax=hi if hi > lo else lo + 1e-3)
+    cmap = plt.get_cmap("YlOrRd").with_extremes(bad="#bdbdbd")
     seize = [r for r in rows if r["kind"] == "seize"]
     bus = [r for r in rows if r["kind"] != "seize"]
     panels = [(seize, lambda r: f"F{r['finger']} J{r['joint']}", lambda r: f"{r['at_s']:.2f} s", "seizure at"),
               (bus, lambda r: r["kind"], lambda r: f"{r['rate']:g}", "rate per frame")]
     panels = [p for p in panels if p[0]]
-    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 5), squeeze=False)
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels) + 1, 5), squeeze=False)
+    fig.subplots_adjust(left=0.07, right=0.97, bottom=0.2, top=0.9, wspace=0.3)  # before the bar takes its room
+    image = None
     for ax, (sel, row_of, col_of, xlabel) in zip(axes[0], panels, strict=True):
         rlabels = sorted({row_of(r) for r in sel}, key=lambda s: (len(s), s))
         clabels = sorted({col_of(r) for r in sel}, key=lambda s: float(s.split()[0]))
         grid = [[math.nan] * len(clabels) for _ in rlabels]
         for r in sel:
             i, j = rlabels.index(row_of(r)), clabels.index(col_of(r))
-            grid[i][j] = OUTCOMES.index(r["outcome"])
             err = r["tip_err_max_m"] * 1e3
+            grid[i][j] = err
+            dark = math.isfinite(err) and norm(err) > 0.6  # white text on the dark end of the map
+            k = OUTCOMES.index(r["outcome"])
+            ax.plot(j, i - 0.22, OUTCOME_MARKS[k], color="white" if dark else "black", ms=7, mfc="none",
+                    mew=1.5, gid=f"outcome {r['case']}: {r['outcome']}")
             chose = r["decisions"].split()[-1] if r["decisions"] else "no decision"
-            ax.text(j, i, f"{r['outcome']} ({chose})\n{err:.2f} mm", ha="center", va="center", fontsize=7)
-        ax.imshow(grid, cmap=cmap, norm=norm, aspect="auto")
+            ax.text(j, i + 0.18, f"{chose}\n{err:.2f} mm" if math.isfinite(err) else chose, ha="center",
+                    va="center", fontsize=7, color="white" if dark else "black")
+        image = ax.imshow(grid, cmap=cmap, norm=norm, aspect="auto")
         ax.set_xticks(range(len(clabels)), clabels)
         ax.set_yticks(range(len(rlabels)), rlabels)
         ax.set_xlabel(xlabel)
-    handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in colours]
-    fig.legend(handles, OUTCOMES, loc="lower center", ncol=len(OUTCOMES), fontsize=8)
-    fig.suptitle("cangrip campaign: outcome per case (the coordinator's last decision), worst tip error of the "
-                 "blocked finger vs its goal",
-                 fontsize=9)
-    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    if image is not None:
+        bar = fig.colorbar(image, ax=list(axes[0]), fraction=0.04, pad=0.02)
+        bar.set_label("worst tip error of the blocked finger vs its goal, mm")
+    handles = [Line2D([], [], ls="none", marker=m, color="black", mfc="none", mew=1.5)
+               for m in OUTCOME_MARKS]
+    fig.legend(handles, OUTCOMES, loc="lower center", ncol=len(OUTCOMES), fontsize=8, title="outcome",
+               title_fontsize=8)
+    fig.suptitle("cangrip campaign: worst tip error per case (colour; bus rows: every finger), outcome (mark), "
+                 "the coordinator's last decision", fontsize=9)
+    return fig
 
 
 # ---------------------------------------------------------------------------------------------- CLI

@@ -18,6 +18,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Polygon
 from matplotlib.transforms import blended_transform_factory, offset_copy
 
@@ -129,9 +130,18 @@ def _plan_array(plan: Sequence[Sequence[float]] | None) -> np.ndarray | None:
 
 def plot_run(scenario: Scenario, log: LogData, report: dict[str, Any], path: str | Path, *,
              plan: Sequence[Sequence[float]] | None = None) -> None:
-    """Write the run figure to ``path`` (PNG). ``plan``: the host's plan in force, rows (t_s, x_m, y_m,
-    θ_rad) (``host.plan_in_force`` of the node summaries, series.csv's plan columns); drawn where a HOLD
-    or a REPLAN made it differ from the scenario's plan."""
+    """Write :func:`run_figure` to ``path`` (PNG)."""
+    fig = run_figure(scenario, log, report, plan=plan)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def run_figure(scenario: Scenario, log: LogData, report: dict[str, Any], *,
+               plan: Sequence[Sequence[float]] | None = None) -> Figure:
+    """The run figure (Agg). ``plan``: the host's plan in force, rows (t_s, x_m, y_m, θ_rad)
+    (``host.plan_in_force`` of the node summaries, series.csv's plan columns); drawn where a HOLD or a
+    REPLAN made it differ from the scenario's plan. Its axes, in order: object path, pose error, fingers
+    and object, joint angles (with the event texts), fingertip error, then the θ-error twin."""
     grasp = grasp_from_scenario(scenario)
     n = scenario.fingers.count
     events = _events(report)
@@ -226,5 +236,4 @@ def plot_run(scenario: Scenario, log: LogData, report: dict[str, Any], path: str
     ax_terr.set_yscale("symlog", linthresh=0.01)
     ax_terr.legend(fontsize=7)
     _markers(ax_terr, events)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    return fig
