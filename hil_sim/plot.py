@@ -147,7 +147,7 @@ def run_figure(scenario: Scenario, log: LogData, report: dict[str, Any], *,
     events = _events(report)
     # fixed margins, not constrained_layout: the layout engine's passes were half the figure's CPU
     fig = plt.figure(figsize=(15, 9))
-    grid = fig.add_gridspec(2, 3, left=0.05, right=0.985, bottom=0.06, top=0.925, wspace=0.32, hspace=0.22)
+    grid = fig.add_gridspec(2, 3, left=0.05, right=0.985, bottom=0.06, top=0.925, wspace=0.35, hspace=0.22)
     ax_path = fig.add_subplot(grid[0, 0])
     ax_err = fig.add_subplot(grid[0, 1])
     ax_tip = fig.add_subplot(grid[0, 2])
