@@ -280,12 +280,21 @@ def _output(path: str | None) -> Iterator[IO[str]]:
             os.unlink(tmp)
 
 
+#: a single target farther than this many reaches is most likely typed in millimetres: warn (the answer stands)
+UNITS_HINT_REACHES = 10
+
+
 def _single(args: argparse.Namespace) -> str:
     """The output line of the flags' one target; ValueError names a bad flag."""
     if args.target is None:
         raise ValueError("give --target X Y or --batch IN.jsonl")
     if len(args.blocked) != 3 or set(args.blocked) - {"0", "1"}:
         raise ValueError(f"--blocked must be 3 digits 0/1 (joint 1 first), got {args.blocked!r}")
+    reach = 3 * args.l
+    away = math.hypot(*args.target)
+    if math.isfinite(away) and away > UNITS_HINT_REACHES * reach:  # the console speaks mm, this command m
+        print(f"cangrip ik: warning: --target {args.target[0]:g} {args.target[1]:g} is {away / reach:.0f} times the "
+              f"finger's reach ({reach:g} m): targets are in metres here (the console's are in mm)", file=sys.stderr)
     res = solve(
         args.q_prev,
         args.l,

@@ -185,3 +185,15 @@ def test_huge_previous_angles_are_reduced_by_whole_turns_not_searched(huge: floa
     assert q[0] == huge  # joint 1 did not move: returned exactly
     reduced = huge - 2 * np.pi * round(huge / (2 * np.pi))
     np.testing.assert_allclose(fk_tip(np.array([reduced, q[1], q[2]]), 0.04), [0.05, 0.05], atol=1e-9)
+
+
+def test_a_target_typed_in_millimetres_is_answered_in_metres_with_a_warning() -> None:
+    """The console speaks mm, `cangrip ik` m: a target hundreds of reaches away gets one warning line naming
+    the unit (the answer stands: the nearest reachable point, whose tip forward kinematics confirms)."""
+    rc, out, err = run(["--target", "50", "50"])
+    assert rc == 0 and out[0]["status"] == "unreachable_workspace"
+    assert err.splitlines() == ["cangrip ik: warning: --target 50 50 is 589 times the finger's reach (0.12 m): "
+                                "targets are in metres here (the console's are in mm)"]
+    assert np.allclose(fk_tip(np.array(out[0]["q"]), 0.04), out[0]["tip"])
+    rc, out, err = run(["--target", "0.05", "0.05"])  # within reach: no warning
+    assert rc == 0 and err == "" and out[0]["status"] == "ok"

@@ -115,7 +115,8 @@ def cases() -> list[Case]:
     # ---- cangrip ik: flags and batch lines
     for flags, why in ((["--target", "0.05", "0.05", "--q-prev", "1e10", "0", "0"], "q_prev 1e10"),
                        (["--target", "0.05", "0.05", "--q-prev", "1e8", "0", "0"], "q_prev 1e8"),
-                       (["--target", "0", "0.1"], "plain target")):
+                       (["--target", "0", "0.1"], "plain target"),
+                       (["--target", "50", "50"], "target typed in mm (a warning, the nearest point)")):
         add(Case("ik flags", why, ["ik", *flags], expect="run", timeout_s=30))
     for flags, why in ((["--l", "1e-200", "--target", "0", "0"], "l 1e-200"), (["--l", "nan", "--target", "0", "0"],
                                                                                   "l nan"),
