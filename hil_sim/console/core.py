@@ -5,6 +5,8 @@ queued, and builds the batch of each host tick.
 
 from __future__ import annotations
 
+import difflib
+import fnmatch
 import math
 from collections import Counter
 from collections.abc import Sequence
@@ -19,6 +21,7 @@ from cangrip.dbc import Accepted, NodeCommand, Rejected
 from cangrip.firmware_py.kinematics.finger import FINGER
 from cangrip.hil_sim.console.parse import FINGER_FRAMES, ConsoleError
 from cangrip.hil_sim.geometry import GraspError
+from cangrip.hil_sim.rig import _default, _to_raw
 
 
 @dataclass
@@ -176,6 +179,68 @@ class ConsoleCore:
         """Stream this ForceSetpoint (base frame, N) from the next host tick on."""
         self._check_frame("ForceSetpoint", finger, {"Fx": fx_n, "Fy": fy_n})
         self.fingers[finger].force = (fx_n, fy_n)
+
+    def message(self, name: str) -> dbc.codec.MessageInfo:
+        """The DBC message of this full name (case-insensitive). :raises ConsoleError: none, with a did-you-mean."""
+        info = self.proto.messages.get(name)
+        if info is None:
+            info = next((m for n, m in self.proto.messages.items() if n.lower() == name.lower()), None)
+        if info is None:
+            close = difflib.get_close_matches(name, list(self.proto.messages), n=3, cutoff=0.6)
+            hint = f"; did you mean {' or '.join(close)}?" if close else ""
+            raise ConsoleError(f"no message {name!r} in {self.proto.path.name}{hint}")
+        return info
+
+    def send_named(self, name: str, signals: dict[str, Any]) -> can.Message:
+        """Queue DBC message ``name`` with these signal values, as :meth:`hil_sim.rig.Rig.send` takes them (an
+        enum by its choice name, a bit field by names; a signal not given is its "no value" code, else 0);
+        the E2E counter and CRC come from the console's own encoder of that frame id. Returns the frame.
+
+        :raises ConsoleError: an unknown message or signal (did-you-mean), a bad value or one out of range.
+        """
+        info = self.message(name)
+        by_name = {s.name: s for s in info.signals}
+        for sig in signals:
+            if sig not in by_name:
+                close = difflib.get_close_matches(sig, list(by_name), n=3, cutoff=0.5)
+                hint = f"; did you mean {' or '.join(close)}?" if close else ""
+                raise ConsoleError(f"{info.name} has no signal {sig!r}{hint} (signals: {', '.join(by_name)})")
+        try:
+            values = {s.name: _to_raw(info.name, s, signals[s.name]) if s.name in signals else _default(s)
+                      for s in info.signals}
+        except ValueError as exc:
+            raise ConsoleError(str(exc)) from None
+        self._check_frame(info.base, info.finger,
+                          {k: v for k, v in values.items() if k in signals and v is not None})
+        msg = self.encode(info.base, info.finger, values)
+        self._queue.append(msg)
+        return msg
+
+    def queue_raw(self, msg: can.Message) -> None:
+        """Queue a raw frame as given (no encoder, no E2E)."""
+        self._queue.append(msg)
+        self.sent["raw"] += 1
+
+    def matching(self, globs: Sequence[str]) -> list[str]:
+        """The DBC message names matching any glob (fnmatch, case-insensitive); every name for no globs.
+
+        :raises ConsoleError: a glob that matches no message (with a did-you-mean)."""
+        names = list(self.proto.messages)
+        for g in globs:
+            if not any(fnmatch.fnmatchcase(n.lower(), g.lower()) for n in names):
+                close = difflib.get_close_matches(g, names, n=3, cutoff=0.5)
+                hint = f"; did you mean {' or '.join(close)}?" if close else ""
+                raise ConsoleError(f"{g!r} matches no message in {self.proto.path.name}{hint}")
+        return [n for n in names if not globs or any(fnmatch.fnmatchcase(n.lower(), g.lower()) for g in globs)]
+
+    def frame_text(self, res: Accepted) -> str:
+        """One accepted frame, decoded with the DBC's value names: ``0.120 Status_F1 State=operational ...``
+        (simulated s of the last SYNC first; no time without a SYNC)."""
+        info = self.proto.info(res.base, res.finger)
+        vals = " ".join(f"{s.name}={self._name(res.base, s.name, res.values.get(s.name), res.finger)}"
+                        for s in info.signals if s.name in res.values)
+        when = "" if self.tick is None else f"{self.now_s:.3f} "
+        return f"{when}{res.name} {vals}".rstrip()
 
     def _check_frame(self, base: str, finger: int | None, values: dict[str, float]) -> None:
         for sig in self.proto.info(base, finger).signals:

@@ -13,10 +13,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import can
+
 from cangrip import dbc
 
-HELP = ("host console on the bus: status, watch, move, force, object, traj, start/stop, config, inject, log, wait; "
-        "on its own lockstep rig it owns the clock: pause, step, run, speed")
+HELP = ("host console on the bus: status, watch, move, force, object, traj, start/stop, config, inject, log, wait, "
+        "send, dump; on its own lockstep rig it owns the clock: pause, step, run, speed")
 
 #: frames a finger sends that the console shows
 FINGER_FRAMES = ("Status", "JointAngles", "JointMeasured", "Elbows", "TipReport", "ConfigAck", "Heartbeat",
@@ -324,6 +326,123 @@ def _p_echo(toks: list[str], n: int) -> dict[str, Any]:
     return {"text": " ".join(toks)}
 
 
+#: valid CAN FD payload lengths (a length between two is padded with zeros to the next, as cansend does)
+FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+_HEX = "0123456789abcdefABCDEF"
+
+
+def _hexval(text: str, what: str) -> int:
+    bad = next((c for c in text if c not in _HEX), None)
+    if bad is not None:
+        raise ConsoleError(f"{what}: {bad!r} is not a hex digit")
+    return int(text, 16)
+
+
+def parse_canframe(text: str) -> can.Message:
+    """A frame in can-utils' cansend syntax (lib.c ``parse_canframe``) -> the can.Message cansend would send.
+
+    ``123#DEADBEEF`` standard id (3 hex digits), ``12345678#..`` extended id (8 digits), ``123#R`` / ``123#R4``
+    remote frame (optional DLC 0..8), ``123##<flags><data>`` CAN FD (flags nibble: 1 = BRS, 2 = ESI; the
+    length padded with zeros to a valid FD length); data bytes are 2 hex digits each, optionally separated by
+    ``.``. Stricter than cansend where cansend would silently send something else: data past 8 (FD: 64) bytes,
+    anything after a remote frame's DLC, a standard id above 0x7FF, an extended id above 29 bits (cansend
+    takes its top bits as flags: error frame), CAN XL (5-digit id) and raw DLCs (``_9``..``_F``) are refused.
+
+    :raises ConsoleError: one line naming what is wrong.
+    """
+    if "#" not in text:
+        raise ConsoleError(f"{text!r}: expected ID#DATA (no '#')")
+    sep = text.index("#")
+    if sep == 5:
+        raise ConsoleError(f"{text!r}: a 5-digit id is CAN XL, not supported")
+    if sep not in (3, 8):
+        raise ConsoleError(f"{text!r}: the id must be 3 hex digits (standard) or 8 (extended), got {sep}")
+    extended = sep == 8
+    can_id = _hexval(text[:sep], "ID")
+    if not extended and can_id > 0x7FF:
+        raise ConsoleError(f"ID: standard id {can_id:#05x} is above 0x7FF")
+    if extended and can_id > 0x1FFFFFFF:
+        raise ConsoleError(f"ID: extended id {can_id:#010x} is above 29 bits (cansend: an error frame / flags)")
+    rest = text[sep + 1:]
+    if rest[:1] in ("R", "r"):
+        dlc_text = rest[1:]
+        if len(dlc_text) > 1 or (dlc_text and dlc_text not in "012345678"):
+            raise ConsoleError(f"{text!r}: a remote frame takes an optional DLC 0..8 after R, got {dlc_text!r}")
+        return can.Message(arbitration_id=can_id, is_extended_id=extended, is_remote_frame=True,
+                           dlc=int(dlc_text or 0))
+    fd, flags = rest[:1] == "#", 0
+    if fd:
+        if len(rest) < 2:
+            raise ConsoleError(f"{text!r}: an FD frame needs its flags nibble after '##'")
+        flags = _hexval(rest[1], "FD flags")
+        rest = rest[2:]
+    maxlen = 64 if fd else 8
+    data = bytearray()
+    i = 0
+    while len(data) < maxlen:
+        if rest[i:i + 1] == ".":  # one optional separator before each byte
+            i += 1
+        if i >= len(rest):
+            break
+        pair = rest[i:i + 2]
+        if len(pair) < 2:
+            raise ConsoleError(f"DATA: odd number of hex digits ({rest[i:]!r} at the end)")
+        data.append(_hexval(pair, "DATA"))
+        i += 2
+    tail = rest[i:]
+    if tail.startswith("_"):
+        raise ConsoleError(f"DATA: raw DLC {tail!r} is not supported")
+    if tail:
+        raise ConsoleError(f"DATA: more than {maxlen} bytes ({tail!r} left over)")
+    if fd:
+        data += bytes(next(n for n in FD_LENGTHS if n >= len(data)) - len(data))
+        return can.Message(arbitration_id=can_id, is_extended_id=extended, is_fd=True, data=bytes(data),
+                           bitrate_switch=bool(flags & 0x1), error_state_indicator=bool(flags & 0x2))
+    return can.Message(arbitration_id=can_id, is_extended_id=extended, data=bytes(data))
+
+
+def _signal_value(text: str, what: str) -> Any:
+    """A by-name signal value: a number, or a choice name (``a|b`` for several bits of a bit field)."""
+    try:
+        v = float(text)
+    except ValueError:
+        if not re.fullmatch(r"[A-Za-z_][\w|]*", text):
+            raise ConsoleError(f"{what}: expected a number or a choice name, got {text!r}") from None
+        return text.split("|") if "|" in text else text
+    if not math.isfinite(v):
+        raise ConsoleError(f"{what}: {text!r} is not finite")
+    return v
+
+
+def _p_send(toks: list[str], n: int) -> dict[str, Any]:
+    if not toks:
+        raise ConsoleError("expected ID#DATA (cansend syntax) or NAME SIG=VALUE ...")
+    if "#" in toks[0]:
+        if len(toks) > 1:
+            raise ConsoleError(f"a raw frame is one ID#DATA word, got {len(toks)} (data bytes take no spaces)")
+        return {"raw": parse_canframe(toks[0])}
+    signals: dict[str, Any] = {}
+    for tok in toks[1:]:
+        sig, eq, val = tok.partition("=")
+        if not eq or not sig or not val:
+            raise ConsoleError(f"expected SIG=VALUE, got {tok!r}")
+        if sig in signals:
+            raise ConsoleError(f"{sig}: given twice")
+        signals[sig] = _signal_value(val, sig)
+    return {"name": toks[0], "signals": signals}
+
+
+def _p_dump(toks: list[str], n: int) -> dict[str, Any]:
+    if toks and toks[0].lower() == "off":
+        _nargs(toks, 1, 1)
+        return {"off": True}
+    count = None
+    if toks and toks[0].isdigit():
+        count = _int(toks[0], "N (frames)", 1, 10_000_000)
+        toks = toks[1:]
+    return {"off": False, "count": count, "filters": toks}
+
+
 def _p_none(toks: list[str], n: int) -> dict[str, Any]:
     _nargs(toks, 0, 0)
     return {}
@@ -369,6 +488,12 @@ SPECS: dict[str, Spec] = {
                 "(--rig)", _p_run),
     "speed": Spec("speed X|max", "pace of 'run': X times real time (1), max = as fast as the nodes answer (--rig)",
                   _p_speed),
+    "send": Spec("send ID#DATA | send NAME [SIG=VALUE ...]",
+                 "send a raw frame (cansend syntax: 123#11.22, 12345678#, 123#R, 123##1AABB) or a DBC message "
+                 "by name (E2E counter and CRC filled in; enums by name)", _p_send),
+    "dump": Spec("dump [N] [GLOB ...] | dump off",
+                 "print every frame heard whose DBC name matches a glob (all), decoded, until 'dump off' "
+                 "or N frames", _p_dump),
     "echo": Spec("echo TEXT", "print TEXT", _p_echo),
     "quit": Spec("quit", "end the session (also: exit, end of script, Ctrl-D)", _p_none),
     "exit": Spec("exit", "end the session", _p_none),
@@ -387,8 +512,12 @@ def parse_line(text: str, lineno: int = 0, n_fingers: int = 3) -> Command | None
     """
     if len(text) > MAX_LINE_CHARS:  # refused before shlex sees it (a 2 MB line held the event loop 79 s)
         raise ConsoleError(f"line of {len(text)} characters: at most {MAX_LINE_CHARS}")
+    words = text.split()
     try:
-        toks = shlex.split(text, comments=True)
+        if words and words[0].lower() == "send":  # '#' is the frame's, not a comment: a comment is ' #...'
+            toks = words[:next((i for i, w in enumerate(words) if w.startswith("#")), len(words))]
+        else:
+            toks = shlex.split(text, comments=True)
     except ValueError as exc:
         raise ConsoleError(f"cannot split the line: {exc}") from exc
     if not toks:

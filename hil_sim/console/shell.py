@@ -91,6 +91,8 @@ class Console:
         self.handler_errors = 0
         self.send_failed = 0
         self._pending_tick: int | None = None  # a host tick whose batch waits for the runner
+        self._dump: set[str] | None = None  # the message names 'dump' prints (None: off)
+        self._dump_left: int | None = None  # frames 'dump N' still prints (None: until 'dump off')
 
     # ---- life cycle -----------------------------------------------------------------------------
 
@@ -138,6 +140,8 @@ class Console:
             try:
                 res = self.core.on_frame(msg)
                 self._write_log(msg, is_sync=isinstance(res, Accepted) and res.base == "SYNC")
+                if self._dump is not None and isinstance(res, Accepted) and res.name in self._dump:
+                    self._dump_frame(res)
                 if isinstance(res, Accepted) and res.base == "SYNC":
                     self._last_sync_wall = loop.time()
                     tick = int(res.values["Tick"] or 0)
@@ -172,6 +176,14 @@ class Console:
             self._pending_tick = None
         for msg in self.core.batch(tick):
             await self._send(msg)
+
+    def _dump_frame(self, res: Accepted) -> None:
+        self.say(self.core.frame_text(res))
+        if self._dump_left is not None:
+            self._dump_left -= 1
+            if self._dump_left <= 0:
+                self._dump, self._dump_left = None, None
+                self.say("dump: off (its frames printed)")
 
     async def _send(self, msg: can.Message) -> None:
         ok = await self._abus.send(msg)
@@ -491,12 +503,48 @@ class Console:
             param = f", param {a['param']:g}" if a["param"] else ""
             self.say(f"FaultInject {a['kind']} to {self._fingers(a['finger'])}, "
                      f"{'every joint' if a['joint'] == 0 else 'joint ' + str(a['joint'])}{param}: {note}")
+        elif name == "send":
+            await self._send_cmd(a)
+        elif name == "dump":
+            self._dump_cmd(a)
         elif name == "log":
             self._log_cmd(a)
         elif name == "wait":
             await self._wait(a)
         else:  # pragma: no cover - every spec has a branch
             raise ConsoleError(f"no handler for {name!r}")
+
+    async def _send_cmd(self, a: dict[str, Any]) -> None:
+        core = self.core
+        if "raw" in a:
+            msg: can.Message = a["raw"]
+            if msg.is_fd and getattr(self.bus, "protocol", can.CanProtocol.CAN_20) != can.CanProtocol.CAN_FD:
+                raise ConsoleError("an FD frame (ID##...) on a classic CAN bus: not sent")
+            core.queue_raw(msg)
+            info = self.proto.by_id(msg.arbitration_id) if not msg.is_extended_id else None
+            what = f"raw {msg.arbitration_id:0{8 if msg.is_extended_id else 3}X}" + (
+                "#R" if msg.is_remote_frame else f"{'##' if msg.is_fd else '#'}{bytes(msg.data).hex().upper()}")
+            what += f" ({info.name}, as given: no E2E)" if info is not None else ""
+        else:
+            msg = core.send_named(a["name"], a["signals"])
+            info = self.proto.by_id(msg.arbitration_id)
+            width = 8 if msg.is_extended_id else 3
+            what = f"{info.name if info else a['name']} {msg.arbitration_id:0{width}X}#{bytes(msg.data).hex().upper()}"
+        note = self.batch_note()
+        await self._send_now()
+        self.say(f"{what}: {note}")
+
+    def _dump_cmd(self, a: dict[str, Any]) -> None:
+        if a["off"]:
+            was = self._dump is not None
+            self._dump, self._dump_left = None, None
+            self.say("dump: off" if was else "dump: was off")
+            return
+        names = self.core.matching(a["filters"])
+        self._dump, self._dump_left = set(names), a["count"]
+        shown = " ".join(a["filters"]) or "every message"
+        upto = f"the next {a['count']} frames" if a["count"] else "until 'dump off'"
+        self.say(f"dump: {shown} ({len(names)} message(s) of the DBC), {upto}")
 
     def _fingers(self, finger: int) -> str:
         return ", ".join(f"F{f}" for f in self.core._targets(finger))
