@@ -544,7 +544,7 @@ class Rig:
             raise ValueError(f"{name}: no signal {', '.join(unknown)} (signals: {', '.join(by_name)})")
         values: dict[str, float | None] = {}
         for s in info.signals:
-            values[s.name] = _to_raw(name, s, signals[s.name]) if s.name in signals else _default(s)
+            values[s.name] = signal_raw(name, s, signals[s.name]) if s.name in signals else signal_default(s)
         enc = self._encoders.get(name) or self._encoders.setdefault(name, self.proto.encoder(info.base, info.finger))
         try:
             msg = enc.encode(values, timestamp=self.t_s)
@@ -687,7 +687,7 @@ def _choice(msg: str, sig: SignalInfo, name: str) -> int:
     raise ValueError(f"{msg}.{sig.name}: {name!r} is not one of {', '.join(sig.choices.values())}")
 
 
-def _to_raw(msg: str, sig: SignalInfo, value: Any) -> float | None:
+def signal_raw(msg: str, sig: SignalInfo, value: Any) -> float | None:
     """A value given by the user for ``sig`` as the codec takes it."""
     if value is None or isinstance(value, bool):
         return None if value is None else float(value)
@@ -705,7 +705,7 @@ def _to_raw(msg: str, sig: SignalInfo, value: Any) -> float | None:
     raise ValueError(f"{msg}.{sig.name}: cannot send {value!r}")
 
 
-def _default(sig: SignalInfo) -> float | None:
+def signal_default(sig: SignalInfo) -> float | None:
     if sig.no_value_raw is not None:
         return None
     if sig.kind == "enum":

@@ -21,7 +21,7 @@ from cangrip.dbc import Accepted, NodeCommand, Rejected
 from cangrip.firmware_py.kinematics.finger import FINGER
 from cangrip.hil_sim.console.parse import FINGER_FRAMES, ConsoleError
 from cangrip.hil_sim.geometry import GraspError
-from cangrip.hil_sim.rig import _default, _to_raw
+from cangrip.hil_sim.rig import signal_default, signal_raw
 
 
 @dataclass
@@ -206,7 +206,7 @@ class ConsoleCore:
                 hint = f"; did you mean {' or '.join(close)}?" if close else ""
                 raise ConsoleError(f"{info.name} has no signal {sig!r}{hint} (signals: {', '.join(by_name)})")
         try:
-            values = {s.name: _to_raw(info.name, s, signals[s.name]) if s.name in signals else _default(s)
+            values = {s.name: signal_raw(info.name, s, signals[s.name]) if s.name in signals else signal_default(s)
                       for s in info.signals}
         except ValueError as exc:
             raise ConsoleError(str(exc)) from None
