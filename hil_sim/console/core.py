@@ -18,10 +18,16 @@ import numpy as np
 
 from cangrip import dbc
 from cangrip.dbc import Accepted, NodeCommand, Rejected
+from cangrip.firmware_py.kinematics import solve
 from cangrip.firmware_py.kinematics.finger import FINGER
 from cangrip.hil_sim.console.parse import FINGER_FRAMES, ConsoleError
 from cangrip.hil_sim.geometry import GraspError
 from cangrip.hil_sim.rig import signal_default, signal_raw
+
+#: a target deeper than this inside the object's outline is refused by ``move`` (a grasp's contact lies on it), m
+INSIDE_TOL_M = 1e-3
+#: points checked along each link of the IK's answer (a link through the object refuses the move too)
+LINK_SAMPLES = 40
 
 
 @dataclass
@@ -54,8 +60,13 @@ class ConsoleCore:
     """
 
     def __init__(self, proto: dbc.Protocol, *, n_fingers: int = 3, link_m: float = FINGER.link_m,
-                 rate_hz: float | None = None, host: bool = False, grasp: Any = None) -> None:
+                 rate_hz: float | None = None, host: bool = False, grasp: Any = None,
+                 stops: Sequence[tuple[float, float]] | None = None, q0: Any = None) -> None:
         self.proto = proto
+        self.stops = None if stops is None else [(float(lo), float(hi)) for lo, hi in stops]
+        """The joint stops (lo, hi) rad the MCUs were configured with (the scenario's); None: no stops."""
+        self.q0 = None if q0 is None else np.asarray(q0, dtype=float)
+        """(n, 3) boot joint angles, rad: the IK's previous angles of a finger not heard yet."""
         self.n = n_fingers
         self.link_m = link_m
         self.rate_hz = 1.0 / proto.control_period_s if rate_hz is None else rate_hz
@@ -174,6 +185,79 @@ class ConsoleCore:
         self.plan = None
         fv = self.fingers[finger]
         fv.target, fv.hold = (x_m, y_m, phi_rad), False
+
+    def check_target(self, finger: int, x_m: float, y_m: float, phi_rad: float | None = None) -> str | None:
+        """Why the MCU would not reach this TipTarget (base frame, m), one line in mm; None when it would.
+
+        Solved with the firmware's own IK as the MCU will solve it: from the finger's last JointAngles (else
+        its boot angles), with its reported BlockedMask and the scenario's stops; a status other than ``ok``
+        names the IK's nearest reachable tip. Then the object: a target more than ``INSIDE_TOL_M`` inside its
+        outline (the pose of the last ObjectPose, else the start pose (0, 0, 0)) names the nearest outline
+        point."""
+        fv = self.fingers[finger]
+        ja = fv.frames.get("JointAngles")
+        if ja is not None and all(ja.get(k) is not None for k in ("Theta1", "Theta2", "Theta3")):
+            q_prev = tuple(float(ja[k] or 0.0) for k in ("Theta1", "Theta2", "Theta3"))
+        elif self.q0 is not None:
+            q_prev = tuple(float(a) for a in self.q0[finger - 1])
+        else:
+            q_prev = (0.0, 0.0, 0.0)
+        mask = int((fv.frames.get("Status") or {}).get("BlockedMask") or 0)
+        blocked = tuple(bool(mask >> j & 1) for j in range(3))
+        res = solve(q_prev, self.link_m, (x_m, y_m), limits=self.stops, blocked=blocked, phi=phi_rad)
+        where = f"F{finger} target ({x_m * 1e3:+.2f}, {y_m * 1e3:+.2f}) mm"
+        if not res.ok:
+            why = {"unreachable_workspace": "out of the finger's reach",
+                   "impossible_blocking": "out of reach with its blocked joints",
+                   "joint_limits": "blocked by its stops"}.get(res.status, res.status)
+            return (f"{where} is {why} (IK {res.status}): nearest reachable point "
+                    f"({res.tip[0] * 1e3:+.2f}, {res.tip[1] * 1e3:+.2f}) mm, {res.distance * 1e3:.2f} mm away")
+        if self.grasp is None:
+            return None
+        pose = (0.0, 0.0, 0.0)
+        op = self.object_pose
+        if op is not None and all(op.get(k) is not None for k in ("X", "Y", "Theta")):
+            pose = (float(op["X"] or 0.0), float(op["Y"] or 0.0), float(op["Theta"] or 0.0))
+        base = self.grasp.bases[finger - 1]
+        depth, nl = self._inside(base, pose, (x_m, y_m))
+        if depth > INSIDE_TOL_M:
+            return (f"{where} is {depth * 1e3:.2f} mm inside the object (pose ({pose[0] * 1e3:+.2f}, "
+                    f"{pose[1] * 1e3:+.2f}) mm, {pose[2]:+.4f} rad): nearest outline point "
+                    f"({nl[0] * 1e3:+.2f}, {nl[1] * 1e3:+.2f}) mm")
+        # the IK's configuration: a link through the object (the tip beyond it) cannot get there either
+        pts = [(0.0, 0.0), res.m1, res.m2, res.tip]
+        for k in range(3):
+            for i in range(1, LINK_SAMPLES):
+                u = i / LINK_SAMPLES
+                p = (pts[k][0] + u * (pts[k + 1][0] - pts[k][0]), pts[k][1] + u * (pts[k + 1][1] - pts[k][1]))
+                d, _ = self._inside(base, pose, p)
+                if d > INSIDE_TOL_M:
+                    return (f"{where}: the IK's answer puts link {k + 1} {d * 1e3:.2f} mm inside the object "
+                            f"(pose ({pose[0] * 1e3:+.2f}, {pose[1] * 1e3:+.2f}) mm, {pose[2]:+.4f} rad) at "
+                            f"({p[0] * 1e3:+.2f}, {p[1] * 1e3:+.2f}) mm")
+        return None
+
+    def _inside(self, base: Any, pose: tuple[float, float, float], p_local: tuple[float, float]
+                ) -> tuple[float, tuple[float, float]]:
+        """How deep a base-frame point lies inside the object at ``pose`` (m, <= 0 outside) and the nearest
+        outline point, base frame, m."""
+        c, s_ = math.cos(pose[2]), math.sin(pose[2])
+        w = base.to_world(p_local)
+        dx, dy = float(w[0]) - pose[0], float(w[1]) - pose[1]
+        px, py = c * dx + s_ * dy, -s_ * dx + c * dy  # the point in the object frame
+        shape = self.grasp.shape
+        if hasattr(shape, "radius_m"):
+            r = math.hypot(px, py)
+            depth = shape.radius_m - r
+            near = (shape.radius_m, 0.0) if r == 0.0 else (px * shape.radius_m / r, py * shape.radius_m / r)
+        else:
+            sx, sy = shape.half_width_m - abs(px), shape.half_height_m - abs(py)
+            depth = min(sx, sy)
+            near = ((math.copysign(shape.half_width_m, px), py) if sx <= sy
+                    else (px, math.copysign(shape.half_height_m, py)))
+        nw = (pose[0] + c * near[0] - s_ * near[1], pose[1] + s_ * near[0] + c * near[1])
+        nl = base.to_local(nw)
+        return depth, (float(nl[0]), float(nl[1]))
 
     def set_force(self, finger: int, fx_n: float, fy_n: float) -> None:
         """Stream this ForceSetpoint (base frame, N) from the next host tick on."""

@@ -182,9 +182,19 @@ def _p_watch(toks: list[str], n: int) -> dict[str, Any]:
 
 
 def _p_move(toks: list[str], n: int) -> dict[str, Any]:
+    forced = bool(toks) and toks[-1].lower() == "force"  # send a target the checks refuse
+    toks = toks[:-1] if forced else toks
+    unit = ""
+    if len(toks) > 3 and toks[3].lower() in ("mm", "m"):  # a unit word for bare X and Y
+        unit, toks = toks[3].lower(), toks[:3] + toks[4:]
     _nargs(toks, 3, 4)
-    return {"finger": _finger(toks[0], n), "x_m": _length(toks[1], "X"), "y_m": _length(toks[2], "Y"),
-            "phi_rad": _angle(toks[3], "PHI") if len(toks) > 3 else None}
+
+    def coord(tok: str, what: str) -> float:
+        bare = re.fullmatch(_NUM, tok) is not None
+        return _length(tok + unit if bare else tok, what)
+
+    return {"finger": _finger(toks[0], n), "x_m": coord(toks[1], "X"), "y_m": coord(toks[2], "Y"),
+            "phi_rad": _angle(toks[3], "PHI") if len(toks) > 3 else None, "force": forced}
 
 
 def _p_force(toks: list[str], n: int) -> dict[str, Any]:
@@ -454,8 +464,9 @@ SPECS: dict[str, Spec] = {
                    _p_status),
     "watch": Spec("watch [N] [COUNT]", "print status every N host periods (default 5), COUNT times (10)",
                   _p_watch),
-    "move": Spec("move FINGER X Y [PHI]", "stream a TipTarget in the finger's base frame (mm; PHI rad)"
-                 " [--host]", _p_move),
+    "move": Spec("move FINGER X Y [mm|m] [PHI] [force]",
+                 "stream a TipTarget in the finger's base frame (mm unless m; PHI rad); refused when the IK "
+                 "cannot reach it or it lies inside the object, unless 'force' [--host]", _p_move),
     "force": Spec("force FINGER FX FY", "stream a ForceSetpoint in the finger's base frame, N [--host]",
                   _p_force),
     "object": Spec("object DX DY [DTHETA] [DURATION]",

@@ -66,14 +66,16 @@ class Console:
         self.bus = bus
         self.proto = proto or dbc.load_protocol()
         self.scenario = scenario if scenario is not None else load_scenario("default")
-        grasp = None
-        with contextlib.suppress(ValueError):
-            from cangrip.hil_sim.geometry import grasp_from_scenario
+        from cangrip.hil_sim.geometry import grasp_from_scenario, initial_configurations, stops_from_scenario
 
+        grasp, q0 = None, None
+        with contextlib.suppress(ValueError):
             grasp = grasp_from_scenario(self.scenario)
+            q0 = initial_configurations(self.scenario, grasp)
         self.core = ConsoleCore(self.proto, n_fingers=self.scenario.fingers.count,
                                 link_m=self.scenario.fingers.link_length_m,
-                                rate_hz=self.scenario.control_rate_hz, host=host, grasp=grasp)
+                                rate_hz=self.scenario.control_rate_hz, host=host, grasp=grasp,
+                                stops=stops_from_scenario(self.scenario), q0=q0)
         self.out = out or sys.stdout
         self.err = err or sys.stderr
         self.strict = strict
@@ -463,10 +465,15 @@ class Console:
                 await self.wait_seconds(a["every"] * core.host_every / core.rate_hz)
                 self.say(core.status_text())
         elif name == "move":
+            problem = core.check_target(a["finger"], a["x_m"], a["y_m"], a["phi_rad"])
+            if problem is not None and not a["force"]:
+                raise ConsoleError(f"{problem}; not sent (add 'force' to send it anyway)")
             core.set_target(a["finger"], a["x_m"], a["y_m"], a["phi_rad"])
+            if problem is not None:
+                self.say(f"warning: {problem}; sent anyway (force)")
             phi = "" if a["phi_rad"] is None else f", phi {a['phi_rad']:+.4f} rad"
-            self.say(f"F{a['finger']} target ({a['x_m'] * 1e3:+.2f}, {a['y_m'] * 1e3:+.2f}) mm{phi}: streamed "
-                     f"every host tick from the batch of {self._next_batch()}")
+            self.say(f"F{a['finger']} target ({a['x_m'] * 1e3:+.2f}, {a['y_m'] * 1e3:+.2f}) mm = ({a['x_m']:+.5f}, "
+                     f"{a['y_m']:+.5f}) m{phi}: streamed every host tick from the batch of {self._next_batch()}")
         elif name == "force":
             core.set_force(a["finger"], a["fx_n"], a["fy_n"])
             self.say(f"F{a['finger']} force set-point ({a['fx_n']:+g}, {a['fy_n']:+g}) N: streamed every host "
