@@ -55,7 +55,7 @@ def test_inject_and_node_commands_take_all() -> None:
 @pytest.mark.parametrize(("line", "names"), [
     ("bogus 1 2", ["unknown command 'bogus'"]),
     ("move 1 10", ["move:", "expected 3..4 argument(s), got 2"]),
-    ("move 4 10 20", ["move:", "FINGER", "'4'", "usage: move FINGER X Y [PHI]"]),
+    ("move 4 10 20", ["move:", "FINGER", "'4'", "usage: move FINGER X Y [mm|m] [PHI] [force]"]),
     ("move 1 ten 20", ["move:", "X:", "'ten'"]),
     ("move 1 10 20km", ["move:", "Y:", "'20km'"]),
     ("inject melt 1 2", ["inject:", "KIND", "'melt'", "seize"]),
@@ -133,7 +133,7 @@ async def test_a_bad_line_is_named_and_the_script_goes_on(vchannel: str) -> None
     assert status == 1
     assert [ln for ln in out.splitlines() if not ln.startswith("clock")] == ["one", "two", "three"]
     assert err.splitlines() == [
-        "s.txt:3: move: expected 3..4 argument(s), got 1 (usage: move FINGER X Y [PHI])",
+        "s.txt:3: move: expected 3..4 argument(s), got 1 (usage: move FINGER X Y [mm|m] [PHI] [force])",
         "s.txt:6: unknown command 'frobnicate' (try: help)",
     ]
 
