@@ -12,6 +12,7 @@ import can
 import cantools
 import numpy as np
 import pytest
+from console_harness import mini_plant, run_script
 
 from cangrip import dbc
 from cangrip.dbc.transport import make_bus
@@ -112,20 +113,8 @@ def test_completion_offers_commands_then_their_words(monkeypatch: pytest.MonkeyP
 async def _run(vchannel: str, script: str, *, strict: bool = False, host: bool = False,
                peer_frames: list[can.Message] | None = None) -> tuple[int, str, str, list[can.Message]]:
     """Run a script on a virtual channel with a peer bus; returns status, stdout, stderr, frames the peer got."""
-    bus, peer = make_bus(f"virtual:{vchannel}"), make_bus(f"virtual:{vchannel}")
-    out, err = io.StringIO(), io.StringIO()
-    try:
-        async with Console(bus, out=out, err=err, strict=strict, host=host, sync_timeout_s=0.05) as c:
-            for m in peer_frames or []:
-                peer.send(m)
-            status = await c.run_lines(script.splitlines(), "s.txt")
-        got: list[can.Message] = []
-        while (rx := peer.recv(timeout=0.0)) is not None:
-            got.append(rx)
-        return status, out.getvalue(), err.getvalue(), got
-    finally:
-        bus.shutdown()
-        peer.shutdown()
+    return await run_script(make_bus(f"virtual:{vchannel}"), make_bus(f"virtual:{vchannel}"), script,
+                            strict=strict, host=host, before=peer_frames or ())
 
 
 async def test_a_bad_line_is_named_and_the_script_goes_on(vchannel: str) -> None:
@@ -334,24 +323,7 @@ def test_cli_runs_a_script_on_its_own_rig(tmp_path: Path, capsys: pytest.Capture
 
 async def _mini_plant(bus: can.BusABC, ticks: int, batches: dict[int, list[str]]) -> None:
     """SYNC(k) every tick; on host ticks (k % 5 == 0) wait for HostTick(k), recording the frames before it."""
-    from cangrip.dbc.asyncbus import AsyncBus
-
-    sync = dbc.load_protocol().encoder("SYNC")
-    async with AsyncBus(bus, shutdown_bus=False) as ab:
-        for k in range(ticks):
-            await ab.send(sync.encode({"Tick": k}))
-            if k % 5:
-                continue
-            names: list[str] = []
-            while True:
-                m = await ab.recv(timeout_s=5.0)
-                assert m is not None, f"no HostTick({k})"
-                name = DB.get_message_by_frame_id(m.arbitration_id).name
-                names.append(name)
-                if name == "HostTick":
-                    assert DB.decode_message(m.arbitration_id, bytes(m.data))["Tick"] == k
-                    break
-            batches[k] = names
+    await mini_plant(bus, ticks, lambda k, name, _m: batches.setdefault(k, []).append(name))
 
 
 async def test_commands_between_waits_share_one_host_tick_batch(vchannel: str) -> None:

@@ -12,6 +12,7 @@ from typing import Any
 
 import cantools
 import pytest
+from console_harness import mini_plant
 
 from cangrip import dbc
 from cangrip.dbc.transport import make_bus
@@ -26,26 +27,6 @@ DB: Any = cantools.database.load_file(str(dbc.DEFAULT_DBC))
 SCEN = load_scenario("default")
 
 
-async def _mini_plant(bus: Any, ticks: int, got: list[dict[str, float]]) -> None:
-    """SYNC(k) every tick; on host ticks wait for HostTick(k), keeping every TipTarget_F2 decoded by cantools."""
-    from cangrip.dbc.asyncbus import AsyncBus
-
-    sync = dbc.load_protocol().encoder("SYNC")
-    async with AsyncBus(bus, shutdown_bus=False) as ab:
-        for k in range(ticks):
-            await ab.send(sync.encode({"Tick": k}))
-            if k % 5:
-                continue
-            while True:
-                m = await ab.recv(timeout_s=5.0)
-                assert m is not None, f"no HostTick({k})"
-                name = DB.get_message_by_frame_id(m.arbitration_id).name
-                if name == "TipTarget_F2":
-                    got.append(DB.decode_message(m.arbitration_id, bytes(m.data)))
-                if name == "HostTick":
-                    break
-
-
 async def _run(vchannel: str, script: str) -> tuple[int, str, str, list[dict[str, float]]]:
     """Run ``script`` as the host on SYNC ticks; status, stdout, stderr, every TipTarget_F2 on the bus."""
     import asyncio
@@ -55,7 +36,8 @@ async def _run(vchannel: str, script: str) -> tuple[int, str, str, list[dict[str
     got: list[dict[str, float]] = []
     try:
         async with Console(bus, out=out, err=err, host=True) as c:
-            plant = asyncio.create_task(_mini_plant(peer, 21, got))
+            plant = asyncio.create_task(mini_plant(peer, 21, lambda _k, name, m: got.append(
+                DB.decode_message(m.arbitration_id, bytes(m.data))) if name == "TipTarget_F2" else None))
             status = await c.run_lines([*script.splitlines(), "wait 0.02"], "s.txt")
             await plant
         return status, out.getvalue(), err.getvalue(), got

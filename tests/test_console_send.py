@@ -5,17 +5,17 @@ refused with one line and nothing on the bus, and dump prints what it hears by t
 
 from __future__ import annotations
 
-import io
 from typing import Any
 
 import can
 import cantools
 import pytest
+from console_harness import run_script
 
 from cangrip import dbc
 from cangrip.dbc.e2e import crc_ok
 from cangrip.dbc.transport import make_bus
-from cangrip.hil_sim.console import Console, ConsoleError, parse_line
+from cangrip.hil_sim.console import ConsoleError, parse_line
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 
@@ -58,21 +58,7 @@ async def _run(script: str, *, bus: can.BusABC, peer: can.BusABC, host: bool = F
                ) -> tuple[int, str, str, list[can.Message]]:
     """Run ``script``, send ``peer_frames`` from the peer, run ``then``; status, stdout, stderr, frames the
     peer got."""
-    out, err = io.StringIO(), io.StringIO()
-    try:
-        async with Console(bus, out=out, err=err, host=host, sync_timeout_s=0.05) as c:
-            status = await c.run_lines(script.splitlines(), "s.txt")
-            for m in peer_frames or []:
-                peer.send(m)
-            if then:
-                status |= await c.run_lines(then.splitlines(), "s.txt")
-        got: list[can.Message] = []
-        while (rx := peer.recv(timeout=0.0)) is not None:
-            got.append(rx)
-        return status, out.getvalue(), err.getvalue(), got
-    finally:
-        bus.shutdown()
-        peer.shutdown()
+    return await run_script(bus, peer, script, host=host, after=peer_frames or (), then=then)
 
 
 def _pair(vchannel: str) -> tuple[can.BusABC, can.BusABC]:
