@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import signal
 import sys
 import time
 from pathlib import Path
@@ -16,7 +15,7 @@ from cangrip.dbc.candump import LogFrame
 from cangrip.dbc.logs import LogReadError, format_for_write, open_log, write_log
 from cangrip.dbc.transport import configured_spec, make_bus, parse_bus_spec
 from cangrip.hil_sim.cli_bus import add_bus_argument
-from cangrip.hil_sim.interrupts import exit_status, on_sigterm_raise, run_stoppable, signal_name
+from cangrip.hil_sim.interrupts import exit_status, run_stoppable, signal_name
 from cangrip.hil_sim.outdir import LOCK_NAME, OutputDir, OutputError
 from cangrip.hil_sim.scenario import Scenario, SchemaError, builtin_scenarios, load_scenario, write_scenario
 from cangrip.hil_sim.yamlschema import check_number
@@ -156,8 +155,7 @@ def main(args: argparse.Namespace) -> int:
     out = Path(args.out)
     progress = not args.no_progress and sys.stderr.isatty()
     mode = f"processes on {args.bus}" if args.processes else "in-process virtual bus"
-    previous = on_sigterm_raise()
-    t0 = time.perf_counter()
+    t0 = time.perf_counter()  # SIGTERM raises Interrupted from here on (cli.main)
     frames: list[can.Message] | None = None  # the frames of run.log as they are written (in-process runs)
     try:
         with OutputDir(out) as od:
@@ -193,8 +191,6 @@ def main(args: argparse.Namespace) -> int:
         print(f"cangrip run: --out {out}: cannot write {exc.filename or ''}: {exc.strerror or exc}".replace("  ", " "),
               file=sys.stderr)
         return 1
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     print(format_summary(report))
     print(f"\nwrote {out / 'run.log'}, {out / 'report.json'}, {out / 'series.csv'}, {out / 'scenario.yaml'}"
           + ("" if args.no_plot else f", {out / 'run.png'}") + ("" if args.log is None else f", {out / args.log}"))
