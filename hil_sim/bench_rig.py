@@ -39,7 +39,7 @@ from cangrip.firmware_py.node import McuNode
 from cangrip.hil_sim.cli_bus import add_bus_argument
 from cangrip.hil_sim.jsonout import to_jsonable
 from cangrip.hil_sim.plant_node import PlantNode
-from cangrip.hil_sim.rig import Gate, GatedPlantNode
+from cangrip.hil_sim.rig import Gate
 from cangrip.hil_sim.scenario import Scenario, SchemaError, load_scenario
 from cangrip.hil_sim.wiring import PLANT, Wiring, node_makers
 
@@ -90,8 +90,8 @@ class BenchRig:
             if run_mode != "lockstep":
                 raise ValueError("BenchRig: a gate holds a lockstep plant only")
             sc, proto = self.scenario, self.proto
-            makers[PLANT] = lambda bus: GatedPlantNode(bus, sc, proto=proto, mode="lockstep", deadline_s=deadline_s,
-                                                        expect_host=expect_host, gate=gate)
+            makers[PLANT] = lambda bus: PlantNode(bus, sc, proto=proto, mode="lockstep", deadline_s=deadline_s,
+                                                  expect_host=expect_host, before_tick=gate.before_tick)
         self.wiring = Wiring(makers, bus, filters=False)
         self.wiring.build_all()
         self.mcus = [cast(McuNode, self.wiring.nodes[f"finger{i}"])

@@ -24,6 +24,7 @@ import contextlib
 import math
 import time
 from collections import Counter
+from collections.abc import Awaitable, Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
@@ -180,6 +181,7 @@ class PlantNode:
         squeeze_N: float = DEFAULT_SQUEEZE_N,
         late_threshold_s: float = 0.002,
         silent_after: int = 3,
+        before_tick: Callable[[int], Awaitable[bool]] | None = None,
     ) -> None:
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"PlantNode: mode must be 'lockstep' or 'realtime', got {mode!r}")
@@ -195,6 +197,9 @@ class PlantNode:
         self.expect_host = expect_host
         self.late_threshold_s = late_threshold_s
         self.silent_after = silent_after
+        #: awaited at the start of each tick k, just before its faults are applied and its SYNC sent (a test
+        #: rig holds simulated time there: hil_sim.rig.Gate); False ends the run there, as stop() does
+        self.before_tick = before_tick
         self.proto = dbc.load_protocol() if proto is None else proto
         p = self.proto
         self.plant, self.grasp, self.host_grasp = build_plant(scenario, squeeze_N=squeeze_N,
@@ -307,12 +312,15 @@ class PlantNode:
             self._tick, self._now_s = k, k * self.dt_s
             if self.plant.object_fixed:
                 self._update_fixture(k)
-            self._apply_faults(k)
             host_tick = k % self.host_every == 0
             self._got[:] = False
             self._host_needed = host_tick and self.expect_host and self.mode == "lockstep"
             self._host_done = False
             self._done.clear()
+            if self.before_tick is not None and not await self.before_tick(k):
+                self.summary.stopped = True
+                break
+            self._apply_faults(k)  # scheduled, and FaultInject frames received: before SYNC(k)
             ts = self._now_s
             sync = self._enc_sync.encode({"Tick": k}, timestamp=ts)
             await self._send(io, sync, "SYNC")

@@ -145,6 +145,14 @@ class Gate:
             await self._open.wait()
         self.at = None
 
+    async def before_tick(self, k: int) -> bool:
+        """The plant's hook (``PlantNode(before_tick=...)``): wait at tick ``k`` until it is allowed; False once
+        the gate closed (the plant's run ends there). The tick's faults are applied after it, just before its
+        SYNC, so a frame sent while the plant waits at tick k is in the log before SYNC(k) and taken at tick k,
+        as in a run without a gate."""
+        await self.wait(k)
+        return not self.closed
+
     def allow(self, limit: int) -> None:
         self.limit = limit
         self._open.set()
@@ -160,42 +168,6 @@ class Gate:
             waiter = asyncio.ensure_future(self._parked.wait())
             await asyncio.wait({waiter, plant}, return_when=asyncio.FIRST_COMPLETED)
             waiter.cancel()
-
-
-class _Closed(Exception):
-    """The rig closed while the plant waited at its gate."""
-
-
-class GatedPlantNode(PlantNode):
-    """The plant node, waiting at the rig's gate at the start of each tick (and ending there when it closes).
-
-    The gate is where the tick's SYNC is sent; the faults of the tick (scheduled, and the FaultInject frames
-    received since the last tick) are applied after the gate, just before that SYNC, as the plant applies
-    them when nothing waits. So a frame the rig sends while the plant waits at tick k is in the log before
-    SYNC(k), and the plant takes it at tick k, as it would in a run without a gate.
-    """
-
-    def __init__(self, *args: Any, gate: Gate, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self._gate = gate
-
-    def _apply_faults(self, k: int) -> None:
-        """Deferred to :meth:`_send` of tick k's SYNC (nothing observable happens in between)."""
-
-    async def _send(self, ab: AsyncBus, msg: can.Message, base: str) -> None:
-        if base == "SYNC":
-            await self._gate.wait(self._tick)
-            if self._gate.closed:
-                raise _Closed
-            super()._apply_faults(self._tick)
-        await super()._send(ab, msg, base)
-
-    async def run(self) -> Any:
-        try:
-            return await super().run()
-        except _Closed:
-            self.summary.stopped = True
-            return self.summary
 
 
 class _RigTap(SimTimeTap):
@@ -373,8 +345,8 @@ class Rig:
             makers[f"finger{finger}"] = program(finger, factory)
         makers.update(self._node_makers)
         sc, deadline = self.scenario, self.deadline_s
-        makers[PLANT] = lambda bus: GatedPlantNode(bus, sc, proto=proto, mode="lockstep", deadline_s=deadline,
-                                                    gate=gate)
+        makers[PLANT] = lambda bus: PlantNode(bus, sc, proto=proto, mode="lockstep", deadline_s=deadline,
+                                              before_tick=gate.before_tick)
         order = [n for n in makers if n != PLANT]
         return {n: makers[n] for n in [*order, PLANT]}
 
