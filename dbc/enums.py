@@ -7,9 +7,12 @@ the committed DBC as cantools reads it.
 from enum import IntEnum, IntFlag
 
 __all__ = [
+    "FAULT_REASON_FAULT",
+    "FAULT_REASON_UNIT",
     "ConfigResult",
     "Fault",
     "FaultKind",
+    "FaultReason",
     "IkStatus",
     "JointMask",
     "Limit",
@@ -135,9 +138,76 @@ class Limit(IntFlag):
     SETPOINT_STALE = 0x0010
 
 
+class FaultReason(IntEnum):
+    """The check that latched a fault (FaultDetail.Reason)."""
+
+    WATCHDOG = 1
+    ENCODER_NAN = 2
+    ENCODER_JUMP = 3
+    TRANSDUCER_MALFORMED = 4
+    TRANSDUCER_MOVING = 5
+    TRANSDUCER_PROBE = 6
+    TRANSDUCER_SILENT = 7
+    TRANSDUCER_STILL_WRONG = 8
+    BLOCKED_TRANSDUCER = 9
+    BLOCKED_RESIDUAL = 10
+    STILL_BLOCKED = 11
+    CONFIG_REFUSED = 12
+    PERIOD_UNCONFIRMED = 13
+    TORQUE_NONFINITE = 14
+    E2E_CRC = 15
+    E2E_REPEATED = 16
+    E2E_WRONG_SEQUENCE = 17
+    WRONG_LENGTH = 18
+
+
 class JointMask(IntFlag):
     """Joint bit masks (Status.MovedPattern, Status.BlockedMask): bit j-1 = joint j."""
 
     JOINT1 = 0x0001
     JOINT2 = 0x0002
     JOINT3 = 0x0004
+
+
+#: the Fault bit each FaultDetail.Reason latches
+FAULT_REASON_FAULT = {
+    FaultReason.WATCHDOG: Fault.COMMAND_TIMEOUT,
+    FaultReason.ENCODER_NAN: Fault.SENSOR_FAULT,
+    FaultReason.ENCODER_JUMP: Fault.SENSOR_FAULT,
+    FaultReason.TRANSDUCER_MALFORMED: Fault.TRANSDUCER_FAULT,
+    FaultReason.TRANSDUCER_MOVING: Fault.TRANSDUCER_FAULT,
+    FaultReason.TRANSDUCER_PROBE: Fault.TRANSDUCER_FAULT,
+    FaultReason.TRANSDUCER_SILENT: Fault.TRANSDUCER_FAULT,
+    FaultReason.TRANSDUCER_STILL_WRONG: Fault.TRANSDUCER_FAULT,
+    FaultReason.BLOCKED_TRANSDUCER: Fault.JOINT_BLOCKED,
+    FaultReason.BLOCKED_RESIDUAL: Fault.JOINT_BLOCKED,
+    FaultReason.STILL_BLOCKED: Fault.JOINT_BLOCKED,
+    FaultReason.CONFIG_REFUSED: Fault.CONFIG_REFUSED,
+    FaultReason.PERIOD_UNCONFIRMED: Fault.CONFIG_REFUSED,
+    FaultReason.TORQUE_NONFINITE: Fault.INTERNAL,
+    FaultReason.E2E_CRC: Fault.E2E_ERRORS,
+    FaultReason.E2E_REPEATED: Fault.E2E_ERRORS,
+    FaultReason.E2E_WRONG_SEQUENCE: Fault.E2E_ERRORS,
+    FaultReason.WRONG_LENGTH: Fault.E2E_ERRORS,
+}
+#: the unit of FaultDetail.Value and .Limit for each Reason ("" = none: both are NoValue)
+FAULT_REASON_UNIT = {
+    FaultReason.WATCHDOG: "s",
+    FaultReason.ENCODER_NAN: "",
+    FaultReason.ENCODER_JUMP: "rad",
+    FaultReason.TRANSDUCER_MALFORMED: "",
+    FaultReason.TRANSDUCER_MOVING: "rad/s",
+    FaultReason.TRANSDUCER_PROBE: "rad",
+    FaultReason.TRANSDUCER_SILENT: "s",
+    FaultReason.TRANSDUCER_STILL_WRONG: "",
+    FaultReason.BLOCKED_TRANSDUCER: "",
+    FaultReason.BLOCKED_RESIDUAL: "rad",
+    FaultReason.STILL_BLOCKED: "",
+    FaultReason.CONFIG_REFUSED: "",
+    FaultReason.PERIOD_UNCONFIRMED: "s",
+    FaultReason.TORQUE_NONFINITE: "",
+    FaultReason.E2E_CRC: "",
+    FaultReason.E2E_REPEATED: "",
+    FaultReason.E2E_WRONG_SEQUENCE: "",
+    FaultReason.WRONG_LENGTH: "",
+}

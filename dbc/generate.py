@@ -158,7 +158,55 @@ SYSTEM: tuple[Msg, ...] = (
         comment="end of the host's batch of commands for a SYNC tick; the plant waits for it in lockstep"),
 )
 
+# ---- FaultDetail (EMCY-like): which check latched which fault, sent once when it latches (console `why`) ----
+#: Fault's bits by bit number (FaultDetail.Fault names one bit, not a mask)
+FAULT_BIT = {b.bit_length() - 1: name for b, name in FAULTS.items()}
+#: the check that latched a fault (FaultDetail.Reason) -> (fault bit name, unit of Value and Limit, "" = none)
+FAULT_REASONS: dict[int, tuple[str, str, str]] = {
+    1: ("watchdog", "COMMAND_TIMEOUT", "s"),  # Value: time since the last valid command; Limit: the timeout
+    2: ("encoder_nan", "SENSOR_FAULT", ""),  # a NaN / Inf / NoValue encoder reading of Joint
+    3: ("encoder_jump", "SENSOR_FAULT", "rad"),  # Value: |reading - the filter's prediction|; Limit: the gate
+    4: ("transducer_malformed", "TRANSDUCER_FAULT", ""),  # the transducer flags were not 3 values
+    5: ("transducer_moving", "TRANSDUCER_FAULT", "rad/s"),  # said blocked while the joint moves: |qdot|
+    6: ("transducer_probe", "TRANSDUCER_FAULT", "rad"),  # said blocked, the probe moved the joint; Limit: motion
+    7: ("transducer_silent", "TRANSDUCER_FAULT", "s"),  # said free while the residual said blocked; Limit: time
+    8: ("transducer_still_wrong", "TRANSDUCER_FAULT", ""),  # a clear while it still disagrees
+    9: ("blocked_transducer", "JOINT_BLOCKED", ""),  # the joint's blocked-joint transducer fired
+    10: ("blocked_residual", "JOINT_BLOCKED", "rad"),  # motion residual: Value |q_ref - q|, Limit its threshold
+    11: ("still_blocked", "JOINT_BLOCKED", ""),  # a clear while the joint is still blocked
+    12: ("config_refused", "CONFIG_REFUSED", ""),  # a configuration the MCU refused (reason in the summary)
+    13: ("period_unconfirmed", "CONFIG_REFUSED", "s"),  # start at a period no host confirmed: Value it, Limit DBC's
+    14: ("torque_nonfinite", "INTERNAL", ""),  # the control law produced a non-finite torque
+    15: ("e2e_crc", "E2E_ERRORS", ""),  # a host command frame of this finger failed its CRC
+    16: ("e2e_repeated", "E2E_ERRORS", ""),
+    17: ("e2e_wrong_sequence", "E2E_ERRORS", ""),
+    18: ("wrong_length", "E2E_ERRORS", ""),
+}
+FAULT_REASON = {k: v[0] for k, v in FAULT_REASONS.items()}
+NO_VAL_U16 = {0xFFFF: NO_VALUE}
+
+
+def detail_value(name: str, start: int, comment: str) -> Sig:
+    """uint16 magnitude at 1e-4 in the SI unit its Reason sets (FAULT_REASONS: rad, s, rad/s); 0xFFFF = no value."""
+    return Sig(name, start, 16, scale=1e-4, maximum=6.5534, unit="SI", choices=NO_VAL_U16, comment=comment)
+
+
+FAULT_DETAIL = Msg(
+    "FaultDetail", 0, 8, "Finger", ("Host",), 0,
+    (Sig("Fault", 0, 4, maximum=8, choices=FAULT_BIT, comment="the latched Faults bit, by its bit number"),
+     Sig("Joint", 4, 4, maximum=3, comment="joint 1..3 the check concerns, 0 = none"),
+     Sig("Reason", 8, 8, minimum=1, maximum=max(FAULT_REASON), choices=FAULT_REASON,
+         comment="the check that latched it; sets the unit of Value and Limit (docs/protocol.md)"),
+     detail_value("Value", 16, "what the check measured (unit set by Reason), NoValue = none"),
+     detail_value("Limit", 32, "the threshold it crossed (unit set by Reason), NoValue = none"),
+     Sig("TickLow", 48, 16, maximum=0xFFFF, unit="tick",
+         comment="SYNC tick of the latch mod 65536 (unwrapped against the SYNC last heard)")),
+    comment="EMCY-like fault detail: sent once when a fault latches (event-driven: no cost per tick); "
+            "cmd 0, the finger's highest-priority id")
+# ---- end of FaultDetail ----------------------------------------------------------------------------------
+
 FINGER: tuple[Msg, ...] = (
+    FAULT_DETAIL,
     Msg("NodeCommand", 1, 3, "Host", ("Finger",), 0,
         (*E2E_HEADER, Sig("Command", 16, 8, minimum=1, maximum=5, choices=NODE_COMMAND)),
         e2e=True, comment="NMT-like state command to one finger MCU"),
@@ -412,6 +460,7 @@ ENUMS: tuple[tuple[str, str, dict[int, str], str], ...] = (
     ("Fault", "IntFlag", FAULTS,
      "Latched fault bits (Status.Faults, Heartbeat.Faults); only clear_faults / reset clears them."),
     ("Limit", "IntFlag", LIMITS, "Currently-limiting statuses (Status.Limits), recomputed, never latched."),
+    ("FaultReason", "IntEnum", FAULT_REASON, "The check that latched a fault (FaultDetail.Reason)."),
     ("JointMask", "IntFlag", JOINT_MASK,
      "Joint bit masks (Status.MovedPattern, Status.BlockedMask): bit j-1 = joint j."),
 )
@@ -424,14 +473,30 @@ def render_enums() -> str:
            "",
            "Each member is the DBC's name in upper case with its raw value; ``tests/test_dbc.py`` checks them against",
            "the committed DBC as cantools reads it.", '"""', "", "from enum import IntEnum, IntFlag", "",
-           "__all__ = [", *(f'    "{name}",' for name, *_ in sorted(ENUMS)), "]"]
+           "__all__ = [", *(f'    "{name}",' for name in sorted([*(e[0] for e in ENUMS), *EXTRA_ENUM_NAMES],
+                                                            key=lambda n: (not n.isupper(), n))), "]"]
     for name, base, table, doc in ENUMS:
         out += ["", "", f"class {name}({base}):", f'    """{doc}"""', ""]
         width = 4 if base == "IntFlag" else 0
         for raw, member in sorted(table.items()):
             value = f"0x{raw:0{width}X}" if base == "IntFlag" else str(raw)
             out.append(f"    {member.upper()} = {value}")
+    out += _fault_reason_tables()
     return "\n".join(out) + "\n"
+
+
+#: names render_enums writes besides the enum classes
+EXTRA_ENUM_NAMES = ("FAULT_REASON_FAULT", "FAULT_REASON_UNIT")
+
+
+def _fault_reason_tables() -> list[str]:
+    """enums.py's tables of FAULT_REASONS: the Fault bit each reason latches, the unit of its Value / Limit."""
+    out = ["", "", "#: the Fault bit each FaultDetail.Reason latches", "FAULT_REASON_FAULT = {"]
+    out += [f"    FaultReason.{name.upper()}: Fault.{fault}," for name, fault, _ in FAULT_REASONS.values()]
+    out += ["}", "#: the unit of FaultDetail.Value and .Limit for each Reason (\"\" = none: both are NoValue)",
+            "FAULT_REASON_UNIT = {"]
+    out += [f'    FaultReason.{name.upper()}: "{unit}",' for name, _, unit in FAULT_REASONS.values()]
+    return [*out, "}"]
 
 
 def main() -> int:

@@ -33,11 +33,12 @@ from cangrip.dbc import (
     RejectReason,
 )
 from cangrip.dbc.asyncbus import AsyncBus, TransportClosed
-from cangrip.dbc.enums import NodeState
+from cangrip.dbc.enums import FAULT_REASON_FAULT, FaultReason, NodeState
 from cangrip.firmware_py.estimator import KalmanBackend
 from cangrip.firmware_py.kinematics import fk
 from cangrip.firmware_py.statemachine import (
     CommandKind,
+    FaultCause,
     FaultLatched,
     FingerCore,
     Refused,
@@ -80,6 +81,10 @@ E2E_ERROR_REASONS = frozenset(
 COMMAND_QUEUE = 64
 #: how many refusal reasons / fault events the summary keeps
 KEEP_LAST = 20
+#: the FaultDetail reason of each rejection that latches E2E_ERRORS
+E2E_ERROR_CAUSES = {RejectReason.E2E_CRC: FaultReason.E2E_CRC, RejectReason.E2E_REPEATED: FaultReason.E2E_REPEATED,
+                    RejectReason.E2E_WRONG_SEQUENCE: FaultReason.E2E_WRONG_SEQUENCE,
+                    RejectReason.WRONG_LENGTH: FaultReason.WRONG_LENGTH}
 
 Out = tuple[str, dict[str, float | None]]
 
@@ -177,6 +182,7 @@ class McuProgram:
         self.summary = McuSummary(finger)
         self.tick: int | None = None
         self._queue: deque[Accepted] = deque()
+        self._details: list[Out] = []  # FaultDetail frames of faults latched since the last frames sent
         self._reboot()
 
     # ---- life cycle ------------------------------------------------------------------------
@@ -234,15 +240,16 @@ class McuProgram:
             if info is not None and info.base in HOST_FRAMES and not self.node_faults & Fault.E2E_ERRORS:
                 self.node_faults |= Fault.E2E_ERRORS
                 self._event(f"E2E_ERRORS {rej.name} {rej.reason.value} {rej.detail}")
+                self._detail(FaultCause(E2E_ERROR_CAUSES[rej.reason]))
 
     def on_accepted(self, acc: Accepted) -> list[Out]:
         """Handle one accepted frame; returns the frames to send now, in order."""
         self.summary.accepted[acc.base] += 1
         base = acc.base
         if base == "SYNC":
-            return self._on_sync(int(acc.values["Tick"] or 0))
+            return self._with_details(self._on_sync(int(acc.values["Tick"] or 0)))
         if base == "Encoders":
-            return self._on_encoders(acc.values)
+            return self._with_details(self._on_encoders(acc.values))
         if base == "TipForce":
             fx, fy = acc.values["Fx"], acc.values["Fy"]
             self.force_n = None if fx is None or fy is None else [float(fx), float(fy)]
@@ -253,6 +260,13 @@ class McuProgram:
                 self.summary.command_queue_overflow += 1
             self._queue.append(acc)
         return []
+
+    def _with_details(self, outs: list[Out]) -> list[Out]:
+        """The FaultDetail frames of the faults latched since the last send, first (EMCY-like: at once)."""
+        if not self._details:
+            return outs
+        details, self._details = self._details, []
+        return details + outs
 
     def _on_sync(self, tick: int) -> list[Out]:
         if self.tick is not None and tick <= self.tick:
@@ -345,7 +359,8 @@ class McuProgram:
                 reason = (f"control_period: this MCU runs at {self.dt_s:g} s (--rate {1 / self.dt_s:g} Hz) but "
                           f"the host configured none, so its period is the DBC's {self.proto.control_period_s:g} s")
                 self._refusal(f"start: {reason}")
-                self._note(self.core.sm.on_fault(Fault.CONFIG_REFUSED, now, reason))
+                cause = FaultCause(FaultReason.PERIOD_UNCONFIRMED, 0, self.dt_s, self.proto.control_period_s)
+                self._note(self.core.sm.on_fault(Fault.CONFIG_REFUSED, now, reason, causes=(cause,)))
                 return []
             if self.core.sm.config is None and self.state == NodeState.PREOP:
                 self._note(self.core.on_command(CommandKind.CONFIGURE, self.settings.mcu, now))
@@ -518,6 +533,12 @@ class McuProgram:
             self._refusal(act.reason)
         elif isinstance(act, FaultLatched):
             self._event(f"{act.faults!r} {act.detail}")
+            for cause in act.causes:
+                self._detail(cause)
+
+    def _detail(self, cause: FaultCause) -> None:
+        """Send a FaultDetail frame for this cause with the next frames (the same tick's)."""
+        self._details.append(("FaultDetail", fault_detail_values(cause, self.tick or 0)))
 
     def _refusal(self, reason: str) -> None:
         self.summary.refusals += 1
@@ -536,6 +557,16 @@ class McuProgram:
         self.summary.faults = self.faults
         self.summary.ik_errors = self.ik.errors
         return self.summary
+
+
+def fault_detail_values(cause: FaultCause, tick: int) -> dict[str, float | None]:
+    """FaultDetail frame values of one cause latched at SYNC tick ``tick`` (a non-finite value: NoValue;
+    the codec saturates one beyond the signal's range at its maximum)."""
+    def v(x: float | None) -> float | None:
+        return None if x is None or not math.isfinite(x) else abs(float(x))
+
+    return {"Fault": int(FAULT_REASON_FAULT[cause.reason]).bit_length() - 1, "Joint": cause.joint,
+            "Reason": int(cause.reason), "Value": v(cause.value), "Limit": v(cause.limit), "TickLow": tick & 0xFFFF}
 
 
 def _keep(lst: list[str], line: str) -> None:
@@ -578,7 +609,7 @@ class McuNode:
         self._encoders = {
             base: self.proto.encoder(base, finger)
             for base in ("ActuatorTorque", "Status", "JointAngles", "JointMeasured", "Elbows", "TipReport",
-                         "ConfigAck", "Heartbeat")
+                         "ConfigAck", "Heartbeat", "FaultDetail")
         }
         self.ready = asyncio.Event()  # set once listening (after the boot-up frame went out)
         self._stopping = False

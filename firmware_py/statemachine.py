@@ -28,7 +28,7 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cangrip.dbc.enums import Fault, Limit, NodeState
+from cangrip.dbc.enums import Fault, FaultReason, Limit, NodeState
 from cangrip.firmware_py.blockdetect import BlockConfig, BlockDetector
 from cangrip.firmware_py.control import DEFAULT_DT_S, Controller, check_gains
 from cangrip.firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
@@ -206,11 +206,24 @@ class Refused:
 
 
 @dataclass(frozen=True)
+class FaultCause:
+    """Which check latched a fault (the node sends it as a FaultDetail frame): the check, the joint it
+    concerns (1..3, 0 = none), what it measured and the threshold it crossed (SI, in the unit the DBC's
+    FAULT_REASON_UNIT gives the reason; None = no value)."""
+
+    reason: FaultReason
+    joint: int = 0
+    value: float | None = None
+    limit: float | None = None
+
+
+@dataclass(frozen=True)
 class FaultLatched:
-    """New latched fault bits (report them; EMCY-like)."""
+    """New latched fault bits (report them; EMCY-like), with the checks that latched them."""
 
     faults: Fault
     detail: str
+    causes: tuple[FaultCause, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -372,7 +385,8 @@ class McuStateMachine:
             self.faults |= Fault.CONFIG_REFUSED
             self._resume = NodeState.PREOP
             self.state = NodeState.FAULT
-            return self._t(Refused(CommandKind.CONFIGURE, reason), FaultLatched(new, reason), TorqueOff())
+            return self._t(Refused(CommandKind.CONFIGURE, reason),
+                           FaultLatched(new, reason, (FaultCause(FaultReason.CONFIG_REFUSED),)), TorqueOff())
         assert isinstance(cfg, McuConfig)
         self.config = cfg
         return self._t(ApplyConfig(cfg))
@@ -423,14 +437,16 @@ class McuStateMachine:
         return self._t(self._hold_here(q_now))
 
     def on_fault(
-        self, faults: Fault, now_s: float, detail: str, q_now: ArrayLike | None = None
+        self, faults: Fault, now_s: float, detail: str, q_now: ArrayLike | None = None,
+        causes: tuple[FaultCause, ...] = (),
     ) -> Transition:
-        """A detector reports fault bits; stopping ones enter FAULT, JOINT_BLOCKED is only latched."""
+        """A detector reports fault bits (``causes``: which checks); stopping ones enter FAULT, JOINT_BLOCKED
+        is only latched."""
         new = faults & ~self.faults
         if not new:
             return self._t()
         self.faults |= faults
-        actions: list[Action] = [FaultLatched(new, detail)]
+        actions: list[Action] = [FaultLatched(new, detail, causes)]
         if new & STOPPING_FAULTS and self.state != NodeState.BOOT:
             was_holding = self.state in (NodeState.OPERATIONAL, NodeState.TIMEOUT)
             if self.state != NodeState.FAULT:
@@ -456,7 +472,9 @@ class McuStateMachine:
             age = math.inf if last is None else now_s - last
             hold = self._hold_here(q_now if q_now is not None else self.hold_q)
             detail = f"watchdog: no valid command for {age:.3f} s"
-            return self._t(FaultLatched(Fault.COMMAND_TIMEOUT, detail), hold)
+            cause = FaultCause(FaultReason.WATCHDOG, 0, age if math.isfinite(age) else None,
+                               self.config.watchdog_timeout_s)
+            return self._t(FaultLatched(Fault.COMMAND_TIMEOUT, detail, (cause,)), hold)
         return self._t()
 
 
@@ -549,13 +567,14 @@ class FingerCore:
         tr = self._apply(self.sm.on_command(kind, values, now_s, q_now=self._q), now_s)
         if clearing and any(still):
             js = [j for j, b in enumerate(still) if b]
-            again = self.sm.on_fault(Fault.JOINT_BLOCKED, now_s, f"joints {js} still blocked", self._q)
+            again = self.sm.on_fault(Fault.JOINT_BLOCKED, now_s, f"joints {js} still blocked", self._q,
+                                     tuple(FaultCause(FaultReason.STILL_BLOCKED, j + 1) for j in js))
             tr = Transition(again.state, again.faults, tr.actions + again.actions)
         if clearing and any(self.detector.transducer_fault):
             # a transducer found wrong that still says blocked stays untrusted: the fault is still present
             js = [j for j, b in enumerate(self.detector.transducer_fault) if b]
             again = self.sm.on_fault(Fault.TRANSDUCER_FAULT, now_s, f"joints {js}: transducer still wrong",
-                                     self._q)
+                                     self._q, tuple(FaultCause(FaultReason.TRANSDUCER_STILL_WRONG, j + 1) for j in js))
             tr = Transition(again.state, again.faults, tr.actions + again.actions)
         return tr
 
@@ -573,6 +592,33 @@ class FingerCore:
         span = self._raw_vel_ticks * self.dt_s
         raw = [(a - b) / span for a, b in zip(self._enc_hist[-1].tolist(), self._enc_hist[0].tolist(), strict=True)]
         return np.array([r if math.isfinite(r) else v for r, v in zip(raw, qd.tolist(), strict=True)])
+
+    def _encoder_causes(self, bad: list[int], enc: FloatArray) -> tuple[FaultCause, ...]:
+        """Why the estimator latched SENSOR_FAULT on joints ``bad`` (0-based): a non-finite reading, else
+        the last of ``max_rejects`` rejected readings: |reading - the filter's prediction| against its gate
+        (``gate_sigma`` times the innovation's standard deviation), rad. Read after the tick's step, which
+        left a rejected reading's prediction in the filter."""
+        out = []
+        for j in bad:
+            z = float(enc[j])
+            if not math.isfinite(z):
+                out.append(FaultCause(FaultReason.ENCODER_NAN, j + 1))
+                continue
+            jk = self.estimator.joints[j]
+            y, s_var = jk.core.innovation(z)
+            out.append(FaultCause(FaultReason.ENCODER_JUMP, j + 1, abs(y), jk.cfg.gate_sigma * math.sqrt(s_var)))
+        return tuple(out)
+
+    def _transducer_cause(self, j: int, says_blocked: bool, vel_rad_s: float) -> FaultCause:
+        """Which disagreement latched TRANSDUCER_FAULT on joint j (0-based), from the detector's rules
+        (firmware_py/blockdetect.py): free while the residual said blocked, blocked while moving, or its probe
+        moved the joint."""
+        bc = self.detector.config
+        if not says_blocked:
+            return FaultCause(FaultReason.TRANSDUCER_SILENT, j + 1, None, bc.disagree_s)
+        if abs(vel_rad_s) >= bc.moving_rad_s:
+            return FaultCause(FaultReason.TRANSDUCER_MOVING, j + 1, abs(vel_rad_s), bc.moving_rad_s)
+        return FaultCause(FaultReason.TRANSDUCER_PROBE, j + 1, None, bc.probe_moved_frac * bc.probe_rad)
 
     def retarget(self, theta_rad: object, now_s: float) -> Transition:
         """A new joint target (rad) planned by the node (IK re-solve): a TARGET that does not feed the watchdog."""
@@ -599,7 +645,8 @@ class FingerCore:
             tr_flags = np.zeros(3, dtype=bool)
             events += self._apply(
                 self.sm.on_fault(
-                    Fault.TRANSDUCER_FAULT, now_s, "transducer: malformed flags", self._q
+                    Fault.TRANSDUCER_FAULT, now_s, "transducer: malformed flags", self._q,
+                    (FaultCause(FaultReason.TRANSDUCER_MALFORMED),),
                 ),
                 now_s,
             ).actions
@@ -611,10 +658,11 @@ class FingerCore:
         q_ok = isf(ql[0]) and isf(ql[1]) and isf(ql[2])
         if q_ok:
             self._q, self._qd = q, qd
-        if est.sensor_fault:
+        if est.sensor_fault and not self.sm.faults & Fault.SENSOR_FAULT:
             bad = [j for j, jk in enumerate(self.estimator.joints) if jk.sensor_fault]
             events += self._apply(
-                self.sm.on_fault(Fault.SENSOR_FAULT, now_s, f"encoder: joints {bad}", q), now_s
+                self.sm.on_fault(Fault.SENSOR_FAULT, now_s, f"encoder: joints {bad}", q,
+                                 self._encoder_causes(bad, enc)), now_s
             ).actions
         events += self._apply(self.sm.tick(now_s, q_now=self._q), now_s).actions
         torque_l = [0.0, 0.0, 0.0]
@@ -636,7 +684,8 @@ class FingerCore:
             out = self.controller.step(q, qd, ref_q, ref_qd, ref_qdd, fd, fm if fm is not None else fd)
             if out.nonfinite:
                 events += self._apply(
-                    self.sm.on_fault(Fault.INTERNAL, now_s, "control law: non-finite torque", q), now_s
+                    self.sm.on_fault(Fault.INTERNAL, now_s, "control law: non-finite torque", q,
+                                     (FaultCause(FaultReason.TORQUE_NONFINITE),)), now_s
                 ).actions
             else:
                 cap = self.sm.torque_cap_nm
@@ -653,19 +702,25 @@ class FingerCore:
                 if fm is not None and (abs(err[0]) >= e_th or abs(err[1]) >= e_th or abs(err[2]) >= e_th):
                     # what the load explains (only needed while the residual may count): Jᵀ F + g(q)
                     load = jacobian(q, self.cfg.model.link_m).T @ fm + self.cfg.model.gravity(q)
-                rep = self.detector.update(tr_flags, err, torque_l, self._detector_velocity(qd),
+                vel = self._detector_velocity(qd)
+                rep = self.detector.update(tr_flags, err, torque_l, vel,
                                            enc if mode == DriveMode.TRACK else None,  # the probe reads the encoder
                                            load)
                 if any(rep.newly_blocked):
                     js = [j for j, b in enumerate(rep.newly_blocked) if b]
+                    bc = self.detector.config
+                    causes = tuple(FaultCause(FaultReason.BLOCKED_RESIDUAL, j + 1, abs(err[j]), bc.err_rad)
+                                   if rep.residual_blocked[j] else FaultCause(FaultReason.BLOCKED_TRANSDUCER, j + 1)
+                                   for j in js)
                     events += self._apply(
-                        self.sm.on_fault(Fault.JOINT_BLOCKED, now_s, f"joints {js} blocked", q), now_s
+                        self.sm.on_fault(Fault.JOINT_BLOCKED, now_s, f"joints {js} blocked", q, causes), now_s
                     ).actions
                 if any(rep.newly_transducer_fault):
                     js = [j for j, b in enumerate(rep.newly_transducer_fault) if b]
                     events += self._apply(
                         self.sm.on_fault(
-                            Fault.TRANSDUCER_FAULT, now_s, f"joints {js}: transducer disagrees", q
+                            Fault.TRANSDUCER_FAULT, now_s, f"joints {js}: transducer disagrees", q,
+                            tuple(self._transducer_cause(j, bool(tr_flags[j]), float(vel[j])) for j in js),
                         ),
                         now_s,
                     ).actions
