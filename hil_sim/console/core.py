@@ -18,6 +18,7 @@ import numpy as np
 
 from cangrip import dbc
 from cangrip.dbc import Accepted, NodeCommand, Rejected
+from cangrip.dbc.enums import FAULT_REASON_UNIT, FaultReason
 from cangrip.firmware_py.kinematics import solve
 from cangrip.firmware_py.kinematics.finger import FINGER
 from cangrip.hil_sim.console.parse import FINGER_FRAMES, ConsoleError
@@ -28,6 +29,31 @@ from cangrip.hil_sim.rig import signal_default, signal_raw
 INSIDE_TOL_M = 1e-3
 #: points checked along each link of the IK's answer (a link through the object refuses the move too)
 LINK_SAMPLES = 40
+#: FaultDetail frames ``why`` keeps per finger
+KEEP_DETAILS = 50
+#: FaultDetail.TickLow wraps at this many ticks
+TICK_LOW_SPAN = 1 << 16
+#: what each FaultDetail.Reason says (DBC name -> text; {j} joint, {v} value, {l} limit, with their units)
+REASON_TEXT = {
+    "watchdog": "no valid command for {v} > watchdog timeout {l}",
+    "encoder_nan": "encoder joint {j} gave no valid reading (NaN / NoValue)",
+    "encoder_jump": "encoder joint {j} jumped {v} from the estimate > gate {l} (readings rejected in a row)",
+    "transducer_malformed": "the blocked-joint transducer flags were malformed",
+    "transducer_moving": "transducer joint {j} said blocked while the joint moved at {v} >= {l}",
+    "transducer_probe": "transducer joint {j} said blocked but the probe moved the joint (>= {l})",
+    "transducer_silent": "transducer joint {j} said free while the motion residual said blocked (for {l})",
+    "transducer_still_wrong": "transducer joint {j} still disagreed at a clear",
+    "blocked_transducer": "joint {j} blocked: its blocked-joint transducer fired",
+    "blocked_residual": "joint {j} blocked by the motion residual: error {v} >= {l} under torque, still, growing",
+    "still_blocked": "joint {j} still blocked at a clear",
+    "config_refused": "a configuration was refused (the MCU's summary has the reason)",
+    "period_unconfirmed": "start at a control period of {v} no host confirmed (the DBC's {l})",
+    "torque_nonfinite": "the control law gave a non-finite torque",
+    "e2e_crc": "a host command frame failed its E2E CRC",
+    "e2e_repeated": "a host command frame repeated its E2E counter",
+    "e2e_wrong_sequence": "a host command frame skipped E2E counters",
+    "wrong_length": "a host command frame had the wrong length",
+}
 
 
 @dataclass
@@ -40,6 +66,8 @@ class FingerView:
     """SYNC tick when each base was last heard (-1 before any SYNC)."""
     acks: list[dict[str, float | None]] = field(default_factory=list)
     """Every ConfigAck, in order."""
+    details: list[dict[str, float | None]] = field(default_factory=list)
+    """The last FaultDetail frames, in order, each with its full latch tick (``Tick``, TickLow unwrapped)."""
     target: tuple[float, float, float | None] | None = None
     """The TipTarget the console streams: x m, y m, phi rad (None = no θ*), base frame."""
     force: tuple[float, float] | None = None
@@ -84,6 +112,8 @@ class ConsoleCore:
         self.events_seen = 0
         """PlantEvent frames heard in all (``plant_events`` keeps the last 200)."""
         self.frames = 0
+        self.latest: dict[str, dict[str, float | None]] = {}
+        """The last values of every message heard, by its full DBC name (``watch``)."""
         self.accepted: Counter[str] = Counter()
         self.rejected: Counter[str] = Counter()
         self.sent: Counter[str] = Counter()
@@ -122,6 +152,7 @@ class ConsoleCore:
             return res
         self.accepted[res.base] += 1
         v = res.values
+        self.latest[res.name] = v
         if res.base == "SYNC":
             self.tick = int(v["Tick"] or 0)
         elif res.base == "ObjectPose":
@@ -137,6 +168,12 @@ class ConsoleCore:
             if res.base == "ConfigAck":
                 fv.acks.append(dict(v))
                 del fv.acks[:-500]
+        elif res.base == "FaultDetail" and res.finger in self.fingers:
+            fv = self.fingers[res.finger]
+            low = int(v["TickLow"] or 0)
+            now = self.tick if self.tick is not None else low
+            fv.details.append({**v, "Tick": float(now - (now - low) % TICK_LOW_SPAN)})
+            del fv.details[:-KEEP_DETAILS]
         return res
 
     # ---- sending --------------------------------------------------------------------------------
@@ -516,4 +553,74 @@ class ConsoleCore:
         res = self._name("ConfigAck", "Result", ack["Result"], finger)
         return f"F{finger} ConfigAck {pid}{f'[{idx}]' if idx else ''}: {res}, value in effect {ack['Value']:g}"
 
+    # ---- why: the fault details the MCUs sent -------------------------------------------------------
+
+    def detail_text(self, finger: int, d: dict[str, float | None]) -> str:
+        """One FaultDetail in words, by the DBC's names and units: ``F2: JOINT_BLOCKED at t=3.004 s (tick 751):
+        joint 2 blocked: its blocked-joint transducer fired``."""
+        fault = self._name("FaultDetail", "Fault", d.get("Fault"), finger)
+        reason = self._name("FaultDetail", "Reason", d.get("Reason"), finger)
+        try:
+            unit = FAULT_REASON_UNIT[FaultReason(int(d.get("Reason") or 0))]
+        except ValueError:
+            unit = ""
+        vmax = next(s.maximum for s in self.proto.info("FaultDetail", finger).signals if s.name == "Value")
+
+        def q(x: float | None) -> str:
+            if x is None:
+                return "?"
+            digits = 3 if unit == "s" else 4
+            return f"{'>= ' if x >= vmax else ''}{x:.{digits}f} {unit}".rstrip()
+
+        text = REASON_TEXT.get(reason, f"reason {reason}").format(j=int(d.get("Joint") or 0), v=q(d.get("Value")),
+                                                                  l=q(d.get("Limit")))
+        tick = int(d.get("Tick") or 0)
+        return f"F{finger}: {fault} at t={tick / self.rate_hz:.3f} s (tick {tick}): {text} [{reason}]"
+
+    def why_text(self, finger: int, last: int = 5) -> str:
+        """The finger's last ``last`` FaultDetail frames in words, and the faults its last Status reports."""
+        fv = self.fingers[finger]
+        st = fv.frames.get("Status") or fv.frames.get("Heartbeat")
+        now = "not heard yet" if st is None else self.faults_text(finger, int(st.get("Faults") or 0))
+        head = f"F{finger} latched faults now: {now}"
+        if not fv.details:
+            return f"{head}; no FaultDetail heard (the MCU sends one when a fault latches)"
+        shown = fv.details[-last:]
+        more = len(fv.details) - len(shown)
+        lines = [head + (f"; the last {len(shown)} of {len(fv.details)} fault details:" if more else ":")]
+        lines += ["  " + self.detail_text(finger, d) for d in shown]
+        return "\n".join(lines)
+
+    # ---- watch: signals by their DBC names -----------------------------------------------------------
+
+    def watch_signal(self, spec: str) -> tuple[str, str]:
+        """``MESSAGE.SIGNAL`` (DBC names, case-insensitive) -> (message name, signal name).
+
+        :raises ConsoleError: no such message or signal (did-you-mean)."""
+        name, dot, sig = spec.partition(".")
+        if not dot or not name or not sig:
+            raise ConsoleError(f"{spec!r}: expected MESSAGE.SIGNAL (e.g. JointMeasured_F2.Q2)")
+        info = self.message(name)
+        by_lower = {s.name.lower(): s.name for s in info.signals}
+        if sig.lower() not in by_lower:
+            close = difflib.get_close_matches(sig, [s.name for s in info.signals], n=3, cutoff=0.5)
+            hint = f"; did you mean {' or '.join(close)}?" if close else ""
+            raise ConsoleError(f"{info.name} has no signal {sig!r}{hint} (signals: "
+                               f"{', '.join(s.name for s in info.signals)})")
+        return info.name, by_lower[sig.lower()]
+
+    def signal_now(self, message: str, signal: str) -> float | None:
+        """The last value heard of ``message.signal`` (SI; None: not heard, or no value)."""
+        got = self.latest.get(message)
+        return None if got is None else got.get(signal)
+
+    def signal_text(self, message: str, signal: str) -> str:
+        """The last value of ``message.signal`` by the DBC's value names, with its unit ("-": not heard)."""
+        info = self.proto.messages[message]
+        if message not in self.latest:
+            return "-"
+        value = self.latest[message].get(signal)
+        sig = next(s for s in info.signals if s.name == signal)
+        text = self._name(info.base, signal, value, info.finger)
+        return f"{text} {sig.unit}" if value is not None and sig.kind in ("scaled", "float32") and sig.unit else text
 

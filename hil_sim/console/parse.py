@@ -17,8 +17,8 @@ import can
 
 from cangrip import dbc
 
-HELP = ("host console on the bus: status, watch, move, force, object, traj, start/stop, config, inject, log, wait, "
-        "send, dump; on its own lockstep rig it owns the clock: pause, step, run, speed")
+HELP = ("host console on the bus: status, why, watch, move, force, object, traj, start/stop, config, inject, log, "
+        "wait, send, dump; on its own lockstep rig it owns the clock: pause, step, run, speed")
 
 #: frames a finger sends that the console shows
 FINGER_FRAMES = ("Status", "JointAngles", "JointMeasured", "Elbows", "TipReport", "ConfigAck", "Heartbeat",
@@ -175,10 +175,24 @@ def _p_status(toks: list[str], n: int) -> dict[str, Any]:
 
 
 def _p_watch(toks: list[str], n: int) -> dict[str, Any]:
-    _nargs(toks, 0, 2)
-    every = _int(toks[0], "N (host periods)", 1, 100000) if toks else 5
-    count = _int(toks[1], "COUNT", 1, 100000) if len(toks) > 1 else 10
-    return {"every": every, "count": count}
+    """``watch [N] [COUNT]`` (status) or ``watch MESSAGE.SIGNAL ... [N] [COUNT]`` (those signals)."""
+    nums: list[str] = []
+    while toks and re.fullmatch(r"\d+", toks[-1]) and len(nums) < 2:
+        nums.insert(0, toks.pop())
+    signals = toks
+    for spec in signals:
+        if re.fullmatch(r"[-+]?[\d.]+", spec):
+            raise ConsoleError(f"N (host periods): expected an integer 1..100000, got {spec!r}")
+        if "." not in spec:
+            raise ConsoleError(f"{spec!r}: expected MESSAGE.SIGNAL (e.g. JointMeasured_F2.Q2)")
+    every = _int(nums[0], "N (host periods)", 1, 100000) if nums else (1 if signals else 5)
+    count = _int(nums[1], "COUNT", 1, 100000) if len(nums) > 1 else (20 if signals else 10)
+    return {"every": every, "count": count, "signals": signals}
+
+
+def _p_why(toks: list[str], n: int) -> dict[str, Any]:
+    _nargs(toks, 1, 2)
+    return {"finger": _finger(toks[0], n), "last": _int(toks[1], "N (details)", 1, 50) if len(toks) > 1 else 5}
 
 
 def _p_move(toks: list[str], n: int) -> dict[str, Any]:
@@ -462,8 +476,12 @@ SPECS: dict[str, Spec] = {
     "help": Spec("help [COMMAND]", "list the commands, or show one", _p_help),
     "status": Spec("status [FINGER]", "every finger's decoded state (or one), the object pose, bus counts",
                    _p_status),
-    "watch": Spec("watch [N] [COUNT]", "print status every N host periods (default 5), COUNT times (10)",
-                  _p_watch),
+    "why": Spec("why FINGER [N]", "which check latched which fault, with its values and tick: the last N (5) "
+                "FaultDetail frames the MCU sent, by the DBC's names and units", _p_why),
+    "watch": Spec("watch [MESSAGE.SIGNAL ...] [N] [COUNT]",
+                  "live view of these signals (DBC names, e.g. JointMeasured_F2.Q2) every N host periods (1), "
+                  "COUNT samples (20), with a sparkline on a terminal; without signals: status every N (5), "
+                  "COUNT times (10)", _p_watch),
     "move": Spec("move FINGER X Y [mm|m] [PHI] [force]",
                  "stream a TipTarget in the finger's base frame (mm unless m; PHI rad); refused when the IK "
                  "cannot reach it or it lies inside the object, unless 'force' [--host]", _p_move),

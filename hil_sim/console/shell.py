@@ -8,7 +8,8 @@ import asyncio
 import contextlib
 import math
 import sys
-from collections.abc import Callable, Iterable
+from collections import deque
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -35,6 +36,22 @@ from cangrip.hil_sim.console.parse import (
     parse_line,
     plant_events,
 )
+
+#: samples a ``watch`` sparkline shows
+SPARK_WIDTH = 40
+_SPARKS = "▁▂▃▄▅▆▇█"
+
+
+def sparkline(values: Sequence[float | None]) -> str:
+    """One character per value, scaled from the smallest to the largest (a blank for None; a flat line when
+    every value is the same)."""
+    nums = [v for v in values if v is not None]
+    if not nums:
+        return " " * len(values)
+    lo, hi = min(nums), max(nums)
+    top = len(_SPARKS) - 1
+    return "".join(" " if v is None else _SPARKS[0 if hi == lo else round((v - lo) / (hi - lo) * top)]
+                   for v in values)
 
 
 @dataclass
@@ -405,7 +422,7 @@ class Console:
         """Read commands with readline (tab completion, history) until quit / Ctrl-D; returns 0."""
         import readline
 
-        readline.set_completer(_completer(self.core.n))
+        readline.set_completer(_completer(self.core.n, self.proto))
         readline.set_completer_delims(" \t")
         readline.parse_and_bind("tab: complete")
         hist = Path.home() / ".cangrip_console_history"
@@ -460,7 +477,12 @@ class Console:
                 head = f"clock: {'running' if self.clock.free else 'paused'} at {self.when()}, owned by the console"
                 text = head + "\n" + (text.split("\n", 1)[1] if core.tick is None else text)
             self.say(text)
+        elif name == "why":
+            self.say(core.why_text(a["finger"], a["last"]))
         elif name == "watch":
+            if a["signals"]:
+                await self._watch(a)
+                return
             for _ in range(a["count"]):
                 await self.wait_seconds(a["every"] * core.host_every / core.rate_hz)
                 self.say(core.status_text())
@@ -520,6 +542,39 @@ class Console:
             await self._wait(a)
         else:  # pragma: no cover - every spec has a branch
             raise ConsoleError(f"no handler for {name!r}")
+
+    def _tty(self) -> bool:
+        isatty = getattr(self.out, "isatty", None)
+        return bool(isatty is not None and isatty())
+
+    async def _watch(self, a: dict[str, Any]) -> None:
+        """Sample the signals every N host periods, COUNT times, while the clock runs (on the console's own
+        rig: paced at 'speed'): on a terminal lines redrawn in place with a sparkline each, else one line per
+        sample."""
+        core = self.core
+        sigs = [core.watch_signal(spec) for spec in a["signals"]]
+        period_s = a["every"] * core.host_every / core.rate_hz
+        hist: dict[tuple[str, str], deque[float | None]] = {k: deque(maxlen=SPARK_WIDTH) for k in sigs}
+        live = self._tty()
+        width = max(len(f"{m}.{sg}") for m, sg in sigs)
+        self.say(f"watch: {', '.join(f'{m}.{sg}' for m, sg in sigs)} every {period_s * 1e3:g} ms simulated, "
+                 f"{a['count']} samples, from {self.when()}")
+        for i in range(a["count"]):
+            if self.clock is not None:
+                await self._advance(max(1, round(period_s * core.rate_hz)), paced=True)
+            else:
+                await self.wait_seconds(period_s)
+            for k in sigs:
+                v = core.signal_now(*k)
+                hist[k].append(None if v is None else float(v))
+            if live:
+                up = f"\x1b[{len(sigs)}A" if i else ""
+                rows = [f"\x1b[2K{m + '.' + sg:<{width}} {sparkline(list(hist[(m, sg)])):<{SPARK_WIDTH}} "
+                        f"{core.signal_text(m, sg)}" for m, sg in sigs]
+                print(up + "\n".join(rows), file=self.out, flush=True)
+            else:
+                self.say(f"{core.now_s:.3f} s  " + "  ".join(f"{m}.{sg}={core.signal_text(m, sg)}" for m, sg in sigs))
+        self.say(f"watch: {a['count']} samples, done at {self.when()}")
 
     async def _send_cmd(self, a: dict[str, Any]) -> None:
         core = self.core
@@ -766,25 +821,59 @@ def _read_line(loop: asyncio.AbstractEventLoop, prompt: str) -> asyncio.Future[s
     return fut
 
 
-def _completer(n_fingers: int) -> Callable[[str, int], str | None]:
-    """A readline completer: command names first, then the words each command takes."""
+def _completer(n_fingers: int, proto: dbc.Protocol | None = None) -> Callable[[str, int], str | None]:
+    """A readline completer: command names first, then the words each command takes; the DBC's message and
+    signal names for ``send NAME SIG=VALUE`` (enum values by name), ``watch MESSAGE.SIGNAL`` and ``dump``."""
     import readline
 
+    p = proto or dbc.load_protocol()
     fingers = [str(i) for i in range(1, n_fingers + 1)]
+    messages = list(p.messages)
     words: dict[str, list[str]] = {
-        "help": list(SPECS), "status": fingers, "move": fingers, "force": fingers,
+        "help": list(SPECS), "status": fingers, "why": fingers, "move": fingers, "force": fingers,
+        "dump": ["off", *messages],
         "start": [*fingers, "all"], "stop": [*fingers, "all"], "clear": [*fingers, "all"],
         "reset": [*fingers, "all"], "preop": [*fingers, "all"], "arm": [*fingers, "all"],
         "config": [*fingers, *param_ids()], "inject": [*fault_kinds(), *fingers, "all"],
         "log": ["start", "stop"], "wait": ["blocked", "unblocked", "state", "tip", "done", *node_states()],
     }
 
+    def dbc_words(cmd: str, toks: list[str], text: str) -> list[str] | None:
+        """Completions from the DBC (no trailing space where more follows), or None for another command."""
+        if cmd == "watch":
+            name, dot, _ = text.partition(".")
+            if not dot:
+                return [m + "." for m in messages if m.lower().startswith(text.lower())]
+            info = p.messages.get(name) or next((m for n, m in p.messages.items() if n.lower() == name.lower()), None)
+            return [] if info is None else [f"{info.name}.{s.name} " for s in info.signals]
+        if cmd == "send":
+            if len(toks) <= (2 if text else 1):  # the message name
+                return [m + " " for m in messages if m.lower().startswith(text.lower())]
+            info = p.messages.get(toks[1])
+            if info is None:
+                return []
+            sig, eq, _ = text.partition("=")
+            if not eq:
+                return [f"{s.name}=" for s in info.signals if s.name not in ("CRC", "Counter")]
+            chosen = next((s for s in info.signals if s.name == sig), None)
+            if chosen is None or not chosen.choices:
+                return []
+            return [f"{sig}={v} " for v in chosen.choices.values()]
+        return None
+
     def complete(text: str, state: int) -> str | None:
         buf = readline.get_line_buffer().lstrip()
         toks = buf.split()
         first = not toks or (len(toks) == 1 and not buf.endswith(" "))
-        pool = list(SPECS) if first else words.get(toks[0].lower(), [])
-        hits = [w + " " for w in pool if w.startswith(text)]
+        if first:
+            hits = [w + " " for w in SPECS if w.startswith(text)]
+        else:
+            cmd = toks[0].lower()
+            found = dbc_words(cmd, toks, text)
+            if found is not None:
+                hits = [w for w in found if w.lower().startswith(text.lower())]
+            else:
+                hits = [w + " " for w in words.get(cmd, []) if w.startswith(text)]
         return hits[state] if state < len(hits) else None
 
     return complete
