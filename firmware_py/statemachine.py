@@ -386,7 +386,8 @@ class McuStateMachine:
             self._resume = NodeState.PREOP
             self.state = NodeState.FAULT
             return self._t(Refused(CommandKind.CONFIGURE, reason),
-                           FaultLatched(new, reason, (FaultCause(FaultReason.CONFIG_REFUSED),)), TorqueOff())
+                           FaultLatched(new, reason, (FaultCause(FaultReason.CONFIG_REFUSED),) if new else ()),
+                           TorqueOff())
         assert isinstance(cfg, McuConfig)
         self.config = cfg
         return self._t(ApplyConfig(cfg))
