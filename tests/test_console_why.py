@@ -81,8 +81,12 @@ log stop
     assert (str(v2["Fault"]), v2["Joint"], str(v2["Reason"])) == ("JOINT_BLOCKED", 2, "blocked_transducer")
     assert v2["TickLow"] == k2 % 65536  # its tick is the tick of the SYNC it follows
     assert k_seize <= k2 <= k_seize + 1  # the transducer fires with the seizure: that tick's Encoders frame
-    assert (f"F2: JOINT_BLOCKED at t={k2 / RATE_HZ:.3f} s (tick {k2}): joint 2 blocked: its blocked-joint "
-            f"transducer fired [blocked_transducer]") in out
+    said2 = (f"F2: JOINT_BLOCKED at t={k2 / RATE_HZ:.3f} s (tick {k2}): joint 2 blocked: its blocked-joint "
+             f"transducer fired [blocked_transducer]")
+    lines = out.splitlines()
+    at = next(i for i, ln in enumerate(lines) if ln.startswith("a fault latched on F2 (F2 JOINT_BLOCKED)"))
+    assert lines[at + 1] == f"  {said2}"  # 'run until fault' says what latched it, as 'why' does
+    assert f"  {said2}" in lines[at + 2:]  # ... and 'why 2'
     # the encoder NaN on finger 1 joint 3: SENSOR_FAULT, that joint, no value
     k_nan = _applied(frames, 1, 3, "encoder_nan")
     (d1,) = [(k, v) for k, n, v in frames if n == "FaultDetail_F1"]

@@ -68,6 +68,8 @@ class FingerView:
     """Every ConfigAck, in order."""
     details: list[dict[str, float | None]] = field(default_factory=list)
     """The last FaultDetail frames, in order, each with its full latch tick (``Tick``, TickLow unwrapped)."""
+    details_heard: int = 0
+    """FaultDetail frames heard in all (``details`` keeps the last KEEP_DETAILS)."""
     target: tuple[float, float, float | None] | None = None
     """The TipTarget the console streams: x m, y m, phi rad (None = no θ*), base frame."""
     force: tuple[float, float] | None = None
@@ -173,6 +175,7 @@ class ConsoleCore:
             low = int(v["TickLow"] or 0)
             now = self.tick if self.tick is not None else low
             fv.details.append({**v, "Tick": float(now - (now - low) % TICK_LOW_SPAN)})
+            fv.details_heard += 1
             del fv.details[:-KEEP_DETAILS]
         return res
 
@@ -576,6 +579,12 @@ class ConsoleCore:
                                                                   l=q(d.get("Limit")))
         tick = int(d.get("Tick") or 0)
         return f"F{finger}: {fault} at t={tick / self.rate_hz:.3f} s (tick {tick}): {text} [{reason}]"
+
+    def details_since(self, finger: int, heard: int) -> list[str]:
+        """The finger's FaultDetail frames heard after the first ``heard``, in words (at most the kept ones)."""
+        fv = self.fingers[finger]
+        new = min(fv.details_heard - heard, len(fv.details))
+        return [self.detail_text(finger, d) for d in fv.details[len(fv.details) - new:]] if new > 0 else []
 
     def why_text(self, finger: int, last: int = 5) -> str:
         """The finger's last ``last`` FaultDetail frames in words, and the faults its last Status reports."""

@@ -761,6 +761,7 @@ class Console:
         elif until == "fault":
             fingers = core._targets(a["finger"])
             before = {f: core.faults(f) for f in fingers}
+            heard = {f: core.fingers[f].details_heard for f in fingers}
 
             def pred() -> bool:
                 found[:] = [f"F{f} {core.faults_text(f, core.faults(f) & ~before[f])}" for f in fingers
@@ -792,6 +793,10 @@ class Console:
             self.say(f"{what}{detail} at t={core.now_s:.3f} s (tick {core.tick}): paused at the end of that tick")
         else:
             self.say(f"{what}{detail} at {core.now_s:.3f} s" if self.sim_clock else f"{what}{detail}")
+        if until == "fault":  # what the MCUs said latched it (their FaultDetail frames), as 'why' shows it
+            for f in core._targets(a["finger"]):
+                for line in core.details_since(f, heard[f]):
+                    self.say(f"  {line}")
 
 
 def _read_line(loop: asyncio.AbstractEventLoop, prompt: str) -> asyncio.Future[str]:
