@@ -108,6 +108,36 @@ log stop
         assert faults == str(status["Faults"]) == "JOINT_BLOCKED"
 
 
+def test_a_seizure_its_transducer_misses_is_explained_by_the_residual_with_its_values(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The transducer stuck free, the joint seized, the object moved: the motion residual latches it, after at
+    least its documented 0.1 s of evidence (BlockConfig.detect_s), with the error against its 0.02 rad."""
+    log = tmp_path / "r.log"
+    script = tmp_path / "s.txt"
+    script.write_text(f"""\
+speed max
+arm all
+log start {log}
+inject transducer_stuck 2 2
+inject seize 2 2
+object 5 3 0 1
+run until fault 2
+log stop
+why 2
+""")
+    assert cli.main(["console", "--rig", "--script", str(script)]) == 0
+    out = capsys.readouterr().out
+    frames = _frames(log)
+    k_seize = _applied(frames, 2, 2, "seize")
+    (d,) = [(k, v) for k, n, v in frames if n == "FaultDetail_F2"]
+    k, v = d
+    assert (str(v["Fault"]), v["Joint"], str(v["Reason"])) == ("JOINT_BLOCKED", 2, "blocked_residual")
+    assert k - k_seize >= round(0.1 * RATE_HZ)
+    assert v["Limit"] == pytest.approx(0.02) and v["Value"] >= v["Limit"]
+    assert (f"F2: JOINT_BLOCKED at t={k / RATE_HZ:.3f} s (tick {k}): joint 2 blocked by the motion residual: "
+            f"error {v['Value']:.4f} rad >= 0.0200 rad under torque, still, growing [blocked_residual]") in out
+
+
 def test_watch_and_why_parse_and_refuse_bad_arguments() -> None:
     assert parse_line("watch JointMeasured_F2.Q2 2 7").args == {  # type: ignore[union-attr]
         "every": 2, "count": 7, "signals": ["JointMeasured_F2.Q2"]}
