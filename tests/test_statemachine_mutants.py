@@ -10,12 +10,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cangrip.dbc.enums import Fault, NodeState
+from cangrip.dbc.enums import Fault, FaultReason, NodeState
 from cangrip.firmware_py.gains import GainSet
 from cangrip.firmware_py.statemachine import (
     ApplyConfig,
     CommandKind,
     DriveMode,
+    FaultCause,
     FaultLatched,
     FingerCore,
     Hold,
@@ -255,3 +256,29 @@ def test_clear_after_an_encoder_nan_forgets_the_sensor_fault() -> None:
     for k in range(1, 6):
         out = core.tick(0.012 + 0.004 * k, Q, [False] * 3)
         assert out.state == NodeState.OPERATIONAL and out.faults == Fault(0), k
+
+
+def test_each_latch_names_its_check_and_the_joint_numbered_from_1() -> None:
+    """The causes the node sends as FaultDetail: the watchdog's age against its 0.2 s; a transducer saying
+    blocked while its joint moves at 1 rad/s (>= the documented 0.3 rad/s for 0.04 s); a CLEAR while that
+    transducer still says blocked re-latches both, naming joint 3 (joints are 1..3 on the wire)."""
+    sm = operational(1.0)
+    (latched,) = [a for a in sm.tick(1.25, q_now=Q).actions if isinstance(a, FaultLatched)]
+    assert latched.causes == (FaultCause(FaultReason.WATCHDOG, 0, pytest.approx(0.25), 0.2),)
+    core = FingerCore()
+    core.boot(0.0)
+    core.tick(0.0, Q, [False] * 3)
+    core.on_command(CommandKind.CONFIGURE, None, 0.0)
+    core.on_command(CommandKind.START, None, 0.0)
+    causes: list[FaultCause] = []
+    for k in range(1, 40):  # joint 3 turns at 1 rad/s while its transducer says blocked
+        t = 0.004 * k
+        core.on_command(CommandKind.TARGET, [Q[0], Q[1], Q[2] + t], t)
+        out = core.tick(t, [Q[0], Q[1], Q[2] + t], [False, False, True])
+        causes += [c for a in out.events if isinstance(a, FaultLatched) for c in a.causes]
+    assert [c.reason for c in causes] == [FaultReason.BLOCKED_TRANSDUCER, FaultReason.TRANSDUCER_MOVING]
+    assert causes[0].joint == causes[1].joint == 3
+    assert causes[1].value == pytest.approx(1.0, rel=0.05) and causes[1].limit == 0.3
+    tr = core.on_command(CommandKind.CLEAR, None, 0.2)
+    again = [c for a in tr.actions if isinstance(a, FaultLatched) for c in a.causes]
+    assert again == [FaultCause(FaultReason.STILL_BLOCKED, 3), FaultCause(FaultReason.TRANSDUCER_STILL_WRONG, 3)]
