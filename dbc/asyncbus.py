@@ -171,6 +171,8 @@ class AsyncBus:
             if isinstance(inner, ChannelBus):
                 inner.set_notify(self._notified)
                 self._notified_bus = inner
+                if self._batch_bus is not None and not inner.rx_queue_size:
+                    inner.set_sink(self._sunk)  # this loop's senders deliver straight into the queue
             else:
                 assert isinstance(inner, VirtualBus)
                 self._channel_key = inner.channel_info
@@ -208,6 +210,8 @@ class AsyncBus:
             self._poll_handle = None
         if self._notified_bus is not None and self._notified_bus.notify == self._notified:
             self._notified_bus.set_notify(None)  # (unless another AsyncBus took the bus's hook since)
+        if self._notified_bus is not None and self._notified_bus.sink == self._sunk:
+            self._notified_bus.set_sink(None)
         if self._channel_key is not None:
             with _doorbells_lock:
                 rest = tuple(b for b in _doorbells.get(self._channel_key, ()) if b is not self)
@@ -324,6 +328,22 @@ class AsyncBus:
     def _ring(self) -> None:
         self.stats.doorbells += 1
         self._drain()
+
+    def _sunk(self, msg: can.Message) -> None:
+        """The ChannelBus's direct delivery (a sender in this loop's thread): the frame into the queue."""
+        self.stats.doorbells += 1
+        q = self._rxq
+        if len(q) >= self.rx_queue_size:
+            self.stats.rx_overflow += 1
+            if self.overflow == "drop-newest":
+                return
+            q.popleft()
+        q.append(msg)
+        self.stats.received += 1
+        if len(q) > self.stats.rx_max_depth:
+            self.stats.rx_max_depth = len(q)
+        if self._waiters:
+            self._wake_one()
 
     def _notified(self) -> None:
         """The ChannelBus's wake-up hook: drain now in this loop's thread, else from this loop."""

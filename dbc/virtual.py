@@ -22,12 +22,15 @@ __all__ = [
     "FilteringVirtualBus",
     "Notify",
     "Recorder",
+    "Sink",
     "open_channels",
 ]
 
 Recorder = Callable[[can.Message, float], None]
 #: called with no argument, in the sender's thread, after a frame was queued for the bus
 Notify = Callable[[], None]
+#: takes a frame delivered to the bus by a sender in the sink's own thread (instead of the bus's queue)
+Sink = Callable[[can.Message], None]
 
 
 class _Channel:
@@ -96,6 +99,8 @@ class ChannelBus(can.BusABC):
         self._accept_ids: frozenset[int] | None = None
         self._recorder: Recorder | None = None
         self._notify: Notify | None = None
+        self._sink: Sink | None = None
+        self._sink_thread = 0
         self._rx: collections.deque[can.Message] = collections.deque()
         self._cond = threading.Condition(threading.Lock())
         self._waiting = 0  # threads blocked in recv or in a send waiting for room
@@ -165,6 +170,29 @@ class ChannelBus(can.BusABC):
             raise TypeError(f"set_notify: callback must be callable or None, got {type(callback).__name__}")
         self._notify = callback
 
+    def set_sink(self, callback: Sink | None) -> None:
+        """Hand the frames sent to this bus by senders in the calling thread to ``callback(msg)`` directly.
+
+        The direct delivery of a reader in one thread (an asyncio reader and its event loop): a frame sent
+        to this bus from the thread that set the sink, while the bus's queue is empty, is handed to
+        ``callback`` inside the sender's ``send`` (the copy a queued frame would be, after the filters)
+        instead of being queued and announced; so a node gets every frame of a tick in its own queue
+        without a drain per frame. Frames from other threads, and any frame while older ones are queued,
+        go through the queue and :meth:`set_notify` as before, so each sender's order is kept. Only for
+        an unbounded queue (``rx_queue_size`` 0): the reader bounds its own. None: no sink.
+        """
+        if callback is not None and not callable(callback):
+            raise TypeError(f"set_sink: callback must be callable or None, got {type(callback).__name__}")
+        if callback is not None and self.rx_queue_size:
+            raise ValueError(f"set_sink: {self.channel_info} has a bounded queue ({self.rx_queue_size})")
+        self._sink_thread = threading.get_ident()
+        self._sink = callback
+
+    @property
+    def sink(self) -> Sink | None:
+        """The direct receiver :meth:`set_sink` set (None: none)."""
+        return self._sink
+
     @property
     def notify(self) -> Notify | None:
         """The wake-up hook :meth:`set_notify` set (None: none)."""
@@ -189,6 +217,7 @@ class ChannelBus(can.BusABC):
         name = chan.name
         data = msg.data
         all_sent = True
+        tid = threading.get_ident()
         for bus in chan.buses:
             if bus is self and not self.receive_own_messages:
                 continue
@@ -206,6 +235,10 @@ class ChannelBus(can.BusABC):
                 dlc=msg.dlc, data=None if data is None else bytearray(data), is_fd=msg.is_fd,
                 is_rx=bus is not self, bitrate_switch=msg.bitrate_switch,
                 error_state_indicator=msg.error_state_indicator)
+            sink = bus._sink
+            if sink is not None and bus._sink_thread == tid and not bus._rx:
+                sink(copy)  # the reader's own thread, nothing older queued: straight into its queue
+                continue
             if not bus._put(copy, timeout):
                 all_sent = False
                 continue
@@ -314,6 +347,7 @@ class ChannelBus(can.BusABC):
         if self._open:
             self._open = False
             self._notify = None
+            self._sink = None
             self.stop_recording()
             with _channels_lock:
                 chan = self._chan

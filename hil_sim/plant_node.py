@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import copy
 import math
 import time
 from collections import Counter
@@ -266,6 +267,14 @@ class PlantNode:
         self.summary = PlantSummary(mode=mode, missing_torque=[0] * self.n, extra_torque=[0] * self.n,
                                     fixture=self._fixture)
         self._tasks: set[asyncio.Task[None]] = set()
+        self._warm_kernel()
+
+    def _warm_kernel(self) -> None:
+        """Step a copy of the plant once, so the compiled kernel (numba: its import and its machine code,
+        from the disk cache or compiled) is loaded before the run, not in its first tick: a real-time
+        run's first tick is then not late, and a run's wall time is its loop's. The plant itself is not
+        touched (a deep copy, its random generator's state included)."""
+        copy.deepcopy(self.plant).step(list(self._tau))
 
     # ------------------------------------------------------------------ public
 

@@ -574,6 +574,43 @@ def test_notify_hook_runs_once_per_frame_queued_for_the_bus(vchannel: str) -> No
         rx.shutdown()
 
 
+def test_sink_takes_this_threads_frames_directly_and_keeps_each_senders_order(vchannel: str) -> None:
+    """A sink gets the filtered copies of this thread's sends (nothing queued, no notify); another thread's
+    frames are queued and announced, and while they wait, this thread's frames queue behind them."""
+    tx = make_bus(f"virtual:{vchannel}")
+    rx = make_bus(f"virtual:{vchannel}", can_filters=FILTER_SETS[0])
+    assert isinstance(rx, ChannelBus)
+    sunk: list[can.Message] = []
+    calls: list[int] = []
+    try:
+        rx.set_notify(lambda: calls.append(rx.pending()))
+        rx.set_sink(sunk.append)
+        for arb in (0x101, 0x102, 0x245):
+            tx.send(frame(7, arb))
+        assert [m.arbitration_id for m in sunk] == [0x101, 0x245] and rx.pending() == 0 and calls == []
+        assert all(m.is_rx and m.channel == vchannel and m.data == frame(7).data for m in sunk)
+        t = threading.Thread(target=lambda: tx.send(frame(8, 0x101)))
+        t.start()
+        t.join()
+        assert rx.pending() == 1 and calls == [1] and len(sunk) == 2  # another thread: queued
+        tx.send(frame(9, 0x101))  # this thread, but an older frame waits: behind it in the queue
+        assert [index(m) for m in rx.recv_batch()] == [8, 9] and len(sunk) == 2
+        rx.set_sink(None)
+        tx.send(frame(10, 0x101))
+        assert rx.pending() == 1 and len(sunk) == 2
+        with pytest.raises(TypeError):
+            rx.set_sink(3)  # type: ignore[arg-type]
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+    bounded = make_bus(f"virtual:{vchannel}b", rx_queue_size=4)
+    try:
+        with pytest.raises(ValueError, match="bounded queue"):
+            bounded.set_sink(sunk.append)  # type: ignore[attr-defined]
+    finally:
+        bounded.shutdown()
+
+
 def test_blocking_recv_is_woken_by_a_send_from_another_thread(vchannel: str) -> None:
     rx = make_bus(f"virtual:{vchannel}")
     tx = make_bus(f"virtual:{vchannel}")
