@@ -5,15 +5,17 @@ bus, the candump tap included) for a short simulated time per finger count, afte
 the imports and numba's compilation. The fault of the default scenario (finger 2, joint 2 seizes) is kept
 at half the run; a 1-finger run has none.
 
-Peer measured in the same run: a fixed pure-Python busy loop, timed as wall and CPU, gives the machine's
-load factor (wall / CPU: 1.0 on an idle core; the 2 cores here are shared), so the wall figures can be
-read against it; the CPU figures are what the code costs.
+Measured beside each row, in the same run: the **peer**, python-can and cantools alone moving the frames
+that run put on the bus (``peer_ms``: per frame, cantools encodes it, a python-can ``VirtualBus`` per DBC
+node sends it, every other node's bus is read and cantools decodes what it returns), and the ratio of the
+run's CPU per tick to the peer's; and a fixed pure-Python busy loop, timed as wall and CPU, which gives the
+machine's load factor (wall / CPU: 1.0 on an idle core; the 2 cores here are shared), so the wall figures
+can be read against it; the CPU figures are what the code costs.
 
 The breakdown profiles one run with pyinstrument (sampling, 0.5 ms) and sorts every sample by the node
 task it belongs to (plant, MCUs, host, log tap, transport poll; the log tap records inside each sender's
 bus send, ``SimTimeTap._record``, and gets those samples) and by layer: ``codec`` (dbc/codec.py,
-dbc/e2e.py, cantools), ``bus`` (dbc/transport.py and python-can, the virtual bus' per-receiver deepcopy
-included), ``asyncio`` (the event loop itself), ``compute`` (everything else: estimator, control law, IK,
+dbc/e2e.py, cantools), ``bus`` (dbc/virtual.py, dbc/asyncbus.py, dbc/transport.py and python-can), ``asyncio`` (the event loop itself), ``compute`` (everything else: estimator, control law, IK,
 QP, plant). Shares are scaled to the CPU time per tick of the unprofiled run.
 
     .venv/bin/python benchmarks/bench_system.py                 # 1,2,3,5,8 fingers, 2 s simulated each
@@ -30,6 +32,8 @@ import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
+
+import can
 
 from cangrip.hil_sim.launcher import run_inprocess
 from cangrip.hil_sim.scenario import Scenario, load_scenario
@@ -62,42 +66,52 @@ def load_factor(n: int = 300_000) -> float:
     return (time.perf_counter() - w0) / max(time.process_time() - c0, 1e-9)
 
 
-def run_once(sc: Scenario, out: Path) -> tuple[float, float, int]:
-    """(wall s, CPU s, frames) of one in-process run."""
+def run_once(sc: Scenario, out: Path, keep: list[can.Message] | None = None) -> tuple[float, float, int]:
+    """(wall s, CPU s, frames) of one in-process run; ``keep`` gets the run's frames in log order."""
     c0 = time.process_time()
-    _, wall = asyncio.run(run_inprocess(sc, out, progress=False))
+    _, wall = asyncio.run(run_inprocess(sc, out, progress=False, frames=keep))
     cpu = time.process_time() - c0
     frames = len((out / "run.log").read_text("ascii").splitlines())
     return wall, cpu, frames
 
 
-def bus_floor_ms(frames_per_tick: float, receivers: int, ticks: int = 400) -> tuple[float, float]:
-    """CPU ms per tick of python-can alone moving ``frames_per_tick`` 8-byte frames to ``receivers`` buses.
+def peer_ms(frames: list[can.Message], fingers: int, ticks: int, repeat: int = 3) -> float:
+    """CPU ms per tick of a bare python-can + cantools peer moving the run's frames (least of ``repeat``).
 
-    Bare ``VirtualBus.send`` + ``recv(0)`` on every receiver (no AsyncBus, codec or node): (bytearray
-    payload as python-can builds it, bytes payload as AsyncBus sends it). What python-can's own virtual
-    bus costs for this traffic; the run's FilteringVirtualBus copies each frame only to the receivers
-    whose filters take it (about 1.2 of the 5).
+    One python-can ``VirtualBus`` per node of the DBC (Plant, Host, Finger1..n), each with acceptance
+    filters on the ids the DBC names it a receiver of; per frame, in the run's order: cantools encodes the
+    frame's signal values (decoded from the run's frame beforehand, outside the timing), the sender's bus
+    sends it, every other bus is read with ``recv(0)`` until it is empty, and cantools decodes each frame
+    a bus returns. No computation, no log, no asyncio: what the run's traffic costs the two libraries.
     """
-    import can
+    from cangrip import dbc
 
-    channel = f"floor-{time.perf_counter_ns()}"
-    buses = [can.Bus(interface="virtual", channel=channel) for _ in range(receivers + 1)]
+    db = dbc.load_protocol().db
+    nodes = ["Plant", "Host", *(f"Finger{i}" for i in range(1, fingers + 1))]
+    channel = f"peer-{time.perf_counter_ns()}"
+    filters = {n: [{"can_id": m.frame_id, "can_mask": 0x7FF, "extended": False}
+                   for m in db.messages if n in m.receivers] for n in nodes}
+    buses = {n: can.Bus(interface="virtual", channel=channel, can_filters=filters[n]) for n in nodes}
     try:
-        out = []
-        for payload in (bytearray(8), bytes(8)):
-            msg = can.Message(arbitration_id=0x101, data=bytearray(8), is_extended_id=False)
-            msg.data = payload  # type: ignore[assignment]  # what AsyncBus._send_frozen hands python-can
-            n = round(frames_per_tick * ticks)
+        plan = []
+        for msg in frames:
+            m = db.get_message_by_frame_id(msg.arbitration_id)
+            values = m.decode(bytes(msg.data), decode_choices=False)
+            sender = buses[m.senders[0]]
+            plan.append((m, values, sender, [b for b in buses.values() if b is not sender]))
+        best = float("inf")
+        for _ in range(repeat):
             c0 = time.process_time()
-            for _ in range(n):
-                buses[0].send(msg)
-                for b in buses[1:]:
-                    b.recv(0.0)
-            out.append((time.process_time() - c0) / ticks * 1e3)
-        return out[0], out[1]
+            for m, values, sender, others in plan:
+                sender.send(can.Message(arbitration_id=m.frame_id, data=m.encode(values),
+                                        is_extended_id=False))
+                for b in others:
+                    while (got := b.recv(0.0)) is not None:
+                        db.decode_message(got.arbitration_id, got.data, decode_choices=False)
+            best = min(best, time.process_time() - c0)
+        return best / ticks * 1e3
     finally:
-        for b in buses:
+        for b in buses.values():
             b.shutdown()
 
 
@@ -114,7 +128,7 @@ def _layer(stack: list[str]) -> str:
         path = ident.split("\x00")[1]
         if path.endswith(("dbc/codec.py", "dbc/e2e.py")) or "/cantools/" in path:
             return "codec"
-        if path.endswith("dbc/transport.py") or "/can/" in path:
+        if path.endswith(("dbc/transport.py", "dbc/virtual.py", "dbc/asyncbus.py")) or "/can/" in path:
             return "bus"
     leaf_path = stack[-1].split("\x00")[1] if stack else ""
     return "asyncio" if "/asyncio/" in leaf_path or "selectors" in leaf_path else "compute"
@@ -170,17 +184,26 @@ def main() -> None:
         print(f"simulated {args.sim_s} s per run at {scenario_for(3, 1).control_rate_hz:g} Hz, lockstep, "
               "one process, python-can virtual bus + candump tap")
         print(f"{'fingers':>7} {'frames/tick':>11} {'wall s':>7} {'CPU s':>6} {'sim/wall':>8} "
-              f"{'sim/CPU':>7} {'CPU ms/tick':>11} {'ms/tick/finger':>14} {'load':>5}")
+              f"{'sim/CPU':>7} {'CPU ms/tick':>11} {'ms/tick/finger':>14} {'peer ms/tick':>12} "
+              f"{'ours/peer':>9} {'load':>5}")
         per_tick: dict[int, float] = {}
         for n in counts:
             lf = load_factor()
             sc = scenario_for(n, args.sim_s)
             ticks = round(sc.duration_s * sc.control_rate_hz)
-            wall, cpu, frames = min((run_once(sc, root / f"f{n}-{k}") for k in range(max(args.repeat, 1))),
-                                    key=lambda r: r[1])
+            runs = []
+            for k in range(max(args.repeat, 1)):
+                keep: list[can.Message] = []
+                runs.append((*run_once(sc, root / f"f{n}-{k}", keep), keep))
+            wall, cpu, frames, keep = min(runs, key=lambda r: r[1])
             per_tick[n] = cpu / ticks * 1e3
+            peer = peer_ms(keep, n, ticks)
             print(f"{n:>7} {frames / ticks:>11.1f} {wall:>7.2f} {cpu:>6.2f} {args.sim_s / wall:>8.2f} "
-                  f"{args.sim_s / cpu:>7.2f} {per_tick[n]:>11.3f} {per_tick[n] / n:>14.3f} {lf:>5.2f}")
+                  f"{args.sim_s / cpu:>7.2f} {per_tick[n]:>11.3f} {per_tick[n] / n:>14.3f} {peer:>12.3f} "
+                  f"{per_tick[n] / peer:>9.2f} {lf:>5.2f}")
+        print("peer: python-can VirtualBus + cantools alone moving the run's frames (encode, send, recv(0) on "
+              "every other node's bus with the DBC's receivers as filters, decode); ours/peer: CPU per tick of "
+              "the whole run (nodes' computation and the log included) over the peer's")
         if 8 in counts:
             print("8 fingers: more frames per 4 ms tick than a 1 Mbit/s bus carries in real time; in lockstep "
                   "on the virtual bus the run still completes (simulated time just runs slower)")
@@ -200,12 +223,6 @@ def main() -> None:
                 print(f"{node:>10} " + " ".join(f"{v:>8.3f}" for v in row) + f" {sum(row):>8.3f}")
             tot = [sum(shares.get((nd, la), 0.0) for nd in nodes) * ms for la in LAYERS]
             print(f"{'all':>10} " + " ".join(f"{v:>8.3f}" for v in tot) + f" {sum(tot):>8.3f}")
-            receivers = n + 2  # python-can copies every frame to every other bus: n MCUs + host + plant + tap
-            floor_ba, floor_b = bus_floor_ms(frames / ticks, receivers)
-            print(f"\npeer, same run: python-can alone moving {frames / ticks:.1f} frames/tick to {receivers} "
-                  f"receivers each, as its VirtualBus does without acceptance filters (VirtualBus.send + "
-                  f"recv(0)): {floor_ba:.3f} ms/tick with bytearray payloads, {floor_b:.3f} ms/tick with bytes "
-                  "payloads")
             need = 1e3 / sc.control_rate_hz / 5
             print(f"5x real time needs <= {need:.3f} ms CPU per tick (one core)")
 
