@@ -15,7 +15,8 @@ can be read against it; the CPU figures are what the code costs.
 The breakdown profiles one run with pyinstrument (sampling, 0.5 ms) and sorts every sample by the node
 task it belongs to (plant, MCUs, host, log tap, transport poll; the log tap records inside each sender's
 bus send, ``SimTimeTap._record``, and gets those samples) and by layer: ``codec`` (dbc/codec.py,
-dbc/e2e.py, cantools), ``bus`` (dbc/virtual.py, dbc/asyncbus.py, dbc/transport.py and python-can), ``asyncio`` (the event loop itself), ``compute`` (everything else: estimator, control law, IK,
+dbc/e2e.py, cantools), ``bus`` (dbc/virtual.py, dbc/asyncbus.py, dbc/transport.py and python-can),
+``asyncio`` (the event loop itself), ``compute`` (everything else: estimator, control law, IK,
 QP, plant). Shares are scaled to the CPU time per tick of the unprofiled run.
 
     .venv/bin/python benchmarks/bench_system.py                 # 1,2,3,5,8 fingers, 2 s simulated each
