@@ -108,7 +108,7 @@ def peer_ms(frames: list[can.Message], fingers: int, ticks: int, repeat: int = 3
                                         is_extended_id=False))
                 for b in others:
                     while (got := b.recv(0.0)) is not None:
-                        db.decode_message(got.arbitration_id, got.data, decode_choices=False)
+                        db.decode_message(got.arbitration_id, bytes(got.data), decode_choices=False)
             best = min(best, time.process_time() - c0)
         return best / ticks * 1e3
     finally:
