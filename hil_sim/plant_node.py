@@ -164,6 +164,8 @@ class PlantNode:
     :param expect_host: lockstep: wait for HostTick(k) on host ticks (False for runs without a host).
     :param squeeze_N: initial normal force of each tip, N.
     :param late_threshold_s: real time: a tick starting later than this after its deadline is late, s.
+    :param spin_s: real time: the last part of each tick, s, waited for by yielding event-loop passes
+        rather than a timer (which can wake up to 1 ms late); 0 sleeps on the timer alone.
     :param silent_after: lockstep: after this many consecutive ticks (host ticks for the host) without
         its frame, a node counts as silent and the plant stops waiting for it (its frames still count as
         missing) until it sends again; so a crashed MCU costs ``silent_after`` deadlines, not one per tick.
@@ -181,6 +183,7 @@ class PlantNode:
         expect_host: bool = True,
         squeeze_N: float = DEFAULT_SQUEEZE_N,
         late_threshold_s: float = 0.002,
+        spin_s: float = 0.0015,
         silent_after: int = 3,
         before_tick: Callable[[int], Awaitable[bool]] | None = None,
     ) -> None:
@@ -197,6 +200,9 @@ class PlantNode:
         self.deadline_s = deadline_s
         self.expect_host = expect_host
         self.late_threshold_s = late_threshold_s
+        if not (math.isfinite(spin_s) and spin_s >= 0):
+            raise ValueError(f"PlantNode: spin_s must be a finite number >= 0, got {spin_s!r}")
+        self.spin_s = spin_s
         self.silent_after = silent_after
         #: awaited at the start of each tick k, just before its faults are applied and its SYNC sent (a test
         #: rig holds simulated time there: hil_sim.rig.Gate); False ends the run there, as stop() does
@@ -309,10 +315,22 @@ class PlantNode:
 
     # ------------------------------------------------------------------ the tick loop
 
+    async def _sleep_until(self, target: float) -> None:
+        """Real time: return at ``time.perf_counter()`` ``target`` (s), serving the other tasks meanwhile.
+
+        asyncio's timers wake up late by up to a millisecond (the selector's timeout is in whole ms), so
+        the sleep stops ``spin_s`` short of the deadline and the rest is a yielding wait: one event-loop
+        pass at a time (the nodes' frames are handled in between) until the deadline."""
+        spin = self.spin_s
+        while True:
+            left = target - time.perf_counter()
+            if left <= 0:
+                return
+            await asyncio.sleep(left - spin if left > spin else 0)
+
     async def _loop(self, ctl: AsyncBus, io: AsyncBus) -> None:
-        loop = asyncio.get_running_loop()
         lateness: list[float] = []
-        t0 = loop.time()
+        t0 = time.perf_counter()
         split = io is not ctl
         for k in range(self.n_ticks):
             if self._stop:
@@ -355,9 +373,8 @@ class PlantNode:
                 await self._wait_lockstep()
             else:
                 target = t0 + (k + 1) * self.dt_s
-                delay = target - loop.time()
-                await asyncio.sleep(delay if delay > 0 else 0)
-                late = loop.time() - target
+                await self._sleep_until(target)
+                late = time.perf_counter() - target
                 lateness.append(late)
                 if late > self.late_threshold_s:
                     self.summary.late_ticks += 1

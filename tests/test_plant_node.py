@@ -320,6 +320,25 @@ async def test_realtime_mode_runs_every_tick_and_reports_lateness(vchannel: str)
     assert syncs == list(range(25))
 
 
+async def test_realtime_ticks_never_start_before_their_deadline(vchannel: str) -> None:
+    # the last spin_s of a tick is a yielding wait on the clock: it returns at the deadline, not before
+    sc = scenario(0.1)
+    drv = Driver(holding(sc) + DELTA_NM)
+    s = await run_node(vchannel, sc, drv, mode="realtime", spin_s=0.004)
+    assert s.ticks == 25 and s.lateness_s["p50"] >= 0.0
+
+
+def test_spin_s_must_be_a_finite_non_negative_number() -> None:
+    sc = scenario(0.1)
+    bus = make_bus("virtual:spin-check")
+    try:
+        for bad in (-0.001, math.nan, math.inf):
+            with pytest.raises(ValueError, match="spin_s"):
+                PlantNode(bus, sc, spin_s=bad)
+    finally:
+        bus.shutdown()
+
+
 async def test_stop_ends_the_run_early(vchannel: str) -> None:
     sc = scenario(10.0)
     drv = Driver(holding(sc))
