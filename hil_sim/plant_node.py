@@ -254,9 +254,10 @@ class PlantNode:
         self._ev_kind_raw = {v: k for k, v in next(s for s in ev_info.signals if s.name == "Kind").choices.items()}
         # tick state
         self._tau = np.array(self.grasp.holding_torques, dtype=float)
-        self._got = np.zeros(self.n, dtype=bool)
-        self._misses = np.zeros(self.n, dtype=np.int64)  # consecutive ticks without ActuatorTorque
-        self._silent = np.zeros(self.n, dtype=bool)
+        # per finger, Python lists (read and written per frame: no numpy call per frame or tick)
+        self._got = [False] * self.n
+        self._misses = [0] * self.n  # consecutive ticks without ActuatorTorque
+        self._silent = [False] * self.n
         self._host_misses = 0
         self._host_silent = False
         self._host_needed = False
@@ -340,7 +341,7 @@ class PlantNode:
             if self.plant.object_fixed:
                 self._update_fixture(k)
             host_tick = k % self.host_every == 0
-            self._got[:] = False
+            self._got = [False] * self.n
             self._host_needed = host_tick and self.expect_host and self.mode == "lockstep"
             self._host_done = False
             self._done.clear()
@@ -355,7 +356,7 @@ class PlantNode:
                 await self._send(ctl, sync, "SYNC")
             for i in range(self.n):
                 r = self.plant.sensors(i)
-                f, q, b = r.tip_force_N, r.angles_rad, r.blocked
+                f, q, b = r.tip_force_N.tolist(), r.angles_rad.tolist(), r.blocked
                 await self._send(io, self._enc_force[i].encode({"Fx": f[0], "Fy": f[1]}, timestamp=ts),
                                  "TipForce")
                 await self._send(io, self._enc_encoders[i].encode(
@@ -400,17 +401,23 @@ class PlantNode:
             self.summary.deadline_waits += 1
 
     def _complete(self) -> bool:
-        return bool((self._got | self._silent).all()) and (
-            self._host_done or self._host_silent or not self._host_needed)
+        for got, silent in zip(self._got, self._silent, strict=True):
+            if not (got or silent):
+                return False
+        return self._host_done or self._host_silent or not self._host_needed
 
     def _count_missing(self, host_tick: bool) -> None:
         s = self.summary
-        for i in np.flatnonzero(~self._got):
-            s.missing_torque[int(i)] += 1
-        self._misses = np.where(self._got, 0, self._misses + 1)
-        for i in np.flatnonzero((self._misses >= self.silent_after) & ~self._silent):
-            self._silent[i] = True
-            s.silent.append({"tick": self._tick, "node": f"finger{int(i) + 1}", "silent": True})
+        got, misses, silent = self._got, self._misses, self._silent
+        for i in range(self.n):
+            if got[i]:
+                misses[i] = 0
+                continue
+            s.missing_torque[i] += 1
+            misses[i] += 1
+            if misses[i] >= self.silent_after and not silent[i]:
+                silent[i] = True
+                s.silent.append({"tick": self._tick, "node": f"finger{i + 1}", "silent": True})
         if self._host_needed:
             if self._host_done:
                 self._host_misses = 0
