@@ -292,8 +292,15 @@ class AsyncBus:
         :return: True if sent; False (counted in ``stats.send_failed``) on failure or timeout.
         :raises TransportClosed: the AsyncBus is closed.
         """
-        if self.send_nowait(msg):
-            return True
+        return self.send_nowait(msg) or await self.send_retry(msg, timeout_s)
+
+    async def send_retry(self, msg: can.Message, timeout_s: float = 0.01) -> bool:
+        """The rest of :meth:`send` after a ``send_nowait(msg)`` that returned False: retry until
+        ``timeout_s`` (s) has passed (never on a virtual bus). ``send_nowait(msg) or await
+        send_retry(msg)`` is ``await send(msg)``, without a coroutine per frame when the first try succeeds.
+
+        :raises TransportClosed: the AsyncBus is closed.
+        """
         if self.mode == "doorbell" or timeout_s <= 0:
             return False
         deadline = self._loop.time() + timeout_s

@@ -609,7 +609,7 @@ class McuNode:
                 log.error("F%d: cannot encode %s: %s", self.finger, base, exc)
                 continue
             try:
-                ok = await abus.send(msg, timeout_s=0.002)
+                ok = abus.send_nowait(msg) or await abus.send_retry(msg, timeout_s=0.002)
             except TransportClosed:
                 return
             if ok:

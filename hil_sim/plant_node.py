@@ -486,7 +486,7 @@ class PlantNode:
                 self.summary.event_frames += 1
 
     async def _send(self, ab: AsyncBus, msg: can.Message, base: str) -> None:
-        if await ab.send(msg):
+        if ab.send_nowait(msg) or await ab.send_retry(msg):
             self._sent[base] += 1
         else:
             self.summary.send_failed += 1

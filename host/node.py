@@ -403,7 +403,7 @@ class HostNode:
                     self._future_req = req
                     self._future = loop.run_in_executor(None, req.run)
                 for m in out:
-                    if not await abus.send(m):
+                    if not (abus.send_nowait(m) or await abus.send_retry(m)):
                         self.core.note_send_failed()
         finally:
             await abus.aclose()
