@@ -34,14 +34,37 @@ Sink = Callable[[can.Message], None]
 
 
 class _Channel:
-    """One named channel: its buses in the order they were opened, its recorders (copy-on-write tuples)."""
+    """One named channel: its buses in the order they were opened, its recorders (copy-on-write tuples),
+    and its routes: (arbitration id, extended) -> the receiving buses whose filters take such a frame, in
+    opening order (filled as frames are sent; a new dict whenever a bus joins, leaves, changes its filters
+    or starts or stops recording, so a send that read the old one only fills the old one)."""
 
-    __slots__ = ("buses", "name", "recorders")
+    __slots__ = ("buses", "name", "recorders", "routes")
 
     def __init__(self, name: str) -> None:
         self.name = name
         self.buses: tuple[ChannelBus, ...] = ()
         self.recorders: tuple[ChannelBus, ...] = ()
+        self.routes: dict[tuple[int, bool], tuple[ChannelBus, ...]] = {}
+
+    def route(self, routes: dict[tuple[int, bool], tuple[ChannelBus, ...]], arbitration_id: int,
+              extended: bool) -> tuple[ChannelBus, ...]:
+        """The buses a frame of that id goes to (every bus but recorders, by its filters), stored in
+        ``routes`` (the dict the sender read: never a newer one)."""
+        probe = can.Message(arbitration_id=arbitration_id, is_extended_id=extended, check=False)
+        out = []
+        for bus in self.buses:
+            if bus._recorder is not None:
+                continue
+            ids = bus._accept_ids
+            if ids is not None:
+                if extended or arbitration_id not in ids:
+                    continue
+            elif bus._filters is not None and not bus._matches_filters(probe):
+                continue
+            out.append(bus)
+        routes[(arbitration_id, extended)] = found = tuple(out)
+        return found
 
 
 #: channel name -> its _Channel, while at least one bus is open on it
@@ -55,6 +78,17 @@ def open_channels() -> frozenset[str]:
         return frozenset(_channels)
 
 
+def _exact_ids(filters: Any) -> frozenset[int] | None:
+    """The standard ids of filters that are all exact 11-bit matches, else None."""
+    ids: set[int] = set()
+    for f in filters or ():
+        if f.get("extended") is False and f["can_mask"] & 0x7FF == 0x7FF and 0 <= f["can_id"] <= 0x7FF:
+            ids.add(f["can_id"])
+        else:
+            return None
+    return frozenset(ids) if filters else None
+
+
 class ChannelBus(can.BusABC):
     """An in-process CAN channel: every bus opened on the same ``channel`` name gets the others' frames.
 
@@ -64,7 +98,10 @@ class ChannelBus(can.BusABC):
       ``can_mask`` / optional ``extended``) are applied when a frame is sent, as a controller's hardware
       filter or SocketCAN's kernel filter applies them on arrival: a receiver whose filters reject a frame
       is skipped, and the frame costs it nothing. Frames queued before a filter change stay queued. A set
-      of exact standard ids (the nodes' DBC ids) is checked as one set lookup.
+      of exact standard ids (the nodes' DBC ids) is checked as one set lookup. The receivers of each
+      (id, extended) pair are worked out once and kept until a bus joins, leaves, changes its filters or
+      records (the channel's routes): a send costs per receiver, not per bus on the channel. (Filters
+      depend on the id and the extended flag only, python-can's rule.)
     * **Copies.** Each receiver gets its own ``can.Message``: the sender's slots, ``timestamp`` = the send
       time (``time.time()``, or the frame's own with ``preserve_timestamps``), ``channel`` = the channel
       name, ``is_rx`` True (False on a sender's own copy with ``receive_own_messages``), a ``bytearray``
@@ -118,21 +155,19 @@ class ChannelBus(can.BusABC):
             if chan is None:
                 chan = _channels[name] = _Channel(name)
             chan.buses = (*chan.buses, self)
+            chan.routes = {}
             self._chan = chan
             self._open = True
 
     # ---------------------------------------------------------------- filters
 
     def _apply_filters(self, filters: Any) -> None:
-        """Precompute a set of exact standard ids when every filter is one (the common case: a node's DBC ids)."""
-        ids: set[int] = set()
-        for f in filters or ():
-            if f.get("extended") is False and f["can_mask"] & 0x7FF == 0x7FF and 0 <= f["can_id"] <= 0x7FF:
-                ids.add(f["can_id"])
-            else:
-                self._accept_ids = None
-                return
-        self._accept_ids = frozenset(ids) if filters else None
+        """Precompute a set of exact standard ids when every filter is one (the common case: a node's DBC
+        ids); the channel's routes are computed afresh."""
+        self._accept_ids = _exact_ids(filters)
+        chan = getattr(self, "_chan", None)  # (None while BusABC.__init__ sets the first filters)
+        if chan is not None:
+            chan.routes = {}
 
     def _matches_filters(self, msg: can.Message) -> bool:
         ids = self._accept_ids
@@ -151,12 +186,14 @@ class ChannelBus(can.BusABC):
         with _channels_lock:
             chan = self._chan
             chan.recorders = (*(b for b in chan.recorders if b is not self), self)
+            chan.routes = {}
 
     def stop_recording(self) -> None:
         """Stop handing frames to the recorder (idempotent); the bus stays out of the channel's deliveries."""
         with _channels_lock:
             chan = self._chan
             chan.recorders = tuple(b for b in chan.recorders if b is not self)
+            chan.routes = {}
 
     def set_notify(self, callback: Notify | None) -> None:
         """Call ``callback()`` after each frame queued for this bus (None: no more calls).
@@ -218,16 +255,13 @@ class ChannelBus(can.BusABC):
         data = msg.data
         all_sent = True
         tid = threading.get_ident()
-        for bus in chan.buses:
+        routes = chan.routes
+        key = (msg.arbitration_id, msg.is_extended_id)
+        receivers = routes.get(key)
+        if receivers is None:
+            receivers = chan.route(routes, *key)
+        for bus in receivers:
             if bus is self and not self.receive_own_messages:
-                continue
-            if bus._recorder is not None:
-                continue
-            ids = bus._accept_ids
-            if ids is not None:
-                if msg.is_extended_id or msg.arbitration_id not in ids:
-                    continue
-            elif bus._filters is not None and not bus._matches_filters(msg):
                 continue
             copy = can.Message(
                 timestamp=timestamp, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
@@ -352,6 +386,7 @@ class ChannelBus(can.BusABC):
             with _channels_lock:
                 chan = self._chan
                 chan.buses = tuple(b for b in chan.buses if b is not self)
+                chan.routes = {}
                 if not chan.buses and _channels.get(chan.name) is chan:
                     del _channels[chan.name]
             with self._cond:

@@ -611,6 +611,40 @@ def test_sink_takes_this_threads_frames_directly_and_keeps_each_senders_order(vc
         bounded.shutdown()
 
 
+def test_routes_follow_filter_changes_new_buses_and_recorders(vchannel: str) -> None:
+    """The channel's per-id routes are rebuilt on every change: after a first send of an id fixed its
+    route, a filter change, a bus that joins, a recorder that starts and a bus that leaves all apply to the
+    next send of that id (each receiver's queue is the truth)."""
+    tx = make_bus(f"virtual:{vchannel}")
+    a = make_bus(f"virtual:{vchannel}", can_filters=FILTER_SETS[0])  # takes 0x101, 0x245
+    b = make_bus(f"virtual:{vchannel}")
+    assert isinstance(a, ChannelBus) and isinstance(b, ChannelBus)
+    late: ChannelBus | None = None
+    try:
+        tx.send(frame(0, 0x101))
+        assert (a.pending(), b.pending()) == (1, 1)
+        a.set_filters([{"can_id": 0x300, "can_mask": 0x7FF, "extended": False}])
+        tx.send(frame(1, 0x101))
+        assert (a.pending(), b.pending()) == (1, 2)  # a no longer takes 0x101
+        late = ChannelBus(vchannel)  # joins after the route was fixed
+        tx.send(frame(2, 0x101))
+        assert (a.pending(), b.pending(), late.pending()) == (1, 3, 1)
+        seen: list[int] = []
+        b.start_recording(lambda m, _t: seen.append(index(m)))
+        tx.send(frame(3, 0x101))
+        assert (b.pending(), late.pending(), seen) == (3, 2, [3])  # a recorder gets no copy
+        late.shutdown()
+        tx.send(frame(4, 0x101))
+        assert seen == [3, 4] and late.pending() == 0
+        a.set_filters(None)  # takes everything again
+        tx.send(frame(5, 0x101))
+        assert a.pending() == 2
+    finally:
+        for bus in (tx, a, b, late):
+            if bus is not None:
+                bus.shutdown()
+
+
 def test_blocking_recv_is_woken_by_a_send_from_another_thread(vchannel: str) -> None:
     rx = make_bus(f"virtual:{vchannel}")
     tx = make_bus(f"virtual:{vchannel}")
