@@ -321,13 +321,15 @@ class PlantNode:
 
         asyncio's timers wake up late by up to a millisecond (the selector's timeout is in whole ms), so
         the sleep stops ``spin_s`` short of the deadline and the rest is a yielding wait: one event-loop
-        pass at a time (the nodes' frames are handled in between) until the deadline."""
+        pass at a time (the nodes' frames are handled in between) until the deadline. It yields at least
+        once, also past the deadline: the nodes answer the tick's frames before it is integrated."""
         spin = self.spin_s
+        left = target - time.perf_counter()
         while True:
+            await asyncio.sleep(left - spin if left > spin else 0)
             left = target - time.perf_counter()
             if left <= 0:
                 return
-            await asyncio.sleep(left - spin if left > spin else 0)
 
     async def _loop(self, ctl: AsyncBus, io: AsyncBus) -> None:
         lateness: list[float] = []
