@@ -322,7 +322,8 @@ class PlantNode:
         asyncio's timers wake up late by up to a millisecond (the selector's timeout is in whole ms), so
         the sleep stops ``spin_s`` short of the deadline and the rest is a yielding wait: one event-loop
         pass at a time (the nodes' frames are handled in between) until the deadline. It yields at least
-        once, also past the deadline: the nodes answer the tick's frames before it is integrated."""
+        once, also past the deadline (a late tick); the caller then gives the answers to the tick's frames
+        that are on their way (the MCUs answered, the plant's reader has not run yet) two more passes."""
         spin = self.spin_s
         left = target - time.perf_counter()
         while True:
@@ -377,6 +378,10 @@ class PlantNode:
             else:
                 target = t0 + (k + 1) * self.dt_s
                 await self._sleep_until(target)
+                for _ in range(2):  # a late tick: the answers already on their way are taken first
+                    if self._complete():
+                        break
+                    await asyncio.sleep(0)
                 late = time.perf_counter() - target
                 lateness.append(late)
                 if late > self.late_threshold_s:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import copy
 import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -326,6 +327,21 @@ async def test_realtime_ticks_never_start_before_their_deadline(vchannel: str) -
     drv = Driver(holding(sc) + DELTA_NM)
     s = await run_node(vchannel, sc, drv, mode="realtime", spin_s=0.004)
     assert s.ticks == 25 and s.lateness_s["p50"] >= 0.0
+
+
+async def test_a_late_realtime_tick_still_gets_the_answers_to_its_frames(vchannel: str) -> None:
+    # every tick starts after its deadline (the hook blocks for more than a period): the plant must still
+    # let the MCUs answer the tick's sensor frames before integrating it, so no torque is missing
+    sc = scenario(0.1)
+    drv = Driver(holding(sc) + DELTA_NM)
+
+    async def block(_k: int) -> bool:
+        time.sleep(1.5 / sc.control_rate_hz)  # a blocking 1.5 periods: the tick is late, whatever the clock
+        return True
+
+    s = await run_node(vchannel, sc, drv, mode="realtime", before_tick=block)
+    assert s.ticks == 25 and s.late_ticks >= 24
+    assert s.missing_torque == [0, 0, 0]
 
 
 def test_spin_s_must_be_a_finite_non_negative_number() -> None:
