@@ -33,11 +33,13 @@ import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import can
 
 from cangrip.hil_sim.launcher import run_inprocess
 from cangrip.hil_sim.scenario import Scenario, load_scenario
+from cangrip.hil_sim.wiring import Wiring
 
 NODES = {
     "McuNode.run": "MCUs",
@@ -67,13 +69,29 @@ def load_factor(n: int = 300_000) -> float:
     return (time.perf_counter() - w0) / max(time.process_time() - c0, 1e-9)
 
 
-def run_once(sc: Scenario, out: Path, keep: list[can.Message] | None = None) -> tuple[float, float, int]:
-    """(wall s, CPU s, frames) of one in-process run; ``keep`` gets the run's frames in log order."""
-    c0 = time.process_time()
-    _, wall = asyncio.run(run_inprocess(sc, out, progress=False, frames=keep))
-    cpu = time.process_time() - c0
+def run_once(sc: Scenario, out: Path, keep: list[can.Message] | None = None) -> tuple[float, float, float, int]:
+    """(loop wall s, loop CPU s, whole-run CPU s, frames) of one in-process run; ``keep`` gets the run's
+    frames in log order. The loop is the plant's run, from its first tick to its last (every node runs in
+    it: they are tasks of the same loop); the rest of the run is building the nodes and the outputs."""
+    loop_cpu: list[float] = []
+    plain = Wiring.run_plant
+
+    async def timed(self: Wiring) -> tuple[Any, float]:
+        c0 = time.process_time()
+        try:
+            return await plain(self)
+        finally:
+            loop_cpu.append(time.process_time() - c0)
+
+    Wiring.run_plant = timed  # type: ignore[method-assign]  # a measurement around the real method
+    try:
+        c0 = time.process_time()
+        _, wall = asyncio.run(run_inprocess(sc, out, progress=False, frames=keep))
+        cpu = time.process_time() - c0
+    finally:
+        Wiring.run_plant = plain  # type: ignore[method-assign]
     frames = len((out / "run.log").read_text("ascii").splitlines())
-    return wall, cpu, frames
+    return wall, loop_cpu[0], cpu, frames
 
 
 def peer_ms(frames: list[can.Message], fingers: int, ticks: int, repeat: int = 3) -> float:
@@ -184,7 +202,7 @@ def main() -> None:
         run_once(scenario_for(3, 0.1), root / "warm")  # imports, numba compile, DBC parse
         print(f"simulated {args.sim_s} s per run at {scenario_for(3, 1).control_rate_hz:g} Hz, lockstep, "
               "one process, python-can virtual bus + candump tap")
-        print(f"{'fingers':>7} {'frames/tick':>11} {'wall s':>7} {'CPU s':>6} {'sim/wall':>8} "
+        print(f"{'fingers':>7} {'frames/tick':>11} {'wall s':>7} {'CPU s':>6} {'setup s':>7} {'sim/wall':>8} "
               f"{'sim/CPU':>7} {'CPU ms/tick':>11} {'ms/tick/finger':>14} {'peer ms/tick':>12} "
               f"{'ours/peer':>9} {'load':>5}")
         per_tick: dict[int, float] = {}
@@ -196,15 +214,18 @@ def main() -> None:
             for k in range(max(args.repeat, 1)):
                 keep: list[can.Message] = []
                 runs.append((*run_once(sc, root / f"f{n}-{k}", keep), keep))
-            wall, cpu, frames, keep = min(runs, key=lambda r: r[1])
+            wall, cpu, whole, frames, keep = min(runs, key=lambda r: r[1])
             per_tick[n] = cpu / ticks * 1e3
             peer = peer_ms(keep, n, ticks)
-            print(f"{n:>7} {frames / ticks:>11.1f} {wall:>7.2f} {cpu:>6.2f} {args.sim_s / wall:>8.2f} "
+            print(f"{n:>7} {frames / ticks:>11.1f} {wall:>7.2f} {cpu:>6.2f} {whole - cpu:>7.2f} "
+                  f"{args.sim_s / wall:>8.2f} "
                   f"{args.sim_s / cpu:>7.2f} {per_tick[n]:>11.3f} {per_tick[n] / n:>14.3f} {peer:>12.3f} "
                   f"{per_tick[n] / peer:>9.2f} {lf:>5.2f}")
+        print("wall s, CPU s: the loop (the plant's first tick to its last, every node in it); setup s: the CPU "
+              "of the rest of the run (building the nodes, the outputs)")
         print("peer: python-can VirtualBus + cantools alone moving the run's frames (encode, send, recv(0) on "
-              "every other node's bus with the DBC's receivers as filters, decode); ours/peer: CPU per tick of "
-              "the whole run (nodes' computation and the log included) over the peer's")
+              "every other node's bus with the DBC's receivers as filters, decode); ours/peer: the loop's CPU "
+              "per tick (nodes' computation and the log included) over the peer's")
         if 8 in counts:
             print("8 fingers: more frames per 4 ms tick than a 1 Mbit/s bus carries in real time; in lockstep "
                   "on the virtual bus the run still completes (simulated time just runs slower)")
@@ -212,7 +233,7 @@ def main() -> None:
             n = args.profile_fingers
             sc = scenario_for(n, args.sim_s)
             ticks = round(sc.duration_s * sc.control_rate_hz)
-            _, cpu, frames = run_once(sc, root / "ref")
+            _, _, cpu, frames = run_once(sc, root / "ref")
             shares, _, _ = breakdown(sc, root / "prof")
             ms = cpu / ticks * 1e3
             print(f"\nper-tick CPU cost by node and layer, {n} fingers (pyinstrument shares x {ms:.3f} ms/tick "
