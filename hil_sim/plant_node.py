@@ -49,6 +49,9 @@ from cangrip.hil_sim.scenario import Scenario
 
 Mode = Literal["lockstep", "realtime"]
 
+#: real time: the longest blocking nap between two event-loop passes of a tick's last ``spin_s``, s
+_NAP_S = 1e-4
+
 #: plant event kinds that are faults (the rest are physics: contacts, slips, drops, ...)
 _PHYSICS_KINDS = frozenset({"contact_made", "contact_lost", "slip_start", "slip_end", "joint_breakaway",
                             "joint_restick", "dropped", "regrasped", "nonfinite_command"})
@@ -321,13 +324,20 @@ class PlantNode:
 
         asyncio's timers wake up late by up to a millisecond (the selector's timeout is in whole ms), so
         the sleep stops ``spin_s`` short of the deadline and the rest is a yielding wait: one event-loop
-        pass at a time (the nodes' frames are handled in between) until the deadline. It yields at least
+        pass at a time (the nodes' frames are handled in between), each followed by a nap of at most
+        0.1 ms (so the wait does not take a core from the other processes), until the deadline. It yields at least
         once, also past the deadline (a late tick); the caller then gives the answers to the tick's frames
         that are on their way (the MCUs answered, the plant's reader has not run yet) two more passes."""
         spin = self.spin_s
         left = target - time.perf_counter()
         while True:
-            await asyncio.sleep(left - spin if left > spin else 0)
+            if left > spin:
+                await asyncio.sleep(left - spin)
+            else:
+                await asyncio.sleep(0)
+                left = target - time.perf_counter()
+                if left > 0:  # a nap of at most 0.1 ms: the core is left to the other processes meanwhile
+                    time.sleep(min(left, _NAP_S))
             left = target - time.perf_counter()
             if left <= 0:
                 return
