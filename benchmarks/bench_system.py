@@ -188,6 +188,31 @@ def breakdown(sc: Scenario, out: Path) -> tuple[dict[tuple[str, str], float], fl
     return {k: v / total for k, v in shares.items()}, session.cpu_time, session.duration
 
 
+def calls_per_tick(sc: Scenario, out: Path) -> float:
+    """Python function calls per tick of one run's loop (cProfile's count, C functions included): the same
+    on an idle and on a loaded machine, so two trees can be compared on shared cores."""
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    plain = Wiring.run_plant
+
+    async def counted(self: Wiring) -> tuple[Any, float]:
+        prof.enable()
+        try:
+            return await plain(self)
+        finally:
+            prof.disable()
+
+    Wiring.run_plant = counted  # type: ignore[method-assign]  # a measurement around the real method
+    try:
+        asyncio.run(run_inprocess(sc, out, progress=False))
+    finally:
+        Wiring.run_plant = plain  # type: ignore[method-assign]
+    total: int = pstats.Stats(prof).total_calls  # type: ignore[attr-defined]
+    return total / round(sc.duration_s * sc.control_rate_hz)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fingers", default="1,2,3,5,8", help="comma-separated finger counts")
@@ -247,6 +272,9 @@ def main() -> None:
             print(f"{'all':>10} " + " ".join(f"{v:>8.3f}" for v in tot) + f" {sum(tot):>8.3f}")
             need = 1e3 / sc.control_rate_hz / 5
             print(f"5x real time needs <= {need:.3f} ms CPU per tick (one core)")
+            calls = calls_per_tick(sc, root / "calls")
+            print(f"function calls per tick of the loop, {n} fingers (cProfile; independent of the load): "
+                  f"{calls:.0f}")
 
 
 if __name__ == "__main__":
