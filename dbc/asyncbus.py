@@ -171,6 +171,8 @@ class AsyncBus:
             if isinstance(inner, ChannelBus):
                 inner.set_notify(self._notified)
                 self._notified_bus = inner
+                if self._batch_bus is not None and not inner.rx_queue_size:
+                    inner.set_sink(self._sunk)  # this loop's senders deliver straight into the queue
             else:
                 assert isinstance(inner, VirtualBus)
                 self._channel_key = inner.channel_info
@@ -208,6 +210,8 @@ class AsyncBus:
             self._poll_handle = None
         if self._notified_bus is not None and self._notified_bus.notify == self._notified:
             self._notified_bus.set_notify(None)  # (unless another AsyncBus took the bus's hook since)
+        if self._notified_bus is not None and self._notified_bus.sink == self._sunk:
+            self._notified_bus.set_sink(None)
         if self._channel_key is not None:
             with _doorbells_lock:
                 rest = tuple(b for b in _doorbells.get(self._channel_key, ()) if b is not self)
@@ -288,8 +292,15 @@ class AsyncBus:
         :return: True if sent; False (counted in ``stats.send_failed``) on failure or timeout.
         :raises TransportClosed: the AsyncBus is closed.
         """
-        if self.send_nowait(msg):
-            return True
+        return self.send_nowait(msg) or await self.send_retry(msg, timeout_s)
+
+    async def send_retry(self, msg: can.Message, timeout_s: float = 0.01) -> bool:
+        """The rest of :meth:`send` after a ``send_nowait(msg)`` that returned False: retry until
+        ``timeout_s`` (s) has passed (never on a virtual bus). ``send_nowait(msg) or await
+        send_retry(msg)`` is ``await send(msg)``, without a coroutine per frame when the first try succeeds.
+
+        :raises TransportClosed: the AsyncBus is closed.
+        """
         if self.mode == "doorbell" or timeout_s <= 0:
             return False
         deadline = self._loop.time() + timeout_s
@@ -324,6 +335,22 @@ class AsyncBus:
     def _ring(self) -> None:
         self.stats.doorbells += 1
         self._drain()
+
+    def _sunk(self, msg: can.Message) -> None:
+        """The ChannelBus's direct delivery (a sender in this loop's thread): the frame into the queue."""
+        self.stats.doorbells += 1
+        q = self._rxq
+        if len(q) >= self.rx_queue_size:
+            self.stats.rx_overflow += 1
+            if self.overflow == "drop-newest":
+                return
+            q.popleft()
+        q.append(msg)
+        self.stats.received += 1
+        if len(q) > self.stats.rx_max_depth:
+            self.stats.rx_max_depth = len(q)
+        if self._waiters:
+            self._wake_one()
 
     def _notified(self) -> None:
         """The ChannelBus's wake-up hook: drain now in this loop's thread, else from this loop."""

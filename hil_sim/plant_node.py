@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import copy
 import math
 import time
 from collections import Counter
@@ -47,6 +48,9 @@ from cangrip.hil_sim.plant_map import (
 from cangrip.hil_sim.scenario import Scenario
 
 Mode = Literal["lockstep", "realtime"]
+
+#: real time: the longest blocking nap between two event-loop passes of a tick's last ``spin_s``, s
+_NAP_S = 1e-4
 
 #: plant event kinds that are faults (the rest are physics: contacts, slips, drops, ...)
 _PHYSICS_KINDS = frozenset({"contact_made", "contact_lost", "slip_start", "slip_end", "joint_breakaway",
@@ -163,6 +167,8 @@ class PlantNode:
     :param expect_host: lockstep: wait for HostTick(k) on host ticks (False for runs without a host).
     :param squeeze_N: initial normal force of each tip, N.
     :param late_threshold_s: real time: a tick starting later than this after its deadline is late, s.
+    :param spin_s: real time: the last part of each tick, s, waited for by yielding event-loop passes
+        rather than a timer (which can wake up to 1 ms late); 0 sleeps on the timer alone.
     :param silent_after: lockstep: after this many consecutive ticks (host ticks for the host) without
         its frame, a node counts as silent and the plant stops waiting for it (its frames still count as
         missing) until it sends again; so a crashed MCU costs ``silent_after`` deadlines, not one per tick.
@@ -180,6 +186,7 @@ class PlantNode:
         expect_host: bool = True,
         squeeze_N: float = DEFAULT_SQUEEZE_N,
         late_threshold_s: float = 0.002,
+        spin_s: float = 0.0015,
         silent_after: int = 3,
         before_tick: Callable[[int], Awaitable[bool]] | None = None,
     ) -> None:
@@ -196,6 +203,9 @@ class PlantNode:
         self.deadline_s = deadline_s
         self.expect_host = expect_host
         self.late_threshold_s = late_threshold_s
+        if not (math.isfinite(spin_s) and spin_s >= 0):
+            raise ValueError(f"PlantNode: spin_s must be a finite number >= 0, got {spin_s!r}")
+        self.spin_s = spin_s
         self.silent_after = silent_after
         #: awaited at the start of each tick k, just before its faults are applied and its SYNC sent (a test
         #: rig holds simulated time there: hil_sim.rig.Gate); False ends the run there, as stop() does
@@ -247,9 +257,10 @@ class PlantNode:
         self._ev_kind_raw = {v: k for k, v in next(s for s in ev_info.signals if s.name == "Kind").choices.items()}
         # tick state
         self._tau = np.array(self.grasp.holding_torques, dtype=float)
-        self._got = np.zeros(self.n, dtype=bool)
-        self._misses = np.zeros(self.n, dtype=np.int64)  # consecutive ticks without ActuatorTorque
-        self._silent = np.zeros(self.n, dtype=bool)
+        # per finger, Python lists (read and written per frame: no numpy call per frame or tick)
+        self._got = [False] * self.n
+        self._misses = [0] * self.n  # consecutive ticks without ActuatorTorque
+        self._silent = [False] * self.n
         self._host_misses = 0
         self._host_silent = False
         self._host_needed = False
@@ -266,6 +277,14 @@ class PlantNode:
         self.summary = PlantSummary(mode=mode, missing_torque=[0] * self.n, extra_torque=[0] * self.n,
                                     fixture=self._fixture)
         self._tasks: set[asyncio.Task[None]] = set()
+        self._warm_kernel()
+
+    def _warm_kernel(self) -> None:
+        """Step a copy of the plant once, so the compiled kernel (numba: its import and its machine code,
+        from the disk cache or compiled) is loaded before the run, not in its first tick: a real-time
+        run's first tick is then not late, and a run's wall time is its loop's. The plant itself is not
+        touched (a deep copy, its random generator's state included)."""
+        copy.deepcopy(self.plant).step(list(self._tau))
 
     # ------------------------------------------------------------------ public
 
@@ -300,10 +319,32 @@ class PlantNode:
 
     # ------------------------------------------------------------------ the tick loop
 
+    async def _sleep_until(self, target: float) -> None:
+        """Real time: return at ``time.perf_counter()`` ``target`` (s), serving the other tasks meanwhile.
+
+        asyncio's timers wake up late by up to a millisecond (the selector's timeout is in whole ms), so
+        the sleep stops ``spin_s`` short of the deadline and the rest is a yielding wait: one event-loop
+        pass at a time (the nodes' frames are handled in between), each followed by a nap of at most
+        0.1 ms (so the wait does not take a core from the other processes), until the deadline. It yields at least
+        once, also past the deadline (a late tick); the caller then gives the answers to the tick's frames
+        that are on their way (the MCUs answered, the plant's reader has not run yet) two more passes."""
+        spin = self.spin_s
+        left = target - time.perf_counter()
+        while True:
+            if left > spin:
+                await asyncio.sleep(left - spin)
+            else:
+                await asyncio.sleep(0)
+                left = target - time.perf_counter()
+                if left > 0:  # a nap of at most 0.1 ms: the core is left to the other processes meanwhile
+                    time.sleep(min(left, _NAP_S))
+            left = target - time.perf_counter()
+            if left <= 0:
+                return
+
     async def _loop(self, ctl: AsyncBus, io: AsyncBus) -> None:
-        loop = asyncio.get_running_loop()
         lateness: list[float] = []
-        t0 = loop.time()
+        t0 = time.perf_counter()
         split = io is not ctl
         for k in range(self.n_ticks):
             if self._stop:
@@ -313,7 +354,7 @@ class PlantNode:
             if self.plant.object_fixed:
                 self._update_fixture(k)
             host_tick = k % self.host_every == 0
-            self._got[:] = False
+            self._got = [False] * self.n
             self._host_needed = host_tick and self.expect_host and self.mode == "lockstep"
             self._host_done = False
             self._done.clear()
@@ -328,7 +369,7 @@ class PlantNode:
                 await self._send(ctl, sync, "SYNC")
             for i in range(self.n):
                 r = self.plant.sensors(i)
-                f, q, b = r.tip_force_N, r.angles_rad, r.blocked
+                f, q, b = r.tip_force_N.tolist(), r.angles_rad.tolist(), r.blocked
                 await self._send(io, self._enc_force[i].encode({"Fx": f[0], "Fy": f[1]}, timestamp=ts),
                                  "TipForce")
                 await self._send(io, self._enc_encoders[i].encode(
@@ -346,9 +387,12 @@ class PlantNode:
                 await self._wait_lockstep()
             else:
                 target = t0 + (k + 1) * self.dt_s
-                delay = target - loop.time()
-                await asyncio.sleep(delay if delay > 0 else 0)
-                late = loop.time() - target
+                await self._sleep_until(target)
+                for _ in range(2):  # a late tick: the answers already on their way are taken first
+                    if self._complete():
+                        break
+                    await asyncio.sleep(0)
+                late = time.perf_counter() - target
                 lateness.append(late)
                 if late > self.late_threshold_s:
                     self.summary.late_ticks += 1
@@ -374,17 +418,23 @@ class PlantNode:
             self.summary.deadline_waits += 1
 
     def _complete(self) -> bool:
-        return bool((self._got | self._silent).all()) and (
-            self._host_done or self._host_silent or not self._host_needed)
+        for got, silent in zip(self._got, self._silent, strict=True):
+            if not (got or silent):
+                return False
+        return self._host_done or self._host_silent or not self._host_needed
 
     def _count_missing(self, host_tick: bool) -> None:
         s = self.summary
-        for i in np.flatnonzero(~self._got):
-            s.missing_torque[int(i)] += 1
-        self._misses = np.where(self._got, 0, self._misses + 1)
-        for i in np.flatnonzero((self._misses >= self.silent_after) & ~self._silent):
-            self._silent[i] = True
-            s.silent.append({"tick": self._tick, "node": f"finger{int(i) + 1}", "silent": True})
+        got, misses, silent = self._got, self._misses, self._silent
+        for i in range(self.n):
+            if got[i]:
+                misses[i] = 0
+                continue
+            s.missing_torque[i] += 1
+            misses[i] += 1
+            if misses[i] >= self.silent_after and not silent[i]:
+                silent[i] = True
+                s.silent.append({"tick": self._tick, "node": f"finger{i + 1}", "silent": True})
         if self._host_needed:
             if self._host_done:
                 self._host_misses = 0
@@ -453,7 +503,7 @@ class PlantNode:
                 self.summary.event_frames += 1
 
     async def _send(self, ab: AsyncBus, msg: can.Message, base: str) -> None:
-        if await ab.send(msg):
+        if ab.send_nowait(msg) or await ab.send_retry(msg):
             self._sent[base] += 1
         else:
             self.summary.send_failed += 1
