@@ -279,6 +279,14 @@ FINGER: tuple[Msg, ...] = (
         (Sig("State", 0, 8, maximum=5, choices=NODE_STATE),
          Sig("Faults", 8, 16, maximum=0x01FF, choices=FAULTS, bitfield=True, comment="latched faults")),
         comment="CANopen-like heartbeat; State boot = the boot-up frame"),
+    # SecOC companion frame (dbc/secoc.py, docs/security.md): sent by the host right after each command frame
+    # it authenticates when authentication is on; no E2E header of its own (the MAC covers the command)
+    Msg("Auth", 15, 8, "Host", ("Finger",), 0,
+        (Sig("Cmd", 0, 5, minimum=1, maximum=31, comment="command number (id & 31) of the frame authenticated"),
+         Sig("Sender", 5, 3, maximum=7, comment="freshness sender slot: 0 = host, 1 = console"),
+         Sig("Freshness", 8, 16, maximum=0xFFFF, comment="low 16 bits of the sender's message counter"),
+         Sig("MAC", 24, 40, comment="AES-CMAC over data ID, payload, full freshness; leftmost 40 bits")),
+        comment="SecOC authenticator of the host command frame just sent (classic profile)"),
 )
 
 

@@ -34,6 +34,7 @@ from cangrip.dbc import (
 )
 from cangrip.dbc.asyncbus import AsyncBus, TransportClosed
 from cangrip.dbc.enums import FAULT_REASON_FAULT, FaultReason, NodeState
+from cangrip.dbc.secoc import AuthReason, Security, Verifier
 from cangrip.firmware_py.estimator import KalmanBackend
 from cangrip.firmware_py.kinematics import fk
 from cangrip.firmware_py.statemachine import (
@@ -242,10 +243,17 @@ class McuProgram:
                 self._event(f"E2E_ERRORS {rej.name} {rej.reason.value} {rej.detail}")
                 self._detail(FaultCause(E2E_ERROR_CAUSES[rej.reason]))
 
+    def on_auth_rejected(self, reason: AuthReason) -> None:
+        """Count an authenticated frame that failed (by reason, beside the codec's reasons); latches nothing:
+        a frame anyone on the bus can send must not change the finger's state."""
+        self.summary.rejected[reason.value] += 1
+
     def on_accepted(self, acc: Accepted) -> list[Out]:
         """Handle one accepted frame; returns the frames to send now, in order."""
         self.summary.accepted[acc.base] += 1
         base = acc.base
+        if base == "Auth":  # the verifier took it (the receiver accepts it only to count it)
+            return []
         if base == "SYNC":
             return self._with_details(self._on_sync(int(acc.values["Tick"] or 0)))
         if base == "Encoders":
@@ -591,6 +599,7 @@ class McuNode:
         *,
         proto: Protocol | None = None,
         config: NodeConfig | None = None,
+        security: Security | None = None,
     ) -> None:
         self.proto = proto or dbc.load_protocol()
         if not (isinstance(finger, int) and 1 <= finger <= self.proto.max_fingers):
@@ -599,6 +608,17 @@ class McuNode:
         self.finger = finger
         self.program = McuProgram(self.proto, finger, config)
         accept = self.proto.names(MCU_FRAMES, [finger]) | {"SYNC"}
+        #: authenticated commands (dbc/secoc.py): every host command frame is held until the Auth frame that
+        #: verifies it; None: commands are taken as E2E alone
+        self.verifier: Verifier | None = None
+        self._auth_id = -1
+        if security is not None:
+            protected = {self.proto.info(b, finger).frame_id: (self.proto.info(b, finger).frame_id & 0x1F, b)
+                         for b in HOST_FRAMES}
+            key = security.keys.key(f"finger{finger}")  # the only key this MCU holds
+            self.verifier = Verifier(key, security.epoch, protected, security.profile, finger, security.nvm)
+            self._auth_id = self.proto.info("Auth", finger).frame_id
+            accept |= {self.proto.name("Auth", finger)}
         self.receiver = self.proto.receiver(accept)
         #: DBC ids this node does not take (the other fingers' frames, statuses): counted as ignored
         #: without decoding or building a Rejected, exactly what the receiver would count (NOT_ACCEPTED)
@@ -648,11 +668,40 @@ class McuNode:
             else:
                 self.program.summary.send_failed += 1
 
+    def _authenticate(self, msg: can.Message) -> can.Message | None:
+        """With a verifier: hold a command frame, or verify an Auth frame (the verified command, rebuilt from
+        the held bytes, or None). The MAC is checked before anything else of the frame, so an attacker's frame
+        never reaches the E2E checker (no counter reference moved, no E2E_ERRORS latched)."""
+        ver = self.verifier
+        fid = msg.arbitration_id
+        plain = not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd)
+        if ver is None or not plain:
+            return msg
+        if fid in ver.protected:
+            if ver.hold(fid, bytes(msg.data)):
+                self.program.on_auth_rejected(AuthReason.UNAUTHENTICATED)
+            return None
+        if fid != self._auth_id:
+            return msg
+        res = ver.verify(msg.data)
+        if isinstance(res, AuthReason):
+            self.program.on_auth_rejected(res)
+            return None
+        cmd_id, payload = res
+        self.program.summary.accepted["Auth"] += 1
+        return can.Message(arbitration_id=cmd_id, data=payload, timestamp=msg.timestamp, is_extended_id=False,
+                           check=False)
+
     def _handle(self, msg: can.Message) -> list[Out]:
         if msg.arbitration_id in self._ignored_ids:
             self.receiver.rejected[RejectReason.NOT_ACCEPTED] += 1
             self.program.summary.ignored += 1
             return []
+        if self.verifier is not None:
+            held = self._authenticate(msg)
+            if held is None:
+                return []
+            msg = held
         res = self.receiver.receive(msg, now=self.program.now_s)
         if isinstance(res, Rejected):
             self.program.on_rejected(res)

@@ -167,6 +167,15 @@ class BusConfig:
 
 
 @dataclass(frozen=True)
+class SecurityConfig:
+    """Authenticated commands (AUTOSAR SecOC style, docs/security.md): off unless a key file is named."""
+
+    #: key file (JSON: one AES-128 key per finger, 32 hex digits, ``{"finger1": "...", ...}``), relative to the
+    #: scenario file; "" = off (E2E only). Never put the keys themselves in a scenario or the repository
+    keys: str = ""
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A whole run."""
 
@@ -186,6 +195,7 @@ class Scenario:
     faults: list[ScheduledFault] = field(default_factory=list)
     bus_faults: list[BusFault] = field(default_factory=list)
     bus: BusConfig = field(default_factory=BusConfig)
+    security: SecurityConfig = field(default_factory=SecurityConfig)
 
     def __post_init__(self) -> None:
         reason = rate_problem(self.control_rate_hz)
@@ -218,6 +228,9 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
         # a trajectory file is named relative to the scenario file, wherever the run starts from
         resolved = str((Path(path).parent / traj.path).resolve())
         sc = dataclasses.replace(sc, trajectory=dataclasses.replace(traj, path=resolved))
+    keys = sc.security.keys
+    if keys and not Path(keys).is_absolute():  # a key file too, relative to the scenario file
+        sc = dataclasses.replace(sc, security=SecurityConfig(str((Path(path).parent / keys).resolve())))
     return sc
 
 

@@ -5,12 +5,14 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import time
+from pathlib import Path
 from collections.abc import Callable, Mapping
 from typing import Any, Protocol
 
 import can
 
 from cangrip import dbc
+from cangrip.dbc.secoc import KeyStore, Security
 from cangrip.firmware_py.node import McuNode, NodeConfig
 from cangrip.hil_sim.plant_node import Mode, PlantNode
 from cangrip.hil_sim.scenario import Scenario
@@ -24,6 +26,7 @@ __all__ = [
     "Recorder",
     "Wiring",
     "node_makers",
+    "rig_security",
 ]
 
 #: the name of the plant node: it starts last, and the end of its run is the end of the rig's run
@@ -57,10 +60,21 @@ BusFactory = Callable[[str], can.BusABC]
 NodeMaker = Callable[[can.BusABC], Node]
 
 
+def rig_security(scenario: Scenario, keys: str | Path | None = None, epoch: int | None = None) -> Security | None:
+    """What the rig provisions its nodes with when commands are authenticated: the key file ``keys`` (default
+    the scenario's ``security.keys``; None and "" = off) and the freshness epoch (default the wall clock in s:
+    a new epoch per rig, so a log of an earlier run replayed onto this one is stale). Raises
+    ``secoc.KeyError_`` (one line naming the file) for a key file that cannot be used."""
+    path = scenario.security.keys if keys is None else str(keys)
+    if not path:
+        return None
+    return Security(KeyStore.load(path), int(time.time()) if epoch is None else epoch)
+
+
 def node_makers(scenario: Scenario, *, proto: dbc.Protocol, host: bool = True,
                 host_options: Mapping[str, Any] | None = None, mcu_config: NodeConfig | None = None,
                 plant_mode: Mode | None = None, deadline_s: float = 0.5,
-                expect_host: bool = True) -> dict[str, NodeMaker]:
+                expect_host: bool = True, security: Security | None = None) -> dict[str, NodeMaker]:
     """The makers of a scenario's nodes, in start order: "host" (when ``host``), "finger1".."fingerN", "plant".
 
     :param host_options: keywords for ``HostNode`` (and so ``HostCore``).
@@ -69,12 +83,15 @@ def node_makers(scenario: Scenario, *, proto: dbc.Protocol, host: bool = True,
     :param plant_mode: "lockstep" or "realtime" (None: the scenario's).
     :param deadline_s: lockstep: the plant's longest wall-clock wait for one tick's frames, s.
     :param expect_host: lockstep: the plant waits for HostTick(k) on host ticks.
+    :param security: authenticated commands (None: the scenario's ``security``, see :func:`rig_security`): the
+        host holds every finger's key, each MCU its own; their freshness state survives a node's restart.
     """
     mode: Mode = plant_mode or scenario.mode
     makers: dict[str, NodeMaker] = {}
+    sec = security if security is not None else rig_security(scenario)
     if host:
         options = dict(host_options or {})
-        makers["host"] = lambda bus: HostNode(bus, scenario, proto=proto, **options)
+        makers["host"] = lambda bus: HostNode(bus, scenario, proto=proto, security=sec, **options)
 
     # every MCU runs at the scenario's rate (a given config keeps its own period when it names one)
     cfg = mcu_config or NodeConfig()
@@ -82,7 +99,8 @@ def node_makers(scenario: Scenario, *, proto: dbc.Protocol, host: bool = True,
         cfg = dataclasses.replace(cfg, control_period_s=1.0 / scenario.control_rate_hz)
 
     def mcu(finger: int) -> NodeMaker:
-        return lambda bus: McuNode(bus, finger, proto=proto, config=cfg)
+        own = None if sec is None else dataclasses.replace(sec, keys=sec.keys.only([f"finger{finger}"]))
+        return lambda bus: McuNode(bus, finger, proto=proto, config=cfg, security=own)
 
     for i in range(1, scenario.fingers.count + 1):
         makers[f"finger{i}"] = mcu(i)

@@ -34,6 +34,7 @@ import numpy as np
 from cangrip import dbc
 from cangrip.dbc import Accepted, RejectReason
 from cangrip.dbc.asyncbus import AsyncBus
+from cangrip.dbc.secoc import Security
 from cangrip.hil_sim.scenario import Scenario
 from cangrip.host.arming import Arm, ArmingSequence
 from cangrip.host.decisions import Course, Decider, DecisionEvent, DecisionRequest, FingerReadout, releases
@@ -133,13 +134,16 @@ class HostCore:
     :param rearm_recovered: re-arm a finger whose heartbeat comes back after a loss (default False: it
         stays marked lost, no automatic resume; a finger that resets, i.e. sends a boot-up frame, is
         always re-armed).
+    :param security: authenticate every command to a finger (dbc/secoc.py: the fingers' keys, the epoch);
+        None: E2E only.
     """
 
     def __init__(self, scenario: Scenario, *, proto: dbc.Protocol | None = None, inline_decisions: bool = True,
                  base_dir: str | Path | None = None, boot_deadline_s: float = 1.0,
                  config_timeout_s: float = 0.2, config_retries: int = 3, release_ramp_s: float = 0.25,
                  lead_s: float | None = None, anchor: str = "measured",
-                 decide_tol_m: float = DECIDE_TOL_M, rearm_recovered: bool = False) -> None:
+                 decide_tol_m: float = DECIDE_TOL_M, rearm_recovered: bool = False,
+                 security: Security | None = None) -> None:
         self.proto = dbc.load_protocol() if proto is None else proto
         self.scenario = scenario
         self.fingers = tuple(range(1, scenario.fingers.count + 1))
@@ -178,7 +182,7 @@ class HostCore:
         self._ignored_ids = frozenset(m.frame_id for m in self.proto.messages.values() if m.name not in accept)
         #: python-can ``can_filters`` for the host's bus: the frames it takes (see McuNode.can_filters)
         self.can_filters = self.proto.can_filters(accept)
-        self.outbox = Outbox(self.proto, self.fingers)
+        self.outbox = Outbox(self.proto, self.fingers, security)
         self.tick: int | None = None
         self.t_s = 0.0
         self.s = HostSummary(missing_status={f: 0 for f in self.fingers}, decisions=self.decider.events)
@@ -359,13 +363,13 @@ class HostNode:
 
     def __init__(self, bus: can.BusABC, scenario: Scenario, *, proto: dbc.Protocol | None = None,
                  clock_mode: ClockMode | None = None, base_dir: str | Path | None = None,
-                 **core_options: float | int | None) -> None:
+                 security: Security | None = None, **core_options: float | int | None) -> None:
         self.bus = bus
         self.clock_mode: ClockMode = scenario.mode if clock_mode is None else clock_mode
         if self.clock_mode not in ("lockstep", "realtime"):
             raise ValueError(f"HostNode clock_mode: expected 'lockstep' or 'realtime', got {self.clock_mode!r}")
         self.core = HostCore(scenario, proto=proto, inline_decisions=self.clock_mode == "lockstep",
-                             base_dir=base_dir, **core_options)  # type: ignore[arg-type]
+                             base_dir=base_dir, security=security, **core_options)  # type: ignore[arg-type]
         self._stopping = False
         self._future: asyncio.Future[tuple[Decision, float]] | None = None
         self._future_req: DecisionRequest | None = None

@@ -10,6 +10,7 @@ import can
 
 from cangrip import dbc
 from cangrip.dbc import NodeCommand
+from cangrip.dbc.secoc import Security, Signer
 
 LOG = logging.getLogger("cangrip.host")
 
@@ -23,14 +24,18 @@ class Outbox:
 
     :param proto: the protocol.
     :param fingers: the finger numbers (1..8) the host commands.
+    :param security: sign every command frame to a finger (a companion ``Auth_Fn`` frame right after it,
+        dbc/secoc.py); None: E2E only.
     """
 
-    def __init__(self, proto: dbc.Protocol, fingers: Sequence[int]) -> None:
+    def __init__(self, proto: dbc.Protocol, fingers: Sequence[int], security: Security | None = None) -> None:
         self._enc: dict[tuple[str, int | None], dbc.Encoder] = {}
         for f in fingers:
             for base in FINGER_COMMANDS:
                 self._enc[(base, f)] = proto.encoder(base, f)
         self._enc[("HostTick", None)] = proto.encoder("HostTick")
+        self.signer = None if security is None else Signer(security)
+        self._auth_id = {f: proto.info("Auth", f).frame_id for f in fingers} if security is not None else {}
         #: frames encoded, by message base name
         self.sent: Counter[str] = Counter()
         #: frames that could not be encoded (a bad value; logged, left out of the batch)
@@ -55,12 +60,19 @@ class Batch:
         cannot be encoded is counted and logged, never raised (one bad value must not stop the batch)."""
         ob = self._outbox
         try:
-            self.frames.append(ob._enc[(base, finger)].encode(values, timestamp=self.t_s))
+            msg = ob._enc[(base, finger)].encode(values, timestamp=self.t_s)
         except dbc.EncodeError as exc:
             ob.encode_errors += 1
             LOG.error("tick %s: %s", self.tick, exc)
             return
+        self.frames.append(msg)
         ob.sent[base] += 1
+        if ob.signer is not None and finger is not None:
+            fid = msg.arbitration_id
+            auth = ob.signer.auth_payload(finger, fid & 0x1F, fid, msg.data)
+            self.frames.append(can.Message(arbitration_id=ob._auth_id[finger], data=auth, is_extended_id=False,
+                                           timestamp=self.t_s))
+            ob.sent["Auth"] += 1
 
     def command(self, finger: int, cmd: NodeCommand) -> None:
         """Append a NodeCommand to ``finger``."""
