@@ -28,7 +28,7 @@ from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Protocol
 
 import can
 
@@ -37,6 +37,7 @@ from cangrip.dbc import Accepted, NodeState
 from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.candump import CandumpWriter
 from cangrip.dbc.faultbus import FaultBus, FaultRule, WrapperBus
+from cangrip.dbc.secoc import Security
 from cangrip.dbc.transport import make_bus
 from cangrip.hil_sim.busfaults import Action
 from cangrip.hil_sim.jsonout import to_jsonable
@@ -45,6 +46,7 @@ from cangrip.hil_sim.wiring import Node, NodeMaker, Wiring, node_makers
 
 __all__ = [
     "Action",
+    "Attacker",
     "CmdRecord",
     "Probe",
     "SimClock",
@@ -141,12 +143,26 @@ class _RecordingReceiver:
         return getattr(self._inner, name)
 
 
+class Attacker(Protocol):
+    """A sender on the bus that is none of the rig's nodes: its own python-can bus on the rig's channel.
+
+    ``on_tick(tick, run, bus)`` is called at every SYNC the tap sees (``run.frames`` is what an eavesdropper
+    has seen so far); ``finish()`` is awaited before the nodes stop (an attack still under way ends there).
+    """
+
+    def on_tick(self, tick: int, run: SystemRun, bus: can.BusABC) -> None: ...
+
+    async def finish(self) -> None: ...
+
+
 @dataclass
 class SystemRun:
     """Everything one whole-system run left behind (simulated s / ticks unless ``wall``)."""
 
     scenario: Scenario
     seed: int
+    #: the rig's virtual channel (``virtual:<channel>`` joins it: an attacker, a remote server)
+    channel: str = ""
     wall_s: float = 0.0
     #: every frame on the bus as the tap saw it: (SYNC tick, frame)
     frames: list[tuple[int, can.Message]] = field(default_factory=list)
@@ -302,6 +318,8 @@ async def run_system(
     log_path: Path | None = None,
     proto: dbc.Protocol | None = None,
     host_options: Mapping[str, Any] | None = None,
+    security: Security | None = None,
+    attacker: Attacker | None = None,
 ) -> SystemRun:
     """Run ``scenario`` in lockstep with every node in this event loop; faults per node name.
 
@@ -310,6 +328,8 @@ async def run_system(
     :param actions: scripted crashes, restarts, bus-offs, floods, stalled readers (by SYNC tick).
     :param deadline_s: the plant's lockstep wait for a missing frame, wall s (short for runs with dead nodes).
     :param log_path: also write the tap's candump -L log there (simulated timestamps).
+    :param security: authenticated commands (keys, epoch; None: the scenario's ``security``).
+    :param attacker: a sender of its own on the channel, called at each SYNC (see :class:`Attacker`).
     """
     proto = proto or dbc.load_protocol()
     faults = dict(faults or {})
@@ -320,7 +340,7 @@ async def run_system(
         raise ValueError(f"run_system: faults for unknown node(s) {sorted(unknown)}; nodes are {names}")
     channel = f"rel-{uuid.uuid4().hex[:8]}"
     clock = SimClock(scenario.control_rate_hz)
-    run = SystemRun(scenario=scenario, seed=seed, accepted={i: [] for i in range(1, n + 1)})
+    run = SystemRun(scenario=scenario, seed=seed, channel=channel, accepted={i: [] for i in range(1, n + 1)})
     raw_buses: list[can.BusABC] = []
     incarnation: Counter[str] = Counter()
 
@@ -336,7 +356,7 @@ async def run_system(
         return probe
 
     makers = node_makers(scenario, proto=proto, host_options=host_options, plant_mode="lockstep",
-                         deadline_s=deadline_s)
+                         deadline_s=deadline_s, security=security)
     for finger in range(1, n + 1):  # each MCU's receiver keeps the host commands it accepted
         makers[f"finger{finger}"] = functools.partial(_recording_mcu, makers[f"finger{finger}"], clock,
                                                       run.accepted[finger])
@@ -359,7 +379,14 @@ async def run_system(
         key = f"{name}#{incarnation[name] - 1}"  # the incarnation that dies (a restart may count the next)
         run.summaries[key] = await wiring.crash(name)
 
+    attack_bus: can.BusABC | None = None
+    if attacker is not None:
+        attack_bus = make_bus(f"virtual:{channel}")
+        raw_buses.append(attack_bus)
+
     def on_tick(tick: int) -> None:
+        if attacker is not None and attack_bus is not None:
+            attacker.on_tick(tick, run, attack_bus)
         while pending_actions and pending_actions[0].tick <= tick:
             act = pending_actions.pop(0)
             run.actions_done.append((tick, f"{act.kind} {act.node}"))
@@ -400,6 +427,8 @@ async def run_system(
         run.wall_s = time.perf_counter() - t0
         for t in list(background):
             await t
+        if attacker is not None:
+            await attacker.finish()
         run.summaries.update(await wiring.stop(errors=run.exceptions))
     finally:
         for t in background:

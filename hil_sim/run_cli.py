@@ -86,6 +86,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--deadline", type=float, default=0.5, metavar="S",
                         help="lockstep: longest wall-clock wait for a tick's frames before they count as "
                              "missing, s (default 0.5; raise it on a slow or emulated machine)")
+    parser.add_argument("--keys", metavar="FILE",
+                        help="authenticate every host command (AES-CMAC, docs/security.md) with the per-finger keys "
+                             "of this JSON key file (overrides the scenario's security.keys)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--no-plot", action="store_true", help="skip run.png")
     parser.add_argument("--log", metavar="NAME.EXT",
@@ -126,6 +129,16 @@ def main(args: argparse.Namespace) -> int:
             probe_bus(args.bus)
         if args.log is not None:
             check_log_name(args.log)
+        keys = args.keys if args.keys is not None else scenario.security.keys
+        if keys:
+            from cangrip.dbc.secoc import KeyStore
+            from cangrip.hil_sim.scenario import SecurityConfig
+
+            KeyStore.load(keys)  # a key file that cannot be used stops the run before anything is written
+            if args.processes:
+                raise SchemaError("security.keys / --keys: authenticated commands run in-process only so far "
+                                  "(the node processes take no key file yet)")
+            changes["security"] = SecurityConfig(str(Path(keys).resolve()))
     except (SchemaError, ValueError) as exc:
         print(f"cangrip run: {exc}", file=sys.stderr)
         return 2

@@ -35,10 +35,10 @@ def scenario(name: str, *, duration_s: float = 1.5, seed: int = 1, faults: str =
 
 
 def run(sc: Scenario, *, seed: int, faults: Mapping[str, Sequence[FaultRule]] | None = None,
-        actions: Sequence[Action] = (), deadline_s: float = 0.5) -> SystemRun:
-    """One whole-system lockstep run (prints its seed)."""
+        actions: Sequence[Action] = (), deadline_s: float = 0.5, **options: Any) -> SystemRun:
+    """One whole-system lockstep run (prints its seed); ``options`` go to ``run_system`` (security, attacker)."""
     print(f"[{sc.name}] fault seed {seed}, scenario seed {sc.seed}")
-    return asyncio.run(run_system(sc, faults=faults, seed=seed, actions=actions, deadline_s=deadline_s))
+    return asyncio.run(run_system(sc, faults=faults, seed=seed, actions=actions, deadline_s=deadline_s, **options))
 
 
 def uncaught(r: SystemRun) -> int:
