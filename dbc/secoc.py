@@ -47,20 +47,25 @@ from cryptography.hazmat.primitives.cmac import CMAC
 
 __all__ = [
     "CLASSIC",
+    "FD",
     "KEYS_ENV",
     "SENDER_CONSOLE",
     "SENDER_HOST",
     "AuthProfile",
     "AuthReason",
     "FreshnessCounter",
-    "KeyError_",
+    "KeyFileError",
     "KeyStore",
+    "Security",
     "Signer",
     "Verifier",
     "aes_cmac",
     "authenticator",
+    "fv_base",
     "mac_input",
+    "pack_auth",
     "reconstruct",
+    "unpack_auth",
 ]
 
 #: the environment variable naming a key file (used when neither ``--keys`` nor the scenario names one)
@@ -73,7 +78,7 @@ COUNTER_BITS = 28
 KEY_BYTES = 16
 
 
-class KeyError_(ValueError):  # noqa: N801 - KeyError is the builtin's name
+class KeyFileError(ValueError):
     """A key file that cannot be used (the message names the file and the entry)."""
 
 
@@ -149,7 +154,7 @@ class KeyStore:
         try:
             return self.keys[node]
         except KeyError:
-            raise KeyError_(f"{self.source}: no key for {node!r} (keys for {', '.join(sorted(self.keys))})") \
+            raise KeyFileError(f"{self.source}: no key for {node!r} (keys for {', '.join(sorted(self.keys))})") \
                 from None
 
     def only(self, nodes: Iterable[str]) -> KeyStore:
@@ -166,21 +171,21 @@ class KeyStore:
         try:
             data = json.loads(p.read_text(encoding="utf-8"))
         except OSError as exc:
-            raise KeyError_(f"{p}: cannot read key file: {exc.strerror or exc}") from None
+            raise KeyFileError(f"{p}: cannot read key file: {exc.strerror or exc}") from None
         except json.JSONDecodeError as exc:
-            raise KeyError_(f"{p}: not JSON: line {exc.lineno}: {exc.msg}") from None
+            raise KeyFileError(f"{p}: not JSON: line {exc.lineno}: {exc.msg}") from None
         if not isinstance(data, dict) or not data:
-            raise KeyError_(f"{p}: a key file is a JSON object {{\"finger1\": \"<32 hex digits>\", ...}}")
+            raise KeyFileError(f"{p}: a key file is a JSON object {{\"finger1\": \"<32 hex digits>\", ...}}")
         keys: dict[str, bytes] = {}
         for name, value in data.items():
             if not isinstance(value, str):
-                raise KeyError_(f"{p}: {name}: a key is a string of 32 hex digits")
+                raise KeyFileError(f"{p}: {name}: a key is a string of 32 hex digits")
             try:
                 raw = bytes.fromhex(value)
             except ValueError:
-                raise KeyError_(f"{p}: {name}: not hex digits") from None
+                raise KeyFileError(f"{p}: {name}: not hex digits") from None
             if len(raw) != KEY_BYTES:
-                raise KeyError_(f"{p}: {name}: {len(raw)} bytes, an AES-128 key is {KEY_BYTES}")
+                raise KeyFileError(f"{p}: {name}: {len(raw)} bytes, an AES-128 key is {KEY_BYTES}")
             keys[str(name)] = raw
         return cls(keys, str(p))
 

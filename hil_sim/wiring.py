@@ -5,8 +5,8 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import time
-from pathlib import Path
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any, Protocol
 
 import can
@@ -64,7 +64,7 @@ def rig_security(scenario: Scenario, keys: str | Path | None = None, epoch: int 
     """What the rig provisions its nodes with when commands are authenticated: the key file ``keys`` (default
     the scenario's ``security.keys``; None and "" = off) and the freshness epoch (default the wall clock in s:
     a new epoch per rig, so a log of an earlier run replayed onto this one is stale). Raises
-    ``secoc.KeyError_`` (one line naming the file) for a key file that cannot be used."""
+    ``secoc.KeyFileError`` (one line naming the file) for a key file that cannot be used."""
     path = scenario.security.keys if keys is None else str(keys)
     if not path:
         return None

@@ -20,7 +20,7 @@ FOLDERS = ("dbc", "firmware_py", "host", "hil_sim")
 
 #: (layer, module patterns), bottom first; a module is in the first layer one of whose patterns it matches
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("protocol", ("cangrip.dbc", "cangrip.dbc.errors", "cangrip.dbc.enums", "cangrip.dbc.e2e", "cangrip.dbc.codec",
+    ("protocol", ("cangrip.dbc", "cangrip.dbc.errors", "cangrip.dbc.enums", "cangrip.dbc.e2e", "cangrip.dbc.secoc", "cangrip.dbc.codec",
                   "cangrip.dbc.generate", "cangrip.dbc.candump", "cangrip.dbc.logs")),
     ("transport", ("cangrip.dbc.transport", "cangrip.dbc.virtual", "cangrip.dbc.remote", "cangrip.dbc.asyncbus",
                    "cangrip.dbc.faultbus")),

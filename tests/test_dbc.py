@@ -41,7 +41,7 @@ def test_committed_dbc_is_what_the_generator_writes() -> None:
 
 
 def test_id_layout_names_and_count(db: cantools.database.can.Database) -> None:
-    assert len(db.messages) == 5 + 15 * 8
+    assert len(db.messages) == 5 + 16 * 8  # 16 per finger: FaultDetail and the SecOC companion Auth_Fn included
     for msg in db.messages:
         assert not msg.is_extended_frame and msg.frame_id <= 0x7FF
         node, cmd = msg.frame_id >> 5, msg.frame_id & 0x1F
@@ -64,7 +64,7 @@ def test_fingers_share_one_layout(db: cantools.database.can.Database) -> None:
                  dict(s.choices or {}), s.is_float) for s in m.signals] + [(m.length, m.cycle_time)]
 
     bases = {m.name.rsplit("_F", 1)[0] for m in db.messages if m.frame_id >> 5}
-    assert len(bases) == 15
+    assert len(bases) == 16
     for base in bases:
         for n in range(2, 9):
             assert layout(f"{base}_F{n}") == layout(f"{base}_F1"), (base, n)
@@ -151,6 +151,8 @@ def test_e2e_on_exactly_the_command_frames(db: cantools.database.can.Database) -
         receivers = {r for s in msg.signals for r in s.receivers}
         is_command = (msg.senders[0] == "Host" and receivers != {"Host"}) or \
             (msg.senders[0].startswith("Finger") and receivers == {"Plant"})
+        # (Auth_Fn, the SecOC companion of a command, carries no E2E header: its MAC covers the command)
+        is_command = is_command and not msg.name.startswith("Auth_F")
         # (HostTick, which closes the host's batch for the lockstep clock, is protected too: a corrupted
         # one must be rejected and counted by the plant, not taken for another tick)
         ids = _data_ids(msg)

@@ -91,7 +91,7 @@ def test_key_file_is_private_and_never_printed(tmp_path) -> None:
 def test_bad_key_file_one_line_error(tmp_path, text: str, needle: str) -> None:
     p = tmp_path / "k.json"
     p.write_text(text)
-    with pytest.raises(secoc.KeyError_, match=needle) as exc:
+    with pytest.raises(secoc.KeyFileError, match=needle) as exc:
         KeyStore.load(p)
     assert str(p) in str(exc.value) and "\n" not in str(exc.value)
 
