@@ -39,6 +39,7 @@ QUICK: dict[str, list[str]] = {
     "bench_plant_node": ["--ticks", "300", "--realtime-s", "1"],
     "bench_realtime": ["--duration-s", "4"],
     "bench_replay": ["--repeat", "1"],
+    "bench_secoc": ["--fingers", "3,8", "--sim-s", "1"],
     "bench_system": ["--fingers", "1,3,8", "--sim-s", "1"],
     "bench_transport": ["--n", "500"],
 }

@@ -34,6 +34,7 @@ from typing import Any, cast
 import can
 
 from cangrip import dbc
+from cangrip.dbc.secoc import Security
 from cangrip.dbc.transport import make_bus
 from cangrip.firmware_py.node import McuNode
 from cangrip.hil_sim.cli_bus import add_bus_argument
@@ -41,7 +42,7 @@ from cangrip.hil_sim.jsonout import to_jsonable
 from cangrip.hil_sim.plant_node import PlantNode
 from cangrip.hil_sim.rig import Gate
 from cangrip.hil_sim.scenario import Scenario, SchemaError, load_scenario
-from cangrip.hil_sim.wiring import PLANT, Wiring, node_makers
+from cangrip.hil_sim.wiring import PLANT, Wiring, node_makers, rig_security
 
 #: the longest rig run the scenario schema allows, s
 RIG_DURATION_S = 3600.0
@@ -65,13 +66,18 @@ class BenchRig:
     :param duration_s: how long the plant runs, simulated s.
     :param gate: lockstep: hold the plant at this gate (``hil_sim.rig``'s) before each tick's SYNC, so that
         whoever holds the gate owns the simulated time (``cangrip console --rig``).
+    :param security: the MCUs' keys and freshness epoch (None: the scenario's ``security``, see
+        ``wiring.rig_security``); a console on the rig signs with :attr:`security`.
     """
 
     def __init__(self, bus_factory: Callable[[], can.BusABC], scenario: Scenario, *,
                  proto: dbc.Protocol | None = None, expect_host: bool = True, deadline_s: float = 0.5,
-                 mode: str | None = None, duration_s: float = RIG_DURATION_S, gate: Gate | None = None) -> None:
+                 mode: str | None = None, duration_s: float = RIG_DURATION_S, gate: Gate | None = None,
+                 security: Security | None = None) -> None:
         self.proto = proto or dbc.load_protocol()
         self.scenario = rig_scenario(scenario, duration_s=duration_s)
+        #: what the MCUs were provisioned with (keys, epoch; None: E2E only): a console on this rig signs with it
+        self.security = security if security is not None else rig_security(self.scenario)
         self.buses: list[can.BusABC] = []
         run_mode = mode or self.scenario.mode
         if run_mode not in ("lockstep", "realtime"):
@@ -85,7 +91,7 @@ class BenchRig:
         # no acceptance filters: the rig's nodes see every frame on the bus (the console's too)
         makers = node_makers(self.scenario, proto=self.proto, host=False,
                              plant_mode=run_mode,  # type: ignore[arg-type]
-                             deadline_s=deadline_s, expect_host=expect_host)
+                             deadline_s=deadline_s, expect_host=expect_host, security=self.security)
         if gate is not None:
             if run_mode != "lockstep":
                 raise ValueError("BenchRig: a gate holds a lockstep plant only")

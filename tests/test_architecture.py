@@ -20,8 +20,8 @@ FOLDERS = ("dbc", "firmware_py", "host", "hil_sim")
 
 #: (layer, module patterns), bottom first; a module is in the first layer one of whose patterns it matches
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("protocol", ("cangrip.dbc", "cangrip.dbc.errors", "cangrip.dbc.enums", "cangrip.dbc.e2e", "cangrip.dbc.secoc", "cangrip.dbc.codec",
-                  "cangrip.dbc.generate", "cangrip.dbc.candump", "cangrip.dbc.logs")),
+    ("protocol", ("cangrip.dbc", "cangrip.dbc.errors", "cangrip.dbc.enums", "cangrip.dbc.e2e", "cangrip.dbc.codec",
+                  "cangrip.dbc.secoc", "cangrip.dbc.generate", "cangrip.dbc.candump", "cangrip.dbc.logs")),
     ("transport", ("cangrip.dbc.transport", "cangrip.dbc.virtual", "cangrip.dbc.remote", "cangrip.dbc.asyncbus",
                    "cangrip.dbc.faultbus")),
     ("shared", ("cangrip.hil_sim.yamlschema", "cangrip.hil_sim.scenario", "cangrip.hil_sim.geometry",

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -26,6 +27,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         "default: interactive on a terminal, else standard input")
     parser.add_argument("--host", action="store_true", help="act as the host: stream set-points, send HostTick "
                         "(for a rig without a host node)")
+    parser.add_argument("--keys", metavar="FILE",
+                        help="with --rig: authenticate commands (docs/security.md) with this JSON key file's keys "
+                             "(overrides the scenario's security.keys)")
     parser.add_argument("--rig", action="store_true", help="start a bench rig (plant + MCUs, no host) in this "
                         "process on a fresh virtual channel; implies --host; in lockstep the console owns its "
                         "clock (paused until step/run/wait)")
@@ -61,6 +65,14 @@ async def _amain(args: argparse.Namespace) -> int:
     clock: RigClock | None = None
     buses: list[can.BusABC] = []
     try:
+        if args.keys is not None:
+            from cangrip.hil_sim.scenario import SecurityConfig
+
+            scenario = dataclasses.replace(scenario, security=SecurityConfig(str(Path(args.keys).resolve())))
+        if scenario.security.keys and not args.rig:
+            print("cangrip console: --keys / security.keys: authenticated commands need --rig (the console signs "
+                  "with the freshness epoch its own rig provisioned)", file=sys.stderr)
+            return 2
         if args.rig:
             from cangrip.hil_sim.bench_rig import BenchRig, virtual_factory
 
@@ -78,7 +90,8 @@ async def _amain(args: argparse.Namespace) -> int:
             bus = make_bus(args.bus)
         buses.append(bus)
         async with Console(bus, scenario=scenario, host=args.host or args.rig, strict=args.strict,
-                           sync_timeout_s=args.sync_timeout, clock=clock) as console:
+                           sync_timeout_s=args.sync_timeout, clock=clock,
+                           security=None if rig is None else rig.security) as console:
             if rig is not None:
                 await rig.start()
             if clock is not None and rig is not None:

@@ -19,6 +19,7 @@ import numpy as np
 from cangrip import dbc
 from cangrip.dbc import Accepted, NodeCommand, Rejected
 from cangrip.dbc.enums import FAULT_REASON_UNIT, FaultReason
+from cangrip.dbc.secoc import SENDER_CONSOLE, Security, Signer
 from cangrip.firmware_py.kinematics import solve
 from cangrip.firmware_py.kinematics.finger import FINGER
 from cangrip.hil_sim.console.parse import FINGER_FRAMES, ConsoleError
@@ -91,8 +92,12 @@ class ConsoleCore:
 
     def __init__(self, proto: dbc.Protocol, *, n_fingers: int = 3, link_m: float = FINGER.link_m,
                  rate_hz: float | None = None, host: bool = False, grasp: Any = None,
-                 stops: Sequence[tuple[float, float]] | None = None, q0: Any = None) -> None:
+                 stops: Sequence[tuple[float, float]] | None = None, q0: Any = None,
+                 security: Security | None = None) -> None:
         self.proto = proto
+        self.signer = None if security is None else Signer(security.for_sender(SENDER_CONSOLE))
+        """Authenticated commands: each command frame to a finger is followed by its Auth_Fn frame (the
+        console's own freshness slot, so it may command beside a host node); None: E2E only."""
         self.stops = None if stops is None else [(float(lo), float(hi)) for lo, hi in stops]
         """The joint stops (lo, hi) rad the MCUs were configured with (the scenario's); None: no stops."""
         self.q0 = None if q0 is None else np.asarray(q0, dtype=float)
@@ -195,6 +200,17 @@ class ConsoleCore:
         self.sent[base] += 1
         return msg
 
+    def signed(self, msg: can.Message) -> list[can.Message]:
+        """``msg`` and, with keys, the Auth_Fn frame that authenticates it (a command to a finger only)."""
+        info = self.proto.by_id(msg.arbitration_id)
+        if self.signer is None or info is None or info.finger is None or info.base == "Auth":
+            return [msg]
+        fid = msg.arbitration_id
+        auth = self.signer.auth_payload(info.finger, fid & 0x1F, fid, msg.data)
+        self.sent["Auth"] += 1
+        return [msg, can.Message(arbitration_id=self.proto.info("Auth", info.finger).frame_id, data=auth,
+                                 is_extended_id=False, timestamp=msg.timestamp)]
+
     def _targets(self, finger: int) -> list[int]:
         return list(self.fingers) if finger == 0 else [finger]
 
@@ -202,7 +218,7 @@ class ConsoleCore:
         """Queue a NodeCommand to one finger (0 = every finger). stop/reset drop the streamed set-points;
         start without a target makes the finger hold its measured tip."""
         for f in self._targets(finger):
-            self._queue.append(self.encode("NodeCommand", f, {"Command": int(command)}))
+            self._queue += self.signed(self.encode("NodeCommand", f, {"Command": int(command)}))
             fv = self.fingers[f]
             if command in (NodeCommand.STOP, NodeCommand.RESET, NodeCommand.ENTER_PREOP):
                 fv.target, fv.force, fv.hold = None, None, False
@@ -211,7 +227,8 @@ class ConsoleCore:
 
     def config_write(self, finger: int, param: int, index: int, value: float) -> None:
         """Queue a ConfigWrite (value SI)."""
-        self._queue.append(self.encode("ConfigWrite", finger, {"ParamId": param, "Index": index, "Value": value}))
+        self._queue += self.signed(self.encode("ConfigWrite", finger, {"ParamId": param, "Index": index,
+                                                                        "Value": value}))
 
     def fault_inject(self, kind: int, finger: int, joint: int, param: float) -> None:
         """Queue a FaultInject to the plant (finger 0 = every finger, joint 0 = every joint / n.a.)."""
@@ -337,7 +354,7 @@ class ConsoleCore:
         self._check_frame(info.base, info.finger,
                           {k: v for k, v in values.items() if k in signals and v is not None})
         msg = self.encode(info.base, info.finger, values)
-        self._queue.append(msg)
+        self._queue += self.signed(msg)
         return msg
 
     def queue_raw(self, msg: can.Message) -> None:
@@ -429,9 +446,9 @@ class ConsoleCore:
                         fv.target, fv.hold = (tip[0], tip[1], None), False
                 if fv.target is not None:
                     x, y, phi = fv.target
-                    out.append(self.encode("TipTarget", f, {"X": x, "Y": y, "Phi": phi}))
+                    out += self.signed(self.encode("TipTarget", f, {"X": x, "Y": y, "Phi": phi}))
                 if fv.force is not None:
-                    out.append(self.encode("ForceSetpoint", f, {"Fx": fv.force[0], "Fy": fv.force[1]}))
+                    out += self.signed(self.encode("ForceSetpoint", f, {"Fx": fv.force[0], "Fy": fv.force[1]}))
             out.append(self.encode("HostTick", None, {"Tick": tick}))
         return out
 

@@ -18,6 +18,7 @@ import can
 
 from cangrip import dbc
 from cangrip.dbc import Accepted, NodeCommand
+from cangrip.dbc.secoc import Security
 from cangrip.hil_sim.console.clock import RigClock
 from cangrip.hil_sim.console.core import ConsoleCore
 from cangrip.hil_sim.console.parse import (
@@ -70,6 +71,7 @@ class Console:
     :param host: act as the host (HostTick after each host tick's batch; set-points streamed).
     :param out: where output goes (default stdout); errors go to ``err`` (default stderr).
     :param strict: a script stops at its first bad line.
+    :param security: sign every command to a finger (dbc/secoc.py; the console's own freshness slot); None: E2E only.
     :param sync_timeout_s: without a SYNC for this long (wall s) there is no plant clock: waits are wall time.
     :param clock: the gate of the console's own lockstep rig (``--rig``): the console owns the simulated time
         (``pause``, ``step``, ``run``, ``speed``; ``wait`` runs the ticks it waits; paused at the prompt).
@@ -77,7 +79,8 @@ class Console:
 
     def __init__(self, bus: can.BusABC, *, proto: dbc.Protocol | None = None, scenario: Any = None,
                  host: bool = False, out: IO[str] | None = None, err: IO[str] | None = None,
-                 strict: bool = False, sync_timeout_s: float = 1.0, clock: RigClock | None = None) -> None:
+                 strict: bool = False, sync_timeout_s: float = 1.0, clock: RigClock | None = None,
+                 security: Security | None = None) -> None:
         from cangrip.hil_sim.scenario import load_scenario
 
         self.bus = bus
@@ -92,7 +95,7 @@ class Console:
         self.core = ConsoleCore(self.proto, n_fingers=self.scenario.fingers.count,
                                 link_m=self.scenario.fingers.link_length_m,
                                 rate_hz=self.scenario.control_rate_hz, host=host, grasp=grasp,
-                                stops=stops_from_scenario(self.scenario), q0=q0)
+                                stops=stops_from_scenario(self.scenario), q0=q0, security=security)
         self.out = out or sys.stdout
         self.err = err or sys.stderr
         self.strict = strict
