@@ -170,3 +170,60 @@ def test_auth_without_command_and_unknown_cmd(tmp_path) -> None:
     assert ver.verify(pack_auth(9, 0, 1, 1)) == AuthReason.UNKNOWN_CMD
     assert ver.verify(pack_auth(fid & 31, 5, 1, 1)) == AuthReason.UNKNOWN_SENDER
     assert ver.verify(b"\x01") == AuthReason.WRONG_LENGTH
+
+
+def _mcu(tmp_path, secured: bool):
+    from cangrip.dbc.transport import make_bus
+    from cangrip.firmware_py.node import McuNode
+
+    ks = _keys(tmp_path)
+    bus = make_bus(f"virtual:secoc-mcu-{tmp_path.name}-{secured}")
+    sec = Security(ks, 5)
+    node = McuNode(bus, 1, security=Security(ks.only(["finger1"]), 5, nvm=sec.nvm) if secured else None)
+    return node, Signer(sec), bus
+
+
+@pytest.mark.parametrize("secured", [False, True])
+def test_attacker_frame_latches_e2e_errors_only_without_authentication(tmp_path, secured: bool) -> None:
+    """Order of checks: with keys, a command frame with a wrong CRC (anyone can send one) never reaches the E2E
+    check, so it cannot latch E2E_ERRORS; without keys it does (the E2E check is all there is)."""
+    import can
+
+    from cangrip.dbc import Fault
+
+    node, _signer, bus = _mcu(tmp_path, secured)
+    try:
+        proto = node.proto
+        fid = proto.info("NodeCommand", 1).frame_id
+        bad = can.Message(arbitration_id=fid, data=bytes([0x00, 0x01, 0x02]), is_extended_id=False)
+        node._handle(bad)
+        node._handle(can.Message(arbitration_id=proto.info("Auth", 1).frame_id, data=pack_auth(fid & 31, 0, 1, 7),
+                                 is_extended_id=False))
+        latched = bool(node.program.faults & Fault.E2E_ERRORS)
+        assert latched is (not secured)
+        if secured:
+            assert node.program.summary.rejected == {"secoc_bad_mac": 1}
+    finally:
+        bus.shutdown()
+
+
+def test_host_frames_verify_with_attacker_frames_interleaved(tmp_path) -> None:
+    """Up to HOLD - 1 frames of an attacker between a host command and its Auth frame cost the host nothing."""
+    import can
+
+    node, signer, bus = _mcu(tmp_path, True)
+    try:
+        proto = node.proto
+        enc = proto.encoder("NodeCommand", 1)
+        fid, auth_id = proto.info("NodeCommand", 1).frame_id, proto.info("Auth", 1).frame_id
+        for i in range(5):
+            cmd = enc.encode({"Command": 5})
+            node._handle(cmd)
+            for _ in range(secoc.HOLD - 1):
+                node._handle(can.Message(arbitration_id=fid, data=bytes([i, i, 1]), is_extended_id=False))
+            node._handle(can.Message(arbitration_id=auth_id, data=signer.auth_payload(1, fid & 31, fid, cmd.data),
+                                     is_extended_id=False))
+        assert node.program.summary.accepted["NodeCommand"] == 5
+        assert node.program.summary.accepted["Auth"] == 5
+    finally:
+        bus.shutdown()
