@@ -67,6 +67,7 @@ nav:
       - report.json: reference/report.md
       - DBC messages and signals: reference/dbc.md
       - Wire protocol, codec, E2E: protocol.md
+      - Security, authenticated commands: security.md
       - Buses and logs: buses.md
       - Inverse kinematics API: ik.md
       - Plant: plant.md
