@@ -48,7 +48,6 @@ from cryptography.hazmat.primitives.cmac import CMAC
 __all__ = [
     "CLASSIC",
     "FD",
-    "KEYS_ENV",
     "SENDER_CONSOLE",
     "SENDER_HOST",
     "AuthProfile",
@@ -68,8 +67,6 @@ __all__ = [
     "unpack_auth",
 ]
 
-#: the environment variable naming a key file (used when neither ``--keys`` nor the scenario names one)
-KEYS_ENV = "CANGRIP_KEYS"
 #: sender slots of the freshness value
 SENDER_HOST = 0
 SENDER_CONSOLE = 1

@@ -227,3 +227,25 @@ def test_host_frames_verify_with_attacker_frames_interleaved(tmp_path) -> None:
         assert node.program.summary.accepted["Auth"] == 5
     finally:
         bus.shutdown()
+
+
+def test_restarted_verifier_keeps_its_freshness(tmp_path) -> None:
+    """The newest freshness is non-volatile: a verifier restarted on the same state refuses a replay of a frame
+    its earlier life accepted; one that forgot it (a fresh state) would obey it."""
+    proto = dbc.load_protocol()
+    ks = _keys(tmp_path)
+    sec = Security(ks, 3)
+    signer = Signer(sec)
+    fid = proto.info("NodeCommand", 1).frame_id
+    protected = {fid: (fid & 31, "NodeCommand")}
+    before = Verifier(ks.key("finger1"), 3, protected, CLASSIC, 1, sec.nvm)
+    old = (bytes([0, 0, 1]), signer.auth_payload(1, fid & 31, fid, bytes([0, 0, 1])))
+    for p, a in (old, (bytes([0, 1, 2]), signer.auth_payload(1, fid & 31, fid, bytes([0, 1, 2])))):
+        before.hold(fid, p)
+        assert before.verify(a) == (fid, p)
+    restarted = Verifier(ks.key("finger1"), 3, protected, CLASSIC, 1, sec.nvm)
+    restarted.hold(fid, old[0])
+    assert restarted.verify(old[1]) == AuthReason.STALE_FRESHNESS
+    forgetful = Verifier(ks.key("finger1"), 3, protected, CLASSIC, 1)
+    forgetful.hold(fid, old[0])
+    assert forgetful.verify(old[1]) == (fid, old[0])

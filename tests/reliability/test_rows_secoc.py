@@ -326,3 +326,38 @@ def test_control_the_same_replay_is_obeyed_without_authentication(old_log: list[
     print(f"without keys: {taken} of {len(attack.sent)} replayed frames accepted")
     assert len(attack.sent) == 100
     assert taken >= 90
+
+
+def test_restarts_keep_their_freshness(keys: KeyStore, proto: dbc.Protocol, row_record: RowRecord) -> None:
+    """A crashed and restarted MCU, and a crashed and returning host, go on with the freshness state they kept
+    (the rig's non-volatile memory of each node): the host re-arms every finger, no frame of it is refused."""
+    from cangrip.hil_sim.busfaults import Action
+
+    tip, auth = proto.info("TipTarget", 1).frame_id, proto.info("Auth", 1).frame_id
+
+    def make(tick: int, r: SystemRun) -> list[can.Message]:
+        # after finger 1's restart: the host's last 3 TipTarget_F1 frames before the crash, with their Auth frames
+        if tick != 150:
+            return []
+        before = [m for t, m in r.frames if 60 <= t < 100]
+        return [m for pair in pairs(before, tip, auth)[-3:] for m in pair]
+
+    replay = Attack(proto, make)
+    r = run(scenario("secoc-restarts", duration_s=2.0), seed=SEED, deadline_s=0.02,
+            security=Security(keys, EPOCH), attacker=replay,
+            actions=[Action(100, "crash", "finger1"), Action(130, "restart", "finger1"),
+                     Action(200, "crash", "host"), Action(230, "restart", "host")])
+    refused = {f: {k: v for k, v in r.summaries[f"finger{f}"].rejected.items() if k.startswith("secoc_")}
+               for f in (1, 2, 3)}
+    # frames of the MCU's earlier life, replayed to the restarted one: stale, not obeyed (that a restarted verifier
+    # must keep its newest freshness for this is tests/test_secoc.py's test_restarted_verifier_keeps_its_freshness)
+    assert len(replay.sent) == 6
+    assert refused[1].pop("secoc_stale_freshness", 0) == 3, refused
+    assert judge(r, r, proto)["accepted"] == 0
+    final = {f: r.states(f, proto)[-1][1] for f in (1, 2, 3)}
+    rearmed = {f: any(st == NodeState.OPERATIONAL for t, st in r.states(f, proto) if t > 300) for f in (1, 2, 3)}
+    row_record("secoc: MCU restart and host return with keys", SEED, injected=2, detected=2, wrongly_accepted=0,
+               uncaught=uncaught(r), refused=sum(sum(v.values()) for v in refused.values()))
+    assert all(rearmed.values()), (rearmed, final)
+    assert refused == {1: {}, 2: {}, 3: {}}, refused
+    assert uncaught(r) == 0
