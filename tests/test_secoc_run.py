@@ -1,0 +1,58 @@
+"""`cangrip run` with a key file: the run authenticates every host command (the MCUs' report.json counts the
+Auth frames they verified and refuses nothing), the key never reaches the outputs, and a key file that cannot
+be used is one line, exit 2, before anything runs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from cangrip.dbc.secoc import KeyStore
+from cangrip.hil_sim import cli
+
+
+def test_run_with_keys_authenticates_and_writes_no_key(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    keys = KeyStore.generate(tmp_path / "keys.json", 3)
+    sc = tmp_path / "sc.yaml"
+    sc.write_text("name: secured\nduration_s: 0.6\nsecurity: {keys: keys.json}\n")  # relative to the scenario
+    out = tmp_path / "out"
+    assert cli.main(["run", str(sc), "--out", str(out), "--no-progress", "--no-plot"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    for f in (1, 2, 3):
+        node = report["nodes"][f"finger{f}"]
+        assert node["rejected"] == {}
+        commands = sum(node["accepted"].get(b, 0) for b in ("NodeCommand", "ConfigWrite", "TipTarget", "ForceSetpoint"))
+        assert commands > 0 and node["accepted"]["Auth"] == commands
+    secrets = json.loads(keys.read_text()).values()
+    for p in out.iterdir():
+        text = p.read_text(errors="replace").lower()
+        assert not any(k in text for k in secrets), p.name
+    assert "keys.json" in (out / "scenario.yaml").read_text()  # the path of the key file, not a key
+
+
+@pytest.mark.parametrize(("content", "flags", "needle"), [
+    ('{"finger1": "00"}', [], "finger1: 1 bytes, an AES-128 key is 16"),
+    (None, [], "cannot read key file"),
+    ("{}", [], "a key file is a JSON object"),
+])
+def test_a_bad_key_file_is_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                           content: str | None, flags: list[str], needle: str) -> None:
+    path = tmp_path / "k.json"
+    if content is not None:
+        path.write_text(content)
+    out = tmp_path / "out"
+    assert cli.main(["run", "--keys", str(path), "--out", str(out), "--no-progress", "--no-plot", *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0] and str(path) in err[0], err
+    assert not out.exists()
+
+
+def test_keys_with_processes_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    keys = KeyStore.generate(tmp_path / "keys.json", 3)
+    out = tmp_path / "out"
+    assert cli.main(["run", "--keys", str(keys), "--processes", "--bus", "remote", "--out", str(out),
+                     "--no-progress", "--no-plot"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "in-process only" in err[0], err
