@@ -62,8 +62,10 @@ __all__ = [
     "authenticator",
     "fv_base",
     "mac_input",
+    "open_fd",
     "pack_auth",
     "reconstruct",
+    "seal_fd",
     "unpack_auth",
 ]
 
@@ -135,8 +137,9 @@ class AuthProfile:
 
 #: classic CAN: a companion 8-byte ``Auth_Fn`` frame per command: Cmd 5 bits, Sender 3, Freshness 16, MAC 40
 CLASSIC = AuthProfile(mac_bits=40, fv_bits=16, companion=True)
-#: CAN FD (the fd profile's command frames carry Freshness and a 64-bit MAC themselves): the hook for it
-FD = AuthProfile(mac_bits=64, fv_bits=16, companion=False)
+#: CAN FD: the fd profile's command frames reserve a 32-bit ``Freshness`` and a 64-bit ``MAC`` at their end
+#: (dbc/generate.py of the fd branch); :func:`seal_fd` / :func:`open_fd` fill and check them
+FD = AuthProfile(mac_bits=64, fv_bits=32, companion=False)
 
 
 # ---------------------------------------------------------------------------------------------- keys
@@ -291,6 +294,44 @@ def unpack_auth(data: bytes | bytearray) -> tuple[int, int, int, int]:
     """(cmd, slot, truncated freshness, truncated MAC) of an Auth_Fn payload (8 bytes)."""
     raw = int.from_bytes(bytes(data), "little")
     return raw & 0x1F, (raw >> 5) & 0x7, (raw >> 8) & 0xFFFF, raw >> 24
+
+
+# ---------------------------------------------------------------------------------------------- FD hook
+def _fd_fields(payload: bytes | bytearray, fv_byte: int, profile: AuthProfile) -> tuple[int, int]:
+    fv_len, mac_len = profile.fv_bits // 8, profile.mac_bits // 8
+    if fv_byte < 2 or fv_byte + fv_len + mac_len > len(payload):
+        raise ValueError(f"secoc: Freshness at byte {fv_byte} + MAC do not fit a {len(payload)}-byte payload")
+    return fv_len, mac_len
+
+
+def seal_fd(payload: bytearray, *, key: bytes, data_id: int, freshness: int, fv_byte: int,
+            profile: AuthProfile = FD) -> None:
+    """Write the truncated freshness and MAC into the reserved fields of an FD command frame, in place.
+
+    The fields are little endian (as every signal of the DBCs): ``Freshness`` at byte ``fv_byte``, ``MAC``
+    right after it. The MAC covers data ID || ``payload[1:fv_byte]`` (the E2E counter and the data, not the
+    CRC byte) || full freshness; the E2E CRC is written **after** sealing (``e2e.protect`` with the same
+    counter), over everything, MAC included, so a receiver checks the MAC first and E2E after.
+    """
+    fv_len, mac_len = _fd_fields(payload, fv_byte, profile)
+    mac = authenticator(key, data_id, bytes(payload[1:fv_byte]), freshness, profile.mac_bits)
+    trunc = freshness & ((1 << profile.fv_bits) - 1)
+    payload[fv_byte:fv_byte + fv_len] = trunc.to_bytes(fv_len, "little")
+    payload[fv_byte + fv_len:fv_byte + fv_len + mac_len] = mac.to_bytes(mac_len, "little")
+
+
+def open_fd(payload: bytes | bytearray, *, key: bytes, data_id: int, newest: int, fv_byte: int,
+            profile: AuthProfile = FD) -> int | None:
+    """The full freshness of an FD command frame sealed by :func:`seal_fd` when its MAC verifies with the
+    value the truncated freshness stands for after ``newest`` (SecOC's rule); None otherwise (then nothing of
+    the frame may be used: not its E2E counter either)."""
+    fv_len, mac_len = _fd_fields(payload, fv_byte, profile)
+    trunc = int.from_bytes(bytes(payload[fv_byte:fv_byte + fv_len]), "little")
+    mac = int.from_bytes(bytes(payload[fv_byte + fv_len:fv_byte + fv_len + mac_len]), "little")
+    fv = reconstruct(newest, trunc, profile.fv_bits)
+    if authenticator(key, data_id, bytes(payload[1:fv_byte]), fv, profile.mac_bits) == mac:
+        return fv
+    return None
 
 
 # ---------------------------------------------------------------------------------------------- receiver

@@ -249,3 +249,30 @@ def test_restarted_verifier_keeps_its_freshness(tmp_path) -> None:
     forgetful = Verifier(ks.key("finger1"), 3, protected, CLASSIC, 1)
     forgetful.hold(fid, old[0])
     assert forgetful.verify(old[1]) == (fid, old[0])
+
+
+def test_fd_hook_seals_and_opens_a_frame_with_reserved_fields(tmp_path) -> None:
+    """The FD profile's hook: a 48-byte command frame with Freshness (32 bits) and MAC (64 bits) reserved after
+    its data; sealed, then E2E-protected over everything; opened before the E2E check; any change refused."""
+    from cangrip.dbc.e2e import crc_ok, protect
+
+    key = bytes(range(16))
+    ids = list(range(16))
+    fv_byte = 30
+    frame = bytearray(48)
+    frame[2:fv_byte] = bytes(range(100, 100 + fv_byte - 2))
+    frame[1] = 7
+    fv = fv_base(9, 0) + 70_000
+    secoc.seal_fd(frame, key=key, data_id=0x25, freshness=fv, fv_byte=fv_byte)
+    protect(frame, 7, ids)
+    assert crc_ok(frame, ids)
+    assert int.from_bytes(frame[fv_byte:fv_byte + 4], "little") == fv & 0xFFFF_FFFF
+    assert secoc.open_fd(frame, key=key, data_id=0x25, newest=fv - 5, fv_byte=fv_byte) == fv
+    assert secoc.open_fd(frame, key=key, data_id=0x45, newest=fv - 5, fv_byte=fv_byte) is None  # other id
+    assert secoc.open_fd(frame, key=key, data_id=0x25, newest=fv, fv_byte=fv_byte) is None  # a repeat
+    for i in (1, 2, fv_byte - 1, fv_byte, fv_byte + 4, fv_byte + 11):
+        bad = bytearray(frame)
+        bad[i] ^= 0x01
+        assert secoc.open_fd(bad, key=key, data_id=0x25, newest=fv - 5, fv_byte=fv_byte) is None, i
+    with pytest.raises(ValueError, match="do not fit"):
+        secoc.seal_fd(bytearray(16), key=key, data_id=1, freshness=1, fv_byte=8)
