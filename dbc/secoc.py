@@ -52,7 +52,6 @@ __all__ = [
     "SENDER_HOST",
     "AuthProfile",
     "AuthReason",
-    "FreshnessCounter",
     "KeyFileError",
     "KeyStore",
     "Security",
@@ -202,21 +201,6 @@ class KeyStore:
 
 
 # ---------------------------------------------------------------------------------------------- sender
-class FreshnessCounter:
-    """A sender's FV for one node and slot: the full value, advanced by one per authenticated frame."""
-
-    __slots__ = ("value",)
-
-    def __init__(self, epoch: int, slot: int) -> None:
-        self.value = fv_base(epoch, slot)
-
-    def next(self) -> int:
-        self.value += 1
-        if self.value & ((1 << COUNTER_BITS) - 1) == 0:
-            raise OverflowError("secoc: message counter exhausted for this epoch (start a new one)")
-        return self.value
-
-
 #: a node's non-volatile freshness state: ("tx", finger, slot) -> the sender's FV, ("rx", finger, slot) -> the
 #: receiver's newest accepted FV
 Nvm = dict[tuple[str, int, int], int]
@@ -429,3 +413,29 @@ class Verifier:
         if old >= 0 and any(authenticator(self._key, fid, p, old, mac_bits) == mac for p in held):
             return self._reject(AuthReason.STALE_FRESHNESS)
         return self._reject(AuthReason.BAD_MAC)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m cangrip.dbc.secoc FILE [--fingers N]``: write a new key file (random keys, mode 0600)."""
+    import argparse
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m cangrip.dbc.secoc",
+                                 description="write a new key file of random per-finger AES-128 keys (mode 0600)")
+    ap.add_argument("file", help="the key file to create (never overwritten)")
+    ap.add_argument("--fingers", type=int, default=8, help="keys for finger1..fingerN (default 8)")
+    a = ap.parse_args(argv)
+    if not 1 <= a.fingers <= 8:
+        print(f"{ap.prog}: --fingers must be 1..8, got {a.fingers}", file=sys.stderr)
+        return 2
+    try:
+        path = KeyStore.generate(a.file, a.fingers)
+    except OSError as exc:
+        print(f"{ap.prog}: {a.file}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {path} ({a.fingers} keys; keep it out of the repository)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -276,3 +276,12 @@ def test_fd_hook_seals_and_opens_a_frame_with_reserved_fields(tmp_path) -> None:
         assert secoc.open_fd(bad, key=key, data_id=0x25, newest=fv - 5, fv_byte=fv_byte) is None, i
     with pytest.raises(ValueError, match="do not fit"):
         secoc.seal_fd(bytearray(16), key=key, data_id=1, freshness=1, fv_byte=8)
+
+
+def test_key_file_command(tmp_path, capsys) -> None:
+    p = tmp_path / "k.json"
+    assert secoc.main([str(p), "--fingers", "2"]) == 0
+    assert sorted(KeyStore.load(p).keys) == ["finger1", "finger2"]
+    assert secoc.main([str(p)]) == 2  # never overwrites
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "File exists" in err[0]
