@@ -320,6 +320,7 @@ async def run_system(
     host_options: Mapping[str, Any] | None = None,
     security: Security | None = None,
     attacker: Attacker | None = None,
+    channel: str | None = None,
 ) -> SystemRun:
     """Run ``scenario`` in lockstep with every node in this event loop; faults per node name.
 
@@ -330,6 +331,7 @@ async def run_system(
     :param log_path: also write the tap's candump -L log there (simulated timestamps).
     :param security: authenticated commands (keys, epoch; None: the scenario's ``security``).
     :param attacker: a sender of its own on the channel, called at each SYNC (see :class:`Attacker`).
+    :param channel: the virtual channel's name (default a fresh one), for a sender that joins before the run.
     """
     proto = proto or dbc.load_protocol()
     faults = dict(faults or {})
@@ -338,7 +340,7 @@ async def run_system(
     unknown = set(faults) - set(names)
     if unknown:
         raise ValueError(f"run_system: faults for unknown node(s) {sorted(unknown)}; nodes are {names}")
-    channel = f"rel-{uuid.uuid4().hex[:8]}"
+    channel = channel or f"rel-{uuid.uuid4().hex[:8]}"
     clock = SimClock(scenario.control_rate_hz)
     run = SystemRun(scenario=scenario, seed=seed, channel=channel, accepted={i: [] for i in range(1, n + 1)})
     raw_buses: list[can.BusABC] = []

@@ -12,7 +12,7 @@ keys, same epoch): the truth is what the host sent and what the unattacked finge
 - re-arm and stop: NodeCommand clear_faults / start of an earlier run (with their Auth frames) to finger 2
   latched in SENSOR_FAULT, and stop to finger 3, counters advanced;
 - ``cangrip replay`` of an earlier run's log (its host command and Auth frames) through a python-can-remote
-  server on the live rig's channel.
+  server on the live rig's channel: its sender in-process, and the CLI as its own OS process.
 
 Each: 0 attacker frames accepted, 0 fingers moved (every MCU sent exactly the frames it sends unattacked),
 0 decisions caused (the host sent exactly its unattacked frames), nothing latched (no E2E_ERRORS).
@@ -21,8 +21,13 @@ Each: 0 attacker frames accepted, 0 fingers moved (every MCU sent exactly the fr
 from __future__ import annotations
 
 import asyncio
+import json
 import random
+import signal
+import time
+import uuid
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import can
@@ -35,7 +40,7 @@ from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.e2e import protect
 from cangrip.dbc.secoc import KeyStore, Security, pack_auth, unpack_auth
 from cangrip.dbc.transport import make_bus
-from cangrip.hil_sim.reliability import SystemRun, judge_commands
+from cangrip.hil_sim.reliability import SystemRun, judge_commands, run_system
 
 SEED = 19
 OLD_EPOCH = 1_700_000_000  # the earlier run whose log the attacker has
@@ -361,3 +366,64 @@ def test_restarts_keep_their_freshness(keys: KeyStore, proto: dbc.Protocol, row_
     assert all(rearmed.values()), (rearmed, final)
     assert refused == {1: {}, 2: {}, 3: {}}, refused
     assert uncaught(r) == 0
+
+
+@pytest.fixture(scope="module")
+def old_log_file(keys: KeyStore, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An earlier authenticated run's candump -L log, as a file (what ``cangrip replay`` reads)."""
+    path = tmp_path_factory.mktemp("old") / "old.log"
+    asyncio.run(run_system(scenario("secoc"), seed=SEED, security=Security(keys, OLD_EPOCH), log_path=path))
+    return path
+
+
+class ReplayProcess:
+    """``cangrip replay OLD.log --bus remote:URL`` as its own OS process, started before the run (it plays the
+    log's host command and Auth frames in a loop until stopped), through a python-can-remote server that
+    serves the rig's channel."""
+
+    def __init__(self, log: Path, channel: str) -> None:
+        from proc_helpers import start
+
+        from cangrip.dbc.remote import start_remote_server
+
+        self.handle = start_remote_server(0, f"virtual:{channel}")
+        self.proc = start("replay", str(log), "--bus", self.handle.spec, "--loop", "0", "--speed", "0.5",
+                          "--ids", "TipTarget", "ForceSetpoint", "NodeCommand", "ConfigWrite", "Auth", "--json")
+        self.sent: list[can.Message] = []
+        self.summary: dict[str, Any] = {}
+
+    def on_tick(self, tick: int, run: SystemRun, bus: can.BusABC) -> None:
+        return None
+
+    async def finish(self) -> None:
+        from proc_helpers import stop
+
+        out, _err = stop(self.proc, signal.SIGINT)
+        lines = [ln for ln in out.splitlines() if ln.startswith("{")]
+        self.summary = json.loads(lines[-1])["summary"] if lines else {}
+        self.handle.stop()
+
+
+def test_row_cangrip_replay_process_through_the_remote_server(
+        keys: KeyStore, old_log_file: Path, clean: SystemRun, proto: dbc.Protocol, row_record: RowRecord) -> None:
+    """A second OS process, the real ``cangrip replay`` CLI, plays an earlier run's log onto the live rig."""
+    pytest.importorskip("can_remote")
+    channel = f"rel-{uuid.uuid4().hex[:8]}"
+    attack = ReplayProcess(old_log_file, channel)
+    try:
+        time.sleep(3.0)  # the process is playing before the rig starts (it loops until stopped)
+        r = run(scenario("secoc"), seed=SEED, security=Security(keys, EPOCH), attacker=attack, channel=channel)
+    finally:
+        if attack.proc.poll() is None:
+            attack.proc.kill()
+            attack.proc.wait()
+    v = judge(r, clean, proto)
+    secoc_rejects = sum(n for k, n in v["rejected"].items() if k.startswith("secoc_"))
+    sent = int(attack.summary.get("sent", 0))
+    row_record("secoc: cangrip replay process via the remote server", SEED, injected=sent, detected=secoc_rejects,
+               wrongly_accepted=v["accepted"], uncaught=uncaught(r), fingers_moved=len(v["moved"]),
+               decisions_caused=v["decisions"], **v["rejected"])
+    assert sent > 500, attack.summary
+    assert secoc_rejects > 100, v  # the old frames reached the MCUs during the run, and were refused
+    assert v["accepted"] == 0 and v["moved"] == [] and v["decisions"] == 0 and v["host_same"], v
+    assert v["latched_e2e"] == [] and not any(k.startswith("e2e_") for k in v["rejected"]), v
