@@ -653,6 +653,22 @@ def _write_cached(entry: Path, proto: Protocol) -> None:
         pass
 
 
+#: DBC keywords whose statement ends with ';' (a file whose last line starts with one and has none is cut short)
+_TERMINATED = ("CM_", "BA_", "BA_DEF_", "BA_DEF_DEF_", "BA_DEF_REL_", "BA_REL_", "VAL_", "VAL_TABLE_",
+               "SIG_VALTYPE_", "BO_TX_BU_", "SIG_GROUP_", "EV_", "SIG_TYPE_REF_", "SGTYPE_")
+
+
+def _unterminated_last_statement(text: bytes) -> tuple[int, str] | None:
+    """(line number, line) of the DBC's last line when it starts a ';'-terminated statement without its ';'."""
+    lines = text.decode("cp1252", errors="replace").rstrip().splitlines()
+    if not lines:
+        return None
+    line = lines[-1].strip()
+    if line.split(" ", 1)[0] in _TERMINATED and not line.endswith(";"):
+        return len(lines), line
+    return None
+
+
 @functools.lru_cache(maxsize=8)
 def _load(path: str) -> Protocol:
     """The DBC at ``path`` parsed into a :class:`Protocol`, once per process and once per machine: the
@@ -673,6 +689,9 @@ def _load(path: str) -> Protocol:
         raise DbcError(f"{path}: not a valid DBC: {exc}") from exc
     if not isinstance(db, cantools.database.can.Database):
         raise DbcError(f"{path}: not a CAN database")
+    last = _unterminated_last_statement(text)
+    if last is not None:  # cantools takes e.g. a file cut right after "CM_ SG_": every attribute after it lost
+        raise DbcError(f"{path}: truncated: its last statement (line {last[0]}: {last[1][:40]!r}) has no ';'")
     proto = Protocol(db, Path(path))
     if entry is not None:
         _write_cached(entry, proto)
