@@ -265,6 +265,13 @@ async def drive(script: HostScript, scenario: Scenario, out_dir: Path, *, proto:
     :param mcu_config: a ``firmware_py.node.NodeConfig`` for every MCU (None = the default firmware).
     """
     proto = proto or dbc.load_protocol()
+    if scenario.security.keys:
+        # a drive replays the host's frames, their Auth frames included: to MCUs with keys they are a replay of
+        # an earlier epoch (refused: docs/security.md), so the fresh MCUs take the commands on E2E alone, as the
+        # recorded MCUs did once each verified (the recorded Auth frames are logged, not listened to)
+        from cangrip.hil_sim.scenario import SecurityConfig
+
+        scenario = dataclasses.replace(scenario, security=SecurityConfig())
     rig = VirtualRig("cangrip-drive", scenario, desc=f"drive {scenario.name}", progress=progress)
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = out_dir / "run.log"

@@ -30,6 +30,11 @@ def test_run_with_keys_authenticates_and_writes_no_key(tmp_path: Path, capsys: p
         text = p.read_text(errors="replace").lower()
         assert not any(k in text for k in secrets), p.name
     assert "keys.json" in (out / "scenario.yaml").read_text()  # the path of the key file, not a key
+    # a closed-loop replay of the secured log: its fresh MCUs take the recorded commands on E2E alone (the recorded
+    # Auth frames are of another epoch), and the new log is the recording, byte for byte
+    again = tmp_path / "drive"
+    assert cli.main(["replay", str(out / "run.log"), "--drive", "--out", str(again)]) == 0
+    assert (again / "run.log").read_bytes() == (out / "run.log").read_bytes()
 
 
 @pytest.mark.parametrize(("content", "flags", "needle"), [
