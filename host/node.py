@@ -34,6 +34,7 @@ import numpy as np
 from cangrip import dbc
 from cangrip.dbc import Accepted, RejectReason
 from cangrip.dbc.asyncbus import AsyncBus
+from cangrip.dbc.enums import FaultReason
 from cangrip.dbc.secoc import Security
 from cangrip.hil_sim.scenario import Scenario
 from cangrip.host.arming import Arm, ArmingSequence
@@ -66,7 +67,8 @@ ClockMode = Literal["lockstep", "realtime"]
 DECIDE_TOL_M = 2.5e-4
 
 #: frames the host listens to, per finger
-FINGER_FRAMES = ("Status", "JointAngles", "JointMeasured", "Elbows", "TipReport", "ConfigAck", "Heartbeat")
+FINGER_FRAMES = ("Status", "JointAngles", "JointMeasured", "Elbows", "TipReport", "ConfigAck", "Heartbeat",
+                 "FaultDetail")
 #: system frames the host listens to
 SYSTEM_FRAMES = ("SYNC", "ObjectPose", "PlantEvent")
 
@@ -114,6 +116,9 @@ class HostSummary:
     #: the object pose of the plan in force at each host tick: [t_s, x_m, y_m, theta_rad] (the held pose
     #: after HOLD, the new plan after REPLAN), so that a report measures the object against it
     plan_in_force: list[list[float]] = field(default_factory=list)
+    #: the MCUs' FaultDetail frames (which check latched which fault), in arrival order: finger, t_s (host
+    #: time of arrival), reason (DBC value name), joint, value, limit (SI, None: no value), tick_low
+    fault_details: list[dict[str, object]] = field(default_factory=list)
 
 
 class HostCore:
@@ -224,12 +229,24 @@ class HostCore:
             self.arming.on_ack(res)
         elif res.base == "ObjectPose":
             self._on_pose(res)
+        elif res.base == "FaultDetail":
+            self._on_fault_detail(res)
         elif res.base == "PlantEvent":
             ev = res.values.get("Event")
             self._plant_events[dbc.PlantEventKind(int(ev)).name.lower() if ev is not None else "?"] += 1
         else:
             self._supervision(self.supervisor.on_frame(res, self.t_s))
         return []
+
+    def _on_fault_detail(self, res: Accepted) -> None:
+        v = res.values
+        reason = v.get("Reason")
+        try:
+            name = FaultReason(int(reason)).name.lower() if reason is not None else "?"
+        except ValueError:
+            name = str(reason)
+        self.s.fault_details.append({"finger": res.finger, "t_s": self.t_s, "reason": name, "joint": v.get("Joint"),
+                                     "value": v.get("Value"), "limit": v.get("Limit"), "tick_low": v.get("TickLow")})
 
     def _on_pose(self, res: Accepted) -> None:
         course = self.course

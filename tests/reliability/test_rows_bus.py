@@ -25,7 +25,9 @@ def rx_counts(r: SystemRun, node: str) -> tuple[int, int]:
     """(accepted, rejected + ignored) frames of a node's receiver."""
     s = r.summaries[node]
     if node == "host":
-        return s.frames_accepted, sum(s.rejected.values()) + s.ignored
+        # the MCUs' own FaultDetail reports (a flood that latches E2E_ERRORS in a finger makes it say so) are
+        # frames of the system, not foreign frames the host took
+        return s.frames_accepted - len(s.fault_details), sum(s.rejected.values()) + s.ignored
     return sum(s.accepted.values()), sum(s.rejected.values()) + s.ignored
 
 
@@ -58,6 +60,8 @@ def test_unknown_ids_remote_error_frames_floods(flood: SystemRun, baseline: Syst
         acc0, rej0 = rx_counts(baseline, node)
         acc1, rej1 = rx_counts(r, node)
         into = r.fault_counts(node)["foreign"] + on_bus
+        if node != "host":  # the other fingers' FaultDetail reports (not filtered out on a FaultBus): ignored
+            into += sum(1 for d in r.summaries["host"].fault_details if f"finger{d['finger']}" != node)
         per_node[node] = (into, rej1 - rej0, acc1 - acc0)
         extra_acc += acc1 - acc0
         extra_rej += rej1 - rej0
