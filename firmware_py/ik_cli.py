@@ -2,9 +2,12 @@
 
 Batch format (public, one JSON object per line). Input keys: ``l`` (m), ``q_prev`` (3 numbers, rad),
 ``blocked`` (3 booleans), ``target`` ([x, y], m); optional ``limits`` (3 entries ``[lo, hi]`` in rad, ``null``
-for a missing stop or a missing bound; absent = no stops), ``tol`` (relative to l), ``phi`` (θ*, rad).
+for a missing stop or a missing bound; absent = no stops), ``tol`` (relative to l), ``phi`` (θ*, rad),
+``obstacles`` (``{"discs": [[x, y, r], ...], "capsules": [[ax, ay, bx, by, r], ...], "margin": m,
+"link_radius": m}``, every key optional; finger base frame, m).
 Output keys: ``status``, ``pattern`` ("010"), ``q``, ``dq`` (rad), ``tip`` ([x, y], m), ``distance`` (m),
-``elbows`` ([[x1, y1], [x2, y2]], m). A bad line gives ``{"error": "line N: ..."}`` in its place; the
+``elbows`` ([[x1, y1], [x2, y2]], m); with ``obstacles`` also ``collision_free`` (bool) and ``clearance`` (m,
+``null`` when no obstacle is given). A bad line gives ``{"error": "line N: ..."}`` in its place; the
 other lines still run, and the exit status is then 2. A line is at most ``MAX_LINE_BYTES`` of UTF-8 and
 its JSON at most ``MAX_DEPTH`` deep. ``--out`` is written under a temporary name and renamed when done.
 """
@@ -22,7 +25,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any, BinaryIO
 
-from cangrip.firmware_py.kinematics import FINGER, IKResult, solve
+from cangrip.firmware_py.kinematics import FINGER, IKResult, Obstacles, solve
 
 HELP = "inverse kinematics with blocked joints and stops: one target from flags or a JSON-lines batch"
 
@@ -94,9 +97,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def result_json(res: IKResult) -> dict[str, Any]:
-    """The public output object of one solve."""
-    return {
+def result_json(res: IKResult, obstacles: bool = False) -> dict[str, Any]:
+    """The public output object of one solve (with ``obstacles``: ``collision_free`` and ``clearance`` too)."""
+    out: dict[str, Any] = {
         "status": res.status,
         "pattern": res.pattern,
         "q": list(res.q),
@@ -105,6 +108,10 @@ def result_json(res: IKResult) -> dict[str, Any]:
         "distance": res.distance,
         "elbows": [list(res.m1), list(res.m2)],
     }
+    if obstacles:
+        out["collision_free"] = res.collision_free
+        out["clearance"] = res.clearance if math.isfinite(res.clearance) else None
+    return out
 
 
 def _finite(x: object, what: str) -> float:
@@ -146,6 +153,22 @@ def _limits(v: object) -> list[tuple[float | None, float | None] | None]:
     return out
 
 
+def _obstacles(v: object) -> Obstacles:
+    if not isinstance(v, dict):
+        raise ValueError("obstacles must be an object with discs, capsules, margin, link_radius")
+    unknown = set(v) - {"discs", "capsules", "margin", "link_radius"}
+    if unknown:
+        raise ValueError(f"obstacles: unknown key {sorted(unknown)[0]!r}")
+    groups = []
+    for key, n in (("discs", 3), ("capsules", 5)):
+        items = v.get(key, [])
+        if not isinstance(items, list):
+            raise ValueError(f"obstacles.{key} must be a list")
+        groups.append([_numbers(it, n, f"obstacles.{key}[{i}]") for i, it in enumerate(items)])
+    return Obstacles.of(groups[0], groups[1], _finite(v.get("margin", 0.0), "obstacles.margin"),
+                        _finite(v.get("link_radius", 0.0), "obstacles.link_radius"))
+
+
 def solve_line(obj: object) -> dict[str, Any]:
     """Solve one parsed input object; raises ValueError/KeyError with what is wrong."""
     if not isinstance(obj, dict):
@@ -159,6 +182,7 @@ def solve_line(obj: object) -> dict[str, Any]:
         raise ValueError(f"blocked must be a list of 3 booleans, got {_short(bl)}")
     tol = _finite(obj.get("tol", 1e-9), "tol")
     phi = obj.get("phi")
+    obs = _obstacles(obj["obstacles"]) if "obstacles" in obj else None
     res = solve(
         _numbers(obj["q_prev"], 3, "q_prev"),
         length,
@@ -167,8 +191,9 @@ def solve_line(obj: object) -> dict[str, Any]:
         blocked=(bl[0], bl[1], bl[2]),
         phi=None if phi is None else _finite(phi, "phi"),
         tol=tol,
+        obstacles=obs,
     )
-    return result_json(res)
+    return result_json(res, obs is not None)
 
 
 def _lines(src: BinaryIO) -> Iterator[bytes | None]:

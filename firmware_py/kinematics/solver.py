@@ -20,6 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .geometry import PI, TWO_PI, Point, Vec, fk, wrap
+from .obstacles import Obstacles, clearance_batch, link_gaps
 
 __all__ = [
     "PATTERN_ORDER",
@@ -74,6 +75,9 @@ class IKResult:
         distance: |tip - target| (m).
         on_stop: per joint, whether it sits on a stop (within tol rad).
         n_moving: number of joints that moved.
+        collision_free: no link penetrates an obstacle given to ``solve`` (True without obstacles).
+        clearance: the smallest gap of the links to those obstacles, m (``inf`` without obstacles; the
+            tip's own contact with a disc is not a gap: see ``kinematics.obstacles``).
     """
 
     status: str
@@ -86,6 +90,8 @@ class IKResult:
     distance: float
     on_stop: tuple[bool, bool, bool]
     n_moving: int
+    collision_free: bool = True
+    clearance: float = math.inf
 
     @property
     def ok(self) -> bool:
@@ -387,10 +393,13 @@ def family_refiner(name: str | None = None) -> str:
     return _REFINER[0]
 
 
-def _three(ctx: _Ctx) -> list[Q]:
+def _three(ctx: _Ctx, obs: Obstacles | None = None) -> list[Q]:
     """All three joints free, θ* not imposed: exact existence by the candidate set (algorithm.md, "Joint stops
     and angle representatives"), plus the
-    sampled and refined near-optimal member of the 1-D family ("Minimal joint motion", item 4)."""
+    sampled and refined near-optimal member of the 1-D family ("Minimal joint motion", item 4).
+
+    With obstacles, the sampled members whose links keep less than the margin are left out of the search
+    (unless every member is), and the refinement keeps to the clear ones."""
     l = ctx.l
     px, py = ctx.px, ctx.py
     p = ctx.p
@@ -449,6 +458,14 @@ def _three(ctx: _Ctx) -> list[Q]:
             r3 = _rep_vec(t3, p[2], lo[2], hi[2])
             cost = base + (r2 - p[1]) ** 2 + (r3 - p[2]) ** 2
             cost[~inside | np.isnan(cost)] = INF  # beyond the 2l disk or no admissible representative
+            if obs is not None:  # members whose links come closer to an obstacle than the margin: left out
+                finite = np.isfinite(cost)
+                if finite.any():
+                    t1v = np.where(finite, r1, 0.0) if not unbounded1 else ts
+                    clr = clearance_batch(t1v, np.nan_to_num(r2), np.nan_to_num(r3), l, obs, ctx.eps)
+                    clear = finite & (clr >= obs.margin - ctx.eps)
+                    if clear.any():
+                        cost = np.where(clear, cost, INF)
             k = int(np.argmin(cost))
             if cost[k] < best_c:
                 best_c = float(cost[k])
@@ -465,7 +482,11 @@ def _three(ctx: _Ctx) -> list[Q]:
 
             def f(x: float) -> float:
                 q = _family_at(ctx, x, sign_)
-                return 1e9 if q is None else ctx.cost(q)
+                if q is None:
+                    return 1e9
+                if obs is not None and _clear(ctx, q, obs) < obs.margin - ctx.eps:
+                    return 1e8 + ctx.cost(q)
+                return ctx.cost(q)
 
             if hi_b > lo_b:
                 i0 = max(best_i - 1, 0)
@@ -483,6 +504,29 @@ def _three(ctx: _Ctx) -> list[Q]:
                 if qr is not None and ctx.tip_dist(*qr) <= ctx.eps:
                     sols.append(qr)
     return sols
+
+
+def _clear(ctx: _Ctx, q: Sequence[float], obs: Obstacles | None) -> float:
+    """Clearance (m) of q from the obstacles (inf without)."""
+    if obs is None:
+        return INF
+    return min(link_gaps(_points(q, ctx.l), obs, ctx.eps))
+
+
+def _choose(ctx: _Ctx, cands: list[tuple[int, float, Q]], obs: Obstacles, tie_break: str) -> Q:
+    """Among the solutions of the minimal size (pattern index in the paper's order, ΣΔθ², q): those that keep
+    the margin; else the collision-free ones; else those of the largest clearance. Then the usual rule."""
+    eps = ctx.eps
+    clr = [_clear(ctx, q, obs) for _, _, q in cands]
+    keep = [c for c, g in zip(cands, clr, strict=True) if g >= obs.margin - eps]
+    if not keep:
+        keep = [c for c, g in zip(cands, clr, strict=True) if g >= -eps]
+    if not keep:
+        top = max(clr)
+        keep = [c for c, g in zip(cands, clr, strict=True) if g >= top]
+    if tie_break == "paper":
+        return min(keep, key=lambda c: (c[0], c[1]))[2]
+    return min(keep, key=lambda c: c[1])[2]
 
 
 def _ad111(ctx: _Ctx, phi: float) -> list[Q]:
@@ -644,10 +688,12 @@ def _parse_limits(limits: object) -> tuple[Q, Q]:
     return (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2])
 
 
-def _result(status: str, ctx: _Ctx, q: Q) -> IKResult:
+def _result(status: str, ctx: _Ctx, q: Q, obs: Obstacles | None = None) -> IKResult:
     p = ctx.p
     l = ctx.l
-    x1, y1, x2, y2, x3, y3 = _points(q, l)
+    pts = _points(q, l)
+    x1, y1, x2, y2, x3, y3 = pts
+    clr = INF if obs is None else min(link_gaps(pts, obs, ctx.eps))
     dq = (q[0] - p[0], q[1] - p[1], q[2] - p[2])
     mv = (abs(dq[0]) > MOVE_EPS_RAD, abs(dq[1]) > MOVE_EPS_RAD, abs(dq[2]) > MOVE_EPS_RAD)
     atol = ctx.atol
@@ -667,6 +713,8 @@ def _result(status: str, ctx: _Ctx, q: Q) -> IKResult:
             abs(q[2] - lo[2]) <= atol or abs(q[2] - hi[2]) <= atol,
         ),
         n_moving=mv[0] + mv[1] + mv[2],
+        collision_free=clr >= -ctx.eps,
+        clearance=clr,
     )
 
 
@@ -680,6 +728,7 @@ def solve(
     phi: float | None = None,
     tol: float = 1e-9,
     tie_break: str = "paper",
+    obstacles: Obstacles | None = None,
 ) -> IKResult:
     """One step of the paper's IK: the minimal motion of the free joints that puts the tip on ``target``.
 
@@ -693,6 +742,11 @@ def solve(
         tol: length tolerance relative to l (ε = tol·l); also the clamping distance to a stop (rad).
         tie_break: between patterns of the minimal size: "paper" (order 001, 010, 100, 011, 101, 110,
             111) or "min_displacement" (smallest ΣΔθ²).
+        obstacles: discs and capsules (finger base frame, m) the links should keep ``obstacles.margin``
+            from: among the solutions with the fewest moving joints (every pattern of that size, both
+            elbows, every admissible representative) those that keep it are preferred, then the
+            collision-free ones, then the largest clearance; the tie-break applies among them. None or
+            empty: exactly the choice without obstacles.
 
     Returns:
         An IKResult; for a target not reachable exactly, the nearest reachable configuration.
@@ -728,21 +782,23 @@ def solve(
         turns = tuple(TWO_PI * round(v / TWO_PI) if abs(v) > REDUCE_ABOVE_RAD else 0.0 for v in p)
         res = solve((p0 - turns[0], p1 - turns[1], p2 - turns[2]), l, (px, py),
                     limits=[(lo[j] - turns[j], hi[j] - turns[j]) for j in range(3)], blocked=(b0, b1, b2), phi=phi,
-                    tol=tol, tie_break=tie_break)
+                    tol=tol, tie_break=tie_break, obstacles=obstacles)
         q = (p[0] if res.dq[0] == 0.0 else res.q[0] + turns[0], p[1] if res.dq[1] == 0.0 else res.q[1] + turns[1],
              p[2] if res.dq[2] == 0.0 else res.q[2] + turns[2])
         return replace(res, q=q)
     eps = tol * l
     ctx = _Ctx(p, lo, hi, l, px, py, eps, tol)
+    obs = obstacles if obstacles else None
     # 000: the target is the current tip (valid for every mask, D5)
     if ctx.tip_dist(p0, p1, p2) <= eps:
-        return _result("ok", ctx, p)
+        return _result("ok", ctx, p, obs)
     fset = set(free)
     r = hypot(px, py)
     if r <= 3.0 * l + eps:
         for k in range(1, len(free) + 1):
             found: list[tuple[float, Q]] = []
-            for s in _BY_SIZE[k]:
+            cands: list[tuple[int, float, Q]] = []
+            for idx, s in enumerate(_BY_SIZE[k]):
                 if not fset.issuperset(s):
                     continue
                 if k == 1:
@@ -751,8 +807,13 @@ def solve(
                     sols = _pair(ctx, s[0], s[1], p)
                 else:
                     sols = _ad111(ctx, float(phi)) if phi is not None and math.isfinite(phi) else []
+                    if obs is not None and sols and all(_clear(ctx, q, obs) < obs.margin - eps for q in sols):
+                        sols = sols + _three(ctx, obs)  # θ* would collide: the free choice too
                     if not sols:
-                        sols = _three(ctx)
+                        sols = _three(ctx, obs)
+                if obs is not None:
+                    cands.extend((idx, ctx.cost(q), q) for q in sols)
+                    continue
                 best = _best(ctx, sols)
                 if best is not None:
                     if tie_break == "paper":
@@ -760,7 +821,9 @@ def solve(
                     found.append(best)
             if found:
                 return _result("ok", ctx, min(found, key=lambda cq: cq[0])[1])
+            if cands and obs is not None:
+                return _result("ok", ctx, _choose(ctx, cands, obs, tie_break), obs)
         status = "joint_limits" if reachable_ignoring_stops(p, l, (px, py), free, eps) else "impossible_blocking"
     else:
         status = "unreachable_workspace"
-    return _result(status, ctx, _nearest(ctx, free))
+    return _result(status, ctx, _nearest(ctx, free), obs)
