@@ -75,6 +75,7 @@ class PlantEventKind(IntEnum):
     CONTACT_MADE = 3
     FAULT_APPLIED = 4
     FAULT_CLEARED = 5
+    COLLISION = 6
 
 
 class ParamId(IntEnum):

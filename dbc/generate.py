@@ -33,7 +33,8 @@ DBC_PATH = Path(__file__).with_name("gripper.dbc")
 FAULT_KIND = {1: "seize", 2: "release", 3: "transducer_stuck", 4: "transducer_false_alarm",
               5: "transducer_late", 6: "encoder_noise", 7: "encoder_spike", 8: "encoder_nan",
               9: "torque_limit", 10: "clear"}
-PLANT_EVENT = {1: "slip", 2: "contact_lost", 3: "contact_made", 4: "fault_applied", 5: "fault_cleared"}
+PLANT_EVENT = {1: "slip", 2: "contact_lost", 3: "contact_made", 4: "fault_applied", 5: "fault_cleared",
+               6: "collision"}  # collision: a link began to penetrate (Joint = the link)
 NODE_COMMAND = {1: "start", 2: "stop", 3: "clear_faults", 4: "reset", 5: "enter_preop"}
 NODE_STATE = {0: "boot", 1: "preop", 2: "operational", 3: "fault", 4: "timeout", 5: "stopped"}
 IK_STATUS = {0: "ok", 1: "unreachable_workspace", 2: "impossible_blocking", 3: "joint_limits",
@@ -143,9 +144,9 @@ SYSTEM: tuple[Msg, ...] = (
          angle("Theta", 32, "object orientation, wrapped to (-pi, pi]")),
         per_finger=False, comment="rig ground truth of the object pose (gripper frame), for monitoring"),
     Msg("PlantEvent", 4, 7, "Plant", ("Host",), 0,
-        (Sig("Event", 0, 8, minimum=1, maximum=5, choices=PLANT_EVENT),
+        (Sig("Event", 0, 8, minimum=1, maximum=max(PLANT_EVENT), choices=PLANT_EVENT),
          Sig("Finger", 8, 4, maximum=8, comment="finger concerned, 0 = none / every"),
-         Sig("Joint", 12, 4, maximum=3, comment="joint concerned, 0 = none / every"),
+         Sig("Joint", 12, 4, maximum=3, comment="joint concerned (collision: the link), 0 = none / every"),
          Sig("Kind", 16, 8, maximum=10, choices={0: "none", **FAULT_KIND},
              comment="fault kind for fault_applied / fault_cleared, else none"),
          Sig("Tick", 24, 32, maximum=TICK_MAX, unit="tick", comment="plant tick of the event")),
@@ -231,6 +232,14 @@ FINGER: tuple[Msg, ...] = (
         (Sig("State", 0, 8, maximum=5, choices=NODE_STATE),
          Sig("Faults", 8, 16, maximum=0x01FF, choices=FAULTS, bitfield=True, comment="latched faults")),
         comment="CANopen-like heartbeat; State boot = the boot-up frame"),
+    # issue 18: the object's outline for the IK's link clearance, sent when the plan (or its turn) changes
+    Msg("Obstacle", 15, 8, "Host", ("Finger",), 0,
+        (*E2E_HEADER,
+         pos("DX", 16, "disc centre minus the TipTarget in force, finger base frame"),
+         pos("DY", 32, "disc centre minus the TipTarget in force, finger base frame"),
+         Sig("R", 48, 16, scale=1e-5, maximum=0.65535, unit="m", comment="disc radius; 0 = no obstacle")),
+        e2e=True, e2e_added=True,
+        comment="the object's disc the finger's links keep clear of, relative to its tip target (event)"),
 )
 
 

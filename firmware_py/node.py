@@ -69,7 +69,7 @@ log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())  # a library: silent unless the application configures logging
 
 #: host command frames (queued, applied at the next SYNC)
-HOST_FRAMES = ("TipTarget", "ForceSetpoint", "NodeCommand", "ConfigWrite")
+HOST_FRAMES = ("TipTarget", "ForceSetpoint", "NodeCommand", "ConfigWrite", "Obstacle")
 #: every frame a finger MCU listens to (besides SYNC)
 MCU_FRAMES = (*HOST_FRAMES, "Encoders", "TipForce")
 #: rejections on this finger's own command ids that latch the node's E2E_ERRORS report bit
@@ -292,6 +292,10 @@ class McuProgram:
             return self._node_command(int(v["Command"] or 0))
         if acc.base == "ConfigWrite":
             return self._config_write(int(v["ParamId"] or 0), int(v["Index"] or 0), float(v["Value"] or 0.0))
+        if acc.base == "Obstacle":
+            self.summary.commands["obstacle"] += 1
+            self.ik.set_obstacle(float(v["DX"] or 0.0), float(v["DY"] or 0.0), float(v["R"] or 0.0))
+            return []
         if acc.base == "ForceSetpoint":
             self.summary.commands["force"] += 1
             self._note(self.core.on_command(CommandKind.FORCE, (v["Fx"], v["Fy"]), now))

@@ -22,7 +22,7 @@ import numpy as np
 from cangrip.dbc import ConfigResult, IkStatus, ParamId
 from cangrip.dbc.enums import NodeState
 from cangrip.firmware_py.gains import MotionGains
-from cangrip.firmware_py.kinematics import IKResult, fk, solve
+from cangrip.firmware_py.kinematics import IKResult, Obstacles, fk, solve
 from cangrip.firmware_py.model import RigidModel
 from cangrip.firmware_py.statemachine import MAX_GRAVITY_MPS2, McuConfig
 
@@ -342,10 +342,14 @@ class IkBook:
     a TipTarget from θ_{k-1}; θ_{k-1} advances to the configuration actually commanded: the solution,
     the nearest reachable configuration (policy NEAREST), or not at all (policy STAY). ``resolve`` solves
     the current target again with a new blocked mask, the blocked joints at their measured angles.
+    ``obstacle`` (an Obstacle frame: the object's disc relative to the target, DX, DY, R in m) makes the IK
+    prefer solutions whose links keep clear of that disc (``kinematics.solve(obstacles=...)``).
     """
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
+        #: the object's disc relative to the tip target (dx, dy, r), m; None: no obstacle known
+        self.obstacle: tuple[float, float, float] | None = None
         self.theta_prev: Q3 | None = None
         self.target: Point | None = None
         self.phi: float | None = None
@@ -381,6 +385,18 @@ class IkBook:
         self.phi = None
         self.report = None
 
+    def set_obstacle(self, dx_m: float, dy_m: float, r_m: float) -> None:
+        """The object's disc as an Obstacle frame gives it: centre = tip target + (dx, dy), radius r (m,
+        base frame); r <= 0 (or a non-finite value) forgets it."""
+        ok = all(math.isfinite(v) for v in (dx_m, dy_m, r_m)) and r_m > 0.0
+        self.obstacle = (float(dx_m), float(dy_m), float(r_m)) if ok else None
+
+    def _obstacles(self, target: Point) -> Obstacles | None:
+        if self.obstacle is None:
+            return None
+        dx, dy, r = self.obstacle
+        return Obstacles.of(discs=[(target[0] + dx, target[1] + dy, r)])
+
     def _solve(self, q_prev: Q3, target: Point, blocked: Sequence[bool], phi: float | None, seq: int) -> IkReport:
         s = self.settings
         self.solves += 1
@@ -393,6 +409,7 @@ class IkBook:
                 blocked=tuple(bool(b) for b in blocked),
                 phi=phi,
                 tol=s.ik_tol,
+                obstacles=self._obstacles(target),
             )
         except ValueError as exc:  # malformed input: never reached with clipped angles, but never crash
             self.errors += 1

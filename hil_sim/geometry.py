@@ -433,12 +433,19 @@ def _two_link_r2(wx: float, wy: float, r2: float, link_m: float, elbow: float) -
 
 
 def initial_configuration(target_m: Sequence[float], link_m: float,
-                          stops: Sequence[tuple[float, float]], n_headings: int = 721) -> tuple[
-        float, float, float]:
+                          stops: Sequence[tuple[float, float]], n_headings: int = 721,
+                          approach_rad: float | None = None) -> tuple[float, float, float]:
     """Joint angles (rad) putting the tip of a three-equal-link finger on ``target_m`` (base frame, m)
     that stay furthest inside the stops: a scan over the last link's heading (``n_headings`` values over
     the circle) and both elbows, with the closed-form two-link solution for the first two links.
     Raises ScenarioMapError when no configuration reaches the target inside the stops.
+
+    With ``approach_rad`` (the heading of the inward surface normal at the contact, base frame) the last
+    link must also come in at least ``APPROACH_MARGIN_RAD`` away from the tangent (its angle to the normal
+    at most pi/2 - that); configurations nearer the tangent are taken only when no other one reaches the
+    target inside the stops. A last link near the tangent lies along the surface: a small turn of the
+    contact frame during the motion puts its body into the object while its tip is still on the contact
+    (issue 18: the plant's link collision check; docs/ik.md, "Links that avoid the object").
 
     In floats (the same operations, in the same order, as the numpy form it replaced; ``w @ w`` is still
     numpy's, once per heading): a sixth of the time."""
@@ -446,6 +453,7 @@ def initial_configuration(target_m: Sequence[float], link_m: float,
     px, py = (float(v) for v in p)
     (lo0, hi0), (lo1, hi1), (lo2, hi2) = ((float(s[0]), float(s[1])) for s in stops)
     best: tuple[float, tuple[float, float, float]] | None = None
+    fallback: tuple[float, tuple[float, float, float]] | None = None
     tau = 2 * math.pi
     for psi in np.linspace(-math.pi, math.pi, n_headings).tolist():
         wx, wy = px - link_m * math.sin(psi), py - link_m * math.cos(psi)
@@ -458,8 +466,15 @@ def initial_configuration(target_m: Sequence[float], link_m: float,
             t3 = math.remainder(psi - t1 - t2, tau)
             t1 = math.remainder(t1, tau)
             margin = min(t1 - lo0, t2 - lo1, t3 - lo2, hi0 - t1, hi1 - t2, hi2 - t3)
+            if approach_rad is not None and (0.5 * math.pi - abs(math.remainder(psi - approach_rad, tau))
+                                             < APPROACH_MARGIN_RAD):
+                if fallback is None or margin > fallback[0] + 1e-12:  # near the tangent: only if nothing else
+                    fallback = (margin, (t1, t2, t3))
+                continue
             if best is None or margin > best[0] + 1e-12:
                 best = (margin, (t1, t2, t3))
+    if (best is None or best[0] < 0.0) and fallback is not None:
+        best = fallback
     if best is None or best[0] < 0.0:
         raise ScenarioMapError(
             f"initial configuration: no joint angles reach the tip target {p.tolist()} m inside the stops "
@@ -468,16 +483,27 @@ def initial_configuration(target_m: Sequence[float], link_m: float,
     return best[1]
 
 
+#: the smallest angle (rad) between a finger's last link and the surface tangent at its contact that
+#: ``initial_configuration`` takes when it can: 0.45 rad (26 deg) leaves room for the ~23 deg the default
+#: scenario turns finger 3's last link against the disc (the max stop margin alone chose 14.5 deg, and
+#: that link then went 0.22 mm into the disc); a larger one bends the fingers more and the tracking suffers
+#: (docs/ik.md, "Links that avoid the object")
+APPROACH_MARGIN_RAD = 0.45
+#: the heading of the inward normal at a finger's contact in its base frame (``make_grasp``: +y)
+APPROACH_RAD = 0.0
+
+
 def initial_configurations(scenario: Scenario, grasp: Grasp | None = None) -> FloatArray:
     """(n, 3) joint angles, rad, that put every fingertip on its contact at the initial pose, as far
-    inside the scenario's stops as possible (see ``initial_configuration``)."""
+    inside the scenario's stops and as far from a tangent last link as possible (``initial_configuration``
+    with the inward normal, the base frame's +y, as the approach)."""
     g = grasp_from_scenario(scenario) if grasp is None else grasp
     stops = stops_from_scenario(scenario)
     targets = g.tip_targets((0.0, 0.0, 0.0))
     out = []
     for i, t in enumerate(targets):
         try:
-            out.append(initial_configuration(t, g.link_m, stops))
+            out.append(initial_configuration(t, g.link_m, stops, approach_rad=APPROACH_RAD))
         except ScenarioMapError as exc:
             raise ScenarioMapError(f"finger {i + 1}: {exc}") from exc
     q = np.array(out, dtype=float)

@@ -90,8 +90,8 @@ def initial_grasp(grasp: geo.Grasp, config: PlantConfig, stops: Stops,
     """The plant's initial state for the host's grasp: each tip on its contact (object at rest at the
     origin pose) pressed ``squeeze_N / k_n`` along the inward normal, in the host's initial
     configuration for that point (``cangrip.hil_sim.geometry.initial_configuration``: the joint angles furthest
-    inside ``stops``, rad), and the holding torques ``g(q) + J^T F`` with F = ``squeeze_N`` along the
-    inward normal (finger frame), N*m."""
+    inside ``stops`` and from a tangent last link, rad), and the holding torques ``g(q) + J^T F`` with
+    F = ``squeeze_N`` along the inward normal (finger frame), N*m."""
     if not (math.isfinite(squeeze_N) and squeeze_N >= 0.0):
         raise PlantMapError(f"initial_grasp squeeze_N: expected a finite number >= 0, got {squeeze_N!r}")
     pose0 = (0.0, 0.0, 0.0)
@@ -103,7 +103,8 @@ def initial_grasp(grasp: geo.Grasp, config: PlantConfig, stops: Stops,
     qs, taus = [], []
     for i in range(grasp.n_fingers):
         try:
-            q = np.array(geo.initial_configuration(targets[i] + depth * n_in[i], link, stops))
+            q = np.array(geo.initial_configuration(targets[i] + depth * n_in[i], link, stops,
+                                                   approach_rad=math.atan2(n_in[i][0], n_in[i][1])))
         except geo.ScenarioMapError as exc:
             raise PlantMapError(f"finger {i + 1}: {exc}") from exc
         g_f = (np.zeros(2) if config.gravity_mps2 is None
@@ -210,8 +211,8 @@ def event_frame(ev: PlantEvent, event_raw: Mapping[str, int],
     fault_kind = None
     if kind == "slip_start":
         event = "slip"
-    elif kind in ("contact_lost", "contact_made"):
-        event = kind
+    elif kind in ("contact_lost", "contact_made", "collision"):
+        event = kind  # collision: Joint carries the link
     else:
         try:
             fk = FaultKind(kind)

@@ -122,6 +122,8 @@ class PlantSummary:
     events: list[dict[str, Any]] = field(default_factory=list)
     """Every plant event: tick, kind, finger (1-based, 0 = n.a.), joint (1-based, 0 = n.a.), detail."""
     event_frames: int = 0
+    collisions: list[dict[str, Any]] = field(default_factory=list)
+    """Link collision episodes (``Plant.collisions``): tick, t_s, finger, link, other, depth_m, ticks."""
     late_ticks: int = 0
     """Real time: ticks that started more than ``late_threshold_s`` after their deadline."""
     lateness_s: dict[str, float] = field(default_factory=dict)
@@ -511,6 +513,7 @@ class PlantNode:
         s.dropped, s.dropped_at_tick = bool(drops), (drops[0] if drops else None)
         s.dropped_at_end = bool(self.plant.state.dropped)
         s.final_object_pose = self.plant.obj_pose.tolist()
+        s.collisions = [dict(c) for c in self.plant.collisions]
         s.frames_sent = dict(self._sent)
         s.frames_received = dict(self._received)
         s.rejected = {r.value: c for r, c in self._rx.rejected.items()}

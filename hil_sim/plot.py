@@ -1,10 +1,12 @@
 """run.png: the object's path and pose error, each finger's tip path and joint angles, faults and decisions.
 
-The faults injected, their detections and the coordinator's decisions are vertical lines on the time axes
-(red dashed, orange dotted, purple dash-dotted) and, on the joint-angle axes, one text per event (its time,
-the finger, joint and action), stacked above the curves so that events a few ms apart stay legible. The
+The faults injected, their detections, the coordinator's decisions and the plant's link collisions are
+vertical lines on the time axes (red dashed, orange dotted, purple dash-dotted, crimson solid) and, on the
+joint-angle axes, one text per event (its time, the finger, joint and action), stacked above the curves so
+that events a few ms apart stay legible. The
 finger panel draws the object at its start pose and its end pose (and where the plan in force ended, when a
-HOLD or a REPLAN changed the plan), so the final fingertips sit on the final outline.
+HOLD or a REPLAN changed the plan), so the final fingertips sit on the final outline; a link collision also
+draws its finger where it began, with a crimson cross on the colliding link.
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ from cangrip.hil_sim.scenario import ObjectSetup, Scenario
 
 _COLOURS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 #: marker colour and line style per event kind
-_EVENT_STYLE = {"injected": ("tab:red", "--"), "detected": ("tab:orange", ":"), "decision": ("tab:purple", "-.")}
+_EVENT_STYLE = {"injected": ("tab:red", "--"), "detected": ("tab:orange", ":"), "decision": ("tab:purple", "-."),
+                "collision": ("crimson", "-")}
 #: at most this many event texts on the joint-angle axes; the rest are counted in one more line
 MAX_EVENT_LABELS = 10
 #: a plan in force this far (m) from the scenario's plan somewhere counts as changed (HOLD / REPLAN)
@@ -57,7 +60,10 @@ def _events(report: dict[str, Any]) -> list[tuple[float, str, str]]:
             action += f" (scale {float(d['scale']):.2f})"
         trigger = str(d.get("trigger", ""))
         out.append((float(d.get("t_s", 0.0)), "decision", f"{action}{' after ' + trigger if trigger else ''}"))
-    order = {"injected": 0, "detected": 1, "decision": 2}
+    for c in report.get("collisions", []):
+        depth = "" if c.get("depth_m") is None else f", {float(c['depth_m']) * 1e3:.2f} mm deep"
+        out.append((float(c["t_s"]), "collision", f"finger {c['finger']} link {c['link']} into {c['other']}{depth}"))
+    order = {"injected": 0, "detected": 1, "decision": 2, "collision": 3}
     return sorted(out, key=lambda ev: (ev[0], order[ev[1]]))
 
 
@@ -223,11 +229,25 @@ def run_figure(scenario: Scenario, log: LogData, report: dict[str, Any], *,
             q = np.degrees(np.asarray(s.q_meas))
             for j, ls in enumerate(("-", "--", ":")):
                 ax_q.plot(s.t_enc, q[:, j], color=c, ls=ls, lw=1.2, label=f"F{i} q{j + 1}")
-    ax_tip.set(title="fingers, object: start (faint, dashed), end",
+    collisions = report.get("collisions", [])
+    for k, col in enumerate(collisions[:MAX_EVENT_LABELS]):
+        i = int(col["finger"])
+        s = log.fingers.get(i)
+        if not (s and s.q_meas and 1 <= i <= n and 1 <= int(col["link"]) <= 3):
+            continue
+        j = min(int(np.searchsorted(np.asarray(s.t_enc), float(col["t_s"]))), len(s.q_meas) - 1)
+        pts = grasp.bases[i - 1].to_world(np.vstack([(0.0, 0.0), *fk(s.q_meas[j], scenario.fingers.link_length_m)]))
+        mid = 0.5 * (pts[int(col["link"]) - 1] + pts[int(col["link"])]) * 1e3
+        ax_tip.plot(pts[:, 0] * 1e3, pts[:, 1] * 1e3, "-", color="crimson", lw=1, alpha=0.6)
+        ax_tip.plot(mid[0], mid[1], "x", color="crimson", ms=9, mew=2,
+                    label="link collision (where it began)" if k == 0 else None)
+    ax_tip.set(title="fingers, object: start (faint, dashed), end"
+               + (f"; {len(collisions)} link collision(s)" if collisions else ""),
                xlabel="x, mm", ylabel="y, mm")
     ax_tip.set_aspect("equal", adjustable="datalim")
     ax_tip.legend(fontsize=7)
-    ax_q.set(title="joint angles (encoders); red --: fault injected, orange: detected, purple: decision",
+    ax_q.set(title="joint angles (encoders); red --: fault injected, orange: detected, purple: decision"
+             + (", crimson: link collision" if collisions else ""),
              xlabel="t, s", ylabel="deg")
     _markers(ax_q, events)
     _event_labels(ax_q, events, log.ticks / log.rate_hz if log.ticks else 1.0)

@@ -259,6 +259,12 @@ def build_report(scenario: Scenario, log: LogData, *, wall_s: float, summaries: 
         if inj:
             d_["latency_s"] = d_["t_s"] - inj[-1]["t_s"]
     host = summaries.get("host") or {}
+    if isinstance(plant.get("collisions"), list):
+        collisions = [dict(c) for c in plant["collisions"]]
+    else:  # the log alone: the PlantEvent frames (Joint = the link), without depth and length
+        collisions = [{"tick": e["tick"], "t_s": e["t_s"], "finger": e["finger"], "link": e["joint"],
+                       "other": "unknown", "depth_m": None, "ticks": None}
+                      for e in log.plant_events if e["event"] == "collision"]
     rejected = Counter(log.rejected)
     for node in summaries.values():
         if isinstance(node, dict) and isinstance(node.get("rejected"), dict):
@@ -288,6 +294,7 @@ def build_report(scenario: Scenario, log: LogData, *, wall_s: float, summaries: 
         "faults_injected": injected,
         "faults_detected": sorted(detected, key=lambda d: d["t_s"]),
         "decisions": host.get("decisions", []),
+        "collisions": collisions,
         "nodes": summaries,
     }
     report["outcome"] = run_outcome(report)
@@ -329,6 +336,13 @@ def format_summary(report: dict[str, Any]) -> str:
     lines.append(f"decisions: {len(report['decisions'])}")
     for d in report["decisions"]:
         lines.append(f"  t={float(d.get('t_s', 0.0)):.3f} s {d.get('action', '?')}: {d.get('reason', '')}")
+    coll = report.get("collisions", [])
+    lines.append(f"link collisions: {len(coll)}")
+    for c in coll[:10]:
+        depth = "" if c.get("depth_m") is None else f", {c['depth_m'] * 1e3:.3f} mm deep"
+        lines.append(f"  t={c['t_s']:.3f} s finger {c['finger']} link {c['link']} into {c['other']}{depth}")
+    if len(coll) > 10:
+        lines.append(f"  ... and {len(coll) - 10} more (report.json)")
     return "\n".join(lines)
 
 
@@ -625,6 +639,24 @@ class Decision(_Record):
 
 
 @dataclass(frozen=True)
+class Collision(_Record):
+    """A link of a finger penetrating the object or another finger's link (``hil_sim.plant.collision``)."""
+
+    #: the first tick of the episode
+    tick: int
+    t_s: float
+    finger: int
+    #: 1..3, from the base
+    link: int
+    #: what it penetrates: "object", or "finger J" (a link of finger J); "unknown" from the log alone
+    other: str
+    #: the deepest penetration of the episode, m (None from the log alone)
+    depth_m: float | None
+    #: ticks it lasted (None from the log alone)
+    ticks: int | None
+
+
+@dataclass(frozen=True)
 class SeriesInfo(_Record):
     """Where the run's per-tick series is: a CSV file beside report.json (:func:`read_series`)."""
 
@@ -660,6 +692,9 @@ class Report(_Record):
     faults_detected: list[FaultDetected]
     decisions: list[Decision]
     nodes: dict[str, Any]
+    #: link collision episodes (the plant's summary, or the log's PlantEvent frames); empty in a report
+    #: written before they were checked
+    collisions: list[Collision] = field(default_factory=list)
     #: paths of the figures written as null because they were not finite
     non_finite: list[str] = field(default_factory=list)
     #: what became of the object: "carried", "held" (the host's HOLD), "released" (its RELEASE) or

@@ -30,10 +30,12 @@ from typing import Literal
 
 import can
 import numpy as np
+from numpy.typing import NDArray
 
 from cangrip import dbc
 from cangrip.dbc import Accepted, RejectReason
 from cangrip.dbc.asyncbus import AsyncBus
+from cangrip.hil_sim.geometry import Disc
 from cangrip.hil_sim.scenario import Scenario
 from cangrip.host.arming import Arm, ArmingSequence
 from cangrip.host.decisions import Course, Decider, DecisionEvent, DecisionRequest, FingerReadout, releases
@@ -42,6 +44,8 @@ from cangrip.host.planner import Decision
 from cangrip.host.scenario_map import ConfigItem, host_setup
 from cangrip.host.stream import SetpointStream
 from cangrip.host.supervisor import EventKind, Supervisor, SupervisorEvent
+
+FloatArray = NDArray[np.float64]
 
 __all__ = [
     "DECIDE_TOL_M",
@@ -58,6 +62,10 @@ LOG = logging.getLogger("cangrip.host")
 
 ClockMode = Literal["lockstep", "realtime"]
 
+#: the Obstacle frame is sent again when the disc's centre moved by more than this relative to the finger's
+#: contact (the object turned: the offset is fixed in the object's frame), m; a tenth of a millimetre is the
+#: TipTarget's resolution x 10
+OBSTACLE_RESEND_M = 1e-4
 #: How close (m) a finger must reach each tip target for the planner to count it as following, in the
 #: node: 0.25 mm, the penetration of a 5 N contact (the blocked-finger limit) at the plant's default
 #: 2e4 N/m contact stiffness; the planner's own 0.1 mm default is tighter than a compliant contact and
@@ -183,6 +191,9 @@ class HostCore:
         self.t_s = 0.0
         self.s = HostSummary(missing_status={f: 0 for f in self.fingers}, decisions=self.decider.events)
         self._plant_events: Counter[str] = Counter()
+        #: per finger, the Obstacle frame last sent (dx, dy, r in m), None: to be sent when it is streamed
+        self._obstacle_sent: dict[int, tuple[float, float, float] | None] = dict.fromkeys(self.fingers)
+        self._disc_r = self.grasp.shape.radius_m if isinstance(self.grasp.shape, Disc) else None
 
     # ---- helpers ----------------------------------------------------------------------------------
 
@@ -295,11 +306,33 @@ class HostCore:
             if not ok:
                 self.decider.ask()
         targets, forces = sp
+        offsets = self._obstacle_offsets(pose)
         for i, f in enumerate(self.fingers):
             if not self.arming.streamed(f, self.supervisor.views[f]):
+                self._obstacle_sent[f] = None  # a finger that comes back gets the disc again
                 continue
+            if offsets is not None:
+                self._put_obstacle(batch, f, offsets[i])
             batch.put("TipTarget", f, {"X": float(targets[i, 0]), "Y": float(targets[i, 1]), "Phi": None})
             batch.put("ForceSetpoint", f, {"Fx": float(forces[i, 0]), "Fy": float(forces[i, 1])})
+
+    def _obstacle_offsets(self, pose: FloatArray) -> FloatArray | None:
+        """Each finger's disc centre minus its contact point at ``pose`` (base frames, m); None: no disc."""
+        if self._disc_r is None:
+            return None
+        pts = self.grasp.contact_points_world(pose)
+        return self.grasp.vectors_to_local(np.asarray(pose[:2], dtype=float)[None, :] - pts)
+
+    def _put_obstacle(self, batch: Batch, f: int, off: FloatArray) -> None:
+        """The Obstacle frame (before the TipTarget it goes with) when the finger has not had it, or when the
+        disc moved relative to its contact by more than ``OBSTACLE_RESEND_M`` (the object turned)."""
+        assert self._disc_r is not None
+        now = (float(off[0]), float(off[1]), float(self._disc_r))
+        last = self._obstacle_sent[f]
+        if last is not None and math.hypot(now[0] - last[0], now[1] - last[1]) <= OBSTACLE_RESEND_M:
+            return
+        batch.put("Obstacle", f, {"DX": now[0], "DY": now[1], "R": now[2]})
+        self._obstacle_sent[f] = now
 
     # ---- decisions off the loop (real-time mode) ----------------------------------------------------
 

@@ -14,7 +14,7 @@ from cangrip.dbc import NodeCommand
 LOG = logging.getLogger("cangrip.host")
 
 #: the host's command frames to each finger
-FINGER_COMMANDS = ("NodeCommand", "ConfigWrite", "TipTarget", "ForceSetpoint")
+FINGER_COMMANDS = ("NodeCommand", "ConfigWrite", "TipTarget", "ForceSetpoint", "Obstacle")
 
 
 class Outbox:

@@ -36,8 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from cangrip.firmware_py.kinematics import solve
-from cangrip.hil_sim.geometry import Grasp
+from cangrip.firmware_py.kinematics import Obstacles, solve
+from cangrip.hil_sim.geometry import Disc, Grasp
 from cangrip.host.forces import ForceDistributor, ForceResult
 from cangrip.host.trajectory import HOST_PERIOD_S, Hold, Rescaled, Trajectory
 
@@ -120,14 +120,20 @@ class FollowCheck:
 
 
 def follow_targets(
-    status: FingerStatus, link_m: float, targets: FloatArray, tol_m: float = TOL_M
+    status: FingerStatus, link_m: float, targets: FloatArray, tol_m: float = TOL_M,
+    discs: FloatArray | None = None,
 ) -> FollowCheck:
     """Chain the finger's IK through ``targets`` ((k, 2), base frame, m) from its current angles, as its
-    MCU would, and report the first target it cannot reach within ``tol_m``."""
+    MCU would, and report the first target it cannot reach within ``tol_m``. ``discs`` ((k, 3): the
+    object's disc x, y, r at each target, base frame, m) are the obstacles the MCU's IK is given (its
+    Obstacle frame)."""
     q = status.q_rad
     path = []
     for k, p in enumerate(targets):
-        res = solve(q, link_m, (float(p[0]), float(p[1])), limits=status.limits_rad, blocked=status.blocked)
+        obs = None if discs is None else Obstacles.of(discs=[(float(discs[k, 0]), float(discs[k, 1]),
+                                                              float(discs[k, 2]))])
+        res = solve(q, link_m, (float(p[0]), float(p[1])), limits=status.limits_rad, blocked=status.blocked,
+                    obstacles=obs)
         q = res.q
         path.append(q)
         if res.distance > tol_m:
@@ -170,14 +176,19 @@ class _Checker:
         times = plan.times(self.period_s)
         poses, _, accs = plan.evaluate(times)
         targets = np.stack([self.grasp.tip_targets(p) for p in poses], axis=1)  # (n, k, 2)
+        shape = self.grasp.shape
         misses = []
         paths: list[tuple[tuple[float, float, float], ...] | None] = []
         for i, f in enumerate(self.fingers):
             if not self.active[i]:
                 paths.append(None)
                 continue
+            discs = None
+            if isinstance(shape, Disc):  # the disc each MCU is sent (host.node: Obstacle frames)
+                c = self.grasp.bases[i].to_local(np.asarray(poses)[:, :2])
+                discs = np.column_stack([c, np.full(len(c), shape.radius_m)])
             try:
-                chk = follow_targets(f, self.grasp.link_m, targets[i], self.tol_m)
+                chk = follow_targets(f, self.grasp.link_m, targets[i], self.tol_m, discs)
             except ValueError as exc:  # the IK's own precondition checks (stops, shapes)
                 raise PlannerError(f"decide fingers[{i}]: {exc}") from exc
             paths.append(chk.q_path)

@@ -41,7 +41,7 @@ def test_committed_dbc_is_what_the_generator_writes() -> None:
 
 
 def test_id_layout_names_and_count(db: cantools.database.can.Database) -> None:
-    assert len(db.messages) == 5 + 14 * 8
+    assert len(db.messages) == 5 + 15 * 8
     for msg in db.messages:
         assert not msg.is_extended_frame and msg.frame_id <= 0x7FF
         node, cmd = msg.frame_id >> 5, msg.frame_id & 0x1F
@@ -64,7 +64,7 @@ def test_fingers_share_one_layout(db: cantools.database.can.Database) -> None:
                  dict(s.choices or {}), s.is_float) for s in m.signals] + [(m.length, m.cycle_time)]
 
     bases = {m.name.rsplit("_F", 1)[0] for m in db.messages if m.frame_id >> 5}
-    assert len(bases) == 14
+    assert len(bases) == 15
     for base in bases:
         for n in range(2, 9):
             assert layout(f"{base}_F{n}") == layout(f"{base}_F1"), (base, n)
@@ -165,7 +165,7 @@ def test_e2e_on_exactly_the_command_frames(db: cantools.database.can.Database) -
 
 def test_data_ids_differ_between_frames_for_every_counter(db: cantools.database.can.Database) -> None:
     lists = [ids for m in db.messages if (ids := _data_ids(m)) is not None]
-    assert len(lists) == 5 * 8 + 2  # per finger 5, FaultInject, HostTick
+    assert len(lists) == 6 * 8 + 2  # per finger 6 (Obstacle the 6th), FaultInject, HostTick
     for counter in range(16):
         column = [ids[counter] for ids in lists]
         assert len(set(column)) == len(column), counter

@@ -35,7 +35,7 @@ L = 0.04
 R_DISC = 0.025
 B_RADIUS = 0.085
 MASS = 0.1
-HOST_CMDS = ("NodeCommand", "ConfigWrite", "TipTarget", "ForceSetpoint")
+HOST_CMDS = ("NodeCommand", "ConfigWrite", "TipTarget", "ForceSetpoint", "Obstacle")
 
 
 # ---- independent geometry -------------------------------------------------------------------------

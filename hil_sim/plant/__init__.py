@@ -2,6 +2,7 @@
 
 from cangrip.hil_sim.plant.config import (
     ActuatorParams,
+    CollisionParams,
     ContactParams,
     EncoderParams,
     FingerBase,
@@ -31,6 +32,7 @@ from cangrip.hil_sim.plant.plant import Plant, PlantState, SensorReading
 
 __all__ = [
     "ActuatorParams",
+    "CollisionParams",
     "ContactParams",
     "EncoderParams",
     "FaultEvent",

@@ -221,6 +221,20 @@ def ring_bases(
     return tuple(out)
 
 
+@dataclass(frozen=True)
+class CollisionParams:
+    """The per-tick link collision check (``hil_sim.plant.collision``): each link a capsule of radius
+    ``link_radius_m`` (m); a penetration deeper than ``tol_m`` (m) counts (below it: rounding of the
+    touching distal link's depth, which is 0 by geometry); ``enabled`` False skips the check."""
+
+    link_radius_m: float = 0.003
+    tol_m: float = 1e-6
+    enabled: bool = True
+
+    def __post_init__(self) -> None:
+        _check(self, positive="tol_m", non_negative="link_radius_m")
+
+
 def _default_bases() -> tuple[FingerBase, ...]:
     return ring_bases(3)
 
@@ -239,6 +253,7 @@ class PlantConfig:
     force_sensor: ForceSensorParams = field(default_factory=ForceSensorParams)
     contact: ContactParams = field(default_factory=ContactParams)
     obj: ObjectParams | None = field(default_factory=ObjectParams)
+    collision: CollisionParams = field(default_factory=CollisionParams)
     dt_s: float = 0.004
     substeps: int = 16
     gravity_mps2: tuple[float, float] | None = None

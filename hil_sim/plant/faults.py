@@ -76,8 +76,9 @@ class PlantEvent:
     was first observed (contact changes, slips, drops: the state at the end of step ``tick - 1``).
 
     ``kind``: a :class:`FaultKind` value, or one of "contact_made", "contact_lost", "slip_start",
-    "slip_end", "joint_breakaway", "joint_restick", "dropped", "regrasped", "nonfinite_command".
-    ``finger`` and ``joint`` are -1 when not applicable.
+    "slip_end", "joint_breakaway", "joint_restick", "dropped", "regrasped", "nonfinite_command", "collision"
+    (a link began to penetrate the object or another finger's link: ``joint`` is the link, 0-based; see
+    ``Plant.collisions``). ``finger`` and ``joint`` are -1 when not applicable.
     """
 
     tick: int

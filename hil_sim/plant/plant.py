@@ -186,6 +186,13 @@ class Plant:
         self._prev_slip = np.zeros(n, dtype=bool)
         self._prev_moving_seized = np.zeros((n, 3), dtype=bool)
         self._readings: list[SensorReading] = []
+        # link collisions (hil_sim.plant.collision): episodes, and the ones going on by (finger, link, with)
+        self.collisions: list[dict[str, Any]] = []
+        """One entry per collision episode: ``tick`` (first tick), ``t_s``, ``finger`` and ``link`` (1-based),
+        ``other`` ("object" or "finger J": what it penetrates), ``depth_m`` (deepest), ``ticks`` (its length)."""
+        self._coll_open: dict[tuple[int, int, int], dict[str, Any]] = {}
+        self._coll_out = np.full((n, 3, n + 1), -math.inf)
+        self._coll_pts = np.zeros((n, 4, 2))
         self._sample_sensors()
 
     # ------------------------------------------------------------------ public API
@@ -266,6 +273,8 @@ class Plant:
         self._integrate()
         self.tick += 1
         self._tick_events()
+        if self.config.collision.enabled:
+            self._check_collisions()
         self._sample_sensors()
 
     def sensors(self, finger: int) -> SensorReading:
@@ -445,6 +454,43 @@ class Plant:
                 kind = "joint_breakaway" if moving[i, j] else "joint_restick"
                 ev.append(PlantEvent(t, kind, int(i), int(j)))
             self._prev_moving_seized = moving
+
+    def link_depths(self) -> Array:
+        """(n, 3, n + 1) penetration depths of every link now, m (``hil_sim.plant.collision``): column 0
+        the object, column 1 + j finger j's links (-inf: not applicable)."""
+        from cangrip.hil_sim.plant.collision import link_depths
+
+        obj = self.config.obj
+        disc = obj is not None and obj.shape == "circle"
+        link_depths(self.q, self._base_pos, self._base_R, self._l, disc, float(self.obj_pose[0]),
+                    float(self.obj_pose[1]), obj.size_m[0] if disc and obj is not None else 0.0,
+                    self.config.collision.link_radius_m, self._coll_pts, self._coll_out)
+        return self._coll_out
+
+    def _check_collisions(self) -> None:
+        """Open, extend and close the collision episodes of this tick; a PlantEvent "collision" per new one."""
+        d = self.link_depths()
+        tol = self.config.collision.tol_m
+        hits = np.argwhere(d > tol)
+        t = self.tick
+        seen = set()
+        for i, k, w in hits.tolist():
+            key = (i, k, w)
+            seen.add(key)
+            depth = float(d[i, k, w])
+            ep = self._coll_open.get(key)
+            if ep is None:
+                what = "object" if w == 0 else f"finger {w}"
+                ep = {"tick": t, "t_s": t * self.config.dt_s, "finger": i + 1, "link": k + 1, "other": what,
+                      "depth_m": depth, "ticks": 1}
+                self._coll_open[key] = ep
+                self.collisions.append(ep)
+                self.events.append(PlantEvent(t, "collision", i, k, f"link {k + 1} with {what}, depth {depth:.3e} m"))
+            else:
+                ep["ticks"] += 1
+                ep["depth_m"] = max(ep["depth_m"], depth)
+        for key in [kk for kk in self._coll_open if kk not in seen]:
+            del self._coll_open[key]
 
     def _transducer(self, i: int, j: int) -> bool:
         mode = self._tmode[i, j]
