@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from cangrip.hil_sim.plant import (
+    CollisionParams,
     ContactParams,
     FingerBase,
     FingerModel,
@@ -38,12 +39,21 @@ KP_NMPRAD, KD_NMSPRAD = 2.0, 0.005
 """Joint PD around the grasp pose (true state, 250 Hz): constant torques alone let the fingers buckle."""
 
 
+#: make_plant's plants check link collisions (collision_table switches it off for its comparison)
+_COLLISION = [True]
+
+
+def _set_collision(on: bool) -> None:
+    _COLLISION[0] = on
+
+
 def make_plant(n: int, backend: str, substeps: int = 16) -> tuple[Plant, np.ndarray, np.ndarray]:
     g = ring_grasp(n, 0.025, 2.0, LinkParams(), K)
     # one finger alone would push the disc away: give it an immovable one
     obj = ObjectParams(mass_kg=1e9, inertia_kgm2=1e9) if n == 1 else ObjectParams()
     cls = NumpyPlant if backend == "numpy" else Plant
-    p = cls(PlantConfig(bases=g.bases, obj=obj, substeps=substeps), seed=1, grasp=g)
+    cfg = PlantConfig(bases=g.bases, obj=obj, substeps=substeps, collision=CollisionParams(enabled=_COLLISION[0]))
+    p = cls(cfg, seed=1, grasp=g)
     return p, g.holding_torques, g.q0
 
 
@@ -90,6 +100,31 @@ def cost_table(ticks: int) -> None:
                 f"{n:>7} | {backend:>7} | {wall * 1e6:>8.1f} | {cpu * 1e6:>8.1f} | {0.004 / wall:>12.1f} |"
                 f" {active:>3}/{n}"
             )
+
+
+def collision_table(ticks: int) -> None:
+    """The per-tick link collision check (every link a capsule against the disc and the other fingers'
+    links, hil_sim.plant.collision) on its own, and the whole tick with it switched off, CPU us."""
+    print(f"\nLink collision check per tick (numba; best of 3 x {ticks} calls), CPU us")
+    print(f"{'fingers':>7} | {'link pairs':>10} | {'check us':>8} | {'tick us, check on':>17} | {'tick us, off':>12}")
+    print("-" * 70)
+    for n in (1, 3, 8):
+        p, tau, _ = make_plant(n, "numba")
+        p.step(list(tau))  # warm-up: numba's cache load
+        best = math.inf
+        for _ in range(3):
+            c0 = time.process_time()
+            for _ in range(ticks):
+                p._check_collisions()
+            best = min(best, (time.process_time() - c0) / ticks)
+        _, on, _ = time_ticks(n, "numba", ticks)
+        _set_collision(False)
+        try:
+            _, off, _ = time_ticks(n, "numba", ticks)
+        finally:
+            _set_collision(True)
+        pairs = 3 * n + 9 * n * (n - 1) // 2
+        print(f"{n:>7} | {pairs:>10} | {best * 1e6:>8.2f} | {on * 1e6:>17.1f} | {off * 1e6:>12.1f}")
 
 
 def energy_study(rotor_kgm2: float) -> None:
@@ -194,6 +229,7 @@ def main() -> None:
     ap.add_argument("--skip-study", action="store_true", help="only the cost table")
     args = ap.parse_args()
     cost_table(args.ticks)
+    collision_table(args.ticks)
     if not args.skip_study:
         energy_study(LinkParams().rotor_inertia_kgm2)
         energy_study(1e-5)  # light rotors: M(q) varies strongly

@@ -34,7 +34,7 @@ def test_joint1_seized_before_a_long_move_replans_to_the_reachable_fraction(tmp_
     q1 = float(initial_configurations(sc)[0][0])
     m1x, m1y = L * math.sin(q1), L * math.cos(q1)
     s_star = (math.sqrt((2 * L + DECIDE_TOL_M) ** 2 - m1x**2) + m1y - 0.06) / dx
-    assert 0.5 < s_star < 0.8
+    assert 0.3 < s_star < 0.8  # (0.41 since the initial configurations keep the last link off the tangent)
     s = _run(sc, tmp_path)
     host, plant = s["host"], s["plant"]
     (d,) = host["decisions"]

@@ -471,6 +471,8 @@ class Plant:
         """Open, extend and close the collision episodes of this tick; a PlantEvent "collision" per new one."""
         d = self.link_depths()
         tol = self.config.collision.tol_m
+        if not self._coll_open and not d.max() > tol:  # the usual tick: nothing touches, nothing to close
+            return
         hits = np.argwhere(d > tol)
         t = self.tick
         seen = set()
