@@ -27,13 +27,13 @@ RHO = 0.003  # the plant's default link radius (CollisionParams)
 N = 801
 
 
-def _dives(q: tuple[float, ...], base: object, centre: np.ndarray, l: float) -> tuple[float, float]:
+def _dives(q: tuple[float, ...], base: object, centre: np.ndarray, link_m: float) -> tuple[float, float]:
     """(deepest capsule depth of links 1-2 into the disc, deepest dive of link 3 below its tip), m, by
     sampling the links written out here."""
     a = np.cumsum(q)
     loc = [np.zeros(2)]
     for h in a:
-        loc.append(loc[-1] + l * np.array([math.sin(h), math.cos(h)]))
+        loc.append(loc[-1] + link_m * np.array([math.sin(h), math.cos(h)]))
     w = base.to_world(np.array(loc))  # type: ignore[attr-defined]
     s = np.linspace(0.0, 1.0, N)[:, None]
     d = [float(np.min(np.hypot(*((w[k] + s * (w[k + 1] - w[k])) - centre).T))) for k in range(3)]
