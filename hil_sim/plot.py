@@ -242,7 +242,7 @@ def run_figure(scenario: Scenario, log: LogData, report: dict[str, Any], *,
         ax_tip.plot(mid[0], mid[1], "x", color="crimson", ms=9, mew=2,
                     label="link collision (where it began)" if k == 0 else None)
     ax_tip.set(title="fingers, object: start (faint, dashed), end"
-               + (f"; {len(collisions)} link collision(s)" if collisions else ""),
+               + (f"\n{len(collisions)} link collision(s): crimson" if collisions else ""),
                xlabel="x, mm", ylabel="y, mm")
     ax_tip.set_aspect("equal", adjustable="datalim")
     ax_tip.legend(fontsize=7)

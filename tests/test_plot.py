@@ -220,3 +220,26 @@ def test_many_events_are_capped_and_counted(hold: Run) -> None:
 def test_a_run_without_events_has_no_event_texts(box: Run) -> None:
     ax = _axes(_figure(box))["q"]
     assert _event_texts(ax) == [] and _vlines(ax) == set()
+
+
+def test_a_link_collision_is_a_crimson_line_a_text_and_a_cross_on_its_link(hold: Run) -> None:
+    sc, log, report, series, _ = hold
+    col = {"tick": 375, "t_s": 1.5, "finger": 2, "link": 2, "other": "object", "depth_m": 5e-4, "ticks": 3}
+    fig = run_figure(sc, log, dict(report, collisions=[col]), plan=_plan(series))
+    ax = _axes(fig)
+    texts = [t.get_text() for t in _event_texts(ax["q"])]
+    assert "1.50 s collision: finger 2 link 2 into object, 0.50 mm deep" in texts
+    assert 1.5 in _vlines(ax["q"]) and 1.5 in _vlines(ax["terr"])
+    (cross,) = [ln for ln in ax["tip"].lines if ln.get_marker() == "x"]
+    # where it began: finger 2's encoders at 1.5 s, link 2's midpoint (the joint points written out here)
+    s = log.fingers[2]
+    q = s.q_meas[int(np.searchsorted(np.asarray(s.t_enc), 1.5))]
+    a1, a2 = q[0], q[0] + q[1]
+    link = sc.fingers.link_length_m
+    m1 = np.array([link * np.sin(a1), link * np.cos(a1)])
+    m2 = m1 + np.array([link * np.sin(a2), link * np.cos(a2)])
+    from cangrip.hil_sim.geometry import grasp_from_scenario
+
+    want = grasp_from_scenario(sc).bases[1].to_world(0.5 * (m1 + m2)) * 1e3
+    assert np.allclose([_xs(cross)[0], float(np.asarray(cross.get_ydata())[0])], want, atol=1e-9)
+    assert "1 link collision(s)" in ax["tip"].get_title()
