@@ -244,3 +244,14 @@ def test_bad_obstacles_name_what() -> None:
         Obstacles.of(capsules=[(0, 0, 1, 1, math.nan)])
     with pytest.raises(ValueError, match="margin"):
         Obstacles.of(margin=-1.0)
+
+
+def test_walker_passes_the_obstacles_on() -> None:
+    from cangrip.firmware_py.kinematics import IKWalker
+
+    q, t = (0.3, 0.8, 0.6), (0.05, 0.05)
+    plain = solve(q, L, t, blocked=(True, False, False))
+    obs = Obstacles.of(discs=[(plain.m2[0], plain.m2[1], 0.004)])
+    st = IKWalker(L, q).step(t, blocked=(True, False, False), obstacles=obs)
+    assert st.advanced and st.result == solve(q, L, t, blocked=(True, False, False), obstacles=obs)
+    assert st.result.q != plain.q

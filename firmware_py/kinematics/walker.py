@@ -8,6 +8,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 from .geometry import Point, Vec, fk
+from .obstacles import Obstacles
 from .solver import IKResult, solve
 
 #: the paper's messages for the statuses (STEP 6, 31, 36)
@@ -75,8 +76,10 @@ class IKWalker:
         target: Vec,
         blocked: Sequence[bool] = (False, False, False),
         phi: float | None = None,
+        obstacles: Obstacles | None = None,
     ) -> WalkStep:
-        """Try one target with this step's blocking status (STEP 3-35); returns the recorded step."""
+        """Try one target with this step's blocking status (STEP 3-35) and, optionally, the obstacles
+        (discs, capsules) its links should keep clear of (``solve(obstacles=)``); returns the recorded step."""
         res = solve(
             self.q,
             self.l,
@@ -86,6 +89,7 @@ class IKWalker:
             phi=phi,
             tol=self.tol,
             tie_break=self.tie_break,
+            obstacles=obstacles,
         )
         msg = MESSAGES[res.status]
         if res.status == "joint_limits":
