@@ -89,6 +89,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--tol", type=float, default=1e-9, help="length tolerance relative to l (default 1e-9)"
     )
     parser.add_argument("--phi", type=float, default=None, help="imposed orientation θ* = t1+t2+t3 in rad")
+    parser.add_argument("--disc", type=float, nargs=3, action="append", default=[], metavar=("X", "Y", "R"),
+                        help="an obstacle disc (base frame, m) the links keep clear of; repeatable")
+    parser.add_argument("--margin", type=float, default=0.0,
+                        help="clearance (m) preferred from the --disc obstacles (default 0)")
     parser.add_argument(
         "--tie-break",
         choices=("paper", "min_displacement"),
@@ -329,8 +333,9 @@ def _single(args: argparse.Namespace) -> str:
         phi=args.phi,
         tol=args.tol,
         tie_break=args.tie_break,
+        obstacles=Obstacles.of(discs=args.disc, margin=args.margin) if args.disc else None,
     )
-    return json.dumps(result_json(res)) + "\n"
+    return json.dumps(result_json(res, bool(args.disc))) + "\n"
 
 
 def main(args: argparse.Namespace) -> int:

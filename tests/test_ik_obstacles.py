@@ -255,3 +255,15 @@ def test_walker_passes_the_obstacles_on() -> None:
     st = IKWalker(L, q).step(t, blocked=(True, False, False), obstacles=obs)
     assert st.advanced and st.result == solve(q, L, t, blocked=(True, False, False), obstacles=obs)
     assert st.result.q != plain.q
+
+
+def test_single_target_flags_take_discs() -> None:
+    plain = solve((0.3, 0.8, 0.6), L, (0.05, 0.05), blocked=(True, False, False))
+    base = [sys.executable, "-m", "cangrip", "ik", "--target", "0.05", "0.05", "--q-prev", "0.3", "0.8", "0.6",
+            "--blocked", "100"]
+    out = subprocess.run([*base, "--disc", repr(plain.m2[0]), repr(plain.m2[1]), "0.004"], capture_output=True,
+                         text=True, check=True)
+    rec = json.loads(out.stdout)
+    assert rec["collision_free"] is True and rec["q"] != list(plain.q)
+    bad = subprocess.run([*base, "--disc", "0", "0", "-1"], capture_output=True, text=True, check=False)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "disc 0" in bad.stderr
