@@ -75,7 +75,8 @@ def _valid_e2e_frames() -> list[can.Message]:
              ("NodeCommand", 1, {"Command": dbc.NodeCommand.START}),
              ("ConfigWrite", 1, {"ParamId": dbc.ParamId.OMEGA, "Index": 1, "Value": 31.4}),
              ("FaultInject", None, {"Finger": 2, "Joint": 3, "Kind": dbc.FaultKind.SEIZE, "Param": 0.0}),
-             ("HostTick", None, {"Tick": 123_456})]
+             ("HostTick", None, {"Tick": 123_456}),
+             ("Obstacle", 1, {"DX": 0.012, "DY": -0.0301, "R": 0.025})]
     assert {PROTO.info(b, f).name for b, f, _ in specs} == {
         i.name for i in PROTO.messages.values() if i.e2e and i.finger in (None, 1)}
     for base, finger, values in specs:
