@@ -484,7 +484,7 @@ def initial_configuration(target_m: Sequence[float], link_m: float,
 
 
 #: the smallest angle (rad) between a finger's last link and the surface tangent at its contact that
-#: ``initial_configuration`` takes when it can: 0.45 rad (26 deg) leaves room for the ~23 deg the default
+#: ``initial_configuration`` takes when it can: 0.45 rad (26 deg) leaves room for the ~22 deg the default
 #: scenario turns finger 3's last link against the disc (the max stop margin alone chose 14.5 deg, and
 #: that link then went 0.22 mm into the disc); a larger one bends the fingers more and the tracking suffers
 #: (docs/ik.md, "Links that avoid the object")
