@@ -73,7 +73,8 @@ def test_segment_distance_brute_force_including_crossings() -> None:
 
 def test_link_gaps_against_sampled_links() -> None:
     """Links 1 and 2 (and link 3 when its tip is away from the disc): the gap is the sampled distance minus
-    the radii; link 3 with its tip in the disc: the dive below the tip's own distance."""
+    the radii; link 3 with its tip in the disc: l cos(angle to the inward normal), negative exactly when the
+    sampled link dives below its tip."""
     rng = np.random.default_rng(3)
     seen_dive = seen_touch_ok = 0
     for _ in range(400):
@@ -91,13 +92,16 @@ def test_link_gaps_against_sampled_links() -> None:
             half = 0.5 * L / (N_SAMPLES - 1)
             tip_c = float(np.hypot(*(j[3] - c)))
             if k == 2 and tip_c <= r + rl:
-                dive = brute - tip_c
-                if dive < -half:
+                # the angle between the link (M2 -> tip) and the inward normal (tip -> c), by headings
+                ang = math.atan2(*(j[3] - j[2])) - math.atan2(*(c - j[3]))
+                assert gaps[2] == pytest.approx(L * math.cos(ang), abs=1e-15)
+                dive = tip_c - brute  # > 0: part of the link deeper in the disc than its tip
+                if dive > half:
                     seen_dive += 1
-                    assert gaps[2] <= dive + 1e-15 and dive <= gaps[2] + half
-                elif dive >= 0.0:
+                    assert gaps[2] < 0.0
+                elif gaps[2] > 1e-9:
                     seen_touch_ok += 1
-                    assert gaps[2] == math.inf
+                    assert dive <= half
                 continue
             want = brute - r - rl
             assert gaps[k] <= want + 1e-15 and want <= gaps[k] + half + 1e-15

@@ -7,9 +7,11 @@ The links are the segments O-M1, M1-M2 and M2-M3, optionally thickened to capsul
 - a link against a disc (centre c, radius r): ``dist(link, c) - r - link_radius``;
 - a link against a capsule (segment a-b, radius r): ``dist(link, a-b) - r - link_radius``;
 - the distal link M2-M3 against a disc its tip touches (``|M3 - c| <= r + link_radius + eps``): the tip is the
-  contact, so only the part of the link that lies deeper in the disc than the tip counts:
-  ``dist(M2-M3, c) - |M3 - c|`` (<= 0, and 0 when the tip is the link's nearest point to c, i.e. the
-  link comes in from outside). This term enters the clearance only when it is below ``-eps``.
+  contact, and the link's body stays out of the disc exactly while it comes in from outside, i.e. while M2
+  lies on the outer side of the tangent at the contact. The gap is M2's height above that tangent,
+  ``(M2 - M3) . (M3 - c) / |M3 - c|`` = ``l cos(angle between the link and the inward normal)``: positive
+  from outside, 0 along the tangent, negative once the link's body cuts the disc (the plant's depth of
+  the same link is then > 0: ``hil_sim.plant.collision``). A tip on the centre (no tangent): 0.
 
 ``clearance`` is the smallest gap (``inf`` without obstacles); a configuration is collision free when it is
 ``>= -eps`` (eps: the IK's length tolerance).
@@ -135,10 +137,9 @@ def link_gaps(pts: Sequence[float], obs: Obstacles, eps: float = 0.0) -> tuple[f
             dist = point_segment_distance(d.x, d.y, ax, ay, bx, by)
             if k == 2:
                 tip_c = hypot(x3 - d.x, y3 - d.y)
-                if tip_c <= d.r + rl + eps:  # the tip touches this disc: only a dive deeper than the tip counts
-                    dive = dist - tip_c
-                    if dive < -eps:
-                        g = min(g, dive)
+                if tip_c <= d.r + rl + eps:  # the tip touches this disc: M2's height above the tangent
+                    h = 0.0 if tip_c == 0.0 else ((x2 - x3) * (x3 - d.x) + (y2 - y3) * (y3 - d.y)) / tip_c
+                    g = min(g, h)
                     continue
             g = min(g, dist - d.r - rl)
         for c in obs.capsules:
@@ -203,8 +204,9 @@ def clearance_batch(t1: npt.NDArray[np.float64], t2: npt.NDArray[np.float64], t3
             if k == 2:
                 tip_c = np.hypot(x3 - d.x, y3 - d.y)
                 touch = tip_c <= d.r + rl + eps
-                dive = dist - tip_c
-                gap = np.where(touch, np.where(dive < -eps, dive, math.inf), dist - d.r - rl)
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    h = np.where(tip_c > 0.0, ((x2 - x3) * (x3 - d.x) + (y2 - y3) * (y3 - d.y)) / tip_c, 0.0)
+                gap = np.where(touch, h, dist - d.r - rl)
             else:
                 gap = dist - d.r - rl
             g = np.minimum(g, gap)

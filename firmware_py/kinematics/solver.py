@@ -76,8 +76,9 @@ class IKResult:
         on_stop: per joint, whether it sits on a stop (within tol rad).
         n_moving: number of joints that moved.
         collision_free: no link penetrates an obstacle given to ``solve`` (True without obstacles).
-        clearance: the smallest gap of the links to those obstacles, m (``inf`` without obstacles; the
-            tip's own contact with a disc is not a gap: see ``kinematics.obstacles``).
+        clearance: the smallest gap of the links to those obstacles, m (``inf`` without obstacles; for the
+            last link on a disc its tip touches: the height of M2 above the tangent at the contact, see
+            ``kinematics.obstacles``).
     """
 
     status: str

@@ -11,7 +11,8 @@ link radius ρ (``CollisionParams.link_radius_m``). Depths (m, > 0 = penetration
   with the tip away from the disc, as links 1 and 2;
 - link a of finger i against link b of finger j != i: ``2ρ - dist(link a, link b)``.
 
-The same definitions as the IK's clearance (``firmware_py.kinematics.obstacles``: depth = -gap). A box
+The IK's clearance (``firmware_py.kinematics.obstacles``) is -depth, except for the touching last link (there M2's
+height above the tangent, of the same sign). A box
 object is not checked against the links (only the fingers against each other).
 """
 
