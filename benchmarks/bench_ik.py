@@ -27,7 +27,7 @@ from scipy.optimize import least_squares
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cangrip.firmware_py.kinematics import family_refiner, solve
+from cangrip.firmware_py.kinematics import Obstacles, family_refiner, solve
 from cangrip.firmware_py.kinematics.workspace import MASKS, grid, mask_blocked, reachable_mask
 
 L = 0.04
@@ -285,6 +285,32 @@ def main() -> int:
             s = solve(c["q"], L, c["P"], limits=limits(c), blocked=tuple(c["bl"])).status  # type: ignore[arg-type]
             statuses[s] = statuses.get(s, 0) + 1
         table(f"{name} targets ({len(cases)}; statuses {statuses})", rows)
+
+    # obstacles (issue 18): a disc far away (every candidate clear: the answer without obstacles, at the cost
+    # of the candidates' clearances) and a 4 mm disc on the plain answer's M2 (the others are looked at)
+    cases = sets["mixed"]
+    truth = [solve(c["q"], L, c["P"], limits=limits(c), blocked=tuple(c["bl"])).distance for c in cases]  # type: ignore[arg-type]
+    far = Obstacles.of(discs=[(1.0, 1.0, 0.01)])
+    on_m2 = []
+    for c in cases:
+        m2 = solve(c["q"], L, c["P"], limits=limits(c), blocked=tuple(c["bl"])).m2  # type: ignore[arg-type]
+        on_m2.append(Obstacles.of(discs=[(m2[0], m2[1], 0.004)]))
+
+    def with_obs(obs_of: Callable[[Case], Obstacles]) -> Callable[[Case], np.ndarray]:
+        def run(c: Case) -> np.ndarray:
+            r = solve(c["q"], L, c["P"], limits=limits(c), blocked=tuple(c["bl"]), obstacles=obs_of(c))  # type: ignore[arg-type]
+            return np.array(r.q)
+        return run
+
+    index = {id(c): k for k, c in enumerate(cases)}
+    clear = sum(solve(c["q"], L, c["P"], limits=limits(c), blocked=tuple(c["bl"]),  # type: ignore[arg-type]
+                      obstacles=on_m2[index[id(c)]]).collision_free for c in cases)
+    table(f"obstacles, mixed targets ({len(cases)}; with the disc on M2, {clear} answers collision free)", [
+        ("cangrip solve, no obstacles", measure(run_solve, cases, truth)),
+        ("cangrip solve, a disc 1 m away", measure(with_obs(lambda c: far), cases, truth)),
+        ("cangrip solve, a 4 mm disc on the plain answer's M2", measure(with_obs(lambda c: on_m2[index[id(c)]]),
+                                                                        cases, truth)),
+    ])
 
     # 3-joint refinement: golden section, parabolic, scipy minimize_scalar (bounded), cases needing 111
     three = []
