@@ -15,7 +15,7 @@ from cangrip.dbc.secoc import Security, Signer
 LOG = logging.getLogger("cangrip.host")
 
 #: the host's command frames to each finger
-FINGER_COMMANDS = ("NodeCommand", "ConfigWrite", "TipTarget", "ForceSetpoint")
+FINGER_COMMANDS = ("NodeCommand", "ConfigWrite", "TipTarget", "ForceSetpoint", "Obstacle")
 
 
 class Outbox:
