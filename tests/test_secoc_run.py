@@ -23,7 +23,8 @@ def test_run_with_keys_authenticates_and_writes_no_key(tmp_path: Path, capsys: p
     for f in (1, 2, 3):
         node = report["nodes"][f"finger{f}"]
         assert node["rejected"] == {}
-        commands = sum(node["accepted"].get(b, 0) for b in ("NodeCommand", "ConfigWrite", "TipTarget", "ForceSetpoint"))
+        commands = sum(node["accepted"].get(b, 0)
+                       for b in ("NodeCommand", "ConfigWrite", "TipTarget", "ForceSetpoint", "Obstacle"))
         assert commands > 0 and node["accepted"]["Auth"] == commands
     secrets = json.loads(keys.read_text()).values()
     for p in out.iterdir():
