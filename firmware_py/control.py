@@ -275,14 +275,21 @@ class Controller:
 
     def reset(self) -> None:
         """Back to phase 1 on every joint and force component; forget the force-difference filters."""
-        self._phase = [Phase.REACHING] * 3
-        self._s_prev: tuple[float, float, float] | None = None
+        self.new_segment()
         self._fphase = [Phase.REACHING] * 2
         self._sf_prev: tuple[float, float] | None = None
         self._df_prev: tuple[float, float] | None = None
         self._dfd = (0.0, 0.0)  # filtered ΔḞ, N/s
         self._dfd_prev = (0.0, 0.0)
         self._dfdd = (0.0, 0.0)  # filtered ΔF̈, N/s²
+
+    def new_segment(self) -> None:
+        """A new target segment starts: every joint back to phase 1 (reaching), the switching line's sign
+        forgotten. The error of a new step is off the line again, so the scheme starts over: on phase-2
+        gains a second step would settle on the slow phase-2 pole instead of reaching the line and sliding
+        on it (exp(-p t)). The force loop and its filters are not touched (the contact did not change)."""
+        self._phase = [Phase.REACHING] * 3
+        self._s_prev: tuple[float, float, float] | None = None
 
     @property
     def phase(self) -> tuple[Phase, Phase, Phase]:

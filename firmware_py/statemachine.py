@@ -534,6 +534,8 @@ class FingerCore:
                     self.controller.reset()
             elif isinstance(act, NewTarget) and self.interp is not None:
                 self.interp.set_target(act.theta_rad, now_s)
+                if self.controller is not None:
+                    self.controller.new_segment()  # each segment starts the sliding-mode scheme over
         return tr
 
     def boot(self, now_s: float) -> Transition:
