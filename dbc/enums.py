@@ -49,6 +49,7 @@ class NodeCommand(IntEnum):
     CLEAR_FAULTS = 3
     RESET = 4
     ENTER_PREOP = 5
+    CALIBRATE = 6
 
 
 class FaultKind(IntEnum):
@@ -99,6 +100,18 @@ class ParamId(IntEnum):
     IK_TOLERANCE = 17
     GRAVITY = 18
     CONTROL_PERIOD = 19
+    LINK_MASS = 20
+    LINK_COM = 21
+    LINK_INERTIA = 22
+    ROTOR_INERTIA = 23
+    VISCOUS_FRICTION = 24
+    COULOMB_FRICTION = 25
+    CONTROL_LAW = 26
+    ROBUST_ETA = 27
+    ROBUST_PHI = 28
+    FORCE_BOUND = 29
+    INTEGRAL_GAIN = 30
+    ENCODER_NOISE = 31
 
 
 class ConfigResult(IntEnum):

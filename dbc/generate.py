@@ -34,7 +34,7 @@ FAULT_KIND = {1: "seize", 2: "release", 3: "transducer_stuck", 4: "transducer_fa
               5: "transducer_late", 6: "encoder_noise", 7: "encoder_spike", 8: "encoder_nan",
               9: "torque_limit", 10: "clear"}
 PLANT_EVENT = {1: "slip", 2: "contact_lost", 3: "contact_made", 4: "fault_applied", 5: "fault_cleared"}
-NODE_COMMAND = {1: "start", 2: "stop", 3: "clear_faults", 4: "reset", 5: "enter_preop"}
+NODE_COMMAND = {1: "start", 2: "stop", 3: "clear_faults", 4: "reset", 5: "enter_preop", 6: "calibrate"}
 NODE_STATE = {0: "boot", 1: "preop", 2: "operational", 3: "fault", 4: "timeout", 5: "stopped"}
 IK_STATUS = {0: "ok", 1: "unreachable_workspace", 2: "impossible_blocking", 3: "joint_limits",
              4: "no_target"}
@@ -50,7 +50,9 @@ PARAM_ID = {1: "link_length", 2: "joint_stop_lo", 3: "joint_stop_hi", 4: "omega"
             6: "xi_phase2", 7: "p_switch", 8: "alpha", 9: "force_gain_k1", 10: "force_gain_k2",
             11: "force_gain_k3", 12: "p_force", 13: "torque_limit", 14: "command_timeout",
             15: "blocked_policy", 16: "heartbeat_period", 17: "ik_tolerance", 18: "gravity",
-            19: "control_period"}
+            19: "control_period", 20: "link_mass", 21: "link_com", 22: "link_inertia", 23: "rotor_inertia",
+            24: "viscous_friction", 25: "coulomb_friction", 26: "control_law", 27: "robust_eta",
+            28: "robust_phi", 29: "force_bound", 30: "integral_gain", 31: "encoder_noise"}
 CONFIG_RESULT = {0: "ok", 1: "out_of_range", 2: "refused_unstable", 3: "refused_state", 4: "unknown"}
 NO_VALUE = "NoValue"  # the VAL_ entry that marks the reserved "no value" raw of a signal
 
@@ -160,7 +162,7 @@ SYSTEM: tuple[Msg, ...] = (
 
 FINGER: tuple[Msg, ...] = (
     Msg("NodeCommand", 1, 3, "Host", ("Finger",), 0,
-        (*E2E_HEADER, Sig("Command", 16, 8, minimum=1, maximum=5, choices=NODE_COMMAND)),
+        (*E2E_HEADER, Sig("Command", 16, 8, minimum=1, maximum=max(NODE_COMMAND), choices=NODE_COMMAND)),
         e2e=True, comment="NMT-like state command to one finger MCU"),
     Msg("ActuatorTorque", 2, 8, "Finger", ("Plant",), CONTROL_PERIOD_MS,
         (*E2E_HEADER, torque("T1", 16), torque("T2", 32),
@@ -215,14 +217,15 @@ FINGER: tuple[Msg, ...] = (
         comment="tip = FK(theta_k): the target, or the nearest reachable point when not reachable"),
     Msg("ConfigWrite", 12, 8, "Host", ("Finger",), 0,
         (*E2E_HEADER,
-         Sig("ParamId", 16, 8, minimum=1, maximum=19, choices=PARAM_ID),
+         Sig("ParamId", 16, 8, minimum=1, maximum=max(PARAM_ID), choices=PARAM_ID),
          Sig("Index", 24, 8, maximum=3,
-             comment="joint 1..3, 0 = not indexed / every joint (gravity: 1 = g_x, 2 = g_y, base frame)"),
+             comment="joint 1..3, 0 = not indexed / every joint (gravity: 1 = g_x, 2 = g_y, base frame; "
+                     "force_bound: 1 = F_x, 2 = F_y)"),
          Sig("Value", 32, 32, is_float=True, minimum=-1e6, maximum=1e6,
              comment="float32: parameters span decades (0.04 m .. 100 rad/s), one fixed scale cannot")),
         e2e=True, comment="SDO-like parameter write"),
     Msg("ConfigAck", 13, 7, "Finger", ("Host",), 0,
-        (Sig("ParamId", 0, 8, minimum=1, maximum=19, choices=PARAM_ID),
+        (Sig("ParamId", 0, 8, minimum=1, maximum=max(PARAM_ID), choices=PARAM_ID),
          Sig("Index", 8, 8, maximum=3),
          Sig("Result", 16, 8, maximum=4, choices=CONFIG_RESULT),
          Sig("Value", 24, 32, is_float=True, minimum=-1e6, maximum=1e6, comment="value now in effect")),

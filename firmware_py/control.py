@@ -25,8 +25,9 @@ from cangrip.firmware_py.gains import (
     ForceGains,
     GainSet,
     LawKind,
+    MotionGains,
 )
-from cangrip.firmware_py.model import DynamicModel, RigidModel, jacobian_rows
+from cangrip.firmware_py.model import DynamicModel, RigidModel, jacobian, jacobian_rows
 
 FloatArray = NDArray[np.float64]
 
@@ -133,6 +134,9 @@ def check_gains(gains: GainSet, dt_s: float = DEFAULT_DT_S) -> GainCheck:
             return GainCheck(False, "motion: phase-2 E not Hurwitz")
         if pole * dt_s > MAX_POLE_DT:
             return GainCheck(False, f"motion.p: phase-2 pole {pole:.1f} 1/s too fast for dt={dt_s} s")
+    icheck = _check_integral(m, dt_s)
+    if not icheck.ok:
+        return icheck
     fcheck = _check_force(f)
     if not fcheck.ok:
         return fcheck
@@ -141,6 +145,76 @@ def check_gains(gains: GainSet, dt_s: float = DEFAULT_DT_S) -> GainCheck:
             return GainCheck(False, "motion.p: the robust sliding law needs switching-line slopes")
         if any(e <= 0.0 for e in gains.robust.eta) or any(w <= 0.0 for w in gains.robust.phi):
             return GainCheck(False, f"robust: eta and phi must be > 0, got {gains.robust}")
+    return GainCheck(True)
+
+
+#: configurations per joint over the stops at which the robust variant's condition is checked
+ROBUST_GRID = 7
+
+
+def robust_margin(gains: GainSet, model: DynamicModel, q_min: tuple[float, float, float],
+                  q_max: tuple[float, float, float], grid: int = ROBUST_GRID) -> tuple[FloatArray, FloatArray]:
+    """(η, need): need_j = max over a grid of configurations within the stops (``grid`` per joint, ends
+    included) of Σ_m |[M⁻¹ D(q)]_jm| ρ_m, rad/s², D = Jᵀ; the robust variant keeps s ṡ < 0 outside its
+    boundary layer when η_j > need_j (docs/explanation/algorithm.md)."""
+    rho = np.asarray(gains.robust.rho, dtype=float)
+    axes = [np.linspace(max(lo, -math.pi), min(hi, math.pi), grid) for lo, hi in zip(q_min, q_max, strict=True)]
+    need = np.zeros(3)
+    for q0 in axes[0]:
+        for q1 in axes[1]:
+            for q2 in axes[2]:
+                q = np.array((q0, q1, q2))
+                md = np.linalg.solve(model.mass_matrix(q), jacobian(q, model.link_m).T)
+                need = np.maximum(need, np.abs(md) @ rho)
+    return np.asarray(gains.robust.eta, dtype=float), need
+
+
+def check_robust(gains: GainSet, model: DynamicModel, q_min: tuple[float, float, float],
+                 q_max: tuple[float, float, float]) -> GainCheck:
+    """The robust variant's gain condition η_j > Σ_m |[M⁻¹D]_jm| ρ_m (over the stops); ok for the other laws."""
+    if gains.law != LawKind.ROBUST_SLIDING:
+        return GainCheck(True)
+    if not _finite(gains.robust.rho) or any(r < 0.0 for r in gains.robust.rho):
+        return GainCheck(False, f"robust.rho: force bounds must be finite and >= 0, got {gains.robust.rho}")
+    eta, need = robust_margin(gains, model, q_min, q_max)
+    bad = np.nonzero(eta <= need)[0]
+    if bad.size:
+        j = int(bad[0])
+        return GainCheck(False, f"robust.eta[{j}]: {eta[j]:g} rad/s^2 must exceed sum_m |[M^-1 D]_jm| rho_m = "
+                                f"{need[j]:.4g} rad/s^2 (rho = {gains.robust.rho} N) over the stops")
+    return GainCheck(True)
+
+
+def integral_poly(alpha: float, xi: float, omega2: float, ki: float, lam: float) -> list[float]:
+    """Characteristic polynomial of α ë + 2ξ ė + ω² e + k_I ∫(ė + λ e) dt = 0 (highest power first)."""
+    return [alpha, 2.0 * xi, omega2 + ki, ki * lam]
+
+
+def _check_integral(m: MotionGains, dt_s: float) -> GainCheck:
+    """The integral action and the friction compensation: k_I >= 0, i_limit > 0, ε > 0, and the error
+    dynamics with the integrator running (phase 2, or the single phase without p) Hurwitz (numpy roots)
+    with its fastest pole slow enough for the tick. With p and ξ2 on the invariant line the polynomial is
+    (λ + p)(α λ² + (2ξ2 - αp) λ + k_I): -p stays a root, the line stays invariant."""
+    if not _finite(m.ki, m.i_limit, m.friction_eps):
+        return GainCheck(False, "motion: ki, i_limit or friction_eps is NaN or infinite")
+    if any(k < 0.0 for k in m.ki):
+        return GainCheck(False, f"motion.ki: integral gains must be >= 0, got {m.ki}")
+    if m.i_limit <= 0.0:
+        return GainCheck(False, f"motion.i_limit: must be > 0 rad/s^2, got {m.i_limit}")
+    if m.friction_eps <= 0.0:
+        return GainCheck(False, f"motion.friction_eps: must be > 0 rad/s, got {m.friction_eps}")
+    om2 = np.asarray(m.omega2, dtype=float)
+    xi = m.xi_phase2() if m.p is not None else np.asarray(m.xi, dtype=float)
+    lam = np.asarray(m.p, dtype=float) if m.p is not None else om2 / (2.0 * np.asarray(m.xi, dtype=float))
+    for j, kj in enumerate(m.ki):
+        if kj == 0.0:
+            continue
+        roots = np.roots(integral_poly(m.alpha, float(xi[j]), float(om2[j]), float(kj), float(lam[j])))
+        if not np.all(roots.real < 0.0):
+            return GainCheck(False, f"motion.ki[{j}]: {kj} makes the error dynamics with the integrator unstable "
+                                    f"(roots {np.round(roots, 3).tolist()})")
+        if float(np.max(np.abs(roots))) * dt_s > MAX_POLE_DT:
+            return GainCheck(False, f"motion.ki[{j}]: pole {np.max(np.abs(roots)):.1f} 1/s too fast for dt={dt_s} s")
     return GainCheck(True)
 
 
@@ -241,8 +315,8 @@ def _cholesky_solve3(m: list[list[float]], b0: float, b1: float, b2: float) -> t
 class Controller:
     """The finger's control law, one call per control tick (pure: no I/O, time given by the tick index).
 
-    There is no integrator in the law, so saturation needs no anti-windup beyond clipping; the only
-    memory is the sliding-mode phase, the previous s, and the filtered force differences.
+    Memory: the sliding-mode phase and the previous s, the integrators of s (phase 2 only, clamped, held
+    while the torque saturates in their direction: the anti-windup) and the filtered force differences.
     """
 
     def __init__(self, model: DynamicModel, gains: GainSet, dt_s: float = DEFAULT_DT_S) -> None:
@@ -271,11 +345,23 @@ class Controller:
         self._phi_f = tuple(self._phi.tolist())
         fg = gains.force
         self._kf2_sliding = fg.kf2_sliding()
+        # no dead band: integral of s (phase 2 only, clamped) and Coulomb compensation tanh(v_r/ε)
+        self._ki_f = tuple(float(k) for k in mg.ki)
+        self._zmax_f = tuple(mg.i_limit / k if k > 0.0 else 0.0 for k in self._ki_f)
+        self._eps = float(mg.friction_eps)
+        self._iband = float(mg.i_band)
+        tc = getattr(model, "coulomb_nm", (0.0, 0.0, 0.0))
+        self._tc_f = (float(tc[0]), float(tc[1]), float(tc[2]))
+        # the slope of v_r = q̇_d + λΔq: p, or without a sliding scheme ω²/(2ξ) (the slow root's rate)
+        self._lam_f = self._p_f if self._p_f is not None else tuple(
+            o / (2.0 * x) for o, x in zip(self._om2_f, self._xi1_f, strict=True))
         self.reset()
 
     def reset(self) -> None:
-        """Back to phase 1 on every joint and force component; forget the force-difference filters."""
+        """Back to phase 1 on every joint and force component; forget the integrators and the
+        force-difference filters."""
         self.new_segment()
+        self._z = [0.0, 0.0, 0.0]  # ∫ s dt per joint, rad (clamped: |k_I z| <= i_limit)
         self._fphase = [Phase.REACHING] * 2
         self._sf_prev: tuple[float, float] | None = None
         self._df_prev: tuple[float, float] | None = None
@@ -287,7 +373,8 @@ class Controller:
         """A new target segment starts: every joint back to phase 1 (reaching), the switching line's sign
         forgotten. The error of a new step is off the line again, so the scheme starts over: on phase-2
         gains a second step would settle on the slow phase-2 pole instead of reaching the line and sliding
-        on it (exp(-p t)). The force loop and its filters are not touched (the contact did not change)."""
+        on it (exp(-p t)). The force loop, its filters and the integrators (the estimate of a persistent
+        model error) are not touched."""
         self._phase = [Phase.REACHING] * 3
         self._s_prev: tuple[float, float, float] | None = None
 
@@ -295,6 +382,11 @@ class Controller:
     def phase(self) -> tuple[Phase, Phase, Phase]:
         """Current sliding-mode phase per joint."""
         return (self._phase[0], self._phase[1], self._phase[2])
+
+    @property
+    def integral(self) -> tuple[float, float, float]:
+        """k_I ∫ s dt per joint, rad/s² (the integral action's acceleration)."""
+        return (self._ki_f[0] * self._z[0], self._ki_f[1] * self._z[1], self._ki_f[2] * self._z[2])
 
     @property
     def force_phase(self) -> tuple[Phase, Phase]:
@@ -339,6 +431,23 @@ class Controller:
                 k1 = self._kf2_sliding
         w0, w1 = self._dfdd
         return (fd0 + fg.kf1 * df0 + k0 * v0 + fg.kf3 * w0, fd1 + fg.kf1 * df1 + k1 * v1 + fg.kf3 * w1)
+
+    def _integrate(self, s: tuple[float, float, float], e: tuple[float, float, float],
+                   raw: tuple[float, float, float], sat: tuple[bool, bool, bool]) -> None:
+        """z_j += s_j dt on the joints in phase 2 (every joint without a sliding scheme), clamped to
+        |k_I z| <= i_limit, and not while the torque is saturated in the direction s_j pushes it
+        (conditional integration: the anti-windup at saturation)."""
+        dt = self.dt_s
+        z = self._z
+        sliding = self._p_f is None
+        band = self._iband
+        for j in range(3):
+            kj = self._ki_f[j]
+            if kj <= 0.0 or not (sliding or self._phase[j] == Phase.SLIDING) or abs(e[j]) > band:
+                continue
+            if sat[j] and raw[j] * s[j] > 0.0:
+                continue
+            z[j] = _clamp(z[j] + s[j] * dt, self._zmax_f[j])
 
     def step(
         self,
@@ -424,15 +533,25 @@ class Controller:
             f0, f1 = fm0, fm1
         else:
             o0, o1, o2 = self._om2_f
-            c0 = a0 + 2.0 * x0 * d0 + o0 * e0
-            c1 = a1 + 2.0 * x1 * d1 + o1 * e1
-            c2 = a2 + 2.0 * x2 * d2 + o2 * e2
+            zi = self._z
+            k0i, k1i, k2i = self._ki_f
+            c0 = a0 + 2.0 * x0 * d0 + o0 * e0 + k0i * zi[0]
+            c1 = a1 + 2.0 * x1 * d1 + o1 * e1 + k1i * zi[1]
+            c2 = a2 + 2.0 * x2 * d2 + o2 * e2 + k2i * zi[2]
             if feedback:  # - (1 - α) Δq̈
                 c0 = c0 - (1.0 - alpha) * (a0 - qm0)
                 c1 = c1 - (1.0 - alpha) * (a1 - qm1)
                 c2 = c2 - (1.0 - alpha) * (a2 - qm2)
             f0, f1 = self._force_command_f(fd0, fd1, fm0, fm1)
         m0, m1, m2 = m
+        tc0, tc1, tc2 = self._tc_f
+        fr0 = fr1 = fr2 = 0.0
+        if tc0 or tc1 or tc2:  # Coulomb friction at v_r = q̇_d + λΔq, the velocity on the switching line
+            lam, eps, th = self._lam_f, self._eps, math.tanh
+            fr0 = tc0 * th((v0 + lam[0] * e0) / eps)
+            fr1 = tc1 * th((v1 + lam[1] * e1) / eps)
+            fr2 = tc2 * th((v2 + lam[2] * e2) / eps)
+            n0, n1, n2 = n0 + fr0, n1 + fr1, n2 + fr2
         t0 = (m0[0] * c0 + m0[1] * c1 + m0[2] * c2) + n0 + (j00 * f0 + j10 * f1)
         t1 = (m1[0] * c0 + m1[1] * c1 + m1[2] * c2) + n1 + (j01 * f0 + j11 * f1)
         t2 = (m2[0] * c0 + m2[1] * c1 + m2[2] * c2) + n2 + (j02 * f0 + j12 * f1)
@@ -444,6 +563,11 @@ class Controller:
         # np.clip's rule (finite here): min(max(raw, -limit), limit)
         u0, u1, u2 = min(max(t0, -l0), l0), min(max(t1, -l1), l1), min(max(t2, -l2), l2)
         sat = (abs(t0) > l0, abs(t1) > l1, abs(t2) > l2)
+        if pp is not None and not self._robust:
+            self._integrate(s, (e0, e1, e2), raw, sat)
+        elif pp is None and not self._robust:
+            lam = self._lam_f
+            self._integrate((d0 + lam[0] * e0, d1 + lam[1] * e1, d2 + lam[2] * e2), (e0, e1, e2), raw, sat)
         k0 = u0 - n0 - (j00 * fm0 + j10 * fm1)
         k1 = u1 - n1 - (j01 * fm0 + j11 * fm1)
         k2 = u2 - n2 - (j02 * fm0 + j12 * fm1)
@@ -460,6 +584,10 @@ class Controller:
             force_cmd_n=np.array((f0, f1)),
             model_accel_rad_s2=accel,
         )
+
+
+def _clamp(v: float, lim: float) -> float:
+    return min(max(v, -lim), lim)
 
 
 def hold_torque(

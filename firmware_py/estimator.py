@@ -35,10 +35,16 @@ class EstimatorConfig:
 
     :param dt_s: sample period, s (one encoder reading per control tick).
     :param lsb_rad: encoder quantisation step, rad (contributes lsb²/12 to R).
-    :param noise_rad: encoder white noise standard deviation, rad.
+    :param noise_rad: encoder white noise standard deviation, rad (the encoder's: 1e-4 rad, the plant's
+        ``EncoderParams.noise_std_rad``; ConfigWrite encoder_noise). R = noise_rad² + lsb_rad²/12
+        (:meth:`r_var`: the white noise plus the quantisation's uniform error, 1.2e-8 + 1.2e-8 rad² here).
     :param accel_psd: white-acceleration process noise spectral density, (rad/s²)²·s: the model error as
         a continuous-time acceleration noise, so the filter keeps its bandwidth at any tick. Each tick's
-        Q_discrete_white_noise ``var`` is ``accel_psd / dt_s`` (:meth:`accel_var`: 100 (rad/s²)² at 4 ms).
+        Q_discrete_white_noise ``var`` is ``accel_psd / dt_s`` (:meth:`accel_var`: 250 (rad/s²)² at 4 ms):
+        Q = var·[[dt⁴/4, dt³/2], [dt³/2, dt²]], the acceleration the MCU's model does not predict (the
+        torque's known input is the model's q̈) held over a tick: σ_a = 16 rad/s² at 4 ms, above what an
+        uncalibrated model misses (a 50 % mass error under a 0.1 N·m torque, the unmodelled Coulomb friction
+        5 mN·m / 1.1e-3 kg·m² = 4.5 rad/s²), so that the 5σ gate does not reject genuine readings.
     :param gate_sigma: innovation gate, Mahalanobis distance (σ units).
     :param max_rejects: consecutive rejected (and mutually inconsistent) readings that raise SENSOR_FAULT.
     :param reacquire_n: consecutive rejected readings on a line that re-initialise the filter (>= 3).
@@ -47,8 +53,8 @@ class EstimatorConfig:
 
     dt_s: float = DEFAULT_DT_S
     lsb_rad: float = DEFAULT_ENCODER_LSB_RAD
-    noise_rad: float = 2.0e-4
-    accel_psd: float = 0.4
+    noise_rad: float = 1.0e-4
+    accel_psd: float = 1.0
     gate_sigma: float = 5.0
     max_rejects: int = 5
     reacquire_n: int = 3

@@ -23,8 +23,10 @@ DEFAULT_TORQUE_LIMIT_NM = FINGER.torque_limit_nm
 DEFAULT_WATCHDOG_S = 0.200
 
 __all__ = [
+    "DATASHEET",
     "DEFAULT_TORQUE_LIMIT_NM",
     "DEFAULT_WATCHDOG_S",
+    "FingerDynamics",
     "ForceGains",
     "GainSet",
     "LawKind",
@@ -51,6 +53,16 @@ class MotionGains:
     :param p: slopes p_j (1/s) of the switching lines s = Δq̇ + pΔq; None = no sliding-mode scheme.
     :param xi2: phase-2 ξ^(2) (1/s); None = computed as (α p² + ω²)/(2p), the value that makes the line
         invariant. When given it is checked against that value.
+    :param ki: integral gains k_I,j (1/s²) on the switching variable: the law's acceleration gains
+        k_I ∫ s dt, integrated in phase 2 only (on the line), so that -p stays a root of the phase-2 error
+        dynamics (λ + p)(α λ² + (2ξ2 - αp) λ + k_I) = 0 (docs/explanation/algorithm.md, "No dead band");
+        0 = no integral action.
+        The default puts the other two phase-2 roots at λ² + (ω²/p) λ + k_I = 0 near critical damping.
+    :param i_limit: anti-windup clamp of |k_I ∫ s dt|, rad/s² per joint.
+    :param i_band: the integrator runs only while |Δq_j| <= i_band, rad (conditional integration: the
+        transient of a step, where s is not yet 0 on a discrete tick, does not wind it up).
+    :param friction_eps: width of the smooth sign tanh(v_r/ε) of the Coulomb-friction compensation, rad/s
+        (v_r = q̇_d + pΔq, the velocity the switching line asks for).
     """
 
     omega2: tuple[float, float, float] = (900.0, 900.0, 900.0)
@@ -58,6 +70,10 @@ class MotionGains:
     alpha: float = 1.0
     p: tuple[float, float, float] | None = (40.0, 40.0, 40.0)
     xi2: tuple[float, float, float] | None = None
+    ki: tuple[float, float, float] = (120.0, 120.0, 120.0)
+    i_limit: float = 50.0
+    i_band: float = 2e-3
+    friction_eps: float = 0.005
 
     def xi_phase2(self) -> FloatArray:
         """ξ^(2)_j, 1/s: the given one, or (α p_j² + ω_j²)/(2 p_j)."""
@@ -102,10 +118,36 @@ class ForceGains:
 
 @dataclass(frozen=True)
 class RobustGains:
-    """Robust variant: η_j (rad/s²) and boundary-layer width φ_j (rad/s) of η sat(s/φ)."""
+    """Robust variant: η_j (rad/s²) and boundary-layer width φ_j (rad/s) of η sat(s/φ), and the bound ρ
+    (N, per force component) of the force uncertainty |F^M - F| <= ρ (paper eq. 7) that η must dominate:
+    η_j > Σ_m |[M⁻¹ D(q)]_jm| ρ_m over the stops (checked by the MCU, ``control.check_robust``)."""
 
     eta: tuple[float, float, float] = (50.0, 50.0, 50.0)
     phi: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    rho: tuple[float, float] = (0.2, 0.2)
+
+
+@dataclass(frozen=True)
+class FingerDynamics:
+    """The finger's rigid-body and friction parameters as the host knows them (its datasheet, or a
+    calibration), written to the MCU's model at boot (ConfigWrite link_mass .. coulomb_friction), per joint.
+
+    :param mass_kg: link masses, kg. :param com_m: centre of mass from the proximal joint, m.
+    :param inertia_kgm2: link inertia about its centre of mass, kg·m². :param rotor_inertia_kgm2: reflected
+    rotor inertia, kg·m². :param viscous_nms: viscous friction, N·m·s/rad. :param coulomb_nm: Coulomb
+    friction, N·m.
+    """
+
+    mass_kg: tuple[float, float, float] = (0.03, 0.03, 0.03)
+    com_m: tuple[float, float, float] = (FINGER.link_m / 2, FINGER.link_m / 2, FINGER.link_m / 2)
+    inertia_kgm2: tuple[float, float, float] = (4.0e-6, 4.0e-6, 4.0e-6)  # 0.03 kg (0.04 m)² / 12
+    rotor_inertia_kgm2: tuple[float, float, float] = (1.0e-3, 1.0e-3, 1.0e-3)
+    viscous_nms: tuple[float, float, float] = (1.0e-3, 1.0e-3, 1.0e-3)
+    coulomb_nm: tuple[float, float, float] = (5.0e-3, 5.0e-3, 5.0e-3)
+
+
+#: the gripper's finger: uniform 30 g links of ``FINGER.link_m``, its motors' rotor inertia and friction
+DATASHEET = FingerDynamics()
 
 
 @dataclass(frozen=True)

@@ -65,11 +65,13 @@ class DiagonalModel:
     :param inertia_kgm2: diagonal of M, kg·m² per joint.
     :param damping_nms: diagonal of C, N·m·s/rad per joint (C q̇ is a viscous term).
     :param link_m: link length, m (for the Jacobian).
+    :param coulomb_nm: Coulomb joint friction, N·m per joint (the control law's compensation).
     """
 
     inertia_kgm2: tuple[float, float, float]
     damping_nms: tuple[float, float, float]
     link_m: float = DEFAULT_LINK_M
+    coulomb_nm: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def mass_matrix(self, q: FloatArray) -> FloatArray:
         return np.diag(np.asarray(self.inertia_kgm2, dtype=float))
@@ -97,6 +99,8 @@ class RigidModel:
     :param damping_nms: viscous joint friction, N·m·s/rad.
     :param gravity_mps2: gravity vector (g_x, g_y) in the finger's plane, m/s² ((0, 0): horizontal plane).
     :param link_m: link length, m.
+    :param coulomb_nm: Coulomb joint friction, N·m per joint: not part of ``bias`` (it is set-valued at
+        rest); the control law compensates it with a smooth sign (``firmware_py.control``).
     """
 
     mass_kg: tuple[float, float, float] = (0.02, 0.02, 0.02)
@@ -106,6 +110,7 @@ class RigidModel:
     damping_nms: tuple[float, float, float] = (1.0e-3, 1.0e-3, 1.0e-3)
     gravity_mps2: tuple[float, float] = (0.0, 0.0)
     link_m: float = DEFAULT_LINK_M
+    coulomb_nm: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     @cached_property
     def _lever(self) -> FloatArray:
@@ -212,6 +217,7 @@ def diagonal_from_rigid(rigid: RigidModel, q_ref: ArrayLike | None = None) -> Di
         inertia_kgm2=(float(d[0]), float(d[1]), float(d[2])),
         damping_nms=rigid.damping_nms,
         link_m=rigid.link_m,
+        coulomb_nm=rigid.coulomb_nm,
     )
 
 

@@ -37,6 +37,7 @@ from cangrip.dbc.enums import NodeState
 from cangrip.firmware_py.estimator import KalmanBackend
 from cangrip.firmware_py.kinematics import fk
 from cangrip.firmware_py.statemachine import (
+    Calibrated,
     CommandKind,
     FaultLatched,
     FingerCore,
@@ -135,6 +136,7 @@ class McuSummary:
     config_acks: Counter[str] = field(default_factory=Counter)  # by ConfigResult name
     resets: int = 0
     torque_nonfinite: int = 0  # non-finite torques replaced by 0 before encoding (should stay 0)
+    calibrations: list[str] = field(default_factory=list)  # "tick: outcome; estimates" of each calibrate
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready figures."""
@@ -352,6 +354,8 @@ class McuProgram:
             self._note(self.core.on_command(CommandKind.START, None, now))
         elif cmd == NodeCommand.STOP:
             self._note(self.core.on_command(CommandKind.STOP, None, now))
+        elif cmd == NodeCommand.CALIBRATE:
+            self._note(self.core.on_command(CommandKind.CALIBRATE, None, now))
         elif cmd == NodeCommand.CLEAR_FAULTS:
             self.node_faults = Fault(0)
             self._note(self.core.on_command(CommandKind.CLEAR, None, now))
@@ -516,6 +520,13 @@ class McuProgram:
     def _action(self, act: object) -> None:
         if isinstance(act, Refused):
             self._refusal(act.reason)
+        elif isinstance(act, Calibrated):
+            est = act.estimate
+            line = f"{self.tick}: {act.detail}" + ("" if est is None else (
+                f"; masses {_fmt(est.mass_kg)} kg, viscous {_fmt(est.viscous_nms)} N*m*s/rad, "
+                f"coulomb {_fmt(est.coulomb_nm)} N*m" + ("" if act.applied else " (not applied)")))
+            _keep(self.summary.calibrations, line)
+            log.info("F%d %s", self.finger, line)
         elif isinstance(act, FaultLatched):
             self._event(f"{act.faults!r} {act.detail}")
 
@@ -536,6 +547,10 @@ class McuProgram:
         self.summary.faults = self.faults
         self.summary.ik_errors = self.ik.errors
         return self.summary
+
+
+def _fmt(vals: tuple[float, ...]) -> str:
+    return "(" + ", ".join(f"{v:.4g}" for v in vals) + ")"
 
 
 def _keep(lst: list[str], line: str) -> None:

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
 import numpy as np
@@ -30,10 +30,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from cangrip.dbc.enums import Fault, Limit, NodeState
 from cangrip.firmware_py.blockdetect import BlockConfig, BlockDetector
-from cangrip.firmware_py.control import DEFAULT_DT_S, Controller, check_gains
+from cangrip.firmware_py.control import DEFAULT_DT_S, Controller, check_gains, check_robust
 from cangrip.firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
 from cangrip.firmware_py.faults import STOPPING_FAULTS, ZERO_TORQUE_FAULTS
 from cangrip.firmware_py.gains import DEFAULT_TORQUE_LIMIT_NM, DEFAULT_WATCHDOG_S, GainSet
+from cangrip.firmware_py.identify import Estimate, Recording, estimate_from_recording, excitation, excitation_ref
 from cangrip.firmware_py.interp import DEFAULT_HOST_PERIOD_S, InterpMode, TargetInterpolator
 from cangrip.firmware_py.model import DEFAULT_LINK_M, DiagonalModel, RigidModel, forward_dynamics, jacobian
 
@@ -68,6 +69,7 @@ class CommandKind(IntEnum):
     FORCE = 4  # values: force set-point F_d (2 values, N)
     CLEAR = 5  # clear the latched faults
     KEEPALIVE = 6  # no data; feeds the watchdog
+    CALIBRATE = 7  # OPERATIONAL: run the identification excitation, then write the estimates into the model
 
 
 class DriveMode(IntEnum):
@@ -130,6 +132,8 @@ def check_config(cfg: McuConfig, dt_s: float = DEFAULT_DT_S) -> str:
     if any(t > DEFAULT_TORQUE_LIMIT_NM * 10 for t in cfg.gains.torque_limit_nm):
         return f"gains.torque_limit_nm: implausible limit {cfg.gains.torque_limit_nm}"
     gc = check_gains(cfg.gains, dt_s)
+    if gc.ok:
+        gc = check_robust(cfg.gains, cfg.model, cfg.q_min_rad, cfg.q_max_rad)
     return "" if gc.ok else gc.reason
 
 
@@ -233,7 +237,22 @@ class TorqueOff:
     """Zero torque on every actuator."""
 
 
-Action = AnnounceBoot | ApplyConfig | Refused | FaultLatched | Hold | NewTarget | TorqueOff
+@dataclass(frozen=True)
+class StartCalibration:
+    """Run the identification excitation about the current position (``firmware_py.identify``)."""
+
+
+@dataclass(frozen=True)
+class Calibrated:
+    """The identification ended: its estimate (written into the model when ``applied``) or why not."""
+
+    estimate: Estimate | None
+    applied: bool
+    detail: str
+
+
+Action = (AnnounceBoot | ApplyConfig | Refused | FaultLatched | Hold | NewTarget | TorqueOff | StartCalibration
+          | Calibrated)
 
 
 @dataclass(frozen=True)
@@ -338,6 +357,10 @@ class McuStateMachine:
             return self._t(Refused(kind, f"stop: not operational (state {self.state.name})"))
         if kind == CommandKind.TARGET:
             return self._target(values)
+        if kind == CommandKind.CALIBRATE:
+            if self.state != NodeState.OPERATIONAL:
+                return self._t(Refused(kind, f"calibrate: not operational (state {self.state.name})"))
+            return self._t(StartCalibration())
         if kind == CommandKind.FORCE:
             f = _as_vec(values, 2)
             if f is None:
@@ -495,6 +518,19 @@ class TickOutput:
     events: tuple[Action, ...]  # what the state machine emitted during this tick (to report / log)
 
 
+@dataclass
+class CalibrationRun:
+    """The identification excitation in progress: centre (rad), amplitudes (rad), base rate (rad/s),
+    duration (s), start time (s) and what it recorded."""
+
+    center: FloatArray
+    amp: FloatArray
+    w: float
+    duration_s: float
+    t0_s: float
+    rec: Recording
+
+
 class FingerCore:
     """State machine + estimator + interpolator + control law + block detector of one finger (pure).
 
@@ -517,6 +553,9 @@ class FingerCore:
         self._accel = np.zeros(3)  # model acceleration of the torque applied over the coming tick, rad/s²
         self._raw_vel_ticks = raw_vel_ticks(dt_s)
         self._enc_hist: deque[FloatArray] = deque(maxlen=self._raw_vel_ticks + 1)  # last encoder readings, rad
+        self.calibration: CalibrationRun | None = None  # the identification run in progress
+        self._pending: list[Action] = []  # actions of commands to report with the next tick
+        self.last_estimate: Estimate | None = None
 
     def _apply(self, tr: Transition, now_s: float) -> Transition:
         for act in tr.actions:
@@ -532,14 +571,63 @@ class FingerCore:
                 self.interp = TargetInterpolator(act.q_rad, self.cfg.host_period_s, self.cfg.interp_mode)
                 if self.controller is not None:
                     self.controller.reset()
+            elif isinstance(act, StartCalibration):
+                self._start_calibration(now_s)
             elif isinstance(act, NewTarget) and self.interp is not None:
                 self.interp.set_target(act.theta_rad, now_s)
-                if self.controller is not None:
+                if self.controller is not None and self.calibration is None:
                     self.controller.new_segment()  # each segment starts the sliding-mode scheme over
         return tr
 
     def boot(self, now_s: float) -> Transition:
         return self._apply(self.sm.boot(now_s), now_s)
+
+    def _start_calibration(self, now_s: float) -> None:
+        """Start the excitation about the current estimate (refused, as a Calibrated action, without room)."""
+        q = self._q if self._q is not None else self.sm.hold_q
+        if q is None:
+            self._pending.append(Calibrated(None, False, "calibrate: no position estimate"))
+            return
+        try:
+            amp, w, dur = excitation(q, self.cfg.q_min_rad, self.cfg.q_max_rad)
+        except ValueError as exc:
+            self._pending.append(Calibrated(None, False, str(exc)))
+            return
+        self.calibration = CalibrationRun(np.asarray(q, dtype=float).copy(), amp, w, dur, now_s, Recording.empty())
+        if self.controller is not None:
+            self.controller.reset()
+
+    def _finish_calibration(self, now_s: float, q: FloatArray) -> list[Action]:
+        """Estimate from the recording, write it into the model (a new controller), hold where it ended."""
+        run = self.calibration
+        assert run is not None
+        self.calibration = None
+        model = self.cfg.model
+        acts: list[Action] = []
+        if not isinstance(model, RigidModel):
+            acts.append(Calibrated(None, False, "calibrate: the MCU's diagonal model has no rigid-body parameters"))
+        else:
+            try:
+                est = estimate_from_recording(run.rec, self.dt_s, model.link_m, model.gravity_mps2,
+                                              com_m=model.com_m)
+            except ValueError as exc:
+                acts.append(Calibrated(None, False, str(exc)))
+            else:
+                new = est.apply(model)
+                cfg = replace(self.cfg, model=new)
+                reason = check_config(cfg, self.dt_s)
+                self.last_estimate = est
+                if reason:
+                    acts.append(Calibrated(est, False, f"calibrate: estimate refused: {reason}"))
+                else:
+                    self.cfg = cfg
+                    self.sm.config = cfg
+                    self.controller = Controller(cfg.model, cfg.gains, self.dt_s)
+                    acts.append(Calibrated(est, True, f"calibrate: {est.samples} samples, residual "
+                                                      f"{est.residual_rms_nm:.2e} N*m"))
+        hold = self.sm._hold_here(q)
+        acts.append(hold)
+        return list(self._apply(Transition(self.sm.state, self.sm.faults, tuple(acts)), now_s).actions)
 
     def on_command(self, kind: CommandKind, values: object, now_s: float) -> Transition:
         """An accepted host command. CLEAR also clears the detectors; a fault still present re-latches."""
@@ -624,9 +712,21 @@ class FingerCore:
         accel: FloatArray | None = None  # the model's q̈ for the torque sent (None: compute it below)
         mode = self.sm.drive_mode
         fm = force_meas_n  # a finite 2-vector or None
+        events += self._pending
+        self._pending = []
+        run = self.calibration
+        if run is not None and (self.sm.state != NodeState.OPERATIONAL or not q_ok):
+            self.calibration = run = None  # a fault or a stop ends the excitation: nothing is estimated
+            events.append(Calibrated(None, False, "calibrate: aborted (not operational or no estimate)"))
+        if run is not None and now_s - run.t0_s >= run.duration_s:
+            events += self._finish_calibration(now_s, q)
+            run = None
+            mode = self.sm.drive_mode
         if mode != DriveMode.OFF and self.controller is not None and self.interp is not None and q_ok:
             ref = self.interp.sample(now_s)
             ref_q, ref_qd, ref_qdd = ref.q, ref.qd, ref.qdd
+            if run is not None:
+                ref_q, ref_qd, ref_qdd = excitation_ref(now_s - run.t0_s, run.center, run.amp, run.w, run.duration_s)
             if mode == DriveMode.TRACK and any(self.detector.probing):
                 # the transducer probe: a small bump on the reference of a joint its transducer alone marked
                 # (position and velocity only: no acceleration feed-forward, which the inverse model would
@@ -684,6 +784,10 @@ class FingerCore:
             blocked = self.detector.blocked
             self._accel = np.array([a if isf(a) and not b else 0.0
                                     for a, b in zip(accel.tolist(), blocked, strict=True)])
+        if run is not None:
+            run.rec.enc.append(enc.copy())
+            run.rec.torque.append(torque.copy())
+            run.rec.force.append(np.zeros(2) if fm is None else np.asarray(fm, dtype=float).copy())
         q_rep = q if q_ok else (self._q if self._q is not None else np.zeros(3))
         return TickOutput(
             torque_nm=torque,

@@ -21,7 +21,7 @@ import numpy as np
 
 from cangrip.dbc import ConfigResult, IkStatus, ParamId
 from cangrip.dbc.enums import NodeState
-from cangrip.firmware_py.gains import MotionGains
+from cangrip.firmware_py.gains import LawKind, MotionGains
 from cangrip.firmware_py.kinematics import IKResult, fk, solve
 from cangrip.firmware_py.model import RigidModel
 from cangrip.firmware_py.statemachine import MAX_GRAVITY_MPS2, McuConfig
@@ -132,6 +132,8 @@ def apply_param(
         return bad(f"{name}: value {v} is not finite")
     if p == ParamId.GRAVITY:
         return _gravity(s, int(index), v)
+    if p == ParamId.FORCE_BOUND:
+        return _force_bound(s, int(index), v)
     joints = _joints(int(index))
     if joints is None:
         return bad(f"{name}: Index {index} is not 0 (every joint) or a joint 1..3")
@@ -143,6 +145,10 @@ def apply_param(
         ParamId.XI_PHASE2,
         ParamId.P_SWITCH,
         ParamId.TORQUE_LIMIT,
+        *DYNAMICS_PARAMS,
+        ParamId.ROBUST_ETA,
+        ParamId.ROBUST_PHI,
+        ParamId.INTEGRAL_GAIN,
     )
     cfg = s.mcu
     if not per_joint and index != 0:
@@ -233,6 +239,29 @@ def apply_param(
         mcu = replace(cfg, estimator=replace(cfg.estimator, dt_s=new_dt),
                       host_period_s=max(1, round(host_s / new_dt)) * new_dt)
         return ParamOutcome(ConfigResult.OK, replace(s, mcu=mcu))
+    if p in DYNAMICS_PARAMS:
+        return _dynamics(s, p, joints, v, torque_max_nm)
+    if p == ParamId.CONTROL_LAW:
+        if v not in (0.0, 1.0):
+            return bad(f"control_law: {v} is not 0 (computed torque) or 1 (robust sliding)")
+        gains = replace(cfg.gains, law=LawKind(int(v)))
+        return ParamOutcome(ConfigResult.OK, replace(s, mcu=replace(cfg, gains=gains)))
+    if p in (ParamId.ROBUST_ETA, ParamId.ROBUST_PHI):
+        if not 0.0 < v <= MAX_ROBUST:
+            return bad(f"{name}: {v} outside (0, {MAX_ROBUST:g}]")
+        rg = cfg.gains.robust
+        rg = replace(rg, eta=_set3(rg.eta, joints, v)) if p == ParamId.ROBUST_ETA else replace(
+            rg, phi=_set3(rg.phi, joints, v))
+        return ParamOutcome(ConfigResult.OK, replace(s, mcu=replace(cfg, gains=replace(cfg.gains, robust=rg))))
+    if p == ParamId.INTEGRAL_GAIN:
+        if not 0.0 <= v <= MAX_ROBUST:
+            return bad(f"integral_gain: {v} 1/s^2 outside [0, {MAX_ROBUST:g}]")
+        return motion(ki=_set3(m.ki, joints, v))
+    if p == ParamId.ENCODER_NOISE:
+        if not 0.0 <= v <= MAX_ENCODER_NOISE_RAD:
+            return bad(f"encoder_noise: {v} rad outside [0, {MAX_ENCODER_NOISE_RAD:g}] rad")
+        est = replace(cfg.estimator, noise_rad=v)
+        return ParamOutcome(ConfigResult.OK, replace(s, mcu=replace(cfg, estimator=est)))
     if p == ParamId.IK_TOLERANCE:
         if not 0.0 <= v <= MAX_IK_TOL:
             return bad(f"ik_tolerance: {v} outside [0, {MAX_IK_TOL}] (relative to the link length)")
@@ -260,6 +289,56 @@ def _gravity(s: Settings, index: int, v: float) -> ParamOutcome:
     return ParamOutcome(ConfigResult.OK, replace(s, mcu=replace(cfg, model=replace(model, gravity_mps2=g))))
 
 
+#: the model parameters a ConfigWrite sets per joint (the calibration's outputs), each with its range
+DYNAMICS_PARAMS = (ParamId.LINK_MASS, ParamId.LINK_COM, ParamId.LINK_INERTIA, ParamId.ROTOR_INERTIA,
+                   ParamId.VISCOUS_FRICTION, ParamId.COULOMB_FRICTION)
+#: largest link mass, kg; link inertia / rotor inertia, kg·m²; viscous friction, N·m·s/rad
+MAX_LINK_KG = 10.0
+MAX_INERTIA_KGM2 = 1.0
+MAX_VISCOUS_NMS = 10.0
+#: largest robust gain η (rad/s²), boundary layer φ (rad/s), integral gain (1/s²), force bound ρ (N)
+MAX_ROBUST = 1e5
+#: largest encoder noise a ConfigWrite may set, rad
+MAX_ENCODER_NOISE_RAD = 0.1
+
+_MODEL_FIELD = {ParamId.LINK_MASS: "mass_kg", ParamId.LINK_COM: "com_m", ParamId.LINK_INERTIA: "inertia_kgm2",
+                ParamId.ROTOR_INERTIA: "armature_kgm2", ParamId.VISCOUS_FRICTION: "damping_nms",
+                ParamId.COULOMB_FRICTION: "coulomb_nm"}
+
+
+def _dynamics(s: Settings, p: ParamId, joints: list[int], v: float, torque_max_nm: float) -> ParamOutcome:
+    """A model parameter of the MCU's rigid model (link mass kg, centre of mass m from the proximal joint,
+    link inertia about its centre kg·m², rotor inertia kg·m², viscous N·m·s/rad, Coulomb N·m)."""
+    cfg = s.mcu
+    name = p.name.lower()
+    hi = {ParamId.LINK_MASS: MAX_LINK_KG, ParamId.LINK_COM: cfg.link_m, ParamId.LINK_INERTIA: MAX_INERTIA_KGM2,
+          ParamId.ROTOR_INERTIA: MAX_INERTIA_KGM2, ParamId.VISCOUS_FRICTION: MAX_VISCOUS_NMS,
+          ParamId.COULOMB_FRICTION: torque_max_nm}[p]
+    lo_open = p == ParamId.LINK_MASS
+    if not ((v > 0.0 if lo_open else v >= 0.0) and v <= hi):
+        return ParamOutcome(ConfigResult.OUT_OF_RANGE, s,
+                            f"{name}: {v} outside {'(' if lo_open else '['}0, {hi:g}]")
+    model = cfg.model
+    fld = _MODEL_FIELD[p]
+    if not isinstance(model, RigidModel) and p not in (ParamId.VISCOUS_FRICTION, ParamId.COULOMB_FRICTION):
+        return ParamOutcome(ConfigResult.OUT_OF_RANGE, s, f"{name}: the MCU's diagonal model has no {fld}")
+    new = replace(model, **{fld: _set3(getattr(model, fld), joints, v)})  # type: ignore[arg-type]
+    return ParamOutcome(ConfigResult.OK, replace(s, mcu=replace(cfg, model=new)))
+
+
+def _force_bound(s: Settings, index: int, v: float) -> ParamOutcome:
+    """ParamId.force_bound: ρ_x (Index 1) or ρ_y (Index 2), N, the bound |F^M - F| of the robust variant."""
+    cfg = s.mcu
+    if index not in (1, 2):
+        return ParamOutcome(ConfigResult.OUT_OF_RANGE, s, f"force_bound: Index {index} is not 1 (F_x) or 2 (F_y)")
+    if not 0.0 <= v <= MAX_ROBUST:
+        return ParamOutcome(ConfigResult.OUT_OF_RANGE, s, f"force_bound: {v} N outside [0, {MAX_ROBUST:g}] N")
+    rg = cfg.gains.robust
+    rho = (v, rg.rho[1]) if index == 1 else (rg.rho[0], v)
+    gains = replace(cfg.gains, robust=replace(rg, rho=rho))
+    return ParamOutcome(ConfigResult.OK, replace(s, mcu=replace(cfg, gains=gains)))
+
+
 def param_value(s: Settings, pid: int, index: int) -> float:
     """The value of a parameter now in effect (ConfigAck.Value), in the units of :func:`apply_param`.
 
@@ -277,6 +356,11 @@ def param_value(s: Settings, pid: int, index: int) -> float:
     if p == ParamId.GRAVITY:
         g = cfg.model.gravity_mps2 if isinstance(cfg.model, RigidModel) else (0.0, 0.0)
         return float(g[index - 1]) if index in (1, 2) else math.nan
+    if p == ParamId.FORCE_BOUND:
+        return float(cfg.gains.robust.rho[index - 1]) if index in (1, 2) else math.nan
+    if p in DYNAMICS_PARAMS:
+        vals = getattr(cfg.model, _MODEL_FIELD[p], None)
+        return math.nan if vals is None else float(vals[j])
     table: dict[ParamId, float] = {
         ParamId.LINK_LENGTH: cfg.link_m,
         ParamId.JOINT_STOP_LO: cfg.q_min_rad[j],
@@ -296,6 +380,11 @@ def param_value(s: Settings, pid: int, index: int) -> float:
         ParamId.HEARTBEAT_PERIOD: s.heartbeat_period_s,
         ParamId.IK_TOLERANCE: s.ik_tol,
         ParamId.CONTROL_PERIOD: cfg.estimator.dt_s,
+        ParamId.CONTROL_LAW: float(cfg.gains.law),
+        ParamId.ROBUST_ETA: cfg.gains.robust.eta[j],
+        ParamId.ROBUST_PHI: cfg.gains.robust.phi[j],
+        ParamId.INTEGRAL_GAIN: m.ki[j],
+        ParamId.ENCODER_NOISE: cfg.estimator.noise_rad,
     }
     return float(table.get(p, math.nan))
 

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cangrip.dbc import ParamId
-from cangrip.firmware_py.gains import DEFAULT_WATCHDOG_S, GainSet
+from cangrip.firmware_py.gains import DATASHEET, DEFAULT_WATCHDOG_S, FingerDynamics, GainSet
 from cangrip.hil_sim.geometry import (
     GRAVITY_MPS2,
     Grasp,
@@ -171,15 +171,18 @@ def mcu_config_items(scenario: Scenario, *, heartbeat_period_s: float = 0.1,
                      gains: GainSet | None = None, command_timeout_s: float = DEFAULT_WATCHDOG_S,
                      finger: int | None = None,
                      grasp: Grasp | None = None,
-                     default_period_s: float | None = None) -> tuple[ConfigItem, ...]:
+                     default_period_s: float | None = None,
+                     dynamics: FingerDynamics | None = None) -> tuple[ConfigItem, ...]:
     """What the host writes to every finger in PREOP, in this order: the control period 1 / control_rate_hz (s) first,
     only when it is not ``default_period_s`` (the DBC's ControlPeriodMs, which an MCU boots with: so the runs at
     the DBC's rate write nothing more; None: never written), then link length, stops (lo, hi per joint), motion
     gains (ω_j = sqrt(ω²_j), ξ phase 1, sliding slope p_j, α), force gains K_F1..K_F3 (and p_F when set), torque
-    limit per joint, command timeout (s), heartbeat period (s); then, for a ``finger`` (1-based) of a scenario
+    limit per joint, command timeout (s), heartbeat period (s), the finger's dynamics per joint (``dynamics``,
+    default the ``DATASHEET``: link masses, centres of mass, link and rotor inertias, viscous and Coulomb
+    friction, so that the MCU's model is its finger); then, for a ``finger`` (1-based) of a scenario
     with ``gravity``, the gravity in that finger's base frame (g_x as Index 1, g_y as Index 2, m/s^2:
-    :func:`gravity_in_base`, from ``grasp``, default the scenario's). Without gravity nothing more is written
-    (the MCU's model keeps its default, no gravity), so those runs' frames do not change. The MCU's IK tolerance
+    :func:`gravity_in_base`, from ``grasp``, default the scenario's; without gravity the MCU's model keeps its
+    default, no gravity). The MCU's IK tolerance
     (relative, ``ik_tolerance``) and blocked policy keep the MCU's defaults. Gains are the project's defaults
     (``GainSet()``, the same the MCU boots with) unless ``gains`` is given; link length and stops come from the
     scenario."""
@@ -210,6 +213,11 @@ def mcu_config_items(scenario: Scenario, *, heartbeat_period_s: float = 0.1,
         items.append(ConfigItem(ParamId.TORQUE_LIMIT, j + 1, gs.torque_limit_nm[j]))
     items.append(ConfigItem(ParamId.COMMAND_TIMEOUT, 0, command_timeout_s))
     items.append(ConfigItem(ParamId.HEARTBEAT_PERIOD, 0, heartbeat_period_s))
+    dyn = DATASHEET if dynamics is None else dynamics
+    for pid, vals in ((ParamId.LINK_MASS, dyn.mass_kg), (ParamId.LINK_COM, dyn.com_m),
+                      (ParamId.LINK_INERTIA, dyn.inertia_kgm2), (ParamId.ROTOR_INERTIA, dyn.rotor_inertia_kgm2),
+                      (ParamId.VISCOUS_FRICTION, dyn.viscous_nms), (ParamId.COULOMB_FRICTION, dyn.coulomb_nm)):
+        items += [ConfigItem(pid, j + 1, vals[j]) for j in range(3)]
     if finger is not None and scenario.gravity:
         gx, gy = gravity_in_base(scenario, finger, grasp)
         items += [ConfigItem(ParamId.GRAVITY, 1, gx), ConfigItem(ParamId.GRAVITY, 2, gy)]

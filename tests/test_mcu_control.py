@@ -58,7 +58,7 @@ def test_default_gain_set_is_accepted() -> None:
 @pytest.mark.parametrize("om2", [-100.0, 0.0, 100.0, 900.0])
 def test_single_phase_acceptance_equals_closed_form_root_stability(xi: float, om2: float) -> None:
     """Refused iff a root of λ² + 2ξλ + ω² = 0 has Re >= 0 (np.roots of the characteristic polynomial)."""
-    g = GainSet(motion=MotionGains(omega2=(om2, 900.0, 900.0), xi=(xi, 9.0, 9.0), p=None))
+    g = GainSet(motion=MotionGains(omega2=(om2, 900.0, 900.0), xi=(xi, 9.0, 9.0), p=None, ki=(0.0,) * 3))
     stable = bool(np.all(np.roots([1.0, 2 * xi, om2]).real < 0))
     res = check_gains(g)
     assert res.ok == stable

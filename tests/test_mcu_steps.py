@@ -115,3 +115,96 @@ def test_the_core_restarts_the_scheme_on_each_new_target() -> None:
     assert ctl is not None and ctl.phase == (Phase.SLIDING,) * 3
     loop.core.on_command(CommandKind.TARGET, np.array([0.5, 0.7, 0.6]), loop.now_s)
     assert ctl.phase == (Phase.REACHING,) * 3
+
+
+# ---- no dead band: integral of s and Coulomb compensation (issue #18, point 2) ----------------------
+
+
+def _datasheet_model(**kw: object) -> RigidModel:
+    from cangrip.firmware_py.gains import DATASHEET
+
+    args: dict[str, object] = dict(mass_kg=DATASHEET.mass_kg, com_m=DATASHEET.com_m,
+                                   inertia_kgm2=DATASHEET.inertia_kgm2, armature_kgm2=DATASHEET.rotor_inertia_kgm2,
+                                   damping_nms=DATASHEET.viscous_nms, coulomb_nm=DATASHEET.coulomb_nm)
+    return RigidModel(**(args | kw))  # type: ignore[arg-type]
+
+
+def test_datasheet_is_the_plants_finger() -> None:
+    """The values the host writes at boot are the plant's true parameters (hil_sim.plant.config)."""
+    from cangrip.firmware_py.gains import DATASHEET
+    from cangrip.hil_sim.plant.config import LinkParams
+
+    p = LinkParams()
+    el = p.link_length_m
+    assert DATASHEET.mass_kg == (p.link_mass_kg,) * 3
+    assert np.allclose(DATASHEET.com_m, el / 2) and np.allclose(DATASHEET.inertia_kgm2, p.link_mass_kg * el**2 / 12)
+    assert DATASHEET.rotor_inertia_kgm2 == (p.rotor_inertia_kgm2,) * 3
+    assert DATASHEET.viscous_nms == (p.viscous_Nms,) * 3 and DATASHEET.coulomb_nm == (p.coulomb_Nm,) * 3
+
+
+def test_a_step_ends_within_half_a_milliradian_on_the_plant_with_coulomb_friction() -> None:
+    """On the plant (exact stick-slip Coulomb friction 5 mN·m, encoder noise on): the MCU with its finger's
+    model ends two 0.1 rad steps within 0.5 mrad of the target (true angles); without the compensation and
+    the integral it stops short by up to τc / (M_jj ω²), the dead band (the contrast)."""
+    from cangrip.firmware_py.gains import MotionGains
+    from cangrip.firmware_py.statemachine import McuConfig
+    from cangrip.hil_sim.finger_loop import double_step
+
+    cfg = McuConfig(model=_datasheet_model())
+    first, second = double_step(cfg, window_s=0.4)
+    print("final errors, mrad:", np.round(np.array(first.final_err_rad) * 1e3, 3),
+          np.round(np.array(second.final_err_rad) * 1e3, 3), "settle", first.settle_s, second.settle_s)
+    assert max(first.final_err_rad) <= 0.5e-3 and max(second.final_err_rad) <= 0.5e-3
+    plain = McuConfig(model=_datasheet_model(coulomb_nm=(0.0, 0.0, 0.0)),
+                      gains=GainSet(motion=MotionGains(ki=(0.0, 0.0, 0.0))))
+    a, b = double_step(plain, window_s=0.4)
+    print("without: mrad", np.round(np.array(a.final_err_rad) * 1e3, 3), np.round(np.array(b.final_err_rad) * 1e3, 3))
+    assert max(max(a.final_err_rad), max(b.final_err_rad)) > 1e-3
+
+
+def test_phase2_with_the_integral_keeps_minus_p_a_root() -> None:
+    """(λ + p)(λ² + (2ξ2 - p)λ + k_I) = λ³ + 2ξ2 λ² + (ω² + k_I)λ + k_I p when ξ2 is on the invariant line."""
+    from cangrip.firmware_py.control import integral_poly
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        om2, p, ki = rng.uniform(100, 3000), rng.uniform(5, 80), rng.uniform(1, 500)
+        xi2 = (p**2 + om2) / (2 * p)
+        roots = np.roots(integral_poly(1.0, xi2, om2, ki, p))
+        assert np.min(np.abs(roots + p)) < 1e-6 * p
+        other = np.roots([1.0, 2 * xi2 - p, ki])
+        assert np.allclose(np.sort_complex(roots), np.sort_complex(np.append(other, -p)), rtol=1e-6)
+
+
+def test_integral_gain_acceptance_equals_root_stability() -> None:
+    """check_gains refuses k_I iff a root of the single-phase cubic has Re >= 0 (np.roots, brute force)."""
+    from cangrip.firmware_py.control import check_gains
+    from cangrip.firmware_py.gains import MotionGains
+
+    for xi in (0.5, 3.0, 9.0):
+        for ki in (0.0, 10.0, 100.0, 1000.0, 5000.0):
+            g = GainSet(motion=MotionGains(omega2=(400.0,) * 3, xi=(xi,) * 3, p=None, ki=(ki,) * 3))
+            lam = 400.0 / (2 * xi)
+            stable = ki == 0.0 or bool(np.all(np.roots([1.0, 2 * xi, 400.0 + ki, ki * lam]).real < 0))
+            assert check_gains(g).ok == stable, (xi, ki, check_gains(g).reason)
+    assert "ki" in check_gains(GainSet(motion=MotionGains(ki=(-1.0, 0.0, 0.0)))).reason
+
+
+def test_integral_is_clamped_and_held_at_saturation() -> None:
+    """A joint held off its target (the torque saturated towards it): the integrator does not wind up."""
+    from cangrip.firmware_py.gains import MotionGains
+
+    g = GainSet(motion=MotionGains(i_band=1.0), torque_limit_nm=(0.01, 0.01, 0.01))
+    ctl = Controller(PLANT, g, dt_s=DT)
+    q = np.array([0.3, 0.5, 0.4])
+    z = np.zeros(3)
+    for _k in range(2000):
+        out = ctl.step(q, z, q + 0.05, z, z)  # the plant never moves: the error stays
+        assert out.saturated.all()
+    assert ctl.integral == (0.0, 0.0, 0.0)  # the torque was saturated in the direction s pushes
+    g2 = GainSet(motion=MotionGains(i_band=1.0, i_limit=2.0))
+    ctl2 = Controller(PLANT, g2, dt_s=DT)
+    ctl2.step(q, z, q - 1e-3, z, z)  # s changes sign at the next tick: phase 2, where the integrator runs
+    for _k in range(2000):
+        ctl2.step(q, z, q + 1e-3, z, z)
+    assert np.allclose(ctl2.integral, 2.0)  # clamped at i_limit

@@ -492,9 +492,10 @@ class Console:
                 raise ConsoleError(str(exc)) from exc
             core.start_plan(traj)
             self.say(f"streaming {a['path']}: {traj.duration_s:g} s")
-        elif name in ("start", "stop", "clear", "reset", "preop"):
+        elif name in ("start", "stop", "clear", "reset", "preop", "calibrate"):
             command = {"start": NodeCommand.START, "stop": NodeCommand.STOP, "clear": NodeCommand.CLEAR_FAULTS,
-                       "reset": NodeCommand.RESET, "preop": NodeCommand.ENTER_PREOP}[name]
+                       "reset": NodeCommand.RESET, "preop": NodeCommand.ENTER_PREOP,
+                       "calibrate": NodeCommand.CALIBRATE}[name]
             core.node_command(a["finger"], command)
             note = self.batch_note()
             await self._send_now()
@@ -775,6 +776,7 @@ def _completer(n_fingers: int) -> Callable[[str, int], str | None]:
         "help": list(SPECS), "status": fingers, "move": fingers, "force": fingers,
         "start": [*fingers, "all"], "stop": [*fingers, "all"], "clear": [*fingers, "all"],
         "reset": [*fingers, "all"], "preop": [*fingers, "all"], "arm": [*fingers, "all"],
+        "calibrate": [*fingers, "all"],
         "config": [*fingers, *param_ids()], "inject": [*fault_kinds(), *fingers, "all"],
         "log": ["start", "stop"], "wait": ["blocked", "unblocked", "state", "tip", "done", *node_states()],
     }
