@@ -148,8 +148,10 @@ def check_gains(gains: GainSet, dt_s: float = DEFAULT_DT_S) -> GainCheck:
     return GainCheck(True)
 
 
-#: configurations per joint over the stops at which the robust variant's condition is checked
-ROBUST_GRID = 7
+#: configurations per joint over the stops at which the robust variant's condition is checked, and the
+#: margin η must keep above the grid's bound (the bound between grid points is up to ~3 % higher)
+ROBUST_GRID = 9
+ROBUST_MARGIN = 0.10
 
 
 def robust_margin(gains: GainSet, model: DynamicModel, q_min: tuple[float, float, float],
@@ -177,11 +179,13 @@ def check_robust(gains: GainSet, model: DynamicModel, q_min: tuple[float, float,
     if not _finite(gains.robust.rho) or any(r < 0.0 for r in gains.robust.rho):
         return GainCheck(False, f"robust.rho: force bounds must be finite and >= 0, got {gains.robust.rho}")
     eta, need = robust_margin(gains, model, q_min, q_max)
+    need = need * (1.0 + ROBUST_MARGIN)
     bad = np.nonzero(eta <= need)[0]
     if bad.size:
         j = int(bad[0])
-        return GainCheck(False, f"robust.eta[{j}]: {eta[j]:g} rad/s^2 must exceed sum_m |[M^-1 D]_jm| rho_m = "
-                                f"{need[j]:.4g} rad/s^2 (rho = {gains.robust.rho} N) over the stops")
+        return GainCheck(False, f"robust.eta[{j}]: {eta[j]:g} rad/s^2 must exceed (1 + {ROBUST_MARGIN:g}) sum_m "
+                                f"|[M^-1 D]_jm| rho_m = {need[j]:.4g} rad/s^2 (rho = {gains.robust.rho} N) "
+                                f"over the stops")
     return GainCheck(True)
 
 

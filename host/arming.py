@@ -43,6 +43,7 @@ class FingerArming:
     retries: int = 0
     cycles: int = 0
     failure: str = ""
+    calibrated: bool = False  # the calibrate command was sent (scenario ``calibrate``)
 
 
 class ArmingSequence:
@@ -60,17 +61,20 @@ class ArmingSequence:
     :param config_retries: resends before a finger is left out.
     :param rearm_recovered: re-arm a finger whose heartbeat comes back after a loss (else it stays lost).
     :param note: where the node-management events go.
+    :param calibrate: each finger gets NodeCommand calibrate when it first reports operational.
     """
 
     def __init__(self, fingers: Sequence[int], finger_config: Mapping[int, tuple[ConfigItem, ...]],
                  default_config: tuple[ConfigItem, ...], *, config_timeout_s: float, config_retries: int,
-                 rearm_recovered: bool, note: EventSink) -> None:
+                 rearm_recovered: bool, note: EventSink, calibrate: bool = False) -> None:
         self.fingers = tuple(fingers)
         self.finger_config = finger_config
         self.default_config = default_config
         self.config_timeout_s = config_timeout_s
         self.config_retries = config_retries
         self.rearm_recovered = rearm_recovered
+        #: send each finger NodeCommand calibrate once it first runs (the scenario's ``calibrate``)
+        self.calibrate = calibrate
         self._note = note
         self.by_finger = {f: FingerArming() for f in self.fingers}
         #: every finger running or left out (set once: the boot is over)
@@ -138,6 +142,11 @@ class ArmingSequence:
                 if v.state is NodeState.OPERATIONAL and v.state_s is not None and v.state_s > a.since_s:
                     a.arm = Arm.RUNNING
                     self._note(f, "running", "reports operational", logging.INFO)
+                    if self.calibrate and not a.calibrated:
+                        batch.command(f, NodeCommand.CALIBRATE)  # once per boot: the scenario's ``calibrate``
+                        a.calibrated = True
+                        self._note(f, "calibrate", "NodeCommand calibrate (identification excitation)",
+                                   logging.INFO)
                 elif t - a.since_s > self.config_timeout_s + 1e-9 and self._retry(
                         f, a, t, "start_failed", f"not operational after {a.retries + 1} starts"):
                     batch.command(f, NodeCommand.START)

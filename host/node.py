@@ -160,7 +160,8 @@ class HostCore:
         self.supervisor = Supervisor(self.fingers, hb_period_s, boot_deadline_s=boot_deadline_s)
         self.arming = ArmingSequence(self.fingers, self.finger_config, self.config_items,
                                      config_timeout_s=config_timeout_s, config_retries=config_retries,
-                                     rearm_recovered=rearm_recovered, note=self._event)
+                                     rearm_recovered=rearm_recovered, note=self._event,
+                                     calibrate=scenario.calibrate)
         self.readout = FingerReadout(self.fingers, self.arming, self.supervisor, setup.q0_rad, setup.stops_rad)
         # the plan: plan time = simulated time - plan_t0
         self.course = Course(setup.trajectory, 0.0, tuple(True for _ in self.fingers),
