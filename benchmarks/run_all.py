@@ -40,6 +40,7 @@ QUICK: dict[str, list[str]] = {
     "bench_realtime": ["--duration-s", "4"],
     "bench_replay": ["--repeat", "1"],
     "bench_system": ["--fingers", "1,3,8", "--sim-s", "1"],
+    "bench_tracking": [],
     "bench_transport": ["--n", "500"],
 }
 
