@@ -116,3 +116,24 @@ def test_calibrate_is_refused_outside_operational() -> None:
 def test_excitation_without_room_is_refused_with_a_reason() -> None:
     with pytest.raises(ValueError, match="joint 2"):
         identify.excitation(np.array([0.0, 2.58, 0.0]), (-1.0, -2.6, -2.6), (1.0, 2.6, 2.6))
+
+
+@pytest.mark.slow
+def test_scenario_calibrate_makes_every_finger_identify_itself_at_boot(tmp_path) -> None:
+    """``calibrate: true``: the host sends NodeCommand calibrate once each finger runs; every MCU logs its
+    estimate and writes it (the fixture holds the disc; the tips' contacts are taken off through Jᵀ F)."""
+    import json
+
+    import cangrip
+    from cangrip.hil_sim.api import replace_scenario
+
+    sc = replace_scenario(cangrip.load_scenario("gravity"), calibrate=True, duration_s=9.5,
+                          object={"shape": "disc", "radius_m": 0.025, "mass_kg": 0.1, "friction": 0.8,
+                                  "fixture": "time", "fixture_s": 9.0},
+                          trajectory={"kind": "hold"})
+    cangrip.run(sc, tmp_path / "out")
+    rep = json.loads((tmp_path / "out" / "report.json").read_text(encoding="utf-8"))
+    for f in (1, 2, 3):
+        lines = rep["nodes"][f"finger{f}"]["calibrations"]
+        assert len(lines) == 1 and "not applied" not in lines[0] and "masses" in lines[0], lines
+        assert rep["nodes"][f"finger{f}"]["fault_events"] == []
