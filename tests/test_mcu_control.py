@@ -114,7 +114,8 @@ def test_phase2_xi_makes_minus_p_a_root() -> None:
 
 def test_continuous_law_on_exact_model_follows_second_order_error_ode() -> None:
     """Law evaluated inside solve_ivp: the error equals the closed-form ODE solution (tracking a sinusoid)."""
-    g = GainSet(motion=MotionGains(p=None), torque_limit_nm=(50.0, 50.0, 50.0))
+    # the PD law (no integrator: its closed form is the second-order ODE)
+    g = GainSet(motion=MotionGains(p=None, ki=(0.0,) * 3), torque_limit_nm=(50.0, 50.0, 50.0))
     ctl = Controller(PLANT, g)
     q0 = np.array([0.3, 0.5, 0.4])
     qd0 = np.array([0.5, -1.0, 0.0])
@@ -139,7 +140,7 @@ def test_sampled_law_at_4ms_follows_error_ode_within_7_percent(plant) -> None:
 
     Measured: 4.9 % (rigid plant with gravity), 4.8 % (diagonal); the ODE is the continuous-time ideal.
     """
-    g = GainSet(motion=MotionGains(p=None))
+    g = GainSet(motion=MotionGains(p=None, ki=(0.0,) * 3))  # the PD law, whose closed form is the ODE
     ctl = Controller(plant, g)
     q, qd = np.array([0.3, 0.5, 0.4]), np.zeros(3)
     r0 = ref(0.0)
@@ -235,7 +236,7 @@ def test_sliding_switch_at_sign_change_then_exponential_on_the_line(dt: float) -
 
 def test_without_switch_phase1_gains_overshoot() -> None:
     """Contrast: the same under-damped gains without the switch cross zero (what phase 2 prevents)."""
-    g = GainSet(motion=MotionGains(p=None))
+    g = GainSet(motion=MotionGains(p=None, ki=(0.0,) * 3))
     errs, _, _ = run_from_rest(g, np.array([0.2, -0.1, 0.05]), 75)
     assert np.any(np.sign(errs[:, 0]) != np.sign(errs[0, 0]))
 

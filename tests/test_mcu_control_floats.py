@@ -37,6 +37,7 @@ GAINS = {
 MODELS: dict[str, RigidModel | DiagonalModel] = {
     "rigid": RigidModel(),
     "rigid gravity": RigidModel(gravity_mps2=(0.0, -9.81)),
+    "rigid friction": RigidModel(coulomb_nm=(5e-3, 4e-3, 6e-3), mass_kg=(0.03, 0.03, 0.03)),
     "diagonal": diagonal_from_rigid(RigidModel()),
 }
 

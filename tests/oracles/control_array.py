@@ -1,7 +1,7 @@
 """The control law of firmware_py/control.py written on numpy arrays: the oracle of ``Controller.step``.
 
 This was ``Controller._step_array``: the law of
-docs/explanation/algorithm.md ("The control law") as vectors and matrices
+docs/explanation/algorithm.md ("The control law", "No dead band") as vectors and matrices
 (``mass @ acc + nonmodel + jt @ f_cmd``, ``np.clip``, ``np.linalg.solve``), every law the firmware offers
 (the inverse-model law with α = 1 or α != 1 and acceleration feedback, the two-phase schemes, the robust
 sliding law). ``Controller.step`` runs the same law on floats; tests/test_mcu_control_floats.py runs both
@@ -35,6 +35,11 @@ class ArrayController:
         self._dfd = np.zeros(2)
         self._dfd_prev = np.zeros(2)
         self._dfdd = np.zeros(2)
+        self._z = np.zeros(3)
+
+    def new_segment(self) -> None:
+        self._phase = [Phase.REACHING] * 3
+        self._s_prev = None
 
     @property
     def phase(self) -> tuple[Phase, Phase, Phase]:
@@ -100,15 +105,20 @@ class ArrayController:
             if Phase.SLIDING in self._phase:
                 xi = np.where(np.array(self._phase) == Phase.SLIDING, mg.xi_phase2(), xi)
         mass = self.model.mass_matrix(q)
-        nonmodel = self.model.bias(q, qd) + self.model.gravity(q)
+        lam = p if p is not None else np.asarray(mg.omega2, dtype=float) / (2.0 * np.asarray(mg.xi, dtype=float))
+        # Coulomb compensation at v_r = q̇_d + λΔq (the velocity on the switching line)
+        tc = np.asarray(getattr(self.model, "coulomb_nm", (0.0, 0.0, 0.0)), dtype=float)
+        friction = tc * np.tanh((qd_des + lam * e) / mg.friction_eps)
+        nonmodel = self.model.bias(q, qd) + self.model.gravity(q) + friction
         jt = jacobian(q, self.model.link_m).T
+        ki = np.asarray(mg.ki, dtype=float)
         if self.gains.law == LawKind.ROBUST_SLIDING:
             assert p is not None
             sat = np.clip(s / np.asarray(rg.phi, dtype=float), -1.0, 1.0)
             acc = qdd_des + p * ed + np.asarray(rg.eta, dtype=float) * sat
             f_cmd = np.asarray(fm, dtype=float)
         else:
-            acc = qdd_des + 2.0 * xi * ed + np.asarray(mg.omega2, dtype=float) * e
+            acc = qdd_des + 2.0 * xi * ed + np.asarray(mg.omega2, dtype=float) * e + ki * self._z
             if mg.alpha != 1.0:
                 assert qdd_meas is not None
                 acc = acc - (1.0 - mg.alpha) * (qdd_des - qdd_meas)
@@ -117,6 +127,14 @@ class ArrayController:
         if not np.isfinite(raw).all():
             return ControlOutput(np.zeros(3), raw, np.zeros(3, dtype=bool), True, self.phase, s, f_cmd)
         torque = np.clip(raw, -limit, limit)
+        sat_j = np.abs(raw) > limit
+        if self.gains.law != LawKind.ROBUST_SLIDING:  # the integral of s: phase 2, band, clamp, saturation
+            sv = s if p is not None else ed + lam * e
+            run = (ki > 0.0) & (np.abs(e) <= mg.i_band) & ~(sat_j & (raw * sv > 0.0))
+            if p is not None:
+                run &= np.array(self._phase) == Phase.SLIDING
+            zmax = np.where(ki > 0.0, mg.i_limit / np.where(ki > 0.0, ki, 1.0), 0.0)
+            self._z = np.where(run, np.clip(self._z + sv * self.dt_s, -zmax, zmax), self._z)
         accel = np.linalg.solve(mass, torque - nonmodel - jt @ np.asarray(fm, dtype=float))
         return ControlOutput(
             torque_nm=torque,
