@@ -40,14 +40,14 @@ PARAMS = ("J0", "h11", "h22", "Jr1", "Jr2", "G0", "G1", "G2", "b0", "b1", "b2", 
 MIN_SPEED_RAD_S = 0.1
 #: default excitation: duration, s; amplitude as a fraction of the half-range between the stops (at most
 #: ``MAX_AMPLITUDE_RAD``); base frequency, Hz (harmonics 1, 2, 3 with per-joint phases)
-EXCITATION_S = 8.0
+EXCITATION_S = 12.0
 AMPLITUDE_FRACTION = 0.35
 MAX_AMPLITUDE_RAD = 0.9
 BASE_HZ = 0.5
 #: tip forces below this read as no contact (the force sensor's noise), N
 FORCE_DEADBAND_N = 0.1
 #: span of the zero-phase window applied to both sides of the regression, s
-FILTER_S = 0.1
+FILTER_S = 0.07
 
 
 def regressor(q: ArrayLike, qd: ArrayLike, qdd: ArrayLike, link_m: float,
@@ -188,7 +188,7 @@ def solve(Y: FloatArray, tau: FloatArray, keep: NDArray[np.bool_], link_m: float
                     t3(theta[11:14]), resid, int(keep.sum()))
 
 
-def excitation(q_center: ArrayLike, q_min: ArrayLike, q_max: ArrayLike, duration_s: float = EXCITATION_S,
+def excitation(q_center: ArrayLike, q_min: ArrayLike, q_max: ArrayLike, duration_s: float | None = None,
                base_hz: float = BASE_HZ) -> tuple[FloatArray, float, float]:
     """The excitation's per-joint amplitudes (rad, so that the motion stays within the stops with a margin),
     its base angular frequency (rad/s) and duration (s): q_d(t) = q_c + Σ_k A_j/k' sin(k ω t + ψ_jk) ramped
@@ -200,7 +200,7 @@ def excitation(q_center: ArrayLike, q_min: ArrayLike, q_max: ArrayLike, duration
         j = int(np.argmin(room))
         raise ValueError(f"identify: joint {j + 1} at {c[j]:.3f} rad has no room within its stops [{lo[j]}, {hi[j]}]")
     amp = np.minimum(AMPLITUDE_FRACTION * (hi - lo) / 2.0, np.minimum(MAX_AMPLITUDE_RAD, 0.8 * room))
-    return amp, 2.0 * math.pi * base_hz, duration_s
+    return amp, 2.0 * math.pi * base_hz, EXCITATION_S if duration_s is None else duration_s
 
 
 #: (harmonic, weight) of the excitation and the per-joint phases (rad): three harmonics, distinct per joint

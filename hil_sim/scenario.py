@@ -181,7 +181,7 @@ class Scenario:
     mode: Literal["lockstep", "realtime"] = "lockstep"
     gravity: bool = False
     #: each finger identifies its own dynamics at boot: the host sends NodeCommand calibrate once the finger
-    #: is operational, the MCU runs an 8 s excitation within its stops and writes the estimates (masses,
+    #: is operational, the MCU runs a 12 s excitation within its stops and writes the estimates (masses,
     #: inertias, friction) into its model (docs/explanation/algorithm.md). The fingers move freely meanwhile:
     #: the object should be clear of them or held by the fixture, and the trajectory start after it
     calibrate: bool = False

@@ -29,6 +29,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
                 "cangrip.firmware_py.kinematics", "cangrip.firmware_py.kinematics.*", "cangrip.firmware_py.gains")),
     ("firmware", ("cangrip.firmware_py", "cangrip.firmware_py.blockdetect", "cangrip.firmware_py.control",
                   "cangrip.firmware_py.estimator", "cangrip.firmware_py.faults", "cangrip.firmware_py.interp",
+                  "cangrip.firmware_py.identify",
                   "cangrip.firmware_py.model", "cangrip.firmware_py.statemachine", "cangrip.firmware_py.wire",
                   "cangrip.firmware_py.node")),
     ("plant", ("cangrip.hil_sim.plant", "cangrip.hil_sim.plant.*", "cangrip.hil_sim.plant_map",

@@ -125,7 +125,7 @@ def test_a_seizure_under_gravity_is_detected_and_the_coordinator_carries_on(tran
                                                                               proto: dbc.Protocol) -> None:
     """Finger 2's joint 2 seizes at 2.0 s (tick 500) while the disc is carried against its weight: reported
     by the transducer within 5 ticks, or by the motion residual alone (transducer stuck free) within
-    30 ticks plus a Status period; the coordinator decides CONTINUE and the disc is not dropped."""
+    50 ticks plus a Status period; the coordinator decides CONTINUE and the disc is not dropped."""
     sc = load_scenario("gravity")
     faults = [ScheduledFault(at_s=2.0, kind="seize", finger=2, joint=2)]
     if transducer == "stuck":
@@ -136,7 +136,10 @@ def test_a_seizure_under_gravity_is_detected_and_the_coordinator_carries_on(tran
     first = next(((t, int(v["BlockedMask"] or 0), int(v["Faults"] or 0)) for t, v in r.statuses(2, proto)
                   if int(v["BlockedMask"] or 0)), None)
     assert first is not None and first[1] == 0b010 and first[2] & Fault.JOINT_BLOCKED
-    limit = 5 if transducer == "works" else 30 + 5
+    # the residual alone waits for the 20 mrad error (BlockConfig.err_rad) the plan's motion builds against
+    # the seized joint: with the finger's true masses in the MCU's model (issue 18) gravity no longer sags
+    # the joint towards it, so that takes 20 ticks longer (measured 50 against 35 with the 20 g model)
+    limit = 5 if transducer == "works" else 30 + 20 + 5
     print(f"\nseizure under gravity, transducer {transducer}: reported {first[0] - k_seize} ticks after it")
     assert k_seize < first[0] <= k_seize + limit
     others = [t for f in (1, 3) for t, v in r.statuses(f, proto) if int(v["BlockedMask"] or 0)]

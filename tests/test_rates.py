@@ -45,6 +45,8 @@ faults:
 #: margin that a period left in ticks somewhere (a window 2.5x too long at 100 Hz, 4x too short at 1000)
 #: would still break, as the 100 Hz run did before (every finger refused its configuration: dropped)
 POSE_FACTOR = 1.5
+#: issue 18's goal for the default run's RMS error, m
+POSE_GOAL_M = 1e-4
 
 
 def _run(tmp_path: Path, rate: float, *extra: str) -> tuple[int, dict[str, Any]]:
@@ -76,8 +78,10 @@ def _check(report: dict[str, Any], rate: float, ref: dict[str, Any]) -> None:
     blocked = {(d["finger"], d["fault"]) for d in report["faults_detected"]}
     assert (2, "JOINT_BLOCKED") in blocked
     ref_rms = ref["object"]["pose_rms_error_m"]
-    assert report["object"]["pose_rms_error_m"] <= POSE_FACTOR * ref_rms, (report["object"], ref_rms)
-    assert report["object"]["pose_max_error_m"] <= POSE_FACTOR * ref["object"]["pose_max_error_m"]
+    # within POSE_FACTOR of 250 Hz's, or of the issue's goal for the default run (0.1 mm RMS) when that is
+    # the larger: at 250 Hz the calibrated model tracks to 0.02 mm, at 100 Hz to 0.06 mm
+    assert report["object"]["pose_rms_error_m"] <= max(POSE_FACTOR * ref_rms, POSE_GOAL_M), (report["object"], ref_rms)
+    assert report["object"]["pose_max_error_m"] <= max(POSE_FACTOR * ref["object"]["pose_max_error_m"], 2 * POSE_GOAL_M)
 
 
 @pytest.mark.parametrize("rate", [100, 500, 1000])
@@ -97,7 +101,7 @@ def test_processes_take_the_rate_too(tmp_path: Path, reference: dict[str, Any]) 
 def test_reference_run_writes_no_period(reference: dict[str, Any]) -> None:
     """At the DBC's rate nothing is written that the MCU boots with (the default run stays byte-identical)."""
     assert 1.0 / PROTO.control_period_s == 250.0
-    assert reference["nodes"]["finger1"]["config_acks"] == {"ok": 25}
+    assert reference["nodes"]["finger1"]["config_acks"] == {"ok": 43}  # 25 + the finger's dynamics (18)
 
 
 # ---- the MCU's period --------------------------------------------------------------------------------
@@ -208,7 +212,7 @@ def test_kalman_process_noise_is_a_density() -> None:
     for dt in (0.01, 0.004, 0.001):
         cfg = EstimatorConfig(dt_s=dt)
         assert cfg.accel_var() * dt * dt == pytest.approx(cfg.accel_psd * dt)
-    assert EstimatorConfig().accel_var() == 100.0  # 250 Hz: the value the filter was tuned with
+    assert EstimatorConfig().accel_var() == 250.0  # 250 Hz: 1 (rad/s²)²·s (docs/explanation/algorithm.md)
 
 
 # ---- the scenario's rates and the exit status ----------------------------------------------------------

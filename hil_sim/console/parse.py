@@ -481,7 +481,7 @@ SPECS: dict[str, Spec] = {
                   _p_node),
     "preop": Spec("preop FINGER|all", "NodeCommand enter_preop", _p_node),
     "calibrate": Spec("calibrate FINGER|all", "NodeCommand calibrate: an operational finger runs its "
-                      "identification excitation (8 s) and writes the estimates into its model", _p_node),
+                      "identification excitation (12 s) and writes the estimates into its model", _p_node),
     "arm": Spec("arm FINGER|all", "what the host does at boot: stop, clear, stop, the scenario's ConfigWrites "
                 "(acks checked), start", _p_node),
     "config": Spec("config FINGER PARAM VALUE [JOINT]", "ConfigWrite (SI units) and show its ConfigAck",
