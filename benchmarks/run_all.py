@@ -41,6 +41,7 @@ QUICK: dict[str, list[str]] = {
     "bench_replay": ["--repeat", "1"],
     "bench_secoc": ["--fingers", "3,8", "--sim-s", "1"],
     "bench_system": ["--fingers", "1,2,3,5,8", "--sim-s", "1"],
+    "bench_tracking": [],
     "bench_transport": ["--n", "500"],
 }
 

@@ -38,6 +38,7 @@ from cangrip.dbc.secoc import AuthReason, Security, Verifier
 from cangrip.firmware_py.estimator import KalmanBackend
 from cangrip.firmware_py.kinematics import fk
 from cangrip.firmware_py.statemachine import (
+    Calibrated,
     CommandKind,
     FaultCause,
     FaultLatched,
@@ -141,6 +142,7 @@ class McuSummary:
     config_acks: Counter[str] = field(default_factory=Counter)  # by ConfigResult name
     resets: int = 0
     torque_nonfinite: int = 0  # non-finite torques replaced by 0 before encoding (should stay 0)
+    calibrations: list[str] = field(default_factory=list)  # "tick: outcome; estimates" of each calibrate
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready figures."""
@@ -379,6 +381,8 @@ class McuProgram:
             self._note(self.core.on_command(CommandKind.START, None, now))
         elif cmd == NodeCommand.STOP:
             self._note(self.core.on_command(CommandKind.STOP, None, now))
+        elif cmd == NodeCommand.CALIBRATE:
+            self._note(self.core.on_command(CommandKind.CALIBRATE, None, now))
         elif cmd == NodeCommand.CLEAR_FAULTS:
             self.node_faults = Fault(0)
             self._note(self.core.on_command(CommandKind.CLEAR, None, now))
@@ -543,6 +547,13 @@ class McuProgram:
     def _action(self, act: object) -> None:
         if isinstance(act, Refused):
             self._refusal(act.reason)
+        elif isinstance(act, Calibrated):
+            est = act.estimate
+            line = f"{self.tick}: {act.detail}" + ("" if est is None else (
+                f"; masses {_fmt(est.mass_kg)} kg, viscous {_fmt(est.viscous_nms)} N*m*s/rad, "
+                f"coulomb {_fmt(est.coulomb_nm)} N*m" + ("" if act.applied else " (not applied)")))
+            _keep(self.summary.calibrations, line)
+            log.info("F%d %s", self.finger, line)
         elif isinstance(act, FaultLatched):
             self._event(f"{act.faults!r} {act.detail}")
             for cause in act.causes:
@@ -579,6 +590,10 @@ def fault_detail_values(cause: FaultCause, tick: int) -> dict[str, float | None]
 
     return {"Fault": int(FAULT_REASON_FAULT[cause.reason]).bit_length() - 1, "Joint": cause.joint,
             "Reason": int(cause.reason), "Value": v(cause.value), "Limit": v(cause.limit), "TickLow": tick & 0xFFFF}
+
+
+def _fmt(vals: tuple[float, ...]) -> str:
+    return "(" + ", ".join(f"{v:.4g}" for v in vals) + ")"
 
 
 def _keep(lst: list[str], line: str) -> None:
