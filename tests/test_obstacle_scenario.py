@@ -29,7 +29,8 @@ N = 801
 
 def _dives(q: tuple[float, ...], base: object, centre: np.ndarray, link_m: float) -> tuple[float, float]:
     """(deepest capsule depth of links 1-2 into the disc, deepest dive of link 3 below its tip), m, by
-    sampling the links written out here."""
+    sampling the links written out here. With the tip off the disc (more than a millimetre from its outline)
+    the second is how deep link 3 itself (its centre line) is inside the disc: "below the tip" means nothing there."""
     a = np.cumsum(q)
     loc = [np.zeros(2)]
     for h in a:
@@ -38,7 +39,8 @@ def _dives(q: tuple[float, ...], base: object, centre: np.ndarray, link_m: float
     s = np.linspace(0.0, 1.0, N)[:, None]
     d = [float(np.min(np.hypot(*((w[k] + s * (w[k + 1] - w[k])) - centre).T))) for k in range(3)]
     tip_c = float(np.hypot(*(w[3] - centre)))
-    return max(R + RHO - d[0], R + RHO - d[1]), tip_c - d[2]
+    body = max(R + RHO - d[0], R + RHO - d[1])
+    return body, (tip_c - d[2] if tip_c - R < 1e-3 else R - d[2])
 
 
 def test_the_nearest_solutions_would_turn_finger_1_into_the_disc() -> None:

@@ -323,12 +323,14 @@ async def test_thread_mode_delivers_and_its_thread_ends(vchannel: str) -> None:
         AsyncBus(make_bus(f"virtual:{vchannel}"), mode="thread") as rx,
         AsyncBus(make_bus(f"virtual:{vchannel}")) as tx,
     ):
-        assert any(t.name == "asyncbus-reader" for t in threading.enumerate())
+        # this bus' own reader (another test's bus in this worker may have one of the same name)
+        (reader,) = [t for t in threading.enumerate() if t is rx._thread]
+        assert reader.name == "asyncbus-reader" and reader.is_alive()
         for i in range(20):
             await tx.send(frame(i))
         got = [await rx.recv(2.0) for _ in range(20)]
         assert [index(m) for m in got if m is not None] == list(range(20))
-    assert not any(t.name == "asyncbus-reader" for t in threading.enumerate())
+    assert not reader.is_alive() and reader not in threading.enumerate()
 
 
 async def test_doorbell_across_event_loops_in_two_threads(vchannel: str) -> None:
