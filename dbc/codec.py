@@ -14,6 +14,7 @@ receiver; they are not in ``values`` (``Accepted.counter`` holds the counter).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import io
@@ -37,8 +38,13 @@ from cangrip.dbc.errors import DbcError, EncodeError, UnknownMessageError
 
 #: the committed DBC, the single source of truth for every frame
 DEFAULT_DBC = Path(__file__).with_name("gripper.dbc")
+#: the CAN FD profile, generated from the same tables (dbc/generate.py)
+FD_DBC = Path(__file__).with_name("gripper_fd.dbc")
 NO_VALUE = "NoValue"
 E2E_FIELDS = ("CRC", "Counter")
+#: the SecOC fields an FD command frame reserves (filled by the authentication layer, 0 until then): not in
+#: ``MessageInfo.signals``, never given to or returned by the codec
+SECOC_FIELDS = ("Freshness", "MAC")
 #: an age deadline never shorter than this, seconds (scheduling jitter of a loaded machine)
 MIN_AUTO_AGE_S = 0.1
 
@@ -141,7 +147,15 @@ class MessageInfo:
     sender: str
     receivers: tuple[str, ...]
     e2e_data_ids: tuple[int, ...] | None  # 16 data IDs when E2E-protected
-    signals: tuple[SignalInfo, ...]  # data signals (without CRC / Counter)
+    signals: tuple[SignalInfo, ...]  # data signals (without CRC / Counter, Freshness / MAC)
+    is_fd: bool = False  # a CAN FD frame (DBC attribute VFrameFormat StandardCAN_FD)
+    bitrate_switch: bool = False  # FD with bit-rate switching (DBC attribute CANFD_BRS)
+    #: FD profile: the classic messages this frame bundles, each with its signal names, in frame order
+    #: (DBC signal attribute CangripPart); empty for a classic frame
+    parts: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    #: (start bit, bits) of the reserved SecOC Freshness and MAC, None when the frame has none
+    freshness: tuple[int, int] | None = None
+    mac: tuple[int, int] | None = None
 
     @property
     def e2e(self) -> bool:
@@ -239,11 +253,38 @@ def _message_info(msg: cantools.database.can.Message) -> MessageInfo:
         if crc is None or ctr is None or (crc.start, crc.length, ctr.start, ctr.length) != (0, 8, 8, 8):
             raise DbcError(f"{name}: an E2E frame needs CRC at bits 0..7 and Counter at bits 8..15")
     cycle_ms = msg.cycle_time or 0
+    secoc = {s.name: (s.start, s.length) for s in msg.signals if s.name in SECOC_FIELDS}
     signals = tuple(_signal_info(name, s) for s in msg.signals
-                    if not (data_ids is not None and s.name in E2E_FIELDS))
+                    if not (data_ids is not None and s.name in E2E_FIELDS) and s.name not in SECOC_FIELDS)
     receivers = sorted({r for s in msg.signals for r in s.receivers})
+    brs = bool(msg.is_fd and (attrs["CANFD_BRS"].value in (1, "1") if "CANFD_BRS" in attrs else True))
+    parts: dict[str, list[str]] = {}
+    for s in msg.signals:
+        sattrs = s.dbc.attributes if s.dbc else {}
+        part = str(sattrs["CangripPart"].value) if "CangripPart" in sattrs else ""
+        if part:
+            parts.setdefault(part, []).append(s.name)
+    if msg.is_fd and msg.length not in FD_SIZES:
+        raise DbcError(f"{name}: {msg.length} bytes is not a CAN FD payload size ({FD_SIZES})")
+    if not msg.is_fd and msg.length > 8:
+        raise DbcError(f"{name}: a classic frame has 0..8 bytes, got {msg.length}")
     return MessageInfo(name, base, finger, msg.frame_id, msg.length, cycle_ms / 1000 if cycle_ms else None,
-                       msg.senders[0] if msg.senders else "", tuple(receivers), data_ids, signals)
+                       msg.senders[0] if msg.senders else "", tuple(receivers), data_ids, signals,
+                       bool(msg.is_fd), brs, tuple((p, tuple(names)) for p, names in parts.items()),
+                       secoc.get("Freshness"), secoc.get("MAC"))
+
+
+#: the payload sizes of a CAN FD frame (DLC 0..15)
+FD_SIZES = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+
+
+def _part_info(bundle: MessageInfo, part: str, names: tuple[str, ...]) -> MessageInfo:
+    """The classic message ``part`` as carried in the FD frame ``bundle``: the bundle's id, length, timing and
+    E2E, with the part's signals only."""
+    wanted = set(names)
+    full = part if bundle.finger is None else f"{part}_F{bundle.finger}"
+    return dataclasses.replace(bundle, name=full, base=part,
+                               signals=tuple(s for s in bundle.signals if s.name in wanted), parts=())
 
 
 # ---------------------------------------------------------------------------------------------- codec
@@ -279,20 +320,60 @@ class Protocol:
         self.bitrate = int(attrs["Baudrate"].value) if "Baudrate" in attrs else 1_000_000
         #: number of fingers the DBC defines
         self.max_fingers = max((m.finger or 0) for m in infos)
+        #: CAN FD profile: every frame is FD (the DBC's BusType "CAN FD")
+        self.is_fd = any(m.is_fd for m in infos)
+        #: data-phase bit rate, bit/s (database attribute BaudrateCANFD; the nominal bit rate on classic)
+        self.data_bitrate = (int(attrs["BaudrateCANFD"].value) if "BaudrateCANFD" in attrs else self.bitrate)
+        #: FD profile: classic full name -> (the FD frame's full name, the part's MessageInfo)
+        self.parts: dict[str, tuple[str, MessageInfo]] = {}
+        for m in infos:
+            if len(m.parts) == 1 and m.parts[0][0] == m.base:
+                continue  # a frame that carries one classic message under its own name
+            for part, names in m.parts:
+                pinfo = _part_info(m, part, names)
+                if pinfo.name in self.messages or pinfo.name in self.parts:
+                    raise DbcError(f"{path}: {m.name}: part {part} is also another frame or part")
+                self.parts[pinfo.name] = (m.name, pinfo)
 
     # -- lookup
     def name(self, base: str, finger: int | None = None) -> str:
-        """Full message name of ``base`` for ``finger`` (None for system messages)."""
+        """Full message name of ``base`` for ``finger`` (None for system messages); in the FD profile a
+        classic message carried in a bundle is named as in the classic DBC (``Status_F1``)."""
         name = base if finger is None else f"{base}_F{finger}"
-        if name not in self.messages:
+        if name not in self.messages and name not in self.parts:
             if finger is None and f"{base}_F1" in self.messages:
                 raise UnknownMessageError(f"{base} is per finger: give finger 1..{self.max_fingers}")
             raise UnknownMessageError(f"no message {name!r} in {self.path.name}")
         return name
 
     def info(self, base: str, finger: int | None = None) -> MessageInfo:
-        """The :class:`MessageInfo` of ``base`` for ``finger``."""
-        return self.messages[self.name(base, finger)]
+        """The :class:`MessageInfo` of ``base`` for ``finger`` (a bundled classic message: its part of the FD
+        frame, with the frame's id, length and timing)."""
+        name = self.name(base, finger)
+        entry = self.parts.get(name)
+        return entry[1] if entry is not None else self.messages[name]
+
+    def frame_name(self, name: str) -> str:
+        """The full name of the frame that carries message ``name`` (itself, or its FD bundle)."""
+        entry = self.parts.get(name)
+        return entry[0] if entry is not None else name
+
+    def split(self, acc: Accepted) -> list[Accepted]:
+        """An accepted frame as the classic messages it carries: ``[acc]`` for a classic frame, one
+        :class:`Accepted` per part (named as in the classic DBC, same id, counter and time) for an FD bundle."""
+        info = self._by_id[acc.arbitration_id][0]
+        if not info.parts or (len(info.parts) == 1 and info.parts[0][0] == info.base):
+            return [acc]
+        out = []
+        for part, names in info.parts:
+            full = part if info.finger is None else f"{part}_F{info.finger}"
+            out.append(Accepted(full, part, info.finger, {k: acc.values[k] for k in names}, acc.timestamp,
+                                acc.arbitration_id, acc.counter, acc.lost))
+        return out
+
+    def packer(self) -> Packer:
+        """A :class:`Packer`: classic messages -> the frames of this profile (one encoder per frame id)."""
+        return Packer(self)
 
     def by_id(self, frame_id: int) -> MessageInfo | None:
         """The message with this 11-bit id, or None."""
@@ -302,11 +383,14 @@ class Protocol:
     def names(self, bases: Iterable[str], fingers: Iterable[int | None]) -> set[str]:
         """Full names of every ``base`` for every finger that has it (an ``accept`` set for receivers)."""
         out = set()
+        fingers = list(fingers)
         for base in bases:
             for finger in fingers:
                 name = base if finger is None else f"{base}_F{finger}"
                 if name in self.messages:
                     out.add(name)
+                elif name in self.parts:
+                    out.add(self.parts[name][0])
         return out
 
     def can_filters(self, accept: Iterable[str]) -> list[can.typechecking.CanFilter]:
@@ -321,8 +405,13 @@ class Protocol:
 
     # -- building blocks
     def encoder(self, base: str, finger: int | None = None) -> Encoder:
-        """An :class:`Encoder` for one frame id (it owns that id's E2E alive counter)."""
-        return Encoder(self, self.info(base, finger))
+        """An :class:`Encoder` for one frame id (it owns that id's E2E alive counter); a bundled classic
+        message has no frame of its own: use :meth:`packer`, or the FD frame's name."""
+        name = self.name(base, finger)
+        if name in self.parts:
+            raise UnknownMessageError(f"{name} travels in {self.parts[name][0]} in {self.path.name}: "
+                                      "encode it with proto.packer()")
+        return Encoder(self, self.messages[name])
 
     def receiver(self, accept: Iterable[str] | None = None, *, max_delta: int = 3,
                  max_age_s: float | Mapping[str, float | None] | None = None) -> Receiver:
@@ -375,9 +464,10 @@ def _decode(info: MessageInfo, rows: tuple[_Row, ...], msg: can.Message
         return Rejected(RejectReason.ERROR_FRAME, msg.arbitration_id, msg.timestamp, info.name, info.finger)
     if msg.is_remote_frame:
         return Rejected(RejectReason.REMOTE_FRAME, msg.arbitration_id, msg.timestamp, info.name, info.finger)
-    if msg.is_extended_id or msg.is_fd:
+    if msg.is_extended_id or msg.is_fd != info.is_fd:
         return Rejected(RejectReason.WRONG_FRAME_TYPE, msg.arbitration_id, msg.timestamp, info.name,
-                        info.finger, "extended id" if msg.is_extended_id else "CAN FD")
+                        info.finger, "extended id" if msg.is_extended_id else
+                        ("CAN FD" if msg.is_fd else "classic frame where the DBC says CAN FD"))
     data = msg.data
     if len(data) != info.length or msg.dlc != info.length:
         return Rejected(RejectReason.WRONG_LENGTH, msg.arbitration_id, msg.timestamp, info.name, info.finger,
@@ -496,8 +586,13 @@ class Encoder:
             counter = self.counter
             protect(data, counter, ids)
             self.counter = (counter + 1) & 0xFF
-        return can.Message(arbitration_id=self.info.frame_id, is_extended_id=False, data=data,
-                           dlc=self.info.length, timestamp=0.0 if timestamp is None else timestamp,
+        info = self.info
+        if info.is_fd:
+            return can.Message(arbitration_id=info.frame_id, is_extended_id=False, data=data, dlc=info.length,
+                               timestamp=0.0 if timestamp is None else timestamp, is_fd=True,
+                               bitrate_switch=info.bitrate_switch, check=True)
+        return can.Message(arbitration_id=info.frame_id, is_extended_id=False, data=data,
+                           dlc=info.length, timestamp=0.0 if timestamp is None else timestamp,
                            check=True)
 
     def _bad_keys(self, values: Mapping[str, float | None]) -> None:
@@ -509,6 +604,65 @@ class Encoder:
         if unknown:
             parts.append(f"unknown {', '.join(unknown)}")
         raise EncodeError(f"{self.info.name}: {'; '.join(parts)} (signals: {', '.join(sorted(self._names))})")
+
+
+class Packer:
+    """Turns the classic messages a node sends in one step into the frames of its profile.
+
+    ``frames([(base, values), ...], finger=..., timestamp=...)`` gives ``[(frame base, can.Message), ...]``:
+    on the classic profile one frame per message, as ``proto.encoder(base, finger).encode(values)``; on the
+    FD profile the messages one frame bundles are merged into it (at the place of the first), and a part not
+    given in this step is sent with its values of the last step that gave it (an :class:`EncodeError` when
+    it was never given).
+    """
+
+    def __init__(self, proto: Protocol) -> None:
+        self.proto = proto
+        self._encoders: dict[str, Encoder] = {}
+        self._last: dict[str, Mapping[str, float | None]] = {}
+
+    def encoder(self, frame: str) -> Encoder:
+        """The encoder of the frame with this full name (one per frame id, made on first use)."""
+        enc = self._encoders.get(frame)
+        if enc is None:
+            enc = self._encoders[frame] = Encoder(self.proto, self.proto.messages[frame])
+        return enc
+
+    def frames(self, outs: Iterable[tuple[str, Mapping[str, float | None]]], *, finger: int | None = None,
+               timestamp: float | None = None) -> list[tuple[str, can.Message]]:
+        """The frames of ``outs`` (classic base names and SI values) for ``finger`` (None: system frames)."""
+        proto = self.proto
+        if not proto.parts:
+            return [(base, self.encoder(proto.name(base, finger)).encode(values, timestamp=timestamp))
+                    for base, values in outs]
+        order: list[str] = []
+        merged: dict[str, dict[str, float | None]] = {}
+        given: dict[str, set[str]] = {}
+        for base, values in outs:
+            name = proto.name(base, finger)
+            frame = proto.frame_name(name)
+            if frame not in merged:
+                order.append(frame)
+                merged[frame] = {}
+                given[frame] = set()
+            merged[frame].update(values)
+            given[frame].add(name)
+            if frame != name:
+                self._last[name] = values
+        out = []
+        for frame in order:
+            values = merged[frame]
+            info = proto.messages[frame]
+            for part, _names in info.parts:
+                full = part if info.finger is None else f"{part}_F{info.finger}"
+                if full == frame or full in given[frame]:
+                    continue
+                last = self._last.get(full)
+                if last is None:
+                    raise EncodeError(f"{frame}: part {full} not given and never sent before")
+                values.update(last)
+            out.append((info.base, self.encoder(frame).encode(values, timestamp=timestamp)))
+        return out
 
 
 class Receiver:
@@ -682,3 +836,12 @@ def _load(path: str) -> Protocol:
 def load_protocol(path: str | Path | None = None) -> Protocol:
     """The :class:`Protocol` of ``path`` (default: the package's gripper.dbc), loaded once per path."""
     return _load(str(Path(path if path is not None else DEFAULT_DBC).resolve()))
+
+
+def load_profile(protocol: str = "classic") -> Protocol:
+    """The :class:`Protocol` of a bus profile: ``"classic"`` (gripper.dbc) or ``"fd"`` (gripper_fd.dbc)."""
+    if protocol == "classic":
+        return load_protocol()
+    if protocol == "fd":
+        return load_protocol(FD_DBC)
+    raise ValueError(f"bus protocol must be 'classic' or 'fd', got {protocol!r}")

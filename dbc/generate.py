@@ -398,6 +398,198 @@ def render() -> str:
     return "\n".join(out)
 
 
+# ---------------------------------------------------------------------------------------------- CAN FD profile
+# The FD profile (dbc/gripper_fd.dbc) is generated from the classic tables above: each FD frame bundles the
+# classic messages ("parts") that travel together each tick or host period, re-laid out byte-aligned one
+# after the other behind one E2E header, with bit-rate switching. Host -> node command frames reserve a
+# 32-bit ``Freshness`` and a 64-bit ``MAC`` (AUTOSAR SecOC style, filled by the authentication layer) at
+# their end. Every signal carries the ``CangripPart`` attribute naming the classic message it belongs to, so
+# the codec can split an FD frame into the classic messages the nodes handle (and pack them back).
+
+FD_DBC_PATH = Path(__file__).with_name("gripper_fd.dbc")
+FD_DATA_BITRATE_BPS = 5_000_000
+#: the payload sizes a CAN FD frame can have (DLC 0..15)
+FD_SIZES = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+FRESHNESS_BITS = 32
+MAC_BITS = 64
+
+
+@dataclass(frozen=True)
+class FdMsg:
+    """One FD frame: its name, command number (the id's priority), the classic parts it bundles and whether
+    it reserves Freshness + MAC (host -> node commands)."""
+
+    base: str
+    cmd: int
+    parts: tuple[str, ...]
+    secured: bool = False
+    comment: str = ""
+
+
+FD_SYSTEM: tuple[FdMsg, ...] = (
+    FdMsg("SYNC", 1, ("SYNC",)),
+    FdMsg("FaultInject", 2, ("FaultInject",), secured=True),
+    FdMsg("ObjectPose", 3, ("ObjectPose",)),
+    FdMsg("PlantEvent", 4, ("PlantEvent",)),
+    FdMsg("HostTick", 5, ("HostTick",), secured=True),
+)
+FD_FINGER: tuple[FdMsg, ...] = (
+    FdMsg("NodeCommand", 1, ("NodeCommand",), secured=True),
+    FdMsg("ActuatorTorque", 2, ("ActuatorTorque",)),
+    FdMsg("Sensors", 3, ("Encoders", "TipForce"),
+          comment="each control tick, plant -> finger: Encoders and TipForce in one frame"),
+    FdMsg("Command", 5, ("TipTarget", "ForceSetpoint"), secured=True,
+          comment="each host period, host -> finger: TipTarget and ForceSetpoint in one frame; "
+                  "Status.TargetSeq echoes its Counter"),
+    FdMsg("Report", 7, ("Status", "JointAngles", "JointMeasured", "Elbows", "TipReport"),
+          comment="each host period, finger -> host: Status, JointAngles, JointMeasured, Elbows, TipReport"),
+    FdMsg("ConfigWrite", 12, ("ConfigWrite",), secured=True),
+    FdMsg("ConfigAck", 13, ("ConfigAck",)),
+    FdMsg("Heartbeat", 14, ("Heartbeat",)),
+)
+
+
+def fd_size(n_bytes: int) -> int:
+    """The smallest CAN FD payload size holding ``n_bytes``."""
+    for size in FD_SIZES:
+        if size >= n_bytes:
+            return size
+    raise ValueError(f"fd_size: {n_bytes} bytes do not fit a CAN FD frame (64 at most)")
+
+
+def _classic(base: str) -> Msg:
+    for m in (*SYSTEM, *FINGER):
+        if m.base == base:
+            return m
+    raise KeyError(f"FD profile: no classic message {base!r}")
+
+
+def fd_layout(fm: FdMsg) -> tuple[Msg, list[tuple[str, Sig]]]:
+    """The FD frame of ``fm`` as a :class:`Msg` (length, roles, cycle of its first part) and the part of
+    each of its signals (``""`` for the frame's own: CRC, Counter, Freshness, MAC)."""
+    parts = [_classic(b) for b in fm.parts]
+    e2e = any(p.e2e for p in parts)
+    sigs: list[tuple[str, Sig]] = [("", s) for s in E2E_HEADER] if e2e else []
+    pos_bits = 16 if e2e else 0
+    for p in parts:
+        own = [s for s in p.signals if not (p.e2e and s.name in ("CRC", "Counter"))]
+        base_bit = 16 if p.e2e else 0
+        for s in own:
+            sigs.append((p.base, Sig(s.name, s.start - base_bit + pos_bits, s.length, s.signed, s.scale,
+                                     s.offset, s.minimum, s.maximum, s.unit, s.choices, s.is_float,
+                                     s.bitfield, s.comment)))
+        width = max(s.start + s.length for s in own) - base_bit
+        pos_bits += 8 * ((width + 7) // 8)
+    if fm.secured:
+        sigs.append(("", Sig("Freshness", pos_bits, FRESHNESS_BITS, maximum=2**FRESHNESS_BITS - 1,
+                             comment="SecOC freshness value (reserved: 0 until the authentication layer)")))
+        pos_bits += FRESHNESS_BITS
+        sigs.append(("", Sig("MAC", pos_bits, MAC_BITS, maximum=2**MAC_BITS - 1,
+                             comment="SecOC truncated AES-CMAC, 64 bit (reserved: 0 until the "
+                                     "authentication layer)")))
+        pos_bits += MAC_BITS
+    first = parts[0]
+    msg = Msg(fm.base, fm.cmd, fd_size((pos_bits + 7) // 8), first.sender, first.receivers, first.cycle_ms,
+              tuple(s for _, s in sigs), per_finger=first.per_finger, e2e=e2e,
+              comment=fm.comment or first.comment)
+    return msg, sigs
+
+
+def _fd_instances() -> list[tuple[int, str, Msg, int | None, list[tuple[str, Sig]]]]:
+    items: list[tuple[int, str, Msg, int | None, list[tuple[str, Sig]]]] = []
+    for fm in FD_SYSTEM:
+        msg, sigs = fd_layout(fm)
+        items.append((frame_id(0, fm.cmd), fm.base, msg, None, sigs))
+    for n in range(1, MAX_FINGERS + 1):
+        for fm in FD_FINGER:
+            msg, sigs = fd_layout(fm)
+            items.append((frame_id(n, fm.cmd), f"{fm.base}_F{n}", msg, n, sigs))
+    return sorted(items, key=lambda item: item[0])
+
+
+def assign_fd_data_ids(count: int) -> list[list[int]]:
+    """Data-ID lists for ``count`` FD E2E frames: distinct per counter between all frames (masquerade), with
+    the 8-byte counter table (the 1- and 2-bit search is for classic lengths; on FD the frame's CRC-17/21
+    covers wire errors, the E2E CRC the software path)."""
+    return assign_data_ids([8] * count)
+
+
+def render_fd() -> str:
+    """The FD profile's DBC text."""
+    nodes = ["Plant", "Host", *[f"Finger{n}" for n in range(1, MAX_FINGERS + 1)]]
+    out = ['VERSION "cangrip-fd-1"', "", "NS_ :", "\tCM_", "\tBA_DEF_", "\tBA_", "\tVAL_", "\tBA_DEF_DEF_",
+           "\tSIG_VALTYPE_", "", "BS_:", "", "BU_: " + " ".join(nodes), ""]
+    comments = ['CM_ "cangrip gripper bus, CAN FD profile (generated from gripper.dbc\'s tables): frames bundle '
+                'the classic messages named by each signal\'s CangripPart; bit-rate switching.";']
+    attrs: list[str] = []
+    vals: list[str] = []
+    valtypes: list[str] = []
+    instances = _fd_instances()
+    e2e_fids = [inst[0] for inst in instances if inst[2].e2e]
+    e2e_ids = dict(zip(e2e_fids, assign_fd_data_ids(len(e2e_fids)), strict=True))
+    for fid, name, msg, finger, sigs in instances:
+        sender = f"Finger{finger}" if msg.sender == "Finger" else msg.sender
+        receivers = ",".join(_nodes(msg.receivers, finger))
+        out.append(f"BO_ {fid} {name}: {msg.length} {sender}")
+        for part, s in sigs:
+            maximum = s.maximum if s.maximum is not None else 2**s.length - 1
+            sign = "-" if s.signed else "+"
+            out.append(f' SG_ {s.name} : {s.start}|{s.length}@1{sign} ({_num(s.scale)},{_num(s.offset)}) '
+                       f'[{_num(s.minimum)}|{_num(maximum)}] "{s.unit}" {receivers}')
+            if s.comment:
+                comments.append(f'CM_ SG_ {fid} {s.name} "{s.comment}";')
+            if s.choices:
+                entries = " ".join(f'{k} "{v}"' for k, v in sorted(s.choices.items(), reverse=True))
+                vals.append(f"VAL_ {fid} {s.name} {entries} ;")
+            if s.is_float:
+                valtypes.append(f"SIG_VALTYPE_ {fid} {s.name} : 1;")
+            if s.bitfield:
+                attrs.append(f'BA_ "CangripBitfield" SG_ {fid} {s.name} 1;')
+            if part:
+                attrs.append(f'BA_ "CangripPart" SG_ {fid} {s.name} "{part}";')
+        out.append("")
+        if msg.comment:
+            comments.append(f'CM_ BO_ {fid} "{msg.comment}";')
+        attrs.append(f'BA_ "GenMsgCycleTime" BO_ {fid} {msg.cycle_ms};')
+        attrs.append(f'BA_ "GenMsgSendType" BO_ {fid} {0 if msg.cycle_ms else 1};')
+        attrs.append(f'BA_ "VFrameFormat" BO_ {fid} 14;')
+        attrs.append(f'BA_ "CANFD_BRS" BO_ {fid} 1;')
+        if msg.e2e:
+            ids = ",".join(str(d) for d in e2e_ids[fid])
+            attrs.append(f'BA_ "E2EDataIDs" BO_ {fid} "{ids}";')
+    out += ["", *comments]
+    out += ['BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;',
+            'BA_DEF_ BO_ "GenMsgSendType" ENUM "Cyclic","Event";',
+            'BA_DEF_ BO_ "E2EDataIDs" STRING ;',
+            'BA_DEF_ BO_ "VFrameFormat" ENUM "StandardCAN","ExtendedCAN","reserved","J1939PG","reserved",'
+            '"reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved",'
+            '"reserved","StandardCAN_FD","ExtendedCAN_FD";',
+            'BA_DEF_ BO_ "CANFD_BRS" ENUM "0","1";',
+            'BA_DEF_ SG_ "CangripBitfield" ENUM "No","Yes";',
+            'BA_DEF_ SG_ "CangripPart" STRING ;',
+            'BA_DEF_ "BusType" STRING ;',
+            'BA_DEF_ "Baudrate" INT 10000 1000000;',
+            'BA_DEF_ "BaudrateCANFD" INT 10000 8000000;',
+            'BA_DEF_ "ControlPeriodMs" INT 1 1000;',
+            'BA_DEF_DEF_ "GenMsgCycleTime" 0;',
+            'BA_DEF_DEF_ "GenMsgSendType" "Cyclic";',
+            'BA_DEF_DEF_ "E2EDataIDs" "";',
+            'BA_DEF_DEF_ "VFrameFormat" "StandardCAN_FD";',
+            'BA_DEF_DEF_ "CANFD_BRS" "1";',
+            'BA_DEF_DEF_ "CangripBitfield" "No";',
+            'BA_DEF_DEF_ "CangripPart" "";',
+            'BA_DEF_DEF_ "BusType" "CAN FD";',
+            f'BA_DEF_DEF_ "Baudrate" {BITRATE_BPS};',
+            f'BA_DEF_DEF_ "BaudrateCANFD" {FD_DATA_BITRATE_BPS};',
+            f'BA_DEF_DEF_ "ControlPeriodMs" {CONTROL_PERIOD_MS};',
+            'BA_ "BusType" "CAN FD";',
+            f'BA_ "Baudrate" {BITRATE_BPS};',
+            f'BA_ "BaudrateCANFD" {FD_DATA_BITRATE_BPS};',
+            f'BA_ "ControlPeriodMs" {CONTROL_PERIOD_MS};',
+            *attrs, *vals, *valtypes, ""]
+    return "\n".join(out)
+
+
 #: the Python enums generated from the value tables: (class, base, table, docstring)
 ENUMS: tuple[tuple[str, str, dict[int, str], str], ...] = (
     ("NodeState", "IntEnum", NODE_STATE, "Finger MCU state (Status.State, Heartbeat.State)."),
@@ -435,14 +627,16 @@ def render_enums() -> str:
 
 
 def main() -> int:
-    """Write the DBC and its Python enums next to this file (or the DBC to the path given as the only
-    argument)."""
+    """Write the DBC, its Python enums and the FD profile's DBC next to this file (or the classic DBC to the
+    path given as the only argument)."""
     path = Path(sys.argv[1]) if len(sys.argv) > 1 else DBC_PATH
     path.write_text(render(), encoding="ascii")
     print(f"wrote {path}")
     if len(sys.argv) <= 1:
         ENUMS_PATH.write_text(render_enums(), encoding="ascii")
         print(f"wrote {ENUMS_PATH}")
+        FD_DBC_PATH.write_text(render_fd(), encoding="ascii")
+        print(f"wrote {FD_DBC_PATH}")
     return 0
 
 
