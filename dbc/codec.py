@@ -607,18 +607,20 @@ class Encoder:
 
 
 class Packer:
-    """Turns the classic messages a node sends in one step into the frames of its profile.
+    """Turns the classic messages a node sends into the frames of its profile, one message at a time.
 
-    ``frames([(base, values), ...], finger=..., timestamp=...)`` gives ``[(frame base, can.Message), ...]``:
-    on the classic profile one frame per message, as ``proto.encoder(base, finger).encode(values)``; on the
-    FD profile the messages one frame bundles are merged into it (at the place of the first), and a part not
-    given in this step is sent with its values of the last step that gave it (an :class:`EncodeError` when
-    it was never given).
+    ``put(base, values, finger=..., timestamp=...)`` gives the frames to send now, ``[(frame base,
+    can.Message)]``: on the classic profile always one, exactly ``proto.encoder(base, finger).encode(values)``
+    (one encoder per frame id, so each keeps its E2E counter); on the FD profile a message that travels in a
+    bundle is held until every part of its frame was put (a node puts them together, in any order), then the
+    frame goes out at once. ``frames(outs)`` puts a whole step and fills a part the step did not give with
+    its values of the last step that gave it (an :class:`EncodeError` when it was never given).
     """
 
     def __init__(self, proto: Protocol) -> None:
         self.proto = proto
         self._encoders: dict[str, Encoder] = {}
+        self._pending: dict[str, dict[str, Mapping[str, float | None]]] = {}
         self._last: dict[str, Mapping[str, float | None]] = {}
 
     def encoder(self, frame: str) -> Encoder:
@@ -628,40 +630,49 @@ class Packer:
             enc = self._encoders[frame] = Encoder(self.proto, self.proto.messages[frame])
         return enc
 
+    @property
+    def encoders(self) -> list[Encoder]:
+        """The encoders made so far (for their ``saturated`` counts), in the order first used."""
+        return list(self._encoders.values())
+
+    def put(self, base: str, values: Mapping[str, float | None], *, finger: int | None = None,
+            timestamp: float | None = None) -> list[tuple[str, can.Message]]:
+        """The frames that message ``base`` (of ``finger``) with ``values`` completes: one, or none while its
+        FD bundle waits for its other parts; raises :class:`EncodeError` on bad values."""
+        name = base if finger is None else f"{base}_F{finger}"
+        entry = self.proto.parts.get(name)
+        if entry is None:
+            enc = self._encoders.get(name) or self.encoder(self.proto.name(base, finger))
+            return [(base, enc.encode(values, timestamp=timestamp))]
+        frame = entry[0]
+        pending = self._pending.setdefault(frame, {})
+        pending[name] = values
+        self._last[name] = values
+        info = self.proto.messages[frame]
+        if len(pending) < len(info.parts):
+            return []
+        merged: dict[str, float | None] = {}
+        for part_values in pending.values():
+            merged.update(part_values)
+        del self._pending[frame]
+        return [(info.base, self.encoder(frame).encode(merged, timestamp=timestamp))]
+
     def frames(self, outs: Iterable[tuple[str, Mapping[str, float | None]]], *, finger: int | None = None,
                timestamp: float | None = None) -> list[tuple[str, can.Message]]:
-        """The frames of ``outs`` (classic base names and SI values) for ``finger`` (None: system frames)."""
-        proto = self.proto
-        if not proto.parts:
-            return [(base, self.encoder(proto.name(base, finger)).encode(values, timestamp=timestamp))
-                    for base, values in outs]
-        order: list[str] = []
-        merged: dict[str, dict[str, float | None]] = {}
-        given: dict[str, set[str]] = {}
+        """The frames of a whole step ``outs`` (classic base names and SI values) for ``finger``."""
+        out: list[tuple[str, can.Message]] = []
         for base, values in outs:
-            name = proto.name(base, finger)
-            frame = proto.frame_name(name)
-            if frame not in merged:
-                order.append(frame)
-                merged[frame] = {}
-                given[frame] = set()
-            merged[frame].update(values)
-            given[frame].add(name)
-            if frame != name:
-                self._last[name] = values
-        out = []
-        for frame in order:
-            values = merged[frame]
-            info = proto.messages[frame]
+            out += self.put(base, values, finger=finger, timestamp=timestamp)
+        for frame in list(self._pending):
+            info = self.proto.messages[frame]
             for part, _names in info.parts:
                 full = part if info.finger is None else f"{part}_F{info.finger}"
-                if full == frame or full in given[frame]:
-                    continue
-                last = self._last.get(full)
-                if last is None:
-                    raise EncodeError(f"{frame}: part {full} not given and never sent before")
-                values.update(last)
-            out.append((info.base, self.encoder(frame).encode(values, timestamp=timestamp)))
+                if full not in self._pending.get(frame, {}):
+                    last = self._last.get(full)
+                    if last is None:
+                        self._pending.pop(frame, None)
+                        raise EncodeError(f"{frame}: part {full} not given and never sent before")
+                    out += self.put(part, last, finger=info.finger, timestamp=timestamp)
         return out
 
 

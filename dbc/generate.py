@@ -436,8 +436,9 @@ FD_SYSTEM: tuple[FdMsg, ...] = (
 FD_FINGER: tuple[FdMsg, ...] = (
     FdMsg("NodeCommand", 1, ("NodeCommand",), secured=True),
     FdMsg("ActuatorTorque", 2, ("ActuatorTorque",)),
-    FdMsg("Sensors", 3, ("Encoders", "TipForce"),
-          comment="each control tick, plant -> finger: Encoders and TipForce in one frame"),
+    FdMsg("Sensors", 3, ("TipForce", "Encoders"),
+          comment="each control tick, plant -> finger: TipForce and Encoders in one frame (the order the "
+                  "classic plant sends them: the MCU steps on Encoders with this tick's force)"),
     FdMsg("Command", 5, ("TipTarget", "ForceSetpoint"), secured=True,
           comment="each host period, host -> finger: TipTarget and ForceSetpoint in one frame; "
                   "Status.TargetSeq echoes its Counter"),

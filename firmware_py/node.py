@@ -575,11 +575,11 @@ class McuNode:
         #: python-can ``can_filters`` for this node's bus: the frames it takes (the launcher sets them on
         #: its in-process buses, where they are applied before the copy; see FilteringVirtualBus)
         self.can_filters = self.proto.can_filters(accept)
-        self._encoders = {
-            base: self.proto.encoder(base, finger)
-            for base in ("ActuatorTorque", "Status", "JointAngles", "JointMeasured", "Elbows", "TipReport",
-                         "ConfigAck", "Heartbeat")
-        }
+        #: the frames of this profile (classic: one encoder per message; FD: bundles such as Report)
+        self._packer = self.proto.packer()
+        #: FD profile: ids of the frames that bundle several messages (split before the program sees them)
+        self._bundled_ids = frozenset(self.proto.messages[n].frame_id for n in accept
+                                      if len(self.proto.messages[n].parts) > 1)
         self.ready = asyncio.Event()  # set once listening (after the boot-up frame went out)
         self._stopping = False
         self._abus: AsyncBus | None = None
@@ -603,19 +603,20 @@ class McuNode:
         t = self.program.now_s
         for base, values in outs:
             try:
-                msg = self._encoders[base].encode(values, timestamp=t)
+                frames = self._packer.put(base, values, finger=self.finger, timestamp=t)
             except dbc.EncodeError as exc:  # a bug, never a crash of the loop
                 self.program.summary.send_failed += 1
                 log.error("F%d: cannot encode %s: %s", self.finger, base, exc)
                 continue
-            try:
-                ok = await abus.send(msg, timeout_s=0.002)
-            except TransportClosed:
-                return
-            if ok:
-                self.program.summary.sent[base] += 1
-            else:
-                self.program.summary.send_failed += 1
+            for label, msg in frames:
+                try:
+                    ok = await abus.send(msg, timeout_s=0.002)
+                except TransportClosed:
+                    return
+                if ok:
+                    self.program.summary.sent[label] += 1
+                else:
+                    self.program.summary.send_failed += 1
 
     def _handle(self, msg: can.Message) -> list[Out]:
         if msg.arbitration_id in self._ignored_ids:
@@ -626,6 +627,11 @@ class McuNode:
         if isinstance(res, Rejected):
             self.program.on_rejected(res)
             return []
+        if res.arbitration_id in self._bundled_ids:
+            outs: list[Out] = []
+            for part in self.proto.split(res):
+                outs += self.program.on_accepted(part)
+            return outs
         return self.program.on_accepted(res)
 
     async def run(self) -> McuSummary:

@@ -20,6 +20,7 @@ import can
 from cangrip import dbc
 from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.candump import CandumpLineError, CandumpWriter
+from cangrip.dbc.codec import load_profile
 from cangrip.dbc.transport import make_bus
 from cangrip.dbc.virtual import FilteringVirtualBus
 from cangrip.hil_sim.busfaults import bus_fault_plan, describe
@@ -163,7 +164,7 @@ async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = T
     interrupted run wrote): ``write_outputs(frames=...)`` then reports without reading run.log again. A
     scenario with bus faults has its log written by :func:`hil_sim.reliability.run_system`: no ``frames``.
     """
-    proto = proto or dbc.load_protocol()
+    proto = proto or load_profile(scenario.bus.protocol)
     if scenario.bus_faults:
         if frames is not None:
             raise ValueError("run_inprocess: frames= is not kept for a scenario with bus faults; read run.log")

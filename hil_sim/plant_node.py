@@ -237,8 +237,8 @@ class PlantNode:
         self._enc_sync = p.encoder("SYNC")
         self._enc_pose = p.encoder("ObjectPose")
         self._enc_event = p.encoder("PlantEvent")
-        self._enc_encoders = [p.encoder("Encoders", f) for f in fingers]
-        self._enc_force = [p.encoder("TipForce", f) for f in fingers]
+        #: the per-finger sensor frames (classic: TipForce and Encoders; FD: one Sensors frame each)
+        self._packer = p.packer()
         self._torque_index = {p.info("ActuatorTorque", f).frame_id: f - 1 for f in fingers}
         kind_sig = next(s for s in p.info("FaultInject").signals if s.name == "Kind")
         self._kind_names: dict[int, str] = dict(kind_sig.choices)
@@ -329,12 +329,13 @@ class PlantNode:
             for i in range(self.n):
                 r = self.plant.sensors(i)
                 f, q, b = r.tip_force_N, r.angles_rad, r.blocked
-                await self._send(io, self._enc_force[i].encode({"Fx": f[0], "Fy": f[1]}, timestamp=ts),
-                                 "TipForce")
-                await self._send(io, self._enc_encoders[i].encode(
-                    {"Q1": q[0], "Q2": q[1], "Q3": q[2],
-                     "Transducer1": int(b[0]), "Transducer2": int(b[1]), "Transducer3": int(b[2])},
-                    timestamp=ts), "Encoders")
+                pk = self._packer
+                for label, msg in (
+                    *pk.put("TipForce", {"Fx": f[0], "Fy": f[1]}, finger=i + 1, timestamp=ts),
+                    *pk.put("Encoders", {"Q1": q[0], "Q2": q[1], "Q3": q[2], "Transducer1": int(b[0]),
+                                         "Transducer2": int(b[1]), "Transducer3": int(b[2])},
+                            finger=i + 1, timestamp=ts)):
+                    await self._send(io, msg, label)
             if host_tick:
                 pose = self.plant.obj_pose
                 await self._send(ctl, self._enc_pose.encode(
@@ -514,7 +515,8 @@ class PlantNode:
         s.frames_sent = dict(self._sent)
         s.frames_received = dict(self._received)
         s.rejected = {r.value: c for r, c in self._rx.rejected.items()}
-        encs = [self._enc_sync, self._enc_pose, self._enc_event, *self._enc_encoders, *self._enc_force]
+        sensor_encs = sorted(self._packer.encoders, key=lambda e: (e.info.base == "TipForce", e.info.finger))
+        encs = [self._enc_sync, self._enc_pose, self._enc_event, *sensor_encs]
         s.saturated = {f"{e.info.name}.{sig}": c for e in encs for sig, c in sorted(e.saturated.items())}
         if self._handler_errors:
             s.rejected["handler_error"] = self._handler_errors

@@ -18,7 +18,7 @@ import math
 import types
 import typing
 from collections import Counter, defaultdict
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -29,7 +29,9 @@ import numpy as np
 
 from cangrip import dbc
 from cangrip.dbc.candump import LogError, LogFrame, read_log
+from cangrip.dbc.codec import load_profile
 from cangrip.firmware_py.kinematics import fk
+from cangrip.hil_sim.busload import message_s
 from cangrip.hil_sim.scenario import Scenario
 
 #: candump-L frame bits on the wire, worst case with stuffing: 55 + 10 n for an 11-bit id (canframelen.h)
@@ -73,12 +75,37 @@ def read_run_log(path: str | Path, scenario: Scenario, proto: dbc.Protocol | Non
     return log_from_frames(read_log(path), scenario, proto)
 
 
+def _decoded(items: Iterable[can.Message | LogFrame | LogError], proto: dbc.Protocol, data: LogData,
+             scenario: Scenario) -> Iterator[dbc.Accepted]:
+    """The accepted messages of a log, in order (an FD frame: the classic messages it bundles), counting
+    frames, bad lines, rejections and the worst-case wire bits (FD: nominal-rate equivalent) into ``data``."""
+    bitrate, data_bitrate = scenario.bus.bitrate, scenario.bus.data_bitrate
+    for item in items:
+        if isinstance(item, LogError):
+            data.bad_lines += 1
+            continue
+        msg = item.msg if isinstance(item, LogFrame) else item
+        data.frames += 1
+        if msg.is_fd:
+            data.bits += round(message_s(msg, bitrate, data_bitrate) * bitrate)
+        else:
+            data.bits += _BASE_BITS + _BITS_PER_BYTE * len(msg.data)
+        res = proto.decode(msg)
+        if isinstance(res, dbc.Rejected):
+            data.rejected[res.reason.value] += 1
+            continue
+        if proto.parts:
+            yield from proto.split(res)
+        else:
+            yield res
+
+
 def log_from_frames(items: Iterable[can.Message | LogFrame | LogError], scenario: Scenario,
                     proto: dbc.Protocol | None = None) -> LogData:
     """What :func:`read_run_log` makes of a log, from its frames: the frames a run wrote to its log, in the
     log's order (``run_inprocess(frames=...)``), or the items of :func:`~cangrip.dbc.candump.read_log`
     (a ``LogError`` is a bad line). A frame's timestamp is not used: time is the SYNC tick."""
-    proto = proto or dbc.load_protocol()
+    proto = proto or load_profile(scenario.bus.protocol)
     rate = scenario.control_rate_hz
     link = scenario.fingers.link_length_m
     data = LogData(rate_hz=rate)
@@ -90,17 +117,7 @@ def log_from_frames(items: Iterable[can.Message | LogFrame | LogError], scenario
     last_goal: dict[int, tuple[float, float]] = {}
     last_q: dict[int, tuple[float, float, float]] = {}
     last_seq: dict[int, int] = {}
-    for item in items:
-        if isinstance(item, LogError):
-            data.bad_lines += 1
-            continue
-        msg = item.msg if isinstance(item, LogFrame) else item
-        data.frames += 1
-        data.bits += _BASE_BITS + _BITS_PER_BYTE * len(msg.data)
-        res = proto.decode(msg)
-        if isinstance(res, dbc.Rejected):
-            data.rejected[res.reason.value] += 1
-            continue
+    for res in _decoded(items, proto, data, scenario):
         v, f = res.values, res.finger
         if res.base == "SYNC":
             last_target.update(pending_target)

@@ -163,7 +163,20 @@ class BusConfig:
 
     #: "single": one bus for everything; "split": a control bus (host <-> MCUs) and a plant I/O bus
     layout: Literal["single", "split"] = "single"
+    #: "classic": CAN 2.0 frames of gripper.dbc; "fd": the CAN FD profile gripper_fd.dbc (bundled frames up
+    #: to 64 bytes, bit-rate switching)
+    protocol: Literal["classic", "fd"] = "classic"
+    #: bit rate, bit/s (the bus load is computed against it; CAN FD: the nominal, arbitration bit rate)
     bitrate: int = field(default=1_000_000, metadata={"min": 10_000, "max": 8_000_000})
+    #: CAN FD: data-phase bit rate, bit/s (at least the nominal bit rate; unused on classic)
+    data_bitrate: int = field(default=5_000_000, metadata={"min": 10_000, "max": 8_000_000})
+
+    def __post_init__(self) -> None:
+        if self.protocol == "fd" and self.data_bitrate < self.bitrate:
+            raise ValueError(f"bus.data_bitrate {self.data_bitrate} is below bus.bitrate {self.bitrate}: the FD data "
+                             "phase is at least as fast as the arbitration")
+        if self.protocol == "fd" and self.layout == "split":
+            raise ValueError("bus: protocol fd with layout split is not supported (FD carries 8 fingers on one bus)")
 
 
 @dataclass(frozen=True)

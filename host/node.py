@@ -178,6 +178,9 @@ class HostCore:
         self._ignored_ids = frozenset(m.frame_id for m in self.proto.messages.values() if m.name not in accept)
         #: python-can ``can_filters`` for the host's bus: the frames it takes (see McuNode.can_filters)
         self.can_filters = self.proto.can_filters(accept)
+        #: FD profile: ids of the frames that bundle several messages (split before they are handled)
+        self._bundled_ids = frozenset(self.proto.messages[n].frame_id for n in accept
+                                      if len(self.proto.messages[n].parts) > 1)
         self.outbox = Outbox(self.proto, self.fingers)
         self.tick: int | None = None
         self.t_s = 0.0
@@ -214,6 +217,13 @@ class HostCore:
         if not isinstance(res, Accepted):
             return []
         self.s.frames_accepted += 1
+        if res.arbitration_id in self._bundled_ids:  # FD profile: a Report carries Status, JointAngles, ...
+            for part in self.proto.split(res):
+                self._on_accepted(part)
+            return []
+        return self._on_accepted(res)
+
+    def _on_accepted(self, res: Accepted) -> list[can.Message]:
         if res.base == "SYNC":
             return self._on_sync(int(res.values["Tick"] or 0))
         if res.base == "ConfigAck":

@@ -26,11 +26,12 @@ class Outbox:
     """
 
     def __init__(self, proto: dbc.Protocol, fingers: Sequence[int]) -> None:
-        self._enc: dict[tuple[str, int | None], dbc.Encoder] = {}
+        #: the frames of the profile (classic: one encoder per message and finger; FD: TipTarget and
+        #: ForceSetpoint travel in one Command frame, sent once both are put)
+        self.packer = proto.packer()
         for f in fingers:
             for base in FINGER_COMMANDS:
-                self._enc[(base, f)] = proto.encoder(base, f)
-        self._enc[("HostTick", None)] = proto.encoder("HostTick")
+                proto.name(base, f)  # every command exists in the profile (UnknownMessageError otherwise)
         #: frames encoded, by message base name
         self.sent: Counter[str] = Counter()
         #: frames that could not be encoded (a bad value; logged, left out of the batch)
@@ -55,7 +56,7 @@ class Batch:
         cannot be encoded is counted and logged, never raised (one bad value must not stop the batch)."""
         ob = self._outbox
         try:
-            self.frames.append(ob._enc[(base, finger)].encode(values, timestamp=self.t_s))
+            self.frames += [msg for _, msg in ob.packer.put(base, values, finger=finger, timestamp=self.t_s)]
         except dbc.EncodeError as exc:
             ob.encode_errors += 1
             LOG.error("tick %s: %s", self.tick, exc)
