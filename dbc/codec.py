@@ -38,6 +38,11 @@ from cangrip.dbc.errors import DbcError, EncodeError, UnknownMessageError
 
 #: the committed DBC, the single source of truth for every frame
 DEFAULT_DBC = Path(__file__).with_name("gripper.dbc")
+#: the split layout (scenario ``bus.layout: split``, classic): the messages on the plant I/O bus; every other
+#: message is on the control bus, SYNC on both. TipForce is on the control bus: the I/O bus alone would carry
+#: SYNC + 8 x (ActuatorTorque, Encoders, TipForce) = 73 % of 1 Mbit/s at 250 Hz, past the 60 % limit; so
+#: both buses stay within it (docs/buses.md)
+SPLIT_IO_BUS = frozenset({"SYNC", "Encoders", "ActuatorTorque"})
 #: the CAN FD profile, generated from the same tables (dbc/generate.py)
 FD_DBC = Path(__file__).with_name("gripper_fd.dbc")
 NO_VALUE = "NoValue"

@@ -33,6 +33,7 @@ from cangrip.dbc import (
     RejectReason,
 )
 from cangrip.dbc.asyncbus import AsyncBus, TransportClosed
+from cangrip.dbc.codec import SPLIT_IO_BUS
 from cangrip.dbc.enums import NodeState
 from cangrip.firmware_py.estimator import KalmanBackend
 from cangrip.firmware_py.kinematics import fk
@@ -551,6 +552,10 @@ class McuNode:
     :param finger: 1..max_fingers of the DBC.
     :param proto: the loaded DBC (default ``dbc.load_protocol()``).
     :param config: start-up settings (:class:`NodeConfig`).
+    :param io_bus: the plant I/O bus of the split layout (scenario ``bus.layout: split``): SYNC and Encoders
+        are taken from it and ActuatorTorque sent on it (``dbc.codec.SPLIT_IO_BUS``); ``bus`` is then the
+        control bus (the host's commands and TipForce in, Status, heartbeats and config answers out). None:
+        one bus for everything.
     """
 
     def __init__(
@@ -560,6 +565,7 @@ class McuNode:
         *,
         proto: Protocol | None = None,
         config: NodeConfig | None = None,
+        io_bus: can.BusABC | None = None,
     ) -> None:
         self.proto = proto or dbc.load_protocol()
         if not (isinstance(finger, int) and 1 <= finger <= self.proto.max_fingers):
@@ -575,6 +581,14 @@ class McuNode:
         #: python-can ``can_filters`` for this node's bus: the frames it takes (the launcher sets them on
         #: its in-process buses, where they are applied before the copy; see FilteringVirtualBus)
         self.can_filters = self.proto.can_filters(accept)
+        self.io_bus = io_bus
+        #: split layout: python-can ``can_filters`` of each bus (``can_filters`` is then the control bus's)
+        self.io_can_filters: list[can.typechecking.CanFilter] = []
+        if io_bus is not None:
+            io_accept = (self.proto.names(sorted(SPLIT_IO_BUS), [finger]) | {"SYNC"}) & accept
+            self.io_can_filters = self.proto.can_filters(io_accept)
+            self.can_filters = self.proto.can_filters(accept - io_accept)
+        self._io_abus: AsyncBus | None = None
         #: the frames of this profile (classic: one encoder per message; FD: bundles such as Report)
         self._packer = self.proto.packer()
         #: FD profile: ids of the frames that bundle several messages (split before the program sees them)
@@ -593,11 +607,11 @@ class McuNode:
     def stop(self) -> None:
         """Ask :meth:`run` to return (safe to call from a signal handler of the loop, or before run)."""
         self._stopping = True
-        abus = self._abus
-        if abus is not None and not abus.closed:
-            task = asyncio.get_running_loop().create_task(abus.aclose())
-            self._tasks.add(task)
-            task.add_done_callback(self._tasks.discard)
+        for abus in (self._abus, self._io_abus):
+            if abus is not None and not abus.closed:
+                task = asyncio.get_running_loop().create_task(abus.aclose())
+                self._tasks.add(task)
+                task.add_done_callback(self._tasks.discard)
 
     async def _send(self, abus: AsyncBus, outs: list[Out]) -> None:
         t = self.program.now_s
@@ -609,8 +623,9 @@ class McuNode:
                 log.error("F%d: cannot encode %s: %s", self.finger, base, exc)
                 continue
             for label, msg in frames:
+                bus_for = self._io_abus if label in SPLIT_IO_BUS and self._io_abus is not None else abus
                 try:
-                    ok = await abus.send(msg, timeout_s=0.002)
+                    ok = await bus_for.send(msg, timeout_s=0.002)
                 except TransportClosed:
                     return
                 if ok:
@@ -634,10 +649,47 @@ class McuNode:
             return outs
         return self.program.on_accepted(res)
 
+    async def _run_split(self, abus: AsyncBus) -> McuSummary:
+        """The split layout's loop: the plant I/O bus is the clock. Before each of its frames (SYNC, sensors)
+        every control-bus frame already received is handled, in arrival order: a deterministic merge, since
+        the program applies the host's commands at the next SYNC anyway and the plant sends SYNC(k+1) only
+        after the host's HostTick(k), the last frame of the host's batch on the control bus."""
+        assert self.io_bus is not None
+        io = AsyncBus(self.io_bus, shutdown_bus=False)
+        self._io_abus = io
+        try:
+            await self._send(abus, self.program.boot())
+            self.ready.set()
+            while not self._stopping:
+                try:
+                    msg = await io.recv()
+                except TransportClosed:
+                    break
+                while msg is not None:
+                    while (ctl := abus.recv_nowait() if not abus.closed else None) is not None:
+                        outs = self._handle(ctl)
+                        if outs:
+                            await self._send(abus, outs)
+                    outs = self._handle(msg)
+                    if outs:
+                        await self._send(abus, outs)
+                    if self._stopping or io.closed:
+                        break
+                    msg = io.recv_nowait()
+        finally:
+            self.program.summary.rx_overflow = abus.stats.rx_overflow + io.stats.rx_overflow
+            await io.aclose()
+            await abus.aclose()
+            for task in list(self._tasks):
+                await task
+        return self.summary
+
     async def run(self) -> McuSummary:
         """Boot, then serve frames until :meth:`stop`; returns the summary. Never raises on bad frames."""
         abus = AsyncBus(self.bus, shutdown_bus=False)
         self._abus = abus
+        if self.io_bus is not None:
+            return await self._run_split(abus)
         try:
             await self._send(abus, self.program.boot())
             self.ready.set()

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import can
 
 from cangrip import dbc
-from cangrip.dbc.codec import FD_DBC
+from cangrip.dbc.codec import FD_DBC, SPLIT_IO_BUS
 from cangrip.hil_sim.scenario import MAX_RATE_HZ, MIN_RATE_HZ, rate_problem
 
 HELP = "worst-case bus load of the DBC's cyclic frames for --fingers N at --rate HZ, and whether it fits"
@@ -193,6 +193,16 @@ def bus_load(proto: dbc.Protocol, fingers: int = 3, rate_hz: float | None = None
     return BusLoad(tuple(ordered), fingers, rate, bitrate or proto.bitrate, limit)
 
 
+def split_loads(proto: dbc.Protocol, fingers: int = 3, rate_hz: float | None = None, bitrate: int | None = None,
+                limit: float = 0.6) -> dict[str, BusLoad]:
+    """The split layout's two buses: "control" (everything but the plant I/O, and SYNC) and "io"
+    (``SPLIT_IO_BUS``: SYNC, Encoders, ActuatorTorque)."""
+    every = frozenset(m.base for m in proto.messages.values())
+    control = (every - SPLIT_IO_BUS) | {"SYNC"}
+    return {"control": bus_load(proto, fingers, rate_hz, bitrate, limit, bases=control),
+            "io": bus_load(proto, fingers, rate_hz, bitrate, limit, bases=SPLIT_IO_BUS)}
+
+
 def message_s(msg: can.Message, bitrate: float, data_bitrate: float) -> float:
     """Worst-case wire time of one frame as sent (classic or FD, with or without bit-rate switching), s."""
     if msg.is_fd:
@@ -245,6 +255,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bitrate", type=int, default=None, help="bit rate, bit/s (default: the DBC's, 1e6)")
     parser.add_argument("--protocol", choices=("classic", "fd"), default="classic",
                         help="classic: gripper.dbc; fd: the CAN FD profile gripper_fd.dbc (default classic)")
+    parser.add_argument("--layout", choices=("single", "split"), default="single",
+                        help="single: one bus; split (classic): a control bus and a plant I/O bus, each printed")
     parser.add_argument("--data-bitrate", type=int, default=None,
                         help="CAN FD data-phase bit rate, bit/s (default: the FD DBC's, 5e6)")
     parser.add_argument("--limit", type=float, default=60.0, help="allowed load in percent (default 60)")
@@ -257,10 +269,20 @@ def main(args: argparse.Namespace) -> int:
     try:
         path = args.dbc or (FD_DBC if args.protocol == "fd" else None)
         proto = dbc.load_protocol(path)
-        load = bus_load(proto, args.fingers, args.rate, args.bitrate, args.limit / 100, args.data_bitrate)
+        if args.layout == "split" and proto.is_fd:
+            raise ValueError("--layout split is a classic layout (FD carries every finger on one bus)")
+        if args.layout == "split":
+            loads = split_loads(proto, args.fingers, args.rate, args.bitrate, args.limit / 100)
+        else:
+            loads = {"": bus_load(proto, args.fingers, args.rate, args.bitrate, args.limit / 100,
+                                  args.data_bitrate)}
     except (dbc.ProtocolError, ValueError) as exc:
         print(f"cangrip busload: {exc}", file=sys.stderr)
         return 2
     host_s = proto.info("HostTick").cycle_time_s
-    print(format_table(load, 1.0 / host_s if host_s else 50.0))
-    return 1 if args.check and not load.fits else 0
+    tables = []
+    for name, load in loads.items():
+        head = f"{name} bus (split layout)\n" if name else ""
+        tables.append(head + format_table(load, 1.0 / host_s if host_s else 50.0))
+    print("\n\n".join(tables))
+    return 1 if args.check and not all(load.fits for load in loads.values()) else 0

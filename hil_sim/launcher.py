@@ -47,8 +47,9 @@ class SimTimeTap:
     """
 
     def __init__(self, bus: can.BusABC, out: IO[str], *, rate_hz: float, sim_time: bool = True,
-                 on_tick: Callable[[int], None] | None = None, keep: list[can.Message] | None = None) -> None:
-        self.writer = CandumpWriter(out, interface="vcan0")
+                 on_tick: Callable[[int], None] | None = None, keep: list[can.Message] | None = None,
+                 interface: str = "vcan0") -> None:
+        self.writer = CandumpWriter(out, interface=interface)
         self.keep = keep
         self.rate_hz = rate_hz
         self.sim_time = sim_time
@@ -169,6 +170,9 @@ async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = T
         if frames is not None:
             raise ValueError("run_inprocess: frames= is not kept for a scenario with bus faults; read run.log")
         return await _run_with_bus_faults(scenario, out_dir, proto=proto, deadline_s=deadline_s)
+    if scenario.bus.layout == "split":
+        return await _run_split(scenario, out_dir, progress=progress, proto=proto, deadline_s=deadline_s,
+                                frames=frames)
     rig = VirtualRig("cangrip", scenario, desc=scenario.name, progress=progress)
     out_dir.mkdir(parents=True, exist_ok=True)
     with open(out_dir / "run.log", "w", encoding="ascii") as log_file:
@@ -184,6 +188,92 @@ async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = T
         finally:
             rig.close()
     return {name: to_jsonable(s) for name, s in summaries.items()}, wall
+
+
+#: the split layout's second log: the plant I/O bus (run.log is the control bus)
+IO_LOG = "run-io.log"
+
+
+def merge_split(ctl: list[can.Message], io: list[can.Message]) -> list[can.Message]:
+    """The frames of the split layout's two logs as one stream, for the report: tick by tick (each log's
+    SYNC starts a tick), the control bus's frames of the tick, then the plant I/O bus's (its SYNC, a copy of
+    the control bus's, left out). Deterministic: it depends on the logs' orders only."""
+
+    def by_tick(frames: list[can.Message]) -> dict[int, list[can.Message]]:
+        out: dict[int, list[can.Message]] = {}
+        tick = -1
+        for m in frames:
+            if m.arbitration_id == SYNC_ID and not m.is_extended_id and len(m.data) == 4:
+                tick = int.from_bytes(m.data, "little")
+            out.setdefault(tick, []).append(m)
+        return out
+
+    a, b = by_tick(ctl), by_tick(io)
+    merged: list[can.Message] = []
+    for tick in sorted(set(a) | set(b)):
+        merged += a.get(tick, [])
+        merged += [m for m in b.get(tick, []) if m.arbitration_id != SYNC_ID or tick not in a]
+    return merged
+
+
+async def _run_split(scenario: Scenario, out_dir: Path, *, progress: bool, proto: dbc.Protocol,
+                     deadline_s: float, frames: list[can.Message] | None) -> tuple[dict[str, Any], float]:
+    """The split layout in this process: a control channel (host <-> MCUs, run.log) and a plant I/O channel
+    (SYNC, sensors, torques: run-io.log, interface vcan1); each MCU and the plant on both."""
+    ctl_rig = VirtualRig("cangrip", scenario, desc=scenario.name, progress=progress)
+    io_rig = VirtualRig("cangrip-io", scenario, desc=scenario.name, progress=False)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    kept_ctl: list[can.Message] = []
+    kept_io: list[can.Message] = []
+    lockstep = scenario.mode == "lockstep"
+    with open(out_dir / "run.log", "w", encoding="ascii") as ctl_file, \
+            open(out_dir / IO_LOG, "w", encoding="ascii") as io_file:
+        try:
+            ctl_tap = SimTimeTap(ctl_rig.bus(), ctl_file, rate_hz=scenario.control_rate_hz, sim_time=lockstep,
+                                 on_tick=ctl_rig.on_tick, keep=kept_ctl)
+            io_tap = SimTimeTap(io_rig.bus(), io_file, rate_hz=scenario.control_rate_hz, sim_time=lockstep,
+                                keep=kept_io, interface="vcan1")
+            makers = node_makers(scenario, proto=proto, deadline_s=deadline_s,
+                                 io_bus_factory=lambda _name: io_rig.bus())
+            wiring = Wiring(makers, lambda _name: ctl_rig.bus(), recorder=_Taps(ctl_tap, io_tap))
+            wiring.build_all()
+            summaries, wall = await wiring.run_to_end()
+        finally:
+            ctl_rig.close()
+            io_rig.close()
+    out = {name: to_jsonable(s) for name, s in summaries.items()}
+    out["buses"] = {"control": _bus_figures(kept_ctl, scenario), "io": _bus_figures(kept_io, scenario)}
+    if frames is not None:
+        frames += merge_split(kept_ctl, kept_io)
+    return out, wall
+
+
+def _bus_figures(frames: list[can.Message], scenario: Scenario) -> dict[str, Any]:
+    """One bus's frames and worst-case load over the run (simulated time: its SYNC count / the rate)."""
+    from cangrip.hil_sim.busload import message_s
+
+    ticks = sum(1 for m in frames if m.arbitration_id == SYNC_ID)
+    busy = sum(message_s(m, scenario.bus.bitrate, scenario.bus.data_bitrate) for m in frames)
+    seconds = ticks / scenario.control_rate_hz
+    return {"frames": len(frames), "load_percent": 100.0 * busy / seconds if seconds else 0.0}
+
+
+class _Taps:
+    """Two log taps as one recorder (the split layout's two channels)."""
+
+    def __init__(self, *taps: SimTimeTap) -> None:
+        self.taps = taps
+
+    async def run(self) -> int:
+        return sum(await asyncio.gather(*(t.run() for t in self.taps)))
+
+    def drain(self) -> None:
+        for t in self.taps:
+            t.drain()
+
+    async def aclose(self) -> None:
+        for t in self.taps:
+            await t.aclose()
 
 
 async def _run_with_bus_faults(scenario: Scenario, out_dir: Path, *, proto: dbc.Protocol,
@@ -223,6 +313,13 @@ def write_outputs(scenario: Scenario, out_dir: Path, summaries: dict[str, Any], 
         write_series,
     )
 
+    if frames is None and scenario.bus.layout == "split":  # both buses' logs, merged tick by tick
+        from cangrip.dbc.candump import LogFrame, read_log
+
+        ctl = [i.msg for i in read_log(out_dir / "run.log") if isinstance(i, LogFrame)]
+        io = [i.msg for i in read_log(out_dir / IO_LOG) if isinstance(i, LogFrame)] \
+            if (out_dir / IO_LOG).exists() else []
+        frames = merge_split(ctl, io)
     log = read_run_log(out_dir / "run.log", scenario) if frames is None else log_from_frames(frames, scenario)
     report = dict(extra or {}) | build_report(scenario, log, wall_s=wall_s, summaries=summaries, mode=mode)
     rows = write_series(out_dir / SERIES_FILE, scenario, summaries)

@@ -33,6 +33,7 @@ import numpy as np
 
 from cangrip import dbc
 from cangrip.dbc.asyncbus import AsyncBus
+from cangrip.dbc.codec import SPLIT_IO_BUS
 from cangrip.hil_sim.plant import FaultEvent
 from cangrip.hil_sim.plant_map import (
     DEFAULT_SQUEEZE_N,
@@ -157,7 +158,8 @@ class PlantNode:
         here.
     :param scenario: what to simulate (fingers, object, faults, duration, rate, seed).
     :param proto: the protocol (default ``dbc.load_protocol()``).
-    :param io_bus: optional second bus for the plant I/O (scenario.bus.layout "split"); SYNC goes on both.
+    :param io_bus: optional second bus for the plant I/O (scenario.bus.layout "split"): SYNC goes on both,
+        the messages of ``dbc.codec.SPLIT_IO_BUS`` on it, TipForce on the control bus.
     :param mode: "lockstep" (wait for the nodes each tick) or "realtime" (wall-clock ticks).
     :param deadline_s: lockstep: the longest wall-clock wait for a tick's frames, s.
     :param expect_host: lockstep: wait for HostTick(k) on host ticks (False for runs without a host).
@@ -335,7 +337,7 @@ class PlantNode:
                     *pk.put("Encoders", {"Q1": q[0], "Q2": q[1], "Q3": q[2], "Transducer1": int(b[0]),
                                          "Transducer2": int(b[1]), "Transducer3": int(b[2])},
                             finger=i + 1, timestamp=ts)):
-                    await self._send(io, msg, label)
+                    await self._send(io if label in SPLIT_IO_BUS else ctl, msg, label)
             if host_tick:
                 pose = self.plant.obj_pose
                 await self._send(ctl, self._enc_pose.encode(

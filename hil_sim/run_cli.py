@@ -142,9 +142,9 @@ def main(args: argparse.Namespace) -> int:
             return 2
     from cangrip.host.scenario_map import host_setup
 
-    if scenario.bus.layout == "split":  # the plant node has an io_bus; the MCU node and launchers not yet
-        print(f"cangrip run: {args.scenario}: bus.layout split is not supported by cangrip run yet "
-              "(the plant node takes --io-bus; the MCUs take one bus)", file=sys.stderr)
+    if scenario.bus.layout == "split" and (args.processes or scenario.bus_faults):
+        print(f"cangrip run: {args.scenario}: bus.layout split runs in one process without bus_faults only "
+              "(--processes and bus faults take one bus)", file=sys.stderr)
         return 2
 
     try:  # everything the scenario names (trajectory file, grasp within reach) before anything runs
@@ -192,6 +192,11 @@ def main(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 1
     print(format_summary(report))
+    buses = summaries.get("buses") if isinstance(summaries.get("buses"), dict) else None
+    if buses:  # the split layout: the load of each bus (the summary's bus line is both together)
+        print("buses (split layout): " + ", ".join(
+            f"{name} {b['frames']} frames, load {b['load_percent']:.1f} % of {scenario.bus.bitrate / 1e6:g} Mbit/s"
+            for name, b in buses.items()) + f"; plant I/O log {out / 'run-io.log'}")
     print(f"\nwrote {out / 'run.log'}, {out / 'report.json'}, {out / 'series.csv'}, {out / 'scenario.yaml'}"
           + ("" if args.no_plot else f", {out / 'run.png'}") + ("" if args.log is None else f", {out / args.log}"))
     failed = {n: s["error"] for n, s in summaries.items() if isinstance(s, dict) and s.get("error")}

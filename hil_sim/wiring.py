@@ -60,7 +60,7 @@ NodeMaker = Callable[[can.BusABC], Node]
 def node_makers(scenario: Scenario, *, proto: dbc.Protocol, host: bool = True,
                 host_options: Mapping[str, Any] | None = None, mcu_config: NodeConfig | None = None,
                 plant_mode: Mode | None = None, deadline_s: float = 0.5,
-                expect_host: bool = True) -> dict[str, NodeMaker]:
+                expect_host: bool = True, io_bus_factory: BusFactory | None = None) -> dict[str, NodeMaker]:
     """The makers of a scenario's nodes, in start order: "host" (when ``host``), "finger1".."fingerN", "plant".
 
     :param host_options: keywords for ``HostNode`` (and so ``HostCore``).
@@ -69,6 +69,9 @@ def node_makers(scenario: Scenario, *, proto: dbc.Protocol, host: bool = True,
     :param plant_mode: "lockstep" or "realtime" (None: the scenario's).
     :param deadline_s: lockstep: the plant's longest wall-clock wait for one tick's frames, s.
     :param expect_host: lockstep: the plant waits for HostTick(k) on host ticks.
+    :param io_bus_factory: the split layout (``bus.layout: split``): a new bus on the plant I/O channel for the
+        named node (each MCU and the plant get one, with the node's I/O filters set); the makers' own bus is
+        then the control bus. None: one bus.
     """
     mode: Mode = plant_mode or scenario.mode
     makers: dict[str, NodeMaker] = {}
@@ -82,12 +85,22 @@ def node_makers(scenario: Scenario, *, proto: dbc.Protocol, host: bool = True,
         cfg = dataclasses.replace(cfg, control_period_s=1.0 / scenario.control_rate_hz)
 
     def mcu(finger: int) -> NodeMaker:
-        return lambda bus: McuNode(bus, finger, proto=proto, config=cfg)
+        if io_bus_factory is None:
+            return lambda bus: McuNode(bus, finger, proto=proto, config=cfg)
+
+        def split(bus: can.BusABC) -> McuNode:
+            io = io_bus_factory(f"finger{finger}")
+            node = McuNode(bus, finger, proto=proto, config=cfg, io_bus=io)
+            io.set_filters(node.io_can_filters)
+            return node
+
+        return split
 
     for i in range(1, scenario.fingers.count + 1):
         makers[f"finger{i}"] = mcu(i)
     makers[PLANT] = lambda bus: PlantNode(bus, scenario, proto=proto, mode=mode, deadline_s=deadline_s,
-                                          expect_host=expect_host)
+                                          expect_host=expect_host,
+                                          io_bus=None if io_bus_factory is None else io_bus_factory(PLANT))
     return makers
 
 
