@@ -10,6 +10,7 @@ import logging
 import signal
 import sys
 
+from cangrip.dbc.codec import load_profile
 from cangrip.firmware_py.estimator import KalmanBackend
 from cangrip.firmware_py.node import McuNode, NodeConfig
 from cangrip.hil_sim.cli_bus import add_bus_argument, open_cli_bus
@@ -21,6 +22,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of `cangrip mcu`."""
     parser.add_argument("--finger", type=int, required=True, help="finger number 1..8")
     add_bus_argument(parser)
+    parser.add_argument("--protocol", choices=("classic", "fd"), default="classic",
+                        help="bus profile: classic (gripper.dbc) or fd (gripper_fd.dbc); default classic")
+    parser.add_argument("--io-bus", default=None, metavar="SPEC",
+                        help="split layout: the plant I/O bus (SYNC, Encoders, ActuatorTorque); --bus is then "
+                             "the control bus")
     parser.add_argument("--rate", type=float, default=None, metavar="HZ",
                         help="control rate of the plant's SYNC, Hz, pinned: a host configuring another is "
                              "refused (default: the DBC's ControlPeriodMs until the host's ConfigWrite "
@@ -57,15 +63,26 @@ def main(args: argparse.Namespace) -> int:
     bus = open_cli_bus("cangrip mcu", "--bus", args.bus)
     if isinstance(bus, int):
         return bus
+    io_bus = None
     try:
+        if args.io_bus is not None:
+            opened = open_cli_bus("cangrip mcu", "--io-bus", args.io_bus)
+            if isinstance(opened, int):
+                return opened
+            io_bus = opened
         try:
-            node = McuNode(bus, args.finger, config=cfg)
+            node = McuNode(bus, args.finger, config=cfg, proto=load_profile(args.protocol), io_bus=io_bus)
         except ValueError as exc:
             print(f"cangrip mcu: {exc}", file=sys.stderr)
             return 2
+        if io_bus is not None:
+            bus.set_filters(node.can_filters)
+            io_bus.set_filters(node.io_can_filters)
         summary = asyncio.run(_serve(node))
     finally:
         bus.shutdown()
+        if io_bus is not None:
+            io_bus.shutdown()
     print(json.dumps(summary, sort_keys=True), flush=True)
     return 0
 

@@ -186,12 +186,22 @@ def stop_nodes(children: list[NodeProcess], timeout_s: float = 10.0) -> None:
             c.proc.wait(5)
 
 
+def fd_spec(spec: str) -> str:
+    """A bus spec for CAN FD frames: socketcan gets ``fd=True`` (its raw socket then takes FD frames; vcan
+    needs MTU 72); other interfaces are as given."""
+    if spec.startswith("socketcan:") and "fd=" not in spec:
+        return f"{spec},fd=True"
+    return spec
+
+
 def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_spec: str,
                   progress: bool = False, start: str | None = None,
-                  deadline_s: float = 0.5) -> tuple[dict[str, Any], float]:
+                  deadline_s: float = 0.5, io_bus_spec: str | None = None) -> tuple[dict[str, Any], float]:
     """Run every node in its own process on ``bus_spec``; returns the node summaries and the wall time.
 
     ``start``: "fork" (default where os.fork exists) or "exec" (a fresh interpreter per node).
+    ``io_bus_spec``: the split layout's plant I/O bus (the MCUs and the plant on both; logged to run-io.log).
+    A scenario on the FD profile opens socketcan buses with ``fd=True`` (CAN FD frames, MTU 72).
     """
     del scenario_ref, progress  # the effective scenario is written out; progress is in-process only
     start = start or ("fork" if hasattr(os, "fork") else "exec")
@@ -205,6 +215,19 @@ def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_s
     if bus_spec == "remote" or bus_spec.startswith("remote:auto"):
         server = start_remote_server(0)
         bus_spec = server.spec
+    fd = scenario.bus.protocol == "fd"
+    if fd:
+        bus_spec = fd_spec(bus_spec)
+    split = scenario.bus.layout == "split"
+    if split and io_bus_spec is None:
+        raise ValueError("run_processes: a split-layout scenario needs io_bus_spec (the plant I/O bus)")
+    io_spec = io_bus_spec if split else None
+    io_server = None
+    if io_spec is not None and (io_spec == "remote" or io_spec.startswith("remote:auto")):
+        io_server = start_remote_server(0, "virtual:remote-io")  # a channel of its own
+        io_spec = io_server.spec
+    mcu_extra = (["--protocol", "fd"] if fd else []) + (["--io-bus", io_spec] if io_spec else [])
+    plant_extra = ["--io-bus", io_spec] if io_spec else []
     children: list[NodeProcess] = []
     summaries: dict[str, Any] = {}
     stop_tap = threading.Event()
@@ -212,13 +235,13 @@ def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_s
 
     last_frame_at = [time.monotonic()]
 
-    def record(out: IO[str]) -> None:
+    def record(out: IO[str], bus: Any = None, interface: str = "vcan0") -> None:
         nonlocal frames
-        writer = CandumpWriter(out, interface="vcan0")
+        writer = CandumpWriter(out, interface=interface)
         while True:
             # once stopped, drain what the socket still holds (a tap behind a loaded CPU must not lose the
             # last frames), then end on the first quiet read
-            msg = tap.recv(0.05 if not stop_tap.is_set() else TAP_DRAIN_QUIET_S)
+            msg = (bus or tap).recv(0.05 if not stop_tap.is_set() else TAP_DRAIN_QUIET_S)
             if msg is not None:
                 writer.write(msg)
                 frames += 1
@@ -228,10 +251,18 @@ def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_s
         writer.flush()
 
     t0 = time.perf_counter()
+    io_file = open(out_dir / "run-io.log", "w", encoding="ascii") if io_spec else None  # noqa: SIM115
+    io_tap: Any = None
+    io_recorder: threading.Thread | None = None
     with open(out_dir / "run.log", "w", encoding="ascii") as log_file:
         recorder = threading.Thread(target=record, args=(log_file,), name="cangrip-tap")
         tap: Any = None
         try:
+            if io_spec and io_file is not None:
+                io_tap = make_bus(io_spec)
+                io_recorder = threading.Thread(target=record, args=(io_file, io_tap, "vcan1"),
+                                               name="cangrip-io-tap")
+                io_recorder.start()
             deadline = time.monotonic() + READY_TIMEOUT_S
             # the tap listens first, so the log has the MCUs' boot-up frames; forked children inherit its
             # socket but never read it
@@ -241,11 +272,12 @@ def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_s
             wait_ready(children[-1], deadline)
             for i in range(1, scenario.fingers.count + 1):
                 children.append(spawn_node(f"finger{i}", ["mcu", "--finger", str(i), "--bus", bus_spec,
-                                                                   "--rate", repr(scenario.control_rate_hz)], start))
+                                                                   "--rate", repr(scenario.control_rate_hz),
+                                                                   *mcu_extra], start))
             for c in children[1:]:
                 wait_ready(c, deadline)
             plant = spawn_node("plant", ["plant", "--bus", bus_spec, "--scenario", str(sc_path),
-                                         "--deadline", str(deadline_s)], start)
+                                         "--deadline", str(deadline_s), *plant_extra], start)
             children.append(plant)
             wait_ready(plant, deadline)
             t0 = time.perf_counter()
@@ -269,10 +301,18 @@ def run_processes(scenario: Scenario, scenario_ref: str, out_dir: Path, *, bus_s
             stop_tap.set()
             if recorder.is_alive():
                 recorder.join(5)
+            if io_recorder is not None and io_recorder.is_alive():
+                io_recorder.join(5)
             if tap is not None:
                 tap.shutdown()
+            if io_tap is not None:
+                io_tap.shutdown()
+            if io_file is not None:
+                io_file.close()
             if server is not None:
                 server.stop()
+            if io_server is not None:
+                io_server.stop()
     for c in children:
         summaries[c.name] = node_summary(c)
     return summaries, wall

@@ -17,6 +17,7 @@ import json
 import signal
 import sys
 
+from cangrip.dbc.codec import load_profile
 from cangrip.hil_sim.cli_bus import BUS_HELP, add_bus_argument, open_cli_bus
 from cangrip.hil_sim.plant_node import PlantNode, PlantSummary
 from cangrip.hil_sim.scenario import SchemaError, load_scenario
@@ -71,6 +72,7 @@ def main(args: argparse.Namespace) -> int:
             io_bus = opened
         try:
             node = PlantNode(bus, scenario, io_bus=io_bus, mode=args.mode or scenario.mode,
+                             proto=load_profile(scenario.bus.protocol),
                              deadline_s=args.deadline, expect_host=not args.no_host)
         except ValueError as exc:
             _error(str(exc))

@@ -83,6 +83,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                      "remote (the launcher serves its own channel on 127.0.0.1), remote:ws://127.0.0.1:PORT, "
                      "socketcan:vcan0 or any python-can INTERFACE[:CHANNEL][,KEY=VALUE...] (docs/buses.md); "
                      "--processes without --bus: python-can's configuration (CAN_INTERFACE, ~/.canrc)")
+    parser.add_argument("--io-bus", default=None, metavar="SPEC",
+                        help="with --processes and a split-layout scenario: the plant I/O bus (e.g. "
+                             "socketcan:vcan1), logged to run-io.log; --bus is then the control bus")
     parser.add_argument("--deadline", type=float, default=0.5, metavar="S",
                         help="lockstep: longest wall-clock wait for a tick's frames before they count as "
                              "missing, s (default 0.5; raise it on a slow or emulated machine)")
@@ -142,9 +145,12 @@ def main(args: argparse.Namespace) -> int:
             return 2
     from cangrip.host.scenario_map import host_setup
 
-    if scenario.bus.layout == "split" and (args.processes or scenario.bus_faults):
-        print(f"cangrip run: {args.scenario}: bus.layout split runs in one process without bus_faults only "
-              "(--processes and bus faults take one bus)", file=sys.stderr)
+    if scenario.bus.layout == "split" and (scenario.bus_faults or (args.processes and not args.io_bus)):
+        print(f"cangrip run: {args.scenario}: bus.layout split needs --io-bus SPEC with --processes (the plant "
+              "I/O bus, e.g. socketcan:vcan1) and takes no bus_faults", file=sys.stderr)
+        return 2
+    if args.io_bus is not None and scenario.bus.layout != "split":
+        print(f"cangrip run: --io-bus {args.io_bus}: the scenario's bus.layout is not split", file=sys.stderr)
         return 2
 
     try:  # everything the scenario names (trajectory file, grasp within reach) before anything runs
@@ -165,7 +171,8 @@ def main(args: argparse.Namespace) -> int:
                     from cangrip.hil_sim.multiproc import run_processes
 
                     summaries, wall = run_processes(scenario, args.scenario, od.staging, bus_spec=args.bus,
-                                                    progress=progress, deadline_s=args.deadline)
+                                                    progress=progress, deadline_s=args.deadline,
+                                                    io_bus_spec=args.io_bus)
                 else:  # a run with bus faults has its log written by hil_sim.reliability: the report reads it
                     frames = None if scenario.bus_faults else []
                     summaries, wall = run_stoppable(run_inprocess(scenario, od.staging, progress=progress,

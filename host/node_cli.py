@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from cangrip.dbc.codec import load_profile
 from cangrip.hil_sim.cli_bus import add_bus_argument, open_cli_bus
 from cangrip.hil_sim.scenario import SchemaError, load_scenario
 
@@ -62,7 +63,8 @@ def main(args: argparse.Namespace) -> int:
         return bus
     try:
         try:
-            node = HostNode(bus, scenario, clock_mode=args.mode, base_dir=base_dir)
+            node = HostNode(bus, scenario, clock_mode=args.mode, base_dir=base_dir,
+                            proto=load_profile(scenario.bus.protocol))
         except ValueError as exc:
             _error(str(exc))
             return 2
