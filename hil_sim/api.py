@@ -97,8 +97,6 @@ def run(scenario: Scenario | str | Path | None = None, out: str | Path = "out", 
         changes["duration_s"] = duration_s
     if changes:
         sc = replace_scenario(sc, **changes)
-    if sc.bus.layout != "single":
-        raise ScenarioError(f"{sc.name}: bus.layout {sc.bus.layout!r} is not supported by an in-process run")
     with OutputDir(Path(out)) as od:
         write_scenario(sc, od.staging / "scenario.yaml")
         summaries, wall = asyncio.run(run_inprocess(sc, od.staging, progress=False, deadline_s=deadline_s))

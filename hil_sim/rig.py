@@ -230,6 +230,9 @@ class Rig:
                              "(use cangrip.run)")
         if sc.bus.layout != "single":
             raise ValueError(f"Rig: scenario {sc.name!r}: bus.layout {sc.bus.layout!r} is not supported (single only)")
+        if sc.bus.protocol != "classic":
+            raise ValueError(f"Rig: scenario {sc.name!r}: bus.protocol {sc.bus.protocol!r} is not supported "
+                             "(classic only; cangrip.run runs the FD profile)")
         self.scenario: Scenario = dataclasses.replace(sc, mode="lockstep") if sc.mode != "lockstep" else sc
         self.proto = proto or dbc.load_protocol()
         self.rate_hz = self.scenario.control_rate_hz

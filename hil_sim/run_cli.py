@@ -145,9 +145,9 @@ def main(args: argparse.Namespace) -> int:
             return 2
     from cangrip.host.scenario_map import host_setup
 
-    if scenario.bus.layout == "split" and (scenario.bus_faults or (args.processes and not args.io_bus)):
+    if scenario.bus.layout == "split" and args.processes and not args.io_bus:
         print(f"cangrip run: {args.scenario}: bus.layout split needs --io-bus SPEC with --processes (the plant "
-              "I/O bus, e.g. socketcan:vcan1) and takes no bus_faults", file=sys.stderr)
+              "I/O bus, e.g. socketcan:vcan1)", file=sys.stderr)
         return 2
     if args.io_bus is not None and scenario.bus.layout != "split":
         print(f"cangrip run: --io-bus {args.io_bus}: the scenario's bus.layout is not split", file=sys.stderr)

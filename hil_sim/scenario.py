@@ -204,6 +204,8 @@ class Scenario:
         reason = rate_problem(self.control_rate_hz)
         if reason:
             raise ValueError(reason)
+        if self.bus.layout == "split" and self.bus_faults:
+            raise ValueError("bus_faults: a bus.layout split scenario takes none (the fault-injecting run has one bus)")
         nodes = ["host", "plant", *(f"finger{i}" for i in range(1, self.fingers.count + 1))]
         for i, b in enumerate(self.bus_faults):
             if b.node and b.node not in nodes:

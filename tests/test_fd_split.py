@@ -121,4 +121,18 @@ def test_busload_cli_split(capsys: pytest.CaptureFixture[str]) -> None:
 def test_split_with_processes_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     sc = _scenario(tmp_path, "p", fingers=2, duration_s=0.2)
     assert cli.main(["run", str(sc), "--out", str(tmp_path / "o"), "--processes", "--bus", "remote"]) == 2
-    assert "split runs in one process" in capsys.readouterr().err
+    assert "split needs --io-bus SPEC with --processes" in capsys.readouterr().err
+
+
+def test_split_takes_no_bus_faults_and_the_api_runs_it(tmp_path: Path) -> None:
+    import cangrip
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: bad\nbus: {layout: split}\nbus_faults:\n  - {kind: drop, rate: 0.01}\n")
+    with pytest.raises(cangrip.ScenarioError, match="bus.layout split scenario takes none"):
+        cangrip.load_scenario(bad)
+    report = cangrip.run(_scenario(tmp_path, "api", fingers=2, duration_s=0.4), out=tmp_path / "out", plot=False)
+    assert report.outcome == "carried"
+    assert (tmp_path / "out" / "run-io.log").stat().st_size > 0
+    with pytest.raises(ValueError, match="bus.protocol 'fd' is not supported"):
+        cangrip.Rig(load_scenario("fd8"))
