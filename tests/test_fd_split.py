@@ -129,10 +129,10 @@ def test_split_takes_no_bus_faults_and_the_api_runs_it(tmp_path: Path) -> None:
 
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: bad\nbus: {layout: split}\nbus_faults:\n  - {kind: drop, rate: 0.01}\n")
-    with pytest.raises(cangrip.ScenarioError, match="bus.layout split scenario takes none"):
+    with pytest.raises(cangrip.ScenarioError, match=r"bus\.layout split scenario takes none"):
         cangrip.load_scenario(bad)
     report = cangrip.run(_scenario(tmp_path, "api", fingers=2, duration_s=0.4), out=tmp_path / "out", plot=False)
     assert report.outcome == "carried"
     assert (tmp_path / "out" / "run-io.log").stat().st_size > 0
-    with pytest.raises(ValueError, match="bus.protocol 'fd' is not supported"):
+    with pytest.raises(ValueError, match=r"bus\.protocol 'fd' is not supported"):
         cangrip.Rig(load_scenario("fd8"))
