@@ -68,7 +68,9 @@ def test_fd_frames_cross_vcan0_and_candump_logs_them_as_fd(vcan0: str, open_bus:
         assert (received.arbitration_id, bytes(received.data)) == (sent.arbitration_id, bytes(sent.data))
         assert isinstance(FD.decode(received), dbc.Accepted)
     lines = out.splitlines()
-    assert len(lines) == len(frames) and all("##1" in line for line in lines)  # FD, flags BRS
+    # candump -L: '##', then the flags digit: BRS (1), and on newer kernels CANFD_FDF (4) too: "##5"
+    flags = [int(line.split("##", 1)[1][0], 16) for line in lines]
+    assert len(lines) == len(frames) and all(f & 0x1 and not f & 0x2 for f in flags), lines
     log = tmp_path / "candump.log"
     log.write_text(out)
     read = [i for i in read_log(log) if isinstance(i, LogFrame)]
