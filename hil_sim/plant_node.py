@@ -34,6 +34,7 @@ import numpy as np
 
 from cangrip import dbc
 from cangrip.dbc.asyncbus import AsyncBus
+from cangrip.dbc.codec import SPLIT_IO_BUS
 from cangrip.hil_sim.plant import FaultEvent
 from cangrip.hil_sim.plant_map import (
     DEFAULT_SQUEEZE_N,
@@ -163,7 +164,8 @@ class PlantNode:
         here.
     :param scenario: what to simulate (fingers, object, faults, duration, rate, seed).
     :param proto: the protocol (default ``dbc.load_protocol()``).
-    :param io_bus: optional second bus for the plant I/O (scenario.bus.layout "split"); SYNC goes on both.
+    :param io_bus: optional second bus for the plant I/O (scenario.bus.layout "split"): SYNC goes on both,
+        the messages of ``dbc.codec.SPLIT_IO_BUS`` on it, TipForce on the control bus.
     :param mode: "lockstep" (wait for the nodes each tick) or "realtime" (wall-clock ticks).
     :param deadline_s: lockstep: the longest wall-clock wait for a tick's frames, s.
     :param expect_host: lockstep: wait for HostTick(k) on host ticks (False for runs without a host).
@@ -249,8 +251,8 @@ class PlantNode:
         self._enc_sync = p.encoder("SYNC")
         self._enc_pose = p.encoder("ObjectPose")
         self._enc_event = p.encoder("PlantEvent")
-        self._enc_encoders = [p.encoder("Encoders", f) for f in fingers]
-        self._enc_force = [p.encoder("TipForce", f) for f in fingers]
+        #: the per-finger sensor frames (classic: TipForce and Encoders; FD: one Sensors frame each)
+        self._packer = p.packer()
         self._torque_index = {p.info("ActuatorTorque", f).frame_id: f - 1 for f in fingers}
         kind_sig = next(s for s in p.info("FaultInject").signals if s.name == "Kind")
         self._kind_names: dict[int, str] = dict(kind_sig.choices)
@@ -372,12 +374,13 @@ class PlantNode:
             for i in range(self.n):
                 r = self.plant.sensors(i)
                 f, q, b = r.tip_force_N.tolist(), r.angles_rad.tolist(), r.blocked
-                await self._send(io, self._enc_force[i].encode({"Fx": f[0], "Fy": f[1]}, timestamp=ts),
-                                 "TipForce")
-                await self._send(io, self._enc_encoders[i].encode(
-                    {"Q1": q[0], "Q2": q[1], "Q3": q[2],
-                     "Transducer1": int(b[0]), "Transducer2": int(b[1]), "Transducer3": int(b[2])},
-                    timestamp=ts), "Encoders")
+                pk = self._packer
+                for label, msg in (
+                    *pk.put("TipForce", {"Fx": f[0], "Fy": f[1]}, finger=i + 1, timestamp=ts),
+                    *pk.put("Encoders", {"Q1": q[0], "Q2": q[1], "Q3": q[2], "Transducer1": int(b[0]),
+                                         "Transducer2": int(b[1]), "Transducer3": int(b[2])},
+                            finger=i + 1, timestamp=ts)):
+                    await self._send(io if label in SPLIT_IO_BUS else ctl, msg, label)
             if host_tick:
                 pose = self.plant.obj_pose
                 await self._send(ctl, self._enc_pose.encode(
@@ -567,7 +570,8 @@ class PlantNode:
         s.frames_sent = dict(self._sent)
         s.frames_received = dict(self._received)
         s.rejected = {r.value: c for r, c in self._rx.rejected.items()}
-        encs = [self._enc_sync, self._enc_pose, self._enc_event, *self._enc_encoders, *self._enc_force]
+        sensor_encs = sorted(self._packer.encoders, key=lambda e: (e.info.base == "TipForce", e.info.finger))
+        encs = [self._enc_sync, self._enc_pose, self._enc_event, *sensor_encs]
         s.saturated = {f"{e.info.name}.{sig}": c for e in encs for sig, c in sorted(e.saturated.items())}
         if self._handler_errors:
             s.rejected["handler_error"] = self._handler_errors

@@ -74,7 +74,8 @@ def rig_security(scenario: Scenario, keys: str | Path | None = None, epoch: int 
 def node_makers(scenario: Scenario, *, proto: dbc.Protocol, host: bool = True,
                 host_options: Mapping[str, Any] | None = None, mcu_config: NodeConfig | None = None,
                 plant_mode: Mode | None = None, deadline_s: float = 0.5,
-                expect_host: bool = True, security: Security | None = None) -> dict[str, NodeMaker]:
+                expect_host: bool = True, security: Security | None = None,
+                io_bus_factory: BusFactory | None = None) -> dict[str, NodeMaker]:
     """The makers of a scenario's nodes, in start order: "host" (when ``host``), "finger1".."fingerN", "plant".
 
     :param host_options: keywords for ``HostNode`` (and so ``HostCore``).
@@ -85,6 +86,9 @@ def node_makers(scenario: Scenario, *, proto: dbc.Protocol, host: bool = True,
     :param expect_host: lockstep: the plant waits for HostTick(k) on host ticks.
     :param security: authenticated commands (None: the scenario's ``security``, see :func:`rig_security`): the
         host holds every finger's key, each MCU its own; their freshness state survives a node's restart.
+    :param io_bus_factory: the split layout (``bus.layout: split``): a new bus on the plant I/O channel for the
+        named node (each MCU and the plant get one, with the node's I/O filters set); the makers' own bus is
+        then the control bus. None: one bus.
     """
     mode: Mode = plant_mode or scenario.mode
     makers: dict[str, NodeMaker] = {}
@@ -100,12 +104,22 @@ def node_makers(scenario: Scenario, *, proto: dbc.Protocol, host: bool = True,
 
     def mcu(finger: int) -> NodeMaker:
         own = None if sec is None else dataclasses.replace(sec, keys=sec.keys.only([f"finger{finger}"]))
-        return lambda bus: McuNode(bus, finger, proto=proto, config=cfg, security=own)
+        if io_bus_factory is None:
+            return lambda bus: McuNode(bus, finger, proto=proto, config=cfg, security=own)
+
+        def split(bus: can.BusABC) -> McuNode:
+            io = io_bus_factory(f"finger{finger}")
+            node = McuNode(bus, finger, proto=proto, config=cfg, security=own, io_bus=io)
+            io.set_filters(node.io_can_filters)
+            return node
+
+        return split
 
     for i in range(1, scenario.fingers.count + 1):
         makers[f"finger{i}"] = mcu(i)
     makers[PLANT] = lambda bus: PlantNode(bus, scenario, proto=proto, mode=mode, deadline_s=deadline_s,
-                                          expect_host=expect_host)
+                                          expect_host=expect_host,
+                                          io_bus=None if io_bus_factory is None else io_bus_factory(PLANT))
     return makers
 
 

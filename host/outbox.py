@@ -29,11 +29,15 @@ class Outbox:
     """
 
     def __init__(self, proto: dbc.Protocol, fingers: Sequence[int], security: Security | None = None) -> None:
-        self._enc: dict[tuple[str, int | None], dbc.Encoder] = {}
+        #: the frames of the profile (classic: one encoder per message and finger; FD: TipTarget and
+        #: ForceSetpoint travel in one Command frame, sent once both are put)
+        self.packer = proto.packer()
         for f in fingers:
             for base in FINGER_COMMANDS:
-                self._enc[(base, f)] = proto.encoder(base, f)
-        self._enc[("HostTick", None)] = proto.encoder("HostTick")
+                proto.name(base, f)  # every command exists in the profile (UnknownMessageError otherwise)
+        if security is not None and proto.is_fd:
+            raise ValueError("authenticated commands (security: keys) run on the classic profile only so far: "
+                             "the FD frames' Freshness and MAC fields are not filled yet")
         self.signer = None if security is None else Signer(security)
         self._auth_id = {f: proto.info("Auth", f).frame_id for f in fingers} if security is not None else {}
         #: frames encoded, by message base name
@@ -60,19 +64,20 @@ class Batch:
         cannot be encoded is counted and logged, never raised (one bad value must not stop the batch)."""
         ob = self._outbox
         try:
-            msg = ob._enc[(base, finger)].encode(values, timestamp=self.t_s)
+            frames = [msg for _, msg in ob.packer.put(base, values, finger=finger, timestamp=self.t_s)]
         except dbc.EncodeError as exc:
             ob.encode_errors += 1
             LOG.error("tick %s: %s", self.tick, exc)
             return
-        self.frames.append(msg)
         ob.sent[base] += 1
-        if ob.signer is not None and finger is not None:
-            fid = msg.arbitration_id
-            auth = ob.signer.auth_payload(finger, fid & 0x1F, fid, msg.data)
-            self.frames.append(can.Message(arbitration_id=ob._auth_id[finger], data=auth, is_extended_id=False,
-                                           timestamp=self.t_s))
-            ob.sent["Auth"] += 1
+        for msg in frames:
+            self.frames.append(msg)
+            if ob.signer is not None and finger is not None:
+                fid = msg.arbitration_id
+                auth = ob.signer.auth_payload(finger, fid & 0x1F, fid, msg.data)
+                self.frames.append(can.Message(arbitration_id=ob._auth_id[finger], data=auth, is_extended_id=False,
+                                               timestamp=self.t_s))
+                ob.sent["Auth"] += 1
 
     def command(self, finger: int, cmd: NodeCommand) -> None:
         """Append a NodeCommand to ``finger``."""
