@@ -206,7 +206,7 @@ async def _run_with_bus_faults(scenario: Scenario, out_dir: Path, *, proto: dbc.
 
 
 def write_outputs(scenario: Scenario, out_dir: Path, summaries: dict[str, Any], wall_s: float,
-                  *, mode: str, plot: bool = True, extra: dict[str, Any] | None = None,
+                  *, mode: str, plot: bool | Callable[..., None] = True, extra: dict[str, Any] | None = None,
                   frames: list[can.Message] | None = None) -> dict[str, Any]:
     """Decode run.log (or ``frames``, its frames as ``run_inprocess`` kept them: the same figures without
     reading the file again), write report.json (the summary, with ``extra``'s keys first, e.g. ``complete``),
@@ -228,9 +228,11 @@ def write_outputs(scenario: Scenario, out_dir: Path, summaries: dict[str, Any], 
     series = {"file": SERIES_FILE, "rows": rows, "columns": series_columns(scenario.fingers.count)}
     summary = report | {"nodes": without_series(summaries), "series": series}
     (out_dir / "report.json").write_text(dumps_strict(summary, indent=2) + "\n")  # strict JSON: no Infinity
-    if plot:
-        from cangrip.hil_sim.plot import plot_run
-
+    if plot:  # True: hil_sim.plot.plot_run here; a callable with its arguments instead (cangrip run's drawing process)
+        if callable(plot):
+            plot_run = plot
+        else:
+            from cangrip.hil_sim.plot import plot_run
         plot_run(scenario, log, report, out_dir / "run.png",
                  plan=(summaries.get("host") or {}).get("plan_in_force"))
     return report

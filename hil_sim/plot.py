@@ -5,10 +5,15 @@ The faults injected, their detections and the coordinator's decisions are vertic
 the finger, joint and action), stacked above the curves so that events a few ms apart stay legible. The
 finger panel draws the object at its start pose and its end pose (and where the plan in force ended, when a
 HOLD or a REPLAN changed the plan), so the final fingertips sit on the final outline.
+
+``python -m cangrip.hil_sim.plot`` is the drawing process of ``cangrip run`` (:func:`serve`): started before the
+run, it imports matplotlib while the simulation runs, then draws the figure it is sent on standard input.
 """
 
 from __future__ import annotations
 
+import pickle
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -237,3 +242,20 @@ def run_figure(scenario: Scenario, log: LogData, report: dict[str, Any], *,
     ax_terr.legend(fontsize=7)
     _markers(ax_terr, events)
     return fig
+
+
+def serve() -> int:
+    """The drawing process of ``cangrip run`` (``python -m cangrip.hil_sim.plot``, this module already
+    imported): read one pickled ``(scenario, log, report, path, plan)`` from standard input and
+    :func:`plot_run` it. End of input without a job (the run failed or was interrupted): exit 0, nothing
+    drawn. A failure: the traceback on standard error, exit 1 (the run says so)."""
+    data = sys.stdin.buffer.read()
+    if not data:
+        return 0
+    scenario, log, report, path, plan = pickle.loads(data)
+    plot_run(scenario, log, report, path, plan=plan)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(serve())

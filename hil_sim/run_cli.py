@@ -5,9 +5,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
+import pickle
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import can
 
@@ -70,6 +75,68 @@ def export_log(folder: Path, name: str) -> None:
               f"({result.written} frames written)", file=sys.stderr)
 
 
+class PlotProcess:
+    """run.png drawn by a second process (``python -m cangrip.hil_sim.plot``), started before the run: it
+    imports matplotlib while the simulation runs (on another core, if there is one), then draws what
+    :meth:`__call__` sends it; :meth:`wait` collects it. Where no process can be started, the figure is
+    drawn here, as before."""
+
+    def __init__(self) -> None:
+        import cangrip
+
+        root = str(Path(cangrip.__file__).resolve().parents[1])  # the child imports the same cangrip
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p))
+        self._stderr = tempfile.TemporaryFile()  # noqa: SIM115  # closed by wait() or close()
+        self.proc: subprocess.Popen[bytes] | None
+        try:
+            self.proc = subprocess.Popen([sys.executable, "-m", "cangrip.hil_sim.plot"], stdin=subprocess.PIPE,
+                                         stdout=subprocess.DEVNULL, stderr=self._stderr, env=env,
+                                         start_new_session=True)  # Ctrl-C stops the run, which ends the child
+        except OSError:
+            self.proc = None
+        self.sent = False
+
+    def __call__(self, scenario: Scenario, log: Any, report: dict[str, Any], path: Path, *,
+                 plan: Any = None) -> None:
+        """``plot_run``'s arguments: hand them to the drawing process (or draw here)."""
+        if self.proc is None or self.proc.stdin is None:
+            from cangrip.hil_sim.plot import plot_run
+
+            plot_run(scenario, log, report, path, plan=plan)
+            return
+        job = pickle.dumps((scenario, log, report, str(path), plan), protocol=pickle.HIGHEST_PROTOCOL)
+        try:
+            self.proc.stdin.write(job)
+            self.proc.stdin.close()
+            self.sent = True
+        except OSError:  # the child died before: wait() says why
+            self.sent = True
+
+    def wait(self) -> str | None:
+        """Wait for the drawing process; None if it drew run.png (or was never sent anything), else why not
+        (its last line of standard error)."""
+        if self.proc is None:
+            return None
+        if not self.sent:
+            self.close()
+            return None
+        rc = self.proc.wait()
+        self._stderr.seek(0)
+        err = self._stderr.read().decode(errors="replace").strip().splitlines()
+        self._stderr.close()
+        if rc == 0:
+            return None
+        return (err[-1] if err else "") + f" (drawing process exit {rc})"
+
+    def close(self) -> None:
+        """Stop the drawing process without a figure (the run failed or was interrupted)."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        if not self._stderr.closed:
+            self._stderr.close()
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", nargs="?", default="default",
                         help=f"a scenario YAML file or a built-in name ({', '.join(builtin_scenarios())})")
@@ -95,6 +162,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    plotter = None if args.no_plot else PlotProcess()  # first: its imports overlap everything below
+    try:
+        return _main(args, plotter)
+    finally:
+        if plotter is not None:
+            plotter.close()
+
+
+def _main(args: argparse.Namespace, plotter: PlotProcess | None) -> int:
     from cangrip.hil_sim.launcher import run_inprocess, write_outputs
     from cangrip.hil_sim.report import SUCCESS_OUTCOMES, format_summary
 
@@ -157,6 +233,7 @@ def main(args: argparse.Namespace) -> int:
     mode = f"processes on {args.bus}" if args.processes else "in-process virtual bus"
     t0 = time.perf_counter()  # SIGTERM raises Interrupted from here on (cli.main)
     frames: list[can.Message] | None = None  # the frames of run.log as they are written (in-process runs)
+    plot_error: str | None = None
     try:
         with OutputDir(out) as od:
             write_scenario(scenario, od.staging / "scenario.yaml")  # what ran, seed included: replay --drive reads it
@@ -179,10 +256,14 @@ def main(args: argparse.Namespace) -> int:
                       f"simulated; {out / 'run.log'} and {out / 'report.json'} hold what ran (complete: false)",
                       file=sys.stderr)
                 return exit_status(why)
-            report = write_outputs(scenario, od.staging, summaries, wall, mode=mode, plot=not args.no_plot,
-                                   extra={"complete": True}, frames=frames)
-            if args.log is not None:
+            report = write_outputs(scenario, od.staging, summaries, wall, mode=mode,
+                                   plot=False if plotter is None else plotter, extra={"complete": True},
+                                   frames=frames)
+            if args.log is not None:  # while run.png is drawn
                 export_log(od.staging, args.log)
+            plot_error = None if plotter is None else plotter.wait()
+            if plot_error is not None:  # no half-written figure
+                (od.staging / "run.png").unlink(missing_ok=True)
             od.commit()
     except OutputError as exc:
         print(f"cangrip run: {exc}", file=sys.stderr)
@@ -193,10 +274,13 @@ def main(args: argparse.Namespace) -> int:
         return 1
     print(format_summary(report))
     print(f"\nwrote {out / 'run.log'}, {out / 'report.json'}, {out / 'series.csv'}, {out / 'scenario.yaml'}"
-          + ("" if args.no_plot else f", {out / 'run.png'}") + ("" if args.log is None else f", {out / args.log}"))
+          + ("" if args.no_plot or plot_error is not None else f", {out / 'run.png'}")
+          + ("" if args.log is None else f", {out / args.log}"))
     failed = {n: s["error"] for n, s in summaries.items() if isinstance(s, dict) and s.get("error")}
     if "error" in summaries:
         failed["launcher"] = summaries["error"]
+    if plot_error is not None:
+        failed["run.png"] = f"not drawn: {plot_error}"
     for name, why in failed.items():
         print(f"cangrip run: {name}: {why}", file=sys.stderr)
     if failed:
