@@ -118,32 +118,25 @@ def run_case(case: Case) -> dict[str, Any]:
 
 def _run_case(case: Case) -> dict[str, Any]:
     from cangrip import dbc
-    from cangrip.hil_sim.reliability import run_system, summaries_json
-    from cangrip.hil_sim.report import build_report, read_run_log
+    from cangrip.hil_sim.report import build_report
     from cangrip.hil_sim.scenario import Scenario, ScheduledFault
     from cangrip.hil_sim.yamlschema import load_text
 
     proto = dbc.load_protocol()
     text = SCENARIO.format(duration=case.duration_s, seed=case.seed, end=round(case.duration_s - 0.1, 3))
     sc = load_text(Scenario, text + (GRAVITY if case.gravity else ""), f"<campaign {case.name}>")
-    faults: dict[str, list[Any]] = {}
     if case.kind == "seize":
         sc = dataclasses.replace(sc, faults=[ScheduledFault(at_s=case.at_s, kind="seize", finger=case.finger,
                                                             joint=case.joint)])
+        summaries, wall, log, errors = _run_seizure(sc, proto)
     else:
-        faults = _bus_rules(case, proto)
-    with tempfile.TemporaryDirectory(prefix="cangrip-campaign-") as tmp:
-        log_path = Path(tmp) / "run.log"
-        run = asyncio.run(run_system(sc, faults=faults, seed=case.seed, log_path=log_path, proto=proto,
-                                     deadline_s=0.1))
-        log = read_run_log(log_path, sc, proto)
-    summaries = summaries_json(run)
-    report = build_report(sc, log, wall_s=run.wall_s, summaries=summaries)
-    host = run.summaries.get("host")
-    plant = run.summaries.get("plant")
-    dropped = bool(getattr(plant, "dropped", False)) or bool(report["object"].get("dropped"))
-    actions = [d.action for d in (host.decisions if host is not None else [])]
-    mode = getattr(host, "mode", "follow")
+        summaries, wall, log, errors = _run_bus_faults(sc, case, proto)
+    report = build_report(sc, log, wall_s=wall, summaries=summaries)
+    host = summaries.get("host") or {}
+    plant = summaries.get("plant") or {}
+    dropped = bool(plant.get("dropped", False)) or bool(report["object"].get("dropped"))
+    actions = [d["action"] for d in host.get("decisions", [])]
+    mode = host.get("mode", "follow")
     if dropped:
         outcome = "dropped"
     elif mode in ("release", "released") or "release" in actions:
@@ -178,7 +171,34 @@ def _run_case(case: Case) -> dict[str, Any]:
     return {"case": case.name, "kind": case.kind, "finger": case.finger, "joint": case.joint,
             "at_s": case.at_s, "rate": case.rate, "outcome": outcome, "decisions": " ".join(actions),
             "blocked_reported": blocked, "tip_err_max_m": worst, "pose_err_end_m": end_err,
-            "dropped": dropped, "error": "; ".join(run.exceptions)[:200]}
+            "dropped": dropped, "error": "; ".join(errors)[:200]}
+
+
+def _run_seizure(sc: Any, proto: Any) -> tuple[dict[str, Any], float, Any, list[str]]:
+    """A case without bus faults: the launcher's in-process run (``run_inprocess``, as ``cangrip run``: each
+    node's acceptance filters, no FaultBus), its log's frames kept in memory. The same frames as
+    ``run_system`` (every node on a FaultBus without rules, no filters) at about half the CPU.
+    Returns (node summaries as JSON, wall s, the decoded log, the nodes' errors)."""
+    from cangrip.hil_sim.launcher import run_inprocess
+    from cangrip.hil_sim.report import log_from_frames
+
+    frames: list[Any] = []
+    with tempfile.TemporaryDirectory(prefix="cangrip-campaign-") as tmp:
+        summaries, wall = asyncio.run(run_inprocess(sc, Path(tmp), progress=False, proto=proto, deadline_s=0.1,
+                                                    frames=frames))
+    errors = [f"{name}: {s['error']}" for name, s in summaries.items() if isinstance(s, dict) and s.get("error")]
+    return summaries, wall, log_from_frames(frames, sc, proto), errors
+
+
+def _run_bus_faults(sc: Any, case: Case, proto: Any) -> tuple[dict[str, Any], float, Any, list[str]]:
+    """A bus-fault case: ``run_system`` (every node's bus a seeded FaultBus, the host's with the case's rule);
+    the tap's frames in memory (what its candump log would hold). The same returns as :func:`_run_seizure`."""
+    from cangrip.hil_sim.reliability import run_system, summaries_json
+    from cangrip.hil_sim.report import log_from_frames
+
+    run = asyncio.run(run_system(sc, faults=_bus_rules(case, proto), seed=case.seed, proto=proto, deadline_s=0.1))
+    log = log_from_frames((m for _tick, m in run.frames), sc, proto)
+    return summaries_json(run), run.wall_s, log, list(run.exceptions)
 
 
 # ---------------------------------------------------------------------------------------------- running
