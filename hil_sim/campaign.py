@@ -130,7 +130,7 @@ def _run_case(case: Case) -> dict[str, Any]:
                                                             joint=case.joint)])
         summaries, wall, log, errors = _run_seizure(sc, proto)
     else:
-        summaries, wall, log, errors = _run_bus_faults(sc, case, proto)
+        summaries, wall, log, errors = _run_on_fault_buses(sc, _bus_rules(case, proto), case.seed, proto)
     report = build_report(sc, log, wall_s=wall, summaries=summaries)
     host = summaries.get("host") or {}
     plant = summaries.get("plant") or {}
@@ -190,13 +190,15 @@ def _run_seizure(sc: Any, proto: Any) -> tuple[dict[str, Any], float, Any, list[
     return summaries, wall, log_from_frames(frames, sc, proto), errors
 
 
-def _run_bus_faults(sc: Any, case: Case, proto: Any) -> tuple[dict[str, Any], float, Any, list[str]]:
-    """A bus-fault case: ``run_system`` (every node's bus a seeded FaultBus, the host's with the case's rule);
-    the tap's frames in memory (what its candump log would hold). The same returns as :func:`_run_seizure`."""
+def _run_on_fault_buses(sc: Any, faults: dict[str, list[Any]], seed: int,
+                        proto: Any) -> tuple[dict[str, Any], float, Any, list[str]]:
+    """A bus-fault case: ``run_system`` (every node's bus a FaultBus seeded from ``seed``, with ``faults``'
+    rules per node); the tap's frames in memory (what its candump log would hold). The same returns as
+    :func:`_run_seizure`."""
     from cangrip.hil_sim.reliability import run_system, summaries_json
     from cangrip.hil_sim.report import log_from_frames
 
-    run = asyncio.run(run_system(sc, faults=_bus_rules(case, proto), seed=case.seed, proto=proto, deadline_s=0.1))
+    run = asyncio.run(run_system(sc, faults=faults, seed=seed, proto=proto, deadline_s=0.1))
     log = log_from_frames((m for _tick, m in run.frames), sc, proto)
     return summaries_json(run), run.wall_s, log, list(run.exceptions)
 

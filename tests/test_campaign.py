@@ -90,3 +90,31 @@ def test_gravity_variant_runs_every_case_under_gravity_with_the_boot_fixture() -
     row = run_case(case)
     assert row["outcome"] == "carried" and not row["dropped"], row
     assert row["decisions"].startswith("continue") and row["blocked_reported"] == "2"
+
+
+@pytest.mark.parametrize("gravity", [False, True])
+def test_seizure_case_runs_the_same_on_the_launcher_path_as_on_fault_buses(gravity: bool) -> None:
+    """A seizure case runs on the launcher's in-process path (acceptance filters, no FaultBus); run_system
+    with no fault rules (every frame to every node's FaultBus) must give the same log and decisions."""
+    import dataclasses
+
+    from cangrip import dbc
+    from cangrip.hil_sim.campaign import GRAVITY, SCENARIO, _run_on_fault_buses, _run_seizure
+    from cangrip.hil_sim.scenario import Scenario, ScheduledFault
+    from cangrip.hil_sim.yamlschema import load_text
+
+    proto = dbc.load_protocol()
+    text = SCENARIO.format(duration=1.0, seed=3, end=0.9) + (GRAVITY if gravity else "")
+    sc = dataclasses.replace(load_text(Scenario, text, "<test>"),
+                             faults=[ScheduledFault(at_s=0.4, kind="seize", finger=2, joint=2)])
+    fast, _, fast_log, fast_errors = _run_seizure(sc, proto)
+    ref, _, ref_log, ref_errors = _run_on_fault_buses(sc, {}, 3, proto)
+    assert fast_log == ref_log
+    assert fast_log.fingers[2].blocked_seen  # the seizure was detected: the comparison covers a decision
+    def decisions(summaries: dict[str, Any]) -> list[dict[str, Any]]:
+        return [{k: v for k, v in d.items() if k != "wall_s"} for d in summaries["host"]["decisions"]]
+
+    assert decisions(fast) == decisions(ref) and decisions(fast)
+    assert fast["host"]["mode"] == ref["host"]["mode"]
+    assert fast["plant"]["dropped"] == ref["plant"]["dropped"]
+    assert fast_errors == ref_errors == []
