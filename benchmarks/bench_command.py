@@ -12,9 +12,10 @@ again on the filled caches. The row is the run with the least CPU of ``--repeat`
 sampling thread (:class:`Sampler`, about 1 ms: the main thread's stack and the process CPU since the last
 sample; no tracing hook, so the run keeps its speed): every sample goes to the first phase found in its
 stack (numba compiling or loading its cache, importing the kernel module and numba, parsing the DBC,
-importing matplotlib for the plot, drawing run.png, decoding the frames for the report, other imports,
-the loop), scaled to that child's CPU. The interpreter's own start (before the first import) is the
-difference to the unprofiled command's CPU.
+waiting for the process that draws run.png (``hil_sim.run_cli.PlotProcess``: it imports matplotlib while
+the loop runs; its own CPU is in the command's CPU row, not in this table), decoding the frames for the
+report, other imports, the loop), scaled to that child's CPU. The interpreter's own start (before the first
+import) is the difference to the unprofiled command's CPU.
 
 **Loop.** ``bench_system.run_once`` (``run_inprocess``, as in benchmarks/bench_system.py) for
 ``--fingers``, ``--sim-s`` simulated each: simulated s per wall s and per CPU s.
@@ -56,6 +57,7 @@ PHASES: list[tuple[str, str, str]] = [  # (phase, function, file suffix; "" = an
     ("DBC: parse or load cache", "_load", "dbc/codec.py"),
     ("import matplotlib (plot)", "<module>", "hil_sim/plot.py"),
     ("plot: draw + save run.png", "plot_run", "hil_sim/plot.py"),
+    ("plot: wait for the drawing process", "wait", "hil_sim/run_cli.py"),
     ("report: decode the frames", "log_from_frames", "hil_sim/report.py"),
     ("report: decode the frames", "read_run_log", "hil_sim/report.py"),
     ("other imports", "_find_and_load", ""),

@@ -29,6 +29,7 @@ ROOT = HERE.parent
 #: arguments for a quick run (the whole --quick set stays within about 10 minutes on 2 loaded cores)
 QUICK: dict[str, list[str]] = {
     "bench_busload": ["--duration-s", "2"],
+    "bench_campaign": ["--workers", "1,2"],
     "bench_codec": ["--frames", "5000"],
     "bench_command": ["--repeat", "1", "--sim-s", "1"],
     "bench_forces": ["--ticks", "200", "--tc-ticks", "10"],
