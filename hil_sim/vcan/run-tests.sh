@@ -128,6 +128,19 @@ vm_prepare() {
     || die "kernel $KVER has no vcan module under /lib/modules/$KVER (need CONFIG_CAN_VCAN=m)"
 }
 
+warm_bytecode() {  # compile the repo's Python here, into the __pycache__ folders the guest will read
+  # The guest sees the repo read-only, so every module without a .pyc is compiled from source by each fresh
+  # interpreter there (slow under emulation; PYTHONDONTWRITEBYTECODE or a fresh clone leaves none). compileall
+  # writes the project's .pyc files; pytest --collect-only writes its assertion-rewritten test modules
+  # (pytest reads those even where it may not write). Both are keyed on the sources' mtime and size: an
+  # edited file is compiled again, here or in the guest.
+  # (compileall skips symlinks: cangrip/'s subpackages are compiled where they are)
+  (cd "$ROOT" && "$VENV_PY" -m compileall -q -j 0 cangrip dbc firmware_py host hil_sim &&
+   env -u PYTHONDONTWRITEBYTECODE "$VENV_PY" -m pytest --collect-only -q -m vcan tests/vcan -p no:cacheprovider \
+     -p no:hypothesispytest) \
+    >"$RES/bytecode-warm.log" 2>&1 </dev/null
+}
+
 warm_numba() {  # compile the plant's numba kernel here, into the cache the guest will read
   # The guest would compile it itself (LLVM under software emulation: about 5 minutes). NUMBA_CPU_NAME=generic
   # makes numba key its cache on a generic x86-64 CPU instead of this host's model, which the emulated CPU
@@ -137,6 +150,7 @@ warm_numba() {  # compile the plant's numba kernel here, into the cache the gues
   # for its status file before it starts pytest.
   local t0 t1 rc
   t0=$(date +%s.%N)
+  warm_bytecode || say "could not precompile the repo's Python (see $RES/bytecode-warm.log): the guest compiles it"
   (cd "$ROOT" && NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR="$RES/numba-cache" "$VENV_PY" -c '
 import numpy as np
 from cangrip.hil_sim.plant_map import build_plant
@@ -208,7 +222,7 @@ run_vm() {
   local warm warm_rc warm_s
   read -r warm_rc warm_s <"$RES/numba-warm.status" 2>/dev/null || warm_rc=none
   if [ "$warm_rc" = 0 ]; then
-    warm="plant kernel compiled on the host in ${warm_s} s, during the boot"
+    warm="plant kernel and the repo's bytecode compiled on the host in ${warm_s} s, during the boot"
   else
     warm="the host could not compile the plant kernel (see $RES/numba-warm.log): the guest compiled it"
   fi

@@ -24,7 +24,7 @@ import subprocess
 import sys
 import time
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -121,6 +121,21 @@ def _differences(a: dict[str, list[Any]], b: dict[str, list[Any]]) -> list[str]:
     return out
 
 
+class Phases:
+    """Wall seconds per phase of a test, written to the JUnit XML (``record_property("phase <name> s", ...)``,
+    run-tests.sh's vcan.xml) and to stderr: where the guest's time goes, every run."""
+
+    def __init__(self, record: Callable[[str, object], None]) -> None:
+        self._record = record
+        self._t = time.monotonic()
+
+    def done(self, name: str) -> None:
+        now = time.monotonic()
+        self._record(f"phase {name} s", round(now - self._t, 2))
+        print(f"phase {name}: {now - self._t:.2f} s", file=sys.stderr)
+        self._t = now
+
+
 def _run_in_process(out: str) -> None:
     os._exit(cli.main(["run", SCENARIO, "--out", out, "--no-progress", "--no-plot"]))
 
@@ -173,8 +188,9 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Runs]:
 
 
 def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
-    runs: Runs, vcan0: str, capsys: pytest.CaptureFixture[str]
+    runs: Runs, vcan0: str, capsys: pytest.CaptureFixture[str], record_property: Callable[[str, object], None]
 ) -> None:
+    phase = Phases(record_property)
     root = runs.root
     dump = root / "candump.log"
     with open(dump, "w") as out:
@@ -182,8 +198,10 @@ def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
         candump = subprocess.Popen(["candump", "-L", vcan0], stdout=out, stderr=subprocess.PIPE, text=True)
         try:
             assert wait_for_receivers(vcan0, before + 1, timeout_s=60), "candump never bound its socket"
+            phase.done("candump bound")
             rc = cli.main(["run", SCENARIO, "--processes", "--bus", f"socketcan:{vcan0}",
                            "--deadline", DEADLINE_S, "--out", str(root / "many"), "--no-progress", "--no-plot"])
+            phase.done("multi-process run")
             # candump may still be working through its socket's queue: wait until it has written as many
             # lines as the launcher's tap recorded (a shortfall or an excess shows in the comparison below)
             tapped = _lines(root / "many" / "run.log") if rc == 0 else 0
@@ -194,6 +212,11 @@ def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
             candump.terminate()
             candump.wait(10)
     assert rc == 0
+    many = json.loads((root / "many" / "report.json").read_text())
+    record_property("multi-process run: report wall_s", many["wall_s"])
+    phase.done("candump caught up")
+    runs.one()
+    phase.done("in-process run (after the multi-process one)")
     for run_dir in (runs.one(), root / "many"):  # both runs meet the figures stated for the default scenario
         report = json.loads((run_dir / "report.json").read_text())
         assert report["ticks"] == TICKS and not report["object"]["dropped"]
@@ -221,6 +244,7 @@ def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
         assert _signal_differences(one, one_payloads, root / "many" / "run.log") == []
         # candump heard the same frames as the launcher's own tap, in the same order per message
         assert _signal_differences(one, one_payloads, dump) == []
+        phase.done("logs compared")
         # cangrip decode reads candump's log (in this process: a fresh interpreter costs a minute here) and
         # accepts every frame: so does it every frame of both runs, the same bytes
         assert cli.main(["decode", str(dump)]) == 0
@@ -228,8 +252,10 @@ def test_processes_on_vcan0_match_in_process_and_third_party_tools_read_the_log(
         assert "TipTarget_F1" in out_text
         summary = re.search(r"-- (\d+) frames: \1 accepted, 0 rejected; 0 malformed lines", out_text)
         assert summary and int(summary[1]) == _lines(dump), out_text[-300:]
+        phase.done("cangrip decode")
         cantools.join(600)
         assert cantools.exitcode == 0, f"cantools decode exited {cantools.exitcode}"
+        phase.done("cantools decode (after cangrip decode)")
     finally:
         if cantools.is_alive():
             cantools.kill()
