@@ -258,9 +258,10 @@ def _message_info(msg: cantools.database.can.Message) -> MessageInfo:
         if crc is None or ctr is None or (crc.start, crc.length, ctr.start, ctr.length) != (0, 8, 8, 8):
             raise DbcError(f"{name}: an E2E frame needs CRC at bits 0..7 and Counter at bits 8..15")
     cycle_ms = msg.cycle_time or 0
-    secoc = {s.name: (s.start, s.length) for s in msg.signals if s.name in SECOC_FIELDS}
+    # an FD command frame's reserved SecOC fields (the classic Auth_Fn frame's Freshness and MAC are its data)
+    secoc = {s.name: (s.start, s.length) for s in msg.signals if msg.is_fd and s.name in SECOC_FIELDS}
     signals = tuple(_signal_info(name, s) for s in msg.signals
-                    if not (data_ids is not None and s.name in E2E_FIELDS) and s.name not in SECOC_FIELDS)
+                    if not (data_ids is not None and s.name in E2E_FIELDS) and s.name not in secoc)
     receivers = sorted({r for s in msg.signals for r in s.receivers})
     brs = bool(msg.is_fd and (attrs["CANFD_BRS"].value in (1, "1") if "CANFD_BRS" in attrs else True))
     parts: dict[str, list[str]] = {}

@@ -232,9 +232,10 @@ class Signer:
     :param security: keys (of every finger it commands), epoch, sender slot.
     """
 
-    def __init__(self, security: Security) -> None:
+    def __init__(self, security: Security, profile: AuthProfile | None = None) -> None:
         self.security = security
-        self.profile = security.profile
+        #: where the authenticator travels (default: the security's; the FD packer's senders pass :data:`FD`)
+        self.profile = security.profile if profile is None else profile
         self._keys: dict[int, bytes] = {}
         self._base = fv_base(security.epoch, security.slot)
         #: frames authenticated, by finger
@@ -250,16 +251,28 @@ class Signer:
         """The full FV of the last frame authenticated for ``finger`` (the base before the first)."""
         return self.security.nvm.get(("tx", finger, self.security.slot), self._base)
 
-    def sign(self, finger: int, data_id: int, payload: bytes | bytearray) -> tuple[int, int]:
-        """(truncated freshness, truncated MAC) for a frame of ``data_id`` to ``finger``; advances its FV."""
-        key = self._key(finger)
+    def _next(self, finger: int) -> int:
+        """Advance ``finger``'s FV by one and return it (kept in the sender's non-volatile state)."""
         value = self.freshness(finger) + 1
         if value & ((1 << COUNTER_BITS) - 1) == 0:
             raise OverflowError("secoc: message counter exhausted for this epoch (start a new one)")
         self.security.nvm[("tx", finger, self.security.slot)] = value
         self.signed[finger] += 1
+        return value
+
+    def sign(self, finger: int, data_id: int, payload: bytes | bytearray) -> tuple[int, int]:
+        """(truncated freshness, truncated MAC) for a frame of ``data_id`` to ``finger``; advances its FV."""
+        key = self._key(finger)
+        value = self._next(finger)
         mac = authenticator(key, data_id, payload, value, self.profile.mac_bits)
         return value & ((1 << self.profile.fv_bits) - 1), mac
+
+    def seal(self, finger: int, data_id: int, payload: bytearray, fv_byte: int) -> None:
+        """FD profile: write this sender's next FV (truncated) and the MAC into the reserved ``Freshness`` /
+        ``MAC`` fields of a command frame to ``finger``, in place (:func:`seal_fd`); advances its FV. The
+        caller writes the E2E CRC afterwards (it covers the MAC)."""
+        seal_fd(payload, key=self._key(finger), data_id=data_id, freshness=self._next(finger), fv_byte=fv_byte,
+                profile=self.profile)
 
     def auth_payload(self, finger: int, cmd: int, data_id: int, payload: bytes | bytearray) -> bytes:
         """The 8 bytes of the classic companion ``Auth_Fn`` frame of one command frame (see :func:`pack_auth`)."""
@@ -327,7 +340,7 @@ class AuthReason(Enum):
     NO_COMMAND = "secoc_no_command"  # an Auth frame with no held command of its id
     UNKNOWN_CMD = "secoc_unknown_cmd"  # Cmd is not a protected command of this node
     UNKNOWN_SENDER = "secoc_unknown_sender"  # Sender slot no key holder uses
-    WRONG_LENGTH = "secoc_wrong_length"  # an Auth frame that is not 8 bytes
+    WRONG_LENGTH = "secoc_wrong_length"  # an Auth frame that is not 8 bytes; FD: a command frame not of its length
     UNAUTHENTICATED = "secoc_unauthenticated"  # a held command no Auth frame verified (dropped)
 
 
@@ -411,6 +424,38 @@ class Verifier:
         # a replay? the same bits as an FV not newer than the newest (only tried on a failure)
         old = fv - (1 << bits)
         if old >= 0 and any(authenticator(self._key, fid, p, old, mac_bits) == mac for p in held):
+            return self._reject(AuthReason.STALE_FRESHNESS)
+        return self._reject(AuthReason.BAD_MAC)
+
+    def open(self, frame_id: int, data: bytes | bytearray, length: int, fv_byte: int) -> bool | AuthReason:
+        """FD profile: check the in-frame ``Freshness`` and ``MAC`` of a protected command frame (before any
+        E2E check): True when it verifies (the newest FV of its sender slot then moves to it), else why not.
+
+        The 32 bits of freshness on the wire are the FV's low half, ``slot (4) | counter (28)``: the sender
+        slot travels in them and the receiver rebuilds the FV from that slot's newest (:func:`reconstruct`).
+        On a failure, the value the same bits stood for one wrap earlier (the previous epoch's half, i.e. the
+        FV the frame had when it was sent in this epoch) is tried too: a replay is ``stale_freshness``.
+        """
+        entry = self.protected.get(frame_id)
+        if entry is None:
+            return self._reject(AuthReason.UNKNOWN_CMD)
+        if len(data) != length:
+            return self._reject(AuthReason.WRONG_LENGTH)
+        bits, mac_bits = self.profile.fv_bits, self.profile.mac_bits
+        fv_len = bits // 8
+        trunc = int.from_bytes(bytes(data[fv_byte:fv_byte + fv_len]), "little")
+        slot = trunc >> COUNTER_BITS if bits > COUNTER_BITS else SENDER_HOST
+        if slot not in self._newest:
+            return self._reject(AuthReason.UNKNOWN_SENDER)
+        newest = self._newest[slot]
+        fv = open_fd(data, key=self._key, data_id=frame_id, newest=newest, fv_byte=fv_byte, profile=self.profile)
+        if fv is not None:
+            self._newest[slot] = self._nvm[("rx", self.finger, slot)] = fv
+            self.stats.verified[entry[1]] += 1
+            return True
+        old = reconstruct(newest, trunc, bits) - (1 << bits)
+        mac = int.from_bytes(bytes(data[fv_byte + fv_len:fv_byte + fv_len + mac_bits // 8]), "little")
+        if old >= 0 and authenticator(self._key, frame_id, bytes(data[1:fv_byte]), old, mac_bits) == mac:
             return self._reject(AuthReason.STALE_FRESHNESS)
         return self._reject(AuthReason.BAD_MAC)
 

@@ -35,7 +35,7 @@ from cangrip.dbc import (
 from cangrip.dbc.asyncbus import AsyncBus, TransportClosed
 from cangrip.dbc.codec import SPLIT_IO_BUS
 from cangrip.dbc.enums import FAULT_REASON_FAULT, FaultReason, NodeState
-from cangrip.dbc.secoc import AuthReason, Security, Verifier
+from cangrip.dbc.secoc import FD, AuthReason, Security, Verifier
 from cangrip.firmware_py.estimator import KalmanBackend
 from cangrip.firmware_py.kinematics import fk
 from cangrip.firmware_py.statemachine import (
@@ -637,13 +637,25 @@ class McuNode:
         #: verifies it; None: commands are taken as E2E alone
         self.verifier: Verifier | None = None
         self._auth_id = -1
+        #: FD profile with keys: frame id -> (length, byte of its Freshness field) of the sealed command frames
+        self._sealed: dict[int, tuple[int, int]] = {}
         if security is not None:
             protected = {self.proto.info(b, finger).frame_id: (self.proto.info(b, finger).frame_id & 0x1F, b)
                          for b in HOST_FRAMES}
             key = security.keys.key(f"finger{finger}")  # the only key this MCU holds
-            self.verifier = Verifier(key, security.epoch, protected, security.profile, finger, security.nvm)
-            self._auth_id = self.proto.info("Auth", finger).frame_id
-            accept |= {self.proto.name("Auth", finger)}
+            if self.proto.is_fd:  # the MAC is in the command frame itself (Command bundles TipTarget + ForceSetpoint)
+                for fid in list(protected):
+                    info = self.proto.messages[self.proto.by_id(fid).name]  # type: ignore[union-attr]
+                    if info.freshness is None or info.mac is None:
+                        raise ValueError(f"McuNode F{finger}: {self.proto.path.name}: {info.name} reserves no "
+                                         "Freshness / MAC")
+                    protected[fid] = (fid & 0x1F, info.base)
+                    self._sealed[fid] = (info.length, info.freshness[0] // 8)
+                self.verifier = Verifier(key, security.epoch, protected, FD, finger, security.nvm)
+            else:
+                self.verifier = Verifier(key, security.epoch, protected, security.profile, finger, security.nvm)
+                self._auth_id = self.proto.info("Auth", finger).frame_id
+                accept |= {self.proto.name("Auth", finger)}
         self.receiver = self.proto.receiver(accept)
         #: DBC ids this node does not take (the other fingers' frames, statuses): counted as ignored
         #: without decoding or building a Rejected, exactly what the receiver would count (NOT_ACCEPTED)
@@ -709,6 +721,17 @@ class McuNode:
         never reaches the E2E checker (no counter reference moved, no E2E_ERRORS latched)."""
         ver = self.verifier
         fid = msg.arbitration_id
+        if self._sealed:  # FD: every protected frame carries its own Freshness and MAC
+            sealed = self._sealed.get(fid)
+            if ver is None or sealed is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame \
+                    or not msg.is_fd:
+                return msg  # not a sealed command frame (the codec refuses a wrong frame type before E2E)
+            opened = ver.open(fid, msg.data, *sealed)
+            if isinstance(opened, AuthReason):
+                self.program.on_auth_rejected(opened)
+                return None
+            self.program.summary.accepted["Auth"] += 1
+            return msg
         plain = not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd)
         if ver is None or not plain:
             return msg

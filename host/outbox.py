@@ -10,7 +10,8 @@ import can
 
 from cangrip import dbc
 from cangrip.dbc import NodeCommand
-from cangrip.dbc.secoc import Security, Signer
+from cangrip.dbc.e2e import protect
+from cangrip.dbc.secoc import FD, Security, Signer
 
 LOG = logging.getLogger("cangrip.host")
 
@@ -24,8 +25,9 @@ class Outbox:
 
     :param proto: the protocol.
     :param fingers: the finger numbers (1..8) the host commands.
-    :param security: sign every command frame to a finger (a companion ``Auth_Fn`` frame right after it,
-        dbc/secoc.py); None: E2E only.
+    :param security: sign every command frame to a finger (dbc/secoc.py): on classic a companion ``Auth_Fn``
+        frame right after it; on FD the frame's own ``Freshness`` and ``MAC`` fields, sealed before its E2E
+        CRC is written; None: E2E only.
     """
 
     def __init__(self, proto: dbc.Protocol, fingers: Sequence[int], security: Security | None = None) -> None:
@@ -35,11 +37,17 @@ class Outbox:
         for f in fingers:
             for base in FINGER_COMMANDS:
                 proto.name(base, f)  # every command exists in the profile (UnknownMessageError otherwise)
+        self.signer = None if security is None else Signer(security, FD if proto.is_fd else None)
+        #: classic: the Auth_Fn id of each finger; FD: none (the MAC is in the command frame)
+        self._auth_id = ({f: proto.info("Auth", f).frame_id for f in fingers}
+                         if security is not None and not proto.is_fd else {})
+        #: FD: frame id -> (the byte of its Freshness field, its E2E data IDs) of the secured command frames
+        self._sealed: dict[int, tuple[int, tuple[int, ...]]] = {}
+        self._fd = proto.is_fd
         if security is not None and proto.is_fd:
-            raise ValueError("authenticated commands (security: keys) run on the classic profile only so far: "
-                             "the FD frames' Freshness and MAC fields are not filled yet")
-        self.signer = None if security is None else Signer(security)
-        self._auth_id = {f: proto.info("Auth", f).frame_id for f in fingers} if security is not None else {}
+            for info in proto.messages.values():
+                if info.finger in fingers and info.freshness is not None and info.e2e_data_ids is not None:
+                    self._sealed[info.frame_id] = (info.freshness[0] // 8, info.e2e_data_ids)
         #: frames encoded, by message base name
         self.sent: Counter[str] = Counter()
         #: frames that could not be encoded (a bad value; logged, left out of the batch)
@@ -72,7 +80,15 @@ class Batch:
         ob.sent[base] += 1
         for msg in frames:
             self.frames.append(msg)
-            if ob.signer is not None and finger is not None:
+            if ob.signer is not None and finger is not None and ob._fd:
+                sealed = ob._sealed.get(msg.arbitration_id)
+                if sealed is not None:  # FD: the MAC in the frame, then the E2E CRC over it (same counter)
+                    fv_byte, ids = sealed
+                    data = bytearray(msg.data)
+                    ob.signer.seal(finger, msg.arbitration_id, data, fv_byte)
+                    protect(data, data[1], ids)
+                    msg.data = data
+            elif ob.signer is not None and finger is not None:
                 fid = msg.arbitration_id
                 auth = ob.signer.auth_payload(finger, fid & 0x1F, fid, msg.data)
                 self.frames.append(can.Message(arbitration_id=ob._auth_id[finger], data=auth, is_extended_id=False,

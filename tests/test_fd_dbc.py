@@ -37,6 +37,9 @@ def test_every_classic_message_travels_in_one_fd_frame_with_its_signals_unchange
     """Each classic message (every finger) is an FD frame or a part of one: same signal names, scale, offset,
     range, kind, enum values and width; same sender and cycle time."""
     for name, info in CLASSIC.messages.items():
+        if info.base == "Auth":  # classic only: the companion frame of a command; on FD its MAC is in the frame
+            assert FD.info("Command", info.finger).mac is not None
+            continue
         fd_info = FD.info(info.base, info.finger)
         assert fd_info.name == name
         assert [s.name for s in fd_info.signals] == [s.name for s in info.signals]
@@ -115,7 +118,8 @@ def test_packed_fd_frames_split_back_into_the_classic_messages_with_the_classic_
     the classic codec gives for the same message."""
     rx_fd, rx_classic = FD.receiver(), CLASSIC.receiver()
     outs = [(CLASSIC.messages[n].base, _classic_values(n)) for n in sorted(CLASSIC.messages)
-            if CLASSIC.messages[n].finger == finger]
+            if CLASSIC.messages[n].finger == finger
+            and CLASSIC.messages[n].base != "Auth"]  # classic only: on FD the MAC is in the command frame
     frames = Packer(FD).frames(outs, finger=finger, timestamp=1.0)
     got: dict[str, dict[str, float | None]] = {}
     for _base, msg in frames:
