@@ -127,14 +127,17 @@ class CmdRecord:
 class _RecordingReceiver:
     """Wraps a node's ``dbc.Receiver``: the same results, and every accepted host command kept."""
 
-    def __init__(self, inner: Any, clock: SimClock, out: list[CmdRecord]) -> None:
+    def __init__(self, inner: Any, clock: SimClock, out: list[CmdRecord], ids: frozenset[int] | None = None) -> None:
         self._inner = inner
         self._clock = clock
         self._out = out
+        #: the host command frame ids (FD: TipTarget and ForceSetpoint travel in one Command frame); None: by base
+        self._ids = ids
 
     def receive(self, msg: can.Message, now: float | None = None) -> Any:
         res = self._inner.receive(msg, now=now)
-        if isinstance(res, Accepted) and res.base in HOST_COMMANDS:
+        if isinstance(res, Accepted) and (res.base in HOST_COMMANDS if self._ids is None
+                                          else res.arbitration_id in self._ids):
             self._out.append(CmdRecord(self._clock.tick, msg.arbitration_id, bytes(msg.data), res.base,
                                        dict(res.values), res.lost))
         return res
@@ -456,7 +459,9 @@ async def run_system(
 def _recording_mcu(make: NodeMaker, clock: SimClock, out: list[CmdRecord], bus: can.BusABC) -> Node:
     """An MCU from ``make`` whose receiver also keeps every host command it accepts in ``out``."""
     node = make(bus)
-    node.receiver = _RecordingReceiver(node.receiver, clock, out)  # type: ignore[attr-defined]
+    proto, finger = getattr(node, "proto", None), getattr(node, "finger", None)
+    ids = host_command_ids(proto, [finger]) if proto is not None and proto.is_fd and finger is not None else None
+    node.receiver = _RecordingReceiver(node.receiver, clock, out, ids)  # type: ignore[attr-defined]
     return node
 
 
