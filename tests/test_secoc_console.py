@@ -78,3 +78,18 @@ def test_console_without_keys_is_obeyed_in_nothing(tmp_path: Path, keys: KeyStor
         assert fs["rejected"].get("secoc_unauthenticated", 0) > 0
         assert fs["faults"] == 0  # nothing latched
     assert s["states"] and all(st == "preop" for st in s["states"])
+
+
+def test_console_on_an_fd_scenario_is_refused_in_one_line(tmp_path: Path, keys: KeyStore,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """The console's encoders and its rig are classic only: an FD scenario (with keys or not) is one line, exit 2,
+    not a classic rig that ignores the scenario's bus."""
+    from cangrip.hil_sim import cli
+
+    sc = tmp_path / "fd.yaml"
+    sc.write_text("name: fd-console\nbus: {protocol: fd, bitrate: 1000000, data_bitrate: 5000000}\n")
+    script = tmp_path / "s.txt"
+    script.write_text("status\n")
+    assert cli.main(["console", "--rig", "--scenario", str(sc), "--script", str(script)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "classic profile only" in err[0] and str(sc) in err[0], err

@@ -62,3 +62,41 @@ def test_keys_with_processes_is_refused(tmp_path: Path, capsys: pytest.CaptureFi
                      "--no-progress", "--no-plot"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "in-process only" in err[0], err
+
+
+def test_fd_run_with_keys_authenticates_every_command_in_frame(tmp_path: Path) -> None:
+    """A 3-finger CAN FD run with keys: every host command frame to a finger on the bus (the log is the truth)
+    carries its own MAC and was verified by its MCU, none refused; no key in the outputs; and the bus carries
+    exactly the frames, of the same lengths, that the same run without keys carries (the MAC travels in the
+    frames' reserved fields: no companion frame, the same load)."""
+    from cangrip.dbc.candump import LogFrame, read_log
+    from cangrip.dbc.codec import load_profile
+
+    fd = load_profile("fd")
+    keys = KeyStore.generate(tmp_path / "keys.json", 3)
+    body = "duration_s: 0.6\nbus: {protocol: fd, bitrate: 1000000, data_bitrate: 5000000}\n"
+    (tmp_path / "plain.yaml").write_text("name: fd-plain\n" + body)
+    (tmp_path / "sec.yaml").write_text("name: fd-secured\n" + body + "security: {keys: keys.json}\n")
+    for name in ("plain", "sec"):
+        assert cli.main(["run", str(tmp_path / f"{name}.yaml"), "--out", str(tmp_path / name), "--no-progress",
+                         "--no-plot"]) == 0
+    out = tmp_path / "sec"
+    report = json.loads((out / "report.json").read_text())
+    frames = [i.msg for i in read_log(out / "run.log") if isinstance(i, LogFrame)]
+    for f in (1, 2, 3):
+        ids = {fd.info(b, f).frame_id for b in ("NodeCommand", "Command", "ConfigWrite", "Obstacle")}
+        on_bus = [m for m in frames if m.arbitration_id in ids]
+        node = report["nodes"][f"finger{f}"]
+        assert node["rejected"] == {}
+        assert on_bus and node["accepted"]["Auth"] == len(on_bus), (f, len(on_bus), node["accepted"])
+        for m in on_bus:  # the MAC field is filled (64 zero bits would be a chance of 2^-64)
+            mac = fd.by_id(m.arbitration_id).mac  # type: ignore[union-attr]
+            assert mac is not None and any(m.data[mac[0] // 8:(mac[0] + mac[1]) // 8])
+    secrets = json.loads(keys.read_text()).values()
+    for p in out.iterdir():
+        text = p.read_text(errors="replace").lower()
+        assert not any(k in text for k in secrets), p.name
+    plain = json.loads((tmp_path / "plain" / "report.json").read_text())
+    plain_frames = [i.msg for i in read_log(tmp_path / "plain" / "run.log") if isinstance(i, LogFrame)]
+    assert [(m.arbitration_id, len(m.data)) for m in plain_frames] == [(m.arbitration_id, len(m.data)) for m in frames]
+    assert plain["bus"]["load_percent"] == report["bus"]["load_percent"]

@@ -45,6 +45,10 @@ async def _amain(args: argparse.Namespace) -> int:
     from cangrip.hil_sim.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
+    if scenario.bus.protocol != "classic":  # its encoders and its rig are classic (gripper.dbc) only so far
+        print(f"cangrip console: {args.scenario}: bus.protocol {scenario.bus.protocol}: the console runs on the "
+              "classic profile only so far", file=sys.stderr)
+        return 2
     lines: list[str] | None = None
     source = ""
     if args.script is not None or not sys.stdin.isatty():
