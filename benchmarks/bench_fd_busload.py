@@ -1,6 +1,7 @@
 """Bus load of the CAN FD profile and of the split classic layout, measured from run logs beside `cangrip
 busload`'s prediction and the 60 % limit: 8 fingers at 500 Hz on one FD bus (fd8), 8 fingers at 250 Hz on a
-control bus and a plant I/O bus (split8).
+control bus and a plant I/O bus (split8), and 3 fingers at 1 kHz on one FD bus (fd3k: fd8 with 3 fingers at
+control_rate_hz 1000).
 
     .venv/bin/python benchmarks/bench_fd_busload.py [--duration-s 3.0] [--keep DIR]
 
@@ -69,8 +70,13 @@ def main() -> None:
             "within 60 % |", "|---|---:|---:|---:|---:|---|"]
     with tempfile.TemporaryDirectory() as tmp:
         root = a.keep or Path(tmp)
-        for name in ("fd8", "split8"):
-            sc = shortened(name, a.duration_s)
+        for name in ("fd8", "split8", "fd3k"):
+            if name == "fd3k":  # issue 19's other FD goal: 3 fingers at 1 kHz (fd8's bus and seizure)
+                sc = shortened("fd8", a.duration_s)
+                sc = dataclasses.replace(sc, name="fd3k", control_rate_hz=1000.0,
+                                         fingers=dataclasses.replace(sc.fingers, count=3))
+            else:
+                sc = shortened(name, a.duration_s)
             proto = load_profile(sc.bus.protocol)
             out = root / name
             summaries, _ = asyncio.run(run_inprocess(sc, out, progress=False, proto=proto))
