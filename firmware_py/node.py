@@ -718,7 +718,8 @@ class McuNode:
     def _authenticate(self, msg: can.Message) -> can.Message | None:
         """With a verifier: hold a command frame, or verify an Auth frame (the verified command, rebuilt from
         the held bytes, or None). The MAC is checked before anything else of the frame, so an attacker's frame
-        never reaches the E2E checker (no counter reference moved, no E2E_ERRORS latched)."""
+        never reaches the E2E checker (no counter reference moved, no E2E_ERRORS latched). On the FD profile a
+        command frame carries its own Freshness and MAC: it is opened on arrival (the frame, or None)."""
         ver = self.verifier
         fid = msg.arbitration_id
         if self._sealed:  # FD: every protected frame carries its own Freshness and MAC
