@@ -241,7 +241,10 @@ class McuProgram:
         self.summary.rejected[rej.reason.value] += 1
         if rej.reason in E2E_ERROR_REASONS and rej.finger == self.finger and rej.name is not None:
             info = self.proto.messages.get(rej.name)
-            if info is not None and info.base in HOST_FRAMES and not self.node_faults & Fault.E2E_ERRORS:
+            # a host command, or an FD frame that bundles host commands (Command = TipTarget + ForceSetpoint)
+            host = info is not None and (info.base in HOST_FRAMES or any(
+                part in HOST_FRAMES for part, _names in info.parts))
+            if host and not self.node_faults & Fault.E2E_ERRORS:
                 self.node_faults |= Fault.E2E_ERRORS
                 self._event(f"E2E_ERRORS {rej.name} {rej.reason.value} {rej.detail}")
                 self._detail(FaultCause(E2E_ERROR_CAUSES[rej.reason]))

@@ -143,16 +143,18 @@ def test_mcu_verifies_the_senders_frames_and_refuses_replays_and_forgeries(keys:
         bus.shutdown()
 
 
+@pytest.mark.parametrize("base", ["NodeCommand", "Command"])
 @pytest.mark.parametrize("secured", [False, True])
-def test_a_bad_crc_frame_latches_e2e_errors_only_without_keys(keys: KeyStore, secured: bool,
+def test_a_bad_crc_frame_latches_e2e_errors_only_without_keys(keys: KeyStore, secured: bool, base: str,
                                                             request: pytest.FixtureRequest) -> None:
     """On FD too the MAC comes before E2E: a frame with a wrong CRC (anyone can send one) latches E2E_ERRORS
-    without keys, and is a bad MAC with keys."""
+    without keys, and is a bad MAC with keys; the bundle of TipTarget and ForceSetpoint (Command) as the
+    NodeCommand."""
     bus = make_bus(f"virtual:secoc-fd-crc-{request.node.name}")
     try:
         sec = Security(keys.only([f"finger{FINGER}"]), EPOCH) if secured else None
         node = McuNode(bus, FINGER, proto=FD, security=sec)
-        info = FD.info("NodeCommand", FINGER)
+        info = FD.messages[f"{base}_F{FINGER}"]
         node._handle(can.Message(arbitration_id=info.frame_id, data=bytes([0, 1, 2]) + bytes(info.length - 3),
                                  is_fd=True, bitrate_switch=True, is_extended_id=False))
         s = node.program.summary
