@@ -9,7 +9,7 @@ m) such that
 
 inside each contact's friction cone and force limits (eq. 12, exact in the plane):
 
-    n_i.F_i >= f_min,   |t_i.F_i| <= mu_i n_i.F_i,   n_i.F_i <= F_max_i
+    n_i.F_i >= f_min,   |t_i.F_i| <= (1 - margin) mu_i n_i.F_i,   n_i.F_i <= F_max_i
 
 minimising either the paper's linear cost ``sum n_i.F_i`` (the total squeeze, an LP solved by
 ``scipy.optimize.linprog(method="highs")``) or ``sum |F_i|^2`` (a strictly convex QP solved by
@@ -21,6 +21,12 @@ and normals are constant: the constraint matrices are built once per grasp (and 
 fingers) and only the right-hand side changes per tick (the desired wrench rotated into the object
 frame, and the per-finger force limits).
 
+The squeeze ``f_min`` and the friction-cone safety margin keep every set-point inside the cones with room to
+spare, as a real grasp planner does: the fingers realise the set-points only approximately (the MCUs feed
+them forward through J^T under a stiff position loop, on compliant contacts), and a set-point ON the
+cone's edge (where ``min sum |F|^2`` puts every contact that carries a tangential load) slips at the
+first deviation. docs/host.md, "Squeeze and friction margin", gives the measurements behind the defaults.
+
 When no distribution exists the result says INFEASIBLE and carries a certificate from a phase-1 LP
 (HiGHS): the minimal total constraint violation and a separating direction ``y`` in wrench space such
 that every wrench the contacts can produce within their cones and limits has ``y.W >= bound`` while the
@@ -29,10 +35,11 @@ required wrench has ``y.w < bound`` (a Farkas-type dual certificate). No forces 
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -47,8 +54,11 @@ FloatArray = NDArray[np.float64]
 
 F_MAX_N = 10.0
 """Default upper bound of each contact's normal force, N."""
-F_MIN_N = 0.2
+F_MIN_N = 0.5
 """Default internal squeeze: the smallest normal force that keeps each contact loaded, N."""
+CONE_MARGIN = 0.3
+"""Default friction-cone safety margin: the fraction of each contact's friction coefficient held in
+reserve, so that every set-point has |t.F| <= (1 - CONE_MARGIN) mu n.F."""
 CONSTRAINT_TOL_N = 1e-7
 """Slack allowed on every cone and limit check of a returned distribution, N (N*m for torques)."""
 TAU_MAX_NM = 0.5
@@ -108,6 +118,9 @@ class ForceResult:
     solve_time_s: float
     message: str
     certificate: Certificate | None = None
+    cone_margin: float = 0.0
+    """The friction-cone margin this distribution keeps: the distributor's, or 0 when no distribution
+    exists inside the reduced cones and the full cones were used (see ``ForceDistributor.solve``)."""
 
     @property
     def ok(self) -> bool:
@@ -137,12 +150,16 @@ class _Matrices:
     qp_c: FloatArray  # (2k, 3 + 4k): quadprog's C (C^T x >= b): equalities then -a_ub
     lp_c: FloatArray  # (2k,): cost sum a_i
     lp_a_ub: FloatArray  # (2k, 2k): friction rows only (the normal bounds are variable bounds)
+    mu: FloatArray  # (k,): the friction coefficients of these cones (reduced by the margin, or the full ones)
+    margin: float  # the margin these cones keep
 
 
 class ForceDistributor:
     """Solves the force distribution of one grasp, tick after tick.
 
-    ``f_min_n``: internal squeeze per contact, N. ``f_max_n``: normal force limit, N (per finger or one
+    ``f_min_n``: internal squeeze per contact, N. ``cone_margin``: fraction of each friction coefficient
+    held in reserve, in [0, 1): the cones used are |t.F| <= (1 - cone_margin) mu n.F (the full cones only
+    when no distribution exists inside these). ``f_max_n``: normal force limit, N (per finger or one
     number). ``gravity_mps2``: the gravity vector in the world frame (None: a horizontal plane, the
     paper's eq. 10). ``method``: QP (default) or LP. ``tau_max_nm``: actuator torque limit per joint,
     N*m, enforced when ``solve`` is given the fingers' joint angles.
@@ -156,6 +173,7 @@ class ForceDistributor:
         gravity_mps2: Sequence[float] | None = None,
         method: Method | str = Method.QP,
         tau_max_nm: float = TAU_MAX_NM,
+        cone_margin: float = CONE_MARGIN,
     ) -> None:
         self.grasp = grasp
         if not (math.isfinite(tau_max_nm) and tau_max_nm > 0.0):
@@ -166,6 +184,11 @@ class ForceDistributor:
         if not (math.isfinite(f_min_n) and f_min_n >= 0.0):
             raise ValueError(f"ForceDistributor f_min_n: expected a finite number >= 0, got {f_min_n!r}")
         self.f_min_n = float(f_min_n)
+        if not (math.isfinite(cone_margin) and 0.0 <= cone_margin < 1.0):
+            raise ValueError(
+                f"ForceDistributor cone_margin: expected a finite number in [0, 1), got {cone_margin!r}"
+            )
+        self.cone_margin = float(cone_margin)
         self.f_max_n = self._f_max(f_max_n, "ForceDistributor f_max_n")
         if gravity_mps2 is None:
             self.gravity = np.zeros(2)
@@ -179,9 +202,10 @@ class ForceDistributor:
         self.p = grasp.points_obj()
         self.nrm = grasp.normals_obj()
         self.tng = np.stack([-self.nrm[:, 1], self.nrm[:, 0]], axis=1)  # n rotated +90 deg
-        self.mu = grasp.mu()
+        self.mu_contact = grasp.mu()  # the contacts' friction coefficients
+        self.mu = self.mu_contact * (1.0 - self.cone_margin)  # the cones the set-points keep inside
         self.length_m = max(float(np.max(np.hypot(*self.p.T))), 1e-6)  # scale of the moment row
-        self._cache: dict[tuple[bool, ...], _Matrices] = {}
+        self._cache: dict[tuple[tuple[bool, ...], bool], _Matrices] = {}
 
     def _f_max(self, f_max_n: float | Sequence[float] | FloatArray, what: str) -> FloatArray:
         arr = np.asarray(f_max_n, dtype=float)
@@ -189,13 +213,15 @@ class ForceDistributor:
             raise ValueError(f"{what}: expected finite numbers >= 0 (one or {self.n}), got {f_max_n!r}")
         return np.broadcast_to(arr, (self.n,)).copy()
 
-    def _matrices(self, active: tuple[bool, ...]) -> _Matrices:
-        mats = self._cache.get(active)
+    def _matrices(self, active: tuple[bool, ...], full_cone: bool = False) -> _Matrices:
+        key = (active, full_cone)
+        mats = self._cache.get(key)
         if mats is not None:
             return mats
         idx = np.flatnonzero(np.array(active))
         k = len(idx)
-        n_, t_, p_, mu = self.nrm[idx], self.tng[idx], self.p[idx], self.mu[idx]
+        mu = (self.mu_contact if full_cone else self.mu)[idx]
+        n_, t_, p_ = self.nrm[idx], self.tng[idx], self.p[idx]
         a_eq = np.zeros((3, 2 * k))
         a_eq[0:2, 0::2] = n_.T
         a_eq[0:2, 1::2] = t_.T
@@ -218,8 +244,10 @@ class ForceDistributor:
             qp_c=np.ascontiguousarray(np.hstack([a_eq.T, -a_ub.T])),
             lp_c=lp_c,
             lp_a_ub=a_ub[2 * k :],
+            mu=mu,
+            margin=0.0 if full_cone else self.cone_margin,
         )
-        self._cache[active] = mats
+        self._cache[key] = mats
         return mats
 
     def required_wrench(self, accel: Sequence[float] | FloatArray) -> FloatArray:
@@ -249,7 +277,12 @@ class ForceDistributor:
         ``joint_angles_rad`` (per finger 3 angles, or None): adds the actuator limits
         ``|tau_j| <= tau_max_nm`` with ``tau = J(q)^T F`` (F in the finger's base frame) for every joint
         that is not ``blocked`` (a seized joint carries its load itself). These rows change with q, so
-        they are built per call."""
+        they are built per call.
+
+        The cones keep the distributor's ``cone_margin``; when no distribution exists inside them the solve
+        is repeated on the full cones (``result.cone_margin`` = 0, the message says so): a grasp that can
+        still hold the object is used at its friction limit rather than given up. INFEASIBLE, and its
+        certificate, are about the full cones."""
         t0 = time.perf_counter()
         meth = self.method if method is None else Method(method)
         if not math.isfinite(theta_rad):
@@ -271,7 +304,24 @@ class ForceDistributor:
 
         if not any(act):
             return fail(ForceStatus.INFEASIBLE, "no active finger")
-        mats = self._matrices(act)
+        margin = self.cone_margin > 0.0
+        res = self._solve_cones(self._matrices(act), meth, act, fmax, w_obj, w_world, rot, joint_angles_rad,
+                                blocked, t0, fail, certify=not margin)
+        if res.ok or not margin:
+            return res
+        full = self._solve_cones(self._matrices(act, full_cone=True), meth, act, fmax, w_obj, w_world, rot,
+                                 joint_angles_rad, blocked, t0, fail, certify=True)
+        note = f"no distribution inside the {self.cone_margin:g} friction margin ({res.message}); full cones: "
+        return dataclasses.replace(full, message=note + full.message)
+
+    def _solve_cones(self, mats: _Matrices, meth: Method, act: tuple[bool, ...], fmax: FloatArray,
+                     w_obj: FloatArray, w_world: FloatArray, rot: FloatArray,
+                     joint_angles_rad: Sequence[Sequence[float] | None] | None,
+                     blocked: Sequence[Sequence[bool]] | None, t0: float,
+                     fail: Callable[[ForceStatus, str, Certificate | None], ForceResult], *,
+                     certify: bool) -> ForceResult:
+        """One solve on the cones of ``mats``; without ``certify`` an infeasible one carries no certificate
+        (status INFEASIBLE: the caller tries the full cones next)."""
         k = len(mats.idx)
         fmax_k = fmax[mats.idx]
         b_ub = np.concatenate([np.full(k, -self.f_min_n), fmax_k, np.zeros(2 * k)])
@@ -310,6 +360,8 @@ class ForceDistributor:
             if result is not None:
                 return result
             message += "; the solution failed the cone/limit check"
+        if not certify:
+            return fail(ForceStatus.INFEASIBLE, message, None)
         cert = self.certificate(mats, w_obj, b_ub_full, rot, a_ub_full)
         if cert.violation <= 1e-9:
             status = ForceStatus.FAILED  # feasible after all: a numerical failure of the main solve
@@ -360,7 +412,7 @@ class ForceDistributor:
         forces[idx] = f_obj @ rot.T
         tol = CONSTRAINT_TOL_N
         if (np.any(a < self.f_min_n - tol) or np.any(a > fmax[idx] + tol)
-                or np.any(np.abs(b) > self.mu[idx] * a + tol)):
+                or np.any(np.abs(b) > mats.mu * a + tol)):
             return None
         p_world = self.p @ rot.T
         res_f = float(np.max(np.abs(forces.sum(axis=0) - w_world[:2])))
@@ -368,7 +420,7 @@ class ForceDistributor:
         cost = float(np.sum(a)) if meth is Method.LP else float(np.sum(a**2 + b**2))
         return ForceResult(ForceStatus.OPTIMAL, meth, forces, cost, res_f, res_m,
                            (float(w_world[0]), float(w_world[1]), float(w_world[2])), act,
-                           time.perf_counter() - t0, message)
+                           time.perf_counter() - t0, message, cone_margin=mats.margin)
 
     def certificate(
         self, mats: _Matrices, w_obj: FloatArray, b_ub: FloatArray, rot: FloatArray,

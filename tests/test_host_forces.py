@@ -130,9 +130,11 @@ def test_cost_is_optimal_against_an_exact_enumeration(method: Method, n: int, sh
     res = dist.solve(acc, theta_rad=theta)
     assert res.ok and res.forces_n is not None
     p, nrm, inertia = known_contacts(n, shape, theta)
-    check_equilibrium_and_cones(res.forces_n, p, nrm, acc, inertia, 0.8, dist.f_min_n, 10.0)
+    assert res.cone_margin == dist.cone_margin == 0.3  # feasible inside the reduced cones
+    mu = 0.8 * (1.0 - dist.cone_margin)  # the cone the set-points keep inside
+    check_equilibrium_and_cones(res.forces_n, p, nrm, acc, inertia, mu, dist.f_min_n, 10.0)
     wrench = np.array([M * acc[0] - M * G[0], M * acc[1] - M * G[1], inertia * acc[2]])
-    ref = reference_optimum(p, nrm, wrench, 0.8, dist.f_min_n, 10.0, method is Method.QP)
+    ref = reference_optimum(p, nrm, wrench, mu, dist.f_min_n, 10.0, method is Method.QP)
     f = res.forces_n
     mine = float(np.sum(f * f)) if method is Method.QP else float(np.sum(f * nrm))
     assert mine == pytest.approx(ref, rel=1e-6, abs=1e-7)  # two-sided: the reference is exact
@@ -168,16 +170,25 @@ def vertex_min(direction: np.ndarray, p: np.ndarray, nrm: np.ndarray, mu: float,
 
 
 @pytest.mark.parametrize("method", [Method.QP, Method.LP])
-@pytest.mark.parametrize(("mu", "feasible"), [(0.048, False), (0.020, False), (0.050, True)])
-def test_friction_threshold_two_fingers(method: Method, mu: float, feasible: bool) -> None:
-    """Two horizontal fingers hold a disc against gravity iff 2 mu F_max >= m g (mu >= 0.04905)."""
+@pytest.mark.parametrize(("mu", "margin", "feasible", "kept"), [
+    (0.048, 0.0, False, 0.0), (0.020, 0.0, False, 0.0), (0.050, 0.0, True, 0.0),
+    (0.048, 0.3, False, 0.0), (0.069, 0.3, True, 0.0), (0.050, 0.3, True, 0.0), (0.071, 0.3, True, 0.3),
+])
+def test_friction_threshold_two_fingers(method: Method, mu: float, margin: float, feasible: bool,
+                                        kept: float) -> None:
+    """Two horizontal fingers hold a disc against gravity iff 2 mu F_max >= m g (mu >= 0.04905); inside a
+    30 % safety margin iff 2 (1 - 0.3) mu F_max >= m g (mu >= 0.04905 / 0.7 = 0.07007). Between the two
+    the distributor falls back to the full cones (cone_margin 0 in the result)."""
     grasp = make_grasp(2, Disc(R), mass_kg=M, mu=mu)
-    dist = ForceDistributor(grasp, f_min_n=0.2, f_max_n=10.0, gravity_mps2=(0.0, -9.81), method=method)
+    dist = ForceDistributor(grasp, f_min_n=0.2, f_max_n=10.0, gravity_mps2=(0.0, -9.81), method=method,
+                            cone_margin=margin)
     res = dist.solve((0.0, 0.0, 0.0))
     p, nrm, inertia = known_contacts(2, "disc", 0.0)
+    mu_eff = (1.0 - kept) * mu
     if feasible:
         assert res.ok and res.forces_n is not None, res.message
-        check_equilibrium_and_cones(res.forces_n, p, nrm, np.zeros(3), inertia, mu, 0.2, 10.0)
+        assert res.cone_margin == kept
+        check_equilibrium_and_cones(res.forces_n, p, nrm, np.zeros(3), inertia, mu_eff, 0.2, 10.0)
         return
     assert res.status is ForceStatus.INFEASIBLE
     assert res.forces_n is None
@@ -188,13 +199,13 @@ def test_friction_threshold_two_fingers(method: Method, mu: float, feasible: boo
     required = d @ np.array([0.0, M * 9.81, 0.0])
     assert cert.required == pytest.approx(required, abs=1e-9)
     # every achievable wrench lies on the far side of the hyperplane; the required one does not
-    achievable = vertex_min(d, p, nrm, mu, 0.2, 10.0)
+    achievable = vertex_min(d, p, nrm, mu_eff, 0.2, 10.0)
     assert achievable >= cert.bound - 1e-9
     assert required < cert.bound - 1e-6
 
 
 def test_lowered_force_limit_of_one_finger_is_respected() -> None:
-    dist = ForceDistributor(make_grasp(3), gravity_mps2=(0.0, -9.81))
+    dist = ForceDistributor(make_grasp(3), gravity_mps2=(0.0, -9.81), f_min_n=0.2, cone_margin=0.0)
     res = dist.solve((0.0, 0.5, 0.0), f_max_n=[10.0, 0.5, 10.0])
     assert res.ok and res.forces_n is not None
     p, nrm, inertia = known_contacts(3, "disc", 0.0)
@@ -221,7 +232,7 @@ def test_inactive_finger_carries_nothing_and_single_finger_cannot_hold() -> None
 
 
 def test_two_of_three_fingers_with_one_lost() -> None:
-    dist = ForceDistributor(make_grasp(3), gravity_mps2=None)
+    dist = ForceDistributor(make_grasp(3), gravity_mps2=None, f_min_n=0.2, cone_margin=0.0)
     res = dist.solve((0.2, 0.0, 0.0), active=[True, True, False])
     assert res.ok and res.forces_n is not None
     np.testing.assert_array_equal(res.forces_n[2], [0.0, 0.0])
@@ -238,6 +249,8 @@ def test_two_of_three_fingers_with_one_lost() -> None:
     ({"f_min_n": -1.0}, "f_min_n"),
     ({"f_max_n": [1.0, 2.0]}, "f_max_n"),
     ({"gravity_mps2": (0.0, math.nan)}, "gravity_mps2"),
+    ({"cone_margin": 1.0}, "cone_margin"),
+    ({"cone_margin": -0.1}, "cone_margin"),
 ])
 def test_bad_arguments_name_the_field(kwargs: dict[str, object], match: str) -> None:
     with pytest.raises(ValueError, match=match):
@@ -280,15 +293,16 @@ def test_actuator_torque_limit_binds_and_keeps_equilibrium(method: Method) -> No
     qs = [knuckle_configuration(t) for t in grasp.tip_targets((0.0, 0.0, 0.0))]
     acc = np.array([2.0, 1.0, 300.0])
     p, nrm, inertia = known_contacts(3, "disc", 0.0)
-    free = ForceDistributor(grasp, gravity_mps2=(0.0, -9.81), method=method).solve(acc)
+    paper = {"f_min_n": 0.2, "cone_margin": 0.0}  # the figures above are for the paper's cone and squeeze
+    free = ForceDistributor(grasp, gravity_mps2=(0.0, -9.81), method=method, **paper).solve(acc)
     assert free.ok and free.forces_n is not None
     assert np.max(np.abs(joint_torques(grasp, qs, free.forces_n))) > 0.052
-    limited = ForceDistributor(grasp, gravity_mps2=(0.0, -9.81), method=method, tau_max_nm=0.05)
+    limited = ForceDistributor(grasp, gravity_mps2=(0.0, -9.81), method=method, tau_max_nm=0.05, **paper)
     res = limited.solve(acc, joint_angles_rad=qs)
     assert res.ok and res.forces_n is not None, res.message
     assert np.max(np.abs(joint_torques(grasp, qs, res.forces_n))) <= 0.05 + 1e-9
     check_equilibrium_and_cones(res.forces_n, p, nrm, acc, inertia, 0.8, limited.f_min_n, 10.0)
-    tight = ForceDistributor(grasp, gravity_mps2=(0.0, -9.81), method=method, tau_max_nm=0.02)
+    tight = ForceDistributor(grasp, gravity_mps2=(0.0, -9.81), method=method, tau_max_nm=0.02, **paper)
     bad = tight.solve(acc, joint_angles_rad=qs)
     assert bad.status is ForceStatus.INFEASIBLE and bad.forces_n is None
     assert bad.certificate is not None and bad.certificate.violation > 0
@@ -326,13 +340,40 @@ def test_any_grasp_either_balances_inside_the_cones_or_proves_it_cannot(
         dist = ForceDistributor(grasp, f_min_n=0.2, f_max_n=f_max, gravity_mps2=(0.0, -9.81), method=method)
         res = dist.solve(accel, theta_rad=theta)
         statuses.append(res.status)
+        mu_eff = (1.0 - res.cone_margin) * mu  # the cones the result keeps inside (full ones if infeasible)
         if res.ok:
             assert res.forces_n is not None
-            check_equilibrium_and_cones(res.forces_n, p, nrm, accel, grasp.inertia, mu, 0.2, f_max)
+            check_equilibrium_and_cones(res.forces_n, p, nrm, accel, grasp.inertia, mu_eff, 0.2, f_max)
         else:
             assert res.status is ForceStatus.INFEASIBLE, res.message
             assert res.forces_n is None and res.certificate is not None
             d = np.array(res.certificate.direction)
-            assert vertex_min(d, p, nrm, mu, 0.2, f_max) >= res.certificate.bound - 1e-7
+            assert vertex_min(d, p, nrm, mu_eff, 0.2, f_max) >= res.certificate.bound - 1e-7
             assert d @ wrench < res.certificate.bound
     assert statuses[0] is statuses[1]
+
+
+@pytest.mark.parametrize("method", [Method.QP, Method.LP])
+def test_two_fingers_120_degrees_apart_fall_back_to_the_full_cone(method: Method) -> None:
+    """Two contacts of a disc 120 degrees apart hold it at rest (no gravity) only with F_1 = -F_3 along
+    the chord between them, which makes 30 degrees with each normal: |t.F| / n.F = tan 30 = 0.577. That
+    is inside mu = 0.8 but outside the 30 % margin's 0.56: the distributor uses the full cones and says so;
+    with a 25 % margin (0.6) the reduced cones suffice."""
+    grasp = make_grasp(3, Disc(R), mass_kg=M, mu=0.8)
+    p, nrm, _ = known_contacts(3, "disc", 0.0)
+    for margin, kept in ((0.3, 0.0), (0.25, 0.25)):
+        dist = ForceDistributor(grasp, gravity_mps2=None, method=method, cone_margin=margin)
+        res = dist.solve((0.0, 0.0, 0.0), active=[False, True, True])
+        assert res.ok and res.forces_n is not None, res.message
+        assert res.cone_margin == kept
+        assert ("full cones" in res.message) is (kept == 0.0)
+        f = res.forces_n
+        np.testing.assert_allclose(f[1] + f[2], [0.0, 0.0], atol=1e-9)
+        chord = (p[2] - p[1]) / np.linalg.norm(p[2] - p[1])
+        assert abs(float(f[1] @ np.array([-chord[1], chord[0]]))) < 1e-9  # along the chord
+        for i in (1, 2):
+            t = np.array([-nrm[i][1], nrm[i][0]])
+            assert abs(f[i] @ t) / (f[i] @ nrm[i]) == pytest.approx(math.tan(math.radians(30)), abs=1e-7)
+    tight = ForceDistributor(make_grasp(3, Disc(R), mass_kg=M, mu=0.5), gravity_mps2=None, method=method)
+    bad = tight.solve((0.0, 0.0, 0.0), active=[False, True, True])  # tan 30 > 0.5: no cone holds it
+    assert bad.status is ForceStatus.INFEASIBLE and bad.certificate is not None

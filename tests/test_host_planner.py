@@ -182,11 +182,11 @@ def test_no_operational_finger_releases_and_bad_input_says_what() -> None:
 
 
 def test_actuator_torque_limit_turns_a_fast_spin_into_a_slower_replan() -> None:
-    """A 1 rad spin in 0.2 s (peak 577 rad/s^2) needs more joint torque than 0.04 N*m somewhere along
-    the way but holding still needs less: with the torque rows the planner slows the motion down
-    (REPLAN, 0 < scale < 1); without them it goes on unchanged."""
+    """A 1 rad spin in 0.2 s (peak 577 rad/s^2) needs more joint torque than 0.045 N*m somewhere along
+    the way but holding still (with the default 0.5 N squeeze) needs less: with the torque rows the
+    planner slows the motion down (REPLAN, 0 < scale < 1); without them it goes on unchanged."""
     grasp = make_grasp(3, Disc(0.025), mass_kg=M)
-    dist = ForceDistributor(grasp, gravity_mps2=GRAVITY_MPS2, tau_max_nm=0.04)
+    dist = ForceDistributor(grasp, gravity_mps2=GRAVITY_MPS2, tau_max_nm=0.045)
     qs = [knuckle_configuration(t) for t in grasp.tip_targets((0.0, 0.0, 0.0))]
     fingers = [FingerStatus(FingerState.OPERATIONAL, q) for q in qs]
     traj = Line((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 0.2)
