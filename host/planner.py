@@ -49,6 +49,11 @@ BLOCKED_F_MAX_N = 5.0
 """Normal-force limit of a finger with a blocked joint after a fault, N (half the nominal 10 N)."""
 MIN_SCALE = 0.05
 """Below this motion scale a re-plan is not worth it: HOLD instead."""
+CONTACT_STIFFNESS_NPM = 2.0e4
+"""Nominal normal stiffness of a fingertip contact, N/m (the pad's rating; the plant's ContactParams
+default). Each tip target is set ``F_n / k`` inside the surface along the inward normal: the depth at which
+the tip exerts its set-point normal force F_n, so that the MCU's position loop does not pull the tip back
+out against its own force feed-forward (the virtual target of impedance control)."""
 
 
 class PlannerError(ValueError):
@@ -228,14 +233,29 @@ class Setpoints:
 def setpoints(grasp: Grasp, plan: Trajectory, t_s: float, distributor: ForceDistributor,
               active: Sequence[bool] | None = None, f_max_n: Sequence[float] | None = None,
               joint_angles_rad: Sequence[Sequence[float] | None] | None = None,
-              blocked: Sequence[Sequence[bool]] | None = None) -> Setpoints:
+              blocked: Sequence[Sequence[bool]] | None = None,
+              contact_stiffness_npm: float | None = CONTACT_STIFFNESS_NPM) -> Setpoints:
     """The commands of one host tick at time ``t_s`` of ``plan``: tip targets from the pose, forces from
-    the acceleration (see ``ForceDistributor.solve``), both in the fingers' base frames."""
+    the acceleration (see ``ForceDistributor.solve``), both in the fingers' base frames.
+
+    Each tip target is the contact point moved ``F_n / contact_stiffness_npm`` along the inward normal
+    (F_n: the set-point's normal component, N): where a tip exerting F_n sits in a compliant contact, so
+    that the MCU's position loop and its force feed-forward agree (None: the contact points themselves).
+    The tangential component gets no offset: the stick spring's deflection depends on where each contact
+    was anchored, not on the set-point."""
     s = plan.sample(t_s)
     res = distributor.solve(s.acc, theta_rad=float(s.pose[2]), f_max_n=f_max_n, active=active,
                             joint_angles_rad=joint_angles_rad, blocked=blocked)
     forces = np.zeros((grasp.n_fingers, 2)) if res.forces_n is None else grasp.vectors_to_local(res.forces_n)
-    return Setpoints(float(t_s), grasp.tip_targets(s.pose), forces, res)
+    targets = grasp.tip_targets(s.pose)
+    if contact_stiffness_npm is not None:
+        if not (math.isfinite(contact_stiffness_npm) and contact_stiffness_npm > 0.0):
+            raise PlannerError(
+                f"setpoints contact_stiffness_npm: expected a finite number > 0, got {contact_stiffness_npm!r}"
+            )
+        nrm = grasp.vectors_to_local(grasp.normals_world(s.pose))  # inward normals, base frames
+        targets = targets + nrm * (np.sum(forces * nrm, axis=1, keepdims=True) / contact_stiffness_npm)
+    return Setpoints(float(t_s), targets, forces, res)
 
 
 def _names(idx: Sequence[int]) -> str:

@@ -89,7 +89,10 @@ def test_fixture_holds_the_disc_until_every_finger_is_operational_then_the_grasp
     print(f"\ngravity: fixture released at tick {plant.fixture_released_tick} (all operational at {k_op}); "
           f"disc within {worst * 1e3:.2f} mm of its plan, mean y error {err[:, 1].mean() * 1e3:.2f} mm")
     assert worst <= SAG_MAX_M
-    assert err[~held, 1].mean() < 0.0, "the error is a sag: the disc hangs below its plan"
+    # no sag left: the tip targets sit at the depth where each contact gives its set-point force (planner
+    # CONTACT_STIFFNESS_NPM), so the disc is not pushed down until the position loops balance its weight
+    # (measured mean y error -0.36 mm over the carry before, +0.04 mm after)
+    assert abs(err[~held, 1].mean()) < 1e-4
     # the carry happened: the disc ends near the end of the line, above where it started
     assert r.summaries["plant"].final_object_pose[1] > 0.5 * sc.trajectory.delta[1]
     # no false alarm: no blocked joint, no fault on any finger, no coordinator decision
@@ -97,6 +100,45 @@ def test_fixture_holds_the_disc_until_every_finger_is_operational_then_the_grasp
         bad = [(t, v) for t, v in r.statuses(f, proto) if int(v["BlockedMask"] or 0) or int(v["Faults"] or 0)]
         assert not bad, f"finger {f}: {bad[:1]}"
     assert not r.summaries["host"].decisions
+
+
+def test_the_carried_disc_stays_within_0_2_mm_rms_of_its_plan_without_slipping(
+    gravity: tuple[Scenario, SystemRun]
+) -> None:
+    """Issue 18's goal, from the plant's truth: the disc's position RMS error against the plan (minimum-jerk
+    line written out above) at most 0.2 mm once the fixture let go (measured 0.415 mm before the friction
+    margin, the 0.5 N squeeze and the contact-depth targets, 0.046 mm after). The grasp is why: the forces the
+    tips really exert balance the disc's weight (sum F = m g within what its acceleration needs), every
+    contact stays loaded and inside its friction cone with room to spare, and none slips after the release
+    settles (before: 45 and 35 slip ticks on fingers 1 and 3, |t.F| / n.F at 0.79 of mu = 0.8)."""
+    sc, r = gravity
+    plant = r.summaries["plant"]
+    truth = [rec for rec in plant.truth if rec.tick >= plant.fixture_released_tick]
+    _ticks, err = pose_errors(r, sc)
+    after = err[-len(truth):]
+    rms = float(np.sqrt(np.mean(np.sum(after**2, axis=1))))
+    print(f"\ngravity: object RMS error {rms * 1e3:.3f} mm after the release")
+    assert rms <= 2e-4
+    m, mu = sc.object.mass_kg, sc.object.friction
+    settled = [rec for rec in truth if rec.time_s >= 0.3]
+    slips = sum(sum(rec.slipping) for rec in settled)
+    assert slips <= 3, f"{slips} slipping contact-ticks after 0.3 s"
+    for rec in settled:
+        f = np.array(rec.force_on_object_w_N)
+        if sc.trajectory.start_s <= rec.time_s <= sc.trajectory.end_s:
+            continue  # carried: the sum is m (a - g), and a is not in the record
+        np.testing.assert_allclose(f.sum(axis=0), [0.0, m * 9.81], atol=0.02)  # at rest: the weight, N
+    ratios = []
+    for rec in settled:
+        c = np.array(rec.object_pose[:2])
+        for tip, fi in zip(rec.tips_w_m, rec.force_on_object_w_N, strict=True):
+            n = (c - np.array(tip)) / np.linalg.norm(c - np.array(tip))  # the disc's inward normal at the tip
+            fn, ft = float(np.dot(fi, n)), float(np.dot(fi, [-n[1], n[0]]))
+            assert fn > 0.2, "every contact stays loaded"
+            ratios.append(abs(ft) / fn)
+    print(f"gravity: |t.F| / n.F at most {max(ratios):.3f} (mu = {mu}), 95th percentile "
+          f"{np.percentile(ratios, 95):.3f}")
+    assert np.percentile(ratios, 95) < 0.9 * mu
 
 
 def test_without_the_fixture_the_disc_falls_onto_the_lower_fingers_at_boot(

@@ -197,10 +197,14 @@ def test_actuator_torque_limit_turns_a_fast_spin_into_a_slower_replan() -> None:
     assert "no feasible force distribution" in d.reason
 
 
-def test_tick_setpoints_are_the_world_forces_and_contacts_seen_from_each_base() -> None:
+@pytest.mark.parametrize("stiffness", [None, 2.0e4, 5.0e3])
+def test_tick_setpoints_are_the_world_forces_and_contacts_seen_from_each_base(stiffness: float | None) -> None:
+    """Forces: the world distribution in each base frame. Targets: each contact point, pressed F_n / k along
+    its inward normal (the disc's: from the contact towards the centre) into a contact of stiffness k, the
+    depth at which a compliant contact gives the set-point's normal force F_n (None: on the surface)."""
     grasp, dist = setup()
     traj = Line((0.0, 0.0, 0.0), (0.01, 0.005, 0.2), 1.0)
-    sp = setpoints(grasp, traj, 0.4, dist)
+    sp = setpoints(grasp, traj, 0.4, dist, contact_stiffness_npm=stiffness)
     assert sp.result.ok and sp.result.forces_n is not None
     pose = traj.sample(0.4).pose
     rot = np.array([[math.cos(pose[2]), -math.sin(pose[2])], [math.sin(pose[2]), math.cos(pose[2])]])
@@ -210,8 +214,19 @@ def test_tick_setpoints_are_the_world_forces_and_contacts_seen_from_each_base() 
         x_axis, y_axis = np.array([math.cos(h), -math.sin(h)]), np.array([math.sin(h), math.cos(h)])
         np.testing.assert_allclose(f_local[0] * x_axis + f_local[1] * y_axis, f_world, atol=1e-12)
         contact = pose[:2] + rot @ np.asarray(c.point_m)
-        np.testing.assert_allclose(np.asarray(b.position_m) + tip[0] * x_axis + tip[1] * y_axis, contact,
-                                   atol=1e-12)
+        inward = (pose[:2] - contact) / np.linalg.norm(pose[:2] - contact)
+        depth = 0.0 if stiffness is None else float(f_world @ inward) / stiffness
+        assert stiffness is None or 1e-6 < depth < 1e-3  # a loaded contact: micrometres deep
+        np.testing.assert_allclose(np.asarray(b.position_m) + tip[0] * x_axis + tip[1] * y_axis,
+                                   contact + depth * inward, atol=1e-12)
     lost = setpoints(grasp, traj, 0.4, dist, active=[True, False, False])  # one finger cannot hold it
     assert not lost.result.ok
     np.testing.assert_array_equal(lost.forces_local_n, np.zeros((3, 2)))
+
+
+def test_setpoints_name_a_bad_contact_stiffness() -> None:
+    grasp, dist = setup()
+    traj = Line((0.0, 0.0, 0.0), (0.01, 0.0, 0.0), 1.0)
+    for bad in (0.0, -1.0, math.inf):
+        with pytest.raises(PlannerError, match="contact_stiffness_npm"):
+            setpoints(grasp, traj, 0.4, dist, contact_stiffness_npm=bad)
