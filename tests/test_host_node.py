@@ -25,7 +25,9 @@ from cangrip.dbc.transport import make_bus
 from cangrip.firmware_py.kinematics import solve
 from cangrip.hil_sim.geometry import initial_configurations, stops_from_scenario
 from cangrip.hil_sim.scenario import Scenario, Trajectory
+from cangrip.host.forces import CONE_MARGIN, F_MIN_N
 from cangrip.host.node import DECIDE_TOL_M, HostNode, HostSummary
+from cangrip.host.planner import CONTACT_STIFFNESS_NPM
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
 
@@ -228,6 +230,18 @@ def cmds(f: SimFinger, base: str | None = None) -> list[tuple[int, str, dict[str
     return [c for c in f.commands if base is None or c[1] == base]
 
 
+def pressed_targets(f: SimFinger) -> list[tuple[int, float, float]]:
+    """(tick, X, Y) of each TipTarget a finger got, less the contact depth of that tick's ForceSetpoint: the
+    host sets a target F_n / k inside the surface (planner.CONTACT_STIFFNESS_NPM), along the inward normal,
+    which is the local +y axis of these bases as long as the object does not turn."""
+    forces = {t: v for t, _, v in cmds(f, "ForceSetpoint")}
+    out = []
+    for t, _, v in cmds(f, "TipTarget"):
+        fy = float(forces[t]["Fy"] or 0.0) if t in forces else 0.0
+        out.append((t, float(v["X"] or 0.0), float(v["Y"] or 0.0) - fy / CONTACT_STIFFNESS_NPM))
+    return out
+
+
 def node_events(s: HostSummary, kind: str, finger: int | None = None) -> list[object]:
     return [e for e in s.events if e.kind == kind and (finger is None or e.finger == finger)]
 
@@ -308,15 +322,18 @@ async def test_targets_and_forces_follow_the_trajectory_and_balance_it(vchannel:
         for i in range(3):
             tt, ff = tips[i + 1].values, frc[i + 1].values
             assert tt["Phi"] is None
-            assert (tt["X"], tt["Y"]) == pytest.approx(tuple(want[i]), abs=6e-6), f"tick {k} finger {i + 1}"
             _, ex, ey, a = axes(i, 3)
             fw = float(ff["Fx"] or 0.0) * ex + float(ff["Fy"] or 0.0) * ey  # world force on the object
             p_obj = R_DISC * np.array([math.cos(a), math.sin(a)])
             p = np.array([c * p_obj[0] - s * p_obj[1], s * p_obj[0] + c * p_obj[1]])
             n_in = -p / R_DISC
             t_dir = np.array([-n_in[1], n_in[0]])
-            assert fw @ n_in >= 0.2 - 2e-3  # the squeeze
-            assert abs(fw @ t_dir) <= 0.8 * (fw @ n_in) + 2e-3  # inside the friction cone
+            # the contact point, pressed F_n / k along the inward normal (in the finger's base frame)
+            depth = float(fw @ n_in) / CONTACT_STIFFNESS_NPM
+            target = want[i] + depth * np.array([n_in @ ex, n_in @ ey])
+            assert (tt["X"], tt["Y"]) == pytest.approx(tuple(target), abs=6e-6), f"tick {k} finger {i + 1}"
+            assert fw @ n_in >= F_MIN_N - 2e-3  # the squeeze
+            assert abs(fw @ t_dir) <= (1.0 - CONE_MARGIN) * 0.8 * (fw @ n_in) + 2e-3  # inside the margin
             F += fw
             moment += p[0] * fw[1] - p[1] * fw[0]
         # Newton-Euler with gravity along -y: sum F = m a - m g, sum p x F = I theta''
@@ -431,8 +448,8 @@ async def test_blocked_joint_gets_the_decision_the_reachable_set_gives(
     assert d.f_max_n[0] == pytest.approx(5.0) and d.f_max_n[1] == pytest.approx(10.0)
     if action == "replan":
         assert s_star - 2e-3 <= d.scale <= s_star + 1e-9
-    tips = [(t, v) for t, b, v in cmds(run.fingers[0], "TipTarget") if t > d.tick]
-    last_y = float(tips[-1][1]["Y"] or 0.0)  # finger 1's target at the end (after the move)
+    tips = [(t, y) for t, _, y in pressed_targets(run.fingers[0]) if t > d.tick]
+    last_y = tips[-1][1]  # finger 1's target at the end (after the move), on the surface
     want_dx = {"continue": dx, "replan": s_star * dx, "hold": 0.0}[action]
     assert last_y - 0.06 == pytest.approx(want_dx, abs={"replan": 2e-3 * dx + 1e-5}.get(action, 1e-5))
 
@@ -454,10 +471,10 @@ async def test_hold_keeps_the_object_where_it_was_measured(vchannel: str, anchor
     assert d.action == "hold", d.reason
     want = expected_targets(np.array(measured if anchor == "measured" else (0.0, 0.0, 0.0)), 3)
     for i, f in enumerate(run.fingers):
-        tips = [v for t, b, v in f.commands if b == "TipTarget" and t > d.tick]
+        tips = [(x, y) for t, x, y in pressed_targets(f) if t > d.tick]
         assert tips
-        for v in tips:
-            assert (v["X"], v["Y"]) == pytest.approx(tuple(want[i]), abs=6e-6)
+        for xy in tips:
+            assert xy == pytest.approx(tuple(want[i]), abs=6e-6)
     assert run.summary.max_pose_error_m == pytest.approx(1e-4, abs=1e-5)
 
 
@@ -505,8 +522,8 @@ async def test_realtime_decides_off_the_loop_and_keeps_streaming(vchannel: str) 
     for k, batch in run.batches.items():
         if k >= 20:
             assert {a.finger for a in batch if a.base == "TipTarget"} == {1, 2, 3}, k
-    last = [v for t, b, v in run.fingers[0].commands if b == "TipTarget"][-1]
-    assert float(last["Y"] or 0.0) == pytest.approx(0.06, abs=1e-5)  # held: the object never moved
+    last = pressed_targets(run.fingers[0])[-1]
+    assert last[2] == pytest.approx(0.06, abs=1e-5)  # held: the object never moved
     assert run.summary.frozen_ticks >= 1
 
 
