@@ -48,6 +48,13 @@ class EstimatorConfig:
     :param gate_sigma: innovation gate, Mahalanobis distance (σ units).
     :param max_rejects: consecutive rejected (and mutually inconsistent) readings that raise SENSOR_FAULT.
     :param reacquire_n: consecutive rejected readings on a line that re-initialise the filter (>= 3).
+    :param reacquire_accel_rad_s2: how far a genuine joint's acceleration may differ from the model's
+        over one tick while the readings still count as consistent (rad/s²): the re-acquisition's line test
+        allows each second difference ``reacquire_accel_rad_s2·dt²`` beyond the noise's 5σ, after
+        subtracting the model's known input. An impact or a contact lost, and the actuator's current-loop
+        lag on a torque reversal, make the model miss by up to about 140 rad/s² (measured on
+        hil_sim/scenarios/avoid.yaml, finger 2 at 2.33-2.36 s); 500 rad/s² gives 8 mrad at 4 ms, 50 times
+        below the alternating 0.41 rad of a jumping encoder.
     :param init_vel_var: initial velocity variance, (rad/s)².
     """
 
@@ -58,6 +65,7 @@ class EstimatorConfig:
     gate_sigma: float = 5.0
     max_rejects: int = 5
     reacquire_n: int = 3
+    reacquire_accel_rad_s2: float = 500.0
     init_vel_var: float = 1.0
 
     def accel_var(self) -> float:
@@ -182,6 +190,7 @@ class JointKalman:
         self.reacquired_total = 0
         self.sensor_fault = False
         self._rejected: list[float] = []
+        self._rejected_accel: list[float] = []  # the known input over the tick that ended at each rejected reading
         if angle0_rad is not None:
             self._init(angle0_rad)
 
@@ -194,26 +203,35 @@ class JointKalman:
         self.sensor_fault = False
         self.consecutive_rejects = 0
         self._rejected.clear()
+        self._rejected_accel.clear()
         self.initialised = False
         if angle_rad is not None and math.isfinite(angle_rad):
             self._init(angle_rad)
 
     def _reacquire(self) -> bool:
-        """Re-initialise on the last ``reacquire_n`` rejected readings if they lie on a line."""
+        """Re-initialise on the last ``reacquire_n`` rejected readings if they agree with each other: each
+        second difference is the model's known input (dt²·(a_k + a_{k+1})/2) within the noise's gate plus
+        ``reacquire_accel_rad_s2·dt²`` (a genuine motion the model did not predict is smooth, a jumping
+        encoder is not)."""
         n = self.cfg.reacquire_n
         if len(self._rejected) < n:
             return False
         z = self._rejected[-n:]
+        a = self._rejected_accel[-n:]
         r = self.cfg.r_var()
-        second = max(abs(z[i + 2] - 2.0 * z[i + 1] + z[i]) for i in range(n - 2))
-        if second > self.cfg.gate_sigma * math.sqrt(6.0 * r):
-            return False
         dt = self.cfg.dt_s
-        vel = (z[-1] - z[-3]) / (2.0 * dt)  # central difference: variance r / (2 dt²)
+        second = max(abs(z[i + 2] - 2.0 * z[i + 1] + z[i] - 0.5 * dt * dt * (a[i + 1] + a[i + 2]))
+                     for i in range(n - 2))
+        if second > self.cfg.gate_sigma * math.sqrt(6.0 * r) + self.cfg.reacquire_accel_rad_s2 * dt * dt:
+            return False
+        # the velocity at the last reading: the central difference (variance r / (2 dt²)) carried over the
+        # known input: x2 - x0 = 2 dt v0 + dt² (3 a1 + a2) / 2 and v2 = v0 + dt (a1 + a2)
+        vel = (z[-1] - z[-3]) / (2.0 * dt) + dt * (0.25 * a[-2] + 0.75 * a[-1])
         self.core.set(z[-1], vel, r, r / (2.0 * dt), r / (2.0 * dt * dt) + self.cfg.accel_var() * dt)
         self.reacquired_total += 1
         self.consecutive_rejects = 0
         self._rejected.clear()
+        self._rejected_accel.clear()
         return True
 
     @property
@@ -248,6 +266,7 @@ class JointKalman:
             self.consecutive_rejects += 1
             self.rejected_total += 1
             self._rejected.append(z_rad)
+            self._rejected_accel.append(accel_rad_s2)
             if self._reacquire():
                 return JointUpdate(self.angle_rad, self.velocity_rad_s, False, d, self.sensor_fault)
             if self.consecutive_rejects >= self.cfg.max_rejects:
@@ -256,6 +275,7 @@ class JointKalman:
         core.update(z_rad)
         self.consecutive_rejects = 0
         self._rejected.clear()
+        self._rejected_accel.clear()
         return JointUpdate(self.angle_rad, self.velocity_rad_s, True, d, self.sensor_fault)
 
 
