@@ -51,10 +51,12 @@ class EstimatorConfig:
     :param reacquire_accel_rad_s2: how far a genuine joint's acceleration may differ from the model's
         over one tick while the readings still count as consistent (rad/s²): the re-acquisition's line test
         allows each second difference ``reacquire_accel_rad_s2·dt²`` beyond the noise's 5σ, after
-        subtracting the model's known input. An impact or a contact lost, and the actuator's current-loop
-        lag on a torque reversal, make the model miss by up to about 140 rad/s² (measured on
-        hil_sim/scenarios/avoid.yaml, finger 2 at 2.33-2.36 s); 500 rad/s² gives 8 mrad at 4 ms, 50 times
-        below the alternating 0.41 rad of a jumping encoder.
+        subtracting the model's known input. The actuator's current-loop lag on a torque reversal (not in
+        the MCU's model) and a contact made or lost within the tick make the model miss by up to 163 rad/s²
+        on single ticks (measured: hil_sim/scenarios/avoid.yaml finger 2 at 2.33-2.36 s, tests/reliability
+        host_hang finger 3 at 1.23-1.26 s), about 130 rad/s² over two (what a second difference sees):
+        150 rad/s² adds 2.4 mrad at 4 ms (4.2 mrad with the noise's 1.8), 20 times below the second difference
+        of an encoder alternating ±0.05 rad.
     :param init_vel_var: initial velocity variance, (rad/s)².
     """
 
@@ -65,7 +67,7 @@ class EstimatorConfig:
     gate_sigma: float = 5.0
     max_rejects: int = 5
     reacquire_n: int = 3
-    reacquire_accel_rad_s2: float = 500.0
+    reacquire_accel_rad_s2: float = 150.0
     init_vel_var: float = 1.0
 
     def accel_var(self) -> float:

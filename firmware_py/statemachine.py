@@ -125,6 +125,9 @@ def check_config(cfg: McuConfig, dt_s: float = DEFAULT_DT_S) -> str:
         return f"host_period_s: must be > 0 s, got {cfg.host_period_s}"
     if not math.isclose(cfg.estimator.dt_s, dt_s, rel_tol=1e-9):
         return f"estimator.dt_s: {cfg.estimator.dt_s} s differs from the control tick {dt_s} s"
+    ra = cfg.estimator.reacquire_accel_rad_s2
+    if not (math.isfinite(ra) and ra >= 0.0):
+        return f"estimator.reacquire_accel_rad_s2: must be a finite acceleration >= 0 rad/s^2, got {ra}"
     if not (math.isfinite(cfg.watchdog_timeout_s) and cfg.watchdog_timeout_s > 0.0):
         return f"watchdog_timeout_s: must be > 0 s, got {cfg.watchdog_timeout_s}"
     if not 0.0 < cfg.hold_fraction <= 1.0:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -147,3 +148,54 @@ def test_known_acceleration_input_keeps_a_fast_manoeuvre_inside_the_gate() -> No
 def test_wrong_number_of_readings_is_a_one_line_error() -> None:
     with pytest.raises(ValueError, match="expected 3 encoder angles"):
         JointEstimator().step([0.1, 0.2])
+
+
+#: avoid.yaml, finger 2 joint 2 at 2.332-2.368 s: the plant's true acceleration over each tick (its velocity
+#: difference) and the MCU model's known input for that tick (rad/s²): the torque saturating and reversing
+#: every tick while the tip hits the disc and leaves it; the model misses by up to 135 rad/s²
+AVOID_TRUE = (282.0, 282.0, 49.0, -209.0, 45.0, -336.0, -451.0, -43.0, 369.0, 137.0)
+AVOID_MODEL = (420.0, 322.0, -68.0, -344.0, 127.0, -463.0, -464.0, 59.0, 444.0, 68.0)
+
+
+@pytest.mark.parametrize("backend", [KalmanBackend.SCALAR, KalmanBackend.FILTERPY])
+def test_abrupt_genuine_motion_the_model_misses_is_reacquired_not_a_jump(backend: KalmanBackend) -> None:
+    """A still joint driven through the accelerations measured on avoid.yaml, the model's input off by up
+    to 135 rad/s²: the gate rejects some readings, they agree with each other, the filter re-acquires and
+    ends on the true angle and velocity (exact kinematics under each tick's constant acceleration)."""
+    rng = np.random.default_rng(9)
+    kf = JointKalman(CFG, angle0_rad=0.2, backend=backend)
+    q, v = 0.2, 0.0
+    for _ in range(100):
+        assert kf.step(encoder(q, rng)).accepted
+    accels = list(zip(AVOID_TRUE, AVOID_MODEL, strict=True)) + [(0.0, 0.0)] * 40
+    for a_true, a_model in accels:
+        q, v = q + v * DT + 0.5 * a_true * DT * DT, v + a_true * DT
+        assert not kf.step(encoder(q, rng), a_model).sensor_fault
+    assert kf.rejected_total > 0 and kf.reacquired_total >= 1
+    assert abs(kf.angle_rad - q) < 5 * math.sqrt(CFG.r_var())
+    assert abs(kf.velocity_rad_s - v) < 0.1  # about 4 sigma of the velocity estimate noise
+    # a straight-line test (second differences within the noise's 5 sigma, no known input) could never
+    # re-acquire here: the true second differences are up to 7 mrad
+    assert max(abs(a) for a in AVOID_TRUE) * DT * DT > CFG.gate_sigma * math.sqrt(6.0 * CFG.r_var())
+
+
+@pytest.mark.parametrize("jump", [0.05, 0.41])
+def test_an_alternating_jump_is_still_a_sensor_fault_with_the_allowance(jump: float) -> None:
+    """Readings off by ±jump every other tick: second differences of 2 jump, far past the 9.9 mrad the
+    re-acquisition allows (noise gate 1.9 mrad + 150 rad/s² dt² = 4.2 mrad): SENSOR_FAULT after max_rejects."""
+    rng = np.random.default_rng(10)
+    kf = JointKalman(CFG, angle0_rad=0.3)
+    for _ in range(100):
+        kf.step(encoder(0.3, rng))
+    faults = [kf.step(encoder(0.3 + (-1) ** i * jump, rng)).sensor_fault for i in range(CFG.max_rejects)]
+    assert faults == [False] * (CFG.max_rejects - 1) + [True]
+    assert kf.reacquired_total == 0
+
+
+@pytest.mark.parametrize("bad", [-1.0, math.nan, math.inf])
+def test_a_bad_reacquisition_allowance_is_refused_naming_the_field(bad: float) -> None:
+    from cangrip.firmware_py.statemachine import McuConfig, check_config
+
+    cfg = McuConfig(estimator=replace(CFG, reacquire_accel_rad_s2=bad))
+    assert check_config(cfg, DT).startswith("estimator.reacquire_accel_rad_s2: must be a finite")
+    assert check_config(McuConfig(), DT) == ""

@@ -75,6 +75,9 @@ def test_avoid_runs_clear_with_the_obstacle_and_collides_without(tmp_path: Path,
                 deepest = max(deepest, dive)
                 assert body < 0.0  # links 1 and 2 always clear of the disc
     if obstacles:
+        # no fault injected, none detected: the abrupt but genuine motion of finger 2 at 2.33-2.36 s (torque
+        # reversals while its tip hits and leaves the disc) is re-acquired by the estimator, not an encoder jump
+        assert rep.faults_injected == [] and rep.faults_detected == []
         assert rep.collisions == []
         assert deepest <= 1e-6  # no link below its tip at any host tick
         assert rep.finger(1).ik_status_counts == {"ok": 247}
