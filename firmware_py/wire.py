@@ -53,6 +53,12 @@ MIN_CONTROL_PERIOD_S = 2e-4
 MAX_CONTROL_PERIOD_S = 0.1
 #: relative agreement under which a written control period counts as the one in force (float32 carries it)
 PERIOD_REL_TOL = 1e-6
+#: the node's IK leaves a two-joint pattern for the next one of the paper's order once its two joints come
+#: within this of their singularity (σ_min of their Jacobian < IK_MIN_CONDITIONING·l, ``solve``'s
+#: ``min_conditioning``): there the joint rates that follow a moving target grow as 1/σ_min, and when the
+#: pattern runs out of reach the switch to the next one is a step in joint velocity the estimator's
+#: encoder-jump gate sees (a finger at its stretched 011 pair swung 0.5 rad in 0.1 s; docs/ik.md)
+IK_MIN_CONDITIONING = 0.25
 
 
 def control_period_of(value_s: float) -> float:
@@ -499,6 +505,7 @@ class IkBook:
                 phi=phi,
                 tol=s.ik_tol,
                 obstacles=self._obstacles(target),
+                min_conditioning=IK_MIN_CONDITIONING,
             )
         except ValueError as exc:  # malformed input: never reached with clipped angles, but never crash
             self.errors += 1

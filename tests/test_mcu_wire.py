@@ -18,6 +18,7 @@ from cangrip.firmware_py.kinematics import IKWalker, fk
 from cangrip.firmware_py.node import McuProgram, NodeConfig
 from cangrip.firmware_py.statemachine import check_config
 from cangrip.firmware_py.wire import (
+    IK_MIN_CONDITIONING,
     BlockedPolicy,
     IkBook,
     Settings,
@@ -137,7 +138,7 @@ def test_stay_policy_is_the_papers_bookkeeping_and_nearest_moves_to_the_reported
     book_stay.arm(q0)
     book_near.arm(q0)
     limits = [(S0.mcu.q_min_rad[j], S0.mcu.q_max_rad[j]) for j in range(3)]
-    walker = IKWalker(link, q0, limits=limits)
+    walker = IKWalker(link, q0, limits=limits, min_conditioning=IK_MIN_CONDITIONING)  # the node's IK
     statuses = set()
     for i in range(300):
         r = 3.3 * link * math.sqrt(rng.uniform())

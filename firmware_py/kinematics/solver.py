@@ -282,6 +282,33 @@ def _pair(ctx: _Ctx, i: int, j: int, qb: Sequence[float]) -> list[Q]:
     return out
 
 
+def _conditioning(ctx: _Ctx, q: Sequence[float], s: Sequence[int]) -> float:
+    """σ_min / l of the moving joints' Jacobian at q (2 joints; ``inf`` otherwise): how much tip motion a
+    joint step gives there. 0 at the pair's singularity (its two lever arms M3 - pivot aligned), where the
+    joint rates needed to follow a moving target grow as 1 / σ_min."""
+    if len(s) != 2:
+        return INF
+    pts = _points(q, ctx.l)
+    bx, by = _pivot(s[0], pts)
+    cx, cy = _pivot(s[1], pts)
+    ux, uy = pts[4] - bx, pts[5] - by
+    vx, vy = pts[4] - cx, pts[5] - cy
+    det = abs(ux * vy - uy * vx)
+    f = ux * ux + uy * uy + vx * vx + vy * vy
+    smax = sqrt(0.5 * (f + sqrt(max(f * f - 4.0 * det * det, 0.0))))
+    return 0.0 if smax == 0.0 else det / smax / ctx.l
+
+
+def _well_conditioned(ctx: _Ctx, cands: list[tuple[int, float, Q]], k: int, min_cond: float
+                      ) -> list[tuple[int, float, Q]]:
+    """The candidates (pattern index among the size-k patterns, ΣΔθ², q) whose moving joints keep
+    σ_min >= min_cond·l (not near their singularity); all of them when none does (or min_cond is 0)."""
+    if min_cond <= 0.0 or k != 2:
+        return cands
+    well = [c for c in cands if _conditioning(ctx, c[2], _BY_SIZE[k][c[0]]) >= min_cond]
+    return well or cands
+
+
 def _best(ctx: _Ctx, sols: list[Q]) -> tuple[float, Q] | None:
     """Smallest ΣΔθ² (first one on an exact tie)."""
     best: tuple[float, Q] | None = None
@@ -514,9 +541,11 @@ def _clear(ctx: _Ctx, q: Sequence[float], obs: Obstacles | None) -> float:
     return min(link_gaps(_points(q, ctx.l), obs, ctx.eps))
 
 
-def _choose(ctx: _Ctx, cands: list[tuple[int, float, Q]], obs: Obstacles, tie_break: str) -> Q:
+def _choose(ctx: _Ctx, cands: list[tuple[int, float, Q]], obs: Obstacles, tie_break: str, k: int = 0,
+            min_cond: float = 0.0) -> Q:
     """Among the solutions of the minimal size (pattern index in the paper's order, ΣΔθ², q): those that keep
-    the margin; else the collision-free ones; else those of the largest clearance. Then the usual rule."""
+    the margin; else the collision-free ones; else those of the largest clearance. Among them the
+    well-conditioned ones (``_well_conditioned``), then the usual rule."""
     eps = ctx.eps
     clr = [_clear(ctx, q, obs) for _, _, q in cands]
     keep = [c for c, g in zip(cands, clr, strict=True) if g >= obs.margin - eps]
@@ -525,6 +554,7 @@ def _choose(ctx: _Ctx, cands: list[tuple[int, float, Q]], obs: Obstacles, tie_br
     if not keep:
         top = max(clr)
         keep = [c for c, g in zip(cands, clr, strict=True) if g >= top]
+    keep = _well_conditioned(ctx, keep, k, min_cond)
     if tie_break == "paper":
         return min(keep, key=lambda c: (c[0], c[1]))[2]
     return min(keep, key=lambda c: c[1])[2]
@@ -730,6 +760,7 @@ def solve(
     tol: float = 1e-9,
     tie_break: str = "paper",
     obstacles: Obstacles | None = None,
+    min_conditioning: float = 0.0,
 ) -> IKResult:
     """One step of the paper's IK: the minimal motion of the free joints that puts the tip on ``target``.
 
@@ -771,6 +802,9 @@ def solve(
         raise ValueError(f"solve: tol must be finite and >= 0, got {tol}")
     if tie_break not in ("paper", "min_displacement"):
         raise ValueError(f"solve: tie_break must be 'paper' or 'min_displacement', got {tie_break!r}")
+    if not (math.isfinite(min_conditioning) and 0.0 <= min_conditioning <= 1.0):
+        raise ValueError(f"solve: min_conditioning must be in [0, 1], got {min_conditioning}")
+    guard = float(min_conditioning)
     lo, hi = _parse_limits(limits)
     p = (p0, p1, p2)
     free = [j for j, b in enumerate((b0, b1, b2)) if not b]
@@ -783,7 +817,7 @@ def solve(
         turns = tuple(TWO_PI * round(v / TWO_PI) if abs(v) > REDUCE_ABOVE_RAD else 0.0 for v in p)
         res = solve((p0 - turns[0], p1 - turns[1], p2 - turns[2]), l, (px, py),
                     limits=[(lo[j] - turns[j], hi[j] - turns[j]) for j in range(3)], blocked=(b0, b1, b2), phi=phi,
-                    tol=tol, tie_break=tie_break, obstacles=obstacles)
+                    tol=tol, tie_break=tie_break, obstacles=obstacles, min_conditioning=min_conditioning)
         q = (p[0] if res.dq[0] == 0.0 else res.q[0] + turns[0], p[1] if res.dq[1] == 0.0 else res.q[1] + turns[1],
              p[2] if res.dq[2] == 0.0 else res.q[2] + turns[2])
         return replace(res, q=q)
@@ -797,7 +831,7 @@ def solve(
     r = hypot(px, py)
     if r <= 3.0 * l + eps:
         for k in range(1, len(free) + 1):
-            found: list[tuple[float, Q]] = []
+            found: list[tuple[int, float, Q]] = []
             cands: list[tuple[int, float, Q]] = []
             for idx, s in enumerate(_BY_SIZE[k]):
                 if not fset.issuperset(s):
@@ -817,13 +851,16 @@ def solve(
                     continue
                 best = _best(ctx, sols)
                 if best is not None:
-                    if tie_break == "paper":
+                    if tie_break == "paper" and (
+                            guard == 0.0 or k != 2 or _conditioning(ctx, best[1], s) >= guard):
                         return _result("ok", ctx, best[1])
-                    found.append(best)
+                    found.append((idx, best[0], best[1]))
             if found:
-                return _result("ok", ctx, min(found, key=lambda cq: cq[0])[1])
+                found = _well_conditioned(ctx, found, k, guard)
+                key = (lambda c: (c[0], c[1])) if tie_break == "paper" else (lambda c: c[1])
+                return _result("ok", ctx, min(found, key=key)[2])
             if cands and obs is not None:
-                return _result("ok", ctx, _choose(ctx, cands, obs, tie_break), obs)
+                return _result("ok", ctx, _choose(ctx, cands, obs, tie_break, k, guard), obs)
         status = "joint_limits" if reachable_ignoring_stops(p, l, (px, py), free, eps) else "impossible_blocking"
     else:
         status = "unreachable_workspace"

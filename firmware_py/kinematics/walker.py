@@ -51,6 +51,8 @@ class IKWalker:
         limits: joint stops, as for :func:`solve`.
         tol: length tolerance relative to l.
         tie_break: "paper" or "min_displacement".
+        min_conditioning: ``solve``'s guard against a two-joint pattern near its singularity (0: the paper's
+            order as it is).
         k: the paper's step index (starts at 1, STEP 2).
         m1, m2, m3: joint points of ``q`` (m), kept from FK, never assumed equal to the target.
         history: every step tried, in order.
@@ -61,6 +63,7 @@ class IKWalker:
     limits: Sequence[Sequence[float | None] | None] | None = None
     tol: float = 1e-9
     tie_break: str = "paper"
+    min_conditioning: float = 0.0
     k: int = 1
     m1: Point = (0.0, 0.0)
     m2: Point = (0.0, 0.0)
@@ -90,6 +93,7 @@ class IKWalker:
             tol=self.tol,
             tie_break=self.tie_break,
             obstacles=obstacles,
+            min_conditioning=self.min_conditioning,
         )
         msg = MESSAGES[res.status]
         if res.status == "joint_limits":
