@@ -118,13 +118,14 @@ def _pair_solutions(q_prev: tuple[float, float, float], target: np.ndarray, pair
     return out
 
 
-def test_the_guard_leaves_a_pattern_only_for_a_well_conditioned_one() -> None:
-    """Random small target steps: the guarded answer moves as many joints as the paper's; it differs only
-    when the paper's pair is within c of its singularity and then keeps σ_min >= c·l with a pattern later in
-    the paper's order; when it keeps an ill-conditioned pair, no other pair has a well-conditioned answer."""
+def test_the_guard_leaves_a_pattern_only_for_a_better_conditioned_one() -> None:
+    """Random small target steps: the guarded answer moves as many joints as the paper's. It differs only
+    when the paper's pair is within c of its singularity, and then it is either the first pattern of the
+    paper's order that keeps σ_min >= c·l, or, when no pair's admissible answer (law of cosines, here) does,
+    the best-conditioned of them."""
     c = IK_MIN_CONDITIONING
     rng = np.random.default_rng(3)
-    changed = kept_bad = 0
+    changed = fallback = 0
     for _ in range(400):
         q = tuple(float(rng.uniform(lo + 0.05, hi - 0.05)) for lo, hi in LIMITS)
         q3 = (q[0], q[1], q[2])
@@ -139,17 +140,21 @@ def test_the_guard_leaves_a_pattern_only_for_a_well_conditioned_one() -> None:
             assert r1.q == r0.q
             continue
         assert np.linalg.norm(_tip(r1.q) - tgt) <= 1e-8 * L
-        s0 = _sigma(r0.q, _moving(r0.pattern))
-        if r1.q != r0.q:
-            changed += 1
-            assert s0 < c + 1e-9 and _sigma(r1.q, _moving(r1.pattern)) >= c - 1e-9
-            assert PAIRS.index(_moving(r1.pattern)) > PAIRS.index(_moving(r0.pattern))
-        elif s0 < c - 1e-9:
-            kept_bad += 1
-            for pair in PAIRS:
-                if pair != _moving(r0.pattern):
-                    assert all(_sigma(s, pair) < c + 1e-9 for s in _pair_solutions(q3, tgt, pair))
+        s0, s1 = _sigma(r0.q, _moving(r0.pattern)), _sigma(r1.q, _moving(r1.pattern))
+        every = {pair: [_sigma(x, pair) for x in _pair_solutions(q3, tgt, pair)] for pair in PAIRS}
+        assert s1 >= max(max(v, default=0.0) for v in every.values()) - 1e-9 or s1 >= c - 1e-9
+        if r1.q == r0.q:
+            assert s0 >= c - 1e-9 or all(g < c + 1e-9 for v in every.values() for g in v)
+            continue
+        changed += 1
+        assert s0 < c + 1e-9
+        if s1 >= c - 1e-9:  # the first well-conditioned pattern of the paper's order
+            first = next(pair for pair in PAIRS if any(g >= c - 1e-9 for g in every[pair]))
+            assert _moving(r1.pattern) == first
+        else:
+            fallback += 1
     assert changed >= 5  # the guard did something to check
+    print(f"\nguard: {changed} answers changed, {fallback} of them to the best-conditioned pair")
 
 
 def test_min_conditioning_out_of_range_is_named() -> None:

@@ -301,12 +301,21 @@ def _conditioning(ctx: _Ctx, q: Sequence[float], s: Sequence[int]) -> float:
 
 def _well_conditioned(ctx: _Ctx, cands: list[tuple[int, float, Q]], k: int, min_cond: float
                       ) -> list[tuple[int, float, Q]]:
-    """The candidates (pattern index among the size-k patterns, ΣΔθ², q) whose moving joints keep
-    σ_min >= min_cond·l (not near their singularity); all of them when none does (or min_cond is 0)."""
-    if min_cond <= 0.0 or k != 2:
+    """The candidates (pattern index among the size-k patterns, ΣΔθ², q) of the patterns whose moving
+    joints keep σ_min >= min_cond·l (not near their singularity); when none does, those of the
+    best-conditioned pattern (the smallest joint rates, and no hand-over back to a pattern nearer its
+    singularity). All of them when min_cond is 0. Decided per pattern: its elbows and representatives share
+    the pair's geometry (the same σ_min but for rounding), so the usual rule still picks among them."""
+    if min_cond <= 0.0 or k != 2 or not cands:
         return cands
-    well = [c for c in cands if _conditioning(ctx, c[2], _BY_SIZE[k][c[0]]) >= min_cond]
-    return well or cands
+    sig: dict[int, float] = {}
+    for idx, _, q in cands:
+        sig[idx] = max(sig.get(idx, 0.0), _conditioning(ctx, q, _BY_SIZE[k][idx]))
+    well = {i for i, g in sig.items() if g >= min_cond}
+    if not well:
+        top = max(sig.values())
+        well = {i for i, g in sig.items() if g >= top - 1e-9}
+    return [c for c in cands if c[0] in well]
 
 
 def _best(ctx: _Ctx, sols: list[Q]) -> tuple[float, Q] | None:
@@ -779,6 +788,10 @@ def solve(
             elbows, every admissible representative) those that keep it are preferred, then the
             collision-free ones, then the largest clearance; the tie-break applies among them. None or
             empty: exactly the choice without obstacles.
+        min_conditioning: c in [0, 1]: between the two-joint patterns, an answer whose moving joints have
+            σ_min(J) < c·l (near the pair's singularity, where following a moving target takes joint
+            steps of |Δp|/σ_min) yields to the first pattern of the order (or the smallest ΣΔθ²) that keeps
+            σ_min >= c·l, else to the best-conditioned pattern. 0 (default): the paper's choice exactly.
 
     Returns:
         An IKResult; for a target not reachable exactly, the nearest reachable configuration.
