@@ -51,8 +51,9 @@ REPLAY_S = 0.8
 #: the figures the README states for the default scenario, which both runs of the quick one must meet too
 #: (on the host: tips 0.12-0.16 mm, object pose 0.22 mm RMS)
 MAX_TIP_RMS_M, MAX_POSE_RMS_M = 0.5e-3, 0.5e-3
-#: every message kind a 3-finger run sends (all but FaultInject, which only a test harness or console sends)
-KINDS = 46
+#: every message kind a 3-finger run sends (all but FaultInject, which only a test harness or console sends,
+#: and Auth, sent only with keys): 46, with the Obstacle frame of each finger and finger 2's FaultDetail
+KINDS = 50
 READY_S = 300.0  # s: imports under software emulation are slow
 #: s to wait for candump to have written every frame of the run, or for the MCU's answer to a probe
 #: (conditions, not pauses: the waits end as soon as they are met)
