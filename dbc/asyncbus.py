@@ -339,16 +339,7 @@ class AsyncBus:
     def _sunk(self, msg: can.Message) -> None:
         """The ChannelBus's direct delivery (a sender in this loop's thread): the frame into the queue."""
         self.stats.doorbells += 1
-        q = self._rxq
-        if len(q) >= self.rx_queue_size:
-            self.stats.rx_overflow += 1
-            if self.overflow == "drop-newest":
-                return
-            q.popleft()
-        q.append(msg)
-        self.stats.received += 1
-        if len(q) > self.stats.rx_max_depth:
-            self.stats.rx_max_depth = len(q)
+        self._push(msg)
         if self._waiters:
             self._wake_one()
 
