@@ -403,6 +403,24 @@ def _instances() -> list[tuple[int, str, Msg, int | None]]:
     return sorted(items, key=lambda item: item[0])
 
 
+def _render_signal(s: Sig, fid: int, receivers: str, out: list[str], comments: list[str], vals: list[str],
+                   valtypes: list[str], attrs: list[str]) -> None:
+    """One signal's SG_ line, and its comment, value table, float type and bitfield mark (classic and FD)."""
+    maximum = s.maximum if s.maximum is not None else 2**s.length - 1
+    sign = "-" if s.signed else "+"
+    out.append(f' SG_ {s.name} : {s.start}|{s.length}@1{sign} ({_num(s.scale)},{_num(s.offset)}) '
+               f'[{_num(s.minimum)}|{_num(maximum)}] "{s.unit}" {receivers}')
+    if s.comment:
+        comments.append(f'CM_ SG_ {fid} {s.name} "{s.comment}";')
+    if s.choices:
+        entries = " ".join(f'{k} "{v}"' for k, v in sorted(s.choices.items(), reverse=True))
+        vals.append(f"VAL_ {fid} {s.name} {entries} ;")
+    if s.is_float:
+        valtypes.append(f"SIG_VALTYPE_ {fid} {s.name} : 1;")
+    if s.bitfield:
+        attrs.append(f'BA_ "CangripBitfield" SG_ {fid} {s.name} 1;')
+
+
 def render() -> str:
     """The DBC text."""
     nodes = ["Plant", "Host", *[f"Finger{n}" for n in range(1, MAX_FINGERS + 1)]]
@@ -423,19 +441,7 @@ def render() -> str:
         receivers = ",".join(_nodes(msg.receivers, finger))
         out.append(f"BO_ {fid} {name}: {msg.length} {sender}")
         for s in msg.signals:
-            maximum = s.maximum if s.maximum is not None else 2**s.length - 1
-            sign = "-" if s.signed else "+"
-            out.append(f' SG_ {s.name} : {s.start}|{s.length}@1{sign} ({_num(s.scale)},{_num(s.offset)}) '
-                       f'[{_num(s.minimum)}|{_num(maximum)}] "{s.unit}" {receivers}')
-            if s.comment:
-                comments.append(f'CM_ SG_ {fid} {s.name} "{s.comment}";')
-            if s.choices:
-                entries = " ".join(f'{k} "{v}"' for k, v in sorted(s.choices.items(), reverse=True))
-                vals.append(f"VAL_ {fid} {s.name} {entries} ;")
-            if s.is_float:
-                valtypes.append(f"SIG_VALTYPE_ {fid} {s.name} : 1;")
-            if s.bitfield:
-                attrs.append(f'BA_ "CangripBitfield" SG_ {fid} {s.name} 1;')
+            _render_signal(s, fid, receivers, out, comments, vals, valtypes, attrs)
         out.append("")
         if msg.comment:
             comments.append(f'CM_ BO_ {fid} "{msg.comment}";')
@@ -603,19 +609,7 @@ def render_fd() -> str:
         receivers = ",".join(_nodes(msg.receivers, finger))
         out.append(f"BO_ {fid} {name}: {msg.length} {sender}")
         for part, s in sigs:
-            maximum = s.maximum if s.maximum is not None else 2**s.length - 1
-            sign = "-" if s.signed else "+"
-            out.append(f' SG_ {s.name} : {s.start}|{s.length}@1{sign} ({_num(s.scale)},{_num(s.offset)}) '
-                       f'[{_num(s.minimum)}|{_num(maximum)}] "{s.unit}" {receivers}')
-            if s.comment:
-                comments.append(f'CM_ SG_ {fid} {s.name} "{s.comment}";')
-            if s.choices:
-                entries = " ".join(f'{k} "{v}"' for k, v in sorted(s.choices.items(), reverse=True))
-                vals.append(f"VAL_ {fid} {s.name} {entries} ;")
-            if s.is_float:
-                valtypes.append(f"SIG_VALTYPE_ {fid} {s.name} : 1;")
-            if s.bitfield:
-                attrs.append(f'BA_ "CangripBitfield" SG_ {fid} {s.name} 1;')
+            _render_signal(s, fid, receivers, out, comments, vals, valtypes, attrs)
             if part:
                 attrs.append(f'BA_ "CangripPart" SG_ {fid} {s.name} "{part}";')
         out.append("")
