@@ -1,4 +1,4 @@
-"""The whole `cangrip run` command, cold and warm, where its time goes; the loop for 1-8 fingers; a bare peer.
+"""The whole `cangrip run` command, cold and warm, and where its time goes.
 
 **Command.** ``python -m cangrip run default --out DIR --no-progress`` (report and run.png included) in a
 fresh interpreter, timed from outside: wall s (``perf_counter`` around the child) and CPU s (the child's
@@ -17,18 +17,11 @@ the loop runs; its own CPU is in the command's CPU row, not in this table), deco
 report, other imports, the loop), scaled to that child's CPU. The interpreter's own start (before the first
 import) is the difference to the unprofiled command's CPU.
 
-**Loop.** ``bench_system.run_once`` (``run_inprocess``, as in benchmarks/bench_system.py) for
-``--fingers``, ``--sim-s`` simulated each: simulated s per wall s and per CPU s.
+The loop for 1-8 fingers, the bare python-can + cantools peer and the campaign are in
+``benchmarks/bench_system.py``, which also runs this command (``command_times``) in the same run.
 
-**Peer, same run.** python-can's ``virtual`` bus and cantools moving the frames the warm command logged,
-tick by tick: for every frame, cantools encodes it from its values (``Message.encode``), one bus sends it,
-another receives it (``recv(0)``), cantools decodes it (``Database.decode_message``); no computation, no
-E2E, one receiver per frame (the run delivers a frame to the nodes whose filters take it and to the log
-tap). Printed: its CPU per tick and the ratio of the run's CPU per tick (the ``--sim-s`` loop with the
-default scenario's fingers) to it.
-
-    .venv/bin/python benchmarks/bench_command.py                     # 3 cold + 3 warm commands, loop, peer
-    .venv/bin/python benchmarks/bench_command.py --repeat 1 --fingers 3 --no-phases
+    .venv/bin/python benchmarks/bench_command.py                     # 3 cold + 3 warm commands, phases
+    .venv/bin/python benchmarks/bench_command.py --repeat 1 --no-phases
 """
 
 from __future__ import annotations
@@ -44,7 +37,6 @@ import threading
 import time
 from collections import defaultdict
 from pathlib import Path
-from typing import Any, cast
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -172,57 +164,16 @@ def phases(root: Path) -> dict[str, dict[str, float]]:
     return out
 
 
-def peer_ms_per_tick(log_path: Path, max_ticks: int = 500) -> tuple[float, float, int]:
-    """(CPU ms per tick, frames per tick, ticks) of python-can virtual + cantools moving the log's frames."""
-    import can
-
-    from cangrip import dbc
-    from cangrip.dbc.candump import LogFrame, read_log
-
-    db = dbc.load_protocol().db
-    ticks: list[list[tuple[Any, dict[str, Any]]]] = []
-    for item in read_log(log_path):
-        if not isinstance(item, LogFrame):
-            continue
-        msg = item.msg
-        if msg.arbitration_id == 0x001 or not ticks:  # SYNC opens a tick
-            if len(ticks) == max_ticks:
-                break
-            ticks.append([])
-        cmsg = db.get_message_by_frame_id(msg.arbitration_id)
-        values: Any = cmsg.decode(bytes(msg.data), decode_choices=False)
-        ticks[-1].append((cmsg, values))
-    channel = f"peer-{time.perf_counter_ns()}"
-    tx, rx = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
-    try:
-        c0 = time.process_time()
-        for frames in ticks:
-            for cmsg, values in frames:
-                data = cmsg.encode(values)
-                tx.send(can.Message(arbitration_id=cmsg.frame_id, data=data, is_extended_id=False))
-                got = rx.recv(0.0)
-                assert got is not None
-                db.decode_message(got.arbitration_id, cast(bytes, got.data))
-        cpu = time.process_time() - c0
-    finally:
-        tx.shutdown()
-        rx.shutdown()
-    n = sum(len(f) for f in ticks)
-    return cpu / len(ticks) * 1e3, n / len(ticks), len(ticks)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3, help="cold + warm commands; the rows show the least CPU")
-    ap.add_argument("--fingers", default="1,2,3,5,8", help="comma-separated finger counts of the loop table")
-    ap.add_argument("--sim-s", type=float, default=2.0, help="simulated s per loop run")
     ap.add_argument("--no-phases", action="store_true", help="skip the profiled cold and warm command")
     if sys.argv[1:2] == ["--profile-child"]:  # the profiled child of ``phases``: the rest is cangrip's argv
         profile_child(sys.argv[2:])
         return
     args = ap.parse_args()
     sys.path.insert(0, str(HERE))
-    from bench_system import load_factor, run_once, scenario_for
+    from bench_system import load_factor
 
     with tempfile.TemporaryDirectory(prefix="bench-command-") as tmp:
         root = Path(tmp)
@@ -249,37 +200,6 @@ def main() -> None:
                 print(f"| {name} | {ph['cold'].get(name, 0.0):.3f} | {ph['warm'].get(name, 0.0):.3f} |")
             print(f"| **total CPU** from the first import | {ph['cold']['total']:.3f} | {ph['warm']['total']:.3f} |")
             print(f"| wall from the first import | {ph['cold']['wall']:.3f} | {ph['warm']['wall']:.3f} |")
-        counts = [int(x) for x in args.fingers.split(",")]
-        run_once(scenario_for(3, 0.1), root / "warmup")
-        print()
-        print(f"the loop alone (`run_inprocess`, {args.sim_s:g} s simulated, lockstep, after a warm-up run)")
-        print()
-        print("| fingers | frames/tick | wall s | CPU s | sim s / wall s | sim s / CPU s | CPU ms/tick |")
-        print("|---:|---:|---:|---:|---:|---:|---:|")
-        per_tick: dict[int, float] = {}
-        for n in counts:
-            sc = scenario_for(n, args.sim_s)
-            ticks = round(sc.duration_s * sc.control_rate_hz)
-            wall, cpu, frames = run_once(sc, root / f"loop-{n}")
-            per_tick[n] = cpu / ticks * 1e3
-            print(f"| {n} | {frames / ticks:.1f} | {wall:.2f} | {cpu:.2f} | {args.sim_s / wall:.2f} | "
-                  f"{args.sim_s / cpu:.2f} | {per_tick[n]:.3f} |")
-        default_n = scenario_for(3, 1).fingers.count
-        ours = per_tick.get(default_n)
-        if ours is None:
-            sc = scenario_for(default_n, args.sim_s)
-            _, cpu, _ = run_once(sc, root / "loop-ref")
-            ours = cpu / round(sc.duration_s * sc.control_rate_hz) * 1e3
-        peer, fpt, nt = peer_ms_per_tick(root / "cmd-0" / "run.log")
-        print()
-        print(f"peer, same run: python-can virtual bus + cantools moving the warm command's frames ({nt} ticks, "
-              f"{fpt:.1f} frames/tick): encode, send, receive, decode, one receiver per frame")
-        print()
-        print("| | CPU ms/tick |")
-        print("|---|---:|")
-        print(f"| peer: python-can + cantools, frames only | {peer:.3f} |")
-        print(f"| cangrip loop, {default_n} fingers | {ours:.3f} |")
-        print(f"| ratio cangrip / peer | {ours / peer:.2f} |")
 
 
 if __name__ == "__main__":

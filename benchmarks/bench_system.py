@@ -22,6 +22,11 @@ QP, plant). Shares are scaled to the CPU time per tick of the unprofiled run.
     .venv/bin/python benchmarks/bench_system.py                 # 1,2,3,5,8 fingers, 2 s simulated each
     .venv/bin/python benchmarks/bench_system.py --fingers 3 --sim-s 6
     .venv/bin/python benchmarks/bench_system.py --fingers 3 --repeat 3 --profile-fingers 0   # least-CPU of 3
+
+Last, issue #17's goals in one table, measured in the same run: the default scenario's loop at its full
+length (sim s per CPU s, and the ratio to the peer), the whole ``cangrip run`` command cold (the first run
+after install: empty caches) and warm (``bench_command.command_times``; skip with ``--no-command``), and
+the default campaign on 2 workers (``bench_campaign.run``; skip with ``--no-campaign``).
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
+import sys
 import tempfile
 import time
 from collections import defaultdict
@@ -218,6 +224,10 @@ def main() -> None:
     ap.add_argument("--fingers", default="1,2,3,5,8", help="comma-separated finger counts")
     ap.add_argument("--sim-s", type=float, default=2.0, help="simulated seconds per run")
     ap.add_argument("--profile-fingers", type=int, default=3, help="finger count of the profiled run (0: none)")
+    ap.add_argument("--no-command", action="store_true",
+                    help="skip the whole `cangrip run` command, cold and warm (benchmarks/bench_command.py)")
+    ap.add_argument("--no-campaign", action="store_true",
+                    help="skip the default campaign on 2 workers (benchmarks/bench_campaign.py)")
     ap.add_argument("--repeat", type=int, default=1,
                     help="runs per finger count; the row shows the one with the least CPU (a loaded machine)")
     args = ap.parse_args()
@@ -275,6 +285,55 @@ def main() -> None:
             calls = calls_per_tick(sc, root / "calls")
             print(f"function calls per tick of the loop, {n} fingers (cProfile; independent of the load): "
                   f"{calls:.0f}")
+        goals(root, args)
+
+
+def goals(root: Path, args: argparse.Namespace) -> None:
+    """Issue #17's goals in one table: the default scenario's loop (its full length, 3 fingers), the ratio to
+    the peer, the whole command cold and warm, the campaign on 2 workers; each measured here, now."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    rows: list[tuple[str, str, str, str]] = []
+    sc = load_scenario("default")
+    ticks = round(sc.duration_s * sc.control_rate_hz)
+    keep: list[can.Message] = []
+    wall, cpu, _, _ = run_once(sc, root / "default", keep)
+    ms = cpu / ticks * 1e3
+    peer = peer_ms(keep, sc.fingers.count, ticks)
+    rows.append((f"loop, default scenario ({sc.fingers.count} fingers, {sc.duration_s:g} s): sim s per CPU s",
+                 f"{sc.duration_s / cpu:.2f} ({ms:.3f} ms CPU/tick; {sc.duration_s / wall:.2f} per wall s)",
+                 ">= 5 (aim 10)", _met(sc.duration_s / cpu >= 5)))
+    rows.append(("loop CPU per tick / bare python-can + cantools peer's", f"{ms / peer:.2f} (peer {peer:.3f} ms)",
+                 "aim 2", _met(ms / peer <= 2)))
+    if not args.no_command:
+        from bench_command import command_times
+
+        times = command_times(root / "command", 1)
+        for kind in ("cold", "warm"):
+            w, c = times[kind]
+            what = ("first run after install: empty numba, DBC and matplotlib caches" if kind == "cold"
+                    else "caches filled")
+            rows.append((f"whole `cangrip run default` ({what}), wall s", f"{w:.2f} (CPU {c:.2f} s)", "<= 3",
+                         _met(w <= 3)))
+    if not args.no_campaign:
+        from bench_campaign import run as campaign
+
+        campaign(["--out", str(root / "camp-warm"), "--no-progress", "--workers", "1", "--limit", "1"])
+        w, c, res = campaign(["--out", str(root / "camp"), "--no-progress", "--workers", "2"])
+        cases = res["rows"]
+        assert isinstance(cases, list)
+        rows.append((f"`cangrip campaign` default grid ({len(cases)} cases), 2 workers, wall s",
+                     f"{w:.1f} (CPU {c:.1f} s)", "<= 30", _met(w <= 30)))
+    print(f"\nissue #17's goals, measured in this run (machine load factor {load_factor():.2f}; "
+          "real time: benchmarks/bench_realtime.py; the guest: the vcan system test's time in CI)")
+    print()
+    print("| goal | measured | target | |")
+    print("|---|---:|---:|---|")
+    for r in rows:
+        print("| " + " | ".join(r) + " |")
+
+
+def _met(ok: bool) -> str:
+    return "met" if ok else "not met"
 
 
 if __name__ == "__main__":

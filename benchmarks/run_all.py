@@ -32,7 +32,7 @@ QUICK: dict[str, list[str]] = {
     "bench_campaign": ["--workers", "1,2"],
     "bench_codec": ["--frames", "5000"],
     "bench_fd_busload": ["--duration-s", "2"],
-    "bench_command": ["--repeat", "1", "--sim-s", "1"],
+    "bench_command": ["--repeat", "1"],
     "bench_forces": ["--ticks", "200", "--tc-ticks", "10"],
     "bench_ik": ["--n", "300"],
     "bench_latency": ["--frames", "3000", "--duration-s", "2"],
