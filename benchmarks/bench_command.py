@@ -5,8 +5,10 @@ fresh interpreter, timed from outside: wall s (``perf_counter`` around the child
 user + sys, ``resource.getrusage(RUSAGE_CHILDREN)``). *Cold* is the first run after install: the caches
 the command fills point to new empty folders through environment variables: ``NUMBA_CACHE_DIR`` (the
 plant kernel's machine code), ``CANGRIP_CACHE_DIR`` (the parsed DBC) and ``MPLCONFIGDIR`` (matplotlib's
-font list). The installed packages' ``.pyc`` files exist, as pip writes them. *Warm* is the same command
-again on the filled caches. The row is the run with the least CPU of ``--repeat`` (a loaded machine).
+font list), and cangrip is imported from a copy of its folders with no ``.pyc`` files, as an editable
+install leaves it (``fresh_tree``); the other installed packages' ``.pyc`` files exist, as pip writes
+them. *Warm* is the same command again on the filled caches. The row is the run with the least CPU of
+``--repeat`` (a loaded machine).
 
 **Phases.** One more cold and one warm command, run in a child from its first ``cangrip`` import under a
 sampling thread (:class:`Sampler`, about 1 ms: the main thread's stack and the process CPU since the last
@@ -58,12 +60,30 @@ PHASES: list[tuple[str, str, str]] = [  # (phase, function, file suffix; "" = an
 PHASE_NAMES = [*dict.fromkeys(p[0] for p in PHASES), "other: CLI, scenario, output folder, report"]
 
 
+#: the folders of the installed package ``cangrip`` (cangrip/ holds symlinks to the others)
+PACKAGE_DIRS = ("cangrip", "dbc", "firmware_py", "host", "hil_sim")
+
+
+def fresh_tree(root: Path) -> Path:
+    """A copy of the package's source folders under ``root`` without any ``__pycache__``: what an editable
+    install (``pip install -e .``, the README's) leaves before its first run; pip compiles the ``.pyc`` files
+    of the packages it installs from wheels, not the project's own. Built extensions are copied."""
+    import shutil
+
+    dst = root / "src"
+    for name in PACKAGE_DIRS:
+        shutil.copytree(ROOT / name, dst / name, symlinks=True, ignore=shutil.ignore_patterns("__pycache__"))
+    return dst
+
+
 def fresh_env(root: Path) -> dict[str, str]:
-    """The environment of a cold command: every cache it fills in a new empty folder under ``root``."""
+    """The environment of a cold command: every cache it fills in a new empty folder under ``root``, and the
+    package imported from a copy with no ``.pyc`` files (:func:`fresh_tree`)."""
     for name in ("numba", "cangrip", "mpl"):
         (root / name).mkdir(parents=True, exist_ok=True)
+    src = fresh_tree(root)
     return dict(os.environ, NUMBA_CACHE_DIR=str(root / "numba"), CANGRIP_CACHE_DIR=str(root / "cangrip"),
-                MPLCONFIGDIR=str(root / "mpl"), PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+                MPLCONFIGDIR=str(root / "mpl"), PYTHONPATH=str(src) + os.pathsep + os.environ.get("PYTHONPATH", ""),
                 TQDM_DISABLE="1")
 
 
@@ -71,7 +91,9 @@ def run_command(argv: list[str], env: dict[str, str]) -> tuple[float, float, str
     """(wall s, CPU s, stdout) of one child process."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     w0 = time.perf_counter()
-    p = subprocess.run([sys.executable, *argv], env=env, cwd=ROOT, capture_output=True, text=True, check=False)
+    # run in the folder of the package copy: ``-m`` puts the working folder first on sys.path
+    cwd = env["PYTHONPATH"].split(os.pathsep)[0]
+    p = subprocess.run([sys.executable, *argv], env=env, cwd=cwd, capture_output=True, text=True, check=False)
     wall = time.perf_counter() - w0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode != 0:
@@ -187,7 +209,8 @@ def main() -> None:
         print("|---|---:|---:|")
         for kind in ("cold", "warm"):
             wall, cpu = times[kind]
-            what = "cold (fresh numba, DBC and matplotlib caches)" if kind == "cold" else "warm (caches filled)"
+            what = ("cold (no .pyc of cangrip, empty numba, DBC and matplotlib caches)" if kind == "cold"
+                    else "warm (caches filled)")
             print(f"| {what} | {wall:.2f} | {cpu:.2f} |")
         if not args.no_phases:
             ph = phases(root)

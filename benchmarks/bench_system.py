@@ -310,7 +310,7 @@ def goals(root: Path, args: argparse.Namespace) -> None:
         times = command_times(root / "command", 1)
         for kind in ("cold", "warm"):
             w, c = times[kind]
-            what = ("first run after install: empty numba, DBC and matplotlib caches" if kind == "cold"
+            what = ("first run after install: no .pyc of cangrip, empty caches" if kind == "cold"
                     else "caches filled")
             rows.append((f"whole `cangrip run default` ({what}), wall s", f"{w:.2f} (CPU {c:.2f} s)", "<= 3",
                          _met(w <= 3)))
