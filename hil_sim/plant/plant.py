@@ -7,7 +7,8 @@ Pure and deterministic: no I/O, no asyncio. One :meth:`Plant.step` advances one 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+import os
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,6 +29,59 @@ Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 _T_OK, _T_STUCK, _T_FALSE, _T_LATE = 0, 1, 2, 3
+
+KERNELS = ("c", "numba")
+"""The plant's compiled kernels (``integrate`` and ``link_depths``), bit for bit the same results: ``c``
+the extension built at install (:mod:`hil_sim.plant._ckernel`, hil_sim/plant/_ckernel.c), ``numba`` the
+fallback (:mod:`hil_sim.plant._kernel`, :mod:`hil_sim.plant.collision`), compiled at the first run."""
+
+_kernel_fns: dict[str, tuple[Callable[..., None], Callable[..., None]]] = {}
+
+
+def c_kernel_available() -> bool:
+    """Whether the C kernel was built (``pip install`` with a C compiler, or tools/build_ckernel.py)."""
+    try:
+        from cangrip.hil_sim.plant import _ckernel  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def choose_kernel(kernel: str | None = None) -> str:
+    """The kernel a plant runs: ``kernel`` if given, else ``$CANGRIP_KERNEL`` if set, else ``auto``; ``auto``
+    is ``c`` where the C kernel is built and ``numba`` otherwise. Asking for ``c`` where it is not built is
+    an error (``auto`` falls back silently)."""
+    src = "kernel"
+    if kernel is None:
+        kernel, src = os.environ.get("CANGRIP_KERNEL", "") or "auto", "$CANGRIP_KERNEL"
+    if kernel not in (*KERNELS, "auto"):
+        raise ValueError(f"Plant: {src} must be one of auto, c, numba, got {kernel!r}")
+    if kernel == "numba":
+        return kernel
+    if c_kernel_available():
+        return "c"
+    if kernel == "c":
+        raise ValueError(f"Plant: {src} is 'c' but the C kernel (cangrip.hil_sim.plant._ckernel) is not built: "
+                         "reinstall with a C compiler, or run tools/build_ckernel.py in a checkout")
+    return "numba"
+
+
+def kernel_functions(kernel: str) -> tuple[Callable[..., None], Callable[..., None]]:
+    """(integrate, link_depths) of ``kernel`` (``c`` or ``numba``); numba is imported only here, so a
+    process on the C kernel never imports it."""
+    fns = _kernel_fns.get(kernel)
+    if fns is None:
+        if kernel == "c":
+            from cangrip.hil_sim.plant import _ckernel
+
+            fns = (_ckernel.integrate, _ckernel.link_depths)
+        else:
+            from cangrip.hil_sim.plant._kernel import integrate
+            from cangrip.hil_sim.plant.collision import link_depths
+
+            fns = (integrate, link_depths)
+        _kernel_fns[kernel] = fns
+    return fns
 
 
 @dataclass(frozen=True)
@@ -89,9 +143,13 @@ class Plant:
         must be the config's. Without it the fingers start at ``q0`` (default zeros) with zero torque.
     :param object_pose: initial (x, y, theta) of the object, m and rad.
 
-    The substeps run in the compiled loop of :mod:`hil_sim.plant._kernel` (numba, a dependency); the
-    same algorithm on the pure functions of :mod:`hil_sim.plant.dynamics` is the tests' oracle
-    (tests/oracles/plant_numpy.py).
+    :param kernel: ``c``, ``numba`` or ``auto`` (:func:`choose_kernel`; default ``$CANGRIP_KERNEL``, else
+        ``auto``): which compiled kernel runs the substeps and the link collisions (:data:`KERNELS`; both
+        give the same bits). :attr:`kernel` says which one this plant runs.
+
+    The substeps run in a compiled loop: the C extension :mod:`hil_sim.plant._ckernel` built at install,
+    or where it is not built :mod:`hil_sim.plant._kernel` (numba, a dependency); the same algorithm on the
+    pure functions of :mod:`hil_sim.plant.dynamics` is the tests' oracle (tests/oracles/plant_numpy.py).
     """
 
     def __init__(
@@ -101,8 +159,11 @@ class Plant:
         grasp: GraspStart | None = None,
         q0: Array | None = None,
         object_pose: Sequence[float] = (0.0, 0.0, 0.0),
+        kernel: str | None = None,
     ) -> None:
         self.config = config
+        self.kernel = choose_kernel(kernel)
+        """The compiled kernel this plant runs: ``c`` or ``numba`` (:data:`KERNELS`)."""
         n = config.n_fingers
         self.n = n
         self._model = FingerModel.from_params(config.links)
@@ -355,10 +416,9 @@ class Plant:
         self._ft = np.sqrt((cf.tangential_N**2).sum(-1))
 
     def _integrate(self) -> None:
-        """The tick's ``substeps`` steps of the state arrays, in place (numba is imported at the first tick:
-        a process that only builds plants does not pay its import)."""
-        from cangrip.hil_sim.plant._kernel import integrate
-
+        """The tick's ``substeps`` steps of the state arrays, in place (the kernel is loaded at the first
+        tick, numba's imported if it is numba: a process that only builds plants does not pay it)."""
+        integrate = kernel_functions(self.kernel)[0]
         cfg = self.config
         obj = cfg.obj
         fixed = self.object_fixed
@@ -458,8 +518,7 @@ class Plant:
     def link_depths(self) -> Array:
         """(n, 3, n + 1) penetration depths of every link now, m (``hil_sim.plant.collision``): column 0
         the object, column 1 + j finger j's links (-inf: not applicable)."""
-        from cangrip.hil_sim.plant.collision import link_depths
-
+        link_depths = kernel_functions(self.kernel)[1]
         obj = self.config.obj
         disc = obj is not None and obj.shape == "circle"
         link_depths(self.q, self._base_pos, self._base_R, self._l, disc, float(self.obj_pose[0]),
