@@ -1,5 +1,9 @@
 """Plant emulator timings and the integrator study behind its substep choice (tables, no asserts).
 
+The plant's two compiled kernels (``c``: hil_sim/plant/_ckernel.c built at install; ``numba``: the
+fallback) are timed in the same run, alternating, the least CPU of several rounds each; the C rows are
+left out where the extension is not built.
+
 Run: .venv/bin/python benchmarks/bench_plant.py [--ticks N] [--skip-study]
 """
 
@@ -10,9 +14,11 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from cangrip.hil_sim.plant import plant as plant_mod
 from cangrip.hil_sim.plant import (
     CollisionParams,
     ContactParams,
@@ -33,6 +39,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from oracles.plant_numpy import NumpyPlant
 
 K = ContactParams().normal_stiffness_Npm
+KERNELS = [k for k in ("c", "numba") if k != "c" or plant_mod.c_kernel_available()]
+"""The compiled kernels timed here (both give the same bits: tests/test_plant_backends.py)."""
 
 
 KP_NMPRAD, KD_NMSPRAD = 2.0, 0.005
@@ -51,9 +59,8 @@ def make_plant(n: int, backend: str, substeps: int = 16) -> tuple[Plant, np.ndar
     g = ring_grasp(n, 0.025, 2.0, LinkParams(), K)
     # one finger alone would push the disc away: give it an immovable one
     obj = ObjectParams(mass_kg=1e9, inertia_kgm2=1e9) if n == 1 else ObjectParams()
-    cls = NumpyPlant if backend == "numpy" else Plant
     cfg = PlantConfig(bases=g.bases, obj=obj, substeps=substeps, collision=CollisionParams(enabled=_COLLISION[0]))
-    p = cls(cfg, seed=1, grasp=g)
+    p = NumpyPlant(cfg, seed=1, grasp=g) if backend == "numpy" else Plant(cfg, seed=1, grasp=g, kernel=backend)
     return p, g.holding_torques, g.q0
 
 
@@ -70,7 +77,7 @@ def time_ticks(n: int, backend: str, ticks: int) -> tuple[float, float, int]:
     active = 0
     for _ in range(3):
         p, tau, q0 = make_plant(n, backend)
-        p.step(list(tau))  # warm-up (and numba's cache load)
+        p.step(list(tau))  # warm-up (the kernel's load: numba's cache)
         wall = cpu = 0.0
         for k in range(ticks):
             c = hold(p, tau, q0, k)
@@ -93,8 +100,8 @@ def cost_table(ticks: int) -> None:
     )
     print("-" * 70)
     for n in (1, 3, 8):
-        for backend in ("numba", "numpy"):
-            nt = ticks if backend == "numba" else max(20, ticks // 20)
+        for backend in (*KERNELS, "numpy"):
+            nt = ticks if backend != "numpy" else max(20, ticks // 20)
             wall, cpu, active = time_ticks(n, backend, nt)
             print(
                 f"{n:>7} | {backend:>7} | {wall * 1e6:>8.1f} | {cpu * 1e6:>8.1f} | {0.004 / wall:>12.1f} |"
@@ -102,29 +109,80 @@ def cost_table(ticks: int) -> None:
             )
 
 
+def kernel_call_table(calls: int, rounds: int = 7) -> None:
+    """Each kernel function called alone on a 3-finger grasp's state (``integrate``: one tick's 16
+    substeps, and with 0 substeps: the call's own cost, arguments and dispatch; ``link_depths``), the
+    compiled kernels alternating round by round, the least CPU per call of ``rounds`` rounds each."""
+    print(f"\nKernel calls alone, C vs numba (alternating, least of {rounds} rounds x {calls} calls), CPU us per call")
+    print(f"{'fingers':>7} | {'call':>24} | " + " | ".join(f"{k:>8}" for k in KERNELS)
+          + (" | numba / c" if len(KERNELS) == 2 else ""))
+    print("-" * 75)
+    for n in (1, 3, 8):
+        p, tau, _ = make_plant(n, KERNELS[0])
+        p.step(list(tau))
+        args = _integrate_args(p)
+        obj = p.config.obj
+        assert obj is not None
+        link_args = (p.q, p._base_pos, p._base_R, p._l, True, float(p.obj_pose[0]), float(p.obj_pose[1]),
+                     obj.size_m[0], p.config.collision.link_radius_m, p._coll_pts, p._coll_out)
+        rows: list[tuple[str, int, tuple[Any, ...]]] = [
+            ("integrate, 16 substeps", 0, args), ("integrate, 0 substeps", 0, (0, *args[1:])),
+            ("link_depths", 1, link_args)]
+        for label, which, a in rows:
+            best = {k: math.inf for k in KERNELS}
+            for _ in range(rounds):
+                for k in KERNELS:
+                    fn = plant_mod.kernel_functions(k)[which]
+                    fn(*a)  # warm (numba: its cache load)
+                    c0 = time.process_time()
+                    for _ in range(calls):
+                        fn(*a)
+                    best[k] = min(best[k], (time.process_time() - c0) / calls)
+            ratio = f" | {best['numba'] / best['c']:>9.2f}" if len(KERNELS) == 2 else ""
+            print(f"{n:>7} | {label:>24} | " + " | ".join(f"{best[k] * 1e6:>8.2f}" for k in KERNELS) + ratio)
+
+
+def _integrate_args(p: Plant) -> tuple[Any, ...]:
+    """The arguments ``Plant._integrate`` gives the kernel (captured from one call)."""
+    got: list[tuple[Any, ...]] = []
+    k = p.kernel
+    saved = plant_mod._kernel_fns.get(k)
+    plant_mod._kernel_fns[k] = (lambda *a: got.append(a), plant_mod.kernel_functions(k)[1])
+    try:
+        p._integrate()
+    finally:
+        if saved is None:
+            del plant_mod._kernel_fns[k]
+        else:
+            plant_mod._kernel_fns[k] = saved
+    return got[0]
+
+
 def collision_table(ticks: int) -> None:
     """The per-tick link collision check (every link a capsule against the disc and the other fingers'
     links, hil_sim.plant.collision) on its own, and the whole tick with it switched off, CPU us."""
-    print(f"\nLink collision check per tick (numba; best of 3 x {ticks} calls), CPU us")
-    print(f"{'fingers':>7} | {'link pairs':>10} | {'check us':>8} | {'tick us, check on':>17} | {'tick us, off':>12}")
-    print("-" * 70)
+    print(f"\nLink collision check per tick (best of 3 x {ticks} calls), CPU us")
+    print(f"{'fingers':>7} | {'kernel':>6} | {'link pairs':>10} | {'check us':>8} | {'tick us, check on':>17} |"
+          f" {'tick us, off':>12}")
+    print("-" * 78)
     for n in (1, 3, 8):
-        p, tau, _ = make_plant(n, "numba")
-        p.step(list(tau))  # warm-up: numba's cache load
-        best = math.inf
-        for _ in range(3):
-            c0 = time.process_time()
-            for _ in range(ticks):
-                p._check_collisions()
-            best = min(best, (time.process_time() - c0) / ticks)
-        _, on, _ = time_ticks(n, "numba", ticks)
-        _set_collision(False)
-        try:
-            _, off, _ = time_ticks(n, "numba", ticks)
-        finally:
-            _set_collision(True)
-        pairs = 3 * n + 9 * n * (n - 1) // 2
-        print(f"{n:>7} | {pairs:>10} | {best * 1e6:>8.2f} | {on * 1e6:>17.1f} | {off * 1e6:>12.1f}")
+        for kernel in KERNELS:
+            p, tau, _ = make_plant(n, kernel)
+            p.step(list(tau))  # warm-up: the kernel's load
+            best = math.inf
+            for _ in range(3):
+                c0 = time.process_time()
+                for _ in range(ticks):
+                    p._check_collisions()
+                best = min(best, (time.process_time() - c0) / ticks)
+            _, on, _ = time_ticks(n, kernel, ticks)
+            _set_collision(False)
+            try:
+                _, off, _ = time_ticks(n, kernel, ticks)
+            finally:
+                _set_collision(True)
+            pairs = 3 * n + 9 * n * (n - 1) // 2
+            print(f"{n:>7} | {kernel:>6} | {pairs:>10} | {best * 1e6:>8.2f} | {on * 1e6:>17.1f} | {off * 1e6:>12.1f}")
 
 
 def energy_study(rotor_kgm2: float) -> None:
@@ -179,7 +237,7 @@ def contact_study() -> None:
     over 0.2 s against a 256-substep reference, and whether the run stayed bounded."""
 
     def run(sub: int) -> np.ndarray:
-        p, tau, q0 = make_plant(3, "numba", substeps=sub)
+        p, tau, q0 = make_plant(3, KERNELS[0], substeps=sub)
         p.obj_vel[:] = [0.05, 0.0, 2.0]
         xs = []
         for k in range(50):
@@ -225,10 +283,11 @@ def buckling_study() -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--ticks", type=int, default=2000, help="ticks per timing run (numba; numpy gets 1/20)")
+    ap.add_argument("--ticks", type=int, default=2000, help="ticks (calls) per timing run (compiled; numpy gets 1/20)")
     ap.add_argument("--skip-study", action="store_true", help="only the cost table")
     args = ap.parse_args()
     cost_table(args.ticks)
+    kernel_call_table(args.ticks)
     collision_table(args.ticks)
     if not args.skip_study:
         energy_study(LinkParams().rotor_inertia_kgm2)

@@ -21,6 +21,7 @@ from cangrip.dbc import codec
 from cangrip.hil_sim import cli
 from cangrip.hil_sim.jsonout import dumps_strict
 from cangrip.hil_sim.launcher import run_inprocess
+from cangrip.hil_sim.plant.plant import c_kernel_available
 from cangrip.hil_sim.report import build_report, log_from_frames, read_run_log
 from cangrip.hil_sim.scenario import BusFault, load_scenario
 
@@ -137,6 +138,7 @@ from cangrip.hil_sim.plant import _kernel
 from cangrip.hil_sim.plant_map import build_plant
 from cangrip.hil_sim.scenario import BusFault, load_scenario
 plant = build_plant(load_scenario("default"))[0]
+assert plant.kernel == sys.argv[1], plant.kernel
 for _ in range(5):
     plant._integrate()
 st = _kernel.integrate.stats
@@ -146,8 +148,9 @@ print(json.dumps({"q": plant.q.tolist(), "qd": plant.qd.tolist(), "pose": plant.
 """
 
 
-def plant_ticks(env: dict[str, str]) -> dict[str, object]:
-    p = subprocess.run([sys.executable, "-c", PLANT_TICKS], env=dict(os.environ, PYTHONPATH=str(ROOT), **env),
+def plant_ticks(env: dict[str, str], kernel: str = "numba") -> dict[str, object]:
+    env = dict(os.environ, PYTHONPATH=str(ROOT), CANGRIP_KERNEL=kernel, **env)
+    p = subprocess.run([sys.executable, "-c", PLANT_TICKS, kernel], env=env,
                        capture_output=True, text=True, timeout=600, check=False)
     assert p.returncode == 0, p.stderr[-2000:]
     out: dict[str, object] = json.loads(p.stdout.strip().splitlines()[-1])
@@ -157,7 +160,9 @@ def plant_ticks(env: dict[str, str]) -> dict[str, object]:
 @pytest.mark.slow
 def test_the_kernel_is_compiled_once_cached_and_runs_without_a_writable_cache(tmp_path: Path) -> None:
     """A fresh numba cache folder: the first process compiles and writes it, the second loads it; with no
-    writable folder at all the kernel is compiled in memory. All three step the plant alike."""
+    writable folder at all the kernel is compiled in memory. All three step the plant alike (numba's kernel,
+    forced by CANGRIP_KERNEL=numba; the C kernel, where it is built, steps it alike too, calling no numba
+    kernel)."""
     env = {"NUMBA_CACHE_DIR": str(tmp_path / "numba")}
     first = plant_ticks(env)
     assert first["misses"] == 1 and first["hits"] == 0
@@ -169,7 +174,12 @@ def test_the_kernel_is_compiled_once_cached_and_runs_without_a_writable_cache(tm
     nowhere = plant_ticks({"NUMBA_CACHE_DIR": str(blocker / "numba"),
                            "NUMBA_CACHE_LOCATOR_CLASSES": "UserProvidedCacheLocator"})  # no fallback folder
     assert nowhere["cache"] == "NullCache"
-    for run in (second, nowhere):
+    runs = [second, nowhere]
+    if c_kernel_available():
+        ck = plant_ticks({"NUMBA_CACHE_DIR": str(tmp_path / "numba-c")}, kernel="c")
+        assert ck["hits"] == ck["misses"] == 0  # numba's kernel never called
+        runs.append(ck)
+    for run in runs:
         assert (run["q"], run["qd"], run["pose"]) == (first["q"], first["qd"], first["pose"])
 
 

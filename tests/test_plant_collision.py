@@ -9,10 +9,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from cangrip import dbc
 from cangrip.hil_sim.plant import CollisionParams, LinkParams, ObjectParams, Plant, PlantConfig, ring_grasp
-from cangrip.hil_sim.plant.collision import link_depths
+from cangrip.hil_sim.plant.plant import c_kernel_available, kernel_functions
 from cangrip.hil_sim.plant.dynamics import rotation
 from cangrip.hil_sim.plant_map import event_frame
 
@@ -35,7 +36,11 @@ def _samples(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a + np.linspace(0.0, 1.0, N)[:, None] * (b - a)
 
 
-def test_link_depths_against_sampled_links() -> None:
+@pytest.mark.parametrize("kernel", ["numba", "c"])
+def test_link_depths_against_sampled_links(kernel: str) -> None:
+    if kernel == "c" and not c_kernel_available():
+        pytest.skip("the C kernel is not built (tools/build_ckernel.py)")
+    link_depths = kernel_functions(kernel)[1]
     rng = np.random.default_rng(7)
     half = 0.5 * L / (N - 1)
     n = 3

@@ -9,14 +9,19 @@ import pytest
 from oracles.plant_numpy import NumpyPlant
 
 from cangrip.hil_sim.plant import FingerBase, Plant, PlantConfig
+from cangrip.hil_sim.plant.plant import c_kernel_available
 
-BACKENDS = ["numpy", "numba"]  # the numpy oracle and the plant's compiled kernel
+BACKENDS = ["numpy", "numba", "c"]  # the numpy oracle and the plant's compiled kernels
 
 
 def far_plant(backend: str) -> Plant:
     """One finger 1 m away (no contact ever), the default disc, gravity along -y."""
     cfg = PlantConfig(bases=(FingerBase.ccw(1.0, 0.0, 0.0),), gravity_mps2=(0.0, -9.81))
-    return (NumpyPlant if backend == "numpy" else Plant)(cfg, seed=0)
+    if backend == "numpy":
+        return NumpyPlant(cfg, seed=0)
+    if backend == "c" and not c_kernel_available():
+        pytest.skip("the C kernel is not built (tools/build_ckernel.py)")
+    return Plant(cfg, seed=0, kernel=backend)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

@@ -524,6 +524,7 @@ static PyObject *link_depths(PyObject *self, PyObject *const *args, Py_ssize_t n
                 d = (k == 2 && tip_c <= radius + rho) ? tip_c - dist : radius + rho - dist;
             }
             OUT(i, k, 0) = d;
+            const double ax = PT(i, k, 0), ay = PT(i, k, 1), bx = PT(i, k + 1, 0), by = PT(i, k + 1, 1);
             for (Py_ssize_t j = 0; j < n; j++) {
                 if (j == i) {
                     OUT(i, k, 1 + j) = -INFINITY;
@@ -531,8 +532,7 @@ static PyObject *link_depths(PyObject *self, PyObject *const *args, Py_ssize_t n
                 }
                 double best = -INFINITY;
                 for (int m = 0; m < 3; m++) {
-                    double s = segseg(PT(i, k, 0), PT(i, k, 1), PT(i, k + 1, 0), PT(i, k + 1, 1), PT(j, m, 0),
-                                      PT(j, m, 1), PT(j, m + 1, 0), PT(j, m + 1, 1));
+                    double s = segseg(ax, ay, bx, by, PT(j, m, 0), PT(j, m, 1), PT(j, m + 1, 0), PT(j, m + 1, 1));
                     if (2.0 * rho - s > best) best = 2.0 * rho - s;
                 }
                 OUT(i, k, 1 + j) = best;

@@ -6,6 +6,7 @@ Pure and deterministic: no I/O, no asyncio. One :meth:`Plant.step` advances one 
 
 from __future__ import annotations
 
+import importlib
 import math
 import os
 from collections.abc import Callable, Iterable, Sequence
@@ -35,13 +36,14 @@ KERNELS = ("c", "numba")
 the extension built at install (:mod:`hil_sim.plant._ckernel`, hil_sim/plant/_ckernel.c), ``numba`` the
 fallback (:mod:`hil_sim.plant._kernel`, :mod:`hil_sim.plant.collision`), compiled at the first run."""
 
+_CKERNEL = "cangrip.hil_sim.plant._ckernel"
 _kernel_fns: dict[str, tuple[Callable[..., None], Callable[..., None]]] = {}
 
 
 def c_kernel_available() -> bool:
     """Whether the C kernel was built (``pip install`` with a C compiler, or tools/build_ckernel.py)."""
     try:
-        from cangrip.hil_sim.plant import _ckernel  # noqa: F401
+        importlib.import_module(_CKERNEL)
     except ImportError:
         return False
     return True
@@ -72,9 +74,8 @@ def kernel_functions(kernel: str) -> tuple[Callable[..., None], Callable[..., No
     fns = _kernel_fns.get(kernel)
     if fns is None:
         if kernel == "c":
-            from cangrip.hil_sim.plant import _ckernel
-
-            fns = (_ckernel.integrate, _ckernel.link_depths)
+            ck = importlib.import_module(_CKERNEL)
+            fns = (ck.integrate, ck.link_depths)
         else:
             from cangrip.hil_sim.plant._kernel import integrate
             from cangrip.hil_sim.plant.collision import link_depths
