@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 
-from cangrip.hil_sim.plant import plant as plant_mod
 from cangrip.hil_sim.plant import (
     CollisionParams,
     ContactParams,
@@ -33,6 +32,7 @@ from cangrip.hil_sim.plant import (
     mass_matrix,
     ring_grasp,
 )
+from cangrip.hil_sim.plant import plant as plant_mod
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 # the numpy peer of the kernel: the tests' oracle

@@ -28,7 +28,8 @@ def scenario(
 ) -> tuple[list[tuple[np.ndarray, ...]], list[tuple[int, str, int, int]], list[dict[str, object]]]:
     """100 ticks of a grasp with a seizure and its release, wobbling torques (slips, a contact lost), link
     collisions checked with thick links (the box: finger against finger), on ``backend``: numpy (the
-    oracle), numba, c or auto (the plant's choice). Per tick the state, the forces and the link depths; the events; the collisions."""
+    oracle), numba, c or auto (the plant's choice). Per tick the state, the forces and the link depths;
+    the events; the collisions."""
     gvec = (0.0, -9.81)
     links = LinkParams() if rigid else LinkParams(model="diagonal")
     if shape == "circle":
@@ -70,7 +71,7 @@ ALL_PATHS = {"seize", "release", "joint_breakaway", "slip_start", "contact_lost"
 def test_compiled_and_numpy_backends_agree(shape: str, backend: str) -> None:
     (a, ev_a, col_a), (b, ev_b, col_b) = scenario("numpy", shape), scenario(backend, shape)
     assert ev_a == ev_b
-    assert ALL_PATHS <= {e[1] for e in ev_a}  # all paths ran
+    assert {e[1] for e in ev_a} >= ALL_PATHS  # all paths ran
     assert len(col_a) == len(col_b) > 0
     moved = False
     for ra, rb in zip(a, b, strict=True):
@@ -86,7 +87,7 @@ def test_compiled_and_numpy_backends_agree(shape: str, backend: str) -> None:
 def test_the_c_kernel_gives_the_numba_kernels_bits(shape: str, rigid: bool) -> None:
     (a, ev_a, col_a), (b, ev_b, col_b) = scenario("numba", shape, rigid), scenario("c", shape, rigid)
     assert ev_a == ev_b and col_a == col_b
-    assert ALL_PATHS <= {e[1] for e in ev_a}
+    assert {e[1] for e in ev_a} >= ALL_PATHS
     for ra, rb in zip(a, b, strict=True):
         for xa, xb in zip(ra, rb, strict=True):
             assert xa.tobytes() == xb.tobytes()  # bit for bit (NaN-safe, -0.0 distinct)
@@ -150,7 +151,8 @@ def test_without_the_extension_the_plant_falls_back_to_numba(monkeypatch: pytest
     got, ev_got, _ = scenario("auto", "circle")
     assert "numba" in plant_mod._kernel_fns and "c" not in plant_mod._kernel_fns
     assert ev_got == ev_want
-    assert all(x.tobytes() == y.tobytes() for rx, ry in zip(got, want, strict=True) for x, y in zip(rx, ry))
+    for rx, ry in zip(got, want, strict=True):
+        assert [x.tobytes() for x in rx] == [y.tobytes() for y in ry]
     monkeypatch.setenv("CANGRIP_KERNEL", "c")
     with pytest.raises(ValueError, match=r"\$CANGRIP_KERNEL is 'c' but the C kernel .* is not built"):
         choose_kernel()

@@ -13,8 +13,8 @@ import pytest
 
 from cangrip import dbc
 from cangrip.hil_sim.plant import CollisionParams, LinkParams, ObjectParams, Plant, PlantConfig, ring_grasp
-from cangrip.hil_sim.plant.plant import c_kernel_available, kernel_functions
 from cangrip.hil_sim.plant.dynamics import rotation
+from cangrip.hil_sim.plant.plant import c_kernel_available, kernel_functions
 from cangrip.hil_sim.plant_map import event_frame
 
 L = 0.04
