@@ -19,11 +19,15 @@ EXTENSIONS = [Extension("cangrip.hil_sim.plant._ckernel", ["hil_sim/plant/_ckern
 
 
 class BuildExt(build_ext):
-    """build_ext with the compiler's own spelling of the flags above."""
+    """build_ext with the compiler's own spelling of the flags above, linked against libm where there is one:
+    an unversioned reference to a libm function binds to glibc's oldest version of it (``hypot``: the
+    errno-setting compat wrapper), a linked one to the current version, the one numba calls."""
 
     def build_extensions(self) -> None:
+        kind = self.compiler.compiler_type
         for ext in self.extensions:
-            ext.extra_compile_args = FLAGS.get(self.compiler.compiler_type, [])
+            ext.extra_compile_args = FLAGS.get(kind, [])
+            ext.libraries = ["m"] if kind in ("unix", "mingw32") else []
         super().build_extensions()
 
 

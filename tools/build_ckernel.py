@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
         ext.optional = False
     dist = Distribution({"name": "cangrip", "ext_modules": mod.EXTENSIONS, "cmdclass": {"build_ext": mod.BuildExt},
                          "package_dir": {"cangrip": "cangrip", "cangrip.hil_sim": "hil_sim"}})
-    dist.script_args = ["build_ext", "--inplace", "--build-temp", str(ROOT / "build" / "ckernel")]
+    dist.script_args = ["build_ext", "--inplace", "--force", "--build-temp", str(ROOT / "build" / "ckernel")]
     import os
 
     cwd = os.getcwd()

@@ -3,7 +3,8 @@
  * and with the same libm functions (sin, cos, sqrt, hypot, fabs), so that both give the same bits. Built
  * at install time by setup.py (optional: without a C compiler the plant uses the numba kernels); built
  * with -O2 -ffp-contract=off and no fast-math (no fused multiply-add, no reassociation), which is what
- * numba's LLVM does without fastmath.
+ * numba's LLVM does without fastmath, and linked against libm (setup.py). Both compilers turn a sin and a
+ * cos of the same angle into one sincos call (glibc's gives sin's and cos's bits).
  *
  * The arrays come in through the buffer protocol (no numpy headers needed to build): each is checked to
  * be C-contiguous, of the item type and of the size the kernel indexes, so a wrong argument is a Python
