@@ -188,7 +188,6 @@ class BlockDetector:
                 raise ValueError(f"BlockDetector.update: transducer needs {self.n} flags, got shape {tr_a.shape}")
             tr = tr_a.tolist()
         err_signed = self._floats(err_rad, "err_rad")
-        err = [abs(x) for x in err_signed]
         tau_signed = self._floats(torque_nm, "torque_nm")
         if load_nm is not None:
             ld = np.asarray(load_nm, dtype=float).reshape(-1).tolist()
@@ -198,7 +197,22 @@ class BlockDetector:
         q = None if q_rad is None else np.asarray(q_rad, dtype=float).reshape(-1).tolist()
         if q is not None and len(q) != self.n:
             raise ValueError(f"BlockDetector.update: q_rad needs {self.n} values, got {len(q)}")
-        vel = [abs(x) for x in self._floats(qd_est_rad_s, "qd_est_rad_s")]
+        resid, newly_b, newly_f = self.update_floats(tr, err_signed, tau_signed,
+                                                     self._floats(qd_est_rad_s, "qd_est_rad_s"), q)
+        return BlockReport(
+            blocked=tuple(self._blocked),
+            transducer_fault=tuple(self._tfault),
+            residual_blocked=tuple(resid),
+            newly_blocked=tuple(newly_b),
+            newly_transducer_fault=tuple(newly_f),
+        )
+
+    def update_floats(self, tr: list[bool], err_signed: list[float], tau_signed: list[float],
+                      qd_est_rad_s: list[float], q: list[float] | None) -> tuple[list[bool], list[bool], list[bool]]:
+        """:meth:`update` on n-lists of Python bools and floats, the load already taken off the torque
+        (the node's tick calls this); returns (residual_blocked, newly_blocked, newly_transducer_fault)."""
+        err = [abs(x) for x in err_signed]
+        vel = [abs(x) for x in qd_est_rad_s]
         c = self.cfg
         resid = [False] * self.n
         newly_b = [False] * self.n
@@ -246,13 +260,7 @@ class BlockDetector:
             if probe_disproves and not resid[j]:
                 self._blocked[j] = False  # the encoder showed the joint free: only the transducer is wrong
         self._last_transducer = tr
-        return BlockReport(
-            blocked=tuple(self._blocked),
-            transducer_fault=tuple(self._tfault),
-            residual_blocked=tuple(resid),
-            newly_blocked=tuple(newly_b),
-            newly_transducer_fault=tuple(newly_f),
-        )
+        return resid, newly_b, newly_f
 
     @property
     def blocked(self) -> tuple[bool, ...]:

@@ -13,6 +13,7 @@ default: no acceleration measurement) the Δq̈ term vanishes. Angles rad, torqu
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Any
@@ -284,6 +285,11 @@ class ControlOutput:
     model_accel_rad_s2: FloatArray = field(default_factory=lambda: np.zeros(3))
 
 
+#: :meth:`Controller.step_floats`' result: (torque, raw torque, saturated, s, F̃, model q̈ or None)
+StepFloats = tuple[tuple[float, float, float], tuple[float, float, float], tuple[bool, bool, bool],
+                   tuple[float, float, float], tuple[float, float], tuple[float, ...] | None]
+
+
 def guard_torque(raw_nm: FloatArray, limit_nm: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], bool]:
     """Final output guard: NaN/Inf anywhere -> all zeros, else clip to ±limit; returns (T, sat, nonfinite)."""
     raw = np.asarray(raw_nm, dtype=float)
@@ -470,29 +476,69 @@ class Controller:
         Every law runs on floats, the matrix-vector products summed left to right (the array form of the
         same law is the oracle in tests/oracles/control_array.py, see tests/test_mcu_control_floats.py).
         """
-        q0, q1, q2 = np.asarray(q, dtype=float).tolist()
-        w0, w1, w2 = np.asarray(qd, dtype=float).tolist()
-        r0, r1, r2 = np.asarray(q_des, dtype=float).tolist()
-        v0, v1, v2 = np.asarray(qd_des, dtype=float).tolist()
-        a0, a1, a2 = np.asarray(qdd_des, dtype=float).tolist()
-        fd0, fd1 = (0.0, 0.0) if force_des_n is None else np.asarray(force_des_n, dtype=float).tolist()
-        fm0, fm1 = (fd0, fd1) if force_meas_n is None else np.asarray(force_meas_n, dtype=float).tolist()
-        isf = math.isfinite
-        if not (isf(q0) and isf(q1) and isf(q2) and isf(w0) and isf(w1) and isf(w2) and isf(r0) and isf(r1)
-                and isf(r2) and isf(v0) and isf(v1) and isf(v2) and isf(a0) and isf(a1) and isf(a2)
-                and isf(fd0) and isf(fd1) and isf(fm0) and isf(fm1)) or (
-                qdd_meas is not None and not np.isfinite(np.asarray(qdd_meas, dtype=float)).all()):
-            # a NaN/Inf input never reaches the actuator (and never enters the phase/filter memory)
+        fd = (0.0, 0.0) if force_des_n is None else np.asarray(force_des_n, dtype=float).tolist()
+        fm = None if force_meas_n is None else np.asarray(force_meas_n, dtype=float).tolist()
+        qm = None if qdd_meas is None else np.asarray(qdd_meas, dtype=float).tolist()
+        r = self.step_floats(np.asarray(q, dtype=float).tolist(), np.asarray(qd, dtype=float).tolist(),
+                             np.asarray(q_des, dtype=float).tolist(), np.asarray(qd_des, dtype=float).tolist(),
+                             np.asarray(qdd_des, dtype=float).tolist(), fd, fm, qm)
+        if r is None:  # a NaN/Inf input
             z = np.zeros(3)
             return ControlOutput(
                 z, np.full(3, np.nan), np.zeros(3, dtype=bool), True, self.phase, z, np.zeros(2)
             )
+        torque, raw, sat, s, f, accel = r
+        if accel is None:  # a non-finite law output
+            return ControlOutput(np.zeros(3), np.array(raw), np.zeros(3, dtype=bool), True, self.phase,
+                                 np.array(s), np.array(f), np.zeros(3))
+        return ControlOutput(
+            torque_nm=np.array(torque),
+            raw_torque_nm=np.array(raw),
+            saturated=np.array(sat),
+            nonfinite=False,
+            phase=self.phase,
+            s=np.array(s),
+            force_cmd_n=np.array(f),
+            model_accel_rad_s2=np.array(accel),
+        )
+
+    def step_floats(
+        self,
+        q: Sequence[float],
+        qd: Sequence[float],
+        q_des: Sequence[float],
+        qd_des: Sequence[float],
+        qdd_des: Sequence[float],
+        force_des_n: Sequence[float] = (0.0, 0.0),
+        force_meas_n: Sequence[float] | None = None,
+        qdd_meas: Sequence[float] | None = None,
+    ) -> StepFloats | None:
+        """:meth:`step` on Python floats (3-sequences; the node's tick calls this, without the arrays).
+
+        Returns None for a non-finite input (nothing is remembered), else (torque, raw torque, saturated,
+        s, F̃, model q̈) as tuples; the model q̈ is None (and the torque zeros) when the law's output is
+        non-finite.
+        """
+        q0, q1, q2 = q
+        w0, w1, w2 = qd
+        r0, r1, r2 = q_des
+        v0, v1, v2 = qd_des
+        a0, a1, a2 = qdd_des
+        fd0, fd1 = force_des_n
+        fm0, fm1 = (fd0, fd1) if force_meas_n is None else force_meas_n
+        isf = math.isfinite
+        if not (isf(q0) and isf(q1) and isf(q2) and isf(w0) and isf(w1) and isf(w2) and isf(r0) and isf(r1)
+                and isf(r2) and isf(v0) and isf(v1) and isf(v2) and isf(a0) and isf(a1) and isf(a2)
+                and isf(fd0) and isf(fd1) and isf(fm0) and isf(fm1)) or (
+                qdd_meas is not None and not all(map(isf, qdd_meas))):
+            # a NaN/Inf input never reaches the actuator (and never enters the phase/filter memory)
+            return None
         alpha = self._alpha
         feedback = alpha != 1.0 and not self._robust
         if feedback:
             if qdd_meas is None:
                 raise ValueError("Controller.step: alpha != 1 needs qdd_meas (rad/s^2)")
-            qm0, qm1, qm2 = np.asarray(qdd_meas, dtype=float).tolist()
+            qm0, qm1, qm2 = qdd_meas
         e0, e1, e2 = r0 - q0, r1 - q1, r2 - q2
         d0, d1, d2 = v0 - w0, v1 - w1, v2 - w2
         x0, x1, x2 = self._xi1_f
@@ -519,11 +565,12 @@ class Controller:
         if isinstance(model, RigidModel):  # its float forms: the same values, without the arrays
             m: Any = model.mass_rows(q)
             b0, b1, b2 = model.bias_floats(q, qd)
-            g0, g1, g2 = (0.0, 0.0, 0.0) if model.gravity_mps2 == (0.0, 0.0) else model.gravity(q).tolist()
+            g0, g1, g2 = (0.0, 0.0, 0.0) if model.gravity_mps2 == (0.0, 0.0) else model.gravity(np.array(q)).tolist()
         else:
-            m = model.mass_matrix(q).tolist()
-            b0, b1, b2 = model.bias(q, qd).tolist()
-            g0, g1, g2 = model.gravity(q).tolist()
+            qa = np.array(q)
+            m = model.mass_matrix(qa).tolist()
+            b0, b1, b2 = model.bias(qa, np.array(qd)).tolist()
+            g0, g1, g2 = model.gravity(qa).tolist()
         n0, n1, n2 = b0 + g0, b1 + g1, b2 + g2
         (j00, j01, j02), (j10, j11, j12) = jacobian_rows(q, model.link_m)
         if self._robust:
@@ -561,8 +608,7 @@ class Controller:
         t2 = (m2[0] * c0 + m2[1] * c1 + m2[2] * c2) + n2 + (j02 * f0 + j12 * f1)
         raw = (t0, t1, t2)
         if not (isf(t0) and isf(t1) and isf(t2)):
-            return ControlOutput(np.zeros(3), np.array(raw), np.zeros(3, dtype=bool), True, self.phase,
-                                 np.array(s), np.array((f0, f1)), np.zeros(3))
+            return (0.0, 0.0, 0.0), raw, (False, False, False), s, (f0, f1), None
         l0, l1, l2 = self._limit_f
         # np.clip's rule (finite here): min(max(raw, -limit), limit)
         u0, u1, u2 = min(max(t0, -l0), l0), min(max(t1, -l1), l1), min(max(t2, -l2), l2)
@@ -576,18 +622,9 @@ class Controller:
         k1 = u1 - n1 - (j01 * fm0 + j11 * fm1)
         k2 = u2 - n2 - (j02 * fm0 + j12 * fm1)
         acc = _cholesky_solve3(m, k0, k1, k2)
-        accel = np.array(acc) if acc is not None else np.asarray(
-            np.linalg.solve(np.array(m), np.array((k0, k1, k2))), dtype=float)
-        return ControlOutput(
-            torque_nm=np.array((u0, u1, u2)),
-            raw_torque_nm=np.array(raw),
-            saturated=np.array(sat),
-            nonfinite=False,
-            phase=(ph[0], ph[1], ph[2]) if pp is not None else self.phase,
-            s=np.array(s),
-            force_cmd_n=np.array((f0, f1)),
-            model_accel_rad_s2=accel,
-        )
+        if acc is None:
+            acc = tuple(np.linalg.solve(np.array(m), np.array((k0, k1, k2))).tolist())
+        return (u0, u1, u2), raw, sat, s, (f0, f1), acc
 
 
 def _clamp(v: float, lim: float) -> float:

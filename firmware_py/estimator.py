@@ -250,17 +250,22 @@ class JointKalman:
         ``accel_rad_s2`` is the known input over the past tick (the acceleration the applied torque
         produces in the MCU's model); the process noise then covers only the model error.
         """
+        return JointUpdate(*self.step_floats(z_rad, accel_rad_s2))
+
+    def step_floats(self, z_rad: float, accel_rad_s2: float = 0.0) -> tuple[float, float, bool, float, bool]:
+        """:meth:`step` as a tuple (angle, velocity, accepted, mahalanobis, sensor_fault)."""
         if not math.isfinite(accel_rad_s2):
             accel_rad_s2 = 0.0
+        core = self.core
         if not math.isfinite(z_rad):
             self.sensor_fault = True
             if self.initialised:
-                self.core.predict(accel_rad_s2)
-            return JointUpdate(self.angle_rad, self.velocity_rad_s, False, math.inf, True)
+                core.predict(accel_rad_s2)
+            x0, x1 = core.x
+            return x0, x1, False, math.inf, True
         if not self.initialised:
             self._init(z_rad)
-            return JointUpdate(z_rad, 0.0, True, 0.0, self.sensor_fault)
-        core = self.core
+            return z_rad, 0.0, True, 0.0, self.sensor_fault
         core.predict(accel_rad_s2)
         y, s_var = core.innovation(z_rad)
         d = abs(y) / math.sqrt(s_var)
@@ -270,15 +275,19 @@ class JointKalman:
             self._rejected.append(z_rad)
             self._rejected_accel.append(accel_rad_s2)
             if self._reacquire():
-                return JointUpdate(self.angle_rad, self.velocity_rad_s, False, d, self.sensor_fault)
+                x0, x1 = core.x
+                return x0, x1, False, d, self.sensor_fault
             if self.consecutive_rejects >= self.cfg.max_rejects:
                 self.sensor_fault = True
-            return JointUpdate(self.angle_rad, self.velocity_rad_s, False, d, self.sensor_fault)
+            x0, x1 = core.x
+            return x0, x1, False, d, self.sensor_fault
         core.update(z_rad)
         self.consecutive_rejects = 0
-        self._rejected.clear()
-        self._rejected_accel.clear()
-        return JointUpdate(self.angle_rad, self.velocity_rad_s, True, d, self.sensor_fault)
+        if self._rejected:
+            self._rejected.clear()
+            self._rejected_accel.clear()
+        x0, x1 = core.x
+        return x0, x1, True, d, self.sensor_fault
 
 
 @dataclass(frozen=True)
@@ -324,13 +333,25 @@ class JointEstimator:
         n = len(self.joints)
         zl = _floats(z_rad, n, "encoder angles")
         al = [0.0] * n if accel_rad_s2 is None else _floats(accel_rad_s2, n, "accelerations")
-        ups = [jk.step(zj, aj) for jk, zj, aj in zip(self.joints, zl, al, strict=True)]
+        ups = [jk.step_floats(zj, aj) for jk, zj, aj in zip(self.joints, zl, al, strict=True)]
         return JointEstimate(
-            q_rad=np.array([u.angle_rad for u in ups]),
-            qd_rad_s=np.array([u.velocity_rad_s for u in ups]),
-            accepted=np.array([u.accepted for u in ups]),
-            sensor_fault=any(u.sensor_fault for u in ups),
+            q_rad=np.array([u[0] for u in ups]),
+            qd_rad_s=np.array([u[1] for u in ups]),
+            accepted=np.array([u[2] for u in ups]),
+            sensor_fault=any(u[4] for u in ups),
         )
+
+    def step_floats(self, z_rad: list[float], accel_rad_s2: list[float]) -> tuple[list[float], list[float], bool]:
+        """:meth:`step` on lists of floats (one per joint): (angles, velocities, sensor_fault), no arrays."""
+        q: list[float] = []
+        qd: list[float] = []
+        fault = False
+        for jk, zj, aj in zip(self.joints, z_rad, accel_rad_s2, strict=True):
+            x0, x1, _, _, f = jk.step_floats(zj, aj)
+            q.append(x0)
+            qd.append(x1)
+            fault = fault or f
+        return q, qd, fault
 
     @property
     def sensor_fault(self) -> bool:

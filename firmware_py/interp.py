@@ -121,12 +121,18 @@ class TargetInterpolator:
         if self._coef is None:
             z = np.zeros(self._n)
             return Reference(self._end.copy(), z, z.copy())
+        q, qd, qdd = self.sample_floats(now_s)
+        return Reference(np.array(q), np.array(qd), np.array(qdd))
+
+    def sample_floats(self, now_s: float) -> tuple[list[float], list[float], list[float]]:
+        """:meth:`sample` as lists of floats (q_d, q̇_d, q̈_d), without the arrays."""
+        if self._coef is None:
+            return self._end.tolist(), [0.0] * self._n, [0.0] * self._n
         tau = now_s - self._t0
         if tau >= self.period_s:
             self._coef = None
             self._t_end = self._t0 + self.period_s
-            z = np.zeros(self._n)
-            return Reference(self._end.copy(), z, z.copy())
+            return self._end.tolist(), [0.0] * self._n, [0.0] * self._n
         tau = max(tau, 0.0)
         # Σ_i c_i τ^i and its derivatives on floats, summed in i order (numpy's ``powers @ c`` form is the
         # reference: tests/test_mcu_interp_floats.py, within 1e-12)
@@ -138,4 +144,4 @@ class TargetInterpolator:
             q.append(c0 + p1 * c1 + p2 * c2 + p3 * c3 + p4 * c4 + p5 * c5)
             qd.append(c1 + w1 * c2 + w2 * c3 + w3 * c4 + w4 * c5)
             qdd.append(2.0 * c2 + u1 * c3 + u2 * c4 + u3 * c5)
-        return Reference(np.array(q), np.array(qd), np.array(qdd))
+        return q, qd, qdd

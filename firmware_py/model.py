@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cangrip.firmware_py.kinematics.finger import FINGER
-from cangrip.firmware_py.kinematics.geometry import headings, jacobian, jacobian_rows
+from cangrip.firmware_py.kinematics.geometry import Vec, headings, jacobian, jacobian_rows
 
 FloatArray = NDArray[np.float64]
 
@@ -150,7 +150,7 @@ class RigidModel:
     def mass_matrix(self, q: FloatArray) -> FloatArray:
         return np.array(self.mass_rows(q))
 
-    def mass_rows(self, q: FloatArray) -> tuple[tuple[float, float, float], ...]:
+    def mass_rows(self, q: Vec) -> tuple[tuple[float, float, float], ...]:
         """M(q) as three rows of floats (``mass_matrix`` is this as an array)."""
         # M = Sᵀ H S with S lower-triangular ones: M_jk = Σ_{a>=j, b>=k} H_ab (suffix sums), in floats
         p0, p1, p2 = headings(q)
@@ -173,7 +173,7 @@ class RigidModel:
     def bias(self, q: FloatArray, qd: FloatArray) -> FloatArray:
         return np.array(self.bias_floats(q, qd))
 
-    def bias_floats(self, q: FloatArray, qd: FloatArray) -> tuple[float, float, float]:
+    def bias_floats(self, q: Vec, qd: Vec) -> tuple[float, float, float]:
         """``bias`` as three floats."""
         # h_j = Σ_k a_jk sin(φ_j - φ_k) φ̇_k², C q̇ = Sᵀ h (suffix sums) + viscous friction, in floats
         p0, p1, p2 = headings(q)
@@ -184,7 +184,7 @@ class RigidModel:
         h0 = a0[1] * s01 * v1 + a0[2] * s02 * v2
         h1 = -a1[0] * s01 * v0 + a1[2] * s12 * v2
         h2 = -a2[0] * s02 * v0 - a2[1] * s12 * v1
-        d0, d1, d2 = np.asarray(qd, dtype=float).tolist()
+        d0, d1, d2 = w0, float(qd[1]), float(qd[2])  # w0 = float(qd[0])
         t2 = h2
         t1 = h1 + t2
         return h0 + t1 + damp[0] * d0, t1 + damp[1] * d1, t2 + damp[2] * d2

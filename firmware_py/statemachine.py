@@ -509,7 +509,7 @@ class McuStateMachine:
 
 
 def limit_status(
-    q_rad: FloatArray, cfg: McuConfig, saturated: bool, target_unreachable: bool = False
+    q_rad: FloatArray | list[float], cfg: McuConfig, saturated: bool, target_unreachable: bool = False
 ) -> Limit:
     """The currently-limiting statuses of this tick (never latched)."""
     flags = Limit(0)
@@ -517,9 +517,9 @@ def limit_status(
         flags |= Limit.TORQUE_SATURATED
     tol = cfg.stop_tol_rad
     # the same float comparisons as on numpy arrays (q <= lo + tol, q >= hi - tol), without building them
+    ql = q_rad if type(q_rad) is list else np.asarray(q_rad, dtype=float).tolist()
     if any(q <= float(lo) + tol or q >= float(hi) - tol
-           for q, lo, hi in zip(np.asarray(q_rad, dtype=float).tolist(), cfg.q_min_rad, cfg.q_max_rad,
-                                strict=True)):
+           for q, lo, hi in zip(ql, cfg.q_min_rad, cfg.q_max_rad, strict=True)):
         flags |= Limit.ON_STOP
     if target_unreachable:
         flags |= Limit.TARGET_UNREACHABLE
@@ -572,9 +572,9 @@ class FingerCore:
         self.target_unreachable = False
         self._q: FloatArray | None = None
         self._qd = np.zeros(3)
-        self._accel = np.zeros(3)  # model acceleration of the torque applied over the coming tick, rad/s²
+        self._accel = [0.0, 0.0, 0.0]  # model acceleration of the torque applied over the coming tick, rad/s²
         self._raw_vel_ticks = raw_vel_ticks(dt_s)
-        self._enc_hist: deque[FloatArray] = deque(maxlen=self._raw_vel_ticks + 1)  # last encoder readings, rad
+        self._enc_hist: deque[list[float]] = deque(maxlen=self._raw_vel_ticks + 1)  # last encoder readings, rad
         self.calibration: CalibrationRun | None = None  # the identification run in progress
         self._pending: list[Action] = []  # actions of commands to report with the next tick
         self.last_estimate: Estimate | None = None
@@ -672,7 +672,7 @@ class FingerCore:
             tr = Transition(again.state, again.faults, tr.actions + again.actions)
         return tr
 
-    def _detector_velocity(self, qd: FloatArray) -> FloatArray:
+    def _detector_velocity(self, qd: list[float]) -> list[float]:
         """Joint speeds for the block detector, rad/s: the encoder difference over RAW_VEL_S (whole ticks).
 
         The Kalman estimate is not usable there: its known input is the model acceleration of the torque,
@@ -684,10 +684,10 @@ class FingerCore:
         if len(self._enc_hist) <= self._raw_vel_ticks:
             return qd
         span = self._raw_vel_ticks * self.dt_s
-        raw = [(a - b) / span for a, b in zip(self._enc_hist[-1].tolist(), self._enc_hist[0].tolist(), strict=True)]
-        return np.array([r if math.isfinite(r) else v for r, v in zip(raw, qd.tolist(), strict=True)])
+        raw = [(a - b) / span for a, b in zip(self._enc_hist[-1], self._enc_hist[0], strict=True)]
+        return [r if math.isfinite(r) else v for r, v in zip(raw, qd, strict=True)]
 
-    def _encoder_causes(self, bad: list[int], enc: FloatArray) -> tuple[FaultCause, ...]:
+    def _encoder_causes(self, bad: list[int], enc: list[float]) -> tuple[FaultCause, ...]:
         """Why the estimator latched SENSOR_FAULT on joints ``bad`` (0-based): a non-finite reading, else
         the last of ``max_rejects`` rejected readings: |reading - the filter's prediction| against its gate
         (``gate_sigma`` times the innovation's standard deviation), rad. Read after the tick's step, which
@@ -732,40 +732,55 @@ class FingerCore:
         or non-finite force is ignored (the set-point is used in its place).
         """
         events: list[Action] = []
-        enc = _as_vec_any(encoders_rad, 3)
-        self._enc_hist.append(enc)
-        tr_flags = _as_flags(transducers, 3)
-        if tr_flags is None:
-            tr_flags = np.zeros(3, dtype=bool)
-            events += self._apply(
-                self.sm.on_fault(
-                    Fault.TRANSDUCER_FAULT, now_s, "transducer: malformed flags", self._q,
-                    (FaultCause(FaultReason.TRANSDUCER_MALFORMED),),
-                ),
-                now_s,
-            ).actions
-        force_meas_n = _as_vec(force_meas_n, 2) if force_meas_n is not None else None
-        est = self.estimator.step(enc, self._accel)
-        q, qd = est.q_rad, est.qd_rad_s
-        ql = q.tolist()
         isf = math.isfinite
+        # the tick runs on Python floats (the components' *_floats forms); arrays only where they are handed out
+        enc: list[float] = (list(encoders_rad) if _float_list(encoders_rad, 3)  # type: ignore[arg-type]
+                            else _as_vec_any(encoders_rad, 3).tolist())
+        self._enc_hist.append(enc)
+        if isinstance(transducers, (tuple, list)) and len(transducers) == 3 and all(
+                type(v) is bool for v in transducers):
+            tr_flags: list[bool] = list(transducers)
+        else:
+            tr_a = _as_flags(transducers, 3)
+            if tr_a is None:
+                tr_flags = [False, False, False]
+                events += self._apply(
+                    self.sm.on_fault(
+                        Fault.TRANSDUCER_FAULT, now_s, "transducer: malformed flags", self._q,
+                        (FaultCause(FaultReason.TRANSDUCER_MALFORMED),),
+                    ),
+                    now_s,
+                ).actions
+            else:
+                tr_flags = tr_a.tolist()
+        fm: list[float] | None = None  # the measured force: 2 finite floats or None
+        if force_meas_n is not None:
+            if _float_list(force_meas_n, 2):
+                fm = list(force_meas_n) if isf(force_meas_n[0]) and isf(force_meas_n[1]) else None  # type: ignore[index, arg-type]
+            else:
+                fa = _as_vec(force_meas_n, 2)
+                fm = None if fa is None else fa.tolist()
+        ql, qdl, sensor_fault = self.estimator.step_floats(enc, self._accel)
+        q, qd = np.array(ql), np.array(qdl)
         q_ok = isf(ql[0]) and isf(ql[1]) and isf(ql[2])
         if q_ok:
             self._q, self._qd = q, qd
-        if est.sensor_fault and not self.sm.faults & Fault.SENSOR_FAULT:
+        if sensor_fault and not self.sm.faults & Fault.SENSOR_FAULT:
             bad = [j for j, jk in enumerate(self.estimator.joints) if jk.sensor_fault]
             events += self._apply(
                 self.sm.on_fault(Fault.SENSOR_FAULT, now_s, f"encoder: joints {bad}", q,
                                  self._encoder_causes(bad, enc)), now_s
             ).actions
-        events += self._apply(self.sm.tick(now_s, q_now=self._q), now_s).actions
+        tr = self.sm.tick(now_s, q_now=self._q)
+        if tr.actions:
+            events += self._apply(tr, now_s).actions
         torque_l = [0.0, 0.0, 0.0]
         saturated = False
-        accel: FloatArray | None = None  # the model's q̈ for the torque sent (None: compute it below)
+        accel: tuple[float, ...] | list[float] | None = None  # the model's q̈ for the torque sent (None: below)
         mode = self.sm.drive_mode
-        fm = force_meas_n  # a finite 2-vector or None
-        events += self._pending
-        self._pending = []
+        if self._pending:
+            events += self._pending
+            self._pending = []
         run = self.calibration
         if run is not None and (self.sm.state != NodeState.OPERATIONAL or not q_ok):
             self.calibration = run = None  # a fault or a stop ends the excitation: nothing is estimated
@@ -775,54 +790,54 @@ class FingerCore:
             run = None
             mode = self.sm.drive_mode
         if mode != DriveMode.OFF and self.controller is not None and self.interp is not None and q_ok:
-            ref = self.interp.sample(now_s)
-            ref_q, ref_qd, ref_qdd = ref.q, ref.qd, ref.qdd
+            ref_q, ref_qd, ref_qdd = self.interp.sample_floats(now_s)
             if run is not None:
-                ref_q, ref_qd, ref_qdd = excitation_ref(now_s - run.t0_s, run.center, run.amp, run.w, run.duration_s)
+                xq, xqd, xqdd = excitation_ref(now_s - run.t0_s, run.center, run.amp, run.w, run.duration_s)
+                ref_q, ref_qd, ref_qdd = xq.tolist(), xqd.tolist(), xqdd.tolist()
             if mode == DriveMode.TRACK and any(self.detector.probing):
                 # the transducer probe: a small bump on the reference of a joint its transducer alone marked
                 # (position and velocity only: no acceleration feed-forward, which the inverse model would
                 # couple into the other joints' torques when the joint is in fact seized)
                 off, dv = self.detector.probe_offset()
-                ref_q = ref_q + np.asarray(off)
-                ref_qd = ref_qd + np.asarray(dv) / self.dt_s
-            fd = self.sm.force_setpoint_n if mode == DriveMode.TRACK else np.zeros(2)
-            out = self.controller.step(q, qd, ref_q, ref_qd, ref_qdd, fd, fm if fm is not None else fd)
-            if out.nonfinite:
+                dt = self.dt_s
+                ref_q = [r + o for r, o in zip(ref_q, off, strict=True)]
+                ref_qd = [v + d / dt for v, d in zip(ref_qd, dv, strict=True)]
+            fd = self.sm.force_setpoint_n.tolist() if mode == DriveMode.TRACK else [0.0, 0.0]
+            res = self.controller.step_floats(ql, qdl, ref_q, ref_qd, ref_qdd, fd, fm if fm is not None else fd)
+            if res is None or res[5] is None:
                 events += self._apply(
                     self.sm.on_fault(Fault.INTERNAL, now_s, "control law: non-finite torque", q,
                                      (FaultCause(FaultReason.TORQUE_NONFINITE),)), now_s
                 ).actions
             else:
+                tl, _raw, sat, _s, _f, acc = res
                 cap = self.sm.torque_cap_nm
-                tl = out.torque_nm.tolist()
                 # np.clip's rule (finite here): min(max(t, -cap), cap)
                 torque_l = [min(max(t, -cap), cap) for t in tl]
                 capped = abs(tl[0]) > cap or abs(tl[1]) > cap or abs(tl[2]) > cap
-                saturated = bool(out.saturated.any()) or capped
-                accel = None if capped else out.model_accel_rad_s2
-                rl = ref_q.tolist()
-                err = [rl[0] - ql[0], rl[1] - ql[1], rl[2] - ql[2]]
-                load = None
+                saturated = sat[0] or sat[1] or sat[2] or capped
+                accel = None if capped else acc
+                err = [ref_q[0] - ql[0], ref_q[1] - ql[1], ref_q[2] - ql[2]]
+                tau = [float(t) for t in torque_l]
                 e_th = self.cfg.block.err_rad
                 if fm is not None and (abs(err[0]) >= e_th or abs(err[1]) >= e_th or abs(err[2]) >= e_th):
                     # what the load explains (only needed while the residual may count): Jᵀ F + g(q)
-                    load = jacobian(q, self.cfg.model.link_m).T @ fm + self.cfg.model.gravity(q)
-                vel = self._detector_velocity(qd)
-                rep = self.detector.update(tr_flags, err, torque_l, vel,
-                                           enc if mode == DriveMode.TRACK else None,  # the probe reads the encoder
-                                           load)
-                if any(rep.newly_blocked):
-                    js = [j for j, b in enumerate(rep.newly_blocked) if b]
+                    load = (jacobian(q, self.cfg.model.link_m).T @ np.array(fm) + self.cfg.model.gravity(q)).tolist()
+                    tau = [t - x if isf(x) else t for t, x in zip(tau, load, strict=True)]
+                vel = self._detector_velocity(qdl)
+                resid, newly_b, newly_f = self.detector.update_floats(
+                    tr_flags, err, tau, vel, enc if mode == DriveMode.TRACK else None)  # the probe reads the encoder
+                if newly_b[0] or newly_b[1] or newly_b[2]:
+                    js = [j for j, b in enumerate(newly_b) if b]
                     bc = self.detector.config
                     causes = tuple(FaultCause(FaultReason.BLOCKED_RESIDUAL, j + 1, abs(err[j]), bc.err_rad)
-                                   if rep.residual_blocked[j] else FaultCause(FaultReason.BLOCKED_TRANSDUCER, j + 1)
+                                   if resid[j] else FaultCause(FaultReason.BLOCKED_TRANSDUCER, j + 1)
                                    for j in js)
                     events += self._apply(
                         self.sm.on_fault(Fault.JOINT_BLOCKED, now_s, f"joints {js} blocked", q, causes), now_s
                     ).actions
-                if any(rep.newly_transducer_fault):
-                    js = [j for j, b in enumerate(rep.newly_transducer_fault) if b]
+                if newly_f[0] or newly_f[1] or newly_f[2]:
+                    js = [j for j, b in enumerate(newly_f) if b]
                     events += self._apply(
                         self.sm.on_fault(
                             Fault.TRANSDUCER_FAULT, now_s, f"joints {js}: transducer disagrees", q,
@@ -835,25 +850,28 @@ class FingerCore:
             torque_l = [0.0, 0.0, 0.0]
         torque_l = [t if isf(t) else 0.0 for t in torque_l]  # the last guard before the actuator
         torque = np.array(torque_l)
-        self._accel = np.zeros(3)
+        self._accel = [0.0, 0.0, 0.0]
+        blocked = self.detector.blocked
         if q_ok and self.controller is not None:
             if accel is None or drive_off:
-                f_tip = np.zeros(2) if fm is None else fm
-                accel = forward_dynamics(self.cfg.model, q, qd, torque, f_tip)
-            blocked = self.detector.blocked
-            self._accel = np.array([a if isf(a) and not b else 0.0
-                                    for a, b in zip(accel.tolist(), blocked, strict=True)])
+                f_tip = np.zeros(2) if fm is None else np.array(fm)
+                accel = forward_dynamics(self.cfg.model, q, qd, torque, f_tip).tolist()
+            self._accel = [a if isf(a) and not b else 0.0 for a, b in zip(accel, blocked, strict=True)]
         if run is not None:
-            run.rec.enc.append(enc.copy())
+            run.rec.enc.append(np.array(enc))
             run.rec.torque.append(torque.copy())
-            run.rec.force.append(np.zeros(2) if fm is None else np.asarray(fm, dtype=float).copy())
-        q_rep = q if q_ok else (self._q if self._q is not None else np.zeros(3))
+            run.rec.force.append(np.zeros(2) if fm is None else np.array(fm))
+        if q_ok:
+            q_rep, ql_rep = q, ql
+        else:
+            q_rep = self._q if self._q is not None else np.zeros(3)
+            ql_rep = q_rep.tolist()
         return TickOutput(
             torque_nm=torque,
             state=self.sm.state,
             faults=self.sm.faults,
-            limits=limit_status(q_rep, self.cfg, saturated, self.target_unreachable),
-            blocked=self.detector.blocked,
+            limits=limit_status(ql_rep, self.cfg, saturated, self.target_unreachable),
+            blocked=blocked,
             q_rad=q_rep,
             qd_rad_s=qd if q_ok else self._qd,
             events=tuple(events),
