@@ -88,6 +88,23 @@ def check_gains(gains: GainSet, dt_s: float = DEFAULT_DT_S) -> GainCheck:
     force loop signs (k1 = 1 + K_F1, k2 = K_F2, k3 = K_F3 of one sign); force phases (34b, 35b); the
     robust variant's η, φ > 0 and p given.
     """
+    key = (repr(gains), repr(dt_s))  # repr, not ==: -0.0 and 0.0 (or two NaNs) must not share an answer
+    res = _GAINS_CHECKED.get(key)
+    if res is None:
+        res = _check_gains(gains, dt_s)
+        if len(_GAINS_CHECKED) >= _CHECKED_MAX:
+            _GAINS_CHECKED.clear()
+        _GAINS_CHECKED[key] = res
+    return res
+
+
+#: check_gains' answers by the exact text of its arguments (a pure function; each configuration and each
+#: controller built from it checks the same gains): at most _CHECKED_MAX kept
+_GAINS_CHECKED: dict[tuple[str, str], GainCheck] = {}
+_CHECKED_MAX = 256
+
+
+def _check_gains(gains: GainSet, dt_s: float) -> GainCheck:
     m, f = gains.motion, gains.force
     if not _finite(m.omega2, m.xi, m.alpha, m.p, m.xi2, f.kf1, f.kf2, f.kf3, f.p_f, f.kf2_phase2, f.tau_s):
         return GainCheck(False, "gains: a gain is NaN or infinite")

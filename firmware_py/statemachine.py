@@ -103,8 +103,25 @@ class McuConfig:
         return self.hold_fraction * min(self.gains.torque_limit_nm)
 
 
+#: check_config's answers by the exact text of its arguments (a pure function; every finger and every
+#: ConfigWrite of a run checks the same few configurations): at most _CHECKED_MAX kept
+_CHECKED: dict[tuple[str, str], str] = {}
+_CHECKED_MAX = 256
+
+
 def check_config(cfg: McuConfig, dt_s: float = DEFAULT_DT_S) -> str:
     """Empty string when the configuration is acceptable, else a one-line reason naming the field."""
+    key = (repr(cfg), repr(dt_s))  # repr, not ==: -0.0 and 0.0 (or two NaNs) must not share an answer
+    reason = _CHECKED.get(key)
+    if reason is None:
+        reason = _check_config(cfg, dt_s)
+        if len(_CHECKED) >= _CHECKED_MAX:
+            _CHECKED.clear()
+        _CHECKED[key] = reason
+    return reason
+
+
+def _check_config(cfg: McuConfig, dt_s: float) -> str:
     if not (math.isfinite(cfg.link_m) and cfg.link_m > 0.0):
         return f"link_m: must be a finite length > 0 m, got {cfg.link_m}"
     lo, hi = np.asarray(cfg.q_min_rad, dtype=float), np.asarray(cfg.q_max_rad, dtype=float)
@@ -436,13 +453,10 @@ class McuStateMachine:
         if self.state != NodeState.OPERATIONAL:
             return self._t(Refused(CommandKind.TARGET, f"target: not operational (state {self.state.name})"))
         assert self.config is not None
-        lo, hi = np.asarray(self.config.q_min_rad), np.asarray(self.config.q_max_rad)
-        bad = np.nonzero((th < lo) | (th > hi))[0]
-        if bad.size:
-            j = int(bad[0])
-            return self._t(
-                Refused(CommandKind.TARGET, f"target[{j}]: {th[j]:.4f} rad outside stops [{lo[j]}, {hi[j]}]")
-            )
+        for j, (x, lo, hi) in enumerate(zip(th.tolist(), self.config.q_min_rad, self.config.q_max_rad, strict=True)):
+            if x < lo or x > hi:
+                return self._t(Refused(CommandKind.TARGET,
+                                       f"target[{j}]: {x:.4f} rad outside stops [{float(lo)}, {float(hi)}]"))
         self.target = th.copy()
         return self._t(NewTarget(th.copy()))
 
