@@ -128,6 +128,15 @@ class _FilterpyCore:
     def update(self, z: float) -> None:
         self.kf.update(np.array([[z]]))
 
+    def predict_fuse(self, z: float, accel: float, gate: float) -> float:
+        """predict(accel), then update(z) if the reading's Mahalanobis distance is within ``gate``."""
+        self.predict(accel)
+        y, s_var = self.innovation(z)
+        d = abs(y) / math.sqrt(s_var)
+        if d <= gate:
+            self.update(z)
+        return d
+
     @property
     def x(self) -> tuple[float, float]:
         return float(self.kf.x[0, 0]), float(self.kf.x[1, 0])
@@ -159,6 +168,27 @@ class _ScalarCore:
 
     def innovation(self, z: float) -> tuple[float, float]:
         return z - self.x0, self.p11 + self.r
+
+    def predict_fuse(self, z: float, accel: float, gate: float) -> float:
+        """predict(accel), then update(z) if the reading's Mahalanobis distance is within ``gate``; returns
+        the distance (the same operations as the three calls)."""
+        dt = self.dt
+        x0 = self.x0 + dt * self.x1 + 0.5 * dt * dt * accel
+        x1 = self.x1 + dt * accel
+        p22 = self.p22
+        p11 = self.p11 + 2.0 * dt * self.p12 + dt * dt * p22 + self.q11
+        p12 = self.p12 + dt * p22 + self.q12
+        p22 = p22 + self.q22
+        y, s = z - x0, p11 + self.r
+        d = abs(y) / math.sqrt(s)
+        if d > gate:
+            self.x0, self.x1, self.p11, self.p12, self.p22 = x0, x1, p11, p12, p22
+            return d
+        k0, k1 = p11 / s, p12 / s
+        self.x0 = x0 + k0 * y
+        self.x1 = x1 + k1 * y
+        self.p11, self.p12, self.p22 = (1.0 - k0) * p11, (1.0 - k0) * p12, p22 - k1 * p12
+        return d
 
     def update(self, z: float) -> None:
         y, s = z - self.x0, self.p11 + self.r
@@ -266,9 +296,7 @@ class JointKalman:
         if not self.initialised:
             self._init(z_rad)
             return z_rad, 0.0, True, 0.0, self.sensor_fault
-        core.predict(accel_rad_s2)
-        y, s_var = core.innovation(z_rad)
-        d = abs(y) / math.sqrt(s_var)
+        d = core.predict_fuse(z_rad, accel_rad_s2, self.cfg.gate_sigma)  # fused when within the gate
         if d > self.cfg.gate_sigma:
             self.consecutive_rejects += 1
             self.rejected_total += 1
@@ -281,7 +309,6 @@ class JointKalman:
                 self.sensor_fault = True
             x0, x1 = core.x
             return x0, x1, False, d, self.sensor_fault
-        core.update(z_rad)
         self.consecutive_rejects = 0
         if self._rejected:
             self._rejected.clear()

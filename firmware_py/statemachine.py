@@ -159,7 +159,11 @@ def _check_config(cfg: McuConfig, dt_s: float) -> str:
 
 def _float_list(values: object, n: int) -> bool:
     """True for a list or tuple of n Python floats (which numpy would convert as they are)."""
-    return isinstance(values, (list, tuple)) and len(values) == n and all(type(v) is float for v in values)
+    return isinstance(values, (list, tuple)) and len(values) == n and (n == 0 or set(map(type, values)) == _FLOAT_ONLY)
+
+
+_FLOAT_ONLY = {float}
+_BOOL_ONLY = {bool}
 
 
 def _as_vec(values: object, n: int) -> FloatArray | None:
@@ -501,12 +505,18 @@ class McuStateMachine:
                 actions.append(hold)
         return self._t(*actions)
 
+    def watchdog_due(self, now_s: float) -> bool:
+        """True when :meth:`tick` at ``now_s`` latches COMMAND_TIMEOUT (otherwise it does nothing)."""
+        if self.state != NodeState.OPERATIONAL or self.config is None:
+            return False
+        last = self.last_command_s
+        return last is None or now_s - last > self.config.watchdog_timeout_s + WATCHDOG_SLACK_S
+
     def tick(self, now_s: float, q_now: ArrayLike | None = None) -> Transition:
         """Once per control tick: the watchdog (armed only in OPERATIONAL)."""
-        if self.state != NodeState.OPERATIONAL or self.config is None:
-            return self._t()
-        last = self.last_command_s
-        if last is None or now_s - last > self.config.watchdog_timeout_s + WATCHDOG_SLACK_S:
+        if self.watchdog_due(now_s):
+            assert self.config is not None
+            last = self.last_command_s
             self.faults |= Fault.COMMAND_TIMEOUT
             self._resume = NodeState.OPERATIONAL
             self.state = NodeState.TIMEOUT
@@ -532,9 +542,10 @@ def limit_status(
     tol = cfg.stop_tol_rad
     # the same float comparisons as on numpy arrays (q <= lo + tol, q >= hi - tol), without building them
     ql = q_rad if type(q_rad) is list else np.asarray(q_rad, dtype=float).tolist()
-    if any(q <= float(lo) + tol or q >= float(hi) - tol
-           for q, lo, hi in zip(ql, cfg.q_min_rad, cfg.q_max_rad, strict=True)):
-        flags |= Limit.ON_STOP
+    for q, lo, hi in zip(ql, cfg.q_min_rad, cfg.q_max_rad, strict=True):
+        if q <= float(lo) + tol or q >= float(hi) - tol:
+            flags |= Limit.ON_STOP
+            break
     if target_unreachable:
         flags |= Limit.TARGET_UNREACHABLE
     return flags
@@ -698,8 +709,10 @@ class FingerCore:
         if len(self._enc_hist) <= self._raw_vel_ticks:
             return qd
         span = self._raw_vel_ticks * self.dt_s
-        raw = [(a - b) / span for a, b in zip(self._enc_hist[-1], self._enc_hist[0], strict=True)]
-        return [r if math.isfinite(r) else v for r, v in zip(raw, qd, strict=True)]
+        (a0, a1, a2), (b0, b1, b2) = self._enc_hist[-1], self._enc_hist[0]
+        r0, r1, r2 = (a0 - b0) / span, (a1 - b1) / span, (a2 - b2) / span
+        isf = math.isfinite
+        return [r0 if isf(r0) else qd[0], r1 if isf(r1) else qd[1], r2 if isf(r2) else qd[2]]
 
     def _encoder_causes(self, bad: list[int], enc: list[float]) -> tuple[FaultCause, ...]:
         """Why the estimator latched SENSOR_FAULT on joints ``bad`` (0-based): a non-finite reading, else
@@ -751,9 +764,9 @@ class FingerCore:
         enc: list[float] = (list(encoders_rad) if _float_list(encoders_rad, 3)  # type: ignore[arg-type]
                             else _as_vec_any(encoders_rad, 3).tolist())
         self._enc_hist.append(enc)
-        if isinstance(transducers, (tuple, list)) and len(transducers) == 3 and all(
-                type(v) is bool for v in transducers):
-            tr_flags: list[bool] = list(transducers)
+        tr_ok = isinstance(transducers, (tuple, list)) and len(transducers) == 3
+        if tr_ok and set(map(type, transducers)) == _BOOL_ONLY:  # type: ignore[arg-type]
+            tr_flags: list[bool] = list(transducers)  # type: ignore[arg-type]
         else:
             tr_a = _as_flags(transducers, 3)
             if tr_a is None:
@@ -785,9 +798,9 @@ class FingerCore:
                 self.sm.on_fault(Fault.SENSOR_FAULT, now_s, f"encoder: joints {bad}", q,
                                  self._encoder_causes(bad, enc)), now_s
             ).actions
-        tr = self.sm.tick(now_s, q_now=self._q)
-        if tr.actions:
-            events += self._apply(tr, now_s).actions
+        sm = self.sm
+        if sm.watchdog_due(now_s):  # else sm.tick does nothing
+            events += self._apply(sm.tick(now_s, q_now=self._q), now_s).actions
         torque_l = [0.0, 0.0, 0.0]
         saturated = False
         accel: tuple[float, ...] | list[float] | None = None  # the model's q̈ for the torque sent (None: below)
@@ -824,15 +837,15 @@ class FingerCore:
                                      (FaultCause(FaultReason.TORQUE_NONFINITE),)), now_s
                 ).actions
             else:
-                tl, _raw, sat, _s, _f, acc = res
-                cap = self.sm.torque_cap_nm
+                (t0, t1, t2), _raw, sat, _s, _f, acc = res
+                cap = float(self.sm.torque_cap_nm)
                 # np.clip's rule (finite here): min(max(t, -cap), cap)
-                torque_l = [min(max(t, -cap), cap) for t in tl]
-                capped = abs(tl[0]) > cap or abs(tl[1]) > cap or abs(tl[2]) > cap
+                torque_l = [min(max(t0, -cap), cap), min(max(t1, -cap), cap), min(max(t2, -cap), cap)]
+                capped = abs(t0) > cap or abs(t1) > cap or abs(t2) > cap
                 saturated = sat[0] or sat[1] or sat[2] or capped
                 accel = None if capped else acc
                 err = [ref_q[0] - ql[0], ref_q[1] - ql[1], ref_q[2] - ql[2]]
-                tau = [float(t) for t in torque_l]
+                tau = torque_l
                 e_th = self.cfg.block.err_rad
                 if fm is not None and (abs(err[0]) >= e_th or abs(err[1]) >= e_th or abs(err[2]) >= e_th):
                     # what the load explains (only needed while the residual may count): Jᵀ F + g(q)
@@ -862,15 +875,22 @@ class FingerCore:
         drive_off = self.sm.drive_mode == DriveMode.OFF
         if drive_off:
             torque_l = [0.0, 0.0, 0.0]
-        torque_l = [t if isf(t) else 0.0 for t in torque_l]  # the last guard before the actuator
+        else:
+            t0, t1, t2 = torque_l
+            if not (isf(t0) and isf(t1) and isf(t2)):
+                torque_l = [t if isf(t) else 0.0 for t in torque_l]  # the last guard before the actuator
         torque = np.array(torque_l)
-        self._accel = [0.0, 0.0, 0.0]
         blocked = self.detector.blocked
         if q_ok and self.controller is not None:
             if accel is None or drive_off:
                 f_tip = np.zeros(2) if fm is None else np.array(fm)
                 accel = forward_dynamics(self.cfg.model, q, qd, torque, f_tip).tolist()
-            self._accel = [a if isf(a) and not b else 0.0 for a, b in zip(accel, blocked, strict=True)]
+            a0, a1, a2 = accel
+            b0, b1, b2 = blocked
+            self._accel = [a0 if isf(a0) and not b0 else 0.0, a1 if isf(a1) and not b1 else 0.0,
+                           a2 if isf(a2) and not b2 else 0.0]
+        else:
+            self._accel = [0.0, 0.0, 0.0]
         if run is not None:
             run.rec.enc.append(np.array(enc))
             run.rec.torque.append(torque.copy())

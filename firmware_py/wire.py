@@ -556,8 +556,7 @@ class IkBook:
 
 def encoder_inputs(values: Mapping[str, float | None]) -> tuple[list[float], tuple[bool, bool, bool]]:
     """Encoders frame values -> (3 angles, rad, NaN for NoValue; 3 transducer flags)."""
-    raw = [values[f"Q{j}"] for j in (1, 2, 3)]
-    q = [math.nan if v is None else float(v) for v in raw]
+    q = [math.nan if v is None else float(v) for v in (values["Q1"], values["Q2"], values["Q3"])]
     tr = (bool(values["Transducer1"]), bool(values["Transducer2"]), bool(values["Transducer3"]))
     return q, tr
 
@@ -608,7 +607,7 @@ def heartbeat_values(state: NodeState, faults: int) -> dict[str, float | None]:
 
 def torque_values(torque_nm: Sequence[float]) -> dict[str, float | None]:
     """ActuatorTorque frame values (N·m; a non-finite entry becomes 0: the codec would refuse it)."""
-    return {f"T{j + 1}": _f(float(torque_nm[j])) for j in range(3)}
+    return {"T1": _f(float(torque_nm[0])), "T2": _f(float(torque_nm[1])), "T3": _f(float(torque_nm[2]))}
 
 
 def ack_values(pid: int, index: int, result: ConfigResult, value: float) -> dict[str, float | None]:
