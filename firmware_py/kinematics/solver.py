@@ -16,6 +16,7 @@ import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -113,9 +114,30 @@ class _Ctx:
     eps: float
     atol: float
     pts0: tuple[float, float, float, float, float, float] = field(init=False)
+    #: per candidate (by identity: the same tuple object) its joint points and its clearance of the solve's
+    #: obstacles, computed once for the choice, the conditioning guard and the result
+    memo: dict[int, list[Any]] = field(init=False)
 
     def __post_init__(self) -> None:
         self.pts0 = _points(self.p, self.l)  # joint points of q_prev, shared by every pattern
+        self.memo = {}
+
+    def points(self, q: Sequence[float]) -> tuple[float, float, float, float, float, float]:
+        """:func:`_points` of q (rad), once per candidate object."""
+        e = self.memo.get(id(q))
+        if e is None or e[0] is not q:
+            e = self.memo[id(q)] = [q, _points(q, self.l), None, None]
+        pts: tuple[float, float, float, float, float, float] = e[1]
+        return pts
+
+    def clearance(self, q: Sequence[float], obs: Obstacles) -> float:
+        """min(link_gaps(FK(q), obs, eps)) (m), once per candidate object and obstacle set."""
+        pts = self.points(q)
+        e = self.memo[id(q)]
+        if e[3] is not obs:
+            e[2], e[3] = min(link_gaps(pts, obs, self.eps)), obs
+        clr: float = e[2]
+        return clr
 
     def rep(self, j: int, theta: float) -> float | None:
         """The representative θ + 2πn of joint j inside its stops closest to q_prev[j], or None."""
@@ -288,7 +310,7 @@ def _conditioning(ctx: _Ctx, q: Sequence[float], s: Sequence[int]) -> float:
     joint rates needed to follow a moving target grow as 1 / σ_min."""
     if len(s) != 2:
         return INF
-    pts = _points(q, ctx.l)
+    pts = ctx.points(q)
     bx, by = _pivot(s[0], pts)
     cx, cy = _pivot(s[1], pts)
     ux, uy = pts[4] - bx, pts[5] - by
@@ -547,7 +569,7 @@ def _clear(ctx: _Ctx, q: Sequence[float], obs: Obstacles | None) -> float:
     """Clearance (m) of q from the obstacles (inf without)."""
     if obs is None:
         return INF
-    return min(link_gaps(_points(q, ctx.l), obs, ctx.eps))
+    return ctx.clearance(q, obs)
 
 
 def _choose(ctx: _Ctx, cands: list[tuple[int, float, Q]], obs: Obstacles, tie_break: str, k: int = 0,
@@ -730,10 +752,9 @@ def _parse_limits(limits: object) -> tuple[Q, Q]:
 
 def _result(status: str, ctx: _Ctx, q: Q, obs: Obstacles | None = None) -> IKResult:
     p = ctx.p
-    l = ctx.l
-    pts = _points(q, l)
+    pts = ctx.points(q)
     x1, y1, x2, y2, x3, y3 = pts
-    clr = INF if obs is None else min(link_gaps(pts, obs, ctx.eps))
+    clr = INF if obs is None else ctx.clearance(q, obs)
     dq = (q[0] - p[0], q[1] - p[1], q[2] - p[2])
     mv = (abs(dq[0]) > MOVE_EPS_RAD, abs(dq[1]) > MOVE_EPS_RAD, abs(dq[2]) > MOVE_EPS_RAD)
     atol = ctx.atol
