@@ -544,11 +544,15 @@ class Controller:
         fd0, fd1 = force_des_n
         fm0, fm1 = (fd0, fd1) if force_meas_n is None else force_meas_n
         isf = math.isfinite
-        if not (isf(q0) and isf(q1) and isf(q2) and isf(w0) and isf(w1) and isf(w2) and isf(r0) and isf(r1)
-                and isf(r2) and isf(v0) and isf(v1) and isf(v2) and isf(a0) and isf(a1) and isf(a2)
-                and isf(fd0) and isf(fd1) and isf(fm0) and isf(fm1)) or (
-                qdd_meas is not None and not all(map(isf, qdd_meas))):
-            # a NaN/Inf input never reaches the actuator (and never enters the phase/filter memory)
+        # a NaN/Inf input never reaches the actuator (and never enters the phase/filter memory); a finite sum
+        # has finite terms (a NaN/Inf term makes it NaN/Inf): only a non-finite sum (or an overflow of finite
+        # terms) needs the term-by-term check
+        if not isf(q0 + q1 + q2 + w0 + w1 + w2 + r0 + r1 + r2 + v0 + v1 + v2 + a0 + a1 + a2 + fd0 + fd1 + fm0 + fm1) \
+                and not (isf(q0) and isf(q1) and isf(q2) and isf(w0) and isf(w1) and isf(w2) and isf(r0)
+                         and isf(r1) and isf(r2) and isf(v0) and isf(v1) and isf(v2) and isf(a0) and isf(a1)
+                         and isf(a2) and isf(fd0) and isf(fd1) and isf(fm0) and isf(fm1)):
+            return None
+        if qdd_meas is not None and not all(map(isf, qdd_meas)):
             return None
         alpha = self._alpha
         feedback = alpha != 1.0 and not self._robust

@@ -109,7 +109,8 @@ class TargetInterpolator:
     def set_target(self, theta_k: ArrayLike, now_s: float) -> None:
         """Start a segment at now_s from the current reference to theta_k (rad), ending at now_s + T."""
         th = np.asarray(theta_k, dtype=float)
-        if th.shape != (self._n,) or not np.all(np.isfinite(th)):
+        thl = th.tolist() if th.shape == (self._n,) else None
+        if thl is None or not all(map(math.isfinite, thl)):
             raise ValueError(f"TargetInterpolator.set_target: need {self._n} finite angles, got {theta_k!r}")
         if self._cols is not None and now_s - self._t0 >= self.period_s:
             self._cols = None  # the segment has ended but was not sampled since
@@ -123,7 +124,6 @@ class TargetInterpolator:
         else:
             p0, v0, a0 = self._end, z, z  # late: start from rest
         t = self.period_s
-        thl = th.tolist()
         if self.mode == InterpMode.REST:
             v0 = a0 = v1 = z
         else:

@@ -22,7 +22,7 @@ import numpy as np
 from cangrip.dbc import ConfigResult, IkStatus, ParamId
 from cangrip.dbc.enums import NodeState
 from cangrip.firmware_py.gains import LawKind, MotionGains
-from cangrip.firmware_py.kinematics import IKResult, Obstacles, fk, solve
+from cangrip.firmware_py.kinematics import Disc, IKResult, Obstacles, fk, solve
 from cangrip.firmware_py.model import RigidModel
 from cangrip.firmware_py.statemachine import MAX_GRAVITY_MPS2, McuConfig
 
@@ -490,7 +490,8 @@ class IkBook:
         if self.obstacle is None:
             return None
         dx, dy, r = self.obstacle
-        return Obstacles.of(discs=[(target[0] + dx, target[1] + dy, r)])
+        # Obstacles.of(discs=[(x, y, r)]) without its conversions (floats already)
+        return Obstacles((Disc(float(target[0] + dx), float(target[1] + dy), r),))
 
     def _solve(self, q_prev: Q3, target: Point, blocked: Sequence[bool], phi: float | None, seq: int) -> IkReport:
         s = self.settings
@@ -583,11 +584,16 @@ def status_values(
 
 def angles_values(prefix: str, q: Sequence[float | None]) -> dict[str, float | None]:
     """{prefix1..3: angle} (None / NaN go out as NoValue where the signal has one)."""
+    keys = _ANGLE_KEYS.get(prefix) or (f"{prefix}1", f"{prefix}2", f"{prefix}3")
     out: dict[str, float | None] = {}
     for j in range(3):
         v = q[j]
-        out[f"{prefix}{j + 1}"] = None if v is None else float(v)
+        out[keys[j]] = None if v is None else float(v)
     return out
+
+
+#: the signal names of angles_values' prefixes the node sends (JointAngles, JointMeasured)
+_ANGLE_KEYS = {p: (f"{p}1", f"{p}2", f"{p}3") for p in ("Theta", "Q")}
 
 
 def elbows_values(m1: Point, m2: Point) -> dict[str, float | None]:
