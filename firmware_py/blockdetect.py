@@ -168,6 +168,11 @@ class BlockDetector:
     def probing(self) -> tuple[bool, ...]:
         return tuple(k >= 0 for k in self._probe_k)
 
+    @property
+    def probing_any(self) -> bool:
+        """any(probing), without the tuple."""
+        return max(self._probe_k) >= 0
+
     def update(
         self,
         transducer: ArrayLike,

@@ -325,15 +325,16 @@ class McuStateMachine:
     @property
     def drive_mode(self) -> DriveMode:
         """OFF, HOLD (``hold_q`` under ``torque_cap_nm``) or TRACK, derived from the state."""
-        if self.state in (NodeState.OPERATIONAL, NodeState.TIMEOUT, NodeState.FAULT) and (
-            self.hold_q is None and self.target is None
-        ):
+        st = self.state
+        if st == NodeState.OPERATIONAL:  # the usual case first
+            if self.target is not None:
+                return DriveMode.TRACK
+            return DriveMode.OFF if self.hold_q is None else DriveMode.HOLD
+        if st not in (NodeState.TIMEOUT, NodeState.FAULT) or (self.hold_q is None and self.target is None):
             return DriveMode.OFF
-        if self.state == NodeState.OPERATIONAL:
-            return DriveMode.TRACK if self.target is not None else DriveMode.HOLD
-        if self.state == NodeState.TIMEOUT:
+        if st == NodeState.TIMEOUT:
             return DriveMode.HOLD
-        if self.state == NodeState.FAULT:
+        if st == NodeState.FAULT:
             if self.faults & ZERO_TORQUE_FAULTS or self.hold_q is None or self.config is None:
                 return DriveMode.OFF
             return DriveMode.HOLD
@@ -343,7 +344,7 @@ class McuStateMachine:
     def torque_cap_nm(self) -> float:
         """The torque cap in force (N·m): the hold cap when holding, else the actuator limit."""
         cfg = self.config or McuConfig()
-        if self.drive_mode == DriveMode.HOLD and self.state != NodeState.OPERATIONAL:
+        if self.state != NodeState.OPERATIONAL and self.drive_mode == DriveMode.HOLD:
             return cfg.hold_cap_nm
         return min(cfg.gains.torque_limit_nm)
 
@@ -536,19 +537,21 @@ def limit_status(
     q_rad: FloatArray | list[float], cfg: McuConfig, saturated: bool, target_unreachable: bool = False
 ) -> Limit:
     """The currently-limiting statuses of this tick (never latched)."""
-    flags = Limit(0)
-    if saturated:
-        flags |= Limit.TORQUE_SATURATED
+    bits = _TORQUE_SATURATED if saturated else 0  # the bits as ints, one Limit at the end
     tol = cfg.stop_tol_rad
     # the same float comparisons as on numpy arrays (q <= lo + tol, q >= hi - tol), without building them
     ql = q_rad if type(q_rad) is list else np.asarray(q_rad, dtype=float).tolist()
     for q, lo, hi in zip(ql, cfg.q_min_rad, cfg.q_max_rad, strict=True):
         if q <= float(lo) + tol or q >= float(hi) - tol:
-            flags |= Limit.ON_STOP
+            bits |= _ON_STOP
             break
     if target_unreachable:
-        flags |= Limit.TARGET_UNREACHABLE
-    return flags
+        bits |= _TARGET_UNREACHABLE
+    return Limit(bits)
+
+
+_TORQUE_SATURATED, _ON_STOP, _TARGET_UNREACHABLE = (int(Limit.TORQUE_SATURATED), int(Limit.ON_STOP),
+                                                    int(Limit.TARGET_UNREACHABLE))
 
 
 @dataclass(frozen=True)
@@ -821,7 +824,7 @@ class FingerCore:
             if run is not None:
                 xq, xqd, xqdd = excitation_ref(now_s - run.t0_s, run.center, run.amp, run.w, run.duration_s)
                 ref_q, ref_qd, ref_qdd = xq.tolist(), xqd.tolist(), xqdd.tolist()
-            if mode == DriveMode.TRACK and any(self.detector.probing):
+            if mode == DriveMode.TRACK and self.detector.probing_any:
                 # the transducer probe: a small bump on the reference of a joint its transducer alone marked
                 # (position and velocity only: no acceleration feed-forward, which the inverse model would
                 # couple into the other joints' torques when the joint is in fact seized)
