@@ -547,11 +547,13 @@ def limit_status(
             break
     if target_unreachable:
         bits |= _TARGET_UNREACHABLE
-    return Limit(bits)
+    return _LIMITS[bits]
 
 
 _TORQUE_SATURATED, _ON_STOP, _TARGET_UNREACHABLE = (int(Limit.TORQUE_SATURATED), int(Limit.ON_STOP),
                                                     int(Limit.TARGET_UNREACHABLE))
+#: every combination of limit_status' three bits as its Limit
+_LIMITS = [Limit(b) for b in range((_TORQUE_SATURATED | _ON_STOP | _TARGET_UNREACHABLE) + 1)]
 
 
 @dataclass(frozen=True)
