@@ -166,7 +166,7 @@ def test_probe_offset_is_the_raised_cosine_of_the_docstring() -> None:
     # offset probe_rad (1 - cos 2πs) / 2 and its derivative per tick probe_rad π/N sin 2πs, s = (k+1)/N,
     # N = 15 ticks, probe_rad = 0.01; zero on the joints not probed and before/after the probe
     det = BlockDetector()
-    assert det.probe_offset() == (Z3, Z3)
+    assert det.probe_offset() == (Z3, Z3) and not det.probing_any
     det.update([True, False, False], Z3, Z3, Z3, [0.5, 0.2, 0.1])
     for k in range(15):
         s = (k + 1) / 15
@@ -174,9 +174,9 @@ def test_probe_offset_is_the_raised_cosine_of_the_docstring() -> None:
         assert off[0] == pytest.approx(0.005 * (1 - math.cos(2 * math.pi * s)), abs=1e-15), k
         assert vel[0] == pytest.approx(0.01 * math.pi / 15 * math.sin(2 * math.pi * s), abs=1e-15), k
         assert off[1:] == [0.0, 0.0] and vel[1:] == [0.0, 0.0]
-        assert det.probing == (True, False, False)
+        assert det.probing == (True, False, False) and det.probing_any  # from the probe's first tick (k = 0) on
         det.update([True, False, False], Z3, Z3, Z3, [0.5, 0.2, 0.1])
-    assert det.probing == (False, False, False) and det.probe_offset() == (Z3, Z3)
+    assert det.probing == (False, False, False) and det.probe_offset() == (Z3, Z3) and not det.probing_any
 
 
 @pytest.mark.parametrize(("moved", "disproved"), [(0.0031, True), (-0.0031, True), (0.0029, False)])

@@ -199,3 +199,26 @@ def test_a_bad_reacquisition_allowance_is_refused_naming_the_field(bad: float) -
     cfg = McuConfig(estimator=replace(CFG, reacquire_accel_rad_s2=bad))
     assert check_config(cfg, DT).startswith("estimator.reacquire_accel_rad_s2: must be a finite")
     assert check_config(McuConfig(), DT) == ""
+
+
+def test_the_ticks_float_form_matches_filterpy_on_three_joints() -> None:
+    """JointEstimator.step_floats (what the MCU's tick runs: the scalar core's fused predict, gate and
+    update) against filterpy's KalmanFilter through JointEstimator.step, on three joints with known inputs,
+    spikes, an abrupt stop and a NaN: the same estimates (1e-9 rad) and the same latched fault."""
+    rng = np.random.default_rng(9)
+    fast = JointEstimator(cfg=CFG, backend=KalmanBackend.SCALAR)
+    ref = JointEstimator(cfg=CFG, backend=KalmanBackend.FILTERPY)
+    for k in range(400):
+        t = min(k, 300) * DT
+        z = [encoder(0.3 * math.sin(4.0 * t + j) + 0.2 * j * t, rng) for j in range(3)]
+        if k % 89 == 40:
+            z[k % 3] += 0.3
+        if k == 370:
+            z[1] = math.nan
+        acc = [-4.8 * math.sin(4.0 * t + j) if k < 300 else 0.0 for j in range(3)]
+        q, qd, fault = fast.step_floats(z, acc)
+        est = ref.step(np.array(z), np.array(acc))
+        assert q == pytest.approx(est.q_rad.tolist(), abs=1e-9), k
+        assert qd == pytest.approx(est.qd_rad_s.tolist(), abs=1e-6), k
+        assert fault == est.sensor_fault, k
+    assert fault and [jk.rejected_total for jk in fast.joints] == [jk.rejected_total for jk in ref.joints]

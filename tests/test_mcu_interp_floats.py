@@ -47,3 +47,20 @@ def test_float_sampling_equals_the_numpy_form_on_random_segments() -> None:
                     n_checked += 1
                 now += float(rng.uniform(0.5, 1.0)) * period
     assert n_checked >= 9000
+
+
+def test_float_segment_coefficients_equal_the_numpy_form_bit_for_bit() -> None:
+    # the segment's coefficients are quintic_coeffs' elementwise operations joint by joint on floats, in
+    # its order: the same IEEE operations, so the same bits (quintic_coeffs stays the reference form)
+    from cangrip.firmware_py.interp import _quintic_floats, quintic_coeffs
+
+    rng = np.random.default_rng(5)
+    for _ in range(2000):
+        p0, v0, a0, p1, v1 = (rng.uniform(-3.0, 3.0, 3) * s for s in (1.0, 20.0, 500.0, 1.0, 20.0))
+        a1 = rng.uniform(-1.0, 1.0, 3) if rng.random() < 0.5 else np.zeros(3)
+        t = float(rng.uniform(0.002, 0.1))
+        want = quintic_coeffs(p0, v0, a0, p1, v1, a1, t)
+        for j in range(3):
+            got = _quintic_floats(float(p0[j]), float(v0[j]), float(a0[j]), float(p1[j]), float(v1[j]),
+                                  float(a1[j]), t)
+            assert got == tuple(want[:, j].tolist())
