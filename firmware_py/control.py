@@ -12,10 +12,11 @@ default: no acceleration measurement) the Δq̈ term vanishes. Angles rad, torqu
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from enum import IntEnum
+from dataclasses import dataclass, field, fields, is_dataclass
+from enum import Enum, IntEnum
 from typing import Any
 
 import numpy as np
@@ -88,19 +89,41 @@ def check_gains(gains: GainSet, dt_s: float = DEFAULT_DT_S) -> GainCheck:
     force loop signs (k1 = 1 + K_F1, k2 = K_F2, k3 = K_F3 of one sign); force phases (34b, 35b); the
     robust variant's η, φ > 0 and p given.
     """
-    key = (repr(gains), repr(dt_s))  # repr, not ==: -0.0 and 0.0 (or two NaNs) must not share an answer
-    res = _GAINS_CHECKED.get(key)
+    text = exact_text((gains, dt_s))
+    if text is None:  # not plain numbers: checked every time
+        return _check_gains(gains, dt_s)
+    res = _GAINS_CHECKED.get(text)
     if res is None:
         res = _check_gains(gains, dt_s)
         if len(_GAINS_CHECKED) >= _CHECKED_MAX:
             _GAINS_CHECKED.clear()
-        _GAINS_CHECKED[key] = res
+        _GAINS_CHECKED[text] = res
     return res
+
+
+def exact_text(value: object) -> str | None:
+    """``repr(value)`` when it names the value exactly (None, bool, int, float, str, enum members, and
+    tuples and dataclasses of those: floats by their round-trip repr, so -0.0 and 0.0 differ), else None
+    (an array's repr rounds its numbers). The key of the checks' caches: equal texts, equal checks."""
+    return repr(value) if _plain(value) else None
+
+
+def _plain(v: object) -> bool:
+    if v is None or type(v) in (bool, int, float, str) or isinstance(v, Enum):
+        return True
+    if type(v) is tuple:
+        return all(_plain(x) for x in v)
+    if is_dataclass(v) and not isinstance(v, type):
+        # every field in the generated repr (a field left out of it, or a hand-written __repr__: not exact)
+        code = getattr(type(v).__repr__, "__code__", None)
+        return getattr(code, "co_filename", "") == dataclasses.__file__ and all(
+            f.repr and _plain(getattr(v, f.name)) for f in fields(v))
+    return False
 
 
 #: check_gains' answers by the exact text of its arguments (a pure function; each configuration and each
 #: controller built from it checks the same gains): at most _CHECKED_MAX kept
-_GAINS_CHECKED: dict[tuple[str, str], GainCheck] = {}
+_GAINS_CHECKED: dict[str, GainCheck] = {}
 _CHECKED_MAX = 256
 
 

@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cangrip.dbc.enums import Fault, FaultReason, Limit, NodeState
 from cangrip.firmware_py.blockdetect import BlockConfig, BlockDetector
-from cangrip.firmware_py.control import DEFAULT_DT_S, Controller, check_gains, check_robust
+from cangrip.firmware_py.control import DEFAULT_DT_S, Controller, check_gains, check_robust, exact_text
 from cangrip.firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
 from cangrip.firmware_py.faults import STOPPING_FAULTS, ZERO_TORQUE_FAULTS
 from cangrip.firmware_py.gains import DEFAULT_TORQUE_LIMIT_NM, DEFAULT_WATCHDOG_S, GainSet
@@ -105,19 +105,21 @@ class McuConfig:
 
 #: check_config's answers by the exact text of its arguments (a pure function; every finger and every
 #: ConfigWrite of a run checks the same few configurations): at most _CHECKED_MAX kept
-_CHECKED: dict[tuple[str, str], str] = {}
+_CHECKED: dict[str, str] = {}
 _CHECKED_MAX = 256
 
 
 def check_config(cfg: McuConfig, dt_s: float = DEFAULT_DT_S) -> str:
     """Empty string when the configuration is acceptable, else a one-line reason naming the field."""
-    key = (repr(cfg), repr(dt_s))  # repr, not ==: -0.0 and 0.0 (or two NaNs) must not share an answer
-    reason = _CHECKED.get(key)
+    text = exact_text((cfg, dt_s))  # repr, not ==: -0.0 and 0.0 must not share an answer (a reason prints it)
+    if text is None:  # not plain numbers (an array's repr rounds): checked every time
+        return _check_config(cfg, dt_s)
+    reason = _CHECKED.get(text)
     if reason is None:
         reason = _check_config(cfg, dt_s)
         if len(_CHECKED) >= _CHECKED_MAX:
             _CHECKED.clear()
-        _CHECKED[key] = reason
+        _CHECKED[text] = reason
     return reason
 
 

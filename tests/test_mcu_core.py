@@ -207,3 +207,21 @@ def test_transducer_false_alarm_on_a_still_joint_is_disproved_by_the_probe_and_s
     core.tick(200 * DT, plant.encoders(), flags.copy())
     tr = core.on_command(CommandKind.CLEAR, None, 201 * DT)
     assert tr.faults == Fault(0) and tr.state == NodeState.OPERATIONAL
+
+
+def test_check_config_answers_each_exact_configuration_for_itself() -> None:
+    # check_config keeps its answers per configuration text: a configuration that differs only by the
+    # sign of a zero (or one with an array, whose repr rounds) still gets its own one-line reason
+    from dataclasses import replace
+
+    from cangrip.firmware_py.statemachine import check_config
+
+    base = McuConfig()
+    assert check_config(base) == "" and check_config(base) == ""
+    assert check_config(replace(base, hold_fraction=0.0)) == "hold_fraction: must be in (0, 1], got 0.0"
+    assert check_config(replace(base, hold_fraction=-0.0)) == "hold_fraction: must be in (0, 1], got -0.0"
+    below = np.array([-1.0, -2.0, 2.6 - 1e-12])  # the same numpy repr (8 digits), 2e-12 rad apart
+    above = np.array([-1.0, -2.0, 2.6 + 1e-12])  # q_min above q_max = 2.6 on joint 3
+    assert repr(below) == repr(above)
+    assert check_config(replace(base, q_min_rad=below)) == ""  # type: ignore[arg-type]
+    assert check_config(replace(base, q_min_rad=above)).startswith("q_min_rad[2]: must be below")  # type: ignore[arg-type]
