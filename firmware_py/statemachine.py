@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cangrip.dbc.enums import Fault, FaultReason, Limit, NodeState
 from cangrip.firmware_py.blockdetect import BlockConfig, BlockDetector
-from cangrip.firmware_py.control import DEFAULT_DT_S, Controller, check_gains, check_robust, exact_text
+from cangrip.firmware_py.control import DEFAULT_DT_S, Controller, check_gains, check_robust
 from cangrip.firmware_py.estimator import EstimatorConfig, JointEstimator, KalmanBackend
 from cangrip.firmware_py.faults import STOPPING_FAULTS, ZERO_TORQUE_FAULTS
 from cangrip.firmware_py.gains import DEFAULT_TORQUE_LIMIT_NM, DEFAULT_WATCHDOG_S, GainSet
@@ -103,27 +103,8 @@ class McuConfig:
         return self.hold_fraction * min(self.gains.torque_limit_nm)
 
 
-#: check_config's answers by the exact text of its arguments (a pure function; every finger and every
-#: ConfigWrite of a run checks the same few configurations): at most _CHECKED_MAX kept
-_CHECKED: dict[str, str] = {}
-_CHECKED_MAX = 256
-
-
 def check_config(cfg: McuConfig, dt_s: float = DEFAULT_DT_S) -> str:
     """Empty string when the configuration is acceptable, else a one-line reason naming the field."""
-    text = exact_text((cfg, dt_s))  # repr, not ==: -0.0 and 0.0 must not share an answer (a reason prints it)
-    if text is None:  # not plain numbers (an array's repr rounds): checked every time
-        return _check_config(cfg, dt_s)
-    reason = _CHECKED.get(text)
-    if reason is None:
-        reason = _check_config(cfg, dt_s)
-        if len(_CHECKED) >= _CHECKED_MAX:
-            _CHECKED.clear()
-        _CHECKED[text] = reason
-    return reason
-
-
-def _check_config(cfg: McuConfig, dt_s: float) -> str:
     if not (math.isfinite(cfg.link_m) and cfg.link_m > 0.0):
         return f"link_m: must be a finite length > 0 m, got {cfg.link_m}"
     lo, hi = np.asarray(cfg.q_min_rad, dtype=float), np.asarray(cfg.q_max_rad, dtype=float)

@@ -209,13 +209,19 @@ def test_transducer_false_alarm_on_a_still_joint_is_disproved_by_the_probe_and_s
     assert tr.faults == Fault(0) and tr.state == NodeState.OPERATIONAL
 
 
-def test_check_config_answers_each_exact_configuration_for_itself() -> None:
-    # check_config keeps its answers per configuration text: a configuration that differs only by the
-    # sign of a zero (or one with an array, whose repr rounds) still gets its own one-line reason
+def test_each_exact_configuration_gets_its_own_reason() -> None:
+    # check_gains keeps its answers per exact text of the gains (check_config asks it for every
+    # configuration): gains that differ only by the sign of a zero, or configurations with arrays whose
+    # reprs are alike, still get their own one-line reasons
     from dataclasses import replace
 
+    from cangrip.firmware_py.control import check_gains
+    from cangrip.firmware_py.gains import GainSet
     from cangrip.firmware_py.statemachine import check_config
 
+    for zero in (0.0, -0.0, 0.0):
+        g = GainSet(torque_limit_nm=(zero, 0.5, 0.5))
+        assert check_gains(g).reason == f"torque_limit_nm: must be > 0, got ({zero!r}, 0.5, 0.5)"
     base = McuConfig()
     assert check_config(base) == "" and check_config(base) == ""
     assert check_config(replace(base, hold_fraction=0.0)) == "hold_fraction: must be in (0, 1], got 0.0"
