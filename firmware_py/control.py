@@ -89,9 +89,18 @@ def check_gains(gains: GainSet, dt_s: float = DEFAULT_DT_S) -> GainCheck:
     force loop signs (k1 = 1 + K_F1, k2 = K_F2, k3 = K_F3 of one sign); force phases (34b, 35b); the
     robust variant's η, φ > 0 and p given.
     """
-    text = exact_text((gains, dt_s))
-    if text is None:  # not plain numbers: checked every time
+    seen = _GAINS_TEXT.get(id(gains))  # the same (frozen, plain) gain set object as last time: its text
+    if seen is not None and seen[0] is gains:
+        gt: str | None = seen[1]
+    else:
+        gt = exact_text(gains)
+        if gt is not None:
+            if len(_GAINS_TEXT) >= _CHECKED_MAX:
+                _GAINS_TEXT.clear()
+            _GAINS_TEXT[id(gains)] = (gains, gt)
+    if gt is None or type(dt_s) is not float:  # not plain numbers: checked every time
         return _check_gains(gains, dt_s)
+    text = f"{gt}, {dt_s!r}"
     res = _GAINS_CHECKED.get(text)
     if res is None:
         res = _check_gains(gains, dt_s)
@@ -102,9 +111,10 @@ def check_gains(gains: GainSet, dt_s: float = DEFAULT_DT_S) -> GainCheck:
 
 
 def exact_text(value: object) -> str | None:
-    """``repr(value)`` when it names the value exactly (None, bool, int, float, str, enum members, and
-    tuples and dataclasses of those: floats by their round-trip repr, so -0.0 and 0.0 differ), else None
-    (an array's repr rounds its numbers). The key of the checks' caches: equal texts, equal checks."""
+    """``repr(value)`` when it names the value exactly and the value cannot change (None, bool, int, float,
+    str, enum members, and tuples and frozen dataclasses of those: floats by their round-trip repr, so -0.0
+    and 0.0 differ), else None (an array's repr rounds its numbers). The key of check_gains' cache: equal
+    texts, equal checks."""
     return repr(value) if _plain(value) else None
 
 
@@ -113,7 +123,7 @@ def _plain(v: object) -> bool:
         return True
     if type(v) is tuple:
         return all(_plain(x) for x in v)
-    if is_dataclass(v) and not isinstance(v, type):
+    if is_dataclass(v) and not isinstance(v, type) and type(v).__dataclass_params__.frozen:  # type: ignore[attr-defined]
         # every field in the generated repr (a field left out of it, or a hand-written __repr__: not exact)
         code = getattr(type(v).__repr__, "__code__", None)
         return getattr(code, "co_filename", "") == dataclasses.__file__ and all(
@@ -124,6 +134,8 @@ def _plain(v: object) -> bool:
 #: check_gains' answers by the exact text of its arguments (a pure function; each configuration and each
 #: controller built from it checks the same gains): at most _CHECKED_MAX kept
 _GAINS_CHECKED: dict[str, GainCheck] = {}
+#: exact_text of the frozen gain sets checked lately, by identity (the object kept, so its id stays its own)
+_GAINS_TEXT: dict[int, tuple[GainSet, str]] = {}
 _CHECKED_MAX = 256
 
 
