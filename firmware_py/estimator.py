@@ -128,6 +128,15 @@ class _FilterpyCore:
     def update(self, z: float) -> None:
         self.kf.update(np.array([[z]]))
 
+    def predict_fuse(self, z: float, accel: float, gate: float) -> float:
+        """predict(accel), then update(z) if the reading's Mahalanobis distance is within ``gate``."""
+        self.predict(accel)
+        y, s_var = self.innovation(z)
+        d = abs(y) / math.sqrt(s_var)
+        if d <= gate:
+            self.update(z)
+        return d
+
     @property
     def x(self) -> tuple[float, float]:
         return float(self.kf.x[0, 0]), float(self.kf.x[1, 0])
@@ -159,6 +168,27 @@ class _ScalarCore:
 
     def innovation(self, z: float) -> tuple[float, float]:
         return z - self.x0, self.p11 + self.r
+
+    def predict_fuse(self, z: float, accel: float, gate: float) -> float:
+        """predict(accel), then update(z) if the reading's Mahalanobis distance is within ``gate``; returns
+        the distance (the same operations as the three calls)."""
+        dt = self.dt
+        x0 = self.x0 + dt * self.x1 + 0.5 * dt * dt * accel
+        x1 = self.x1 + dt * accel
+        p22 = self.p22
+        p11 = self.p11 + 2.0 * dt * self.p12 + dt * dt * p22 + self.q11
+        p12 = self.p12 + dt * p22 + self.q12
+        p22 = p22 + self.q22
+        y, s = z - x0, p11 + self.r
+        d = abs(y) / math.sqrt(s)
+        if d > gate:
+            self.x0, self.x1, self.p11, self.p12, self.p22 = x0, x1, p11, p12, p22
+            return d
+        k0, k1 = p11 / s, p12 / s
+        self.x0 = x0 + k0 * y
+        self.x1 = x1 + k1 * y
+        self.p11, self.p12, self.p22 = (1.0 - k0) * p11, (1.0 - k0) * p12, p22 - k1 * p12
+        return d
 
     def update(self, z: float) -> None:
         y, s = z - self.x0, self.p11 + self.r
@@ -250,35 +280,41 @@ class JointKalman:
         ``accel_rad_s2`` is the known input over the past tick (the acceleration the applied torque
         produces in the MCU's model); the process noise then covers only the model error.
         """
+        return JointUpdate(*self.step_floats(z_rad, accel_rad_s2))
+
+    def step_floats(self, z_rad: float, accel_rad_s2: float = 0.0) -> tuple[float, float, bool, float, bool]:
+        """:meth:`step` as a tuple (angle, velocity, accepted, mahalanobis, sensor_fault)."""
         if not math.isfinite(accel_rad_s2):
             accel_rad_s2 = 0.0
+        core = self.core
         if not math.isfinite(z_rad):
             self.sensor_fault = True
             if self.initialised:
-                self.core.predict(accel_rad_s2)
-            return JointUpdate(self.angle_rad, self.velocity_rad_s, False, math.inf, True)
+                core.predict(accel_rad_s2)
+            x0, x1 = core.x
+            return x0, x1, False, math.inf, True
         if not self.initialised:
             self._init(z_rad)
-            return JointUpdate(z_rad, 0.0, True, 0.0, self.sensor_fault)
-        core = self.core
-        core.predict(accel_rad_s2)
-        y, s_var = core.innovation(z_rad)
-        d = abs(y) / math.sqrt(s_var)
+            return z_rad, 0.0, True, 0.0, self.sensor_fault
+        d = core.predict_fuse(z_rad, accel_rad_s2, self.cfg.gate_sigma)  # fused when within the gate
         if d > self.cfg.gate_sigma:
             self.consecutive_rejects += 1
             self.rejected_total += 1
             self._rejected.append(z_rad)
             self._rejected_accel.append(accel_rad_s2)
             if self._reacquire():
-                return JointUpdate(self.angle_rad, self.velocity_rad_s, False, d, self.sensor_fault)
+                x0, x1 = core.x
+                return x0, x1, False, d, self.sensor_fault
             if self.consecutive_rejects >= self.cfg.max_rejects:
                 self.sensor_fault = True
-            return JointUpdate(self.angle_rad, self.velocity_rad_s, False, d, self.sensor_fault)
-        core.update(z_rad)
+            x0, x1 = core.x
+            return x0, x1, False, d, self.sensor_fault
         self.consecutive_rejects = 0
-        self._rejected.clear()
-        self._rejected_accel.clear()
-        return JointUpdate(self.angle_rad, self.velocity_rad_s, True, d, self.sensor_fault)
+        if self._rejected:
+            self._rejected.clear()
+            self._rejected_accel.clear()
+        x0, x1 = core.x
+        return x0, x1, True, d, self.sensor_fault
 
 
 @dataclass(frozen=True)
@@ -324,13 +360,25 @@ class JointEstimator:
         n = len(self.joints)
         zl = _floats(z_rad, n, "encoder angles")
         al = [0.0] * n if accel_rad_s2 is None else _floats(accel_rad_s2, n, "accelerations")
-        ups = [jk.step(zj, aj) for jk, zj, aj in zip(self.joints, zl, al, strict=True)]
+        ups = [jk.step_floats(zj, aj) for jk, zj, aj in zip(self.joints, zl, al, strict=True)]
         return JointEstimate(
-            q_rad=np.array([u.angle_rad for u in ups]),
-            qd_rad_s=np.array([u.velocity_rad_s for u in ups]),
-            accepted=np.array([u.accepted for u in ups]),
-            sensor_fault=any(u.sensor_fault for u in ups),
+            q_rad=np.array([u[0] for u in ups]),
+            qd_rad_s=np.array([u[1] for u in ups]),
+            accepted=np.array([u[2] for u in ups]),
+            sensor_fault=any(u[4] for u in ups),
         )
+
+    def step_floats(self, z_rad: list[float], accel_rad_s2: list[float]) -> tuple[list[float], list[float], bool]:
+        """:meth:`step` on lists of floats (one per joint): (angles, velocities, sensor_fault), no arrays."""
+        q: list[float] = []
+        qd: list[float] = []
+        fault = False
+        for jk, zj, aj in zip(self.joints, z_rad, accel_rad_s2, strict=True):
+            x0, x1, _, _, f = jk.step_floats(zj, aj)
+            q.append(x0)
+            qd.append(x1)
+            fault = fault or f
+        return q, qd, fault
 
     @property
     def sensor_fault(self) -> bool:

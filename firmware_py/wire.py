@@ -22,7 +22,7 @@ import numpy as np
 from cangrip.dbc import ConfigResult, IkStatus, ParamId
 from cangrip.dbc.enums import NodeState
 from cangrip.firmware_py.gains import LawKind, MotionGains
-from cangrip.firmware_py.kinematics import IKResult, Obstacles, fk, solve
+from cangrip.firmware_py.kinematics import Disc, IKResult, Obstacles, fk, solve
 from cangrip.firmware_py.model import RigidModel
 from cangrip.firmware_py.statemachine import MAX_GRAVITY_MPS2, McuConfig
 
@@ -490,7 +490,8 @@ class IkBook:
         if self.obstacle is None:
             return None
         dx, dy, r = self.obstacle
-        return Obstacles.of(discs=[(target[0] + dx, target[1] + dy, r)])
+        # Obstacles.of(discs=[(x, y, r)]) without its conversions (floats already)
+        return Obstacles((Disc(float(target[0] + dx), float(target[1] + dy), r),))
 
     def _solve(self, q_prev: Q3, target: Point, blocked: Sequence[bool], phi: float | None, seq: int) -> IkReport:
         s = self.settings
@@ -556,8 +557,7 @@ class IkBook:
 
 def encoder_inputs(values: Mapping[str, float | None]) -> tuple[list[float], tuple[bool, bool, bool]]:
     """Encoders frame values -> (3 angles, rad, NaN for NoValue; 3 transducer flags)."""
-    raw = [values[f"Q{j}"] for j in (1, 2, 3)]
-    q = [math.nan if v is None else float(v) for v in raw]
+    q = [math.nan if v is None else float(v) for v in (values["Q1"], values["Q2"], values["Q3"])]
     tr = (bool(values["Transducer1"]), bool(values["Transducer2"]), bool(values["Transducer3"]))
     return q, tr
 
@@ -584,11 +584,16 @@ def status_values(
 
 def angles_values(prefix: str, q: Sequence[float | None]) -> dict[str, float | None]:
     """{prefix1..3: angle} (None / NaN go out as NoValue where the signal has one)."""
+    keys = _ANGLE_KEYS.get(prefix) or (f"{prefix}1", f"{prefix}2", f"{prefix}3")
     out: dict[str, float | None] = {}
     for j in range(3):
         v = q[j]
-        out[f"{prefix}{j + 1}"] = None if v is None else float(v)
+        out[keys[j]] = None if v is None else float(v)
     return out
+
+
+#: the signal names of angles_values' prefixes the node sends (JointAngles, JointMeasured)
+_ANGLE_KEYS = {p: (f"{p}1", f"{p}2", f"{p}3") for p in ("Theta", "Q")}
 
 
 def elbows_values(m1: Point, m2: Point) -> dict[str, float | None]:
@@ -608,7 +613,7 @@ def heartbeat_values(state: NodeState, faults: int) -> dict[str, float | None]:
 
 def torque_values(torque_nm: Sequence[float]) -> dict[str, float | None]:
     """ActuatorTorque frame values (N·m; a non-finite entry becomes 0: the codec would refuse it)."""
-    return {f"T{j + 1}": _f(float(torque_nm[j])) for j in range(3)}
+    return {"T1": _f(float(torque_nm[0])), "T2": _f(float(torque_nm[1])), "T3": _f(float(torque_nm[2]))}
 
 
 def ack_values(pid: int, index: int, result: ConfigResult, value: float) -> dict[str, float | None]:

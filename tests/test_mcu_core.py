@@ -207,3 +207,27 @@ def test_transducer_false_alarm_on_a_still_joint_is_disproved_by_the_probe_and_s
     core.tick(200 * DT, plant.encoders(), flags.copy())
     tr = core.on_command(CommandKind.CLEAR, None, 201 * DT)
     assert tr.faults == Fault(0) and tr.state == NodeState.OPERATIONAL
+
+
+def test_each_exact_configuration_gets_its_own_reason() -> None:
+    # check_gains keeps its answers per exact text of the gains (check_config asks it for every
+    # configuration): gains that differ only by the sign of a zero, or configurations with arrays whose
+    # reprs are alike, still get their own one-line reasons
+    from dataclasses import replace
+
+    from cangrip.firmware_py.control import check_gains
+    from cangrip.firmware_py.gains import GainSet
+    from cangrip.firmware_py.statemachine import check_config
+
+    for zero in (0.0, -0.0, 0.0):
+        g = GainSet(torque_limit_nm=(zero, 0.5, 0.5))
+        assert check_gains(g).reason == f"torque_limit_nm: must be > 0, got ({zero!r}, 0.5, 0.5)"
+    base = McuConfig()
+    assert check_config(base) == "" and check_config(base) == ""
+    assert check_config(replace(base, hold_fraction=0.0)) == "hold_fraction: must be in (0, 1], got 0.0"
+    assert check_config(replace(base, hold_fraction=-0.0)) == "hold_fraction: must be in (0, 1], got -0.0"
+    below = np.array([-1.0, -2.0, 2.6 - 1e-12])  # the same numpy repr (8 digits), 2e-12 rad apart
+    above = np.array([-1.0, -2.0, 2.6 + 1e-12])  # q_min above q_max = 2.6 on joint 3
+    assert repr(below) == repr(above)
+    assert check_config(replace(base, q_min_rad=below)) == ""  # type: ignore[arg-type]
+    assert check_config(replace(base, q_min_rad=above)).startswith("q_min_rad[2]: must be below")  # type: ignore[arg-type]
