@@ -38,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import struct
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -63,6 +64,9 @@ CONSTRAINT_TOL_N = 1e-7
 """Slack allowed on every cone and limit check of a returned distribution, N (N*m for torques)."""
 TAU_MAX_NM = 0.5
 """Default actuator torque limit per joint, N*m (used when joint angles are given to ``solve``)."""
+RESULT_CACHE = 32
+"""How many of its latest results a distributor keeps, keyed on the exact bits of every input of ``solve``
+(the same inputs give the same result: a hold repeats them host tick after host tick)."""
 
 
 class ForceStatus(enum.Enum):
@@ -206,6 +210,16 @@ class ForceDistributor:
         self.mu = self.mu_contact * (1.0 - self.cone_margin)  # the cones the set-points keep inside
         self.length_m = max(float(np.max(np.hypot(*self.p.T))), 1e-6)  # scale of the moment row
         self._cache: dict[tuple[tuple[bool, ...], bool], _Matrices] = {}
+        # per finger, the constant factors of its torque rows: [n t] (object frame) and B(h)^T (the same
+        # arrays, and views, that were built per call before: the products are bit for bit the same)
+        self._n_t = [np.stack([self.nrm[i], self.tng[i]], axis=1) for i in range(self.n)]
+        self._base_t = [base_matrix(b.heading_rad).T for b in grasp.bases[: self.n]]
+        #: the last per-finger force limits given as a tuple, as the array ``solve`` uses (read only)
+        self._f_max_last: tuple[tuple[float, ...], FloatArray] | None = None
+        #: per problem size 2k: quadprog's G (identity) and a (zeros); quadprog copies its inputs
+        self._qp_ga: dict[int, tuple[FloatArray, FloatArray]] = {}
+        #: the latest results by the exact bits of their inputs (see ``RESULT_CACHE``), oldest first
+        self._results: dict[tuple[object, ...], ForceResult] = {}
 
     def _f_max(self, f_max_n: float | Sequence[float] | FloatArray, what: str) -> FloatArray:
         arr = np.asarray(f_max_n, dtype=float)
@@ -285,12 +299,60 @@ class ForceDistributor:
         certificate, are about the full cones."""
         t0 = time.perf_counter()
         meth = self.method if method is None else Method(method)
+        key = self._key(meth, accel, theta_rad, f_max_n, active, joint_angles_rad, blocked)
+        if key is not None:
+            hit = self._results.get(key)
+            if hit is not None:  # the same inputs, bit for bit: the same result (only its time is new)
+                return dataclasses.replace(hit, solve_time_s=time.perf_counter() - t0)
+        res = self._solve(t0, meth, accel, theta_rad, f_max_n, active, joint_angles_rad, blocked)
+        if key is not None and res.status is not ForceStatus.FAILED:
+            if len(self._results) >= RESULT_CACHE:
+                del self._results[next(iter(self._results))]
+            if res.forces_n is not None:
+                res.forces_n.setflags(write=False)  # shared by every caller of these inputs
+            self._results[key] = res
+        return res
+
+    def _key(self, meth: Method, accel: Sequence[float] | FloatArray, theta_rad: float,
+             f_max_n: float | Sequence[float] | FloatArray | None, active: Sequence[bool] | None,
+             joint_angles_rad: Sequence[Sequence[float] | None] | None,
+             blocked: Sequence[Sequence[bool]] | None) -> tuple[object, ...] | None:
+        """The exact bits of every input, the distributor's settings included (floats by their IEEE bytes: 0.0
+        and -0.0 differ), or None when an input is not of the usual shape (then it is solved, and checked, as
+        given)."""
+        try:
+            own = (struct.pack("<3d", self.f_min_n, self.tau_max_nm, self.cone_margin)
+                   + self.gravity.tobytes() + self.f_max_n.tobytes())
+            acc = struct.pack("<3d", *accel)
+            th = struct.pack("<d", theta_rad)
+            fm = None if f_max_n is None else (struct.pack("<d", f_max_n) if isinstance(f_max_n, float)
+                                               else struct.pack(f"<{len(f_max_n)}d", *f_max_n))
+            act = None if active is None else tuple(bool(a) for a in active)
+            qs = None if joint_angles_rad is None else tuple(
+                None if q is None else struct.pack("<3d", *q) for q in joint_angles_rad)
+            bl = None if blocked is None else tuple(tuple(bool(b) for b in row) for row in blocked)
+        except (TypeError, struct.error, ValueError):
+            return None
+        return (own, meth, acc, th, fm, act, qs, bl)
+
+    def _solve(self, t0: float, meth: Method, accel: Sequence[float] | FloatArray, theta_rad: float,
+               f_max_n: float | Sequence[float] | FloatArray | None, active: Sequence[bool] | None,
+               joint_angles_rad: Sequence[Sequence[float] | None] | None,
+               blocked: Sequence[Sequence[bool]] | None) -> ForceResult:
         if not math.isfinite(theta_rad):
             raise ValueError(f"ForceDistributor theta_rad: expected a finite number, got {theta_rad!r}")
         act = tuple(True for _ in range(self.n)) if active is None else tuple(bool(a) for a in active)
         if len(act) != self.n:
             raise ValueError(f"ForceDistributor active: expected {self.n} flags, got {len(act)}")
-        fmax = self.f_max_n if f_max_n is None else self._f_max(f_max_n, "ForceDistributor f_max_n")
+        if f_max_n is None:
+            fmax = self.f_max_n
+        elif self._f_max_last is not None and self._f_max_last[0] is f_max_n:
+            fmax = self._f_max_last[1]  # the course's limits, the same tuple host tick after host tick
+        else:
+            fmax = self._f_max(f_max_n, "ForceDistributor f_max_n")
+            if type(f_max_n) is tuple:
+                fmax.setflags(write=False)
+                self._f_max_last = (f_max_n, fmax)
         w_world = self.required_wrench(accel)
         rot = rot_ccw(theta_rad)
         w_obj = np.empty(3)
@@ -329,19 +391,27 @@ class ForceDistributor:
         a_ub_full, b_ub_full = mats.a_ub, b_ub
         qp_c, lp_a_ub, lp_b_ub = mats.qp_c, mats.lp_a_ub, np.zeros(2 * k)
         if torque is not None:
-            tau = np.full(2 * len(torque), self.tau_max_nm)
-            rows = np.vstack([torque, -torque])
-            a_ub_full, b_ub_full = np.vstack([mats.a_ub, rows]), np.concatenate([b_ub, tau])
-            qp_c = np.ascontiguousarray(np.hstack([mats.qp_c, -rows.T]))
-            lp_a_ub, lp_b_ub = np.vstack([mats.lp_a_ub, rows]), np.concatenate([lp_b_ub, tau])
+            r = len(torque)
+            tau = np.full(2 * r, self.tau_max_nm)
+            rows = np.concatenate([torque, -torque])
+            b_ub_full = np.concatenate([b_ub, tau])
+            c0 = mats.qp_c.shape[1]
+            qp_c = np.empty((2 * k, c0 + 2 * r))  # [C, -rows^T], as hstack gave it (C order)
+            qp_c[:, :c0] = mats.qp_c
+            np.negative(rows.T, out=qp_c[:, c0:])
+            if meth is not Method.QP:
+                lp_a_ub, lp_b_ub = np.vstack([mats.lp_a_ub, rows]), np.concatenate([lp_b_ub, tau])
+            a_ub_full = None  # built only for a certificate
         x: FloatArray | None = None
         message = ""
-        if np.any(fmax_k < self.f_min_n):
+        if (fmax_k < self.f_min_n).any():
             message = "a force limit is below the internal squeeze f_min"
         elif meth is Method.QP:
+            ga = self._qp_ga.get(k)
+            if ga is None:
+                ga = self._qp_ga[k] = (np.eye(2 * k), np.zeros(2 * k))
             try:
-                sol = quadprog.solve_qp(np.eye(2 * k), np.zeros(2 * k), qp_c,
-                                        np.concatenate([w_obj, -b_ub_full]), 3)
+                sol = quadprog.solve_qp(ga[0], ga[1], qp_c, np.concatenate([w_obj, -b_ub_full]), 3)
                 x = np.asarray(sol[0], dtype=float)
                 message = "quadprog: optimal"
             except ValueError as exc:  # quadprog's only report of an empty feasible set
@@ -355,13 +425,16 @@ class ForceDistributor:
                 x = np.asarray(res.x, dtype=float)
         if x is not None:
             tau_tol = self.tau_max_nm + CONSTRAINT_TOL_N
-            torque_ok = torque is None or bool(np.all(np.abs(torque @ x) <= tau_tol))
+            torque_ok = torque is None or bool((np.abs(torque @ x) <= tau_tol).all())
             result = self._result(x, mats, rot, fmax, w_world, meth, act, t0, message) if torque_ok else None
             if result is not None:
                 return result
             message += "; the solution failed the cone/limit check"
         if not certify:
             return fail(ForceStatus.INFEASIBLE, message, None)
+        if a_ub_full is None:
+            assert torque is not None
+            a_ub_full = np.vstack([mats.a_ub, torque, -torque])
         cert = self.certificate(mats, w_obj, b_ub_full, rot, a_ub_full)
         if cert.violation <= 1e-9:
             status = ForceStatus.FAILED  # feasible after all: a numerical failure of the main solve
@@ -380,27 +453,31 @@ class ForceDistributor:
         if len(joint_angles_rad) != self.n or (blocked is not None and len(blocked) != self.n):
             raise ValueError(f"ForceDistributor joint_angles_rad / blocked: expected {self.n} entries")
         k = len(mats.idx)
-        rows = []
-        for j, i in enumerate(mats.idx):
+        out = np.zeros((3 * k, 2 * k))
+        r = 0
+        link = self.grasp.link_m
+        for j, i in enumerate(mats.idx.tolist()):
             q = joint_angles_rad[i]
             if q is None:
                 continue
-            qa = np.asarray(q, dtype=float)
-            if qa.shape != (3,) or not np.all(np.isfinite(qa)):
+            try:
+                q0, q1, q2 = float(q[0]), float(q[1]), float(q[2])
+                ok = len(q) == 3 and math.isfinite(q0) and math.isfinite(q1) and math.isfinite(q2)
+            except (TypeError, ValueError, IndexError):
+                ok = False
+            if not ok:
                 raise ValueError(
                     f"ForceDistributor joint_angles_rad[{i}]: expected 3 finite angles, got {q!r}"
                 )
             # F_local = B^T R [n t] (a, b); tau = J^T F_local
-            n_t = np.stack([self.nrm[i], self.tng[i]], axis=1)
-            jac = jacobian((float(qa[0]), float(qa[1]), float(qa[2])), self.grasp.link_m)
-            t_i = jac.T @ base_matrix(self.grasp.bases[i].heading_rad).T @ rot @ n_t
+            t_i = jacobian((q0, q1, q2), link).T @ self._base_t[i] @ rot @ self._n_t[i]
+            bl = None if blocked is None else blocked[i]
             for joint in range(3):
-                if blocked is not None and blocked[i][joint]:
+                if bl is not None and bl[joint]:
                     continue
-                row = np.zeros(2 * k)
-                row[2 * j : 2 * j + 2] = t_i[joint]
-                rows.append(row)
-        return np.array(rows) if rows else None
+                out[r, 2 * j : 2 * j + 2] = t_i[joint]
+                r += 1
+        return out[:r] if r else None
 
     def _result(self, x: FloatArray, mats: _Matrices, rot: FloatArray, fmax: FloatArray, w_world: FloatArray,
                 meth: Method, act: tuple[bool, ...], t0: float, message: str) -> ForceResult | None:
@@ -411,8 +488,8 @@ class ForceDistributor:
         forces = np.zeros((self.n, 2))
         forces[idx] = f_obj @ rot.T
         tol = CONSTRAINT_TOL_N
-        if (np.any(a < self.f_min_n - tol) or np.any(a > fmax[idx] + tol)
-                or np.any(np.abs(b) > mats.mu * a + tol)):
+        if ((a < self.f_min_n - tol).any() or (a > fmax[idx] + tol).any()
+                or (np.abs(b) > mats.mu * a + tol).any()):
             return None
         p_world = self.p @ rot.T
         res_f = float(np.max(np.abs(forces.sum(axis=0) - w_world[:2])))
