@@ -388,7 +388,8 @@ class ForceDistributor:
         fmax_k = fmax[mats.idx]
         b_ub = np.concatenate([np.full(k, -self.f_min_n), fmax_k, np.zeros(2 * k)])
         torque = self._torque_rows(mats, rot, joint_angles_rad, blocked)
-        a_ub_full, b_ub_full = mats.a_ub, b_ub
+        a_ub_full: FloatArray | None = mats.a_ub
+        b_ub_full = b_ub
         qp_c, lp_a_ub, lp_b_ub = mats.qp_c, mats.lp_a_ub, np.zeros(2 * k)
         if torque is not None:
             r = len(torque)
