@@ -35,6 +35,7 @@ import cantools
 
 from cangrip.dbc.e2e import E2EStatus, SequenceChecker, crc_ok, protect
 from cangrip.dbc.errors import DbcError, EncodeError, UnknownMessageError
+from cangrip.dbc.virtual import new_message
 
 #: the committed DBC, the single source of truth for every frame
 DEFAULT_DBC = Path(__file__).with_name("gripper.dbc")
@@ -530,6 +531,14 @@ class Encoder:
         #: next E2E counter value (0..255)
         self.counter = 0
         self.saturated: Counter[str] = Counter()
+        # python-can's checks of every frame this encoder builds (id, length, dlc, flags), made once on a frame
+        # of its shape: each frame has the id, the flags and a payload of exactly ``info.length`` bytes
+        if info.is_fd:
+            can.Message(arbitration_id=info.frame_id, is_extended_id=False, data=bytearray(info.length),
+                        dlc=info.length, is_fd=True, bitrate_switch=info.bitrate_switch, check=True)
+        else:
+            can.Message(arbitration_id=info.frame_id, is_extended_id=False, data=bytearray(info.length),
+                        dlc=info.length, check=True)
 
     def pack(self, values: Mapping[str, float | None]) -> bytearray:
         """The payload for ``values`` (E2E bytes left 0); raises :class:`EncodeError` on bad input."""
@@ -593,13 +602,11 @@ class Encoder:
             protect(data, counter, ids)
             self.counter = (counter + 1) & 0xFF
         info = self.info
-        if info.is_fd:
-            return can.Message(arbitration_id=info.frame_id, is_extended_id=False, data=data, dlc=info.length,
-                               timestamp=0.0 if timestamp is None else timestamp, is_fd=True,
-                               bitrate_switch=info.bitrate_switch, check=True)
-        return can.Message(arbitration_id=info.frame_id, is_extended_id=False, data=data,
-                           dlc=info.length, timestamp=0.0 if timestamp is None else timestamp,
-                           check=True)
+        # can.Message(arbitration_id=..., is_extended_id=False, data=data, dlc=..., timestamp=..., [is_fd=True,
+        # bitrate_switch=...,] check=True): checked once, in __init__
+        return new_message(0.0 if timestamp is None else timestamp, info.frame_id, False, False, False, None,
+                           info.length, data, info.is_fd, True, info.bitrate_switch if info.is_fd else False,
+                           False)
 
     def _bad_keys(self, values: Mapping[str, float | None]) -> None:
         missing = sorted(self._names - set(values))

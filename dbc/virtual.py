@@ -23,6 +23,7 @@ __all__ = [
     "Notify",
     "Recorder",
     "Sink",
+    "new_message",
     "open_channels",
 ]
 
@@ -31,6 +32,33 @@ Recorder = Callable[[can.Message, float], None]
 Notify = Callable[[], None]
 #: takes a frame delivered to the bus by a sender in the sink's own thread (instead of the bus's queue)
 Sink = Callable[[can.Message], None]
+
+
+_new = object.__new__
+_Message = can.Message
+
+
+def new_message(timestamp: float, arbitration_id: int, is_extended_id: bool, is_remote_frame: bool,
+                is_error_frame: bool, channel: Any, dlc: int, data: bytearray, is_fd: bool, is_rx: bool,
+                bitrate_switch: bool, error_state_indicator: bool) -> can.Message:
+    """The ``can.Message`` that ``can.Message(timestamp=..., ..., dlc=dlc, data=data)`` (``check=False``)
+    makes from a ``bytearray`` ``data`` (``bytearray()`` for a remote frame) and an int ``dlc``, with its
+    slots set directly: a quarter of the constructor's time (its keyword parsing), for the frames the
+    project builds itself on every send (the channel's copies, the encoders' frames)."""
+    m = _new(_Message)
+    m.timestamp = timestamp
+    m.arbitration_id = arbitration_id
+    m.is_extended_id = is_extended_id
+    m.is_remote_frame = is_remote_frame
+    m.is_error_frame = is_error_frame
+    m.channel = channel
+    m.is_fd = is_fd
+    m.is_rx = is_rx
+    m.bitrate_switch = bitrate_switch
+    m.error_state_indicator = error_state_indicator
+    m.data = data
+    m.dlc = dlc
+    return m
 
 
 class _Channel:
@@ -260,15 +288,20 @@ class ChannelBus(can.BusABC):
         receivers = routes.get(key)
         if receivers is None:
             receivers = chan.route(routes, *key)
+        if not receivers:
+            return
+        # what can.Message(timestamp=..., channel=name, dlc=msg.dlc, data=bytearray(data), ...) makes
+        arb, ext, rtr, err = msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame
+        fd, brs, esi = msg.is_fd, msg.bitrate_switch, msg.error_state_indicator
+        dlc = msg.dlc
+        if dlc is None:
+            dlc = 0 if data is None or rtr else len(data)
         for bus in receivers:
             if bus is self and not self.receive_own_messages:
                 continue
-            copy = can.Message(
-                timestamp=timestamp, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-                is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame, channel=name,
-                dlc=msg.dlc, data=None if data is None else bytearray(data), is_fd=msg.is_fd,
-                is_rx=bus is not self, bitrate_switch=msg.bitrate_switch,
-                error_state_indicator=msg.error_state_indicator)
+            copy = new_message(timestamp, arb, ext, rtr, err, name, dlc,
+                               bytearray() if data is None or rtr else bytearray(data), fd, bus is not self, brs,
+                               esi)
             sink = bus._sink
             if sink is not None and bus._sink_thread == tid and not bus._rx:
                 sink(copy)  # the reader's own thread, nothing older queued: straight into its queue

@@ -22,7 +22,7 @@ from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.candump import CandumpLineError, CandumpWriter
 from cangrip.dbc.codec import load_profile
 from cangrip.dbc.transport import make_bus
-from cangrip.dbc.virtual import FilteringVirtualBus
+from cangrip.dbc.virtual import FilteringVirtualBus, new_message
 from cangrip.hil_sim.busfaults import bus_fault_plan, describe
 from cangrip.hil_sim.jsonout import dumps_strict, to_jsonable
 from cangrip.hil_sim.reliability import run_system, summaries_json
@@ -90,11 +90,12 @@ class SimTimeTap:
             return
         self.frames += 1
         if self.keep is not None:  # a copy: a sender may reuse its Message
-            self.keep.append(can.Message(
-                timestamp=0.0, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-                is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame, dlc=msg.dlc,
-                data=bytes(msg.data), is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch,
-                error_state_indicator=msg.error_state_indicator, check=False))
+            rtr, data, dlc = msg.is_remote_frame, msg.data, msg.dlc
+            copy = bytearray() if rtr or data is None else bytearray(data)
+            self.keep.append(new_message(  # can.Message(timestamp=0.0, ..., data=bytes(msg.data), check=False)
+                0.0, msg.arbitration_id, msg.is_extended_id, rtr, msg.is_error_frame, None,
+                len(copy) if dlc is None else dlc, copy, msg.is_fd, True, msg.bitrate_switch,
+                msg.error_state_indicator))
 
     async def run(self) -> int:
         if self.abus is None:
