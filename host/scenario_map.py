@@ -243,7 +243,13 @@ REACH_SAMPLES = 400
 
 def check_plan_reach(grasp: Grasp, plan: Trajectory, samples: int = REACH_SAMPLES) -> None:
     """ScenarioMapError naming the first sampled time (s) at which a planned pose puts a fingertip target
-    beyond its finger's reach: such a plan is refused before the run, not run into a RELEASE."""
+    beyond its finger's reach: such a plan is refused before the run, not run into a RELEASE.
+
+    Every sample's distances are first computed at once (the contact points' distances from the bases): a
+    plan whose every one is inside the reach by a margin far above their rounding (1e-9 relative) passes;
+    any other is checked sample by sample as the finger's own ``Grasp.check_reach`` does it."""
+    if _reach_clear(grasp, plan, samples):
+        return
     for k in range(samples + 1):
         t = plan.duration_s * k / samples
         pose = plan.sample(t).pose
@@ -252,6 +258,21 @@ def check_plan_reach(grasp: Grasp, plan: Trajectory, samples: int = REACH_SAMPLE
         except ValueError as exc:
             raise ScenarioMapError(f"trajectory: at t = {t:.3f} s the object pose ({pose[0]:.4g} m, "
                                    f"{pose[1]:.4g} m, {pose[2]:.4g} rad) is out of reach: {exc}") from None
+
+
+def _reach_clear(grasp: Grasp, plan: Trajectory, samples: int) -> bool:
+    """Every contact point of every sampled pose closer to its finger's base than ``1 - 1e-9`` reaches."""
+    times = plan.duration_s * np.arange(samples + 1) / samples
+    poses = np.asarray(plan.evaluate(times)[0], dtype=float)
+    if poses.shape != (samples + 1, 3):
+        return False
+    c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
+    p = grasp.points_obj()
+    base = np.array([b.position_m for b in grasp.bases], dtype=float)
+    dx = poses[:, 0:1] + p[:, 0] * c - p[:, 1] * s - base[:, 0]
+    dy = poses[:, 1:2] + p[:, 0] * s + p[:, 1] * c - base[:, 1]
+    d = np.hypot(dx, dy)
+    return bool(np.all(np.isfinite(d)) and np.max(d) <= grasp.reach_m * (1.0 - 1e-9))
 
 
 def host_setup(scenario: Scenario, *, base_dir: str | Path | None = None,

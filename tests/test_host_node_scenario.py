@@ -11,13 +11,25 @@ import pytest
 from cangrip import dbc
 from cangrip.hil_sim.geometry import (
     NO_STOP_RAD,
+    Box,
+    Disc,
+    Grasp,
     ScenarioMapError,
     base_poses_ccw,
     grasp_from_scenario,
     initial_configurations,
+    make_grasp,
 )
 from cangrip.hil_sim.scenario import FingerSetup, ObjectSetup, Scenario, Trajectory, load_scenario
-from cangrip.host.scenario_map import Offset, distributor_from_scenario, mcu_config_items, trajectory_from_scenario
+from cangrip.host.scenario_map import (
+    Offset,
+    check_plan_reach,
+    distributor_from_scenario,
+    mcu_config_items,
+    trajectory_from_scenario,
+)
+from cangrip.host.trajectory import Line
+from cangrip.host.trajectory import Trajectory as HostTrajectory
 
 
 def _tip_world(base_xy: tuple[float, float], ccw: float, q: np.ndarray, link: float) -> np.ndarray:
@@ -150,3 +162,43 @@ def test_offset_moves_poses_and_keeps_derivatives() -> None:
     assert off.duration_s == base.duration_s
     with pytest.raises(ScenarioMapError, match="Offset"):
         Offset(base, (0.0, math.nan, 0.0))
+
+
+def _reach_by_sample(grasp: Grasp, plan: HostTrajectory, samples: int) -> str | None:
+    """The first sampled time whose pose puts a tip target beyond reach, by each sample's own
+    ``Grasp.check_reach`` (what ``check_plan_reach`` must report), or None."""
+    for k in range(samples + 1):
+        t = plan.duration_s * k / samples
+        try:
+            grasp.check_reach(plan.sample(t).pose, margin=1.0)
+        except ValueError:
+            return f"at t = {t:.3f} s"
+    return None
+
+
+@pytest.mark.parametrize("shape", [Disc(0.03), Box(0.05, 0.03)], ids=["disc", "box"])
+def test_the_reach_check_refuses_exactly_the_plans_a_sample_by_sample_check_refuses(shape: Disc | Box) -> None:
+    """Lines and turns swept across the reach's edge (both sides, and a hair's breadth from it): the check
+    (all samples at once, sample by sample only near the edge) names the same first time, or passes."""
+    grasp = make_grasp(3, shape)
+    edge = 0.0
+    for dx in np.linspace(0.0, 0.12, 241):  # the first x offset that leaves the reach, to 0.5 mm
+        if _reach_by_sample(grasp, Line((0.0, 0.0, 0.0), (float(dx), 0.0, 0.0), 1.0), 40) is not None:
+            edge = float(dx)
+            break
+    assert edge > 0.0
+    plans: list[HostTrajectory] = [Line((0.0, 0.0, 0.0), (edge + e, 0.0, 0.0), 1.0)
+                                   for e in (-1e-3, -5e-4, -1e-12, 0.0, 1e-12, 5e-4, 1e-3)]
+    plans += [Line((0.0, 0.0, 0.0), (0.0, 0.0, th), 2.0) for th in (0.5, 1.5, 3.0, 6.0)]
+    plans += [Line((0.0, 0.0, 0.0), (0.02, -0.03, 0.8), 1.5)]
+    seen = set()
+    for plan in plans:
+        want = _reach_by_sample(grasp, plan, 400)
+        seen.add(want is None)
+        try:
+            check_plan_reach(grasp, plan, 400)
+            got = None
+        except ScenarioMapError as exc:
+            got = str(exc).split(" the object pose")[0].removeprefix("trajectory: ")
+        assert got == want, plan
+    assert seen == {True, False}
