@@ -42,10 +42,11 @@ from cangrip.hil_sim.scenario import Scenario
 from cangrip.host.arming import Arm, ArmingSequence
 from cangrip.host.decisions import Course, Decider, DecisionEvent, DecisionRequest, FingerReadout, releases
 from cangrip.host.outbox import Batch, Outbox
-from cangrip.host.planner import Decision
+from cangrip.host.planner import Decision, grasp_frames
 from cangrip.host.scenario_map import ConfigItem, host_setup
 from cangrip.host.stream import SetpointStream
 from cangrip.host.supervisor import EventKind, Supervisor, SupervisorEvent
+from cangrip.host.trajectory import Trajectory
 
 FloatArray = NDArray[np.float64]
 
@@ -207,6 +208,9 @@ class HostCore:
         #: per finger, the Obstacle frame last sent (dx, dy, r in m), None: to be sent when it is streamed
         self._obstacle_sent: dict[int, tuple[float, float, float] | None] = dict.fromkeys(self.fingers)
         self._disc_r = self.grasp.shape.radius_m if isinstance(self.grasp.shape, Disc) else None
+        self._frames = grasp_frames(self.grasp)
+        #: the plan's pose at this tick: (plan, plan_t0, t_s, pose), kept for the tick's ObjectPose
+        self._pose_now: tuple[Trajectory, float, float, FloatArray] | None = None
 
     # ---- helpers ----------------------------------------------------------------------------------
 
@@ -279,7 +283,7 @@ class HostCore:
             return
         th = res.values.get("Theta")
         self.decider.measured(self.t_s, np.array([x, y, 0.0 if th is None else th]))
-        want = course.plan.sample(max(self.t_s - course.plan_t0, 0.0)).pose
+        want = self._plan_pose()
         err = math.hypot(x - want[0], y - want[1])
         if self.s.max_pose_error_m is None or err > self.s.max_pose_error_m:
             self.s.max_pose_error_m = err
@@ -322,7 +326,7 @@ class HostCore:
         course, stream = self.course, self.stream
         if course.mode == "released":
             return
-        pose = course.plan.sample(max(self.t_s - course.plan_t0, 0.0)).pose
+        pose = self._plan_pose()
         self.s.plan_in_force.append([round(self.t_s, 9), float(pose[0]), float(pose[1]), float(pose[2])])
         if course.mode == "release":
             sp = stream.release(self.t_s)
@@ -348,12 +352,24 @@ class HostCore:
             batch.put("TipTarget", f, {"X": float(targets[i, 0]), "Y": float(targets[i, 1]), "Phi": None})
             batch.put("ForceSetpoint", f, {"Fx": float(forces[i, 0]), "Fy": float(forces[i, 1])})
 
+    def _plan_pose(self) -> FloatArray:
+        """The plan's pose at this tick's time (the set-points' and the ObjectPose check's: one sample)."""
+        course, t_s = self.course, self.t_s
+        memo = self._pose_now
+        if memo is not None and memo[0] is course.plan and memo[1] == course.plan_t0 and memo[2] == t_s:
+            return memo[3]
+        pose = course.plan.sample(max(t_s - course.plan_t0, 0.0)).pose
+        pose.setflags(write=False)
+        self._pose_now = (course.plan, course.plan_t0, t_s, pose)
+        return pose
+
     def _obstacle_offsets(self, pose: FloatArray) -> FloatArray | None:
         """Each finger's disc centre minus its contact point at ``pose`` (base frames, m); None: no disc."""
         if self._disc_r is None:
             return None
-        pts = self.grasp.contact_points_world(pose)
-        return self.grasp.vectors_to_local(np.asarray(pose[:2], dtype=float)[None, :] - pts)
+        fr = self._frames
+        pts = fr.contact_points_world(pose)
+        return fr.vectors_to_local(np.asarray(pose[:2], dtype=float)[None, :] - pts)
 
     def _put_obstacle(self, batch: Batch, f: int, off: FloatArray) -> None:
         """The Obstacle frame (before the TipTarget it goes with) when the finger has not had it, or when the

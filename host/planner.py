@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cangrip.firmware_py.kinematics import Obstacles, solve
-from cangrip.hil_sim.geometry import Disc, Grasp
+from cangrip.hil_sim.geometry import Disc, Grasp, base_matrix, pose_array, rot_ccw
 from cangrip.host.forces import ForceDistributor, ForceResult
 from cangrip.host.trajectory import HOST_PERIOD_S, Hold, Rescaled, Trajectory
 
@@ -180,7 +180,8 @@ class _Checker:
         when every finger follows."""
         times = plan.times(self.period_s)
         poses, _, accs = plan.evaluate(times)
-        targets = np.stack([self.grasp.tip_targets(p) for p in poses], axis=1)  # (n, k, 2)
+        fr = grasp_frames(self.grasp)
+        targets = np.stack([fr.tip_targets(p) for p in poses], axis=1)  # (n, k, 2)
         shape = self.grasp.shape
         misses = []
         paths: list[tuple[tuple[float, float, float], ...] | None] = []
@@ -218,6 +219,54 @@ class _Checker:
         return not misses and bad is None
 
 
+class GraspFrames:
+    """A grasp's per-finger constants for the host tick's frame changes, built once: ``Grasp.tip_targets``,
+    ``Grasp.vectors_to_local`` and ``Grasp.normals_world`` with their base matrices, base positions and
+    contact geometry kept (the same arrays those build per call, so the results are bit for bit theirs)."""
+
+    def __init__(self, grasp: Grasp) -> None:
+        self.grasp = grasp
+        self.n = grasp.n_fingers
+        self._p_obj = grasp.points_obj()
+        self._n_obj = grasp.normals_obj()
+        self._pos = [np.asarray(b.position_m) for b in grasp.bases]
+        self._b = [base_matrix(b.heading_rad) for b in grasp.bases]
+
+    def contact_points_world(self, pose: Sequence[float] | FloatArray) -> FloatArray:
+        """``Grasp.contact_points_world``."""
+        r = pose_array(pose)
+        return r[:2] + self._p_obj @ rot_ccw(r[2]).T
+
+    def tip_targets(self, pose: Sequence[float] | FloatArray) -> FloatArray:
+        """``Grasp.tip_targets``."""
+        pw = self.contact_points_world(pose)
+        return np.array([(pw[i] - self._pos[i]) @ self._b[i] for i in range(self.n)])
+
+    def normals_world(self, pose: Sequence[float] | FloatArray) -> FloatArray:
+        """``Grasp.normals_world``."""
+        r = pose_array(pose)
+        return self._n_obj @ rot_ccw(r[2]).T
+
+    def vectors_to_local(self, v_world: FloatArray) -> FloatArray:
+        """``Grasp.vectors_to_local`` of an (n, 2) float array."""
+        if v_world.shape != (self.n, 2) or v_world.dtype != np.float64:
+            return self.grasp.vectors_to_local(v_world)
+        return np.array([v_world[i] @ self._b[i] for i in range(self.n)])
+
+
+_FRAMES: dict[int, GraspFrames] = {}
+
+
+def grasp_frames(grasp: Grasp) -> GraspFrames:
+    """The :class:`GraspFrames` of ``grasp`` (made on first use; the last few grasps are kept)."""
+    fr = _FRAMES.get(id(grasp))
+    if fr is None or fr.grasp is not grasp:
+        if len(_FRAMES) >= 16:
+            _FRAMES.pop(next(iter(_FRAMES)))
+        fr = _FRAMES[id(grasp)] = GraspFrames(grasp)
+    return fr
+
+
 @dataclass(frozen=True)
 class Setpoints:
     """One host tick's commands: each finger's tip target (n, 2) and force set-point (n, 2, the force its
@@ -246,14 +295,15 @@ def setpoints(grasp: Grasp, plan: Trajectory, t_s: float, distributor: ForceDist
     s = plan.sample(t_s)
     res = distributor.solve(s.acc, theta_rad=float(s.pose[2]), f_max_n=f_max_n, active=active,
                             joint_angles_rad=joint_angles_rad, blocked=blocked)
-    forces = np.zeros((grasp.n_fingers, 2)) if res.forces_n is None else grasp.vectors_to_local(res.forces_n)
-    targets = grasp.tip_targets(s.pose)
+    fr = grasp_frames(grasp)
+    forces = np.zeros((grasp.n_fingers, 2)) if res.forces_n is None else fr.vectors_to_local(res.forces_n)
+    targets = fr.tip_targets(s.pose)
     if contact_stiffness_npm is not None:
         if not (math.isfinite(contact_stiffness_npm) and contact_stiffness_npm > 0.0):
             raise PlannerError(
                 f"setpoints contact_stiffness_npm: expected a finite number > 0, got {contact_stiffness_npm!r}"
             )
-        nrm = grasp.vectors_to_local(grasp.normals_world(s.pose))  # inward normals, base frames
+        nrm = fr.vectors_to_local(fr.normals_world(s.pose))  # inward normals, base frames
         targets = targets + nrm * (np.sum(forces * nrm, axis=1, keepdims=True) / contact_stiffness_npm)
     return Setpoints(float(t_s), targets, forces, res)
 

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from cangrip.hil_sim.geometry import GRAVITY_MPS2, Disc, Grasp, knuckle_configuration, make_grasp
+from cangrip.hil_sim.geometry import GRAVITY_MPS2, Box, Disc, Grasp, knuckle_configuration, make_grasp
 from cangrip.host.forces import ForceDistributor
-from cangrip.host.planner import Action, FingerState, FingerStatus, PlannerError, decide, setpoints
+from cangrip.host.planner import Action, FingerState, FingerStatus, PlannerError, decide, grasp_frames, setpoints
 from cangrip.host.trajectory import Hold, Line
 
 L = 0.04
@@ -230,3 +230,23 @@ def test_setpoints_name_a_bad_contact_stiffness() -> None:
     for bad in (0.0, -1.0, math.inf):
         with pytest.raises(PlannerError, match="contact_stiffness_npm"):
             setpoints(grasp, traj, 0.4, dist, contact_stiffness_npm=bad)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 8])
+def test_grasp_frames_are_the_grasps_own_frame_changes_bit_for_bit(n: int) -> None:
+    """The host's per-grasp constants change nothing: every result equals the Grasp method's, byte for byte."""
+    rng = np.random.default_rng(n)
+    for shape in (Disc(0.03), Box(0.04, 0.025)):
+        grasp = make_grasp(n, shape, pose0=(0.01, -0.02, 0.3), first_angle_rad=2.0)
+        fr = grasp_frames(grasp)
+        assert grasp_frames(grasp) is fr
+        for _ in range(20):
+            pose = rng.normal(0.0, [0.02, 0.02, 1.0])
+            v = rng.normal(0.0, 3.0, (n, 2))
+            for got, want in ((fr.tip_targets(pose), grasp.tip_targets(pose)),
+                              (fr.contact_points_world(pose), grasp.contact_points_world(pose)),
+                              (fr.normals_world(pose), grasp.normals_world(pose)),
+                              (fr.vectors_to_local(v), grasp.vectors_to_local(v))):
+                assert got.shape == want.shape and got.tobytes() == want.tobytes()
+    with pytest.raises(ValueError, match="pose"):
+        fr.tip_targets((0.0, math.nan, 0.0))
