@@ -25,10 +25,11 @@ import struct
 import sys
 import tempfile
 from collections import Counter
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
+from typing import cast
 
 import can
 import cantools
@@ -78,6 +79,7 @@ class RejectReason(Enum):
     MALFORMED = "malformed"  # not a usable can.Message at all
 
 
+_OK, _OKSOMELOST, _INITIAL = E2EStatus.OK, E2EStatus.OKSOMELOST, E2EStatus.INITIAL  # E2EStatus.accepted
 _E2E_REASON = {E2EStatus.REPEATED: RejectReason.E2E_REPEATED,
                E2EStatus.WRONGSEQUENCE: RejectReason.E2E_WRONG_SEQUENCE,
                E2EStatus.STALE: RejectReason.E2E_STALE, E2EStatus.WRONGCRC: RejectReason.E2E_CRC}
@@ -517,6 +519,129 @@ def _decode(info: MessageInfo, rows: tuple[_Row, ...], msg: can.Message
     return values
 
 
+# ------------------------------------------------------------------------------- compiled fast paths
+# Per signal table (the rows of one frame id), two straight-line Python functions with the table's numbers
+# as constants: the decode of a payload whose every signal is valid, and the pack of values that need no
+# clamping and raise nothing. Each returns None for anything else, and the caller then runs the generic
+# loop (``_decode`` / ``Encoder._pack``), which gives the Rejected, the saturation counts and the errors
+# exactly as before: the fast path only skips that loop's per-signal branching for the common frame.
+# Compiled once per table per process (a few tens of microseconds each), on the first frame of the id.
+
+_FastDecode = Callable[[int], "dict[str, float | None] | None"]
+_FastPack = Callable[[Mapping[str, "float | None"]], "int | None"]
+_FAST_DECODE: dict[tuple[_Row, ...], _FastDecode] = {}
+_FAST_PACK: dict[tuple[_Row, ...], _FastPack] = {}
+
+
+def _const(x: object, ns: dict[str, object], name: str) -> str:
+    """Source for the constant ``x``: the literal of an int or a finite float (repr round-trips it
+    exactly), else a name bound to it in ``ns``."""
+    if type(x) is int or (type(x) is float and math.isfinite(x)):
+        return f"({x!r})"
+    ns[name] = x
+    return name
+
+
+def _compile(src: str, ns: dict[str, object], fn: str) -> Callable[..., object]:
+    code = compile(src, f"<cangrip.dbc.codec {fn}>", "exec")
+    exec(code, ns)  # the source is built above from the DBC's numbers only
+    return ns[fn]  # type: ignore[return-value]
+
+
+def _fast_decode(rows: tuple[_Row, ...]) -> _FastDecode:
+    """The compiled decode of ``rows`` (see above): payload bits -> values, None when a check fails."""
+    fn = _FAST_DECODE.get(rows)
+    if fn is not None:
+        return fn
+    ns: dict[str, object] = {"_unpack": _F32.unpack, "_isfinite": math.isfinite}
+    lines = ["def decode(bits):"]
+    out = []
+    for i, (name, shift, mask, sign_bit, scale, offset, lo, hi, nov, kind, allowed, fmin, fmax) in enumerate(rows):
+        c = lambda x, tag, i=i: _const(x, ns, f"_{tag}{i}")  # noqa: E731
+        v = f"v{i}"
+        lines.append(f"    r = (bits >> {shift}) & {mask}")
+        if sign_bit:
+            lines.append(f"    if r & {sign_bit}:")
+            lines.append(f"        r -= {mask + 1}")
+        ind = "    "
+        if nov is not None:
+            lines.append(f"    if r == {nov}:")
+            lines.append(f"        {v} = None")
+            lines.append("    else:")
+            ind = "        "
+        if kind == _FLOAT:
+            lines.append(f"{ind}{v} = _unpack(r.to_bytes(4, 'little'))[0]")
+            lines.append(f"{ind}if not _isfinite({v}) or not {c(fmin, 'fmin')} <= {v} <= {c(fmax, 'fmax')}:")
+            lines.append(f"{ind}    return None")
+        else:
+            low = -(mask + 1) // 2 if sign_bit else 0
+            high = (mask + 1) // 2 - 1 if sign_bit else mask
+            if lo > low or hi < high:
+                lines.append(f"{ind}if r < {lo} or r > {hi}:")
+                lines.append(f"{ind}    return None")
+            if kind == _SCALED:
+                lines.append(f"{ind}{v} = r * {c(scale, 'scale')} + {c(offset, 'offset')}")
+            else:
+                if kind == _ENUM:
+                    ns[f"_allowed{i}"] = allowed
+                    lines.append(f"{ind}if r not in _allowed{i}:")
+                    lines.append(f"{ind}    return None")
+                elif kind == _BITS:
+                    lines.append(f"{ind}if r & {~allowed}:")  # type: ignore[operator]
+                    lines.append(f"{ind}    return None")
+                lines.append(f"{ind}{v} = r")
+        out.append(f"{name!r}: {v}")
+    lines.append(f"    return {{{', '.join(out)}}}")
+    fn = cast(_FastDecode, _compile("\n".join(lines) + "\n", ns, "decode"))
+    _FAST_DECODE[rows] = fn
+    return fn
+
+
+def _fast_pack(rows: tuple[_Row, ...]) -> _FastPack:
+    """The compiled pack of ``rows`` (see above): values -> payload bits, None when a value needs the
+    generic loop (no NoValue code for a None, a clamp, a bad integer)."""
+    fn = _FAST_PACK.get(rows)
+    if fn is not None:
+        return fn
+    ns: dict[str, object] = {"_f32": _F32.pack, "_isfinite": math.isfinite, "_from_bytes": int.from_bytes}
+    lines = ["def pack(values):", "    bits = 0"]
+    for i, (name, shift, mask, _sb, scale, offset, lo, hi, nov, kind, allowed, fmin, fmax) in enumerate(rows):
+        c = lambda x, tag, i=i: _const(x, ns, f"_{tag}{i}")  # noqa: E731
+        lines.append(f"    v = values[{name!r}]")
+        lines.append("    if v is None:")
+        lines.append("        return None" if nov is None else f"        r = {nov}")
+        if kind == _SCALED:
+            lines.append("    elif not _isfinite(v):")
+            lines.append("        return None" if nov is None else f"        r = {nov}")
+            lines.append("    else:")
+            lines.append(f"        r = round((v - {c(offset, 'offset')}) / {c(scale, 'scale')})")
+            lines.append(f"        if r > {hi} or r < {lo}:")
+            lines.append("            return None")
+        elif kind == _FLOAT:
+            lines.append(f"    elif not _isfinite(v) or v > {c(fmax, 'fmax')} or v < {c(fmin, 'fmin')}:")
+            lines.append("        return None")
+            lines.append("    else:")
+            lines.append("        r = _from_bytes(_f32(v), 'little')")
+        else:
+            lines.append("    else:")
+            lines.append("        r = int(v)")
+            lines.append("        if r != v:")
+            lines.append("            return None")
+            if kind == _ENUM:
+                ns[f"_allowed{i}"] = allowed
+                lines.append(f"        if r not in _allowed{i}:")
+            elif kind == _BITS:
+                lines.append(f"        if r & {~allowed}:")  # type: ignore[operator]
+            else:
+                lines.append(f"        if not {lo} <= r <= {hi}:")
+            lines.append("            return None")
+        lines.append(f"    bits |= (r & {mask}) << {shift}")
+    lines.append("    return bits")
+    fn = cast(_FastPack, _compile("\n".join(lines) + "\n", ns, "pack"))
+    _FAST_PACK[rows] = fn
+    return fn
+
+
 class Encoder:
     """Builds the frames of one frame id from SI values; owns its E2E alive counter.
 
@@ -528,6 +653,7 @@ class Encoder:
         self._rows = proto._by_id[info.frame_id][1]
         self._names = frozenset(r[0] for r in self._rows)
         self._ids = info.e2e_data_ids
+        self._fast = _fast_pack(self._rows)
         #: next E2E counter value (0..255)
         self.counter = 0
         self.saturated: Counter[str] = Counter()
@@ -545,7 +671,9 @@ class Encoder:
         if len(values) != len(self._rows) or not self._names.issuperset(values):
             self._bad_keys(values)
         try:
-            bits = self._pack(values)
+            bits = self._fast(values)
+            if bits is None:  # a None without a NoValue code, a clamp, a bad integer: the loop says which
+                bits = self._pack(values)
         except TypeError as exc:
             raise EncodeError(f"{self.info.name}: a value is not a number ({exc})") from exc
         return bytearray(bits.to_bytes(self.info.length, "little"))
@@ -708,6 +836,8 @@ class Receiver:
         self.rejected: Counter[RejectReason] = Counter()
         self.accepted: Counter[str] = Counter()
         self._checkers: dict[int, SequenceChecker] = {}
+        #: frame id -> the compiled decode of its signals (made on the id's first frame)
+        self._fast: dict[int, _FastDecode] = {}
         for info in proto.messages.values():
             if info.e2e_data_ids is None:
                 continue
@@ -750,16 +880,29 @@ class Receiver:
         if self._accept is not None and info.name not in self._accept:
             return Rejected(RejectReason.NOT_ACCEPTED, msg.arbitration_id, msg.timestamp, info.name,
                             info.finger)
-        values = _decode(info, rows, msg)
-        if isinstance(values, Rejected):
-            return values
+        # _decode's checks in its order; any frame that fails one goes through _decode for its Rejected
+        data = msg.data
+        values: dict[str, float | None] | None = None
+        if not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd != info.is_fd
+                or len(data) != info.length or msg.dlc != info.length):
+            ids = info.e2e_data_ids
+            if ids is None or crc_ok(data, ids):
+                fast = self._fast.get(info.frame_id)
+                if fast is None:
+                    fast = self._fast[info.frame_id] = _fast_decode(rows)
+                values = fast(int.from_bytes(data, "little"))
+        if values is None:
+            generic = _decode(info, rows, msg)
+            if isinstance(generic, Rejected):
+                return generic
+            values = generic
         checker = self._checkers.get(info.frame_id)
         if checker is None:
             return Accepted(info.name, info.base, info.finger, values, msg.timestamp, msg.arbitration_id)
-        counter = msg.data[1]
+        counter = data[1]
         lost_before = checker.lost
         status = checker.check(counter, now)
-        if not status.accepted:
+        if status is not _OK and status is not _OKSOMELOST and status is not _INITIAL:  # not status.accepted
             return Rejected(_E2E_REASON[status], msg.arbitration_id, msg.timestamp, info.name, info.finger,
                             f"counter {counter}, reference {checker.reference}")
         return Accepted(info.name, info.base, info.finger, values, msg.timestamp, msg.arbitration_id, counter,
