@@ -126,10 +126,16 @@ def format_line(msg: can.Message, interface: str = "vcan0", timestamp: float | N
             raise CandumpLineError(f"interface name {interface!r} must be non-empty without blanks")
         if len(_GOOD_IFACES) < 64:
             _GOOD_IFACES.add(interface)
-    head = f"{_timestamp((msg.timestamp if timestamp is None else timestamp) or 0.0)} {interface} "
+    ts = (msg.timestamp if timestamp is None else timestamp) or 0.0
+    if not ts >= 0:  # also catches NaN (as _timestamp)
+        raise CandumpLineError(f"timestamp {ts!r} is negative or NaN")
+    sec, usec = divmod(round(ts * 1_000_000), 1_000_000)
     data: bytes | bytearray = msg.data
-    if type(data) is not bytes:
+    if type(data) is not bytes and type(data) is not bytearray:
         data = bytes(data or b"")
+    if not (msg.is_error_frame or msg.is_extended_id or msg.is_fd or msg.is_remote_frame):  # most frames
+        return f"({sec:010d}.{usec:06d}) {interface} {msg.arbitration_id:03X}#{data.hex().upper()}"
+    head = f"({sec:010d}.{usec:06d}) {interface} "
     if msg.is_error_frame:
         return f"{head}{(CAN_ERR_FLAG | (msg.arbitration_id & 0x1FFFFFFF)):08X}#{data.hex().upper()}"
     ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
