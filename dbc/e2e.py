@@ -52,7 +52,7 @@ unrelated traffic never makes a dead stream look alive.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from enum import Enum
 
 #: CRC-8H2F (AUTOSAR "CRC8H2F"): polynomial 0x2F, reflected: no, init 0xFF, xor-out 0xFF
@@ -81,13 +81,36 @@ def crc8h2f(data: bytes | bytearray | memoryview, start: int = 0xFF, *, final_xo
     return crc ^ 0xFF if final_xor else crc
 
 
-def profile2_crc(payload: bytes | bytearray, data_id: int) -> int:
-    """The CRC byte of an E2E frame: CRC-8H2F over ``payload[1:]`` then the (unsent) data-ID byte."""
+def _profile2_crc_loop(payload: bytes | bytearray, data_id: int) -> int:
     table = CRC8H2F_TABLE
     crc = 0xFF
     for i in range(1, len(payload)):
         crc = table[crc ^ payload[i]]
     return table[crc ^ data_id] ^ 0xFF
+
+
+def _unrolled(n: int) -> Callable[[bytes | bytearray, int], int]:
+    """The table loop of an ``n``-byte payload written out: ``t[... t[t[0xFF ^ p[1]] ^ p[2]] ... ^ id] ^ 0xFF``."""
+    expr = "0xFF"
+    for i in range(1, n):
+        expr = f"t[{expr} ^ p[{i}]]"
+    ns: dict[str, object] = {"t": CRC8H2F_TABLE}
+    exec(f"def crc(p, data_id):\n    return t[{expr} ^ data_id] ^ 0xFF\n", ns)  # the table loop, unrolled
+    return ns["crc"]  # type: ignore[return-value]
+
+
+#: payload length -> the table loop unrolled (classic frames, and FD frames up to 64 bytes)
+_CRC_BY_LENGTH: dict[int, Callable[[bytes | bytearray, int], int]] = {n: _unrolled(n) for n in range(1, 9)}
+
+
+def profile2_crc(payload: bytes | bytearray, data_id: int) -> int:
+    """The CRC byte of an E2E frame: CRC-8H2F over ``payload[1:]`` then the (unsent) data-ID byte."""
+    fn = _CRC_BY_LENGTH.get(len(payload))
+    if fn is None:
+        if len(payload) > 64:
+            return _profile2_crc_loop(payload, data_id)
+        fn = _CRC_BY_LENGTH[len(payload)] = _unrolled(len(payload))
+    return fn(payload, data_id)
 
 
 def protect(payload: bytearray, counter: int, data_ids: Sequence[int]) -> None:

@@ -228,3 +228,15 @@ def test_checker_accepts_the_edges_of_its_parameter_ranges() -> None:
     for kwargs in ({"max_delta": 1}, {"max_delta": 15}, {"max_age_s": 0.001}, {"max_age_s": None},
                    {"resync_after": 2}, {"period_s": 0.001}, {"period_s": None}, {"resync_backward": 2}):
         SequenceChecker(**kwargs)
+
+
+@pytest.mark.parametrize("length", [*range(1, 9), 12, 16, 20, 24, 32, 48, 64, 65, 80])
+def test_profile2_crc_of_every_frame_length_is_crccheck_autosar_over_the_payload_and_data_id(length: int) -> None:
+    """The unrolled table loop of each length (and the loop beyond 64 bytes) against crccheck's CRC-8 AUTOSAR
+    over payload[1:] + the data ID."""
+    for seed in range(25):
+        payload = bytes((seed * 37 + i * 101 + length) & 0xFF for i in range(length))
+        data_id = (seed * 53) & 0xFF
+        want = crccheck.crc.Crc8Autosar.calc(payload[1:] + bytes([data_id]))
+        assert profile2_crc(payload, data_id) == want
+        assert profile2_crc(bytearray(payload), data_id) == want
