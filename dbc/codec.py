@@ -763,6 +763,8 @@ class Packer:
         self._encoders: dict[str, Encoder] = {}
         self._pending: dict[str, dict[str, Mapping[str, float | None]]] = {}
         self._last: dict[str, Mapping[str, float | None]] = {}
+        #: (base, finger) -> the encoder of a message that has a frame of its own (no name to format per put)
+        self._own: dict[tuple[str, int | None], Encoder] = {}
 
     def encoder(self, frame: str) -> Encoder:
         """The encoder of the frame with this full name (one per frame id, made on first use)."""
@@ -780,10 +782,16 @@ class Packer:
             timestamp: float | None = None) -> list[tuple[str, can.Message]]:
         """The frames that message ``base`` (of ``finger``) with ``values`` completes: one, or none while its
         FD bundle waits for its other parts; raises :class:`EncodeError` on bad values."""
+        plain = finger is None or type(finger) is int  # (a True, 1.0 or numpy int is named as before)
+        enc = self._own.get((base, finger)) if plain else None
+        if enc is not None:
+            return [(base, enc.encode(values, timestamp=timestamp))]
         name = base if finger is None else f"{base}_F{finger}"
         entry = self.proto.parts.get(name)
         if entry is None:
             enc = self._encoders.get(name) or self.encoder(self.proto.name(base, finger))
+            if plain:
+                self._own[(base, finger)] = enc
             return [(base, enc.encode(values, timestamp=timestamp))]
         frame = entry[0]
         pending = self._pending.setdefault(frame, {})
