@@ -386,38 +386,47 @@ class ForceDistributor:
         (status INFEASIBLE: the caller tries the full cones next)."""
         k = len(mats.idx)
         fmax_k = fmax[mats.idx]
-        b_ub = np.concatenate([np.full(k, -self.f_min_n), fmax_k, np.zeros(2 * k)])
         torque = self._torque_rows(mats, rot, joint_angles_rad, blocked)
-        a_ub_full: FloatArray | None = mats.a_ub
-        b_ub_full = b_ub
-        qp_c, lp_a_ub, lp_b_ub = mats.qp_c, mats.lp_a_ub, np.zeros(2 * k)
-        if torque is not None:
-            r = len(torque)
-            tau = np.full(2 * r, self.tau_max_nm)
-            rows = np.concatenate([torque, -torque])
-            b_ub_full = np.concatenate([b_ub, tau])
-            c0 = mats.qp_c.shape[1]
-            qp_c = np.empty((2 * k, c0 + 2 * r))  # [C, -rows^T], as hstack gave it (C order)
-            qp_c[:, :c0] = mats.qp_c
-            np.negative(rows.T, out=qp_c[:, c0:])
-            if meth is not Method.QP:
-                lp_a_ub, lp_b_ub = np.vstack([mats.lp_a_ub, rows]), np.concatenate([lp_b_ub, tau])
-            a_ub_full = None  # built only for a certificate
+        r = 0 if torque is None else len(torque)
+
+        def b_ub_rows() -> tuple[FloatArray, FloatArray]:
+            """b of the cone/limit rows, and with the torque rows' (the LP's and the certificate's)."""
+            b_ub = np.concatenate([np.full(k, -self.f_min_n), fmax_k, np.zeros(2 * k)])
+            return b_ub, (b_ub if torque is None else np.concatenate([b_ub, np.full(2 * r, self.tau_max_nm)]))
+
         x: FloatArray | None = None
         message = ""
-        if (fmax_k < self.f_min_n).any():
+        if any(v < self.f_min_n for v in fmax_k.tolist()):
             message = "a force limit is below the internal squeeze f_min"
         elif meth is Method.QP:
+            qp_c = mats.qp_c
+            if torque is not None:  # [C, -rows^T] with rows = [T; -T], as hstack gave it (C order)
+                c0 = mats.qp_c.shape[1]
+                qp_c = np.empty((2 * k, c0 + 2 * r))
+                qp_c[:, :c0] = mats.qp_c
+                np.negative(torque.T, out=qp_c[:, c0 : c0 + r])
+                qp_c[:, c0 + r :] = torque.T  # -(-T), exactly T
+            # quadprog's b: [w, -b_ub, -tau], element for element what concatenating the negated rows gave
+            bq = np.empty(3 + 4 * k + 2 * r)
+            bq[:3] = w_obj
+            bq[3 : 3 + k] = self.f_min_n  # -(-f_min)
+            np.negative(fmax_k, out=bq[3 + k : 3 + 2 * k])
+            bq[3 + 2 * k : 3 + 4 * k] = -0.0
+            bq[3 + 4 * k :] = -self.tau_max_nm
             ga = self._qp_ga.get(k)
             if ga is None:
                 ga = self._qp_ga[k] = (np.eye(2 * k), np.zeros(2 * k))
             try:
-                sol = quadprog.solve_qp(ga[0], ga[1], qp_c, np.concatenate([w_obj, -b_ub_full]), 3)
+                sol = quadprog.solve_qp(ga[0], ga[1], qp_c, bq, 3)
                 x = np.asarray(sol[0], dtype=float)
                 message = "quadprog: optimal"
             except ValueError as exc:  # quadprog's only report of an empty feasible set
                 message = f"quadprog: {exc}"
         else:
+            lp_a_ub, lp_b_ub = mats.lp_a_ub, np.zeros(2 * k)
+            if torque is not None:
+                tau = np.full(2 * r, self.tau_max_nm)
+                lp_a_ub, lp_b_ub = np.vstack([mats.lp_a_ub, torque, -torque]), np.concatenate([lp_b_ub, tau])
             bounds = [(self.f_min_n, fmax_k[j // 2]) if j % 2 == 0 else (None, None) for j in range(2 * k)]
             res = _linprog()(mats.lp_c, A_ub=lp_a_ub, b_ub=lp_b_ub, A_eq=mats.a_eq, b_eq=w_obj,
                              bounds=bounds, method="highs")
@@ -426,17 +435,15 @@ class ForceDistributor:
                 x = np.asarray(res.x, dtype=float)
         if x is not None:
             tau_tol = self.tau_max_nm + CONSTRAINT_TOL_N
-            torque_ok = torque is None or bool((np.abs(torque @ x) <= tau_tol).all())
+            torque_ok = torque is None or all(abs(v) <= tau_tol for v in (torque @ x).tolist())
             result = self._result(x, mats, rot, fmax, w_world, meth, act, t0, message) if torque_ok else None
             if result is not None:
                 return result
             message += "; the solution failed the cone/limit check"
         if not certify:
             return fail(ForceStatus.INFEASIBLE, message, None)
-        if a_ub_full is None:
-            assert torque is not None
-            a_ub_full = np.vstack([mats.a_ub, torque, -torque])
-        cert = self.certificate(mats, w_obj, b_ub_full, rot, a_ub_full)
+        a_ub_full = mats.a_ub if torque is None else np.vstack([mats.a_ub, torque, -torque])
+        cert = self.certificate(mats, w_obj, b_ub_rows()[1], rot, a_ub_full)
         if cert.violation <= 1e-9:
             status = ForceStatus.FAILED  # feasible after all: a numerical failure of the main solve
             message += f"; phase-1 violation {cert.violation:.3g} (feasible): solver failure"
@@ -473,8 +480,12 @@ class ForceDistributor:
             # F_local = B^T R [n t] (a, b); tau = J^T F_local
             t_i = jacobian((q0, q1, q2), link).T @ self._base_t[i] @ rot @ self._n_t[i]
             bl = None if blocked is None else blocked[i]
+            if bl is None or not (bl[0] or bl[1] or bl[2]):
+                out[r : r + 3, 2 * j : 2 * j + 2] = t_i
+                r += 3
+                continue
             for joint in range(3):
-                if bl is not None and bl[joint]:
+                if bl[joint]:
                     continue
                 out[r, 2 * j : 2 * j + 2] = t_i[joint]
                 r += 1
@@ -483,15 +494,17 @@ class ForceDistributor:
     def _result(self, x: FloatArray, mats: _Matrices, rot: FloatArray, fmax: FloatArray, w_world: FloatArray,
                 meth: Method, act: tuple[bool, ...], t0: float, message: str) -> ForceResult | None:
         """World forces from the solution, checked against the cones and limits (None if one fails)."""
-        a, b = x[0::2], x[1::2]
         idx = mats.idx
+        tol = CONSTRAINT_TOL_N
+        xs = x.tolist()  # the checks on floats: the same IEEE operations as on the arrays, one by one
+        lo = self.f_min_n - tol
+        for ai, bi, fi, mi in zip(xs[0::2], xs[1::2], fmax[idx].tolist(), mats.mu.tolist(), strict=True):
+            if ai < lo or ai > fi + tol or abs(bi) > mi * ai + tol:  # (a NaN passes, as it did on the arrays)
+                return None
+        a, b = x[0::2], x[1::2]
         f_obj = a[:, None] * self.nrm[idx] + b[:, None] * self.tng[idx]
         forces = np.zeros((self.n, 2))
         forces[idx] = f_obj @ rot.T
-        tol = CONSTRAINT_TOL_N
-        if ((a < self.f_min_n - tol).any() or (a > fmax[idx] + tol).any()
-                or (np.abs(b) > mats.mu * a + tol).any()):
-            return None
         p_world = self.p @ rot.T
         res_f = float(np.max(np.abs(forces.sum(axis=0) - w_world[:2])))
         res_m = float(abs(_cross(p_world, forces).sum() - w_world[2]))
