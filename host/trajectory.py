@@ -105,15 +105,22 @@ class Line(Trajectory):
     start: tuple[float, float, float]
     end: tuple[float, float, float]
     duration_s: float
+    #: the start pose and end - start as arrays, made once (the arrays every evaluate() built again)
+    _start_delta: tuple[FloatArray, FloatArray] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         _pose(self.start, "Line.start")
         _pose(self.end, "Line.end")
         _duration(self.duration_s, "Line.duration_s")
+        a = np.array(self.start, dtype=float)  # a copy: the caller's array stays writable
+        d = np.asarray(self.end, dtype=float) - a
+        a.setflags(write=False)
+        d.setflags(write=False)
+        object.__setattr__(self, "_start_delta", (a, d))
 
     def evaluate(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        a = np.asarray(self.start, dtype=float)
-        return _scaled(a, np.asarray(self.end, dtype=float) - a, self.duration_s, t_s)
+        a, d = self._start_delta
+        return _scaled(a, d, self.duration_s, t_s)
 
 
 @dataclass(frozen=True)
@@ -175,13 +182,19 @@ class ViaPoints(Trajectory):
     times_s: tuple[float, ...]
     poses: tuple[tuple[float, float, float], ...]
     duration_s: float = field(init=False)
+    #: the knots (from 0) and their poses as arrays, checked and made once
+    _knots: tuple[FloatArray, FloatArray] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        t, _ = _knots(self.times_s, self.poses, "ViaPoints")
+        t, p = _knots(self.times_s, self.poses, "ViaPoints")
+        p = p.copy()  # the caller's array stays writable
+        t.setflags(write=False)
+        p.setflags(write=False)
         object.__setattr__(self, "duration_s", float(t[-1]))
+        object.__setattr__(self, "_knots", (t, p))
 
     def evaluate(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        knots, poses = _knots(self.times_s, self.poses, "ViaPoints")
+        knots, poses = self._knots
         t = np.clip(np.asarray(t_s, dtype=float), 0.0, knots[-1])
         seg = np.clip(np.searchsorted(knots, t, side="right") - 1, 0, len(knots) - 2)
         dur = knots[seg + 1] - knots[seg]

@@ -201,3 +201,34 @@ def test_a_trajectory_file_is_read_within_a_bound_never_whole(tmp_path: Path) ->
     bad.write_bytes(b"t,x,y,theta\n0,0,0,0\n\xff1,0,0,0\n")
     with pytest.raises(TrajectoryError, match=r"bad.csv:3: not UTF-8"):
         load_trajectory(bad)
+
+
+def test_line_and_via_points_evaluate_the_min_jerk_formula_bit_for_bit_and_leave_their_inputs_writable() -> None:
+    """Their arrays are made once at construction: the poses are still start + s(tau) (end - start), per
+    segment for via-points, to the bit, and arrays handed in stay the caller's (writable, unchanged)."""
+    t = np.linspace(-0.5, 4.5, 501)
+    start, end = np.array([0.01, -0.02, 0.3]), np.array([0.03, 0.01, -0.2])
+    line = Line(start, end, 2.0)  # type: ignore[arg-type]
+    u = np.clip(t / 2.0, 0.0, 1.0)
+    s = u**3 * (10.0 + u * (-15.0 + 6.0 * u))
+    ds = 30.0 * u**2 * (1.0 - u) ** 2
+    dds = 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u)
+    want = (start + s[:, None] * (end - start), (ds / 2.0)[:, None] * (end - start),
+            (dds / 2.0**2)[:, None] * (end - start))
+    for got, w in zip(line.evaluate(t), want, strict=True):
+        assert got.tobytes() == w.tobytes()
+    start[0] = 5.0  # still the caller's array
+    assert line.evaluate(np.array([0.0]))[0][0, 0] == 0.01
+    knots = np.array([0.0, 1.0, 2.5])
+    poses = np.array([[0.0, 0.0, 0.0], [0.02, 0.01, 0.1], [0.0, 0.03, -0.2]])
+    via = ViaPoints(knots, poses)  # type: ignore[arg-type]
+    p, _, _ = via.evaluate(t)
+    for i, ti in enumerate(t):
+        seg = 0 if ti < 1.0 else 1
+        tc = min(max(ti, 0.0), 2.5)
+        dur = knots[seg + 1] - knots[seg]
+        ui = np.clip(np.array([(tc - knots[seg]) / dur]), 0.0, 1.0)
+        si = ui**3 * (10.0 + ui * (-15.0 + 6.0 * ui))
+        assert p[i].tobytes() == (poses[seg] + si[:, None] * (poses[seg + 1] - poses[seg]))[0].tobytes()
+    poses[1, 0] = 9.0
+    assert poses.flags.writeable and via.evaluate(np.array([1.0]))[0][0, 0] == 0.02
