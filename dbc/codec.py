@@ -894,11 +894,12 @@ class Receiver:
         if not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd != info.is_fd
                 or len(data) != info.length or msg.dlc != info.length):
             ids = info.e2e_data_ids
-            if ids is None or crc_ok(data, ids):
-                fast = self._fast.get(info.frame_id)
-                if fast is None:
-                    fast = self._fast[info.frame_id] = _fast_decode(rows)
-                values = fast(int.from_bytes(data, "little"))
+            if ids is not None and not crc_ok(data, ids):  # _decode's next check, its Rejected
+                return Rejected(RejectReason.E2E_CRC, msg.arbitration_id, msg.timestamp, info.name, info.finger)
+            fast = self._fast.get(info.frame_id)
+            if fast is None:
+                fast = self._fast[info.frame_id] = _fast_decode(rows)
+            values = fast(int.from_bytes(data, "little"))
         if values is None:
             generic = _decode(info, rows, msg)
             if isinstance(generic, Rejected):
