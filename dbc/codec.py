@@ -36,7 +36,6 @@ import cantools
 
 from cangrip.dbc.e2e import E2EStatus, SequenceChecker, crc_ok, protect
 from cangrip.dbc.errors import DbcError, EncodeError, UnknownMessageError
-from cangrip.dbc.virtual import new_message
 
 #: the committed DBC, the single source of truth for every frame
 DEFAULT_DBC = Path(__file__).with_name("gripper.dbc")
@@ -83,6 +82,33 @@ _OK, _OKSOMELOST, _INITIAL = E2EStatus.OK, E2EStatus.OKSOMELOST, E2EStatus.INITI
 _E2E_REASON = {E2EStatus.REPEATED: RejectReason.E2E_REPEATED,
                E2EStatus.WRONGSEQUENCE: RejectReason.E2E_WRONG_SEQUENCE,
                E2EStatus.STALE: RejectReason.E2E_STALE, E2EStatus.WRONGCRC: RejectReason.E2E_CRC}
+
+
+_new = object.__new__
+_Message = can.Message
+
+
+def new_message(timestamp: float, arbitration_id: int, is_extended_id: bool, is_remote_frame: bool,
+                is_error_frame: bool, channel: can.typechecking.Channel | None, dlc: int, data: bytearray,
+                is_fd: bool, is_rx: bool, bitrate_switch: bool, error_state_indicator: bool) -> can.Message:
+    """The ``can.Message`` that ``can.Message(timestamp=..., ..., dlc=dlc, data=data)`` (``check=False``)
+    makes from a ``bytearray`` ``data`` (``bytearray()`` for a remote frame) and an int ``dlc``, with its
+    slots set directly: a quarter of the constructor's time (its keyword parsing), for the frames the
+    project builds itself on every send (the channel's copies, the encoders' frames)."""
+    m = _new(_Message)
+    m.timestamp = timestamp
+    m.arbitration_id = arbitration_id
+    m.is_extended_id = is_extended_id
+    m.is_remote_frame = is_remote_frame
+    m.is_error_frame = is_error_frame
+    m.channel = channel
+    m.is_fd = is_fd
+    m.is_rx = is_rx
+    m.bitrate_switch = bitrate_switch
+    m.error_state_indicator = error_state_indicator
+    m.data = data
+    m.dlc = dlc
+    return m
 
 
 # ---------------------------------------------------------------------------------------------- results

@@ -17,13 +17,14 @@ from typing import Any
 import can
 from can.typechecking import AutoDetectedConfig
 
+from cangrip.dbc.codec import new_message
+
 __all__ = [
     "ChannelBus",
     "FilteringVirtualBus",
     "Notify",
     "Recorder",
     "Sink",
-    "new_message",
     "open_channels",
 ]
 
@@ -32,33 +33,6 @@ Recorder = Callable[[can.Message, float], None]
 Notify = Callable[[], None]
 #: takes a frame delivered to the bus by a sender in the sink's own thread (instead of the bus's queue)
 Sink = Callable[[can.Message], None]
-
-
-_new = object.__new__
-_Message = can.Message
-
-
-def new_message(timestamp: float, arbitration_id: int, is_extended_id: bool, is_remote_frame: bool,
-                is_error_frame: bool, channel: Any, dlc: int, data: bytearray, is_fd: bool, is_rx: bool,
-                bitrate_switch: bool, error_state_indicator: bool) -> can.Message:
-    """The ``can.Message`` that ``can.Message(timestamp=..., ..., dlc=dlc, data=data)`` (``check=False``)
-    makes from a ``bytearray`` ``data`` (``bytearray()`` for a remote frame) and an int ``dlc``, with its
-    slots set directly: a quarter of the constructor's time (its keyword parsing), for the frames the
-    project builds itself on every send (the channel's copies, the encoders' frames)."""
-    m = _new(_Message)
-    m.timestamp = timestamp
-    m.arbitration_id = arbitration_id
-    m.is_extended_id = is_extended_id
-    m.is_remote_frame = is_remote_frame
-    m.is_error_frame = is_error_frame
-    m.channel = channel
-    m.is_fd = is_fd
-    m.is_rx = is_rx
-    m.bitrate_switch = bitrate_switch
-    m.error_state_indicator = error_state_indicator
-    m.data = data
-    m.dlc = dlc
-    return m
 
 
 class _Channel:

@@ -20,9 +20,9 @@ import can
 from cangrip import dbc
 from cangrip.dbc.asyncbus import AsyncBus
 from cangrip.dbc.candump import CandumpLineError, CandumpWriter
-from cangrip.dbc.codec import load_profile
+from cangrip.dbc.codec import load_profile, new_message
 from cangrip.dbc.transport import make_bus
-from cangrip.dbc.virtual import FilteringVirtualBus, new_message
+from cangrip.dbc.virtual import FilteringVirtualBus
 from cangrip.hil_sim.busfaults import bus_fault_plan, describe
 from cangrip.hil_sim.jsonout import dumps_strict, to_jsonable
 from cangrip.hil_sim.reliability import run_system, summaries_json

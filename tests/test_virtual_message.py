@@ -1,4 +1,4 @@
-"""The frames the project builds with slots set directly (``dbc.virtual.new_message``) are python-can's own.
+"""The frames the project builds with slots set directly (``dbc.codec.new_message``) are python-can's own.
 
 The channel's per-receiver copies, the encoders' frames and the log tap's kept copies skip ``can.Message``'s
 constructor (its keyword parsing is most of a send's cost); each must be the very object that constructor
@@ -13,8 +13,8 @@ import can
 import pytest
 
 from cangrip import dbc
-from cangrip.dbc.codec import load_profile
-from cangrip.dbc.virtual import ChannelBus, new_message
+from cangrip.dbc.codec import load_profile, new_message
+from cangrip.dbc.virtual import ChannelBus
 
 SLOTS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "dlc",
          "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
