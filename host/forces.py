@@ -268,11 +268,14 @@ class ForceDistributor:
         """The world wrench (f_x, f_y, m_z) the fingers must apply for object acceleration
         (x_ddot, y_ddot in m/s^2, theta_ddot in rad/s^2): M0 r_ddot - m g."""
         acc = np.asarray(accel, dtype=float)
-        if acc.shape != (3,) or not np.all(np.isfinite(acc)):
+        if acc.shape != (3,):
             raise ValueError(f"ForceDistributor accel: expected 3 finite numbers, got {accel!r}")
+        a0, a1, a2 = acc.tolist()  # floats: the same IEEE operations as on the array's scalars
+        if not (math.isfinite(a0) and math.isfinite(a1) and math.isfinite(a2)):
+            raise ValueError(f"ForceDistributor accel: expected 3 finite numbers, got {accel!r}")
+        g0, g1 = self.gravity.tolist()
         m = self.grasp.mass_kg
-        return np.array([m * (acc[0] - self.gravity[0]), m * (acc[1] - self.gravity[1]),
-                         self.grasp.inertia * acc[2]])
+        return np.array([m * (a0 - g0), m * (a1 - g1), self.grasp.inertia * a2])
 
     def solve(
         self,
@@ -357,8 +360,9 @@ class ForceDistributor:
         rot = rot_ccw(theta_rad)
         w_obj = np.empty(3)
         w_obj[:2] = rot.T @ w_world[:2]
-        w_obj[2] = w_world[2] / self.length_m
-        wrench = (float(w_world[0]), float(w_world[1]), float(w_world[2]))
+        w0, w1, w2 = w_world.tolist()
+        w_obj[2] = w2 / self.length_m
+        wrench = (w0, w1, w2)
 
         def fail(status: ForceStatus, message: str, cert: Certificate | None = None) -> ForceResult:
             return ForceResult(status, meth, None, math.nan, math.nan, math.nan, wrench, act,
