@@ -17,6 +17,8 @@ from typing import Any
 import can
 from can.typechecking import AutoDetectedConfig
 
+from cangrip.dbc.codec import new_message
+
 __all__ = [
     "ChannelBus",
     "FilteringVirtualBus",
@@ -260,15 +262,20 @@ class ChannelBus(can.BusABC):
         receivers = routes.get(key)
         if receivers is None:
             receivers = chan.route(routes, *key)
+        if not receivers:
+            return
+        # what can.Message(timestamp=..., channel=name, dlc=msg.dlc, data=bytearray(data), ...) makes
+        arb, ext, rtr, err = msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame
+        fd, brs, esi = msg.is_fd, msg.bitrate_switch, msg.error_state_indicator
+        dlc = msg.dlc
+        if dlc is None:
+            dlc = 0 if data is None or rtr else len(data)
         for bus in receivers:
             if bus is self and not self.receive_own_messages:
                 continue
-            copy = can.Message(
-                timestamp=timestamp, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-                is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame, channel=name,
-                dlc=msg.dlc, data=None if data is None else bytearray(data), is_fd=msg.is_fd,
-                is_rx=bus is not self, bitrate_switch=msg.bitrate_switch,
-                error_state_indicator=msg.error_state_indicator)
+            copy = new_message(timestamp, arb, ext, rtr, err, name, dlc,
+                               bytearray() if data is None or rtr else bytearray(data), fd, bus is not self, brs,
+                               esi)
             sink = bus._sink
             if sink is not None and bus._sink_thread == tid and not bus._rx:
                 sink(copy)  # the reader's own thread, nothing older queued: straight into its queue

@@ -38,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import struct
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -63,6 +64,9 @@ CONSTRAINT_TOL_N = 1e-7
 """Slack allowed on every cone and limit check of a returned distribution, N (N*m for torques)."""
 TAU_MAX_NM = 0.5
 """Default actuator torque limit per joint, N*m (used when joint angles are given to ``solve``)."""
+RESULT_CACHE = 32
+"""How many of its latest results a distributor keeps, keyed on the exact bits of every input of ``solve``
+(the same inputs give the same result: a hold repeats them host tick after host tick)."""
 
 
 class ForceStatus(enum.Enum):
@@ -206,6 +210,16 @@ class ForceDistributor:
         self.mu = self.mu_contact * (1.0 - self.cone_margin)  # the cones the set-points keep inside
         self.length_m = max(float(np.max(np.hypot(*self.p.T))), 1e-6)  # scale of the moment row
         self._cache: dict[tuple[tuple[bool, ...], bool], _Matrices] = {}
+        # per finger, the constant factors of its torque rows: [n t] (object frame) and B(h)^T (the same
+        # arrays, and views, that were built per call before: the products are bit for bit the same)
+        self._n_t = [np.stack([self.nrm[i], self.tng[i]], axis=1) for i in range(self.n)]
+        self._base_t = [base_matrix(b.heading_rad).T for b in grasp.bases[: self.n]]
+        #: the last per-finger force limits given as a tuple, as the array ``solve`` uses (read only)
+        self._f_max_last: tuple[tuple[float, ...], FloatArray] | None = None
+        #: per problem size 2k: quadprog's G (identity) and a (zeros); quadprog copies its inputs
+        self._qp_ga: dict[int, tuple[FloatArray, FloatArray]] = {}
+        #: the latest results by the exact bits of their inputs (see ``RESULT_CACHE``), oldest first
+        self._results: dict[tuple[object, ...], ForceResult] = {}
 
     def _f_max(self, f_max_n: float | Sequence[float] | FloatArray, what: str) -> FloatArray:
         arr = np.asarray(f_max_n, dtype=float)
@@ -254,11 +268,14 @@ class ForceDistributor:
         """The world wrench (f_x, f_y, m_z) the fingers must apply for object acceleration
         (x_ddot, y_ddot in m/s^2, theta_ddot in rad/s^2): M0 r_ddot - m g."""
         acc = np.asarray(accel, dtype=float)
-        if acc.shape != (3,) or not np.all(np.isfinite(acc)):
+        if acc.shape != (3,):
             raise ValueError(f"ForceDistributor accel: expected 3 finite numbers, got {accel!r}")
+        a0, a1, a2 = acc.tolist()  # floats: the same IEEE operations as on the array's scalars
+        if not (math.isfinite(a0) and math.isfinite(a1) and math.isfinite(a2)):
+            raise ValueError(f"ForceDistributor accel: expected 3 finite numbers, got {accel!r}")
+        g0, g1 = self.gravity.tolist()
         m = self.grasp.mass_kg
-        return np.array([m * (acc[0] - self.gravity[0]), m * (acc[1] - self.gravity[1]),
-                         self.grasp.inertia * acc[2]])
+        return np.array([m * (a0 - g0), m * (a1 - g1), self.grasp.inertia * a2])
 
     def solve(
         self,
@@ -285,18 +302,67 @@ class ForceDistributor:
         certificate, are about the full cones."""
         t0 = time.perf_counter()
         meth = self.method if method is None else Method(method)
+        key = self._key(meth, accel, theta_rad, f_max_n, active, joint_angles_rad, blocked)
+        if key is not None:
+            hit = self._results.get(key)
+            if hit is not None:  # the same inputs, bit for bit: the same result (only its time is new)
+                return dataclasses.replace(hit, solve_time_s=time.perf_counter() - t0)
+        res = self._solve(t0, meth, accel, theta_rad, f_max_n, active, joint_angles_rad, blocked)
+        if key is not None and res.status is not ForceStatus.FAILED:
+            if len(self._results) >= RESULT_CACHE:
+                del self._results[next(iter(self._results))]
+            if res.forces_n is not None:
+                res.forces_n.setflags(write=False)  # shared by every caller of these inputs
+            self._results[key] = res
+        return res
+
+    def _key(self, meth: Method, accel: Sequence[float] | FloatArray, theta_rad: float,
+             f_max_n: float | Sequence[float] | FloatArray | None, active: Sequence[bool] | None,
+             joint_angles_rad: Sequence[Sequence[float] | None] | None,
+             blocked: Sequence[Sequence[bool]] | None) -> tuple[object, ...] | None:
+        """The exact bits of every input, the distributor's settings included (floats by their IEEE bytes: 0.0
+        and -0.0 differ), or None when an input is not of the usual shape (then it is solved, and checked, as
+        given)."""
+        try:
+            own = (struct.pack("<3d", self.f_min_n, self.tau_max_nm, self.cone_margin)
+                   + self.gravity.tobytes() + self.f_max_n.tobytes())
+            acc = struct.pack("<3d", *accel)
+            th = struct.pack("<d", theta_rad)
+            fm = None if f_max_n is None else (struct.pack("<d", f_max_n) if isinstance(f_max_n, float)
+                                               else struct.pack(f"<{len(f_max_n)}d", *f_max_n))
+            act = None if active is None else tuple(bool(a) for a in active)
+            qs = None if joint_angles_rad is None else tuple(
+                None if q is None else struct.pack("<3d", *q) for q in joint_angles_rad)
+            bl = None if blocked is None else tuple(tuple(bool(b) for b in row) for row in blocked)
+        except (TypeError, struct.error, ValueError):
+            return None
+        return (own, meth, acc, th, fm, act, qs, bl)
+
+    def _solve(self, t0: float, meth: Method, accel: Sequence[float] | FloatArray, theta_rad: float,
+               f_max_n: float | Sequence[float] | FloatArray | None, active: Sequence[bool] | None,
+               joint_angles_rad: Sequence[Sequence[float] | None] | None,
+               blocked: Sequence[Sequence[bool]] | None) -> ForceResult:
         if not math.isfinite(theta_rad):
             raise ValueError(f"ForceDistributor theta_rad: expected a finite number, got {theta_rad!r}")
         act = tuple(True for _ in range(self.n)) if active is None else tuple(bool(a) for a in active)
         if len(act) != self.n:
             raise ValueError(f"ForceDistributor active: expected {self.n} flags, got {len(act)}")
-        fmax = self.f_max_n if f_max_n is None else self._f_max(f_max_n, "ForceDistributor f_max_n")
+        if f_max_n is None:
+            fmax = self.f_max_n
+        elif self._f_max_last is not None and self._f_max_last[0] is f_max_n:
+            fmax = self._f_max_last[1]  # the course's limits, the same tuple host tick after host tick
+        else:
+            fmax = self._f_max(f_max_n, "ForceDistributor f_max_n")
+            if type(f_max_n) is tuple:
+                fmax.setflags(write=False)
+                self._f_max_last = (f_max_n, fmax)
         w_world = self.required_wrench(accel)
         rot = rot_ccw(theta_rad)
         w_obj = np.empty(3)
         w_obj[:2] = rot.T @ w_world[:2]
-        w_obj[2] = w_world[2] / self.length_m
-        wrench = (float(w_world[0]), float(w_world[1]), float(w_world[2]))
+        w0, w1, w2 = w_world.tolist()
+        w_obj[2] = w2 / self.length_m
+        wrench = (w0, w1, w2)
 
         def fail(status: ForceStatus, message: str, cert: Certificate | None = None) -> ForceResult:
             return ForceResult(status, meth, None, math.nan, math.nan, math.nan, wrench, act,
@@ -324,29 +390,47 @@ class ForceDistributor:
         (status INFEASIBLE: the caller tries the full cones next)."""
         k = len(mats.idx)
         fmax_k = fmax[mats.idx]
-        b_ub = np.concatenate([np.full(k, -self.f_min_n), fmax_k, np.zeros(2 * k)])
         torque = self._torque_rows(mats, rot, joint_angles_rad, blocked)
-        a_ub_full, b_ub_full = mats.a_ub, b_ub
-        qp_c, lp_a_ub, lp_b_ub = mats.qp_c, mats.lp_a_ub, np.zeros(2 * k)
-        if torque is not None:
-            tau = np.full(2 * len(torque), self.tau_max_nm)
-            rows = np.vstack([torque, -torque])
-            a_ub_full, b_ub_full = np.vstack([mats.a_ub, rows]), np.concatenate([b_ub, tau])
-            qp_c = np.ascontiguousarray(np.hstack([mats.qp_c, -rows.T]))
-            lp_a_ub, lp_b_ub = np.vstack([mats.lp_a_ub, rows]), np.concatenate([lp_b_ub, tau])
+        r = 0 if torque is None else len(torque)
+
+        def b_ub_rows() -> tuple[FloatArray, FloatArray]:
+            """b of the cone/limit rows, and with the torque rows' (the LP's and the certificate's)."""
+            b_ub = np.concatenate([np.full(k, -self.f_min_n), fmax_k, np.zeros(2 * k)])
+            return b_ub, (b_ub if torque is None else np.concatenate([b_ub, np.full(2 * r, self.tau_max_nm)]))
+
         x: FloatArray | None = None
         message = ""
-        if np.any(fmax_k < self.f_min_n):
+        if any(v < self.f_min_n for v in fmax_k.tolist()):
             message = "a force limit is below the internal squeeze f_min"
         elif meth is Method.QP:
+            qp_c = mats.qp_c
+            if torque is not None:  # [C, -rows^T] with rows = [T; -T], as hstack gave it (C order)
+                c0 = mats.qp_c.shape[1]
+                qp_c = np.empty((2 * k, c0 + 2 * r))
+                qp_c[:, :c0] = mats.qp_c
+                np.negative(torque.T, out=qp_c[:, c0 : c0 + r])
+                qp_c[:, c0 + r :] = torque.T  # -(-T), exactly T
+            # quadprog's b: [w, -b_ub, -tau], element for element what concatenating the negated rows gave
+            bq = np.empty(3 + 4 * k + 2 * r)
+            bq[:3] = w_obj
+            bq[3 : 3 + k] = self.f_min_n  # -(-f_min)
+            np.negative(fmax_k, out=bq[3 + k : 3 + 2 * k])
+            bq[3 + 2 * k : 3 + 4 * k] = -0.0
+            bq[3 + 4 * k :] = -self.tau_max_nm
+            ga = self._qp_ga.get(k)
+            if ga is None:
+                ga = self._qp_ga[k] = (np.eye(2 * k), np.zeros(2 * k))
             try:
-                sol = quadprog.solve_qp(np.eye(2 * k), np.zeros(2 * k), qp_c,
-                                        np.concatenate([w_obj, -b_ub_full]), 3)
+                sol = quadprog.solve_qp(ga[0], ga[1], qp_c, bq, 3)
                 x = np.asarray(sol[0], dtype=float)
                 message = "quadprog: optimal"
             except ValueError as exc:  # quadprog's only report of an empty feasible set
                 message = f"quadprog: {exc}"
         else:
+            lp_a_ub, lp_b_ub = mats.lp_a_ub, np.zeros(2 * k)
+            if torque is not None:
+                tau = np.full(2 * r, self.tau_max_nm)
+                lp_a_ub, lp_b_ub = np.vstack([mats.lp_a_ub, torque, -torque]), np.concatenate([lp_b_ub, tau])
             bounds = [(self.f_min_n, fmax_k[j // 2]) if j % 2 == 0 else (None, None) for j in range(2 * k)]
             res = _linprog()(mats.lp_c, A_ub=lp_a_ub, b_ub=lp_b_ub, A_eq=mats.a_eq, b_eq=w_obj,
                              bounds=bounds, method="highs")
@@ -355,14 +439,15 @@ class ForceDistributor:
                 x = np.asarray(res.x, dtype=float)
         if x is not None:
             tau_tol = self.tau_max_nm + CONSTRAINT_TOL_N
-            torque_ok = torque is None or bool(np.all(np.abs(torque @ x) <= tau_tol))
+            torque_ok = torque is None or all(abs(v) <= tau_tol for v in (torque @ x).tolist())
             result = self._result(x, mats, rot, fmax, w_world, meth, act, t0, message) if torque_ok else None
             if result is not None:
                 return result
             message += "; the solution failed the cone/limit check"
         if not certify:
             return fail(ForceStatus.INFEASIBLE, message, None)
-        cert = self.certificate(mats, w_obj, b_ub_full, rot, a_ub_full)
+        a_ub_full = mats.a_ub if torque is None else np.vstack([mats.a_ub, torque, -torque])
+        cert = self.certificate(mats, w_obj, b_ub_rows()[1], rot, a_ub_full)
         if cert.violation <= 1e-9:
             status = ForceStatus.FAILED  # feasible after all: a numerical failure of the main solve
             message += f"; phase-1 violation {cert.violation:.3g} (feasible): solver failure"
@@ -380,40 +465,50 @@ class ForceDistributor:
         if len(joint_angles_rad) != self.n or (blocked is not None and len(blocked) != self.n):
             raise ValueError(f"ForceDistributor joint_angles_rad / blocked: expected {self.n} entries")
         k = len(mats.idx)
-        rows = []
-        for j, i in enumerate(mats.idx):
+        out = np.zeros((3 * k, 2 * k))
+        r = 0
+        link = self.grasp.link_m
+        for j, i in enumerate(mats.idx.tolist()):
             q = joint_angles_rad[i]
             if q is None:
                 continue
-            qa = np.asarray(q, dtype=float)
-            if qa.shape != (3,) or not np.all(np.isfinite(qa)):
+            try:
+                q0, q1, q2 = float(q[0]), float(q[1]), float(q[2])
+                ok = len(q) == 3 and math.isfinite(q0) and math.isfinite(q1) and math.isfinite(q2)
+            except (TypeError, ValueError, IndexError):
+                ok = False
+            if not ok:
                 raise ValueError(
                     f"ForceDistributor joint_angles_rad[{i}]: expected 3 finite angles, got {q!r}"
                 )
             # F_local = B^T R [n t] (a, b); tau = J^T F_local
-            n_t = np.stack([self.nrm[i], self.tng[i]], axis=1)
-            jac = jacobian((float(qa[0]), float(qa[1]), float(qa[2])), self.grasp.link_m)
-            t_i = jac.T @ base_matrix(self.grasp.bases[i].heading_rad).T @ rot @ n_t
+            t_i = jacobian((q0, q1, q2), link).T @ self._base_t[i] @ rot @ self._n_t[i]
+            bl = None if blocked is None else blocked[i]
+            if bl is None or not (bl[0] or bl[1] or bl[2]):
+                out[r : r + 3, 2 * j : 2 * j + 2] = t_i
+                r += 3
+                continue
             for joint in range(3):
-                if blocked is not None and blocked[i][joint]:
+                if bl[joint]:
                     continue
-                row = np.zeros(2 * k)
-                row[2 * j : 2 * j + 2] = t_i[joint]
-                rows.append(row)
-        return np.array(rows) if rows else None
+                out[r, 2 * j : 2 * j + 2] = t_i[joint]
+                r += 1
+        return out[:r] if r else None
 
     def _result(self, x: FloatArray, mats: _Matrices, rot: FloatArray, fmax: FloatArray, w_world: FloatArray,
                 meth: Method, act: tuple[bool, ...], t0: float, message: str) -> ForceResult | None:
         """World forces from the solution, checked against the cones and limits (None if one fails)."""
-        a, b = x[0::2], x[1::2]
         idx = mats.idx
+        tol = CONSTRAINT_TOL_N
+        xs = x.tolist()  # the checks on floats: the same IEEE operations as on the arrays, one by one
+        lo = self.f_min_n - tol
+        for ai, bi, fi, mi in zip(xs[0::2], xs[1::2], fmax[idx].tolist(), mats.mu.tolist(), strict=True):
+            if ai < lo or ai > fi + tol or abs(bi) > mi * ai + tol:  # (a NaN passes, as it did on the arrays)
+                return None
+        a, b = x[0::2], x[1::2]
         f_obj = a[:, None] * self.nrm[idx] + b[:, None] * self.tng[idx]
         forces = np.zeros((self.n, 2))
         forces[idx] = f_obj @ rot.T
-        tol = CONSTRAINT_TOL_N
-        if (np.any(a < self.f_min_n - tol) or np.any(a > fmax[idx] + tol)
-                or np.any(np.abs(b) > mats.mu * a + tol)):
-            return None
         p_world = self.p @ rot.T
         res_f = float(np.max(np.abs(forces.sum(axis=0) - w_world[:2])))
         res_m = float(abs(_cross(p_world, forces).sum() - w_world[2]))
