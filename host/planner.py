@@ -215,6 +215,16 @@ class _Checker:
         return misses, first, None, math.nan
 
     def ok(self, plan: Trajectory) -> bool:
+        """Whether ``plan`` passes :meth:`check`. First the forces at its first sample without the torque
+        limits: adding the limits' rows can only shrink the feasible set, so a distribution infeasible
+        without them is infeasible with them, and the answer is False without following the whole plan
+        with the IK (what a grasp that cannot hold the object at all, e.g. one finger on a disc, would
+        otherwise pay at every bisection step)."""
+        if self.torques:
+            poses, _, accs = plan.evaluate(plan.times(self.period_s)[:1])  # check's first sample, its bits
+            if not self.dist.solve(accs[0], theta_rad=float(poses[0][2]), f_max_n=self.f_max,
+                                   active=self.active).ok:
+                return False
         misses, _, bad, _ = self.check(plan)
         return not misses and bad is None
 

@@ -250,3 +250,35 @@ def test_grasp_frames_are_the_grasps_own_frame_changes_bit_for_bit(n: int) -> No
                 assert got.shape == want.shape and got.tobytes() == want.tobytes()
     with pytest.raises(ValueError, match="pose"):
         fr.tip_targets((0.0, math.nan, 0.0))
+
+
+@pytest.mark.parametrize("case", ["one finger against gravity", "torque-limited spin", "nominal"])
+def test_plan_check_short_cut_answers_as_the_full_check(case: str) -> None:
+    """``_Checker.ok`` first solves the forces at the plan's first sample without the torque rows and
+    answers False at once when that is infeasible; over a range of motion scales its answer is the full
+    check's (every finger follows and every sample's forces, torque rows included, are feasible)."""
+    from cangrip.host.planner import _Checker
+    from cangrip.host.trajectory import Rescaled
+
+    grasp = make_grasp(3, Disc(0.025), mass_kg=M)
+    tau = 0.045 if case == "torque-limited spin" else None
+    dist = ForceDistributor(grasp, gravity_mps2=GRAVITY_MPS2, **({} if tau is None else {"tau_max_nm": tau}))
+    qs = [knuckle_configuration(t) for t in grasp.tip_targets((0.0, 0.0, 0.0))]
+    states = [FingerState.OPERATIONAL] * 3
+    if case == "one finger against gravity":
+        states = [FingerState.OPERATIONAL, FingerState.LOST, FingerState.FAULTED]
+    fingers = [FingerStatus(s, q) for s, q in zip(states, qs, strict=True)]
+    traj = (Line((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 0.2) if tau is not None
+            else Line((0.0, 0.0, 0.0), (0.005, 0.0, 0.0), 0.4))
+    active = tuple(s is FingerState.OPERATIONAL for s in states)
+    chk = _Checker(grasp, fingers, dist, active, dist.f_max_n.copy(), 0.02, 1e-4, True)
+    answers = []
+    for scale in (1.0, 0.5, 0.25, 0.1, 0.02):
+        plan = Rescaled(traj, 0.0, scale)
+        misses, _, bad, _ = chk.check(plan)
+        full = not misses and bad is None
+        assert chk.ok(plan) is full, (case, scale)
+        answers.append(full)
+    # the three cases are the three kinds: never feasible, feasible only when slowed, always feasible
+    expected = {"one finger against gravity": {False}, "torque-limited spin": {False, True}, "nominal": {True}}
+    assert set(answers) == expected[case], answers
