@@ -13,6 +13,11 @@ control tick k (t = k / rate, s):
    real time: sleep to the absolute wall-clock deadline of tick k+1 (late ticks and jitter counted);
 4. ``plant.step(torques)``.
 
+Real time guards its clock against stalls (docs/performance.md, "Real time"): the garbage collector runs
+in the slack of a tick (:class:`RealtimeGC`: the heap frozen, automatic collection off, a collection when a
+tick's work is done and the deadline is far enough), and a tick that starts more than a period late moves
+the schedule to now (``overrun="rebase"``) instead of sending the lost ticks in a burst.
+
 Every received frame goes through the DBC's receiver with ``now`` = simulated time; rejected frames are
 counted by reason and change nothing; valid frames of other nodes (statuses, targets) are ignored.
 """
@@ -22,6 +27,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import copy
+import gc
 import math
 import time
 from collections import Counter
@@ -49,6 +55,9 @@ from cangrip.hil_sim.plant_map import (
 from cangrip.hil_sim.scenario import Scenario
 
 Mode = Literal["lockstep", "realtime"]
+#: real time, a tick that starts more than a period late: "rebase" moves the schedule to now (one long
+#: period, the lost ticks are not caught up); "catch_up" keeps the absolute deadlines (a burst of short ticks)
+Overrun = Literal["rebase", "catch_up"]
 
 #: real time: the longest blocking nap between two event-loop passes of a tick's last ``spin_s``, s
 _NAP_S = 1e-4
@@ -56,6 +65,92 @@ _NAP_S = 1e-4
 #: plant event kinds that are faults (the rest are physics: contacts, slips, drops, ...)
 _PHYSICS_KINDS = frozenset({"contact_made", "contact_lost", "slip_start", "slip_end", "joint_breakaway",
                             "joint_restick", "dropped", "regrasped", "nonfinite_command"})
+
+
+class RealtimeGC:
+    """Real time: the garbage collector of this process run in the plant's slack, not inside a tick's work.
+
+    While active (``with RealtimeGC(): ...``; reentrant, the outermost restores), the heap built so far is
+    frozen (``gc.freeze()``: the nodes' long-lived objects are never traversed again) and automatic
+    collection is off; :meth:`idle` is called by the plant when a tick's work is done and at least
+    ``min_slack_s`` is left to its deadline, and collects the youngest generation whose count is over the
+    threshold the collector had (gen 0: its allocations; gen 1 and 2: collections of the one below). So a
+    collection never lands in a node's frame handling. A collection due but without slack for more than
+    ``force_after`` times its threshold runs anyway (``forced``), so memory stays bounded when ticks have
+    no slack. On exit the collector's enabled state and thresholds are restored and the heap unfrozen.
+
+    ``figures()``: collections per generation while active, their total and longest wall time (s), and how
+    many were forced; every collection is counted (``gc.callbacks``), also one another thread triggers.
+    """
+
+    _depth = 0
+    _saved: tuple[bool, tuple[int, int, int]] = (True, (700, 10, 10))
+
+    def __init__(self, *, min_slack_s: float = 0.001, force_after: int = 10) -> None:
+        self.min_slack_s = min_slack_s
+        self.force_after = force_after
+        self.collections = [0, 0, 0]
+        self.total_s = 0.0
+        self.max_s = 0.0
+        self.forced = 0
+        self._t = 0.0
+        self._enabled = True
+        self._thresholds = (700, 10, 10)
+
+    def _on_gc(self, phase: str, info: dict[str, Any]) -> None:
+        if phase == "start":
+            self._t = time.perf_counter()
+            return
+        d = time.perf_counter() - self._t
+        self.collections[info["generation"]] += 1
+        self.total_s += d
+        self.max_s = max(self.max_s, d)
+
+    def __enter__(self) -> RealtimeGC:
+        if RealtimeGC._depth == 0:
+            RealtimeGC._saved = (gc.isenabled(), gc.get_threshold())
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+        RealtimeGC._depth += 1
+        enabled, t = RealtimeGC._saved
+        self._enabled = enabled and t[0] > 0  # a collector that was off stays off: idle() never collects
+        self._thresholds = (max(t[0], 1), max(t[1], 1), max(t[2], 1))
+        gc.callbacks.append(self._on_gc)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        with contextlib.suppress(ValueError):
+            gc.callbacks.remove(self._on_gc)
+        RealtimeGC._depth -= 1
+        if RealtimeGC._depth == 0:
+            enabled, thresholds = RealtimeGC._saved
+            gc.set_threshold(*thresholds)
+            gc.unfreeze()
+            if enabled:
+                gc.enable()
+
+    def due(self) -> int:
+        """The generation a collection is due for now (-1: none)."""
+        c, t = gc.get_count(), self._thresholds
+        if c[0] < t[0]:
+            return -1
+        return 2 if c[2] >= t[2] and c[1] >= t[1] else 1 if c[1] >= t[1] else 0
+
+    def idle(self, slack_s: float) -> None:
+        """The plant has ``slack_s`` (s) before its deadline: collect what is due, if the slack allows."""
+        gen = self.due() if self._enabled else -1
+        if gen < 0:
+            return
+        if slack_s >= self.min_slack_s:
+            gc.collect(gen)
+        elif gc.get_count()[0] >= self.force_after * self._thresholds[0]:
+            self.forced += 1
+            gc.collect(gen)
+
+    def figures(self) -> dict[str, Any]:
+        return {"policy": "slack" if self._enabled else "off", "collections": list(self.collections),
+                "total_s": self.total_s, "max_s": self.max_s, "forced": self.forced}
 
 
 @dataclass
@@ -133,6 +228,17 @@ class PlantSummary:
     """Real time: ticks that started more than ``late_threshold_s`` after their deadline."""
     lateness_s: dict[str, float] = field(default_factory=dict)
     """Real time: p50 / p99 / max of tick start minus its deadline, s."""
+    worst_ticks: list[dict[str, float]] = field(default_factory=list)
+    """Real time: the (at most 5) latest tick starts, latest first: tick, late_s (what to look at first)."""
+    rebased: int = 0
+    """Real time, ``overrun="rebase"``: ticks that started more than a period late, after which the
+    schedule was moved to now instead of catching up."""
+    rebased_s: float = 0.0
+    """Real time: the total wall time the schedule was moved by those, s (simulated time lags wall time by
+    it)."""
+    gc: dict[str, Any] = field(default_factory=dict)
+    """Real time: the garbage collector's figures over the run (:meth:`RealtimeGC.figures`; empty when
+    ``gc_policy`` is off)."""
     dropped: bool = False
     """The object was dropped (every contact lost for longer than the plant's ``drop_after_s``) at some
     point of the run; ``dropped_at_tick`` is the first time, ``dropped_at_end`` whether it still was."""
@@ -173,6 +279,10 @@ class PlantNode:
     :param late_threshold_s: real time: a tick starting later than this after its deadline is late, s.
     :param spin_s: real time: the last part of each tick, s, waited for by yielding event-loop passes
         rather than a timer (which can wake up to 1 ms late); 0 sleeps on the timer alone.
+    :param overrun: real time, a tick starting more than a period late: "rebase" (default) moves the
+        schedule to now (counted in ``rebased``), "catch_up" keeps the absolute deadlines.
+    :param gc_policy: real time: run the garbage collector in the ticks' slack (:class:`RealtimeGC`)
+        while the node runs; False leaves the collector as it is.
     :param silent_after: lockstep: after this many consecutive ticks (host ticks for the host) without
         its frame, a node counts as silent and the plant stops waiting for it (its frames still count as
         missing) until it sends again; so a crashed MCU costs ``silent_after`` deadlines, not one per tick.
@@ -193,9 +303,13 @@ class PlantNode:
         spin_s: float = 0.0015,
         silent_after: int = 3,
         before_tick: Callable[[int], Awaitable[bool]] | None = None,
+        overrun: Overrun = "rebase",
+        gc_policy: bool = True,
     ) -> None:
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"PlantNode: mode must be 'lockstep' or 'realtime', got {mode!r}")
+        if overrun not in ("rebase", "catch_up"):
+            raise ValueError(f"PlantNode: overrun must be 'rebase' or 'catch_up', got {overrun!r}")
         if not (isinstance(silent_after, int) and silent_after >= 1):
             raise ValueError(f"PlantNode: silent_after must be an int >= 1, got {silent_after!r}")
         if not (math.isfinite(deadline_s) and deadline_s > 0):
@@ -210,6 +324,10 @@ class PlantNode:
         if not (math.isfinite(spin_s) and spin_s >= 0):
             raise ValueError(f"PlantNode: spin_s must be a finite number >= 0, got {spin_s!r}")
         self.spin_s = spin_s
+        self.overrun: Overrun = overrun
+        self.gc_policy = gc_policy
+        #: the garbage collector policy of the run in progress (real time with ``gc_policy``), else None
+        self.rt_gc: RealtimeGC | None = None
         self.silent_after = silent_after
         #: awaited at the start of each tick k, just before its faults are applied and its SYNC sent (a test
         #: rig holds simulated time there: hil_sim.rig.Gate); False ends the run there, as stop() does
@@ -307,9 +425,15 @@ class PlantNode:
         for ab in buses:
             task = asyncio.create_task(self._reader(ab), name=f"plant-reader-{len(self._tasks)}")
             self._tasks.add(task)
+        rt_gc = RealtimeGC() if self.mode == "realtime" and self.gc_policy else None
         try:
-            await self._loop(ctl, io)
+            with rt_gc if rt_gc is not None else contextlib.nullcontext():
+                self.rt_gc = rt_gc
+                await self._loop(ctl, io)
         finally:
+            self.rt_gc = None
+            if rt_gc is not None:
+                self.summary.gc = rt_gc.figures()
             for task in self._tasks:
                 task.cancel()
             for task in self._tasks:
@@ -334,6 +458,9 @@ class PlantNode:
         that are on their way (the MCUs answered, the plant's reader has not run yet) two more passes."""
         spin = self.spin_s
         left = target - time.perf_counter()
+        if self.rt_gc is not None:  # the tick's own work is done: the collector's turn, if there is slack
+            self.rt_gc.idle(left)
+            left = target - time.perf_counter()
         while True:
             if left > spin:
                 await asyncio.sleep(left - spin)
@@ -349,6 +476,7 @@ class PlantNode:
     async def _loop(self, ctl: AsyncBus, io: AsyncBus) -> None:
         lateness: list[float] = []
         t0 = time.perf_counter()
+        rebase = self.overrun == "rebase"
         split = io is not ctl
         for k in range(self.n_ticks):
             if self._stop:
@@ -401,6 +529,10 @@ class PlantNode:
                 lateness.append(late)
                 if late > self.late_threshold_s:
                     self.summary.late_ticks += 1
+                if rebase and late > self.dt_s:  # a stall: tick k+1 starts now, the next one a period later
+                    t0 += late
+                    self.summary.rebased += 1
+                    self.summary.rebased_s += late
             if self._stop:  # stopped while waiting: this tick is not integrated (nor counted missing)
                 self.summary.stopped = True
                 break
@@ -412,6 +544,8 @@ class PlantNode:
             a = np.asarray(lateness)
             self.summary.lateness_s = {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
                                        "max": float(a.max())}
+            worst = np.argsort(-a, kind="stable")[:5]  # lateness[j] is the start of tick j + 1
+            self.summary.worst_ticks = [{"tick": int(j) + 1, "late_s": float(a[j])} for j in worst]
 
     async def _wait_lockstep(self) -> None:
         if self._complete():
