@@ -9,6 +9,8 @@ the same log.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
+import os
 import uuid
 from collections import Counter
 from collections.abc import Callable
@@ -26,10 +28,12 @@ from cangrip.dbc.virtual import FilteringVirtualBus
 from cangrip.hil_sim.busfaults import bus_fault_plan, describe
 from cangrip.hil_sim.jsonout import dumps_strict, to_jsonable
 from cangrip.hil_sim.reliability import run_system, summaries_json
-from cangrip.hil_sim.scenario import Scenario
+from cangrip.hil_sim.scenario import Scenario, Trajectory
 from cangrip.hil_sim.wiring import Wiring, node_makers
 
 SYNC_ID = 0x001
+#: real time in this process: simulated seconds of the lockstep warm-up run first (boot and the first set-points)
+WARM_UP_S = 0.3
 
 
 class SimTimeTap:
@@ -155,17 +159,52 @@ class VirtualRig:
             self.bar.close()
 
 
+async def warm_up(scenario: Scenario, *, proto: dbc.Protocol, duration_s: float = WARM_UP_S) -> float:
+    """Real time in this process: run the scenario's nodes first for ``duration_s`` simulated s in lockstep
+    (no faults, the log to nowhere), so that the real-time run's first ticks do not pay what this process
+    does once: the nodes' first calls of each code path (boot, configuration, the first set-points), lazy
+    imports and caches. Returns the warm-up's wall time, s. The nodes are built afresh for the run."""
+    d = min(duration_s, scenario.duration_s)
+    tr = scenario.trajectory  # the same kind of move, small and inside the warm-up (a file's or way-points' is not)
+    dx, dy, dth = tr.delta
+    move = dataclasses.replace(tr, start_s=d / 3, end_s=d, delta=(0.1 * dx, 0.1 * dy, 0.1 * dth),
+                               radius_m=0.1 * tr.radius_m) if tr.kind in ("line", "circle") else \
+        Trajectory(kind="line", delta=(0.001, 0.0, 0.0), start_s=d / 3, end_s=d)
+    sc = dataclasses.replace(scenario, mode="lockstep", duration_s=d, trajectory=move, faults=[], bus_faults=[])
+    rig = VirtualRig("cangrip-warm", sc, desc="warm-up", progress=False)
+    io_rig = VirtualRig("cangrip-warm-io", sc, desc="warm-up", progress=False)  # the split layout's I/O bus
+    split = sc.bus.layout == "split"
+    with open(os.devnull, "w", encoding="ascii") as sink:
+        try:
+            tap = SimTimeTap(rig.bus(), sink, rate_hz=sc.control_rate_hz, sim_time=True)
+            makers = node_makers(sc, proto=proto, io_bus_factory=(lambda _name: io_rig.bus()) if split else None)
+            wiring = Wiring(makers, lambda _name: rig.bus(), recorder=tap)
+            wiring.build_all()
+            _, wall = await wiring.run_to_end()
+        finally:
+            rig.close()
+            io_rig.close()
+    return wall
+
+
 async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = True,
                         proto: dbc.Protocol | None = None, deadline_s: float = 0.5,
-                        frames: list[can.Message] | None = None) -> tuple[dict[str, Any], float]:
+                        frames: list[can.Message] | None = None,
+                        warm_up_s: float | None = None) -> tuple[dict[str, Any], float]:
     """Run every node as a task of this process on a python-can virtual channel.
 
     Returns the node summaries (as JSON-able dicts) and the wall time of the run, s. Writes run.log;
     ``frames``, if given, also gets every frame of run.log, in its order, as it is written (so also what an
     interrupted run wrote): ``write_outputs(frames=...)`` then reports without reading run.log again. A
     scenario with bus faults has its log written by :func:`hil_sim.reliability.run_system`: no ``frames``.
+    ``warm_up_s``: a real-time scenario is preceded by a lockstep :func:`warm_up` of this many simulated s
+    (default :data:`WARM_UP_S`; 0: none); a lockstep one never is.
     """
     proto = proto or load_profile(scenario.bus.protocol)
+    if scenario.mode == "realtime":
+        w = WARM_UP_S if warm_up_s is None else warm_up_s
+        if w > 0:
+            await warm_up(scenario, proto=proto, duration_s=w)
     if scenario.bus_faults:
         if frames is not None:
             raise ValueError("run_inprocess: frames= is not kept for a scenario with bus faults; read run.log")

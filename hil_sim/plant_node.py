@@ -13,10 +13,11 @@ control tick k (t = k / rate, s):
    real time: sleep to the absolute wall-clock deadline of tick k+1 (late ticks and jitter counted);
 4. ``plant.step(torques)``.
 
-Real time guards its clock against stalls (docs/performance.md, "Real time"): the garbage collector runs
-in the slack of a tick (:class:`RealtimeGC`: the heap frozen, automatic collection off, a collection when a
-tick's work is done and the deadline is far enough), and a tick that starts more than a period late moves
-the schedule to now (``overrun="rebase"``) instead of sending the lost ticks in a burst.
+Real time guards its clock against stalls (docs/performance.md, "Real time"): :class:`RealtimePolicy`
+runs the garbage collector in the slack of a tick (the heap frozen, automatic collection off, a
+collection once a tick's work is done and the deadline is far enough) and switches threads every 0.5 ms;
+a tick that starts more than a period late moves the schedule to now (``overrun="rebase"``) instead of
+sending the lost ticks in a burst.
 
 Every received frame goes through the DBC's receiver with ``now`` = simulated time; rejected frames are
 counted by reason and change nothing; valid frames of other nodes (statuses, targets) are ignored.
@@ -29,6 +30,7 @@ import contextlib
 import copy
 import gc
 import math
+import sys
 import time
 from collections import Counter
 from collections.abc import Awaitable, Callable
@@ -67,10 +69,13 @@ _PHYSICS_KINDS = frozenset({"contact_made", "contact_lost", "slip_start", "slip_
                             "joint_restick", "dropped", "regrasped", "nonfinite_command"})
 
 
-class RealtimeGC:
-    """Real time: the garbage collector of this process run in the plant's slack, not inside a tick's work.
+class RealtimePolicy:
+    """Real time: what else runs in this process kept off the ticks: the garbage collector runs in the
+    plant's slack, not inside a tick's work, and a thread (the host's decisions in an executor) holds the
+    interpreter for at most ``switch_interval_s`` at a time (``sys.setswitchinterval``; Python's default,
+    5 ms, is more than a tick's slack).
 
-    While active (``with RealtimeGC(): ...``; reentrant, the outermost restores), the heap built so far is
+    While active (``with RealtimePolicy(): ...``; reentrant, the outermost restores), the heap built so far is
     frozen (``gc.freeze()``: the nodes' long-lived objects are never traversed again) and automatic
     collection is off; :meth:`idle` is called by the plant when a tick's work is done and at least
     ``min_slack_s`` is left to its deadline, and collects the youngest generation whose count is over the
@@ -84,9 +89,11 @@ class RealtimeGC:
     """
 
     _depth = 0
-    _saved: tuple[bool, tuple[int, int, int]] = (True, (700, 10, 10))
+    _saved: tuple[bool, tuple[int, int, int], float] = (True, (700, 10, 10), 0.005)
 
-    def __init__(self, *, min_slack_s: float = 0.001, force_after: int = 10) -> None:
+    def __init__(self, *, min_slack_s: float = 0.001, force_after: int = 10,
+                 switch_interval_s: float = 0.0005) -> None:
+        self.switch_interval_s = switch_interval_s
         self.min_slack_s = min_slack_s
         self.force_after = force_after
         self.collections = [0, 0, 0]
@@ -95,6 +102,7 @@ class RealtimeGC:
         self.forced = 0
         self._t = 0.0
         self._enabled = True
+        self._interval_s = switch_interval_s
         self._thresholds = (700, 10, 10)
 
     def _on_gc(self, phase: str, info: dict[str, Any]) -> None:
@@ -106,14 +114,16 @@ class RealtimeGC:
         self.total_s += d
         self.max_s = max(self.max_s, d)
 
-    def __enter__(self) -> RealtimeGC:
-        if RealtimeGC._depth == 0:
-            RealtimeGC._saved = (gc.isenabled(), gc.get_threshold())
+    def __enter__(self) -> RealtimePolicy:
+        if RealtimePolicy._depth == 0:
+            RealtimePolicy._saved = (gc.isenabled(), gc.get_threshold(), sys.getswitchinterval())
             gc.collect()
             gc.freeze()
             gc.disable()
-        RealtimeGC._depth += 1
-        enabled, t = RealtimeGC._saved
+            sys.setswitchinterval(min(self.switch_interval_s, RealtimePolicy._saved[2]))
+        RealtimePolicy._depth += 1
+        self._interval_s = sys.getswitchinterval()
+        enabled, t, _ = RealtimePolicy._saved
         self._enabled = enabled and t[0] > 0  # a collector that was off stays off: idle() never collects
         self._thresholds = (max(t[0], 1), max(t[1], 1), max(t[2], 1))
         gc.callbacks.append(self._on_gc)
@@ -122,9 +132,10 @@ class RealtimeGC:
     def __exit__(self, *exc: object) -> None:
         with contextlib.suppress(ValueError):
             gc.callbacks.remove(self._on_gc)
-        RealtimeGC._depth -= 1
-        if RealtimeGC._depth == 0:
-            enabled, thresholds = RealtimeGC._saved
+        RealtimePolicy._depth -= 1
+        if RealtimePolicy._depth == 0:
+            enabled, thresholds, interval = RealtimePolicy._saved
+            sys.setswitchinterval(interval)
             gc.set_threshold(*thresholds)
             gc.unfreeze()
             if enabled:
@@ -150,7 +161,8 @@ class RealtimeGC:
 
     def figures(self) -> dict[str, Any]:
         return {"policy": "slack" if self._enabled else "off", "collections": list(self.collections),
-                "total_s": self.total_s, "max_s": self.max_s, "forced": self.forced}
+                "total_s": self.total_s, "max_s": self.max_s, "forced": self.forced,
+                "switch_interval_s": self._interval_s}
 
 
 @dataclass
@@ -237,8 +249,8 @@ class PlantSummary:
     """Real time: the total wall time the schedule was moved by those, s (simulated time lags wall time by
     it)."""
     gc: dict[str, Any] = field(default_factory=dict)
-    """Real time: the garbage collector's figures over the run (:meth:`RealtimeGC.figures`; empty when
-    ``gc_policy`` is off)."""
+    """Real time: the garbage collector's figures over the run and the switch interval in force
+    (:meth:`RealtimePolicy.figures`; empty when ``gc_policy`` is off)."""
     dropped: bool = False
     """The object was dropped (every contact lost for longer than the plant's ``drop_after_s``) at some
     point of the run; ``dropped_at_tick`` is the first time, ``dropped_at_end`` whether it still was."""
@@ -281,8 +293,8 @@ class PlantNode:
         rather than a timer (which can wake up to 1 ms late); 0 sleeps on the timer alone.
     :param overrun: real time, a tick starting more than a period late: "rebase" (default) moves the
         schedule to now (counted in ``rebased``), "catch_up" keeps the absolute deadlines.
-    :param gc_policy: real time: run the garbage collector in the ticks' slack (:class:`RealtimeGC`)
-        while the node runs; False leaves the collector as it is.
+    :param gc_policy: real time: run the garbage collector in the ticks' slack and shorten the threads'
+        switch interval (:class:`RealtimePolicy`) while the node runs; False leaves both as they are.
     :param silent_after: lockstep: after this many consecutive ticks (host ticks for the host) without
         its frame, a node counts as silent and the plant stops waiting for it (its frames still count as
         missing) until it sends again; so a crashed MCU costs ``silent_after`` deadlines, not one per tick.
@@ -327,7 +339,7 @@ class PlantNode:
         self.overrun: Overrun = overrun
         self.gc_policy = gc_policy
         #: the garbage collector policy of the run in progress (real time with ``gc_policy``), else None
-        self.rt_gc: RealtimeGC | None = None
+        self.rt_gc: RealtimePolicy | None = None
         self.silent_after = silent_after
         #: awaited at the start of each tick k, just before its faults are applied and its SYNC sent (a test
         #: rig holds simulated time there: hil_sim.rig.Gate); False ends the run there, as stop() does
@@ -425,7 +437,7 @@ class PlantNode:
         for ab in buses:
             task = asyncio.create_task(self._reader(ab), name=f"plant-reader-{len(self._tasks)}")
             self._tasks.add(task)
-        rt_gc = RealtimeGC() if self.mode == "realtime" and self.gc_policy else None
+        rt_gc = RealtimePolicy() if self.mode == "realtime" and self.gc_policy else None
         try:
             with rt_gc if rt_gc is not None else contextlib.nullcontext():
                 self.rt_gc = rt_gc
