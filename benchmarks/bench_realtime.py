@@ -20,6 +20,9 @@ and the 3 MCUs as tasks of one other process, over python-can-remote (its server
 - CPU: user + system seconds of every node (this process, or the reaped node processes and the remote
   server thread) over the run's wall time: above 100 % of a core the nodes need more than one core.
 
+A second table gives, per system row, the plant's 5 latest tick starts (which ticks: 1 or 2 is the boot's
+configuration), its rebases and the garbage collector's figures under the real-time policy.
+
 A short lockstep run first pays the imports, numba's kernel load and the nodes' first calls in this
 process (the node processes are forked from it). The peer, measured in the same run just before each
 system row: a bare loop of ``asyncio.sleep`` to the same
@@ -223,6 +226,7 @@ def main() -> None:
     period = 1.0 / sc.control_rate_hz
     ticks = round(a.duration_s / period)
     rows: list[str] = []
+    plants: list[tuple[str, dict[str, Any]]] = []  # (row label, the plant's summary) for the second table
     with tempfile.TemporaryDirectory(prefix="bench-realtime-") as tmp:
         root = Path(tmp)
         # warm-up: a short lockstep run pays the imports, numba's kernel load and first calls outside the rows
@@ -235,6 +239,7 @@ def main() -> None:
         summaries, _ = asyncio.run(run_inprocess(sc, root / "inproc", progress=False, proto=PROTO))
         rows.append(system_row("one process, virtual bus (host + 3 MCUs + plant tasks)", summaries["plant"],
                                root / "inproc" / "run.log", period, p99, _cpu_self() - c0))
+        plants.append(("one process", summaries["plant"]))
         if not a.no_processes:
             from cangrip.hil_sim.multiproc import run_processes
 
@@ -248,6 +253,7 @@ def main() -> None:
             else:
                 rows.append(system_row("a process per node, python-can-remote", summaries["plant"],
                                        root / "procs" / "run.log", period, p99, cpu))
+                plants.append(("a process per node", summaries["plant"]))
             peer, p99 = peer_row(ticks, period)
             rows.append(peer)
             label = "plant node alone in its process; host + 3 MCUs in another, python-can-remote"
@@ -262,6 +268,7 @@ def main() -> None:
                                  f"{sum(plant.get('missing_torque', []))}", p99,
                                  f"{100 * cpu / wall:.0f} % over {wall:.1f} s" if wall else "-",
                                  f", {n} > 1 period" if n else ""))
+                plants.append(("plant node alone", plant))
     print(f"### Real time, 3 fingers, {period * 1e3:g} ms ticks, {a.duration_s:g} s per row; {os.cpu_count()} CPUs, "
           f"load average {os.getloadavg()[0]:.1f}")
     print()
@@ -269,6 +276,20 @@ def main() -> None:
           "p50 / p99 / max µs | late ticks (> 2 ms) | missing torque frames | CPU (of one core) |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     print("\n".join(rows))
+    print()
+    print("Where the late ticks are (the plant's summary): its 5 latest tick starts, the ticks after which the "
+          "schedule moved to now (more than a period late), and the garbage collector under the real-time policy "
+          "(in the plant's process).")
+    print()
+    print("| what | latest tick starts (tick: ms late) | rebased: ticks, s in all | collections gen 0 / 1 / 2 | "
+          "longest collection ms | forced |")
+    print("|---|---|---:|---:|---:|---:|")
+    for label, p in plants:
+        worst = ", ".join(f"{w['tick']}: {w['late_s'] * 1e3:.1f}" for w in p.get("worst_ticks", []))
+        g = p.get("gc") or {}
+        cols = " / ".join(str(c) for c in g.get("collections", [])) or "-"
+        print(f"| {label} | {worst or '-'} | {p.get('rebased', 0)}, {p.get('rebased_s', 0.0):.3f} | {cols} | "
+              f"{1e3 * g.get('max_s', 0.0):.2f} | {g.get('forced', '-')} |")
 
 
 if __name__ == "__main__":

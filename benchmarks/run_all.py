@@ -39,7 +39,7 @@ QUICK: dict[str, list[str]] = {
     "bench_mcu": ["--repeat", "3", "--calls", "200"],
     "bench_plant": ["--ticks", "500", "--skip-study"],
     "bench_plant_node": ["--ticks", "300", "--realtime-s", "1"],
-    "bench_realtime": ["--duration-s", "4"],
+    "bench_realtime": ["--duration-s", "6"],
     "bench_replay": ["--repeat", "1"],
     "bench_secoc": ["--fingers", "3,8", "--sim-s", "1"],
     "bench_system": ["--fingers", "1,2,3,5,8", "--sim-s", "1"],
