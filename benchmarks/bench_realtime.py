@@ -33,8 +33,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import multiprocessing
 import os
+import sys
 import tempfile
 import threading
 import time
@@ -124,7 +126,9 @@ def _cpu_children() -> float:
 
 def _host_and_mcus(spec: str, sc: Scenario, ready: Any, stop: Any) -> None:
     """A forked child: the host and the MCUs as asyncio tasks of this process, each on its own connection to
-    the bus ``spec``, until ``stop`` is set (the plant's process is the other end)."""
+    the bus ``spec``, until ``stop`` is set (the plant's process is the other end). It stands for the real
+    boards, so it is made as responsive as this process can be: its heap frozen once the nodes are built,
+    threads switched every 0.5 ms (each remote bus has a reader thread)."""
     import logging
 
     from cangrip.dbc.transport import make_bus
@@ -143,6 +147,8 @@ def _host_and_mcus(spec: str, sc: Scenario, ready: Any, stop: Any) -> None:
             bus.set_filters(getattr(node, "can_filters", None))
             nodes.append(node)
             buses.append(bus)
+        gc.freeze()  # what the nodes built is never traversed again by the collector
+        sys.setswitchinterval(0.0005)  # the remote buses' reader threads get the interpreter within 0.5 ms
         tasks = [asyncio.create_task(n.run()) for n in nodes]
         for n in nodes:
             ev = getattr(n, "ready", None)
