@@ -9,11 +9,14 @@ the same log.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
+import contextlib
 import dataclasses
+import multiprocessing
 import os
 import uuid
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import IO, Any
 
@@ -30,6 +33,7 @@ from cangrip.hil_sim.jsonout import dumps_strict, to_jsonable
 from cangrip.hil_sim.reliability import run_system, summaries_json
 from cangrip.hil_sim.scenario import Scenario, Trajectory
 from cangrip.hil_sim.wiring import Wiring, node_makers
+from cangrip.host.decisions import DecisionRequest
 
 SYNC_ID = 0x001
 #: real time in this process: simulated seconds of the lockstep warm-up run first (boot and the first set-points)
@@ -187,6 +191,56 @@ async def warm_up(scenario: Scenario, *, proto: dbc.Protocol, duration_s: float 
     return wall
 
 
+class DecisionOffload(concurrent.futures.ThreadPoolExecutor):
+    """Real time in one process: the event loop's default executor, which sends the host's decisions
+    (``DecisionRequest.run``, frozen inputs built to run anywhere) to one worker process, and anything else
+    to threads, as the default executor does.
+
+    In real time the host runs a decision in the loop's executor while it streams the last plan; in a
+    thread that decision (tens of ms of Python) shares the interpreter with every node's tick and slows the
+    ticks around it past their deadlines. In a worker process it runs on another core. The worker is
+    forked when this is built (before the run, not mid-tick); where fork is not available decisions stay
+    in threads. ``offloaded``: decisions sent to the worker."""
+
+    def __init__(self) -> None:
+        super().__init__(thread_name_prefix="asyncio")
+        self.offloaded = 0
+        self.procs: concurrent.futures.ProcessPoolExecutor | None = None
+        if "fork" in multiprocessing.get_all_start_methods():
+            self.procs = concurrent.futures.ProcessPoolExecutor(max_workers=1,
+                                                                mp_context=multiprocessing.get_context("fork"))
+            self.procs.submit(int).result()  # the worker is forked now
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> concurrent.futures.Future[Any]:
+        if (self.procs is not None and isinstance(getattr(fn, "__self__", None), DecisionRequest)
+                and getattr(fn, "__name__", "") == "run" and not args and not kwargs):
+            self.offloaded += 1
+            return self.procs.submit(fn)
+        return super().submit(fn, *args, **kwargs)
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        if self.procs is not None:
+            self.procs.shutdown(wait=wait, cancel_futures=cancel_futures)
+        super().shutdown(wait=wait, cancel_futures=cancel_futures)
+
+
+@contextlib.asynccontextmanager
+async def decisions_offloaded() -> AsyncIterator[DecisionOffload]:
+    """The running loop's default executor is a :class:`DecisionOffload` inside; the one before after."""
+    loop = asyncio.get_running_loop()
+    before = getattr(loop, "_default_executor", None)  # asyncio has no getter for it
+    ex = DecisionOffload()
+    loop.set_default_executor(ex)
+    try:
+        yield ex
+    finally:
+        if before is not None:
+            loop.set_default_executor(before)
+        else:
+            loop._default_executor = None  # type: ignore[attr-defined]
+        ex.shutdown(wait=True, cancel_futures=True)
+
+
 async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = True,
                         proto: dbc.Protocol | None = None, deadline_s: float = 0.5,
                         frames: list[can.Message] | None = None,
@@ -198,13 +252,23 @@ async def run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool = T
     interrupted run wrote): ``write_outputs(frames=...)`` then reports without reading run.log again. A
     scenario with bus faults has its log written by :func:`hil_sim.reliability.run_system`: no ``frames``.
     ``warm_up_s``: a real-time scenario is preceded by a lockstep :func:`warm_up` of this many simulated s
-    (default :data:`WARM_UP_S`; 0: none); a lockstep one never is.
+    (default :data:`WARM_UP_S`; 0: none); a lockstep one never is. A real-time run has the host's decisions
+    computed in a worker process (:class:`DecisionOffload`).
     """
     proto = proto or load_profile(scenario.bus.protocol)
     if scenario.mode == "realtime":
         w = WARM_UP_S if warm_up_s is None else warm_up_s
         if w > 0:
             await warm_up(scenario, proto=proto, duration_s=w)
+        async with decisions_offloaded():
+            return await _run_inprocess(scenario, out_dir, progress=progress, proto=proto, deadline_s=deadline_s,
+                                        frames=frames)
+    return await _run_inprocess(scenario, out_dir, progress=progress, proto=proto, deadline_s=deadline_s,
+                                frames=frames)
+
+
+async def _run_inprocess(scenario: Scenario, out_dir: Path, *, progress: bool, proto: dbc.Protocol,
+                         deadline_s: float, frames: list[can.Message] | None) -> tuple[dict[str, Any], float]:
     if scenario.bus_faults:
         if frames is not None:
             raise ValueError("run_inprocess: frames= is not kept for a scenario with bus faults; read run.log")

@@ -1,5 +1,6 @@
 """Real-time mode's guards against stalls: the garbage collector policy (:class:`RealtimePolicy`), the rebase of
-the schedule after an overrun, the new summary fields, and the launcher's lockstep warm-up.
+the schedule after an overrun, the new summary fields, the launcher's lockstep warm-up and its decisions
+in a worker process.
 
 What is asserted is load-independent: the collector's state inside and after a run, where collections
 happen (never inside a node's work), counts consistent with the log, and lower bounds that follow from a
@@ -24,7 +25,7 @@ from cangrip.dbc.candump import LogFrame, read_log
 from cangrip.hil_sim import launcher
 from cangrip.hil_sim.launcher import run_inprocess
 from cangrip.hil_sim.plant_node import PlantNode, RealtimePolicy
-from cangrip.hil_sim.scenario import Scenario, Trajectory
+from cangrip.hil_sim.scenario import Scenario, ScheduledFault, Trajectory
 from tests.test_plant_node import DELTA_NM, Driver, holding, run_node, scenario
 
 pytestmark = pytest.mark.usefixtures("no_leaks")
@@ -223,3 +224,36 @@ async def test_warm_up_runs_the_nodes_in_lockstep_without_faults() -> None:
     wall = await launcher.warm_up(sc, proto=PROTO, duration_s=0.1)
     assert np.isfinite(wall) and wall > 0
     assert asyncio.all_tasks() == {asyncio.current_task()}  # nothing left running
+
+
+async def test_a_realtime_run_computes_the_hosts_decisions_in_a_worker_process(tmp_path: Path,
+                                                                               monkeypatch: pytest.MonkeyPatch
+                                                                               ) -> None:
+    made: list[launcher.DecisionOffload] = []
+
+    class Recorded(launcher.DecisionOffload):
+        def __init__(self) -> None:
+            super().__init__()
+            made.append(self)
+
+    monkeypatch.setattr(launcher, "DecisionOffload", Recorded)
+    loop = asyncio.get_running_loop()
+    before = getattr(loop, "_default_executor", None)
+    sc = dataclasses.replace(small_realtime(0.5), faults=[ScheduledFault(at_s=0.2, kind="seize", finger=2, joint=2)])
+    summaries, _ = await run_inprocess(sc, tmp_path / "rt", progress=False, proto=PROTO, warm_up_s=0.0)
+    decisions = summaries["host"]["decisions"]
+    assert decisions and all(d["applied_tick"] is not None for d in decisions)  # delivered and applied
+    assert len(made) == 1 and made[0].procs is not None
+    assert made[0].offloaded == len(decisions)  # every decision went to the worker process
+    assert getattr(loop, "_default_executor", None) is before  # the loop's executor as it was
+
+
+def test_decision_offload_sends_other_work_to_threads() -> None:
+    import threading
+
+    ex = launcher.DecisionOffload()
+    try:
+        assert ex.submit(threading.get_ident).result() != threading.get_ident()  # a thread of this process
+        assert ex.offloaded == 0
+    finally:
+        ex.shutdown()
