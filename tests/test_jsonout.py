@@ -29,3 +29,23 @@ def test_non_finite_values_are_null_and_listed_by_path() -> None:
 def test_finite_values_are_unchanged_and_the_list_is_empty() -> None:
     assert json.loads(dumps_strict({"a": 1.5, "b": [1, 2]})) == {"a": 1.5, "b": [1, 2], "non_finite": []}
     assert to_jsonable({"x": math.nan}) == {"x": None}
+
+
+def test_non_finite_paths_through_dataclasses_dicts_sequences_and_arrays() -> None:
+    """Every non-finite leaf is named by its path, written out by hand here: fields and keys with a dot,
+    indices in brackets, numpy arrays and scalars like lists and floats."""
+    import dataclasses
+
+    import numpy as np
+
+    @dataclasses.dataclass
+    class Leaf:
+        x: float
+        y: list[object]
+        z: dict[str, object]
+
+    bad: list[str] = []
+    out = to_jsonable({"a": Leaf(float("nan"), [1.0, float("inf"), np.float64("nan"), 3],
+                                 {"k": (float("-inf"),), "d": np.array([1.0, np.nan])})}, bad)
+    assert out == {"a": {"x": None, "y": [1.0, None, None, 3], "z": {"k": [None], "d": [1.0, None]}}}
+    assert bad == ["a.x: nan", "a.y[1]: inf", "a.y[2]: nan", "a.z.k[0]: -inf", "a.z.d[1]: nan"]
