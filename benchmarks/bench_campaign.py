@@ -32,6 +32,7 @@ ROOT = HERE.parent
 def run(argv: list[str]) -> tuple[float, float, dict[str, object]]:
     """(wall s, CPU s, campaign.json) of ``python -m cangrip campaign ARGV`` in a fresh interpreter."""
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), TQDM_DISABLE="1")
+    env.pop("PYTHONDONTWRITEBYTECODE", None)  # a user's interpreter keeps .pyc files (bench_command.fresh_env)
     out = Path(argv[argv.index("--out") + 1])
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     w0 = time.perf_counter()

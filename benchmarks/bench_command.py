@@ -82,9 +82,13 @@ def fresh_env(root: Path) -> dict[str, str]:
     for name in ("numba", "cangrip", "mpl"):
         (root / name).mkdir(parents=True, exist_ok=True)
     src = fresh_tree(root)
-    return dict(os.environ, NUMBA_CACHE_DIR=str(root / "numba"), CANGRIP_CACHE_DIR=str(root / "cangrip"),
-                MPLCONFIGDIR=str(root / "mpl"), PYTHONPATH=str(src) + os.pathsep + os.environ.get("PYTHONPATH", ""),
-                TQDM_DISABLE="1")
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(root / "numba"), CANGRIP_CACHE_DIR=str(root / "cangrip"),
+               MPLCONFIGDIR=str(root / "mpl"), PYTHONPATH=str(src) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               TQDM_DISABLE="1")
+    # a user's interpreter writes .pyc files (the cold run) and reads them (the warm one); a benchmark started
+    # from a shell with PYTHONDONTWRITEBYTECODE would compile every module from source in both
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    return env
 
 
 def run_command(argv: list[str], env: dict[str, str]) -> tuple[float, float, str]:

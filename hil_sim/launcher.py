@@ -426,15 +426,15 @@ def write_outputs(scenario: Scenario, out_dir: Path, summaries: dict[str, Any], 
         frames = merge_split(ctl, io)
     log = read_run_log(out_dir / "run.log", scenario) if frames is None else log_from_frames(frames, scenario)
     report = dict(extra or {}) | build_report(scenario, log, wall_s=wall_s, summaries=summaries, mode=mode)
+    plan = (summaries.get("host") or {}).get("plan_in_force")
+    if callable(plot):  # cangrip run's drawing process: sent the figure's data now, it draws while we write
+        plot(scenario, log, report, out_dir / "run.png", plan=plan)
     rows = write_series(out_dir / SERIES_FILE, scenario, summaries)
     series = {"file": SERIES_FILE, "rows": rows, "columns": series_columns(scenario.fingers.count)}
     summary = report | {"nodes": without_series(summaries), "series": series}
     (out_dir / "report.json").write_text(dumps_strict(summary, indent=2) + "\n")  # strict JSON: no Infinity
-    if plot:  # True: hil_sim.plot.plot_run here; a callable with its arguments instead (cangrip run's drawing process)
-        if callable(plot):
-            plot_run = plot
-        else:
-            from cangrip.hil_sim.plot import plot_run
-        plot_run(scenario, log, report, out_dir / "run.png",
-                 plan=(summaries.get("host") or {}).get("plan_in_force"))
+    if plot and not callable(plot):  # hil_sim.plot.plot_run here, after the files (a figure that fails leaves them)
+        from cangrip.hil_sim.plot import plot_run
+
+        plot_run(scenario, log, report, out_dir / "run.png", plan=plan)
     return report

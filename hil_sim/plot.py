@@ -14,6 +14,7 @@ run, it imports matplotlib while the simulation runs, then draws the figure it i
 
 from __future__ import annotations
 
+import os
 import pickle
 import sys
 from collections.abc import Sequence
@@ -278,4 +279,9 @@ def serve() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(serve())
+    rc = serve()  # an exception: Python prints its traceback, exit status 1
+    sys.stdout.flush()
+    sys.stderr.flush()
+    # run.png is written and closed: skip the interpreter's teardown of matplotlib and numpy (~0.3 s that
+    # `cangrip run` would wait for)
+    os._exit(rc)
