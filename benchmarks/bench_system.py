@@ -26,7 +26,8 @@ QP, plant). Shares are scaled to the CPU time per tick of the unprofiled run.
 Last, issue #17's goals in one table, measured in the same run: the default scenario's loop at its full
 length (sim s per CPU s, and the ratio to the peer), the whole ``cangrip run`` command cold (the first run
 after install: empty caches) and warm (``bench_command.command_times``; skip with ``--no-command``), and
-the default campaign on 2 workers (``bench_campaign.run``; skip with ``--no-campaign``).
+the default campaign on 2 workers (``bench_campaign.run``; skip with ``--no-campaign``). The loop and the
+command rows are the least-CPU run of ``GOAL_REPEAT`` (3) each, as ``--repeat`` does for the tables.
 """
 
 from __future__ import annotations
@@ -56,6 +57,9 @@ NODES = {
     "AsyncBus._poll": "bus poll",
 }
 LAYERS = ("compute", "codec", "bus", "asyncio")
+#: runs of the default scenario's loop and of the whole command (cold and warm) in the goals table; each row
+#: shows the one with the least CPU
+GOAL_REPEAT = 3
 
 
 def scenario_for(fingers: int, sim_s: float) -> Scenario:
@@ -295,8 +299,11 @@ def goals(root: Path, args: argparse.Namespace) -> None:
     rows: list[tuple[str, str, str, str]] = []
     sc = load_scenario("default")
     ticks = round(sc.duration_s * sc.control_rate_hz)
-    keep: list[can.Message] = []
-    wall, cpu, _, _ = run_once(sc, root / "default", keep)
+    runs = []
+    for k in range(GOAL_REPEAT):  # the least CPU of a few: what the code costs on a shared machine
+        keep: list[can.Message] = []
+        runs.append((*run_once(sc, root / f"default-{k}", keep), keep))
+    wall, cpu, _, _, keep = min(runs, key=lambda r: r[1])
     ms = cpu / ticks * 1e3
     peer = peer_ms(keep, sc.fingers.count, ticks)
     rows.append((f"loop, default scenario ({sc.fingers.count} fingers, {sc.duration_s:g} s): sim s per CPU s",
@@ -307,7 +314,7 @@ def goals(root: Path, args: argparse.Namespace) -> None:
     if not args.no_command:
         from bench_command import command_times
 
-        times = command_times(root / "command", 1)
+        times = command_times(root / "command", GOAL_REPEAT)
         for kind in ("cold", "warm"):
             w, c = times[kind]
             what = ("first run after install: no .pyc of cangrip, empty caches" if kind == "cold"
@@ -323,7 +330,8 @@ def goals(root: Path, args: argparse.Namespace) -> None:
         assert isinstance(cases, list)
         rows.append((f"`cangrip campaign` default grid ({len(cases)} cases), 2 workers, wall s",
                      f"{w:.1f} (CPU {c:.1f} s)", "<= 30", _met(w <= 30)))
-    print(f"\nissue #17's goals, measured in this run (machine load factor {load_factor():.2f}; "
+    print(f"\nissue #17's goals, measured in this run (least CPU of {GOAL_REPEAT} for the loop and the command; "
+          f"machine load factor {load_factor():.2f}; "
           "real time: benchmarks/bench_realtime.py; the guest: the vcan system test's time in CI)")
     print()
     print("| goal | measured | target | |")
