@@ -42,7 +42,7 @@ QUICK: dict[str, list[str]] = {
     "bench_realtime": ["--duration-s", "6"],
     "bench_replay": ["--repeat", "1"],
     "bench_secoc": ["--fingers", "3,8", "--sim-s", "1"],
-    "bench_system": ["--fingers", "1,2,3,5,8", "--sim-s", "1"],
+    "bench_system": ["--fingers", "1,2,3,5,8", "--sim-s", "2"],
     "bench_tracking": [],
     "bench_transport": ["--n", "500"],
 }
