@@ -191,6 +191,8 @@ class PlantSummary:
     """What a plant node run did; ``to_json()`` gives the one-line summary (without the truth)."""
 
     mode: str
+    kernel: str = ""
+    """The plant's compiled substep kernel that ran: "c" (built at install) or "numba" (the fallback)."""
     ticks: int = 0
     """Control steps integrated."""
     sim_time_s: float = 0.0
@@ -408,8 +410,8 @@ class PlantNode:
         self._received: Counter[str] = Counter()
         self._handler_errors = 0
         self._sent: Counter[str] = Counter()
-        self.summary = PlantSummary(mode=mode, missing_torque=[0] * self.n, extra_torque=[0] * self.n,
-                                    fixture=self._fixture)
+        self.summary = PlantSummary(mode=mode, kernel=self.plant.kernel, missing_torque=[0] * self.n,
+                                    extra_torque=[0] * self.n, fixture=self._fixture)
         self._tasks: set[asyncio.Task[None]] = set()
         self._warm_kernel()
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -168,3 +169,18 @@ def test_cangrip_kernel_picks_the_kernel_and_a_bad_value_is_named(monkeypatch: p
         Plant.with_ring_grasp()
     with pytest.raises(ValueError, match="kernel must be one of auto, c, numba, got 'C'"):
         choose_kernel("C")
+
+
+@pytest.mark.parametrize("asked", ["numba", "c"])
+def test_the_run_report_names_the_kernel_that_ran(asked: str, monkeypatch: pytest.MonkeyPatch,
+                                                   tmp_path: Path) -> None:
+    """report.json's plant summary says which kernel integrated the run: the one CANGRIP_KERNEL asked for."""
+    if asked == "c" and not c_kernel_available():
+        pytest.skip("the C kernel is not built (tools/build_ckernel.py)")
+    import json
+
+    from cangrip.hil_sim import cli
+
+    monkeypatch.setenv("CANGRIP_KERNEL", asked)
+    assert cli.main(["run", "quick", "--out", str(tmp_path / "o"), "--no-plot", "--no-progress"]) == 0
+    assert json.loads((tmp_path / "o" / "report.json").read_text())["nodes"]["plant"]["kernel"] == asked
