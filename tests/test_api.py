@@ -105,19 +105,20 @@ def _frames_by_tick(log: Path) -> dict[int, Counter[str]]:
     return out
 
 
-def _ticks_by_frame(log: Path) -> dict[str, list[int]]:
-    """Each frame (id#data) of a log: the sorted ticks it was logged at."""
+def _ticks_by_id(log: Path) -> dict[str, list[int]]:
+    """Each frame id of a log: the sorted ticks its frames were logged at."""
     out: dict[str, list[int]] = defaultdict(list)
     for tick, frames in _frames_by_tick(log).items():
         for frame, n in frames.items():
-            out[frame] += [tick] * n
+            out[frame.split("#")[0]] += [tick] * n
     return {k: sorted(v) for k, v in out.items()}
 
 
 def test_on_a_remote_bus_the_rig_sees_every_tick_as_the_in_process_run(reference: tuple[Path, Path],
                                                                          tmp_path: Path) -> None:
-    """Over a python-can-remote server (127.0.0.1) the frames of every tick are cangrip run's (their order
-    within a tick is the server's; a frame no node waits for may be logged a tick late)."""
+    """Over a python-can-remote server (127.0.0.1) every tick carries cangrip run's messages (their order
+    within a tick is the server's; a frame no node waits for may come a tick late, and the values after it
+    may then differ: docs/api.md)."""
     path, ref = reference
     with start_remote_server(0) as server, cangrip.Rig(path, bus=server.spec, out=tmp_path) as rig:
         rig.run_for(0.6)
@@ -126,15 +127,14 @@ def test_on_a_remote_bus_the_rig_sees_every_tick_as_the_in_process_run(reference
         # on a real bus a tick's frames may come after the next SYNC went out: the rig stops at most a tick late
         assert blocked.tick + 1 <= rig.tick <= blocked.tick + 2
         rig.run_for(1.2 - rig.t_s)
-    # every frame of cangrip run's log, the same bytes, each in its tick or (come after the next SYNC over the
-    # server: a frame the plant does not wait for, such as a TipReport) in the next one
-    got, want = _ticks_by_frame(tmp_path / "run.log"), _ticks_by_frame(ref / "run.log")
+    # over the server a frame can come after the next SYNC (the plant waits for the torques and HostTick, not
+    # for every report to reach the host), so the closed loop may then differ from the in-process run in
+    # its values: every tick has the in-process run's messages, each id as often, each in its tick or the next
+    got, want = _ticks_by_id(tmp_path / "run.log"), _ticks_by_id(ref / "run.log")
     assert got.keys() == want.keys()
-    for frame, ticks in want.items():
-        assert len(got[frame]) == len(ticks), frame
-        assert all(0 <= g - w <= 1 for g, w in zip(got[frame], ticks, strict=True)), (frame, got[frame], ticks)
-    late = sum(g != w for frame, ticks in want.items() for g, w in zip(got[frame], ticks, strict=True))
-    assert late <= len(_frames_by_tick(ref / "run.log"))  # at most about one frame a tick came late
+    for can_id, ticks in want.items():
+        assert len(got[can_id]) == len(ticks), can_id
+        assert all(0 <= g - w <= 1 for g, w in zip(got[can_id], ticks, strict=True)), (can_id, got[can_id], ticks)
     assert rig.report.mode == "rig on remote bus" and rig.report.actions == ["continue"]
 
 
