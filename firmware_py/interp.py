@@ -46,20 +46,13 @@ def quintic_coeffs(
     p0: FloatArray, v0: FloatArray, a0: FloatArray, p1: FloatArray, v1: FloatArray, a1: FloatArray, t: float
 ) -> FloatArray:
     """Coefficients c[0..5] (shape 6 x n) of p(τ) = Σ c_i τ^i, τ in [0, t], meeting both boundary states."""
-    t2, t3, t4, t5 = t * t, t**3, t**4, t**5
-    c0, c1, c2 = p0, v0, a0 / 2.0
-    dp = p1 - (c0 + c1 * t + c2 * t2)
-    dv = v1 - (c1 + 2 * c2 * t)
-    da = a1 - 2 * c2
-    c3 = (10 * dp - 4 * dv * t + 0.5 * da * t2) / t3
-    c4 = (-15 * dp + 7 * dv * t - da * t2) / t4
-    c5 = (6 * dp - 3 * dv * t + 0.5 * da * t2) / t5
-    return np.vstack([c0, c1, c2, c3, c4, c5])
+    return np.vstack(_quintic_floats(p0, v0, a0, p1, v1, a1, t))  # type: ignore[arg-type]  # elementwise
 
 
 def _quintic_floats(p0: float, v0: float, a0: float, p1: float, v1: float, a1: float,
                     t: float) -> tuple[float, float, float, float, float, float]:
-    """:func:`quintic_coeffs` of one joint on Python floats (the same operations in the same order)."""
+    """The quintic's coefficients c0..c5 of one joint on Python floats; on arrays (elementwise, the same
+    operations in the same order) the rows of :func:`quintic_coeffs`."""
     t2, t3, t4, t5 = t * t, t**3, t**4, t**5
     c0, c1, c2 = p0, v0, a0 / 2.0
     dp = p1 - (c0 + c1 * t + c2 * t2)

@@ -53,7 +53,8 @@ async def test_the_policy_is_active_during_a_realtime_run_and_restored_after(vch
     assert s.gc["policy"] == "slack" and s.gc["switch_interval_s"] == 0.0005
 
 
-async def test_lockstep_leaves_the_collector_alone(vchannel: str) -> None:
+@pytest.mark.parametrize("kw", [{}, {"mode": "realtime", "gc_policy": False}], ids=["lockstep", "opted-out"])
+async def test_lockstep_or_opting_out_leaves_the_collector_alone(vchannel: str, kw: dict[str, object]) -> None:
     before = collector_state()
     seen: list[tuple[bool, tuple[int, int, int], int, float]] = []
 
@@ -62,21 +63,7 @@ async def test_lockstep_leaves_the_collector_alone(vchannel: str) -> None:
         return True
 
     sc = scenario(0.04)
-    s = await run_node(vchannel, sc, Driver(holding(sc) + DELTA_NM), before_tick=look)
-    assert seen == [before] * 10 and s.gc == {}
-
-
-async def test_opting_out_leaves_the_collector_alone(vchannel: str) -> None:
-    before = collector_state()
-    seen: list[tuple[bool, tuple[int, int, int], int, float]] = []
-
-    async def look(_k: int) -> bool:
-        seen.append(collector_state())
-        return True
-
-    sc = scenario(0.04)
-    s = await run_node(vchannel, sc, Driver(holding(sc) + DELTA_NM), mode="realtime", before_tick=look,
-                       gc_policy=False)
+    s = await run_node(vchannel, sc, Driver(holding(sc) + DELTA_NM), before_tick=look, **kw)  # type: ignore[arg-type]
     assert seen == [before] * 10 and s.gc == {}
 
 
